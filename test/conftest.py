@@ -1,0 +1,17 @@
+"""Test-session isolation for real ROS 2 graphs.
+
+Every pytest process gets its own ROS_DOMAIN_ID (unless one is set) and discovery confined to
+loopback, so concurrent test runs never see each other or the network. This module runs before any
+test imports rclpy, which reads these variables at init.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# Valid domain ids on Linux are 0..101; spread by pid so parallel runs rarely collide.
+os.environ.setdefault('ROS_DOMAIN_ID', str(5 + os.getpid() % 90))
+os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='wm-roslog-'))
+os.environ.setdefault('PYTHONUNBUFFERED', '1')
