@@ -1,0 +1,431 @@
+"""Parallel point filter: the online dual state-parameter estimator (SPEC §3, thesis Algorithm 6).
+
+One step per (displacement, depth) pair. With ``A = I`` the time update adds the caller's
+displacement (velocity × Δt or an integrated velocity stream) to the position mean and ``Q·Δt``
+to its covariance; the measurement update applies the affine MMSE updates of θ and x from the same
+innovation, both computed from the DBS of the predicted position and the parameters *before* this
+step ("parallel")::
+
+    (μφ, Σφ, C) = DBS(m⁻, P⁻)
+    s  = μφᵀ Σθ μφ + tr(Σφ (Σθ + θ̂θ̂ᵀ)) + σv²,   e = y - μφᵀθ̂
+    θ̂ += Σθμφ e/s,   Σθ -= Σθμφμφᵀ Σθ/s
+    c  = Cᵀθ̂,   m = m⁻ + P⁻c e/s,   P = P⁻ - P⁻ccᵀP⁻/s
+
+Every array carries optional leading batch axes, so the same code runs many independent filters at
+once (Monte Carlo studies). The covariance downdates keep exact symmetry (``vvᵀ/s`` is symmetric in
+floating point) and stay positive definite because ``s ≥ cᵀP⁻c + σv²`` and ``s ≥ μφᵀΣθμφ + σv²``
+(Stein's lemma: the variance of h(x) dominates that of its linear regression on x).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from wiener_mapping.basis import FourierBasis
+from wiener_mapping.dbs import pair_kernel
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.validation import as_covariance, as_float_array, as_positive
+
+
+@dataclass
+class FilterState:
+    """Readable, serializable state of a :class:`PointFilter` (arrays may carry batch axes).
+
+    Attributes:
+        theta: ``(..., K)`` parameter estimate θ̂.
+        theta_cov: ``(..., K, K)`` its covariance Σθ.
+        position: ``(..., 2)`` position estimate x̂ (metres, map frame; after the last update).
+        position_cov: ``(..., 2, 2)`` its covariance P (m²).
+        steps: number of measurement updates applied.
+        time: elapsed filter time in seconds (sum of the step lengths).
+    """
+
+    theta: np.ndarray
+    theta_cov: np.ndarray
+    position: np.ndarray
+    position_cov: np.ndarray
+    steps: int = 0
+    time: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python dict (lists and numbers) for JSON/YAML checkpoints."""
+        return {'theta': self.theta.tolist(), 'theta_cov': self.theta_cov.tolist(),
+                'position': self.position.tolist(), 'position_cov': self.position_cov.tolist(),
+                'steps': int(self.steps), 'time': float(self.time)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FilterState:
+        """Inverse of :meth:`to_dict`; validates shapes, finiteness and covariances."""
+        missing = {'theta', 'theta_cov', 'position', 'position_cov'} - set(data)
+        if missing:
+            msg = f'state: missing keys {sorted(missing)}'
+            raise ValidationError(msg)
+        theta = as_float_array(data['theta'], 'state.theta', ndim=None)
+        k = theta.shape[-1] if theta.ndim else 0
+        batch = theta.shape[:-1]
+        sig = as_float_array(data['theta_cov'], 'state.theta_cov', shape=(*batch, k, k))
+        pos = as_float_array(data['position'], 'state.position', shape=(*batch, 2))
+        pc = as_float_array(data['position_cov'], 'state.position_cov', shape=(*batch, 2, 2))
+        as_covariance(sig, 'state.theta_cov', k, batch=True)
+        as_covariance(pc, 'state.position_cov', 2, batch=True)
+        steps = int(data.get('steps', 0))
+        t = float(data.get('time', 0.0))
+        if steps < 0 or not np.isfinite(t):
+            msg = f'state: invalid steps/time ({steps}, {t})'
+            raise ValidationError(msg)
+        return cls(theta, sig, pos, pc, steps, t)
+
+
+class UpdateInfo(NamedTuple):
+    """Diagnostics of one measurement update (floats, or arrays with the filter's batch shape).
+
+    Attributes:
+        innovation: ``e = y - μφᵀθ̂`` in metres.
+        innovation_var: ``s`` in m².
+        accepted: whether the update was applied (False when gated out).
+    """
+
+    innovation: Any
+    innovation_var: Any
+    accepted: Any
+
+    @property
+    def normalized(self) -> Any:
+        """Normalized innovation ``e / √s`` (standard normal when the filter is consistent)."""
+        return self.innovation / np.sqrt(self.innovation_var)
+
+
+class PointFilter:
+    """The parallel point filter (thesis Algorithm 6) with ``A = I`` and caller-supplied displacements.
+
+    Args:
+        basis: Seabed basis with K terms.
+        theta_mean: ``(K,)`` or ``(..., K)`` prior mean of θ.
+        theta_cov: ``K×K`` (or batched) prior covariance of θ.
+        x0_mean: ``(2,)`` or ``(..., 2)`` prior mean of the position at the first measurement.
+        x0_cov: ``2×2`` prior covariance of that position (scalar or diagonal accepted).
+        process_noise: density ``Q`` in m²/s; a step of ``dt`` seconds adds ``Q·dt`` (scalar,
+            diagonal or 2×2).
+        measurement_variance: default σv² in m² (an update may pass its own).
+        batch_shape: leading batch shape; the priors are broadcast to it.
+        gate: optional innovation gate in standard deviations; an update with ``|e|/√s > gate`` is
+            rejected (``accepted = False``) and leaves the estimate unchanged. ``None`` (the thesis
+            filter) accepts everything.
+    """
+
+    def __init__(self, basis: FourierBasis, theta_mean: object, theta_cov: object,
+                 x0_mean: object, x0_cov: object, process_noise: object,
+                 measurement_variance: float, *, batch_shape: tuple[int, ...] = (),
+                 gate: float | None = None) -> None:
+        self.basis = basis
+        k = basis.size
+        self._k = k
+        self._f1 = np.ascontiguousarray(basis.frequencies[1:])
+        self._f1t = np.ascontiguousarray(self._f1.T)
+        self._n = k - 1
+        self._kernel = pair_kernel(self._f1)
+        self._init_single_constants()
+        self.batch_shape = tuple(int(b) for b in batch_shape)
+        bs = self.batch_shape
+        th = as_float_array(theta_mean, 'theta_mean', ndim=None)
+        sig = as_float_array(theta_cov, 'theta_cov', ndim=None)
+        if th.shape[-1:] != (k,):
+            msg = f'theta_mean: expected shape (..., {k}), got {th.shape}'
+            raise ValidationError(msg)
+        sig = as_covariance(sig, 'theta_cov', k, allow_scalar=False, batch=True)
+        self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+        self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
+        mx = as_float_array(x0_mean, 'x0_mean', ndim=None)
+        if mx.shape[-1:] != (2,):
+            msg = f'x0_mean: expected shape (..., 2), got {mx.shape}'
+            raise ValidationError(msg)
+        px = as_covariance(x0_cov, 'x0_cov', 2, batch=True, allow_singular=True)
+        if gate is not None:
+            gate = as_positive(gate, 'gate')
+        self.gate = gate
+        self._size = int(np.prod(bs)) if bs else 0
+        try:
+            self._theta = self._from_api(np.broadcast_to(th, (*bs, k)), 1)
+            self._sig = self._from_api(np.broadcast_to(sig, (*bs, k, k)), 2)
+            self._m = self._from_api(np.broadcast_to(mx, (*bs, 2)), 1)
+            self._p = self._from_api(np.broadcast_to(px, (*bs, 2, 2)), 2)
+        except ValueError:
+            msg = f'batch_shape: priors cannot be broadcast to batch shape {bs}'
+            raise ValidationError(msg) from None
+        self.steps = 0
+        self.time = 0.0
+        self._workspace: tuple[np.ndarray, ...] | None = None
+
+    # ----------------------------------------------------------------------------------- state
+    # Batched filters store every array batch-last, (*core, B), so that each numpy operation runs
+    # over long contiguous rows of B runs; the API shows the usual (*batch, *core) layout.
+    def _from_api(self, arr: np.ndarray, core: int) -> np.ndarray:
+        if not self.batch_shape:
+            return np.array(arr, dtype=float)
+        moved = np.moveaxis(np.asarray(arr, dtype=float), tuple(range(len(self.batch_shape))),
+                            tuple(range(-len(self.batch_shape), 0)))
+        return np.ascontiguousarray(moved.reshape(*moved.shape[:core], self._size))
+
+    def _to_api(self, arr: np.ndarray, core: int) -> np.ndarray:
+        if not self.batch_shape:
+            return arr
+        shaped = arr.reshape(*arr.shape[:core], *self.batch_shape)
+        return np.moveaxis(shaped, tuple(range(core)), tuple(range(-core, 0)))
+
+    @property
+    def state(self) -> FilterState:
+        """A copy of the current state."""
+        return FilterState(self.theta.copy(), self.theta_cov.copy(), self.position.copy(),
+                           self.position_cov.copy(), self.steps, self.time)
+
+    @state.setter
+    def state(self, value: FilterState) -> None:
+        bs, k = self.batch_shape, self._k
+        for name, arr, core in (('theta', value.theta, (k,)), ('theta_cov', value.theta_cov, (k, k)),
+                                ('position', value.position, (2,)),
+                                ('position_cov', value.position_cov, (2, 2))):
+            if np.shape(arr) != (*bs, *core):
+                msg = f'state: {name} has shape {np.shape(arr)}, this filter needs {(*bs, *core)}'
+                raise ValidationError(msg)
+        self._theta = self._from_api(value.theta, 1)
+        self._sig = self._from_api(value.theta_cov, 2)
+        self._m = self._from_api(value.position, 1)
+        self._p = self._from_api(value.position_cov, 2)
+        self.steps = int(value.steps)
+        self.time = float(value.time)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """``(..., K)`` current θ̂ (a view; do not modify)."""
+        return self._to_api(self._theta, 1)
+
+    @property
+    def theta_cov(self) -> np.ndarray:
+        """``(..., K, K)`` current Σθ (a view; do not modify)."""
+        return self._to_api(self._sig, 2)
+
+    @property
+    def position(self) -> np.ndarray:
+        """``(..., 2)`` current position estimate (a view; do not modify)."""
+        return self._to_api(self._m, 1)
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        """``(..., 2, 2)`` current position covariance (a view; do not modify)."""
+        return self._to_api(self._p, 2)
+
+    # ------------------------------------------------------------------------------- recursion
+    def predict(self, displacement: object, dt: float) -> None:
+        """Time update: ``m += displacement``, ``P += Q·dt`` (``A = I``).
+
+        Args:
+            displacement: ``(2,)`` or ``(..., 2)`` metres travelled since the last update.
+            dt: step length in seconds (≥ 0).
+        """
+        d = np.asarray(displacement, dtype=float)
+        if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
+            msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
+            raise ValidationError(msg)
+        dt = float(dt)
+        if not (dt >= 0.0 and np.isfinite(dt)):
+            msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
+            raise ValidationError(msg)
+        if self.batch_shape:
+            d = np.broadcast_to(d, (*self.batch_shape, 2)).reshape(self._size, 2).T
+            self._m += d
+            if dt > 0.0:
+                self._p += (self.process_noise * dt)[:, :, None]
+        else:
+            self._m += d
+            if dt > 0.0:
+                self._p += self.process_noise * dt
+        self.time += dt
+
+    def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
+        """Measurement update with depth ``y`` (metres) and noise variance σv² (default: the filter's).
+
+        Returns the innovation and its variance; with a gate, gated-out runs keep their estimate.
+        """
+        y = np.asarray(depth, dtype=float)
+        if y.shape not in ((), self.batch_shape) or not np.all(np.isfinite(y)):
+            msg = f'depth: expected finite values of shape {self.batch_shape or "()"}, got {y.shape}'
+            raise ValidationError(msg)
+        r = self.measurement_variance if variance is None else np.asarray(variance, dtype=float)
+        if np.any(~np.isfinite(r)) or np.any(r <= 0):
+            msg = f'variance: measurement variance must be finite and positive, got {r}'
+            raise ValidationError(msg)
+        if self.batch_shape:
+            y = np.broadcast_to(y, self.batch_shape).reshape(self._size)
+            if np.ndim(r):
+                r = np.broadcast_to(r, self.batch_shape).reshape(self._size)
+            info = self._update_batch(y, r)
+            return UpdateInfo(*(np.reshape(x, self.batch_shape) for x in info))
+        return self._update_single(float(y), float(r))
+
+    def step(self, displacement: object, dt: float, depth: object,
+             variance: object | None = None) -> UpdateInfo:
+        """One (displacement, depth) pair: :meth:`predict` then :meth:`update`."""
+        if self.batch_shape:
+            self.predict(displacement, dt)
+            return self.update(depth, variance)
+        # Unbatched hot path: the same checks as predict/update, on Python floats.
+        try:
+            dx, dy = float(displacement[0]), float(displacement[1])  # type: ignore[index]
+            dt, y = float(dt), float(depth)  # type: ignore[arg-type]
+            r = self.measurement_variance if variance is None else float(variance)  # type: ignore[arg-type]
+        except (TypeError, IndexError, ValueError):
+            msg = 'step: displacement must be a 2-vector and dt, depth, variance numbers'
+            raise ValidationError(msg) from None
+        if not (math.isfinite(dx) and math.isfinite(dy)):
+            msg = f'displacement: expected finite values, got ({dx}, {dy})'
+            raise ValidationError(msg)
+        if not (dt >= 0.0 and math.isfinite(dt)):
+            msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
+            raise ValidationError(msg)
+        if not math.isfinite(y):
+            msg = f'depth: expected a finite value, got {y}'
+            raise ValidationError(msg)
+        if not (r > 0.0 and math.isfinite(r)):
+            msg = f'variance: measurement variance must be finite and positive, got {r}'
+            raise ValidationError(msg)
+        m, p = self._m, self._p
+        m[0] += dx
+        m[1] += dy
+        if dt > 0.0:
+            p += self.process_noise * dt
+            self.time += dt
+        return self._update_single(y, r)
+
+    def run(self, displacements: np.ndarray, dts: np.ndarray, depths: np.ndarray,
+            variances: np.ndarray | None = None) -> np.ndarray:
+        """Filter a whole record (``(T+1, ..., 2)``, ``(T+1,)``, ``(T+1, ...)``); returns θ̂ after each step."""
+        n = depths.shape[0]
+        out = np.empty((n, *self.batch_shape, self._k))
+        for t in range(n):
+            self.step(displacements[t], dts[t], depths[t],
+                      None if variances is None else variances[t])
+            out[t] = self.theta
+        return out
+
+    # --------------------------------------------------------------------------- the maths
+    def _init_single_constants(self) -> None:
+        # The unbatched path is a hot loop (one call per sonar ping), so its constants are laid
+        # out to need few numpy calls: [u; w] = e ∘ cos([a; a - π/2]) in one go, and the 2×2
+        # covariance enters as p = (p_xx, p_xy, p_yy).
+        f1, n = self._f1, self._n
+        fx, fy = f1[:, 0], f1[:, 1]
+        # z = (m_x, m_y, p_xx, p_xy, p_yy) maps linearly onto [a; a; -½g; -½g; G] (g_n = f_nᵀPf_n)
+        lin = np.zeros((5, 4 * n + n * n))
+        lin[0:2, 0:n] = f1.T
+        lin[0:2, n:2 * n] = f1.T
+        d3 = np.stack([fx * fx, 2.0 * fx * fy, fy * fy])
+        lin[2:5, 2 * n:3 * n] = -0.5 * d3
+        lin[2:5, 3 * n:4 * n] = -0.5 * d3
+        lin[2:5, 4 * n:] = np.stack([np.outer(fx, fx).ravel(),
+                                     (np.outer(fx, fy) + np.outer(fy, fx)).ravel(),
+                                     np.outer(fy, fy).ravel()])
+        self._lin = lin
+        self._phase2 = np.concatenate([np.zeros(n), np.full(n, -0.5 * np.pi)])  # cos(a - π/2) = sin a
+        self._cs = np.empty((2, n, n))
+        self._mu = np.ones(self._k)
+
+    def _update_single(self, y: float, r: float) -> UpdateInfo:
+        theta, sig, m, p, n = self._theta, self._sig, self._m, self._p, self._n
+        mx, my = m.tolist()
+        (pxx, pxy), (_, pyy) = p.tolist()
+        z = np.array((mx, my, pxx, pxy, pyy)).dot(self._lin)
+        uw = np.cos(z[:2 * n] + self._phase2)
+        uw *= np.exp(z[2 * n:4 * n])                       # [u; w] = e ∘ [cos a; sin a]
+        u, w = uw[:n], uw[n:]
+        G = z[4 * n:].reshape(n, n)
+        cs = self._cs
+        np.cosh(G, out=cs[0])
+        cs[0] -= 1.0
+        np.sinh(G, out=cs[1])
+        # tr(Σφ (Σθ + θθᵀ)) = 4 Σ_mn (Σθ + θθᵀ)_mn (u_m u_n (cosh G - 1) + w_m w_n sinh G)
+        uw2 = uw.reshape(2, n)
+        cs *= uw2[:, :, None] * uw2[:, None, :]
+        h = cs[0] + cs[1]
+        th1 = theta[1:]
+        tr = 4.0 * (float(np.vdot(sig[1:, 1:], h)) + float(th1.dot(h.dot(th1))))
+        mu = self._mu
+        np.multiply(u, 2.0, out=mu[1:])
+        v = sig.dot(mu)
+        s = float(mu.dot(v)) + tr + r
+        e = y - float(mu.dot(theta))
+        if self.gate is not None and abs(e) > self.gate * np.sqrt(s):
+            self.steps += 1
+            return UpdateInfo(e, s, False)
+        cx, cy = (th1 * w).dot(self._f1).tolist()   # Cᵀθ̂ / (-2), pre-update θ̂
+        cx *= -2.0
+        cy *= -2.0
+        pcx = pxx * cx + pxy * cy
+        pcy = pxy * cx + pyy * cy
+        gain = e / s
+        inv_s = 1.0 / s
+        theta += v * gain
+        vv = v[:, None] * v      # (v_i v_j) is exactly symmetric, so Σθ stays symmetric
+        vv *= inv_s
+        sig -= vv
+        m[0] = mx + pcx * gain
+        m[1] = my + pcy * gain
+        p[0, 0] = pxx - pcx * pcx * inv_s
+        p[0, 1] = p[1, 0] = pxy - pcx * pcy * inv_s
+        p[1, 1] = pyy - pcy * pcy * inv_s
+        self.steps += 1
+        return UpdateInfo(e, s, True)
+
+    def _update_batch(self, y: np.ndarray, r: np.ndarray | float) -> UpdateInfo:
+        # Same maths as _update_single on batch-last arrays: theta (K, B), sig (K, K, B),
+        # m (2, B), p (2, 2, B). The (N, N, B) temporaries live in a reused workspace because
+        # allocating them afresh each step costs more than the arithmetic.
+        theta, sig, m, p, n, b = self._theta, self._sig, self._m, self._p, self._n, self._size
+        ws = self._workspace
+        if ws is None:
+            ws = self._workspace = tuple(np.empty((n, n, b)) for _ in range(3)) + (
+                np.empty((self._k, self._k, b)), np.ones((self._k, b)))
+        ch, sh, tmp, vv, mu = ws
+        np.matmul(self._kernel.T, p.reshape(4, b), out=tmp.reshape(n * n, b))
+        G = tmp
+        e = np.exp(-0.5 * G.reshape(n * n, b)[::n + 1])          # diagonal f_nᵀPf_n
+        a = self._f1 @ m
+        u = e * np.cos(a)
+        w = e * np.sin(a)
+        np.cosh(G, out=ch)
+        ch -= 1.0
+        np.sinh(G, out=sh)
+        # H = Σφ[1:, 1:] / 4 = uuᵀ∘(cosh G - 1) + wwᵀ∘sinh G
+        ch *= np.multiply(u[:, None, :], u[None, :, :], out=tmp)
+        sh *= np.multiply(w[:, None, :], w[None, :, :], out=tmp)
+        h = ch
+        h += sh
+        th1 = theta[1:]
+        # tr(Σφ (Σθ + θθᵀ)) = 4 [Σ Σθ∘H + θᵀHθ]
+        tr = np.multiply(sig[1:, 1:], h, out=tmp).reshape(n * n, b).sum(axis=0)
+        tr += (np.multiply(h, th1[None, :, :], out=tmp).sum(axis=1) * th1).sum(axis=0)
+        tr *= 4.0
+        np.multiply(u, 2.0, out=mu[1:])
+        v = np.multiply(sig, mu[None, :, :], out=vv).sum(axis=1)
+        s = (mu * v).sum(axis=0) + tr + r
+        e = y - (mu * theta).sum(axis=0)
+        if self.gate is not None:
+            ok = np.abs(e) <= self.gate * np.sqrt(s)
+            g = np.where(ok, 1.0 / s, 0.0)
+        else:
+            ok = np.ones(b, dtype=bool)
+            g = 1.0 / s
+        c = -2.0 * (self._f1t @ (th1 * w))                       # (2, B) = Cᵀθ̂
+        pc = (p * c[None, :, :]).sum(axis=1)
+        ge = g * e
+        theta += v * ge
+        vs = v * np.sqrt(g)         # (v√g)(v√g)ᵀ is exactly symmetric, so Σθ stays symmetric
+        sig -= np.multiply(vs[:, None, :], vs[None, :, :], out=vv)
+        m += pc * ge
+        pcs = pc * np.sqrt(g)
+        p -= pcs[:, None, :] * pcs[None, :, :]
+        self.steps += 1
+        return UpdateInfo(e, s, ok)

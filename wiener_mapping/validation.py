@@ -1,0 +1,127 @@
+"""Argument checks shared by the public API of the estimation core.
+
+Every check raises :class:`~wiener_mapping.errors.ValidationError` with a message that names the
+argument and what is wrong with it, so bad input never turns into a silent NaN downstream.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from wiener_mapping.errors import ValidationError
+
+#: Relative asymmetry ``max|A - Aᵀ| / max|A|`` tolerated in a covariance before it is rejected.
+SYMMETRY_RTOL = 1e-8
+
+
+def as_float_array(value: object, name: str, shape: Sequence[int | None] | None = None,
+                   *, ndim: int | None = None, allow_empty: bool = False) -> np.ndarray:
+    """Convert ``value`` to a finite float64 array and check its shape.
+
+    Args:
+        value: Anything ``np.asarray`` accepts.
+        name: Argument name used in error messages.
+        shape: Expected trailing shape; ``None`` entries match any length. When given, the array
+            must have exactly this many dimensions unless ``ndim`` allows leading batch axes.
+        ndim: Exact number of dimensions (checked when ``shape`` is None).
+        allow_empty: Accept arrays with zero elements.
+
+    Returns:
+        The array as float64 (a copy only when conversion needs one).
+
+    Raises:
+        ValidationError: non-numeric, wrong shape, empty or non-finite.
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        msg = f'{name}: expected a numeric array, got {type(value).__name__} ({exc})'
+        raise ValidationError(msg) from None
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            parts = ['*' if s is None else str(s) for s in shape]
+            want = '(' + ', '.join(parts) + (',)' if len(parts) == 1 else ')')
+            msg = f'{name}: expected shape {want}, got {arr.shape}'
+            raise ValidationError(msg)
+    elif ndim is not None and arr.ndim != ndim:
+        msg = f'{name}: expected {ndim} dimension(s), got shape {arr.shape}'
+        raise ValidationError(msg)
+    if arr.size == 0 and not allow_empty:
+        msg = f'{name}: is empty'
+        raise ValidationError(msg)
+    check_finite(arr, name)
+    return arr
+
+
+def check_finite(arr: np.ndarray, name: str) -> None:
+    """Raise if ``arr`` holds NaN or ±Inf, saying where the first bad entry is."""
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        where = tuple(int(i) for i in bad)
+        msg = f'{name}: contains a non-finite value ({arr[where] if where else arr}) at index {where}'
+        raise ValidationError(msg)
+
+
+def as_covariance(value: object, name: str, dim: int, *, allow_scalar: bool = True,
+                  allow_diagonal: bool = True, allow_singular: bool = False,
+                  batch: bool = False) -> np.ndarray:
+    """Return a symmetric positive-(semi)definite ``dim × dim`` covariance (or a batch of them).
+
+    Accepts a full matrix, a diagonal given as a length-``dim`` vector, or a scalar variance
+    (times the identity), following robot_localization's diagonal-or-full convention.
+
+    Args:
+        value: Scalar, vector of variances, or ``(..., dim, dim)`` matrix.
+        name: Argument name used in error messages.
+        dim: Matrix dimension.
+        allow_scalar: Accept a scalar variance.
+        allow_diagonal: Accept a vector of variances.
+        allow_singular: Accept positive semi-definite (e.g. a zero covariance).
+        batch: Accept leading batch axes on a full matrix.
+
+    Raises:
+        ValidationError: wrong shape, non-finite, asymmetric, or not positive-(semi)definite.
+    """
+    arr = as_float_array(value, name, ndim=None)
+    if arr.ndim == 0:
+        if not allow_scalar:
+            msg = f'{name}: expected a {dim}x{dim} matrix, got a scalar'
+            raise ValidationError(msg)
+        arr = float(arr) * np.eye(dim)
+    elif arr.ndim == 1:
+        if not allow_diagonal or arr.shape[0] != dim:
+            msg = f'{name}: expected {dim} variances or a {dim}x{dim} matrix, got shape {arr.shape}'
+            raise ValidationError(msg)
+        arr = np.diag(arr)
+    if arr.shape[-2:] != (dim, dim) or (arr.ndim > 2 and not batch):
+        msg = f'{name}: expected shape ({dim}, {dim}), got {arr.shape}'
+        raise ValidationError(msg)
+    scale = max(float(np.max(np.abs(arr))), np.finfo(float).tiny)
+    asym = float(np.max(np.abs(arr - np.swapaxes(arr, -1, -2))))
+    if asym > SYMMETRY_RTOL * scale:
+        msg = f'{name}: covariance is not symmetric (max |C - Cᵀ| = {asym:.3g})'
+        raise ValidationError(msg)
+    arr = 0.5 * (arr + np.swapaxes(arr, -1, -2))
+    eig_min = float(np.min(np.linalg.eigvalsh(arr)))
+    tol = 1e-12 * scale
+    if eig_min < -tol or (not allow_singular and eig_min <= tol):
+        kind = 'positive semi-definite' if allow_singular else 'positive definite'
+        msg = f'{name}: covariance is not {kind} (smallest eigenvalue {eig_min:.3g})'
+        raise ValidationError(msg)
+    return arr
+
+
+def as_positive(value: object, name: str, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a finite positive float (non-negative when ``allow_zero``)."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        msg = f'{name}: expected a number, got {value!r}'
+        raise ValidationError(msg) from None
+    if not np.isfinite(x) or x < 0 or (x == 0 and not allow_zero):
+        want = 'non-negative' if allow_zero else 'positive'
+        msg = f'{name}: expected a finite {want} number, got {x}'
+        raise ValidationError(msg)
+    return x
