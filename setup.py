@@ -34,6 +34,8 @@ setup(
     entry_points={
         'console_scripts': [
             'wiener-mapping = wiener_mapping.cli:main',
+            'estimator_node = wiener_mapping.ros.estimator_node:main',
+            'sim_node = wiener_mapping_sim.sim_node:main',
         ],
     },
 )

@@ -138,6 +138,8 @@ class PointFilter:
             raise ValidationError(msg)
         sig = as_covariance(sig, 'theta_cov', k, allow_scalar=False, batch=True)
         self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+        self._q3 = (float(self.process_noise[0, 0]), float(self.process_noise[0, 1]),
+                    float(self.process_noise[1, 1]))
         self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
         mx = as_float_array(x0_mean, 'x0_mean', ndim=None)
         if mx.shape[-1:] != (2,):
@@ -292,13 +294,8 @@ class PointFilter:
         if not (r > 0.0 and math.isfinite(r)):
             msg = f'variance: measurement variance must be finite and positive, got {r}'
             raise ValidationError(msg)
-        m, p = self._m, self._p
-        m[0] += dx
-        m[1] += dy
-        if dt > 0.0:
-            p += self.process_noise * dt
-            self.time += dt
-        return self._update_single(y, r)
+        self.time += dt
+        return self._update_single(y, r, dx, dy, dt)
 
     def run(self, displacements: np.ndarray, dts: np.ndarray, depths: np.ndarray,
             variances: np.ndarray | None = None) -> np.ndarray:
@@ -333,10 +330,19 @@ class PointFilter:
         self._cs = np.empty((2, n, n))
         self._mu = np.ones(self._k)
 
-    def _update_single(self, y: float, r: float) -> UpdateInfo:
+    def _update_single(self, y: float, r: float, dx: float = 0.0, dy: float = 0.0,
+                       dt: float = 0.0) -> UpdateInfo:
+        # Optionally fused with the time update (m += d, P += Q·dt) on Python floats.
         theta, sig, m, p, n = self._theta, self._sig, self._m, self._p, self._n
         mx, my = m.tolist()
         (pxx, pxy), (_, pyy) = p.tolist()
+        mx += dx
+        my += dy
+        if dt > 0.0:
+            qxx, qxy, qyy = self._q3
+            pxx += qxx * dt
+            pxy += qxy * dt
+            pyy += qyy * dt
         z = np.array((mx, my, pxx, pxy, pyy)).dot(self._lin)
         uw = np.cos(z[:2 * n] + self._phase2)
         uw *= np.exp(z[2 * n:4 * n])                       # [u; w] = e ∘ [cos a; sin a]
@@ -357,7 +363,10 @@ class PointFilter:
         v = sig.dot(mu)
         s = float(mu.dot(v)) + tr + r
         e = y - float(mu.dot(theta))
-        if self.gate is not None and abs(e) > self.gate * np.sqrt(s):
+        if self.gate is not None and abs(e) > self.gate * math.sqrt(s):
+            m[0], m[1] = mx, my                     # keep the time update, skip the measurement
+            p[0, 0], p[1, 1] = pxx, pyy
+            p[0, 1] = p[1, 0] = pxy
             self.steps += 1
             return UpdateInfo(e, s, False)
         cx, cy = (th1 * w).dot(self._f1).tolist()   # Cᵀθ̂ / (-2), pre-update θ̂

@@ -1,0 +1,84 @@
+"""Command-line entry point ``wiener-mapping``.
+
+Subcommands:
+
+* ``survey``: run the estimation core end to end on a simulated thesis-preset survey (no ROS):
+  the parallel point filter online over the whole record and the batch dual estimator on its
+  first samples; prints θ error, position error and timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from wiener_mapping.errors import WienerMappingError
+
+
+def _survey(args: argparse.Namespace) -> int:
+    from wiener_mapping.dual_estimator import dual_estimate
+    from wiener_mapping.metrics import position_rmse, theta_error
+    from wiener_mapping.point_filter import PointFilter
+    from wiener_mapping.record import Record
+    from wiener_mapping_sim.survey import ThesisDesign
+
+    design = ThesisDesign(n_steps=args.steps, sigma_w2=args.sigma_w2, seed=args.seed)
+    basis, prior = design.basis, design.prior
+    x = design.trajectory(0)
+    theta = design.theta(0)
+    rec = design.record(0, 0, trajectory=x)
+    print(f'survey: thesis preset ({basis.size} terms), T = {args.steps} steps of {design.dt} s, '
+          f'sigma_w^2 = {args.sigma_w2}, sigma_v^2 = {design.sigma_v2}, seed {args.seed}')
+
+    f = PointFilter(basis, prior.mean, prior.cov, design.x0_mean, design.step_cov,
+                    design.process_noise_density, design.sigma_v2)
+    est = np.empty_like(x)
+    t0 = time.perf_counter()
+    for t in range(len(rec)):
+        f.step(rec.displacements[t], rec.dts[t], rec.depths[t])
+        est[t] = f.position
+    pf_s = time.perf_counter() - t0
+    dr = rec.dead_reckoning(np.array(design.x0_mean))
+    print(f'point filter : |theta - theta_hat|^2 = {theta_error(theta, f.theta):.3g}, '
+          f'position RMSE = {position_rmse(x, est):.3f} m (dead reckoning {position_rmse(x, dr):.3f} m), '
+          f'{pf_s:.2f} s ({pf_s / len(rec) * 1e6:.1f} us/step)')
+
+    n = min(args.batch_steps + 1, len(rec))
+    sub = Record.create(rec.displacements[:n], rec.dts[:n], rec.depths[:n], rec.variances[:n])
+    res = dual_estimate(basis, sub, design.x0_mean, design.step_cov, prior.mean, prior.cov,
+                        design.process_noise_density)
+    print(f'dual (first {n - 1} steps): |theta - theta_hat|^2 = {theta_error(theta, res.theta):.3g}, '
+          f'position RMSE = {position_rmse(x[:n], res.states):.3f} m, {res.iterations} iterations, '
+          f'converged={res.converged}, {res.seconds:.2f} s')
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``wiener-mapping``."""
+    parser = argparse.ArgumentParser(prog='wiener-mapping', description=__doc__.split('\n\n')[0])
+    sub = parser.add_subparsers(dest='command', required=True)
+    p = sub.add_parser('survey', help='run the estimation core on a simulated thesis-preset survey')
+    p.add_argument('--steps', type=int, default=20_000, help='survey length T in 0.1 s steps (default 20000)')
+    p.add_argument('--sigma-w2', type=float, default=0.001, help='process-noise variance per step (default 0.001)')
+    p.add_argument('--batch-steps', type=int, default=300, help='steps given to the dual estimator (default 300)')
+    p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    p.set_defaults(func=_survey)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except WienerMappingError as exc:
+        print(f'wiener-mapping: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
