@@ -1,0 +1,534 @@
+"""ROS 2 survey simulator node: publishes velocity, sonar depth and ground truth in sim time.
+
+A thin adapter over :class:`wiener_mapping_sim.trajectories.SurveySimulator`: the node reads and
+validates its parameters, ticks the simulator against absolute wall time (scaled by
+``speed_factor``) and converts each tick into messages. All simulation maths live in
+``trajectories.py``.
+
+Topics (names are relative, so they resolve to ``/auv/...`` in the root namespace):
+
+* ``auv/velocity`` (geometry_msgs/TwistStamped, frame ``map_frame``): measured planar velocity
+  ``v(t_k)`` in the ENU map frame, m/s. It holds from its stamp until the next one, i.e. the
+  displacement over ``[t_k, t_{k+1})`` is ``v(t_k)·dt`` plus process noise.
+* ``auv/sonar/depth`` (sensor_msgs/Range, frame ``sonar_frame``): depth below the vehicle in
+  metres (positive), ``variance = sonar_variance``, stamped with the (jittered) ping time.
+  Readings that noise or outliers push outside ``[min_range, max_range]`` are ``-inf``/``+inf``
+  (REP-117).
+* ``auv/ground_truth/pose`` (geometry_msgs/PoseStamped, frame ``map_frame``): true position at
+  the velocity stamps; orientation is not simulated (identity).
+* ``auv/ground_truth/theta``, ``auv/ground_truth/frequencies``, ``auv/ground_truth/prior_box``
+  (std_msgs/Float64MultiArray, reliable + transient-local): true θ (K), the frequencies (K × 2,
+  rad/m) and, when known, the matching prior box (2 × K: lower, upper).
+* ``/clock`` (rosgraph_msgs/Clock) at every tick when ``publish_clock`` is true.
+
+Run::
+
+    sim_node --ros-args --params-file config/sim.yaml -p speed_factor:=20.0
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+import rclpy.logging
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.duration import Duration
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterUninitializedException,
+)
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Range
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping_sim.trajectories import (
+    SEABED_KINDS,
+    TRAJECTORY_KINDS,
+    Seabed,
+    SurveySimulator,
+    Tick,
+    VelocityProfile,
+    check_ranges_representable,
+    make_seabed,
+    make_velocity_profile,
+)
+
+NODE_NAME = 'sim_node'
+
+#: Exit status for an invalid configuration (like argparse's usage errors).
+EXIT_CONFIG_ERROR = 2
+
+_NS = 1_000_000_000
+# Ticks processed per loop iteration at most, so a lagging simulator still services the executor.
+_MAX_TICKS_PER_ITERATION = 200
+# Wall-clock lag (s) after which the node warns that it cannot keep up with speed_factor.
+_LAG_WARN_SEC = 1.0
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """A parameter: default (which fixes its type), unit, meaning and allowed range."""
+
+    default: Any
+    unit: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+
+
+#: Every parameter of the node. The default's Python type is the parameter type; ``None`` means
+#: a double array without a default value.
+PARAMETERS: dict[str, ParameterSpec] = {
+    'velocity_rate_hz': ParameterSpec(
+        10.0, 'Hz', 'velocity / ground-truth publish rate = base tick', low=0.1, high=1000.0),
+    'sonar_rate_hz': ParameterSpec(
+        10.0, 'Hz', 'sonar ping rate, independent of the velocity rate', low=0.01, high=1000.0),
+    'sonar_jitter_sec': ParameterSpec(
+        0.0, 's', 'ping times jitter uniformly by +-this relative to the velocity stream '
+        '(below half a ping period)', low=0.0, high=10.0),
+    'speed_factor': ParameterSpec(
+        1.0, '', 'sim seconds per wall second (20 = 20x faster than real time)', low=0.01,
+        high=1000.0),
+    'start_time_sec': ParameterSpec(
+        0.0, 's', 'sim time of the first tick; 0 = wall time at startup (stamps are never zero)',
+        low=0.0, high=4.0e9),
+    'duration_sec': ParameterSpec(
+        0.0, 's', 'sim seconds after which the node stops and exits with 0; 0 = run forever',
+        low=0.0, high=1.0e9),
+    'publish_clock': ParameterSpec(
+        False, '', 'publish rosgraph_msgs/Clock on /clock at every tick'),
+    'qos_depth': ParameterSpec(
+        50, 'messages', 'history depth of the reliable publishers', low=1, high=10000),
+    'map_frame': ParameterSpec(
+        'map', '', 'frame of velocity and ground-truth pose (ENU)'),
+    'sonar_frame': ParameterSpec(
+        'sonar', '', 'frame of the Range messages'),
+    'trajectory': ParameterSpec(
+        'lawnmower', '', 'velocity profile', choices=TRAJECTORY_KINDS),
+    'multisine_amplitude': ParameterSpec(
+        4.5, 'm/s', 'multisine amplitude A (thesis: 4.5)', low=1e-06, high=1000.0),
+    'lawnmower_leg_length': ParameterSpec(
+        40.0, 'm', 'lawnmower rectangle extent along x', low=1e-3, high=1e6),
+    'lawnmower_leg_spacing': ParameterSpec(
+        2.3, 'm', 'distance between legs; keep it incommensurate with the seabed periods '
+        '(not 3 m for a 6 m period)', low=1e-3, high=1e6),
+    'lawnmower_n_legs': ParameterSpec(
+        10, '', 'number of legs', low=1, high=100000),
+    'lawnmower_speed': ParameterSpec(
+        1.5, 'm/s', 'lawnmower along-track speed', low=1e-3, high=100.0),
+    'random_walk_speed': ParameterSpec(
+        1.5, 'm/s', 'random walk mean speed', low=1e-3, high=100.0),
+    'random_walk_speed_std': ParameterSpec(
+        0.3, 'm/s', 'random walk speed standard deviation', low=0.0, high=100.0),
+    'random_walk_turn_rate_std': ParameterSpec(
+        0.1, 'rad/s', 'random walk heading-rate standard deviation', low=0.0, high=10.0),
+    'random_walk_correlation_time': ParameterSpec(
+        10.0, 's', 'random walk OU time constant', low=1e-3, high=1e6),
+    'random_walk_max_acceleration': ParameterSpec(
+        0.5, 'm/s^2', 'random walk speed-change limit', low=1e-06, high=100.0),
+    'initial_position': ParameterSpec(
+        [0.0, 0.0], 'm', 'true start position [x, y] (lawnmower: SW corner of the rectangle)'),
+    'seabed': ParameterSpec(
+        'survey', '', "'survey' (40 m mean depth, positive), 'thesis' (theta ~ U[2,8]^11, "
+        "negative depths) or 'explicit' (theta)", choices=SEABED_KINDS),
+    'theta': ParameterSpec(
+        None, 'm', "the 11 coefficients for seabed 'explicit' (thesis frequencies)"),
+    'seed': ParameterSpec(
+        0, '', 'random seed of seabed, trajectory and noise', low=0, high=2**31 - 1),
+    'survey_mean_depth': ParameterSpec(
+        40.0, 'm', "theta_0 of seabed 'survey'", low=1e-3, high=1.1e4),
+    'survey_relief_min': ParameterSpec(
+        0.2, 'm', "lower bound of theta_1..N of seabed 'survey'", low=0.0, high=1000.0),
+    'survey_relief_max': ParameterSpec(
+        0.8, 'm', "upper bound of theta_1..N of seabed 'survey'", low=0.0, high=1000.0),
+    'allow_negative_ranges': ParameterSpec(
+        False, '', 'publish raw depths even if negative or outside [min_range, max_range] '
+        '(REP-117-invalid; thesis seabed only)'),
+    'process_noise_density': ParameterSpec(
+        0.01, 'm^2/s', 'q: true step = v*dt + N(0, q*dt*I)', low=0.0, high=1000.0),
+    'sonar_variance': ParameterSpec(
+        0.01, 'm^2', 'sonar noise variance (also Range.variance)', low=1e-12, high=1e4),
+    'dropout_probability': ParameterSpec(
+        0.0, '', 'probability that a ping is lost', low=0.0, high=1.0),
+    'outlier_probability': ParameterSpec(
+        0.0, '', 'probability that a ping gets an outlier offset', low=0.0, high=1.0),
+    'outlier_magnitude': ParameterSpec(
+        5.0, 'm', 'outlier offset size (random sign)', low=0.0, high=1e4),
+    'min_range': ParameterSpec(
+        0.5, 'm', 'Range.min_range (negative only with allow_negative_ranges)', low=-1e5,
+        high=1e5),
+    'max_range': ParameterSpec(
+        200.0, 'm', 'Range.max_range', low=1e-3, high=1e5),
+    'field_of_view': ParameterSpec(
+        0.1, 'rad', 'Range.field_of_view (beam width)', low=1e-06, high=math.pi),
+}
+
+_TYPE_NAMES = {bool: 'a boolean (true/false)', int: 'an integer', float:
+               'a floating-point number (write 2.0, not 2)', str: 'a string',
+               list: 'a list of floating-point numbers (write [1.0, 2.0])'}
+
+
+def _num(value: float | None) -> str:
+    return str(value) if isinstance(value, int) else f'{value:g}'
+
+
+def _descriptor(name: str, spec: ParameterSpec) -> ParameterDescriptor:
+    unit = f' [{spec.unit}]' if spec.unit else ''
+    desc = ParameterDescriptor(name=name, description=spec.description + unit, read_only=True)
+    if spec.choices:
+        desc.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    if spec.low is not None and spec.high is not None:
+        if isinstance(spec.default, float):
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
+        elif isinstance(spec.default, int) and not isinstance(spec.default, bool):
+            desc.integer_range = [IntegerRange(
+                from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    return desc
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Validated parameter values of :class:`SimNode` (see :data:`PARAMETERS` for units)."""
+
+    values: dict[str, Any]
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.values[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
+def _stamp(ns: int) -> TimeMsg:
+    return TimeMsg(sec=ns // _NS, nanosec=ns % _NS)
+
+
+def _multiarray(data: np.ndarray, labels: Sequence[str]) -> Float64MultiArray:
+    """A row-major Float64MultiArray whose layout names every dimension."""
+    msg = Float64MultiArray()
+    shape = data.shape
+    for i, label in enumerate(labels):
+        stride = int(np.prod(shape[i:]))
+        msg.layout.dim.append(MultiArrayDimension(label=label, size=int(shape[i]),
+                                                  stride=stride))
+    msg.data = [float(v) for v in data.ravel()]
+    return msg
+
+
+class SimNode(Node):
+    """The survey simulator node; see the module docstring for topics and conventions.
+
+    Construction declares and validates every parameter (raising
+    :class:`~wiener_mapping.errors.ValidationError` with a one-line message) and publishes the
+    latched ground truth. :meth:`start` anchors sim time to wall time; :meth:`publish_due` then
+    publishes every tick whose wall deadline has passed.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            self.config = self._read_parameters()
+            self.seabed, self.simulator = self._build_simulator(self.config)
+        except ValidationError:
+            self.destroy_node()
+            raise
+        cfg = self.config
+        self._dt = 1.0 / cfg.velocity_rate_hz
+        self._wall_period = self._dt / cfg.speed_factor
+        self._start_ns = (time.time_ns() if cfg.start_time_sec == 0.0
+                          else round(cfg.start_time_sec * _NS))
+        self._wall_start: float | None = None
+        self._last_lag_warning = -math.inf
+        self.finished = False
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.qos_depth,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._pub_velocity = self.create_publisher(TwistStamped, 'auv/velocity', qos)
+        self._pub_sonar = self.create_publisher(Range, 'auv/sonar/depth', qos)
+        self._pub_pose = self.create_publisher(PoseStamped, 'auv/ground_truth/pose', qos)
+        self._pub_theta = self.create_publisher(Float64MultiArray, 'auv/ground_truth/theta',
+                                                latched)
+        self._pub_freq = self.create_publisher(Float64MultiArray,
+                                               'auv/ground_truth/frequencies', latched)
+        self._pub_prior = self.create_publisher(Float64MultiArray,
+                                                'auv/ground_truth/prior_box', latched)
+        self._pub_clock = (self.create_publisher(Clock, '/clock', QoSProfile(depth=10))
+                           if cfg.publish_clock else None)
+        self._publish_ground_truth()
+        self._log_configuration()
+
+    # -- configuration ----------------------------------------------------------------------
+
+    def _declare(self, name: str, spec: ParameterSpec) -> Any:
+        desc = _descriptor(name, spec)
+        try:
+            if spec.default is None:
+                self.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, desc)
+                try:
+                    return list(self.get_parameter(name).value)
+                except ParameterUninitializedException:
+                    return []
+            return self.declare_parameter(name, spec.default, desc).value
+        except InvalidParameterTypeException:
+            want = _TYPE_NAMES[type(spec.default) if spec.default is not None else list]
+            override = getattr(self, '_parameter_overrides', {}).get(name)
+            got = ('' if override is None else f' {type(override.value).__name__}')
+            msg = f'{name}: expected {want}, got{got} {self._override_text(name)}'
+            raise ValidationError(msg) from None
+        except InvalidParameterValueException:
+            unit = f' {spec.unit}' if spec.unit else ''
+            msg = (f'{name}: {self._override_text(name)} is outside [{_num(spec.low)}, '
+                   f'{_num(spec.high)}]{unit} ({spec.description})')
+            raise ValidationError(msg) from None
+
+    def _override_text(self, name: str) -> str:
+        # the rejected value is only kept in the overrides; fall back to a neutral phrase
+        override = getattr(self, '_parameter_overrides', {}).get(name)
+        return 'an invalid value' if override is None else repr(override.value)
+
+    def _read_parameters(self) -> SimConfig:
+        values = {name: self._declare(name, spec) for name, spec in PARAMETERS.items()}
+        for name, spec in PARAMETERS.items():
+            if spec.choices and values[name] not in spec.choices:
+                msg = f'{name}: expected one of {", ".join(spec.choices)}, got {values[name]!r}'
+                raise ValidationError(msg)
+        if len(values['initial_position']) != 2:
+            msg = f'initial_position: expected [x, y] in metres, got {values["initial_position"]}'
+            raise ValidationError(msg)
+        if values['survey_relief_max'] <= values['survey_relief_min']:
+            msg = (f'survey_relief_max: must exceed survey_relief_min '
+                   f'({values["survey_relief_min"]} m), got {values["survey_relief_max"]} m')
+            raise ValidationError(msg)
+        if values['max_range'] <= values['min_range']:
+            msg = (f'max_range: must exceed min_range ({values["min_range"]} m), '
+                   f'got {values["max_range"]} m')
+            raise ValidationError(msg)
+        if values['min_range'] < 0 and not values['allow_negative_ranges']:
+            msg = (f'min_range: a Range cannot be negative (REP-117), got {values["min_range"]} m;'
+                   ' set allow_negative_ranges to publish raw depths')
+            raise ValidationError(msg)
+        if values['seabed'] != 'explicit' and values['theta']:
+            msg = f"theta: only used with seabed 'explicit', but seabed is {values['seabed']!r}"
+            raise ValidationError(msg)
+        for name in ('map_frame', 'sonar_frame'):
+            if not values[name]:
+                msg = f'{name}: must not be empty'
+                raise ValidationError(msg)
+        return SimConfig(values)
+
+    @staticmethod
+    def _build_simulator(cfg: SimConfig) -> tuple[Seabed, SurveySimulator]:
+        options: dict[str, dict[str, float]] = {
+            'multisine': {'amplitude': cfg.multisine_amplitude},
+            'lawnmower': {'leg_length': cfg.lawnmower_leg_length,
+                          'leg_spacing': cfg.lawnmower_leg_spacing,
+                          'n_legs': cfg.lawnmower_n_legs, 'speed': cfg.lawnmower_speed},
+            'random_walk': {'mean_speed': cfg.random_walk_speed,
+                            'speed_std': cfg.random_walk_speed_std,
+                            'turn_rate_std': cfg.random_walk_turn_rate_std,
+                            'correlation_time': cfg.random_walk_correlation_time,
+                            'max_acceleration': cfg.random_walk_max_acceleration},
+        }
+        try:
+            velocity: VelocityProfile = make_velocity_profile(
+                cfg.trajectory, seed=cfg.seed, origin=cfg.initial_position,
+                **options[cfg.trajectory])
+        except ValidationError as exc:
+            # the library names its arguments; say which parameter group they come from
+            msg = f'{cfg.trajectory}_* parameters: {exc}'
+            raise ValidationError(msg) from None
+        seabed = make_seabed(cfg.seabed, seed=cfg.seed, theta=cfg.theta or None,
+                             mean_depth=cfg.survey_mean_depth,
+                             relief=(cfg.survey_relief_min, cfg.survey_relief_max))
+        if not cfg.allow_negative_ranges:
+            check_ranges_representable(seabed, cfg.min_range, cfg.max_range)
+        try:
+            simulator = SurveySimulator(
+                velocity, seabed, dt=1.0 / cfg.velocity_rate_hz,
+                process_noise_density=cfg.process_noise_density,
+                sonar_rate_hz=cfg.sonar_rate_hz, sonar_variance=cfg.sonar_variance,
+                sonar_jitter=cfg.sonar_jitter_sec,
+                dropout_probability=cfg.dropout_probability,
+                outlier_probability=cfg.outlier_probability,
+                outlier_magnitude=cfg.outlier_magnitude,
+                initial_position=cfg.initial_position,
+                range_limits=None if cfg.allow_negative_ranges else (cfg.min_range,
+                                                                     cfg.max_range),
+                seed=cfg.seed)
+        except ValidationError as exc:
+            # name the ROS parameter rather than the library argument
+            text = str(exc).replace('sonar_jitter:', 'sonar_jitter_sec:', 1)
+            raise ValidationError(text) from None
+        return seabed, simulator
+
+    def _log_configuration(self) -> None:
+        cfg = self.config
+        log = self.get_logger()
+        log.info(self.seabed.describe())
+        log.info(f'trajectory {cfg.trajectory!r}, velocity {cfg.velocity_rate_hz:g} Hz, sonar '
+                 f'{cfg.sonar_rate_hz:g} Hz, speed factor {cfg.speed_factor:g}, sim start '
+                 f'{self._start_ns / _NS:.3f} s, duration '
+                 f'{cfg.duration_sec:g} s' + (' (forever)' if cfg.duration_sec == 0 else ''))
+        if cfg.allow_negative_ranges:
+            log.warn('allow_negative_ranges is set: raw depths are published even when negative '
+                     'or outside [min_range, max_range], which REP-117 consumers discard')
+
+    def _publish_ground_truth(self) -> None:
+        msg = _multiarray(np.asarray(self.seabed.theta), ['theta'])
+        self._pub_theta.publish(msg)
+        self._pub_freq.publish(_multiarray(np.asarray(self.seabed.basis.frequencies),
+                                           ['theta', 'axis']))
+        prior = self.seabed.prior
+        if prior is not None:
+            self._pub_prior.publish(_multiarray(np.stack([prior.lower, prior.upper]),
+                                                ['bound', 'theta']))
+
+    # -- publishing -------------------------------------------------------------------------
+
+    def start(self, wall_now: float | None = None) -> None:
+        """Anchor tick 0 to the monotonic wall time ``wall_now`` (s; default: now)."""
+        self._wall_start = time.monotonic() if wall_now is None else wall_now
+
+    def next_deadline(self) -> float:
+        """Monotonic wall time (s) at which the next tick is due."""
+        if self._wall_start is None:
+            msg = 'SimNode.start() has not been called'
+            raise RuntimeError(msg)
+        return self._wall_start + self.simulator.tick_index * self._wall_period
+
+    def publish_due(self, wall_now: float | None = None) -> bool:
+        """Publish every tick whose deadline is at or before ``wall_now`` (monotonic s).
+
+        Deadlines are ``start + k·dt / speed_factor``, absolute, so timing errors never
+        accumulate. Returns False once ``duration_sec`` of sim time has been published.
+        """
+        now = time.monotonic() if wall_now is None else wall_now
+        duration = self.config.duration_sec
+        for _ in range(_MAX_TICKS_PER_ITERATION):
+            if duration > 0 and self.simulator.time > duration + 1e-9 * self._dt:
+                self.finished = True
+                return False
+            if self.next_deadline() > now:
+                break
+            self._publish_tick(self.simulator.tick())
+        lag = now - self.next_deadline()
+        if lag > _LAG_WARN_SEC and now - self._last_lag_warning > 10.0:
+            self._last_lag_warning = now
+            self.get_logger().warn(f'falling behind real time by {lag:.1f} s: the host cannot '
+                                   f'sustain speed_factor {self.config.speed_factor:g}')
+        return True
+
+    def _publish_tick(self, tick: Tick) -> None:
+        cfg = self.config
+        stamp = _stamp(self._start_ns + round(tick.time * _NS))
+        twist = TwistStamped()
+        twist.header.stamp = stamp
+        twist.header.frame_id = cfg.map_frame
+        twist.twist.linear.x = float(tick.velocity[0])
+        twist.twist.linear.y = float(tick.velocity[1])
+        pose = PoseStamped()
+        pose.header.stamp = stamp
+        pose.header.frame_id = cfg.map_frame
+        pose.pose.position.x = float(tick.position[0])
+        pose.pose.position.y = float(tick.position[1])
+        pose.pose.orientation.w = 1.0
+        if self._pub_clock is not None:
+            self._pub_clock.publish(Clock(clock=stamp))
+        self._pub_velocity.publish(twist)
+        self._pub_pose.publish(pose)
+        for ping in tick.sonar:
+            rng = Range()
+            rng.header.stamp = _stamp(self._start_ns + round(ping.time * _NS))
+            rng.header.frame_id = cfg.sonar_frame
+            rng.radiation_type = Range.ULTRASOUND
+            rng.field_of_view = cfg.field_of_view
+            rng.min_range = cfg.min_range
+            rng.max_range = cfg.max_range
+            rng.range = ping.depth
+            rng.variance = cfg.sonar_variance
+            self._pub_sonar.publish(rng)
+
+    def flush(self, timeout_sec: float = 2.0) -> None:
+        """Wait until subscribers acknowledged the published data, ``timeout_sec`` s at most.
+
+        Lets the last ticks of a finite run reach reliable subscribers before the node exits.
+        """
+        deadline = time.monotonic() + timeout_sec
+        for pub in (self._pub_velocity, self._pub_pose, self._pub_sonar, self._pub_clock):
+            remaining = deadline - time.monotonic()
+            if pub is None or remaining <= 0:
+                continue
+            pub.wait_for_all_acked(Duration(nanoseconds=round(remaining * _NS)))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the simulator until SIGINT/SIGTERM or ``duration_sec``; returns the exit status.
+
+    Returns:
+        0 on a normal stop, :data:`EXIT_CONFIG_ERROR` for an invalid configuration.
+    """
+    stop = threading.Event()
+    # Own handlers that only set a flag: rclpy's default handlers can raise inside shutdown
+    # under load (ROS-ON-PYPI.md §3); the loop below notices the flag within 0.1 s.
+    signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
+    signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: report, no traceback
+        print(f'{NODE_NAME}: cannot initialise ROS: {exc}', file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    node: SimNode | None = None
+    executor: SingleThreadedExecutor | None = None
+    try:
+        try:
+            node = SimNode()
+        except ValidationError as exc:
+            logger.fatal(f'invalid configuration: {exc}')
+            return EXIT_CONFIG_ERROR
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.start()
+        while rclpy.ok() and not stop.is_set():
+            if not node.publish_due():
+                break
+            wait = min(max(node.next_deadline() - time.monotonic(), 0.0), 0.1)
+            executor.spin_once(timeout_sec=wait)
+        if node.finished:
+            node.flush()
+            node.get_logger().info(f'duration of {node.config.duration_sec:g} s reached')
+        return 0
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    sys.exit(main())
