@@ -36,6 +36,8 @@ setup(
             'wiener-mapping = wiener_mapping.cli:main',
             'estimator_node = wiener_mapping.ros.estimator_node:main',
             'sim_node = wiener_mapping_sim.sim_node:main',
+            'bag_record = wiener_mapping.ros.bag_record:main',
+            'bag_replay = wiener_mapping.ros.bag_replay:main',
         ],
     },
 )
