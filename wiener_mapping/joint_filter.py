@@ -1,0 +1,207 @@
+"""Joint affine point filter: the parallel point filter plus the x–θ cross-covariance (SPEC §8).
+
+The thesis's filter (:mod:`wiener_mapping.point_filter`) updates x and θ from one innovation as if
+they were independent, so it never learns that a position error and a parameter error can
+explain the same residual. Here the state is ``z = [x; θ]`` with the joint covariance
+``Z = [[P, Pxθ], [Pxθᵀ, Σθ]]`` and one affine MMSE update of z per depth, with moments from the
+DBS and Stein's lemma (``Cov(x, h(x)) = P E[∇h]``), to first order in ``Pxθ``::
+
+    (μφ, Σφ, C) = DBS(m, P),   g = Cᵀθ̂
+    E[y]      ≈ θ̂ᵀμφ + tr(C Pxθ)
+    Cov(x, y) ≈ P g + Pxθ μφ
+    Cov(θ, y) ≈ Pxθᵀ g + Σθ μφ
+    Var(y)    ≈ μφᵀΣθμφ + tr(Σφ(Σθ + θ̂θ̂ᵀ)) + 2 μφᵀPxθᵀg + σv²
+    z += c e / s,   Z -= c cᵀ / s        (c = Cov(z, y), s = Var(y), e = y - E[y])
+
+The time update adds the displacement to m and ``Q·dt`` to P and leaves Pxθ and Σθ unchanged.
+
+Approximations (all first order, stated so they can be measured): the DBS is taken at the
+marginal ``N(m, P)``, ignoring the dependence of θ and x in the second moments; ``E[y]`` and
+``Cov`` keep only the first-order Stein terms in ``Pxθ``. Because the truncated ``Var(y)`` can
+fall below what any consistent joint Gaussian allows, it is floored at the projection bound
+``s ≥ cᵀZ⁻¹c + σv²`` (the variance of y is at least that of its best linear predictor from z plus
+the independent noise), which keeps Z positive definite. An optional innovation gate rejects
+outliers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from wiener_mapping.basis import FourierBasis
+from wiener_mapping.dbs import pair_kernel
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.point_filter import FilterState, UpdateInfo
+from wiener_mapping.validation import as_covariance, as_float_array, as_positive
+
+
+class JointPointFilter:
+    """Joint affine x–θ filter (SPEC §8) with the :class:`~wiener_mapping.point_filter.PointFilter` API.
+
+    Args:
+        basis: Seabed basis with K terms.
+        theta_mean: ``(K,)`` or ``(..., K)`` prior mean of θ.
+        theta_cov: ``K×K`` prior covariance of θ.
+        x0_mean: ``(2,)`` or ``(..., 2)`` prior mean of the first position.
+        x0_cov: ``2×2`` prior covariance of that position.
+        process_noise: density ``Q`` in m²/s.
+        measurement_variance: default σv² in m².
+        batch_shape: leading batch shape.
+        gate: optional innovation gate in standard deviations.
+    """
+
+    def __init__(self, basis: FourierBasis, theta_mean: object, theta_cov: object,
+                 x0_mean: object, x0_cov: object, process_noise: object,
+                 measurement_variance: float, *, batch_shape: tuple[int, ...] = (),
+                 gate: float | None = None) -> None:
+        self.basis = basis
+        k = basis.size
+        self._k = k
+        self._f1 = np.ascontiguousarray(basis.frequencies[1:])
+        self._kernel = pair_kernel(self._f1)
+        self.batch_shape = tuple(int(b) for b in batch_shape)
+        bs = self.batch_shape
+        th = as_float_array(theta_mean, 'theta_mean', ndim=None)
+        if th.shape[-1:] != (k,):
+            msg = f'theta_mean: expected shape (..., {k}), got {th.shape}'
+            raise ValidationError(msg)
+        sig = as_covariance(theta_cov, 'theta_cov', k, allow_scalar=False, batch=True)
+        mx = as_float_array(x0_mean, 'x0_mean', ndim=None)
+        if mx.shape[-1:] != (2,):
+            msg = f'x0_mean: expected shape (..., 2), got {mx.shape}'
+            raise ValidationError(msg)
+        px = as_covariance(x0_cov, 'x0_cov', 2, batch=True, allow_singular=True)
+        self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+        self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
+        self.gate = None if gate is None else as_positive(gate, 'gate')
+        try:
+            self._z = np.empty((*bs, 2 + k))
+            self._z[..., :2] = mx
+            self._z[..., 2:] = th
+            self._Z = np.zeros((*bs, 2 + k, 2 + k))
+            self._Z[..., :2, :2] = px
+            self._Z[..., 2:, 2:] = sig
+        except ValueError:
+            msg = f'batch_shape: priors cannot be broadcast to batch shape {bs}'
+            raise ValidationError(msg) from None
+        self.steps = 0
+        self.time = 0.0
+
+    # ----------------------------------------------------------------------------------- state
+    @property
+    def theta(self) -> np.ndarray:
+        """``(..., K)`` current θ̂ (a view)."""
+        return self._z[..., 2:]
+
+    @property
+    def theta_cov(self) -> np.ndarray:
+        """``(..., K, K)`` current Σθ (a view)."""
+        return self._Z[..., 2:, 2:]
+
+    @property
+    def position(self) -> np.ndarray:
+        """``(..., 2)`` current position estimate (a view)."""
+        return self._z[..., :2]
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        """``(..., 2, 2)`` current position covariance (a view)."""
+        return self._Z[..., :2, :2]
+
+    @property
+    def cross_cov(self) -> np.ndarray:
+        """``(..., 2, K)`` current cross-covariance ``Pxθ`` (a view)."""
+        return self._Z[..., :2, 2:]
+
+    @property
+    def joint_cov(self) -> np.ndarray:
+        """``(..., 2+K, 2+K)`` joint covariance of ``[x; θ]`` (a view)."""
+        return self._Z
+
+    @property
+    def state(self) -> FilterState:
+        """A copy of the marginal state (the cross-covariance is in :meth:`to_dict`)."""
+        return FilterState(self.theta.copy(), self.theta_cov.copy(), self.position.copy(),
+                           self.position_cov.copy(), self.steps, self.time)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Full checkpoint, including the cross-covariance."""
+        out = self.state.to_dict()
+        out['cross_cov'] = self.cross_cov.tolist()
+        return out
+
+    # ------------------------------------------------------------------------------- recursion
+    def predict(self, displacement: object, dt: float) -> None:
+        """Time update: ``m += displacement``, ``P += Q·dt``; θ, Σθ and Pxθ are unchanged."""
+        d = np.asarray(displacement, dtype=float)
+        if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
+            msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
+            raise ValidationError(msg)
+        dt = float(dt)
+        if not (dt >= 0.0 and np.isfinite(dt)):
+            msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
+            raise ValidationError(msg)
+        self._z[..., :2] += d
+        if dt > 0.0:
+            self._Z[..., :2, :2] += self.process_noise * dt
+        self.time += dt
+
+    def step(self, displacement: object, dt: float, depth: object,
+             variance: object | None = None) -> UpdateInfo:
+        """One (displacement, depth) pair: :meth:`predict` then :meth:`update`."""
+        self.predict(displacement, dt)
+        return self.update(depth, variance)
+
+    def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
+        """Joint measurement update with depth y (metres) and σv² (default: the filter's)."""
+        y = np.asarray(depth, dtype=float)
+        if y.shape not in ((), self.batch_shape) or not np.all(np.isfinite(y)):
+            msg = f'depth: expected finite values of shape {self.batch_shape or "()"}, got {y.shape}'
+            raise ValidationError(msg)
+        r = self.measurement_variance if variance is None else np.asarray(variance, dtype=float)
+        if np.any(~np.isfinite(r)) or np.any(r <= 0):
+            msg = f'variance: measurement variance must be finite and positive, got {r}'
+            raise ValidationError(msg)
+        z, Z, n = self._z, self._Z, self._k - 1
+        m, theta = z[..., :2], z[..., 2:]
+        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+        lead = P.shape[:-2]
+        a = m @ self._f1.T
+        G = (P.reshape(*lead, 4) @ self._kernel).reshape(*lead, n, n)
+        e_ = np.exp(-0.5 * np.diagonal(G, axis1=-2, axis2=-1))
+        u, w = e_ * np.cos(a), e_ * np.sin(a)
+        h = (u[..., :, None] * u[..., None, :] * (np.cosh(G) - 1.0)
+             + w[..., :, None] * w[..., None, :] * np.sinh(G))          # Σφ[1:,1:] / 4
+        th1 = theta[..., 1:]
+        tr = 4.0 * (np.einsum('...mn,...mn->...', sig[..., 1:, 1:], h)
+                    + np.einsum('...m,...mn,...n->...', th1, h, th1))
+        mu = np.concatenate([np.ones((*lead, 1)), 2.0 * u], axis=-1)
+        cjac = -2.0 * w[..., :, None] * self._f1                        # C[1:], (..., N, 2)
+        g = np.einsum('...n,...ni->...i', th1, cjac)                    # Cᵀθ̂
+        pxt_mu = np.einsum('...in,...n->...i', pxt, mu)                 # Pxθ μφ
+        ey = np.einsum('...k,...k->...', theta, mu) + np.einsum('...ni,...in->...', cjac, pxt[..., :, 1:])
+        c = np.concatenate([np.einsum('...ij,...j->...i', P, g) + pxt_mu,
+                            np.einsum('...in,...i->...n', pxt, g) + np.einsum('...kl,...l->...k', sig, mu)],
+                           axis=-1)
+        s = (np.einsum('...k,...kl,...l->...', mu, sig, mu) + tr
+             + 2.0 * np.einsum('...i,...i->...', pxt_mu, g) + r)
+        # projection bound: Var(y) ≥ cᵀZ⁻¹c + σv² keeps Z - ccᵀ/s positive definite
+        # (a relative jitter keeps the solve defined when part of the state is known exactly)
+        jitter = 1e-12 * np.max(np.diagonal(Z, axis1=-2, axis2=-1), axis=-1) + 1e-300
+        zc = np.linalg.solve(Z + jitter[..., None, None] * np.eye(self._k + 2), c[..., :, None])[..., 0]
+        s = np.maximum(s, np.einsum('...i,...i->...', c, zc) + r)
+        e = y - ey
+        if self.gate is not None:
+            ok = np.abs(e) <= self.gate * np.sqrt(s)
+        else:
+            ok = np.ones(np.shape(s), dtype=bool)
+        ginv = np.where(ok, 1.0 / s, 0.0)
+        z += c * (ginv * e)[..., None]
+        cs = c * np.sqrt(ginv)[..., None]            # (c√g)(c√g)ᵀ is exactly symmetric
+        Z -= cs[..., :, None] * cs[..., None, :]
+        self.steps += 1
+        if not self.batch_shape:
+            return UpdateInfo(float(e), float(s), bool(ok))
+        return UpdateInfo(e, s, ok)
