@@ -7,7 +7,7 @@ import sys
 
 CORE = ['wiener_mapping.basis', 'wiener_mapping.dbs', 'wiener_mapping.point_filter',
         'wiener_mapping.dual_estimator', 'wiener_mapping.record', 'wiener_mapping.synchronizer',
-        'wiener_mapping.joint_filter', 'wiener_mapping.metrics',
+        'wiener_mapping.joint_filter', 'wiener_mapping.metrics', 'wiener_mapping.baselines',
         'wiener_mapping.validation', 'wiener_mapping_sim.survey']
 
 
