@@ -29,7 +29,7 @@ setup(
         'rosbags>=0.10',
         'mcap>=1.1',
     ],
-    extras_require={'test': ['pytest']},
+    extras_require={'test': ['pytest'], 'reports': ['matplotlib', 'tqdm']},
     zip_safe=True,
     entry_points={
         'console_scripts': [
