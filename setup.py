@@ -26,7 +26,7 @@ setup(
     install_requires=[
         'numpy>=1.24',
         'scipy>=1.10',
-        'rosbags>=0.10',
+        'rosbags>=0.11.9,<0.12',   # bagio relies on 0.11 writer internals for chunk CRCs
         'mcap>=1.1',
     ],
     extras_require={'test': ['pytest'], 'reports': ['matplotlib', 'tqdm']},

@@ -1,0 +1,324 @@
+"""Bag I/O without ROS: write with BagWriter, read back with bagio and independently with mcap.
+
+No DDS here: everything runs on files in ``tmp_path``. Message values are drawn from a seeded
+generator; float32 fields (``sensor_msgs/Range``) are drawn as float32 so that exact equality
+holds after the round trip. Raw CDR bytes are never compared (ROS-ON-PYPI.md pitfall 14):
+decoded fields are.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from wiener_mapping import bagio
+from wiener_mapping.bagio import BagError, BagWriter, make_qos, open_bag, read_messages
+from wiener_mapping.errors import WienerMappingError
+
+T = bagio.typestore().types
+T0 = 1_700_000_000 * bagio.NS_PER_S
+N = 30
+TWIST, RANGE, POSE, GRID = ('geometry_msgs/msg/TwistStamped', 'sensor_msgs/msg/Range',
+                            'geometry_msgs/msg/PoseWithCovarianceStamped',
+                            'std_msgs/msg/Float64MultiArray')
+TOPICS = {'/auv/velocity': TWIST, '/auv/altimeter': RANGE, '/auv/pose': POSE, '/map/grid': GRID}
+QOS = {'/auv/velocity': make_qos(depth=50),
+       '/auv/altimeter': make_qos('best_effort', depth=5),
+       '/auv/pose': make_qos(depth=10),
+       '/map/grid': make_qos('reliable', 'transient_local', depth=1)}
+
+
+def _header(t_ns: int, frame: str) -> Any:
+    sec, nsec = divmod(t_ns, bagio.NS_PER_S)
+    return T['std_msgs/msg/Header'](T['builtin_interfaces/msg/Time'](sec, nsec), frame)
+
+
+def _messages(seed: int = 7) -> list[tuple[str, int, Any]]:
+    """``N`` messages per topic, interleaved in time, seeded values."""
+    rng = np.random.default_rng(seed)
+    vec, twist, pose = (T['geometry_msgs/msg/Vector3'], T['geometry_msgs/msg/Twist'],
+                        T['geometry_msgs/msg/Pose'])
+    out = []
+    for i in range(N):
+        t = T0 + i * 50_000_000
+        v = rng.normal(size=6)
+        out.append(('/auv/velocity', t, T[TWIST](_header(t, 'base_link'),
+                                                 twist(vec(*v[:3]), vec(*v[3:])))))
+        f32 = rng.uniform(0.5, 80.0, size=3).astype(np.float32)
+        out.append(('/auv/altimeter', t + 5_000_000, T[RANGE](
+            _header(t, 'altimeter'), 0, float(np.float32(0.05)), float(f32[0]),
+            float(f32[0] + f32[1]), float(f32[2]), float(np.float32(0.01)))))
+        cov = rng.normal(size=(6, 6))
+        cov = (cov @ cov.T).ravel()
+        p = rng.normal(size=7)
+        out.append(('/auv/pose', t + 10_000_000, T[POSE](
+            _header(t, 'map'), T['geometry_msgs/msg/PoseWithCovariance'](
+                pose(T['geometry_msgs/msg/Point'](*p[:3]),
+                     T['geometry_msgs/msg/Quaternion'](*p[3:])), cov))))
+        if i % 3 == 0:
+            cells = rng.normal(size=12)
+            layout = T['std_msgs/msg/MultiArrayLayout'](
+                [T['std_msgs/msg/MultiArrayDimension']('rows', 3, 12),
+                 T['std_msgs/msg/MultiArrayDimension']('cols', 4, 4)], 0)
+            out.append(('/map/grid', t + 20_000_000, T[GRID](layout, cells)))
+    return out
+
+
+def _plain(obj: Any) -> Any:
+    """Decoded message -> nested builtins, for rosbags dataclasses and mcap_ros2 objects."""
+    if isinstance(obj, np.ndarray):
+        return [_plain(x) for x in obj.tolist()]
+    if isinstance(obj, (list, tuple)):
+        return [_plain(x) for x in obj]
+    if isinstance(obj, (bool, int, float, str, bytes)) or obj is None:
+        return obj
+    if isinstance(obj, np.generic):
+        return obj.item()
+    names = getattr(obj, '__slots__', None) or list(getattr(obj, '__dataclass_fields__'))
+    # ROS 2 field names are lower case; rosbags also lists constants (upper case) and __msgtype__
+    return {n: _plain(getattr(obj, n)) for n in names if n.islower() and not n.startswith('__')}
+
+
+def _write(path: Path, msgs: list[tuple[str, int, Any]]) -> None:
+    with BagWriter(path) as w:
+        for topic, msgtype in TOPICS.items():
+            w.add_topic(topic, msgtype, QOS[topic])
+        for topic, t, msg in msgs:
+            w.write(topic, t, msg)
+
+
+@pytest.fixture(scope='module')
+def sample(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[tuple[str, int, Any]]]:
+    path = tmp_path_factory.mktemp('bags') / 'sample'
+    msgs = _messages()
+    _write(path, msgs)
+    return path, msgs
+
+
+def _copy(sample_path: Path, dst: Path) -> tuple[Path, Path]:
+    """A copy of the sample bag folder and its .mcap file."""
+    shutil.copytree(sample_path, dst)
+    return dst, dst / f'{sample_path.name}.mcap'
+
+
+# ---------------------------------------------------------------------------------------------
+# Round trip
+# ---------------------------------------------------------------------------------------------
+
+
+def test_roundtrip_matches_with_bagio_and_with_independent_mcap_reader(sample):
+    path, msgs = sample
+    expected = [(topic, t, _plain(m)) for topic, t, m in sorted(msgs, key=lambda x: x[1])]
+
+    ours = read_messages(path)
+    assert [(m.topic, m.timestamp_ns, _plain(m.msg)) for m in ours] == expected
+    assert [m.msgtype for m in ours] == [TOPICS[t] for t, _, _ in expected]
+
+    with (path / 'sample.mcap').open('rb') as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        theirs = [(channel.topic, message.log_time, schema.name, _plain(decoded))
+                  for schema, channel, message, decoded in reader.iter_decoded_messages()]
+    theirs.sort(key=lambda x: x[1])
+    assert [(topic, t, d) for topic, t, _, d in theirs] == expected
+    assert {s for _, _, s, _ in theirs} == set(TOPICS.values())
+
+
+def test_topic_info_counts_types_qos_and_times(sample):
+    path, msgs = sample
+    with open_bag(path) as bag:
+        assert set(bag.topics) == set(TOPICS)
+        for topic, info in bag.topics.items():
+            assert info.msgtype == TOPICS[topic]
+            assert info.count == sum(1 for t, _, _ in msgs if t == topic)
+            assert info.offered_qos == (QOS[topic],)
+        assert bag.message_count == len(msgs)
+        assert bag.start_ns == min(t for _, t, _ in msgs)
+        assert bag.end_ns == max(t for _, t, _ in msgs)
+        assert bag.duration_ns == bag.end_ns - bag.start_ns
+    assert bag.topics['/map/grid'].offered_qos[0].durability.name == 'TRANSIENT_LOCAL'
+    assert bag.topics['/auv/altimeter'].offered_qos[0].reliability.name == 'BEST_EFFORT'
+
+
+def test_single_mcap_file_reads_like_the_folder(sample):
+    path, msgs = sample
+    with open_bag(path / 'sample.mcap') as bag:
+        assert bag.message_count == len(msgs)
+        # without metadata.yaml the QoS comes from the MCAP channel metadata
+        assert bag.topics['/auv/velocity'].offered_qos == (QOS['/auv/velocity'],)
+        assert sum(1 for _ in bag.messages()) == len(msgs)
+
+
+def test_messages_are_in_log_time_order_with_filter_and_start_offset(tmp_path):
+    msgs = _messages(seed=3)
+    shuffled = [msgs[i] for i in np.random.default_rng(0).permutation(len(msgs))]
+    _write(tmp_path / 'shuffled', shuffled)
+    with open_bag(tmp_path / 'shuffled') as bag:
+        stamps = [m.timestamp_ns for m in bag.messages()]
+        assert stamps == sorted(t for _, t, _ in msgs)
+
+        only = list(bag.messages(['/auv/altimeter', '/map/grid']))
+        assert {m.topic for m in only} == {'/auv/altimeter', '/map/grid'}
+        assert len(only) == bag.topics['/auv/altimeter'].count + bag.topics['/map/grid'].count
+
+        offset = 1_000_000_000
+        late = list(bag.messages(['/auv/velocity'], start_offset_ns=offset))
+        want = sorted(t for topic, t, _ in msgs
+                      if topic == '/auv/velocity' and t >= bag.start_ns + offset)
+        assert [m.timestamp_ns for m in late] == want
+        assert late and len(late) < bag.topics['/auv/velocity'].count
+
+        decoded = next(bag.decoded(['/auv/velocity']))
+        assert decoded.msg.header.frame_id == 'base_link'
+
+
+def test_deserialize_and_serialize_round_trip():
+    _, _, msg = _messages()[1]
+    raw = bagio.serialize(msg, RANGE)
+    assert _plain(bagio.deserialize(raw, RANGE)) == _plain(msg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad bags: one BagError each, with a message naming the problem
+# ---------------------------------------------------------------------------------------------
+
+
+def test_missing_path(tmp_path):
+    with pytest.raises(BagError, match=r'^bag not found: .*nothing$'):
+        open_bag(tmp_path / 'nothing')
+
+
+def test_not_a_bag(tmp_path):
+    (tmp_path / 'plain').mkdir()
+    with pytest.raises(BagError, match='not a bag: .*folder without metadata.yaml'):
+        open_bag(tmp_path / 'plain')
+    (tmp_path / 'notes.txt').write_text('hello')
+    with pytest.raises(BagError, match=r'not a bag: .*notes.txt \(expected a rosbag2 folder'):
+        open_bag(tmp_path / 'notes.txt')
+
+
+def test_truncated_mcap_is_detected_on_open(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'cut')
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) // 2])
+    for target in (folder, mcap):
+        with pytest.raises(BagError, match='truncated or corrupted .mcap file'):
+            open_bag(target)
+
+
+def test_corrupted_bytes_in_the_middle_are_detected_while_reading(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'corrupt')
+    with mcap.open('rb') as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(mcap.read_bytes())
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle:middle + 16] = bytes(16)  # zeros over message bytes inside the chunk
+    mcap.write_bytes(bytes(data))
+    with open_bag(folder) as bag, pytest.raises(BagError, match=r'corrupted .*checksum'):
+        for _ in bag.messages():
+            pass
+
+
+def test_corrupted_file_start_is_detected_on_open(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'badmagic')
+    data = bytearray(mcap.read_bytes())
+    data[:4] = b'JUNK'
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match='not an MCAP file'):
+        open_bag(folder)
+
+
+def test_empty_bag(tmp_path):
+    with BagWriter(tmp_path / 'empty') as w:
+        w.add_topic('/auv/velocity', TWIST)
+    with pytest.raises(BagError, match=r'empty: no messages \(/auv/velocity\)'):
+        open_bag(tmp_path / 'empty')
+    with open_bag(tmp_path / 'empty', allow_empty=True) as bag:
+        assert bag.message_count == 0
+        assert list(bag.messages()) == []
+
+
+def test_missing_topic_lists_what_is_there(sample):
+    with pytest.raises(BagError, match=r'missing topic /nav/odom; it has .*/auv/altimeter '
+                                       r'\(sensor_msgs/msg/Range\)'):
+        open_bag(sample[0], require=['/auv/velocity', '/nav/odom'])
+    with open_bag(sample[0]) as bag, pytest.raises(BagError, match='missing topic /nope'):
+        bag.messages(['/nope'])
+
+
+def test_wrong_type_names_expected_and_found(sample):
+    with pytest.raises(BagError, match='topic /auv/velocity has type geometry_msgs/msg/'
+                                       'TwistStamped, expected sensor_msgs/msg/Range'):
+        read_messages(sample[0], {'/auv/velocity': RANGE})
+
+
+def test_undecodable_bytes_and_unknown_types():
+    with pytest.raises(BagError, match='cannot decode a sensor_msgs/msg/Range'):
+        bagio.deserialize(b'\x00\x01\x00\x00\x01', RANGE)
+    with pytest.raises(BagError, match='unknown message type'):
+        bagio.deserialize(b'', 'my_pkg/msg/Nothing')
+
+
+def test_bag_error_is_a_package_error_with_one_line_messages(sample, tmp_path):
+    assert issubclass(BagError, WienerMappingError)
+    folder, mcap = _copy(sample[0], tmp_path / 'oneline')
+    mcap.write_bytes(mcap.read_bytes()[:100])
+    with pytest.raises(BagError) as info:
+        open_bag(folder)
+    assert '\n' not in str(info.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writer
+# ---------------------------------------------------------------------------------------------
+
+
+def test_writer_refuses_existing_output(sample, tmp_path):
+    with pytest.raises(BagError, match='exists already'):
+        BagWriter(sample[0])
+    (tmp_path / 'data').mkdir()
+    (tmp_path / 'data' / 'keep.txt').write_text('precious')
+    with pytest.raises(BagError, match='not a bag folder; refusing'):
+        BagWriter(tmp_path / 'data', overwrite=True)
+    assert (tmp_path / 'data' / 'keep.txt').exists()
+
+
+def test_writer_overwrite_replaces_a_bag(sample, tmp_path):
+    folder, _ = _copy(sample[0], tmp_path / 'old')
+    with BagWriter(folder, overwrite=True) as w:
+        w.add_topic('/only', RANGE)
+        w.write('/only', T0, _messages()[1][2])
+    with open_bag(folder) as bag:
+        assert list(bag.topics) == ['/only']
+        assert bag.message_count == 1
+
+
+def test_writer_finalizes_on_exception(tmp_path):
+    msgs = _messages()[:10]
+    with pytest.raises(RuntimeError, match='boom'), BagWriter(tmp_path / 'crash') as w:
+        for topic, msgtype in TOPICS.items():
+            w.add_topic(topic, msgtype)
+        for topic, t, msg in msgs:
+            w.write(topic, t, msg)
+        raise RuntimeError('boom')
+    assert (tmp_path / 'crash' / 'metadata.yaml').is_file()
+    got = read_messages(tmp_path / 'crash')
+    assert [(m.topic, m.timestamp_ns) for m in got] == [(t, s) for t, s, _ in msgs]
+
+
+def test_writer_rejects_unknown_topic_and_type(tmp_path):
+    with BagWriter(tmp_path / 'w') as w:
+        with pytest.raises(BagError, match='topic /x was not added'):
+            w.write_raw('/x', T0, b'')
+        with pytest.raises(BagError, match='unknown message type'):
+            w.add_topic('/x', 'my_pkg/msg/Nothing')
+        w.add_topic('/x', RANGE)
+        with pytest.raises(BagError, match='cannot add it again as'):
+            w.add_topic('/x', TWIST)
+        w.write_raw('/x', T0, bagio.serialize(_messages()[1][2], RANGE))
+    assert read_messages(tmp_path / 'w', {'/x': RANGE})[0].msg.header.frame_id == 'altimeter'
