@@ -8,6 +8,7 @@ import sys
 CORE = ['wiener_mapping.basis', 'wiener_mapping.dbs', 'wiener_mapping.point_filter',
         'wiener_mapping.dual_estimator', 'wiener_mapping.record', 'wiener_mapping.synchronizer',
         'wiener_mapping.joint_filter', 'wiener_mapping.metrics', 'wiener_mapping.baselines',
+        'wiener_mapping.pipeline',
         'wiener_mapping.validation', 'wiener_mapping_sim.survey']
 
 

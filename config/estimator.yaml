@@ -1,0 +1,139 @@
+# Parameters of the estimator node (wiener_mapping/ros/estimator_node.py).
+#
+#   estimator_node --ros-args --params-file config/estimator.yaml [-p name:=value ...]
+#   python -m wiener_mapping.ros.estimator_node --ros-args --params-file config/estimator.yaml
+#
+# Later -p overrides win over this file. Every parameter is read once at startup (read-only);
+# an invalid value stops the node with a one-line error naming the parameter and exit status 2.
+# Types are strict: write floating-point values with a decimal point (2.0, not 2), also inside
+# lists ([0.01], not [1]). Lists marked "1, 2 or 4 values" mean: isotropic, diagonal, or a
+# row-major 2x2 matrix.
+#
+# The block key must match the node's fully qualified name. For a node started in a namespace
+# (e.g. -r __ns:=/auv) the plain "estimator_node:" key is NOT applied; use "/**/estimator_node:".
+#
+# The values below match config/sim.yaml (survey seabed at 40 m, lawnmower, 10 Hz velocity and
+# sonar, q = 0.01 m^2/s, sigma_v^2 = 0.01 m^2, start at [0, 0]); each comment gives the built-in
+# default where it differs.
+#
+# Outputs (frame map_frame; ~ = /estimator_node):
+#   ~/pose              geometry_msgs/PoseWithCovarianceStamped, every update, depth stamp
+#   ~/theta             std_msgs/Float64MultiArray (dim "coefficient"), every update [m]
+#   ~/theta_covariance  std_msgs/Float64MultiArray (dims "row", "col"), every update [m^2]
+#   ~/path              nav_msgs/Path, path_rate_hz
+#   ~/map               sensor_msgs/PointCloud2 x, y, z = -depth (ENU, z = 0 at the sonar),
+#                       depth_std; map_rate_hz; reliable + transient-local
+#   ~/basis             std_msgs/Float64MultiArray (dims "term", "axis") [rad/m]; latched
+#   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path   after each ~/refine; latched
+#   /diagnostics        diagnostic_msgs/DiagnosticArray, diagnostics_rate_hz
+# Service: ~/refine (std_srvs/Trigger) runs the batch dual estimator on the record window.
+estimator_node:
+  ros__parameters:
+    # ---- inputs --------------------------------------------------------------------------------
+    # geometry_msgs/TwistStamped with the planar velocity (linear.x, linear.y) [m/s] in a frame
+    # aligned with map_frame (ENU). A body-frame twist would need a heading, which is not used.
+    velocity_topic: /auv/velocity
+    # sensor_msgs/Range with the range to the seabed [m]; Range.variance > 0 is used as the
+    # measurement variance, 0 (unknown) falls back to measurement_variance.
+    depth_topic: /auv/sonar/depth
+    # Input QoS: reliable (keep-last qos_depth; matches the simulator's reliable publishers) or
+    # sensor_data (best effort, keep-last qos_depth; for lossy drivers). A best-effort publisher
+    # never reaches a reliable subscriber: if nothing arrives, check this first.
+    qos: reliable
+    # History depth of the input subscriptions [messages]; >= 50 absorbs scheduler hiccups.
+    qos_depth: 50
+    # Expected header.frame_id of the inputs; "" accepts any. Others are rejected and counted
+    # (rejected.<stream>.wrong_frame in /diagnostics). Built-in defaults: "" and "".
+    velocity_frame: map
+    depth_frame: sonar
+
+    # ---- seabed model (SPEC 1, 7) ---------------------------------------------------------------
+    # Frequency preset: thesis (11 terms; the seabed repeats every 10 m in x and 6 m in y).
+    basis_preset: thesis
+    # Explicit frequencies [rad/m] as a flat list [fx0, fy0, fx1, fy1, ...] with [fx0, fy0] =
+    # [0.0, 0.0]; overrides basis_preset. Unset by default (an empty list cannot be typed).
+    # basis_frequencies: [0.0, 0.0, 0.6283185307, 0.0, 0.0, 1.0471975512]
+    # Uniform prior box of theta [m]: 1 value (all coefficients) or one per coefficient.
+    # theta_0 is the mean depth, theta_1..theta_N the relief. This box matches the simulator's
+    # survey seabed (mean 40 m, relief in [0.2, 0.8]); the thesis box is [2.0] .. [8.0].
+    prior_lower: [35.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
+    prior_upper: [45.0, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8]
+
+    # ---- noise and initial state (SPEC 1, 3) -----------------------------------------------------
+    # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.
+    measurement_variance: 0.01
+    # Process-noise density Q [m^2/s] (Sigma_w = Q * dt): 1, 2 or 4 values. Covers velocity
+    # errors and unmodelled motion; positive semi-definite.
+    process_noise: [0.01]
+    # Prior mean [x, y] [m] of the position at the first measurement (map frame).
+    initial_position: [0.0, 0.0]
+    # Its covariance [m^2]: 1, 2 or 4 values, positive definite.
+    initial_covariance: [0.01]
+
+    # ---- pairing (approximate time synchronization) ----------------------------------------------
+    # Maximum stamp spread of a velocity/depth pair [s] (inclusive). A depth reading with no
+    # velocity within this slop is dropped (sync_drops.depth.unmatched).
+    sync_slop: 0.05
+    # Messages held per input while waiting for a partner; keep it above
+    # velocity rate / sonar rate. Unpaired velocity samples are still integrated.
+    sync_queue_size: 50
+    # Lower bounds on the stamp gap between consecutive messages of each stream [s] (0: none).
+    # They only let a complete pair be released without waiting for the next message; they
+    # must not exceed the true smallest gap (with sonar jitter j: 1/sonar_rate - 2 j).
+    velocity_min_period: 0.0
+    depth_min_period: 0.05
+
+    # ---- robustness --------------------------------------------------------------------------
+    # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair still moves
+    # the position by its displacement but does not update theta or the position. A long run of
+    # gated pairs (consecutive_outliers in /diagnostics) means the estimate is locked out,
+    # typically because the node joined mid-survey and initial_position is wrong: the prior
+    # applies to the FIRST pair the node receives.
+    innovation_gate: 4.0
+    # How the displacement between two pairs is integrated from all velocity samples:
+    # zero_order_hold (each sample holds until the next: the model of SPEC 1 and of the
+    # simulator) or trapezoid (linear interpolation; better for a smooth real DVL stream).
+    velocity_integration: zero_order_hold
+    # Longest tolerated interval without velocity samples inside a step [s]. A longer gap is
+    # counted (velocity_gaps) and the pair is still used, with the position covariance
+    # inflated by velocity_gap_variance * gap^2.
+    max_velocity_gap: 0.5
+    # Velocity error variance assumed during such a gap [m^2/s^2].
+    velocity_gap_variance: 0.25
+    # A stamp this much earlier than the previous stamp of its stream is a backward time jump
+    # (bag loop or seek): filter, queues, record and path are reset to the initial prior and
+    # "time jumped back by X s ...: reset" is logged [s].
+    time_jump_threshold: 5.0
+
+    # ---- batch refinement (~/refine, SPEC 4) -------------------------------------------------
+    # Record window: the last refine_max_samples accepted pairs [pairs]. The dual estimator
+    # costs O(T^2 N^2) per iteration; 300 pairs take about 1-2 s.
+    refine_max_samples: 300
+    # Fewest pairs a refinement accepts (fewer: success=false with the reason) [pairs].
+    refine_min_samples: 20
+    # Convergence threshold on ||theta_k - theta_(k-1)|| [m] (thesis 1e-4).
+    refine_epsilon: 0.0001
+    # Iteration cap of the dual estimator.
+    refine_max_iterations: 100
+
+    # ---- outputs -------------------------------------------------------------------------------
+    # Frame of every output (REP-105 map: z up, ENU).
+    map_frame: map
+    # Rate of ~/path [Hz]; 0 disables.
+    path_rate_hz: 1.0
+    # Rate of ~/map [Hz]; 0 disables.
+    map_rate_hz: 0.2
+    # Rate of /diagnostics [Hz].
+    diagnostics_rate_hz: 1.0
+    # ~/map grid spacing [m], border around the surveyed area [m], cap on points (the grid is
+    # coarsened to stay below it).
+    map_resolution: 0.5
+    map_margin: 2.0
+    map_max_points: 20000
+    # Length of the ~/path history [poses].
+    path_max_poses: 10000
+    # Number of recent normalized innovations in the normalized_innovation_rms diagnostic.
+    innovation_window: 50
+    # Variance given to z, roll, pitch and yaw in ~/pose (not estimated) [m^2, rad^2]. Large but
+    # finite: robot_localization users should still disable these variables in poseN_config.
+    unobserved_variance: 1000000.0

@@ -1,0 +1,465 @@
+"""ROS 2 estimator node: online seabed mapping and localization from velocity and sonar.
+
+A thin adapter around :class:`wiener_mapping.pipeline.OnlineMapper` (all estimation logic,
+pairing, integration, rejection and reset policies live there): it converts messages, feeds the
+pipeline, and publishes what the pipeline returns.
+
+Run::
+
+    estimator_node --ros-args --params-file config/estimator.yaml
+    python -m wiener_mapping.ros.estimator_node --ros-args -p qos:=sensor_data
+
+Inputs (QoS ``qos``: reliable keep-last ``qos_depth`` by default, or best-effort sensor data):
+    ``velocity_topic`` (default ``/auv/velocity``): ``geometry_msgs/TwistStamped``, planar
+    velocity in a frame aligned with ``map_frame`` (only ``linear.x``/``linear.y`` are used).
+    ``depth_topic`` (default ``/auv/sonar/depth``): ``sensor_msgs/Range`` seabed range, metres.
+
+Outputs (``~`` is the node name; every frame is ``map_frame``):
+    ``~/pose`` ``PoseWithCovarianceStamped``, every update, stamped with the depth stamp; the
+    position covariance fills the top-left 2×2 block of the row-major 6×6, z and rotations get
+    ``unobserved_variance`` (see :mod:`wiener_mapping.ros.conversions`).
+    ``~/theta`` ``Float64MultiArray`` (dim ``coefficient``), every update, metres.
+    ``~/theta_covariance`` ``Float64MultiArray`` (dims ``row``, ``col``), every update, m².
+    ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``.
+    ``~/map`` ``PointCloud2`` (fields ``x, y, z, depth_std``, float32; ``z = -depth`` in ENU
+    with ``z = 0`` at the sonar) over the surveyed area, at ``map_rate_hz``, reliable +
+    transient-local (REP-2003 map QoS).
+    ``~/basis`` ``Float64MultiArray`` (dims ``term``, ``axis``) of the frequencies in rad/m,
+    reliable + transient-local (latched), once at startup.
+    ``/diagnostics`` ``diagnostic_msgs/DiagnosticArray`` at ``diagnostics_rate_hz``: two
+    statuses, ``<node>: estimate`` and ``<node>: inputs``, with the keys listed in
+    :meth:`EstimatorNode.diagnostics`.
+    ``~/refined/theta``, ``~/refined/theta_covariance``, ``~/refined/path`` after each
+    successful refinement, reliable + transient-local.
+
+Service:
+    ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (SPEC §4) on the buffered record
+    window and answers ``samples=…, iterations=…, converged=…, seconds=…``; answers
+    ``success=false`` with the reason while another refinement runs or with fewer than
+    ``refine_min_samples`` pairs. It is served by a second node (``<node>_refine``) with its
+    own SingleThreadedExecutor in its own thread, and the computation runs in a worker thread,
+    so the filter keeps processing (ROS-ON-PYPI.md §3: two single-threaded executors were
+    lossless where a MultiThreadedExecutor dropped messages).
+
+Exit status: 0 after SIGINT/SIGTERM, 2 for an invalid configuration (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread unless the user says otherwise. The refinement already runs beside the filter
+# thread; multi-threaded OpenBLAS on top oversubscribed a 2-core machine and made a 200-pair
+# refinement 2-5x slower (0.47 s single-threaded). Must precede the first numpy import (rclpy's
+# message modules import numpy).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+from nav_msgs.msg import Path
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+from sensor_msgs.msg import PointCloud2, Range
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.pipeline import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
+from wiener_mapping.ros import conversions as conv
+from wiener_mapping.ros.params import NodeSettings, read_parameters
+
+NODE_NAME = 'estimator_node'
+
+#: Exit status for an invalid configuration (parameters or command line).
+EXIT_CONFIG_ERROR = 2
+
+#: Normalized-innovation RMS above which the estimate status turns WARN (consistent filter: ≈ 1).
+INNOVATION_RMS_WARN = 3.0
+
+#: Run of gated-out pairs after which the estimate status turns WARN.
+CONSECUTIVE_OUTLIERS_WARN = 20
+
+#: How long shutdown waits for a running refinement (s). The dual estimator cannot be
+#: interrupted; after this its daemon worker is abandoned (it touches no rclpy object, so the
+#: nodes can be destroyed under it) and the process exits promptly on SIGINT/SIGTERM.
+REFINE_JOIN_TIMEOUT = 2.0
+
+
+def _latched(depth: int = 1) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _reliable(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def input_qos(kind: str, depth: int) -> QoSProfile:
+    """QoS of the input subscriptions: ``'reliable'`` or ``'sensor_data'`` (best effort)."""
+    if kind == 'sensor_data':
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.BEST_EFFORT,
+                          durability=DurabilityPolicy.VOLATILE)
+    return _reliable(depth)
+
+
+class EstimatorNode(Node):
+    """Node A: input subscriptions, per-update outputs, periodic outputs and diagnostics.
+
+    Raises:
+        ValidationError: a parameter is invalid (the node is destroyed before raising).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._latencies: deque[float] = deque(maxlen=10_000)
+        self._internal_errors = 0
+        self._diag_updates = 0
+        self._diag_time = time.monotonic()
+        try:
+            self.settings: NodeSettings = read_parameters(self)
+            self.mapper = OnlineMapper(self.settings.mapper)
+            self._create_interfaces()
+        except ValidationError:
+            self.destroy_node()
+            raise
+        self._publish_basis()
+        self._log_configuration()
+
+    # ----------------------------------------------------------------------------- setup
+
+    def _create_interfaces(self) -> None:
+        s = self.settings
+        qos_in = input_qos(s.qos, s.qos_depth)
+        for name, kind, topic, cb in (('velocity_topic', TwistStamped, s.velocity_topic,
+                                       self._on_velocity),
+                                      ('depth_topic', Range, s.depth_topic, self._on_depth)):
+            try:
+                self.create_subscription(kind, topic, cb, qos_in)
+            except Exception as exc:  # noqa: BLE001 - an invalid name is a configuration error
+                first = (str(exc).splitlines() or [type(exc).__name__])[0].rstrip(':')
+                msg = f'{name}: {topic!r} is not a valid topic name ({first})'
+                raise ValidationError(msg) from None
+        out = _reliable(10)
+        self._pub_pose = self.create_publisher(PoseWithCovarianceStamped, '~/pose', out)
+        self._pub_theta = self.create_publisher(Float64MultiArray, '~/theta', out)
+        self._pub_theta_cov = self.create_publisher(Float64MultiArray, '~/theta_covariance', out)
+        self._pub_path = self.create_publisher(Path, '~/path', out)
+        self._pub_map = self.create_publisher(PointCloud2, '~/map', _latched())
+        self._pub_basis = self.create_publisher(Float64MultiArray, '~/basis', _latched())
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
+        if s.path_rate_hz > 0:
+            self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path))
+        if s.map_rate_hz > 0:
+            self.create_timer(1.0 / s.map_rate_hz, self._guarded(self._publish_map))
+        self.create_timer(1.0 / s.diagnostics_rate_hz, self._guarded(self._publish_diagnostics))
+
+    def _log_configuration(self) -> None:
+        s, cfg = self.settings, self.settings.mapper
+        gate = f'{cfg.innovation_gate:g} sigma' if cfg.innovation_gate > 0 else 'off'
+        self.get_logger().info(
+            f'{s.velocity_topic} + {s.depth_topic} ({s.qos}, depth {s.qos_depth}) -> '
+            f'{self.get_fully_qualified_name()}/{{pose,theta,map,...}} in {s.map_frame}; '
+            f'K={cfg.basis.size} terms, slop {cfg.sync_slop:g} s, gate {gate}, '
+            f'refine window {cfg.refine_max_samples} pairs')
+
+    def _publish_basis(self) -> None:
+        self._pub_basis.publish(conv.multiarray(self.mapper.basis.frequencies, ('term', 'axis')))
+
+    # ----------------------------------------------------------------------------- inputs
+
+    def _guarded(self, fn: Any) -> Any:
+        # A callback must never take the node down: report and count instead.
+        def call(*args: Any) -> None:
+            try:
+                fn(*args)
+            except Exception as exc:  # noqa: BLE001
+                self._internal_errors += 1
+                self.get_logger().error(f'{fn.__name__} failed: {type(exc).__name__}: {exc}',
+                                        throttle_duration_sec=5.0)
+        call.__name__ = fn.__name__
+        return call
+
+    def _on_velocity(self, msg: TwistStamped) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._emit(self.mapper.add_velocity(*conv.velocity_fields(msg)))
+        except Exception as exc:  # noqa: BLE001 - see _guarded
+            self._internal_errors += 1
+            self.get_logger().error(f'velocity callback failed: {exc}', throttle_duration_sec=5.0)
+        self._latencies.append(time.perf_counter() - t0)
+
+    def _on_depth(self, msg: Range) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._emit(self.mapper.add_depth(*conv.range_fields(msg)))
+        except Exception as exc:  # noqa: BLE001 - see _guarded
+            self._internal_errors += 1
+            self.get_logger().error(f'depth callback failed: {exc}', throttle_duration_sec=5.0)
+        self._latencies.append(time.perf_counter() - t0)
+
+    def _emit(self, updates: list[EstimateUpdate]) -> None:
+        frame = self.settings.map_frame
+        for u in updates:
+            self._pub_pose.publish(conv.pose_with_covariance(
+                u.stamp_ns, frame, u.position, u.position_cov, self.settings.unobserved_variance))
+            self._pub_theta.publish(conv.multiarray(u.theta, ('coefficient',)))
+            self._pub_theta_cov.publish(conv.multiarray(u.theta_cov, ('row', 'col')))
+        for event in self.mapper.pop_events():
+            self.get_logger().warning(event.message)
+
+    # ----------------------------------------------------------------------------- periodic
+
+    def _publish_path(self) -> None:
+        stamps, positions = self.mapper.path()
+        if stamps.size:
+            self._pub_path.publish(conv.path_msg(stamps, positions, self.settings.map_frame))
+
+    def _publish_map(self) -> None:
+        s = self.settings
+        grid = self.mapper.seabed_grid(s.map_resolution, s.map_margin, s.map_max_points)
+        if grid is None:
+            return
+        stamps, _ = self.mapper.path()
+        stamp = int(stamps[-1]) if stamps.size else self.get_clock().now().nanoseconds
+        self._pub_map.publish(conv.point_cloud(stamp, s.map_frame, {
+            'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
+
+    def diagnostics(self) -> DiagnosticArray:
+        """The diagnostics message.
+
+        Status ``<node>: estimate`` keys: ``updates``, ``accepted``, ``update_rate_hz``,
+        ``outliers``, ``consecutive_outliers``, ``numerical``, ``velocity_gaps``, ``resets``, ``last_reset``,
+        ``normalized_innovation_rms``, ``theta_cov_trace`` (m²), ``position_cov_trace`` (m²),
+        ``callback_latency_mean_ms``, ``callback_latency_max_ms`` (since the previous message),
+        ``refine_samples``, ``refine_running``, ``internal_errors``.
+
+        Status ``<node>: inputs`` keys: ``received.<stream>``, ``rejected.<stream>.<reason>``,
+        ``sync_drops.<stream>.<reason>`` (velocity ``unmatched`` samples are still integrated),
+        ``stamp_age_s.<stream>`` (node clock minus the last accepted stamp: a large value
+        means stale stamps or a clock mismatch, e.g. a bag played without ``use_sim_time``).
+        """
+        st = self.mapper.stats()
+        now = time.monotonic()
+        rate = (st.updates - self._diag_updates) / max(now - self._diag_time, 1e-9)
+        self._diag_updates, self._diag_time = st.updates, now
+        lat = np.array(self._latencies) * 1e3
+        self._latencies.clear()
+        name = self.get_fully_qualified_name()
+        estimate = {
+            'updates': st.updates, 'accepted': st.accepted, 'update_rate_hz': float(rate),
+            'outliers': st.outliers, 'consecutive_outliers': st.consecutive_outliers,
+            'numerical': st.numerical,
+            'velocity_gaps': st.velocity_gaps, 'resets': st.resets,
+            'last_reset': st.last_reset_reason or 'none',
+            'normalized_innovation_rms': st.innovation_rms,
+            'theta_cov_trace': st.theta_cov_trace, 'position_cov_trace': st.position_cov_trace,
+            'callback_latency_mean_ms': float(lat.mean()) if lat.size else 0.0,
+            'callback_latency_max_ms': float(lat.max()) if lat.size else 0.0,
+            'refine_samples': st.record_samples, 'refine_running': st.refine_running,
+            'internal_errors': self._internal_errors,
+        }
+        if st.updates == 0:
+            level, message = DiagnosticStatus.WARN, 'waiting for velocity/depth pairs'
+        elif st.consecutive_outliers >= CONSECUTIVE_OUTLIERS_WARN:
+            level, message = (DiagnosticStatus.WARN, f'the last {st.consecutive_outliers} '
+                              'pairs were gated out: the estimate may be lost')
+        elif st.numerical or self._internal_errors:
+            level, message = DiagnosticStatus.WARN, 'updates were undone or callbacks failed'
+        elif math.isfinite(st.innovation_rms) and st.innovation_rms > INNOVATION_RMS_WARN:
+            level, message = DiagnosticStatus.WARN, 'innovations larger than the model expects'
+        else:
+            level, message = DiagnosticStatus.OK, 'tracking'
+        inputs: dict[str, object] = {}
+        now_ns = self.get_clock().now().nanoseconds
+        for stream in st.received:
+            inputs[f'received.{stream}'] = st.received[stream]
+            for reason, n in st.rejected[stream].items():
+                inputs[f'rejected.{stream}.{reason}'] = n
+            for reason, n in st.sync_drops[stream].items():
+                inputs[f'sync_drops.{stream}.{reason}'] = n
+            last = st.last_stamp_ns[stream]
+            inputs[f'stamp_age_s.{stream}'] = (float((now_ns - last) / 1e9) if last is not None
+                                              else 'none')
+        rejected = sum(sum(r.values()) for r in st.rejected.values())
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [
+            conv.diagnostic_status(f'{name}: estimate', level, message, estimate),
+            conv.diagnostic_status(
+                f'{name}: inputs', DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK,
+                f'{rejected} messages rejected' if rejected else 'all inputs accepted', inputs),
+        ]
+        return msg
+
+    def _publish_diagnostics(self) -> None:
+        self._pub_diag.publish(self.diagnostics())
+
+
+class RefineServer:
+    """The ``~/refine`` service and refined outputs, on node B (see the module docstring).
+
+    The service callback is a coroutine: it starts the dual estimator in a worker thread and
+    awaits it, so node B's executor stays free to answer a concurrent call with "busy".
+    """
+
+    def __init__(self, node: Node, estimator: EstimatorNode) -> None:
+        self._node = node
+        self._mapper = estimator.mapper
+        self._frame = estimator.settings.map_frame
+        base = estimator.get_fully_qualified_name()
+        self._pub_theta = node.create_publisher(Float64MultiArray, f'{base}/refined/theta',
+                                                _latched())
+        self._pub_theta_cov = node.create_publisher(
+            Float64MultiArray, f'{base}/refined/theta_covariance', _latched())
+        self._pub_path = node.create_publisher(Path, f'{base}/refined/path', _latched())
+        self._workers: list[threading.Thread] = []
+        # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
+        # completes, which would queue a concurrent call instead of answering it "busy". With a
+        # single-threaded executor this only lets calls interleave at the await.
+        node.create_service(Trigger, f'{base}/refine', self._on_refine,
+                            callback_group=ReentrantCallbackGroup())
+
+    async def _on_refine(self, request: Trigger.Request,
+                         response: Trigger.Response) -> Trigger.Response:
+        del request
+        try:
+            job = self._mapper.begin_refine()
+        except RefineUnavailable as exc:
+            response.success = False
+            response.message = str(exc)
+            return response
+        # The worker hands back (result, error) through a plain Future: it never touches rclpy.
+        done: Future = Future()
+
+        def work() -> None:
+            try:
+                done.set_result((job.run(), None))
+            except Exception as exc:  # noqa: BLE001 - reported to the caller
+                done.set_result((None, exc))
+
+        worker = threading.Thread(target=work, name='refine_worker', daemon=True)
+        self._workers = [w for w in self._workers if w.is_alive()] + [worker]
+        try:
+            worker.start()
+        except RuntimeError as exc:
+            job.cancel()
+            response.success = False
+            response.message = f'cannot start the refinement: {exc}'
+            return response
+        result, error = await done
+        if error is not None:
+            response.success = False
+            response.message = f'refinement failed: {type(error).__name__}: {error}'
+            self._node.get_logger().warning(response.message)
+            return response
+        self._publish(result)
+        response.success = True
+        response.message = result.summary()
+        self._node.get_logger().info(f'refined: {response.message}')
+        return response
+
+    def _publish(self, result: RefineResult) -> None:
+        dual = result.dual
+        self._pub_theta.publish(conv.multiarray(dual.theta, ('coefficient',)))
+        self._pub_theta_cov.publish(conv.multiarray(dual.theta_cov, ('row', 'col')))
+        self._pub_path.publish(conv.path_msg(result.stamps_ns, dual.states, self._frame))
+
+    def join(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s in total for running refinements (shutdown)."""
+        deadline = time.monotonic() + timeout
+        for worker in self._workers:
+            worker.join(max(deadline - time.monotonic(), 0.0))
+
+
+def _spin(executor: SingleThreadedExecutor, stop: threading.Event) -> None:
+    """Node B's loop: spin until ``stop`` (exceptions during shutdown end it quietly)."""
+    try:
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=0.05)
+    except (ExternalShutdownException, KeyboardInterrupt):
+        pass
+    except Exception as exc:  # noqa: BLE001
+        if not stop.is_set():
+            print(f'{NODE_NAME}: refine executor stopped: {type(exc).__name__}: {exc}',
+                  file=sys.stderr)
+            stop.set()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the estimator until SIGINT/SIGTERM; returns the exit status (0, or 2 for bad config)."""
+    stop = threading.Event()
+    # Own handlers that only set a flag (ROS-ON-PYPI.md §3: clean 40/40 under load); both loops
+    # notice it within 0.1 s.
+    signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
+    signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: report, no traceback
+        print(f'{NODE_NAME}: cannot initialise ROS: {exc}', file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    node: EstimatorNode | None = None
+    refine_node: Node | None = None
+    server: RefineServer | None = None
+    exec_a: SingleThreadedExecutor | None = None
+    exec_b: SingleThreadedExecutor | None = None
+    thread: threading.Thread | None = None
+    try:
+        try:
+            node = EstimatorNode()
+        except ValidationError as exc:
+            print(f'{NODE_NAME}: invalid configuration: {exc}', file=sys.stderr)
+            return EXIT_CONFIG_ERROR
+        # Node B ignores global remaps (a -r __node:=x would otherwise rename it too) and has
+        # no parameters of its own; its names are built from node A's.
+        refine_node = Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
+                           use_global_arguments=False, start_parameter_services=False)
+        server = RefineServer(refine_node, node)
+        exec_a = SingleThreadedExecutor()
+        exec_a.add_node(node)
+        exec_b = SingleThreadedExecutor()
+        exec_b.add_node(refine_node)
+        thread = threading.Thread(target=_spin, args=(exec_b, stop), name='refine_executor',
+                                  daemon=True)
+        thread.start()
+        while rclpy.ok() and not stop.is_set():
+            exec_a.spin_once(timeout_sec=0.1)
+        return 0
+    except (ExternalShutdownException, KeyboardInterrupt):
+        return 0
+    finally:
+        stop.set()
+        # Join node B's thread before destroying anything (ROS-ON-PYPI.md §3, pitfall 8).
+        if thread is not None:
+            thread.join(timeout=5.0)
+        if server is not None:
+            server.join(REFINE_JOIN_TIMEOUT)
+        for ex in (exec_b, exec_a):
+            if ex is not None:
+                ex.shutdown(timeout_sec=1.0)
+        for n in (refine_node, node):
+            if n is not None:
+                n.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    sys.exit(main())
