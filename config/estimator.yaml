@@ -83,6 +83,12 @@ estimator_node:
     velocity_min_period: 0.0
     depth_min_period: 0.05
 
+    # ---- filter ------------------------------------------------------------------------------
+    # Online filter: thesis = the parallel point filter exactly as published (thesis Algorithm 6,
+    # SPEC 3); joint = the same affine update of position and seabed that also keeps their
+    # cross-covariance (SPEC 8): on lawnmower surveys it stays consistent where the thesis
+    # filter becomes overconfident (docs/benchmarks.md). Default thesis.
+    filter: thesis
     # ---- robustness --------------------------------------------------------------------------
     # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair still moves
     # the position by its displacement but does not update theta or the position. A long run of

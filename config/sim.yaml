@@ -39,6 +39,13 @@ sim_node:
     publish_clock: false
     # History depth of the reliable publishers [messages]. Default 50.
     qos_depth: 50
+    # Before the first tick, wait until auv/velocity and auv/sonar/depth each have this many
+    # subscribers [subscribers], so that an estimator sees the survey from its first ping (its
+    # initial-position prior applies to the first pair it receives). 0 = start at once. Default 0.
+    wait_for_subscribers: 0
+    # Longest wait for wait_for_subscribers [s, wall clock]; then start anyway with a warning.
+    # Default 30.0.
+    wait_for_subscribers_timeout_sec: 30.0
     # Frame of velocity and ground-truth pose (ENU, REP-103/105). Default "map".
     map_frame: map
     # Frame of the Range messages. Default "sonar".

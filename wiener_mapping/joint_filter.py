@@ -122,15 +122,33 @@ class JointPointFilter:
 
     @property
     def state(self) -> FilterState:
-        """A copy of the marginal state (the cross-covariance is in :meth:`to_dict`)."""
+        """A copy of the state, including the cross-covariance."""
         return FilterState(self.theta.copy(), self.theta_cov.copy(), self.position.copy(),
-                           self.position_cov.copy(), self.steps, self.time)
+                           self.position_cov.copy(), self.steps, self.time, self.cross_cov.copy())
+
+    @state.setter
+    def state(self, value: FilterState) -> None:
+        bs, k = self.batch_shape, self._k
+        cross = np.zeros((*bs, 2, k)) if value.cross_cov is None else value.cross_cov
+        for name, arr, core in (('theta', value.theta, (k,)), ('theta_cov', value.theta_cov, (k, k)),
+                                ('position', value.position, (2,)),
+                                ('position_cov', value.position_cov, (2, 2)),
+                                ('cross_cov', cross, (2, k))):
+            if np.shape(arr) != (*bs, *core):
+                msg = f'state: {name} has shape {np.shape(arr)}, this filter needs {(*bs, *core)}'
+                raise ValidationError(msg)
+        self._z[..., :2] = value.position
+        self._z[..., 2:] = value.theta
+        self._Z[..., :2, :2] = value.position_cov
+        self._Z[..., 2:, 2:] = value.theta_cov
+        self._Z[..., :2, 2:] = cross
+        self._Z[..., 2:, :2] = np.swapaxes(cross, -1, -2)
+        self.steps = int(value.steps)
+        self.time = float(value.time)
 
     def to_dict(self) -> dict[str, Any]:
         """Full checkpoint, including the cross-covariance."""
-        out = self.state.to_dict()
-        out['cross_cov'] = self.cross_cov.tolist()
-        return out
+        return self.state.to_dict()
 
     # ------------------------------------------------------------------------------- recursion
     def predict(self, displacement: object, dt: float) -> None:

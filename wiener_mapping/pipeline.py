@@ -89,10 +89,12 @@ from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf
 
 from wiener_mapping.basis import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.dual_estimator import DualResult, dual_estimate
 from wiener_mapping.errors import ValidationError, WienerMappingError
+from wiener_mapping.joint_filter import JointPointFilter
 from wiener_mapping.point_filter import FilterState, PointFilter
 from wiener_mapping.record import Record
 from wiener_mapping.synchronizer import ApproximateTimeMatcher
@@ -126,6 +128,10 @@ DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
 
 #: Accepted values of ``MapperConfig.velocity_integration``.
 INTEGRATION_RULES: Final[tuple[str, ...]] = ('zero_order_hold', 'trapezoid')
+
+FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint')
+"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, SPEC §3);
+``'joint'`` keeps the x–θ cross-covariance (SPEC §8, :mod:`wiener_mapping.joint_filter`)."""
 
 #: Hard cap on buffered velocity samples, so a stream without sonar cannot grow memory forever.
 VELOCITY_BUFFER_MAX: Final = 100_000
@@ -204,6 +210,8 @@ class MapperConfig:
             consecutive messages of each stream, seconds (0: no bound). Used only to release a
             complete pair without waiting for the next message; must not exceed the true gap.
         velocity_frame, depth_frame: expected ``header.frame_id`` values; ``''`` accepts any.
+        filter: online filter, one of :data:`FILTERS` (``'thesis'``: Algorithm 6 as published;
+            ``'joint'``: the same affine update of x and θ with their cross-covariance kept).
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables).
         velocity_integration: ``'zero_order_hold'`` or ``'trapezoid'`` (module docstring).
         max_velocity_gap: longest tolerated interval without velocity samples, seconds.
@@ -232,6 +240,7 @@ class MapperConfig:
     depth_min_period: float = 0.05
     velocity_frame: str = ''
     depth_frame: str = ''
+    filter: str = 'thesis'
     innovation_gate: float = 4.0
     velocity_integration: str = 'zero_order_hold'
     max_velocity_gap: float = 0.5
@@ -305,6 +314,9 @@ class MapperConfig:
         if self.refine_min_samples > self.refine_max_samples:
             msg = (f'refine_min_samples: {self.refine_min_samples} exceeds refine_max_samples '
                    f'({self.refine_max_samples})')
+            raise ValidationError(msg)
+        if self.filter not in FILTERS:
+            msg = f'filter: expected one of {", ".join(FILTERS)}, got {self.filter!r}'
             raise ValidationError(msg)
         if self.velocity_integration not in INTEGRATION_RULES:
             msg = (f'velocity_integration: expected one of {", ".join(INTEGRATION_RULES)}, '
@@ -522,18 +534,25 @@ class RefineJob:
 
 
 def _healthy(state: FilterState) -> bool:
-    """Finite estimate and symmetric positive-definite covariances."""
+    """Finite estimate and symmetric positive-definite covariances.
+
+    Runs after every update, so the usual case is kept cheap: a finite sum implies finite
+    entries, an exactly symmetric matrix skips the tolerance test, and positive definiteness
+    is LAPACK's Cholesky factorization (``potrf``, the routine behind ``np.linalg.cholesky``)
+    called directly, without numpy's per-call wrapper overhead.
+    """
     for cov in (state.theta_cov, state.position_cov):
-        if not np.all(np.isfinite(cov)):
+        # A NaN or inf entry makes the sum non-finite; only an overflowing sum of finite
+        # entries needs the element-wise test.
+        if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
             return False
-        scale = float(np.max(np.abs(cov)))
-        if float(np.max(np.abs(cov - cov.T))) > 1e-9 * scale:
+        if not (cov == cov.T).all():
+            scale = float(np.abs(cov).max())
+            if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
+                return False
+        if _potrf(cov, lower=1, clean=0)[1] != 0:
             return False
-        try:
-            np.linalg.cholesky(cov)
-        except np.linalg.LinAlgError:
-            return False
-    return bool(np.all(np.isfinite(state.theta)) and np.all(np.isfinite(state.position)))
+    return bool(np.isfinite(state.theta).all() and np.isfinite(state.position).all())
 
 
 def _frame_matches(expected: str, frame_id: str) -> bool:
@@ -797,10 +816,11 @@ class OnlineMapper:
 
     # ---------------------------------------------------------------------------- internals
 
-    def _new_filter(self) -> PointFilter:
+    def _new_filter(self) -> PointFilter | JointPointFilter:
         cfg = self.config
         gate = cfg.innovation_gate if cfg.innovation_gate > 0 else None
-        return PointFilter(cfg.basis, cfg.prior.mean, cfg.prior.cov,
+        cls = JointPointFilter if cfg.filter == 'joint' else PointFilter
+        return cls(cfg.basis, cfg.prior.mean, cfg.prior.cov,
                            cfg.initial_position_vector, cfg.initial_covariance_matrix,
                            cfg.process_noise_matrix, cfg.measurement_variance, gate=gate)
 
@@ -874,35 +894,52 @@ class OnlineMapper:
         self._event('reset', reason)
 
     def _integrate(self, t0: int, t1: int, cap: int) -> tuple[np.ndarray, float]:
-        """Trapezoid integral of the velocity over ``[t0, t1]`` (ns) from samples ≤ ``cap``.
+        """Integral of the velocity over ``[t0, t1]`` (ns) from the samples stamped ≤ ``cap``.
 
-        Returns the displacement (m) and the longest interval without samples (s).
+        The rule is ``velocity_integration`` (module docstring). Returns the displacement (m)
+        and the longest interval without samples (s).
         """
         buf = [s for s in self._velocity if s[0] <= cap]
         span = (t1 - t0) / NS_PER_S
         if not buf:
             return np.zeros(2), span
-        arr = np.array(buf, dtype=float)
         # Seconds relative to t0 from integer ns: keeps µs precision at epoch-sized stamps.
-        ts = (np.array([s[0] for s in buf], dtype=np.int64) - t0) / NS_PER_S
-        inner = ts[(ts > 0.0) & (ts < span)]
-        knots = np.concatenate(([0.0], inner, [span]))
-        h = np.diff(knots)
+        # The buffer is strictly increasing in stamp (backward and duplicate stamps are
+        # rejected), and usually holds a handful of samples: plain Python beats numpy here.
+        ts = [(s[0] - t0) / NS_PER_S for s in buf]
+        first = 0                       # first sample after t0
+        while first < len(ts) and ts[first] <= 0.0:
+            first += 1
+        stop = first                    # first sample at or after t1
+        while stop < len(ts) and ts[stop] < span:
+            stop += 1
+        inner = ts[first:stop]
+        lo = ts[first - 1] if first else 0.0
+        hi = ts[stop] if stop < len(ts) else span
+        edges = [lo, *inner, hi]
+        gap = max(b - a for a, b in zip(edges[:-1], edges[1:]))
         if self.config.velocity_integration == 'trapezoid':
-            vx = np.interp(knots, ts, arr[:, 1])
-            vy = np.interp(knots, ts, arr[:, 2])
+            arr = np.array(buf, dtype=float)
+            tsa = np.array(ts)
+            knots = np.array([0.0, *inner, span])
+            h = np.diff(knots)
+            vx = np.interp(knots, tsa, arr[:, 1])
+            vy = np.interp(knots, tsa, arr[:, 2])
             disp = np.array([0.5 * np.dot(vx[:-1] + vx[1:], h),
                              0.5 * np.dot(vy[:-1] + vy[1:], h)])
-        else:
-            # Zero-order hold: each sample holds until the next (the first one also before it).
-            idx = np.maximum(np.searchsorted(ts, knots[:-1], side='right') - 1, 0)
-            disp = h @ arr[idx, 1:3]
-        before = ts[ts <= 0.0]
-        after = ts[ts >= span]
-        lo = before[-1] if before.size else 0.0
-        hi = after[0] if after.size else span
-        gap = float(np.max(np.diff(np.concatenate(([lo], inner, [hi])))))
-        return disp, gap
+            return disp, gap
+        # Zero-order hold: each sample holds until the next (the first one also before it).
+        _, vx, vy = buf[max(first - 1, 0)]
+        dx = dy = 0.0
+        knot = 0.0
+        for j in range(first, stop):
+            h = ts[j] - knot
+            dx += h * vx
+            dy += h * vy
+            knot = ts[j]
+            _, vx, vy = buf[j]
+        h = span - knot
+        return np.array([dx + h * vx, dy + h * vy]), gap
 
     def _trim_velocity(self, t1: int) -> None:
         # Keep the last sample at or before t1: it brackets the start of the next interval.
@@ -921,7 +958,6 @@ class OnlineMapper:
         self._last_pair_ns = t1
         self._trim_velocity(t1)
         filt = self._filter
-        before = filt.state
         extra_var = 0.0
         if gap > self.config.max_velocity_gap:
             self._gaps += 1
@@ -936,8 +972,8 @@ class OnlineMapper:
         after = filt.state
         if not _healthy(after):
             self._numerical += 1
-            filt.state = before
-            self._time_update(disp, dt, extra_var)
+            # The state after the time update: the same as re-applying it to the state before.
+            filt.state = prior
             after = filt.state
             status = 'numerical'
             self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '

@@ -42,6 +42,8 @@ class FilterState:
         position_cov: ``(..., 2, 2)`` its covariance P (m²).
         steps: number of measurement updates applied.
         time: elapsed filter time in seconds (sum of the step lengths).
+        cross_cov: ``(..., 2, K)`` position–parameter cross-covariance ``Pxθ`` for filters that
+            keep it (:class:`~wiener_mapping.joint_filter.JointPointFilter`); None otherwise.
     """
 
     theta: np.ndarray
@@ -50,12 +52,16 @@ class FilterState:
     position_cov: np.ndarray
     steps: int = 0
     time: float = 0.0
+    cross_cov: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python dict (lists and numbers) for JSON/YAML checkpoints."""
-        return {'theta': self.theta.tolist(), 'theta_cov': self.theta_cov.tolist(),
-                'position': self.position.tolist(), 'position_cov': self.position_cov.tolist(),
-                'steps': int(self.steps), 'time': float(self.time)}
+        out = {'theta': self.theta.tolist(), 'theta_cov': self.theta_cov.tolist(),
+               'position': self.position.tolist(), 'position_cov': self.position_cov.tolist(),
+               'steps': int(self.steps), 'time': float(self.time)}
+        if self.cross_cov is not None:
+            out['cross_cov'] = self.cross_cov.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FilterState:
@@ -77,7 +83,10 @@ class FilterState:
         if steps < 0 or not np.isfinite(t):
             msg = f'state: invalid steps/time ({steps}, {t})'
             raise ValidationError(msg)
-        return cls(theta, sig, pos, pc, steps, t)
+        cross = data.get('cross_cov')
+        if cross is not None:
+            cross = as_float_array(cross, 'state.cross_cov', shape=(*batch, 2, k))
+        return cls(theta, sig, pos, pc, steps, t, cross)
 
 
 class UpdateInfo(NamedTuple):

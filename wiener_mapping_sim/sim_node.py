@@ -114,6 +114,13 @@ PARAMETERS: dict[str, ParameterSpec] = {
     'duration_sec': ParameterSpec(
         0.0, 's', 'sim seconds after which the node stops and exits with 0; 0 = run forever',
         low=0.0, high=1.0e9),
+    'wait_for_subscribers': ParameterSpec(
+        0, 'subscribers', 'before the first tick, wait until auv/velocity and auv/sonar/depth each '
+        'have this many subscribers (0 = start at once), so a consumer sees the survey from its '
+        'first ping', low=0, high=100),
+    'wait_for_subscribers_timeout_sec': ParameterSpec(
+        30.0, 's', 'longest wait for wait_for_subscribers (wall seconds); then start anyway with '
+        'a warning', low=0.0, high=3600.0),
     'publish_clock': ParameterSpec(
         False, '', 'publish rosgraph_msgs/Clock on /clock at every tick'),
     'qos_depth': ParameterSpec(
@@ -412,6 +419,14 @@ class SimNode(Node):
     def start(self, wall_now: float | None = None) -> None:
         """Anchor tick 0 to the monotonic wall time ``wall_now`` (s; default: now)."""
         self._wall_start = time.monotonic() if wall_now is None else wall_now
+        if self.config.start_time_sec == 0.0:
+            self._start_ns = time.time_ns()   # sim time starts when publishing does
+
+    def subscribers_ready(self) -> bool:
+        """Whether velocity and sonar each have ``wait_for_subscribers`` subscribers."""
+        need = self.config.wait_for_subscribers
+        return (self._pub_velocity.get_subscription_count() >= need
+                and self._pub_sonar.get_subscription_count() >= need)
 
     def next_deadline(self) -> float:
         """Monotonic wall time (s) at which the next tick is due."""
@@ -512,6 +527,15 @@ def main(args: list[str] | None = None) -> int:
             return EXIT_CONFIG_ERROR
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        if node.config.wait_for_subscribers > 0:
+            deadline = time.monotonic() + node.config.wait_for_subscribers_timeout_sec
+            while not node.subscribers_ready() and not stop.is_set():
+                if time.monotonic() > deadline:
+                    node.get_logger().warn(
+                        f'starting without {node.config.wait_for_subscribers} subscriber(s) on '
+                        f'velocity and sonar after {node.config.wait_for_subscribers_timeout_sec:g} s')
+                    break
+                executor.spin_once(timeout_sec=0.05)
         node.start()
         while rclpy.ok() and not stop.is_set():
             if not node.publish_due():

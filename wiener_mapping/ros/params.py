@@ -20,8 +20,8 @@ from rclpy.parameter import Parameter
 
 from wiener_mapping.basis import PRESETS
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.pipeline import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, INTEGRATION_RULES,
-                                     MapperConfig)
+from wiener_mapping.pipeline import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
+                                     INTEGRATION_RULES, MapperConfig)
 
 QOS_CHOICES = ('reliable', 'sensor_data')
 
@@ -79,6 +79,8 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
                                   0.0, 10.0),
     'velocity_frame': ParamSpec('', '', "expected velocity frame_id ('' accepts any)"),
     'depth_frame': ParamSpec('', '', "expected sonar frame_id ('' accepts any)"),
+    'filter': ParamSpec('thesis', '', 'online filter: thesis (Algorithm 6) or joint (keeps the '
+                        'x-theta cross-covariance, SPEC 8)', choices=FILTERS),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the innovation (0 disables)',
                                  0.0, 1e6),
     'velocity_integration': ParamSpec('zero_order_hold', '', 'velocity integration rule',
