@@ -2,6 +2,8 @@
 
 Subcommands:
 
+* ``demo``: start ``sim_node`` and ``estimator_node`` as processes, survey, call ``~/refine``,
+  print θ error and position RMSE for the filter and the refinement (needs rclpy).
 * ``survey``: run the estimation core end to end on a simulated thesis-preset survey (no ROS):
   the parallel point filter online over the whole record and the batch dual estimator on its
   first samples; prints θ error, position error and timing.
@@ -67,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--batch-steps', type=int, default=300, help='steps given to the dual estimator (default 300)')
     p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     p.set_defaults(func=_survey)
+    from wiener_mapping.ros.launcher import add_parser as add_demo_parser
+    add_demo_parser(sub)
     return parser
 
 
