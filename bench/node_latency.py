@@ -1,0 +1,145 @@
+#!/usr/bin/env python3
+"""End-to-end benchmark of estimator_node over real DDS on loopback.
+
+* latency: a bench node publishes (TwistStamped, Range) pairs at a fixed rate, stamped with the
+  send time; the latency of a pair is the arrival time of the node's ``~/pose`` for that stamp
+  minus the send time of its Range (p50, p99, max);
+* throughput: pairs are sent as fast as the rate allows for a few seconds; a rate is sustained
+  when every pair produced a pose.
+
+The estimator runs as its own process (``python -m wiener_mapping.ros.estimator_node``) with the
+matcher's minimum periods set to half the pair period, so a complete pair is released at once.
+
+Usage: ``python bench/node_latency.py [--latency-rates 10 100] [--throughput-rates 500 1000 2000]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _start_estimator(rate: float, log: str) -> subprocess.Popen:
+    half = 0.5 / rate
+    argv = [sys.executable, '-m', 'wiener_mapping.ros.estimator_node', '--ros-args',
+            '-p', f'velocity_min_period:={half}', '-p', f'depth_min_period:={half}',
+            '-p', 'sync_slop:=0.001', '-p', 'qos_depth:=1000', '-p', 'innovation_gate:=0.0',
+            '-p', 'path_rate_hz:=0.2', '-p', 'map_rate_hz:=0.01', '-p', 'diagnostics_rate_hz:=0.2']
+    return subprocess.Popen(argv, stdout=open(log, 'wb'), stderr=subprocess.STDOUT)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        if proc.poll() is not None:
+            return
+        proc.send_signal(sig)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def run(rate: float, seconds: float) -> dict[str, float]:
+    """Send ``rate`` pairs/s for ``seconds``; return latency statistics and the loss."""
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Range
+
+    log = tempfile.mktemp(prefix='estimator-', suffix='.log')
+    proc = _start_estimator(rate, log)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('latency_bench', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pub_v = node.create_publisher(TwistStamped, '/auv/velocity', qos)
+    pub_d = node.create_publisher(Range, '/auv/sonar/depth', qos)
+    sent: dict[int, int] = {}
+    got: dict[int, int] = {}
+
+    def on_pose(msg: PoseWithCovarianceStamped) -> None:
+        got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = time.perf_counter_ns()
+
+    node.create_subscription(PoseWithCovarianceStamped, '/estimator_node/pose', on_pose, qos)
+    try:
+        deadline = time.monotonic() + 30
+        while (pub_v.get_subscription_count() < 1 or pub_d.get_subscription_count() < 1
+               or node.count_publishers('/estimator_node/pose') < 1):
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError('estimator_node did not come up:\n' + open(log).read()[-2000:])
+            ex.spin_once(timeout_sec=0.05)
+        time.sleep(0.5)
+        n = int(rate * seconds)
+        period_ns = round(1e9 / rate)
+        t0 = time.perf_counter_ns()
+        stamp0 = time.time_ns()
+        rng = np.random.default_rng(0)
+        for k in range(n):
+            due = t0 + k * period_ns
+            while True:
+                now = time.perf_counter_ns()
+                if now >= due:
+                    break
+                ex.spin_once(timeout_sec=min(0.001, (due - now) / 1e9))
+            stamp = stamp0 + k * period_ns
+            tw = TwistStamped()
+            tw.header.stamp.sec, tw.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            tw.header.frame_id = 'map'
+            tw.twist.linear.x = 1.0
+            r = Range()
+            r.header.stamp = tw.header.stamp
+            r.header.frame_id = 'sonar'
+            r.min_range, r.max_range, r.variance = 0.5, 200.0, 0.01
+            r.range = float(40.0 + rng.normal() * 0.1)
+            pub_v.publish(tw)
+            sent[stamp] = time.perf_counter_ns()
+            pub_d.publish(r)
+        end = time.monotonic() + 5.0
+        while len(got) < n and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        _stop(proc)
+    lat = np.array([got[s] - sent[s] for s in sent if s in got], dtype=float) / 1e6
+    return {'rate': rate, 'sent': len(sent), 'received': len(lat),
+            'p50': float(np.percentile(lat, 50)) if lat.size else float('nan'),
+            'p99': float(np.percentile(lat, 99)) if lat.size else float('nan'),
+            'max': float(lat.max()) if lat.size else float('nan')}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--latency-rates', type=float, nargs='+', default=[10.0, 100.0])
+    parser.add_argument('--latency-seconds', type=float, default=20.0)
+    parser.add_argument('--throughput-rates', type=float, nargs='+', default=[500.0, 1000.0, 1500.0, 2000.0])
+    parser.add_argument('--throughput-seconds', type=float, default=5.0)
+    a = parser.parse_args()
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    print(f'machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, '
+          f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}')
+    for r in a.latency_rates:
+        s = run(r, a.latency_seconds)
+        print(f'latency at {r:6.0f} pairs/s: p50 {s["p50"]:.2f} ms, p99 {s["p99"]:.2f} ms, '
+              f'max {s["max"]:.2f} ms ({s["received"]}/{s["sent"]} poses)')
+    for r in a.throughput_rates:
+        s = run(r, a.throughput_seconds)
+        ok = 'sustained' if s['received'] == s['sent'] else 'LOSS'
+        print(f'throughput at {r:6.0f} pairs/s: {s["received"]}/{s["sent"]} poses ({ok}), '
+              f'p50 latency {s["p50"]:.2f} ms, p99 {s["p99"]:.2f} ms')
+
+
+if __name__ == '__main__':
+    main()
