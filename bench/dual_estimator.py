@@ -9,8 +9,13 @@ Usage: ``python bench/dual_estimator.py [--lengths 100 300 1000] [--runs 3]``
 
 from __future__ import annotations
 
-import argparse
 import os
+
+# One BLAS thread unless the caller sets another count: at these matrix sizes (a few hundred)
+# multi-threaded OpenBLAS on 2 cores made Cholesky and small products 3-10x slower.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import argparse
 import platform
 import tracemalloc
 
@@ -27,7 +32,8 @@ def main() -> None:
     parser.add_argument('--sigma-w2', type=float, default=0.001)
     a = parser.parse_args()
     print(f'machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, '
-          f'python {platform.python_version()}, numpy {np.__version__}')
+          f'python {platform.python_version()}, numpy {np.__version__}, '
+          f'OPENBLAS_NUM_THREADS={os.environ["OPENBLAS_NUM_THREADS"]}')
     print(f'design: thesis preset, uniform [-200, 200]^2 input, sigma_w^2 = {a.sigma_w2}, epsilon = 1e-4')
     per_iter = []
     for T in a.lengths:

@@ -11,6 +11,13 @@ Subcommands:
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread unless the user sets another count (before numpy loads OpenBLAS): the dual
+# estimator's matrices are a few hundred wide, where threads cost more than they give
+# (docs/benchmarks.md).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
 import argparse
 import sys
 import time
