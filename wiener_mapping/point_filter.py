@@ -170,6 +170,7 @@ class PointFilter:
         self.steps = 0
         self.time = 0.0
         self._workspace: tuple[np.ndarray, ...] | None = None
+        self._bind_single_views()
 
     # ----------------------------------------------------------------------------------- state
     # Batched filters store every array batch-last, (*core, B), so that each numpy operation runs
@@ -206,6 +207,7 @@ class PointFilter:
         self._sig = self._from_api(value.theta_cov, 2)
         self._m = self._from_api(value.position, 1)
         self._p = self._from_api(value.position_cov, 2)
+        self._bind_single_views()
         self.steps = int(value.steps)
         self.time = float(value.time)
 
@@ -221,12 +223,17 @@ class PointFilter:
 
     @property
     def position(self) -> np.ndarray:
-        """``(..., 2)`` current position estimate (a view; do not modify)."""
+        """``(..., 2)`` current position estimate (a view when batched; do not modify)."""
+        if not self.batch_shape:
+            return np.array(self._s5[:2])
         return self._to_api(self._m, 1)
 
     @property
     def position_cov(self) -> np.ndarray:
-        """``(..., 2, 2)`` current position covariance (a view; do not modify)."""
+        """``(..., 2, 2)`` current position covariance (a view when batched; do not modify)."""
+        if not self.batch_shape:
+            pxx, pxy, pyy = self._s5[2:]
+            return np.array(((pxx, pxy), (pxy, pyy)))
         return self._to_api(self._p, 2)
 
     # ------------------------------------------------------------------------------- recursion
@@ -251,9 +258,14 @@ class PointFilter:
             if dt > 0.0:
                 self._p += (self.process_noise * dt)[:, :, None]
         else:
-            self._m += d
+            s5 = self._s5
+            s5[0] += float(d[0])
+            s5[1] += float(d[1])
             if dt > 0.0:
-                self._p += self.process_noise * dt
+                qxx, qxy, qyy = self._q3
+                s5[2] += qxx * dt
+                s5[3] += qxy * dt
+                s5[4] += qyy * dt
         self.time += dt
 
     def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
@@ -285,7 +297,12 @@ class PointFilter:
             return self.update(depth, variance)
         # Unbatched hot path: the same checks as predict/update, on Python floats.
         try:
-            dx, dy = float(displacement[0]), float(displacement[1])  # type: ignore[index]
+            if type(displacement) is np.ndarray and displacement.shape == (2,):
+                dx, dy = displacement.tolist()      # the common case, without two index calls
+            else:
+                dx, dy = float(displacement[0]), float(displacement[1])  # type: ignore[index]
+                if np.shape(displacement) != (2,):
+                    raise IndexError
             dt, y = float(dt), float(depth)  # type: ignore[arg-type]
             r = self.measurement_variance if variance is None else float(variance)  # type: ignore[arg-type]
         except (TypeError, IndexError, ValueError):
@@ -325,7 +342,7 @@ class PointFilter:
         f1, n = self._f1, self._n
         fx, fy = f1[:, 0], f1[:, 1]
         # z = (m_x, m_y, p_xx, p_xy, p_yy) maps linearly onto [a; a; -½g; -½g; G] (g_n = f_nᵀPf_n)
-        lin = np.zeros((5, 4 * n + n * n))
+        lin = np.zeros((6, 4 * n + n * n))
         lin[0:2, 0:n] = f1.T
         lin[0:2, n:2 * n] = f1.T
         d3 = np.stack([fx * fx, 2.0 * fx * fy, fy * fy])
@@ -334,17 +351,46 @@ class PointFilter:
         lin[2:5, 4 * n:] = np.stack([np.outer(fx, fx).ravel(),
                                      (np.outer(fx, fy) + np.outer(fy, fx)).ravel(),
                                      np.outer(fy, fy).ravel()])
+        lin[5, n:2 * n] = -0.5 * np.pi                 # a constant 1 in z: cos(a - π/2) = sin a
         self._lin = lin
-        self._phase2 = np.concatenate([np.zeros(n), np.full(n, -0.5 * np.pi)])  # cos(a - π/2) = sin a
+        # persistent work buffers and views: each saved slice is a saved numpy call per step
+        self._zbuf = np.empty(lin.shape[1])
+        self._z_cos = self._zbuf[:2 * n]
+        self._z_exp = self._zbuf[2 * n:4 * n]
+        self._G = self._zbuf[4 * n:].reshape(n, n)
+        self._uw = np.empty(2 * n)
+        self._u, self._w = self._uw[:n], self._uw[n:]
+        uw2 = self._uw.reshape(2, n)
+        self._uw_col, self._uw_row = uw2[:, :, None], uw2[:, None, :]
+        self._ebuf = np.empty(2 * n)
         self._cs = np.empty((2, n, n))
+        self._ch, self._sh = self._cs[0], self._cs[1]
+        self._outer = np.empty((2, n, n))
+        self._hfull = np.zeros((self._k, self._k))   # Σφ/4 with its zero row and column 0
+        self._h = self._hfull[1:, 1:]
         self._mu = np.ones(self._k)
+        self._mu1 = self._mu[1:]
+        self._v = np.empty(self._k)
+        self._vs = np.empty(self._k)
+        self._vs_col = self._vs[:, None]
+        self._vv = np.empty((self._k, self._k))
+
+    def _bind_single_views(self) -> None:
+        # Views into the current θ and Σθ arrays (rebound whenever the state is replaced) and
+        # the unbatched position state as Python floats (m_x, m_y, p_xx, p_xy, p_yy).
+        if self.batch_shape:
+            return
+        self._th1 = self._theta[1:]
+        (pxx, pxy), (_, pyy) = self._p.tolist()
+        self._s5 = [*self._m.tolist(), pxx, pxy, pyy]
 
     def _update_single(self, y: float, r: float, dx: float = 0.0, dy: float = 0.0,
                        dt: float = 0.0) -> UpdateInfo:
-        # Optionally fused with the time update (m += d, P += Q·dt) on Python floats.
-        theta, sig, m, p, n = self._theta, self._sig, self._m, self._p, self._n
-        mx, my = m.tolist()
-        (pxx, pxy), (_, pyy) = p.tolist()
+        # Optionally fused with the time update (m += d, P += Q·dt) on Python floats. Every
+        # array below is a persistent buffer or view: the step is dominated by per-call numpy
+        # overhead, so fewer calls is what makes it fast.
+        theta, sig, th1, s5 = self._theta, self._sig, self._th1, self._s5
+        mx, my, pxx, pxy, pyy = s5
         mx += dx
         my += dy
         if dt > 0.0:
@@ -352,33 +398,29 @@ class PointFilter:
             pxx += qxx * dt
             pxy += qxy * dt
             pyy += qyy * dt
-        z = np.array((mx, my, pxx, pxy, pyy)).dot(self._lin)
-        uw = np.cos(z[:2 * n] + self._phase2)
-        uw *= np.exp(z[2 * n:4 * n])                       # [u; w] = e ∘ [cos a; sin a]
-        u, w = uw[:n], uw[n:]
-        G = z[4 * n:].reshape(n, n)
-        cs = self._cs
-        np.cosh(G, out=cs[0])
-        cs[0] -= 1.0
-        np.sinh(G, out=cs[1])
+        np.dot(np.array((mx, my, pxx, pxy, pyy, 1.0)), self._lin, out=self._zbuf)
+        uw = self._uw
+        np.cos(self._z_cos, out=uw)
+        uw *= np.exp(self._z_exp, out=self._ebuf)          # [u; w] = e ∘ [cos a; sin a]
+        cs, h, G = self._cs, self._h, self._G
+        np.cosh(G, out=self._ch)
+        self._ch -= 1.0
+        np.sinh(G, out=self._sh)
         # tr(Σφ (Σθ + θθᵀ)) = 4 Σ_mn (Σθ + θθᵀ)_mn (u_m u_n (cosh G - 1) + w_m w_n sinh G)
-        uw2 = uw.reshape(2, n)
-        cs *= uw2[:, :, None] * uw2[:, None, :]
-        h = cs[0] + cs[1]
-        th1 = theta[1:]
-        tr = 4.0 * (float(np.vdot(sig[1:, 1:], h)) + float(th1.dot(h.dot(th1))))
+        cs *= np.multiply(self._uw_col, self._uw_row, out=self._outer)
+        np.add(self._ch, self._sh, out=h)
+        hf = self._hfull
+        tr = 4.0 * (float(np.vdot(sig, hf)) + float(theta.dot(hf.dot(theta))))
         mu = self._mu
-        np.multiply(u, 2.0, out=mu[1:])
-        v = sig.dot(mu)
+        np.multiply(self._u, 2.0, out=self._mu1)
+        v = np.dot(sig, mu, out=self._v)
         s = float(mu.dot(v)) + tr + r
         e = y - float(mu.dot(theta))
+        self.steps += 1
         if self.gate is not None and abs(e) > self.gate * math.sqrt(s):
-            m[0], m[1] = mx, my                     # keep the time update, skip the measurement
-            p[0, 0], p[1, 1] = pxx, pyy
-            p[0, 1] = p[1, 0] = pxy
-            self.steps += 1
+            s5[:] = (mx, my, pxx, pxy, pyy)          # keep the time update, skip the measurement
             return UpdateInfo(e, s, False)
-        cx, cy = (th1 * w).dot(self._f1).tolist()   # Cᵀθ̂ / (-2), pre-update θ̂
+        cx, cy = (th1 * self._w).dot(self._f1).tolist()   # Cᵀθ̂ / (-2), pre-update θ̂
         cx *= -2.0
         cy *= -2.0
         pcx = pxx * cx + pxy * cy
@@ -386,15 +428,11 @@ class PointFilter:
         gain = e / s
         inv_s = 1.0 / s
         theta += v * gain
-        vv = v[:, None] * v      # (v_i v_j) is exactly symmetric, so Σθ stays symmetric
-        vv *= inv_s
-        sig -= vv
-        m[0] = mx + pcx * gain
-        m[1] = my + pcy * gain
-        p[0, 0] = pxx - pcx * pcx * inv_s
-        p[0, 1] = p[1, 0] = pxy - pcx * pcy * inv_s
-        p[1, 1] = pyy - pcy * pcy * inv_s
-        self.steps += 1
+        # (v/√s)(v/√s)ᵀ is exactly symmetric in floating point, so Σθ stays symmetric
+        vs = np.multiply(v, math.sqrt(inv_s), out=self._vs)
+        sig -= np.multiply(self._vs_col, vs, out=self._vv)
+        s5[:] = (mx + pcx * gain, my + pcy * gain, pxx - pcx * pcx * inv_s,
+                 pxy - pcx * pcy * inv_s, pyy - pcy * pcy * inv_s)
         return UpdateInfo(e, s, True)
 
     def _update_batch(self, y: np.ndarray, r: np.ndarray | float) -> UpdateInfo:
