@@ -43,6 +43,9 @@ sim_node:
     # subscribers [subscribers], so that an estimator sees the survey from its first ping (its
     # initial-position prior applies to the first pair it receives). 0 = start at once. Default 0.
     wait_for_subscribers: 0
+    # Also wait until auv/ground_truth/pose has this many subscribers [subscribers], so that an
+    # evaluator sees the truth from the first tick. 0 = do not wait. Default 0.
+    wait_for_ground_truth_subscribers: 0
     # Longest wait for wait_for_subscribers [s, wall clock]; then start anyway with a warning.
     # Default 30.0.
     wait_for_subscribers_timeout_sec: 30.0

@@ -257,6 +257,8 @@ def test_refine_beats_the_filter_and_updates_continue_meanwhile(session: Session
     session.publish_pairs(N_DURING)
     probe.wait_for(lambda: first.done() and second.done(), 60.0, what='both refine answers',
                    process=session.proc)
+    # rclpy runs done-callbacks as executor tasks, possibly one spin after done() turns True
+    probe.wait_for(lambda: at_answer, 5.0, what='the done callback', process=session.proc)
     answers = sorted([first.result(), second.result()], key=lambda r: not r.success)
     ok, busy = answers
     assert ok.success, ok.message

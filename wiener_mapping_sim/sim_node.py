@@ -118,6 +118,9 @@ PARAMETERS: dict[str, ParameterSpec] = {
         0, 'subscribers', 'before the first tick, wait until auv/velocity and auv/sonar/depth each '
         'have this many subscribers (0 = start at once), so a consumer sees the survey from its '
         'first ping', low=0, high=100),
+    'wait_for_ground_truth_subscribers': ParameterSpec(
+        0, 'subscribers', 'also wait until auv/ground_truth/pose has this many subscribers, so '
+        'an evaluator sees the truth from the first tick (0 = do not wait)', low=0, high=100),
     'wait_for_subscribers_timeout_sec': ParameterSpec(
         30.0, 's', 'longest wait for wait_for_subscribers (wall seconds); then start anyway with '
         'a warning', low=0.0, high=3600.0),
@@ -423,10 +426,13 @@ class SimNode(Node):
             self._start_ns = time.time_ns()   # sim time starts when publishing does
 
     def subscribers_ready(self) -> bool:
-        """Whether velocity and sonar each have ``wait_for_subscribers`` subscribers."""
+        """Whether velocity and sonar each have ``wait_for_subscribers`` subscribers and the
+        ground-truth pose ``wait_for_ground_truth_subscribers``."""
         need = self.config.wait_for_subscribers
         return (self._pub_velocity.get_subscription_count() >= need
-                and self._pub_sonar.get_subscription_count() >= need)
+                and self._pub_sonar.get_subscription_count() >= need
+                and self._pub_pose.get_subscription_count()
+                >= self.config.wait_for_ground_truth_subscribers)
 
     def next_deadline(self) -> float:
         """Monotonic wall time (s) at which the next tick is due."""
@@ -527,13 +533,13 @@ def main(args: list[str] | None = None) -> int:
             return EXIT_CONFIG_ERROR
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        if node.config.wait_for_subscribers > 0:
+        if node.config.wait_for_subscribers > 0 or node.config.wait_for_ground_truth_subscribers > 0:
             deadline = time.monotonic() + node.config.wait_for_subscribers_timeout_sec
             while not node.subscribers_ready() and not stop.is_set():
                 if time.monotonic() > deadline:
                     node.get_logger().warn(
-                        f'starting without {node.config.wait_for_subscribers} subscriber(s) on '
-                        f'velocity and sonar after {node.config.wait_for_subscribers_timeout_sec:g} s')
+                        'starting without the requested subscribers on velocity, sonar and '
+                        f'ground truth after {node.config.wait_for_subscribers_timeout_sec:g} s')
                     break
                 executor.spin_once(timeout_sec=0.05)
         node.start()

@@ -230,7 +230,8 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                     '-p', f'sonar_rate_hz:={float(args.sonar_rate)}', '-p', f'seed:={int(args.seed)}',
                     # start only once the estimator (and the recorder) listen: the estimator's
                     # initial-position prior applies to the first ping it receives
-                    '-p', f'wait_for_subscribers:={2 if args.record else 1}']
+                    '-p', f'wait_for_subscribers:={2 if args.record else 1}',
+                    '-p', f'wait_for_ground_truth_subscribers:={2 if args.record else 1}']
         sim = _Process('sim_node', sim_argv, log_dir, env)
         procs.append(sim)
         t0 = time.monotonic()
