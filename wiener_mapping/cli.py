@@ -7,6 +7,8 @@ Subcommands:
 * ``survey``: run the estimation core end to end on a simulated thesis-preset survey (no ROS):
   the parallel point filter online over the whole record and the batch dual estimator on its
   first samples; prints θ error, position error and timing.
+* ``map``: map a bag offline with the estimator node's pipeline (no DDS) and write its products
+  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.ros.offline`.
 """
 
 from __future__ import annotations
@@ -66,6 +68,24 @@ def _survey(args: argparse.Namespace) -> int:
     return 0
 
 
+def _map(args: argparse.Namespace) -> int:
+    from wiener_mapping.ros.offline import run_map, summary_text
+
+    try:
+        summary, ignored = run_map(args.bag, args.out, params_file=args.params,
+                                   velocity_topic=args.velocity_topic,
+                                   depth_topic=args.depth_topic, refine=args.refine,
+                                   overwrite=args.overwrite, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print('wiener-mapping: interrupted; nothing was written', file=sys.stderr)
+        return 130
+    if ignored:
+        print(f'wiener-mapping: note: ignored parameters not used by the estimator: '
+              f'{", ".join(ignored)}', file=sys.stderr)
+    print(summary_text(summary, args.out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``wiener-mapping``."""
     parser = argparse.ArgumentParser(prog='wiener-mapping', description=__doc__.split('\n\n')[0])
@@ -76,6 +96,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--batch-steps', type=int, default=300, help='steps given to the dual estimator (default 300)')
     p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     p.set_defaults(func=_survey)
+    p = sub.add_parser('map', help='map a bag offline with the estimator pipeline (no DDS)',
+                       description='Run the estimator node\'s pipeline on a bag and write '
+                       'estimates/ (the node\'s output topics), summary.json, map.nc and '
+                       'report.png into DIR.')
+    p.add_argument('bag', metavar='BAG',
+                   help='rosbag2 folder (metadata.yaml + .mcap) or .mcap file')
+    p.add_argument('--out', required=True, metavar='DIR', help='output directory (must not '
+                   'exist or be empty, unless --overwrite)')
+    p.add_argument('--params', metavar='FILE', default=None, help='estimator parameters YAML, '
+                   'as for estimator_node --params-file (e.g. config/estimator.yaml)')
+    p.add_argument('--velocity-topic', metavar='TOPIC', help='TwistStamped topic (default: from '
+                   '--params, else /auv/velocity)')
+    p.add_argument('--depth-topic', metavar='TOPIC', help='Range topic (default: from --params, '
+                   'else /auv/sonar/depth)')
+    p.add_argument('--refine', action='store_true', help='also run the batch refinement on '
+                   'the last refine_max_samples pairs')
+    p.add_argument('--overwrite', action='store_true', help='replace DIR if it holds earlier '
+                   'output of this command')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.set_defaults(func=_map)
     from wiener_mapping.ros.launcher import add_parser as add_demo_parser
     add_demo_parser(sub)
     return parser

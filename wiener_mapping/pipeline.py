@@ -537,21 +537,29 @@ def _healthy(state: FilterState) -> bool:
     """Finite estimate and symmetric positive-definite covariances.
 
     Runs after every update, so the usual case is kept cheap: a finite sum implies finite
-    entries, an exactly symmetric matrix skips the tolerance test, and positive definiteness
+    entries, an exactly symmetric matrix skips the tolerance test, positive definiteness of Σθ
     is LAPACK's Cholesky factorization (``potrf``, the routine behind ``np.linalg.cholesky``)
-    called directly, without numpy's per-call wrapper overhead.
+    called without numpy's per-call overhead, and the 2×2 position covariance is checked in
+    closed form (the same two pivots a Cholesky factorization tests).
     """
-    for cov in (state.theta_cov, state.position_cov):
-        # A NaN or inf entry makes the sum non-finite; only an overflowing sum of finite
-        # entries needs the element-wise test.
-        if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
+    cov = state.theta_cov
+    # A NaN or inf entry makes the sum non-finite; only an overflowing sum of finite entries
+    # needs the element-wise test.
+    if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
+        return False
+    if not (cov == cov.T).all():
+        scale = float(np.abs(cov).max())
+        if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False
-        if not (cov == cov.T).all():
-            scale = float(np.abs(cov).max())
-            if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
-                return False
-        if _potrf(cov, lower=1, clean=0)[1] != 0:
-            return False
+    if _potrf(cov, lower=1, clean=0)[1] != 0:
+        return False
+    (pxx, pxy), (pyx, pyy) = state.position_cov.tolist()
+    if not all(math.isfinite(v) for v in (pxx, pxy, pyx, pyy)):
+        return False
+    if abs(pxy - pyx) > 1e-9 * max(abs(pxx), abs(pxy), abs(pyx), abs(pyy)):
+        return False
+    if not (pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0):
+        return False
     return bool(np.isfinite(state.theta).all() and np.isfinite(state.position).all())
 
 

@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Benchmark of offline mapping (``wiener-mapping map``): depth-velocity pairs per second.
+
+Generates a simulated survey bag with ``--pairs`` depth-velocity pairs (the sim.yaml scenario:
+lawnmower on the survey seabed, 10 Hz velocity and sonar, plus the ground-truth topics) in a
+temporary directory, then times :func:`wiener_mapping.ros.offline.map_bag` on it with
+``config/estimator.yaml``, end to end: bag decode, the estimator pipeline, the estimates bag,
+map.nc, report.png and summary.json. The bag generation is not timed.
+
+Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--refine] [--keep DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
+from wiener_mapping_sim.make_sample_bags import write_survey_bag
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: sim_node parameters of the benchmark survey (config/sim.yaml's scenario).
+SURVEY = {'trajectory': 'lawnmower', 'seabed': 'survey', 'velocity_rate_hz': 10.0,
+          'sonar_rate_hz': 10.0, 'seed': 0}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--pairs', type=int, default=100_000,
+                        help='depth-velocity pairs in the bag (default 100000)')
+    parser.add_argument('--repeats', type=int, default=1, help='timed runs (default 1)')
+    parser.add_argument('--refine', action='store_true', help='also refine (like --refine)')
+    parser.add_argument('--keep', type=Path, default=None,
+                        help='keep the bag and the last output under this directory')
+    args = parser.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix='wm-offline-bench-'))
+    try:
+        bag = work / 'survey'
+        t0 = time.perf_counter()
+        # 10 Hz velocity and sonar: one ping per tick, ticks at t = 0 .. (pairs - 1) / 10 s
+        made = write_survey_bag(bag, SURVEY, (args.pairs - 1) / 10.0)
+        print(f'bag: {sum(made.counts.values())} messages ({made.size_bytes / 1e6:.1f} MB), '
+              f'generated in {time.perf_counter() - t0:.1f} s')
+        settings, _ = load_node_settings(ROOT / 'config' / 'estimator.yaml')
+        times: list[float] = []
+        cpu: list[tuple[float, float]] = []
+        summary: dict = {}
+        for i in range(args.repeats):
+            out = work / f'out{i}'
+            cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+            kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            summary = map_bag(bag, out, config=settings.mapper, refine=args.refine,
+                              progress=False, output=OutputSettings.from_node(settings))
+            times.append(time.perf_counter() - t0)
+            cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+            kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            # CPU time of this process and of the products process (a reaped child): on an
+            # otherwise idle 2-core machine the wall time approaches the larger of the two.
+            cpu.append(((cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+                        (kids1.ru_utime + kids1.ru_stime) - (kids0.ru_utime + kids0.ru_stime)))
+            if i + 1 < args.repeats:
+                shutil.rmtree(out)
+        pairs = summary['samples']
+        best = min(times)
+        est = sum(summary['estimates'].values())
+        print(f'map_bag: {pairs} pairs in {best:.2f} s (best of {len(times)}: '
+              f'{", ".join(f"{t:.2f}" for t in times)} s) = {pairs / best:,.0f} pairs/s, '
+              f'{best / pairs * 1e6:.1f} us/pair; {est} estimate messages written')
+        main_cpu, worker_cpu = cpu[times.index(best)]
+        print(f'CPU time: mapping process {main_cpu:.2f} s ({main_cpu / pairs * 1e6:.1f} us/pair), '
+              f'products process {worker_cpu:.2f} s ({worker_cpu / pairs * 1e6:.1f} us/pair)')
+        gt = summary.get('ground_truth', {})
+        print(f'theta error {gt.get("theta_error")}, final position error '
+              f'{gt.get("final_position_error_m")} m')
+        print(f'host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, '
+              f'load average {os.getloadavg()[0]:.1f}, python {platform.python_version()}')
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(bag), args.keep / 'survey')
+            shutil.move(str(work / f'out{args.repeats - 1}'), args.keep / 'out')
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == '__main__':
+    main()
