@@ -154,8 +154,10 @@ def test_innovation_gate_rejects_an_outlier_and_leaves_the_estimate_unchanged() 
     (lambda f: f.step([0.0, 0.0], -0.1, 1.0), 'dt: expected a finite non-negative'),
     (lambda f: f.step([0.0, 0.0], 0.1, np.inf), 'depth: expected a finite'),
     (lambda f: f.step([0.0, 0.0], 0.1, 1.0, variance=0.0), 'variance: measurement variance'),
-    (lambda f: f.step([0.0], 0.1, 1.0), 'step: displacement must be a 2-vector'),
-    (lambda f: f.predict(np.zeros(3), 0.1), r'displacement: expected finite values of shape \(\.\.\., 2\)'),
+    (lambda f: f.step([0.0], 0.1, 1.0), r'displacement: expected finite values of shape \(2,\), got \(1,\)'),
+    (lambda f: f.predict(np.zeros(3), 0.1), r'displacement: expected finite values of shape \(2,\), got \(3,\)'),
+    (lambda f: f.step([0.0, 0.0], 'soon', 1.0), 'dt: expected a finite non-negative'),
+    (lambda f: f.update('deep'), 'depth: expected finite values of shape'),
     (lambda f: f.update(np.zeros(2)), 'depth: expected finite values of shape'),
 ])
 def test_bad_step_input_raises_a_named_error_and_keeps_the_state(call: object, match: str) -> None:

@@ -108,6 +108,36 @@ class UpdateInfo(NamedTuple):
         return self.innovation / np.sqrt(self.innovation_var)
 
 
+def _displacement2(displacement: object) -> tuple[float, float]:
+    """A finite planar displacement as two floats (metres)."""
+    try:
+        if type(displacement) is np.ndarray and displacement.shape == (2,):
+            dx, dy = displacement.tolist()      # the common case, without two index calls
+        else:
+            if np.shape(displacement) != (2,):
+                raise IndexError
+            dx, dy = float(displacement[0]), float(displacement[1])  # type: ignore[index]
+    except (TypeError, IndexError, ValueError):
+        msg = f'displacement: expected finite values of shape (2,), got {np.shape(displacement)}'
+        raise ValidationError(msg) from None
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        msg = f'displacement: expected finite values, got ({dx}, {dy})'
+        raise ValidationError(msg)
+    return float(dx), float(dy)
+
+
+def _step_length(dt: object) -> float:
+    """A finite non-negative step length in seconds."""
+    try:
+        value = float(dt)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (value >= 0.0 and math.isfinite(value)):
+        msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
+        raise ValidationError(msg)
+    return value
+
+
 class PointFilter:
     """The parallel point filter (thesis Algorithm 6) with ``A = I`` and caller-supplied displacements.
 
@@ -244,28 +274,28 @@ class PointFilter:
             displacement: ``(2,)`` or ``(..., 2)`` metres travelled since the last update.
             dt: step length in seconds (≥ 0).
         """
-        d = np.asarray(displacement, dtype=float)
-        if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
-            msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
-            raise ValidationError(msg)
-        dt = float(dt)
-        if not (dt >= 0.0 and np.isfinite(dt)):
-            msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
-            raise ValidationError(msg)
-        if self.batch_shape:
-            d = np.broadcast_to(d, (*self.batch_shape, 2)).reshape(self._size, 2).T
-            self._m += d
-            if dt > 0.0:
-                self._p += (self.process_noise * dt)[:, :, None]
-        else:
+        if not self.batch_shape:
+            dx, dy = _displacement2(displacement)
+            dt = _step_length(dt)
             s5 = self._s5
-            s5[0] += float(d[0])
-            s5[1] += float(d[1])
+            s5[0] += dx
+            s5[1] += dy
             if dt > 0.0:
                 qxx, qxy, qyy = self._q3
                 s5[2] += qxx * dt
                 s5[3] += qxy * dt
                 s5[4] += qyy * dt
+            self.time += dt
+            return
+        d = np.asarray(displacement, dtype=float)
+        if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
+            msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
+            raise ValidationError(msg)
+        dt = _step_length(dt)
+        d = np.broadcast_to(d, (*self.batch_shape, 2)).reshape(self._size, 2).T
+        self._m += d
+        if dt > 0.0:
+            self._p += (self.process_noise * dt)[:, :, None]
         self.time += dt
 
     def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
@@ -273,21 +303,37 @@ class PointFilter:
 
         Returns the innovation and its variance; with a gate, gated-out runs keep their estimate.
         """
+        if not self.batch_shape:
+            return self._update_single(*self._depth_and_variance(depth, variance))
         y = np.asarray(depth, dtype=float)
         if y.shape not in ((), self.batch_shape) or not np.all(np.isfinite(y)):
-            msg = f'depth: expected finite values of shape {self.batch_shape or "()"}, got {y.shape}'
+            msg = f'depth: expected finite values of shape {self.batch_shape}, got {y.shape}'
             raise ValidationError(msg)
         r = self.measurement_variance if variance is None else np.asarray(variance, dtype=float)
         if np.any(~np.isfinite(r)) or np.any(r <= 0):
             msg = f'variance: measurement variance must be finite and positive, got {r}'
             raise ValidationError(msg)
-        if self.batch_shape:
-            y = np.broadcast_to(y, self.batch_shape).reshape(self._size)
-            if np.ndim(r):
-                r = np.broadcast_to(r, self.batch_shape).reshape(self._size)
-            info = self._update_batch(y, r)
-            return UpdateInfo(*(np.reshape(x, self.batch_shape) for x in info))
-        return self._update_single(float(y), float(r))
+        y = np.broadcast_to(y, self.batch_shape).reshape(self._size)
+        if np.ndim(r):
+            r = np.broadcast_to(r, self.batch_shape).reshape(self._size)
+        info = self._update_batch(y, r)
+        return UpdateInfo(*(np.reshape(x, self.batch_shape) for x in info))
+
+    def _depth_and_variance(self, depth: object, variance: object | None) -> tuple[float, float]:
+        # Scalar checks for the unbatched hot path (math on floats, no array round trips).
+        try:
+            y = float(depth)  # type: ignore[arg-type]
+            r = self.measurement_variance if variance is None else float(variance)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            msg = f'depth: expected finite values of shape (), got {np.shape(depth)}'
+            raise ValidationError(msg) from None
+        if not math.isfinite(y):
+            msg = f'depth: expected a finite value, got {y}'
+            raise ValidationError(msg)
+        if not (r > 0.0 and math.isfinite(r)):
+            msg = f'variance: measurement variance must be finite and positive, got {r}'
+            raise ValidationError(msg)
+        return y, r
 
     def step(self, displacement: object, dt: float, depth: object,
              variance: object | None = None) -> UpdateInfo:
@@ -295,31 +341,10 @@ class PointFilter:
         if self.batch_shape:
             self.predict(displacement, dt)
             return self.update(depth, variance)
-        # Unbatched hot path: the same checks as predict/update, on Python floats.
-        try:
-            if type(displacement) is np.ndarray and displacement.shape == (2,):
-                dx, dy = displacement.tolist()      # the common case, without two index calls
-            else:
-                dx, dy = float(displacement[0]), float(displacement[1])  # type: ignore[index]
-                if np.shape(displacement) != (2,):
-                    raise IndexError
-            dt, y = float(dt), float(depth)  # type: ignore[arg-type]
-            r = self.measurement_variance if variance is None else float(variance)  # type: ignore[arg-type]
-        except (TypeError, IndexError, ValueError):
-            msg = 'step: displacement must be a 2-vector and dt, depth, variance numbers'
-            raise ValidationError(msg) from None
-        if not (math.isfinite(dx) and math.isfinite(dy)):
-            msg = f'displacement: expected finite values, got ({dx}, {dy})'
-            raise ValidationError(msg)
-        if not (dt >= 0.0 and math.isfinite(dt)):
-            msg = f'dt: expected a finite non-negative step length in seconds, got {dt}'
-            raise ValidationError(msg)
-        if not math.isfinite(y):
-            msg = f'depth: expected a finite value, got {y}'
-            raise ValidationError(msg)
-        if not (r > 0.0 and math.isfinite(r)):
-            msg = f'variance: measurement variance must be finite and positive, got {r}'
-            raise ValidationError(msg)
+        # Unbatched hot path: the same checks, then the fused time and measurement update.
+        dx, dy = _displacement2(displacement)
+        dt = _step_length(dt)
+        y, r = self._depth_and_variance(depth, variance)
         self.time += dt
         return self._update_single(y, r, dx, dy, dt)
 
