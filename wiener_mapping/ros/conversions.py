@@ -17,6 +17,7 @@ Conventions (FIELD-NOTES B, D.5 item 12):
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -84,10 +85,12 @@ def multiarray(data: np.ndarray, labels: Sequence[str]) -> Float64MultiArray:
         msg = f'multiarray: {arr.ndim}-d data needs {arr.ndim} labels, got {len(labels)}'
         raise ValueError(msg)
     out = Float64MultiArray()
-    for i, label in enumerate(labels):
-        out.layout.dim.append(MultiArrayDimension(
-            label=label, size=int(arr.shape[i]), stride=int(np.prod(arr.shape[i:]))))
-    out.data = arr.ravel()
+    stride = arr.size
+    for label, size in zip(labels, arr.shape):
+        out.layout.dim.append(MultiArrayDimension(label=label, size=size, stride=stride))
+        stride //= max(size, 1)
+    # an array('d') is taken as is; a numpy array or list is checked element by element
+    out.data = array('d', np.ascontiguousarray(arr).tobytes())
     return out
 
 
