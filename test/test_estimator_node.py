@@ -238,6 +238,23 @@ def test_latched_basis_and_periodic_path_and_map(session: Session) -> None:
     assert path.header.frame_id == 'map' and len(path.poses) >= 1
 
 
+def _offline_until(survey: object, last_ns: int) -> OnlineMapper:
+    """A fresh pipeline fed the survey's pairs up to the depth stamp ``last_ns`` (inclusive),
+    exactly as ``Session.publish_pairs`` feeds the node."""
+    s = survey
+    mapper = OnlineMapper(s.config)
+    ticks = np.searchsorted(s.velocity_ns, s.depth_ns)
+    for j in range(len(s.depth_ns)):
+        if int(s.depth_ns[j]) > last_ns:
+            break
+        first = 0 if j == 0 else ticks[j - 1] + 1
+        for k in range(first, ticks[j] + 1):
+            mapper.add_velocity(int(s.velocity_ns[k]), *s.velocity[k], 'map')
+        mapper.add_depth(int(s.depth_ns[j]), _float32(float(s.depth[j])), _float32(0.01), 0.5,
+                         200.0, 'sonar')
+    return mapper
+
+
 def test_refine_beats_the_filter_and_updates_continue_meanwhile(session: Session) -> None:
     session.ensure_survey()
     probe = session.probe
@@ -263,7 +280,6 @@ def test_refine_beats_the_filter_and_updates_continue_meanwhile(session: Session
     ok, busy = answers
     assert ok.success, ok.message
     assert not busy.success and 'already running' in busy.message
-    assert ok.message.startswith(f'samples={expected.samples}, iterations='), ok.message
     assert 'converged=True' in ok.message and 'seconds=' in ok.message
     # the filter kept publishing updates while the refinement ran
     assert at_answer and at_answer[0] > n_before, (at_answer, n_before)
@@ -272,6 +288,16 @@ def test_refine_beats_the_filter_and_updates_continue_meanwhile(session: Session
     assert len(session.poses) == session.pairs_sent == N_SURVEY + N_DURING
     probe.wait_for(lambda: len(refined) and len(refined_path), 15.0, what='refined outputs',
                    process=session.proc)
+    # The window is copied when the service thread starts the job, which under load can be a
+    # few pairs into the ones published meanwhile: rebuild the same window offline from the
+    # refined path's last stamp.
+    last = refined_path.messages[-1].poses[-1].header.stamp
+    last_ns = last.sec * 1_000_000_000 + last.nanosec
+    if last_ns != int(session.survey.depth_ns[N_SURVEY - 1]):
+        mirror = _offline_until(session.survey, last_ns)
+        expected = mirror.refine()
+        filter_err = float(np.sum((mirror.state.theta - theta_true) ** 2))
+    assert ok.message.startswith(f'samples={expected.samples}, iterations='), ok.message
     theta_refined = np.asarray(refined.messages[-1].data)
     np.testing.assert_allclose(theta_refined, expected.dual.theta, rtol=0, atol=1e-9)
     refine_err = float(np.sum((theta_refined - theta_true) ** 2))
