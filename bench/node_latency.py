@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """End-to-end benchmark of estimator_node over real DDS on loopback.
 
-* latency: a bench node publishes (TwistStamped, Range) pairs at a fixed rate, stamped with the
-  send time; the latency of a pair is the arrival time of the node's ``~/pose`` for that stamp
-  minus the send time of its Range (p50, p99, max);
+* latency: a bench node publishes (TwistStamped, Range) pairs at a fixed rate; the latency of a
+  pair is the DDS reception time of the node's ``~/pose`` for that stamp in the bench process
+  (``received_timestamp``, system clock, so the bench's own callback queue does not count)
+  minus the system time just before its Range was published (p50, p99, max);
 * throughput: pairs are sent as fast as the rate allows for a few seconds; a rate is sustained
   when every pair produced a pose.
 
@@ -68,8 +69,9 @@ def run(rate: float, seconds: float) -> dict[str, float]:
     sent: dict[int, int] = {}
     got: dict[int, int] = {}
 
-    def on_pose(msg: PoseWithCovarianceStamped) -> None:
-        got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = time.perf_counter_ns()
+    def on_pose(msg: PoseWithCovarianceStamped, info: dict) -> None:
+        got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = int(
+            info['received_timestamp'])
 
     node.create_subscription(PoseWithCovarianceStamped, '/estimator_node/pose', on_pose, qos)
     try:
@@ -103,7 +105,7 @@ def run(rate: float, seconds: float) -> dict[str, float]:
             r.min_range, r.max_range, r.variance = 0.5, 200.0, 0.01
             r.range = float(40.0 + rng.normal() * 0.1)
             pub_v.publish(tw)
-            sent[stamp] = time.perf_counter_ns()
+            sent[stamp] = time.time_ns()
             pub_d.publish(r)
         end = time.monotonic() + 5.0
         while len(got) < n and time.monotonic() < end:
