@@ -42,16 +42,9 @@ import rclpy
 import rclpy.logging
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseStamped, TwistStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.duration import Duration
-from rclpy.exceptions import (
-    InvalidParameterTypeException,
-    InvalidParameterValueException,
-    ParameterUninitializedException,
-)
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
@@ -59,6 +52,8 @@ from sensor_msgs.msg import Range
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.ros.params import ParamSpec
+from wiener_mapping.ros.params import declare as declare_parameter
 from wiener_mapping_sim.trajectories import (
     SEABED_KINDS,
     TRAJECTORY_KINDS,
@@ -83,16 +78,8 @@ _MAX_TICKS_PER_ITERATION = 200
 _LAG_WARN_SEC = 1.0
 
 
-@dataclass(frozen=True)
-class ParameterSpec:
-    """A parameter: default (which fixes its type), unit, meaning and allowed range."""
-
-    default: Any
-    unit: str
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple[str, ...] = ()
+#: Parameter specification (default, unit, meaning, range, choices): the estimator node's type.
+ParameterSpec = ParamSpec
 
 
 #: Every parameter of the node. The default's Python type is the parameter type; ``None`` means
@@ -192,30 +179,6 @@ PARAMETERS: dict[str, ParameterSpec] = {
         0.1, 'rad', 'Range.field_of_view (beam width)', low=1e-06, high=math.pi),
 }
 
-_TYPE_NAMES = {bool: 'a boolean (true/false)', int: 'an integer', float:
-               'a floating-point number (write 2.0, not 2)', str: 'a string',
-               list: 'a list of floating-point numbers (write [1.0, 2.0])'}
-
-
-def _num(value: float | None) -> str:
-    return str(value) if isinstance(value, int) else f'{value:g}'
-
-
-def _descriptor(name: str, spec: ParameterSpec) -> ParameterDescriptor:
-    unit = f' [{spec.unit}]' if spec.unit else ''
-    desc = ParameterDescriptor(name=name, description=spec.description + unit, read_only=True)
-    if spec.choices:
-        desc.additional_constraints = 'one of: ' + ', '.join(spec.choices)
-    if spec.low is not None and spec.high is not None:
-        if isinstance(spec.default, float):
-            desc.floating_point_range = [FloatingPointRange(
-                from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
-        elif isinstance(spec.default, int) and not isinstance(spec.default, bool):
-            desc.integer_range = [IntegerRange(
-                from_value=int(spec.low), to_value=int(spec.high), step=1)]
-    return desc
-
-
 @dataclass(frozen=True)
 class SimConfig:
     """Validated parameter values of :class:`SimNode` (see :data:`PARAMETERS` for units)."""
@@ -294,38 +257,11 @@ class SimNode(Node):
     # -- configuration ----------------------------------------------------------------------
 
     def _declare(self, name: str, spec: ParameterSpec) -> Any:
-        desc = _descriptor(name, spec)
-        try:
-            if spec.default is None:
-                self.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, desc)
-                try:
-                    return list(self.get_parameter(name).value)
-                except ParameterUninitializedException:
-                    return []
-            return self.declare_parameter(name, spec.default, desc).value
-        except InvalidParameterTypeException:
-            want = _TYPE_NAMES[type(spec.default) if spec.default is not None else list]
-            override = getattr(self, '_parameter_overrides', {}).get(name)
-            got = ('' if override is None else f' {type(override.value).__name__}')
-            msg = f'{name}: expected {want}, got{got} {self._override_text(name)}'
-            raise ValidationError(msg) from None
-        except InvalidParameterValueException:
-            unit = f' {spec.unit}' if spec.unit else ''
-            msg = (f'{name}: {self._override_text(name)} is outside [{_num(spec.low)}, '
-                   f'{_num(spec.high)}]{unit} ({spec.description})')
-            raise ValidationError(msg) from None
-
-    def _override_text(self, name: str) -> str:
-        # the rejected value is only kept in the overrides; fall back to a neutral phrase
-        override = getattr(self, '_parameter_overrides', {}).get(name)
-        return 'an invalid value' if override is None else repr(override.value)
+        value = declare_parameter(self, name, spec)
+        return [] if value is None and spec.default is None else value
 
     def _read_parameters(self) -> SimConfig:
         values = {name: self._declare(name, spec) for name, spec in PARAMETERS.items()}
-        for name, spec in PARAMETERS.items():
-            if spec.choices and values[name] not in spec.choices:
-                msg = f'{name}: expected one of {", ".join(spec.choices)}, got {values[name]!r}'
-                raise ValidationError(msg)
         if len(values['initial_position']) != 2:
             msg = f'initial_position: expected [x, y] in metres, got {values["initial_position"]}'
             raise ValidationError(msg)
