@@ -1,0 +1,779 @@
+#!/usr/bin/env python3
+"""Monte Carlo reproduction of the thesis's Tables 5-1 and 6-1 (SPEC §5, §6) with its baselines.
+
+Studies (each run is one ``(i, j)`` pair of the seeded :class:`ThesisDesign`: trajectory ``x̄^i``
+with its measurement noise ``v̄^i``, parameter draw ``θ^j``):
+
+* ``batch`` (thesis Section 5-1): T = 100, i.i.d. U[-200, 200]² input (the documented substitute
+  for the unpublished sequence), methods ``dual`` (Algorithm 1), ``psem``, ``pgas`` and, as a cheap
+  extra on the same records, ``point`` (Algorithm 6);
+* ``online`` (thesis Section 6-4): T = 10⁵, multisine input with ``t = k·Δt`` seconds, methods
+  ``point`` (the thesis filter), ``joint`` (the SPEC §8 variant) and ``bpfkf`` (dual BPF-KF);
+* ``summary``: Markdown tables in the Table 5-1 / 6-1 format beside the thesis's values, run-time
+  tables, and the figures (Figure 5-2, 6-3 and 6-4 counterparts) under ``docs/figures/``.
+
+Results are appended per run to ``bench/results/<study>_<σw²>.jsonl``; a rerun skips every
+``(method, i, j, settings)`` already there, so an interrupted study resumes where it stopped.
+Run long studies with ``--nice 19`` (or under ``nice -n 19``) so a shared machine stays usable.
+
+Usage::
+
+    python bench/reproduce.py online --sigma-w2 0.001 0.01 --methods point --nice 19
+    python bench/reproduce.py batch --methods dual point --runs 1000
+    python bench/reproduce.py batch --methods psem pgas --runs 50 \\
+        --psem-particles 1000 --psem-smooth 100 --psem-iterations 200
+    python bench/reproduce.py summary --output docs/reproduction_tables.md
+"""
+
+from __future__ import annotations
+
+import os
+
+# Every worker is one single-threaded job; BLAS threads on top of ``--workers`` processes would
+# oversubscribe the cores (this has to happen before numpy is imported).
+for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from wiener_mapping.baselines import dual_bpf_kf, pgas, psem
+from wiener_mapping.dual_estimator import dual_estimate
+from wiener_mapping.errors import EstimatorError
+from wiener_mapping.joint_filter import JointPointFilter
+from wiener_mapping.metrics import theta_error
+from wiener_mapping.point_filter import PointFilter
+from wiener_mapping_sim.survey import ThesisDesign
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS_DIR = ROOT / 'bench' / 'results'
+FIGURES_DIR = ROOT / 'docs' / 'figures'
+
+STUDIES = ('batch', 'online')
+METHODS = {'batch': ('dual', 'psem', 'pgas', 'point'), 'online': ('point', 'joint', 'bpfkf')}
+DEFAULT_METHODS = {'batch': ('dual', 'psem', 'pgas'), 'online': ('point', 'bpfkf')}
+DEFAULT_INPUT = {'batch': 'uniform', 'online': 'multisine'}
+LABELS = {'dual': 'dual state-parameter (Alg. 1)', 'psem': 'PSEM', 'pgas': 'PGAS',
+          'point': 'parallel point filter (Alg. 6)', 'joint': 'joint filter (SPEC §8)',
+          'bpfkf': 'dual BPF-KF'}
+COLOURS = {'dual': 'tab:red', 'psem': 'tab:blue', 'pgas': 'tab:green', 'point': 'tab:red',
+           'joint': 'tab:purple', 'bpfkf': 'tab:green'}
+#: Batch-study colour of the point filter (red is the dual estimator there).
+BATCH_POINT_COLOUR = 'tab:grey'
+
+#: Per-method salt of the SMC methods' random streams ``default_rng([seed, salt, i, j])``; the
+#: design uses salts 0-3 (input, trajectories, θ draws, measurement noise).
+RNG_SALT = {'psem': 101, 'pgas': 102, 'bpfkf': 103}
+
+#: Thesis values (SPEC §6; 10,000 runs per σw²): mean, std, median, Q1, Q3, IQR.
+THESIS: dict[tuple[str, float, str], tuple[float, float, float, float, float, float]] = {
+    ('batch', 0.001, 'dual'): (0.0180, 0.0162, 0.0133, 0.0081, 0.0220, 0.0139),
+    ('batch', 0.001, 'psem'): (0.1543, 1.9447, 0.0076, 0.0047, 0.0122, 0.0075),
+    ('batch', 0.001, 'pgas'): (4.0977, 7.7215, 1.0107, 0.0117, 4.7839, 4.7721),
+    ('batch', 0.01, 'dual'): (0.7596, 1.478, 0.5065, 0.2959, 0.8446, 0.5487),
+    ('batch', 0.01, 'psem'): (7.3624, 19.5159, 0.8700, 0.2911, 3.7117, 3.4205),
+    ('batch', 0.01, 'pgas'): (50.3419, 45.6790, 35.8833, 10.9081, 82.1095, 71.2014),
+    ('online', 0.001, 'point'): (0.0005, 0.0013, 0.0002, 0.0001, 0.0005, 0.0004),
+    ('online', 0.001, 'bpfkf'): (0.9983, 19.4941, 0.0285, 0.0109, 0.0854, 0.0745),
+    ('online', 0.01, 'point'): (9.2179, 51.7310, 0.0037, 0.0018, 0.0081, 0.0063),
+    ('online', 0.01, 'bpfkf'): (99.5941, 161.3111, 2.7550, 0.7559, 166.5449, 165.7890),
+}
+STAT_NAMES = ('mean', 'std', 'median', 'Q1', 'Q3', 'IQR')
+
+
+# ================================================================================ run selection
+def run_pairs(n_trajectories: int, n_thetas: int, runs: int | None = None) -> list[tuple[int, int]]:
+    """The design's ``(i, j)`` pairs in a fixed order whose every prefix is a spread-out subset.
+
+    Pair ``r`` is ``i = r mod n_trajectories``, ``j = (i + d) mod n_thetas`` with
+    ``d = r div n_trajectories``: the first ``n_trajectories`` runs are the diagonal
+    ``(0, 0), (1, 1), …``, the next ones the shifted diagonal ``(0, 1), (1, 2), …``, and so on. Every
+    prefix therefore uses as many distinct trajectories and θ draws as its length allows, and the
+    whole list visits each of the ``n_trajectories × n_thetas`` pairs once. ``runs`` keeps the
+    first ``runs`` pairs, so subsets of different sizes are nested (paired across methods).
+    """
+    pairs = [(i, (i + d) % n_thetas) for d in range(n_thetas) for i in range(n_trajectories)]
+    return pairs if runs is None else pairs[:max(0, int(runs))]
+
+
+def history_grid(n_steps: int, points: int) -> np.ndarray:
+    """Step indices ``t`` (1..T, log-spaced, unique) at which online runs record ``‖θ - θ̂_t‖²``."""
+    if points <= 0:
+        return np.zeros(0, dtype=int)
+    return np.unique(np.round(np.geomspace(1, n_steps, points)).astype(int))
+
+
+# ================================================================================ results I/O
+def result_path(results_dir: Path, study: str, sigma_w2: float) -> Path:
+    """``<results_dir>/<study>_<σw²>.jsonl``."""
+    return Path(results_dir) / f'{study}_{sigma_w2:g}.jsonl'
+
+
+def settings_json(settings: dict[str, Any]) -> str:
+    """Canonical text of a settings dict (the key part that distinguishes configurations)."""
+    return json.dumps(settings, sort_keys=True, separators=(',', ':'))
+
+
+def run_key(line: dict[str, Any]) -> tuple[str, int, int, str]:
+    """The resume key ``(method, i, j, settings)`` of a result line."""
+    return line['method'], int(line['i']), int(line['j']), settings_json(line['settings'])
+
+
+def load_results(path: Path) -> list[dict[str, Any]]:
+    """Result lines of one JSONL file; an unparsable line (a write cut short by a kill) is skipped."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    with path.open() as fh:
+        for n, text in enumerate(fh, 1):
+            text = text.strip()
+            if not text:
+                continue
+            try:
+                out.append(json.loads(text))
+            except json.JSONDecodeError:
+                print(f'warning: {path}:{n}: skipping an unparsable line', file=sys.stderr)
+    return out
+
+
+def _sig(x: float | None, digits: int = 6) -> float | None:
+    """``x`` rounded to ``digits`` significant digits (None for missing or non-finite values)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return float(f'{x:.{digits}g}')
+
+
+class ResultWriter:
+    """Appends result lines to the per-(study, σw²) JSONL files (only the main process writes)."""
+
+    def __init__(self, results_dir: Path) -> None:
+        self.results_dir = Path(results_dir)
+        self.results_dir.mkdir(parents=True, exist_ok=True)
+
+    def append(self, study: str, sigma_w2: float, lines: Iterable[dict[str, Any]]) -> None:
+        path = result_path(self.results_dir, study, sigma_w2)
+        text = ''.join(json.dumps(ln, separators=(',', ':')) + '\n' for ln in lines)
+        # A kill during an earlier write can leave a partial last line; start on a fresh one so
+        # that only the damaged line is lost.
+        needs_newline = path.exists() and path.stat().st_size > 0 and not _ends_with_newline(path)
+        with path.open('a') as fh:
+            fh.write(('\n' if needs_newline else '') + text)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open('rb') as fh:
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) == b'\n'
+
+
+# ================================================================================ tasks
+@dataclass
+class Task:
+    """A unit of work for one worker: one method on a list of ``(i, j)`` runs of one design."""
+
+    study: str
+    method: str
+    sigma_w2: float
+    pairs: list[tuple[int, int]]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def method_settings(study: str, method: str, a: argparse.Namespace) -> dict[str, Any]:
+    """Everything that determines a run's result besides ``(σw², i, j)``: part of its resume key."""
+    base: dict[str, Any] = {'steps': a.steps, 'input': a.input, 'seed': a.seed}
+    if method == 'dual':
+        base.update(epsilon=a.epsilon, max_iterations=a.max_iterations)
+    elif method == 'psem':
+        base.update(n_particles=a.psem_particles, n_smooth=a.psem_smooth,
+                    n_iterations=a.psem_iterations)
+    elif method == 'pgas':
+        base.update(n_particles=a.pgas_particles, n_iterations=a.pgas_iterations,
+                    burn_in=a.pgas_burn_in)
+    elif method == 'point':
+        base.update(history=a.history)
+    elif method == 'joint':
+        base.update(gate=a.joint_gate, history=a.history)
+    elif method == 'bpfkf':
+        base.update(n_particles=a.bpfkf_particles, h_weights='predicted', history=a.history)
+    else:
+        msg = f'unknown method {method!r}'
+        raise ValueError(msg)
+    return base
+
+
+def _design(task: Task) -> ThesisDesign:
+    s = task.settings
+    return ThesisDesign(n_steps=int(s['steps']), sigma_w2=task.sigma_w2, input_kind=s['input'],
+                        seed=int(s['seed']))
+
+
+def _line(task: Task, i: int, j: int, error: float | None, seconds: float,
+          iterations: int | None = None, converged: bool | None = None,
+          history: Sequence[float] | None = None, **extra: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {'method': task.method, 'i': int(i), 'j': int(j),
+                           'sigma_w2': task.sigma_w2, 'settings': task.settings,
+                           'error': _sig(error), 'iterations': iterations, 'converged': converged,
+                           'seconds': _sig(seconds, 4)}
+    if history is not None:
+        # four digits are plenty for a log-scale figure and keep the committed files small
+        out['history'] = [_sig(float(h), 4) for h in history]
+    out.update(extra)
+    return out
+
+
+def run_task(task: Task) -> list[dict[str, Any]]:
+    """Run one task (in a worker process) and return its result lines."""
+    with np.errstate(all='ignore'):     # diverging runs overflow; their errors are recorded as is
+        if task.method in ('point', 'joint'):
+            return _filter_chunk(task)
+        return [_single_run(task, i, j) for i, j in task.pairs]
+
+
+def _single_run(task: Task, i: int, j: int) -> dict[str, Any]:
+    d = _design(task)
+    s = task.settings
+    rec = d.record(i, j)
+    theta = d.theta(j)
+    t0 = time.perf_counter()
+    if task.method == 'dual':
+        try:
+            res = dual_estimate(d.basis, rec, d.x0_mean, d.step_cov, d.prior.mean, d.prior.cov,
+                                d.process_noise_density, epsilon=s['epsilon'],
+                                max_iterations=s['max_iterations'])
+        except EstimatorError as exc:
+            return _line(task, i, j, None, time.perf_counter() - t0, None, False, failure=str(exc))
+        return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds,
+                     res.iterations, bool(res.converged))
+    rng = np.random.default_rng([int(s['seed']), RNG_SALT[task.method], i, j])
+    if task.method == 'psem':
+        res = psem(d.basis, rec, d.x0_mean, d.step_cov, d.prior, d.process_noise_density,
+                   s['n_particles'], s['n_smooth'], s['n_iterations'], rng)
+        # PSEM has no stopping rule; "converged" applies the dual estimator's criterion
+        # ‖θ̂_K - θ̂_{K-1}‖ < 1e-4 to the last iteration.
+        last = float(np.linalg.norm(res.history[-1] - res.history[-2]))
+        return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds,
+                     s['n_iterations'], last < 1e-4, last_step=_sig(last, 4))
+    if task.method == 'pgas':
+        res = pgas(d.basis, rec, d.x0_mean, d.step_cov, d.prior, d.process_noise_density,
+                   s['n_particles'], s['n_iterations'], s['burn_in'], rng)
+        return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds,
+                     s['n_iterations'])
+    if task.method == 'bpfkf':
+        res = dual_bpf_kf(d.basis, rec, d.x0_mean, d.step_cov, d.prior.mean, d.prior.cov,
+                          d.process_noise_density, s['n_particles'], rng,
+                          h_weights=s['h_weights'], history_every=1)
+        grid = history_grid(d.n_steps, s['history'])
+        hist = theta_error(theta, res.theta_history[grid]) if grid.size else None
+        return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds, len(rec),
+                     history=hist)
+    msg = f'unknown method {task.method!r}'
+    raise ValueError(msg)
+
+
+#: Time steps per block of synthesized depths in :func:`_filter_chunk` (bounds the memory).
+_Y_BLOCK = 2048
+
+
+def _filter_chunk(task: Task) -> list[dict[str, Any]]:
+    """Point or joint filter on all runs of ``task`` as one batch (shared displacements, per-run y).
+
+    The depths ``ȳ^{ij} = Φ(x̄^i)ᵀθ^j + v̄^i`` are synthesized block by block in time, so a chunk
+    of 1000 runs at T = 10⁵ needs the trajectories (1.6 MB each) but never the full ``(T+1) × B``
+    depth matrix. ``seconds`` per run is the filter's wall time (not the depth synthesis) divided
+    by the batch size.
+    """
+    d = _design(task)
+    s = task.settings
+    pairs = task.pairs
+    b = len(pairs)
+    n1 = d.n_steps + 1
+    traj_ids = sorted({i for i, _ in pairs})
+    states = {i: d.trajectory(i) for i in traj_ids}
+    noise = {i: d.noise(i) for i in traj_ids}
+    cols = {i: np.array([k for k, (ii, _) in enumerate(pairs) if ii == i]) for i in traj_ids}
+    thetas = np.stack([d.theta(j) for _, j in pairs])             # (B, K)
+    rec = d.record(*pairs[0], trajectory=states[pairs[0][0]])    # displacements, dts (shared)
+    disp, dts = rec.displacements, rec.dts.tolist()
+    cls = PointFilter if task.method == 'point' else JointPointFilter
+    gate = s.get('gate') if task.method == 'joint' else None
+    f = cls(d.basis, d.prior.mean, d.prior.cov, d.x0_mean, d.step_cov, d.process_noise_density,
+            d.sigma_v2, batch_shape=(b,), gate=gate)
+    grid = history_grid(d.n_steps, int(s.get('history', 0)))
+    hist = np.empty((grid.size, b))
+    g = 0
+    busy = 0.0
+    y = np.empty((_Y_BLOCK, b))
+    for a in range(0, n1, _Y_BLOCK):
+        e = min(a + _Y_BLOCK, n1)
+        for i in traj_ids:
+            c = cols[i]
+            y[:e - a, c] = d.basis.features(states[i][a:e]) @ thetas[c].T + noise[i][a:e, None]
+        t0 = time.perf_counter()
+        for t in range(a, e):
+            f.step(disp[t], dts[t], y[t - a])
+            if g < grid.size and grid[g] == t:
+                hist[g] = theta_error(thetas, f.theta)
+                g += 1
+        busy += time.perf_counter() - t0
+    final = theta_error(thetas, f.theta)
+    per_run = busy / b
+    return [_line(task, i, j, float(final[k]), per_run, n1, None,
+                  history=hist[:, k] if grid.size else None, batch=b)
+            for k, (i, j) in enumerate(pairs)]
+
+
+def build_tasks(study: str, a: argparse.Namespace, done: set[tuple[str, int, int, str]]
+                ) -> list[Task]:
+    """Pending tasks of a study: per-run tasks, or chunks of ``--batch`` runs for the filters."""
+    pairs = run_pairs(a.trajectories, a.thetas, a.runs)
+    tasks: list[Task] = []
+    for sigma in a.sigma_w2:
+        for method in a.methods:
+            settings = method_settings(study, method, a)
+            sj = settings_json(settings)
+            todo = [p for p in pairs if (method, p[0], p[1], sj) not in done]
+            if method in ('point', 'joint'):
+                # sorted by trajectory, so that a chunk needs as few trajectories as possible
+                todo.sort()
+                for k in range(0, len(todo), a.batch):
+                    tasks.append(Task(study, method, sigma, todo[k:k + a.batch], settings))
+            else:
+                tasks.extend(Task(study, method, sigma, [p], settings) for p in todo)
+    return tasks
+
+
+def run_study(study: str, a: argparse.Namespace) -> int:
+    """Run every pending run of ``study``; returns the number of failed tasks."""
+    if a.nice:
+        os.nice(a.nice)   # before the pool starts, so that every worker inherits it
+    writer = ResultWriter(a.results_dir)
+    done: set[tuple[str, int, int, str]] = set()
+    for sigma in a.sigma_w2:
+        done.update(run_key(ln) for ln in load_results(result_path(a.results_dir, study, sigma)))
+    tasks = build_tasks(study, a, done)
+    total = sum(len(t.pairs) for t in tasks)
+    n_pairs = len(run_pairs(a.trajectories, a.thetas, a.runs))
+    print(f'{study}: {n_pairs} runs per method and σw² selected, {total} pending '
+          f'({len(tasks)} tasks), T = {a.steps}, workers = {a.workers}', flush=True)
+    if not tasks:
+        return 0
+    failures = 0
+    t_start = time.perf_counter()
+    bar = tqdm(total=total, unit='run', desc=study, smoothing=0.05, disable=a.quiet)
+
+    def finish(task: Task, lines: list[dict[str, Any]]) -> None:
+        writer.append(task.study, task.sigma_w2, lines)
+        bar.update(len(lines))
+
+    if a.workers <= 1:
+        for task in tasks:
+            finish(task, run_task(task))
+    else:
+        with ProcessPoolExecutor(a.workers) as pool:
+            pending: dict[Future[list[dict[str, Any]]], Task] = {}
+            queue: Iterator[Task] = iter(tasks)
+
+            def top_up() -> None:
+                # a bounded queue keeps the main process light and the order of work predictable
+                while len(pending) < 2 * a.workers:
+                    task = next(queue, None)
+                    if task is None:
+                        return
+                    pending[pool.submit(run_task, task)] = task
+
+            top_up()
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    task = pending.pop(fut)
+                    try:
+                        finish(task, fut.result())
+                    except Exception as exc:   # report and keep going; the run stays pending
+                        failures += 1
+                        print(f'error: {task.method} σw²={task.sigma_w2} runs {task.pairs[:3]}…: '
+                              f'{exc!r}', file=sys.stderr)
+                top_up()
+    bar.close()
+    wall = time.perf_counter() - t_start
+    print(f'{study}: {total} runs in {wall:.0f} s wall ({failures} failed tasks)', flush=True)
+    return failures
+
+
+# ================================================================================ summary
+def summarize(errors: Sequence[float | None]) -> dict[str, float]:
+    """Table 5-1 / 6-1 statistics of the finite errors: mean, std (ddof 0), median, Q1, Q3, IQR,
+    n (finite runs) and n_failed (runs without a finite error)."""
+    e = np.array([x for x in errors if x is not None and math.isfinite(x)], dtype=float)
+    failed = len(errors) - e.size
+    if e.size == 0:
+        return {'n': 0, 'n_failed': failed}
+    q1, med, q3 = np.percentile(e, [25, 50, 75])
+    return {'mean': float(np.mean(e)), 'std': float(np.std(e)), 'median': float(med),
+            'Q1': float(q1), 'Q3': float(q3), 'IQR': float(q3 - q1), 'n': int(e.size),
+            'n_failed': failed}
+
+
+def _fmt(x: float | None) -> str:
+    """Four significant digits (the thesis prints four decimals; small errors need digits)."""
+    if x is None or not math.isfinite(x):
+        return '–'
+    return f'{x:.4g}'
+
+
+def settings_label(study: str, method: str, s: dict[str, Any]) -> str:
+    """Compact human-readable settings of a group (T and the method's own parameters)."""
+    parts = [f'T={s["steps"]}']
+    if s.get('input') != DEFAULT_INPUT.get(study):
+        parts.append(f'{s.get("input")} input')
+    if method == 'dual':
+        parts.append(f'ε={s["epsilon"]:g}')
+    elif method == 'psem':
+        parts += [f'N_f={s["n_particles"]}', f'N_s={s["n_smooth"]}', f'K={s["n_iterations"]}']
+    elif method == 'pgas':
+        parts += [f'N_f={s["n_particles"]}', f'K={s["n_iterations"]}', f'L={s["burn_in"]}']
+    elif method == 'bpfkf':
+        parts.append(f'N_f={s["n_particles"]}')
+    elif method == 'joint' and s.get('gate') is not None:
+        parts.append(f'gate={s["gate"]:g}σ')
+    if s.get('seed', 0) != 0:
+        parts.append(f'seed={s["seed"]}')
+    return ', '.join(parts)
+
+
+@dataclass
+class Group:
+    """All result lines of one (study, σw², method, settings)."""
+
+    study: str
+    sigma_w2: float
+    method: str
+    settings: dict[str, Any]
+    lines: list[dict[str, Any]]
+
+    @property
+    def errors(self) -> list[float | None]:
+        return [ln['error'] for ln in self.lines]
+
+    @property
+    def pairs(self) -> set[tuple[int, int]]:
+        return {(int(ln['i']), int(ln['j'])) for ln in self.lines}
+
+    @property
+    def label(self) -> str:
+        return settings_label(self.study, self.method, self.settings)
+
+
+def load_groups(results_dir: Path) -> list[Group]:
+    """Every (study, σw², method, settings) group in ``results_dir`` (duplicate keys counted once)."""
+    groups: dict[tuple[str, float, str, str], Group] = {}
+    for path in sorted(Path(results_dir).glob('*.jsonl')):
+        study, _, sigma_text = path.stem.partition('_')
+        if study not in STUDIES:
+            continue
+        seen: set[tuple[str, int, int, str]] = set()
+        for ln in load_results(path):
+            key = run_key(ln)
+            if key in seen:
+                continue
+            seen.add(key)
+            gk = (study, float(sigma_text), ln['method'], key[3])
+            if gk not in groups:
+                groups[gk] = Group(study, float(sigma_text), ln['method'], ln['settings'], [])
+            groups[gk].lines.append(ln)
+    order = {m: k for k, m in enumerate(('dual', 'psem', 'pgas', 'point', 'joint', 'bpfkf'))}
+    return sorted(groups.values(), key=lambda g: (STUDIES.index(g.study), g.sigma_w2,
+                                                  order.get(g.method, 99), -len(g.lines), g.label))
+
+
+def _stats_row(cells: list[str], st: dict[str, float] | tuple[float, ...] | None) -> str:
+    if st is None:
+        vals = ['–'] * 6
+    elif isinstance(st, tuple):
+        vals = [_fmt(v) for v in st]
+    else:
+        vals = [_fmt(st.get(k)) for k in STAT_NAMES]
+    return '| ' + ' | '.join(cells + vals) + ' |'
+
+
+def stats_table(groups: list[Group], restrict: set[tuple[int, int]] | None = None) -> list[str]:
+    """Markdown rows: each group's statistics (on ``restrict`` pairs if given), then the thesis's."""
+    out = ['| σw² | method | source | n | ' + ' | '.join(STAT_NAMES) + ' |',
+           '|---|---|---|---|' + '---|' * len(STAT_NAMES)]
+    shown: set[tuple[float, str]] = set()
+    for g in groups:
+        lines = g.lines if restrict is None else [ln for ln in g.lines
+                                                  if (int(ln['i']), int(ln['j'])) in restrict]
+        st = summarize([ln['error'] for ln in lines])
+        n = f'{st["n"]}' + (f' (+{st["n_failed"]} failed)' if st['n_failed'] else '')
+        out.append(_stats_row([f'{g.sigma_w2:g}', LABELS.get(g.method, g.method),
+                               f'this run: {g.label}', n], st if st['n'] else None))
+        th = THESIS.get((g.study, g.sigma_w2, g.method))
+        # the thesis row once per (σw², method), after its largest group (groups come sorted so)
+        if th is not None and (g.sigma_w2, g.method) not in shown:
+            shown.add((g.sigma_w2, g.method))
+            out.append(_stats_row([f'{g.sigma_w2:g}', LABELS.get(g.method, g.method),
+                                   'thesis', '10000'], th))
+    return out
+
+
+def runtime_table(groups: list[Group]) -> list[str]:
+    """Markdown rows: iterations, convergence and seconds per run (and run-steps/s online)."""
+    out = ['| study | σw² | method | settings | n | iterations: median (min–max) | converged | '
+           'seconds/run: median (mean) | run-steps/s per process (median) | CPU hours |',
+           '|---|---|---|---|---|---|---|---|---|---|']
+    for g in groups:
+        its = [ln['iterations'] for ln in g.lines if ln.get('iterations') is not None]
+        conv = [ln['converged'] for ln in g.lines if ln.get('converged') is not None]
+        secs = np.array([ln['seconds'] for ln in g.lines if ln.get('seconds') is not None])
+        it_txt = (f'{np.median(its):g} ({min(its)}–{max(its)})' if its else '–')
+        conv_txt = f'{sum(conv)}/{len(conv)}' if conv else '–'
+        sec_txt = f'{np.median(secs):.3g} ({np.mean(secs):.3g})' if secs.size else '–'
+        rate = ''
+        if g.study == 'online' and secs.size:
+            rate = f'{np.median((g.settings["steps"] + 1) / secs):.3g}'
+        out.append(f'| {g.study} | {g.sigma_w2:g} | {g.method} | {g.label} | {len(g.lines)} | '
+                   f'{it_txt} | {conv_txt} | {sec_txt} | {rate or "–"} | '
+                   f'{secs.sum() / 3600:.2f} |')
+    return out
+
+
+def _main_groups(groups: list[Group]) -> list[Group]:
+    """Per (study, σw², method) the group with the most runs (what the figures show)."""
+    best: dict[tuple[str, float, str], Group] = {}
+    for g in groups:
+        k = (g.study, g.sigma_w2, g.method)
+        if k not in best or len(g.lines) > len(best[k].lines):
+            best[k] = g
+    return [g for g in groups if best[(g.study, g.sigma_w2, g.method)] is g]
+
+
+def summary_text(groups: list[Group]) -> str:
+    """The whole Markdown summary: statistics, paired statistics and run times."""
+    out: list[str] = []
+    for study, title in (('batch', 'Table 5-1 (batch, Section 5-1)'),
+                         ('online', 'Table 6-1 (online, Section 6-4)')):
+        sg = [g for g in groups if g.study == study]
+        if not sg:
+            continue
+        out += [f'### {title}: ‖θ − θ̂‖², all recorded runs', '']
+        out += stats_table(sg) + ['']
+        # Paired view: the runs every method has in common, so that methods with fewer runs
+        # are compared on the same records.
+        paired_rows: list[str] = []
+        for sigma in sorted({g.sigma_w2 for g in sg}):
+            mg = [g for g in _main_groups(sg) if g.sigma_w2 == sigma]
+            if len(mg) < 2:
+                continue
+            common = set.intersection(*(g.pairs for g in mg))
+            if all(len(g.pairs) == len(common) for g in mg) or not common:
+                continue
+            rows = stats_table(mg, common)
+            paired_rows += rows[2:] if paired_rows else rows
+        if paired_rows:
+            out += [f'### {title}: paired subset (the runs all methods of a σw² have in common)',
+                    ''] + paired_rows + ['']
+    if groups:
+        out += ['### Iterations and run time', ''] + runtime_table(groups) + ['']
+    return '\n'.join(out)
+
+
+def make_figures(groups: list[Group], figures_dir: Path) -> list[Path]:
+    """Figure 5-2 (error histograms), 6-3 (error vs t) and 6-4 (final-error box plots) as PNGs."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    figures_dir = Path(figures_dir)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    main = _main_groups(groups)
+    written: list[Path] = []
+
+    def finite(g: Group) -> np.ndarray:
+        return np.array([x for x in g.errors if x is not None and x > 0 and math.isfinite(x)])
+
+    def colour(g: Group) -> str:
+        return BATCH_POINT_COLOUR if (g.study, g.method) == ('batch', 'point') else COLOURS[g.method]
+
+    def legend(g: Group, n: int) -> str:
+        return f'{LABELS.get(g.method, g.method)} (n={n})'
+
+    batch = [g for g in main if g.study == 'batch']
+    if batch:
+        sigmas = sorted({g.sigma_w2 for g in batch})
+        fig, axes = plt.subplots(1, len(sigmas), figsize=(6 * len(sigmas), 4.2), squeeze=False)
+        for ax, sigma in zip(axes[0], sigmas):
+            gs = [g for g in batch if g.sigma_w2 == sigma]
+            logs = [np.log10(finite(g)) for g in gs]
+            allv = np.concatenate([v for v in logs if v.size] or [np.zeros(1)])
+            bins = np.linspace(allv.min(), allv.max() + 1e-9, 50)
+            for g, v in zip(gs, logs):
+                if not v.size:
+                    continue
+                ax.hist(v, bins=bins, density=True, alpha=0.45, color=colour(g), label=legend(g, v.size))
+                ax.axvline(np.log10(np.mean(10.0 ** v)), color=colour(g), ls='--', lw=1.5)
+            ax.set_title(f'batch, T = {gs[0].settings["steps"]}, σw² = {sigma:g}')
+            ax.set_xlabel('log10 ‖θ − θ̂‖²  (dashed: MSE)')
+            ax.set_ylabel('density')
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = figures_dir / 'reproduction_batch_error_hist.png'
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+
+    online = [g for g in main if g.study == 'online']
+    if online:
+        sigmas = sorted({g.sigma_w2 for g in online})
+        fig, axes = plt.subplots(1, len(sigmas), figsize=(6 * len(sigmas), 4.2), squeeze=False)
+        for ax, sigma in zip(axes[0], sigmas):
+            for g in (g for g in online if g.sigma_w2 == sigma):
+                hist = [ln['history'] for ln in g.lines if ln.get('history')]
+                if not hist:
+                    continue
+                grid = history_grid(g.settings['steps'], g.settings['history'])
+                h = np.array([[np.nan if v is None else v for v in row] for row in hist], dtype=float)
+                h = np.where(np.isfinite(h), h, np.inf)   # a diverged run sits above every band
+                with np.errstate(all='ignore'):
+                    mean = np.mean(h, axis=0)
+                    lo, med, hi = np.percentile(h, [2, 50, 98], axis=0)
+                ax.fill_between(grid, lo, hi, color=colour(g), alpha=0.2)
+                ax.plot(grid, mean, color=colour(g), label=legend(g, h.shape[0]))
+                # the median as well: a few diverged runs dominate the mean at σw² = 0.01
+                ax.plot(grid, med, color=colour(g), ls=':', lw=1.2)
+            ax.set_xscale('log')
+            ax.set_yscale('log')
+            ax.set_title(f'online, σw² = {sigma:g}')
+            ax.set_xlabel('t (measurements)')
+            ax.set_ylabel('‖θ − θ̂_t‖²  (solid: mean, dotted: median,\nband: 2nd–98th percentile)')
+            ax.legend(fontsize=8)
+            ax.grid(True, which='major', alpha=0.3)
+        fig.tight_layout()
+        p = figures_dir / 'reproduction_online_error_vs_t.png'
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+
+        fig, axes = plt.subplots(1, len(sigmas), figsize=(5 * len(sigmas), 4.2), squeeze=False)
+        for ax, sigma in zip(axes[0], sigmas):
+            gs = [g for g in online if g.sigma_w2 == sigma and finite(g).size]
+            data = [finite(g) for g in gs]
+            if not data:
+                continue
+            ax.boxplot(data, showmeans=True, whis=(0, 100),
+                       meanprops={'marker': 'x', 'markeredgecolor': 'k'})
+            ax.set_xticks(range(1, len(gs) + 1),
+                          [f'{g.method}\n(n={d.size})' for g, d in zip(gs, data)])
+            ax.set_yscale('log')
+            ax.set_title(f'final error at t = T, σw² = {sigma:g}')
+            ax.set_ylabel('‖θ − θ̂_T‖²  (x: mean; whiskers: min–max)')
+        fig.tight_layout()
+        p = figures_dir / 'reproduction_online_final_box.png'
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
+def run_summary(a: argparse.Namespace) -> int:
+    groups = load_groups(a.results_dir)
+    if not groups:
+        print(f'no results in {a.results_dir}', file=sys.stderr)
+        return 1
+    text = summary_text(groups)
+    print(text)
+    if a.output:
+        Path(a.output).write_text(text + '\n')
+    if not a.no_figures:
+        for p in make_figures(groups, a.figures_dir):
+            print(f'figure: {p}')
+    return 0
+
+
+# ================================================================================ CLI
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f'expected a positive integer, got {text}')
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface (``batch``, ``online``, ``summary``)."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog='Long studies: add --nice 19 (or run under nice -n 19).')
+    sub = p.add_subparsers(dest='command', required=True)
+    for study, T in (('batch', 100), ('online', 100_000)):
+        s = sub.add_parser(study, help=f'run the {study} study (thesis Section '
+                                       f'{"5-1" if study == "batch" else "6-4"})',
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        s.add_argument('--methods', nargs='+', choices=METHODS[study],
+                       default=list(DEFAULT_METHODS[study]))
+        s.add_argument('--sigma-w2', nargs='+', type=float, default=[0.001, 0.01],
+                       help='per-step process-noise variances σw²')
+        s.add_argument('--trajectories', type=_positive_int, default=100,
+                       help='process-noise realizations i = 0..n-1 in the design')
+        s.add_argument('--thetas', type=_positive_int, default=100,
+                       help='θ draws j = 0..n-1 in the design')
+        s.add_argument('--runs', type=int, default=None,
+                       help='keep the first RUNS pairs of the spread-out (i, j) order (see '
+                            'run_pairs); default: all trajectories × thetas')
+        s.add_argument('--steps', type=_positive_int, default=T, help='T (T + 1 measurements)')
+        s.add_argument('--input', choices=('uniform', 'multisine'), default=DEFAULT_INPUT[study],
+                       help='input sequence: i.i.d. U[-200, 200]² (the Section 5-1 substitute) or '
+                            'the Section 6-4 multisine (t = k·Δt seconds)')
+        s.add_argument('--seed', type=int, default=0, help='root seed of the design and methods')
+        s.add_argument('--workers', type=_positive_int, default=os.cpu_count() or 1)
+        s.add_argument('--batch', type=_positive_int, default=1000,
+                       help='runs per batched point/joint filter task')
+        s.add_argument('--history', type=int, default=50 if study == 'online' else 0,
+                       help='log-spaced points of the error-vs-t history (0: none)')
+        s.add_argument('--nice', type=int, default=0, help='niceness increment for all processes')
+        s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
+        s.add_argument('--quiet', action='store_true', help='no progress bar')
+        if study == 'batch':
+            s.add_argument('--epsilon', type=float, default=1e-4, help='dual: stopping threshold')
+            s.add_argument('--max-iterations', type=_positive_int, default=1000,
+                           help='dual: iteration cap')
+            s.add_argument('--psem-particles', type=_positive_int, default=7000)
+            s.add_argument('--psem-smooth', type=_positive_int, default=750)
+            s.add_argument('--psem-iterations', type=_positive_int, default=1000)
+            s.add_argument('--pgas-particles', type=_positive_int, default=7000)
+            s.add_argument('--pgas-iterations', type=_positive_int, default=1000)
+            s.add_argument('--pgas-burn-in', type=int, default=500)
+        else:
+            s.add_argument('--bpfkf-particles', type=_positive_int, default=6000)
+            s.add_argument('--joint-gate', type=float, default=4.0,
+                           help='joint filter: innovation gate in standard deviations')
+    s = sub.add_parser('summary', help='tables and figures from the JSONL results',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
+    s.add_argument('--figures-dir', type=Path, default=FIGURES_DIR)
+    s.add_argument('--output', type=Path, default=None, help='also write the Markdown here')
+    s.add_argument('--no-figures', action='store_true')
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    if a.command == 'summary':
+        return run_summary(a)
+    return 1 if run_study(a.command, a) else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
