@@ -619,11 +619,13 @@ def make_figures(groups: list[Group], figures_dir: Path) -> list[Path]:
             gs = [g for g in batch if g.sigma_w2 == sigma]
             logs = [np.log10(finite(g)) for g in gs]
             allv = np.concatenate([v for v in logs if v.size] or [np.zeros(1)])
-            bins = np.linspace(allv.min(), allv.max() + 1e-9, 50)
+            bins = np.linspace(allv.min(), allv.max() + 1e-9, 40)
             for g, v in zip(gs, logs):
                 if not v.size:
                     continue
-                ax.hist(v, bins=bins, density=True, alpha=0.45, color=colour(g), label=legend(g, v.size))
+                ax.hist(v, bins=bins, density=True, histtype='stepfilled', alpha=0.25, color=colour(g))
+                ax.hist(v, bins=bins, density=True, histtype='step', lw=1.4, color=colour(g),
+                        label=legend(g, v.size))
                 ax.axvline(np.log10(np.mean(10.0 ** v)), color=colour(g), ls='--', lw=1.5)
             ax.set_title(f'batch, T = {gs[0].settings["steps"]}, σw² = {sigma:g}')
             ax.set_xlabel('log10 ‖θ − θ̂‖²  (dashed: MSE)')
