@@ -39,7 +39,6 @@ import json
 import math
 import sys
 import time
-from collections import defaultdict
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,6 +89,9 @@ THESIS: dict[tuple[str, float, str], tuple[float, float, float, float, float, fl
     ('online', 0.01, 'bpfkf'): (99.5941, 161.3111, 2.7550, 0.7559, 166.5449, 165.7890),
 }
 STAT_NAMES = ('mean', 'std', 'median', 'Q1', 'Q3', 'IQR')
+#: Error above which the tables count a run as failed/diverged (θ's prior variance is 3 per
+#: coefficient, so ‖θ - μθ‖² ≈ 33 for no information at all; a converged run is far below 1).
+DIVERGED = 1.0
 
 
 # ================================================================================ run selection
@@ -373,13 +375,18 @@ def run_study(study: str, a: argparse.Namespace) -> int:
         return 0
     failures = 0
     t_start = time.perf_counter()
-    bar = tqdm(total=total, unit='run', desc=study, smoothing=0.05, disable=a.quiet)
+    bar: tqdm | None = None
+
+    def start_bar() -> tqdm:
+        return tqdm(total=total, unit='run', desc=study, smoothing=0.05, disable=a.quiet)
 
     def finish(task: Task, lines: list[dict[str, Any]]) -> None:
         writer.append(task.study, task.sigma_w2, lines)
-        bar.update(len(lines))
+        if bar is not None:
+            bar.update(len(lines))
 
     if a.workers <= 1:
+        bar = start_bar()
         for task in tasks:
             finish(task, run_task(task))
     else:
@@ -396,6 +403,8 @@ def run_study(study: str, a: argparse.Namespace) -> int:
                     pending[pool.submit(run_task, task)] = task
 
             top_up()
+            # tqdm runs a monitor thread: start it after the workers are forked, not before
+            bar = start_bar()
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
@@ -407,7 +416,8 @@ def run_study(study: str, a: argparse.Namespace) -> int:
                         print(f'error: {task.method} σw²={task.sigma_w2} runs {task.pairs[:3]}…: '
                               f'{exc!r}', file=sys.stderr)
                 top_up()
-    bar.close()
+    if bar is not None:
+        bar.close()
     wall = time.perf_counter() - t_start
     print(f'{study}: {total} runs in {wall:.0f} s wall ({failures} failed tasks)', flush=True)
     return failures
@@ -499,28 +509,30 @@ def load_groups(results_dir: Path) -> list[Group]:
                                                   order.get(g.method, 99), -len(g.lines), g.label))
 
 
-def _stats_row(cells: list[str], st: dict[str, float] | tuple[float, ...] | None) -> str:
+def _stats_row(cells: list[str], st: dict[str, float] | tuple[float, ...] | None,
+               tail: str = '–') -> str:
     if st is None:
         vals = ['–'] * 6
     elif isinstance(st, tuple):
         vals = [_fmt(v) for v in st]
     else:
         vals = [_fmt(st.get(k)) for k in STAT_NAMES]
-    return '| ' + ' | '.join(cells + vals) + ' |'
+    return '| ' + ' | '.join([*cells, *vals, tail]) + ' |'
 
 
 def stats_table(groups: list[Group], restrict: set[tuple[int, int]] | None = None) -> list[str]:
     """Markdown rows: each group's statistics (on ``restrict`` pairs if given), then the thesis's."""
-    out = ['| σw² | method | source | n | ' + ' | '.join(STAT_NAMES) + ' |',
-           '|---|---|---|---|' + '---|' * len(STAT_NAMES)]
+    out = ['| σw² | method | source | n | ' + ' | '.join(STAT_NAMES) + ' | runs > 1 |',
+           '|---|---|---|---|' + '---|' * (len(STAT_NAMES) + 1)]
     shown: set[tuple[float, str]] = set()
     for g in groups:
         lines = g.lines if restrict is None else [ln for ln in g.lines
                                                   if (int(ln['i']), int(ln['j'])) in restrict]
         st = summarize([ln['error'] for ln in lines])
         n = f'{st["n"]}' + (f' (+{st["n_failed"]} failed)' if st['n_failed'] else '')
+        above = sum(1 for ln in lines if ln['error'] is None or ln['error'] > DIVERGED)
         out.append(_stats_row([f'{g.sigma_w2:g}', LABELS.get(g.method, g.method),
-                               f'this run: {g.label}', n], st if st['n'] else None))
+                               f'this run: {g.label}', n], st if st['n'] else None, f'{above}'))
         th = THESIS.get((g.study, g.sigma_w2, g.method))
         # the thesis row once per (σw², method), after its largest group (groups come sorted so)
         if th is not None and (g.sigma_w2, g.method) not in shown:
@@ -532,8 +544,9 @@ def stats_table(groups: list[Group], restrict: set[tuple[int, int]] | None = Non
 
 def runtime_table(groups: list[Group]) -> list[str]:
     """Markdown rows: iterations, convergence and seconds per run (and run-steps/s online)."""
-    out = ['| study | σw² | method | settings | n | iterations: median (min–max) | converged | '
-           'seconds/run: median (mean) | run-steps/s per process (median) | CPU hours |',
+    out = ['| study | σw² | method | settings | n | iterations or updates: median (min–max) | '
+           'converged | seconds/run: median (mean) | run-steps/s per process (median) | '
+           'CPU hours |',
            '|---|---|---|---|---|---|---|---|---|---|']
     for g in groups:
         its = [ln['iterations'] for ln in g.lines if ln.get('iterations') is not None]
@@ -561,6 +574,30 @@ def _main_groups(groups: list[Group]) -> list[Group]:
     return [g for g in groups if best[(g.study, g.sigma_w2, g.method)] is g]
 
 
+def pairwise_table(groups: list[Group]) -> list[str]:
+    """Markdown rows comparing every two main groups of a (study, σw²) on the runs they share."""
+    out = ['| study | σw² | A vs B | common runs | median A | median B | A > 1 | B > 1 | '
+           'A > 1 and B ≤ 1 | B > 1 and A ≤ 1 |', '|---|---|---|---|---|---|---|---|---|---|']
+    main = _main_groups(groups)
+    for ka, ga in enumerate(main):
+        for gb in main[ka + 1:]:
+            if (gb.study, gb.sigma_w2) != (ga.study, ga.sigma_w2):
+                continue
+            ea = {(int(ln['i']), int(ln['j'])): ln['error'] for ln in ga.lines}
+            eb = {(int(ln['i']), int(ln['j'])): ln['error'] for ln in gb.lines}
+            common = sorted(set(ea) & set(eb))
+            if not common:
+                continue
+            bad_a = {p for p in common if ea[p] is None or ea[p] > DIVERGED}
+            bad_b = {p for p in common if eb[p] is None or eb[p] > DIVERGED}
+            med_a = summarize([ea[p] for p in common]).get('median')
+            med_b = summarize([eb[p] for p in common]).get('median')
+            out.append(f'| {ga.study} | {ga.sigma_w2:g} | {ga.method} vs {gb.method} | '
+                       f'{len(common)} | {_fmt(med_a)} | {_fmt(med_b)} | {len(bad_a)} | '
+                       f'{len(bad_b)} | {len(bad_a - bad_b)} | {len(bad_b - bad_a)} |')
+    return out if len(out) > 2 else []
+
+
 def summary_text(groups: list[Group]) -> str:
     """The whole Markdown summary: statistics, paired statistics and run times."""
     out: list[str] = []
@@ -586,6 +623,10 @@ def summary_text(groups: list[Group]) -> str:
         if paired_rows:
             out += [f'### {title}: paired subset (the runs all methods of a σw² have in common)',
                     ''] + paired_rows + ['']
+    pw = pairwise_table(groups)
+    if pw:
+        out += ['### Pairwise comparison on shared runs (largest group per method; '
+                f'"> 1": ‖θ − θ̂‖² > {DIVERGED:g} or no finite estimate)', ''] + pw + ['']
     if groups:
         out += ['### Iterations and run time', ''] + runtime_table(groups) + ['']
     return '\n'.join(out)
@@ -660,7 +701,8 @@ def make_figures(groups: list[Group], figures_dir: Path) -> list[Path]:
             ax.set_yscale('log')
             ax.set_title(f'online, σw² = {sigma:g}')
             ax.set_xlabel('t (measurements)')
-            ax.set_ylabel('‖θ − θ̂_t‖²  (solid: mean, dotted: median,\nband: 2nd–98th percentile)')
+            ax.set_ylabel('‖θ − θ̂_t‖²  (solid: mean, dotted: median,\n'
+                          'band: 2nd–98th percentile)')
             ax.legend(fontsize=8)
             ax.grid(True, which='major', alpha=0.3)
         fig.tight_layout()
@@ -739,26 +781,29 @@ def build_parser() -> argparse.ArgumentParser:
                        help='input sequence: i.i.d. U[-200, 200]² (the Section 5-1 substitute) or '
                             'the Section 6-4 multisine (t = k·Δt seconds)')
         s.add_argument('--seed', type=int, default=0, help='root seed of the design and methods')
-        s.add_argument('--workers', type=_positive_int, default=os.cpu_count() or 1)
+        s.add_argument('--workers', type=_positive_int, default=os.cpu_count() or 1,
+                       help='worker processes (1: run in this process)')
         s.add_argument('--batch', type=_positive_int, default=1000,
                        help='runs per batched point/joint filter task')
         s.add_argument('--history', type=int, default=50 if study == 'online' else 0,
                        help='log-spaced points of the error-vs-t history (0: none)')
         s.add_argument('--nice', type=int, default=0, help='niceness increment for all processes')
-        s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
+        s.add_argument('--results-dir', type=Path, default=RESULTS_DIR,
+                       help='where the <study>_<σw²>.jsonl files are appended')
         s.add_argument('--quiet', action='store_true', help='no progress bar')
         if study == 'batch':
             s.add_argument('--epsilon', type=float, default=1e-4, help='dual: stopping threshold')
             s.add_argument('--max-iterations', type=_positive_int, default=1000,
                            help='dual: iteration cap')
-            s.add_argument('--psem-particles', type=_positive_int, default=7000)
-            s.add_argument('--psem-smooth', type=_positive_int, default=750)
-            s.add_argument('--psem-iterations', type=_positive_int, default=1000)
-            s.add_argument('--pgas-particles', type=_positive_int, default=7000)
-            s.add_argument('--pgas-iterations', type=_positive_int, default=1000)
-            s.add_argument('--pgas-burn-in', type=int, default=500)
+            s.add_argument('--psem-particles', type=_positive_int, default=7000, help='PSEM N_f')
+            s.add_argument('--psem-smooth', type=_positive_int, default=750, help='PSEM N_s')
+            s.add_argument('--psem-iterations', type=_positive_int, default=1000, help='PSEM K')
+            s.add_argument('--pgas-particles', type=_positive_int, default=7000, help='PGAS N_f')
+            s.add_argument('--pgas-iterations', type=_positive_int, default=1000, help='PGAS K')
+            s.add_argument('--pgas-burn-in', type=int, default=500, help='PGAS L')
         else:
-            s.add_argument('--bpfkf-particles', type=_positive_int, default=6000)
+            s.add_argument('--bpfkf-particles', type=_positive_int, default=6000,
+                           help='dual BPF-KF N_f')
             s.add_argument('--joint-gate', type=float, default=4.0,
                            help='joint filter: innovation gate in standard deviations')
     s = sub.add_parser('summary', help='tables and figures from the JSONL results',
