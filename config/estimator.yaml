@@ -89,6 +89,11 @@ estimator_node:
     # cross-covariance (SPEC 8): on lawnmower surveys it stays consistent where the thesis
     # filter becomes overconfident (docs/benchmarks.md). Default thesis.
     filter: thesis
+    # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
+    # filter on theta per particle, a contaminated likelihood for outliers. Its settings:
+    rbpf_particles: 200
+    rbpf_outlier_probability: 0.01
+    rbpf_seed: 0
     # ---- robustness --------------------------------------------------------------------------
     # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair still moves
     # the position by its displacement but does not update theta or the position. A long run of

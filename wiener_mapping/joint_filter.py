@@ -33,11 +33,11 @@ import numpy as np
 from wiener_mapping.basis import FourierBasis
 from wiener_mapping.dbs import pair_kernel
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.point_filter import FilterState, UpdateInfo
+from wiener_mapping.point_filter import FilterState, MomentCheckpoint, UpdateInfo
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 
 
-class JointPointFilter:
+class JointPointFilter(MomentCheckpoint):
     """Joint affine x–θ filter (SPEC §8) with the :class:`~wiener_mapping.point_filter.PointFilter` API.
 
     Args:
@@ -151,6 +151,12 @@ class JointPointFilter:
         return self.state.to_dict()
 
     # ------------------------------------------------------------------------------- recursion
+    def inflate_position(self, variance: float) -> None:
+        """Adds ``variance·I`` (m²) to the position covariance, e.g. over a velocity gap."""
+        v = as_positive(variance, 'variance', allow_zero=True)
+        self._Z[..., 0, 0] += v
+        self._Z[..., 1, 1] += v
+
     def predict(self, displacement: object, dt: float) -> None:
         """Time update: ``m += displacement``, ``P += Q·dt``; θ, Σθ and Pxθ are unchanged."""
         d = np.asarray(displacement, dtype=float)

@@ -129,9 +129,13 @@ DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
 #: Accepted values of ``MapperConfig.velocity_integration``.
 INTEGRATION_RULES: Final[tuple[str, ...]] = ('zero_order_hold', 'trapezoid')
 
-FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint')
+FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
 """Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, SPEC §3);
-``'joint'`` keeps the x–θ cross-covariance (SPEC §8, :mod:`wiener_mapping.joint_filter`)."""
+``'joint'`` keeps the x–θ cross-covariance (SPEC §8, :mod:`wiener_mapping.joint_filter`);
+``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.rbpf`)."""
+
+OnlineFilter = 'PointFilter | JointPointFilter | RaoBlackwellizedFilter'
+"""The filters :class:`OnlineMapper` runs; all share predict/update/inflate_position/checkpoint."""
 
 #: Hard cap on buffered velocity samples, so a stream without sonar cannot grow memory forever.
 VELOCITY_BUFFER_MAX: Final = 100_000
@@ -211,7 +215,12 @@ class MapperConfig:
             complete pair without waiting for the next message; must not exceed the true gap.
         velocity_frame, depth_frame: expected ``header.frame_id`` values; ``''`` accepts any.
         filter: online filter, one of :data:`FILTERS` (``'thesis'``: Algorithm 6 as published;
-            ``'joint'``: the same affine update of x and θ with their cross-covariance kept).
+            ``'joint'``: the same affine update of x and θ with their cross-covariance kept;
+            ``'rbpf'``: particles for x with a Kalman filter on θ per particle).
+        rbpf_particles: particle count of the ``'rbpf'`` filter.
+        rbpf_outlier_probability: prior probability that a depth is an outlier in the
+            ``'rbpf'`` filter's contaminated likelihood.
+        rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables).
         velocity_integration: ``'zero_order_hold'`` or ``'trapezoid'`` (module docstring).
         max_velocity_gap: longest tolerated interval without velocity samples, seconds.
@@ -241,6 +250,9 @@ class MapperConfig:
     velocity_frame: str = ''
     depth_frame: str = ''
     filter: str = 'thesis'
+    rbpf_particles: int = 200
+    rbpf_outlier_probability: float = 0.01
+    rbpf_seed: int = 0
     innovation_gate: float = 4.0
     velocity_integration: str = 'zero_order_hold'
     max_velocity_gap: float = 0.5
@@ -311,6 +323,12 @@ class MapperConfig:
         _integer('refine_max_iterations', self.refine_max_iterations, 1)
         _integer('path_max_poses', self.path_max_poses, 1)
         _integer('innovation_window', self.innovation_window, 1)
+        _integer('rbpf_particles', self.rbpf_particles, 1)
+        _integer('rbpf_seed', self.rbpf_seed, 0)
+        p_out = self.rbpf_outlier_probability
+        if not (isinstance(p_out, (int, float)) and 0.0 <= p_out < 1.0):
+            msg = f'rbpf_outlier_probability: expected a probability in [0, 1), got {p_out!r}'
+            raise ValidationError(msg)
         if self.refine_min_samples > self.refine_max_samples:
             msg = (f'refine_min_samples: {self.refine_min_samples} exceeds refine_max_samples '
                    f'({self.refine_max_samples})')
@@ -824,13 +842,18 @@ class OnlineMapper:
 
     # ---------------------------------------------------------------------------- internals
 
-    def _new_filter(self) -> PointFilter | JointPointFilter:
+    def _new_filter(self) -> OnlineFilter:
         cfg = self.config
         gate = cfg.innovation_gate if cfg.innovation_gate > 0 else None
+        args = (cfg.basis, cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
+                cfg.initial_covariance_matrix, cfg.process_noise_matrix, cfg.measurement_variance)
+        if cfg.filter == 'rbpf':
+            from wiener_mapping.rbpf import RaoBlackwellizedFilter  # noqa: PLC0415
+            return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
+                                          outlier_probability=cfg.rbpf_outlier_probability,
+                                          seed=cfg.rbpf_seed, gate=gate)
         cls = JointPointFilter if cfg.filter == 'joint' else PointFilter
-        return cls(cfg.basis, cfg.prior.mean, cfg.prior.cov,
-                           cfg.initial_position_vector, cfg.initial_covariance_matrix,
-                           cfg.process_noise_matrix, cfg.measurement_variance, gate=gate)
+        return cls(*args, gate=gate)
 
     def _event(self, kind: str, message: str, once_key: tuple[str, str] | None = None) -> None:
         if once_key is not None:
@@ -973,15 +996,19 @@ class OnlineMapper:
             self._event('velocity_gap', f'no velocity for {gap:.3f} s before the pair at {t1} ns '
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
-        self._time_update(disp, dt, extra_var)
-        prior = filt.state
+        filt.predict(disp, dt)
+        if extra_var > 0.0:
+            filt.inflate_position(extra_var)
+        checkpoint = filt.checkpoint()
+        # The moment filters' checkpoint is their state; a particle filter's holds more.
+        prior = checkpoint if isinstance(checkpoint, FilterState) else filt.state
         info = filt.update(y, var)
         status = 'accepted' if info.accepted else 'outlier'
         after = filt.state
         if not _healthy(after):
             self._numerical += 1
             # The state after the time update: the same as re-applying it to the state before.
-            filt.state = prior
+            filt.restore(checkpoint)
             after = filt.state
             status = 'numerical'
             self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '
@@ -1009,13 +1036,6 @@ class OnlineMapper:
         return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
                               disp, dt, gap)
-
-    def _time_update(self, disp: np.ndarray, dt: float, extra_var: float) -> None:
-        self._filter.predict(disp, dt)
-        if extra_var > 0.0:
-            st = self._filter.state
-            st.position_cov = st.position_cov + extra_var * np.eye(2)
-            self._filter.state = st
 
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:

@@ -138,7 +138,26 @@ def _step_length(dt: object) -> float:
     return value
 
 
-class PointFilter:
+class MomentCheckpoint:
+    """``checkpoint``/``restore`` for filters whose whole state is a :class:`FilterState`.
+
+    The pipeline's numerical guard (:mod:`wiener_mapping.pipeline`) takes a checkpoint before a
+    measurement update and restores it if the update produced an unusable estimate; particle
+    filters keep more than the moments and provide their own pair of methods.
+    """
+
+    state: FilterState
+
+    def checkpoint(self) -> FilterState:
+        """A copy of the full state (the same object :attr:`state` returns)."""
+        return self.state
+
+    def restore(self, checkpoint: FilterState) -> None:
+        """Return to a state taken with :meth:`checkpoint`."""
+        self.state = checkpoint
+
+
+class PointFilter(MomentCheckpoint):
     """The parallel point filter (thesis Algorithm 6) with ``A = I`` and caller-supplied displacements.
 
     Args:
@@ -267,6 +286,16 @@ class PointFilter:
         return self._to_api(self._p, 2)
 
     # ------------------------------------------------------------------------------- recursion
+    def inflate_position(self, variance: float) -> None:
+        """Adds ``variance·I`` (m²) to the position covariance, e.g. over a velocity gap."""
+        v = as_positive(variance, 'variance', allow_zero=True)
+        if not self.batch_shape:
+            self._s5[2] += v
+            self._s5[4] += v
+        else:
+            self._p[0, 0] += v
+            self._p[1, 1] += v
+
     def predict(self, displacement: object, dt: float) -> None:
         """Time update: ``m += displacement``, ``P += Q·dt`` (``A = I``).
 
