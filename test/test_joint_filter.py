@@ -77,7 +77,7 @@ def test_cross_covariance_improves_on_the_thesis_filter_at_high_process_noise() 
 
 def test_bad_input_is_named() -> None:
     f = JointPointFilter(BASIS, np.full(11, 5.0), 3.0 * np.eye(11), [0, 0], 0.01, 0.01, 0.01)
-    with pytest.raises(ValidationError, match='depth: expected finite'):
+    with pytest.raises(ValidationError, match='depth: expected a finite value'):
         f.step([0.0, 0.0], 0.1, np.nan)
     with pytest.raises(ValidationError, match='dt: expected a finite non-negative'):
         f.step([0.0, 0.0], -1.0, 1.0)

@@ -20,20 +20,29 @@ marginal ``N(m, P)``, ignoring the dependence of θ and x in the second moments;
 ``Cov`` keep only the first-order Stein terms in ``Pxθ``. Because the truncated ``Var(y)`` can
 fall below what any consistent joint Gaussian allows, it is floored at the projection bound
 ``s ≥ cᵀZ⁻¹c + σv²`` (the variance of y is at least that of its best linear predictor from z plus
-the independent noise), which keeps Z positive definite. An optional innovation gate rejects
-outliers.
+the independent noise), which keeps Z positive definite. No solve is needed: with
+``v = [g; μφ]`` the cross-covariance is ``c = Z v``, so ``cᵀZ⁻¹c = vᵀZv`` and, since
+``vᵀZv = gᵀPg + 2 μφᵀPxθᵀg + μφᵀΣθμφ``, the floor amounts to::
+
+    s = vᵀZv + max(tr(Σφ(Σθ + θ̂θ̂ᵀ)) − gᵀPg, 0) + σv²
+
+i.e. the exact DBS variance of the relief term never counts for less than its linearization.
+An optional innovation gate rejects outliers.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import math
+
 import numpy as np
 
 from wiener_mapping.basis import FourierBasis
 from wiener_mapping.dbs import pair_kernel
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.point_filter import FilterState, MomentCheckpoint, UpdateInfo
+from wiener_mapping.point_filter import (FilterState, MomentCheckpoint, UpdateInfo,
+                                         depth_and_variance, displacement2, step_length)
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 
 
@@ -86,6 +95,8 @@ class JointPointFilter(MomentCheckpoint):
         except ValueError:
             msg = f'batch_shape: priors cannot be broadcast to batch shape {bs}'
             raise ValidationError(msg) from None
+        self._v = np.zeros(2 + k)       # [g; μφ] of the unbatched update (μφ₀ = 1)
+        self._v[2] = 1.0
         self.steps = 0
         self.time = 0.0
 
@@ -159,6 +170,15 @@ class JointPointFilter(MomentCheckpoint):
 
     def predict(self, displacement: object, dt: float) -> None:
         """Time update: ``m += displacement``, ``P += Q·dt``; θ, Σθ and Pxθ are unchanged."""
+        if not self.batch_shape:
+            dx, dy = displacement2(displacement)
+            dt = step_length(dt)
+            self._z[0] += dx
+            self._z[1] += dy
+            if dt > 0.0:
+                self._Z[:2, :2] += self.process_noise * dt
+            self.time += dt
+            return
         d = np.asarray(displacement, dtype=float)
         if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
             msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
@@ -180,9 +200,12 @@ class JointPointFilter(MomentCheckpoint):
 
     def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
         """Joint measurement update with depth y (metres) and σv² (default: the filter's)."""
+        if not self.batch_shape:
+            return self._update_single(*depth_and_variance(depth, variance,
+                                                           self.measurement_variance))
         y = np.asarray(depth, dtype=float)
         if y.shape not in ((), self.batch_shape) or not np.all(np.isfinite(y)):
-            msg = f'depth: expected finite values of shape {self.batch_shape or "()"}, got {y.shape}'
+            msg = f'depth: expected finite values of shape {self.batch_shape}, got {y.shape}'
             raise ValidationError(msg)
         r = self.measurement_variance if variance is None else np.asarray(variance, dtype=float)
         if np.any(~np.isfinite(r)) or np.any(r <= 0):
@@ -190,7 +213,7 @@ class JointPointFilter(MomentCheckpoint):
             raise ValidationError(msg)
         z, Z, n = self._z, self._Z, self._k - 1
         m, theta = z[..., :2], z[..., 2:]
-        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+        P, pxt = Z[..., :2, :2], Z[..., :2, 2:]
         lead = P.shape[:-2]
         a = m @ self._f1.T
         G = (P.reshape(*lead, 4) @ self._kernel).reshape(*lead, n, n)
@@ -199,23 +222,19 @@ class JointPointFilter(MomentCheckpoint):
         h = (u[..., :, None] * u[..., None, :] * (np.cosh(G) - 1.0)
              + w[..., :, None] * w[..., None, :] * np.sinh(G))          # Σφ[1:,1:] / 4
         th1 = theta[..., 1:]
-        tr = 4.0 * (np.einsum('...mn,...mn->...', sig[..., 1:, 1:], h)
-                    + np.einsum('...m,...mn,...n->...', th1, h, th1))
-        mu = np.concatenate([np.ones((*lead, 1)), 2.0 * u], axis=-1)
-        cjac = -2.0 * w[..., :, None] * self._f1                        # C[1:], (..., N, 2)
-        g = np.einsum('...n,...ni->...i', th1, cjac)                    # Cᵀθ̂
-        pxt_mu = np.einsum('...in,...n->...i', pxt, mu)                 # Pxθ μφ
-        ey = np.einsum('...k,...k->...', theta, mu) + np.einsum('...ni,...in->...', cjac, pxt[..., :, 1:])
-        c = np.concatenate([np.einsum('...ij,...j->...i', P, g) + pxt_mu,
-                            np.einsum('...in,...i->...n', pxt, g) + np.einsum('...kl,...l->...k', sig, mu)],
-                           axis=-1)
-        s = (np.einsum('...k,...kl,...l->...', mu, sig, mu) + tr
-             + 2.0 * np.einsum('...i,...i->...', pxt_mu, g) + r)
-        # projection bound: Var(y) ≥ cᵀZ⁻¹c + σv² keeps Z - ccᵀ/s positive definite
-        # (a relative jitter keeps the solve defined when part of the state is known exactly)
-        jitter = 1e-12 * np.max(np.diagonal(Z, axis1=-2, axis2=-1), axis=-1) + 1e-300
-        zc = np.linalg.solve(Z + jitter[..., None, None] * np.eye(self._k + 2), c[..., :, None])[..., 0]
-        s = np.maximum(s, np.einsum('...i,...i->...', c, zc) + r)
+        # tr(Σφ(Σθ + θ̂θ̂ᵀ)) over the non-constant terms (the constant φ₀ = 1 has no variance)
+        tr = 4.0 * np.einsum('...mn,...mn->...', Z[..., 3:, 3:] + th1[..., :, None] * th1[..., None, :], h)
+        v = np.empty((*lead, self._k + 2))
+        v[..., :2] = -2.0 * np.einsum('...n,...ni->...i', th1 * w, self._f1)   # g = Cᵀθ̂
+        v[..., 2] = 1.0
+        v[..., 3:] = 2.0 * u                                                    # μφ
+        g = v[..., :2]
+        c = np.einsum('...ij,...j->...i', Z, v)                                 # Cov(z, y)
+        q = np.einsum('...i,...i->...', v, c)
+        gpg = np.einsum('...i,...ij,...j->...', g, P, g)
+        ey = (np.einsum('...k,...k->...', theta, v[..., 2:])
+              - 2.0 * np.einsum('...n,...in,ni->...', w, pxt[..., :, 1:], self._f1))
+        s = q + np.maximum(tr - gpg, 0.0) + r
         e = y - ey
         if self.gate is not None:
             ok = np.abs(e) <= self.gate * np.sqrt(s)
@@ -226,6 +245,34 @@ class JointPointFilter(MomentCheckpoint):
         cs = c * np.sqrt(ginv)[..., None]            # (c√g)(c√g)ᵀ is exactly symmetric
         Z -= cs[..., :, None] * cs[..., None, :]
         self.steps += 1
-        if not self.batch_shape:
-            return UpdateInfo(float(e), float(s), bool(ok))
+        return UpdateInfo(e, s, ok)
+
+    def _update_single(self, y: float, r: float) -> UpdateInfo:
+        # The batched update written for one run: the same algebra in few numpy calls.
+        z, Z, f1 = self._z, self._Z, self._f1
+        n = self._k - 1
+        th1 = z[3:]
+        P = Z[:2, :2]
+        a = f1 @ z[:2]
+        G = (P.reshape(4) @ self._kernel).reshape(n, n)
+        e_ = np.exp(-0.5 * G.diagonal())
+        u, w = e_ * np.cos(a), e_ * np.sin(a)
+        h = np.outer(u, u) * (np.cosh(G) - 1.0) + np.outer(w, w) * np.sinh(G)
+        tr = 4.0 * float(np.vdot(Z[3:, 3:] + np.outer(th1, th1), h))
+        v = self._v
+        v[:2] = -2.0 * ((th1 * w) @ f1)
+        v[3:] = 2.0 * u
+        g = v[:2]
+        c = Z @ v
+        q = float(v @ c)
+        gpg = float(g @ P @ g)
+        ey = float(z[2:] @ v[2:]) - 2.0 * float(w @ (f1[:, 0] * Z[0, 3:] + f1[:, 1] * Z[1, 3:]))
+        s = q + max(tr - gpg, 0.0) + r
+        e = y - ey
+        ok = self.gate is None or abs(e) <= self.gate * math.sqrt(s)
+        if ok:
+            z += c * (e / s)
+            cs = c / math.sqrt(s)
+            Z -= np.outer(cs, cs)
+        self.steps += 1
         return UpdateInfo(e, s, ok)

@@ -418,6 +418,8 @@ class MapperStats:
         refine_running: whether a refinement is in progress.
         epoch: number of resets so far (identifies the current estimate's history).
         last_stamp_ns: last accepted stamp per stream (None before the first).
+        filter_seconds: wall time spent in the filter's time and measurement updates (s), for
+            the cost per update of the chosen ``filter``.
     """
 
     received: dict[str, int]
@@ -438,6 +440,7 @@ class MapperStats:
     refine_running: bool
     epoch: int
     last_stamp_ns: dict[str, int | None]
+    filter_seconds: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -623,6 +626,7 @@ class OnlineMapper:
         self._rejected = [dict.fromkeys(VELOCITY_REJECTIONS, 0),
                           dict.fromkeys(DEPTH_REJECTIONS, 0)]
         self._updates = 0
+        self._filter_seconds = 0.0
         self._accepted = 0
         self._outliers = 0
         self._run_outliers = 0
@@ -734,7 +738,8 @@ class OnlineMapper:
                 position_cov_trace=float(np.trace(st.position_cov)),
                 record_samples=len(self._samples), refine_running=self._refine_running,
                 epoch=self._epoch,
-                last_stamp_ns=dict(zip(STREAMS, self._last_stamp)))
+                last_stamp_ns=dict(zip(STREAMS, self._last_stamp)),
+                filter_seconds=self._filter_seconds)
 
     @property
     def epoch(self) -> int:
@@ -996,6 +1001,7 @@ class OnlineMapper:
             self._event('velocity_gap', f'no velocity for {gap:.3f} s before the pair at {t1} ns '
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
+        t_filter = time.perf_counter()
         filt.predict(disp, dt)
         if extra_var > 0.0:
             filt.inflate_position(extra_var)
@@ -1013,6 +1019,7 @@ class OnlineMapper:
             status = 'numerical'
             self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '
                         'estimate; it was undone (only the time update applied)')
+        self._filter_seconds += time.perf_counter() - t_filter
         dt_eff = dt + (extra_var / self._q_iso if self._q_iso > 0.0 else 0.0)
         self._pending_disp = self._pending_disp + disp
         self._pending_dt += dt_eff

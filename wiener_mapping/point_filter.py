@@ -108,7 +108,7 @@ class UpdateInfo(NamedTuple):
         return self.innovation / np.sqrt(self.innovation_var)
 
 
-def _displacement2(displacement: object) -> tuple[float, float]:
+def displacement2(displacement: object) -> tuple[float, float]:
     """A finite planar displacement as two floats (metres)."""
     try:
         if type(displacement) is np.ndarray and displacement.shape == (2,):
@@ -126,7 +126,28 @@ def _displacement2(displacement: object) -> tuple[float, float]:
     return float(dx), float(dy)
 
 
-def _step_length(dt: object) -> float:
+def depth_and_variance(depth: object, variance: object | None,
+                       default_variance: float) -> tuple[float, float]:
+    """A finite depth (m) and a finite positive σv² (m², ``default_variance`` when None) as floats.
+
+    The scalar checks of the unbatched filters' hot paths (no array round trips).
+    """
+    try:
+        y = float(depth)  # type: ignore[arg-type]
+        r = default_variance if variance is None else float(variance)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        msg = f'depth: expected finite values of shape (), got {np.shape(depth)}'
+        raise ValidationError(msg) from None
+    if not math.isfinite(y):
+        msg = f'depth: expected a finite value, got {y}'
+        raise ValidationError(msg)
+    if not (r > 0.0 and math.isfinite(r)):
+        msg = f'variance: measurement variance must be finite and positive, got {r}'
+        raise ValidationError(msg)
+    return y, r
+
+
+def step_length(dt: object) -> float:
     """A finite non-negative step length in seconds."""
     try:
         value = float(dt)  # type: ignore[arg-type]
@@ -304,8 +325,8 @@ class PointFilter(MomentCheckpoint):
             dt: step length in seconds (≥ 0).
         """
         if not self.batch_shape:
-            dx, dy = _displacement2(displacement)
-            dt = _step_length(dt)
+            dx, dy = displacement2(displacement)
+            dt = step_length(dt)
             s5 = self._s5
             s5[0] += dx
             s5[1] += dy
@@ -320,7 +341,7 @@ class PointFilter(MomentCheckpoint):
         if d.shape[-1:] != (2,) or not np.all(np.isfinite(d)):
             msg = f'displacement: expected finite values of shape (..., 2), got {d.shape}'
             raise ValidationError(msg)
-        dt = _step_length(dt)
+        dt = step_length(dt)
         d = np.broadcast_to(d, (*self.batch_shape, 2)).reshape(self._size, 2).T
         self._m += d
         if dt > 0.0:
@@ -333,7 +354,8 @@ class PointFilter(MomentCheckpoint):
         Returns the innovation and its variance; with a gate, gated-out runs keep their estimate.
         """
         if not self.batch_shape:
-            return self._update_single(*self._depth_and_variance(depth, variance))
+            return self._update_single(*depth_and_variance(depth, variance,
+                                                           self.measurement_variance))
         y = np.asarray(depth, dtype=float)
         if y.shape not in ((), self.batch_shape) or not np.all(np.isfinite(y)):
             msg = f'depth: expected finite values of shape {self.batch_shape}, got {y.shape}'
@@ -348,21 +370,6 @@ class PointFilter(MomentCheckpoint):
         info = self._update_batch(y, r)
         return UpdateInfo(*(np.reshape(x, self.batch_shape) for x in info))
 
-    def _depth_and_variance(self, depth: object, variance: object | None) -> tuple[float, float]:
-        # Scalar checks for the unbatched hot path (math on floats, no array round trips).
-        try:
-            y = float(depth)  # type: ignore[arg-type]
-            r = self.measurement_variance if variance is None else float(variance)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            msg = f'depth: expected finite values of shape (), got {np.shape(depth)}'
-            raise ValidationError(msg) from None
-        if not math.isfinite(y):
-            msg = f'depth: expected a finite value, got {y}'
-            raise ValidationError(msg)
-        if not (r > 0.0 and math.isfinite(r)):
-            msg = f'variance: measurement variance must be finite and positive, got {r}'
-            raise ValidationError(msg)
-        return y, r
 
     def step(self, displacement: object, dt: float, depth: object,
              variance: object | None = None) -> UpdateInfo:
@@ -371,9 +378,9 @@ class PointFilter(MomentCheckpoint):
             self.predict(displacement, dt)
             return self.update(depth, variance)
         # Unbatched hot path: the same checks, then the fused time and measurement update.
-        dx, dy = _displacement2(displacement)
-        dt = _step_length(dt)
-        y, r = self._depth_and_variance(depth, variance)
+        dx, dy = displacement2(displacement)
+        dt = step_length(dt)
+        y, r = depth_and_variance(depth, variance, self.measurement_variance)
         self.time += dt
         return self._update_single(y, r, dx, dy, dt)
 

@@ -249,7 +249,8 @@ class EstimatorNode(Node):
         Status ``<node>: estimate`` keys: ``updates``, ``accepted``, ``update_rate_hz``,
         ``outliers``, ``consecutive_outliers``, ``numerical``, ``velocity_gaps``, ``resets``, ``last_reset``,
         ``normalized_innovation_rms``, ``theta_cov_trace`` (m²), ``position_cov_trace`` (m²),
-        ``callback_latency_mean_ms``, ``callback_latency_max_ms`` (since the previous message),
+        ``filter_update_mean_us`` (filter cost per update), ``callback_latency_mean_ms``,
+        ``callback_latency_max_ms`` (since the previous message),
         ``refine_samples``, ``refine_running``, ``internal_errors``.
 
         Status ``<node>: inputs`` keys: ``received.<stream>``, ``rejected.<stream>.<reason>``,
@@ -272,6 +273,7 @@ class EstimatorNode(Node):
             'last_reset': st.last_reset_reason or 'none',
             'normalized_innovation_rms': st.innovation_rms,
             'theta_cov_trace': st.theta_cov_trace, 'position_cov_trace': st.position_cov_trace,
+            'filter_update_mean_us': 1e6 * st.filter_seconds / st.updates if st.updates else 0.0,
             'callback_latency_mean_ms': float(lat.mean()) if lat.size else 0.0,
             'callback_latency_max_ms': float(lat.max()) if lat.size else 0.0,
             'refine_samples': st.record_samples, 'refine_running': st.refine_running,
