@@ -209,6 +209,8 @@ def method_settings(study: str, method: str, a: argparse.Namespace) -> dict[str,
         base.update(history=a.history)
     elif method == 'joint':
         base.update(gate=a.joint_gate, history=a.history)
+        if a.joint_saturation > 0:
+            base.update(saturation=a.joint_saturation)
     elif method == 'bpfkf':
         base.update(n_particles=a.bpfkf_particles, h_weights='predicted', history=a.history)
     else:
@@ -311,9 +313,10 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
     rec = d.record(*pairs[0], trajectory=states[pairs[0][0]])    # displacements, dts (shared)
     disp, dts = rec.displacements, rec.dts.tolist()
     cls = PointFilter if task.method == 'point' else JointPointFilter
-    gate = s.get('gate') if task.method == 'joint' else None
+    extra = ({'gate': s.get('gate'), 'saturation': s.get('saturation')}
+             if task.method == 'joint' else {})
     f = cls(d.basis, d.prior.mean, d.prior.cov, d.x0_mean, d.step_cov, d.process_noise_density,
-            d.sigma_v2, batch_shape=(b,), gate=gate)
+            d.sigma_v2, batch_shape=(b,), **extra)
     grid = history_grid(d.n_steps, int(s.get('history', 0)))
     hist = np.empty((grid.size, b))
     g = 0
@@ -459,6 +462,8 @@ def settings_label(study: str, method: str, s: dict[str, Any]) -> str:
         parts.append(f'N_f={s["n_particles"]}')
     elif method == 'joint' and s.get('gate') is not None:
         parts.append(f'gate={s["gate"]:g}σ')
+        if s.get('saturation') is not None:
+            parts.append(f'saturation={s["saturation"]:g}σ')
     if s.get('seed', 0) != 0:
         parts.append(f'seed={s["seed"]}')
     return ', '.join(parts)
@@ -806,6 +811,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help='dual BPF-KF N_f')
             s.add_argument('--joint-gate', type=float, default=4.0,
                            help='joint filter: innovation gate in standard deviations')
+            s.add_argument('--joint-saturation', type=float, default=3.0,
+                           help='joint filter: innovation saturation in standard deviations '
+                           '(0: none, gated updates are skipped)')
     s = sub.add_parser('summary', help='tables and figures from the JSONL results',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)

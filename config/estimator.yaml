@@ -101,6 +101,11 @@ estimator_node:
     # typically because the node joined mid-survey and initial_position is wrong: the prior
     # applies to the FIRST pair the node receives.
     innovation_gate: 4.0
+    # joint filter only: an innovation beyond this many standard deviations is applied with
+    # its variance raised so that it acts like one of this size (0 disables). Pairs beyond the
+    # gate are then still counted as outliers, but applied saturated rather than skipped, so
+    # a drifted estimate keeps being pulled back instead of being starved by its own gate.
+    innovation_saturation: 3.0
     # How the displacement between two pairs is integrated from all velocity samples:
     # zero_order_hold (each sample holds until the next: the model of SPEC 1 and of the
     # simulator) or trapezoid (linear interpolation; better for a smooth real DVL stream).

@@ -27,7 +27,14 @@ the independent noise), which keeps Z positive definite. No solve is needed: wit
     s = vᵀZv + max(tr(Σφ(Σθ + θ̂θ̂ᵀ)) − gᵀPg, 0) + σv²
 
 i.e. the exact DBS variance of the relief term never counts for less than its linearization.
-An optional innovation gate rejects outliers.
+
+Outliers: an optional innovation gate skips updates with ``|e| > gate·√s``; an optional
+saturation ``c`` instead applies every update with ``s' = max(s, (e/c)²)``, so an implausible
+innovation moves the estimate as much as one of ``c`` standard deviations would (a
+redescending robust update: the correction ``c e/s'`` falls as ``1/e`` beyond ``c√s``). A hard
+gate starves a filter whose estimate has drifted, because every innovation it then sees is
+large; saturation keeps pulling it back while a gross outlier still barely moves it
+(docs/robustness.md).
 """
 
 from __future__ import annotations
@@ -59,12 +66,16 @@ class JointPointFilter(MomentCheckpoint):
         measurement_variance: default σv² in m².
         batch_shape: leading batch shape.
         gate: optional innovation gate in standard deviations.
+        saturation: optional innovation saturation ``c`` in standard deviations: an update whose
+            normalized innovation exceeds ``c`` is applied with its variance raised to ``(e/c)²``,
+            i.e. as if the innovation were ``c`` standard deviations. With a gate, gated updates are
+            then applied saturated instead of skipped (``accepted`` still reports the gate).
     """
 
     def __init__(self, basis: FourierBasis, theta_mean: object, theta_cov: object,
                  x0_mean: object, x0_cov: object, process_noise: object,
                  measurement_variance: float, *, batch_shape: tuple[int, ...] = (),
-                 gate: float | None = None) -> None:
+                 gate: float | None = None, saturation: float | None = None) -> None:
         self.basis = basis
         k = basis.size
         self._k = k
@@ -85,6 +96,7 @@ class JointPointFilter(MomentCheckpoint):
         self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
         self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
         self.gate = None if gate is None else as_positive(gate, 'gate')
+        self.saturation = None if saturation is None else as_positive(saturation, 'saturation')
         try:
             self._z = np.empty((*bs, 2 + k))
             self._z[..., :2] = mx
@@ -240,7 +252,10 @@ class JointPointFilter(MomentCheckpoint):
             ok = np.abs(e) <= self.gate * np.sqrt(s)
         else:
             ok = np.ones(np.shape(s), dtype=bool)
-        ginv = np.where(ok, 1.0 / s, 0.0)
+        if self.saturation is not None:
+            ginv = 1.0 / np.maximum(s, (e / self.saturation) ** 2)
+        else:
+            ginv = np.where(ok, 1.0 / s, 0.0)
         z += c * (ginv * e)[..., None]
         cs = c * np.sqrt(ginv)[..., None]            # (c√g)(c√g)ᵀ is exactly symmetric
         Z -= cs[..., :, None] * cs[..., None, :]
@@ -270,9 +285,13 @@ class JointPointFilter(MomentCheckpoint):
         s = q + max(tr - gpg, 0.0) + r
         e = y - ey
         ok = self.gate is None or abs(e) <= self.gate * math.sqrt(s)
-        if ok:
-            z += c * (e / s)
-            cs = c / math.sqrt(s)
+        if self.saturation is not None:
+            s_used = max(s, (e / self.saturation) ** 2)
+        else:
+            s_used = s if ok else 0.0
+        if s_used:
+            z += c * (e / s_used)
+            cs = c / math.sqrt(s_used)
             Z -= np.outer(cs, cs)
         self.steps += 1
         return UpdateInfo(e, s, ok)

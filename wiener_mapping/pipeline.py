@@ -222,6 +222,11 @@ class MapperConfig:
             ``'rbpf'`` filter's contaminated likelihood.
         rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables).
+        innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
+            update is applied with its variance raised so that it acts like one of this many
+            standard deviations (0 disables). With it, pairs beyond ``innovation_gate`` are
+            still counted as outliers but applied saturated instead of skipped
+            (:mod:`wiener_mapping.joint_filter`).
         velocity_integration: ``'zero_order_hold'`` or ``'trapezoid'`` (module docstring).
         max_velocity_gap: longest tolerated interval without velocity samples, seconds.
         velocity_gap_variance: velocity error variance assumed over a gap, m²/s².
@@ -254,6 +259,7 @@ class MapperConfig:
     rbpf_outlier_probability: float = 0.01
     rbpf_seed: int = 0
     innovation_gate: float = 4.0
+    innovation_saturation: float = 3.0
     velocity_integration: str = 'zero_order_hold'
     max_velocity_gap: float = 0.5
     velocity_gap_variance: float = 0.25
@@ -313,7 +319,7 @@ class MapperConfig:
         set_(self, 'initial_covariance_matrix',
              _covariance2('initial_covariance', self.initial_covariance))
         for name in ('sync_slop', 'velocity_min_period', 'depth_min_period',
-                     'velocity_gap_variance', 'innovation_gate'):
+                     'velocity_gap_variance', 'innovation_gate', 'innovation_saturation'):
             _positive(name, getattr(self, name), allow_zero=True)
         for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon'):
             _positive(name, getattr(self, name))
@@ -857,8 +863,10 @@ class OnlineMapper:
             return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
                                           outlier_probability=cfg.rbpf_outlier_probability,
                                           seed=cfg.rbpf_seed, gate=gate)
-        cls = JointPointFilter if cfg.filter == 'joint' else PointFilter
-        return cls(*args, gate=gate)
+        if cfg.filter == 'joint':
+            sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
+            return JointPointFilter(*args, gate=gate, saturation=sat)
+        return PointFilter(*args, gate=gate)
 
     def _event(self, kind: str, message: str, once_key: tuple[str, str] | None = None) -> None:
         if once_key is not None:

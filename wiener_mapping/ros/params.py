@@ -88,6 +88,8 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
     'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the innovation (0 disables)',
                                  0.0, 1e6),
+    'innovation_saturation': ParamSpec(3.0, 'sigma', 'joint filter: innovations beyond this are '
+                                       'applied as if this large (0 disables)', 0.0, 1e6),
     'velocity_integration': ParamSpec('zero_order_hold', '', 'velocity integration rule',
                                       choices=INTEGRATION_RULES),
     'max_velocity_gap': ParamSpec(0.5, 's', 'longest tolerated velocity gap', 1e-6, 1e6),
