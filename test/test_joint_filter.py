@@ -83,3 +83,44 @@ def test_bad_input_is_named() -> None:
         f.step([0.0, 0.0], -1.0, 1.0)
     with pytest.raises(ValidationError, match='theta_cov: covariance is not positive definite'):
         JointPointFilter(BASIS, np.full(11, 5.0), -np.eye(11), [0, 0], 0.01, 0.01, 0.01)
+
+
+@pytest.mark.parametrize('batched', [False, True])
+def test_saturation_is_the_update_with_variance_raised_to_e_over_c_squared(batched: bool) -> None:
+    # Saturation c applies z += c e/s', Z -= c cᵀ/s' with s' = max(s, (e/c)²), where the plain
+    # (ungated) update is z += c e/s, Z -= c cᵀ/s from the same prior.
+    bs = (1,) if batched else ()
+
+    def make(gate: float | None, saturation: float | None) -> JointPointFilter:
+        f = JointPointFilter(BASIS, np.full(11, 5.0), 0.5 * np.eye(11), [0.3, -0.2], 0.04,
+                             0.01, 0.01, batch_shape=bs, gate=gate, saturation=saturation)
+        f.predict(np.zeros(bs + (2,)), 0.5)
+        return f
+
+    def z_of(f: JointPointFilter) -> np.ndarray:
+        return np.concatenate([f.position, f.theta], axis=-1).ravel()
+
+    probe = make(None, None)
+    z0, Z0 = z_of(probe), probe.joint_cov.reshape(13, 13).copy()
+    info = probe.update(np.zeros(bs))
+    y_hat = -float(np.ravel(info.innovation)[0])                # E[y] of this prior
+    s0 = float(np.ravel(info.innovation_var)[0])
+    c = 3.0
+    for offset_sd in (1.0, 2.9, 3.5, 50.0):
+        e = offset_sd * np.sqrt(s0)
+        plain, sat = make(None, None), make(4.0, c)
+        plain.update(np.full(bs, y_hat + e))
+        sat_info = sat.update(np.full(bs, y_hat + e))
+        assert bool(np.ravel(sat_info.accepted)[0]) == (offset_sd <= 4.0)   # the gate still reports
+        cvec = (z_of(plain) - z0) * s0 / e                      # Cov(z, y) of the plain update
+        s_used = max(s0, (e / c) ** 2)
+        np.testing.assert_allclose(z_of(sat) - z0, cvec * e / s_used, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(Z0 - sat.joint_cov.reshape(13, 13), np.outer(cvec, cvec) / s_used,
+                                   rtol=1e-8, atol=1e-15)
+        assert np.all(np.linalg.eigvalsh(sat.joint_cov.reshape(13, 13)) > 0)
+
+
+def test_saturation_is_validated() -> None:
+    with pytest.raises(ValidationError, match='saturation'):
+        JointPointFilter(BASIS, np.full(11, 5.0), np.eye(11), [0, 0], 0.01, 0.01, 0.01,
+                         saturation=-1.0)
