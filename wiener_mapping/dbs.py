@@ -41,6 +41,28 @@ def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ch, sh
 
 
+def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(u, w, H)`` of the non-constant features at ``x ~ N(m, P)`` without overflow (SPEC §2).
+
+    ``a = F m`` ``(..., N)``, ``G = F P Fᵀ`` ``(..., N, N)``; ``u = e^{-G_mm/2} cos a``,
+    ``w = e^{-G_mm/2} sin a`` (so ``E φ = [1, 2u]``) and ``H = Σφ[1:, 1:] / 4 =
+    uuᵀ∘(cosh G - 1) + wwᵀ∘sinh G``. The factors are combined in the exponent,
+    ``e^{-(G_mm+G_nn)/2 ± G_mn}`` with ``|G_mn| ≤ (G_mm+G_nn)/2``, so a position covariance of
+    thousands of m² (no fix yet) gives the finite limit (features uncorrelated with the
+    position, ``Var φ_n → 2``) instead of ``0·∞``.
+    """
+    g = np.diagonal(G, axis1=-2, axis2=-1)
+    half = np.exp(-0.5 * g)
+    ca, sa = np.cos(a), np.sin(a)
+    u, w = half * ca, half * sa
+    ex = -0.5 * (g[..., :, None] + g[..., None, :])
+    ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
+    cc = ca[..., :, None] * ca[..., None, :]
+    ss = sa[..., :, None] * sa[..., None, :]
+    h = cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
+    return u, w, h
+
+
 def pair_kernel(f1: np.ndarray) -> np.ndarray:
     """``(4, N·N)`` matrix mapping a flattened 2×2 covariance to ``G = F P Fᵀ`` (flattened)."""
     return np.einsum('mi,nj->ijmn', f1, f1).reshape(4, -1)

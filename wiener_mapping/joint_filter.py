@@ -46,7 +46,7 @@ import math
 import numpy as np
 
 from wiener_mapping.basis import FourierBasis
-from wiener_mapping.dbs import pair_kernel
+from wiener_mapping.dbs import pair_kernel, relief_moments
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.point_filter import (FilterState, MomentCheckpoint, UpdateInfo,
                                          depth_and_variance, displacement2, step_length)
@@ -229,10 +229,7 @@ class JointPointFilter(MomentCheckpoint):
         lead = P.shape[:-2]
         a = m @ self._f1.T
         G = (P.reshape(*lead, 4) @ self._kernel).reshape(*lead, n, n)
-        e_ = np.exp(-0.5 * np.diagonal(G, axis1=-2, axis2=-1))
-        u, w = e_ * np.cos(a), e_ * np.sin(a)
-        h = (u[..., :, None] * u[..., None, :] * (np.cosh(G) - 1.0)
-             + w[..., :, None] * w[..., None, :] * np.sinh(G))          # Σφ[1:,1:] / 4
+        u, w, h = relief_moments(a, G)
         th1 = theta[..., 1:]
         # tr(Σφ(Σθ + θ̂θ̂ᵀ)) over the non-constant terms (the constant φ₀ = 1 has no variance)
         tr = 4.0 * np.einsum('...mn,...mn->...', Z[..., 3:, 3:] + th1[..., :, None] * th1[..., None, :], h)
@@ -270,9 +267,7 @@ class JointPointFilter(MomentCheckpoint):
         P = Z[:2, :2]
         a = f1 @ z[:2]
         G = (P.reshape(4) @ self._kernel).reshape(n, n)
-        e_ = np.exp(-0.5 * G.diagonal())
-        u, w = e_ * np.cos(a), e_ * np.sin(a)
-        h = np.outer(u, u) * (np.cosh(G) - 1.0) + np.outer(w, w) * np.sinh(G)
+        u, w, h = relief_moments(a, G)
         tr = 4.0 * float(np.vdot(Z[3:, 3:] + np.outer(th1, th1), h))
         v = self._v
         v[:2] = -2.0 * ((th1 * w) @ f1)
