@@ -33,6 +33,7 @@ import numpy as np
 
 from wiener_mapping.basis import FourierBasis
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.pipeline import FILTERS
 
 SIM_MODULE = 'wiener_mapping_sim.sim_node'
 ESTIMATOR_MODULE = 'wiener_mapping.ros.estimator_node'
@@ -328,7 +329,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument('--trajectory', default='lawnmower', choices=['lawnmower', 'multisine', 'random_walk'])
     p.add_argument('--sonar-rate', type=float, default=10.0, help='sonar rate in Hz (default 10)')
     p.add_argument('--seed', type=int, default=0, help='simulator seed (default 0)')
-    p.add_argument('--filter', choices=['thesis', 'joint'],
+    p.add_argument('--filter', choices=FILTERS,
                    help='online filter of the estimator (default: as in its parameters file)')
     p.add_argument('--sim-params', help='sim_node parameters file (default config/sim.yaml)')
     p.add_argument('--estimator-params', help='estimator_node parameters file (default config/estimator.yaml)')
