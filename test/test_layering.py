@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 CORE = ['wiener_mapping.basis', 'wiener_mapping.dbs', 'wiener_mapping.point_filter',
+        'wiener_mapping.rbpf',
         'wiener_mapping.dual_estimator', 'wiener_mapping.record', 'wiener_mapping.synchronizer',
         'wiener_mapping.joint_filter', 'wiener_mapping.metrics', 'wiener_mapping.baselines',
         'wiener_mapping.pipeline',

@@ -221,7 +221,8 @@ class MapperConfig:
         rbpf_outlier_probability: prior probability that a depth is an outlier in the
             ``'rbpf'`` filter's contaminated likelihood.
         rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
-        innovation_gate: outlier gate in standard deviations of the innovation (0 disables).
+        innovation_gate: outlier gate in standard deviations of the innovation (0 disables);
+            not used by ``'rbpf'``, whose likelihood models outliers.
         innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
             update is applied with its variance raised so that it acts like one of this many
             standard deviations (0 disables). With it, pairs beyond ``innovation_gate`` are
@@ -860,9 +861,11 @@ class OnlineMapper:
                 cfg.initial_covariance_matrix, cfg.process_noise_matrix, cfg.measurement_variance)
         if cfg.filter == 'rbpf':
             from wiener_mapping.rbpf import RaoBlackwellizedFilter  # noqa: PLC0415
+            # no gate: the particle filter's contaminated likelihood is its outlier model, and a
+            # gate on its predictive mixture starves a cloud that has spread out
             return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
                                           outlier_probability=cfg.rbpf_outlier_probability,
-                                          seed=cfg.rbpf_seed, gate=gate)
+                                          seed=cfg.rbpf_seed)
         if cfg.filter == 'joint':
             sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
             return JointPointFilter(*args, gate=gate, saturation=sat)
