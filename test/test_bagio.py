@@ -322,3 +322,70 @@ def test_writer_rejects_unknown_topic_and_type(tmp_path):
             w.add_topic('/x', TWIST)
         w.write_raw('/x', T0, bagio.serialize(_messages()[1][2], RANGE))
     assert read_messages(tmp_path / 'w', {'/x': RANGE})[0].msg.header.frame_id == 'altimeter'
+
+
+def test_writer_writes_the_bytes_of_rosbags_own_writer(tmp_path, monkeypatch):
+    # BagWriter packs each message record in one call instead of rosbags' BytesIO per record;
+    # the files must stay identical, over several chunks (rosbags closes one past 1 MiB)
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    rng = np.random.default_rng(11)
+    msgs = _messages()
+    payloads = [(T0 + int(t), bytes(rng.integers(0, 256, size=int(n), dtype=np.uint8)))
+                for t, n in zip(rng.integers(0, 10**12, size=400),
+                                rng.integers(1, 20_000, size=400))]
+
+    def write(folder: Path) -> bytes:
+        _write(folder / 'sample', msgs)
+        with BagWriter(folder / 'more') as w:
+            w.add_topic('/raw', GRID, QOS['/map/grid'])
+            w.add_topic('/auv/pose', POSE)
+            for i, (t, raw) in enumerate(payloads):
+                w.write_raw('/raw' if i % 3 else '/auv/pose', t, raw)
+        return b''.join((folder / name).read_bytes() for name in (
+            'sample/sample.mcap', 'sample/metadata.yaml', 'more/more.mcap', 'more/metadata.yaml'))
+
+    ours = write(tmp_path / 'ours')
+    monkeypatch.delattr(bagio._CrcMcapWriter, 'write')
+    monkeypatch.setattr(bagio._Writer, 'write', Writer.write)
+    assert bagio._CrcMcapWriter.write is McapWriter.write
+    assert write(tmp_path / 'rosbags') == ours
+
+
+@pytest.mark.parametrize('shuffled', [False, True])
+def test_reader_yields_what_rosbags_reader_yields(tmp_path, shuffled):
+    # bagio reads indexed MCAP chunks itself (faster); order, filter and data must be rosbags'
+    # own, also when the chunks overlap in time (a writer that got its messages out of order)
+    from rosbags.rosbag2 import Reader
+
+    rng = np.random.default_rng(13)
+    n = 3000
+    stamps = T0 + (np.arange(n) // 2) * 1_000_000       # pairs of equal log times
+    if shuffled:
+        stamps = rng.permutation(stamps)
+    with BagWriter(tmp_path / 'b') as w:
+        for topic in ('/a', '/b', '/c'):
+            w.add_topic(topic, GRID)
+        for i, t in enumerate(stamps.tolist()):
+            w.write_raw(('/a', '/b', '/c')[i % 3], t,
+                        bytes(rng.integers(0, 256, size=int(rng.integers(1, 2000)),
+                                           dtype=np.uint8)))
+    with open_bag(tmp_path / 'b') as bag:
+        chunks = bag._reader.storage.storages[0].chunks
+        assert len(chunks) > 3
+        # in order, the chunks follow each other in time; shuffled, they overlap
+        assert shuffled != all(a.message_end_time <= b.message_start_time
+                               for a, b in zip(chunks, chunks[1:]))
+        for topics, offset in ((None, 0), (['/a', '/c'], 0), (['/b'], 1_234_567_891)):
+            ours = [(m.topic, m.timestamp_ns, m.raw)
+                    for m in bag.messages(topics, start_offset_ns=offset)]
+            theirs_reader = Reader(tmp_path / 'b')
+            theirs_reader.open()
+            try:
+                conns = [c for c in theirs_reader.connections if topics is None or c.topic in topics]
+                start = bag.start_ns + offset if offset else None
+                theirs = [(c.topic, t, raw) for c, t, raw in theirs_reader.messages(conns, start)]
+            finally:
+                theirs_reader.close()
+            assert ours == theirs and len(ours) > 100

@@ -29,6 +29,7 @@ for recorded bags is the receive time at the recorder (see ``docs/bags.md``).
 
 from __future__ import annotations
 
+import heapq
 import shutil
 import struct
 import zlib
@@ -47,8 +48,10 @@ from rosbags.interfaces import (
     QosReliability,
     QosTime,
 )
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.rosbag2.storage_mcap import McapWriter
+from rosbags.rosbag2 import (CompressionMode, Reader, ReaderError, StoragePlugin, Writer,
+                             WriterError)
+from rosbags.rosbag2.reader import DirectoryReader
+from rosbags.rosbag2.storage_mcap import McapReader, McapWriter, decompress
 from rosbags.typesys import Stores, get_typestore
 
 from wiener_mapping.errors import WienerMappingError
@@ -309,6 +312,101 @@ def _qos_tuple(conn: Connection) -> tuple[Qos, ...]:
     return tuple(ext.offered_qos_profiles) if isinstance(ext, ConnectionExtRosbag2) else ()
 
 
+#: MCAP record head (opcode, length) and message record head (channel, sequence, log time,
+#: publish time).
+_RECORD_HEAD = struct.Struct('<BQ')
+_MESSAGE_FIELDS = struct.Struct('<HIQQ')
+_OP_MESSAGE = 0x05
+
+
+def _chunk_messages(storage: McapReader, chunk: Any, channels: Mapping[int, Connection],
+                    start: int, stop: int) -> list[tuple[int, int, Connection, bytes]]:
+    """One chunk's messages as rosbags' ``msgsrc`` yields them, parsed in place.
+
+    rosbags reads every record through ``BytesIO`` objects; this reads the same fields with
+    ``struct.unpack_from`` on the chunk. Same checks (CRC and size, by rosbags' ``decompress``),
+    same filter, same order: sorted by log time, stable.
+    """
+    bio = storage.bio
+    assert bio is not None
+    bio.seek(chunk.chunk_start_offset + 9 + 24)
+    head = bio.read(4)
+    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+    data = bio.read(chunk.compressed_size)
+    if len(head) != 4 or len(data) != chunk.compressed_size:
+        msg = f'Truncated chunk at offset {chunk.chunk_start_offset}.'
+        raise ReaderError(msg)
+    raw = decompress(data, chunk.compression, chunk.uncompressed_size,
+                     struct.unpack('<I', head)[0])
+    out = []
+    pos, end = 0, len(raw)
+    record, fields = _RECORD_HEAD.unpack_from, _MESSAGE_FIELDS.unpack_from
+    while pos < end:
+        op_, size = record(raw, pos)
+        body = pos + 9
+        pos = body + size
+        if pos > end:
+            msg = f'Truncated record in the chunk at offset {chunk.chunk_start_offset}.'
+            raise ReaderError(msg)
+        if op_ == _OP_MESSAGE:
+            channel_id, _, log_time, _ = fields(raw, body)
+            if start <= log_time < stop and channel_id in channels:
+                out.append((log_time, chunk.chunk_start_offset, channels[channel_id],
+                            raw[body + 22:pos]))
+    out.sort(key=_log_time)
+    return out
+
+
+def _log_time(message: tuple[int, int, Connection, bytes]) -> int:
+    return message[0]
+
+
+class _McapReader(McapReader):
+    """rosbags' MCAP storage reader with a faster indexed :meth:`messages` (same results)."""
+
+    def messages(self, connections: Iterable[Connection], start: int | None = None,
+                 stop: int | None = None) -> Iterator[tuple[Connection, int, bytes]]:
+        if not self.chunks:
+            yield from super().messages(list(connections), start, stop)
+            return
+        channels = {conn.id: conn for conn in connections}
+        chunks = [x for x in self.chunks
+                  if (start is None or start < x.message_end_time + 1)
+                  and (stop is None or x.message_start_time < stop)
+                  and any(x.channel_count.get(cid, 0) for cid in channels)]
+        sources = [(x, x.message_start_time if start is None else start,
+                    x.message_end_time + 1 if stop is None else stop) for x in chunks]
+        # rosbags merges the chunks' messages by (log time, chunk offset), reading each chunk
+        # when the merge reaches its first log time. Chunks that follow each other in time
+        # (what a recorder writes) merge to their concatenation, which needs no heap.
+        sources.sort(key=lambda src: (src[0].message_start_time, src[0].chunk_start_offset))
+        ordered = all((a.message_end_time, a.chunk_start_offset)
+                      < (b.message_start_time, b.chunk_start_offset)
+                      for (a, _, _), (b, _, _) in zip(sources, sources[1:]))
+        if ordered:
+            for chunk, t0, t1 in sources:
+                for timestamp, _, conn, data in _chunk_messages(self, chunk, channels, t0, t1):
+                    yield conn, timestamp, data
+            return
+        merged = heapq.merge(*(self._lazy(chunk, channels, t0, t1) for chunk, t0, t1 in sources))
+        for timestamp, offset, conn, data in merged:
+            if offset >= 0:
+                yield conn, timestamp, data
+
+    def _lazy(self, chunk: Any, channels: Mapping[int, Connection], start: int,
+              stop: int) -> Iterator[tuple[int, int, Any, Any]]:
+        yield chunk.message_start_time, -1, None, None   # the chunk is read when merged
+        yield from _chunk_messages(self, chunk, channels, start, stop)
+
+
+class _DirectoryReader(DirectoryReader):
+    STORAGE_PLUGINS = {**DirectoryReader.STORAGE_PLUGINS, 'mcap': _McapReader}
+
+
+class _Reader(Reader):
+    STORAGE_PLUGINS = {**Reader.STORAGE_PLUGINS, 'dir': _DirectoryReader, '.mcap': _McapReader}
+
+
 class Bag:
     """An open bag. Get one from :func:`open_bag`; use it as a context manager or :meth:`close`.
 
@@ -502,7 +600,7 @@ def open_bag(path: str | PathLike[str], *,
     for f in mcaps:
         _check_mcap_file(f, given)
     try:
-        reader = Reader(target)
+        reader = _Reader(target)
         reader.open()
     except BagError:
         raise
@@ -579,9 +677,52 @@ class _CrcMcapWriter(McapWriter):
         self.bio.write(struct.pack('<I', crc))
         self.bio.seek(end)
 
+    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
+        # rosbags' McapWriter.write, byte for byte, with the record header packed in one call
+        # (rosbags builds each record in a BytesIO of its own: most of the cost per message)
+        if timestamp < self.message_start_time:
+            self.message_start_time = timestamp
+        if timestamp > self.message_end_time:
+            self.message_end_time = timestamp
+        self.channel_stats[connection.id] += 1
+        chunk = self.chunk
+        if timestamp < chunk.message_start_time:
+            chunk.message_start_time = timestamp
+        if timestamp > chunk.message_end_time:
+            chunk.message_end_time = timestamp
+        bio = chunk.bio
+        chunk.msgs[connection.id].append((timestamp, bio.tell()))
+        bio.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_HEAD.size - 9 + len(data),
+                                     connection.id, 0, timestamp, timestamp))
+        bio.write(data)
+        if bio.tell() > _CHUNK_BYTES:
+            self.close_chunk()
+
+
+#: MCAP message record: opcode, record length, then channel id, sequence, log and publish time.
+_MESSAGE_HEAD = struct.Struct('<BQHIQQ')
+_OP_MESSAGE = 0x05
+#: rosbags closes a chunk once it holds more than this many bytes.
+_CHUNK_BYTES = 2**20
+
 
 class _Writer(Writer):
     STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: _CrcMcapWriter}
+
+    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
+        # rosbags' Writer.write without its linear search of the connection list; BagWriter
+        # writes only uncompressed bags, through connections this writer made
+        storage = self.storage
+        if (storage is None or connection.owner is not self
+                or self.compression_mode != CompressionMode.NONE):
+            super().write(connection, timestamp, data)
+            return
+        storage.write(connection, timestamp, data)
+        self.counts[connection.id] += 1
+        if timestamp < self.min_timestamp:
+            self.min_timestamp = timestamp
+        if timestamp > self.max_timestamp:
+            self.max_timestamp = timestamp
 
 
 def _is_bag_folder(path: Path) -> bool:
