@@ -13,12 +13,19 @@ Conventions (FIELD-NOTES B, D.5 item 12):
   in the ``poseN_config`` of this input instead of relying on the variance.
 * Map point clouds use ``z = -depth``: the sonar measures depth positive down, the map frame has
   z up (ENU), and ``z = 0`` is the plane of the sonar (the vehicle's survey plane).
+
+The helpers build rclpy messages. The two that run once per estimator update,
+:func:`pose_with_covariance` and :func:`multiarray`, also come as :func:`bag_pose_with_covariance`
+and :func:`bag_multiarray`, which build the same messages as rosbags dataclasses for writing
+bags (``wiener-mapping map``): same fields, same values, from the same layout code, without
+rclpy's per-field setters (a third of the cost), and serialized by rosbags.
 """
 
 from __future__ import annotations
 
 from array import array
 from collections.abc import Mapping, Sequence
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -55,13 +62,19 @@ def range_fields(msg: Range) -> tuple[int, float, float, float, float, str]:
             float(msg.min_range), float(msg.max_range), msg.header.frame_id)
 
 
+#: Row-major indices of the 6×6 pose covariance entries that :func:`pose_covariance` fills:
+#: the 2×2 position block, then the diagonal of z, rot X, rot Y, rot Z.
+_POSE_COV_INDEX = np.array([0, 1, 6, 7, 14, 21, 28, 35])
+
+
 def pose_covariance(position_cov: np.ndarray, unobserved_variance: float) -> np.ndarray:
     """The row-major 36-vector of a planar position covariance (see the module docstring)."""
-    cov = np.zeros((6, 6))
-    p = np.asarray(position_cov, dtype=float)
-    cov[:2, :2] = 0.5 * (p + p.T)
-    cov[2, 2] = cov[3, 3] = cov[4, 4] = cov[5, 5] = float(unobserved_variance)
-    return cov.ravel()
+    (pxx, pxy), (pyx, pyy) = np.asarray(position_cov, dtype=float).tolist()
+    off = 0.5 * (pxy + pyx)                  # the symmetrized block 0.5 (P + Pᵀ)
+    u = float(unobserved_variance)
+    cov = np.zeros(36)
+    cov[_POSE_COV_INDEX] = (0.5 * (pxx + pxx), off, off, 0.5 * (pyy + pyy), u, u, u, u)
+    return cov
 
 
 def pose_with_covariance(stamp_ns: int, frame_id: str, position: np.ndarray,
@@ -78,17 +91,27 @@ def pose_with_covariance(stamp_ns: int, frame_id: str, position: np.ndarray,
     return msg
 
 
-def multiarray(data: np.ndarray, labels: Sequence[str]) -> Float64MultiArray:
-    """A row-major ``Float64MultiArray`` whose layout names every dimension."""
+def _array_layout(data: np.ndarray, labels: Sequence[str]) -> tuple[np.ndarray,
+                                                                    list[tuple[str, int, int]]]:
+    """``data`` as float64 and the ``(label, size, stride)`` of each row-major dimension."""
     arr = np.asarray(data, dtype=float)
     if arr.ndim != len(labels):
         msg = f'multiarray: {arr.ndim}-d data needs {arr.ndim} labels, got {len(labels)}'
         raise ValueError(msg)
-    out = Float64MultiArray()
+    dims = []
     stride = arr.size
     for label, size in zip(labels, arr.shape):
-        out.layout.dim.append(MultiArrayDimension(label=label, size=size, stride=stride))
+        dims.append((label, size, stride))
         stride //= max(size, 1)
+    return arr, dims
+
+
+def multiarray(data: np.ndarray, labels: Sequence[str]) -> Float64MultiArray:
+    """A row-major ``Float64MultiArray`` whose layout names every dimension."""
+    arr, dims = _array_layout(data, labels)
+    out = Float64MultiArray()
+    for label, size, stride in dims:
+        out.layout.dim.append(MultiArrayDimension(label=label, size=size, stride=stride))
     # an array('d') is taken as is; a numpy array or list is checked element by element
     out.data = array('d', np.ascontiguousarray(arr).tobytes())
     return out
@@ -99,6 +122,49 @@ def multiarray_to_numpy(msg: Float64MultiArray) -> np.ndarray:
     data = np.asarray(msg.data, dtype=float)
     shape = tuple(int(d.size) for d in msg.layout.dim)
     return data.reshape(shape) if shape else data
+
+
+# ------------------------------------------------------------------ the same, as rosbags messages
+
+
+@lru_cache(maxsize=1)
+def _bag_types() -> dict[str, Any]:
+    from wiener_mapping.bagio import typestore   # noqa: PLC0415  (only bag writers need it)
+
+    return typestore().types
+
+
+@lru_cache(maxsize=64)
+def _bag_layout(dims: tuple[tuple[str, int, int], ...]) -> Any:
+    # shared by every message with this layout: rosbags messages are plain data, never mutated
+    t = _bag_types()
+    dim = t['std_msgs/msg/MultiArrayDimension']
+    return t['std_msgs/msg/MultiArrayLayout'](
+        dim=[dim(label=label, size=size, stride=stride) for label, size, stride in dims],
+        data_offset=0)
+
+
+def bag_pose_with_covariance(stamp_ns: int, frame_id: str, position: np.ndarray,
+                             position_cov: np.ndarray, unobserved_variance: float) -> Any:
+    """:func:`pose_with_covariance` as a rosbags message (same type, same field values)."""
+    t = _bag_types()
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    x, y = np.asarray(position, dtype=float).tolist()
+    return t['geometry_msgs/msg/PoseWithCovarianceStamped'](
+        header=t['std_msgs/msg/Header'](
+            stamp=t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec), frame_id=frame_id),
+        pose=t['geometry_msgs/msg/PoseWithCovariance'](
+            pose=t['geometry_msgs/msg/Pose'](
+                position=t['geometry_msgs/msg/Point'](x=x, y=y, z=0.0),
+                orientation=t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)),
+            covariance=pose_covariance(position_cov, unobserved_variance)))
+
+
+def bag_multiarray(data: np.ndarray, labels: Sequence[str]) -> Any:
+    """:func:`multiarray` as a rosbags ``std_msgs/msg/Float64MultiArray`` (data copied)."""
+    arr, dims = _array_layout(data, labels)
+    return _bag_types()['std_msgs/msg/Float64MultiArray'](
+        layout=_bag_layout(tuple(dims)), data=arr.flatten())
 
 
 def path_msg(stamps_ns: np.ndarray, positions: np.ndarray, frame_id: str,

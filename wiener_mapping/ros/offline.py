@@ -91,6 +91,7 @@ VELOCITY_TYPE: Final = 'geometry_msgs/msg/TwistStamped'
 DEPTH_TYPE: Final = 'sensor_msgs/msg/Range'
 ARRAY_TYPE: Final = 'std_msgs/msg/Float64MultiArray'
 POSE_TYPE: Final = 'geometry_msgs/msg/PoseStamped'
+POSE_COV_TYPE: Final = 'geometry_msgs/msg/PoseWithCovarianceStamped'
 
 #: Ground-truth topics of ``sim_node`` that the products use when a bag has them.
 GROUND_TRUTH_TOPICS: Final[dict[str, str]] = {
@@ -128,6 +129,12 @@ _PROGRESS_CHUNK = 4096
 
 #: Updates per batch handed to the products writer (about 0.6 MB with K = 11).
 _BATCH = 512
+
+#: Items the mapping process may queue for the products process (about 20 MB of updates).
+_SEND_QUEUE = 32
+
+#: Tells the sending thread of :class:`_ProductsProcess` to end.
+_STOP: Final = object()
 
 #: Ground-truth poses the products process decodes per idle moment.
 _TRUTH_CHUNK = 256
@@ -399,29 +406,29 @@ class _Track:
 class _Batch:
     """Updates packed into arrays: what crosses to the products writer, in one piece."""
 
-    def __init__(self, k: int, size: int = _BATCH) -> None:
-        self.n = 0
-        self.stamps = np.empty(size, dtype=np.int64)
-        self.theta = np.empty((size, k))
-        self.theta_cov = np.empty((size, k, k))
-        self.position = np.empty((size, 2))
-        self.position_cov = np.empty((size, 2, 2))
+    def __init__(self, size: int = _BATCH) -> None:
+        self._size = size
+        self._stamps: list[int] = []
+        self._rows: tuple[list[np.ndarray], ...] = ([], [], [], [])
+
+    @property
+    def n(self) -> int:
+        return len(self._stamps)
 
     def add(self, u: EstimateUpdate) -> bool:
-        """Append one update; True when the batch is full."""
-        i = self.n
-        self.stamps[i] = u.stamp_ns
-        self.theta[i] = u.theta
-        self.theta_cov[i] = u.theta_cov
-        self.position[i] = u.position
-        self.position_cov[i] = u.position_cov
-        self.n = i + 1
-        return self.n == self.stamps.shape[0]
+        """Append one update (its arrays are copies already); True when the batch is full."""
+        self._stamps.append(u.stamp_ns)
+        theta, theta_cov, position, position_cov = self._rows
+        theta.append(u.theta)
+        theta_cov.append(u.theta_cov)
+        position.append(u.position)
+        position_cov.append(u.position_cov)
+        return len(self._stamps) == self._size
 
     def arrays(self) -> tuple[np.ndarray, ...]:
-        n = self.n
-        return (self.stamps[:n], self.theta[:n], self.theta_cov[:n], self.position[:n],
-                self.position_cov[:n])
+        """``(stamps (n,), theta (n, K), theta_cov (n, K, K), position (n, 2), position_cov
+        (n, 2, 2))``."""
+        return (np.array(self._stamps, dtype=np.int64), *(np.array(r) for r in self._rows))
 
 
 @dataclass(frozen=True)
@@ -483,14 +490,17 @@ class _Products:
 
     # -- estimates/ -----------------------------------------------------------------------
 
-    def _write(self, topic: str, stamp_ns: int, msg: Any) -> None:
+    def _topic(self, topic: str, msgtype: str) -> None:
         if topic not in self._added:
-            cls = type(msg)
-            msgtype = f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
             qos = _LATCHED_QOS if OUTPUT_TOPICS[topic] else _STREAM_QOS
             self._writer.add_topic(topic, msgtype, qos=qos)
             self._added.add(topic)
             self.counts[topic] = 0
+
+    def _write(self, topic: str, stamp_ns: int, msg: Any) -> None:
+        """One rclpy message, built by the node's helper, serialized by rclpy."""
+        cls = type(msg)
+        self._topic(topic, f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}')
         self._writer.write_raw(topic, stamp_ns, serialize_message(msg))
         self.counts[topic] += 1
 
@@ -499,14 +509,24 @@ class _Products:
         self._write(TOPIC_BASIS, stamp_ns, conv.multiarray(frequencies, ('term', 'axis')))
 
     def updates(self, batch: tuple[np.ndarray, ...]) -> None:
-        """What the node publishes for each update (``EstimatorNode._emit``)."""
+        """What the node publishes for each update (``EstimatorNode._emit``).
+
+        The messages are the node's, built as rosbags dataclasses by the helpers' ``bag_``
+        twins and serialized by rosbags: a third of the cost of rclpy messages.
+        """
         stamps, theta, theta_cov, position, position_cov = batch
-        frame, unobserved, write = self._frame, self._unobserved, self._write
+        for topic, msgtype in ((TOPIC_POSE, POSE_COV_TYPE), (TOPIC_THETA, ARRAY_TYPE),
+                               (TOPIC_THETA_COV, ARRAY_TYPE)):
+            self._topic(topic, msgtype)
+        frame, unobserved, write = self._frame, self._unobserved, self._writer.write
+        pose, array = conv.bag_pose_with_covariance, conv.bag_multiarray
         for i, stamp in enumerate(stamps.tolist()):
-            write(TOPIC_POSE, stamp, conv.pose_with_covariance(
-                stamp, frame, position[i], position_cov[i], unobserved))
-            write(TOPIC_THETA, stamp, conv.multiarray(theta[i], ('coefficient',)))
-            write(TOPIC_THETA_COV, stamp, conv.multiarray(theta_cov[i], ('row', 'col')))
+            write(TOPIC_POSE, stamp, pose(stamp, frame, position[i], position_cov[i], unobserved))
+            write(TOPIC_THETA, stamp, array(theta[i], ('coefficient',)))
+            write(TOPIC_THETA_COV, stamp, array(theta_cov[i], ('row', 'col')))
+        n = len(stamps)
+        for topic in (TOPIC_POSE, TOPIC_THETA, TOPIC_THETA_COV):
+            self.counts[topic] += n
         self._parts.append((stamps, theta, position, np.trace(theta_cov, axis1=1, axis2=2),
                             position_cov[:, 0, 0] + position_cov[:, 1, 1]))
 
@@ -610,10 +630,16 @@ def _products_worker(fd: int) -> int:
     products: _Products | None = None
     try:
         products = _Products(conn.recv())
+        idle_work = True
         while True:
-            # Ground truth is read whenever no update is waiting, so it costs no wall time.
-            if products.truth_pending and not conn.poll():
-                products.read_truth(_TRUTH_CHUNK)
+            # Ground truth is read, and matplotlib imported for the report, whenever no update
+            # is waiting, so that they cost no wall time.
+            if idle_work and not conn.poll():
+                if products.truth_pending:
+                    products.read_truth(_TRUTH_CHUNK)
+                else:
+                    _import_report_modules()
+                    idle_work = False
                 continue
             kind, payload = conn.recv()
             if kind == 'updates':
@@ -642,12 +668,17 @@ class _ProductsProcess:
     """:class:`_Products` in a second process, fed through a socket (same interface).
 
     The process is a fresh interpreter started with ``subprocess`` (not ``multiprocessing``,
-    whose spawn re-runs the caller's main script) and connected by a socket pair.
+    whose spawn re-runs the caller's main script) and connected by a socket pair. A thread
+    sends what the mapping process hands over, in order, so that mapping never waits for the
+    socket: the products process needs about half a second to start, during which several
+    megabytes of updates (far more than the socket buffers) pile up.
     """
 
     def __init__(self, spec: _ProductSpec) -> None:
+        import queue
         import socket
         import subprocess
+        import threading
         from multiprocessing.connection import Connection
 
         ours, theirs = socket.socketpair()
@@ -660,9 +691,32 @@ class _ProductsProcess:
             theirs.close()
         self._conn = Connection(ours.detach())
         self.truth_pending = False
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=_SEND_QUEUE)
+        self._send_error: BaseException | None = None
+        self._discard = False
+        self._sender = threading.Thread(target=self._send_loop, name='products-sender',
+                                        daemon=True)
+        self._sender.start()
         self._send(spec)
 
+    def _send_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is _STOP:
+                    return
+                if self._send_error is None and not self._discard:
+                    self._conn.send(item)
+            except BaseException as exc:  # noqa: BLE001 - raised by the next _send or wait
+                self._send_error = exc
+            finally:
+                self._queue.task_done()
+
     def _failure(self) -> WienerMappingError:
+        err = self._send_error
+        if err is not None and not isinstance(err, (OSError, EOFError)):
+            msg = f'cannot send the updates to the products writer process: {_oneline(err)}'
+            return OfflineError(msg)
         try:
             if self._conn.poll(5.0):
                 kind, payload = self._conn.recv()
@@ -680,10 +734,9 @@ class _ProductsProcess:
         return OfflineError(msg)
 
     def _send(self, item: Any) -> None:
-        try:
-            self._conn.send(item)
-        except (BrokenPipeError, ConnectionResetError, EOFError):
-            raise self._failure() from None
+        if self._send_error is not None:
+            raise self._failure()
+        self._queue.put(item)
 
     def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
         self._send(('basis', (stamp_ns, np.asarray(frequencies))))
@@ -704,6 +757,9 @@ class _ProductsProcess:
 
     def wait(self) -> dict[str, Any]:
         """The process's reply to :meth:`start_finish` (after it has written everything)."""
+        self._queue.join()      # everything handed over has been sent, the final results too
+        if self._send_error is not None:
+            raise self._failure()
         try:
             kind, payload = self._conn.recv()
         except (EOFError, OSError):
@@ -718,6 +774,9 @@ class _ProductsProcess:
         """Stop the process if it still runs (after an error) and release the socket."""
         import subprocess
 
+        self._discard = True   # after an error, what is still queued is not sent
+        self._queue.put(_STOP)
+        self._sender.join(10.0)
         self._conn.close()   # a running process sees EOF and ends
         try:
             self._proc.wait(10.0)
@@ -795,6 +854,15 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
 
 
 # ------------------------------------------------------------------------------ report.png
+
+
+def _import_report_modules() -> None:
+    """Import what :func:`write_report` needs (about 0.3 s), if matplotlib is installed."""
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401, PLC0415
+        import matplotlib.figure  # noqa: F401, PLC0415
+    except ImportError:
+        pass
 
 
 def _decimate(n: int) -> slice:
@@ -910,8 +978,7 @@ def _feed(bag: Any, topics: list[str], velocity_topic: str, depth_topic: str,
           progress: _Progress) -> _Fed:
     """Feed the bag's messages to the mapper in log-time order; hand every update on."""
     fed = _Fed()
-    k = mapper.basis.size
-    batch = _Batch(k)
+    batch = _Batch()
     shown = 0
     # Decoded with bagio and converted by the node's helpers, which accept rosbags messages
     # (same field names): the mapper sees the values the node sees (float32 fields included).
@@ -936,7 +1003,7 @@ def _feed(bag: Any, topics: list[str], velocity_topic: str, depth_topic: str,
             fed.updates += 1
             if batch.add(u):
                 products.updates(batch.arrays())
-                batch = _Batch(k)
+                batch = _Batch()
         if i - shown >= _PROGRESS_CHUNK:
             progress.advance(i - shown)
             shown = i
