@@ -564,31 +564,37 @@ class RefineJob:
 def _healthy(state: FilterState) -> bool:
     """Finite estimate and symmetric positive-definite covariances.
 
-    Runs after every update, so the usual case is kept cheap: a finite sum implies finite
-    entries, an exactly symmetric matrix skips the tolerance test, positive definiteness of Σθ
-    is LAPACK's Cholesky factorization (``potrf``, the routine behind ``np.linalg.cholesky``)
-    called without numpy's per-call overhead, and the 2×2 position covariance is checked in
-    closed form (the same two pivots a Cholesky factorization tests).
+    Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
+    implies finite entries, an exactly symmetric matrix skips the tolerance test, positive
+    definiteness of Σθ is LAPACK's Cholesky factorization (``potrf``, the routine behind
+    ``np.linalg.cholesky``) called without numpy's per-call overhead, and the 2×2 position
+    state is checked on Python floats in closed form (the same two pivots a Cholesky
+    factorization tests).
     """
     cov = state.theta_cov
-    # A NaN or inf entry makes the sum non-finite; only an overflowing sum of finite entries
+    theta = state.theta
+    # A NaN or inf entry makes the sum (θ·θ) non-finite; only an overflow of finite entries
     # needs the element-wise test.
     if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
         return False
-    if not (cov == cov.T).all():
+    if not math.isfinite(float(theta.dot(theta))) and not np.isfinite(theta).all():
+        return False
+    # Entries are finite here, so equal bytes mean an exactly symmetric matrix (bytes differ
+    # only for ±0.0, which the tolerance test then accepts).
+    if cov.tobytes() != cov.T.tobytes():
         scale = float(np.abs(cov).max())
         if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False
     if _potrf(cov, lower=1, clean=0)[1] != 0:
         return False
     (pxx, pxy), (pyx, pyy) = state.position_cov.tolist()
-    if not all(math.isfinite(v) for v in (pxx, pxy, pyx, pyy)):
+    x, y = state.position.tolist()
+    if not (math.isfinite(pxx) and math.isfinite(pxy) and math.isfinite(pyx)
+            and math.isfinite(pyy) and math.isfinite(x) and math.isfinite(y)):
         return False
     if abs(pxy - pyx) > 1e-9 * max(abs(pxx), abs(pxy), abs(pyx), abs(pyy)):
         return False
-    if not (pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0):
-        return False
-    return bool(np.isfinite(state.theta).all() and np.isfinite(state.position).all())
+    return pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0
 
 
 def _frame_matches(expected: str, frame_id: str) -> bool:
@@ -888,7 +894,7 @@ class OnlineMapper:
         if stamp <= 0:
             return 'zero_stamp'
         expected = self.config.velocity_frame if stream == _VEL else self.config.depth_frame
-        if not _frame_matches(expected, frame_id):
+        if frame_id != expected and not _frame_matches(expected, frame_id):
             return 'wrong_frame'
         last = self._last_stamp[stream]
         if last is not None and stamp < last - self._jump_ns:
@@ -946,13 +952,53 @@ class OnlineMapper:
         The rule is ``velocity_integration`` (module docstring). Returns the displacement (m)
         and the longest interval without samples (s).
         """
-        buf = [s for s in self._velocity if s[0] <= cap]
         span = (t1 - t0) / NS_PER_S
+        if self.config.velocity_integration == 'trapezoid':
+            return self._integrate_trapezoid(t0, span, cap)
+        # Zero-order hold: each sample holds until the next (the first one also before it).
+        # One pass over the buffer, which is strictly increasing in stamp (backward and
+        # duplicate stamps are rejected) and usually holds a handful of samples: plain Python
+        # beats numpy here. Times are seconds relative to t0 from integer ns, which keeps µs
+        # precision at epoch-sized stamps.
+        vx = vy = math.nan
+        held = False            # a sample holds the velocity (vx, vy) from knot on
+        edge = 0.0              # last sample at or before t0 (else t0), then the last inner one
+        knot = 0.0
+        dx = dy = 0.0
+        gap = -math.inf         # longest interval between edges: lo, inner samples, hi
+        hi = span               # first sample at or after t1 (else t1)
+        for stamp, svx, svy in self._velocity:
+            if stamp > cap:
+                break
+            t = (stamp - t0) / NS_PER_S
+            if t <= 0.0:
+                edge, vx, vy, held = t, svx, svy, True
+                continue
+            if not held:        # no sample before t0: the first one holds from t0 on
+                vx, vy, held = svx, svy, True
+            if t >= span:
+                hi = t
+                break
+            if t - edge > gap:
+                gap = t - edge
+            edge = t
+            h = t - knot
+            dx += h * vx
+            dy += h * vy
+            knot = t
+            vx, vy = svx, svy
+        if not held:
+            return np.zeros(2), span
+        if hi - edge > gap:
+            gap = hi - edge
+        h = span - knot
+        return np.array([dx + h * vx, dy + h * vy]), gap
+
+    def _integrate_trapezoid(self, t0: int, span: float, cap: int) -> tuple[np.ndarray, float]:
+        """:meth:`_integrate` with the ``'trapezoid'`` rule (``span`` = ``t1 - t0`` in s)."""
+        buf = [s for s in self._velocity if s[0] <= cap]
         if not buf:
             return np.zeros(2), span
-        # Seconds relative to t0 from integer ns: keeps µs precision at epoch-sized stamps.
-        # The buffer is strictly increasing in stamp (backward and duplicate stamps are
-        # rejected), and usually holds a handful of samples: plain Python beats numpy here.
         ts = [(s[0] - t0) / NS_PER_S for s in buf]
         first = 0                       # first sample after t0
         while first < len(ts) and ts[first] <= 0.0:
@@ -965,28 +1011,15 @@ class OnlineMapper:
         hi = ts[stop] if stop < len(ts) else span
         edges = [lo, *inner, hi]
         gap = max(b - a for a, b in zip(edges[:-1], edges[1:]))
-        if self.config.velocity_integration == 'trapezoid':
-            arr = np.array(buf, dtype=float)
-            tsa = np.array(ts)
-            knots = np.array([0.0, *inner, span])
-            h = np.diff(knots)
-            vx = np.interp(knots, tsa, arr[:, 1])
-            vy = np.interp(knots, tsa, arr[:, 2])
-            disp = np.array([0.5 * np.dot(vx[:-1] + vx[1:], h),
-                             0.5 * np.dot(vy[:-1] + vy[1:], h)])
-            return disp, gap
-        # Zero-order hold: each sample holds until the next (the first one also before it).
-        _, vx, vy = buf[max(first - 1, 0)]
-        dx = dy = 0.0
-        knot = 0.0
-        for j in range(first, stop):
-            h = ts[j] - knot
-            dx += h * vx
-            dy += h * vy
-            knot = ts[j]
-            _, vx, vy = buf[j]
-        h = span - knot
-        return np.array([dx + h * vx, dy + h * vy]), gap
+        arr = np.array(buf, dtype=float)
+        tsa = np.array(ts)
+        knots = np.array([0.0, *inner, span])
+        h = np.diff(knots)
+        vx = np.interp(knots, tsa, arr[:, 1])
+        vy = np.interp(knots, tsa, arr[:, 2])
+        disp = np.array([0.5 * np.dot(vx[:-1] + vx[1:], h),
+                         0.5 * np.dot(vy[:-1] + vy[1:], h)])
+        return disp, gap
 
     def _trim_velocity(self, t1: int) -> None:
         # Keep the last sample at or before t1: it brackets the start of the next interval.
@@ -1032,25 +1065,27 @@ class OnlineMapper:
                         'estimate; it was undone (only the time update applied)')
         self._filter_seconds += time.perf_counter() - t_filter
         dt_eff = dt + (extra_var / self._q_iso if self._q_iso > 0.0 else 0.0)
-        self._pending_disp = self._pending_disp + disp
         self._pending_dt += dt_eff
         if status == 'accepted':
             self._accepted += 1
             self._run_outliers = 0
-            pd = self._pending_disp
-            self._samples.append(_Sample(t1, (float(pd[0]), float(pd[1])), self._pending_dt,
-                                         y, var, prior))
+            (px, py), (dx, dy) = self._pending_disp.tolist(), disp.tolist()
+            self._samples.append(_Sample(t1, (px + dx, py + dy), self._pending_dt, y, var,
+                                         prior))
             self._pending_disp = np.zeros(2)
             self._pending_dt = 0.0
-        elif status == 'outlier':
-            self._outliers += 1
-            self._run_outliers += 1
+        else:
+            self._pending_disp = self._pending_disp + disp
+            if status == 'outlier':
+                self._outliers += 1
+                self._run_outliers += 1
         self._updates += 1
         e, s = float(info.innovation), float(info.innovation_var)
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
         if math.isfinite(nis):
             self._nis.append(nis)
-        self._path.append((t1, float(after.position[0]), float(after.position[1])))
+        x, y_pos = after.position.tolist()
+        self._path.append((t1, x, y_pos))
         return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
                               disp, dt, gap)

@@ -234,15 +234,21 @@ class ApproximateTimeMatcher:
             ValidationError: (a ValueError) ``stamp_ns`` is not an int or ``input_index`` is out
                 of range.
         """
-        i = self._check_index(input_index)
-        if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
+        # Plain ints skip the full checks (bool and other int subclasses take the long way).
+        if type(input_index) is int and 0 <= input_index < self._n:
+            i = input_index
+        else:
+            i = self._check_index(input_index)
+        if type(stamp_ns) is not int and (isinstance(stamp_ns, bool)
+                                          or not isinstance(stamp_ns, int)):
             msg = f'stamp_ns must be an int (ns), got {type(stamp_ns).__name__} {stamp_ns!r}'
             raise ValidationError(msg)
         try:
             self._add(i, stamp_ns, item)
         finally:
             released, self._released = self._released, []
-        self._flush_drops()
+        if self._dropped:
+            self._flush_drops()
         return released
 
     def record_drop(self, input_index: int, item: Any, reason: str) -> None:
@@ -433,16 +439,18 @@ class ApproximateTimeMatcher:
         self._candidate = [dq[0] for dq in self._deques]
         # Everything the sweep moved over precedes the new candidate and can never be used.
         for k, past in enumerate(self._past):
-            for entry in past:
-                self._drop(k, entry[1], 'unmatched')
-            past.clear()
+            if past:
+                for entry in past:
+                    self._drop(k, entry[1], 'unmatched')
+                past.clear()
 
     def _publish_candidate(self) -> None:
         candidate = self._candidate
         assert candidate is not None  # noqa: S101  (internal invariant)
-        self._released.append(tuple(entry[1] for entry in candidate))
+        self._released.append(tuple([entry[1] for entry in candidate]))
         for k in range(self._n):
-            self._recover(k, len(self._past[k]))
+            if self._past[k]:
+                self._recover(k, len(self._past[k]))
             head = self._deques[k].popleft()
             assert head is candidate[k]  # noqa: S101  (the candidate is always the front)
             self._last_emitted[k] = head[0]
@@ -478,7 +486,11 @@ class ApproximateTimeMatcher:
         self._recount()
 
     def _recount(self) -> None:
-        self._num_non_empty = sum(1 for dq in self._deques if dq)
+        count = 0
+        for dq in self._deques:
+            if dq:
+                count += 1
+        self._num_non_empty = count
 
     # ------------------------------------------------------------------ drop bookkeeping
 
