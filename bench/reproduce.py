@@ -811,7 +811,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help='dual BPF-KF N_f')
             s.add_argument('--joint-gate', type=float, default=4.0,
                            help='joint filter: innovation gate in standard deviations')
-            s.add_argument('--joint-saturation', type=float, default=3.0,
+            s.add_argument('--joint-saturation', type=float, default=2.0,
                            help='joint filter: innovation saturation in standard deviations '
                            '(0: none, gated updates are skipped)')
     s = sub.add_parser('summary', help='tables and figures from the JSONL results',

@@ -11,8 +11,10 @@ track) and feeds it, message by message, through :class:`~wiener_mapping.pipelin
 * seabed relief: ``mild`` (θₙ ∈ [0.2, 0.8] m), ``medium`` ([0.5, 2]) and ``thesis`` ([2, 8]) on
   the thesis frequencies, mean depth 40 m (60 m and 180 m for the larger reliefs so every range
   stays positive), prior box θ₀ ± 5 m and θₙ ∈ relief;
-* methods: ``thesis`` (Algorithm 6), ``joint`` (SPEC §8), ``rbpf`` (Rao-Blackwellized particle
-  filter, 200 particles; ``rbpf500`` with 500).
+* methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (SPEC §8 with the
+  4σ gate), ``joint`` (SPEC §8 with 2σ innovation saturation: the node's default;
+  ``joint_sat3`` with 3σ),
+  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500).
 
 Measured per run (SPEC §7): final ``‖θ − θ̂‖²`` (the thesis's measure); position RMSE over all
 updates with errors folded modulo the seabed's period lattice (10 m × 6 m: a slip by a whole
@@ -66,11 +68,13 @@ RELIEFS = {'mild': (0.2, 0.8), 'medium': (0.5, 2.0), 'thesis': (2.0, 8.0)}
 MEAN_DEPTH = {'mild': 40.0, 'medium': 60.0, 'thesis': 180.0}
 METHODS: dict[str, dict[str, Any]] = {
     'thesis': {'filter': 'thesis'},
-    'joint': {'filter': 'joint'},
+    'joint': {'filter': 'joint', 'innovation_saturation': 2.0},
+    'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0},
+    'joint_gate': {'filter': 'joint', 'innovation_saturation': 0.0},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
 }
-DEFAULT_METHODS = ('thesis', 'joint', 'rbpf')
+DEFAULT_METHODS = ('thesis', 'joint_gate', 'joint', 'rbpf')
 
 #: Survey settings (the simulator's and the mapper's).
 DURATION_S = 600.0

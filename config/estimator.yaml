@@ -84,19 +84,23 @@ estimator_node:
     depth_min_period: 0.05
 
     # ---- filter ------------------------------------------------------------------------------
-    # Online filter: thesis = the parallel point filter exactly as published (thesis Algorithm 6,
-    # SPEC 3); joint = the same affine update of position and seabed that also keeps their
-    # cross-covariance (SPEC 8): on lawnmower surveys it stays consistent where the thesis
-    # filter becomes overconfident (docs/benchmarks.md). Default thesis.
-    filter: thesis
+    # Online filter: joint (default) = the parallel point filter's affine update of position
+    # and seabed that also keeps their cross-covariance (SPEC 8): on lawnmower surveys it
+    # stays consistent where the thesis filter becomes overconfident, and it is the most
+    # accurate method of docs/robustness.md at about 60 us per update. thesis = the parallel
+    # point filter exactly as published (thesis Algorithm 6, SPEC 3), for reproduction.
     # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
-    # filter on theta per particle, a contaminated likelihood for outliers. Its settings:
+    # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
+    # multimodal peer, but it needs far more particles than 200 on lawnmower surveys.
+    filter: joint
+    # rbpf settings:
     rbpf_particles: 200
     rbpf_outlier_probability: 0.01
     rbpf_seed: 0
     # ---- robustness --------------------------------------------------------------------------
-    # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair still moves
-    # the position by its displacement but does not update theta or the position. A long run of
+    # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair counts as
+    # an outlier and is left out of the refine window; the thesis filter skips its update, the
+    # joint filter applies it saturated (innovation_saturation). A long run of
     # gated pairs (consecutive_outliers in /diagnostics) means the estimate is locked out,
     # typically because the node joined mid-survey and initial_position is wrong: the prior
     # applies to the FIRST pair the node receives.
@@ -105,7 +109,7 @@ estimator_node:
     # its variance raised so that it acts like one of this size (0 disables). Pairs beyond the
     # gate are then still counted as outliers, but applied saturated rather than skipped, so
     # a drifted estimate keeps being pulled back instead of being starved by its own gate.
-    innovation_saturation: 3.0
+    innovation_saturation: 2.0
     # How the displacement between two pairs is integrated from all velocity samples:
     # zero_order_hold (each sample holds until the next: the model of SPEC 1 and of the
     # simulator) or trapezoid (linear interpolation; better for a smooth real DVL stream).

@@ -292,16 +292,26 @@ def test_backward_depth_stamp_is_rejected_while_an_unpaired_ping_waits() -> None
     assert same_state(before, mapper.state)
 
 
-def test_outlier_is_gated_counted_and_its_step_carried_into_the_record() -> None:
+@pytest.mark.parametrize('filt', ['thesis', 'joint'])
+def test_outlier_is_gated_counted_and_its_step_carried_into_the_record(filt: str) -> None:
     survey = synthetic_survey(40, seed=5)
-    mapper = OnlineMapper(survey.config)
+    mapper = OnlineMapper(replace(survey.config, filter=filt))
     feed(mapper, survey, stop=30)
     bad = replace(survey, depth=survey.depth + np.where(np.arange(40) == 30, 50.0, 0.0))
-    theta = mapper.state.theta
+    before = mapper.state
     (u,) = feed(mapper, bad, start=30, stop=31)
     assert (u.status, u.accepted) == ('outlier', False)
-    assert abs(u.normalized_innovation) > 4.0
-    np.testing.assert_array_equal(mapper.state.theta, theta)
+    nu = abs(u.normalized_innovation)
+    assert nu > 4.0
+    step = mapper.state.theta - before.theta
+    if filt == 'thesis':
+        np.testing.assert_array_equal(step, 0.0)                   # gated: skipped
+    else:
+        # saturated at c: Δθ_k = Cov(θ_k, y) e / s' with s' = (e/c)², and a PD joint covariance
+        # bounds Cov(θ_k, y)² ≤ Σθ_kk s, so |Δθ_k| ≤ √Σθ_kk · c²/ν: a 50 m outlier barely moves θ
+        c = mapper.config.innovation_saturation
+        assert np.any(step != 0.0)
+        assert np.all(np.abs(step) <= np.sqrt(np.diag(before.theta_cov)) * c * c / nu * (1 + 1e-9))
     assert healthy(mapper.state)
     stats = mapper.stats()
     assert (stats.outliers, stats.consecutive_outliers) == (1, 1)
@@ -371,9 +381,11 @@ def test_small_backward_step_is_stale_not_a_time_jump() -> None:
     assert mapper.stats().rejected['depth']['stale'] == 1
 
 
-def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize('filt_name', ['thesis', 'joint'])
+def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyPatch,
+                                                     filt_name: str) -> None:
     survey = synthetic_survey(40, seed=7)
-    mapper = OnlineMapper(survey.config)
+    mapper = OnlineMapper(replace(survey.config, filter=filt_name))
     feed(mapper, survey, stop=30)
     before = mapper.state
     filt = mapper._filter  # noqa: SLF001  (inject a failure the maths cannot produce)
@@ -381,7 +393,7 @@ def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyP
 
     def corrupt(depth: object, variance: object = None) -> object:
         info = real_update(depth, variance)
-        filt._sig[0, 0] = math.nan  # noqa: SLF001
+        filt.theta_cov[0, 0] = math.nan     # a view into the filter's state
         return info
 
     monkeypatch.setattr(filt, 'update', corrupt)
@@ -400,9 +412,10 @@ def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyP
 # ------------------------------------------------------------------------------ refinement
 
 
-def test_refine_has_lower_theta_error_than_the_filter_on_a_short_record() -> None:
+def test_refine_has_lower_theta_error_than_the_thesis_filter_on_a_short_record() -> None:
+    # (the joint filter, the default, is usually better than a 100-pair refinement)
     survey = synthetic_survey(100, seed=1)
-    mapper = OnlineMapper(survey.config)
+    mapper = OnlineMapper(replace(survey.config, filter='thesis'))
     feed(mapper, survey)
     filter_err = float(np.sum((mapper.state.theta - survey.theta) ** 2))
     result = mapper.refine()

@@ -255,12 +255,12 @@ class MapperConfig:
     depth_min_period: float = 0.05
     velocity_frame: str = ''
     depth_frame: str = ''
-    filter: str = 'thesis'
+    filter: str = 'joint'
     rbpf_particles: int = 200
     rbpf_outlier_probability: float = 0.01
     rbpf_seed: int = 0
     innovation_gate: float = 4.0
-    innovation_saturation: float = 3.0
+    innovation_saturation: float = 2.0
     velocity_integration: str = 'zero_order_hold'
     max_velocity_gap: float = 0.5
     velocity_gap_variance: float = 0.25

@@ -79,8 +79,9 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
                                   0.0, 10.0),
     'velocity_frame': ParamSpec('', '', "expected velocity frame_id ('' accepts any)"),
     'depth_frame': ParamSpec('', '', "expected sonar frame_id ('' accepts any)"),
-    'filter': ParamSpec('thesis', '', 'online filter: thesis (Algorithm 6), joint (keeps the '
-                        'x-theta cross-covariance, SPEC 8) or rbpf (particle filter)',
+    'filter': ParamSpec('joint', '', 'online filter: joint (default; keeps the x-theta '
+                        'cross-covariance, SPEC 8), thesis (Algorithm 6 as published) or rbpf '
+                        '(particle filter)',
                         choices=FILTERS),
     'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000),
     'rbpf_outlier_probability': ParamSpec(0.01, '', 'outlier probability in the rbpf '
@@ -88,7 +89,7 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
     'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the innovation (0 disables)',
                                  0.0, 1e6),
-    'innovation_saturation': ParamSpec(3.0, 'sigma', 'joint filter: innovations beyond this are '
+    'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '
                                        'applied as if this large (0 disables)', 0.0, 1e6),
     'velocity_integration': ParamSpec('zero_order_hold', '', 'velocity integration rule',
                                       choices=INTEGRATION_RULES),
