@@ -4,10 +4,17 @@
 Generates a simulated survey bag with ``--pairs`` depth-velocity pairs (the sim.yaml scenario:
 lawnmower on the survey seabed, 10 Hz velocity and sonar, plus the ground-truth topics) in a
 temporary directory, then times :func:`wiener_mapping.ros.offline.map_bag` on it with
-``config/estimator.yaml``, end to end: bag decode, the estimator pipeline, the estimates bag,
-map.nc, report.png and summary.json. The bag generation is not timed.
+``config/estimator.yaml`` (or ``--params``), end to end: bag decode, the estimator pipeline,
+the estimates bag, map.nc, report.png and summary.json. The bag generation is not timed
+(``--bag`` reuses a bag kept with ``--keep``).
 
-Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--refine] [--keep DIR]``
+Each run reports its wall time and the CPU time (user + system) of the mapping process and of
+the products process (a reaped child, see ``docs/bags.md``); the load average is printed
+before the first and after the last run, since other work on the machine lengthens the wall
+time.
+
+Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--params FILE] [--refine]
+[--keep DIR] [--bag DIR]``
 """
 
 from __future__ import annotations
@@ -31,27 +38,39 @@ SURVEY = {'trajectory': 'lawnmower', 'seabed': 'survey', 'velocity_rate_hz': 10.
           'sonar_rate_hz': 10.0, 'seed': 0}
 
 
+def _cpu(usage: resource.struct_rusage) -> float:
+    return usage.ru_utime + usage.ru_stime
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--pairs', type=int, default=100_000,
                         help='depth-velocity pairs in the bag (default 100000)')
     parser.add_argument('--repeats', type=int, default=1, help='timed runs (default 1)')
+    parser.add_argument('--params', type=Path, default=ROOT / 'config' / 'estimator.yaml',
+                        help='estimator parameters (default config/estimator.yaml)')
     parser.add_argument('--refine', action='store_true', help='also refine (like --refine)')
     parser.add_argument('--keep', type=Path, default=None,
                         help='keep the bag and the last output under this directory')
+    parser.add_argument('--bag', type=Path, default=None,
+                        help='map this bag (e.g. DIR/survey from --keep) instead of a new one')
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix='wm-offline-bench-'))
     try:
-        bag = work / 'survey'
-        t0 = time.perf_counter()
-        # 10 Hz velocity and sonar: one ping per tick, ticks at t = 0 .. (pairs - 1) / 10 s
-        made = write_survey_bag(bag, SURVEY, (args.pairs - 1) / 10.0)
-        print(f'bag: {sum(made.counts.values())} messages ({made.size_bytes / 1e6:.1f} MB), '
-              f'generated in {time.perf_counter() - t0:.1f} s')
-        settings, _ = load_node_settings(ROOT / 'config' / 'estimator.yaml')
-        times: list[float] = []
-        cpu: list[tuple[float, float]] = []
+        if args.bag is not None:
+            bag = args.bag
+        else:
+            bag = work / 'survey'
+            t0 = time.perf_counter()
+            # 10 Hz velocity and sonar: one ping per tick, ticks at t = 0 .. (pairs - 1) / 10 s
+            made = write_survey_bag(bag, SURVEY, (args.pairs - 1) / 10.0)
+            print(f'bag: {sum(made.counts.values())} messages ({made.size_bytes / 1e6:.1f} MB), '
+                  f'generated in {time.perf_counter() - t0:.1f} s')
+        settings, _ = load_node_settings(args.params)
+        print(f'params: {args.params} (filter {settings.mapper.filter}); load average '
+              f'{os.getloadavg()[0]:.1f}')
+        runs: list[tuple[float, float, float]] = []
         summary: dict = {}
         for i in range(args.repeats):
             out = work / f'out{i}'
@@ -60,24 +79,26 @@ def main() -> None:
             t0 = time.perf_counter()
             summary = map_bag(bag, out, config=settings.mapper, refine=args.refine,
                               progress=False, output=OutputSettings.from_node(settings))
-            times.append(time.perf_counter() - t0)
+            wall = time.perf_counter() - t0
             cpu1 = resource.getrusage(resource.RUSAGE_SELF)
             kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            # CPU time of this process and of the products process (a reaped child): on an
-            # otherwise idle 2-core machine the wall time approaches the larger of the two.
-            cpu.append(((cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
-                        (kids1.ru_utime + kids1.ru_stime) - (kids0.ru_utime + kids0.ru_stime)))
+            # the products process is a reaped child: on an otherwise idle 2-core machine the
+            # wall time approaches the larger of the two CPU times plus the report at the end
+            runs.append((wall, _cpu(cpu1) - _cpu(cpu0), _cpu(kids1) - _cpu(kids0)))
+            pairs = summary['samples']
+            print(f'run {i + 1}: {wall:.2f} s wall ({pairs / wall:,.0f} pairs/s); CPU: mapping '
+                  f'process {runs[-1][1]:.2f} s, products process {runs[-1][2]:.2f} s')
             if i + 1 < args.repeats:
                 shutil.rmtree(out)
         pairs = summary['samples']
-        best = min(times)
+        best, main_cpu, worker_cpu = min(runs)
         est = sum(summary['estimates'].values())
-        print(f'map_bag: {pairs} pairs in {best:.2f} s (best of {len(times)}: '
-              f'{", ".join(f"{t:.2f}" for t in times)} s) = {pairs / best:,.0f} pairs/s, '
+        print(f'map_bag: {pairs} pairs in {best:.2f} s (best of {len(runs)}: '
+              f'{", ".join(f"{r[0]:.2f}" for r in runs)} s) = {pairs / best:,.0f} pairs/s, '
               f'{best / pairs * 1e6:.1f} us/pair; {est} estimate messages written')
-        main_cpu, worker_cpu = cpu[times.index(best)]
-        print(f'CPU time: mapping process {main_cpu:.2f} s ({main_cpu / pairs * 1e6:.1f} us/pair), '
-              f'products process {worker_cpu:.2f} s ({worker_cpu / pairs * 1e6:.1f} us/pair)')
+        print(f'CPU time of the best run: mapping process {main_cpu:.2f} s '
+              f'({main_cpu / pairs * 1e6:.1f} us/pair), products process {worker_cpu:.2f} s '
+              f'({worker_cpu / pairs * 1e6:.1f} us/pair)')
         gt = summary.get('ground_truth', {})
         print(f'theta error {gt.get("theta_error")}, final position error '
               f'{gt.get("final_position_error_m")} m')
@@ -85,7 +106,8 @@ def main() -> None:
               f'load average {os.getloadavg()[0]:.1f}, python {platform.python_version()}')
         if args.keep is not None:
             args.keep.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(bag), args.keep / 'survey')
+            if args.bag is None:
+                shutil.move(str(bag), args.keep / 'survey')
             shutil.move(str(work / f'out{args.repeats - 1}'), args.keep / 'out')
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -39,10 +39,12 @@ from rclpy.serialization import serialize_message
 from scipy.io import netcdf_file
 
 from wiener_mapping import cli
-from wiener_mapping.bagio import BagWriter, deserialize, open_bag, read_messages, serialize
+from wiener_mapping.bagio import (BagError, BagWriter, deserialize, open_bag, read_messages,
+                                  serialize)
 from wiener_mapping.basis import FourierBasis
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.ros import conversions as conv
+from wiener_mapping.ros import offline
 from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
 from wiener_mapping.ros.params import PARAMETERS
 from wiener_mapping_sim.make_sample_bags import SAMPLE_BAGS
@@ -281,9 +283,15 @@ def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped:
                                   s['theta_covariance'])
 
 
-def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize('handover', [None, 0, 1000])
+def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 handover: int | None) -> None:
+    # The second process also decodes the input, after the first `handover` messages that the
+    # mapping process reads itself (None: until the second process is up, here the whole bag)
     out, s, _ = mapped['lawnmower_2hz']
     settings, _ = load_node_settings(CONFIG)
+    monkeypatch.setattr(offline, '_HANDOVER_AFTER', handover)
     other = map_bag(BAGS / 'lawnmower_2hz', tmp_path / 'p', config=settings.mapper, refine=True,
                     progress=False, output=OutputSettings.from_node(settings), params_file=CONFIG,
                     parallel=True)
@@ -411,6 +419,18 @@ def test_bad_bag_exits_2_with_one_line_and_leaves_no_output(
     assert len(lines) == 1 and lines[0].startswith('wiener-mapping: error: '), stderr
     assert re.search(BAD_CASES[case], lines[0]), lines[0]
     assert 'Traceback' not in stderr and stdout == ''
+    assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
+
+
+def test_bad_data_read_by_the_second_process_leaves_no_output(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # there the second process decodes the whole input, and meets the corrupted chunk
+    bag = _bad_bag('corrupted', tmp_path)
+    out = tmp_path / 'results' / 'run1'
+    settings, _ = load_node_settings(CONFIG)
+    monkeypatch.setattr(offline, '_HANDOVER_AFTER', 0)
+    with pytest.raises(BagError, match=BAD_CASES['corrupted']):
+        map_bag(bag, out, config=settings.mapper, progress=False, parallel=True)
     assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
 
 

@@ -190,8 +190,13 @@ def serialize(msg: Any, msgtype: str) -> bytes:
         BagError: unknown type, or ``msg`` does not fit ``msgtype``.
     """
     _check_type(msgtype)
+    return bytes(_serialize(msg, msgtype))
+
+
+def _serialize(msg: Any, msgtype: str) -> memoryview:
+    """:func:`serialize` of a known type, as rosbags returns it (no copy)."""
     try:
-        return bytes(typestore().serialize_cdr(msg, msgtype))
+        return typestore().serialize_cdr(msg, msgtype)
     except Exception as exc:  # field type mismatches surface as various builtin errors
         text = f'cannot serialize {type(msg).__name__} as {msgtype}: {_oneline(exc)}'
         raise BagError(text) from None
@@ -753,6 +758,7 @@ class BagWriter:
         self._writer: _Writer | None = None
         self._conns: dict[str, Connection] = {}
         self._types: dict[str, str] = {}
+        self._known: set[str] = set()      # Jazzy types written so far
         self.message_count = 0
         self._check_target()
 
@@ -855,7 +861,10 @@ class BagWriter:
         if msgtype is None:
             text = f'bag {self.path}: topic {topic} was not added (call add_topic first)'
             raise BagError(text)
-        self.write_raw(topic, stamp_ns, serialize(msg, msgtype))
+        if msgtype not in self._known:
+            _check_type(msgtype)
+            self._known.add(msgtype)
+        self.write_raw(topic, stamp_ns, _serialize(msg, msgtype))
 
     def close(self) -> None:
         """Finalize: write the MCAP index and footer and ``metadata.yaml`` (idempotent).

@@ -135,10 +135,11 @@ def _bag_types() -> dict[str, Any]:
 
 
 @lru_cache(maxsize=64)
-def _bag_layout(dims: tuple[tuple[str, int, int], ...]) -> Any:
+def _bag_layout(shape: tuple[int, ...], labels: tuple[str, ...]) -> Any:
     # shared by every message with this layout: rosbags messages are plain data, never mutated
     t = _bag_types()
     dim = t['std_msgs/msg/MultiArrayDimension']
+    _, dims = _array_layout(np.empty(shape), labels)
     return t['std_msgs/msg/MultiArrayLayout'](
         dim=[dim(label=label, size=size, stride=stride) for label, size, stride in dims],
         data_offset=0)
@@ -162,9 +163,9 @@ def bag_pose_with_covariance(stamp_ns: int, frame_id: str, position: np.ndarray,
 
 def bag_multiarray(data: np.ndarray, labels: Sequence[str]) -> Any:
     """:func:`multiarray` as a rosbags ``std_msgs/msg/Float64MultiArray`` (data copied)."""
-    arr, dims = _array_layout(data, labels)
+    arr = np.asarray(data, dtype=float)
     return _bag_types()['std_msgs/msg/Float64MultiArray'](
-        layout=_bag_layout(tuple(dims)), data=arr.flatten())
+        layout=_bag_layout(arr.shape, tuple(labels)), data=arr.flatten())
 
 
 def path_msg(stamps_ns: np.ndarray, positions: np.ndarray, frame_id: str,

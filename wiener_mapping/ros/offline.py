@@ -15,7 +15,9 @@ Products, written into ``out_dir``::
                    and header stamp = the depth stamp), /basis once before the first update,
                    /path and /map once after the last one, and /refined/{theta,
                    theta_covariance,path} with refine=True. Messages are built by the node's
-                   conversion helpers and serialized by rclpy (no rclpy.init, no DDS).
+                   conversion helpers and serialized by rclpy (no rclpy.init, no DDS); the
+                   three per-update ones by the helpers' rosbags twins (``bag_*``: the same
+                   messages) and serialized by rosbags, which costs a third as much.
     summary.json   samples, theta, theta_covariance, final_pose (+ covariance), rejected
                    counts, seconds, the settings used; "refined" with refine=True; ground-truth
                    errors when the bag carries /auv/ground_truth/theta (and .../pose).
@@ -34,11 +36,11 @@ leaves an ``out_dir`` that looks complete. An existing non-empty ``out_dir`` is 
 ``overwrite`` is set, and even then only if it holds a previous ``summary.json`` (so a typo in
 ``--out`` cannot replace an unrelated directory).
 
-Throughput: building and serializing the three messages of every update costs about as much
-as the update itself, so on long bags (:data:`PARALLEL_MIN_DEPTH_MESSAGES`) ``estimates/`` and
-``report.png`` are written by a second, spawned process that receives the updates in batches
-and reads the ground-truth track meanwhile; the mapping process only decodes and estimates.
-Both ways give the same products.
+Throughput: on long bags (:data:`PARALLEL_MIN_DEPTH_MESSAGES`) the work is shared with a
+second, spawned process, which writes ``estimates/`` and ``report.png``, reads the ground-truth
+track, and decodes the input: the mapping process reads the bag itself only until that process
+is up (about half a second), then receives the decoded input in chunks and only estimates; its
+updates go the other way in batches. Both ways give the same products.
 
 Parameters: :func:`load_node_settings` reads the node's ``--params-file`` YAML
 (``config/estimator.yaml``) with the node's parameter names, defaults, types and ranges
@@ -58,7 +60,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -136,8 +138,18 @@ _SEND_QUEUE = 32
 #: Tells the sending thread of :class:`_ProductsProcess` to end.
 _STOP: Final = object()
 
-#: Ground-truth poses the products process decodes per idle moment.
-_TRUTH_CHUNK = 256
+#: Input records per message from the products process to the mapping process (about 100 kB).
+_INPUT_CHUNK = 2048
+
+#: The mapping process checks every this many input messages whether the products process is
+#: up (and can take over reading the bag).
+_POLL_EVERY = 256
+
+#: Tests set this to hand the reading over after exactly this many input messages.
+_HANDOVER_AFTER: int | None = None
+
+#: Seconds the products process tries to report its own failure before it gives up and exits.
+_ERROR_SEND_TIMEOUT = 5.0
 
 #: From this many depth messages on, the products are written by a second process: a spawned
 #: interpreter costs about a second to start, which only pays off on long bags.
@@ -442,6 +454,8 @@ class _ProductSpec:
         frame: frame of every output.
         unobserved_variance: pose variance of the unestimated variables.
         frequencies: ``(K, 2)`` basis frequencies (rad/m).
+        velocity_topic, depth_topic: the input topics.
+        input_topics: every topic the mapper is fed (the two above and ground-truth θ).
     """
 
     tmp: str
@@ -450,6 +464,9 @@ class _ProductSpec:
     frame: str
     unobserved_variance: float
     frequencies: np.ndarray
+    velocity_topic: str
+    depth_topic: str
+    input_topics: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -463,6 +480,35 @@ class _Final:
     refined: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
     true_theta: np.ndarray | None
     title: str
+
+
+#: Kinds of input record (the first item of each, see :class:`_Inputs`).
+_VELOCITY, _DEPTH, _TRUE_THETA, _TRUE_FREQUENCIES = range(4)
+
+
+class _Inputs:
+    """The bag's input messages as ``(kind, fields)`` records for :func:`_feed`.
+
+    Decoded with bagio and converted by the node's helpers, which accept rosbags messages (same
+    field names): the mapper sees the values the node sees (float32 fields included). Records
+    are plain tuples, so that they cross from the products process cheaply.
+    """
+
+    def __init__(self, velocity_topic: str, depth_topic: str) -> None:
+        self._velocity_topic = velocity_topic
+        self._depth_topic = depth_topic
+
+    def record(self, m: Any) -> tuple[int, Any]:
+        """The record of a :class:`~wiener_mapping.bagio.RawMessage` of an input topic."""
+        msg = deserialize(m.raw, m.msgtype)
+        topic = m.topic
+        if topic == self._velocity_topic:
+            return _VELOCITY, conv.velocity_fields(msg)
+        if topic == self._depth_topic:
+            return _DEPTH, conv.range_fields(msg)
+        if topic == '/auv/ground_truth/theta':
+            return _TRUE_THETA, conv.multiarray_to_numpy(msg).ravel()
+        return _TRUE_FREQUENCIES, conv.multiarray_to_numpy(msg).reshape(-1, 2)
 
 
 class _Products:
@@ -482,11 +528,9 @@ class _Products:
         self._added: set[str] = set()
         self.counts: dict[str, int] = {}
         self._parts: list[tuple[np.ndarray, ...]] = []
-        self._truth_bag: Any = None
-        self._truth_iter: Any = None
         self._truth_stamps: list[int] = []
         self._truth_xy: list[tuple[float, float]] = []
-        self.truth_pending = spec.pose_topic is not None
+        self._bag_read = False
 
     # -- estimates/ -----------------------------------------------------------------------
 
@@ -520,35 +564,56 @@ class _Products:
             self._topic(topic, msgtype)
         frame, unobserved, write = self._frame, self._unobserved, self._writer.write
         pose, array = conv.bag_pose_with_covariance, conv.bag_multiarray
-        for i, stamp in enumerate(stamps.tolist()):
-            write(TOPIC_POSE, stamp, pose(stamp, frame, position[i], position_cov[i], unobserved))
-            write(TOPIC_THETA, stamp, array(theta[i], ('coefficient',)))
-            write(TOPIC_THETA_COV, stamp, array(theta_cov[i], ('row', 'col')))
+        for stamp, th, cov, pos, pos_cov in zip(stamps.tolist(), theta, theta_cov, position,
+                                                position_cov):
+            write(TOPIC_POSE, stamp, pose(stamp, frame, pos, pos_cov, unobserved))
+            write(TOPIC_THETA, stamp, array(th, ('coefficient',)))
+            write(TOPIC_THETA_COV, stamp, array(cov, ('row', 'col')))
         n = len(stamps)
         for topic in (TOPIC_POSE, TOPIC_THETA, TOPIC_THETA_COV):
             self.counts[topic] += n
         self._parts.append((stamps, theta, position, np.trace(theta_cov, axis1=1, axis2=2),
                             position_cov[:, 0, 0] + position_cov[:, 1, 1]))
 
-    # -- ground truth ---------------------------------------------------------------------
+    # -- input and ground truth -------------------------------------------------------------
 
-    def read_truth(self, count: int) -> None:
-        """Decode up to ``count`` ground-truth poses (called while there is nothing else to do)."""
-        if not self.truth_pending:
-            return
-        if self._truth_iter is None:
-            self._truth_bag = open_bag(self.spec.bag)
-            self._truth_iter = self._truth_bag.messages([self.spec.pose_topic])
-        for _ in range(count):
-            m = next(self._truth_iter, None)
-            if m is None:
-                self.truth_pending = False
-                self._truth_bag.close()
-                return
-            msg = deserialize(m.raw, m.msgtype)
-            p = msg.pose.position
-            self._truth_stamps.append(conv.stamp_to_ns(msg.header.stamp))
-            self._truth_xy.append((float(p.x), float(p.y)))
+    def inputs(self, bag: Any, topics: list[str], decode: Any) -> Iterator[tuple[int, Any]]:
+        """The input records for :func:`_feed`, decoded in this process."""
+        return (decode(m) for m in bag.messages(topics))
+
+    def read_bag(self, skip: int = 0, emit: Any = None) -> None:
+        """Read the ground-truth track; with ``emit``, also the input records.
+
+        Input records after the first ``skip`` input messages go to ``emit`` in chunks,
+        ``('input', records)``, then ``('input_end', None)``. One pass over the bag in log-time
+        order, so the records come in the order the mapping process reads them.
+        """
+        spec = self.spec
+        topics = [*(spec.input_topics if emit is not None else ()),
+                  *((spec.pose_topic,) if spec.pose_topic is not None else ())]
+        if topics:
+            decode = _Inputs(spec.velocity_topic, spec.depth_topic).record
+            chunk: list[tuple[int, Any]] = []
+            seen = 0
+            with open_bag(spec.bag) as bag:
+                for m in bag.messages(topics):
+                    if m.topic == spec.pose_topic:
+                        msg = deserialize(m.raw, m.msgtype)
+                        p = msg.pose.position
+                        self._truth_stamps.append(conv.stamp_to_ns(msg.header.stamp))
+                        self._truth_xy.append((float(p.x), float(p.y)))
+                        continue
+                    seen += 1
+                    if seen > skip:
+                        chunk.append(decode(m))
+                        if len(chunk) == _INPUT_CHUNK:
+                            emit(('input', chunk))
+                            chunk = []
+            if chunk:
+                emit(('input', chunk))
+        if emit is not None:
+            emit(('input_end', None))
+        self._bag_read = True
 
     # -- the end --------------------------------------------------------------------------
 
@@ -567,8 +632,8 @@ class _Products:
                         conv.multiarray(r_cov, ('row', 'col')))
             self._write(TOPIC_REFINED_PATH, stamp, conv.path_msg(r_stamps, r_states, frame))
         self._writer.close()
-        while self.truth_pending:
-            self.read_truth(_BATCH)
+        if not self._bag_read:
+            self.read_bag()
         cols = list(zip(*self._parts))
         track = _Track(*(np.concatenate(c) for c in cols))
         result: dict[str, Any] = {'estimates': dict(self.counts), 'ground_truth': {}}
@@ -614,47 +679,73 @@ class _Products:
             self._writer.close()
         except BagError:
             pass
-        if self._truth_bag is not None:
-            self._truth_bag.close()
+
+
+def _worker_message(exc: BaseException) -> tuple[str, tuple[str, str]]:
+    kind = 'BagError' if isinstance(exc, BagError) else type(exc).__name__
+    return 'error', (kind, _oneline(exc))
 
 
 def _products_worker(fd: int) -> int:
     """The products process (``python -m wiener_mapping.ros.offline --products-worker FD``).
 
-    Receives the :class:`_ProductSpec`, then updates, then the :class:`_Final`, on the socket
-    ``fd``; replies ``('done', result)`` or ``('error', (kind, message))``.
+    Receives the :class:`_ProductSpec` on the socket ``fd`` and answers ``('ready', None)``.
+    Then ``('read', k)`` makes a thread read the bag: the ground-truth track, and the input
+    records after the first ``k`` input messages (those the mapping process read itself while
+    this process started), sent in chunks. Meanwhile it receives the updates, then the
+    :class:`_Final`, and replies ``('done', result)``; any failure is ``('error', (kind,
+    message))``.
     """
+    import threading
     from multiprocessing.connection import Connection
 
     conn = Connection(fd)
+    lock = threading.Lock()
+
+    def send(item: Any, timeout: float = -1) -> None:
+        # Both threads send. A failure is reported with a timeout: the reading thread may be
+        # blocked in a send that waits for the mapping process, which may wait for this one.
+        if lock.acquire(timeout=timeout):
+            try:
+                conn.send(item)
+            finally:
+                lock.release()
+
+    def read(skip: int) -> None:
+        try:
+            products.read_bag(skip, send)
+        except (BrokenPipeError, ConnectionResetError):
+            return      # the mapping process is gone: it cleans up
+        except Exception as exc:  # noqa: BLE001 - reported to the mapping process as one line
+            send(_worker_message(exc), _ERROR_SEND_TIMEOUT)
+            return
+        _import_report_modules()     # while updates arrive, so that it costs no wall time
+
     products: _Products | None = None
+    reader: threading.Thread | None = None
     try:
         products = _Products(conn.recv())
-        idle_work = True
+        send(('ready', None))
         while True:
-            # Ground truth is read, and matplotlib imported for the report, whenever no update
-            # is waiting, so that they cost no wall time.
-            if idle_work and not conn.poll():
-                if products.truth_pending:
-                    products.read_truth(_TRUTH_CHUNK)
-                else:
-                    _import_report_modules()
-                    idle_work = False
-                continue
             kind, payload = conn.recv()
             if kind == 'updates':
                 products.updates(payload)
+            elif kind == 'read':
+                reader = threading.Thread(target=read, args=(payload,), name='products-reader',
+                                          daemon=True)
+                reader.start()
             elif kind == 'basis':
                 products.basis(*payload)
             elif kind == 'final':
-                conn.send(('done', products.finish(payload)))
+                if reader is not None:
+                    reader.join()
+                send(('done', products.finish(payload)))
                 return 0
     except (KeyboardInterrupt, EOFError, BrokenPipeError, ConnectionResetError):
         return 1    # interrupted, or the mapping process is gone: it cleans up
     except Exception as exc:  # noqa: BLE001 - reported to the mapping process as one line
-        kind = 'BagError' if isinstance(exc, BagError) else type(exc).__name__
         try:
-            conn.send(('error', (kind, _oneline(exc))))
+            send(_worker_message(exc), _ERROR_SEND_TIMEOUT)
         except OSError:
             pass
         return 1
@@ -668,10 +759,12 @@ class _ProductsProcess:
     """:class:`_Products` in a second process, fed through a socket (same interface).
 
     The process is a fresh interpreter started with ``subprocess`` (not ``multiprocessing``,
-    whose spawn re-runs the caller's main script) and connected by a socket pair. A thread
-    sends what the mapping process hands over, in order, so that mapping never waits for the
-    socket: the products process needs about half a second to start, during which several
-    megabytes of updates (far more than the socket buffers) pile up.
+    whose spawn re-runs the caller's main script) and connected by a socket pair. It also
+    decodes the input: the mapping process reads the bag itself only until the products
+    process is up (about half a second), then receives the rest as records, and only
+    estimates. A thread sends what the mapping process hands over, in order, so that mapping
+    never waits for the socket (while the products process starts, several megabytes of
+    updates pile up, far more than the socket buffers hold).
     """
 
     def __init__(self, spec: _ProductSpec) -> None:
@@ -690,7 +783,6 @@ class _ProductsProcess:
         finally:
             theirs.close()
         self._conn = Connection(ours.detach())
-        self.truth_pending = False
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=_SEND_QUEUE)
         self._send_error: BaseException | None = None
         self._discard = False
@@ -712,18 +804,24 @@ class _ProductsProcess:
             finally:
                 self._queue.task_done()
 
+    @staticmethod
+    def _error(payload: tuple[str, str]) -> WienerMappingError:
+        """The mapping-side error for an ``('error', (kind, message))`` of the process."""
+        kind, text = payload
+        if kind == 'BagError':
+            return BagError(text)
+        return OfflineError(f'writing the products failed: {kind}: {text}')
+
     def _failure(self) -> WienerMappingError:
         err = self._send_error
         if err is not None and not isinstance(err, (OSError, EOFError)):
             msg = f'cannot send the updates to the products writer process: {_oneline(err)}'
             return OfflineError(msg)
-        try:
-            if self._conn.poll(5.0):
+        try:    # the process's last word, behind what it sent before
+            while self._conn.poll(5.0):
                 kind, payload = self._conn.recv()
                 if kind == 'error':
-                    err, text = payload
-                    return BagError(text) if err == 'BagError' else OfflineError(
-                        f'writing the products failed: {err}: {text}')
+                    return self._error(payload)
         except (EOFError, OSError):
             pass
         try:
@@ -744,8 +842,33 @@ class _ProductsProcess:
     def updates(self, batch: tuple[np.ndarray, ...]) -> None:
         self._send(('updates', batch))
 
-    def read_truth(self, count: int) -> None:
-        del count   # the process reads ground truth by itself
+    def _recv(self) -> tuple[str, Any]:
+        try:
+            kind, payload = self._conn.recv()
+        except (EOFError, OSError):
+            raise self._failure() from None
+        if kind == 'error':
+            raise self._error(payload)
+        return kind, payload
+
+    def inputs(self, bag: Any, topics: list[str], decode: Any) -> Iterator[tuple[int, Any]]:
+        """The input records for :func:`_feed`: decoded here until the process is up, then
+        decoded there, from where this process stopped, and received in chunks."""
+        done, limit = 0, _HANDOVER_AFTER
+        if limit != 0:
+            for m in bag.messages(topics):
+                yield decode(m)
+                done += 1
+                if done == limit or (limit is None and not done % _POLL_EVERY
+                                     and self._conn.poll()):    # it is up (or failed)
+                    break
+        self._send(('read', done))
+        while True:     # ('ready', None) comes first, unless it failed to start
+            kind, payload = self._recv()
+            if kind == 'input':
+                yield from payload
+            elif kind == 'input_end':
+                return
 
     def start_finish(self, final: _Final) -> None:
         """Send the end-of-bag results; the process then writes the rest (see :meth:`wait`)."""
@@ -760,14 +883,10 @@ class _ProductsProcess:
         self._queue.join()      # everything handed over has been sent, the final results too
         if self._send_error is not None:
             raise self._failure()
-        try:
-            kind, payload = self._conn.recv()
-        except (EOFError, OSError):
-            raise self._failure() from None
+        kind, payload = self._recv()
         if kind != 'done':
-            err, text = payload
-            raise BagError(text) if err == 'BagError' else OfflineError(
-                f'writing the products failed: {err}: {text}')
+            msg = f'the products writer process sent {kind!r} instead of its results'
+            raise OfflineError(msg)
         return payload  # type: ignore[no-any-return]
 
     def close(self) -> None:
@@ -857,11 +976,14 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
 
 
 def _import_report_modules() -> None:
-    """Import what :func:`write_report` needs (about 0.3 s), if matplotlib is installed."""
+    """Import what :func:`write_report` needs (about 0.3 s) ahead of time, if it can.
+
+    A failure is left to :func:`write_report`, which meets it again and reports it.
+    """
     try:
         import matplotlib.backends.backend_agg  # noqa: F401, PLC0415
         import matplotlib.figure  # noqa: F401, PLC0415
-    except ImportError:
+    except Exception:  # noqa: BLE001, S110
         pass
 
 
@@ -973,29 +1095,23 @@ class _Fed:
     events: list[str] = field(default_factory=list)
 
 
-def _feed(bag: Any, topics: list[str], velocity_topic: str, depth_topic: str,
-          mapper: OnlineMapper, products: _Products | _ProductsProcess,
-          progress: _Progress) -> _Fed:
-    """Feed the bag's messages to the mapper in log-time order; hand every update on."""
+def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper,
+          products: _Products | _ProductsProcess, progress: _Progress) -> _Fed:
+    """Feed the input records (log-time order) to the mapper; hand every update on."""
     fed = _Fed()
     batch = _Batch()
     shown = 0
-    # Decoded with bagio and converted by the node's helpers, which accept rosbags messages
-    # (same field names): the mapper sees the values the node sees (float32 fields included).
-    velocity_fields, range_fields = conv.velocity_fields, conv.range_fields
     add_velocity, add_depth = mapper.add_velocity, mapper.add_depth
-    for i, m in enumerate(bag.messages(topics)):
-        topic = m.topic
-        if topic == velocity_topic:
-            updates = add_velocity(*velocity_fields(deserialize(m.raw, m.msgtype)))
-        elif topic == depth_topic:
-            updates = add_depth(*range_fields(deserialize(m.raw, m.msgtype)))
+    for i, (kind, fields) in enumerate(records):
+        if kind == _VELOCITY:
+            updates = add_velocity(*fields)
+        elif kind == _DEPTH:
+            updates = add_depth(*fields)
         else:
-            msg = deserialize(m.raw, m.msgtype)
-            if topic == '/auv/ground_truth/theta':
-                fed.true_theta = conv.multiarray_to_numpy(msg).ravel()
+            if kind == _TRUE_THETA:
+                fed.true_theta = fields
             else:
-                fed.true_frequencies = conv.multiarray_to_numpy(msg).reshape(-1, 2)
+                fed.true_frequencies = fields
             continue
         for u in updates:
             if fed.updates == 0:
@@ -1084,7 +1200,8 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
             raise OfflineError(msg) from None
         spec = _ProductSpec(str(tmp), str(bag_path), pose_topic, out_settings.map_frame,
                             out_settings.unobserved_variance,
-                            np.array(config.basis.frequencies))
+                            np.array(config.basis.frequencies), velocity_topic, depth_topic,
+                            tuple(topics))
         progress_bar = _Progress(sum(bag.topics[t].count for t in topics), progress,
                                  bag_path.name)
         try:
@@ -1154,7 +1271,8 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         msg = f'cannot write the estimates bag in {tmp}: {_oneline(exc)}'
         raise OfflineError(msg) from None
     try:
-        fed = _feed(bag, topics, velocity_topic, depth_topic, mapper, products, progress)
+        decode = _Inputs(velocity_topic, depth_topic).record
+        fed = _feed(products.inputs(bag, topics, decode), mapper, products, progress)
         if fed.updates == 0:
             st = mapper.stats()
             rej = {f'{s}.{r}': n for s, rs in st.rejected.items() for r, n in rs.items() if n}
