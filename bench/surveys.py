@@ -32,6 +32,7 @@ Usage::
     python bench/surveys.py run --seeds 20 --nice 19
     python bench/surveys.py run --surveys lawnmower --reliefs mild --methods joint --seeds 3
     python bench/surveys.py summary            # Markdown table + docs/figures/robustness.png
+    python bench/surveys.py timing --seeds 3   # µs per update, one process (idle machine)
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocit
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'bench' / 'results' / 'surveys.jsonl'
 FIGURE = ROOT / 'docs' / 'figures' / 'robustness.png'
+TIMING = ROOT / 'bench' / 'results' / 'surveys_timing.jsonl'
 
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = {'mild': (0.2, 0.8), 'medium': (0.5, 2.0), 'thesis': (2.0, 8.0)}
@@ -272,6 +274,28 @@ def cmd_summary(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_timing(a: argparse.Namespace) -> int:
+    """Cost per update, one process, runs in sequence (run it on an otherwise idle machine)."""
+    rows = []
+    for m in a.methods:
+        runs = [run_one(a.survey, a.relief, seed, m) for seed in range(a.seeds)]
+        row = {'method': m, 'survey': a.survey, 'relief': a.relief, 'runs': a.seeds,
+               'updates': int(sum(r['updates'] for r in runs)),
+               'filter_us': float(np.median([r['filter_us'] for r in runs])),
+               'pipeline_us': float(np.median([r['pipeline_us'] for r in runs])),
+               'load_average': os.getloadavg()[0], 'cpus': os.cpu_count()}
+        rows.append(row)
+        print(f"{m:10s} filter {row['filter_us']:7.1f} µs/update, pipeline "
+              f"{row['pipeline_us']:7.1f} µs/update (median of {a.seeds} runs, load "
+              f"{row['load_average']:.2f})", flush=True)
+    if a.output:
+        a.output.parent.mkdir(parents=True, exist_ok=True)
+        with open(a.output, 'a', encoding='utf-8') as out:
+            for row in rows:
+                out.write(json.dumps(row) + '\n')
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -287,6 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--quiet', action='store_true', help='no progress bar')
     r.add_argument('--results', type=Path, default=RESULTS)
     r.set_defaults(func=cmd_run)
+    t = sub.add_parser('timing', help='cost per update of each method, runs in sequence',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    t.add_argument('--methods', nargs='+', choices=tuple(METHODS), default=list(DEFAULT_METHODS))
+    t.add_argument('--survey', choices=SURVEYS, default='lawnmower')
+    t.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    t.add_argument('--seeds', type=int, default=3)
+    t.add_argument('--output', type=Path, default=TIMING, help='JSONL file the rows are appended to')
+    t.set_defaults(func=cmd_timing)
     s = sub.add_parser('summary', help='table and figure from the results',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument('--results', type=Path, default=RESULTS)

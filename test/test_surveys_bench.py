@@ -1,0 +1,55 @@
+"""The survey benchmark (bench/surveys.py): one run per filter, resume and summary."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / 'bench' / 'surveys.py'
+
+
+@pytest.fixture(scope='module')
+def sv() -> ModuleType:
+    spec = importlib.util.spec_from_file_location('surveys', SCRIPT)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules['surveys'] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_default_filter_localizes_on_a_lawnmower_survey(sv: ModuleType) -> None:
+    # seed 0, mild relief: 600 s, ~2800 pairs with jitter, 5 % dropouts and 2 % 5 m outliers
+    r = sv.run_one('lawnmower', 'mild', 0, 'joint')
+    assert r['updates'] > 2500 and r['true_outliers'] > 20
+    assert not r['diverged']
+    assert r['position_rmse'] < 0.5 < r['dead_reckoning_rmse']
+    assert r['theta_error'] < 0.01
+    assert r['within_3sigma'] > 0.9          # consistent: the 3σ ellipse holds ~99.7 % ideally
+    assert r['numerical'] == 0
+
+
+def test_thesis_filter_is_overconfident_on_the_same_survey(sv: ModuleType) -> None:
+    r = sv.run_one('lawnmower', 'mild', 0, 'thesis')
+    assert r['within_3sigma'] < 0.9
+
+
+def test_run_resumes_and_summary_tables_the_records(sv: ModuleType, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / 'runs.jsonl'
+    args = ['run', '--surveys', 'multisine', '--reliefs', 'mild', '--methods', 'joint',
+            '--seeds', '2', '--workers', '1', '--quiet', '--results', str(out)]
+    assert sv.main(args) == 0
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert sorted(r['seed'] for r in lines) == [0, 1]
+    assert sv.main(args) == 0                                    # nothing left to do
+    assert len(out.read_text().splitlines()) == 2
+    capsys.readouterr()
+    assert sv.main(['summary', '--results', str(out), '--no-figure']) == 0
+    table = capsys.readouterr().out
+    assert '| multisine | mild | joint | 2 |' in table
