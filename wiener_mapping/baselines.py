@@ -40,10 +40,10 @@ from scipy.linalg import solve_triangular
 from scipy.optimize import lsq_linear
 from scipy.special import log_ndtr, ndtri_exp
 
-from wiener_mapping.basis import FourierBasis, UniformPrior
+from wiener_mapping.basis import FourierBasis, UniformPrior, check_basis
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.record import Record
-from wiener_mapping.validation import as_covariance, as_float_array
+from wiener_mapping.validation import as_count, as_covariance, as_float_array, as_fraction
 
 #: ``measurement_fn(x)`` maps particles ``(..., 2)`` to predicted depths ``(...)`` (metres). The
 #: default is ``θᵀφ(x)``; a custom function (e.g. a linear ``Hx``) lets the SMC machinery be
@@ -57,17 +57,6 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 
 # ============================================================================ argument checks
-def _check_count(value: object, name: str, minimum: int = 1) -> int:
-    try:
-        ok = int(value) == value  # type: ignore[call-overload]
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok or int(value) < minimum:  # type: ignore[call-overload]
-        msg = f'{name}: expected an integer ≥ {minimum}, got {value!r}'
-        raise ValidationError(msg)
-    return int(value)  # type: ignore[call-overload]
-
-
 def _check_record(record: object, name: str = 'record') -> Record:
     if not isinstance(record, Record):
         msg = f'{name}: expected a Record, got {type(record).__name__}'
@@ -80,24 +69,6 @@ def _check_rng(rng: object, name: str = 'rng') -> np.random.Generator:
         msg = f'{name}: expected a numpy.random.Generator, got {type(rng).__name__}'
         raise ValidationError(msg)
     return rng
-
-
-def _check_basis(basis: object) -> FourierBasis:
-    if not isinstance(basis, FourierBasis):
-        msg = f'basis: expected a FourierBasis, got {type(basis).__name__}'
-        raise ValidationError(msg)
-    return basis
-
-
-def _check_threshold(value: object) -> float:
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        x = float('nan')
-    if not 0.0 <= x <= 1.0:
-        msg = f'resample_threshold: expected a fraction in [0, 1], got {value!r}'
-        raise ValidationError(msg)
-    return x
 
 
 def _prior_bounds(bounds: object, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -118,7 +89,7 @@ def _prior_bounds(bounds: object, k: int) -> tuple[np.ndarray, np.ndarray]:
     return prior.lower, prior.upper
 
 
-def _psd_sqrt(c: np.ndarray) -> np.ndarray:
+def psd_sqrt(c: np.ndarray) -> np.ndarray:
     """A factor ``L`` with ``L Lᵀ = c`` for a symmetric PSD ``c`` (Cholesky when it exists)."""
     try:
         return np.linalg.cholesky(c)
@@ -212,8 +183,8 @@ def _model(record: object, x0_mean: object, x0_cov: object, process_noise: objec
     px0 = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
     q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
     init_cov = px0 + q * rec.dts[0]
-    return _Model(rec.displacements, rec.dts, rec.depths, rec.variances, q, _psd_sqrt(q),
-                  mx0 + rec.displacements[0], _psd_sqrt(init_cov))
+    return _Model(rec.displacements, rec.dts, rec.depths, rec.variances, q, psd_sqrt(q),
+                  mx0 + rec.displacements[0], psd_sqrt(init_cov))
 
 
 def _measurement(basis: FourierBasis | None, theta: object,
@@ -223,7 +194,7 @@ def _measurement(basis: FourierBasis | None, theta: object,
             msg = 'measurement_fn: expected a callable mapping (n, 2) particles to (n,) depths'
             raise ValidationError(msg)
         return measurement_fn
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     th = basis.check_theta(theta)
     freq = basis.frequencies
     return lambda x: _features(freq, x) @ th
@@ -434,8 +405,8 @@ def bootstrap_particle_filter(basis: FourierBasis | None, record: Record, theta:
     """
     h = _measurement(basis, theta, measurement_fn)
     m = _model(record, x0_mean, x0_cov, process_noise)
-    n = _check_count(n_particles, 'n_particles')
-    return _bpf(h, m, n, _check_rng(rng), _check_threshold(resample_threshold))
+    n = as_count(n_particles, 'n_particles')
+    return _bpf(h, m, n, _check_rng(rng), as_fraction(resample_threshold, 'resample_threshold'))
 
 
 # ============================================================================ FFBSi smoother
@@ -484,14 +455,14 @@ def ffbsi(pf_output: ParticleFilterOutput, record: Record, process_noise: object
         msg = f'pf_output: has {t1} time steps, the record {len(rec)}'
         raise ValidationError(msg)
     q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
-    ns = _check_count(n_trajectories, 'n_trajectories')
+    ns = as_count(n_trajectories, 'n_trajectories')
     rng = _check_rng(rng)
-    trials = _check_count(max_rejection_trials, 'max_rejection_trials', minimum=0)
+    trials = as_count(max_rejection_trials, 'max_rejection_trials', minimum=0)
     out = np.empty((ns, t1, 2))
     idx = _multinomial(logw[-1], ns, rng)
     out[:, -1] = parts[-1, idx]
     block = max(1, _FFBSI_BLOCK // nf)
-    m = _Model(rec.displacements, rec.dts, rec.depths, rec.variances, q, _psd_sqrt(q),
+    m = _Model(rec.displacements, rec.dts, rec.depths, rec.variances, q, psd_sqrt(q),
                np.zeros(2), np.zeros((2, 2)))
     for t in range(t1 - 2, -1, -1):
         wh = m.step_whitener(t + 1)
@@ -633,15 +604,15 @@ def psem(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: object,
         A :class:`PSEMResult`.
     """
     t_start = time.perf_counter()
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     k = basis.size
     lo, hi = _prior_bounds(theta_prior_bounds, k)
     m = _model(record, x0_mean, x0_cov, process_noise)
-    nf = _check_count(n_particles, 'n_particles')
-    ns = _check_count(n_smooth, 'n_smooth')
-    iters = _check_count(n_iterations, 'n_iterations')
+    nf = as_count(n_particles, 'n_particles')
+    ns = as_count(n_smooth, 'n_smooth')
+    iters = as_count(n_iterations, 'n_iterations')
     rng = _check_rng(rng)
-    thr = _check_threshold(resample_threshold)
+    thr = as_fraction(resample_threshold, 'resample_threshold')
     theta = _theta_start(theta_init, lo, hi, k) if theta_init is not None else 0.5 * (lo + hi)
     freq = basis.frequencies
     hist = np.empty((iters + 1, k))
@@ -764,7 +735,7 @@ def truncated_gaussian_gibbs(theta: object, precision: object, linear: object, l
     gvec = as_float_array(linear, 'linear', shape=(k,))
     lo, hi = _prior_bounds((lower, upper), k)
     th = _theta_start(th, lo, hi, k, 'theta')
-    sweeps = _check_count(n_sweeps, 'n_sweeps')
+    sweeps = as_count(n_sweeps, 'n_sweeps')
     rng = _check_rng(rng)
     if directions is None:
         _, vec = np.linalg.eigh(0.5 * (gram + gram.T))
@@ -900,7 +871,7 @@ def conditional_pf_ancestor_sampling(basis: FourierBasis | None, record: Record,
     h = _measurement(basis, theta, measurement_fn)
     m = _model(record, x0_mean, x0_cov, process_noise)
     ref = as_float_array(reference, 'reference', shape=(m.length, 2))
-    n = _check_count(n_particles, 'n_particles')
+    n = as_count(n_particles, 'n_particles')
     return _cpf(h, m, ref, n, _check_rng(rng), bool(ancestor_sampling))
 
 
@@ -960,17 +931,17 @@ def pgas(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: object,
         A :class:`PGASResult`.
     """
     t_start = time.perf_counter()
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     k = basis.size
     lo, hi = _prior_bounds(theta_prior_bounds, k)
     m = _model(record, x0_mean, x0_cov, process_noise)
-    nf = _check_count(n_particles, 'n_particles')
-    iters = _check_count(n_iterations, 'n_iterations')
-    burn = _check_count(burn_in, 'burn_in', minimum=0)
+    nf = as_count(n_particles, 'n_particles')
+    iters = as_count(n_iterations, 'n_iterations')
+    burn = as_count(burn_in, 'burn_in', minimum=0)
     if burn >= iters:
         msg = f'burn_in: must be below n_iterations ({iters}), got {burn}'
         raise ValidationError(msg)
-    sweeps = _check_count(n_sweeps, 'n_sweeps')
+    sweeps = as_count(n_sweeps, 'n_sweeps')
     rng = _check_rng(rng)
     theta = _theta_start(theta_init, lo, hi, k) if theta_init is not None else rng.uniform(lo, hi)
     theta0 = theta.copy()
@@ -1099,7 +1070,7 @@ def dual_bpf_kf(basis: FourierBasis, record: Record | Sequence[Record], x0_mean:
         A :class:`DualBPFKFResult`.
     """
     t_start = time.perf_counter()
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     k = basis.size
     recs, batched = _batch_records(record)
     r = len(recs)
@@ -1123,8 +1094,8 @@ def dual_bpf_kf(basis: FourierBasis, record: Record | Sequence[Record], x0_mean:
     for i in range(r):
         as_covariance(sig[i], 'theta_cov', k, allow_scalar=False)
     q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
-    n = _check_count(n_particles, 'n_particles')
-    every = _check_count(history_every, 'history_every')
+    n = as_count(n_particles, 'n_particles')
+    every = as_count(history_every, 'history_every')
     if h_weights not in ('predicted', 'filtered'):
         msg = f"h_weights: expected 'predicted' or 'filtered', got {h_weights!r}"
         raise ValidationError(msg)
@@ -1135,7 +1106,7 @@ def dual_bpf_kf(basis: FourierBasis, record: Record | Sequence[Record], x0_mean:
     sdt = np.sqrt(np.stack([rc.dts for rc in recs], axis=1))        # (T+1, R)
     ys = np.stack([rc.depths for rc in recs], axis=1)               # (T+1, R)
     var = np.stack([rc.variances for rc in recs], axis=1)           # (T+1, R)
-    lq = _psd_sqrt(q)
+    lq = psd_sqrt(q)
     freq_t1 = np.ascontiguousarray(basis.frequencies[1:].T)         # (2, K-1)
     phi = np.ones((r, n, k))
 
@@ -1157,7 +1128,7 @@ def dual_bpf_kf(basis: FourierBasis, record: Record | Sequence[Record], x0_mean:
     slot = 0
 
     # x_0 ~ N(μx0 + d_0, Σx0 + Q·dt_0)
-    l0s = np.stack([_psd_sqrt(px0 + q * rc.dts[0]) for rc in recs])  # (R, 2, 2)
+    l0s = np.stack([psd_sqrt(px0 + q * rc.dts[0]) for rc in recs])  # (R, 2, 2)
     x = mx0[:, None, :] + disp[0][:, None, :] + np.einsum('rnj,rij->rni', normals(), l0s)
     rows = np.arange(r)[:, None]
     offsets = np.arange(r)[:, None] * n

@@ -171,6 +171,14 @@ class FourierBasis:
         return as_float_array(theta, name, shape=(self.size,))
 
 
+def check_basis(basis: object) -> FourierBasis:
+    """Return ``basis`` if it is a :class:`FourierBasis`, else raise a named ValidationError."""
+    if not isinstance(basis, FourierBasis):
+        msg = f'basis: expected a FourierBasis, got {type(basis).__name__}'
+        raise ValidationError(msg)
+    return basis
+
+
 @dataclass(frozen=True)
 class UniformPrior:
     """Independent uniform prior ``θ_n ~ U[lower_n, upper_n]`` used through its moments (SPEC §1, §7).

@@ -100,12 +100,13 @@ from typing import Any
 
 import numpy as np
 
-from wiener_mapping.baselines import _check_basis, _check_count, _check_threshold, _psd_sqrt
-from wiener_mapping.basis import FourierBasis
+from wiener_mapping.baselines import psd_sqrt
+from wiener_mapping.basis import FourierBasis, check_basis
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.point_filter import (FilterState, UpdateInfo, depth_and_variance, displacement2,
                                          step_length)
-from wiener_mapping.validation import as_covariance, as_float_array, as_positive
+from wiener_mapping.validation import (as_count, as_covariance, as_float_array, as_fraction,
+                                       as_positive)
 
 #: Default width L (metres) of the flat outlier density ``1/L`` of the contaminated likelihood:
 #: a ping that is an outlier is taken to land anywhere in a 100 m window (the thesis seabed swings
@@ -189,7 +190,7 @@ class RaoBlackwellizedFilter:
                  resample_threshold: float = 0.5, outlier_probability: float = 0.01,
                  outlier_span: float = DEFAULT_OUTLIER_SPAN, seed: int = 0,
                  gate: float | None = None, proposal: str = 'linearized') -> None:
-        self.basis = _check_basis(basis)
+        self.basis = check_basis(basis)
         k = basis.size
         self._k = k
         th = as_float_array(theta_mean, 'theta_mean', shape=(k,))
@@ -198,8 +199,8 @@ class RaoBlackwellizedFilter:
         px = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
         self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
         self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
-        n = _check_count(particles, 'particles')
-        self.resample_threshold = _check_threshold(resample_threshold)
+        n = as_count(particles, 'particles')
+        self.resample_threshold = as_fraction(resample_threshold, 'resample_threshold')
         self.outlier_probability = _probability(outlier_probability, 'outlier_probability')
         self.outlier_span = as_positive(outlier_span, 'outlier_span')
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -364,7 +365,7 @@ class RaoBlackwellizedFilter:
     def _set_particles(self, m: np.ndarray, p: np.ndarray, theta: np.ndarray,
                        gain: np.ndarray, sig: np.ndarray) -> None:
         # xᵢ ~ N(m, P); μᵢ = θ + gain (xᵢ − m); Σᵢ = sig; uniform weights; nothing pending.
-        dx = self._rng.standard_normal((self._n, 2)) @ _psd_sqrt(p).T
+        dx = self._rng.standard_normal((self._n, 2)) @ psd_sqrt(p).T
         self._x[:] = m + dx
         self._mu[:] = theta + dx @ gain.T
         self._sig[:] = sig

@@ -125,3 +125,27 @@ def as_positive(value: object, name: str, *, allow_zero: bool = False) -> float:
         msg = f'{name}: expected a finite {want} number, got {x}'
         raise ValidationError(msg)
     return x
+
+
+def as_count(value: object, name: str, minimum: int = 1) -> int:
+    """Return ``value`` as an integer ≥ ``minimum`` (a particle count, an iteration cap, ...)."""
+    try:
+        ok = int(value) == value  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok or int(value) < minimum:  # type: ignore[call-overload]
+        msg = f'{name}: expected an integer ≥ {minimum}, got {value!r}'
+        raise ValidationError(msg)
+    return int(value)  # type: ignore[call-overload]
+
+
+def as_fraction(value: object, name: str) -> float:
+    """Return ``value`` as a float in ``[0, 1]`` (e.g. a resampling threshold)."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        x = float('nan')
+    if not 0.0 <= x <= 1.0:
+        msg = f'{name}: expected a fraction in [0, 1], got {value!r}'
+        raise ValidationError(msg)
+    return x
