@@ -19,8 +19,14 @@ Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--params FI
 
 from __future__ import annotations
 
-import argparse
 import os
+
+# One BLAS thread unless the caller sets another count, as ``wiener-mapping map`` runs
+# (wiener_mapping/cli.py): set before numpy loads OpenBLAS. With two threads the small matrix
+# products of the joint filter cost the mapping process a third more CPU time.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import argparse
 import platform
 import resource
 import shutil
@@ -68,8 +74,8 @@ def main() -> None:
             print(f'bag: {sum(made.counts.values())} messages ({made.size_bytes / 1e6:.1f} MB), '
                   f'generated in {time.perf_counter() - t0:.1f} s')
         settings, _ = load_node_settings(args.params)
-        print(f'params: {args.params} (filter {settings.mapper.filter}); load average '
-              f'{os.getloadavg()[0]:.1f}')
+        print(f'params: {args.params} (filter {settings.mapper.filter}); OPENBLAS_NUM_THREADS='
+              f'{os.environ["OPENBLAS_NUM_THREADS"]}; load average {os.getloadavg()[0]:.1f}')
         runs: list[tuple[float, float, float]] = []
         summary: dict = {}
         for i in range(args.repeats):

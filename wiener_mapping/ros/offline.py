@@ -129,14 +129,14 @@ is that of the message the node's helper builds (``pkg/msg/Name`` of its class).
 #: Messages handled between two progress-bar refreshes (keeps the bar's cost negligible).
 _PROGRESS_CHUNK = 4096
 
-#: Updates per batch handed to the products writer (about 0.6 MB with K = 11).
+#: Updates per batch handed to the products writer (about 0.6 MB with K = 11). Fewer, larger
+#: batches wake the products process less often; its reading thread takes the interpreter lock
+#: in between.
 _BATCH = 512
 
-#: Items the mapping process may queue for the products process (about 20 MB of updates).
-_SEND_QUEUE = 32
-
-#: Tells the sending thread of :class:`_ProductsProcess` to end.
-_STOP: Final = object()
+#: Socket buffer size asked for between the two processes (the kernel may give less): a batch
+#: then fits, and sending it does not wait for the products process to read.
+_SOCKET_BUFFER = 4 << 20
 
 #: Input records per message from the products process to the mapping process (about 100 kB).
 _INPUT_CHUNK = 2048
@@ -762,19 +762,20 @@ class _ProductsProcess:
     whose spawn re-runs the caller's main script) and connected by a socket pair. It also
     decodes the input: the mapping process reads the bag itself only until the products
     process is up (about half a second), then receives the rest as records, and only
-    estimates. A thread sends what the mapping process hands over, in order, so that mapping
-    never waits for the socket (while the products process starts, several megabytes of
-    updates pile up, far more than the socket buffers hold).
+    estimates. What the mapping process hands over before that is kept here and sent then, so
+    that mapping never waits for the process to start (several megabytes of updates pile up
+    meanwhile, more than a socket holds). This process has no second thread: one that waits
+    for the interpreter lock is woken by every release of it, which numpy's BLAS calls make
+    many times per update.
     """
 
     def __init__(self, spec: _ProductSpec) -> None:
-        import queue
         import socket
         import subprocess
-        import threading
         from multiprocessing.connection import Connection
 
         ours, theirs = socket.socketpair()
+        ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SOCKET_BUFFER)
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, '-m', 'wiener_mapping.ros.offline', '--products-worker',
@@ -783,26 +784,8 @@ class _ProductsProcess:
         finally:
             theirs.close()
         self._conn = Connection(ours.detach())
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=_SEND_QUEUE)
-        self._send_error: BaseException | None = None
-        self._discard = False
-        self._sender = threading.Thread(target=self._send_loop, name='products-sender',
-                                        daemon=True)
-        self._sender.start()
-        self._send(spec)
-
-    def _send_loop(self) -> None:
-        while True:
-            item = self._queue.get()
-            try:
-                if item is _STOP:
-                    return
-                if self._send_error is None and not self._discard:
-                    self._conn.send(item)
-            except BaseException as exc:  # noqa: BLE001 - raised by the next _send or wait
-                self._send_error = exc
-            finally:
-                self._queue.task_done()
+        self._write(spec)       # small: the socket holds it until the process reads it
+        self._backlog: list[Any] | None = []     # None once the process is up
 
     @staticmethod
     def _error(payload: tuple[str, str]) -> WienerMappingError:
@@ -813,10 +796,6 @@ class _ProductsProcess:
         return OfflineError(f'writing the products failed: {kind}: {text}')
 
     def _failure(self) -> WienerMappingError:
-        err = self._send_error
-        if err is not None and not isinstance(err, (OSError, EOFError)):
-            msg = f'cannot send the updates to the products writer process: {_oneline(err)}'
-            return OfflineError(msg)
         try:    # the process's last word, behind what it sent before
             while self._conn.poll(5.0):
                 kind, payload = self._conn.recv()
@@ -831,10 +810,17 @@ class _ProductsProcess:
         msg = f'the products writer process stopped unexpectedly (exit code {code})'
         return OfflineError(msg)
 
+    def _write(self, item: Any) -> None:
+        try:
+            self._conn.send(item)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise self._failure() from None
+
     def _send(self, item: Any) -> None:
-        if self._send_error is not None:
-            raise self._failure()
-        self._queue.put(item)
+        if self._backlog is None:
+            self._write(item)
+        else:
+            self._backlog.append(item)
 
     def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
         self._send(('basis', (stamp_ns, np.asarray(frequencies))))
@@ -862,7 +848,10 @@ class _ProductsProcess:
                 if done == limit or (limit is None and not done % _POLL_EVERY
                                      and self._conn.poll()):    # it is up (or failed)
                     break
-        self._send(('read', done))
+        self._write(('read', done))
+        backlog, self._backlog = self._backlog or [], None
+        for item in backlog:
+            self._write(item)
         while True:     # ('ready', None) comes first, unless it failed to start
             kind, payload = self._recv()
             if kind == 'input':
@@ -880,9 +869,6 @@ class _ProductsProcess:
 
     def wait(self) -> dict[str, Any]:
         """The process's reply to :meth:`start_finish` (after it has written everything)."""
-        self._queue.join()      # everything handed over has been sent, the final results too
-        if self._send_error is not None:
-            raise self._failure()
         kind, payload = self._recv()
         if kind != 'done':
             msg = f'the products writer process sent {kind!r} instead of its results'
@@ -893,9 +879,6 @@ class _ProductsProcess:
         """Stop the process if it still runs (after an error) and release the socket."""
         import subprocess
 
-        self._discard = True   # after an error, what is still queued is not sent
-        self._queue.put(_STOP)
-        self._sender.join(10.0)
         self._conn.close()   # a running process sees EOF and ends
         try:
             self._proc.wait(10.0)
