@@ -22,8 +22,8 @@ from __future__ import annotations
 import os
 
 # One BLAS thread unless the caller sets another count, as ``wiener-mapping map`` runs
-# (wiener_mapping/cli.py): set before numpy loads OpenBLAS. With two threads the small matrix
-# products of the joint filter cost the mapping process a third more CPU time.
+# (wiener_mapping/cli.py); set before numpy loads OpenBLAS. (On this bench two threads made no
+# measurable difference: the filters' matrices are small.)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import argparse
