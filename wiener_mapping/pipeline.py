@@ -585,7 +585,7 @@ def _healthy(state: FilterState) -> bool:
         scale = float(np.abs(cov).max())
         if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False
-    if _potrf(cov, lower=1, clean=0)[1] != 0:
+    if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
         return False
     (pxx, pxy), (pyx, pyy) = state.position_cov.tolist()
     x, y = state.position.tolist()
@@ -679,11 +679,12 @@ class OnlineMapper:
                 self._reject(_VEL, reason, stamp)
                 return []
             self._last_stamp[_VEL] = stamp
-            self._velocity.append((stamp, vx, vy))
+            sample = (stamp, vx, vy)
+            self._velocity.append(sample)
             if len(self._velocity) > VELOCITY_BUFFER_MAX:
                 self._velocity.popleft()
-            pairs = self._matcher.add(_VEL, stamp, (stamp, vx, vy))
-            return [self._process_pair(v, d) for v, d in pairs]
+            pairs = self._matcher.add(_VEL, stamp, sample)
+            return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
     def add_depth(self, stamp_ns: int, range_m: float, variance: float = 0.0,
                   min_range: float = 0.0, max_range: float = math.inf,
@@ -717,7 +718,7 @@ class OnlineMapper:
                 return []
             self._last_stamp[_DEP] = stamp
             pairs = self._matcher.add(_DEP, stamp, (stamp, y, var))
-            return [self._process_pair(v, d) for v, d in pairs]
+            return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
     def reset(self, reason: str = 'reset requested') -> None:
         """Return to the initial prior and drop all queued data (counted in ``resets``)."""
