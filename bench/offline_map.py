@@ -4,7 +4,7 @@
 Generates a simulated survey bag with ``--pairs`` depth-velocity pairs (the sim.yaml scenario:
 lawnmower on the survey seabed, 10 Hz velocity and sonar, plus the ground-truth topics) in a
 temporary directory, then times :func:`wiener_mapping.ros.offline.map_bag` on it with
-``config/estimator.yaml`` (or ``--params``), end to end: bag decode, the estimator pipeline,
+``config/estimator.yaml`` (or ``--params``, and ``--filter``), end to end: bag decode, the estimator pipeline,
 the estimates bag, map.nc, report.png and summary.json. The bag generation is not timed
 (``--bag`` reuses a bag kept with ``--keep``).
 
@@ -13,8 +13,8 @@ the products process (a reaped child, see ``docs/bags.md``); the load average is
 before the first and after the last run, since other work on the machine lengthens the wall
 time.
 
-Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--params FILE] [--refine]
-[--keep DIR] [--bag DIR]``
+Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--params FILE]
+[--filter thesis|joint|rbpf] [--refine] [--keep DIR] [--bag DIR]``
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import argparse
+import dataclasses
 import platform
 import resource
 import shutil
@@ -34,6 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from wiener_mapping.pipeline import FILTERS
 from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
 from wiener_mapping_sim.make_sample_bags import write_survey_bag
 
@@ -55,6 +57,8 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=1, help='timed runs (default 1)')
     parser.add_argument('--params', type=Path, default=ROOT / 'config' / 'estimator.yaml',
                         help='estimator parameters (default config/estimator.yaml)')
+    parser.add_argument('--filter', choices=FILTERS, default=None,
+                        help='online filter instead of the one in --params')
     parser.add_argument('--refine', action='store_true', help='also refine (like --refine)')
     parser.add_argument('--keep', type=Path, default=None,
                         help='keep the bag and the last output under this directory')
@@ -74,6 +78,9 @@ def main() -> None:
             print(f'bag: {sum(made.counts.values())} messages ({made.size_bytes / 1e6:.1f} MB), '
                   f'generated in {time.perf_counter() - t0:.1f} s')
         settings, _ = load_node_settings(args.params)
+        if args.filter is not None:
+            settings = dataclasses.replace(
+                settings, mapper=dataclasses.replace(settings.mapper, filter=args.filter))
         print(f'params: {args.params} (filter {settings.mapper.filter}); OPENBLAS_NUM_THREADS='
               f'{os.environ["OPENBLAS_NUM_THREADS"]}; load average {os.getloadavg()[0]:.1f}')
         runs: list[tuple[float, float, float]] = []
