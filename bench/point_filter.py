@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
-"""Benchmark of the parallel point filter (thesis Algorithm 6).
+"""Benchmark of the point filters: the parallel point filter (thesis Algorithm 6) or the joint one.
 
 * single run, plain Python loop: µs per (displacement, depth) step;
 * batch-dimension path: run-steps per second in one process and across worker processes.
 
-Usage: ``python bench/point_filter.py [--steps 20000] [--batch 1024] [--workers 2]``
+Usage: ``python bench/point_filter.py [--filter thesis|joint] [--steps 20000] [--batch 1024]
+[--workers 2]`` (the joint filter with the node's gate and saturation).
 """
 
 from __future__ import annotations
@@ -17,14 +18,20 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from wiener_mapping.joint_filter import JointPointFilter
 from wiener_mapping.point_filter import PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 
-def _filter(design: ThesisDesign, batch: tuple[int, ...] = ()) -> PointFilter:
-    return PointFilter(design.basis, design.prior.mean, design.prior.cov, design.x0_mean,
-                       design.step_cov, design.process_noise_density, design.sigma_v2,
-                       batch_shape=batch)
+FILTER = 'thesis'
+
+
+def _filter(design: ThesisDesign, batch: tuple[int, ...] = ()) -> PointFilter | JointPointFilter:
+    args = (design.basis, design.prior.mean, design.prior.cov, design.x0_mean, design.step_cov,
+            design.process_noise_density, design.sigma_v2)
+    if FILTER == 'joint':
+        return JointPointFilter(*args, batch_shape=batch, gate=4.0, saturation=2.0)
+    return PointFilter(*args, batch_shape=batch)
 
 
 def single_run(steps: int, repeats: int) -> list[float]:
@@ -42,9 +49,10 @@ def single_run(steps: int, repeats: int) -> list[float]:
     return out
 
 
-def batch_run(args: tuple[int, int, int]) -> float:
+def batch_run(args: tuple[int, int, int, str]) -> float:
     """Run-steps per second of one batched filter (``batch`` θ draws on one trajectory)."""
-    steps, batch, seed = args
+    global FILTER  # noqa: PLW0603  (worker processes get the choice with their task)
+    steps, batch, seed, FILTER = args
     design = ThesisDesign(n_steps=steps, sigma_w2=0.001, n_thetas=batch, seed=seed)
     thetas = np.stack([design.theta(j) for j in range(batch)])
     y = design.basis.features(design.trajectory(0)) @ thetas.T + design.noise(0)[:, None]
@@ -63,18 +71,22 @@ def main() -> None:
     parser.add_argument('--batch', type=int, default=1024)
     parser.add_argument('--workers', type=int, default=os.cpu_count() or 1)
     parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--filter', choices=('thesis', 'joint'), default='thesis')
     a = parser.parse_args()
+    global FILTER  # noqa: PLW0603
+    FILTER = a.filter
     print(f'machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, '
           f'python {platform.python_version()}, numpy {np.__version__}')
     us = single_run(a.steps, a.repeats)
-    print(f'single run, N = 11, {a.steps} steps: {min(us):.1f} us/step (best of {a.repeats}; all: '
+    print(f'{a.filter} filter, single run, N = 11, {a.steps} steps: {min(us):.1f} us/step (best of {a.repeats}; all: '
           + ', '.join(f'{u:.1f}' for u in us) + ')')
     for b in (64, 256, a.batch, 4 * a.batch):
-        rate = batch_run((a.batch_steps, b, 1))
+        rate = batch_run((a.batch_steps, b, 1, a.filter))
         print(f'batch {b:5d}, 1 process : {rate / 1e6:.3f} M run-steps/s')
     with ProcessPoolExecutor(a.workers) as pool:
         t0 = time.perf_counter()
-        rates = list(pool.map(batch_run, [(a.batch_steps, a.batch, s) for s in range(a.workers)]))
+        rates = list(pool.map(batch_run, [(a.batch_steps, a.batch, s, a.filter)
+                                          for s in range(a.workers)]))
         wall = time.perf_counter() - t0
     total = a.workers * (a.batch_steps + 1) * a.batch / wall
     print(f'batch {a.batch:5d}, {a.workers} processes: {sum(rates) / 1e6:.3f} M run-steps/s summed over workers, '

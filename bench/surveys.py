@@ -73,6 +73,11 @@ METHODS: dict[str, dict[str, Any]] = {
     'joint': {'filter': 'joint', 'innovation_saturation': 2.0},
     'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0},
     'joint_gate': {'filter': 'joint', 'innovation_saturation': 0.0},
+    # the saturation sweep of docs/robustness.md
+    'joint_sat1': {'filter': 'joint', 'innovation_saturation': 1.0},
+    'joint_sat1.5': {'filter': 'joint', 'innovation_saturation': 1.5},
+    'joint_sat2.5': {'filter': 'joint', 'innovation_saturation': 2.5},
+    'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
 }
@@ -248,9 +253,12 @@ def make_figure(records: list[dict[str, Any]], path: Path) -> None:
         for row, (field, label) in enumerate((('position_rmse', 'position RMSE mod lattice (m)'),
                                               ('theta_error', '‖θ − θ̂‖²'))):
             ax = axes[row][col]
+            here = [m for m in methods if any((x['survey'], x['relief'], x['method'])
+                                              == (s, rel, m) for x in records)]
             data = [[x[field] for x in records if (x['survey'], x['relief'], x['method'])
-                     == (s, rel, m)] for m in methods]
-            ax.boxplot(data, tick_labels=methods, whis=(5, 95), showfliers=True)
+                     == (s, rel, m)] for m in here]
+            ax.boxplot(data, tick_labels=here, whis=(5, 95), showfliers=True)
+            ax.tick_params(axis='x', rotation=60)
             ax.set_yscale('log')
             if row == 0:
                 ax.set_title(f'{s}, {rel} relief')
@@ -263,7 +271,11 @@ def make_figure(records: list[dict[str, Any]], path: Path) -> None:
 
 
 def cmd_summary(a: argparse.Namespace) -> int:
-    records = load(a.results)
+    records = [r for r in load(a.results)
+               if (a.seeds is None or r['seed'] < a.seeds)
+               and (not a.methods or r['method'] in a.methods)
+               and (not a.surveys or r['survey'] in a.surveys)
+               and (not a.reliefs or r['relief'] in a.reliefs)]
     if not records:
         print(f'no results in {a.results}', file=sys.stderr)
         return 1
@@ -324,6 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--results', type=Path, default=RESULTS)
     s.add_argument('--figure', type=Path, default=FIGURE)
     s.add_argument('--no-figure', action='store_true')
+    s.add_argument('--seeds', type=int, default=None, help='only seeds below this (paired subsets)')
+    s.add_argument('--methods', nargs='+', default=None, help='only these methods')
+    s.add_argument('--surveys', nargs='+', default=None, help='only these surveys')
+    s.add_argument('--reliefs', nargs='+', default=None, help='only these reliefs')
     s.set_defaults(func=cmd_summary)
     return p
 
