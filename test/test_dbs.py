@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from wiener_mapping.basis import FourierBasis
-from wiener_mapping.dbs import TrajectoryDBS, point_dbs
+from wiener_mapping.dbs import TrajectoryDBS, point_dbs, relief_moments
 from wiener_mapping.errors import ValidationError
 
 N_SAMPLES = 250_000
@@ -120,3 +120,26 @@ def test_dbs_input_validation() -> None:
     traj = TrajectoryDBS.from_joint(BASIS.frequencies, np.zeros((2, 2)), np.eye(4))
     with pytest.raises(ValidationError, match=r'Q: expected shape \(11, 11\)'):
         traj.contract(np.eye(3))
+
+
+def test_relief_moments_reach_the_no_fix_limit_without_overflow() -> None:
+    # x ~ N(m, P) with P huge: every phase is uniform, so Var φ_n = Var(2 cos) = 2 (H_nn = 1/2)
+    # and distinct frequencies are uncorrelated (H_mn = 0); the direct cosh form would overflow.
+    f1 = FourierBasis.preset('thesis').frequencies[1:]
+    P = np.array([[1e6, 2e5], [2e5, 3e6]])
+    u, w, h = relief_moments(f1 @ np.array([3.0, -1.0]), f1 @ P @ f1.T)
+    assert np.all(np.isfinite(h))
+    np.testing.assert_allclose(np.diag(h), 0.5, atol=1e-12)
+    np.testing.assert_allclose(h - np.diag(np.diag(h)), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.concatenate([u, w]), 0.0, atol=1e-12)
+
+
+def test_relief_moments_are_continuous_across_the_switch_to_the_stable_form() -> None:
+    f1 = FourierBasis.preset('thesis').frequencies[1:]
+    a = f1 @ np.array([0.7, 2.1])
+    base = f1 @ np.array([[1.0, 0.2], [0.2, 0.5]]) @ f1.T
+    scale = 600.0 / np.diag(base).max()
+    below = relief_moments(a, base * scale * (1 - 1e-9))       # direct form
+    above = relief_moments(a, base * scale * (1 + 1e-9))       # combined exponents
+    for lo, hi in zip(below, above):
+        np.testing.assert_allclose(lo, hi, rtol=1e-6, atol=1e-12)

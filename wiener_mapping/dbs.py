@@ -41,6 +41,11 @@ def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ch, sh
 
 
+#: Largest basis-covariance diagonal for which :func:`relief_moments` uses the direct form
+#: (cosh overflows beyond 710; the factors u_m u_n underflow beyond 1490).
+_DIRECT_FORM_MAX = 600.0
+
+
 def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(u, w, H)`` of the non-constant features at ``x ~ N(m, P)`` without overflow (SPEC §2).
 
@@ -55,6 +60,11 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     half = np.exp(-0.5 * g)
     ca, sa = np.cos(a), np.sin(a)
     u, w = half * ca, half * sa
+    if float(g.max(initial=0.0)) < _DIRECT_FORM_MAX:
+        # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
+        uu = u[..., :, None] * u[..., None, :]
+        ww = w[..., :, None] * w[..., None, :]
+        return u, w, uu * (np.cosh(G) - 1.0) + ww * np.sinh(G)
     ex = -0.5 * (g[..., :, None] + g[..., None, :])
     ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
     cc = ca[..., :, None] * ca[..., None, :]

@@ -107,6 +107,7 @@ class JointPointFilter(MomentCheckpoint):
         except ValueError:
             msg = f'batch_shape: priors cannot be broadcast to batch shape {bs}'
             raise ValidationError(msg) from None
+        self._f1t = np.ascontiguousarray(self._f1.T)
         self._v = np.zeros(2 + k)       # [g; μφ] of the unbatched update (μφ₀ = 1)
         self._v[2] = 1.0
         self.steps = 0
@@ -145,9 +146,14 @@ class JointPointFilter(MomentCheckpoint):
 
     @property
     def state(self) -> FilterState:
-        """A copy of the state, including the cross-covariance."""
-        return FilterState(self.theta.copy(), self.theta_cov.copy(), self.position.copy(),
-                           self.position_cov.copy(), self.steps, self.time, self.cross_cov.copy())
+        """A copy of the state, including the cross-covariance.
+
+        The fields are views into one private copy of ``z`` and ``Z`` (two copies instead of
+        five: the pipeline takes two states per pair).
+        """
+        z, Z = self._z.copy(), self._Z.copy()
+        return FilterState(z[..., 2:], Z[..., 2:, 2:], z[..., :2], Z[..., :2, :2], self.steps,
+                           self.time, Z[..., :2, 2:])
 
     @state.setter
     def state(self, value: FilterState) -> None:
@@ -268,15 +274,17 @@ class JointPointFilter(MomentCheckpoint):
         a = f1 @ z[:2]
         G = (P.reshape(4) @ self._kernel).reshape(n, n)
         u, w, h = relief_moments(a, G)
-        tr = 4.0 * float(np.vdot(Z[3:, 3:] + np.outer(th1, th1), h))
+        tr = 4.0 * (float(np.vdot(Z[3:, 3:], h)) + float(th1 @ h @ th1))
         v = self._v
         v[:2] = -2.0 * ((th1 * w) @ f1)
         v[3:] = 2.0 * u
         g = v[:2]
         c = Z @ v
         q = float(v @ c)
-        gpg = float(g @ P @ g)
-        ey = float(z[2:] @ v[2:]) - 2.0 * float(w @ (f1[:, 0] * Z[0, 3:] + f1[:, 1] * Z[1, 3:]))
+        gx, gy = g.tolist()
+        (pxx, pxy), (_, pyy) = P.tolist()
+        gpg = gx * gx * pxx + 2.0 * gx * gy * pxy + gy * gy * pyy
+        ey = float(z[2:] @ v[2:]) - 2.0 * float(w @ (self._f1t * Z[:2, 3:]).sum(axis=0))
         s = q + max(tr - gpg, 0.0) + r
         e = y - ey
         ok = self.gate is None or abs(e) <= self.gate * math.sqrt(s)
