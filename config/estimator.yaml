@@ -87,7 +87,7 @@ estimator_node:
     # Online filter: joint (default) = the parallel point filter's affine update of position
     # and seabed that also keeps their cross-covariance (SPEC 8): on lawnmower surveys it
     # stays consistent where the thesis filter becomes overconfident, and it is the most
-    # accurate method of docs/robustness.md at about 60 us per update. thesis = the parallel
+    # accurate method of docs/robustness.md at about 55 us per update. thesis = the parallel
     # point filter exactly as published (thesis Algorithm 6, SPEC 3), for reproduction.
     # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
     # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
