@@ -406,7 +406,7 @@ def test_sigint_stops_the_node_cleanly(session: Session) -> None:
 
 def test_sensor_data_qos_inputs_and_sigint_during_a_running_refine() -> None:
     # A tiny epsilon keeps the refinement iterating for minutes: shutdown must not wait for it.
-    survey = synthetic_survey(60, SEED, velocity_frame='map', depth_frame='sonar',
+    survey = synthetic_survey(300, SEED, velocity_frame='map', depth_frame='sonar',
                               refine_min_samples=20, refine_epsilon=1e-15,
                               refine_max_iterations=100000)
     params = node_params(survey.config, qos='sensor_data', diagnostics_rate_hz=20.0)
@@ -425,8 +425,11 @@ def test_sensor_data_qos_inputs_and_sigint_during_a_running_refine() -> None:
                                 and probe.node.count_publishers(f'{NODE}/pose') > 0),
                        what='matching with estimator_node', process=proc)
         # Best effort may lose the first messages while discovery completes on the node's side:
-        # pace by rate, not by a count of answers that might never come.
-        for _ in range(60):
+        # pace by rate, not by a count of answers that might never come, and keep going (up to
+        # the whole survey) until enough have arrived.
+        for _ in range(len(survey.depth)):
+            if len(s.poses) >= 30:
+                break
             s.publish_pairs(1, window=10**6)
             probe.spin_for(0.005)
         probe.wait_for(lambda: len(s.poses) >= 30, what='30 updates from best-effort inputs',
