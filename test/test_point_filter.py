@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from wiener_mapping.basis import FourierBasis
+from wiener_mapping.basis import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.joint_filter import JointPointFilter
 from wiener_mapping.point_filter import FilterState, PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -182,3 +183,18 @@ def test_bad_constructor_arguments_are_named() -> None:
         PointFilter(BASIS, mu, sig, [0, 0], 0.1, 0.01, -1.0)
     with pytest.raises(ValidationError, match='batch_shape'):
         PointFilter(BASIS, np.ones((3, 11)), sig, [0, 0], 0.1, 0.01, 0.01, batch_shape=(4,))
+
+
+@pytest.mark.parametrize('p0', [1e3, 1e8])
+def test_a_start_without_a_fix_updates_without_overflow(p0: float) -> None:
+    # A position variance of thousands of m² makes cosh(f P fᵀ) overflow in the direct form; the
+    # update must stay finite (warnings are errors here) and agree with the joint filter, which
+    # has the same θ update while the cross-covariance is still zero.
+    prior = UniformPrior.from_bounds(0.2, 0.8, 11)
+    args = (BASIS, prior.mean, prior.cov, [3.0, -2.0], p0 * np.eye(2), 0.01, 0.01)
+    pf, jf = PointFilter(*args), JointPointFilter(*args)
+    info = pf.step([0.0, 0.0], 0.1, 4.0)
+    jf.step([0.0, 0.0], 0.1, 4.0)
+    assert np.isfinite(info.innovation_var) and np.all(np.isfinite(pf.theta_cov))
+    np.testing.assert_allclose(pf.theta, jf.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pf.theta_cov, jf.theta_cov, rtol=0, atol=1e-12)

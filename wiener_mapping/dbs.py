@@ -43,7 +43,7 @@ def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 #: Largest basis-covariance diagonal for which :func:`relief_moments` uses the direct form
 #: (cosh overflows beyond 710; the factors u_m u_n underflow beyond 1490).
-_DIRECT_FORM_MAX = 600.0
+DIRECT_FORM_MAX = 600.0
 
 
 def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -60,7 +60,7 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     half = np.exp(-0.5 * g)
     ca, sa = np.cos(a), np.sin(a)
     u, w = half * ca, half * sa
-    if float(g.max(initial=0.0)) < _DIRECT_FORM_MAX:
+    if float(g.max(initial=0.0)) < DIRECT_FORM_MAX:
         # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
         uu = u[..., :, None] * u[..., None, :]
         ww = w[..., :, None] * w[..., None, :]

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from wiener_mapping.basis import FourierBasis
-from wiener_mapping.dbs import pair_kernel
+from wiener_mapping.dbs import DIRECT_FORM_MAX, pair_kernel, relief_moments
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 
@@ -414,6 +414,8 @@ class PointFilter(MomentCheckpoint):
                                      np.outer(fy, fy).ravel()])
         lin[5, n:2 * n] = -0.5 * np.pi                 # a constant 1 in z: cos(a - π/2) = sin a
         self._lin = lin
+        # G_mn ≤ |f|²_max tr P: below this trace the direct cosh/sinh form cannot overflow
+        self._direct_trace_max = DIRECT_FORM_MAX / float(np.max(np.sum(f1 * f1, axis=1)))
         # persistent work buffers and views: each saved slice is a saved numpy call per step
         self._zbuf = np.empty(lin.shape[1])
         self._z_cos = self._zbuf[:2 * n]
@@ -464,12 +466,16 @@ class PointFilter(MomentCheckpoint):
         np.cos(self._z_cos, out=uw)
         uw *= np.exp(self._z_exp, out=self._ebuf)          # [u; w] = e ∘ [cos a; sin a]
         cs, h, G = self._cs, self._h, self._G
-        np.cosh(G, out=self._ch)
-        self._ch -= 1.0
-        np.sinh(G, out=self._sh)
-        # tr(Σφ (Σθ + θθᵀ)) = 4 Σ_mn (Σθ + θθᵀ)_mn (u_m u_n (cosh G - 1) + w_m w_n sinh G)
-        cs *= np.multiply(self._uw_col, self._uw_row, out=self._outer)
-        np.add(self._ch, self._sh, out=h)
+        if pxx + pyy < self._direct_trace_max:
+            np.cosh(G, out=self._ch)
+            self._ch -= 1.0
+            np.sinh(G, out=self._sh)
+            # tr(Σφ (Σθ + θθᵀ)) = 4 Σ_mn (Σθ + θθᵀ)_mn (u_m u_n (cosh G - 1) + w_m w_n sinh G)
+            cs *= np.multiply(self._uw_col, self._uw_row, out=self._outer)
+            np.add(self._ch, self._sh, out=h)
+        else:
+            # a position covariance of hundreds of m² (no fix yet): cosh G would overflow
+            h[...] = relief_moments(self._z_cos[:self._n], G)[2]
         hf = self._hfull
         tr = 4.0 * (float(np.vdot(sig, hf)) + float(theta.dot(hf.dot(theta))))
         mu = self._mu
