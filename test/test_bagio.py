@@ -17,6 +17,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from helpers import plain
 from wiener_mapping import bagio
 from wiener_mapping.bagio import BagError, BagWriter, make_qos, open_bag, read_messages
 from wiener_mapping.errors import WienerMappingError
@@ -70,21 +71,6 @@ def _messages(seed: int = 7) -> list[tuple[str, int, Any]]:
     return out
 
 
-def _plain(obj: Any) -> Any:
-    """Decoded message -> nested builtins, for rosbags dataclasses and mcap_ros2 objects."""
-    if isinstance(obj, np.ndarray):
-        return [_plain(x) for x in obj.tolist()]
-    if isinstance(obj, (list, tuple)):
-        return [_plain(x) for x in obj]
-    if isinstance(obj, (bool, int, float, str, bytes)) or obj is None:
-        return obj
-    if isinstance(obj, np.generic):
-        return obj.item()
-    names = getattr(obj, '__slots__', None) or list(getattr(obj, '__dataclass_fields__'))
-    # ROS 2 field names are lower case; rosbags also lists constants (upper case) and __msgtype__
-    return {n: _plain(getattr(obj, n)) for n in names if n.islower() and not n.startswith('__')}
-
-
 def _write(path: Path, msgs: list[tuple[str, int, Any]]) -> None:
     with BagWriter(path) as w:
         for topic, msgtype in TOPICS.items():
@@ -114,15 +100,15 @@ def _copy(sample_path: Path, dst: Path) -> tuple[Path, Path]:
 
 def test_roundtrip_matches_with_bagio_and_with_independent_mcap_reader(sample):
     path, msgs = sample
-    expected = [(topic, t, _plain(m)) for topic, t, m in sorted(msgs, key=lambda x: x[1])]
+    expected = [(topic, t, plain(m)) for topic, t, m in sorted(msgs, key=lambda x: x[1])]
 
     ours = read_messages(path)
-    assert [(m.topic, m.timestamp_ns, _plain(m.msg)) for m in ours] == expected
+    assert [(m.topic, m.timestamp_ns, plain(m.msg)) for m in ours] == expected
     assert [m.msgtype for m in ours] == [TOPICS[t] for t, _, _ in expected]
 
     with (path / 'sample.mcap').open('rb') as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
-        theirs = [(channel.topic, message.log_time, schema.name, _plain(decoded))
+        theirs = [(channel.topic, message.log_time, schema.name, plain(decoded))
                   for schema, channel, message, decoded in reader.iter_decoded_messages()]
     theirs.sort(key=lambda x: x[1])
     assert [(topic, t, d) for topic, t, _, d in theirs] == expected
@@ -180,7 +166,7 @@ def test_messages_are_in_log_time_order_with_filter_and_start_offset(tmp_path):
 def test_deserialize_and_serialize_round_trip():
     _, _, msg = _messages()[1]
     raw = bagio.serialize(msg, RANGE)
-    assert _plain(bagio.deserialize(raw, RANGE)) == _plain(msg)
+    assert plain(bagio.deserialize(raw, RANGE)) == plain(msg)
 
 
 # ---------------------------------------------------------------------------------------------

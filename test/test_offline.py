@@ -38,6 +38,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import serialize_message
 from scipy.io import netcdf_file
 
+from helpers import plain
 from wiener_mapping import cli
 from wiener_mapping.bagio import (BagError, BagWriter, deserialize, open_bag, read_messages,
                                   serialize)
@@ -306,7 +307,7 @@ def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path,
     assert len(a) == len(b)
     for ma, mb in zip(a, b):
         assert (ma.topic, ma.timestamp_ns) == (mb.topic, mb.timestamp_ns)
-        assert _plain(ma.msg) == _plain(mb.msg), ma.topic
+        assert plain(ma.msg) == plain(mb.msg), ma.topic
 
 
 def test_per_update_messages_are_the_node_messages() -> None:
@@ -326,25 +327,11 @@ def test_per_update_messages_are_the_node_messages() -> None:
                   conv.bag_multiarray(cov, ('row', 'col')))]
         for msgtype, node_msg, bag_msg in cases:
             assert bag_msg.__msgtype__ == msgtype
-            assert _plain(deserialize(serialize(bag_msg, msgtype), msgtype)) == \
-                _plain(deserialize(serialize_message(node_msg), msgtype)), msgtype
+            assert plain(deserialize(serialize(bag_msg, msgtype), msgtype)) == \
+                plain(deserialize(serialize_message(node_msg), msgtype)), msgtype
 
 
 # --------------------------------------------------------------------------------- bad input
-
-
-def _plain(obj: Any) -> Any:
-    """A decoded message as nested builtins (rosbags dataclasses and mcap_ros2 objects)."""
-    if isinstance(obj, np.ndarray):
-        return [_plain(x) for x in obj.tolist()]
-    if isinstance(obj, (list, tuple)):
-        return [_plain(x) for x in obj]
-    if isinstance(obj, (bool, int, float, str, bytes)) or obj is None:
-        return obj
-    if isinstance(obj, np.generic):
-        return obj.item()
-    names = getattr(obj, '__slots__', None) or list(getattr(obj, '__dataclass_fields__'))
-    return {n: _plain(getattr(obj, n)) for n in names if n.islower() and not n.startswith('__')}
 
 
 def _bad_bag(case: str, tmp: Path) -> Path:
@@ -522,7 +509,7 @@ def test_regenerating_the_sample_bags_gives_identical_messages(tmp_path: Path) -
         for ma, mb in zip(a, b):   # decoded fields, never raw CDR bytes
             assert (ma.topic, ma.timestamp_ns, ma.msgtype) == (mb.topic, mb.timestamp_ns,
                                                                mb.msgtype)
-            assert _plain(ma.msg) == _plain(mb.msg), (ma.topic, ma.timestamp_ns)
+            assert plain(ma.msg) == plain(mb.msg), (ma.topic, ma.timestamp_ns)
 
 
 def test_sample_bags_carry_what_sim_node_publishes() -> None:

@@ -2,29 +2,21 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
 
+from helpers import load_bench_script
 from wiener_mapping.point_filter import PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
-
-SCRIPT = Path(__file__).resolve().parents[1] / 'bench' / 'reproduce.py'
 
 
 @pytest.fixture(scope='module')
 def rp() -> ModuleType:
-    spec = importlib.util.spec_from_file_location('reproduce', SCRIPT)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules['reproduce'] = mod      # dataclasses resolve their module by name
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench_script('reproduce')
 
 
 BATCH = ['batch', '--methods', 'dual', 'psem', 'pgas', 'point', '--sigma-w2', '0.001', '0.01',

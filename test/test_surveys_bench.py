@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / 'bench' / 'surveys.py'
+from helpers import load_bench_script
 
 
 @pytest.fixture(scope='module')
 def sv() -> ModuleType:
-    spec = importlib.util.spec_from_file_location('surveys', SCRIPT)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules['surveys'] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench_script('surveys')
 
 
 def test_default_filter_localizes_on_a_lawnmower_survey(sv: ModuleType) -> None:
