@@ -23,25 +23,23 @@ from wiener_mapping.point_filter import PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 
-FILTER = 'thesis'
-
-
-def _filter(design: ThesisDesign, batch: tuple[int, ...] = ()) -> PointFilter | JointPointFilter:
+def _filter(design: ThesisDesign, name: str,
+            batch: tuple[int, ...] = ()) -> PointFilter | JointPointFilter:
     args = (design.basis, design.prior.mean, design.prior.cov, design.x0_mean, design.step_cov,
             design.process_noise_density, design.sigma_v2)
-    if FILTER == 'joint':
+    if name == 'joint':
         return JointPointFilter(*args, batch_shape=batch, gate=4.0, saturation=2.0)
     return PointFilter(*args, batch_shape=batch)
 
 
-def single_run(steps: int, repeats: int) -> list[float]:
+def single_run(steps: int, repeats: int, name: str) -> list[float]:
     """µs per step of one unbatched filter over a thesis record (best of ``repeats``)."""
     design = ThesisDesign(n_steps=steps, sigma_w2=0.001, seed=0)
     rec = design.record(0, 0)
     disp, dts, ys = rec.displacements, rec.dts.tolist(), rec.depths.tolist()
     out = []
     for _ in range(repeats):
-        f = _filter(design)
+        f = _filter(design, name)
         t0 = time.perf_counter()
         for t in range(len(ys)):
             f.step(disp[t], dts[t], ys[t])
@@ -51,13 +49,12 @@ def single_run(steps: int, repeats: int) -> list[float]:
 
 def batch_run(args: tuple[int, int, int, str]) -> float:
     """Run-steps per second of one batched filter (``batch`` θ draws on one trajectory)."""
-    global FILTER  # noqa: PLW0603  (worker processes get the choice with their task)
-    steps, batch, seed, FILTER = args
+    steps, batch, seed, name = args
     design = ThesisDesign(n_steps=steps, sigma_w2=0.001, n_thetas=batch, seed=seed)
     thetas = np.stack([design.theta(j) for j in range(batch)])
     y = design.basis.features(design.trajectory(0)) @ thetas.T + design.noise(0)[:, None]
     rec = design.record(0, 0)
-    f = _filter(design, (batch,))
+    f = _filter(design, name, (batch,))
     t0 = time.perf_counter()
     for t in range(len(rec)):
         f.step(rec.displacements[t], rec.dts[t], y[t])
@@ -73,11 +70,9 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--filter', choices=('thesis', 'joint'), default='thesis')
     a = parser.parse_args()
-    global FILTER  # noqa: PLW0603
-    FILTER = a.filter
     print(f'machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, '
           f'python {platform.python_version()}, numpy {np.__version__}')
-    us = single_run(a.steps, a.repeats)
+    us = single_run(a.steps, a.repeats, a.filter)
     print(f'{a.filter} filter, single run, N = 11, {a.steps} steps: {min(us):.1f} us/step (best of {a.repeats}; all: '
           + ', '.join(f'{u:.1f}' for u in us) + ')')
     for b in (64, 256, a.batch, 4 * a.batch):

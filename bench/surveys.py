@@ -185,22 +185,20 @@ def load(path: Path = RESULTS) -> list[dict[str, Any]]:
     return out
 
 
-def _run_task(task: tuple[str, str, int, str, int]) -> dict[str, Any]:
-    *args, nice = task
-    if nice:
-        os.nice(nice)
-    return run_one(*args)
+def _run_task(task: tuple[str, str, int, str]) -> dict[str, Any]:
+    return run_one(*task)
 
 
 def cmd_run(a: argparse.Namespace) -> int:
     done = {_key(r) for r in load(a.results)}
-    tasks = [(s, rel, seed, m, a.nice) for s in a.surveys for rel in a.reliefs
+    tasks = [(s, rel, seed, m) for s in a.surveys for rel in a.reliefs
              for m in a.methods for seed in range(a.seeds)
              if (s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     with open(a.results, 'a', encoding='utf-8') as out, \
-            ProcessPoolExecutor(max_workers=a.workers) as pool:
+            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
+                                initargs=(a.nice,)) as pool:
         futures = [pool.submit(_run_task, t) for t in tasks]
         for fut in tqdm(as_completed(futures), total=len(futures), disable=a.quiet):
             out.write(json.dumps(fut.result()) + '\n')
