@@ -381,7 +381,7 @@ def test_small_backward_step_is_stale_not_a_time_jump() -> None:
     assert mapper.stats().rejected['depth']['stale'] == 1
 
 
-@pytest.mark.parametrize('filt_name', ['thesis', 'joint'])
+@pytest.mark.parametrize('filt_name', ['thesis', 'joint', 'rbpf'])
 def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyPatch,
                                                      filt_name: str) -> None:
     survey = synthetic_survey(40, seed=7)
@@ -393,7 +393,10 @@ def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyP
 
     def corrupt(depth: object, variance: object = None) -> object:
         info = real_update(depth, variance)
-        filt.theta_cov[0, 0] = math.nan     # a view into the filter's state
+        if filt_name == 'rbpf':
+            filt._sig[0, 0, 0] = math.nan   # noqa: SLF001  (one particle's Σθ)
+        else:
+            filt.theta_cov[0, 0] = math.nan     # a view into the filter's state
         return info
 
     monkeypatch.setattr(filt, 'update', corrupt)
@@ -407,6 +410,22 @@ def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyP
     np.testing.assert_array_equal(after.theta_cov, before.theta_cov)
     np.testing.assert_allclose(after.position, before.position + u.displacement)
     assert len(feed(mapper, survey, start=31)) == 9
+
+
+def test_particle_filter_runs_in_the_pipeline_and_learns_the_seabed() -> None:
+    # filter: rbpf through the same pipeline: mixture moments stay healthy and θ improves on the
+    # prior by far (the prior box's expected error vs the learned one), reproducibly per seed
+    survey = synthetic_survey(200, seed=3)
+    runs = []
+    for _ in range(2):
+        mapper = OnlineMapper(replace(survey.config, filter='rbpf', rbpf_particles=100))
+        updates = feed(mapper, survey)
+        assert len(updates) == 200 and healthy(mapper.state)
+        assert mapper.stats().numerical == 0
+        runs.append(mapper.state.theta)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    prior_err = float(np.sum((survey.config.prior.mean - survey.theta) ** 2))
+    assert float(np.sum((runs[0] - survey.theta) ** 2)) < 0.1 * prior_err
 
 
 # ------------------------------------------------------------------------------ refinement

@@ -96,6 +96,7 @@ from wiener_mapping.dual_estimator import DualResult, dual_estimate
 from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.joint_filter import JointPointFilter
 from wiener_mapping.point_filter import FilterState, PointFilter
+from wiener_mapping.rbpf import RaoBlackwellizedFilter
 from wiener_mapping.record import Record
 from wiener_mapping.synchronizer import ApproximateTimeMatcher
 from wiener_mapping.validation import as_covariance, as_float_array
@@ -134,7 +135,7 @@ FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
 ``'joint'`` keeps the x–θ cross-covariance (SPEC §8, :mod:`wiener_mapping.joint_filter`);
 ``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.rbpf`)."""
 
-OnlineFilter = 'PointFilter | JointPointFilter | RaoBlackwellizedFilter'
+OnlineFilter = PointFilter | JointPointFilter | RaoBlackwellizedFilter
 """The filters :class:`OnlineMapper` runs; all share predict/update/inflate_position/checkpoint."""
 
 #: Hard cap on buffered velocity samples, so a stream without sonar cannot grow memory forever.
@@ -867,7 +868,6 @@ class OnlineMapper:
         args = (cfg.basis, cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
                 cfg.initial_covariance_matrix, cfg.process_noise_matrix, cfg.measurement_variance)
         if cfg.filter == 'rbpf':
-            from wiener_mapping.rbpf import RaoBlackwellizedFilter  # noqa: PLC0415
             # no gate: the particle filter's contaminated likelihood is its outlier model, and a
             # gate on its predictive mixture starves a cloud that has spread out
             return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
