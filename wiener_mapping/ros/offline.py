@@ -926,20 +926,14 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
         nc.grid_resolution_m = float(grid.resolution)
         nc.theta = np.asarray(theta, dtype='f8')
         nc.basis_frequencies = np.asarray(frequencies, dtype='f8').ravel()
-        nc.createDimension('x', gx.size)
-        nc.createDimension('y', gy.size)
-        vx = nc.createVariable('x', 'f8', ('x',))
-        vx[:] = gx
-        vx.units = 'm'
-        vx.axis = 'X'
-        vx.standard_name = 'projection_x_coordinate'
-        vx.long_name = f'easting in the {frame} frame'
-        vy = nc.createVariable('y', 'f8', ('y',))
-        vy[:] = gy
-        vy.units = 'm'
-        vy.axis = 'Y'
-        vy.standard_name = 'projection_y_coordinate'
-        vy.long_name = f'northing in the {frame} frame'
+        for name, values, direction in (('x', gx, 'easting'), ('y', gy, 'northing')):
+            nc.createDimension(name, values.size)
+            coord = nc.createVariable(name, 'f8', (name,))
+            coord[:] = values
+            coord.units = 'm'
+            coord.axis = name.upper()
+            coord.standard_name = f'projection_{name}_coordinate'
+            coord.long_name = f'{direction} in the {frame} frame'
         vd = nc.createVariable('depth', 'f4', ('y', 'x'))
         vd[:] = depth.astype('f4')
         vd.units = 'm'
