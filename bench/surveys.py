@@ -147,7 +147,7 @@ def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
     err = wrap_to_lattice(est - true, seabed.basis)
     dist = np.hypot(err[:, 0], err[:, 1])
     tail = dist[-max(1, len(dist) // 10):]
-    nees = np.einsum('ni,nij,nj->n', err, np.linalg.inv(cov), err)
+    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
     dead = np.cumsum([u.displacement for u in updates], axis=0) - true
     th = updates[-1].theta
     final = float(tail.mean())
