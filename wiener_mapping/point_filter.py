@@ -250,7 +250,7 @@ class PointFilter(MomentCheckpoint):
             return np.array(arr, dtype=float)
         moved = np.moveaxis(np.asarray(arr, dtype=float), tuple(range(len(self.batch_shape))),
                             tuple(range(-len(self.batch_shape), 0)))
-        return np.ascontiguousarray(moved.reshape(*moved.shape[:core], self._size))
+        return np.array(moved.reshape(*moved.shape[:core], self._size), order="C")  # always writable
 
     def _to_api(self, arr: np.ndarray, core: int) -> np.ndarray:
         if not self.batch_shape:

@@ -1,0 +1,166 @@
+"""Golden trajectories and independent checks of the state updates (docs/model.md §3, §4).
+
+The golden files (``test/data/golden``, written by ``make_golden.py`` there) hold the outputs of
+the point filter, the joint filter and the dual estimator's iterates on small seeded records, to
+full precision. Rerunning the estimators must reproduce them to 1e-9: a change of the arithmetic
+the algorithms define (e.g. the point filter's ``c`` from the post-update θ̂, or the dual
+estimator's parameter step from the iterated instead of the prior θ moments) fails here even
+when its effect on accuracy is small. The Monte Carlo checks below test the same updates
+against their definition (affine MMSE from sampled joint moments), independently of the goldens.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wiener_mapping.basis import FourierBasis
+from wiener_mapping.dual_estimator import dual_estimate
+from wiener_mapping.joint_filter import JointPointFilter
+from wiener_mapping.point_filter import PointFilter
+from wiener_mapping.record import Record
+
+GOLDEN = Path(__file__).resolve().parent / 'data' / 'golden'
+BASIS = FourierBasis.preset('thesis')
+RECORDS = ('thesis', 'irregular')
+FIELDS = ('theta', 'theta_cov', 'position', 'position_cov', 'innovation', 'innovation_var')
+
+
+def _load(name: str, prefix: str) -> dict[str, np.ndarray]:
+    with np.load(GOLDEN / f'{name}.npz') as data:
+        return {k[len(prefix):]: data[k] for k in data.files if k.startswith(prefix)}
+
+
+def _make(name: str, rec: dict[str, np.ndarray], **kw: object):
+    args = (BASIS, rec['theta_mean'], rec['theta_cov'], rec['x0_mean'], rec['x0_cov'],
+            rec['process_noise'], float(np.median(rec['variances'])))
+    if name == 'point_filter':
+        return PointFilter(*args, **kw)
+    return JointPointFilter(*args, gate=4.0, saturation=2.0, **kw)
+
+
+@pytest.mark.parametrize('name', ['point_filter', 'joint_filter'])
+@pytest.mark.parametrize('record', RECORDS)
+def test_filter_reproduces_its_golden_trajectory(name: str, record: str) -> None:
+    rec = _load(name, f'{record}/')
+    gold = _load(name, f'{record}/out/')
+    f = _make(name, rec)
+    for t in range(rec['depths'].shape[0]):
+        info = f.step(rec['displacements'][t], rec['dts'][t], rec['depths'][t],
+                      rec['variances'][t])
+        got = {'theta': f.theta, 'theta_cov': f.theta_cov, 'position': f.position,
+               'position_cov': f.position_cov, 'innovation': info.innovation,
+               'innovation_var': info.innovation_var}
+        for key in FIELDS:
+            np.testing.assert_allclose(got[key], gold[key][t], rtol=1e-9, atol=1e-12,
+                                       err_msg=f'{name} {record}: {key} at step {t}')
+
+
+@pytest.mark.parametrize('name', ['point_filter', 'joint_filter'])
+@pytest.mark.parametrize('record', RECORDS)
+def test_batched_filter_reproduces_the_golden_trajectory(name: str, record: str) -> None:
+    """The same record as a batch of one run (the batched code path)."""
+    rec = _load(name, f'{record}/')
+    gold = _load(name, f'{record}/out/')
+    one = {k: (np.asarray(v)[None] if k in ('theta_mean', 'x0_mean') else v)
+           for k, v in rec.items()}
+    f = _make(name, one, batch_shape=(1,))
+    for t in range(rec['depths'].shape[0]):
+        f.step(rec['displacements'][t][None], rec['dts'][t], rec['depths'][t][None],
+               rec['variances'][t])
+        np.testing.assert_allclose(f.theta[0], gold['theta'][t], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(f.position[0], gold['position'][t], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(f.position_cov[0], gold['position_cov'][t], rtol=1e-9,
+                                   atol=1e-12)
+
+
+def test_dual_estimator_reproduces_its_golden_iterates() -> None:
+    rec = _load('dual_estimator', 'record/')
+    gold = _load('dual_estimator', 'iterates/')
+    record = Record.create(rec['displacements'], rec['dts'], rec['depths'], rec['variances'])
+    for k in range(1, gold['theta'].shape[0] + 1):
+        res = dual_estimate(BASIS, record, rec['x0_mean'], rec['x0_cov'], rec['theta_mean'],
+                            rec['theta_cov'], rec['process_noise'], epsilon=1e-6,
+                            max_iterations=k)
+        for key, got in (('theta', res.theta), ('theta_cov', res.theta_cov),
+                         ('states', res.states)):
+            np.testing.assert_allclose(got, gold[key][k - 1], rtol=1e-9, atol=1e-12,
+                                       err_msg=f'dual estimator iterate {k}: {key}')
+
+
+def _mc_affine_update(x: np.ndarray, y: np.ndarray, y_obs: np.ndarray, m0: np.ndarray,
+                      batches: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Affine MMSE ``m0 + Cov(x, y) Cov(y)⁻¹ (y_obs − E y)`` from samples, and its standard error.
+
+    ``x`` (S, dx) and ``y`` (S, dy) are joint samples; the estimate is formed on ``batches``
+    disjoint sub-samples, whose spread gives the Monte Carlo standard error of the full-sample
+    estimate (``std / √batches``).
+    """
+    def estimate(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        xc = xs - xs.mean(axis=0)
+        yc = ys - ys.mean(axis=0)
+        cxy = xc.T @ yc / (xs.shape[0] - 1)
+        cyy = yc.T @ yc / (xs.shape[0] - 1)
+        return m0 + cxy @ np.linalg.solve(cyy, y_obs - ys.mean(axis=0))
+
+    full = estimate(x, y)
+    parts = np.stack([estimate(xs, ys) for xs, ys in
+                      zip(np.array_split(x, batches), np.array_split(y, batches))])
+    return full, parts.std(axis=0, ddof=1) / np.sqrt(batches)
+
+
+def test_point_filter_updates_are_the_affine_mmse_of_sampled_moments() -> None:
+    """One step of Algorithm 6 against its definition: x and θ independent Gaussians with the
+    filter's prior moments, ``y = θᵀφ(x) + v``; the affine MMSE of x (and of θ) given y from
+    2·10⁶ joint samples must match the filter's update within 5 Monte Carlo standard errors.
+    Computing ``c`` from the post-update θ̂ moves the position by many standard errors."""
+    rng = np.random.default_rng(7)
+    m, P = np.array([1.2, 0.7]), np.array([[0.02, 0.006], [0.006, 0.015]])
+    theta, sig = np.concatenate([[40.0], rng.uniform(0.2, 0.8, 10)]), np.diag(
+        np.concatenate([[0.5], np.full(10, 0.03)]))
+    sv2 = 0.01
+    y_obs = float(BASIS.depth(theta, m)) + 1.5        # a large innovation: the θ update matters
+    f = PointFilter(BASIS, theta, sig, m, P, 0.0, sv2)
+    f.step([0.0, 0.0], 0.0, y_obs)
+    n = 2_000_000
+    xs = rng.multivariate_normal(m, P, n)
+    ths = rng.multivariate_normal(theta, sig, n)
+    ys = np.einsum('sk,sk->s', BASIS.features(xs), ths) + np.sqrt(sv2) * rng.standard_normal(n)
+    xhat, se = _mc_affine_update(xs, ys[:, None], np.array([y_obs]), m)
+    assert np.all(np.abs(f.position - xhat) < 5 * se + 1e-12), (f.position, xhat, se)
+    that, tse = _mc_affine_update(ths, ys[:, None], np.array([y_obs]), theta)
+    assert np.all(np.abs(f.theta - that) < 5 * tse + 1e-12), (f.theta - that, tse)
+
+
+def test_dual_estimator_state_step_is_the_affine_mmse_of_the_trajectory() -> None:
+    """The first state step of Algorithm 1 on a 4-point record: the dead-reckoning trajectory
+    prior and θ ~ N(μθ, Σθ) sampled jointly, ``ȳ = Φ(x̄)ᵀθ + v̄``; the affine MMSE of x̄ given ȳ
+    from 10⁶ samples must match the estimator's x̂⁽¹⁾ within 5 Monte Carlo standard errors."""
+    rng = np.random.default_rng(3)
+    t1 = 4
+    disp = np.vstack([np.zeros(2), rng.normal(0.0, 0.3, (t1 - 1, 2))])
+    dts = np.array([0.0, 0.5, 0.5, 0.5])
+    q = np.array([[0.03, 0.01], [0.01, 0.02]])
+    x0, p0 = np.array([0.4, -0.3]), np.diag([0.02, 0.03])
+    theta_mean = np.concatenate([[40.0], np.full(10, 0.5)])
+    theta_cov = np.diag(np.concatenate([[1.0], np.full(10, 0.03)]))
+    sv2 = np.array([0.01, 0.02, 0.01, 0.015])
+    y_obs = 40.0 + rng.normal(0.0, 1.0, t1)
+    record = Record.create(disp, dts, y_obs, sv2)
+    res = dual_estimate(BASIS, record, x0, p0, theta_mean, theta_cov, q, max_iterations=1)
+    n = 1_000_000
+    tau = np.cumsum(dts)
+    # random walk: x_t = x0 + Σ_{s≤t} d_s + w, Cov(x_t, x_t') = P0 + min(τ_t, τ_t')·Q
+    start = rng.multivariate_normal(x0, p0, n)
+    incr = np.stack([rng.multivariate_normal(np.zeros(2), q * dts[t], n) if dts[t] > 0
+                     else np.zeros((n, 2)) for t in range(t1)], axis=1)
+    xs = start[:, None, :] + np.cumsum(disp[None] + incr, axis=1)     # (S, T1, 2)
+    ths = rng.multivariate_normal(theta_mean, theta_cov, n)
+    ys = (np.einsum('stk,sk->st', BASIS.features(xs), ths)
+          + np.sqrt(sv2) * rng.standard_normal((n, t1)))
+    m0 = (x0 + np.cumsum(disp, axis=0)).ravel()
+    xhat, se = _mc_affine_update(xs.reshape(n, -1), ys, y_obs, m0)
+    got = res.states.ravel()
+    assert np.all(np.abs(got - xhat) < 5 * se + 1e-12), (got - xhat, se)
