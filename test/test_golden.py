@@ -164,3 +164,28 @@ def test_dual_estimator_state_step_is_the_affine_mmse_of_the_trajectory() -> Non
     xhat, se = _mc_affine_update(xs.reshape(n, -1), ys, y_obs, m0)
     got = res.states.ravel()
     assert np.all(np.abs(got - xhat) < 5 * se + 1e-12), (got - xhat, se)
+
+
+def _make_golden_module():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location('make_golden', GOLDEN / 'make_golden.py')
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize('filter_name', ['joint', 'thesis'])
+def test_online_mapper_reproduces_its_golden_run_on_the_sample_bag(filter_name: str) -> None:
+    """Pairing, integration, rejections, gating and the filter together: every update of the
+    sample bag ``bags/lawnmower_2hz`` (stamp, status, position, covariance, θ̂) as recorded."""
+    from wiener_mapping.pipeline import MapperConfig, OnlineMapper
+    gen = _make_golden_module()
+    inputs = gen.bag_inputs(GOLDEN.parents[2] / 'bags' / 'lawnmower_2hz')
+    got = gen.run_pipeline(OnlineMapper(MapperConfig(filter=filter_name, **gen.PIPELINE_CONFIG)),
+                           inputs)
+    gold = _load('pipeline', f'{filter_name}/')
+    np.testing.assert_array_equal(got['stamp_ns'], gold['stamp_ns'])
+    np.testing.assert_array_equal(got['status'], gold['status'])
+    for key in ('position', 'position_cov', 'theta'):
+        np.testing.assert_allclose(got[key], gold[key], rtol=1e-9, atol=1e-12, err_msg=key)

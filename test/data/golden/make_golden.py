@@ -10,6 +10,9 @@ priors it was run with, and the estimator's outputs recorded to full float64 pre
   record with per-pair variances);
 * ``joint_filter.npz``: the joint filter (docs/model.md §8) with 2σ innovation saturation on the
   same records;
+* ``pipeline.npz``: the online mapper (pairing, integration, rejection, the default joint
+  filter) fed the sample bag ``bags/lawnmower_2hz`` in log-time order — stamp, status,
+  position, its covariance and θ̂ of every update, for each online filter;
 * ``dual_estimator.npz``: the dual estimator (thesis Algorithm 1) iterates θ̂⁽ᵏ⁾, Σθ⁽ᵏ⁾, x̂⁽ᵏ⁾
   for k = 1..K on a short record (iterate k is the result of a run capped at k iterations).
 
@@ -81,6 +84,53 @@ def _run_filter(make, rec: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in out.items()}
 
 
+#: MapperConfig of the pipeline golden (config/estimator.yaml's values), per filter.
+PIPELINE_CONFIG = {'velocity_frame': 'map', 'depth_frame': 'sonar',
+                   'prior_lower': [35.0] + [0.2] * 10, 'prior_upper': [45.0] + [0.8] * 10}
+PIPELINE_FILTERS = ('joint', 'thesis')
+
+
+def bag_inputs(path: Path) -> list[tuple[str, tuple]]:
+    """The velocity and depth messages of a bag as mapper arguments, in log-time order.
+
+    Read with rosbags alone (not the package's bag layer), so the golden does not depend on it.
+    """
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    out: list[tuple[str, tuple]] = []
+    with Reader(path) as reader:
+        conns = [c for c in reader.connections if c.topic in ('/auv/velocity', '/auv/sonar/depth')]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            h = msg.header
+            stamp = int(h.stamp.sec) * 1_000_000_000 + int(h.stamp.nanosec)
+            if conn.topic == '/auv/velocity':
+                out.append(('velocity', (stamp, float(msg.twist.linear.x),
+                                         float(msg.twist.linear.y), h.frame_id)))
+            else:
+                out.append(('depth', (stamp, float(msg.range), float(msg.variance),
+                                      float(msg.min_range), float(msg.max_range), h.frame_id)))
+    return out
+
+
+def run_pipeline(mapper, inputs: list[tuple[str, tuple]]) -> dict[str, np.ndarray]:
+    """Feed ``inputs`` to ``mapper``; every update's stamp, status, position, cov and θ̂."""
+    rows: dict[str, list] = {'stamp_ns': [], 'status': [], 'position': [], 'position_cov': [],
+                             'theta': []}
+    for kind, fields in inputs:
+        updates = mapper.add_velocity(*fields) if kind == 'velocity' else mapper.add_depth(*fields)
+        for u in updates:
+            rows['stamp_ns'].append(u.stamp_ns)
+            rows['status'].append(u.status)
+            rows['position'].append(np.array(u.position))
+            rows['position_cov'].append(np.array(u.position_cov))
+            rows['theta'].append(np.array(u.theta))
+    return {'stamp_ns': np.array(rows['stamp_ns'], dtype=np.int64),
+            'status': np.array(rows['status']),
+            **{k: np.stack(rows[k]) for k in ('position', 'position_cov', 'theta')}}
+
+
 def main() -> None:
     from wiener_mapping.basis import FourierBasis
     from wiener_mapping.dual_estimator import dual_estimate
@@ -123,6 +173,13 @@ def main() -> None:
     data = {f'record/{k}': v for k, v in rec.items()}
     data.update({f'iterates/{k}': np.stack(v) for k, v in iterates.items()})
     np.savez_compressed(HERE / 'dual_estimator.npz', **data)
+    from wiener_mapping.pipeline import MapperConfig, OnlineMapper
+    inputs = bag_inputs(HERE.parents[2] / 'bags' / 'lawnmower_2hz')
+    data = {}
+    for name in PIPELINE_FILTERS:
+        out = run_pipeline(OnlineMapper(MapperConfig(filter=name, **PIPELINE_CONFIG)), inputs)
+        data.update({f'{name}/{k}': v for k, v in out.items()})
+    np.savez_compressed(HERE / 'pipeline.npz', **data)
     print(f'wrote {HERE}: dual estimator converged after {k} iterations')
 
 
