@@ -33,7 +33,7 @@ setup(
     zip_safe=True,
     entry_points={
         'console_scripts': [
-            'wiener-mapping = wiener_mapping.cli:main',
+            'wiener-mapping = wiener_mapping.tools.cli:main',
             'estimator_node = wiener_mapping.ros.estimator_node:main',
             'sim_node = wiener_mapping_sim.sim_node:main',
             'bag_record = wiener_mapping.ros.bag_record:main',

@@ -28,7 +28,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Range
 
-from wiener_mapping.bagio import open_bag
+from wiener_mapping.io.bags import open_bag
 
 TOPICS = ('/bench/a', '/bench/b')
 

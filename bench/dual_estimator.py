@@ -21,7 +21,7 @@ import tracemalloc
 
 import numpy as np
 
-from wiener_mapping.dual_estimator import dual_estimate
+from wiener_mapping.batch.dual_estimator import dual_estimate
 from wiener_mapping_sim.survey import ThesisDesign
 
 

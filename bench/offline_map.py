@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 
 # One BLAS thread unless the caller sets another count, as ``wiener-mapping map`` runs
-# (wiener_mapping/cli.py); set before numpy loads OpenBLAS. (On this bench two threads made no
+# (wiener_mapping/tools/cli.py); set before numpy loads OpenBLAS. (On this bench two threads made no
 # measurable difference: the filters' matrices are small.)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from wiener_mapping.pipeline import FILTERS
+from wiener_mapping.stream.mapper import FILTERS
 from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
 from wiener_mapping_sim.make_sample_bags import write_survey_bag
 

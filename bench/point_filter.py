@@ -18,8 +18,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from wiener_mapping.joint_filter import JointPointFilter
-from wiener_mapping.point_filter import PointFilter
+from wiener_mapping.filters.joint import JointPointFilter
+from wiener_mapping.filters.thesis import PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 

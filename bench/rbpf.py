@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Micro-benchmark of the Rao-Blackwellized particle filter (:mod:`wiener_mapping.rbpf`).
+"""Micro-benchmark of the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`).
 
-µs per :meth:`~wiener_mapping.rbpf.RaoBlackwellizedFilter.step` (predict + update) over a thesis
+µs per :meth:`~wiener_mapping.filters.rbpf.RaoBlackwellizedFilter.step` (predict + update) over a thesis
 record (preset K = 11, σw² = 0.01 per step, multisine input), best of ``--repeats``, for each
 proposal and particle count: wall-clock time (``time.perf_counter``) and this process's CPU time
 (``time.process_time``, which other processes on a shared machine disturb less). Run
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from wiener_mapping.rbpf import RaoBlackwellizedFilter
+from wiener_mapping.filters.rbpf import RaoBlackwellizedFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Monte Carlo reproduction of the thesis's Tables 5-1 and 6-1 (SPEC §5, §6) with its baselines.
+"""Monte Carlo reproduction of the thesis's Tables 5-1 and 6-1 (docs/model.md §5, §6) with its baselines.
 
 Studies (each run is one ``(i, j)`` pair of the seeded :class:`ThesisDesign`: trajectory ``x̄^i``
 with its measurement noise ``v̄^i``, parameter draw ``θ^j``):
@@ -8,7 +8,7 @@ with its measurement noise ``v̄^i``, parameter draw ``θ^j``):
   for the unpublished sequence), methods ``dual`` (Algorithm 1), ``psem``, ``pgas`` and, as a cheap
   extra on the same records, ``point`` (Algorithm 6);
 * ``online`` (thesis Section 6-4): T = 10⁵, multisine input with ``t = k·Δt`` seconds, methods
-  ``point`` (the thesis filter), ``joint`` (the SPEC §8 variant) and ``bpfkf`` (dual BPF-KF);
+  ``point`` (the thesis filter), ``joint`` (the docs/model.md §8 variant) and ``bpfkf`` (dual BPF-KF);
 * ``summary``: Markdown tables in the Table 5-1 / 6-1 format beside the thesis's values, run-time
   tables, and the figures (Figure 5-2, 6-3 and 6-4 counterparts) under ``docs/figures/``.
 
@@ -47,12 +47,12 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.baselines import dual_bpf_kf, pgas, psem
-from wiener_mapping.dual_estimator import dual_estimate
+from wiener_mapping.smc.baselines import dual_bpf_kf, pgas, psem
+from wiener_mapping.batch.dual_estimator import dual_estimate
 from wiener_mapping.errors import EstimatorError
-from wiener_mapping.joint_filter import JointPointFilter
+from wiener_mapping.filters.joint import JointPointFilter
 from wiener_mapping.metrics import theta_error
-from wiener_mapping.point_filter import PointFilter
+from wiener_mapping.filters.thesis import PointFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,7 +64,7 @@ METHODS = {'batch': ('dual', 'psem', 'pgas', 'point'), 'online': ('point', 'join
 DEFAULT_METHODS = {'batch': ('dual', 'psem', 'pgas'), 'online': ('point', 'bpfkf')}
 DEFAULT_INPUT = {'batch': 'uniform', 'online': 'multisine'}
 LABELS = {'dual': 'dual state-parameter (Alg. 1)', 'psem': 'PSEM', 'pgas': 'PGAS',
-          'point': 'parallel point filter (Alg. 6)', 'joint': 'joint filter (SPEC §8)',
+          'point': 'parallel point filter (Alg. 6)', 'joint': 'joint filter (docs/model.md §8)',
           'bpfkf': 'dual BPF-KF'}
 COLOURS = {'dual': 'tab:red', 'psem': 'tab:blue', 'pgas': 'tab:green', 'point': 'tab:red',
            'joint': 'tab:purple', 'bpfkf': 'tab:green'}
@@ -75,7 +75,7 @@ BATCH_POINT_COLOUR = 'tab:grey'
 #: design uses salts 0-3 (input, trajectories, θ draws, measurement noise).
 RNG_SALT = {'psem': 101, 'pgas': 102, 'bpfkf': 103}
 
-#: Thesis values (SPEC §6; 10,000 runs per σw²): mean, std, median, Q1, Q3, IQR.
+#: Thesis values (docs/model.md §6; 10,000 runs per σw²): mean, std, median, Q1, Q3, IQR.
 THESIS: dict[tuple[str, float, str], tuple[float, float, float, float, float, float]] = {
     ('batch', 0.001, 'dual'): (0.0180, 0.0162, 0.0133, 0.0081, 0.0220, 0.0139),
     ('batch', 0.001, 'psem'): (0.1543, 1.9447, 0.0076, 0.0047, 0.0122, 0.0075),

@@ -3,20 +3,20 @@
 
 Every run simulates a survey with :class:`~wiener_mapping_sim.trajectories.SurveySimulator`
 (10 Hz velocity, 5 Hz sonar with stamp jitter, dropouts and outliers, process noise on the true
-track) and feeds it, message by message, through :class:`~wiener_mapping.pipeline.OnlineMapper`
+track) and feeds it, message by message, through :class:`~wiener_mapping.stream.mapper.OnlineMapper`
 — the code ``estimator_node`` runs — with the chosen ``filter``. Scenarios:
 
 * surveys: ``lawnmower`` (600 s, 30 m legs 2.3 m apart, 1 m/s) and ``multisine`` (the thesis's
-  online input, SPEC §6, up to 22.5 m/s);
+  online input, docs/model.md §6, up to 22.5 m/s);
 * seabed relief: ``mild`` (θₙ ∈ [0.2, 0.8] m), ``medium`` ([0.5, 2]) and ``thesis`` ([2, 8]) on
   the thesis frequencies, mean depth 40 m (60 m and 180 m for the larger reliefs so every range
   stays positive), prior box θ₀ ± 5 m and θₙ ∈ relief;
-* methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (SPEC §8 with the
-  4σ gate), ``joint`` (SPEC §8 with 2σ innovation saturation: the node's default;
+* methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with the
+  4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation: the node's default;
   ``joint_sat3`` with 3σ),
   ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500).
 
-Measured per run (SPEC §7): final ``‖θ − θ̂‖²`` (the thesis's measure); position RMSE over all
+Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); position RMSE over all
 updates with errors folded modulo the seabed's period lattice (10 m × 6 m: a slip by a whole
 period fits the depths equally well); the mean folded error over the last 10 % of updates; the
 fraction of updates whose folded error lies inside the filter's 3σ ellipse (χ²₂ ≤ 11.83); the
@@ -56,7 +56,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
-from wiener_mapping.pipeline import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
                                              SurveySimulator, VelocityProfile)
 

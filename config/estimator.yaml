@@ -47,7 +47,7 @@ estimator_node:
     velocity_frame: map
     depth_frame: sonar
 
-    # ---- seabed model (SPEC 1, 7) ---------------------------------------------------------------
+    # ---- seabed model (docs/model.md §1, §7) ---------------------------------------------------------------
     # Frequency preset: thesis (11 terms; the seabed repeats every 10 m in x and 6 m in y).
     basis_preset: thesis
     # Explicit frequencies [rad/m] as a flat list [fx0, fy0, fx1, fy1, ...] with [fx0, fy0] =
@@ -59,7 +59,7 @@ estimator_node:
     prior_lower: [35.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
     prior_upper: [45.0, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8]
 
-    # ---- noise and initial state (SPEC 1, 3) -----------------------------------------------------
+    # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
     # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.
     measurement_variance: 0.01
     # Process-noise density Q [m^2/s] (Sigma_w = Q * dt): 1, 2 or 4 values. Covers velocity
@@ -85,10 +85,10 @@ estimator_node:
 
     # ---- filter ------------------------------------------------------------------------------
     # Online filter: joint (default) = the parallel point filter's affine update of position
-    # and seabed that also keeps their cross-covariance (SPEC 8): on lawnmower surveys it
+    # and seabed that also keeps their cross-covariance (docs/model.md §8): on lawnmower surveys it
     # stays consistent where the thesis filter becomes overconfident, and it is the most
     # accurate method of docs/robustness.md at about 55 us per update. thesis = the parallel
-    # point filter exactly as published (thesis Algorithm 6, SPEC 3), for reproduction.
+    # point filter exactly as published (thesis Algorithm 6, docs/model.md §3), for reproduction.
     # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
     # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
     # multimodal peer, but it needs far more particles than 200 on lawnmower surveys.
@@ -111,7 +111,7 @@ estimator_node:
     # a drifted estimate keeps being pulled back instead of being starved by its own gate.
     innovation_saturation: 2.0
     # How the displacement between two pairs is integrated from all velocity samples:
-    # zero_order_hold (each sample holds until the next: the model of SPEC 1 and of the
+    # zero_order_hold (each sample holds until the next: the model of docs/model.md §1 and of the
     # simulator) or trapezoid (linear interpolation; better for a smooth real DVL stream).
     velocity_integration: zero_order_hold
     # Longest tolerated interval without velocity samples inside a step [s]. A longer gap is
@@ -125,7 +125,7 @@ estimator_node:
     # "time jumped back by X s ...: reset" is logged [s].
     time_jump_threshold: 5.0
 
-    # ---- batch refinement (~/refine, SPEC 4) -------------------------------------------------
+    # ---- batch refinement (~/refine, docs/model.md §4) -------------------------------------------------
     # Record window: the last refine_max_samples accepted pairs [pairs]. The dual estimator
     # costs O(T^2 N^2) per iteration; 300 pairs take about 1-2 s.
     refine_max_samples: 300

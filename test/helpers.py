@@ -1,14 +1,19 @@
-"""Small ROS-free helpers shared by the tests: decoded messages as builtins, bench scripts as modules."""
+"""Small ROS-free helpers shared by the tests: synthetic surveys, decoded messages as builtins,
+bench scripts as modules."""
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import sys
 from pathlib import Path
 from types import ModuleType
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig
 
 BENCH = Path(__file__).resolve().parents[1] / 'bench'
 
@@ -36,3 +41,56 @@ def load_bench_script(name: str) -> ModuleType:
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+T0_NS = 1_700_000_000 * NS_PER_S
+
+
+# ------------------------------------------------------------------------------ survey data
+
+
+def _lissajous(t: np.ndarray) -> np.ndarray:
+    # Covers a 16 m x 10 m box with incommensurate phases (docs/model.md §7: no lawnmower aliasing).
+    return np.stack([8.0 * np.sin(0.11 * t), 5.0 * np.sin(0.17 * t + 0.5)], axis=-1)
+
+
+def _lissajous_velocity(t: np.ndarray) -> np.ndarray:
+    return np.stack([0.88 * np.cos(0.11 * t), 0.85 * np.cos(0.17 * t + 0.5)], axis=-1)
+
+
+@dataclass(frozen=True)
+class Survey:
+    """A seeded synthetic survey of the Wiener model (docs/model.md §1) as two message streams.
+
+    The truth moves by ``v_k·dt + w_k`` per velocity tick (zero-order hold, ``w ~ N(0, q·dt)``),
+    the sonar pings at every ``sonar_every``-th tick with ``y = θᵀφ(x) + v``.
+    """
+
+    config: MapperConfig
+    theta: np.ndarray
+    velocity_ns: np.ndarray      # (n_v,) stamps
+    velocity: np.ndarray         # (n_v, 2) m/s
+    depth_ns: np.ndarray         # (n_d,) stamps
+    depth: np.ndarray            # (n_d,) m
+    positions: np.ndarray        # (n_d, 2) true positions at the pings
+
+
+def synthetic_survey(n_pairs: int, seed: int, *, velocity_rate: float = 10.0,
+                     sonar_every: int = 5, q: float = 0.002, sigma_v2: float = 0.01,
+                     p0: float = 0.25, **config: object) -> Survey:
+    """Velocity at ``velocity_rate`` Hz, sonar every ``sonar_every`` ticks, ``n_pairs`` pings."""
+    rng = np.random.default_rng(seed)
+    start = _lissajous(np.zeros(1))[0]
+    cfg = MapperConfig(process_noise=q, initial_position=tuple(start), initial_covariance=p0,
+                       measurement_variance=sigma_v2, **config)  # type: ignore[arg-type]
+    theta = cfg.prior.sample(rng)
+    n_v = (n_pairs - 1) * sonar_every + 1
+    dt = 1.0 / velocity_rate
+    tv = np.arange(n_v) * dt
+    vel = _lissajous_velocity(tv)
+    steps = vel[:-1] * dt + math.sqrt(q * dt) * rng.standard_normal((n_v - 1, 2))
+    x = np.vstack([start + math.sqrt(p0) * rng.standard_normal(2), steps]).cumsum(axis=0)
+    xs = x[::sonar_every]
+    y = cfg.basis.depth(theta, xs) + math.sqrt(sigma_v2) * rng.standard_normal(xs.shape[0])
+    ns = T0_NS + np.round(tv * NS_PER_S).astype(np.int64)
+    return Survey(cfg, theta, ns, vel, ns[::sonar_every], y, xs)

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wiener_mapping.basis import FourierBasis
-from wiener_mapping.dual_estimator import dual_estimate
-from wiener_mapping.joint_filter import JointPointFilter
-from wiener_mapping.point_filter import PointFilter
+from wiener_mapping.models.fourier import FourierBasis
+from wiener_mapping.batch.dual_estimator import dual_estimate
+from wiener_mapping.filters.joint import JointPointFilter
+from wiener_mapping.filters.thesis import PointFilter
 from wiener_mapping.record import Record
 
 GOLDEN = Path(__file__).resolve().parent / 'data' / 'golden'
@@ -179,7 +179,7 @@ def _make_golden_module():
 def test_online_mapper_reproduces_its_golden_run_on_the_sample_bag(filter_name: str) -> None:
     """Pairing, integration, rejections, gating and the filter together: every update of the
     sample bag ``bags/lawnmower_2hz`` (stamp, status, position, covariance, θ̂) as recorded."""
-    from wiener_mapping.pipeline import MapperConfig, OnlineMapper
+    from wiener_mapping.stream.mapper import MapperConfig, OnlineMapper
     gen = _make_golden_module()
     inputs = gen.bag_inputs(GOLDEN.parents[2] / 'bags' / 'lawnmower_2hz')
     got = gen.run_pipeline(OnlineMapper(MapperConfig(filter=filter_name, **gen.PIPELINE_CONFIG)),

@@ -1,10 +1,10 @@
-"""Error measures used by the demo, the benchmarks and the tests (SPEC §6, §7)."""
+"""Error measures used by the demo, the benchmarks and the tests (docs/model.md §6, §7)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from wiener_mapping.basis import FourierBasis
+from wiener_mapping.models.fourier import FourierBasis
 
 
 def theta_error(theta_true: np.ndarray, theta_est: np.ndarray) -> np.ndarray:
@@ -13,7 +13,7 @@ def theta_error(theta_true: np.ndarray, theta_est: np.ndarray) -> np.ndarray:
 
 
 def wrap_to_lattice(error: np.ndarray, basis: FourierBasis) -> np.ndarray:
-    """Position errors ``(..., 2)`` reduced modulo the seabed's period lattice (SPEC §7).
+    """Position errors ``(..., 2)`` reduced modulo the seabed's period lattice (docs/model.md §7).
 
     A Fourier seabed is periodic; a position that slipped by a whole period fits the depths
     equally well, so errors are folded into ``[-L/2, L/2)`` per axis where the period ``L`` is

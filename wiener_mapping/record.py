@@ -1,6 +1,6 @@
 """A survey record: displacements, step lengths and depths, the input of every estimator.
 
-Convention (SPEC §1, §3): ``displacements[t]`` is the vehicle displacement (metres, map frame)
+Convention (docs/model.md §1, §3): ``displacements[t]`` is the vehicle displacement (metres, map frame)
 accumulated *before* depth ``depths[t]`` was measured, over ``dts[t]`` seconds; the first entry is
 normally zero, so that the x₀ prior applies to the first measurement. With ``A = I`` the state
 evolves as ``x_t = x_{t-1} + displacements[t] + w_t``, ``w_t ~ N(0, Q·dts[t])``.

@@ -34,7 +34,7 @@ from typing import Any
 
 from rclpy.serialization import serialize_message
 
-from wiener_mapping.bagio import BagWriter, make_qos
+from wiener_mapping.io.bags import BagWriter, make_qos
 from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping_sim.sim_node import PARAMETERS, SimConfig, SimNode
 
@@ -80,7 +80,7 @@ SAMPLE_BAGS: tuple[SampleBag, ...] = (
         'thesis_survey',
         "thesis online input (multisine, A = 4.5 m/s) on the thesis frequencies, 10 Hz velocity "
         "and sonar, 300 s; 'survey' seabed (40 m mean depth, relief 0.2-0.8 m) because the "
-        'thesis seabed has negative depths (SPEC 7)',
+        'thesis seabed has negative depths (docs/model.md §7)',
         300.0,
         {'trajectory': 'multisine', 'multisine_amplitude': 4.5, 'seabed': 'survey',
          'velocity_rate_hz': 10.0, 'sonar_rate_hz': 10.0, 'seed': 1}),

@@ -450,7 +450,7 @@ def main(args: list[str] | None = None) -> int:
     """
     stop = threading.Event()
     # Own handlers that only set a flag: rclpy's default handlers can raise inside shutdown
-    # under load (ROS-ON-PYPI.md §3); the loop below notices the flag within 0.1 s.
+    # under load (docs/ros.md §2-3); the loop below notices the flag within 0.1 s.
     signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
     signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
     logger = rclpy.logging.get_logger(NODE_NAME)

@@ -1,5 +1,5 @@
 """ROS-free survey generation: inputs, trajectories, depth measurements and the thesis's Monte Carlo
-design (SPEC §1, §6; thesis Sections 5-1 and 6-4).
+design (docs/model.md §1, §6; thesis Sections 5-1 and 6-4).
 
 The state model is ``x_{t+1} = x_t + B u_t + w_{t+1}`` with ``B = dt·I`` and ``w ~ N(0, Σw)``;
 measurements are ``y_t = θᵀφ(x_t) + v_t`` with ``v ~ N(0, σv²)``, for ``t = 0..T``.
@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-from wiener_mapping.basis import FourierBasis, UniformPrior
+from wiener_mapping.models.fourier import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.record import Record
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
@@ -32,7 +32,7 @@ def multisine_input(n_steps: int, dt: float = 0.1, amplitude: float = 4.5,
                     frequencies: tuple[float, ...] = MULTISINE_FREQUENCIES) -> np.ndarray:
     """Thesis online input ``u_k = 4.5 Σ_v [cos(v t), sin(v t)]`` with ``t = k·dt`` seconds.
 
-    Returns ``(n_steps, 2)`` velocities in m/s (SPEC §6: ``t`` is time, not the step index).
+    Returns ``(n_steps, 2)`` velocities in m/s (docs/model.md §6: ``t`` is time, not the step index).
     """
     n = _check_steps(n_steps)
     dt = as_positive(dt, 'dt')

@@ -4,7 +4,7 @@ Everything here is numpy only; :mod:`wiener_mapping_sim.sim_node` merely convert
 messages. Positions are planar ``[east, north]`` in metres in the ENU ``map`` frame (REP-103),
 velocities are in m/s in the same frame, times are seconds since the start of the simulation.
 
-The simulator implements the Wiener model of SPEC §1 with ``A = I`` and ``B = dt·I``::
+The simulator implements the Wiener model of docs/model.md §1 with ``A = I`` and ``B = dt·I``::
 
     x_{k+1} = x_k + v(t_k)·dt + w_k,     w_k ~ N(0, q·dt·I)
     y(τ)    = h_θ(x(τ)) + e,             e ~ N(0, σv²)
@@ -15,7 +15,7 @@ whose density ``q`` is in m²/s. Sonar pings happen at their own times ``τ`` (a
 optional jitter) and see the true position linearly interpolated between the two ticks around
 ``τ``.
 
-Seabeds (SPEC §7): ``'survey'`` is physically meaningful (mean depth 40 m, metre-scale relief, every
+Seabeds (docs/model.md §7): ``'survey'`` is physically meaningful (mean depth 40 m, metre-scale relief, every
 range positive) and states the prior box that matches it; ``'thesis'`` draws ``θ ~ U[2, 8]^11`` as
 in the thesis's Monte Carlo studies and is negative at roughly 40 % of positions, so it cannot be
 carried by ``sensor_msgs/Range`` unless negative ranges are explicitly allowed.
@@ -30,7 +30,7 @@ from typing import Protocol
 
 import numpy as np
 
-from wiener_mapping.basis import FourierBasis, UniformPrior
+from wiener_mapping.models.fourier import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.validation import as_float_array, as_positive
 from wiener_mapping_sim.survey import MULTISINE_FREQUENCIES
@@ -99,9 +99,9 @@ class VelocityProfile(Protocol):
 
 @dataclass(frozen=True)
 class MultisineVelocity:
-    """The thesis's online input ``u(t) = A Σ_v [cos(v t), sin(v t)]`` (SPEC §6, Section 6-4).
+    """The thesis's online input ``u(t) = A Σ_v [cos(v t), sin(v t)]`` (docs/model.md §6, Section 6-4).
 
-    ``t`` is the time in seconds (not the step index: SPEC §6 shows the thesis's numbers need
+    ``t`` is the time in seconds (not the step index: docs/model.md §6 shows the thesis's numbers need
     time). With the default ``A = 4.5`` m/s the speed reaches 22.5 m/s, far above an AUV's: this
     profile reproduces the thesis, it is not a realistic survey.
 
@@ -151,7 +151,7 @@ class LawnmowerVelocity:
     ``origin``; after the last leg the vehicle turns around on the spot and flies the pattern
     backwards, so the survey can run forever inside :attr:`bounds`.
 
-    Pick ``leg_spacing`` incommensurate with the seabed periods (SPEC §7): 2.3 m, not 3 m for the
+    Pick ``leg_spacing`` incommensurate with the seabed periods (docs/model.md §7): 2.3 m, not 3 m for the
     thesis seabed's 6 m y-period, which would see only two phases of every y-term.
 
     Attributes:
@@ -461,7 +461,7 @@ class Seabed:
     def survey(cls, seed: int = 0, mean_depth: float = 40.0,
                relief: tuple[float, float] = (0.2, 0.8),
                basis: FourierBasis | None = None) -> Seabed:
-        """A physically meaningful seabed (SPEC §7): ``θ₀ = mean_depth``, ``θₙ ~ U[relief]``.
+        """A physically meaningful seabed (docs/model.md §7): ``θ₀ = mean_depth``, ``θₙ ~ U[relief]``.
 
         With the thesis frequencies and the defaults the depth stays within
         ``40 ± 2·Σθₙ ⊂ [24, 56]`` m. The matching prior box is
@@ -493,7 +493,7 @@ class Seabed:
     def thesis(cls, seed: int = 0, low: float = 2.0, high: float = 8.0) -> Seabed:
         """The thesis's seabed: ``θ ~ U[low, high]^11`` on the thesis frequencies.
 
-        Its depth is negative over a large part of the plane (SPEC §7).
+        Its depth is negative over a large part of the plane (docs/model.md §7).
         """
         b = FourierBasis.preset('thesis')
         prior = UniformPrior.from_bounds(low, high, b.size)

@@ -48,7 +48,7 @@ from rosbags.interfaces import (
     QosTime,
 )
 
-from wiener_mapping.bagio import BagError, BagWriter
+from wiener_mapping.io.bags import BagError, BagWriter
 
 #: Graph polling period (s) for new topics and publishers.
 DISCOVERY_PERIOD_S = 0.5

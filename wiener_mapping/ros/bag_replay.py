@@ -47,7 +47,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 
-from wiener_mapping.bagio import NS_PER_S, Bag, BagError, open_bag
+from wiener_mapping.io.bags import NS_PER_S, Bag, BagError, open_bag
 from wiener_mapping.ros.bag_record import message_class
 
 #: Publisher depth when the bag has no usable recorded depth.

@@ -1,6 +1,6 @@
 """Message <-> numpy conversions used by the estimator node (no estimation logic here).
 
-Conventions (FIELD-NOTES B, D.5 item 12):
+Conventions (docs/ros.md §7):
 
 * Stamps are integer nanoseconds; outputs carry the stamp of the measurement they describe.
 * Positions are planar ``(x, y)`` metres in the map frame (ENU, REP-103); a published pose has
@@ -129,7 +129,7 @@ def multiarray_to_numpy(msg: Float64MultiArray) -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _bag_types() -> dict[str, Any]:
-    from wiener_mapping.bagio import typestore   # noqa: PLC0415  (only bag writers need it)
+    from wiener_mapping.io.bags import typestore   # noqa: PLC0415  (only bag writers need it)
 
     return typestore().types
 

@@ -1,6 +1,6 @@
 """ROS 2 estimator node: online seabed mapping and localization from velocity and sonar.
 
-A thin adapter around :class:`wiener_mapping.pipeline.OnlineMapper` (all estimation logic,
+A thin adapter around :class:`wiener_mapping.stream.mapper.OnlineMapper` (all estimation logic,
 pairing, integration, rejection and reset policies live there): it converts messages, feeds the
 pipeline, and publishes what the pipeline returns.
 
@@ -33,12 +33,12 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     successful refinement, reliable + transient-local.
 
 Service:
-    ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (SPEC §4) on the buffered record
+    ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (docs/model.md §4) on the buffered record
     window and answers ``samples=…, iterations=…, converged=…, seconds=…``; answers
     ``success=false`` with the reason while another refinement runs or with fewer than
     ``refine_min_samples`` pairs. It is served by a second node (``<node>_refine``) with its
     own SingleThreadedExecutor in its own thread, and the computation runs in a worker thread,
-    so the filter keeps processing (ROS-ON-PYPI.md §3: two single-threaded executors were
+    so the filter keeps processing (docs/ros.md §2-3: two single-threaded executors were
     lossless where a MultiThreadedExecutor dropped messages).
 
 Exit status: 0 after SIGINT/SIGTERM, 2 for an invalid configuration (one line on stderr).
@@ -79,7 +79,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.pipeline import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
+from wiener_mapping.stream.mapper import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
 from wiener_mapping.ros import conversions as conv
 from wiener_mapping.ros.params import NodeSettings, read_parameters
 
@@ -409,7 +409,7 @@ def _spin(executor: SingleThreadedExecutor, stop: threading.Event) -> None:
 def main(args: list[str] | None = None) -> int:
     """Run the estimator until SIGINT/SIGTERM; returns the exit status (0, or 2 for bad config)."""
     stop = threading.Event()
-    # Own handlers that only set a flag (ROS-ON-PYPI.md §3: clean 40/40 under load); both loops
+    # Own handlers that only set a flag (docs/ros.md §2-3: clean 40/40 under load); both loops
     # notice it within 0.1 s.
     signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
     signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
@@ -449,7 +449,7 @@ def main(args: list[str] | None = None) -> int:
         return 0
     finally:
         stop.set()
-        # Join node B's thread before destroying anything (ROS-ON-PYPI.md §3, pitfall 8).
+        # Join node B's thread before destroying anything (docs/ros.md §3).
         if thread is not None:
             thread.join(timeout=5.0)
         if server is not None:

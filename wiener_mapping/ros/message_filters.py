@@ -2,7 +2,7 @@
 
 There is no ``message_filters`` wheel on PyPI, so this module provides the same call shapes
 (``Subscriber``, ``SimpleFilter``, ``ApproximateTimeSynchronizer`` with ``registerCallback``) on
-top of :class:`wiener_mapping.synchronizer.ApproximateTimeMatcher`. The matching semantics are
+top of :class:`wiener_mapping.stream.matcher.ApproximateTimeMatcher`. The matching semantics are
 the C++ ApproximateTime policy bounded by ``slop``, not the ROS 2 Python heuristic; see
 ``docs/synchronizer.md`` for the differences.
 
@@ -27,7 +27,7 @@ import rclpy.logging
 from rclpy.clock import Clock, ROSClock
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.synchronizer import ApproximateTimeMatcher
+from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -142,7 +142,7 @@ class ApproximateTimeSynchronizer(SimpleFilter):
         slop: maximum spread of a set, newest minus oldest stamp (s, >= 0, inclusive).
         allow_headerless: stamp messages without ``header.stamp`` with the clock's ``now()``;
             otherwise they are dropped with reason ``'headerless'`` (warned once).
-        age_penalty: see :class:`~wiener_mapping.synchronizer.ApproximateTimeMatcher`.
+        age_penalty: see :class:`~wiener_mapping.stream.matcher.ApproximateTimeMatcher`.
         min_period: optional per-input lower bound on the stamp gap between consecutive
             messages (s); lets a set be emitted without waiting for the next message.
         clock: clock for headerless messages; defaults to the clock of the first input that has
@@ -194,7 +194,7 @@ class ApproximateTimeSynchronizer(SimpleFilter):
     def registerDropCallback(self, cb: Callable[[int, Any, str], None]) -> int:  # noqa: N802
         """Register ``cb(input_index, msg, reason)``, called for every dropped message.
 
-        Reasons are those of :data:`wiener_mapping.synchronizer.DROP_REASONS` plus
+        Reasons are those of :data:`wiener_mapping.stream.matcher.DROP_REASONS` plus
         ``'headerless'``. Drop callbacks run like output callbacks (outside the lock, in order).
 
         Returns:

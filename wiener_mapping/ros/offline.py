@@ -2,9 +2,9 @@
 
 :func:`map_bag` reads a rosbag2 bag (folder or ``.mcap``) in log-time order, decodes the
 velocity (``geometry_msgs/TwistStamped``) and sonar (``sensor_msgs/Range``) messages with
-:mod:`wiener_mapping.bagio`, converts them with the node's own helpers
+:mod:`wiener_mapping.io.bags`, converts them with the node's own helpers
 (:mod:`wiener_mapping.ros.conversions`) and feeds them to the same
-:class:`~wiener_mapping.pipeline.OnlineMapper` the node runs. Fed the messages in the order a
+:class:`~wiener_mapping.stream.mapper.OnlineMapper` the node runs. Fed the messages in the order a
 replay delivers them, it computes what ``estimator_node`` computes from that replay (same
 updates, same θ̂; ``test/test_offline_vs_node.py``).
 
@@ -70,11 +70,11 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from wiener_mapping import __version__
-from wiener_mapping.bagio import BagError, BagWriter, deserialize, make_qos, open_bag
-from wiener_mapping.basis import FourierBasis
+from wiener_mapping.io.bags import BagError, BagWriter, deserialize, make_qos, open_bag
+from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
-from wiener_mapping.pipeline import (EstimateUpdate, MapperConfig, OnlineMapper, RefineResult,
+from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper, RefineResult,
                                      RefineUnavailable, SeabedGrid)
 from wiener_mapping.ros import conversions as conv
 from wiener_mapping.ros.estimator_node import NODE_NAME
@@ -499,7 +499,7 @@ class _Inputs:
         self._depth_topic = depth_topic
 
     def record(self, m: Any) -> tuple[int, Any]:
-        """The record of a :class:`~wiener_mapping.bagio.RawMessage` of an input topic."""
+        """The record of a :class:`~wiener_mapping.io.bags.RawMessage` of an input topic."""
         msg = deserialize(m.raw, m.msgtype)
         topic = m.topic
         if topic == self._velocity_topic:

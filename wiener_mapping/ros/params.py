@@ -3,7 +3,7 @@
 Every parameter is declared read-only with a descriptor (description with unit, range or
 choices), read once at startup and validated; an invalid value raises
 :class:`~wiener_mapping.errors.ValidationError` with a one-line message that names the parameter.
-Estimator parameters have the names of the :class:`~wiener_mapping.pipeline.MapperConfig`
+Estimator parameters have the names of the :class:`~wiener_mapping.stream.mapper.MapperConfig`
 fields, so its messages name the parameter too. ``config/estimator.yaml`` documents them all.
 """
 
@@ -18,9 +18,9 @@ from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterVal
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from wiener_mapping.basis import PRESETS
+from wiener_mapping.models.fourier import PRESETS
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.pipeline import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
+from wiener_mapping.stream.mapper import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                      INTEGRATION_RULES, MapperConfig)
 
 QOS_CHOICES = ('reliable', 'sensor_data')
@@ -80,7 +80,7 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
     'velocity_frame': ParamSpec('', '', "expected velocity frame_id ('' accepts any)"),
     'depth_frame': ParamSpec('', '', "expected sonar frame_id ('' accepts any)"),
     'filter': ParamSpec('joint', '', 'online filter: joint (default; keeps the x-theta '
-                        'cross-covariance, SPEC 8), thesis (Algorithm 6 as published) or rbpf '
+                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published) or rbpf '
                         '(particle filter)',
                         choices=FILTERS),
     'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000),

@@ -54,7 +54,7 @@ def _records() -> dict[str, dict[str, np.ndarray]]:
                              rng.standard_normal((t1, 2))) * np.sqrt(dts)[:, None]
     x = np.array([1.5, -0.5]) + np.cumsum(steps, axis=0)
     theta_true = np.concatenate([[40.0], rng.uniform(0.2, 0.8, 10)])
-    from wiener_mapping.basis import FourierBasis
+    from wiener_mapping.models.fourier import FourierBasis
     basis = FourierBasis.preset('thesis')
     var = rng.uniform(0.005, 0.03, t1)
     y = basis.depth(theta_true, x) + np.sqrt(var) * rng.standard_normal(t1)
@@ -132,10 +132,10 @@ def run_pipeline(mapper, inputs: list[tuple[str, tuple]]) -> dict[str, np.ndarra
 
 
 def main() -> None:
-    from wiener_mapping.basis import FourierBasis
-    from wiener_mapping.dual_estimator import dual_estimate
-    from wiener_mapping.joint_filter import JointPointFilter
-    from wiener_mapping.point_filter import PointFilter
+    from wiener_mapping.models.fourier import FourierBasis
+    from wiener_mapping.batch.dual_estimator import dual_estimate
+    from wiener_mapping.filters.joint import JointPointFilter
+    from wiener_mapping.filters.thesis import PointFilter
     from wiener_mapping.record import Record
 
     basis = FourierBasis.preset('thesis')
@@ -173,7 +173,7 @@ def main() -> None:
     data = {f'record/{k}': v for k, v in rec.items()}
     data.update({f'iterates/{k}': np.stack(v) for k, v in iterates.items()})
     np.savez_compressed(HERE / 'dual_estimator.npz', **data)
-    from wiener_mapping.pipeline import MapperConfig, OnlineMapper
+    from wiener_mapping.stream.mapper import MapperConfig, OnlineMapper
     inputs = bag_inputs(HERE.parents[2] / 'bags' / 'lawnmower_2hz')
     data = {}
     for name in PIPELINE_FILTERS:

@@ -1,0 +1,377 @@
+"""Bag I/O without ROS: write with BagWriter, read back with bagio and independently with mcap.
+
+No DDS here: everything runs on files in ``tmp_path``. Message values are drawn from a seeded
+generator; float32 fields (``sensor_msgs/Range``) are drawn as float32 so that exact equality
+holds after the round trip. Raw CDR bytes are never compared (docs/ros.md §6):
+decoded fields are.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from helpers import plain
+from wiener_mapping.io import bags as bagio
+from wiener_mapping.io.bags import BagError, BagWriter, make_qos, open_bag, read_messages
+from wiener_mapping.errors import WienerMappingError
+
+T = bagio.typestore().types
+T0 = 1_700_000_000 * bagio.NS_PER_S
+N = 30
+TWIST, RANGE, POSE, GRID = ('geometry_msgs/msg/TwistStamped', 'sensor_msgs/msg/Range',
+                            'geometry_msgs/msg/PoseWithCovarianceStamped',
+                            'std_msgs/msg/Float64MultiArray')
+TOPICS = {'/auv/velocity': TWIST, '/auv/altimeter': RANGE, '/auv/pose': POSE, '/map/grid': GRID}
+QOS = {'/auv/velocity': make_qos(depth=50),
+       '/auv/altimeter': make_qos('best_effort', depth=5),
+       '/auv/pose': make_qos(depth=10),
+       '/map/grid': make_qos('reliable', 'transient_local', depth=1)}
+
+
+def _header(t_ns: int, frame: str) -> Any:
+    sec, nsec = divmod(t_ns, bagio.NS_PER_S)
+    return T['std_msgs/msg/Header'](T['builtin_interfaces/msg/Time'](sec, nsec), frame)
+
+
+def _messages(seed: int = 7) -> list[tuple[str, int, Any]]:
+    """``N`` messages per topic, interleaved in time, seeded values."""
+    rng = np.random.default_rng(seed)
+    vec, twist, pose = (T['geometry_msgs/msg/Vector3'], T['geometry_msgs/msg/Twist'],
+                        T['geometry_msgs/msg/Pose'])
+    out = []
+    for i in range(N):
+        t = T0 + i * 50_000_000
+        v = rng.normal(size=6)
+        out.append(('/auv/velocity', t, T[TWIST](_header(t, 'base_link'),
+                                                 twist(vec(*v[:3]), vec(*v[3:])))))
+        f32 = rng.uniform(0.5, 80.0, size=3).astype(np.float32)
+        out.append(('/auv/altimeter', t + 5_000_000, T[RANGE](
+            _header(t, 'altimeter'), 0, float(np.float32(0.05)), float(f32[0]),
+            float(f32[0] + f32[1]), float(f32[2]), float(np.float32(0.01)))))
+        cov = rng.normal(size=(6, 6))
+        cov = (cov @ cov.T).ravel()
+        p = rng.normal(size=7)
+        out.append(('/auv/pose', t + 10_000_000, T[POSE](
+            _header(t, 'map'), T['geometry_msgs/msg/PoseWithCovariance'](
+                pose(T['geometry_msgs/msg/Point'](*p[:3]),
+                     T['geometry_msgs/msg/Quaternion'](*p[3:])), cov))))
+        if i % 3 == 0:
+            cells = rng.normal(size=12)
+            layout = T['std_msgs/msg/MultiArrayLayout'](
+                [T['std_msgs/msg/MultiArrayDimension']('rows', 3, 12),
+                 T['std_msgs/msg/MultiArrayDimension']('cols', 4, 4)], 0)
+            out.append(('/map/grid', t + 20_000_000, T[GRID](layout, cells)))
+    return out
+
+
+def _write(path: Path, msgs: list[tuple[str, int, Any]]) -> None:
+    with BagWriter(path) as w:
+        for topic, msgtype in TOPICS.items():
+            w.add_topic(topic, msgtype, QOS[topic])
+        for topic, t, msg in msgs:
+            w.write(topic, t, msg)
+
+
+@pytest.fixture(scope='module')
+def sample(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[tuple[str, int, Any]]]:
+    path = tmp_path_factory.mktemp('bags') / 'sample'
+    msgs = _messages()
+    _write(path, msgs)
+    return path, msgs
+
+
+def _copy(sample_path: Path, dst: Path) -> tuple[Path, Path]:
+    """A copy of the sample bag folder and its .mcap file."""
+    shutil.copytree(sample_path, dst)
+    return dst, dst / f'{sample_path.name}.mcap'
+
+
+# ---------------------------------------------------------------------------------------------
+# Round trip
+# ---------------------------------------------------------------------------------------------
+
+
+def test_roundtrip_matches_with_bagio_and_with_independent_mcap_reader(sample):
+    path, msgs = sample
+    expected = [(topic, t, plain(m)) for topic, t, m in sorted(msgs, key=lambda x: x[1])]
+
+    ours = read_messages(path)
+    assert [(m.topic, m.timestamp_ns, plain(m.msg)) for m in ours] == expected
+    assert [m.msgtype for m in ours] == [TOPICS[t] for t, _, _ in expected]
+
+    with (path / 'sample.mcap').open('rb') as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        theirs = [(channel.topic, message.log_time, schema.name, plain(decoded))
+                  for schema, channel, message, decoded in reader.iter_decoded_messages()]
+    theirs.sort(key=lambda x: x[1])
+    assert [(topic, t, d) for topic, t, _, d in theirs] == expected
+    assert {s for _, _, s, _ in theirs} == set(TOPICS.values())
+
+
+def test_topic_info_counts_types_qos_and_times(sample):
+    path, msgs = sample
+    with open_bag(path) as bag:
+        assert set(bag.topics) == set(TOPICS)
+        for topic, info in bag.topics.items():
+            assert info.msgtype == TOPICS[topic]
+            assert info.count == sum(1 for t, _, _ in msgs if t == topic)
+            assert info.offered_qos == (QOS[topic],)
+        assert bag.message_count == len(msgs)
+        assert bag.start_ns == min(t for _, t, _ in msgs)
+        assert bag.end_ns == max(t for _, t, _ in msgs)
+        assert bag.duration_ns == bag.end_ns - bag.start_ns
+    assert bag.topics['/map/grid'].offered_qos[0].durability.name == 'TRANSIENT_LOCAL'
+    assert bag.topics['/auv/altimeter'].offered_qos[0].reliability.name == 'BEST_EFFORT'
+
+
+def test_single_mcap_file_reads_like_the_folder(sample):
+    path, msgs = sample
+    with open_bag(path / 'sample.mcap') as bag:
+        assert bag.message_count == len(msgs)
+        # without metadata.yaml the QoS comes from the MCAP channel metadata
+        assert bag.topics['/auv/velocity'].offered_qos == (QOS['/auv/velocity'],)
+        assert sum(1 for _ in bag.messages()) == len(msgs)
+
+
+def test_messages_are_in_log_time_order_with_filter_and_start_offset(tmp_path):
+    msgs = _messages(seed=3)
+    shuffled = [msgs[i] for i in np.random.default_rng(0).permutation(len(msgs))]
+    _write(tmp_path / 'shuffled', shuffled)
+    with open_bag(tmp_path / 'shuffled') as bag:
+        stamps = [m.timestamp_ns for m in bag.messages()]
+        assert stamps == sorted(t for _, t, _ in msgs)
+
+        only = list(bag.messages(['/auv/altimeter', '/map/grid']))
+        assert {m.topic for m in only} == {'/auv/altimeter', '/map/grid'}
+        assert len(only) == bag.topics['/auv/altimeter'].count + bag.topics['/map/grid'].count
+
+        offset = 1_000_000_000
+        late = list(bag.messages(['/auv/velocity'], start_offset_ns=offset))
+        want = sorted(t for topic, t, _ in msgs
+                      if topic == '/auv/velocity' and t >= bag.start_ns + offset)
+        assert [m.timestamp_ns for m in late] == want
+        assert late and len(late) < bag.topics['/auv/velocity'].count
+
+        decoded = next(bag.decoded(['/auv/velocity']))
+        assert decoded.msg.header.frame_id == 'base_link'
+
+
+def test_deserialize_and_serialize_round_trip():
+    _, _, msg = _messages()[1]
+    raw = bagio.serialize(msg, RANGE)
+    assert plain(bagio.deserialize(raw, RANGE)) == plain(msg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad bags: one BagError each, with a message naming the problem
+# ---------------------------------------------------------------------------------------------
+
+
+def test_missing_path(tmp_path):
+    with pytest.raises(BagError, match=r'^bag not found: .*nothing$'):
+        open_bag(tmp_path / 'nothing')
+
+
+def test_not_a_bag(tmp_path):
+    (tmp_path / 'plain').mkdir()
+    with pytest.raises(BagError, match='not a bag: .*folder without metadata.yaml'):
+        open_bag(tmp_path / 'plain')
+    (tmp_path / 'notes.txt').write_text('hello')
+    with pytest.raises(BagError, match=r'not a bag: .*notes.txt \(expected a rosbag2 folder'):
+        open_bag(tmp_path / 'notes.txt')
+
+
+def test_truncated_mcap_is_detected_on_open(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'cut')
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) // 2])
+    for target in (folder, mcap):
+        with pytest.raises(BagError, match='truncated or corrupted .mcap file'):
+            open_bag(target)
+
+
+def test_corrupted_bytes_in_the_middle_are_detected_while_reading(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'corrupt')
+    with mcap.open('rb') as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(mcap.read_bytes())
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle:middle + 16] = bytes(16)  # zeros over message bytes inside the chunk
+    mcap.write_bytes(bytes(data))
+    with open_bag(folder) as bag, pytest.raises(BagError, match=r'corrupted .*checksum'):
+        for _ in bag.messages():
+            pass
+
+
+def test_corrupted_file_start_is_detected_on_open(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'badmagic')
+    data = bytearray(mcap.read_bytes())
+    data[:4] = b'JUNK'
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match='not an MCAP file'):
+        open_bag(folder)
+
+
+def test_empty_bag(tmp_path):
+    with BagWriter(tmp_path / 'empty') as w:
+        w.add_topic('/auv/velocity', TWIST)
+    with pytest.raises(BagError, match=r'empty: no messages \(/auv/velocity\)'):
+        open_bag(tmp_path / 'empty')
+    with open_bag(tmp_path / 'empty', allow_empty=True) as bag:
+        assert bag.message_count == 0
+        assert list(bag.messages()) == []
+
+
+def test_missing_topic_lists_what_is_there(sample):
+    with pytest.raises(BagError, match=r'missing topic /nav/odom; it has .*/auv/altimeter '
+                                       r'\(sensor_msgs/msg/Range\)'):
+        open_bag(sample[0], require=['/auv/velocity', '/nav/odom'])
+    with open_bag(sample[0]) as bag, pytest.raises(BagError, match='missing topic /nope'):
+        bag.messages(['/nope'])
+
+
+def test_wrong_type_names_expected_and_found(sample):
+    with pytest.raises(BagError, match='topic /auv/velocity has type geometry_msgs/msg/'
+                                       'TwistStamped, expected sensor_msgs/msg/Range'):
+        read_messages(sample[0], {'/auv/velocity': RANGE})
+
+
+def test_undecodable_bytes_and_unknown_types():
+    with pytest.raises(BagError, match='cannot decode a sensor_msgs/msg/Range'):
+        bagio.deserialize(b'\x00\x01\x00\x00\x01', RANGE)
+    with pytest.raises(BagError, match='unknown message type'):
+        bagio.deserialize(b'', 'my_pkg/msg/Nothing')
+
+
+def test_bag_error_is_a_package_error_with_one_line_messages(sample, tmp_path):
+    assert issubclass(BagError, WienerMappingError)
+    folder, mcap = _copy(sample[0], tmp_path / 'oneline')
+    mcap.write_bytes(mcap.read_bytes()[:100])
+    with pytest.raises(BagError) as info:
+        open_bag(folder)
+    assert '\n' not in str(info.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writer
+# ---------------------------------------------------------------------------------------------
+
+
+def test_writer_refuses_existing_output(sample, tmp_path):
+    with pytest.raises(BagError, match='exists already'):
+        BagWriter(sample[0])
+    (tmp_path / 'data').mkdir()
+    (tmp_path / 'data' / 'keep.txt').write_text('precious')
+    with pytest.raises(BagError, match='not a bag folder; refusing'):
+        BagWriter(tmp_path / 'data', overwrite=True)
+    assert (tmp_path / 'data' / 'keep.txt').exists()
+
+
+def test_writer_overwrite_replaces_a_bag(sample, tmp_path):
+    folder, _ = _copy(sample[0], tmp_path / 'old')
+    with BagWriter(folder, overwrite=True) as w:
+        w.add_topic('/only', RANGE)
+        w.write('/only', T0, _messages()[1][2])
+    with open_bag(folder) as bag:
+        assert list(bag.topics) == ['/only']
+        assert bag.message_count == 1
+
+
+def test_writer_finalizes_on_exception(tmp_path):
+    msgs = _messages()[:10]
+    with pytest.raises(RuntimeError, match='boom'), BagWriter(tmp_path / 'crash') as w:
+        for topic, msgtype in TOPICS.items():
+            w.add_topic(topic, msgtype)
+        for topic, t, msg in msgs:
+            w.write(topic, t, msg)
+        raise RuntimeError('boom')
+    assert (tmp_path / 'crash' / 'metadata.yaml').is_file()
+    got = read_messages(tmp_path / 'crash')
+    assert [(m.topic, m.timestamp_ns) for m in got] == [(t, s) for t, s, _ in msgs]
+
+
+def test_writer_rejects_unknown_topic_and_type(tmp_path):
+    with BagWriter(tmp_path / 'w') as w:
+        with pytest.raises(BagError, match='topic /x was not added'):
+            w.write_raw('/x', T0, b'')
+        with pytest.raises(BagError, match='unknown message type'):
+            w.add_topic('/x', 'my_pkg/msg/Nothing')
+        w.add_topic('/x', RANGE)
+        with pytest.raises(BagError, match='cannot add it again as'):
+            w.add_topic('/x', TWIST)
+        w.write_raw('/x', T0, bagio.serialize(_messages()[1][2], RANGE))
+    assert read_messages(tmp_path / 'w', {'/x': RANGE})[0].msg.header.frame_id == 'altimeter'
+
+
+def test_writer_writes_the_bytes_of_rosbags_own_writer(tmp_path, monkeypatch):
+    # BagWriter packs each message record in one call instead of rosbags' BytesIO per record;
+    # the files must stay identical, over several chunks (rosbags closes one past 1 MiB)
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    rng = np.random.default_rng(11)
+    msgs = _messages()
+    payloads = [(T0 + int(t), bytes(rng.integers(0, 256, size=int(n), dtype=np.uint8)))
+                for t, n in zip(rng.integers(0, 10**12, size=400),
+                                rng.integers(1, 20_000, size=400))]
+
+    def write(folder: Path) -> bytes:
+        _write(folder / 'sample', msgs)
+        with BagWriter(folder / 'more') as w:
+            w.add_topic('/raw', GRID, QOS['/map/grid'])
+            w.add_topic('/auv/pose', POSE)
+            for i, (t, raw) in enumerate(payloads):
+                w.write_raw('/raw' if i % 3 else '/auv/pose', t, raw)
+        return b''.join((folder / name).read_bytes() for name in (
+            'sample/sample.mcap', 'sample/metadata.yaml', 'more/more.mcap', 'more/metadata.yaml'))
+
+    ours = write(tmp_path / 'ours')
+    monkeypatch.delattr(bagio._CrcMcapWriter, 'write')
+    monkeypatch.setattr(bagio._Writer, 'write', Writer.write)
+    assert bagio._CrcMcapWriter.write is McapWriter.write
+    assert write(tmp_path / 'rosbags') == ours
+
+
+@pytest.mark.parametrize('shuffled', [False, True])
+def test_reader_yields_what_rosbags_reader_yields(tmp_path, shuffled):
+    # bagio reads indexed MCAP chunks itself (faster); order, filter and data must be rosbags'
+    # own, also when the chunks overlap in time (a writer that got its messages out of order)
+    from rosbags.rosbag2 import Reader
+
+    rng = np.random.default_rng(13)
+    n = 3000
+    stamps = T0 + (np.arange(n) // 2) * 1_000_000       # pairs of equal log times
+    if shuffled:
+        stamps = rng.permutation(stamps)
+    with BagWriter(tmp_path / 'b') as w:
+        for topic in ('/a', '/b', '/c'):
+            w.add_topic(topic, GRID)
+        for i, t in enumerate(stamps.tolist()):
+            w.write_raw(('/a', '/b', '/c')[i % 3], t,
+                        bytes(rng.integers(0, 256, size=int(rng.integers(1, 2000)),
+                                           dtype=np.uint8)))
+    with open_bag(tmp_path / 'b') as bag:
+        chunks = bag._reader.storage.storages[0].chunks
+        assert len(chunks) > 3
+        # in order, the chunks follow each other in time; shuffled, they overlap
+        assert shuffled != all(a.message_end_time <= b.message_start_time
+                               for a, b in zip(chunks, chunks[1:]))
+        for topics, offset in ((None, 0), (['/a', '/c'], 0), (['/b'], 1_234_567_891)):
+            ours = [(m.topic, m.timestamp_ns, m.raw)
+                    for m in bag.messages(topics, start_offset_ns=offset)]
+            theirs_reader = Reader(tmp_path / 'b')
+            theirs_reader.open()
+            try:
+                conns = [c for c in theirs_reader.connections if topics is None or c.topic in topics]
+                start = bag.start_ns + offset if offset else None
+                theirs = [(c.topic, t, raw) for c, t, raw in theirs_reader.messages(conns, start)]
+            finally:
+                theirs_reader.close()
+            assert ours == theirs and len(ours) > 100

@@ -1,0 +1,111 @@
+"""Offline mapping and the live node agree on the same bag: same updates, same estimate.
+
+A short survey bag (the lawnmower_2hz recipe at 5 Hz sonar for 40 s: stamp jitter, dropouts and
+outliers included) is replayed with ``bag_replay`` into an ``estimator_node`` process; a probe
+collects its ``~/theta`` and ``~/pose`` outputs. ``map_bag`` maps the same bag with the same
+config/estimator.yaml, without DDS. The node gets that file's values as ``-p`` arguments and
+every topic of the test lives under a namespace of its own, so that a node of a concurrent test
+run that happens to share the ROS domain cannot feed it.
+
+Tolerance: the node receives the bag's raw CDR bytes, so it sees the float32 Range fields exactly
+as the bag stores them, and both sides run the same pipeline code on the same values in the
+same order. The estimates can then differ only by floating-point reduction order inside numpy
+(the node runs with one BLAS thread, the test process may not), which stays below 1e-12 m over a
+few hundred updates. The test allows 1e-9 m on every θ̂ component and position: three orders
+above that, and six below the estimator's own accuracy (θ error ~1e-3 m^2), so any difference in
+what was fed (a lost, reordered or differently converted message) fails it.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from ros_harness import (NodeProcess, ProbeNode, assert_clean_exit, reliable_qos, stamp_ns,
+                         start_node)
+from std_msgs.msg import Float64MultiArray
+
+from wiener_mapping.io.bags import read_messages
+from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
+from wiener_mapping.ros.params import MAPPER_PARAMETERS, NODE_PARAMETERS, NodeSettings
+from wiener_mapping_sim.make_sample_bags import SAMPLE_BAGS, write_survey_bag
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / 'config' / 'estimator.yaml'
+TOLERANCE_M = 1e-9
+RATE = 4.0          # replay speed: 40 s of bag in 10 s
+
+
+def _node_params(settings: NodeSettings, ns: str) -> dict[str, object]:
+    """The settings as ``-p`` values (floats as floats, lists as float lists), topics in ``ns``."""
+    out: dict[str, object] = {}
+    for name, spec in {**MAPPER_PARAMETERS, **NODE_PARAMETERS}.items():
+        source = settings.mapper if name in MAPPER_PARAMETERS else settings
+        value = getattr(source, name)
+        if value is None or value == '':
+            continue
+        if spec.default is None or isinstance(spec.default, list):
+            value = [float(v) for v in np.ravel(value)]
+        out[name] = value
+    out.update(velocity_topic=f'{ns}/auv/velocity', depth_topic=f'{ns}/auv/sonar/depth',
+               qos_depth=1000)
+    return out
+
+
+@pytest.fixture(scope='module')
+def short_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    recipe = next(b for b in SAMPLE_BAGS if b.name == 'lawnmower_2hz')
+    path = tmp_path_factory.mktemp('vs_node') / 'short'
+    write_survey_bag(path, {**recipe.parameters, 'sonar_rate_hz': 5.0}, 40.0)
+    return path
+
+
+def test_offline_map_equals_the_node_on_a_replayed_bag(short_bag: Path, tmp_path: Path) -> None:
+    settings, _ = load_node_settings(CONFIG)
+    summary = map_bag(short_bag, tmp_path / 'offline', config=settings.mapper, progress=False,
+                      output=OutputSettings.from_node(settings), parallel=False)
+    n = summary['samples']
+    assert n > 150 and summary['outliers'] > 0     # the bag exercises the gate as well
+    offline: dict[str, list] = {}
+    for m in read_messages(tmp_path / 'offline' / 'estimates',
+                           ['/estimator_node/theta', '/estimator_node/pose']):
+        offline.setdefault(m.topic, []).append(m.msg)
+    off_theta = np.array([m.data for m in offline['/estimator_node/theta']])
+    off_pose = offline['/estimator_node/pose']
+
+    ns = f'/t_offline_vs_node_{os.getpid()}'
+    node_ns = f'{ns}/estimator_node'
+    with start_node('wiener_mapping.ros.estimator_node', _node_params(settings, ns),
+                    remaps={'__ns': ns}) as node, ProbeNode('offline_vs_node') as probe:
+        thetas = probe.subscribe(Float64MultiArray, f'{node_ns}/theta', reliable_qos(5000))
+        poses = probe.subscribe(PoseWithCovarianceStamped, f'{node_ns}/pose',
+                                reliable_qos(5000))
+        probe.wait_for(lambda: probe.node.count_publishers(f'{node_ns}/theta') > 0
+                       and probe.node.count_subscribers(f'{ns}/auv/sonar/depth') > 0,
+                       what='estimator_node on the graph', process=node)
+        with NodeProcess([sys.executable, '-m', 'wiener_mapping.ros.bag_replay', str(short_bag),
+                          '--rate', str(RATE), '--topics', '/auv/velocity', '/auv/sonar/depth',
+                          '--wait-for-subscribers', '15', '--ros-args',
+                          '-r', f'/auv/velocity:={ns}/auv/velocity',
+                          '-r', f'/auv/sonar/depth:={ns}/auv/sonar/depth']) as replay:
+            probe.wait_for(lambda: replay.poll() is not None, 60.0, what='the replay to finish')
+            assert_clean_exit(replay)
+            assert 'without subscribers' not in replay.stderr_text()
+            probe.wait_for(lambda: len(thetas) >= n and len(poses) >= n, 15.0,
+                           what=f'{n} updates from the node', process=node)
+            probe.spin_for(0.5)    # nothing more may come
+        assert node.stop() == 0
+
+    assert len(thetas) == n and len(poses) == n
+    node_theta = np.array([m.data for m in thetas.messages])
+    assert [stamp_ns(p.header.stamp) for p in poses.messages] == \
+        [stamp_ns(p.header.stamp) for p in off_pose]
+    np.testing.assert_allclose(node_theta, off_theta, rtol=0, atol=TOLERANCE_M)
+    np.testing.assert_allclose(node_theta[-1], summary['theta'], rtol=0, atol=TOLERANCE_M)
+    node_xy = np.array([[p.pose.pose.position.x, p.pose.pose.position.y] for p in poses.messages])
+    off_xy = np.array([[p.pose.pose.position.x, p.pose.pose.position.y] for p in off_pose])
+    np.testing.assert_allclose(node_xy, off_xy, rtol=0, atol=TOLERANCE_M)

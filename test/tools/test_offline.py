@@ -1,0 +1,542 @@
+"""Offline mapping (``wiener-mapping map``) of the sample bags: accuracy, products, bad input.
+
+The sample bags in ``bags/`` are seeded (``python -m wiener_mapping_sim.make_sample_bags``), and
+the mapping is deterministic, so every figure below is exactly reproducible on one platform.
+Measured with config/estimator.yaml (bags/README.md):
+
+================  ==============  ===============  ==========================
+bag               theta error     refined (last    final position error
+                  (online, m^2)   300 pairs, m^2)
+================  ==============  ===============  ==========================
+lawnmower_2hz     5.0e-4          9.5e-4           0.01 m
+thesis_survey     3.3e-3          3.7e-3           0.04 m
+================  ==============  ===============  ==========================
+
+For scale: the prior mean of the box (theta_n = 0.5 m) is off by about 0.3 m^2 on these seabeds.
+The thresholds are 4x (lawnmower) and 3x (thesis) the measured values: far below the prior's
+error, so a broken estimator fails, with room for floating-point differences between platforms
+and BLAS builds, which shift such figures by far less than a factor of 2.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.serialization import serialize_message
+from scipy.io import netcdf_file
+
+from helpers import plain
+from wiener_mapping.tools import cli
+from wiener_mapping.io.bags import (BagError, BagWriter, deserialize, open_bag, read_messages,
+                                  serialize)
+from wiener_mapping.models.fourier import FourierBasis
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.ros import conversions as conv
+from wiener_mapping.ros import offline
+from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
+from wiener_mapping.ros.params import PARAMETERS
+from wiener_mapping_sim.make_sample_bags import SAMPLE_BAGS
+
+ROOT = Path(__file__).resolve().parents[2]
+BAGS = ROOT / 'bags'
+CONFIG = ROOT / 'config' / 'estimator.yaml'
+
+#: Upper bounds on |theta - theta_hat|^2 (m^2), online and refined (module docstring).
+THETA_ERROR_MAX = {'lawnmower_2hz': 2e-3, 'thesis_survey': 1e-2}
+REFINED_ERROR_MAX = {'lawnmower_2hz': 4e-3, 'thesis_survey': 1.5e-2}
+#: Upper bound on the final position error (m): measured 0.01 and 0.04 m.
+POSITION_ERROR_MAX = 0.3
+
+#: What the node publishes, with the types it publishes them with (estimator_node docstring).
+NODE_TOPICS = {
+    '/estimator_node/basis': 'std_msgs/msg/Float64MultiArray',
+    '/estimator_node/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+    '/estimator_node/theta': 'std_msgs/msg/Float64MultiArray',
+    '/estimator_node/theta_covariance': 'std_msgs/msg/Float64MultiArray',
+    '/estimator_node/path': 'nav_msgs/msg/Path',
+    '/estimator_node/map': 'sensor_msgs/msg/PointCloud2',
+}
+REFINED_TOPICS = {
+    '/estimator_node/refined/theta': 'std_msgs/msg/Float64MultiArray',
+    '/estimator_node/refined/theta_covariance': 'std_msgs/msg/Float64MultiArray',
+    '/estimator_node/refined/path': 'nav_msgs/msg/Path',
+}
+LATCHED = {'/estimator_node/basis', '/estimator_node/map', *REFINED_TOPICS}
+
+SUMMARY_KEYS = {'samples', 'theta', 'theta_covariance', 'final_pose', 'final_pose_covariance',
+                'rejected', 'seconds', 'settings', 'theta_error', 'ground_truth', 'products',
+                'estimates', 'received', 'accepted', 'outliers', 'bag_info'}
+
+
+def _run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = cli.main(['map', *map(str, args)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _leftovers(out: Path) -> list[str]:
+    """The output and any temporary directory the command left next to it."""
+    if not out.parent.exists():
+        return []
+    return sorted(p.name for p in out.parent.iterdir() if p.name.lstrip('.').startswith(out.name))
+
+
+@pytest.fixture(scope='module')
+def mapped(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any], str]]:
+    """Each sample bag mapped once through the CLI with config/estimator.yaml and --refine."""
+    base = tmp_path_factory.mktemp('mapped')
+    results = {}
+    for sample in SAMPLE_BAGS:
+        out = base / sample.name
+        stdout, stderr = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            rc = cli.main(['map', str(BAGS / sample.name), '--out', str(out), '--params',
+                           str(CONFIG), '--refine', '--no-progress'])
+        assert rc == 0, stderr.getvalue()
+        assert stderr.getvalue() == ''   # no progress bar, no notes
+        results[sample.name] = (out, json.loads((out / 'summary.json').read_text()),
+                                stdout.getvalue())
+    return results
+
+
+# --------------------------------------------------------------------------------- accuracy
+
+
+@pytest.mark.parametrize('name', sorted(THETA_ERROR_MAX))
+def test_sample_bags_map_to_a_small_theta_error(mapped: dict, name: str) -> None:
+    _, summary, stdout = mapped[name]
+    gt = summary['ground_truth']
+    assert gt['theta_error'] == summary['theta_error']
+    assert 0.0 <= gt['theta_error'] < THETA_ERROR_MAX[name], gt
+    assert 0.0 <= gt['theta_error_refined'] < REFINED_ERROR_MAX[name], gt
+    assert gt['final_position_error_m'] < POSITION_ERROR_MAX, gt
+    assert gt['position_rmse_wrapped_m'] <= gt['position_rmse_m'] + 1e-12
+    # the error is the squared distance to the true theta the bag carries
+    true = np.array(gt['theta'])
+    assert gt['theta_error'] == pytest.approx(float(np.sum((np.array(summary['theta'])
+                                                             - true) ** 2)), rel=1e-12)
+    assert f'{gt["theta_error"]:.3g}' in stdout and 'wrote' in stdout
+
+
+# --------------------------------------------------------------------------------- summary
+
+
+def test_summary_has_every_key_and_consistent_values(mapped: dict) -> None:
+    for name, (_, s, _) in mapped.items():
+        assert SUMMARY_KEYS <= set(s), (name, SUMMARY_KEYS - set(s))
+        k = len(s['theta'])
+        assert k == 11
+        cov = np.array(s['theta_covariance'])
+        assert cov.shape == (k, k) and np.allclose(cov, cov.T)
+        assert np.all(np.linalg.eigvalsh(cov) > 0)
+        assert len(s['final_pose']) == 2
+        pcov = np.array(s['final_pose_covariance'])
+        assert pcov.shape == (2, 2) and np.all(np.linalg.eigvalsh(pcov) > 0)
+        assert s['seconds'] > 0
+        # every rejection reason of both streams is listed, with its count
+        assert 'velocity.wrong_frame' in s['rejected'] and 'depth.range_nan' in s['rejected']
+        assert all(isinstance(v, int) and v >= 0 for v in s['rejected'].values())
+        # one update per depth reading; the last one may still wait for its velocity partner
+        depth = s['received']['depth']
+        assert depth - 1 <= s['samples'] <= depth
+        assert s['accepted'] + s['outliers'] == s['samples']
+        assert s['estimates']['/estimator_node/pose'] == s['samples']
+        settings = s['settings']
+        assert settings['params_file'] == str(CONFIG)
+        assert settings['velocity_frame'] == 'map' and settings['depth_frame'] == 'sonar'
+        assert settings['refine'] is True and settings['map_frame'] == 'map'
+        refined = s['refined']
+        assert {'theta', 'theta_covariance', 'samples', 'iterations', 'converged'} <= set(refined)
+        assert refined['samples'] == 300 and refined['converged'] is True
+        assert s['products'] == {'estimates': 'estimates/', 'summary': 'summary.json',
+                                 'map': 'map.nc', 'report': 'report.png'}
+    # the lawnmower bag carries 2 % outliers of 5 m: the innovation gate catches them
+    lawn = mapped['lawnmower_2hz'][1]
+    assert 10 <= lawn['outliers'] <= 60, lawn['outliers']
+
+
+# --------------------------------------------------------------------------------- map.nc
+
+
+def _text(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def test_map_nc_reads_back_with_cf_attributes_and_sane_values(mapped: dict) -> None:
+    for name, (out, s, _) in mapped.items():
+        with netcdf_file(out / 'map.nc', 'r', mmap=False) as nc:
+            assert _text(nc.Conventions) == 'CF-1.8'
+            assert name in _text(nc.title) and 'wiener_mapping' in _text(nc.history)
+            x, y = nc.variables['x'], nc.variables['y']
+            assert x.dimensions == ('x',) and y.dimensions == ('y',)
+            for var, axis in ((x, 'X'), (y, 'Y')):
+                assert _text(var.units) == 'm' and _text(var.axis) == axis
+                assert _text(var.standard_name) == f'projection_{axis.lower()}_coordinate'
+            gx, gy = x[:].copy(), y[:].copy()
+            assert np.all(np.diff(gx) > 0) and np.all(np.diff(gy) > 0)   # GMT needs monotonic
+            depth, std = nc.variables['depth'], nc.variables['depth_std']
+            assert depth.dimensions == ('y', 'x') and std.dimensions == ('y', 'x')
+            for var in (depth, std):
+                assert _text(var.units) == 'm' and _text(var.long_name)
+            assert _text(depth.standard_name) == 'height_above_sea_floor'
+            assert _text(std.standard_name) == 'height_above_sea_floor standard_error'
+            d, sd = depth[:].astype(float), std[:].astype(float)
+            theta = np.asarray(nc.theta, dtype=float)
+        assert d.shape == (gy.size, gx.size) and 10 <= d.size <= 20000
+        # the survey seabed: 40 m mean depth, relief within 2 * sum(theta_n) < 16 m
+        assert np.all(np.isfinite(d)) and 24.0 < d.min() and d.max() < 56.0
+        assert np.all(np.isfinite(sd)) and np.all(sd > 0) and sd.max() < 1.0
+        # the grid covers the estimated track and holds h(x) = phi(x)^T theta_hat
+        np.testing.assert_allclose(theta, s['theta'], rtol=0, atol=0)
+        assert gx[0] <= s['final_pose'][0] <= gx[-1] and gy[0] <= s['final_pose'][1] <= gy[-1]
+        xx, yy = np.meshgrid(gx, gy)
+        phi = FourierBasis.preset('thesis').features(np.stack([xx.ravel(), yy.ravel()], axis=1))
+        np.testing.assert_allclose(d.ravel(), phi @ theta, rtol=0, atol=1e-4)   # float32
+
+
+# --------------------------------------------------------------------------------- report
+
+
+def test_report_is_a_png_of_the_expected_size(mapped: dict) -> None:
+    for out, _, _ in mapped.values():
+        data = (out / 'report.png').read_bytes()
+        assert data[:8] == b'\x89PNG\r\n\x1a\n' and data[12:16] == b'IHDR'
+        width, height = struct.unpack('>II', data[16:24])
+        assert (width, height) == (1300, 950) and len(data) > 50_000
+
+
+# --------------------------------------------------------------------------------- estimates
+
+
+def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped: dict) -> None:
+    out, s, _ = mapped['lawnmower_2hz']
+    bag_dir = out / 'estimates'
+    expected = {**NODE_TOPICS, **REFINED_TOPICS}
+    with open_bag(bag_dir) as bag:
+        assert {t: i.msgtype for t, i in bag.topics.items()} == expected
+        for topic, info in bag.topics.items():
+            (qos,) = info.offered_qos
+            assert (qos.durability.name == 'TRANSIENT_LOCAL') == (topic in LATCHED), topic
+            assert qos.reliability.name == 'RELIABLE'
+        n = s['samples']
+        for topic in ('pose', 'theta', 'theta_covariance'):
+            assert bag.topics[f'/estimator_node/{topic}'].count == n
+        for topic in ('basis', 'path', 'map', *(f'refined/{t}' for t in
+                                                 ('theta', 'theta_covariance', 'path'))):
+            assert bag.topics[f'/estimator_node/{topic}'].count == 1
+    msgs = read_messages(bag_dir)
+    by_topic: dict[str, list] = {}
+    for m in msgs:
+        by_topic.setdefault(m.topic, []).append(m)
+    poses = by_topic['/estimator_node/pose']
+    stamps = [p.msg.header.stamp.sec * 10**9 + p.msg.header.stamp.nanosec for p in poses]
+    assert stamps == [p.timestamp_ns for p in poses] and stamps == sorted(stamps)
+    assert all(p.msg.header.frame_id == 'map' for p in poses)
+    last = poses[-1].msg.pose
+    np.testing.assert_array_equal([last.pose.position.x, last.pose.position.y], s['final_pose'])
+    cov = last.covariance.reshape(6, 6)
+    np.testing.assert_array_equal(cov[:2, :2], s['final_pose_covariance'])
+    np.testing.assert_array_equal(np.diag(cov)[2:], 1e6)
+    theta = by_topic['/estimator_node/theta'][-1].msg
+    assert [d.label for d in theta.layout.dim] == ['coefficient']
+    np.testing.assert_array_equal(theta.data, s['theta'])
+    tcov = by_topic['/estimator_node/theta_covariance'][-1].msg
+    assert [(d.label, d.size, d.stride) for d in tcov.layout.dim] == [('row', 11, 121),
+                                                                     ('col', 11, 11)]
+    np.testing.assert_array_equal(tcov.data.reshape(11, 11), s['theta_covariance'])
+    basis = by_topic['/estimator_node/basis'][0]
+    assert basis.timestamp_ns == stamps[0]   # latched before the first update
+    np.testing.assert_array_equal(basis.msg.data.reshape(11, 2),
+                                  FourierBasis.preset('thesis').frequencies)
+    path = by_topic['/estimator_node/path'][0].msg
+    assert len(path.poses) == n and path.header.frame_id == 'map'
+    cloud = by_topic['/estimator_node/map'][0].msg
+    assert [f.name for f in cloud.fields] == ['x', 'y', 'z', 'depth_std']
+    assert cloud.width * cloud.point_step == len(cloud.data)
+    np.testing.assert_array_equal(by_topic['/estimator_node/refined/theta'][0].msg.data,
+                                  s['refined']['theta'])
+
+    # independently: the mcap library with the ROS 2 decoder
+    seen: dict[str, int] = {}
+    with (bag_dir / 'estimates.mcap').open('rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema.name == expected[channel.topic] and channel.message_encoding == 'cdr'
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+            if channel.topic == '/estimator_node/theta_covariance':
+                last_cov = decoded
+    assert seen == {t: bag.topics[t].count for t in expected}
+    assert [d.label for d in last_cov.layout.dim] == ['row', 'col']
+    np.testing.assert_array_equal(np.asarray(last_cov.data).reshape(11, 11),
+                                  s['theta_covariance'])
+
+
+@pytest.mark.parametrize('handover', [None, 0, 1000])
+def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 handover: int | None) -> None:
+    # The second process also decodes the input, after the first `handover` messages that the
+    # mapping process reads itself (None: until the second process is up, here the whole bag)
+    out, s, _ = mapped['lawnmower_2hz']
+    settings, _ = load_node_settings(CONFIG)
+    monkeypatch.setattr(offline, '_HANDOVER_AFTER', handover)
+    other = map_bag(BAGS / 'lawnmower_2hz', tmp_path / 'p', config=settings.mapper, refine=True,
+                    progress=False, output=OutputSettings.from_node(settings), params_file=CONFIG,
+                    parallel=True)
+    assert set(other) == set(s)
+    for key in set(s) - {'seconds'}:
+        if key == 'refined':
+            other[key].pop('seconds')
+            s = {**s, key: {k: v for k, v in s[key].items() if k != 'seconds'}}
+        assert other[key] == s[key], key
+    a = read_messages(out / 'estimates')
+    b = read_messages(tmp_path / 'p' / 'estimates')
+    assert len(a) == len(b)
+    for ma, mb in zip(a, b):
+        assert (ma.topic, ma.timestamp_ns) == (mb.topic, mb.timestamp_ns)
+        assert plain(ma.msg) == plain(mb.msg), ma.topic
+
+
+def test_per_update_messages_are_the_node_messages() -> None:
+    # estimates/ builds pose, theta and theta_covariance with the helpers' rosbags twins
+    # (serialized by rosbags); they must decode to what the node's rclpy helpers publish
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        stamp = int(rng.integers(1, 2**31)) * 10**9 + int(rng.integers(0, 10**9))   # int32 s
+        pos, pcov = rng.normal(size=2) * 100.0, rng.normal(size=(2, 2))
+        theta, cov = rng.normal(size=11), rng.normal(size=(11, 11))
+        cases = [('geometry_msgs/msg/PoseWithCovarianceStamped',
+                  conv.pose_with_covariance(stamp, 'map', pos, pcov, 1e6),
+                  conv.bag_pose_with_covariance(stamp, 'map', pos, pcov, 1e6)),
+                 ('std_msgs/msg/Float64MultiArray', conv.multiarray(theta, ('coefficient',)),
+                  conv.bag_multiarray(theta, ('coefficient',))),
+                 ('std_msgs/msg/Float64MultiArray', conv.multiarray(cov, ('row', 'col')),
+                  conv.bag_multiarray(cov, ('row', 'col')))]
+        for msgtype, node_msg, bag_msg in cases:
+            assert bag_msg.__msgtype__ == msgtype
+            assert plain(deserialize(serialize(bag_msg, msgtype), msgtype)) == \
+                plain(deserialize(serialize_message(node_msg), msgtype)), msgtype
+
+
+# --------------------------------------------------------------------------------- bad input
+
+
+def _bad_bag(case: str, tmp: Path) -> Path:
+    src = BAGS / 'lawnmower_2hz'
+    if case == 'missing':
+        return tmp / 'no_such_bag'
+    if case == 'not_a_bag':
+        path = tmp / 'notes.txt'
+        path.write_text('not a bag\n')
+        return path
+    if case in ('truncated', 'corrupted'):
+        dst = tmp / case
+        shutil.copytree(src, dst)
+        mcap = dst / 'lawnmower_2hz.mcap'
+        data = bytearray(mcap.read_bytes())
+        if case == 'truncated':
+            del data[len(data) // 2:]
+        else:   # garbage inside the data: the chunk CRC catches it while reading
+            mid = len(data) // 3
+            data[mid:mid + 64] = b'\xa5' * 64
+        mcap.write_bytes(bytes(data))
+        return dst
+    dst = tmp / case
+    with open_bag(src) as bag, BagWriter(dst) as w:
+        if case == 'empty':
+            w.add_topic('/auv/velocity', 'geometry_msgs/msg/TwistStamped')
+            w.add_topic('/auv/sonar/depth', 'sensor_msgs/msg/Range')
+            return dst
+        for m in bag.messages(['/auv/velocity', '/auv/sonar/depth', '/auv/ground_truth/pose']):
+            if case == 'missing_topic' and m.topic != '/auv/velocity':
+                continue
+            topic, msgtype = m.topic, m.msgtype
+            if case == 'wrong_type':
+                if topic == '/auv/sonar/depth':
+                    continue
+                if topic == '/auv/ground_truth/pose':
+                    topic = '/auv/sonar/depth'      # PoseStamped where Range belongs
+            if case == 'wrong_frame' and topic == '/auv/ground_truth/pose':
+                continue
+            if topic not in w.topics:
+                w.add_topic(topic, msgtype)
+            w.write_raw(topic, m.timestamp_ns, m.raw)
+    return dst
+
+
+BAD_CASES = {
+    'missing': r'bag not found: .*no_such_bag',
+    'not_a_bag': r'not a bag: .*notes\.txt',
+    'truncated': r'truncated or corrupted \.mcap file',
+    'corrupted': r'corrupted or truncated data after \d+ messages.*checksum',
+    'missing_topic': r'missing topic /auv/sonar/depth; it has /auv/velocity',
+    'wrong_type': r'topic /auv/sonar/depth has type geometry_msgs/msg/PoseStamped, '
+                  r'expected sensor_msgs/msg/Range',
+    'empty': r'is empty: no messages',
+    'wrong_frame': r'no velocity/depth pair could be formed .*depth\.wrong_frame',
+}
+
+
+@pytest.mark.parametrize('case', sorted(BAD_CASES))
+def test_bad_bag_exits_2_with_one_line_and_leaves_no_output(
+        case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = _bad_bag(case, tmp_path)
+    out = tmp_path / 'results' / 'run1'
+    extra = []
+    if case == 'wrong_frame':   # the params expect frame "sonar": every reading is rejected
+        params = tmp_path / 'frames.yaml'
+        params.write_text('estimator_node:\n  ros__parameters:\n    depth_frame: echosounder\n')
+        extra = ['--params', str(params)]
+    rc, stdout, stderr = _run_cli([bag, '--out', out, '--no-progress', *extra], capsys)
+    assert rc == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('wiener-mapping: error: '), stderr
+    assert re.search(BAD_CASES[case], lines[0]), lines[0]
+    assert 'Traceback' not in stderr and stdout == ''
+    assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
+
+
+def test_bad_data_read_by_the_second_process_leaves_no_output(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # there the second process decodes the whole input, and meets the corrupted chunk
+    bag = _bad_bag('corrupted', tmp_path)
+    out = tmp_path / 'results' / 'run1'
+    settings, _ = load_node_settings(CONFIG)
+    monkeypatch.setattr(offline, '_HANDOVER_AFTER', 0)
+    with pytest.raises(BagError, match=BAD_CASES['corrupted']):
+        map_bag(bag, out, config=settings.mapper, progress=False, parallel=True)
+    assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
+
+
+def test_bad_bag_from_the_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
+    bag = _bad_bag('corrupted', tmp_path)
+    out = tmp_path / 'out'
+    proc = subprocess.run([sys.executable, '-m', 'wiener_mapping.tools.cli', 'map', str(bag), '--out',
+                           str(out)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count('\n') == 1 and 'checksum' in proc.stderr, proc.stderr
+    assert 'Traceback' not in proc.stderr and not out.exists() and _leftovers(out) == []
+
+
+def test_existing_output_is_refused_and_overwrite_replaces_only_earlier_output(
+        mapped: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = BAGS / 'lawnmower_2hz'
+    out = tmp_path / 'out'
+    out.mkdir()
+    (out / 'mine.txt').write_text('keep me')
+    rc, _, err = _run_cli([bag, '--out', out, '--no-progress'], capsys)
+    assert rc == 2 and 'exists and is not empty' in err
+    rc, _, err = _run_cli([bag, '--out', out, '--no-progress', '--overwrite'], capsys)
+    assert rc == 2 and 'does not look like mapping output' in err
+    assert (out / 'mine.txt').read_text() == 'keep me'
+    # an empty directory is fine; earlier output is replaced with --overwrite
+    (out / 'mine.txt').unlink()
+    rc, _, err = _run_cli([bag, '--out', out, '--no-progress'], capsys)
+    assert rc == 0, err
+    first = (out / 'summary.json').stat().st_mtime_ns
+    rc, _, err = _run_cli([bag, '--out', out, '--no-progress'], capsys)
+    assert rc == 2 and 'exists and is not empty' in err
+    rc, _, err = _run_cli([bag, '--out', out, '--no-progress', '--overwrite'], capsys)
+    assert rc == 0, err
+    assert (out / 'summary.json').stat().st_mtime_ns >= first
+    assert _leftovers(out) == ['out']
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['theta'] == mapped['lawnmower_2hz'][1]['theta']   # same bag, same estimate
+
+
+# --------------------------------------------------------------------------------- parameters
+
+
+def test_params_file_uses_the_node_names_types_and_wildcards(tmp_path: Path) -> None:
+    settings, ignored = load_node_settings(CONFIG)
+    assert settings.mapper.velocity_frame == 'map' and settings.depth_topic == '/auv/sonar/depth'
+    assert ignored == []
+    defaults, _ = load_node_settings(None)
+    assert defaults.mapper.velocity_frame == PARAMETERS['velocity_frame'].default == ''
+    f = tmp_path / 'p.yaml'
+    f.write_text('/**:\n  ros__parameters:\n    use_sim_time: true\n    sync_slop: 0.02\n'
+                 'estimator_node:\n  ros__parameters:\n    sync_slop: 1e-2\n'
+                 '    map_frame: world\n    prior_lower: [0.1]\n'
+                 'sim_node:\n  ros__parameters:\n    sync_slop: 0.5\n')
+    s, ignored = load_node_settings(f)
+    assert s.mapper.sync_slop == 0.01 and s.map_frame == 'world'   # later block wins
+    assert s.mapper.prior.lower[0] == 0.1 and ignored == ['use_sim_time']
+    for text, pattern in (
+            ('estimator_node:\n  ros__parameters:\n    sync_slop: 1\n',
+             r'sync_slop: expected a floating-point number \(write 2.0, not 2\), got 1'),
+            ('estimator_node:\n  ros__parameters:\n    sync_queue_size: 0\n',
+             r'sync_queue_size: 0 is outside \[1, 100000\]'),
+            ('estimator_node:\n  ros__parameters:\n    qos: fast\n',
+             r'qos: expected one of reliable, sensor_data'),
+            ('sim_node:\n  ros__parameters:\n    seed: 1\n', r'no parameters for estimator_node'),
+            ('estimator_node: [1, 2\n', r'not valid YAML')):
+        f.write_text(text)
+        with pytest.raises(ValidationError, match=pattern) as info:
+            load_node_settings(f)
+        assert '\n' not in str(info.value) and str(f) in str(info.value)
+    with pytest.raises(ValidationError, match='not found'):
+        load_node_settings(tmp_path / 'missing.yaml')
+
+
+# --------------------------------------------------------------------------------- samples
+
+
+def test_regenerating_the_sample_bags_gives_identical_messages(tmp_path: Path) -> None:
+    # the documented command (bags/README.md), into a fresh directory
+    proc = subprocess.run([sys.executable, '-m', 'wiener_mapping_sim.make_sample_bags',
+                           str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for sample in SAMPLE_BAGS:
+        with open_bag(BAGS / sample.name) as ours, open_bag(tmp_path / sample.name) as fresh:
+            assert {t: (i.msgtype, i.count, i.offered_qos) for t, i in ours.topics.items()} == \
+                {t: (i.msgtype, i.count, i.offered_qos) for t, i in fresh.topics.items()}
+        a = read_messages(BAGS / sample.name)
+        b = read_messages(tmp_path / sample.name)
+        assert len(a) == len(b)
+        for ma, mb in zip(a, b):   # decoded fields, never raw CDR bytes
+            assert (ma.topic, ma.timestamp_ns, ma.msgtype) == (mb.topic, mb.timestamp_ns,
+                                                               mb.msgtype)
+            assert plain(ma.msg) == plain(mb.msg), (ma.topic, ma.timestamp_ns)
+
+
+def test_sample_bags_carry_what_sim_node_publishes() -> None:
+    with open_bag(BAGS / 'lawnmower_2hz') as bag:
+        assert {t: i.msgtype for t, i in bag.topics.items()} == {
+            '/auv/velocity': 'geometry_msgs/msg/TwistStamped',
+            '/auv/sonar/depth': 'sensor_msgs/msg/Range',
+            '/auv/ground_truth/pose': 'geometry_msgs/msg/PoseStamped',
+            '/auv/ground_truth/theta': 'std_msgs/msg/Float64MultiArray',
+            '/auv/ground_truth/frequencies': 'std_msgs/msg/Float64MultiArray',
+            '/auv/ground_truth/prior_box': 'std_msgs/msg/Float64MultiArray'}
+        for topic, info in bag.topics.items():
+            (qos,) = info.offered_qos
+            latched = topic.split('/')[-1] in ('theta', 'frequencies', 'prior_box')
+            assert qos.durability.name == ('TRANSIENT_LOCAL' if latched else 'VOLATILE')
+            assert qos.depth == (1 if latched else 50) and qos.reliability.name == 'RELIABLE'
+        msgs = list(bag.decoded(['/auv/sonar/depth', '/auv/velocity']))
+    ranges = [m.msg for m in msgs if m.topic == '/auv/sonar/depth']
+    assert all(r.header.frame_id == 'sonar' and r.radiation_type == 0 for r in ranges)
+    assert all(r.min_range == 0.5 and r.max_range == 200.0 for r in ranges)
+    assert all(abs(r.variance - 0.01) < 1e-9 for r in ranges)
+    # stamp jitter: pings are not on the 0.1 s velocity grid
+    offsets = {(r.header.stamp.nanosec % 100_000_000) for r in ranges}
+    assert len(offsets) > len(ranges) // 2
+    vel = [m.msg for m in msgs if m.topic == '/auv/velocity']
+    assert all(v.header.frame_id == 'map' for v in vel)
+    speeds = np.hypot([v.twist.linear.x for v in vel], [v.twist.linear.y for v in vel])
+    np.testing.assert_allclose(speeds, 1.5, atol=1e-9)   # lawnmower at 1.5 m/s
+    # 2 Hz for 600 s with 5 % dropouts
+    assert 1100 <= len(ranges) <= 1160

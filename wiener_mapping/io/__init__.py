@@ -1,0 +1,1 @@
+"""File formats without ROS: rosbag2 bags."""

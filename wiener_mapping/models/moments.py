@@ -1,0 +1,247 @@
+"""Dynamic Basis Statistics (DBS): moments of the Fourier basis under Gaussian positions (docs/model.md §2).
+
+For ``x ~ N(m, P)`` the closed forms follow from ``E[cos(g·x)] = cos(g·m) exp(-½ gᵀPg)``. Writing
+``a_n = f_n·m``, ``e_n = exp(-½ f_nᵀPf_n)``, ``u_n = e_n cos a_n``, ``w_n = e_n sin a_n`` and
+``G_mn = f_mᵀ P f_n`` (for the cross-time block ``t, t'``: ``G_mn = f_mᵀ P_tt' f_n`` with ``u, w``
+of the respective times), Lemma 3-2.1 becomes, for ``m, n ≥ 1``::
+
+    μφ_n        = 2 u_n
+    Σφ_mn       = 4 [u_m u_n (cosh G_mn - 1) + w_m w_n sinh G_mn]
+    C_n = E[∂φ_n/∂x] = -2 w_n f_nᵀ
+
+(row and column 0 of Σφ and row 0 of C are zero). This is the formula of docs/model.md §2 with
+``cos(α ∓ β) e^{±G}`` expanded; ``cosh - 1`` and ``sinh`` are evaluated from ``expm1`` so that
+small ``G`` keeps full relative precision.
+
+Trajectory contractions ``M^{tt'} = tr(Σφ^{tt'} Q)`` are computed block by block without forming
+the ``K(T+1)`` square matrix; for a dead-reckoning prior (random walk, ``Cov(x_t, x_t') =
+Cov(x_min(t,t'))``) they collapse to two ``(T+1) × (T+1)`` matrix products.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from wiener_mapping.models.fourier import check_frequencies
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.validation import as_float_array
+
+#: Elements per block of the all-pairs contraction: about 3 MB per buffer, so blocks stay in cache.
+_BLOCK_ELEMENTS = 400_000
+
+
+def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(cosh G - 1, sinh G)`` from one ``expm1``, accurate for small ``G``."""
+    e1 = np.expm1(G)
+    half_inv = 0.5 / (1.0 + e1)  # e^{-G} / 2
+    ch = e1 * e1 * half_inv
+    sh = e1 * (e1 + 2.0) * half_inv
+    return ch, sh
+
+
+#: Largest basis-covariance diagonal for which :func:`relief_moments` uses the direct form
+#: (cosh overflows beyond 710; the factors u_m u_n underflow beyond 1490).
+DIRECT_FORM_MAX = 600.0
+
+
+def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(u, w, H)`` of the non-constant features at ``x ~ N(m, P)`` without overflow (docs/model.md §2).
+
+    ``a = F m`` ``(..., N)``, ``G = F P Fᵀ`` ``(..., N, N)``; ``u = e^{-G_mm/2} cos a``,
+    ``w = e^{-G_mm/2} sin a`` (so ``E φ = [1, 2u]``) and ``H = Σφ[1:, 1:] / 4 =
+    uuᵀ∘(cosh G - 1) + wwᵀ∘sinh G``. The factors are combined in the exponent,
+    ``e^{-(G_mm+G_nn)/2 ± G_mn}`` with ``|G_mn| ≤ (G_mm+G_nn)/2``, so a position covariance of
+    thousands of m² (no fix yet) gives the finite limit (features uncorrelated with the
+    position, ``Var φ_n → 2``) instead of ``0·∞``.
+    """
+    g = np.diagonal(G, axis1=-2, axis2=-1)
+    half = np.exp(-0.5 * g)
+    ca, sa = np.cos(a), np.sin(a)
+    u, w = half * ca, half * sa
+    if float(g.max(initial=0.0)) < DIRECT_FORM_MAX:
+        # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
+        uu = u[..., :, None] * u[..., None, :]
+        ww = w[..., :, None] * w[..., None, :]
+        return u, w, uu * (np.cosh(G) - 1.0) + ww * np.sinh(G)
+    ex = -0.5 * (g[..., :, None] + g[..., None, :])
+    ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
+    cc = ca[..., :, None] * ca[..., None, :]
+    ss = sa[..., :, None] * sa[..., None, :]
+    h = cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
+    return u, w, h
+
+
+def pair_kernel(f1: np.ndarray) -> np.ndarray:
+    """``(4, N·N)`` matrix mapping a flattened 2×2 covariance to ``G = F P Fᵀ`` (flattened)."""
+    return np.einsum('mi,nj->ijmn', f1, f1).reshape(4, -1)
+
+
+@dataclass(frozen=True)
+class PointDBS:
+    """DBS of one Gaussian point (or a batch): mean, covariance and expected Jacobian of φ.
+
+    Attributes:
+        mean: ``(..., K)`` ``μφ = E[φ(x)]``.
+        cov: ``(..., K, K)`` ``Σφ = Cov(φ(x))``.
+        jacobian: ``(..., K, 2)`` ``C = E[∂φ/∂x]``.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    jacobian: np.ndarray
+
+
+def point_dbs(frequencies: object, m: object, P: object) -> PointDBS:
+    """DBS of ``x ~ N(m, P)`` (docs/model.md §2, Lemma 3-2.1), vectorized over leading batch axes.
+
+    Args:
+        frequencies: ``(K, 2)`` rad/m with ``f_0 = 0``.
+        m: ``(..., 2)`` mean position in metres.
+        P: ``(..., 2, 2)`` position covariance in m² (symmetric positive semi-definite).
+    """
+    f = check_frequencies(frequencies)
+    m = as_float_array(m, 'm', ndim=None)
+    P = as_float_array(P, 'P', ndim=None)
+    if m.shape[-1:] != (2,) or P.shape[-2:] != (2, 2) or P.shape[:-2] != m.shape[:-1]:
+        msg = f'm, P: expected shapes (..., 2) and (..., 2, 2) with equal batch axes, got {m.shape}, {P.shape}'
+        raise ValidationError(msg)
+    f1 = f[1:]
+    n = f1.shape[0]
+    a = m @ f1.T
+    G = (P.reshape(*P.shape[:-2], 4) @ pair_kernel(f1)).reshape(*P.shape[:-2], n, n)
+    e = np.exp(-0.5 * np.diagonal(G, axis1=-2, axis2=-1))
+    u = e * np.cos(a)
+    w = e * np.sin(a)
+    ch, sh = _cosh_sinh_m1(G)
+    batch = m.shape[:-1]
+    mean = np.ones((*batch, n + 1))
+    mean[..., 1:] = 2.0 * u
+    cov = np.zeros((*batch, n + 1, n + 1))
+    cov[..., 1:, 1:] = 4.0 * (u[..., :, None] * u[..., None, :] * ch + w[..., :, None] * w[..., None, :] * sh)
+    jac = np.zeros((*batch, n + 1, 2))
+    jac[..., 1:, :] = -2.0 * w[..., :, None] * f1
+    return PointDBS(mean, cov, jac)
+
+
+class TrajectoryDBS:
+    """DBS of a Gaussian trajectory ``x_0..x_T`` (docs/model.md §2, §4), without the ``K(T+1)`` square matrix.
+
+    Build it with :meth:`from_joint` (any joint covariance, e.g. a smoothed posterior) or
+    :meth:`random_walk` (a dead-reckoning prior, where ``Cov(x_t, x_t') = Cov(x_min(t,t'))``).
+    """
+
+    def __init__(self, frequencies: np.ndarray, means: np.ndarray, same_time_cov: np.ndarray,
+                 joint_blocks: np.ndarray | None) -> None:
+        self._f1 = frequencies[1:]
+        self._k = frequencies.shape[0]
+        self._means = means
+        self._same = same_time_cov
+        self._blocks = joint_blocks  # (T1, T1, 2, 2) or None for the random-walk structure
+        n = self._f1.shape[0]
+        a = means @ self._f1.T
+        g = np.einsum('mi,tij,mj->tm', self._f1, same_time_cov, self._f1)
+        e = np.exp(-0.5 * g)
+        self._u = e * np.cos(a)
+        self._w = e * np.sin(a)
+        self._kernel = pair_kernel(self._f1)
+        self._n = n
+
+    @classmethod
+    def from_joint(cls, frequencies: object, means: object, cov: object) -> TrajectoryDBS:
+        """From means ``(T+1, 2)`` and a joint covariance ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``."""
+        f = check_frequencies(frequencies)
+        mu = as_float_array(means, 'means', shape=(None, 2))
+        t1 = mu.shape[0]
+        c = as_float_array(cov, 'cov', shape=(2 * t1, 2 * t1))
+        blocks = c.reshape(t1, 2, t1, 2).transpose(0, 2, 1, 3)
+        same = np.ascontiguousarray(blocks[np.arange(t1), np.arange(t1)])
+        return cls(f, mu, same, np.ascontiguousarray(blocks))
+
+    @classmethod
+    def random_walk(cls, frequencies: object, means: object, same_time_cov: object) -> TrajectoryDBS:
+        """For a random walk: ``same_time_cov[t] = Cov(x_t)`` (non-decreasing), ``Cov(x_t, x_t') = Cov(x_min)``."""
+        f = check_frequencies(frequencies)
+        mu = as_float_array(means, 'means', shape=(None, 2))
+        same = as_float_array(same_time_cov, 'same_time_cov', shape=(mu.shape[0], 2, 2))
+        return cls(f, mu, same, None)
+
+    @property
+    def length(self) -> int:
+        """Number of time points T + 1."""
+        return int(self._means.shape[0])
+
+    @property
+    def mean(self) -> np.ndarray:
+        """``(T+1, K)``: row t is ``μφ^t``."""
+        out = np.ones((self.length, self._k))
+        out[:, 1:] = 2.0 * self._u
+        return out
+
+    @property
+    def jacobian(self) -> np.ndarray:
+        """``(T+1, K, 2)``: ``C_t = E[∂φ/∂x (x_t)]``."""
+        out = np.zeros((self.length, self._k, 2))
+        out[:, 1:, :] = -2.0 * self._w[:, :, None] * self._f1
+        return out
+
+    def contract(self, Q: object) -> np.ndarray:
+        """``(T+1, T+1)`` matrix ``M^{tt'} = tr(Σφ^{tt'} Q)`` for a symmetric ``K × K`` matrix ``Q``.
+
+        This is the operator ``M`` of thesis eq. (3-10) (with ``Q = Σθ + μθμθᵀ``) and the ``Σφ``
+        part of ``S`` in eq. (3-15).
+        """
+        q = as_float_array(Q, 'Q', shape=(self._k, self._k))
+        q1 = 0.5 * (q[1:, 1:] + q[1:, 1:].T)
+        if self._blocks is None:
+            return self._contract_random_walk(q1)
+        return self._contract_joint(q1)
+
+    def _contract_random_walk(self, q1: np.ndarray) -> np.ndarray:
+        # For t <= t': G^{tt'} = F Cov(x_t) Fᵀ only depends on the earlier time t, so
+        # M^{tt'} = 4 (r_t · u^{t'} + s_t · w^{t'}) with r_t = (Q∘Ch_t)ᵀ u^t, s_t = (Q∘Sh_t)ᵀ w^t.
+        t1, n = self.length, self._n
+        G = (self._same.reshape(t1, 4) @ self._kernel).reshape(t1, n, n)
+        ch, sh = _cosh_sinh_m1(G)
+        r = np.einsum('tm,tmn->tn', self._u, ch * q1)
+        s = np.einsum('tm,tmn->tn', self._w, sh * q1)
+        upper = 4.0 * (r @ self._u.T + s @ self._w.T)
+        out = np.triu(upper)
+        out += np.triu(upper, 1).T
+        return out
+
+    def _contract_joint(self, q1: np.ndarray) -> np.ndarray:
+        # Σ_mn Q_mn [u^t_m u^t'_n (cosh G - 1) + w^t_m w^t'_n sinh G], block-wise over rows t with
+        # columns t' >= t only (M is symmetric). The "-1" is applied once through uᵀQu', so each
+        # element costs one matmul entry, one cosh, one sinh, two products and two reductions, all
+        # on preallocated cache-sized buffers (fresh large temporaries cost more than the maths).
+        t1, n = self.length, self._n
+        blocks = self._blocks
+        assert blocks is not None
+        u, w = self._u, self._w
+        wu = q1[None, :, :] * u[:, None, :]      # (T1, m, n): Q_mn u^t'_n
+        ww = q1[None, :, :] * w[:, None, :]
+        out = u @ q1 @ u.T
+        np.negative(out, out=out)
+        rows = max(1, _BLOCK_ELEMENTS // max(1, t1 * n * n))
+        size = rows * t1 * n * n
+        buf_g, buf_c, buf_s = np.empty(size), np.empty(size), np.empty(size)
+        for r0 in range(0, t1, rows):
+            r1 = min(t1, r0 + rows)
+            r, c = r1 - r0, t1 - r0
+            cnt = r * c * n * n
+            G = buf_g[:cnt].reshape(r * c, n * n)
+            np.matmul(blocks[r0:r1, r0:].reshape(r * c, 4), self._kernel, out=G)
+            G = G.reshape(r, c, n, n)
+            ch = np.cosh(G, out=buf_c[:cnt].reshape(r, c, n, n))
+            sh = np.sinh(G, out=buf_s[:cnt].reshape(r, c, n, n))
+            ch *= wu[None, r0:]
+            sh *= ww[None, r0:]
+            val = np.einsum('rcmn,rm->rc', ch, u[r0:r1])
+            val += np.einsum('rcmn,rm->rc', sh, w[r0:r1])
+            out[r0:r1, r0:] += val
+        out *= 4.0
+        upper = np.triu(out)
+        upper += np.triu(out, 1).T
+        return upper

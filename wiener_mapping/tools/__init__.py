@@ -1,0 +1,1 @@
+"""Applications built from the layers: the ``wiener-mapping`` command line."""

@@ -1,0 +1,135 @@
+"""Command-line entry point ``wiener-mapping``.
+
+Subcommands:
+
+* ``demo``: start ``sim_node`` and ``estimator_node`` as processes, survey, call ``~/refine``,
+  print θ error and position RMSE for the filter and the refinement (needs rclpy).
+* ``survey``: run the estimation core end to end on a simulated thesis-preset survey (no ROS):
+  the parallel point filter online over the whole record and the batch dual estimator on its
+  first samples; prints θ error, position error and timing.
+* ``map``: map a bag offline with the estimator node's pipeline (no DDS) and write its products
+  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.ros.offline`.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread unless the user sets another count (before numpy loads OpenBLAS): the dual
+# estimator's matrices are a few hundred wide, where threads cost more than they give
+# (docs/benchmarks.md).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from wiener_mapping.errors import WienerMappingError
+
+
+def _survey(args: argparse.Namespace) -> int:
+    from wiener_mapping.batch.dual_estimator import dual_estimate
+    from wiener_mapping.metrics import position_rmse, theta_error
+    from wiener_mapping.filters.thesis import PointFilter
+    from wiener_mapping.record import Record
+    from wiener_mapping_sim.survey import ThesisDesign
+
+    design = ThesisDesign(n_steps=args.steps, sigma_w2=args.sigma_w2, seed=args.seed)
+    basis, prior = design.basis, design.prior
+    x = design.trajectory(0)
+    theta = design.theta(0)
+    rec = design.record(0, 0, trajectory=x)
+    print(f'survey: thesis preset ({basis.size} terms), T = {args.steps} steps of {design.dt} s, '
+          f'sigma_w^2 = {args.sigma_w2}, sigma_v^2 = {design.sigma_v2}, seed {args.seed}')
+
+    f = PointFilter(basis, prior.mean, prior.cov, design.x0_mean, design.step_cov,
+                    design.process_noise_density, design.sigma_v2)
+    est = np.empty_like(x)
+    t0 = time.perf_counter()
+    for t in range(len(rec)):
+        f.step(rec.displacements[t], rec.dts[t], rec.depths[t])
+        est[t] = f.position
+    pf_s = time.perf_counter() - t0
+    dr = rec.dead_reckoning(np.array(design.x0_mean))
+    print(f'point filter : |theta - theta_hat|^2 = {theta_error(theta, f.theta):.3g}, '
+          f'position RMSE = {position_rmse(x, est):.3f} m (dead reckoning {position_rmse(x, dr):.3f} m), '
+          f'{pf_s:.2f} s ({pf_s / len(rec) * 1e6:.1f} us/step)')
+
+    n = min(args.batch_steps + 1, len(rec))
+    sub = Record.create(rec.displacements[:n], rec.dts[:n], rec.depths[:n], rec.variances[:n])
+    res = dual_estimate(basis, sub, design.x0_mean, design.step_cov, prior.mean, prior.cov,
+                        design.process_noise_density)
+    print(f'dual (first {n - 1} steps): |theta - theta_hat|^2 = {theta_error(theta, res.theta):.3g}, '
+          f'position RMSE = {position_rmse(x[:n], res.states):.3f} m, {res.iterations} iterations, '
+          f'converged={res.converged}, {res.seconds:.2f} s')
+    return 0
+
+
+def _map(args: argparse.Namespace) -> int:
+    from wiener_mapping.ros.offline import run_map, summary_text
+
+    try:
+        summary, ignored = run_map(args.bag, args.out, params_file=args.params,
+                                   velocity_topic=args.velocity_topic,
+                                   depth_topic=args.depth_topic, refine=args.refine,
+                                   overwrite=args.overwrite, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print('wiener-mapping: interrupted; nothing was written', file=sys.stderr)
+        return 130
+    if ignored:
+        print(f'wiener-mapping: note: ignored parameters not used by the estimator: '
+              f'{", ".join(ignored)}', file=sys.stderr)
+    print(summary_text(summary, args.out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``wiener-mapping``."""
+    parser = argparse.ArgumentParser(prog='wiener-mapping', description=__doc__.split('\n\n')[0])
+    sub = parser.add_subparsers(dest='command', required=True)
+    p = sub.add_parser('survey', help='run the estimation core on a simulated thesis-preset survey')
+    p.add_argument('--steps', type=int, default=20_000, help='survey length T in 0.1 s steps (default 20000)')
+    p.add_argument('--sigma-w2', type=float, default=0.001, help='process-noise variance per step (default 0.001)')
+    p.add_argument('--batch-steps', type=int, default=300, help='steps given to the dual estimator (default 300)')
+    p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    p.set_defaults(func=_survey)
+    p = sub.add_parser('map', help='map a bag offline with the estimator pipeline (no DDS)',
+                       description='Run the estimator node\'s pipeline on a bag and write '
+                       'estimates/ (the node\'s output topics), summary.json, map.nc and '
+                       'report.png into DIR.')
+    p.add_argument('bag', metavar='BAG',
+                   help='rosbag2 folder (metadata.yaml + .mcap) or .mcap file')
+    p.add_argument('--out', required=True, metavar='DIR', help='output directory (must not '
+                   'exist or be empty, unless --overwrite)')
+    p.add_argument('--params', metavar='FILE', default=None, help='estimator parameters YAML, '
+                   'as for estimator_node --params-file (e.g. config/estimator.yaml)')
+    p.add_argument('--velocity-topic', metavar='TOPIC', help='TwistStamped topic (default: from '
+                   '--params, else /auv/velocity)')
+    p.add_argument('--depth-topic', metavar='TOPIC', help='Range topic (default: from --params, '
+                   'else /auv/sonar/depth)')
+    p.add_argument('--refine', action='store_true', help='also run the batch refinement on '
+                   'the last refine_max_samples pairs')
+    p.add_argument('--overwrite', action='store_true', help='replace DIR if it holds earlier '
+                   'output of this command')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.set_defaults(func=_map)
+    from wiener_mapping.ros.demo import add_parser as add_demo_parser
+    add_demo_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except WienerMappingError as exc:
+        print(f'wiener-mapping: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
