@@ -5,12 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 
-CORE = ['wiener_mapping.basis', 'wiener_mapping.dbs', 'wiener_mapping.point_filter',
-        'wiener_mapping.rbpf',
-        'wiener_mapping.dual_estimator', 'wiener_mapping.record', 'wiener_mapping.synchronizer',
-        'wiener_mapping.joint_filter', 'wiener_mapping.metrics', 'wiener_mapping.baselines',
-        'wiener_mapping.pipeline',
-        'wiener_mapping.validation', 'wiener_mapping_sim.survey']
+CORE = ['wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
+        'wiener_mapping.filters.thesis', 'wiener_mapping.filters.joint', 'wiener_mapping.filters.rbpf',
+        'wiener_mapping.smc.baselines', 'wiener_mapping.batch.dual_estimator',
+        'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
+        'wiener_mapping.models.base', 'wiener_mapping.filters.base',
+        'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
+        'wiener_mapping_sim.survey']
 
 
 def test_core_modules_import_without_any_ros_package() -> None:

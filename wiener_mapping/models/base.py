@@ -1,0 +1,102 @@
+"""The interface every seabed map model implements (docs/architecture.md §1).
+
+A map model is a linear-in-parameters seabed ``h_θ(x) = θᵀφ(x)`` with features ``φ(x) ∈ R^K``
+of the planar position ``x`` (east, north, metres). The filters and the batch estimator see a
+model only through this interface: the features and their Jacobian at points, and the moments of
+the features under a Gaussian position (the Dynamic Basis Statistics, docs/model.md §2), for one
+point and for a trajectory. A new model (another basis, tiles, local features) is a new
+implementation of :class:`MapModel`; no filter changes.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class PointMoments(Protocol):
+    """Moments of the features at ``x ~ N(m, P)`` (arrays with the batch axes of ``m``).
+
+    Attributes:
+        mean: ``(..., K)`` ``μφ = E[φ(x)]``.
+        cov: ``(..., K, K)`` ``Σφ = Cov(φ(x))``.
+        jacobian: ``(..., K, 2)`` ``C = E[∂φ/∂x]``.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    jacobian: np.ndarray
+
+
+class TrajectoryMoments(Protocol):
+    """Moments of the features along a Gaussian trajectory ``x_0..x_T`` (docs/model.md §2, §4)."""
+
+    @property
+    def length(self) -> int:
+        """Number of time points ``T + 1``."""
+        ...
+
+    @property
+    def mean(self) -> np.ndarray:
+        """``(T+1, K)``: row t is ``μφ^t``."""
+        ...
+
+    @property
+    def jacobian(self) -> np.ndarray:
+        """``(T+1, K, 2)``: ``C_t = E[∂φ/∂x (x_t)]``."""
+        ...
+
+    def contract(self, Q: object) -> np.ndarray:
+        """``(T+1, T+1)`` matrix ``M^{tt'} = tr(Σφ^{tt'} Q)`` for a symmetric ``K × K`` ``Q``."""
+        ...
+
+
+@runtime_checkable
+class MapModel(Protocol):
+    """A linear-in-parameters seabed model ``h_θ(x) = θᵀφ(x)`` (see the module docstring)."""
+
+    @property
+    def size(self) -> int:
+        """Number of features K (the length of θ)."""
+        ...
+
+    @property
+    def periods(self) -> np.ndarray:
+        """``(2,)`` lattice periods along x and y in metres (``inf``: not periodic that way).
+
+        A periodic map identifies the position only modulo this lattice (docs/model.md §7).
+        """
+        ...
+
+    def features(self, x: object) -> np.ndarray:
+        """``φ(x)`` for points ``(..., 2)``; returns ``(..., K)``."""
+        ...
+
+    def feature_jacobian(self, x: object) -> np.ndarray:
+        """``∂φ/∂x`` for points ``(..., 2)``; returns ``(..., K, 2)``."""
+        ...
+
+    def depth(self, theta: object, x: object) -> np.ndarray:
+        """``h_θ(x)`` in metres for points ``(..., 2)``; returns ``(...)``."""
+        ...
+
+    def gradient(self, theta: object, x: object) -> np.ndarray:
+        """``∇ₓ h_θ(x)`` for points ``(..., 2)``; returns ``(..., 2)``."""
+        ...
+
+    def point_moments(self, m: object, P: object) -> PointMoments:
+        """Moments of ``φ(x)`` for ``x ~ N(m, P)`` (``m`` ``(..., 2)``, ``P`` ``(..., 2, 2)``).
+
+        Finite for every positive semi-definite ``P``, however large (a start without a fix).
+        """
+        ...
+
+    def trajectory_moments(self, means: object, cov: object) -> TrajectoryMoments:
+        """Moments along a trajectory with means ``(T+1, 2)`` and joint covariance
+        ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``."""
+        ...
+
+    def random_walk_moments(self, means: object, same_time_cov: object) -> TrajectoryMoments:
+        """Moments along a random walk: ``Cov(x_t, x_t') = same_time_cov[min(t, t')]``."""
+        ...
