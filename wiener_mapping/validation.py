@@ -149,3 +149,131 @@ def as_fraction(value: object, name: str) -> float:
         msg = f'{name}: expected a fraction in [0, 1], got {value!r}'
         raise ValidationError(msg)
     return x
+
+
+# ------------------------------------------------------------------------------ scalars
+
+def _in_unit(unit: str) -> str:
+    return f' in {unit}' if unit else ''
+
+
+def _number_text(x: float) -> str:
+    """``x`` as a message shows it: integers without a decimal point, others in ``%g``."""
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return str(int(x))
+    return f'{x:g}'
+
+
+def as_real(value: object, name: str, *, minimum: float | None = None,
+            maximum: float | None = None, open_minimum: bool = False,
+            open_maximum: bool = False, unit: str = '') -> float:
+    """Return ``value`` as a finite float within optional bounds.
+
+    Args:
+        value: a number (``bool`` is refused; numeric strings are accepted as ``float`` does).
+        name: argument name used in error messages.
+        minimum, maximum: bounds; ``None`` leaves that side open.
+        open_minimum, open_maximum: exclude the bound itself (``> minimum``, ``< maximum``).
+        unit: unit named in the message (e.g. ``'m^2'``).
+
+    Raises:
+        ValidationError: not a number, NaN or ±Inf, or out of bounds.
+    """
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        msg = f'{name}: expected a number{_in_unit(unit)}, got {value!r}'
+        raise ValidationError(msg) from None
+    low_ok = minimum is None or (x > minimum if open_minimum else x >= minimum)
+    high_ok = maximum is None or (x < maximum if open_maximum else x <= maximum)
+    if np.isfinite(x) and low_ok and high_ok:
+        return x
+    if minimum == 0 and maximum is None:
+        want = 'positive number' if open_minimum else 'non-negative number'
+    elif minimum is None and maximum is None:
+        want = 'number'
+    else:
+        lo = '(-inf' if minimum is None else ('(' if open_minimum else '[') + _number_text(minimum)
+        hi = 'inf)' if maximum is None else _number_text(maximum) + (')' if open_maximum else ']')
+        want = f'number in {lo}, {hi}'
+    msg = f'{name}: expected a finite {want}{_in_unit(unit)}, got {value!r}'
+    raise ValidationError(msg)
+
+
+def as_int(value: object, name: str, minimum: int | None = None,
+           maximum: int | None = None) -> int:
+    """Return ``value`` as an ``int`` within optional bounds, refusing anything but integers.
+
+    Unlike :func:`as_count`, ``2.0`` and ``True`` are refused: a count given as a float or a
+    flag is a mistake, not a number to round.
+
+    Raises:
+        ValidationError: not an integer (``bool`` and floats included) or out of bounds.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        msg = f'{name}: expected an integer, got {value!r}'
+        raise ValidationError(msg)
+    n = int(value)
+    if minimum is not None and maximum is not None and not minimum <= n <= maximum:
+        msg = f'{name}: expected an integer in [{minimum}, {maximum}], got {n}'
+        raise ValidationError(msg)
+    if minimum is not None and n < minimum:
+        msg = f'{name}: expected an integer >= {minimum}, got {n}'
+        raise ValidationError(msg)
+    if maximum is not None and n > maximum:
+        msg = f'{name}: expected an integer <= {maximum}, got {n}'
+        raise ValidationError(msg)
+    return n
+
+
+def as_choice(value: object, name: str, choices: Sequence[str]) -> str:
+    """Return ``value`` if it is one of ``choices`` (compared exactly)."""
+    if not isinstance(value, str) or value not in choices:
+        msg = f'{name}: expected one of {", ".join(choices)}, got {value!r}'
+        raise ValidationError(msg)
+    return value
+
+
+def as_string(value: object, name: str) -> str:
+    """Return ``value`` if it is a ``str``."""
+    if not isinstance(value, str):
+        msg = f'{name}: expected a string, got {value!r}'
+        raise ValidationError(msg)
+    return value
+
+
+def check_interval(value: float, name: str, low: float, high: float, *, unit: str = '',
+                   meaning: str = '') -> None:
+    """Raise unless ``low <= value <= high`` (a parameter's declared range, ends included).
+
+    The message is ``"<name>: <value> is outside [<low>, <high>] <unit> (<meaning>)"``, the
+    form the estimator node reports an out-of-range parameter in.
+    """
+    if not low <= value <= high:
+        tail = (f' {unit}' if unit else '') + (f' ({meaning})' if meaning else '')
+        msg = (f'{name}: {value!r} is outside [{_number_text(low)}, {_number_text(high)}]'
+               f'{tail}')
+        raise ValidationError(msg)
+
+
+def as_covariance_values(value: object, name: str, dim: int = 2, *,
+                         allow_singular: bool = False) -> np.ndarray:
+    """A ``dim × dim`` covariance from 1 value (isotropic), ``dim`` (diagonal), ``dim²``
+    (row-major) values or a matrix: the forms a covariance parameter may be written in.
+
+    Raises:
+        ValidationError: another count of values, or not a valid covariance
+            (:func:`as_covariance`).
+    """
+    arr = as_float_array(value, name, ndim=None)
+    if arr.ndim == 1 and arr.shape[0] == 1:
+        arr = arr.reshape(())
+    elif arr.ndim == 1 and arr.shape[0] == dim * dim and dim > 1:
+        arr = arr.reshape(dim, dim)
+    elif arr.ndim not in (0, 2) and not (arr.ndim == 1 and arr.shape[0] == dim):
+        msg = (f'{name}: expected 1 value (isotropic), {dim} (diagonal) or {dim * dim} '
+               f'(row-major {dim}x{dim}), got {arr.size}')
+        raise ValidationError(msg)
+    return as_covariance(arr, name, dim, allow_singular=allow_singular)

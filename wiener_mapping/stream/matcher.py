@@ -55,6 +55,7 @@ from types import MappingProxyType
 from typing import Any, Final
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.validation import as_int, as_real
 
 DROP_REASONS: Final[tuple[str, ...]] = (
     'queue_overflow',
@@ -79,17 +80,6 @@ DropCallback = Callable[[int, Any, str], None]
 """Signature of a drop hook: ``(input_index, item, reason)``."""
 
 _Entry = tuple[int, Any]  # (stamp_ns, item)
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    # bool is an int subclass; reject it so that ``queue_size=True`` is not silently 1.
-    if isinstance(value, bool) or not isinstance(value, int):
-        msg = f'{name} must be an int, got {type(value).__name__} {value!r}'
-        raise ValidationError(msg)
-    if value < minimum:
-        msg = f'{name} must be >= {minimum}, got {value}'
-        raise ValidationError(msg)
-    return value
 
 
 class ApproximateTimeMatcher:
@@ -130,14 +120,10 @@ class ApproximateTimeMatcher:
         on_drop: DropCallback | None = None,
         extra_drop_reasons: Iterable[str] = (),
     ) -> None:
-        self._n = _check_int('n_inputs', n_inputs, 1)
-        self._queue_size = _check_int('queue_size', queue_size, 1)
-        self._slop_ns = _check_int('slop_ns', slop_ns, 0)
-        age_penalty = float(age_penalty)
-        # ``not (x >= 0)`` also rejects NaN.
-        if not (age_penalty >= 0.0) or age_penalty == float('inf'):
-            msg = f'age_penalty must be a finite float >= 0, got {age_penalty!r}'
-            raise ValidationError(msg)
+        self._n = as_int(n_inputs, 'n_inputs', 1)
+        self._queue_size = as_int(queue_size, 'queue_size', 1)
+        self._slop_ns = as_int(slop_ns, 'slop_ns', 0)
+        age_penalty = as_real(age_penalty, 'age_penalty', minimum=0.0)
         self._age_penalty = age_penalty
         if min_period_ns is None:
             self._min_period = [0] * self._n
@@ -147,7 +133,7 @@ class ApproximateTimeMatcher:
                 msg = f'min_period_ns must have n_inputs={self._n} entries, got {len(periods)}'
                 raise ValidationError(msg)
             self._min_period = [
-                _check_int(f'min_period_ns[{k}]', p, 0) for k, p in enumerate(periods)
+                as_int(p, f'min_period_ns[{k}]', 0) for k, p in enumerate(periods)
             ]
         self._on_drop = on_drop
 
