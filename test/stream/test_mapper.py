@@ -503,3 +503,30 @@ def test_pipeline_imports_no_ros() -> None:
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          check=True, timeout=60)
     assert out.stdout.strip() == '[]'
+
+
+# ------------------------------------------------------------------------------ typed samples
+
+
+def test_typed_samples_give_the_same_updates_as_the_positional_calls() -> None:
+    from wiener_mapping.stream.samples import DepthSample, VelocitySample
+    survey = synthetic_survey(40, seed=6)
+    a, b = OnlineMapper(survey.config), OnlineMapper(survey.config)
+    ua = feed(a, survey)
+    ub = []
+    every = np.searchsorted(survey.velocity_ns, survey.depth_ns)
+    first = 0
+    for j in range(len(survey.depth_ns)):
+        for k in range(first, every[j] + 1):
+            ub += b.add(VelocitySample(int(survey.velocity_ns[k]), *survey.velocity[k], 'map'))
+        ub += b.add(DepthSample(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5, 200.0,
+                                'sonar'))
+        first = every[j] + 1
+    assert len(ua) == len(ub) == 40
+    for u, v in zip(ua, ub):
+        assert (u.stamp_ns, u.status) == (v.stamp_ns, v.status)
+        np.testing.assert_array_equal(u.theta, v.theta)
+        np.testing.assert_array_equal(u.position_cov, v.position_cov)
+    assert replace(a.stats(), filter_seconds=0.0) == replace(b.stats(), filter_seconds=0.0)
+    with pytest.raises(ValidationError, match='sample: expected a VelocitySample or a'):
+        a.add((1, 2.0, 3.0))  # type: ignore[arg-type]

@@ -1,0 +1,191 @@
+"""Configuration of the online pipeline: :class:`MapperConfig`, validated on construction.
+
+Field names are the estimator node's parameter names, so every error message names the
+parameter the user has to fix. The derived objects the pipeline needs (the basis, the prior,
+the covariance matrices) are built once here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
+from wiener_mapping.stream.integration import INTEGRATION_RULES
+from wiener_mapping.validation import (as_choice, as_covariance_values, as_float_array, as_int,
+                                       as_real, as_string)
+
+#: Default prior box for the thesis preset over a 40 m deep survey area (docs/model.md §7 example):
+#: θ₀ ∈ [35, 45] m (mean depth), θ₁…θ₁₀ ∈ [0.2, 0.8] m (relief).
+DEFAULT_PRIOR_LOWER: Final[tuple[float, ...]] = (35.0,) + (0.2,) * 10
+DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
+
+FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
+"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, docs/model.md §3);
+``'joint'`` keeps the x–θ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`);
+``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`)."""
+
+
+@dataclass(frozen=True, eq=False)
+class MapperConfig:
+    """Validated configuration of :class:`~wiener_mapping.stream.mapper.OnlineMapper`.
+
+    Attributes:
+        basis_preset: named frequency set of :meth:`FourierBasis.preset` (docs/model.md §1), used unless
+            ``basis_frequencies`` is given.
+        basis_frequencies: explicit frequencies, ``K×2`` rad/m or a flat list of ``2K`` values
+            ``[fx0, fy0, fx1, fy1, ...]``; the first must be ``[0, 0]``.
+        prior_lower, prior_upper: uniform prior box of θ in metres, one value (all
+            coefficients) or ``K`` values (docs/model.md §1, §7).
+        measurement_variance: default sonar noise variance σv² in m² (when ``Range.variance``
+            is 0 or invalid).
+        process_noise: process-noise density ``Q`` in m²/s (``Σw = Q·dt``): 1 value
+            (isotropic), 2 (diagonal) or 4 (row-major 2×2); positive semi-definite.
+        initial_position: ``[x, y]`` prior mean of the first measured position, metres (map).
+        initial_covariance: its covariance in m², 1, 2 or 4 values like ``process_noise``;
+            positive definite (the numerical guard requires a PD position covariance).
+        sync_slop: maximum stamp spread of a velocity/depth pair, seconds.
+        sync_queue_size: messages held per input while waiting for a partner (keep it above
+            velocity rate / sonar rate).
+        velocity_min_period, depth_min_period: lower bounds on the stamp gap between
+            consecutive messages of each stream, seconds (0: no bound). Used only to release a
+            complete pair without waiting for the next message; must not exceed the true gap.
+        velocity_frame, depth_frame: expected ``header.frame_id`` values; ``''`` accepts any.
+        filter: online filter, one of :data:`FILTERS` (``'thesis'``: Algorithm 6 as published;
+            ``'joint'``: the same affine update of x and θ with their cross-covariance kept;
+            ``'rbpf'``: particles for x with a Kalman filter on θ per particle).
+        rbpf_particles: particle count of the ``'rbpf'`` filter.
+        rbpf_outlier_probability: prior probability that a depth is an outlier in the
+            ``'rbpf'`` filter's contaminated likelihood.
+        rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
+        innovation_gate: outlier gate in standard deviations of the innovation (0 disables);
+            not used by ``'rbpf'``, whose likelihood models outliers.
+        innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
+            update is applied with its variance raised so that it acts like one of this many
+            standard deviations (0 disables). With it, pairs beyond ``innovation_gate`` are
+            still counted as outliers but applied saturated instead of skipped
+            (:mod:`wiener_mapping.filters.joint`).
+        velocity_integration: ``'zero_order_hold'`` or ``'trapezoid'``
+            (:mod:`wiener_mapping.stream.integration`).
+        max_velocity_gap: longest tolerated interval without velocity samples, seconds.
+        velocity_gap_variance: velocity error variance assumed over a gap, m²/s².
+        time_jump_threshold: a stamp this many seconds before the previous stamp on its stream
+            is a backward time jump and resets the estimator.
+        refine_max_samples: length of the record window kept for refinement (pairs).
+        refine_min_samples: fewest buffered pairs a refinement accepts.
+        refine_epsilon: dual-estimator convergence threshold on ‖Δθ̂‖ (docs/model.md §4, thesis 1e-4).
+        refine_max_iterations: dual-estimator iteration cap.
+        path_max_poses: length of the filtered path history (poses).
+        innovation_window: number of recent normalized innovations in the RMS statistic.
+    """
+
+    basis_preset: str = 'thesis'
+    basis_frequencies: object | None = None
+    prior_lower: object = DEFAULT_PRIOR_LOWER
+    prior_upper: object = DEFAULT_PRIOR_UPPER
+    measurement_variance: float = 0.01
+    process_noise: object = 0.01
+    initial_position: object = (0.0, 0.0)
+    initial_covariance: object = 0.01
+    sync_slop: float = 0.05
+    sync_queue_size: int = 50
+    velocity_min_period: float = 0.0
+    depth_min_period: float = 0.05
+    velocity_frame: str = ''
+    depth_frame: str = ''
+    filter: str = 'joint'
+    rbpf_particles: int = 200
+    rbpf_outlier_probability: float = 0.01
+    rbpf_seed: int = 0
+    innovation_gate: float = 4.0
+    innovation_saturation: float = 2.0
+    velocity_integration: str = 'zero_order_hold'
+    max_velocity_gap: float = 0.5
+    velocity_gap_variance: float = 0.25
+    time_jump_threshold: float = 5.0
+    refine_max_samples: int = 300
+    refine_min_samples: int = 20
+    refine_epsilon: float = 1e-4
+    refine_max_iterations: int = 100
+    path_max_poses: int = 10_000
+    innovation_window: int = 50
+
+    basis: FourierBasis = field(init=False, repr=False)
+    prior: UniformPrior = field(init=False, repr=False)
+    process_noise_matrix: np.ndarray = field(init=False, repr=False)
+    initial_position_vector: np.ndarray = field(init=False, repr=False)
+    initial_covariance_matrix: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        basis = self._basis()
+        set_(self, 'basis', basis)
+        set_(self, 'prior', self._prior(basis.size))
+        as_real(self.measurement_variance, 'measurement_variance', minimum=0.0,
+                open_minimum=True, unit='m^2')
+        set_(self, 'process_noise_matrix',
+             as_covariance_values(self.process_noise, 'process_noise', allow_singular=True))
+        set_(self, 'initial_position_vector',
+             as_float_array(self.initial_position, 'initial_position', shape=(2,)))
+        set_(self, 'initial_covariance_matrix',
+             as_covariance_values(self.initial_covariance, 'initial_covariance'))
+        for name in ('sync_slop', 'velocity_min_period', 'depth_min_period',
+                     'velocity_gap_variance', 'innovation_gate', 'innovation_saturation'):
+            as_real(getattr(self, name), name, minimum=0.0)
+        for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon'):
+            as_real(getattr(self, name), name, minimum=0.0, open_minimum=True)
+        for name, minimum in (('sync_queue_size', 1), ('refine_max_samples', 2),
+                              ('refine_min_samples', 2), ('refine_max_iterations', 1),
+                              ('path_max_poses', 1), ('innovation_window', 1),
+                              ('rbpf_particles', 1), ('rbpf_seed', 0)):
+            as_int(getattr(self, name), name, minimum)
+        as_real(self.rbpf_outlier_probability, 'rbpf_outlier_probability', minimum=0.0,
+                maximum=1.0, open_maximum=True)
+        if self.refine_min_samples > self.refine_max_samples:
+            msg = (f'refine_min_samples: {self.refine_min_samples} exceeds refine_max_samples '
+                   f'({self.refine_max_samples})')
+            raise ValidationError(msg)
+        as_choice(self.filter, 'filter', FILTERS)
+        as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
+        as_string(self.velocity_frame, 'velocity_frame')
+        as_string(self.depth_frame, 'depth_frame')
+
+    def _basis(self) -> FourierBasis:
+        """The preset's basis, or the one of ``basis_frequencies`` when that is given."""
+        if self.basis_frequencies is None or np.size(self.basis_frequencies) == 0:
+            if self.basis_preset not in PRESETS:
+                msg = (f'basis_preset: unknown preset {self.basis_preset!r}; known: '
+                       f'{", ".join(PRESETS)} (or give basis_frequencies)')
+                raise ValidationError(msg)
+            return FourierBasis.preset(self.basis_preset)
+        f = as_float_array(self.basis_frequencies, 'basis_frequencies', ndim=None)
+        if f.ndim == 1:
+            if f.shape[0] % 2:
+                msg = (f'basis_frequencies: a flat list needs an even number of values '
+                       f'[fx0, fy0, fx1, fy1, ...], got {f.shape[0]}')
+                raise ValidationError(msg)
+            f = f.reshape(-1, 2)
+        return FourierBasis(check_frequencies(f, 'basis_frequencies'))
+
+    def _prior(self, k: int) -> UniformPrior:
+        """The uniform box prior of the ``k`` coefficients (bounds: 1 value or ``k``)."""
+        bounds = {}
+        for name in ('prior_lower', 'prior_upper'):
+            arr = as_float_array(getattr(self, name), name, ndim=None)
+            if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] not in (1, k)):
+                msg = f'{name}: expected 1 value or {k} (one per coefficient), got {arr.size}'
+                raise ValidationError(msg)
+            bounds[name] = arr.reshape(-1)[0] if arr.size == 1 else arr
+        hi_ok = np.broadcast_to(bounds['prior_upper'], (k,)) > np.broadcast_to(
+            bounds['prior_lower'], (k,))
+        if not np.all(hi_ok):
+            idx = int(np.flatnonzero(~hi_ok)[0])
+            msg = f'prior_upper: bound {idx} must exceed prior_lower[{idx}]'
+            raise ValidationError(msg)
+        return UniformPrior.from_bounds(bounds['prior_lower'], bounds['prior_upper'], k)
+
+
+__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'MapperConfig']
