@@ -28,6 +28,7 @@ setup(
         'scipy>=1.10',
         'rosbags>=0.11.9,<0.12',   # bagio relies on 0.11 writer internals for chunk CRCs
         'mcap>=1.1',
+        'pyyaml',                  # --params-file YAML read without ROS (io.params_file)
     ],
     extras_require={'test': ['pytest'], 'reports': ['matplotlib', 'tqdm']},
     zip_safe=True,

@@ -11,7 +11,7 @@ CORE = ['wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
         'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
         'wiener_mapping.stream.inputs', 'wiener_mapping.stream.integration',
         'wiener_mapping.stream.refine_window', 'wiener_mapping.stream.stats',
-        'wiener_mapping.stream.config',
+        'wiener_mapping.stream.config', 'wiener_mapping.params', 'wiener_mapping.io.params_file',
         'wiener_mapping.models.base', 'wiener_mapping.filters.base',
         'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
         'wiener_mapping_sim.survey']

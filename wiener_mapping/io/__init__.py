@@ -1,1 +1,1 @@
-"""File formats without ROS: rosbag2 bags."""
+"""File formats without ROS: rosbag2 bags, ROS 2 parameter files."""

@@ -81,9 +81,8 @@ from std_srvs.srv import Trigger
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.stream.mapper import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
 from wiener_mapping.ros import conversions as conv
-from wiener_mapping.ros.params import NodeSettings, read_parameters
-
-NODE_NAME = 'estimator_node'
+from wiener_mapping.params import NODE_NAME
+from wiener_mapping.ros.params import NodeSettings, read_parameters, warn_about_params_files
 
 #: Exit status for an invalid configuration (parameters or command line).
 EXIT_CONFIG_ERROR = 2
@@ -430,6 +429,7 @@ def main(args: list[str] | None = None) -> int:
         except ValidationError as exc:
             print(f'{NODE_NAME}: invalid configuration: {exc}', file=sys.stderr)
             return EXIT_CONFIG_ERROR
+        warn_about_params_files(node, sys.argv if args is None else args)
         # Node B ignores global remaps (a -r __node:=x would otherwise rename it too) and has
         # no parameters of its own; its names are built from node A's.
         refine_node = Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),

@@ -55,7 +55,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import sys
 import tempfile
@@ -78,8 +77,8 @@ from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMa
                                      RefineUnavailable, SeabedGrid)
 from wiener_mapping.ros import conversions as conv
 from wiener_mapping.ros.estimator_node import NODE_NAME
-from wiener_mapping.ros.params import (MAPPER_PARAMETERS, NODE_PARAMETERS, PARAMETERS,
-                                       NodeSettings, ParamSpec)
+from wiener_mapping.io.params_file import load_node_settings
+from wiener_mapping.params import MAPPER_PARAMETERS, NODE_PARAMETERS, NodeSettings
 
 if TYPE_CHECKING:
     from os import PathLike
@@ -165,164 +164,6 @@ class OfflineError(WienerMappingError):
 
 def _oneline(exc: BaseException) -> str:
     return ' '.join(str(exc).split()) or type(exc).__name__
-
-
-# ------------------------------------------------------------------------------ parameters
-
-_TYPE_NAMES = {bool: 'a boolean (true/false)', int: 'an integer',
-               float: 'a floating-point number (write 2.0, not 2)', str: 'a string',
-               list: 'a list of floating-point numbers (write [1.0, 2.0])'}
-# Doubles that rcl's YAML parser reads but PyYAML (YAML 1.1) leaves as strings: an exponent
-# without a decimal point (1e-4), and inf/nan without the leading dot.
-_FLOAT_TEXT = re.compile(r'^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$|^[-+]?\.?(inf|nan)$',
-                         re.IGNORECASE)
-
-
-def _as_float(value: object) -> float | None:
-    """A YAML double as rcl reads it (PyYAML leaves ``1e-4``, without a dot, as a string)."""
-    if isinstance(value, float):
-        return value
-    if isinstance(value, str) and _FLOAT_TEXT.match(value.strip()):
-        return float(value.strip().lower().replace('.inf', 'inf').replace('.nan', 'nan'))
-    return None
-
-
-def _check_value(name: str, spec: ParamSpec, value: object, source: str) -> object:
-    """Type, range and choice checks of one parameter value, as the node's declaration does."""
-    kind: type = list if spec.default is None else type(spec.default)
-    got = f'got {value!r}'
-    bad = ValidationError(f'{source}: {name}: expected {_TYPE_NAMES[kind]}, {got}')
-    if kind is float:
-        x = _as_float(value)
-        if x is None:
-            raise bad
-        value = x
-    elif kind is list:
-        if not isinstance(value, list):
-            raise bad
-        items = [_as_float(v) for v in value]
-        if any(v is None for v in items):
-            raise bad
-        value = items
-    elif kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad
-    elif kind is bool:
-        if not isinstance(value, bool):
-            raise bad
-    elif not isinstance(value, str):
-        raise bad
-    if (spec.low is not None and spec.high is not None and isinstance(value, (int, float))
-            and not isinstance(value, bool) and not spec.low <= value <= spec.high):
-        unit = f' {spec.unit}' if spec.unit else ''
-        msg = (f'{source}: {name}: {value!r} is outside [{spec.low:g}, {spec.high:g}]{unit} '
-               f'({spec.description})')
-        raise ValidationError(msg)
-    if spec.choices and value not in spec.choices:
-        msg = f'{source}: {name}: expected one of {", ".join(spec.choices)}, got {value!r}'
-        raise ValidationError(msg)
-    return value
-
-
-def _node_pattern(key: str) -> re.Pattern[str]:
-    """The node names a parameter-file block applies to (rcl's ``/**`` and ``*`` wildcards)."""
-    name = key if key.startswith('/') else '/' + key
-    out = ''
-    for part in name.split('/')[1:]:
-        if part == '**':
-            out += r'(/[^/]+)*'
-        else:
-            out += '/' + re.escape(part).replace(r'\*', '[^/]*')
-    return re.compile(f'^{out}$')
-
-
-def _flatten(prefix: str, data: Mapping[str, Any], out: dict[str, Any]) -> None:
-    for key, value in data.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, Mapping):
-            _flatten(name + '.', value, out)
-        else:
-            out[name] = value
-
-
-def load_node_settings(params_file: str | PathLike[str] | None = None,
-                       node_name: str = NODE_NAME) -> tuple[NodeSettings, list[str]]:
-    """The estimator node's settings: its defaults, overridden by a ``--params-file`` YAML.
-
-    The blocks that apply are those whose key matches ``/<node_name>`` (``estimator_node:``,
-    ``/**:``, ``/**/estimator_node:``, ...), in file order, later ones winning, as rclpy
-    applies them. Values are checked like the node's parameter declarations: strict types
-    (``2`` is not a double), ranges and choices.
-
-    Args:
-        params_file: the YAML file; None gives the node's defaults.
-        node_name: node name whose blocks apply.
-
-    Returns:
-        The validated settings and the names in the file that are not estimator parameters
-        (e.g. ``use_sim_time``), which the node would ignore too.
-
-    Raises:
-        ValidationError: unreadable file, no block for the node, or an invalid value (one
-            line naming the file and the parameter).
-    """
-    values: dict[str, Any] = {name: spec.default for name, spec in PARAMETERS.items()}
-    ignored: list[str] = []
-    if params_file is not None:
-        import yaml
-
-        path = Path(params_file)
-        source = f'params file {path}'
-        try:
-            data = yaml.safe_load(path.read_text())
-        except FileNotFoundError:
-            msg = f'{source}: not found'
-            raise ValidationError(msg) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            msg = f'{source}: cannot read it ({_oneline(exc)})'
-            raise ValidationError(msg) from None
-        except yaml.YAMLError as exc:
-            msg = f'{source}: not valid YAML ({_oneline(exc)})'
-            raise ValidationError(msg) from None
-        if not isinstance(data, Mapping):
-            msg = f'{source}: expected a mapping of node names to "ros__parameters" blocks'
-            raise ValidationError(msg)
-        fqn = '/' + node_name
-        matched = False
-        for key, block in data.items():
-            if not _node_pattern(str(key)).match(fqn):
-                continue
-            params = block.get('ros__parameters') if isinstance(block, Mapping) else None
-            if not isinstance(params, Mapping):
-                msg = f'{source}: block {key!r} has no "ros__parameters" mapping'
-                raise ValidationError(msg)
-            matched = True
-            flat: dict[str, Any] = {}
-            _flatten('', params, flat)
-            for name, value in flat.items():
-                spec = PARAMETERS.get(name)
-                if spec is None:
-                    if name not in ignored:
-                        ignored.append(name)
-                    continue
-                if spec.default is None and value == []:
-                    values[name] = None       # an empty list: "unset", as the node reads it
-                    continue
-                values[name] = _check_value(name, spec, value, source)
-        if not matched:
-            keys = ', '.join(repr(str(k)) for k in data) or 'none'
-            msg = (f'{source}: no parameters for {node_name} (blocks: {keys}); expected a '
-                   f'"{node_name}:" or "/**:" block')
-            raise ValidationError(msg)
-    try:
-        mapper = MapperConfig(**{k: values[k] for k in MAPPER_PARAMETERS})
-    except ValidationError as exc:
-        if params_file is None:
-            raise
-        msg = f'params file {params_file}: {exc}'
-        raise ValidationError(msg) from None
-    settings = NodeSettings(mapper=mapper, **{k: values[k] for k in NODE_PARAMETERS})
-    return settings, ignored
 
 
 @dataclass(frozen=True)

@@ -1,32 +1,24 @@
 """Configuration of the online pipeline: :class:`MapperConfig`, validated on construction.
 
 Field names are the estimator node's parameter names, so every error message names the
-parameter the user has to fix. The derived objects the pipeline needs (the basis, the prior,
-the covariance matrices) are built once here.
+parameter the user has to fix, and every default is the parameter table's
+(:data:`wiener_mapping.params.MAPPER_PARAMETERS`; a list default becomes a tuple). The derived
+objects the pipeline needs (the basis, the prior, the covariance matrices) are built once here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Final
 
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
+from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS
+from wiener_mapping.params import mapper_default as _default
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import (as_choice, as_covariance_values, as_float_array, as_int,
                                        as_real, as_string)
-
-#: Default prior box for the thesis preset over a 40 m deep survey area (docs/model.md §7 example):
-#: θ₀ ∈ [35, 45] m (mean depth), θ₁…θ₁₀ ∈ [0.2, 0.8] m (relief).
-DEFAULT_PRIOR_LOWER: Final[tuple[float, ...]] = (35.0,) + (0.2,) * 10
-DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
-
-FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
-"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, docs/model.md §3);
-``'joint'`` keeps the x–θ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`);
-``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,36 +74,36 @@ class MapperConfig:
         innovation_window: number of recent normalized innovations in the RMS statistic.
     """
 
-    basis_preset: str = 'thesis'
-    basis_frequencies: object | None = None
-    prior_lower: object = DEFAULT_PRIOR_LOWER
-    prior_upper: object = DEFAULT_PRIOR_UPPER
-    measurement_variance: float = 0.01
-    process_noise: object = 0.01
-    initial_position: object = (0.0, 0.0)
-    initial_covariance: object = 0.01
-    sync_slop: float = 0.05
-    sync_queue_size: int = 50
-    velocity_min_period: float = 0.0
-    depth_min_period: float = 0.05
-    velocity_frame: str = ''
-    depth_frame: str = ''
-    filter: str = 'joint'
-    rbpf_particles: int = 200
-    rbpf_outlier_probability: float = 0.01
-    rbpf_seed: int = 0
-    innovation_gate: float = 4.0
-    innovation_saturation: float = 2.0
-    velocity_integration: str = 'zero_order_hold'
-    max_velocity_gap: float = 0.5
-    velocity_gap_variance: float = 0.25
-    time_jump_threshold: float = 5.0
-    refine_max_samples: int = 300
-    refine_min_samples: int = 20
-    refine_epsilon: float = 1e-4
-    refine_max_iterations: int = 100
-    path_max_poses: int = 10_000
-    innovation_window: int = 50
+    basis_preset: str = _default('basis_preset')
+    basis_frequencies: object | None = _default('basis_frequencies')
+    prior_lower: object = _default('prior_lower')
+    prior_upper: object = _default('prior_upper')
+    measurement_variance: float = _default('measurement_variance')
+    process_noise: object = _default('process_noise')
+    initial_position: object = _default('initial_position')
+    initial_covariance: object = _default('initial_covariance')
+    sync_slop: float = _default('sync_slop')
+    sync_queue_size: int = _default('sync_queue_size')
+    velocity_min_period: float = _default('velocity_min_period')
+    depth_min_period: float = _default('depth_min_period')
+    velocity_frame: str = _default('velocity_frame')
+    depth_frame: str = _default('depth_frame')
+    filter: str = _default('filter')
+    rbpf_particles: int = _default('rbpf_particles')
+    rbpf_outlier_probability: float = _default('rbpf_outlier_probability')
+    rbpf_seed: int = _default('rbpf_seed')
+    innovation_gate: float = _default('innovation_gate')
+    innovation_saturation: float = _default('innovation_saturation')
+    velocity_integration: str = _default('velocity_integration')
+    max_velocity_gap: float = _default('max_velocity_gap')
+    velocity_gap_variance: float = _default('velocity_gap_variance')
+    time_jump_threshold: float = _default('time_jump_threshold')
+    refine_max_samples: int = _default('refine_max_samples')
+    refine_min_samples: int = _default('refine_min_samples')
+    refine_epsilon: float = _default('refine_epsilon')
+    refine_max_iterations: int = _default('refine_max_iterations')
+    path_max_poses: int = _default('path_max_poses')
+    innovation_window: int = _default('innovation_window')
 
     basis: FourierBasis = field(init=False, repr=False)
     prior: UniformPrior = field(init=False, repr=False)

@@ -1,0 +1,370 @@
+"""The parameter table of the estimator node: name, type, default, unit, range, choices, meaning.
+
+This is the one place a parameter is defined. Everything else derives from it:
+
+* :class:`~wiener_mapping.stream.config.MapperConfig` takes its field defaults from
+  :data:`MAPPER_PARAMETERS` (its fields are those parameters);
+* :mod:`wiener_mapping.ros.params` declares every parameter on the node, read-only, with a
+  descriptor built from its entry (description, unit, range, choices), and builds
+  :class:`NodeSettings` with :func:`node_settings`;
+* :mod:`wiener_mapping.io.params_file` reads a ``--params-file`` YAML without ROS and checks each
+  value with :meth:`ParamSpec.check`, as the node's declarations do;
+* ``config/estimator.yaml`` holds exactly these parameters, and ``docs/parameters.md`` is this
+  table as Markdown (``python -m wiener_mapping.params > docs/parameters.md``); tests check both.
+
+The module imports no ROS package.
+"""
+
+from __future__ import annotations
+
+import array
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Final
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.fourier import PRESETS
+from wiener_mapping.stream.integration import INTEGRATION_RULES
+from wiener_mapping.validation import check_interval
+
+if TYPE_CHECKING:
+    from wiener_mapping.stream.config import MapperConfig
+
+#: The estimator node's name (its parameter-file block is ``estimator_node:``).
+NODE_NAME: Final = 'estimator_node'
+
+FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
+"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, docs/model.md §3);
+``'joint'`` keeps the x–θ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`);
+``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`)."""
+
+#: Input QoS choices of the node.
+QOS_CHOICES: Final[tuple[str, ...]] = ('reliable', 'sensor_data')
+
+#: Default prior box for the thesis preset over a 40 m deep survey area (docs/model.md §7 example):
+#: θ₀ ∈ [35, 45] m (mean depth), θ₁…θ₁₀ ∈ [0.2, 0.8] m (relief).
+DEFAULT_PRIOR_LOWER: Final[tuple[float, ...]] = (35.0,) + (0.2,) * 10
+DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
+
+#: Parameter groups in document order: key and title.
+GROUPS: Final[dict[str, str]] = {
+    'inputs': 'Inputs',
+    'model': 'Seabed model (docs/model.md §1, §7)',
+    'noise': 'Noise and initial state (docs/model.md §1, §3)',
+    'pairing': 'Pairing (approximate time synchronization)',
+    'filter': 'Filter',
+    'robustness': 'Robustness',
+    'refine': 'Batch refinement (~/refine, docs/model.md §4)',
+    'outputs': 'Outputs',
+}
+
+#: ROS parameter type names of the Python types a parameter can have.
+TYPE_NAMES: Final[dict[type, str]] = {bool: 'bool', int: 'integer', float: 'double',
+                                      str: 'string', list: 'double array'}
+
+_EXPECTED = {bool: 'a boolean (true/false)', int: 'an integer',
+             float: 'a floating-point number (write 2.0, not 2)', str: 'a string',
+             list: 'a list of floating-point numbers (write [1.0, 2.0])'}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: default, unit, meaning, range, choices, group and type.
+
+    Attributes:
+        default: the built-in value; its Python type is the parameter type (a list is a double
+            array; ``None`` is a double array that is unset by default).
+        unit: unit of the value (``''``: none).
+        description: one line saying what the value means.
+        low, high: inclusive range of a number (both or neither).
+        choices: accepted values of a string.
+        group: key of :data:`GROUPS` (``''`` outside the estimator's table).
+    """
+
+    default: Any
+    unit: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    group: str = ''
+
+    def __post_init__(self) -> None:
+        # A table entry whose own default fails its checks is a programming error: fail at
+        # import, not when a user first relies on the default.
+        if (self.low is None) != (self.high is None):
+            msg = f'ParamSpec({self.default!r}): give both low and high, or neither'
+            raise ValueError(msg)
+        if self.default is not None:
+            try:
+                self.check('default', self.default)
+            except ValidationError as exc:
+                raise ValueError(f'ParamSpec: invalid default ({exc})') from None
+
+    @property
+    def kind(self) -> type:
+        """The parameter type: ``bool``, ``int``, ``float``, ``str`` or ``list`` (doubles)."""
+        if self.default is None or isinstance(self.default, (list, tuple)):
+            return list
+        return type(self.default)
+
+    @property
+    def type_name(self) -> str:
+        """The ROS name of the type (``'double'``, ``'double array'``, ...)."""
+        return TYPE_NAMES[self.kind]
+
+    def check(self, name: str, value: object) -> Any:
+        """Validate ``value`` as the node's declaration of this parameter would.
+
+        Types are strict as in ROS 2 (``2`` is not a double, ``2.0`` not an integer), numbers
+        must lie in ``[low, high]``, strings among the choices. An empty list unsets a double
+        array without a default.
+
+        Returns:
+            The value (a double array as a ``list`` of floats; ``None`` for unset).
+
+        Raises:
+            ValidationError: one line naming the parameter.
+        """
+        kind = self.kind
+        if kind is list:
+            items = list(value) if isinstance(value, (list, tuple, array.array)) else None
+            if items is not None and not items and self.default is None:
+                return None
+            if not items or not all(isinstance(v, float) for v in items):
+                raise self._type_error(name, value)
+            return items
+        if kind is float:
+            ok = isinstance(value, float)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
+            raise self._type_error(name, value)
+        if self.low is not None and self.high is not None and kind in (int, float):
+            check_interval(value, name, self.low, self.high,  # type: ignore[arg-type]
+                           unit=self.unit, meaning=self.description)
+        if self.choices and value not in self.choices:
+            msg = f'{name}: expected one of {", ".join(self.choices)}, got {value!r}'
+            raise ValidationError(msg)
+        return value
+
+    def _type_error(self, name: str, value: object) -> ValidationError:
+        return ValidationError(f'{name}: expected {_EXPECTED[self.kind]}, got {value!r}')
+
+
+#: Node-level parameters (topics, QoS, output rates and formats).
+NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'velocity_topic': ParamSpec('/auv/velocity', '', 'geometry_msgs/TwistStamped input: planar '
+                                'velocity in a frame aligned with map_frame', group='inputs'),
+    'depth_topic': ParamSpec('/auv/sonar/depth', '', 'sensor_msgs/Range input: range to the '
+                             'seabed', group='inputs'),
+    'qos': ParamSpec('reliable', '', 'input QoS: reliable (keep-last qos_depth) or sensor_data '
+                     '(best effort, keep-last qos_depth)', choices=QOS_CHOICES, group='inputs'),
+    'qos_depth': ParamSpec(50, 'messages', 'history depth of the input subscriptions', 1, 100000,
+                           group='inputs'),
+    'map_frame': ParamSpec('map', '', 'frame of every output', group='outputs'),
+    'path_rate_hz': ParamSpec(1.0, 'Hz', 'rate of ~/path (0 disables)', 0.0, 1000.0,
+                              group='outputs'),
+    'map_rate_hz': ParamSpec(0.2, 'Hz', 'rate of ~/map (0 disables)', 0.0, 1000.0,
+                             group='outputs'),
+    'diagnostics_rate_hz': ParamSpec(1.0, 'Hz', 'rate of /diagnostics', 0.001, 1000.0,
+                                     group='outputs'),
+    'map_resolution': ParamSpec(0.5, 'm', 'grid spacing of ~/map', 1e-3, 1e6, group='outputs'),
+    'map_margin': ParamSpec(2.0, 'm', 'border of ~/map around the surveyed area', 0.0, 1e6,
+                            group='outputs'),
+    'map_max_points': ParamSpec(20000, 'points', 'cap on ~/map points (coarsens the grid)',
+                                1, 10_000_000, group='outputs'),
+    'unobserved_variance': ParamSpec(1e6, 'm^2 or rad^2', 'pose variance of z, roll, pitch, '
+                                     'yaw (not estimated)', 1e-9, 1e12, group='outputs'),
+}
+
+#: Estimator parameters: the fields of :class:`~wiener_mapping.stream.config.MapperConfig`.
+MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'basis_preset': ParamSpec('thesis', '', 'frequency preset (thesis: 11 terms, the seabed '
+                              'repeats every 10 m in x and 6 m in y)', choices=PRESETS,
+                              group='model'),
+    'basis_frequencies': ParamSpec(None, 'rad/m', 'explicit frequencies [fx0, fy0, fx1, fy1, '
+                                   '...] (first [0.0, 0.0]); overrides basis_preset; [] = unset',
+                                   group='model'),
+    'prior_lower': ParamSpec(list(DEFAULT_PRIOR_LOWER), 'm', 'uniform prior box of theta, '
+                             'lower bounds (1 value or one per coefficient)', group='model'),
+    'prior_upper': ParamSpec(list(DEFAULT_PRIOR_UPPER), 'm', 'uniform prior box of theta, '
+                             'upper bounds (1 value or one per coefficient)', group='model'),
+    'measurement_variance': ParamSpec(0.01, 'm^2', 'sonar variance when Range.variance is 0 or '
+                                      'invalid', 1e-12, 1e6, group='noise'),
+    'process_noise': ParamSpec([0.01], 'm^2/s', 'process-noise density Q, Sigma_w = Q dt '
+                               '(1, 2 or 4 values; positive semi-definite)', group='noise'),
+    'initial_position': ParamSpec([0.0, 0.0], 'm', 'prior mean [x, y] of the position at the '
+                                  'first measurement', group='noise'),
+    'initial_covariance': ParamSpec([0.01], 'm^2', 'prior covariance of that position (1, 2 or '
+                                    '4 values; positive definite)', group='noise'),
+    'sync_slop': ParamSpec(0.05, 's', 'maximum stamp spread of a velocity/depth pair', 0.0, 10.0,
+                           group='pairing'),
+    'sync_queue_size': ParamSpec(50, 'messages', 'messages held per input while pairing',
+                                 1, 100000, group='pairing'),
+    'velocity_min_period': ParamSpec(0.0, 's', 'lower bound on the velocity stamp gap (0: none)',
+                                     0.0, 10.0, group='pairing'),
+    'depth_min_period': ParamSpec(0.05, 's', 'lower bound on the sonar stamp gap (0: none)',
+                                  0.0, 10.0, group='pairing'),
+    'velocity_frame': ParamSpec('', '', "expected velocity header.frame_id ('' accepts any)",
+                                group='inputs'),
+    'depth_frame': ParamSpec('', '', "expected sonar header.frame_id ('' accepts any)",
+                             group='inputs'),
+    'filter': ParamSpec('joint', '', 'online filter: joint (keeps the x-theta '
+                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published) or '
+                        'rbpf (particle filter)', choices=FILTERS, group='filter'),
+    'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000,
+                                group='filter'),
+    'rbpf_outlier_probability': ParamSpec(0.01, '', 'outlier probability in the rbpf '
+                                          'likelihood', 0.0, 0.999, group='filter'),
+    'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1,
+                           group='filter'),
+    'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the normalized innovation '
+                                 '(0 disables)', 0.0, 1e6, group='robustness'),
+    'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '
+                                       'applied as if this large (0 disables)', 0.0, 1e6,
+                                       group='robustness'),
+    'velocity_integration': ParamSpec('zero_order_hold', '', 'velocity integration rule',
+                                      choices=INTEGRATION_RULES, group='robustness'),
+    'max_velocity_gap': ParamSpec(0.5, 's', 'longest tolerated interval without velocity',
+                                  1e-6, 1e6, group='robustness'),
+    'velocity_gap_variance': ParamSpec(0.25, 'm^2/s^2', 'velocity error variance over a longer '
+                                       'gap', 0.0, 1e6, group='robustness'),
+    'time_jump_threshold': ParamSpec(5.0, 's', 'backward stamp jump that resets the estimator',
+                                     1e-6, 1e9, group='robustness'),
+    'refine_max_samples': ParamSpec(300, 'pairs', 'refine window length', 2, 100000,
+                                    group='refine'),
+    'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2, 100000,
+                                    group='refine'),
+    'refine_epsilon': ParamSpec(1e-4, 'm', 'dual estimator convergence threshold on the theta '
+                                'step', 1e-15, 1e3, group='refine'),
+    'refine_max_iterations': ParamSpec(100, 'iterations', 'dual estimator iteration cap',
+                                       1, 100000, group='refine'),
+    'path_max_poses': ParamSpec(10000, 'poses', 'length of the filtered path history',
+                                1, 10_000_000, group='outputs'),
+    'innovation_window': ParamSpec(50, 'updates', 'window of the normalized-innovation RMS',
+                                   1, 1_000_000, group='outputs'),
+}
+
+#: Every parameter of the node, in declaration order.
+PARAMETERS: Final[dict[str, ParamSpec]] = {**NODE_PARAMETERS, **MAPPER_PARAMETERS}
+
+
+def mapper_default(name: str) -> Any:
+    """The built-in value of a :data:`MAPPER_PARAMETERS` entry as a dataclass default (lists
+    become tuples: a frozen configuration must not share a mutable default)."""
+    value = MAPPER_PARAMETERS[name].default
+    return tuple(value) if isinstance(value, list) else value
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """Validated node-level settings plus the estimator configuration."""
+
+    mapper: MapperConfig
+    velocity_topic: str
+    depth_topic: str
+    qos: str
+    qos_depth: int
+    map_frame: str
+    path_rate_hz: float
+    map_rate_hz: float
+    diagnostics_rate_hz: float
+    map_resolution: float
+    map_margin: float
+    map_max_points: int
+    unobserved_variance: float
+
+
+def node_settings(values: Mapping[str, Any]) -> NodeSettings:
+    """Build the settings from checked values of every :data:`PARAMETERS` entry.
+
+    Raises:
+        ValidationError: the estimator configuration is inconsistent (e.g. refine_min_samples
+            above refine_max_samples), named as in :class:`MapperConfig`.
+    """
+    # Imported here: stream.config imports this table for its defaults.
+    from wiener_mapping.stream.config import MapperConfig
+
+    mapper = MapperConfig(**{k: values[k] for k in MAPPER_PARAMETERS})
+    return NodeSettings(mapper=mapper, **{k: values[k] for k in NODE_PARAMETERS})
+
+
+def _cell(text: str) -> str:
+    return text.replace('|', '\\|')
+
+
+def _value_text(value: object) -> str:
+    if value is None:
+        return 'unset'
+    if isinstance(value, list):
+        if len(value) > 3 and len(set(value[1:])) == 1:
+            return f'`[{value[0]!r}, {value[1]!r} ×{len(value) - 1}]`'
+        return f'`[{", ".join(repr(v) for v in value)}]`'
+    if isinstance(value, str):
+        return f'`{value}`' if value else "`''`"
+    if isinstance(value, bool):
+        return f'`{str(value).lower()}`'
+    return f'`{value!r}`'
+
+
+def _limits_text(spec: ParamSpec) -> str:
+    if spec.choices:
+        return ', '.join(f'`{c}`' for c in spec.choices)
+    if spec.low is None or spec.high is None:
+        return ''
+    def num(x: float) -> str:
+        return str(x) if isinstance(x, int) else f'{x:g}'
+
+    return f'[{num(spec.low)}, {num(spec.high)}]'
+
+
+def markdown() -> str:
+    """``docs/parameters.md``: the table by group, one row per parameter."""
+    lines = [
+        f'# Parameters of `{NODE_NAME}`',
+        '',
+        '<!-- Generated from wiener_mapping/params.py by '
+        '`python -m wiener_mapping.params > docs/parameters.md`; do not edit. -->',
+        '',
+        'Every parameter of the estimator node, from the one parameter table '
+        '(`wiener_mapping/params.py`). The node declares them read-only and reads them once at '
+        'startup; `wiener-mapping map --params FILE` reads the same file with the same checks. '
+        '[`config/estimator.yaml`](../config/estimator.yaml) sets every one of them, with a '
+        'longer comment per key.',
+        '',
+        '- **Types are strict** (ROS 2): a double needs a decimal point (`2.0`, not `2`), also '
+        'inside lists (`[0.01]`, not `[1]`); `-p rate_hz:=20` is an integer and is refused '
+        'for a double.',
+        '- **Covariances** given as a list take 1 value (isotropic), 2 (diagonal) or 4 '
+        '(row-major 2×2).',
+        '- **Ranges** are inclusive. An invalid value stops the node with one line naming the '
+        'parameter (exit status 2).',
+        '- **Block key**: the parameters apply under `estimator_node:` for a node in the root '
+        'namespace; in a namespace use `/**/estimator_node:` (docs/ros.md §4). Unknown names '
+        'and a file without a block for the node are warned about.',
+        '',
+    ]
+    for key, title in GROUPS.items():
+        rows = [(n, s) for n, s in PARAMETERS.items() if s.group == key]
+        lines += [f'## {title}', '',
+                  '| parameter | type | default | unit | range or choices | meaning |',
+                  '|---|---|---|---|---|---|']
+        for name, spec in rows:
+            lines.append(f'| `{name}` | {spec.type_name} | {_value_text(spec.default)} | '
+                         f'{_cell(spec.unit)} | {_cell(_limits_text(spec))} | '
+                         f'{_cell(spec.description)} |')
+        lines.append('')
+    return '\n'.join(lines)
+
+
+__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'GROUPS', 'MAPPER_PARAMETERS',
+           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'TYPE_NAMES',
+           'NodeSettings', 'ParamSpec', 'mapper_default', 'markdown', 'node_settings']
+
+
+if __name__ == '__main__':
+    sys.stdout.write(markdown())
