@@ -12,9 +12,12 @@
 # The block key must match the node's fully qualified name. For a node started in a namespace
 # (e.g. -r __ns:=/auv) the plain "estimator_node:" key is NOT applied; use "/**/estimator_node:".
 #
-# The values below match config/sim.yaml (survey seabed at 40 m, lawnmower, 10 Hz velocity and
-# sonar, q = 0.01 m^2/s, sigma_v^2 = 0.01 m^2, start at [0, 0]); each comment gives the built-in
-# default where it differs.
+# Every parameter of the node is set below, with its built-in default except where a comment
+# says otherwise (velocity_frame and depth_frame name the simulator's frames). The defaults match
+# config/sim.yaml (survey seabed at 40 m, lawnmower, 10 Hz velocity and sonar, q = 0.01 m^2/s,
+# sigma_v^2 = 0.01 m^2, start at [0, 0]). docs/parameters.md lists every parameter with its type,
+# default, unit and range; it is generated from the parameter table (wiener_mapping/params.py),
+# and a test checks that this file holds exactly the table's parameters.
 #
 # Outputs (frame map_frame; ~ = /estimator_node):
 #   ~/pose              geometry_msgs/PoseWithCovarianceStamped, every update, depth stamp
@@ -42,21 +45,24 @@ estimator_node:
     qos: reliable
     # History depth of the input subscriptions [messages]; >= 50 absorbs scheduler hiccups.
     qos_depth: 50
-    # Expected header.frame_id of the inputs; "" accepts any. Others are rejected and counted
-    # (rejected.<stream>.wrong_frame in /diagnostics). Built-in defaults: "" and "".
+    # Expected header.frame_id of the velocity input; "" accepts any. Others are rejected and
+    # counted (rejected.velocity.wrong_frame in /diagnostics). Built-in default: "".
     velocity_frame: map
+    # Expected header.frame_id of the sonar input, as velocity_frame. Built-in default: "".
     depth_frame: sonar
 
     # ---- seabed model (docs/model.md §1, §7) ---------------------------------------------------------------
     # Frequency preset: thesis (11 terms; the seabed repeats every 10 m in x and 6 m in y).
     basis_preset: thesis
     # Explicit frequencies [rad/m] as a flat list [fx0, fy0, fx1, fy1, ...] with [fx0, fy0] =
-    # [0.0, 0.0]; overrides basis_preset. Unset by default (an empty list cannot be typed).
-    # basis_frequencies: [0.0, 0.0, 0.6283185307, 0.0, 0.0, 1.0471975512]
-    # Uniform prior box of theta [m]: 1 value (all coefficients) or one per coefficient.
-    # theta_0 is the mean depth, theta_1..theta_N the relief. This box matches the simulator's
-    # survey seabed (mean 40 m, relief in [0.2, 0.8]); the thesis box is [2.0] .. [8.0].
+    # [0.0, 0.0]; overrides basis_preset. [] leaves it unset, e.g.
+    # [0.0, 0.0, 0.6283185307, 0.0, 0.0, 1.0471975512] for three terms.
+    basis_frequencies: []
+    # Uniform prior box of theta [m], lower bounds: 1 value (all coefficients) or one per
+    # coefficient. theta_0 is the mean depth, theta_1..theta_N the relief. This box matches the
+    # simulator's survey seabed (mean 40 m, relief in [0.2, 0.8]); the thesis box is [2.0] .. [8.0].
     prior_lower: [35.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
+    # Upper bounds of that box [m], each above its lower bound.
     prior_upper: [45.0, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8]
 
     # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
@@ -74,13 +80,14 @@ estimator_node:
     # Maximum stamp spread of a velocity/depth pair [s] (inclusive). A depth reading with no
     # velocity within this slop is dropped (sync_drops.depth.unmatched).
     sync_slop: 0.05
-    # Messages held per input while waiting for a partner; keep it above
+    # Messages held per input while waiting for a partner [messages]; keep it above
     # velocity rate / sonar rate. Unpaired velocity samples are still integrated.
     sync_queue_size: 50
-    # Lower bounds on the stamp gap between consecutive messages of each stream [s] (0: none).
-    # They only let a complete pair be released without waiting for the next message; they
-    # must not exceed the true smallest gap (with sonar jitter j: 1/sonar_rate - 2 j).
+    # Lower bound on the stamp gap between consecutive velocity messages [s] (0: none). It only
+    # lets a complete pair be released without waiting for the next message; it must not
+    # exceed the true smallest gap.
     velocity_min_period: 0.0
+    # The same for the sonar [s]; with sonar jitter j at most 1/sonar_rate - 2 j.
     depth_min_period: 0.05
 
     # ---- filter ------------------------------------------------------------------------------
@@ -93,22 +100,24 @@ estimator_node:
     # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
     # multimodal peer, but it needs far more particles than 200 on lawnmower surveys.
     filter: joint
-    # rbpf settings:
+    # rbpf only: number of position particles [particles].
     rbpf_particles: 200
+    # rbpf only: prior probability that a depth is an outlier, in its contaminated likelihood.
     rbpf_outlier_probability: 0.01
+    # rbpf only: seed of its random numbers (runs are reproducible).
     rbpf_seed: 0
     # ---- robustness --------------------------------------------------------------------------
-    # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair counts as
-    # an outlier and is left out of the refine window; the thesis filter skips its update, the
-    # joint filter applies it saturated (innovation_saturation). A long run of
+    # Outlier gate [sigma: standard deviations of the innovation]; 0 disables. A gated pair
+    # counts as an outlier and is left out of the refine window; the thesis filter skips its
+    # update, the joint filter applies it saturated (innovation_saturation). A long run of
     # gated pairs (consecutive_outliers in /diagnostics) means the estimate is locked out,
     # typically because the node joined mid-survey and initial_position is wrong: the prior
     # applies to the FIRST pair the node receives.
     innovation_gate: 4.0
-    # joint filter only: an innovation beyond this many standard deviations is applied with
-    # its variance raised so that it acts like one of this size (0 disables). Pairs beyond the
-    # gate are then still counted as outliers, but applied saturated rather than skipped, so
-    # a drifted estimate keeps being pulled back instead of being starved by its own gate.
+    # joint filter only [sigma]: an innovation beyond this many standard deviations is applied
+    # with its variance raised so that it acts like one of this size (0 disables). Pairs beyond
+    # the gate are then still counted as outliers, but applied saturated rather than skipped,
+    # so a drifted estimate keeps being pulled back instead of being starved by its own gate.
     innovation_saturation: 2.0
     # How the displacement between two pairs is integrated from all velocity samples:
     # zero_order_hold (each sample holds until the next: the model of docs/model.md §1 and of the
@@ -133,7 +142,7 @@ estimator_node:
     refine_min_samples: 20
     # Convergence threshold on ||theta_k - theta_(k-1)|| [m] (thesis 1e-4).
     refine_epsilon: 0.0001
-    # Iteration cap of the dual estimator.
+    # Iteration cap of the dual estimator [iterations].
     refine_max_iterations: 100
 
     # ---- outputs -------------------------------------------------------------------------------
@@ -145,15 +154,17 @@ estimator_node:
     map_rate_hz: 0.2
     # Rate of /diagnostics [Hz].
     diagnostics_rate_hz: 1.0
-    # ~/map grid spacing [m], border around the surveyed area [m], cap on points (the grid is
-    # coarsened to stay below it).
+    # ~/map grid spacing [m].
     map_resolution: 0.5
+    # Border of ~/map around the surveyed area [m].
     map_margin: 2.0
+    # Cap on the ~/map points [points]; the grid is coarsened to stay below it.
     map_max_points: 20000
     # Length of the ~/path history [poses].
     path_max_poses: 10000
-    # Number of recent normalized innovations in the normalized_innovation_rms diagnostic.
+    # Number of recent normalized innovations in the normalized_innovation_rms diagnostic
+    # [updates].
     innovation_window: 50
-    # Variance given to z, roll, pitch and yaw in ~/pose (not estimated) [m^2, rad^2]. Large but
-    # finite: robot_localization users should still disable these variables in poseN_config.
+    # Variance given to z, roll, pitch and yaw in ~/pose (not estimated) [m^2 or rad^2]. Large
+    # but finite: robot_localization users should still disable these variables in poseN_config.
     unobserved_variance: 1000000.0
