@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Final
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.fourier import PRESETS
 from wiener_mapping.stream.integration import INTEGRATION_RULES
-from wiener_mapping.validation import check_interval
+from wiener_mapping.validation import as_choice, check_interval
 
 if TYPE_CHECKING:
     from wiener_mapping.stream.config import MapperConfig
@@ -146,9 +146,8 @@ class ParamSpec:
         if self.low is not None and self.high is not None and kind in (int, float):
             check_interval(value, name, self.low, self.high,  # type: ignore[arg-type]
                            unit=self.unit, meaning=self.description)
-        if self.choices and value not in self.choices:
-            msg = f'{name}: expected one of {", ".join(self.choices)}, got {value!r}'
-            raise ValidationError(msg)
+        if self.choices:
+            as_choice(value, name, self.choices)
         return value
 
     def _type_error(self, name: str, value: object) -> ValidationError:

@@ -64,7 +64,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, cast
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
@@ -434,8 +434,8 @@ class OnlineMapper:
     @staticmethod
     def _window_prior(prior: object) -> GaussianPrior:
         """The refinement's priors from the state stored with a window sample."""
-        assert isinstance(prior, FilterState)
-        return prior
+        # _process_pair stores the filter's predicted FilterState, which has the four moments.
+        return cast(FilterState, prior)
 
     # ---------------------------------------------------------------------------- internals
 
