@@ -81,9 +81,10 @@ from std_srvs.srv import Trigger
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.stream.mapper import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
 from wiener_mapping.ros import conversions as conv
+from wiener_mapping.params import NODE_NAME as PARAMS_NODE_NAME
 from wiener_mapping.ros.params import NodeSettings, read_parameters
 
-NODE_NAME = 'estimator_node'
+NODE_NAME = PARAMS_NODE_NAME
 
 #: Exit status for an invalid configuration (parameters or command line).
 EXIT_CONFIG_ERROR = 2
