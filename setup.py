@@ -26,8 +26,9 @@ setup(
     install_requires=[
         'numpy>=1.24',
         'scipy>=1.10',
-        'rosbags>=0.11.9,<0.12',   # bagio relies on 0.11 writer internals for chunk CRCs
-        'mcap>=1.1',
+        'rosbags>=0.11.9',   # reading bags, the Jazzy typestore, CDR (public API only)
+        'mcap>=1.1',         # writing .mcap files with chunk CRCs, checking their structure
+        'PyYAML>=5.4',       # metadata.yaml, parameter files
     ],
     extras_require={'test': ['pytest'], 'reports': ['matplotlib', 'tqdm']},
     zip_safe=True,

@@ -1,4 +1,5 @@
-"""Bag I/O without ROS: write with BagWriter, read back with bagio and independently with mcap.
+"""Bag I/O without ROS: write with BagWriter, read back with bagio and independently with mcap
+and with rosbags' own writer as the reference.
 
 No DDS here: everything runs on files in ``tmp_path``. Message values are drawn from a seeded
 generator; float32 fields (``sensor_msgs/Range``) are drawn as float32 so that exact equality
@@ -9,12 +10,16 @@ decoded fields are.
 from __future__ import annotations
 
 import shutil
+import struct
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
 from helpers import plain
@@ -219,6 +224,20 @@ def test_corrupted_file_start_is_detected_on_open(sample, tmp_path):
         open_bag(folder)
 
 
+def test_chunk_index_pointing_outside_the_data_is_detected_on_open(sample, tmp_path):
+    folder, mcap = _copy(sample[0], tmp_path / 'badindex')
+    with mcap.open('rb') as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(mcap.read_bytes())
+    key = struct.pack('<QQQ', chunk.message_start_time, chunk.message_end_time,
+                      chunk.chunk_start_offset)
+    at = data.index(key) + 16        # the chunk start offset inside the chunk index record
+    data[at:at + 8] = struct.pack('<Q', len(data) * 2)
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=r'corrupted \.mcap file \(chunk index does not match'):
+        open_bag(folder)
+
+
 def test_empty_bag(tmp_path):
     with BagWriter(tmp_path / 'empty') as w:
         w.add_topic('/auv/velocity', TWIST)
@@ -310,41 +329,64 @@ def test_writer_rejects_unknown_topic_and_type(tmp_path):
     assert read_messages(tmp_path / 'w', {'/x': RANGE})[0].msg.header.frame_id == 'altimeter'
 
 
-def test_writer_writes_the_bytes_of_rosbags_own_writer(tmp_path, monkeypatch):
-    # BagWriter packs each message record in one call instead of rosbags' BytesIO per record;
-    # the files must stay identical, over several chunks (rosbags closes one past 1 MiB)
-    from rosbags.rosbag2 import Writer
-    from rosbags.rosbag2.storage_mcap import McapWriter
+def test_writer_output_matches_rosbags_own_writer(tmp_path):
+    # BagWriter writes the .mcap with the mcap library and metadata.yaml itself; rosbags' own
+    # writer is the reference for what a version-8 MCAP bag holds. Over several chunks (closed
+    # past 1 MiB), both must read back the same through rosbags, and ours must carry chunk CRCs.
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
     rng = np.random.default_rng(11)
     msgs = _messages()
     payloads = [(T0 + int(t), bytes(rng.integers(0, 256, size=int(n), dtype=np.uint8)))
                 for t, n in zip(rng.integers(0, 10**12, size=400),
                                 rng.integers(1, 20_000, size=400))]
+    ours = tmp_path / 'ours'
+    with BagWriter(ours) as w:
+        for topic, msgtype in TOPICS.items():
+            w.add_topic(topic, msgtype, QOS[topic])
+        for topic, t, msg in msgs:
+            w.write(topic, t, msg)
+        for i, (t, raw) in enumerate(payloads):
+            w.write_raw('/map/grid' if i % 3 else '/auv/pose', t, raw)
+    theirs = tmp_path / 'theirs'
+    ref = Writer(theirs, version=8, storage_plugin=StoragePlugin.MCAP)
+    ref.open()
+    conns = {topic: ref.add_connection(topic, msgtype, typestore=bagio.typestore(),
+                                       offered_qos_profiles=[QOS[topic]])
+             for topic, msgtype in TOPICS.items()}
+    for topic, t, msg in msgs:
+        ref.write(conns[topic], t, bagio.serialize(msg, TOPICS[topic]))
+    for i, (t, raw) in enumerate(payloads):
+        ref.write(conns['/map/grid' if i % 3 else '/auv/pose'], t, raw)
+    ref.close()
 
-    def write(folder: Path) -> bytes:
-        _write(folder / 'sample', msgs)
-        with BagWriter(folder / 'more') as w:
-            w.add_topic('/raw', GRID, QOS['/map/grid'])
-            w.add_topic('/auv/pose', POSE)
-            for i, (t, raw) in enumerate(payloads):
-                w.write_raw('/raw' if i % 3 else '/auv/pose', t, raw)
-        return b''.join((folder / name).read_bytes() for name in (
-            'sample/sample.mcap', 'sample/metadata.yaml', 'more/more.mcap', 'more/metadata.yaml'))
+    def contents(path: Path) -> tuple[list, list]:
+        with Reader(path) as r:
+            info = sorted((c.topic, c.msgtype, c.msgdef, c.digest, c.msgcount,
+                           tuple(c.ext.offered_qos_profiles)) for c in r.connections)
+            data = [(c.topic, t, bytes(raw)) for c, t, raw in r.messages()]
+        return info, data
 
-    ours = write(tmp_path / 'ours')
-    monkeypatch.delattr(bagio._CrcMcapWriter, 'write')
-    monkeypatch.setattr(bagio._Writer, 'write', Writer.write)
-    assert bagio._CrcMcapWriter.write is McapWriter.write
-    assert write(tmp_path / 'rosbags') == ours
+    assert contents(ours) == contents(theirs)
+    assert contents(ours / 'ours.mcap') == contents(theirs / 'theirs.mcap')
+    meta = [yaml.safe_load((p / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+            for p in (ours, theirs)]
+    for m in meta:
+        m['relative_file_paths'] = m['files'][0]['path'] = None
+        m.pop('ros_distro')
+        for t in m['topics_with_message_count']:   # the same list, dumped by another library
+            t['topic_metadata']['offered_qos_profiles'] = yaml.safe_load(
+                t['topic_metadata']['offered_qos_profiles'])
+    assert meta[0] == meta[1]
+    with (ours / 'ours.mcap').open('rb') as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) > 3 and all(c.uncompressed_crc != 0 for c in chunks)
 
 
 @pytest.mark.parametrize('shuffled', [False, True])
-def test_reader_yields_what_rosbags_reader_yields(tmp_path, shuffled):
-    # bagio reads indexed MCAP chunks itself (faster); order, filter and data must be rosbags'
-    # own, also when the chunks overlap in time (a writer that got its messages out of order)
-    from rosbags.rosbag2 import Reader
-
+def test_reader_order_matches_the_mcap_reader(tmp_path, shuffled):
+    # Log-time order across chunks, ties in file order, also when the chunks overlap in time (a
+    # writer that got its messages out of order): the mcap library's reader is the reference
     rng = np.random.default_rng(13)
     n = 3000
     stamps = T0 + (np.arange(n) // 2) * 1_000_000       # pairs of equal log times
@@ -357,21 +399,19 @@ def test_reader_yields_what_rosbags_reader_yields(tmp_path, shuffled):
             w.write_raw(('/a', '/b', '/c')[i % 3], t,
                         bytes(rng.integers(0, 256, size=int(rng.integers(1, 2000)),
                                            dtype=np.uint8)))
+    mcap = tmp_path / 'b' / 'b.mcap'
+    with mcap.open('rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) > 3
+    # in order, the chunks follow each other in time; shuffled, they overlap
+    assert shuffled != all(a.message_end_time <= b.message_start_time
+                           for a, b in zip(chunks, chunks[1:]))
     with open_bag(tmp_path / 'b') as bag:
-        chunks = bag._reader.storage.storages[0].chunks
-        assert len(chunks) > 3
-        # in order, the chunks follow each other in time; shuffled, they overlap
-        assert shuffled != all(a.message_end_time <= b.message_start_time
-                               for a, b in zip(chunks, chunks[1:]))
         for topics, offset in ((None, 0), (['/a', '/c'], 0), (['/b'], 1_234_567_891)):
             ours = [(m.topic, m.timestamp_ns, m.raw)
                     for m in bag.messages(topics, start_offset_ns=offset)]
-            theirs_reader = Reader(tmp_path / 'b')
-            theirs_reader.open()
-            try:
-                conns = [c for c in theirs_reader.connections if topics is None or c.topic in topics]
-                start = bag.start_ns + offset if offset else None
-                theirs = [(c.topic, t, raw) for c, t, raw in theirs_reader.messages(conns, start)]
-            finally:
-                theirs_reader.close()
+            with mcap.open('rb') as f:
+                theirs = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(
+                    f, validate_crcs=True).iter_messages(topics, log_time_order=True,
+                                                         starting_at=bag.start_ns + offset)]
             assert ours == theirs and len(ours) > 100

@@ -1,9 +1,16 @@
 """Rosbag2 bags without ROS: open, check, read and write (metadata version 8, MCAP storage).
 
-The package records and replays its own bags (there is no ``ros2 bag`` on PyPI), on top of
-`rosbags <https://gitlab.com/ternaris/rosbags>`_. This module never imports rclpy: the nodes in
-:mod:`wiener_mapping.ros.bag_record` and :mod:`wiener_mapping.ros.bag_replay` move raw CDR bytes
-between this module and the ROS graph.
+The package records and replays its own bags (there is no ``ros2 bag`` on PyPI). This module
+never imports rclpy: the nodes in :mod:`wiener_mapping.ros.bag_record` and
+:mod:`wiener_mapping.ros.bag_replay` move raw CDR bytes between this module and the ROS graph.
+It uses the public APIs of two libraries:
+
+* `rosbags <https://gitlab.com/ternaris/rosbags>`_: its ``Reader`` reads every bag (rosbag2
+  folders of metadata versions 1 to 9 with MCAP or SQLite storage, single ``.mcap`` files; it
+  checks chunk sizes and CRCs while reading), and its typestore holds the ROS 2 Jazzy message
+  definitions and (de)serializes CDR.
+* `mcap <https://github.com/foxglove/mcap>`_: its ``Writer`` writes the ``.mcap`` file with
+  chunk CRCs, and its reader checks the file structure (magic, footer, summary) on open.
 
 Reading::
 
@@ -29,15 +36,17 @@ for recorded bags is the receive time at the recorder (see ``docs/bags.md``).
 
 from __future__ import annotations
 
-import heapq
+import os
 import shutil
-import struct
-import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
+import yaml
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import (
     Connection,
     ConnectionExtRosbag2,
@@ -48,12 +57,10 @@ from rosbags.interfaces import (
     QosReliability,
     QosTime,
 )
-from rosbags.rosbag2 import (CompressionMode, Reader, ReaderError, StoragePlugin, Writer,
-                             WriterError)
-from rosbags.rosbag2.reader import DirectoryReader
-from rosbags.rosbag2.storage_mcap import McapReader, McapWriter, decompress
+from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.typesys import Stores, get_typestore
 
+from wiener_mapping import __version__
 from wiener_mapping.errors import WienerMappingError
 
 if TYPE_CHECKING:
@@ -83,9 +90,15 @@ NS_PER_S = 1_000_000_000
 #: rmw's "infinite" duration (RMW_DURATION_INFINITE), as rosbag2 writes it into metadata.
 _INFINITE = QosTime(9_223_372_036, 854_775_807)
 
+#: The MCAP magic, at the start and at the end of every complete file (MCAP specification).
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
-# footer record: opcode 1 + length 8 + summary start 8 + summary offset start 8 + crc 4, + magic 8
-_MCAP_FOOTER_LEN = 37
+#: Footer record (opcode 1 + length 8 + summary start 8 + summary offset start 8 + crc 4) plus
+#: the closing magic: the shortest tail a finished file has.
+_MCAP_FOOTER_LEN = 29
+_MCAP_MIN_SIZE = 2 * len(_MCAP_MAGIC) + _MCAP_FOOTER_LEN
+
+#: Chunks are closed once they hold this many bytes (rosbag2's and rosbags' default, 1 MiB).
+CHUNK_BYTES = 1 << 20
 
 
 class BagError(WienerMappingError):
@@ -242,6 +255,23 @@ def make_qos(reliability: str = 'reliable', durability: str = 'volatile',
                _INFINITE, False)
 
 
+def _qos_yaml(profiles: Sequence[Qos]) -> str:
+    """Offered QoS profiles as rosbag2 stores them in version-8 metadata: a YAML *string* of a
+    list with integer enums ('' for none), also used as the MCAP channel metadata."""
+    if not profiles:
+        return ''
+    items = [{'history': int(q.history.value), 'depth': int(q.depth),
+              'reliability': int(q.reliability.value), 'durability': int(q.durability.value),
+              'deadline': {'sec': q.deadline.sec, 'nsec': q.deadline.nsec},
+              'lifespan': {'sec': q.lifespan.sec, 'nsec': q.lifespan.nsec},
+              'liveliness': int(q.liveliness.value),
+              'liveliness_lease_duration': {'sec': q.liveliness_lease_duration.sec,
+                                            'nsec': q.liveliness_lease_duration.nsec},
+              'avoid_ros_namespace_conventions': bool(q.avoid_ros_namespace_conventions)}
+             for q in profiles]
+    return yaml.safe_dump(items, default_flow_style=None).strip()
+
+
 # ---------------------------------------------------------------------------------------------
 # Reading
 # ---------------------------------------------------------------------------------------------
@@ -255,9 +285,10 @@ def _oneline(exc: BaseException) -> str:
 def _check_mcap_file(file: Path, bag: Path) -> None:
     """Structural check of one MCAP file before rosbags reads it (cheap: no message data).
 
-    rosbags already rejects a missing footer; this adds the chunk index check, which catches a
-    file whose summary points at garbage (cut and re-appended, or overwritten in the middle),
-    and phrases every failure the same way.
+    The magic at both ends tells a truncated or unfinished file (a recorder that was killed
+    writes no footer) from a damaged one; the mcap library then reads footer and summary and
+    the chunk index must point into the data section. Chunk contents are checked while reading
+    (rosbags compares each chunk's size and CRC).
     """
     where = f'bag {bag}' if file == bag else f'bag {bag} ({file.name})'
     try:
@@ -266,150 +297,45 @@ def _check_mcap_file(file: Path, bag: Path) -> None:
             if size == 0:
                 msg = f'{where}: the .mcap file is empty (0 bytes)'
                 raise BagError(msg)
-            head = f.read(len(_MCAP_MAGIC))
-            if head != _MCAP_MAGIC:
+            if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
                 msg = f'{where}: not an MCAP file (bad magic at the start)'
                 raise BagError(msg)
-            if size < 2 * len(_MCAP_MAGIC) + _MCAP_FOOTER_LEN:
+            if size < _MCAP_MIN_SIZE:
                 msg = f'{where}: truncated .mcap file ({size} bytes, no footer)'
                 raise BagError(msg)
-            f.seek(size - _MCAP_FOOTER_LEN)
-            footer = f.read(_MCAP_FOOTER_LEN)
-            if footer[-8:] != _MCAP_MAGIC or footer[0] != 0x02:
+            f.seek(size - len(_MCAP_MAGIC))
+            if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
                 msg = (f'{where}: truncated or corrupted .mcap file (no valid footer: the file '
                        'was cut short, or the recording was not finalized)')
                 raise BagError(msg)
-            summary_start = struct.unpack_from('<Q', footer, 9)[0]
-            if summary_start and not 8 <= summary_start < size - _MCAP_FOOTER_LEN:
-                msg = (f'{where}: corrupted .mcap file (summary offset {summary_start} is '
-                       'outside the file)')
-                raise BagError(msg)
+            _check_summary(f, size, where)
     except OSError as exc:
         msg = f'{where}: cannot read the .mcap file: {exc.strerror or exc}'
         raise BagError(msg) from None
 
 
-def _check_chunks(reader: Reader, bag: Path) -> None:
-    """Each indexed chunk must start with a chunk record of the indexed length."""
-    storages = getattr(reader.storage, 'storages', None) or [reader.storage]
-    for storage in storages:
-        chunks = getattr(storage, 'chunks', None)
-        bio = getattr(storage, 'bio', None)
-        if not chunks or bio is None:
-            continue  # another storage plugin, or an unchunked file: nothing to check
-        pos = bio.tell()
-        try:
-            for chunk in chunks:
-                bio.seek(chunk.chunk_start_offset)
-                head = bio.read(9)
-                if len(head) != 9 or head[0] != 0x06 \
-                        or struct.unpack_from('<Q', head, 1)[0] + 9 != chunk.chunk_length:
-                    name = Path(str(storage.path)).name
-                    msg = (f'bag {bag}: corrupted .mcap file {name} (chunk index does not match '
-                           f'the data at offset {chunk.chunk_start_offset})')
-                    raise BagError(msg)
-        finally:
-            bio.seek(pos)
+def _check_summary(f: IO[bytes], size: int, where: str) -> None:
+    """Footer, summary and chunk index of an MCAP file, read by the mcap library."""
+    f.seek(0)
+    try:
+        summary = make_reader(f).get_summary()
+    except Exception as exc:  # noqa: BLE001 - the mcap reader raises many kinds on garbage
+        msg = f'{where}: corrupted .mcap file (cannot read its footer and summary: {_oneline(exc)})'
+        raise BagError(msg) from None
+    if summary is None:
+        return    # no summary section: rosbags scans the file instead
+    for chunk in summary.chunk_indexes:
+        end = chunk.chunk_start_offset + chunk.chunk_length
+        if not (len(_MCAP_MAGIC) <= chunk.chunk_start_offset < end
+                <= size - _MCAP_FOOTER_LEN - len(_MCAP_MAGIC)):
+            msg = (f'{where}: corrupted .mcap file (chunk index does not match the data at '
+                   f'offset {chunk.chunk_start_offset})')
+            raise BagError(msg)
 
 
 def _qos_tuple(conn: Connection) -> tuple[Qos, ...]:
     ext = conn.ext
     return tuple(ext.offered_qos_profiles) if isinstance(ext, ConnectionExtRosbag2) else ()
-
-
-#: MCAP record head (opcode, length) and message record head (channel, sequence, log time,
-#: publish time).
-_RECORD_HEAD = struct.Struct('<BQ')
-_MESSAGE_FIELDS = struct.Struct('<HIQQ')
-_OP_MESSAGE = 0x05
-
-
-def _chunk_messages(storage: McapReader, chunk: Any, channels: Mapping[int, Connection],
-                    start: int, stop: int) -> list[tuple[int, int, Connection, bytes]]:
-    """One chunk's messages as rosbags' ``msgsrc`` yields them, parsed in place.
-
-    rosbags reads every record through ``BytesIO`` objects; this reads the same fields with
-    ``struct.unpack_from`` on the chunk. Same checks (CRC and size, by rosbags' ``decompress``),
-    same filter, same order: sorted by log time, stable.
-    """
-    bio = storage.bio
-    assert bio is not None
-    bio.seek(chunk.chunk_start_offset + 9 + 24)
-    head = bio.read(4)
-    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
-    data = bio.read(chunk.compressed_size)
-    if len(head) != 4 or len(data) != chunk.compressed_size:
-        msg = f'Truncated chunk at offset {chunk.chunk_start_offset}.'
-        raise ReaderError(msg)
-    raw = decompress(data, chunk.compression, chunk.uncompressed_size,
-                     struct.unpack('<I', head)[0])
-    out = []
-    pos, end = 0, len(raw)
-    record, fields = _RECORD_HEAD.unpack_from, _MESSAGE_FIELDS.unpack_from
-    while pos < end:
-        op_, size = record(raw, pos)
-        body = pos + 9
-        pos = body + size
-        if pos > end:
-            msg = f'Truncated record in the chunk at offset {chunk.chunk_start_offset}.'
-            raise ReaderError(msg)
-        if op_ == _OP_MESSAGE:
-            channel_id, _, log_time, _ = fields(raw, body)
-            if start <= log_time < stop and channel_id in channels:
-                out.append((log_time, chunk.chunk_start_offset, channels[channel_id],
-                            raw[body + 22:pos]))
-    out.sort(key=_log_time)
-    return out
-
-
-def _log_time(message: tuple[int, int, Connection, bytes]) -> int:
-    return message[0]
-
-
-class _McapReader(McapReader):
-    """rosbags' MCAP storage reader with a faster indexed :meth:`messages` (same results)."""
-
-    def messages(self, connections: Iterable[Connection], start: int | None = None,
-                 stop: int | None = None) -> Iterator[tuple[Connection, int, bytes]]:
-        if not self.chunks:
-            yield from super().messages(list(connections), start, stop)
-            return
-        channels = {conn.id: conn for conn in connections}
-        chunks = [x for x in self.chunks
-                  if (start is None or start < x.message_end_time + 1)
-                  and (stop is None or x.message_start_time < stop)
-                  and any(x.channel_count.get(cid, 0) for cid in channels)]
-        sources = [(x, x.message_start_time if start is None else start,
-                    x.message_end_time + 1 if stop is None else stop) for x in chunks]
-        # rosbags merges the chunks' messages by (log time, chunk offset), reading each chunk
-        # when the merge reaches its first log time. Chunks that follow each other in time
-        # (what a recorder writes) merge to their concatenation, which needs no heap.
-        sources.sort(key=lambda src: (src[0].message_start_time, src[0].chunk_start_offset))
-        ordered = all((a.message_end_time, a.chunk_start_offset)
-                      < (b.message_start_time, b.chunk_start_offset)
-                      for (a, _, _), (b, _, _) in zip(sources, sources[1:]))
-        if ordered:
-            for chunk, t0, t1 in sources:
-                for timestamp, _, conn, data in _chunk_messages(self, chunk, channels, t0, t1):
-                    yield conn, timestamp, data
-            return
-        merged = heapq.merge(*(self._lazy(chunk, channels, t0, t1) for chunk, t0, t1 in sources))
-        for timestamp, offset, conn, data in merged:
-            if offset >= 0:
-                yield conn, timestamp, data
-
-    def _lazy(self, chunk: Any, channels: Mapping[int, Connection], start: int,
-              stop: int) -> Iterator[tuple[int, int, Any, Any]]:
-        yield chunk.message_start_time, -1, None, None   # the chunk is read when merged
-        yield from _chunk_messages(self, chunk, channels, start, stop)
-
-
-class _DirectoryReader(DirectoryReader):
-    STORAGE_PLUGINS = {**DirectoryReader.STORAGE_PLUGINS, 'mcap': _McapReader}
-
-
-class _Reader(Reader):
-    STORAGE_PLUGINS = {**Reader.STORAGE_PLUGINS, 'dir': _DirectoryReader, '.mcap': _McapReader}
 
 
 class Bag:
@@ -584,8 +510,8 @@ def open_bag(path: str | PathLike[str], *,
              allow_empty: bool = False) -> Bag:
     """Open a rosbag2 bag: a folder (``metadata.yaml`` + ``.mcap``) or a single ``.mcap`` file.
 
-    The file structure is checked up front (header, footer, chunk index); message data is
-    checked while reading (chunk CRCs where present, record framing, sizes).
+    The file structure is checked up front (header, footer, summary, chunk index bounds);
+    message data is checked while reading (chunk sizes and CRCs where present, record framing).
 
     Args:
         path: the bag folder, its ``metadata.yaml``, or a ``.mcap`` file.
@@ -605,10 +531,8 @@ def open_bag(path: str | PathLike[str], *,
     for f in mcaps:
         _check_mcap_file(f, given)
     try:
-        reader = _Reader(target)
+        reader = Reader(target)
         reader.open()
-    except BagError:
-        raise
     except (ReaderError, FileNotFoundError) as exc:
         detail = _oneline(exc)
         low = detail.lower()
@@ -624,7 +548,6 @@ def open_bag(path: str | PathLike[str], *,
         msg = f'bag {given}: truncated or corrupted ({_oneline(exc)})'
         raise BagError(msg) from None
     try:
-        _check_chunks(reader, given)
         bag = Bag(given, reader)
         if bag.message_count == 0 and not allow_empty:
             listed = ', '.join(bag.topics) or 'no topics'
@@ -665,71 +588,6 @@ def read_messages(path: str | PathLike[str],
 # ---------------------------------------------------------------------------------------------
 
 
-class _CrcMcapWriter(McapWriter):
-    """rosbags' MCAP storage, plus chunk CRCs so that readers can detect corrupted data.
-
-    rosbags writes CRC 0 ("not computed"); the CRC-32 sits at a fixed offset of the chunk
-    record (opcode 1 + length 8 + start 8 + end 8 + uncompressed size 8), so it is patched in
-    after the chunk is written.
-    """
-
-    def close_chunk(self) -> None:
-        crc = zlib.crc32(self.chunk.bio.getbuffer())
-        start = self.bio.tell()
-        super().close_chunk()
-        end = self.bio.tell()
-        self.bio.seek(start + 33)
-        self.bio.write(struct.pack('<I', crc))
-        self.bio.seek(end)
-
-    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
-        # rosbags' McapWriter.write, byte for byte, with the record header packed in one call
-        # (rosbags builds each record in a BytesIO of its own: most of the cost per message)
-        if timestamp < self.message_start_time:
-            self.message_start_time = timestamp
-        if timestamp > self.message_end_time:
-            self.message_end_time = timestamp
-        self.channel_stats[connection.id] += 1
-        chunk = self.chunk
-        if timestamp < chunk.message_start_time:
-            chunk.message_start_time = timestamp
-        if timestamp > chunk.message_end_time:
-            chunk.message_end_time = timestamp
-        bio = chunk.bio
-        chunk.msgs[connection.id].append((timestamp, bio.tell()))
-        bio.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_HEAD.size - 9 + len(data),
-                                     connection.id, 0, timestamp, timestamp))
-        bio.write(data)
-        if bio.tell() > _CHUNK_BYTES:
-            self.close_chunk()
-
-
-#: MCAP message record: opcode, record length, then channel id, sequence, log and publish time.
-_MESSAGE_HEAD = struct.Struct('<BQHIQQ')
-_OP_MESSAGE = 0x05
-#: rosbags closes a chunk once it holds more than this many bytes.
-_CHUNK_BYTES = 2**20
-
-
-class _Writer(Writer):
-    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: _CrcMcapWriter}
-
-    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
-        # rosbags' Writer.write without its linear search of the connection list; BagWriter
-        # writes only uncompressed bags, through connections this writer made
-        storage = self.storage
-        if (storage is None or connection.owner is not self
-                or self.compression_mode != CompressionMode.NONE):
-            super().write(connection, timestamp, data)
-            return
-        storage.write(connection, timestamp, data)
-        self.counts[connection.id] += 1
-        if timestamp < self.min_timestamp:
-            self.min_timestamp = timestamp
-        if timestamp > self.max_timestamp:
-            self.max_timestamp = timestamp
-
-
 def _is_bag_folder(path: Path) -> bool:
     if not path.is_dir():
         return False
@@ -738,11 +596,28 @@ def _is_bag_folder(path: Path) -> bool:
                                for n in names)
 
 
+class _Topic:
+    """One topic of a bag being written: its MCAP channel and what metadata.yaml lists."""
+
+    __slots__ = ('channel', 'count', 'msgtype', 'name', 'qos', 'rihs01')
+
+    def __init__(self, name: str, msgtype: str, channel: int, qos: str, rihs01: str) -> None:
+        self.name = name
+        self.msgtype = msgtype
+        self.channel = channel
+        self.qos = qos
+        self.rihs01 = rihs01
+        self.count = 0
+
+
 class BagWriter:
     """Write a rosbag2 bag: metadata version 8, one uncompressed ``.mcap`` file, CDR messages.
 
-    A context manager: the bag is always finalized on exit (index, footer, ``metadata.yaml``),
-    also when the body raised, so that everything written so far stays readable.
+    The ``.mcap`` file is written by the mcap library (profile ``ros2``, schemas ``ros2msg``
+    from the Jazzy typestore, chunks of about 1 MiB with their CRC-32), ``metadata.yaml`` by
+    this class (what rosbag2 writes for version 8). A context manager: the bag is always
+    finalized on exit (index, footer, ``metadata.yaml``), also when the body raised, so that
+    everything written so far stays readable.
 
     Args:
         path: the bag folder to create (its parents are created as needed).
@@ -755,10 +630,13 @@ class BagWriter:
     def __init__(self, path: str | PathLike[str], overwrite: bool = False) -> None:
         self.path = Path(path)
         self._overwrite = overwrite
-        self._writer: _Writer | None = None
-        self._conns: dict[str, Connection] = {}
-        self._types: dict[str, str] = {}
+        self._file: IO[bytes] | None = None
+        self._mcap: McapWriter | None = None
+        self._topics: dict[str, _Topic] = {}
+        self._schemas: dict[str, int] = {}
         self._known: set[str] = set()      # Jazzy types written so far
+        self._start = 2**63 - 1
+        self._end = 0
         self.message_count = 0
         self._check_target()
 
@@ -772,32 +650,40 @@ class BagWriter:
             msg = f'output {self.path} exists and is not a bag folder; refusing to overwrite it'
             raise BagError(msg)
 
+    @property
+    def mcap_path(self) -> Path:
+        """The ``.mcap`` file inside the bag folder (``NAME/NAME.mcap``)."""
+        return self.path / f'{self.path.name}.mcap'
+
     def open(self) -> BagWriter:
         """Create the bag folder and the ``.mcap`` file (done by ``with``)."""
-        if self._writer is not None:
+        if self._mcap is not None:
             return self
         self._check_target()
-        if self.path.exists():
-            shutil.rmtree(self.path)
         try:
-            writer = _Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
-            writer.open()
-        except (WriterError, OSError) as exc:
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            self.path.mkdir(mode=0o755, parents=True)
+            self._file = self.mcap_path.open('xb')
+        except OSError as exc:
             msg = f'cannot create bag {self.path}: {_oneline(exc)}'
             raise BagError(msg) from None
-        self._writer = writer
+        writer = McapWriter(self._file, chunk_size=CHUNK_BYTES,
+                            compression=CompressionType.NONE, enable_crcs=True)
+        writer.start(profile='ros2', library=f'wiener_mapping-{__version__} (mcap python)')
+        self._mcap = writer
         return self
 
     @property
     def topics(self) -> dict[str, str]:
         """``{topic: msgtype}`` of the topics added so far."""
-        return dict(self._types)
+        return {name: t.msgtype for name, t in self._topics.items()}
 
-    def _w(self) -> _Writer:
-        if self._writer is None:
+    def _w(self) -> McapWriter:
+        if self._mcap is None:
             msg = f'bag {self.path} is not open for writing'
             raise BagError(msg)
-        return self._writer
+        return self._mcap
 
     def add_topic(self, topic: str, msgtype: str, qos: Qos | Sequence[Qos] | None = None, *,
                   msgdef: str | None = None, rihs01: str | None = None) -> None:
@@ -816,40 +702,88 @@ class BagWriter:
             BagError: unknown type, or the topic was already added with another type.
         """
         w = self._w()
-        if topic in self._types:
-            if self._types[topic] != msgtype:
-                msg = (f'bag {self.path}: topic {topic} was added as {self._types[topic]}, '
+        known = self._topics.get(topic)
+        if known is not None:
+            if known.msgtype != msgtype:
+                msg = (f'bag {self.path}: topic {topic} was added as {known.msgtype}, '
                        f'cannot add it again as {msgtype}')
                 raise BagError(msg)
             return
         if msgdef is None or rihs01 is None:
             _check_type(msgtype)
+            try:
+                msgdef, _ = typestore().generate_msgdef(msgtype, ros_version=2)
+                rihs01 = typestore().hash_rihs01(msgtype)
+            except Exception as exc:  # noqa: BLE001 - a definition rosbags cannot render
+                msg = f'bag {self.path}: cannot add topic {topic} ({msgtype}): {_oneline(exc)}'
+                raise BagError(msg) from None
         profiles = [] if qos is None else [qos] if isinstance(qos, Qos) else list(qos)
-        try:
-            conn = w.add_connection(topic, msgtype, typestore=typestore(), msgdef=msgdef,
-                                    rihs01=rihs01, offered_qos_profiles=profiles)
-        except (WriterError, KeyError, ValueError) as exc:
-            msg = f'bag {self.path}: cannot add topic {topic} ({msgtype}): {_oneline(exc)}'
-            raise BagError(msg) from None
-        self._conns[topic] = conn
-        self._types[topic] = msgtype
+        dumped = _qos_yaml(profiles)
+        schema = self._schemas.get(msgtype)
+        if schema is None:
+            schema = w.register_schema(msgtype, 'ros2msg', msgdef.encode())
+            self._schemas[msgtype] = schema
+        channel = w.register_channel(topic, 'cdr', schema, {'offered_qos_profiles': dumped})
+        self._topics[topic] = _Topic(topic, msgtype, channel, dumped, rihs01)
+
+    def _topic(self, topic: str) -> _Topic:
+        t = self._topics.get(topic)
+        if t is None:
+            msg = f'bag {self.path}: topic {topic} was not added (call add_topic first)'
+            raise BagError(msg)
+        return t
 
     def write_raw(self, topic: str, stamp_ns: int, raw: bytes | memoryview) -> None:
         """Append CDR bytes to ``topic`` at log time ``stamp_ns`` (ns).
+
+        The MCAP publish time is the log time too (the send time is not known).
 
         Raises:
             BagError: the topic was not added, a negative stamp, or the bag is not open.
         """
         w = self._w()
-        conn = self._conns.get(topic)
-        if conn is None:
-            msg = f'bag {self.path}: topic {topic} was not added (call add_topic first)'
-            raise BagError(msg)
+        t = self._topic(topic)
         if stamp_ns < 0:
             msg = f'bag {self.path}: negative log time {stamp_ns} ns on {topic}'
             raise BagError(msg)
-        w.write(conn, stamp_ns, raw)
+        w.add_message(t.channel, stamp_ns, raw, stamp_ns)
+        t.count += 1
         self.message_count += 1
+        if stamp_ns < self._start:
+            self._start = stamp_ns
+        if stamp_ns > self._end:
+            self._end = stamp_ns
+
+    def write_block(self, topic: str, stamps_ns: Sequence[int],
+                    raws: Iterable[bytes | memoryview]) -> None:
+        """Append many messages of one topic: ``raws[i]`` (CDR bytes) at ``stamps_ns[i]`` (ns).
+
+        The same as :meth:`write_raw` for each message, with the checks done once per block.
+
+        Raises:
+            BagError: the topic was not added, a negative stamp, a length mismatch, or the bag
+                is not open.
+        """
+        w = self._w()
+        t = self._topic(topic)
+        stamps = [int(s) for s in stamps_ns]
+        if not stamps:
+            return
+        lo, hi = min(stamps), max(stamps)
+        if lo < 0:
+            msg = f'bag {self.path}: negative log time {lo} ns on {topic}'
+            raise BagError(msg)
+        add, channel, n = w.add_message, t.channel, 0
+        for stamp, raw in zip(stamps, raws):
+            add(channel, stamp, raw, stamp)
+            n += 1
+        if n != len(stamps):
+            msg = f'bag {self.path}: {len(stamps)} log times but {n} messages for {topic}'
+            raise BagError(msg)
+        t.count += n
+        self.message_count += n
+        self._start = min(self._start, lo)
+        self._end = max(self._end, hi)
 
     def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
         """Serialize a rosbags dataclass and append it to ``topic`` at ``stamp_ns`` (ns).
@@ -857,14 +791,39 @@ class BagWriter:
         Raises:
             BagError: the topic was not added, or ``msg`` does not fit the topic's type.
         """
-        msgtype = self._types.get(topic)
-        if msgtype is None:
-            text = f'bag {self.path}: topic {topic} was not added (call add_topic first)'
-            raise BagError(text)
+        msgtype = self._topic(topic).msgtype
         if msgtype not in self._known:
             _check_type(msgtype)
             self._known.add(msgtype)
         self.write_raw(topic, stamp_ns, _serialize(msg, msgtype))
+
+    def _metadata(self) -> dict[str, Any]:
+        """``rosbag2_bagfile_information`` of version 8, as rosbag2 and rosbags write it."""
+        count = self.message_count
+        start = self._start if count else 0
+        duration = self._end - self._start if count else 0
+        return {
+            'version': 8,
+            'storage_identifier': 'mcap',
+            'relative_file_paths': [self.mcap_path.name],
+            'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': count,
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': t.name, 'type': t.msgtype,
+                                    'serialization_format': 'cdr',
+                                    'offered_qos_profiles': t.qos,
+                                    'type_description_hash': t.rihs01},
+                 'message_count': t.count}
+                for t in self._topics.values()],
+            'compression_format': '',
+            'compression_mode': '',
+            'files': [{'path': self.mcap_path.name,
+                       'starting_time': {'nanoseconds_since_epoch': start},
+                       'duration': {'nanoseconds': duration}, 'message_count': count}],
+            'custom_data': None,
+            'ros_distro': 'jazzy',
+        }
 
     def close(self) -> None:
         """Finalize: write the MCAP index and footer and ``metadata.yaml`` (idempotent).
@@ -872,13 +831,22 @@ class BagWriter:
         Raises:
             BagError: the files could not be written (the bag is then left unfinalized).
         """
-        writer, self._writer = self._writer, None
-        if writer is None:
+        writer, self._mcap = self._mcap, None
+        file, self._file = self._file, None
+        if writer is None or file is None:
             return
         try:
-            writer.close()
+            info = self._metadata()
+            # rosbag2 also stores the metadata inside the file, so that a lone .mcap is complete
+            writer.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(info)})
+            writer.finish()
+            file.close()
+            tmp = self.path / 'metadata.yaml.tmp'
+            tmp.write_text(yaml.safe_dump({'rosbag2_bagfile_information': info},
+                                          default_flow_style=False), 'utf8')
+            os.replace(tmp, self.path / 'metadata.yaml')
         except Exception as exc:
-            writer.abort()
+            file.close()
             msg = f'cannot finalize bag {self.path}: {_oneline(exc)}'
             raise BagError(msg) from None
 
@@ -887,6 +855,6 @@ class BagWriter:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        # Finalize also on errors (unlike rosbags' Writer, which aborts): a recording that was
-        # interrupted must stay readable up to the last message written.
+        # Finalize also on errors: a recording that was interrupted must stay readable up to
+        # the last message written.
         self.close()
