@@ -9,6 +9,7 @@ CORE = ['wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
         'wiener_mapping.filters.thesis', 'wiener_mapping.filters.joint', 'wiener_mapping.filters.rbpf',
         'wiener_mapping.smc.baselines', 'wiener_mapping.batch.dual_estimator',
         'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
+        'wiener_mapping.io.messages', 'wiener_mapping.io.cdr', 'wiener_mapping.params',
         'wiener_mapping.models.base', 'wiener_mapping.filters.base',
         'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
         'wiener_mapping_sim.survey']

@@ -310,27 +310,6 @@ def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path,
         assert plain(ma.msg) == plain(mb.msg), ma.topic
 
 
-def test_per_update_messages_are_the_node_messages() -> None:
-    # estimates/ builds pose, theta and theta_covariance with the helpers' rosbags twins
-    # (serialized by rosbags); they must decode to what the node's rclpy helpers publish
-    rng = np.random.default_rng(5)
-    for _ in range(50):
-        stamp = int(rng.integers(1, 2**31)) * 10**9 + int(rng.integers(0, 10**9))   # int32 s
-        pos, pcov = rng.normal(size=2) * 100.0, rng.normal(size=(2, 2))
-        theta, cov = rng.normal(size=11), rng.normal(size=(11, 11))
-        cases = [('geometry_msgs/msg/PoseWithCovarianceStamped',
-                  conv.pose_with_covariance(stamp, 'map', pos, pcov, 1e6),
-                  conv.bag_pose_with_covariance(stamp, 'map', pos, pcov, 1e6)),
-                 ('std_msgs/msg/Float64MultiArray', conv.multiarray(theta, ('coefficient',)),
-                  conv.bag_multiarray(theta, ('coefficient',))),
-                 ('std_msgs/msg/Float64MultiArray', conv.multiarray(cov, ('row', 'col')),
-                  conv.bag_multiarray(cov, ('row', 'col')))]
-        for msgtype, node_msg, bag_msg in cases:
-            assert bag_msg.__msgtype__ == msgtype
-            assert plain(deserialize(serialize(bag_msg, msgtype), msgtype)) == \
-                plain(deserialize(serialize_message(node_msg), msgtype)), msgtype
-
-
 # --------------------------------------------------------------------------------- bad input
 
 

@@ -43,6 +43,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
+import numpy as np
 import yaml
 from mcap.reader import make_reader
 from mcap.writer import CompressionType
@@ -62,6 +63,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from wiener_mapping import __version__
 from wiener_mapping.errors import WienerMappingError
+from wiener_mapping.io.messages import MessageTypes
 
 if TYPE_CHECKING:
     from os import PathLike
@@ -79,6 +81,7 @@ __all__ = [
     'TopicInfo',
     'deserialize',
     'make_qos',
+    'message_types',
     'open_bag',
     'read_messages',
     'serialize',
@@ -166,6 +169,15 @@ class DecodedMessage(NamedTuple):
 def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (message definitions and rosbags dataclasses), built once."""
     return get_typestore(Stores.ROS2_JAZZY)
+
+
+@lru_cache(maxsize=1)
+def message_types() -> MessageTypes:
+    """The rosbags dataclasses for the builders of :mod:`wiener_mapping.io.messages`."""
+    return MessageTypes(typestore().types,
+                        float64_sequence=lambda a: np.array(a, dtype=np.float64),
+                        uint8_sequence=lambda b: np.frombuffer(b, dtype=np.uint8).copy(),
+                        byte=int)
 
 
 def _check_type(msgtype: str) -> None:

@@ -1,8 +1,10 @@
 """ROS 2 estimator node: online seabed mapping and localization from velocity and sonar.
 
 A thin adapter around :class:`wiener_mapping.stream.mapper.OnlineMapper` (all estimation logic,
-pairing, integration, rejection and reset policies live there): it converts messages, feeds the
-pipeline, and publishes what the pipeline returns.
+pairing, integration, rejection and reset policies live there): it reads messages with the
+readers of :mod:`wiener_mapping.io.messages`, feeds the pipeline, and publishes what the pipeline
+returns through a :class:`~wiener_mapping.io.messages.MessageSink` bound to rclpy's classes (the
+offline mapper writes the same sink's messages to a bag).
 
 Run::
 
@@ -17,7 +19,7 @@ Inputs (QoS ``qos``: reliable keep-last ``qos_depth`` by default, or best-effort
 Outputs (``~`` is the node name; every frame is ``map_frame``):
     ``~/pose`` ``PoseWithCovarianceStamped``, every update, stamped with the depth stamp; the
     position covariance fills the top-left 2×2 block of the row-major 6×6, z and rotations get
-    ``unobserved_variance`` (see :mod:`wiener_mapping.ros.conversions`).
+    ``unobserved_variance`` (see :mod:`wiener_mapping.io.messages`).
     ``~/theta`` ``Float64MultiArray`` (dim ``coefficient``), every update, metres.
     ``~/theta_covariance`` ``Float64MultiArray`` (dims ``row``, ``col``), every update, m².
     ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``.
@@ -65,26 +67,25 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
-from nav_msgs.msg import Path
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
-from sensor_msgs.msg import PointCloud2, Range
-from std_msgs.msg import Float64MultiArray
+from sensor_msgs.msg import Range
 from std_srvs.srv import Trigger
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.stream.mapper import EstimateUpdate, OnlineMapper, RefineResult, RefineUnavailable
-from wiener_mapping.ros import conversions as conv
-from wiener_mapping.params import NODE_NAME as PARAMS_NODE_NAME
+from wiener_mapping.io import messages
+from wiener_mapping.io.messages import OUTPUTS, MessageSink
+from wiener_mapping.params import NODE_NAME
+from wiener_mapping.ros.conversions import RCLPY
 from wiener_mapping.ros.params import NodeSettings, read_parameters
-
-NODE_NAME = PARAMS_NODE_NAME
+from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
+                                          RefineUnavailable)
 
 #: Exit status for an invalid configuration (parameters or command line).
 EXIT_CONFIG_ERROR = 2
@@ -111,6 +112,29 @@ def _reliable(depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
+
+
+def output_qos(name: str) -> QoSProfile:
+    """QoS of an output (an :data:`~wiener_mapping.io.messages.OUTPUTS` name): latched or
+    reliable keep-last 10."""
+    return _latched() if OUTPUTS[name].latched else _reliable(10)
+
+
+def create_publishers(node: Node, base: str, names: list[str]) -> dict[str, Any]:
+    """Publishers of the outputs ``names`` on ``node``, under ``base`` (the estimator's name)."""
+    return {name: node.create_publisher(RCLPY[OUTPUTS[name].msgtype],
+                                        f'{base}/{name}', output_qos(name))
+            for name in names}
+
+
+def ros_sink(publishers: dict[str, Any], frame_id: str,
+             unobserved_variance: float) -> MessageSink:
+    """A sink that publishes each message on ``publishers[output]``."""
+    def emit(name: str, stamp_ns: int, msg: Any) -> None:
+        del stamp_ns    # the header stamps are the message's own
+        publishers[name].publish(msg)
+
+    return MessageSink(RCLPY, frame_id, unobserved_variance, emit)
 
 
 def input_qos(kind: str, depth: int) -> QoSProfile:
@@ -159,13 +183,9 @@ class EstimatorNode(Node):
                 first = (str(exc).splitlines() or [type(exc).__name__])[0].rstrip(':')
                 msg = f'{name}: {topic!r} is not a valid topic name ({first})'
                 raise ValidationError(msg) from None
-        out = _reliable(10)
-        self._pub_pose = self.create_publisher(PoseWithCovarianceStamped, '~/pose', out)
-        self._pub_theta = self.create_publisher(Float64MultiArray, '~/theta', out)
-        self._pub_theta_cov = self.create_publisher(Float64MultiArray, '~/theta_covariance', out)
-        self._pub_path = self.create_publisher(Path, '~/path', out)
-        self._pub_map = self.create_publisher(PointCloud2, '~/map', _latched())
-        self._pub_basis = self.create_publisher(Float64MultiArray, '~/basis', _latched())
+        publishers = create_publishers(self, '~', ['pose', 'theta', 'theta_covariance', 'path',
+                                                   'map', 'basis'])
+        self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
         if s.path_rate_hz > 0:
             self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path))
@@ -183,7 +203,7 @@ class EstimatorNode(Node):
             f'refine window {cfg.refine_max_samples} pairs')
 
     def _publish_basis(self) -> None:
-        self._pub_basis.publish(conv.multiarray(self.mapper.basis.frequencies, ('term', 'axis')))
+        self.sink.basis(0, self.mapper.basis.frequencies)
 
     # ----------------------------------------------------------------------------- inputs
 
@@ -202,7 +222,7 @@ class EstimatorNode(Node):
     def _on_velocity(self, msg: TwistStamped) -> None:
         t0 = time.perf_counter()
         try:
-            self._emit(self.mapper.add_velocity(*conv.velocity_fields(msg)))
+            self._emit(self.mapper.add_velocity(*messages.velocity_sample(msg)))
         except Exception as exc:  # noqa: BLE001 - see _guarded
             self._internal_errors += 1
             self.get_logger().error(f'velocity callback failed: {exc}', throttle_duration_sec=5.0)
@@ -211,28 +231,22 @@ class EstimatorNode(Node):
     def _on_depth(self, msg: Range) -> None:
         t0 = time.perf_counter()
         try:
-            self._emit(self.mapper.add_depth(*conv.range_fields(msg)))
+            self._emit(self.mapper.add_depth(*messages.depth_sample(msg)))
         except Exception as exc:  # noqa: BLE001 - see _guarded
             self._internal_errors += 1
             self.get_logger().error(f'depth callback failed: {exc}', throttle_duration_sec=5.0)
         self._latencies.append(time.perf_counter() - t0)
 
     def _emit(self, updates: list[EstimateUpdate]) -> None:
-        frame = self.settings.map_frame
-        for u in updates:
-            self._pub_pose.publish(conv.pose_with_covariance(
-                u.stamp_ns, frame, u.position, u.position_cov, self.settings.unobserved_variance))
-            self._pub_theta.publish(conv.multiarray(u.theta, ('coefficient',)))
-            self._pub_theta_cov.publish(conv.multiarray(u.theta_cov, ('row', 'col')))
+        if updates:
+            self.sink.updates(updates)
         for event in self.mapper.pop_events():
             self.get_logger().warning(event.message)
 
     # ----------------------------------------------------------------------------- periodic
 
     def _publish_path(self) -> None:
-        stamps, positions = self.mapper.path()
-        if stamps.size:
-            self._pub_path.publish(conv.path_msg(stamps, positions, self.settings.map_frame))
+        self.sink.path(*self.mapper.path())
 
     def _publish_map(self) -> None:
         s = self.settings
@@ -241,8 +255,7 @@ class EstimatorNode(Node):
             return
         stamps, _ = self.mapper.path()
         stamp = int(stamps[-1]) if stamps.size else self.get_clock().now().nanoseconds
-        self._pub_map.publish(conv.point_cloud(stamp, s.map_frame, {
-            'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
+        self.sink.map(stamp, grid)
 
     def diagnostics(self) -> DiagnosticArray:
         """The diagnostics message.
@@ -281,16 +294,16 @@ class EstimatorNode(Node):
             'internal_errors': self._internal_errors,
         }
         if st.updates == 0:
-            level, message = DiagnosticStatus.WARN, 'waiting for velocity/depth pairs'
+            level, message = messages.WARN, 'waiting for velocity/depth pairs'
         elif st.consecutive_outliers >= CONSECUTIVE_OUTLIERS_WARN:
-            level, message = (DiagnosticStatus.WARN, f'the last {st.consecutive_outliers} '
+            level, message = (messages.WARN, f'the last {st.consecutive_outliers} '
                               'pairs were gated out: the estimate may be lost')
         elif st.numerical or self._internal_errors:
-            level, message = DiagnosticStatus.WARN, 'updates were undone or callbacks failed'
+            level, message = messages.WARN, 'updates were undone or callbacks failed'
         elif math.isfinite(st.innovation_rms) and st.innovation_rms > INNOVATION_RMS_WARN:
-            level, message = DiagnosticStatus.WARN, 'innovations larger than the model expects'
+            level, message = messages.WARN, 'innovations larger than the model expects'
         else:
-            level, message = DiagnosticStatus.OK, 'tracking'
+            level, message = messages.OK, 'tracking'
         inputs: dict[str, object] = {}
         now_ns = self.get_clock().now().nanoseconds
         for stream in st.received:
@@ -303,15 +316,12 @@ class EstimatorNode(Node):
             inputs[f'stamp_age_s.{stream}'] = (float((now_ns - last) / 1e9) if last is not None
                                               else 'none')
         rejected = sum(sum(r.values()) for r in st.rejected.values())
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [
-            conv.diagnostic_status(f'{name}: estimate', level, message, estimate),
-            conv.diagnostic_status(
-                f'{name}: inputs', DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK,
+        return messages.diagnostic_array(RCLPY, self.get_clock().now().nanoseconds, [
+            messages.diagnostic_status(RCLPY, f'{name}: estimate', level, message, estimate),
+            messages.diagnostic_status(
+                RCLPY, f'{name}: inputs', messages.WARN if rejected else messages.OK,
                 f'{rejected} messages rejected' if rejected else 'all inputs accepted', inputs),
-        ]
-        return msg
+        ])
 
     def _publish_diagnostics(self) -> None:
         self._pub_diag.publish(self.diagnostics())
@@ -327,13 +337,12 @@ class RefineServer:
     def __init__(self, node: Node, estimator: EstimatorNode) -> None:
         self._node = node
         self._mapper = estimator.mapper
-        self._frame = estimator.settings.map_frame
         base = estimator.get_fully_qualified_name()
-        self._pub_theta = node.create_publisher(Float64MultiArray, f'{base}/refined/theta',
-                                                _latched())
-        self._pub_theta_cov = node.create_publisher(
-            Float64MultiArray, f'{base}/refined/theta_covariance', _latched())
-        self._pub_path = node.create_publisher(Path, f'{base}/refined/path', _latched())
+        s = estimator.settings
+        self._sink = ros_sink(create_publishers(node, base, ['refined/theta',
+                                                             'refined/theta_covariance',
+                                                             'refined/path']),
+                              s.map_frame, s.unobserved_variance)
         self._workers: list[threading.Thread] = []
         # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
         # completes, which would queue a concurrent call instead of answering it "busy". With a
@@ -381,10 +390,7 @@ class RefineServer:
         return response
 
     def _publish(self, result: RefineResult) -> None:
-        dual = result.dual
-        self._pub_theta.publish(conv.multiarray(dual.theta, ('coefficient',)))
-        self._pub_theta_cov.publish(conv.multiarray(dual.theta_cov, ('row', 'col')))
-        self._pub_path.publish(conv.path_msg(result.stamps_ns, dual.states, self._frame))
+        self._sink.refined(int(result.stamps_ns[-1]), result)
 
     def join(self, timeout: float) -> None:
         """Wait up to ``timeout`` s in total for running refinements (shutdown)."""

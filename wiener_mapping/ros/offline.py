@@ -76,6 +76,8 @@ from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper, RefineResult,
                                      RefineUnavailable, SeabedGrid)
+from wiener_mapping.io import messages as _messages
+from wiener_mapping.io.bags import message_types as _bag_types
 from wiener_mapping.ros import conversions as conv
 from wiener_mapping.ros.estimator_node import NODE_NAME
 from wiener_mapping.ros.params import (MAPPER_PARAMETERS, NODE_PARAMETERS, PARAMETERS,
@@ -503,9 +505,9 @@ class _Inputs:
         msg = deserialize(m.raw, m.msgtype)
         topic = m.topic
         if topic == self._velocity_topic:
-            return _VELOCITY, conv.velocity_fields(msg)
+            return _VELOCITY, _messages.velocity_sample(msg)
         if topic == self._depth_topic:
-            return _DEPTH, conv.range_fields(msg)
+            return _DEPTH, _messages.depth_sample(msg)
         if topic == '/auv/ground_truth/theta':
             return _TRUE_THETA, conv.multiarray_to_numpy(msg).ravel()
         return _TRUE_FREQUENCIES, conv.multiarray_to_numpy(msg).reshape(-1, 2)
@@ -550,7 +552,7 @@ class _Products:
 
     def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
         """``~/basis``, which the node latches at startup, i.e. before its first update."""
-        self._write(TOPIC_BASIS, stamp_ns, conv.multiarray(frequencies, ('term', 'axis')))
+        self._write(TOPIC_BASIS, stamp_ns, _messages.multiarray(conv.RCLPY, frequencies, ('term', 'axis')))
 
     def updates(self, batch: tuple[np.ndarray, ...]) -> None:
         """What the node publishes for each update (``EstimatorNode._emit``).
@@ -563,7 +565,13 @@ class _Products:
                                (TOPIC_THETA_COV, ARRAY_TYPE)):
             self._topic(topic, msgtype)
         frame, unobserved, write = self._frame, self._unobserved, self._writer.write
-        pose, array = conv.bag_pose_with_covariance, conv.bag_multiarray
+        bt = _bag_types()
+
+        def pose(*args: Any) -> Any:
+            return _messages.pose_with_covariance(bt, *args)
+
+        def array(*args: Any) -> Any:
+            return _messages.multiarray(bt, *args)
         for stamp, th, cov, pos, pos_cov in zip(stamps.tolist(), theta, theta_cov, position,
                                                 position_cov):
             write(TOPIC_POSE, stamp, pose(stamp, frame, pos, pos_cov, unobserved))
@@ -620,17 +628,17 @@ class _Products:
     def finish(self, final: _Final) -> dict[str, Any]:
         """Write the end-of-bag topics and report.png; return what the summary needs."""
         frame, stamp = self._frame, final.stamp_ns
-        self._write(TOPIC_PATH, stamp, conv.path_msg(final.path_stamps, final.path_positions,
+        self._write(TOPIC_PATH, stamp, _messages.path_msg(conv.RCLPY, final.path_stamps, final.path_positions,
                                                      frame))
         grid = final.grid
-        self._write(TOPIC_MAP, stamp, conv.point_cloud(stamp, frame, {
+        self._write(TOPIC_MAP, stamp, _messages.point_cloud(conv.RCLPY, stamp, frame, {
             'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
         if final.refined is not None:
             r_theta, r_cov, r_stamps, r_states = final.refined
-            self._write(TOPIC_REFINED_THETA, stamp, conv.multiarray(r_theta, ('coefficient',)))
+            self._write(TOPIC_REFINED_THETA, stamp, _messages.multiarray(conv.RCLPY, r_theta, ('coefficient',)))
             self._write(TOPIC_REFINED_THETA_COV, stamp,
-                        conv.multiarray(r_cov, ('row', 'col')))
-            self._write(TOPIC_REFINED_PATH, stamp, conv.path_msg(r_stamps, r_states, frame))
+                        _messages.multiarray(conv.RCLPY, r_cov, ('row', 'col')))
+            self._write(TOPIC_REFINED_PATH, stamp, _messages.path_msg(conv.RCLPY, r_stamps, r_states, frame))
         self._writer.close()
         if not self._bag_read:
             self.read_bag()

@@ -1,0 +1,373 @@
+"""The node's messages, built and read once for rclpy classes and rosbags dataclasses (no ROS).
+
+rclpy's message classes and rosbags' dataclasses have the same field names, so one builder
+serves both: it takes a :class:`MessageTypes`, the classes of one library by ROS type name plus
+the few container conversions in which the libraries differ. :mod:`wiener_mapping.ros.conversions`
+binds rclpy's classes (the estimator node publishes what they build), :func:`wiener_mapping.io.bags.message_types`
+binds rosbags' (the offline mapper writes what they build), and neither has message code of its
+own, so the node and the offline products agree by construction. This module imports neither
+library.
+
+Conventions (docs/ros.md §7):
+
+* Stamps are integer nanoseconds; outputs carry the stamp of the measurement they describe.
+* Positions are planar ``(x, y)`` metres in the map frame (ENU, REP-103); a published pose has
+  ``z = 0`` and the identity orientation.
+* 6×6 pose covariances are row-major in ``(x, y, z, rot X, rot Y, rot Z)`` order (REP-103): the
+  2×2 position block is copied (symmetrized) into the top-left, every unestimated variable gets
+  ``unobserved_variance`` on the diagonal, all other entries are 0. A large *finite* value is
+  used rather than 1e308-style "ignore me" values, which turn into NaN downstream
+  (yujinrobot/kobuki#383); robot_localization users should still disable z, roll, pitch and yaw
+  in the ``poseN_config`` of this input instead of relying on the variance.
+* Map point clouds use ``z = -depth``: the sonar measures depth positive down, the map frame has
+  z up (ENU), and ``z = 0`` is the plane of the sonar (the vehicle's survey plane).
+
+Readers turn input messages of either library into the typed samples of
+:mod:`wiener_mapping.stream.samples`. A *sink* (:class:`Sink`) receives what the mapper produces;
+:class:`MessageSink` turns it into the node's messages and hands each to an ``emit`` callable
+(a publisher's ``publish`` in the node, a bag writer offline).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Final, NamedTuple, Protocol
+
+import numpy as np
+
+from wiener_mapping.stream.mapper import EstimateUpdate, RefineResult, SeabedGrid
+from wiener_mapping.stream.samples import DepthSample, VelocitySample
+
+NS_PER_S: Final = 1_000_000_000
+
+#: ``diagnostic_msgs/DiagnosticStatus`` levels.
+OK: Final = 0
+WARN: Final = 1
+ERROR: Final = 2
+
+#: ``sensor_msgs/PointField.FLOAT32``.
+_FLOAT32: Final = 7
+
+ARRAY_TYPE: Final = 'std_msgs/msg/Float64MultiArray'
+POSE_COV_TYPE: Final = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+PATH_TYPE: Final = 'nav_msgs/msg/Path'
+CLOUD_TYPE: Final = 'sensor_msgs/msg/PointCloud2'
+
+
+class MessageTypes:
+    """The message classes of one library (rclpy or rosbags) and its container conventions.
+
+    Args:
+        classes: ``{'pkg/msg/Name': class}``; every class is constructed with keyword arguments
+            for all of its fields.
+        float64_sequence: ``(n,)`` float64 array -> the value of a ``float64[]`` field.
+        uint8_sequence: bytes -> the value of a ``uint8[]`` field.
+        byte: int -> the value of a ``byte`` field.
+    """
+
+    def __init__(self, classes: Mapping[str, Any], *,
+                 float64_sequence: Callable[[np.ndarray], Any],
+                 uint8_sequence: Callable[[bytes], Any], byte: Callable[[int], Any]) -> None:
+        self._classes = classes
+        self.float64_sequence = float64_sequence
+        self.uint8_sequence = uint8_sequence
+        self.byte = byte
+
+    def __getitem__(self, msgtype: str) -> Any:
+        return self._classes[msgtype]
+
+
+# ------------------------------------------------------------------------------ readers
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """``builtin_interfaces/Time`` -> integer nanoseconds."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def velocity_sample(msg: Any) -> VelocitySample:
+    """A ``geometry_msgs/TwistStamped`` as a planar velocity (m/s; only linear x, y are used)."""
+    lin = msg.twist.linear
+    return VelocitySample(stamp_to_ns(msg.header.stamp), float(lin.x), float(lin.y),
+                          msg.header.frame_id)
+
+
+def depth_sample(msg: Any) -> DepthSample:
+    """A ``sensor_msgs/Range`` as a sonar reading (range and limits in m, variance in m²)."""
+    return DepthSample(stamp_to_ns(msg.header.stamp), float(msg.range), float(msg.variance),
+                       float(msg.min_range), float(msg.max_range), msg.header.frame_id)
+
+
+def pose_stamped_xy(msg: Any) -> tuple[int, float, float]:
+    """``(stamp_ns, x, y)`` of a ``geometry_msgs/PoseStamped`` (m)."""
+    p = msg.pose.position
+    return stamp_to_ns(msg.header.stamp), float(p.x), float(p.y)
+
+
+def multiarray_to_numpy(msg: Any) -> np.ndarray:
+    """Inverse of :func:`multiarray` (shape from the layout; flat if it has no dimensions)."""
+    data = np.asarray(msg.data, dtype=float)
+    shape = tuple(int(d.size) for d in msg.layout.dim)
+    return data.reshape(shape) if shape else data
+
+
+def point_cloud_fields(msg: Any) -> dict[str, np.ndarray]:
+    """Inverse of :func:`point_cloud` for float32 fields: name -> ``(n,)`` float64 values."""
+    dtype = np.dtype({'names': [f.name for f in msg.fields],
+                      'formats': ['<f4'] * len(msg.fields),
+                      'offsets': [int(f.offset) for f in msg.fields],
+                      'itemsize': int(msg.point_step)})
+    rec = np.frombuffer(bytes(msg.data), dtype=dtype, count=int(msg.width) * int(msg.height))
+    return {f.name: rec[f.name].astype(float) for f in msg.fields}
+
+
+# ------------------------------------------------------------------------------ builders
+
+
+def ns_to_stamp(t: MessageTypes, ns: int) -> Any:
+    """Integer nanoseconds -> ``builtin_interfaces/Time`` (``sec`` floors, ``nanosec`` ≥ 0)."""
+    sec, nanosec = divmod(int(ns), NS_PER_S)
+    return t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+
+
+def header(t: MessageTypes, stamp_ns: int, frame_id: str) -> Any:
+    """A ``std_msgs/Header``."""
+    return t['std_msgs/msg/Header'](stamp=ns_to_stamp(t, stamp_ns), frame_id=frame_id)
+
+
+#: Row-major indices of the 6×6 pose covariance entries that :func:`pose_covariance` fills:
+#: the 2×2 position block, then the diagonal of z, rot X, rot Y, rot Z.
+POSE_COV_INDEX: Final = np.array([0, 1, 6, 7, 14, 21, 28, 35])
+
+
+def pose_covariance(position_cov: np.ndarray, unobserved_variance: float) -> np.ndarray:
+    """The row-major 36-vector of a planar position covariance (see the module docstring)."""
+    (pxx, pxy), (pyx, pyy) = np.asarray(position_cov, dtype=float).tolist()
+    off = 0.5 * (pxy + pyx)                  # the symmetrized block 0.5 (P + Pᵀ)
+    u = float(unobserved_variance)
+    cov = np.zeros(36)
+    cov[POSE_COV_INDEX] = (0.5 * (pxx + pxx), off, off, 0.5 * (pyy + pyy), u, u, u, u)
+    return cov
+
+
+def _pose(t: MessageTypes, x: float, y: float) -> Any:
+    return t['geometry_msgs/msg/Pose'](
+        position=t['geometry_msgs/msg/Point'](x=x, y=y, z=0.0),
+        orientation=t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+
+
+def pose_with_covariance(t: MessageTypes, stamp_ns: int, frame_id: str, position: np.ndarray,
+                         position_cov: np.ndarray, unobserved_variance: float) -> Any:
+    """A ``PoseWithCovarianceStamped`` at ``(x, y, 0)`` m with identity orientation."""
+    x, y = np.asarray(position, dtype=float).tolist()
+    return t[POSE_COV_TYPE](
+        header=header(t, stamp_ns, frame_id),
+        pose=t['geometry_msgs/msg/PoseWithCovariance'](
+            pose=_pose(t, x, y), covariance=pose_covariance(position_cov, unobserved_variance)))
+
+
+def array_layout(data: np.ndarray, labels: Sequence[str]) -> tuple[np.ndarray,
+                                                                   list[tuple[str, int, int]]]:
+    """``data`` as float64 and the ``(label, size, stride)`` of each row-major dimension.
+
+    Raises:
+        ValueError: the number of labels differs from the number of dimensions.
+    """
+    arr = np.asarray(data, dtype=float)
+    if arr.ndim != len(labels):
+        msg = f'multiarray: {arr.ndim}-d data needs {arr.ndim} labels, got {len(labels)}'
+        raise ValueError(msg)
+    dims = []
+    stride = arr.size
+    for label, size in zip(labels, arr.shape):
+        dims.append((label, size, stride))
+        stride //= max(size, 1)
+    return arr, dims
+
+
+def multiarray(t: MessageTypes, data: np.ndarray, labels: Sequence[str]) -> Any:
+    """A row-major ``Float64MultiArray`` whose layout names every dimension."""
+    arr, dims = array_layout(data, labels)
+    dim = t['std_msgs/msg/MultiArrayDimension']
+    layout = t['std_msgs/msg/MultiArrayLayout'](
+        dim=[dim(label=label, size=size, stride=stride) for label, size, stride in dims],
+        data_offset=0)
+    return t[ARRAY_TYPE](layout=layout,
+                         data=t.float64_sequence(np.ascontiguousarray(arr).ravel()))
+
+
+def path_msg(t: MessageTypes, stamps_ns: np.ndarray, positions: np.ndarray, frame_id: str,
+             stamp_ns: int | None = None) -> Any:
+    """A ``nav_msgs/Path`` of planar positions (identity orientations).
+
+    Args:
+        t: the message classes.
+        stamps_ns: ``(n,)`` stamp of each pose (ns).
+        positions: ``(n, 2)`` metres.
+        frame_id: frame of every pose and of the path.
+        stamp_ns: path header stamp; defaults to the last pose's stamp (0 if empty).
+    """
+    if stamp_ns is None:
+        stamp_ns = int(stamps_ns[-1]) if len(stamps_ns) else 0
+    pose_stamped = t['geometry_msgs/msg/PoseStamped']
+    poses = [pose_stamped(header=header(t, s, frame_id), pose=_pose(t, x, y))
+             for s, (x, y) in zip(np.asarray(stamps_ns).tolist(),
+                                  np.asarray(positions, dtype=float).tolist())]
+    return t[PATH_TYPE](header=header(t, stamp_ns, frame_id), poses=poses)
+
+
+def point_cloud(t: MessageTypes, stamp_ns: int, frame_id: str,
+                fields: Mapping[str, np.ndarray]) -> Any:
+    """An unorganized little-endian ``PointCloud2`` with one float32 field per entry of ``fields``.
+
+    Args:
+        t: the message classes.
+        stamp_ns: header stamp (ns).
+        frame_id: header frame.
+        fields: name -> ``(n,)`` values, in field order (e.g. ``x, y, z, depth_std``).
+    """
+    names = list(fields)
+    n = int(np.asarray(fields[names[0]]).shape[0]) if names else 0
+    rec = np.empty(n, dtype=np.dtype([(name, '<f4') for name in names]))
+    for name in names:
+        rec[name] = np.asarray(fields[name], dtype=np.float32)
+    field = t['sensor_msgs/msg/PointField']
+    step = 4 * len(names)
+    return t[CLOUD_TYPE](
+        header=header(t, stamp_ns, frame_id), height=1, width=n,
+        fields=[field(name=name, offset=4 * i, datatype=_FLOAT32, count=1)
+                for i, name in enumerate(names)],
+        is_bigendian=False, point_step=step, row_step=step * n,
+        data=t.uint8_sequence(rec.tobytes()),
+        is_dense=bool(all(np.all(np.isfinite(rec[name])) for name in names)))
+
+
+def diagnostic_status(t: MessageTypes, name: str, level: int, message: str,
+                      values: Mapping[str, object]) -> Any:
+    """A ``DiagnosticStatus`` (``level``: :data:`OK`, :data:`WARN` or :data:`ERROR`).
+
+    Floats are written with 6 significant digits, everything else with ``str``.
+    """
+    kv = t['diagnostic_msgs/msg/KeyValue']
+    return t['diagnostic_msgs/msg/DiagnosticStatus'](
+        level=t.byte(level), name=name, message=message, hardware_id='',
+        values=[kv(key=key, value=f'{value:.6g}' if isinstance(value, float) else str(value))
+                for key, value in values.items()])
+
+
+def diagnostic_array(t: MessageTypes, stamp_ns: int, statuses: Sequence[Any]) -> Any:
+    """A ``DiagnosticArray`` of ``statuses`` (header frame empty)."""
+    return t['diagnostic_msgs/msg/DiagnosticArray'](header=header(t, stamp_ns, ''),
+                                                    status=list(statuses))
+
+
+# ------------------------------------------------------------------------------ sinks
+
+
+class Output(NamedTuple):
+    """One output of the estimator node.
+
+    Attributes:
+        msgtype: its message type.
+        latched: reliable + transient-local depth 1 (REP-2003 map QoS); otherwise reliable,
+            volatile, keep-last 10.
+    """
+
+    msgtype: str
+    latched: bool
+
+
+#: The estimator node's outputs, named relative to the node (``~/pose`` is ``'pose'``).
+OUTPUTS: Final[dict[str, Output]] = {
+    'basis': Output(ARRAY_TYPE, True),
+    'pose': Output(POSE_COV_TYPE, False),
+    'theta': Output(ARRAY_TYPE, False),
+    'theta_covariance': Output(ARRAY_TYPE, False),
+    'path': Output(PATH_TYPE, False),
+    'map': Output(CLOUD_TYPE, True),
+    'refined/theta': Output(ARRAY_TYPE, True),
+    'refined/theta_covariance': Output(ARRAY_TYPE, True),
+    'refined/path': Output(PATH_TYPE, True),
+}
+
+#: Dimension labels of the array outputs.
+THETA_LABELS: Final = ('coefficient',)
+THETA_COV_LABELS: Final = ('row', 'col')
+BASIS_LABELS: Final = ('term', 'axis')
+
+
+class Sink(Protocol):
+    """Where the mapper's products go: the node publishes them, the offline mapper writes them.
+
+    ``stamp_ns`` is the time the product belongs to (ns): the log time for a recorder, ignored by
+    a publisher (the messages carry their own header stamps).
+    """
+
+    def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
+        """The basis frequencies ``(K, 2)`` in rad/m (``~/basis``)."""
+
+    def updates(self, updates: Sequence[EstimateUpdate]) -> None:
+        """Per update: pose, θ̂ and Σθ (``~/pose``, ``~/theta``, ``~/theta_covariance``)."""
+
+    def path(self, stamps_ns: np.ndarray, positions: np.ndarray) -> None:
+        """The filtered path: ``(n,)`` stamps (ns), ``(n, 2)`` positions in m (``~/path``)."""
+
+    def map(self, stamp_ns: int, grid: SeabedGrid) -> None:
+        """The seabed estimate on a grid (``~/map``)."""
+
+    def refined(self, stamp_ns: int, result: RefineResult) -> None:
+        """A refinement's θ̂, Σθ and trajectory (``~/refined/...``)."""
+
+
+class MessageSink:
+    """A :class:`Sink` that builds the node's messages and hands each to ``emit``.
+
+    Args:
+        types: the message classes to build.
+        frame_id: frame of every output.
+        unobserved_variance: pose variance of z, roll, pitch and yaw (m², rad²).
+        emit: called as ``emit(output, stamp_ns, msg)`` with an :data:`OUTPUTS` name.
+    """
+
+    def __init__(self, types: MessageTypes, frame_id: str, unobserved_variance: float,
+                 emit: Callable[[str, int, Any], None]) -> None:
+        self.types = types
+        self.frame_id = frame_id
+        self.unobserved_variance = float(unobserved_variance)
+        self.emit = emit
+
+    def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
+        self.emit('basis', stamp_ns, multiarray(self.types, frequencies, BASIS_LABELS))
+
+    def update_messages(self, u: EstimateUpdate) -> tuple[Any, Any, Any]:
+        """The ``(pose, theta, theta_covariance)`` messages of one update."""
+        t = self.types
+        return (pose_with_covariance(t, u.stamp_ns, self.frame_id, u.position, u.position_cov,
+                                     self.unobserved_variance),
+                multiarray(t, u.theta, THETA_LABELS),
+                multiarray(t, u.theta_cov, THETA_COV_LABELS))
+
+    def updates(self, updates: Sequence[EstimateUpdate]) -> None:
+        emit = self.emit
+        for u in updates:
+            pose, theta, theta_cov = self.update_messages(u)
+            emit('pose', u.stamp_ns, pose)
+            emit('theta', u.stamp_ns, theta)
+            emit('theta_covariance', u.stamp_ns, theta_cov)
+
+    def path(self, stamps_ns: np.ndarray, positions: np.ndarray) -> None:
+        if len(stamps_ns):
+            self.emit('path', int(stamps_ns[-1]),
+                      path_msg(self.types, stamps_ns, positions, self.frame_id))
+
+    def map(self, stamp_ns: int, grid: SeabedGrid) -> None:
+        self.emit('map', stamp_ns, point_cloud(self.types, stamp_ns, self.frame_id, {
+            'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
+
+    def refined(self, stamp_ns: int, result: RefineResult) -> None:
+        t, dual = self.types, result.dual
+        self.emit('refined/theta', stamp_ns, multiarray(t, dual.theta, THETA_LABELS))
+        self.emit('refined/theta_covariance', stamp_ns,
+                  multiarray(t, dual.theta_cov, THETA_COV_LABELS))
+        self.emit('refined/path', stamp_ns,
+                  path_msg(t, result.stamps_ns, dual.states, self.frame_id))
