@@ -3,15 +3,14 @@
 
 Generates a simulated survey bag with ``--pairs`` depth-velocity pairs (the sim.yaml scenario:
 lawnmower on the survey seabed, 10 Hz velocity and sonar, plus the ground-truth topics) in a
-temporary directory, then times :func:`wiener_mapping.ros.offline.map_bag` on it with
+temporary directory, then times :func:`wiener_mapping.tools.offline.map_bag` on it with
 ``config/estimator.yaml`` (or ``--params``, and ``--filter``), end to end: bag decode, the estimator pipeline,
 the estimates bag, map.nc, report.png and summary.json. The bag generation is not timed
 (``--bag`` reuses a bag kept with ``--keep``).
 
-Each run reports its wall time and the CPU time (user + system) of the mapping process and of
-the products process (a reaped child, see ``docs/bags.md``); the load average is printed
-before the first and after the last run, since other work on the machine lengthens the wall
-time.
+Each run reports its wall time and CPU time (user + system; mapping runs in one process, so
+on an idle machine the two are close); the load average is printed before the first and after
+the last run, since other work on the machine lengthens the wall time.
 
 Usage: ``python bench/offline_map.py [--pairs 100000] [--repeats 1] [--params FILE]
 [--filter thesis|joint|rbpf] [--refine] [--keep DIR] [--bag DIR]``
@@ -36,7 +35,7 @@ import time
 from pathlib import Path
 
 from wiener_mapping.stream.mapper import FILTERS
-from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
+from wiener_mapping.tools.offline import OutputSettings, load_node_settings, map_bag
 from wiener_mapping_sim.make_sample_bags import write_survey_bag
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,35 +82,29 @@ def main() -> None:
                 settings, mapper=dataclasses.replace(settings.mapper, filter=args.filter))
         print(f'params: {args.params} (filter {settings.mapper.filter}); OPENBLAS_NUM_THREADS='
               f'{os.environ["OPENBLAS_NUM_THREADS"]}; load average {os.getloadavg()[0]:.1f}')
-        runs: list[tuple[float, float, float]] = []
+        runs: list[tuple[float, float]] = []
         summary: dict = {}
         for i in range(args.repeats):
             out = work / f'out{i}'
             cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-            kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             summary = map_bag(bag, out, config=settings.mapper, refine=args.refine,
                               progress=False, output=OutputSettings.from_node(settings))
             wall = time.perf_counter() - t0
             cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-            kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            # the products process is a reaped child: on an otherwise idle 2-core machine the
-            # wall time approaches the larger of the two CPU times plus the report at the end
-            runs.append((wall, _cpu(cpu1) - _cpu(cpu0), _cpu(kids1) - _cpu(kids0)))
+            runs.append((wall, _cpu(cpu1) - _cpu(cpu0)))
             pairs = summary['samples']
-            print(f'run {i + 1}: {wall:.2f} s wall ({pairs / wall:,.0f} pairs/s); CPU: mapping '
-                  f'process {runs[-1][1]:.2f} s, products process {runs[-1][2]:.2f} s')
+            print(f'run {i + 1}: {wall:.2f} s wall ({pairs / wall:,.0f} pairs/s), CPU '
+                  f'{runs[-1][1]:.2f} s; load average {os.getloadavg()[0]:.1f}', flush=True)
             if i + 1 < args.repeats:
                 shutil.rmtree(out)
         pairs = summary['samples']
-        best, main_cpu, worker_cpu = min(runs)
+        best, cpu = min(runs)
         est = sum(summary['estimates'].values())
         print(f'map_bag: {pairs} pairs in {best:.2f} s (best of {len(runs)}: '
               f'{", ".join(f"{r[0]:.2f}" for r in runs)} s) = {pairs / best:,.0f} pairs/s, '
               f'{best / pairs * 1e6:.1f} us/pair; {est} estimate messages written')
-        print(f'CPU time of the best run: mapping process {main_cpu:.2f} s '
-              f'({main_cpu / pairs * 1e6:.1f} us/pair), products process {worker_cpu:.2f} s '
-              f'({worker_cpu / pairs * 1e6:.1f} us/pair)')
+        print(f'CPU time of the best run: {cpu:.2f} s ({cpu / pairs * 1e6:.1f} us/pair)')
         gt = summary.get('ground_truth', {})
         print(f'theta error {gt.get("theta_error")}, final position error '
               f'{gt.get("final_position_error_m")} m')

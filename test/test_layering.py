@@ -5,21 +5,40 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 CORE = ['wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
         'wiener_mapping.filters.thesis', 'wiener_mapping.filters.joint', 'wiener_mapping.filters.rbpf',
         'wiener_mapping.smc.baselines', 'wiener_mapping.batch.dual_estimator',
         'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
-        'wiener_mapping.io.messages', 'wiener_mapping.io.cdr', 'wiener_mapping.params',
+        'wiener_mapping.io.messages', 'wiener_mapping.io.cdr', 'wiener_mapping.io.products',
+        'wiener_mapping.params',
         'wiener_mapping.models.base', 'wiener_mapping.filters.base',
         'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
         'wiener_mapping_sim.survey']
 
+#: Bag files and offline mapping: rosbags and mcap, but no ROS client library or message package.
+BAGS = ['wiener_mapping.io.bags', 'wiener_mapping.tools.offline', 'wiener_mapping.tools.cli']
 
-def test_core_modules_import_without_any_ros_package() -> None:
+ROS = ['rclpy', 'rosidl_runtime_py', 'std_msgs', 'geometry_msgs', 'sensor_msgs', 'nav_msgs',
+       'builtin_interfaces', 'diagnostic_msgs', 'rcl_interfaces']
+
+
+#: For the bag modules: the command line with its 'map' subcommand, as ``wiener-mapping map``
+#: builds it.
+_CLI = 'from wiener_mapping.tools.cli import build_parser\nbuild_parser()\n'
+
+
+@pytest.mark.parametrize(('modules', 'forbidden', 'extra'),
+                         [(CORE, [*ROS, 'rosbags', 'mcap'], ''), (BAGS, ROS, _CLI)],
+                         ids=['core', 'bags'])
+def test_modules_import_no_ros_package(modules: list[str], forbidden: list[str],
+                                       extra: str) -> None:
     code = ('import sys\n'
-            f'for m in {CORE!r}: __import__(m)\n'
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
-            "{'rclpy', 'rosidl_runtime_py', 'std_msgs', 'geometry_msgs', 'sensor_msgs', 'nav_msgs', 'rosbags', 'mcap'})\n"
+            f'for m in {modules!r}: __import__(m)\n'
+            + extra
+            + f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {set(forbidden)!r})\n"
             'print(",".join(bad))\n')
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True, timeout=60)
-    assert out.stdout.strip() == '', f'core imports ROS modules: {out.stdout.strip()}'
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True,
+                         timeout=60)
+    assert out.stdout.strip() == '', f'imports ROS modules: {out.stdout.strip()}'

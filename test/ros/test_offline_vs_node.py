@@ -1,4 +1,10 @@
-"""Offline mapping and the live node agree on the same bag: same updates, same estimate.
+"""Offline mapping and the live node agree on the same bag: same updates, same estimate, same
+messages.
+
+The first test compares the node's rclpy message path with the offline bag without DDS: the
+bag's input messages are deserialized by rclpy, as the node receives them, fed to a mapper, and
+the node's own sink (``estimator_node.ros_sink``, publishing into lists) builds the messages;
+decoded, they must equal the offline bag's messages field by field.
 
 A short survey bag (the lawnmower_2hz recipe at 5 Hz sonar for 40 s: stamp jitter, dropouts and
 outliers included) is replayed with ``bag_replay`` into an ``estimator_node`` process; a probe
@@ -22,15 +28,23 @@ import os
 import sys
 from pathlib import Path
 
+from typing import Any
+
 import numpy as np
 import pytest
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import Range
 from ros_harness import (NodeProcess, ProbeNode, assert_clean_exit, reliable_qos, stamp_ns,
                          start_node)
 from std_msgs.msg import Float64MultiArray
 
-from wiener_mapping.io.bags import read_messages
-from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
+from helpers import plain
+from wiener_mapping.io import messages
+from wiener_mapping.io.bags import deserialize, open_bag, read_messages
+from wiener_mapping.ros.estimator_node import ros_sink
+from wiener_mapping.stream.mapper import OnlineMapper
+from wiener_mapping.tools.offline import OutputSettings, load_node_settings, map_bag
 from wiener_mapping.ros.params import MAPPER_PARAMETERS, NODE_PARAMETERS, NodeSettings
 from wiener_mapping_sim.make_sample_bags import SAMPLE_BAGS, write_survey_bag
 
@@ -64,10 +78,56 @@ def short_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+class _Collect:
+    """Stands in for a publisher: keeps what the node would publish."""
+
+    def __init__(self, name: str, out: list[tuple[str, Any]]) -> None:
+        self._name, self._out = name, out
+
+    def publish(self, msg: Any) -> None:
+        self._out.append((self._name, msg))
+
+
+def test_offline_bag_holds_the_messages_the_node_builds(short_bag: Path, tmp_path: Path) -> None:
+    settings, _ = load_node_settings(CONFIG)
+    map_bag(short_bag, tmp_path / 'offline', config=settings.mapper, progress=False,
+            refine=True, output=OutputSettings.from_node(settings))
+    offline = read_messages(tmp_path / 'offline' / 'estimates')
+
+    # the node's path: rclpy messages in, the node's readers, mapper and sink, rclpy messages out
+    published: list[tuple[str, Any]] = []
+    sink = ros_sink({name: _Collect(name, published) for name in messages.OUTPUTS},
+                    settings.map_frame, settings.unobserved_variance)
+    mapper = OnlineMapper(settings.mapper)
+    with open_bag(short_bag) as bag:
+        for m in bag.messages([settings.velocity_topic, settings.depth_topic]):
+            if m.topic == settings.velocity_topic:
+                updates = mapper.add_velocity(*messages.velocity_sample(
+                    deserialize_message(m.raw, TwistStamped)))
+            else:
+                updates = mapper.add_depth(*messages.depth_sample(
+                    deserialize_message(m.raw, Range)))
+            if updates and not published:
+                sink.basis(0, mapper.basis.frequencies)
+            sink.updates(updates)
+    stamps, positions = mapper.path()
+    sink.path(stamps, positions)
+    sink.map(int(stamps[-1]), mapper.seabed_grid(settings.map_resolution, settings.map_margin,
+                                                 settings.map_max_points))
+    sink.refined(int(stamps[-1]), mapper.refine())
+
+    assert len(offline) == len(published) > 3 * 150
+    for (name, node_msg), m in zip(published, offline):
+        assert m.topic == f'/estimator_node/{name}'
+        assert m.msgtype == messages.OUTPUTS[name].msgtype
+        node = deserialize(serialize_message(node_msg), m.msgtype)   # decoded, never raw bytes
+        assert plain(node) == plain(m.msg), (name, m.timestamp_ns)
+
+
 def test_offline_map_equals_the_node_on_a_replayed_bag(short_bag: Path, tmp_path: Path) -> None:
     settings, _ = load_node_settings(CONFIG)
     summary = map_bag(short_bag, tmp_path / 'offline', config=settings.mapper, progress=False,
-                      output=OutputSettings.from_node(settings), parallel=False)
+                      output=OutputSettings.from_node(settings))
     n = summary['samples']
     assert n > 150 and summary['outliers'] > 0     # the bag exercises the gate as well
     offline: dict[str, list] = {}

@@ -35,19 +35,18 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from rclpy.serialization import serialize_message
 from scipy.io import netcdf_file
 
 from helpers import plain
 from wiener_mapping.tools import cli
-from wiener_mapping.io.bags import (BagError, BagWriter, deserialize, open_bag, read_messages,
-                                  serialize)
+from wiener_mapping.io import messages
+from wiener_mapping.io.bags import BagWriter, open_bag, read_messages
 from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.ros import conversions as conv
-from wiener_mapping.ros import offline
-from wiener_mapping.ros.offline import OutputSettings, load_node_settings, map_bag
-from wiener_mapping.ros.params import PARAMETERS
+from wiener_mapping.tools import offline
+from wiener_mapping.tools.offline import OutputSettings, load_node_settings, map_bag
+from wiener_mapping.params import PARAMETERS
+from wiener_mapping.stream.mapper import OnlineMapper
 from wiener_mapping_sim.make_sample_bags import SAMPLE_BAGS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -284,29 +283,28 @@ def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped:
                                   s['theta_covariance'])
 
 
-@pytest.mark.parametrize('handover', [None, 0, 1000])
-def test_second_process_writes_the_same_products(mapped: dict, tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch,
-                                                 handover: int | None) -> None:
-    # The second process also decodes the input, after the first `handover` messages that the
-    # mapping process reads itself (None: until the second process is up, here the whole bag)
-    out, s, _ = mapped['lawnmower_2hz']
+def test_block_encoded_estimates_equal_the_sink_messages(tmp_path: Path) -> None:
+    # BagSink encodes pose, theta and theta_covariance a block at a time; built one by one by
+    # the node's sink (fast=False) they must decode to the same messages, in the same order
     settings, _ = load_node_settings(CONFIG)
-    monkeypatch.setattr(offline, '_HANDOVER_AFTER', handover)
-    other = map_bag(BAGS / 'lawnmower_2hz', tmp_path / 'p', config=settings.mapper, refine=True,
-                    progress=False, output=OutputSettings.from_node(settings), params_file=CONFIG,
-                    parallel=True)
-    assert set(other) == set(s)
-    for key in set(s) - {'seconds'}:
-        if key == 'refined':
-            other[key].pop('seconds')
-            s = {**s, key: {k: v for k, v in s[key].items() if k != 'seconds'}}
-        assert other[key] == s[key], key
-    a = read_messages(out / 'estimates')
-    b = read_messages(tmp_path / 'p' / 'estimates')
-    assert len(a) == len(b)
+    mapper = OnlineMapper(settings.mapper)
+    updates = []
+    with open_bag(BAGS / 'lawnmower_2hz') as bag:
+        for m in bag.decoded(['/auv/velocity', '/auv/sonar/depth']):
+            if m.topic == '/auv/velocity':
+                updates += mapper.add_velocity(*messages.velocity_sample(m.msg))
+            else:
+                updates += mapper.add_depth(*messages.depth_sample(m.msg))
+    assert len(updates) > 1000
+    for fast in (True, False):
+        with BagWriter(tmp_path / str(fast)) as w:
+            sink = offline.BagSink(w, 'map', 1e6, fast=fast)
+            for start in range(0, len(updates), 300):
+                sink.updates(updates[start:start + 300])
+    a, b = read_messages(tmp_path / 'True'), read_messages(tmp_path / 'False')
+    assert len(a) == len(b) == 3 * len(updates)
     for ma, mb in zip(a, b):
-        assert (ma.topic, ma.timestamp_ns) == (mb.topic, mb.timestamp_ns)
+        assert (ma.topic, ma.timestamp_ns, ma.msgtype) == (mb.topic, mb.timestamp_ns, mb.msgtype)
         assert plain(ma.msg) == plain(mb.msg), ma.topic
 
 
@@ -385,18 +383,6 @@ def test_bad_bag_exits_2_with_one_line_and_leaves_no_output(
     assert len(lines) == 1 and lines[0].startswith('wiener-mapping: error: '), stderr
     assert re.search(BAD_CASES[case], lines[0]), lines[0]
     assert 'Traceback' not in stderr and stdout == ''
-    assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
-
-
-def test_bad_data_read_by_the_second_process_leaves_no_output(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # there the second process decodes the whole input, and meets the corrupted chunk
-    bag = _bad_bag('corrupted', tmp_path)
-    out = tmp_path / 'results' / 'run1'
-    settings, _ = load_node_settings(CONFIG)
-    monkeypatch.setattr(offline, '_HANDOVER_AFTER', 0)
-    with pytest.raises(BagError, match=BAD_CASES['corrupted']):
-        map_bag(bag, out, config=settings.mapper, progress=False, parallel=True)
     assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
 
 

@@ -766,34 +766,40 @@ class BagWriter:
         if stamp_ns > self._end:
             self._end = stamp_ns
 
-    def write_block(self, topic: str, stamps_ns: Sequence[int],
-                    raws: Iterable[bytes | memoryview]) -> None:
-        """Append many messages of one topic: ``raws[i]`` (CDR bytes) at ``stamps_ns[i]`` (ns).
+    def write_block(self, stamps_ns: Sequence[int],
+                    blocks: Mapping[str, Sequence[bytes | memoryview]]) -> None:
+        """Append one message per topic at each of many log times (ns).
 
-        The same as :meth:`write_raw` for each message, with the checks done once per block.
+        For each ``i`` in turn, ``blocks[topic][i]`` (CDR bytes) is written to each topic of
+        ``blocks`` (in its order) at ``stamps_ns[i]``: the same as that many calls of
+        :meth:`write_raw`, with the checks done once per block.
 
         Raises:
-            BagError: the topic was not added, a negative stamp, a length mismatch, or the bag
-                is not open.
+            BagError: a topic was not added, a negative stamp, a block whose length differs
+                from that of ``stamps_ns``, or the bag is not open.
         """
         w = self._w()
-        t = self._topic(topic)
+        topics = [self._topic(topic) for topic in blocks]
         stamps = [int(s) for s in stamps_ns]
-        if not stamps:
+        n = len(stamps)
+        for t, raws in zip(topics, blocks.values()):
+            if len(raws) != n:
+                msg = f'bag {self.path}: {n} log times but {len(raws)} messages for {t.name}'
+                raise BagError(msg)
+        if not n:
             return
         lo, hi = min(stamps), max(stamps)
         if lo < 0:
-            msg = f'bag {self.path}: negative log time {lo} ns on {topic}'
+            msg = f'bag {self.path}: negative log time {lo} ns on {topics[0].name}'
             raise BagError(msg)
-        add, channel, n = w.add_message, t.channel, 0
-        for stamp, raw in zip(stamps, raws):
-            add(channel, stamp, raw, stamp)
-            n += 1
-        if n != len(stamps):
-            msg = f'bag {self.path}: {len(stamps)} log times but {n} messages for {topic}'
-            raise BagError(msg)
-        t.count += n
-        self.message_count += n
+        add = w.add_message
+        channels = [t.channel for t in topics]
+        for stamp, *raws in zip(stamps, *blocks.values()):
+            for channel, raw in zip(channels, raws):
+                add(channel, stamp, raw, stamp)
+        for t in topics:
+            t.count += n
+        self.message_count += n * len(topics)
         self._start = min(self._start, lo)
         self._end = max(self._end, hi)
 

@@ -8,7 +8,7 @@ Subcommands:
   the parallel point filter online over the whole record and the batch dual estimator on its
   first samples; prints θ error, position error and timing.
 * ``map``: map a bag offline with the estimator node's pipeline (no DDS) and write its products
-  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.ros.offline`.
+  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.tools.offline`.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def _survey(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
-    from wiener_mapping.ros.offline import run_map, summary_text
+    from wiener_mapping.tools.offline import run_map, summary_text
 
     try:
         summary, ignored = run_map(args.bag, args.out, params_file=args.params,

@@ -1,0 +1,925 @@
+"""Offline mapping of a bag: the estimator node's pipeline on recorded messages, in one process.
+
+:func:`map_bag` reads a rosbag2 bag (folder or ``.mcap``) in log-time order, reads the velocity
+(``geometry_msgs/TwistStamped``) and sonar (``sensor_msgs/Range``) messages into the typed samples
+of :mod:`wiener_mapping.stream.samples` (the readers of :mod:`wiener_mapping.io.messages`, or for
+whole blocks at once the equivalent :func:`wiener_mapping.io.cdr.decode_stamped`) and feeds them
+to the same :class:`~wiener_mapping.stream.mapper.OnlineMapper` the node runs. Fed the messages
+in the order a replay delivers them, it computes what ``estimator_node`` computes from that
+replay (same updates, same θ̂; ``test/ros/test_offline_vs_node.py``). It imports no rclpy: bags
+are read and written with rosbags and mcap (:mod:`wiener_mapping.io.bags`).
+
+Products, written into ``out_dir``::
+
+    estimates/     rosbag2 MCAP bag with the node's output topics and types:
+                   /estimator_node/pose, /theta, /theta_covariance at every update (log time
+                   and header stamp = the depth stamp), /basis once before the first update,
+                   /path and /map once after the last one, and /refined/{theta,
+                   theta_covariance,path} with refine=True. The messages are those of the
+                   node's sink (:class:`~wiener_mapping.io.messages.MessageSink`) built with
+                   rosbags' classes; the three per-update ones are encoded a block of updates
+                   at a time (:mod:`wiener_mapping.io.cdr`, the same bytes).
+    summary.json   samples, theta, theta_covariance, final_pose (+ covariance), rejected
+                   counts, seconds, the settings used; "refined" with refine=True; ground-truth
+                   errors when the bag carries /auv/ground_truth/theta (and .../pose).
+    map.nc         the seabed estimate on the ~/map grid: depth and its 1-sigma standard error
+                   from Sigma_theta; CF-1.8, NetCDF3 classic (scipy.io.netcdf_file).
+    report.png     map, uncertainty and track (with ground truth: true track, theta error and
+                   position error over time).
+
+``/path`` and ``/map`` are written once, at the end, rather than at the node's wall-clock
+rates: each is cumulative, so the last one holds everything, and re-writing the whole path every
+second of bag time would make the bag grow quadratically with its length.
+
+Output discipline: everything is written into a temporary directory next to ``out_dir`` and
+renamed into place at the end, so an error (bad bag, corrupted data, disk full, Ctrl-C) never
+leaves an ``out_dir`` that looks complete. An existing non-empty ``out_dir`` is refused unless
+``overwrite`` is set, and even then only if it holds a previous ``summary.json`` (so a typo in
+``--out`` cannot replace an unrelated directory).
+
+Parameters: :func:`load_node_settings` reads the node's ``--params-file`` YAML
+(``config/estimator.yaml``) with the node's parameter names, defaults, types and ranges
+(:mod:`wiener_mapping.params`), so one file configures both.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+
+from wiener_mapping import __version__
+from wiener_mapping.errors import ValidationError, WienerMappingError
+from wiener_mapping.io import cdr
+from wiener_mapping.io import messages as msgs
+from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
+                                    message_types, open_bag)
+from wiener_mapping.io.messages import OUTPUTS, MessageSink
+from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
+                                        write_summary)
+from wiener_mapping.metrics import theta_error
+from wiener_mapping.params import (MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, PARAMETERS,
+                                   NodeSettings, ParamSpec)
+from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
+                                          RefineResult, RefineUnavailable)
+from wiener_mapping.stream.samples import DepthSample, VelocitySample
+
+if TYPE_CHECKING:
+    from os import PathLike
+
+__all__ = [
+    'GROUND_TRUTH_TOPICS', 'BagSink', 'OfflineError', 'OutputSettings', 'load_node_settings',
+    'map_bag', 'run_map', 'summary_text',
+]
+
+VELOCITY_TYPE: Final = 'geometry_msgs/msg/TwistStamped'
+DEPTH_TYPE: Final = 'sensor_msgs/msg/Range'
+ARRAY_TYPE: Final = 'std_msgs/msg/Float64MultiArray'
+POSE_TYPE: Final = 'geometry_msgs/msg/PoseStamped'
+
+#: Ground-truth topics of ``sim_node`` that the products use when a bag has them.
+GROUND_TRUTH_TOPICS: Final[dict[str, str]] = {
+    '/auv/ground_truth/theta': ARRAY_TYPE,
+    '/auv/ground_truth/frequencies': ARRAY_TYPE,
+    '/auv/ground_truth/pose': POSE_TYPE,
+}
+_TRUE_THETA_TOPIC: Final = '/auv/ground_truth/theta'
+_TRUE_POSE_TOPIC: Final = '/auv/ground_truth/pose'
+
+#: The node's outputs are named ``/estimator_node/<output>`` (``~`` = ``/estimator_node``).
+NODE: Final = '/' + NODE_NAME
+
+#: The node's offered QoS: reliable keep-last 10 for the streams, latched (reliable +
+#: transient-local, depth 1) for map, basis and the refined outputs.
+_STREAM_QOS = make_qos('reliable', 'volatile', 'keep_last', depth=10)
+_LATCHED_QOS = make_qos('reliable', 'transient_local', 'keep_last', depth=1)
+
+#: Updates per block handed to the sink: the block encoders' numpy calls then cost little per
+#: update, and the arrays of a block (about 0.6 MB with K = 11) stay in cache.
+_BATCH = 512
+
+#: Input messages read and decoded per block.
+_INPUT_BLOCK = 4096
+
+
+class OfflineError(WienerMappingError):
+    """Offline mapping cannot run or finish (the message is one line naming the problem)."""
+
+
+def _oneline(exc: BaseException) -> str:
+    return ' '.join(str(exc).split()) or type(exc).__name__
+
+
+# ------------------------------------------------------------------------------ parameters
+
+_TYPE_NAMES = {bool: 'a boolean (true/false)', int: 'an integer',
+               float: 'a floating-point number (write 2.0, not 2)', str: 'a string',
+               list: 'a list of floating-point numbers (write [1.0, 2.0])'}
+# Doubles that rcl's YAML parser reads but PyYAML (YAML 1.1) leaves as strings: an exponent
+# without a decimal point (1e-4), and inf/nan without the leading dot.
+_FLOAT_TEXT = re.compile(r'^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$|^[-+]?\.?(inf|nan)$',
+                         re.IGNORECASE)
+
+
+def _as_float(value: object) -> float | None:
+    """A YAML double as rcl reads it (PyYAML leaves ``1e-4``, without a dot, as a string)."""
+    if isinstance(value, float):
+        return value
+    if isinstance(value, str) and _FLOAT_TEXT.match(value.strip()):
+        return float(value.strip().lower().replace('.inf', 'inf').replace('.nan', 'nan'))
+    return None
+
+
+def _check_value(name: str, spec: ParamSpec, value: object, source: str) -> object:
+    """Type, range and choice checks of one parameter value, as the node's declaration does."""
+    kind: type = list if spec.default is None else type(spec.default)
+    got = f'got {value!r}'
+    bad = ValidationError(f'{source}: {name}: expected {_TYPE_NAMES[kind]}, {got}')
+    if kind is float:
+        x = _as_float(value)
+        if x is None:
+            raise bad
+        value = x
+    elif kind is list:
+        if not isinstance(value, list):
+            raise bad
+        items = [_as_float(v) for v in value]
+        if any(v is None for v in items):
+            raise bad
+        value = items
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise bad
+    elif not isinstance(value, str):
+        raise bad
+    if (spec.low is not None and spec.high is not None and isinstance(value, (int, float))
+            and not isinstance(value, bool) and not spec.low <= value <= spec.high):
+        unit = f' {spec.unit}' if spec.unit else ''
+        msg = (f'{source}: {name}: {value!r} is outside [{spec.low:g}, {spec.high:g}]{unit} '
+               f'({spec.description})')
+        raise ValidationError(msg)
+    if spec.choices and value not in spec.choices:
+        msg = f'{source}: {name}: expected one of {", ".join(spec.choices)}, got {value!r}'
+        raise ValidationError(msg)
+    return value
+
+
+def _node_pattern(key: str) -> re.Pattern[str]:
+    """The node names a parameter-file block applies to (rcl's ``/**`` and ``*`` wildcards)."""
+    name = key if key.startswith('/') else '/' + key
+    out = ''
+    for part in name.split('/')[1:]:
+        if part == '**':
+            out += r'(/[^/]+)*'
+        else:
+            out += '/' + re.escape(part).replace(r'\*', '[^/]*')
+    return re.compile(f'^{out}$')
+
+
+def _flatten(prefix: str, data: Mapping[str, Any], out: dict[str, Any]) -> None:
+    for key, value in data.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            _flatten(name + '.', value, out)
+        else:
+            out[name] = value
+
+
+def load_node_settings(params_file: str | PathLike[str] | None = None,
+                       node_name: str = NODE_NAME) -> tuple[NodeSettings, list[str]]:
+    """The estimator node's settings: its defaults, overridden by a ``--params-file`` YAML.
+
+    The blocks that apply are those whose key matches ``/<node_name>`` (``estimator_node:``,
+    ``/**:``, ``/**/estimator_node:``, ...), in file order, later ones winning, as rclpy
+    applies them. Values are checked like the node's parameter declarations: strict types
+    (``2`` is not a double), ranges and choices.
+
+    Args:
+        params_file: the YAML file; None gives the node's defaults.
+        node_name: node name whose blocks apply.
+
+    Returns:
+        The validated settings and the names in the file that are not estimator parameters
+        (e.g. ``use_sim_time``), which the node would ignore too.
+
+    Raises:
+        ValidationError: unreadable file, no block for the node, or an invalid value (one
+            line naming the file and the parameter).
+    """
+    values: dict[str, Any] = {name: spec.default for name, spec in PARAMETERS.items()}
+    ignored: list[str] = []
+    if params_file is not None:
+        import yaml
+
+        path = Path(params_file)
+        source = f'params file {path}'
+        try:
+            data = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            msg = f'{source}: not found'
+            raise ValidationError(msg) from None
+        except (OSError, UnicodeDecodeError) as exc:
+            msg = f'{source}: cannot read it ({_oneline(exc)})'
+            raise ValidationError(msg) from None
+        except yaml.YAMLError as exc:
+            msg = f'{source}: not valid YAML ({_oneline(exc)})'
+            raise ValidationError(msg) from None
+        if not isinstance(data, Mapping):
+            msg = f'{source}: expected a mapping of node names to "ros__parameters" blocks'
+            raise ValidationError(msg)
+        fqn = '/' + node_name
+        matched = False
+        for key, block in data.items():
+            if not _node_pattern(str(key)).match(fqn):
+                continue
+            params = block.get('ros__parameters') if isinstance(block, Mapping) else None
+            if not isinstance(params, Mapping):
+                msg = f'{source}: block {key!r} has no "ros__parameters" mapping'
+                raise ValidationError(msg)
+            matched = True
+            flat: dict[str, Any] = {}
+            _flatten('', params, flat)
+            for name, value in flat.items():
+                spec = PARAMETERS.get(name)
+                if spec is None:
+                    if name not in ignored:
+                        ignored.append(name)
+                    continue
+                if spec.default is None and value == []:
+                    values[name] = None       # an empty list: "unset", as the node reads it
+                    continue
+                values[name] = _check_value(name, spec, value, source)
+        if not matched:
+            keys = ', '.join(repr(str(k)) for k in data) or 'none'
+            msg = (f'{source}: no parameters for {node_name} (blocks: {keys}); expected a '
+                   f'"{node_name}:" or "/**:" block')
+            raise ValidationError(msg)
+    try:
+        mapper = MapperConfig(**{k: values[k] for k in MAPPER_PARAMETERS})
+    except ValidationError as exc:
+        if params_file is None:
+            raise
+        msg = f'params file {params_file}: {exc}'
+        raise ValidationError(msg) from None
+    settings = NodeSettings(mapper=mapper, **{k: values[k] for k in NODE_PARAMETERS})
+    return settings, ignored
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """Node-level settings the products use (names and defaults of the node's parameters).
+
+    Attributes:
+        map_frame: frame of every output.
+        map_resolution: grid spacing of ~/map and map.nc, metres.
+        map_margin: border around the surveyed area, metres.
+        map_max_points: cap on grid points (the grid is coarsened to stay below it).
+        unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
+    """
+
+    map_frame: str = NODE_PARAMETERS['map_frame'].default
+    map_resolution: float = NODE_PARAMETERS['map_resolution'].default
+    map_margin: float = NODE_PARAMETERS['map_margin'].default
+    map_max_points: int = NODE_PARAMETERS['map_max_points'].default
+    unobserved_variance: float = NODE_PARAMETERS['unobserved_variance'].default
+
+    @classmethod
+    def from_node(cls, settings: NodeSettings) -> OutputSettings:
+        """The output part of the node's settings."""
+        return cls(settings.map_frame, settings.map_resolution, settings.map_margin,
+                   settings.map_max_points, settings.unobserved_variance)
+
+
+# ------------------------------------------------------------------------------ output dir
+
+
+def _check_out_dir(out: Path, overwrite: bool) -> None:
+    if not out.exists() and not out.is_symlink():
+        return
+    if not out.is_dir():
+        msg = f'output {out} exists and is not a directory'
+        raise OfflineError(msg)
+    if not any(out.iterdir()):
+        return
+    if not overwrite:
+        msg = (f'output directory {out} exists and is not empty; choose another one, or '
+               'overwrite earlier output (--overwrite)')
+        raise OfflineError(msg)
+    if not (out / 'summary.json').is_file():
+        msg = (f'output directory {out} does not look like mapping output (no summary.json); '
+               'refusing to replace it')
+        raise OfflineError(msg)
+
+
+def _make_parents(path: Path) -> list[Path]:
+    """Create the missing parents of ``path``; return the ones created (outermost first)."""
+    missing = [p for p in reversed(path.parents) if not p.exists()]
+    for p in missing:
+        p.mkdir()
+    return missing
+
+
+def _install(tmp: Path, out: Path) -> None:
+    """Move the finished ``tmp`` to ``out``, replacing a previous (checked) output."""
+    old: Path | None = None
+    if out.is_dir():
+        if any(out.iterdir()):
+            old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-', dir=out.parent))
+            os.replace(out, old / out.name)
+        else:
+            out.rmdir()
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ estimates/
+
+
+class BagSink(MessageSink):
+    """The node's outputs written into a bag: the node's sink, with a bag writer as ``emit``.
+
+    Every message is the one :class:`~wiener_mapping.io.messages.MessageSink` builds (with
+    rosbags' classes), on the topic the node publishes it on, with the node's offered QoS, at
+    log time = the product's stamp. :meth:`updates` encodes the three per-update messages of a
+    whole block at once (:mod:`wiener_mapping.io.cdr`: the same bytes as building and
+    serializing them one by one, which ``fast=False`` does) and keeps the per-update history
+    that the report and the ground-truth errors need.
+
+    Args:
+        writer: an open bag writer.
+        frame_id: frame of every output.
+        unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
+        fast: encode the per-update messages in blocks.
+    """
+
+    def __init__(self, writer: BagWriter, frame_id: str, unobserved_variance: float, *,
+                 fast: bool = True) -> None:
+        super().__init__(message_types(), frame_id, unobserved_variance, self._write)
+        self.writer = writer
+        self.counts: dict[str, int] = {}
+        self._fast = fast
+        self._pose = cdr.PoseBlockEncoder(frame_id, unobserved_variance)
+        self._arrays: dict[tuple[int, ...], tuple[cdr.ArrayBlockEncoder, ...]] = {}
+        self._parts: list[tuple[np.ndarray, ...]] = []
+
+    def topic(self, name: str) -> str:
+        """The bag topic of output ``name`` (added to the bag on first use)."""
+        topic = f'{NODE}/{name}'
+        if topic not in self.counts:
+            out = OUTPUTS[name]
+            self.writer.add_topic(topic, out.msgtype,
+                                  qos=_LATCHED_QOS if out.latched else _STREAM_QOS)
+            self.counts[topic] = 0
+        return topic
+
+    def _write(self, name: str, stamp_ns: int, msg: Any) -> None:
+        topic = self.topic(name)
+        self.writer.write(topic, stamp_ns, msg)
+        self.counts[topic] += 1
+
+    def updates(self, updates: Sequence[EstimateUpdate]) -> None:
+        if not updates:
+            return
+        stamps = np.fromiter((u.stamp_ns for u in updates), dtype=np.int64, count=len(updates))
+        theta = np.stack([u.theta for u in updates])
+        theta_cov = np.stack([u.theta_cov for u in updates])
+        position = np.stack([u.position for u in updates])
+        position_cov = np.stack([u.position_cov for u in updates])
+        self._parts.append((stamps, theta, position, np.trace(theta_cov, axis1=1, axis2=2),
+                            position_cov[:, 0, 0] + position_cov[:, 1, 1]))
+        if not self._fast:
+            super().updates(updates)
+            return
+        k = theta.shape[1]
+        arrays = self._arrays.get(theta.shape[1:])
+        if arrays is None:
+            arrays = (cdr.ArrayBlockEncoder((k,), msgs.THETA_LABELS),
+                      cdr.ArrayBlockEncoder((k, k), msgs.THETA_COV_LABELS))
+            self._arrays[theta.shape[1:]] = arrays
+        try:
+            blocks = {self.topic('pose'): cdr.rows(self._pose.encode(stamps, position,
+                                                                      position_cov)),
+                      self.topic('theta'): cdr.rows(arrays[0].encode(theta)),
+                      self.topic('theta_covariance'): cdr.rows(arrays[1].encode(theta_cov))}
+        except ValueError as exc:
+            msg = f'cannot write the estimates: {exc}'
+            raise OfflineError(msg) from None
+        self.writer.write_block(stamps.tolist(), blocks)
+        for topic in blocks:
+            self.counts[topic] += len(updates)
+
+    def track(self) -> Track:
+        """The per-update history of everything :meth:`updates` received."""
+        if not self._parts:
+            empty = np.zeros(0)
+            return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
+                         empty, empty)
+        return Track(*(np.concatenate(c) for c in zip(*self._parts)))
+
+
+# ------------------------------------------------------------------------------ input
+
+
+#: Kinds of input record (the first item of each, see :class:`_Inputs`).
+_VELOCITY, _DEPTH, _TRUE_THETA, _TRUE_FREQUENCIES = range(4)
+
+
+class _Inputs:
+    """The bag's input messages as ``(kind, value)`` records, in log-time order.
+
+    Velocity and depth messages become :class:`VelocitySample` and :class:`DepthSample`; a block
+    of them is decoded at once by :func:`wiener_mapping.io.cdr.decode_stamped`, and any message
+    it leaves undecoded goes through rosbags and the readers of :mod:`wiener_mapping.io.messages`
+    (which also report undecodable bytes). The values are those rosbags and rclpy give (the
+    float32 Range fields included), so the mapper sees what the node sees. The ground-truth
+    track (``/auv/ground_truth/pose``) is collected on the way.
+    """
+
+    def __init__(self, velocity_topic: str, depth_topic: str, pose_topic: str | None) -> None:
+        self._velocity = velocity_topic
+        self._depth = depth_topic
+        self._pose = pose_topic
+        self.truth_stamps: list[np.ndarray] = []
+        self.truth_xy: list[np.ndarray] = []
+
+    def records(self, messages: Iterable[RawMessage],
+                progress: _Progress) -> Iterator[tuple[int, Any]]:
+        """The records of ``messages`` (input topics and ground truth, log-time order)."""
+        block: list[RawMessage] = []
+        for m in messages:
+            block.append(m)
+            if len(block) == _INPUT_BLOCK:
+                yield from self._decode(block)
+                progress.advance(len(block))
+                block = []
+        yield from self._decode(block)
+        progress.advance(len(block))
+
+    def _decode(self, block: list[RawMessage]) -> list[tuple[int, Any]]:
+        velocity = [m for m in block if m.topic == self._velocity]
+        depth = [m for m in block if m.topic == self._depth]
+        pose = [m for m in block if m.topic == self._pose]
+        v_iter = iter(_velocity_samples(velocity))
+        d_iter = iter(_depth_samples(depth))
+        if pose:
+            self._truth(pose)
+        out: list[tuple[int, Any]] = []
+        for m in block:
+            topic = m.topic
+            if topic == self._velocity:
+                out.append((_VELOCITY, next(v_iter)))
+            elif topic == self._depth:
+                out.append((_DEPTH, next(d_iter)))
+            elif topic != self._pose:
+                data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
+                if topic == _TRUE_THETA_TOPIC:
+                    out.append((_TRUE_THETA, data.ravel()))
+                else:
+                    out.append((_TRUE_FREQUENCIES, data.reshape(-1, 2)))
+        return out
+
+    def _truth(self, pose: list[RawMessage]) -> None:
+        got = cdr.decode_stamped([m.raw for m in pose], cdr.POSE_STAMPED)
+        stamps, xy = got.stamps_ns, got.fields['position'][:, :2].copy()
+        for i in got.undecoded:
+            stamps[i], xy[i, 0], xy[i, 1] = msgs.pose_stamped_xy(
+                deserialize(pose[i].raw, pose[i].msgtype))
+        self.truth_stamps.append(stamps)
+        self.truth_xy.append(xy)
+
+    def truth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ground-truth track ``(stamps (m,) ns, xy (m, 2) m)`` sorted by stamp, if any."""
+        if not self.truth_stamps:
+            return None
+        stamps = np.concatenate(self.truth_stamps)
+        xy = np.concatenate(self.truth_xy)
+        order = np.argsort(stamps, kind='stable')
+        return stamps[order], xy[order]
+
+
+def _velocity_samples(block: list[RawMessage]) -> list[VelocitySample]:
+    got = cdr.decode_stamped([m.raw for m in block], cdr.TWIST_STAMPED)
+    lin = got.fields['linear']
+    out = list(map(VelocitySample, got.stamps_ns.tolist(), lin[:, 0].tolist(),
+                   lin[:, 1].tolist(), got.frame_ids))
+    for i in got.undecoded:
+        out[i] = msgs.velocity_sample(deserialize(block[i].raw, block[i].msgtype))
+    return out
+
+
+def _depth_samples(block: list[RawMessage]) -> list[DepthSample]:
+    got = cdr.decode_stamped([m.raw for m in block], cdr.RANGE)
+    f = got.fields
+    # float32 -> Python float is exact: the values rosbags and rclpy give
+    out = list(map(DepthSample, got.stamps_ns.tolist(), f['range'].tolist(),
+                   f['variance'].tolist(), f['min_range'].tolist(), f['max_range'].tolist(),
+                   got.frame_ids))
+    for i in got.undecoded:
+        out[i] = msgs.depth_sample(deserialize(block[i].raw, block[i].msgtype))
+    return out
+
+
+# ------------------------------------------------------------------------------ mapping
+
+
+class _Progress:
+    """A tqdm bar on stderr, only on a terminal (and only if tqdm is installed)."""
+
+    def __init__(self, total: int, enabled: bool, label: str) -> None:
+        self._bar: Any = None
+        if not enabled or not sys.stderr.isatty():
+            return
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            return
+        self._bar = tqdm(total=total, desc=label, unit='msg', unit_scale=True, file=sys.stderr,
+                         mininterval=0.5, leave=False)
+
+    def advance(self, n: int) -> None:
+        if self._bar is not None:
+            self._bar.update(n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def _listify(value: object) -> object:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return [_listify(v) for v in value]
+    return value
+
+
+def _listify(value: object) -> object:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return [_listify(v) for v in value]
+    return value
+
+
+@dataclass
+class _Fed:
+    """What reading the bag produced besides the updates."""
+
+    updates: int = 0
+    true_theta: np.ndarray | None = None
+    true_frequencies: np.ndarray | None = None
+    events: list[str] = field(default_factory=list)
+
+
+def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSink) -> _Fed:
+    """Feed the input records (log-time order) to the mapper; hand every update to ``sink``."""
+    fed = _Fed()
+    batch: list[EstimateUpdate] = []
+    add_velocity, add_depth = mapper.add_velocity, mapper.add_depth
+    for i, (kind, value) in enumerate(records):
+        if kind == _VELOCITY:
+            updates = add_velocity(*value)
+        elif kind == _DEPTH:
+            updates = add_depth(*value)
+        else:
+            if kind == _TRUE_THETA:
+                fed.true_theta = value
+            else:
+                fed.true_frequencies = value
+            continue
+        if updates:
+            if fed.updates == 0:   # the node latches ~/basis at startup: before every update
+                sink.basis(updates[0].stamp_ns, mapper.basis.frequencies)
+            fed.updates += len(updates)
+            batch.extend(updates)
+            if len(batch) >= _BATCH:
+                sink.updates(batch)
+                batch = []
+        if not i % _INPUT_BLOCK:
+            fed.events.extend(e.message for e in mapper.pop_events())
+    sink.updates(batch)
+    fed.events.extend(e.message for e in mapper.pop_events())
+    return fed
+
+
+def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
+            config: MapperConfig, velocity_topic: str = '/auv/velocity',
+            depth_topic: str = '/auv/sonar/depth', refine: bool = False,
+            progress: bool = True, overwrite: bool = False,
+            output: OutputSettings | None = None,
+            params_file: str | PathLike[str] | None = None) -> dict[str, Any]:
+    """Map a bag offline with the estimator node's pipeline; write the products into ``out_dir``.
+
+    Args:
+        bag_path: rosbag2 folder (``metadata.yaml`` + ``.mcap``) or a ``.mcap`` file.
+        out_dir: output directory (created; see the module docstring for its contents).
+        config: the estimator configuration (the node's estimator parameters).
+        velocity_topic: ``geometry_msgs/msg/TwistStamped`` input topic.
+        depth_topic: ``sensor_msgs/msg/Range`` input topic.
+        refine: also run the batch dual estimator on the last ``refine_max_samples`` pairs
+            (what ``~/refine`` does at the end of the bag) and write its products.
+        progress: show a progress bar on stderr (only when it is a terminal).
+        overwrite: replace an existing non-empty ``out_dir`` that holds earlier output.
+        output: frame, grid and pose-covariance settings (default: the node's defaults).
+        params_file: recorded in the summary as the origin of the settings.
+
+    Returns:
+        The summary (also written to ``summary.json``).
+
+    Raises:
+        BagError: missing, unreadable, truncated or corrupted bag, empty bag, missing topic or
+            wrong message type.
+        OfflineError: existing output, no velocity/depth pair, or the products cannot be
+            written.
+        ValidationError: ``config`` is not a :class:`MapperConfig` or the topics are invalid.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(config, MapperConfig):
+        msg = f'config: expected a MapperConfig, got {type(config).__name__}'
+        raise ValidationError(msg)
+    for name, topic in (('velocity_topic', velocity_topic), ('depth_topic', depth_topic)):
+        if not isinstance(topic, str) or not topic.strip('/'):
+            msg = f'{name}: expected a topic name, got {topic!r}'
+            raise ValidationError(msg)
+    if velocity_topic == depth_topic:
+        msg = f'velocity_topic and depth_topic are the same topic {velocity_topic!r}'
+        raise ValidationError(msg)
+    out_settings = output or OutputSettings()
+    bag_path = Path(bag_path)
+    out = Path(out_dir).absolute()
+    _check_out_dir(out, overwrite)
+    bag = open_bag(bag_path, require={velocity_topic: VELOCITY_TYPE, depth_topic: DEPTH_TYPE})
+    created: list[Path] = []
+    tmp: Path | None = None
+    try:
+        # ground truth is optional: used when present with the type sim_node publishes
+        truth = [t for t, ty in GROUND_TRUTH_TOPICS.items()
+                 if t in bag.topics and bag.topics[t].msgtype == ty
+                 and t not in (velocity_topic, depth_topic)]
+        topics = [velocity_topic, depth_topic, *truth]
+        try:
+            created = _make_parents(out)
+            tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.partial-', dir=out.parent))
+        except OSError as exc:
+            msg = f'cannot create the output directory {out}: {_oneline(exc)}'
+            raise OfflineError(msg) from None
+        progress_bar = _Progress(sum(bag.topics[t].count for t in topics), progress,
+                                 bag_path.name)
+        try:
+            summary = _map_into(bag, bag_path, tmp, topics, velocity_topic, depth_topic,
+                                config, out_settings, refine, progress_bar, params_file)
+        finally:
+            progress_bar.close()
+        try:
+            _check_out_dir(out, overwrite)   # again: something may have appeared meanwhile
+            summary['seconds'] = time.perf_counter() - t_start
+            summary = write_summary(tmp / 'summary.json', summary)
+            mode = 0o777 & ~_umask()
+            os.chmod(tmp, mode)   # mkdtemp makes it private; the result is an ordinary dir
+            _install(tmp, out)
+        except OSError as exc:
+            msg = f'cannot write the results into {out}: {_oneline(exc)}'
+            raise OfflineError(msg) from None
+        tmp = None
+        return summary
+    finally:
+        bag.close()
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+            for p in reversed(created):
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_topic: str,
+              depth_topic: str, config: MapperConfig, out_settings: OutputSettings,
+              refine: bool, progress: _Progress,
+              params_file: str | PathLike[str] | None) -> dict[str, Any]:
+    mapper = OnlineMapper(config)
+    try:
+        writer = BagWriter(tmp / 'estimates').open()
+    except BagError as exc:
+        msg = f'cannot write the estimates bag in {tmp}: {exc}'
+        raise OfflineError(msg) from None
+    frame = out_settings.map_frame
+    sink = BagSink(writer, frame, out_settings.unobserved_variance)
+    inputs = _Inputs(velocity_topic, depth_topic,
+                     _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None)
+    try:
+        fed = _feed(inputs.records(bag.messages(topics), progress), mapper, sink)
+        if fed.updates == 0:
+            st = mapper.stats()
+            rej = {f'{s}.{r}': n for s, rs in st.rejected.items() for r, n in rs.items() if n}
+            drops = {f'{s}.{r}': n for s, rs in st.sync_drops.items() for r, n in rs.items()
+                     if n}
+            msg = (f'bag {bag_path}: no velocity/depth pair could be formed from '
+                   f'{st.received["velocity"]} {velocity_topic} and {st.received["depth"]} '
+                   f'{depth_topic} messages (rejected: {rej or "none"}; unpaired: '
+                   f'{drops or "none"})')
+            raise OfflineError(msg)
+        path_stamps, path_positions = mapper.path()
+        last = int(path_stamps[-1])
+        grid = mapper.seabed_grid(out_settings.map_resolution, out_settings.map_margin,
+                                  out_settings.map_max_points)
+        assert grid is not None   # there was an update, so the path is not empty
+        refined: RefineResult | None = None
+        refine_note = ''
+        if refine:
+            try:
+                refined = mapper.refine()
+            except RefineUnavailable as exc:
+                refine_note = str(exc)
+            except WienerMappingError as exc:
+                refine_note = f'refinement failed: {_oneline(exc)}'
+        # what the node publishes last: its cumulative path and map, and a refinement's result
+        sink.path(path_stamps, path_positions)
+        sink.map(last, grid)
+        if refined is not None:
+            sink.refined(last, refined)
+        writer.close()
+        state = mapper.state
+        basis = config.basis
+        comparable = fed.true_theta is not None and fed.true_theta.shape == (basis.size,) and (
+            fed.true_frequencies is None
+            or (fed.true_frequencies.shape == basis.frequencies.shape
+                and bool(np.allclose(fed.true_frequencies, basis.frequencies))))
+        err = (float(theta_error(fed.true_theta, state.theta)) if comparable
+               and fed.true_theta is not None else None)
+        title = (f'{bag_path.name}: {fed.updates} updates'
+                 + (f', theta error {err:.3g} m^2' if err is not None else ''))
+        history = (f'{datetime.now(timezone.utc).isoformat(timespec="seconds")}: '
+                   f'wiener_mapping {__version__} offline map of {bag_path}')
+        try:
+            write_netcdf(tmp / 'map.nc', grid, frame=frame,
+                         title=f'Seabed map from {bag_path.name}', history=history,
+                         theta=state.theta, frequencies=basis.frequencies)
+        except OSError as exc:
+            msg = f'cannot write {tmp / "map.nc"}: {_oneline(exc)}'
+            raise OfflineError(msg) from None
+        track = sink.track()
+        gt: dict[str, Any] = {}
+        theta_err = refined_err = position_err = true_xy = None
+        if comparable and fed.true_theta is not None:
+            theta_err = theta_error(fed.true_theta, track.theta)
+            if refined is not None:
+                refined_err = float(theta_error(fed.true_theta, refined.dual.theta))
+        true_track = inputs.truth()
+        if true_track is not None:
+            true_xy = true_track[1]
+            position_err = position_errors(track, *true_track, basis.frequencies)
+            gt['final_position_error_m'] = float(position_err[-1, 0])
+            gt['final_position_error_wrapped_m'] = float(position_err[-1, 1])
+            gt['position_rmse_m'] = float(np.sqrt(np.mean(position_err[:, 0] ** 2)))
+            gt['position_rmse_wrapped_m'] = float(np.sqrt(np.mean(position_err[:, 1] ** 2)))
+        try:
+            write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
+                         theta_err=theta_err, position_err=position_err,
+                         refined_err=refined_err)
+            report = 'report.png'
+        except ImportError:
+            report = 'skipped: matplotlib is not installed'
+    except OSError as exc:
+        msg = f'cannot write the products in {tmp}: {_oneline(exc)}'
+        raise OfflineError(msg) from None
+    finally:
+        try:
+            writer.close()
+        except BagError:
+            pass
+    result = {'estimates': dict(sink.counts), 'ground_truth': gt}
+    summary = _summary(bag, bag_path, mapper, fed, result, refined, refine, refine_note,
+                       velocity_topic, depth_topic, config, out_settings, params_file)
+    if fed.true_theta is not None:
+        gt = summary['ground_truth']
+        gt['theta'] = fed.true_theta.tolist()
+        gt['theta_error'] = err
+        if not comparable:
+            gt['note'] = ("the bag's ground-truth seabed uses other frequencies than the "
+                          'configured basis, so theta errors are not comparable')
+        elif refined is not None and fed.true_theta is not None:
+            gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.dual.theta))
+        summary['theta_error'] = err
+    summary['products'] = {'estimates': 'estimates/', 'summary': 'summary.json',
+                           'map': 'map.nc', 'report': report}
+    return summary
+
+
+def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: dict[str, Any],
+             refined: RefineResult | None, refine: bool, refine_note: str,
+             velocity_topic: str, depth_topic: str, config: MapperConfig,
+             out_settings: OutputSettings,
+             params_file: str | PathLike[str] | None) -> dict[str, Any]:
+    st = mapper.stats()
+    state = mapper.state
+    summary: dict[str, Any] = {
+        'bag': str(bag_path),
+        'samples': st.updates,
+        'theta': state.theta.tolist(),
+        'theta_covariance': state.theta_cov.tolist(),
+        'final_pose': state.position.tolist(),
+        'final_pose_covariance': state.position_cov.tolist(),
+        'final_stamp_ns': st.last_stamp_ns['depth'],
+        'rejected': {f'{s}.{r}': n for s, rs in st.rejected.items() for r, n in rs.items()},
+        'sync_drops': {f'{s}.{r}': n for s, rs in st.sync_drops.items() for r, n in rs.items()},
+        'received': dict(st.received),
+        'accepted': st.accepted,
+        'outliers': st.outliers,
+        'numerical': st.numerical,
+        'velocity_gaps': st.velocity_gaps,
+        'resets': st.resets,
+        'normalized_innovation_rms': st.innovation_rms,
+        'events': fed.events[:100],
+        'seconds': 0.0,
+        'bag_info': {'messages': bag.message_count, 'duration_s': bag.duration_ns / 1e9,
+                     'start_ns': bag.start_ns, 'end_ns': bag.end_ns,
+                     'topics': {t: i.count for t, i in bag.topics.items()}},
+        'estimates': result['estimates'],
+        'settings': {
+            'params_file': None if params_file is None else str(params_file),
+            'velocity_topic': velocity_topic, 'depth_topic': depth_topic, 'refine': refine,
+            **{k: _listify(v) for k, v in vars(out_settings).items()},
+            **{name: _listify(getattr(config, name)) for name in MAPPER_PARAMETERS}},
+    }
+    if refine:
+        if refined is None:
+            summary['refined'] = {'error': refine_note}
+        else:
+            dual = refined.dual
+            summary['refined'] = {
+                'theta': dual.theta.tolist(), 'theta_covariance': dual.theta_cov.tolist(),
+                'samples': refined.samples, 'iterations': dual.iterations,
+                'converged': dual.converged, 'seconds': refined.seconds,
+                'final_pose': dual.states[-1].tolist(),
+                'final_pose_covariance': dual.state_marginals()[-1].tolist()}
+    if fed.true_theta is not None or result['ground_truth']:
+        summary['ground_truth'] = dict(result['ground_truth'])
+    return summary
+
+
+# ------------------------------------------------------------------------------ command line
+
+
+def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
+            params_file: str | PathLike[str] | None = None, velocity_topic: str | None = None,
+            depth_topic: str | None = None, refine: bool = False, overwrite: bool = False,
+            progress: bool = True) -> tuple[dict[str, Any], list[str]]:
+    """``wiener-mapping map``: load the node's settings, then :func:`map_bag`.
+
+    Topics given here override those of the parameters file.
+
+    Returns:
+        The summary and the parameter names in the file that were ignored.
+    """
+    settings, ignored = load_node_settings(params_file)
+    summary = map_bag(bag, out, config=settings.mapper,
+                      velocity_topic=velocity_topic or settings.velocity_topic,
+                      depth_topic=depth_topic or settings.depth_topic, refine=refine,
+                      progress=progress, overwrite=overwrite,
+                      output=OutputSettings.from_node(settings), params_file=params_file)
+    return summary, ignored
+
+
+def summary_text(summary: Mapping[str, Any], out: str | PathLike[str]) -> str:
+    """A few lines for the terminal: updates, rejections, θ errors, products, time."""
+    rejected = sum(summary['rejected'].values())
+    lines = [f'{summary["bag"]}: {summary["samples"]} updates ({summary["accepted"]} accepted, '
+             f'{summary["outliers"]} outliers, {rejected} messages rejected) in '
+             f'{summary["seconds"]:.1f} s']
+    gt = summary.get('ground_truth')
+    if gt is not None and gt.get('theta_error') is not None:
+        text = f'theta error |theta - theta_hat|^2 = {gt["theta_error"]:.3g} m^2'
+        if gt.get('theta_error_refined') is not None:
+            text += f' (refined: {gt["theta_error_refined"]:.3g} m^2)'
+        if gt.get('final_position_error_wrapped_m') is not None:
+            text += (f', final position error {gt["final_position_error_m"]:.2f} m '
+                     f'({gt["final_position_error_wrapped_m"]:.2f} m modulo the lattice)')
+        lines.append(text)
+    refined = summary.get('refined')
+    if refined is not None and 'error' in refined:
+        lines.append(f'refine: {refined["error"]}')
+    lines.append(f'wrote {out}: ' + ', '.join(summary['products'].values()))
+    return '\n'.join(lines)
+
+
