@@ -29,24 +29,18 @@ Run::
 from __future__ import annotations
 
 import math
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rclpy
-import rclpy.logging
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -54,6 +48,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.ros.params import ParamSpec
 from wiener_mapping.ros.params import declare as declare_parameter
+from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node
 from wiener_mapping_sim.trajectories import (
     SEABED_KINDS,
     TRAJECTORY_KINDS,
@@ -67,9 +62,6 @@ from wiener_mapping_sim.trajectories import (
 )
 
 NODE_NAME = 'sim_node'
-
-#: Exit status for an invalid configuration (like argparse's usage errors).
-EXIT_CONFIG_ERROR = 2
 
 _NS = 1_000_000_000
 # Ticks processed per loop iteration at most, so a lagging simulator still services the executor.
@@ -446,32 +438,15 @@ def main(args: list[str] | None = None) -> int:
     """Run the simulator until SIGINT/SIGTERM or ``duration_sec``; returns the exit status.
 
     Returns:
-        0 on a normal stop, :data:`EXIT_CONFIG_ERROR` for an invalid configuration.
+        0 on a normal stop, :data:`EXIT_CONFIG_ERROR` for an invalid configuration (one FATAL
+        line on stderr; :mod:`wiener_mapping.ros.runner`).
     """
-    stop = threading.Event()
-    # Own handlers that only set a flag: rclpy's default handlers can raise inside shutdown
-    # under load (docs/ros.md §2-3); the loop below notices the flag within 0.1 s.
-    signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
-    signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
-    logger = rclpy.logging.get_logger(NODE_NAME)
-    try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: report, no traceback
-        print(f'{NODE_NAME}: cannot initialise ROS: {exc}', file=sys.stderr)
-        return EXIT_CONFIG_ERROR
-    node: SimNode | None = None
-    executor: SingleThreadedExecutor | None = None
-    try:
-        try:
-            node = SimNode()
-        except ValidationError as exc:
-            logger.fatal(f'invalid configuration: {exc}')
-            return EXIT_CONFIG_ERROR
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
+    def body(run: NodeRunner) -> None:
+        node = run.own(SimNode())
+        executor = run.executor(node)
         if node.config.wait_for_subscribers > 0 or node.config.wait_for_ground_truth_subscribers > 0:
             deadline = time.monotonic() + node.config.wait_for_subscribers_timeout_sec
-            while not node.subscribers_ready() and not stop.is_set():
+            while not node.subscribers_ready() and run.ok():
                 if time.monotonic() > deadline:
                     node.get_logger().warn(
                         'starting without the requested subscribers on velocity, sonar and '
@@ -479,7 +454,7 @@ def main(args: list[str] | None = None) -> int:
                     break
                 executor.spin_once(timeout_sec=0.05)
         node.start()
-        while rclpy.ok() and not stop.is_set():
+        while run.ok():
             if not node.publish_due():
                 break
             wait = min(max(node.next_deadline() - time.monotonic(), 0.0), 0.1)
@@ -487,13 +462,8 @@ def main(args: list[str] | None = None) -> int:
         if node.finished:
             node.flush()
             node.get_logger().info(f'duration of {node.config.duration_sec:g} s reached')
-        return 0
-    finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+    return run_node(NODE_NAME, body, args)
 
 
 if __name__ == '__main__':

@@ -25,19 +25,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosbags.interfaces import (
     Qos,
@@ -49,6 +44,7 @@ from rosbags.interfaces import (
 )
 
 from wiener_mapping.io.bags import BagError, BagWriter
+from wiener_mapping.ros.runner import NodeRunner, run_node
 
 #: Graph polling period (s) for new topics and publishers.
 DISCOVERY_PERIOD_S = 0.5
@@ -326,54 +322,54 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BagError as exc:
         return _error(str(exc))
 
-    stop = threading.Event()
-    # Own handlers instead of rclpy's: rclpy's occasionally leave a traceback under load.
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    node: BagRecorder | None = None
-    executor: SingleThreadedExecutor | None = None
+    def body(run: NodeRunner) -> int:
+        node = run.own(BagRecorder(writer, None if args.all else args.topics))
+        executor = run.executor(node)
+        status = 0
+        try:
+            what = 'all topics' if args.all else ' '.join(args.topics)
+            node.get_logger().info(f'recording {what} to {args.output}')
+            deadline = (time.monotonic() + args.max_duration) if args.max_duration else None
+            while run.ok():
+                before = node.total
+                executor.spin_once(timeout_sec=0.1)
+                if node.total != before and not node.backlog:
+                    run.stop.wait(BATCH_PERIOD_S)
+                if deadline is not None and time.monotonic() >= deadline:
+                    node.get_logger().info(f'--max-duration {args.max_duration:g} s reached')
+                    break
+        except (BagError, OSError) as exc:
+            status = _error(str(exc))
+        finally:
+            # whatever reached the reader caches was acknowledged to reliable publishers: it
+            # goes into the bag before the bag is finalized
+            if status == 0:
+                try:
+                    node.drain()
+                except (BagError, OSError) as exc:
+                    status = _error(str(exc))
+            status = _finalize(writer, node, args.output) or status
+        return status
+
+    try:
+        return run_node('bag_record', body, argv)
+    finally:
+        _finalize(writer, None, args.output)   # rclpy could not start: still a valid bag
+
+
+def _finalize(writer: BagWriter, node: BagRecorder | None, output: Path) -> int:
+    """Close the bag (idempotent) and report what it holds; 1 if it could not be finalized."""
     status = 0
     try:
-        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-        node = BagRecorder(writer, None if args.all else args.topics)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        what = 'all topics' if args.all else ' '.join(args.topics)
-        node.get_logger().info(f'recording {what} to {args.output}')
-        deadline = (time.monotonic() + args.max_duration) if args.max_duration else None
-        while rclpy.ok() and not stop.is_set():
-            before = node.total
-            executor.spin_once(timeout_sec=0.1)
-            if node.total != before and not node.backlog:
-                stop.wait(BATCH_PERIOD_S)
-            if deadline is not None and time.monotonic() >= deadline:
-                node.get_logger().info(f'--max-duration {args.max_duration:g} s reached')
-                break
-    except (BagError, OSError) as exc:
+        writer.close()
+    except BagError as exc:
         status = _error(str(exc))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None and status == 0:
-            try:
-                node.drain()
-            except (BagError, OSError) as exc:
-                status = _error(str(exc))
-        try:
-            writer.close()
-        except BagError as exc:
-            status = _error(str(exc))
-        if node is not None:
-            total = sum(node.counts.values())
-            node.get_logger().info(
-                f'bag {args.output} finalized: {total} messages on {len(node.counts)} topic(s)')
-            if node.missing:
-                node.get_logger().warning('no publisher was seen for: ' + ' '.join(node.missing))
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    if node is not None:
+        total = sum(node.counts.values())
+        node.get_logger().info(
+            f'bag {output} finalized: {total} messages on {len(node.counts)} topic(s)')
+        if node.missing:
+            node.get_logger().warning('no publisher was seen for: ' + ' '.join(node.missing))
     return status
 
 

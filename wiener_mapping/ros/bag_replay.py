@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import statistics
 import sys
 import threading
@@ -38,17 +37,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 
 from wiener_mapping.io.bags import NS_PER_S, Bag, BagError, open_bag
 from wiener_mapping.ros.bag_record import message_class
+from wiener_mapping.ros.runner import NodeRunner, run_node
 
 #: Publisher depth when the bag has no usable recorded depth.
 DEFAULT_DEPTH = 100
@@ -314,45 +311,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _error(f'--start-offset {args.start_offset:g} s is beyond the end of bag '
                       f'{args.bag} (duration {bag.duration_ns / NS_PER_S:.3f} s)')
 
-    stop = threading.Event()
-    # Own handlers instead of rclpy's: rclpy's occasionally leave a traceback under load.
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    node: Node | None = None
-    status = 0
-    try:
-        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-        node = rclpy.create_node('bag_replay')
+    def body(run: NodeRunner) -> int:
+        node = run.own(Node('bag_replay'))
         log = node.get_logger()
-        player = BagPlayer(node, bag, topics, args.rate, offset_ns, args.clock, stop)
-        player.wait_for_subscribers(args.wait_for_subscribers)
-        if args.delay > 0 and not stop.is_set():
-            log.info(f'--delay: starting in {args.delay:g} s')
-            stop.wait(args.delay)
-        t0 = time.monotonic()
-        passes = 0
-        while not stop.is_set():
-            done = player.play_once()
-            passes += done
-            if not (done and args.loop):
-                break
-            log.info(f'loop {passes} done: restarting (bag time jumps back)')
-        elapsed = time.monotonic() - t0
-        if not stop.is_set() and not player.wait_for_acks():
-            log.warning('some subscribers did not acknowledge the last messages in time')
-        what = 'stopped' if stop.is_set() else 'done'
-        log.info(f'{what}: {player.published} messages in {elapsed:.2f} s '
-                 f'(rate {args.rate:g}); {player.timing_summary()}')
-    except BagError as exc:
-        status = _error(str(exc))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        try:
+            player = BagPlayer(node, bag, topics, args.rate, offset_ns, args.clock, run.stop)
+            player.wait_for_subscribers(args.wait_for_subscribers)
+            if args.delay > 0 and not run.stop.is_set():
+                log.info(f'--delay: starting in {args.delay:g} s')
+                run.stop.wait(args.delay)
+            t0 = time.monotonic()
+            passes = 0
+            while not run.stop.is_set():
+                done = player.play_once()
+                passes += done
+                if not (done and args.loop):
+                    break
+                log.info(f'loop {passes} done: restarting (bag time jumps back)')
+            elapsed = time.monotonic() - t0
+            if not run.stop.is_set() and not player.wait_for_acks():
+                log.warning('some subscribers did not acknowledge the last messages in time')
+            what = 'stopped' if run.stop.is_set() else 'done'
+            log.info(f'{what}: {player.published} messages in {elapsed:.2f} s '
+                     f'(rate {args.rate:g}); {player.timing_summary()}')
+        except BagError as exc:
+            return _error(str(exc))
+        return 0
+
+    try:
+        return run_node('bag_replay', body, argv)
     finally:
         bag.close()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
 
 
 if __name__ == '__main__':
