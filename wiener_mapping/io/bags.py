@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from functools import lru_cache
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
@@ -51,6 +51,7 @@ from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import (
     Connection,
     ConnectionExtRosbag2,
+    Nodetype,
     Qos,
     QosDurability,
     QosHistory,
@@ -171,10 +172,63 @@ def typestore() -> Typestore:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+#: numpy types of rosbags' primitive arrays and sequences (``bool`` and ``string`` are lists).
+_NUMPY = {'byte': np.uint8, 'char': np.uint8, 'int8': np.int8, 'uint8': np.uint8,
+          'int16': np.int16, 'uint16': np.uint16, 'int32': np.int32, 'uint32': np.uint32,
+          'int64': np.int64, 'uint64': np.uint64, 'float32': np.float32, 'float64': np.float64}
+
+
+def _base_default(name: str) -> Any:
+    if name == 'string':
+        return ''
+    if name == 'bool':
+        return False
+    return 0.0 if name.startswith('float') else 0
+
+
+@lru_cache(maxsize=None)
+def _default_factory(msgtype: str) -> Callable[[], Any]:
+    """A function that makes a default rosbags message of ``msgtype``: zeros, empty strings and
+    sequences, nested messages likewise (rosbags' dataclasses need every field)."""
+    cls = typestore().types[msgtype]
+    makers: list[tuple[str, Callable[[], Any]]] = []
+    for name, (kind, desc) in typestore().fielddefs[msgtype][1]:
+        if kind == Nodetype.BASE:
+            makers.append((name, partial(_base_default, desc[0])))
+        elif kind == Nodetype.NAME:
+            makers.append((name, _default_factory(desc)))
+        else:   # an array (fixed length) or a sequence (empty)
+            (elem_kind, elem), length = desc
+            length = length if kind == Nodetype.ARRAY else 0
+            if elem_kind == Nodetype.BASE and elem[0] in _NUMPY:
+                makers.append((name, partial(np.zeros, length, dtype=_NUMPY[elem[0]])))
+            elif elem_kind == Nodetype.BASE:
+                makers.append((name, partial(_base_list, elem[0], length)))
+            else:
+                makers.append((name, partial(_message_list, _default_factory(elem), length)))
+
+    def make() -> Any:
+        return cls(**{name: maker() for name, maker in makers})
+
+    return make
+
+
+def _base_list(name: str, length: int) -> list[Any]:
+    return [_base_default(name)] * length
+
+
+def _message_list(make: Callable[[], Any], length: int) -> list[Any]:
+    return [make() for _ in range(length)]
+
+
+def _new_message(msgtype: str) -> Any:
+    return _default_factory(msgtype)()
+
+
 @lru_cache(maxsize=1)
 def message_types() -> MessageTypes:
-    """The rosbags dataclasses for the builders of :mod:`wiener_mapping.io.messages`."""
-    return MessageTypes(typestore().types,
+    """rosbags' dataclasses for the builders of :mod:`wiener_mapping.io.messages`."""
+    return MessageTypes(_new_message,
                         float64_sequence=lambda a: np.array(a, dtype=np.float64),
                         uint8_sequence=lambda b: np.frombuffer(b, dtype=np.uint8).copy(),
                         byte=int)

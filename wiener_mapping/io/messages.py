@@ -1,8 +1,8 @@
 """The node's messages, built and read once for rclpy classes and rosbags dataclasses (no ROS).
 
 rclpy's message classes and rosbags' dataclasses have the same field names, so one builder
-serves both: it takes a :class:`MessageTypes`, the classes of one library by ROS type name plus
-the few container conversions in which the libraries differ. :mod:`wiener_mapping.ros.conversions`
+serves both: it takes a :class:`MessageTypes`, which makes default messages of one library by
+ROS type name and holds the few container conversions in which the libraries differ. :mod:`wiener_mapping.ros.conversions`
 binds rclpy's classes (the estimator node publishes what they build), :func:`wiener_mapping.io.bags.message_types`
 binds rosbags' (the offline mapper writes what they build), and neither has message code of its
 own, so the node and the offline products agree by construction. This module imports neither
@@ -55,26 +55,27 @@ CLOUD_TYPE: Final = 'sensor_msgs/msg/PointCloud2'
 
 
 class MessageTypes:
-    """The message classes of one library (rclpy or rosbags) and its container conventions.
+    """How one library (rclpy or rosbags) makes messages, for the builders of this module.
+
+    The builders take a default message (zeros, empty strings and sequences, nested messages
+    likewise) and set its fields, the way rclpy messages are cheapest to build (a constructor
+    with keyword arguments first builds the defaults it then replaces, which doubles the cost
+    of a nested message).
 
     Args:
-        classes: ``{'pkg/msg/Name': class}``; every class is constructed with keyword arguments
-            for all of its fields.
+        new: ``new('pkg/msg/Name')`` -> a default message of that type.
         float64_sequence: ``(n,)`` float64 array -> the value of a ``float64[]`` field.
         uint8_sequence: bytes -> the value of a ``uint8[]`` field.
         byte: int -> the value of a ``byte`` field.
     """
 
-    def __init__(self, classes: Mapping[str, Any], *,
+    def __init__(self, new: Callable[[str], Any], *,
                  float64_sequence: Callable[[np.ndarray], Any],
                  uint8_sequence: Callable[[bytes], Any], byte: Callable[[int], Any]) -> None:
-        self._classes = classes
+        self.new = new
         self.float64_sequence = float64_sequence
         self.uint8_sequence = uint8_sequence
         self.byte = byte
-
-    def __getitem__(self, msgtype: str) -> Any:
-        return self._classes[msgtype]
 
 
 # ------------------------------------------------------------------------------ readers
@@ -126,13 +127,25 @@ def point_cloud_fields(msg: Any) -> dict[str, np.ndarray]:
 
 def ns_to_stamp(t: MessageTypes, ns: int) -> Any:
     """Integer nanoseconds -> ``builtin_interfaces/Time`` (``sec`` floors, ``nanosec`` ≥ 0)."""
-    sec, nanosec = divmod(int(ns), NS_PER_S)
-    return t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    stamp = t.new('builtin_interfaces/msg/Time')
+    _set_stamp(stamp, ns)
+    return stamp
+
+
+def _set_stamp(stamp: Any, ns: int) -> None:
+    stamp.sec, stamp.nanosec = divmod(int(ns), NS_PER_S)
+
+
+def _set_header(h: Any, stamp_ns: int, frame_id: str) -> None:
+    _set_stamp(h.stamp, stamp_ns)
+    h.frame_id = frame_id
 
 
 def header(t: MessageTypes, stamp_ns: int, frame_id: str) -> Any:
     """A ``std_msgs/Header``."""
-    return t['std_msgs/msg/Header'](stamp=ns_to_stamp(t, stamp_ns), frame_id=frame_id)
+    h = t.new('std_msgs/msg/Header')
+    _set_header(h, stamp_ns, frame_id)
+    return h
 
 
 #: Row-major indices of the 6×6 pose covariance entries that :func:`pose_covariance` fills:
@@ -150,20 +163,23 @@ def pose_covariance(position_cov: np.ndarray, unobserved_variance: float) -> np.
     return cov
 
 
-def _pose(t: MessageTypes, x: float, y: float) -> Any:
-    return t['geometry_msgs/msg/Pose'](
-        position=t['geometry_msgs/msg/Point'](x=x, y=y, z=0.0),
-        orientation=t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+def _set_pose(pose: Any, x: float, y: float) -> None:
+    """``geometry_msgs/Pose`` at ``(x, y, 0)`` with identity orientation (a default pose has
+    zeros elsewhere)."""
+    pose.position.x = x
+    pose.position.y = y
+    pose.orientation.w = 1.0
 
 
 def pose_with_covariance(t: MessageTypes, stamp_ns: int, frame_id: str, position: np.ndarray,
                          position_cov: np.ndarray, unobserved_variance: float) -> Any:
     """A ``PoseWithCovarianceStamped`` at ``(x, y, 0)`` m with identity orientation."""
     x, y = np.asarray(position, dtype=float).tolist()
-    return t[POSE_COV_TYPE](
-        header=header(t, stamp_ns, frame_id),
-        pose=t['geometry_msgs/msg/PoseWithCovariance'](
-            pose=_pose(t, x, y), covariance=pose_covariance(position_cov, unobserved_variance)))
+    msg = t.new(POSE_COV_TYPE)
+    _set_header(msg.header, stamp_ns, frame_id)
+    _set_pose(msg.pose.pose, x, y)
+    msg.pose.covariance = pose_covariance(position_cov, unobserved_variance)
+    return msg
 
 
 def array_layout(data: np.ndarray, labels: Sequence[str]) -> tuple[np.ndarray,
@@ -188,12 +204,15 @@ def array_layout(data: np.ndarray, labels: Sequence[str]) -> tuple[np.ndarray,
 def multiarray(t: MessageTypes, data: np.ndarray, labels: Sequence[str]) -> Any:
     """A row-major ``Float64MultiArray`` whose layout names every dimension."""
     arr, dims = array_layout(data, labels)
-    dim = t['std_msgs/msg/MultiArrayDimension']
-    layout = t['std_msgs/msg/MultiArrayLayout'](
-        dim=[dim(label=label, size=size, stride=stride) for label, size, stride in dims],
-        data_offset=0)
-    return t[ARRAY_TYPE](layout=layout,
-                         data=t.float64_sequence(np.ascontiguousarray(arr).ravel()))
+    msg = t.new(ARRAY_TYPE)
+    out = []
+    for label, size, stride in dims:
+        dim = t.new('std_msgs/msg/MultiArrayDimension')
+        dim.label, dim.size, dim.stride = label, size, stride
+        out.append(dim)
+    msg.layout.dim = out
+    msg.data = t.float64_sequence(np.ascontiguousarray(arr).ravel())
+    return msg
 
 
 def path_msg(t: MessageTypes, stamps_ns: np.ndarray, positions: np.ndarray, frame_id: str,
@@ -209,11 +228,17 @@ def path_msg(t: MessageTypes, stamps_ns: np.ndarray, positions: np.ndarray, fram
     """
     if stamp_ns is None:
         stamp_ns = int(stamps_ns[-1]) if len(stamps_ns) else 0
-    pose_stamped = t['geometry_msgs/msg/PoseStamped']
-    poses = [pose_stamped(header=header(t, s, frame_id), pose=_pose(t, x, y))
-             for s, (x, y) in zip(np.asarray(stamps_ns).tolist(),
-                                  np.asarray(positions, dtype=float).tolist())]
-    return t[PATH_TYPE](header=header(t, stamp_ns, frame_id), poses=poses)
+    msg = t.new(PATH_TYPE)
+    _set_header(msg.header, stamp_ns, frame_id)
+    poses = []
+    for s, (x, y) in zip(np.asarray(stamps_ns).tolist(),
+                         np.asarray(positions, dtype=float).tolist()):
+        ps = t.new('geometry_msgs/msg/PoseStamped')
+        _set_header(ps.header, s, frame_id)
+        _set_pose(ps.pose, x, y)
+        poses.append(ps)
+    msg.poses = poses
+    return msg
 
 
 def point_cloud(t: MessageTypes, stamp_ns: int, frame_id: str,
@@ -231,15 +256,22 @@ def point_cloud(t: MessageTypes, stamp_ns: int, frame_id: str,
     rec = np.empty(n, dtype=np.dtype([(name, '<f4') for name in names]))
     for name in names:
         rec[name] = np.asarray(fields[name], dtype=np.float32)
-    field = t['sensor_msgs/msg/PointField']
-    step = 4 * len(names)
-    return t[CLOUD_TYPE](
-        header=header(t, stamp_ns, frame_id), height=1, width=n,
-        fields=[field(name=name, offset=4 * i, datatype=_FLOAT32, count=1)
-                for i, name in enumerate(names)],
-        is_bigendian=False, point_step=step, row_step=step * n,
-        data=t.uint8_sequence(rec.tobytes()),
-        is_dense=bool(all(np.all(np.isfinite(rec[name])) for name in names)))
+    msg = t.new(CLOUD_TYPE)
+    _set_header(msg.header, stamp_ns, frame_id)
+    msg.height = 1
+    msg.width = n
+    out = []
+    for i, name in enumerate(names):
+        f = t.new('sensor_msgs/msg/PointField')
+        f.name, f.offset, f.datatype, f.count = name, 4 * i, _FLOAT32, 1
+        out.append(f)
+    msg.fields = out
+    msg.is_bigendian = False
+    msg.point_step = 4 * len(names)
+    msg.row_step = msg.point_step * n
+    msg.is_dense = bool(all(np.all(np.isfinite(rec[name])) for name in names))
+    msg.data = t.uint8_sequence(rec.tobytes())
+    return msg
 
 
 def diagnostic_status(t: MessageTypes, name: str, level: int, message: str,
@@ -248,17 +280,25 @@ def diagnostic_status(t: MessageTypes, name: str, level: int, message: str,
 
     Floats are written with 6 significant digits, everything else with ``str``.
     """
-    kv = t['diagnostic_msgs/msg/KeyValue']
-    return t['diagnostic_msgs/msg/DiagnosticStatus'](
-        level=t.byte(level), name=name, message=message, hardware_id='',
-        values=[kv(key=key, value=f'{value:.6g}' if isinstance(value, float) else str(value))
-                for key, value in values.items()])
+    status = t.new('diagnostic_msgs/msg/DiagnosticStatus')
+    status.level = t.byte(level)
+    status.name, status.message, status.hardware_id = name, message, ''
+    out = []
+    for key, value in values.items():
+        kv = t.new('diagnostic_msgs/msg/KeyValue')
+        kv.key = key
+        kv.value = f'{value:.6g}' if isinstance(value, float) else str(value)
+        out.append(kv)
+    status.values = out
+    return status
 
 
 def diagnostic_array(t: MessageTypes, stamp_ns: int, statuses: Sequence[Any]) -> Any:
     """A ``DiagnosticArray`` of ``statuses`` (header frame empty)."""
-    return t['diagnostic_msgs/msg/DiagnosticArray'](header=header(t, stamp_ns, ''),
-                                                    status=list(statuses))
+    msg = t.new('diagnostic_msgs/msg/DiagnosticArray')
+    _set_header(msg.header, stamp_ns, '')
+    msg.status = list(statuses)
+    return msg
 
 
 # ------------------------------------------------------------------------------ sinks

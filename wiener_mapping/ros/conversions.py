@@ -23,15 +23,28 @@ from wiener_mapping.io import messages
 from wiener_mapping.io.messages import (MessageTypes, multiarray_to_numpy, point_cloud_fields,
                                         stamp_to_ns)
 
-__all__ = ['RCLPY', 'multiarray_to_numpy', 'ns_to_stamp', 'point_cloud_fields', 'stamp_to_ns']
+__all__ = ['RCLPY', 'message_class', 'multiarray_to_numpy', 'ns_to_stamp', 'point_cloud_fields',
+           'stamp_to_ns']
+
+_CLASSES = {f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}': cls for cls in (
+    Time, Header, Point, Quaternion, Pose, PoseStamped, PoseWithCovariance,
+    PoseWithCovarianceStamped, MultiArrayDimension, MultiArrayLayout, Float64MultiArray, Path,
+    PointField, PointCloud2, KeyValue, DiagnosticStatus, DiagnosticArray)}
+
+
+def _new(msgtype: str) -> Any:
+    return _CLASSES[msgtype]()
+
+
+def message_class(msgtype: str) -> Any:
+    """The rclpy class of an output type (``pkg/msg/Name``)."""
+    return _CLASSES[msgtype]
+
 
 #: rclpy's message classes. Arrays go in as ``array.array``, which rclpy's setters take as is
 #: (a list or numpy array is checked element by element); a ``byte`` field is a bytes object.
 RCLPY = MessageTypes(
-    {f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}': cls for cls in (
-        Time, Header, Point, Quaternion, Pose, PoseStamped, PoseWithCovariance,
-        PoseWithCovarianceStamped, MultiArrayDimension, MultiArrayLayout, Float64MultiArray,
-        Path, PointField, PointCloud2, KeyValue, DiagnosticStatus, DiagnosticArray)},
+    _new,
     float64_sequence=lambda a: array('d', np.ascontiguousarray(a, dtype=np.float64).tobytes()),
     uint8_sequence=lambda b: array('B', b),
     byte=lambda v: bytes((v,)))

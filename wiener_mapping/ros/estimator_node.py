@@ -58,7 +58,6 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 import math
-import signal
 import sys
 import threading
 import time
@@ -66,14 +65,11 @@ from collections import deque
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from sensor_msgs.msg import Range
 from std_srvs.srv import Trigger
@@ -82,13 +78,11 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.io import messages
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.params import NODE_NAME
-from wiener_mapping.ros.conversions import RCLPY
+from wiener_mapping.ros.conversions import RCLPY, message_class
 from wiener_mapping.ros.params import NodeSettings, read_parameters
+from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node  # noqa: F401
 from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
                                           RefineUnavailable)
-
-#: Exit status for an invalid configuration (parameters or command line).
-EXIT_CONFIG_ERROR = 2
 
 #: Normalized-innovation RMS above which the estimate status turns WARN (consistent filter: ≈ 1).
 INNOVATION_RMS_WARN = 3.0
@@ -122,7 +116,7 @@ def output_qos(name: str) -> QoSProfile:
 
 def create_publishers(node: Node, base: str, names: list[str]) -> dict[str, Any]:
     """Publishers of the outputs ``names`` on ``node``, under ``base`` (the estimator's name)."""
-    return {name: node.create_publisher(RCLPY[OUTPUTS[name].msgtype],
+    return {name: node.create_publisher(message_class(OUTPUTS[name].msgtype),
                                         f'{base}/{name}', output_qos(name))
             for name in names}
 
@@ -399,75 +393,25 @@ class RefineServer:
             worker.join(max(deadline - time.monotonic(), 0.0))
 
 
-def _spin(executor: SingleThreadedExecutor, stop: threading.Event) -> None:
-    """Node B's loop: spin until ``stop`` (exceptions during shutdown end it quietly)."""
-    try:
-        while not stop.is_set() and executor.context.ok():
-            executor.spin_once(timeout_sec=0.05)
-    except (ExternalShutdownException, KeyboardInterrupt):
-        pass
-    except Exception as exc:  # noqa: BLE001
-        if not stop.is_set():
-            print(f'{NODE_NAME}: refine executor stopped: {type(exc).__name__}: {exc}',
-                  file=sys.stderr)
-            stop.set()
-
-
 def main(args: list[str] | None = None) -> int:
-    """Run the estimator until SIGINT/SIGTERM; returns the exit status (0, or 2 for bad config)."""
-    stop = threading.Event()
-    # Own handlers that only set a flag (docs/ros.md §2-3: clean 40/40 under load); both loops
-    # notice it within 0.1 s.
-    signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
-    signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
-    try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: report, no traceback
-        print(f'{NODE_NAME}: cannot initialise ROS: {exc}', file=sys.stderr)
-        return EXIT_CONFIG_ERROR
-    node: EstimatorNode | None = None
-    refine_node: Node | None = None
-    server: RefineServer | None = None
-    exec_a: SingleThreadedExecutor | None = None
-    exec_b: SingleThreadedExecutor | None = None
-    thread: threading.Thread | None = None
-    try:
-        try:
-            node = EstimatorNode()
-        except ValidationError as exc:
-            print(f'{NODE_NAME}: invalid configuration: {exc}', file=sys.stderr)
-            return EXIT_CONFIG_ERROR
+    """Run the estimator until SIGINT/SIGTERM; returns the exit status (0, or 2 for bad config).
+
+    Node A (inputs, outputs, diagnostics) spins in the main thread, node B (``~/refine``) with
+    its own executor in a second thread (docs/ros.md §2-3, :mod:`wiener_mapping.ros.runner`).
+    """
+    def body(run: NodeRunner) -> None:
+        node = run.own(EstimatorNode())
         # Node B ignores global remaps (a -r __node:=x would otherwise rename it too) and has
         # no parameters of its own; its names are built from node A's.
-        refine_node = Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
-                           use_global_arguments=False, start_parameter_services=False)
+        refine_node = run.own(Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
+                                   use_global_arguments=False, start_parameter_services=False))
         server = RefineServer(refine_node, node)
-        exec_a = SingleThreadedExecutor()
-        exec_a.add_node(node)
-        exec_b = SingleThreadedExecutor()
-        exec_b.add_node(refine_node)
-        thread = threading.Thread(target=_spin, args=(exec_b, stop), name='refine_executor',
-                                  daemon=True)
-        thread.start()
-        while rclpy.ok() and not stop.is_set():
-            exec_a.spin_once(timeout_sec=0.1)
-        return 0
-    except (ExternalShutdownException, KeyboardInterrupt):
-        return 0
-    finally:
-        stop.set()
-        # Join node B's thread before destroying anything (docs/ros.md §3).
-        if thread is not None:
-            thread.join(timeout=5.0)
-        if server is not None:
-            server.join(REFINE_JOIN_TIMEOUT)
-        for ex in (exec_b, exec_a):
-            if ex is not None:
-                ex.shutdown(timeout_sec=1.0)
-        for n in (refine_node, node):
-            if n is not None:
-                n.destroy_node()
-        rclpy.try_shutdown()
+        run.on_shutdown(lambda: server.join(REFINE_JOIN_TIMEOUT))
+        exec_a = run.executor(node)
+        run.spin_in_thread(run.executor(refine_node), 'refine executor')
+        run.spin(exec_a)
+
+    return run_node(NODE_NAME, body, args)
 
 
 if __name__ == '__main__':
