@@ -1,4 +1,4 @@
-"""Tests of the approximate-time synchronizer: the ROS-free matcher and the rclpy adapter.
+"""Tests of the approximate-time matcher (ROS-free), with cases ported from ROS's message_filters.
 
 Sources of the ported cases:
 * ros2/message_filters ``test/test_approxsync.py`` (``test_approx``): Python, mock filters.
@@ -10,61 +10,17 @@ Sources of the ported cases:
 from __future__ import annotations
 
 import random
-import threading
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import pytest
-import rclpy
-from geometry_msgs.msg import TwistStamped
-from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.time import Time
-from sensor_msgs.msg import Range
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.ros.message_filters import (
-    ApproximateTimeSynchronizer,
-    SimpleFilter,
-    Subscriber,
-    stamp_ns_of,
-)
 from wiener_mapping.stream.matcher import DROP_REASONS, ApproximateTimeMatcher
 
 S = 1_000_000_000  # ns per s
 MS = 1_000_000  # ns per ms
 WIDE_SLOP_NS = 100 * S  # "no slop" for the C++ ports (their timelines span < 20 s)
-
-
-# ---------------------------------------------------------------- mocks (as in ROS)
-
-
-class MockHeader:
-    pass
-
-
-class MockMessage:
-    def __init__(self, stamp: Any, data: object) -> None:
-        self.header = MockHeader()
-        self.header.stamp = stamp
-        self.data = data
-
-
-class MockHeaderlessMessage:
-    def __init__(self, data: object) -> None:
-        self.data = data
-
-
-class MockFilter(SimpleFilter):
-    """A message source; ``node`` is set when a test needs the node clock, like Subscriber."""
-
-    def __init__(self, node: Any = None) -> None:
-        super().__init__()
-        if node is not None:
-            self.node = node
 
 
 # ---------------------------------------------------------------- helpers
@@ -158,124 +114,69 @@ class Collector:
         self.drops.append((i, item, reason))
 
 
-@pytest.fixture
-def sim_time_node():
-    """A real rclpy node in its own Context, with use_sim_time so tests can set its clock."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node(
-        'sync_headerless_test', context=context, start_parameter_services=False,
-        parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)])
-    try:
-        yield node
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-
-
 # ---------------------------------------------------------------- port: test_approxsync.py
 
 
+class Item:
+    """A message stand-in: a stamp and a payload (compared by identity, like messages)."""
+
+    def __init__(self, stamp_ns: int, data: object) -> None:
+        self.stamp_ns = stamp_ns
+        self.data = data
+
+
+def _collect(m: ApproximateTimeMatcher, i: int, item: Item, out: list[tuple[Any, ...]]) -> None:
+    out.extend(m.add(i, item.stamp_ns, item))
+
+
 def test_approx_equal_stamp_pairs_queue_1():
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 1, 0.1)
-    c = Collector()
-    ts.registerCallback(c.on_set)
+    m = ApproximateTimeMatcher(2, 1, S // 10)
     for t in range(10):
-        c.sets = []
-        msg0 = MockMessage(Time(seconds=t), 33)
-        msg1 = MockMessage(Time(seconds=t), 34)
-        m0.signalMessage(msg0)
-        assert c.sets == []
-        m1.signalMessage(msg1)
-        assert c.sets == [(msg0, msg1)]
+        a, b = Item(t * S, 33), Item(t * S, 34)
+        assert m.add(0, a.stamp_ns, a) == []
+        assert m.add(1, b.stamp_ns, b) == [(a, b)]
 
 
 @pytest.mark.parametrize('n', range(1, 10))
 def test_approx_shuffled_first_topic_recombines(n):
-    # ROS shuffles both topics. Our matcher guarantees time order, so once both topics hold data
+    # ROS shuffles both topics. The matcher guarantees time order, so once both topics hold data
     # each topic must arrive in stamp order: topic 0 is shuffled (it arrives before any partner,
     # and is kept sorted), topic 1 is in order. The shuffled-topic-1 case is the next test.
     rng = random.Random(n)
-    m0, m1 = MockFilter(), MockFilter()
-    seq0 = [MockMessage(Time(seconds=t), rng.random()) for t in range(n)]
-    seq1 = [MockMessage(Time(seconds=t), rng.random()) for t in range(n)]
-    ts = ApproximateTimeSynchronizer([m0, m1], n, 0.1)
-    c = Collector()
-    ts.registerCallback(c.on_set)
-    for msg in rng.sample(seq0, n):
-        m0.signalMessage(msg)
-    assert c.sets == []
-    for msg in seq1:
-        m1.signalMessage(msg)
-    assert set(c.sets) == set(zip(seq0, seq1))
-    assert c.sets == list(zip(seq0, seq1))  # and in time order
+    seq0 = [Item(t * S, rng.random()) for t in range(n)]
+    seq1 = [Item(t * S, rng.random()) for t in range(n)]
+    m = ApproximateTimeMatcher(2, n, S // 10)
+    sets: list[tuple[Any, ...]] = []
+    for item in rng.sample(seq0, n):
+        _collect(m, 0, item, sets)
+    assert sets == []
+    for item in seq1:
+        _collect(m, 1, item, sets)
+    assert sets == list(zip(seq0, seq1))  # all recombined, and in time order
 
 
 @pytest.mark.parametrize('n', range(1, 10))
 def test_approx_shuffled_both_topics_keeps_invariants_and_accounts(n):
-    # Where ROS 2 Python recombines everything (ignoring time order), we emit what time order
-    # allows and count the rest: every message is emitted, dropped or still queued.
+    # Where ROS 2 Python recombines everything (ignoring time order), the matcher emits what
+    # time order allows and counts the rest: every message is emitted, dropped or still queued.
     rng = random.Random(100 + n)
-    m0, m1 = MockFilter(), MockFilter()
-    seq0 = [MockMessage(Time(seconds=t), rng.random()) for t in range(n)]
-    seq1 = [MockMessage(Time(seconds=t), rng.random()) for t in range(n)]
-    ts = ApproximateTimeSynchronizer([m0, m1], n, 0.1)
+    seq0 = [Item(t * S, rng.random()) for t in range(n)]
+    seq1 = [Item(t * S, rng.random()) for t in range(n)]
     c = Collector()
-    ts.registerCallback(c.on_set)
-    ts.registerDropCallback(c.on_drop)
-    for msg in rng.sample(seq0, n):
-        m0.signalMessage(msg)
-    for msg in rng.sample(seq1, n):
-        m1.signalMessage(msg)
-    check_invariants(2, c.sets, S // 10, stamp_ns_of, objects=True)
-    assert all(a.header.stamp == b.header.stamp for a, b in c.sets)
+    m = ApproximateTimeMatcher(2, n, S // 10, on_drop=c.on_drop)
+    sets: list[tuple[Any, ...]] = []
+    for item in rng.sample(seq0, n):
+        _collect(m, 0, item, sets)
+    for item in rng.sample(seq1, n):
+        _collect(m, 1, item, sets)
+    check_invariants(2, sets, S // 10, lambda item: item.stamp_ns, objects=True)
+    assert all(a.stamp_ns == b.stamp_ns for a, b in sets)
     for k in range(2):
-        emitted = len(c.sets)
-        dropped = sum(ts.drops[k].values())
-        assert emitted + dropped + ts.matcher.queued[k] == n
+        dropped = sum(m.drops[k].values())
+        assert len(sets) + dropped + m.queued[k] == n
         assert dropped == sum(1 for i, _, _ in c.drops if i == k)
 
 
-@pytest.mark.parametrize('n', range(1, 10))
-def test_approx_headerless_stamped_with_node_clock(sim_time_node, n):
-    # ROS stamps headerless messages with a fresh ROSClock().now() and relies on its greedy
-    # matcher pairing anything within slop. A minimal-spread matcher pairs each headerless
-    # message with its nearest stamped one, so the test drives the node's (sim) clock to the
-    # partner's stamp before each headerless message arrives.
-    rng = random.Random(200 + n)
-    clock = sim_time_node.get_clock()
-    t0 = Time(seconds=1000)
-    clock.set_ros_time_override(t0)
-    m0, m1 = MockFilter(sim_time_node), MockFilter(sim_time_node)
-    seq0 = [MockMessage(t0 + Duration(seconds=t), rng.random())
-            for t in range(n)]
-    seq1 = [MockHeaderlessMessage(rng.random()) for _ in range(n)]
-    ts = ApproximateTimeSynchronizer([m0, m1], n, 10, allow_headerless=True)
-    c = Collector()
-    ts.registerCallback(c.on_set)
-    for msg in rng.sample(seq0, n):
-        m0.signalMessage(msg)
-    assert c.sets == []
-    for i in range(n):
-        clock.set_ros_time_override(seq0[i].header.stamp)
-        m1.signalMessage(seq1[i])
-    assert set(c.sets) == set(zip(seq0, seq1))
-
-
-def test_headerless_rejected_by_default_is_counted(sim_time_node):
-    m0, m1 = MockFilter(sim_time_node), MockFilter(sim_time_node)
-    ts = ApproximateTimeSynchronizer([m0, m1], 5, 0.1)
-    c = Collector()
-    ts.registerCallback(c.on_set)
-    ts.registerDropCallback(c.on_drop)
-    bare = [MockHeaderlessMessage(k) for k in range(3)]
-    for msg in bare:
-        m1.signalMessage(msg)
-    assert ts.drops[1]['headerless'] == 3
-    assert ts.drops[0]['headerless'] == 0
-    assert c.drops == [(1, msg, 'headerless') for msg in bare]
-    assert c.sets == []
 
 
 # ---------------------------------------------------------------- port: C++ scenarios
@@ -398,20 +299,6 @@ def test_pair_waits_for_next_message_on_exhausted_input_unless_min_period():
     assert m.add(1, 3 * MS, 'b3') == [('a0', 'b3')]
 
 
-def test_adapter_pair_exactly_slop_apart_is_matched():
-    # ROS 2 Python requires spread < slop and would never emit this pair.
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 10, 0.1)
-    c = Collector()
-    ts.registerCallback(c.on_set)
-    a = MockMessage(Time(seconds=1), 'a')
-    b = MockMessage(Time(seconds=1, nanoseconds=100_000_000), 'b')
-    m1.signalMessage(b)
-    m0.signalMessage(a)
-    m0.signalMessage(MockMessage(Time(seconds=5), 'flush'))
-    assert c.sets == [(a, b)]
-
-
 def test_duplicate_stamp_keeps_first_and_counts_second():
     c = Collector()
     m = ApproximateTimeMatcher(2, 10, 10 * MS, on_drop=c.on_drop)
@@ -482,22 +369,6 @@ def test_drop_callback_sees_every_counted_drop_and_view_is_read_only():
         m.drops[0] = {}  # type: ignore[index]
 
 
-def test_adapter_drop_callback_and_extra_callback_args():
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 1, 0.01)
-    got: list[tuple[Any, ...]] = []
-    ts.registerCallback(lambda a, b, tag: got.append((a.data, b.data, tag)), 'tag')
-    drops: list[tuple[int, Any, str]] = []
-    ts.registerDropCallback(lambda i, msg, reason: drops.append((i, msg.data, reason)))
-    m0.signalMessage(MockMessage(Time(seconds=1), 'a1'))
-    m0.signalMessage(MockMessage(Time(seconds=2), 'a2'))  # queue 1: a1 evicted
-    m1.signalMessage(MockMessage(Time(seconds=2), 'b2'))
-    assert got == [('a2', 'b2', 'tag')]
-    assert drops == [(0, 'a1', 'queue_overflow')]
-    assert ts.drops[0]['queue_overflow'] == 1
-    assert set(ts.drops[0]) == {*DROP_REASONS, 'headerless'}
-
-
 def test_reset_clears_queues_keeps_counters_and_forgets_history():
     c = Collector()
     m = ApproximateTimeMatcher(2, 10, 10 * MS, on_drop=c.on_drop)
@@ -513,17 +384,6 @@ def test_reset_clears_queues_keeps_counters_and_forgets_history():
     # After a backward time jump (bag loop) old stamps are valid again.
     m.add(0, 1 * S, 'a1')
     assert m.add(1, 1 * S, 'b1') == [('a1', 'b1')]
-
-
-def test_adapter_reset_forwards():
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 5, 0.1)
-    drops: list[str] = []
-    ts.registerDropCallback(lambda i, msg, reason: drops.append(reason))
-    m0.signalMessage(MockMessage(Time(seconds=3), 'a'))
-    ts.reset()
-    assert drops == ['reset']
-    assert ts.matcher.queued == (0, 0)
 
 
 @pytest.mark.parametrize(('kwargs', 'match'), [
@@ -551,27 +411,6 @@ def test_matcher_add_validation():
         m.add(0, 1.5, 'x')  # type: ignore[arg-type]
     with pytest.raises(ValidationError, match='input_index'):
         m.record_drop(-1, 'x', 'headerless')
-
-
-@pytest.mark.parametrize(('queue_size', 'slop', 'match'), [
-    (0, 0.1, 'queue_size'),
-    (1, -0.1, 'slop'),
-    (1, float('nan'), 'slop'),
-    (1, float('inf'), 'slop'),
-    (1, 'fast', 'slop'),
-])
-def test_adapter_validation_names_argument(queue_size, slop, match):
-    with pytest.raises(ValueError, match=match):
-        ApproximateTimeSynchronizer([MockFilter(), MockFilter()], queue_size, slop)
-
-
-def test_stamp_conversion_accepts_msg_and_rclpy_time():
-    msg = TwistStamped()
-    msg.header.stamp.sec = 12
-    msg.header.stamp.nanosec = 345
-    assert stamp_ns_of(msg) == 12 * S + 345
-    assert stamp_ns_of(MockMessage(Time(seconds=12, nanoseconds=345), None)) == 12 * S + 345
-    assert stamp_ns_of(MockHeaderlessMessage(None)) is None
 
 
 # ---------------------------------------------------------------- randomized properties
@@ -642,128 +481,3 @@ def test_output_independent_of_arrival_interleaving(seed, n_inputs, with_min_per
         sets, _, m = run_matcher(events, n_inputs, total, slop, **kwargs)
         assert sets == reference
         assert all(m.drops[k]['queue_overflow'] == 0 for k in range(n_inputs))
-
-
-def test_adapter_threads_deliver_in_time_order():
-    # Two producer threads (as with a MultiThreadedExecutor): callbacks never overlap and
-    # come out in time order, although they run outside the matching lock.
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 500, 0.005)
-    got: list[int] = []
-    busy = threading.Lock()
-
-    def on_set(a: MockMessage, b: MockMessage) -> None:
-        assert busy.acquire(blocking=False), 'callbacks overlapped'
-        try:
-            got.append(stamp_ns_of(a))
-        finally:
-            busy.release()
-
-    ts.registerCallback(on_set)
-    n = 400
-    stamps = [10 * S + k * 10 * MS for k in range(n)]
-
-    def feed(f: MockFilter, offset: int) -> None:
-        for t in stamps:
-            f.signalMessage(MockMessage(Time(nanoseconds=t + offset), None))
-
-    threads = [threading.Thread(target=feed, args=(m0, 0)),
-               threading.Thread(target=feed, args=(m1, 1 * MS))]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    assert got == stamps[:-1]  # the newest pair waits for a successor
-
-
-def test_adapter_reentrant_callback_is_queued_not_nested():
-    m0, m1 = MockFilter(), MockFilter()
-    ts = ApproximateTimeSynchronizer([m0, m1], 10, 0.01)
-    order: list[str] = []
-
-    def on_set(a: MockMessage, b: MockMessage) -> None:
-        order.append(f'start {a.data}')
-        if a.data == 1:
-            # Feeding new input from inside a callback must not run the next callback nested.
-            m0.signalMessage(MockMessage(Time(seconds=2), 2))
-            m1.signalMessage(MockMessage(Time(seconds=2), 2))
-        order.append(f'end {a.data}')
-
-    ts.registerCallback(on_set)
-    m0.signalMessage(MockMessage(Time(seconds=1), 1))
-    m1.signalMessage(MockMessage(Time(seconds=1), 1))
-    assert order == ['start 1', 'end 1', 'start 2', 'end 2']
-
-
-# ---------------------------------------------------------------- real DDS
-
-
-def _spin_until(executor: SingleThreadedExecutor, done: Callable[[], bool],
-                timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if done():
-            return True
-        executor.spin_once(timeout_sec=0.05)
-    return done()
-
-
-def test_real_dds_twist_and_range_pairs():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    pub_node = rclpy.create_node('sync_test_pub', context=context)
-    sub_node = rclpy.create_node('sync_test_sub', context=context)
-    try:
-        executor.add_node(sub_node)
-        qos = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
-                         reliability=ReliabilityPolicy.RELIABLE)
-        twist_in = Subscriber(sub_node, TwistStamped, 'sync_test/twist', qos_profile=qos)
-        range_in = Subscriber(sub_node, Range, 'sync_test/range', qos_profile=qos)
-        sync = ApproximateTimeSynchronizer([twist_in, range_in], queue_size=20, slop=0.01)
-        got: list[tuple[int, int, float]] = []
-        sync.registerCallback(
-            lambda tw, rg: got.append((stamp_ns_of(tw), stamp_ns_of(rg), rg.range)))
-        twist_pub = pub_node.create_publisher(TwistStamped, 'sync_test/twist', qos)
-        range_pub = pub_node.create_publisher(Range, 'sync_test/range', qos)
-
-        # Match both ways: the writer sees the reader and the reader sees the writer.
-        assert _spin_until(executor, lambda: (
-            twist_pub.get_subscription_count() >= 1 and range_pub.get_subscription_count() >= 1
-            and twist_in.get_publisher_count() >= 1 and range_in.get_publisher_count() >= 1),
-            timeout_s=20.0), 'discovery timed out'
-
-        rng = random.Random(42)
-        base = 1_700_000_000 * S
-        n_pairs = 10
-        expected = []
-
-        def twist_at(t_ns: int) -> TwistStamped:
-            msg = TwistStamped()
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, S)
-            msg.header.frame_id = 'base_link'
-            msg.twist.linear.x = 1.0
-            return msg
-
-        for k in range(n_pairs):
-            t = base + k * 100 * MS
-            rg = Range()
-            rg.header.stamp.sec, rg.header.stamp.nanosec = divmod(t + 3 * MS, S)
-            rg.header.frame_id = 'sonar'
-            rg.min_range, rg.max_range, rg.range = 0.5, 100.0, 10.0 + k
-            pair = [lambda t=t: twist_pub.publish(twist_at(t)), lambda rg=rg: range_pub.publish(rg)]
-            rng.shuffle(pair)
-            for publish in pair:
-                publish()
-            expected.append((t, t + 3 * MS, 10.0 + k))
-        # The newest pair is released once a later message proves no closer partner can come.
-        twist_pub.publish(twist_at(base + n_pairs * 100 * MS))
-
-        assert _spin_until(executor, lambda: len(got) >= n_pairs, timeout_s=10.0), got
-        assert got == expected
-        assert all(v == 0 for k in range(2) for v in sync.drops[k].values())
-    finally:
-        executor.shutdown()
-        pub_node.destroy_node()
-        sub_node.destroy_node()
-        rclpy.try_shutdown(context=context)

@@ -1,8 +1,9 @@
 """Approximate-time matching of stamped message streams (ROS-free core).
 
-This module holds the matching logic behind
-:class:`wiener_mapping.ros.message_filters.ApproximateTimeSynchronizer`. It knows nothing about
-ROS: inputs are indices ``0..n-1``, stamps are integer nanoseconds, items are opaque.
+This module holds the matching logic that pairs velocity and sonar messages in
+:class:`wiener_mapping.stream.mapper.OnlineMapper` (docs/synchronizer.md compares it with ROS's
+``message_filters``). It knows nothing about ROS: inputs are indices ``0..n-1``, stamps are
+integer nanoseconds, items are opaque.
 
 Policy
 ------
