@@ -40,7 +40,7 @@ from scipy.io import netcdf_file
 from helpers import plain
 from wiener_mapping.tools import cli
 from wiener_mapping.io import messages
-from wiener_mapping.io.bags import BagWriter, open_bag, read_messages
+from wiener_mapping.io.bags import BagWriter, message_types as bag_types, open_bag, read_messages
 from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.tools import offline
@@ -384,6 +384,25 @@ def test_bad_bag_exits_2_with_one_line_and_leaves_no_output(
     assert re.search(BAD_CASES[case], lines[0]), lines[0]
     assert 'Traceback' not in stderr and stdout == ''
     assert not out.exists() and not (tmp_path / 'results').exists(), _leftovers(out)
+
+
+def test_malformed_ground_truth_is_noted_and_ignored(tmp_path: Path) -> None:
+    # ground truth is optional: a frequencies message whose layout does not fit its data is
+    # left out with a note, and the map is made from the inputs as usual
+    bag = tmp_path / 'odd_truth'
+    odd = messages.multiarray(bag_types(), np.zeros((3, 2)), ('term', 'axis'))
+    odd.data = np.zeros(5)                     # 5 values for a 3 x 2 layout
+    with open_bag(BAGS / 'lawnmower_2hz') as src, BagWriter(bag) as w:
+        w.add_topic('/auv/ground_truth/frequencies', 'std_msgs/msg/Float64MultiArray')
+        w.write('/auv/ground_truth/frequencies', src.start_ns, odd)
+        for m in src.messages(['/auv/velocity', '/auv/sonar/depth']):
+            if m.topic not in w.topics:
+                w.add_topic(m.topic, m.msgtype)
+            w.write_raw(m.topic, m.timestamp_ns, m.raw)
+    summary = map_bag(bag, tmp_path / 'out', config=load_node_settings(CONFIG)[0].mapper,
+                      progress=False)
+    assert summary['samples'] > 1000 and 'ground_truth' not in summary
+    assert any('ignored a /auv/ground_truth/frequencies message' in e for e in summary['events'])
 
 
 def test_bad_bag_from_the_console_script_exits_2_without_traceback(tmp_path: Path) -> None:

@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='rosbag2 folder (metadata.yaml + .mcap) or .mcap file')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory (must not '
                    'exist or be empty, unless --overwrite)')
-    p.add_argument('--params', metavar='FILE', default=None, help='estimator parameters YAML, '
+    p.add_argument('--params', '--params-file', dest='params', metavar='FILE', default=None,
+                   help='estimator parameters YAML, '
                    'as for estimator_node --params-file (e.g. config/estimator.yaml)')
     p.add_argument('--velocity-topic', metavar='TOPIC', help='TwistStamped topic (default: from '
                    '--params, else /auv/velocity)')

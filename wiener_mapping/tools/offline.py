@@ -455,6 +455,7 @@ class _Inputs:
         self._pose = pose_topic
         self.truth_stamps: list[np.ndarray] = []
         self.truth_xy: list[np.ndarray] = []
+        self.notes: list[str] = []
 
     def records(self, messages: Iterable[RawMessage],
                 progress: _Progress) -> Iterator[tuple[int, Any]]:
@@ -485,11 +486,14 @@ class _Inputs:
             elif topic == self._depth:
                 out.append((_DEPTH, next(d_iter)))
             elif topic != self._pose:
-                data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
-                if topic == _TRUE_THETA_TOPIC:
-                    out.append((_TRUE_THETA, data.ravel()))
-                else:
-                    out.append((_TRUE_FREQUENCIES, data.reshape(-1, 2)))
+                try:
+                    data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
+                    if topic == _TRUE_THETA_TOPIC:
+                        out.append((_TRUE_THETA, data.ravel()))
+                    else:
+                        out.append((_TRUE_FREQUENCIES, data.reshape(-1, 2)))
+                except ValueError as exc:   # ground truth is optional: note it and go on
+                    self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
         return out
 
     def _truth(self, pose: list[RawMessage]) -> None:
@@ -729,6 +733,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
                      _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None)
     try:
         fed = _feed(inputs.records(bag.messages(topics), progress), mapper, sink)
+        fed.events.extend(inputs.notes)
         if fed.updates == 0:
             st = mapper.stats()
             rej = {f'{s}.{r}': n for s, rs in st.rejected.items() for r, n in rs.items() if n}
