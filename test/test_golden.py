@@ -151,7 +151,6 @@ def test_dual_estimator_state_step_is_the_affine_mmse_of_the_trajectory() -> Non
     record = Record.create(disp, dts, y_obs, sv2)
     res = dual_estimate(BASIS, record, x0, p0, theta_mean, theta_cov, q, max_iterations=1)
     n = 1_000_000
-    tau = np.cumsum(dts)
     # random walk: x_t = x0 + Σ_{s≤t} d_s + w, Cov(x_t, x_t') = P0 + min(τ_t, τ_t')·Q
     start = rng.multivariate_normal(x0, p0, n)
     incr = np.stack([rng.multivariate_normal(np.zeros(2), q * dts[t], n) if dts[t] > 0

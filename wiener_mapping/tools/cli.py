@@ -8,7 +8,7 @@ Subcommands:
   the parallel point filter online over the whole record and the batch dual estimator on its
   first samples; prints θ error, position error and timing.
 * ``map``: map a bag offline with the estimator node's pipeline (no DDS) and write its products
-  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.ros.offline`.
+  (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.tools.offline`.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def _survey(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
-    from wiener_mapping.ros.offline import run_map, summary_text
+    from wiener_mapping.tools.offline import run_map, summary_text
 
     try:
         summary, ignored = run_map(args.bag, args.out, params_file=args.params,
@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='rosbag2 folder (metadata.yaml + .mcap) or .mcap file')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory (must not '
                    'exist or be empty, unless --overwrite)')
-    p.add_argument('--params', metavar='FILE', default=None, help='estimator parameters YAML, '
+    p.add_argument('--params', '--params-file', dest='params', metavar='FILE', default=None,
+                   help='estimator parameters YAML, '
                    'as for estimator_node --params-file (e.g. config/estimator.yaml)')
     p.add_argument('--velocity-topic', metavar='TOPIC', help='TwistStamped topic (default: from '
                    '--params, else /auv/velocity)')
