@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-from wiener_mapping.models.fourier import FourierBasis, UniformPrior
+from wiener_mapping.models import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.record import Record
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive

@@ -30,7 +30,7 @@ from typing import Protocol
 
 import numpy as np
 
-from wiener_mapping.models.fourier import FourierBasis, UniformPrior
+from wiener_mapping.models import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.validation import as_float_array, as_positive
 from wiener_mapping_sim.survey import MULTISINE_FREQUENCIES

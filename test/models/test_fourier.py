@@ -1,12 +1,16 @@
-"""Seabed model: frequency sets, h_θ and its gradient, the uniform prior (docs/model.md §1, §7)."""
+"""Seabed model: frequency sets, the MapModel interface of the Fourier basis (features, Jacobian,
+moments), the uniform prior (docs/model.md §1, §2, §7)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from wiener_mapping.models.fourier import FourierBasis, UniformPrior, grid_frequencies, thesis_frequencies
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models import MapModel, check_model
+from wiener_mapping.models.fourier import FourierBasis, grid_frequencies, thesis_frequencies
+from wiener_mapping.models.moments import TrajectoryDBS, point_dbs
+from wiener_mapping.models.prior import UniformPrior, box_bounds, check_inside_box
 
 
 def test_thesis_preset_matches_spec() -> None:
@@ -93,3 +97,84 @@ def test_bad_prior_bounds_are_rejected() -> None:
         UniformPrior.from_bounds(2.0, 2.0, 3)
     with pytest.raises(ValidationError, match='expected a scalar or 3 values'):
         UniformPrior.from_bounds([1.0, 2.0], 5.0, 3)
+
+
+def test_the_fourier_basis_is_a_map_model() -> None:
+    basis = FourierBasis.preset('thesis')
+    assert isinstance(basis, MapModel) and check_model(basis) is basis
+    with pytest.raises(ValidationError, match='model: expected a map model'):
+        check_model(basis.frequencies)
+
+
+def test_features_into_a_buffer_and_their_jacobian() -> None:
+    rng = np.random.default_rng(5)
+    basis = FourierBasis.preset('thesis')
+    x = rng.normal(size=(6, 2)) * 4
+    buf = np.full((6, 11), np.nan)
+    out = basis.features(x, out=buf)
+    assert out is buf
+    np.testing.assert_allclose(buf, np.c_[np.ones(6), 2 * np.cos(x @ basis.frequencies[1:].T)],
+                               rtol=1e-15)
+    with pytest.raises(ValidationError, match=r'out: expected a float64 array of shape \(6, 11\)'):
+        basis.features(x, out=np.empty((6, 10)))
+    with pytest.raises(ValidationError, match='x: contains a non-finite'):
+        basis.features(np.array([np.nan, 0.0]))
+    jac = basis.feature_jacobian(x)
+    step = 1e-6
+    for k in range(2):
+        e = step * np.eye(2)[k]
+        fd = (basis.features(x + e) - basis.features(x - e)) / (2 * step)
+        np.testing.assert_allclose(jac[..., k], fd, rtol=1e-6, atol=1e-6)
+    theta = rng.uniform(2, 8, (6, 11))              # one θ per point
+    np.testing.assert_allclose(basis.gradient(theta, x), np.einsum('nk,nkd->nd', theta, jac),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize('scale', [0.0, 1e-3, 1.0, 1e3, 1e8])
+def test_point_moments_are_finite_for_every_psd_covariance(scale: float) -> None:
+    basis = FourierBasis.preset('thesis')
+    m = np.array([3.0, -1.0])
+    for P in (scale * np.eye(2), scale * np.array([[1.0, 0.999], [0.999, 1.0]]),
+              scale * np.array([[1.0, 1.0], [1.0, 1.0]]), np.diag([scale, 0.0])):
+        mo = basis.point_moments(m, P)
+        for a in (mo.mean, mo.cov, mo.jacobian):
+            assert np.all(np.isfinite(a))
+        assert np.all(mo.cov[0] == 0) and np.all(mo.jacobian[0] == 0) and mo.mean[0] == 1.0
+        assert np.linalg.eigvalsh(0.5 * (mo.cov + mo.cov.T)).min() > -1e-12
+        ref = point_dbs(basis.frequencies, m, P)
+        np.testing.assert_array_equal(mo.cov, ref.cov)
+    # no fix at all: features uncorrelated with the position, Var φ_n → 2
+    big = basis.point_moments(m, 1e8 * np.eye(2))
+    np.testing.assert_allclose(np.diag(big.cov)[1:], 2.0, rtol=1e-12)
+    with pytest.raises(ValidationError, match=r'P: expected shape \(2, 2\)'):
+        basis.point_moments(m, np.eye(3))
+    with pytest.raises(ValidationError, match='m: contains a non-finite'):
+        basis.point_moments([np.inf, 0.0], np.eye(2))
+
+
+def test_trajectory_moments_wrap_the_trajectory_dbs() -> None:
+    rng = np.random.default_rng(8)
+    basis = FourierBasis.preset('thesis')
+    means = np.cumsum(rng.normal(size=(5, 2)), axis=0)
+    same = np.cumsum(np.broadcast_to(0.01 * np.eye(2), (5, 2, 2)), axis=0)
+    Q = np.eye(11)
+    np.testing.assert_array_equal(basis.random_walk_moments(means, same).contract(Q),
+                                  TrajectoryDBS.random_walk(basis.frequencies, means, same).contract(Q))
+    A = rng.normal(size=(10, 10)) * 0.1
+    joint = A @ A.T
+    np.testing.assert_array_equal(basis.trajectory_moments(means, joint).contract(Q),
+                                  TrajectoryDBS.from_joint(basis.frequencies, means, joint).contract(Q))
+
+
+def test_prior_box_helpers() -> None:
+    prior = UniformPrior.from_bounds(2.0, 8.0, 3)
+    lo, hi = box_bounds(prior, 3)
+    np.testing.assert_array_equal(lo, [2.0, 2.0, 2.0])
+    np.testing.assert_array_equal(box_bounds((1.0, [2.0, 3.0, 4.0]), 3)[1], [2.0, 3.0, 4.0])
+    with pytest.raises(ValidationError, match='theta_prior_bounds: expected a UniformPrior'):
+        box_bounds(5.0, 3)
+    with pytest.raises(ValidationError, match='the prior has 3 coefficients, the model 4'):
+        box_bounds(prior, 4)
+    np.testing.assert_array_equal(check_inside_box([2.0, 5.0, 8.0], lo, hi), [2.0, 5.0, 8.0])
+    with pytest.raises(ValidationError, match=r'theta: coefficient 1 \(9.0\) lies outside'):
+        check_inside_box([2.0, 9.0, 8.0], lo, hi)

@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
-from wiener_mapping.models.fourier import FourierBasis
-from wiener_mapping.models.moments import TrajectoryDBS
+from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.record import Record
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
@@ -91,13 +90,13 @@ def affine_parameter_step(phi_mean: np.ndarray, m_contraction: np.ndarray, depth
     return theta, 0.5 * (cov + cov.T)
 
 
-def dual_estimate(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: object,
+def dual_estimate(basis: MapModel, record: Record, x0_mean: object, x0_cov: object,
                   theta_mean: object, theta_cov: object, process_noise: object, *,
                   epsilon: float = 1e-4, max_iterations: int = 500) -> DualResult:
     """Run the dual state-parameter estimator (thesis Algorithm 1, docs/model.md §4) on ``record``.
 
     Args:
-        basis: The seabed basis (K terms).
+        basis: The map model (K features; e.g. the thesis's FourierBasis).
         record: Displacements, step lengths, depths and their variances.
         x0_mean: ``(2,)`` prior mean of the first position, metres.
         x0_cov: ``2×2`` prior covariance of the first position, m² (scalar or diagonal accepted).
@@ -116,6 +115,7 @@ def dual_estimate(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: 
         EstimatorError: a covariance became numerically indefinite.
     """
     t_start = time.perf_counter()
+    basis = check_model(basis, 'basis')
     k = basis.size
     mx0 = as_float_array(x0_mean, 'x0_mean', shape=(2,))
     px0 = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
@@ -132,14 +132,13 @@ def dual_estimate(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: 
 
     y = record.depths
     t1 = len(record)
-    f = basis.frequencies
     # Dead-reckoning trajectory prior: Cov(x_t, x_t') = Σx0 + min(τ_t, τ_t')·Q (A = I).
     m0 = record.dead_reckoning(mx0)
     tau = record.times
     same0 = px0 + tau[:, None, None] * qw
     tmin = np.minimum.outer(tau, tau)
     p0 = (px0[None, :, None, :] + tmin[:, None, :, None] * qw[None, :, None, :]).reshape(2 * t1, 2 * t1)
-    dbs0 = TrajectoryDBS.random_walk(f, m0, same0)
+    dbs0 = basis.random_walk_moments(m0, same0)
     phi0 = dbs0.mean                       # (T1, K)
     c0 = dbs0.jacobian                     # (T1, K, 2)
     sv = np.diag(record.variances)
@@ -178,7 +177,7 @@ def dual_estimate(basis: FourierBasis, record: Record, x0_mean: object, x0_cov: 
         if step < eps:
             converged = True
             break
-        dbs = TrajectoryDBS.from_joint(f, xhat, phat)
+        dbs = basis.trajectory_moments(xhat, phat)
 
     return DualResult(theta=theta_prev, theta_cov=sig_prev, states=xhat, states_cov=phat,
                       iterations=it, converged=converged, step_norms=np.array(norms),

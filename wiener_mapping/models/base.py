@@ -14,6 +14,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from wiener_mapping.errors import ValidationError
+
 
 class PointMoments(Protocol):
     """Moments of the features at ``x ~ N(m, P)`` (arrays with the batch axes of ``m``).
@@ -69,26 +71,37 @@ class MapModel(Protocol):
         """
         ...
 
-    def features(self, x: object) -> np.ndarray:
-        """``φ(x)`` for points ``(..., 2)``; returns ``(..., K)``."""
+    def features(self, x: object, out: np.ndarray | None = None, *,
+                 check: bool = True) -> np.ndarray:
+        """``φ(x)`` for points ``(..., 2)``; returns ``(..., K)``.
+
+        The one evaluation of the features: every filter and particle method calls it. ``out``
+        (float64, the result's shape) receives the result without an allocation (hot loops);
+        ``check=False`` skips the finiteness test of ``x`` (positions a filter computed itself:
+        a diverged run of a Monte Carlo batch must not stop the others).
+        """
         ...
 
-    def feature_jacobian(self, x: object) -> np.ndarray:
-        """``∂φ/∂x`` for points ``(..., 2)``; returns ``(..., K, 2)``."""
+    def feature_jacobian(self, x: object, out: np.ndarray | None = None, *,
+                         check: bool = True) -> np.ndarray:
+        """``∂φ/∂x`` for points ``(..., 2)``; returns ``(..., K, 2)`` (``out``, ``check`` as for
+        :meth:`features`)."""
         ...
 
     def depth(self, theta: object, x: object) -> np.ndarray:
         """``h_θ(x)`` in metres for points ``(..., 2)``; returns ``(...)``."""
         ...
 
-    def gradient(self, theta: object, x: object) -> np.ndarray:
-        """``∇ₓ h_θ(x)`` for points ``(..., 2)``; returns ``(..., 2)``."""
+    def gradient(self, theta: object, x: object, *, check: bool = True) -> np.ndarray:
+        """``∇ₓ h_θ(x)`` for points ``(..., 2)`` and θ ``(K,)`` or one per point ``(..., K)``;
+        returns ``(..., 2)`` (``check`` as for :meth:`features`)."""
         ...
 
-    def point_moments(self, m: object, P: object) -> PointMoments:
+    def point_moments(self, m: object, P: object, *, check: bool = True) -> PointMoments:
         """Moments of ``φ(x)`` for ``x ~ N(m, P)`` (``m`` ``(..., 2)``, ``P`` ``(..., 2, 2)``).
 
         Finite for every positive semi-definite ``P``, however large (a start without a fix).
+        ``check=False`` skips the finiteness tests (as for :meth:`features`).
         """
         ...
 
@@ -100,3 +113,11 @@ class MapModel(Protocol):
     def random_walk_moments(self, means: object, same_time_cov: object) -> TrajectoryMoments:
         """Moments along a random walk: ``Cov(x_t, x_t') = same_time_cov[min(t, t')]``."""
         ...
+
+
+def check_model(model: object, name: str = 'model') -> MapModel:
+    """Return ``model`` if it implements :class:`MapModel`, else raise a named ValidationError."""
+    if not isinstance(model, MapModel):
+        msg = f'{name}: expected a map model (e.g. a FourierBasis), got {type(model).__name__}'
+        raise ValidationError(msg)
+    return model

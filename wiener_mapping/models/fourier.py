@@ -1,93 +1,58 @@
-"""Fourier seabed model ``h_θ(x) = Σ θ_n φ_n(x)`` and its uniform parameter prior (docs/model.md §1).
+"""Fourier seabed model ``h_θ(x) = Σ θ_n φ_n(x)`` (docs/model.md §1): the thesis's map model.
 
 The basis is ``φ_0(x) = 1`` and ``φ_n(x) = 2 cos(f_n · x)`` for ``n ≥ 1``, with known frequency
 vectors ``f_n ∈ R²`` in rad/m. Positions ``x`` are planar (east, north) in metres, depths in metres.
+:class:`FourierBasis` implements :class:`~wiener_mapping.models.base.MapModel`: the features, their
+Jacobian and their Gaussian moments (docs/model.md §2, :mod:`wiener_mapping.models.moments`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.validation import as_float_array
+from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
+                                               thesis_frequencies)
+from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, pair_kernel, point_moments
+# UniformPrior lives in models.prior; the name stays importable from here for older imports.
+from wiener_mapping.models.prior import UniformPrior
+from wiener_mapping.validation import as_float_array, check_finite
 
-#: Names accepted by :meth:`FourierBasis.preset`.
-PRESETS = ('thesis',)
+__all__ = ['PRESETS', 'FourierBasis', 'UniformPrior', 'check_basis', 'check_frequencies',
+           'grid_frequencies', 'thesis_frequencies']
 
 
-def thesis_frequencies() -> np.ndarray:
-    """Frequencies of the thesis experiments (Sections 5-1, 6-4), shape ``(11, 2)`` in rad/m.
+def _points(x: object, name: str, check: bool = True) -> np.ndarray:
+    """``x`` as a finite float array of shape ``(..., 2)`` (cheap on an already valid array).
 
-    ``f_0 = 0``; ``f_n = [n·2π/10, 0]`` for n = 1..3; ``f_n = [(n-7)·2π/10, 2π/6]`` for n = 4..10.
-    The seabed repeats every 10 m in x and 6 m in y.
+    ``check=False`` skips the finiteness test, for arrays a filter computed itself (a run of a
+    Monte Carlo batch that diverged must not stop the others).
     """
-    f = np.zeros((11, 2))
-    n = np.arange(1, 4)
-    f[1:4, 0] = n * 2 * np.pi / 10
-    n = np.arange(4, 11)
-    f[4:11, 0] = (n - 7) * 2 * np.pi / 10
-    f[4:11, 1] = 2 * np.pi / 6
-    return f
-
-
-def grid_frequencies(n_x: int, n_y: int, period_x: float, period_y: float) -> np.ndarray:
-    """A regular half-plane grid of frequencies for larger models.
-
-    Returns ``f = [i·2π/period_x, j·2π/period_y]`` for ``0 ≤ i ≤ n_x``, ``-n_y ≤ j ≤ n_y`` with
-    ``(i, j)`` in the half plane ``i > 0 or (i == 0 and j > 0)``, preceded by ``f_0 = 0``. Taking
-    one of each pair ``±f`` keeps the cosine basis free of duplicates. Total count is
-    ``1 + n_x·(2·n_y + 1) + n_y``.
-
-    Args:
-        n_x: Highest harmonic along x (≥ 0).
-        n_y: Highest harmonic along y (≥ 0).
-        period_x: Fundamental period along x in metres (> 0).
-        period_y: Fundamental period along y in metres (> 0).
-    """
-    for name, val in (('n_x', n_x), ('n_y', n_y)):
-        if int(val) != val or val < 0:
-            msg = f'{name}: expected a non-negative integer, got {val!r}'
-            raise ValidationError(msg)
-    for name, val in (('period_x', period_x), ('period_y', period_y)):
-        if not np.isfinite(val) or val <= 0:
-            msg = f'{name}: expected a positive period in metres, got {val!r}'
-            raise ValidationError(msg)
-    if n_x == 0 and n_y == 0:
-        msg = 'n_x, n_y: at least one must be positive'
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        msg = f'{name}: expected a numeric array of shape (..., 2), got {type(x).__name__}'
+        raise ValidationError(msg) from None
+    if arr.shape[-1:] != (2,):
+        msg = f'{name}: expected shape (..., 2), got {arr.shape}'
         raise ValidationError(msg)
-    rows = [(0, 0)]
-    rows += [(0, j) for j in range(1, n_y + 1)]
-    rows += [(i, j) for i in range(1, n_x + 1) for j in range(-n_y, n_y + 1)]
-    ij = np.array(rows, dtype=float)
-    return ij * np.array([2 * np.pi / period_x, 2 * np.pi / period_y])
+    # a sum is finite when every entry is (an overflow of finite entries falls to the full test)
+    if check and not math.isfinite(float(arr.sum())):
+        check_finite(arr, name)
+    return arr
 
 
-def check_frequencies(frequencies: object, name: str = 'frequencies') -> np.ndarray:
-    """Validate a frequency array: shape ``(K, 2)``, finite, ``f_0 = 0``, others distinct, nonzero.
-
-    Two frequencies ``f`` and ``-f`` give the same cosine and make the model unidentifiable, so
-    they are rejected as duplicates.
-    """
-    f = as_float_array(frequencies, name, shape=(None, 2))
-    if np.any(f[0] != 0.0):
-        msg = f'{name}: the first frequency must be [0, 0] (the constant term), got {f[0].tolist()}'
+def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if out is None:
+        return np.empty(shape)
+    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float64:
+        got = getattr(out, 'shape', type(out).__name__)
+        msg = f'out: expected a float64 array of shape {shape}, got {got}'
         raise ValidationError(msg)
-    rest = f[1:]
-    if np.any(np.all(rest == 0.0, axis=1)):
-        idx = int(np.flatnonzero(np.all(rest == 0.0, axis=1))[0]) + 1
-        msg = f'{name}: frequency {idx} is zero; only the first (constant) term may be zero'
-        raise ValidationError(msg)
-    # canonical sign (first non-zero component positive) so that f and -f compare equal
-    sign = np.where((rest[:, 0] < 0) | ((rest[:, 0] == 0) & (rest[:, 1] < 0)), -1.0, 1.0)
-    canon = np.round(rest * sign[:, None], 12)
-    _, first, counts = np.unique(canon, axis=0, return_index=True, return_counts=True)
-    if np.any(counts > 1):
-        dup = canon[first[counts > 1][0]]
-        msg = f'{name}: duplicate frequency (up to sign) {dup.tolist()}'
-        raise ValidationError(msg)
-    return f
+    return out
 
 
 @dataclass(frozen=True)
@@ -104,6 +69,12 @@ class FourierBasis:
         f = check_frequencies(self.frequencies)
         f.setflags(write=False)
         object.__setattr__(self, 'frequencies', f)
+        # derived constants of the hot paths (features of particle clouds, point moments)
+        f1t = np.ascontiguousarray(f[1:].T)
+        f1t.setflags(write=False)
+        object.__setattr__(self, '_f1t', f1t)
+        object.__setattr__(self, '_grad_f', np.ascontiguousarray(-2.0 * f[1:]))
+        object.__setattr__(self, '_kernel', pair_kernel(f))
 
     @classmethod
     def preset(cls, name: str) -> FourierBasis:
@@ -115,7 +86,7 @@ class FourierBasis:
 
     @classmethod
     def grid(cls, n_x: int, n_y: int, period_x: float, period_y: float) -> FourierBasis:
-        """Return the basis of :func:`grid_frequencies`."""
+        """Return the basis of :func:`~wiener_mapping.models.frequencies.grid_frequencies`."""
         return cls(grid_frequencies(n_x, n_y, period_x, period_y))
 
     @property
@@ -141,30 +112,90 @@ class FourierBasis:
                     out[axis] = 2 * np.pi / base
         return out
 
-    def features(self, x: object) -> np.ndarray:
-        """``φ(x)`` for points ``x`` of shape ``(..., 2)``; returns ``(..., K)``."""
-        x = as_float_array(x, 'x', ndim=None)
-        if x.shape[-1:] != (2,):
-            msg = f'x: expected shape (..., 2), got {x.shape}'
-            raise ValidationError(msg)
-        phi = 2.0 * np.cos(x @ self.frequencies.T)
+    def features(self, x: object, out: np.ndarray | None = None, *,
+                 check: bool = True) -> np.ndarray:
+        """``φ(x) = [1, 2cos(f_1·x), …]`` for points ``x`` of shape ``(..., 2)`` (m); returns ``(..., K)``.
+
+        This is the one evaluation of the features in the package: the filters, the particle
+        methods and the map products all call it. ``out`` (a float64 array of the result's
+        shape) receives the result without an allocation, for hot loops; ``check=False`` skips
+        the finiteness test of ``x`` (for positions a filter computed itself).
+        """
+        x = _points(x, 'x', check)
+        phi = _out(out, (*x.shape[:-1], self.size))
+        rest = phi[..., 1:]
+        np.matmul(x, self._f1t, out=rest)           # f_n·x, n ≥ 1
+        np.cos(rest, out=rest)
+        rest *= 2.0
         phi[..., 0] = 1.0
         return phi
+
+    def feature_jacobian(self, x: object, out: np.ndarray | None = None, *,
+                         check: bool = True) -> np.ndarray:
+        """``∂φ/∂x`` (1/m: row n is ``-2 sin(f_n·x) f_nᵀ``, row 0 zero) for points ``(..., 2)``;
+        returns ``(..., K, 2)``; ``out`` and ``check`` as in :meth:`features`."""
+        x = _points(x, 'x', check)
+        jac = _out(out, (*x.shape[:-1], self.size, 2))
+        s = np.sin(x @ self._f1t)
+        np.multiply(s[..., :, None], self._grad_f, out=jac[..., 1:, :])
+        jac[..., 0, :] = 0.0
+        return jac
 
     def depth(self, theta: object, x: object) -> np.ndarray:
         """``h_θ(x) = θᵀ φ(x)`` in metres for points ``(..., 2)``; returns shape ``(...)``."""
         theta = self.check_theta(theta)
         return self.features(x) @ theta
 
-    def gradient(self, theta: object, x: object) -> np.ndarray:
-        """``∇ₓ h_θ(x) = -2 Σ_n θ_n sin(f_n · x) f_n`` for points ``(..., 2)``; returns ``(..., 2)``."""
-        theta = self.check_theta(theta)
-        x = as_float_array(x, 'x', ndim=None)
-        if x.shape[-1:] != (2,):
-            msg = f'x: expected shape (..., 2), got {x.shape}'
+    def gradient(self, theta: object, x: object, *, check: bool = True) -> np.ndarray:
+        """``∇ₓ h_θ(x) = -2 Σ_n θ_n sin(f_n · x) f_n`` (m/m) for points ``(..., 2)``; returns ``(..., 2)``.
+
+        ``theta`` is ``(K,)``, or ``(..., K)`` with one θ per point (e.g. per particle);
+        ``check=False`` skips the tests (a filter's own float64 arrays).
+        """
+        if check:
+            theta = as_float_array(theta, 'theta', ndim=None)
+            if theta.shape[-1:] != (self.size,):
+                msg = f'theta: expected shape ({self.size},) or (..., {self.size}), got {theta.shape}'
+                raise ValidationError(msg)
+            x = _points(x, 'x')
+        s = np.sin(x @ self._f1t)                       # (..., N)
+        s *= theta[..., 1:]  # type: ignore[index]
+        return s @ self._grad_f
+
+    def point_moments(self, m: object, P: object, *, check: bool = True) -> PointDBS:
+        """Moments of ``φ(x)`` at ``x ~ N(m, P)``: ``E φ``, ``Cov φ`` and ``E[∂φ/∂x]`` (docs/model.md §2).
+
+        ``m`` is ``(..., 2)`` in metres, ``P`` ``(..., 2, 2)`` in m² (positive semi-definite; not
+        tested here, a filter keeps it so). Finite for any such ``P``, up to 10⁸ m² and beyond:
+        where ``cosh(fᵀPf)`` would overflow the factors are combined in the exponent
+        (:func:`~wiener_mapping.models.moments.relief_moments`). ``check=False`` skips every
+        test (for a filter's own float64 arrays of the right shapes).
+        """
+        if not check:                      # a filter's own arrays: float64, shapes right
+            return point_moments(self.frequencies, self._kernel, m, P)  # type: ignore[arg-type]
+        m = _points(m, 'm')
+        try:
+            P = np.asarray(P, dtype=np.float64)
+        except (TypeError, ValueError):
+            msg = f'P: expected a numeric array of shape (..., 2, 2), got {type(P).__name__}'
+            raise ValidationError(msg) from None
+        if P.shape != (*m.shape[:-1], 2, 2):
+            msg = f'P: expected shape {(*m.shape[:-1], 2, 2)} (the batch axes of m), got {P.shape}'
             raise ValidationError(msg)
-        s = np.sin(x @ self.frequencies.T)
-        return -2.0 * (s * theta) @ self.frequencies
+        if not math.isfinite(float(P.sum())):
+            check_finite(P, 'P')
+        return point_moments(self.frequencies, self._kernel, m, P)
+
+    def trajectory_moments(self, means: object, cov: object) -> TrajectoryDBS:
+        """Moments along a Gaussian trajectory: means ``(T+1, 2)`` (m), joint covariance
+        ``(2(T+1), 2(T+1))`` (m²) ordered ``[x_0; x_1; …]`` (docs/model.md §2, §4)."""
+        return TrajectoryDBS.from_joint(self.frequencies, means, cov)
+
+    def random_walk_moments(self, means: object, same_time_cov: object) -> TrajectoryDBS:
+        """Moments along a random walk (a dead-reckoning prior): means ``(T+1, 2)`` (m) and
+        ``same_time_cov[t] = Cov(x_t)`` ``(T+1, 2, 2)`` (m², non-decreasing), with
+        ``Cov(x_t, x_t') = same_time_cov[min(t, t')]``."""
+        return TrajectoryDBS.random_walk(self.frequencies, means, same_time_cov)
 
     def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
         """Validate a parameter vector of length K."""
@@ -177,57 +208,3 @@ def check_basis(basis: object) -> FourierBasis:
         msg = f'basis: expected a FourierBasis, got {type(basis).__name__}'
         raise ValidationError(msg)
     return basis
-
-
-@dataclass(frozen=True)
-class UniformPrior:
-    """Independent uniform prior ``θ_n ~ U[lower_n, upper_n]`` used through its moments (docs/model.md §1, §7).
-
-    Attributes:
-        lower: ``(K,)`` lower bounds.
-        upper: ``(K,)`` upper bounds, strictly above ``lower``.
-    """
-
-    lower: np.ndarray
-    upper: np.ndarray
-
-    @classmethod
-    def from_bounds(cls, lower: object, upper: object, size: int) -> UniformPrior:
-        """Build from scalar (all coefficients) or per-coefficient bounds."""
-        lo = as_float_array(lower, 'lower', ndim=None)
-        hi = as_float_array(upper, 'upper', ndim=None)
-        for name, arr in (('lower', lo), ('upper', hi)):
-            if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] != size):
-                msg = f'{name}: expected a scalar or {size} values, got shape {arr.shape}'
-                raise ValidationError(msg)
-        return cls(np.broadcast_to(lo, (size,)).copy(), np.broadcast_to(hi, (size,)).copy())
-
-    def __post_init__(self) -> None:
-        lo = as_float_array(self.lower, 'lower', shape=(None,))
-        hi = as_float_array(self.upper, 'upper', shape=(lo.shape[0],))
-        if np.any(hi <= lo):
-            idx = int(np.flatnonzero(hi <= lo)[0])
-            msg = f'upper: bound {idx} ({hi[idx]}) must exceed lower bound ({lo[idx]})'
-            raise ValidationError(msg)
-        object.__setattr__(self, 'lower', lo)
-        object.__setattr__(self, 'upper', hi)
-
-    @property
-    def size(self) -> int:
-        """Number of coefficients K."""
-        return int(self.lower.shape[0])
-
-    @property
-    def mean(self) -> np.ndarray:
-        """``μθ = (a + b) / 2``."""
-        return 0.5 * (self.lower + self.upper)
-
-    @property
-    def cov(self) -> np.ndarray:
-        """``Σθ = diag((b - a)² / 12)``."""
-        return np.diag((self.upper - self.lower) ** 2 / 12.0)
-
-    def sample(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
-        """Draw θ (shape ``(K,)``, or ``(n, K)``) from the prior."""
-        shape = (self.size,) if n is None else (n, self.size)
-        return rng.uniform(self.lower, self.upper, size=shape)

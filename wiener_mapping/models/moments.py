@@ -10,8 +10,10 @@ of the respective times), Lemma 3-2.1 becomes, for ``m, n ≥ 1``::
     C_n = E[∂φ_n/∂x] = -2 w_n f_nᵀ
 
 (row and column 0 of Σφ and row 0 of C are zero). This is the formula of docs/model.md §2 with
-``cos(α ∓ β) e^{±G}`` expanded; ``cosh - 1`` and ``sinh`` are evaluated from ``expm1`` so that
-small ``G`` keeps full relative precision.
+``cos(α ∓ β) e^{±G}`` expanded. The point moments (:func:`point_moments`, :func:`relief_moments`)
+combine the factors in the exponent where ``cosh G`` would overflow, so any position covariance
+gives finite moments; the random-walk contraction evaluates ``cosh - 1`` and ``sinh`` from
+``expm1`` so that small ``G`` keeps full relative precision.
 
 Trajectory contractions ``M^{tt'} = tr(Σφ^{tt'} Q)`` are computed block by block without forming
 the ``K(T+1)`` square matrix; for a dead-reckoning prior (random walk, ``Cov(x_t, x_t') =
@@ -24,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wiener_mapping.models.fourier import check_frequencies
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.frequencies import check_frequencies
 from wiener_mapping.validation import as_float_array
 
 #: Elements per block of the all-pairs contraction: about 3 MB per buffer, so blocks stay in cache.
@@ -57,14 +59,19 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     position, ``Var φ_n → 2``) instead of ``0·∞``.
     """
     g = np.diagonal(G, axis1=-2, axis2=-1)
-    half = np.exp(-0.5 * g)
+    half = np.exp(g * -0.5)
     ca, sa = np.cos(a), np.sin(a)
     u, w = half * ca, half * sa
     if float(g.max(initial=0.0)) < DIRECT_FORM_MAX:
         # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
-        uu = u[..., :, None] * u[..., None, :]
-        ww = w[..., :, None] * w[..., None, :]
-        return u, w, uu * (np.cosh(G) - 1.0) + ww * np.sinh(G)
+        # (in place: fresh (…, N, N) temporaries cost more than the arithmetic in a batch)
+        h = np.cosh(G)
+        h -= 1.0
+        h *= u[..., :, None] * u[..., None, :]
+        sh = np.sinh(G)
+        sh *= w[..., :, None] * w[..., None, :]
+        h += sh
+        return u, w, h
     ex = -0.5 * (g[..., :, None] + g[..., None, :])
     ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
     cc = ca[..., :, None] * ca[..., None, :]
@@ -96,6 +103,9 @@ class PointDBS:
 def point_dbs(frequencies: object, m: object, P: object) -> PointDBS:
     """DBS of ``x ~ N(m, P)`` (docs/model.md §2, Lemma 3-2.1), vectorized over leading batch axes.
 
+    Finite for every positive semi-definite ``P`` (:func:`relief_moments`). A map model calls
+    :func:`point_moments` with its validated frequencies instead (no per-call validation).
+
     Args:
         frequencies: ``(K, 2)`` rad/m with ``f_0 = 0``.
         m: ``(..., 2)`` mean position in metres.
@@ -107,22 +117,27 @@ def point_dbs(frequencies: object, m: object, P: object) -> PointDBS:
     if m.shape[-1:] != (2,) or P.shape[-2:] != (2, 2) or P.shape[:-2] != m.shape[:-1]:
         msg = f'm, P: expected shapes (..., 2) and (..., 2, 2) with equal batch axes, got {m.shape}, {P.shape}'
         raise ValidationError(msg)
-    f1 = f[1:]
-    n = f1.shape[0]
-    a = m @ f1.T
-    G = (P.reshape(*P.shape[:-2], 4) @ pair_kernel(f1)).reshape(*P.shape[:-2], n, n)
-    e = np.exp(-0.5 * np.diagonal(G, axis1=-2, axis2=-1))
-    u = e * np.cos(a)
-    w = e * np.sin(a)
-    ch, sh = _cosh_sinh_m1(G)
-    batch = m.shape[:-1]
-    mean = np.ones((*batch, n + 1))
-    mean[..., 1:] = 2.0 * u
-    cov = np.zeros((*batch, n + 1, n + 1))
-    cov[..., 1:, 1:] = 4.0 * (u[..., :, None] * u[..., None, :] * ch + w[..., :, None] * w[..., None, :] * sh)
-    jac = np.zeros((*batch, n + 1, 2))
-    jac[..., 1:, :] = -2.0 * w[..., :, None] * f1
-    return PointDBS(mean, cov, jac)
+    return point_moments(f, pair_kernel(f), m, P)
+
+
+def point_moments(frequencies: np.ndarray, kernel: np.ndarray, m: np.ndarray,
+                  P: np.ndarray) -> PointDBS:
+    """:func:`point_dbs` on checked arrays: ``kernel = pair_kernel(frequencies)`` (``(4, K·K)``).
+
+    The relief formulas run over all K terms, the constant one included: its frequency is zero,
+    so ``u_0 = 1``, ``w_0 = 0`` and row and column 0 of ``H`` come out exactly zero, and the
+    outputs need no padding.
+    """
+    k = frequencies.shape[0]
+    batch = P.shape[:-2]
+    a = m @ frequencies.T
+    G = (P.reshape(*batch, 4) @ kernel).reshape(*batch, k, k)
+    u, w, h = relief_moments(a, G)
+    mean = np.multiply(u, 2.0, out=u)
+    mean[..., 0] = 1.0                                    # φ_0 = 1, not 2 cos 0
+    np.multiply(h, 4.0, out=h)
+    jac = np.multiply(w, -2.0, out=w)[..., :, None] * frequencies
+    return PointDBS(mean, h, jac)
 
 
 class TrajectoryDBS:
