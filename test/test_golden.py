@@ -16,10 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.batch.dual_estimator import dual_estimate
-from wiener_mapping.filters.joint import JointPointFilter
-from wiener_mapping.filters.thesis import PointFilter
+from wiener_mapping.filters import FilterPrior, OnlineFilter, make_filter
+from wiener_mapping.models import FourierBasis
 from wiener_mapping.record import Record
 
 GOLDEN = Path(__file__).resolve().parent / 'data' / 'golden'
@@ -33,12 +32,15 @@ def _load(name: str, prefix: str) -> dict[str, np.ndarray]:
         return {k[len(prefix):]: data[k] for k in data.files if k.startswith(prefix)}
 
 
-def _make(name: str, rec: dict[str, np.ndarray], **kw: object):
-    args = (BASIS, rec['theta_mean'], rec['theta_cov'], rec['x0_mean'], rec['x0_cov'],
-            rec['process_noise'], float(np.median(rec['variances'])))
+def _make(name: str, rec: dict[str, np.ndarray]) -> tuple[OnlineFilter, FilterPrior]:
+    """The golden's filter (``point_filter``: the thesis filter; ``joint_filter``: the joint
+    filter with 4σ gate and 2σ saturation) and its prior."""
+    var = float(np.median(rec['variances']))
     if name == 'point_filter':
-        return PointFilter(*args, **kw)
-    return JointPointFilter(*args, gate=4.0, saturation=2.0, **kw)
+        filt = make_filter('thesis', BASIS, rec['process_noise'], var)
+    else:
+        filt = make_filter('joint', BASIS, rec['process_noise'], var, gate=4.0, saturation=2.0)
+    return filt, FilterPrior(rec['theta_mean'], rec['theta_cov'], rec['x0_mean'], rec['x0_cov'])
 
 
 @pytest.mark.parametrize('name', ['point_filter', 'joint_filter'])
@@ -46,12 +48,14 @@ def _make(name: str, rec: dict[str, np.ndarray], **kw: object):
 def test_filter_reproduces_its_golden_trajectory(name: str, record: str) -> None:
     rec = _load(name, f'{record}/')
     gold = _load(name, f'{record}/out/')
-    f = _make(name, rec)
+    f, prior = _make(name, rec)
+    state = f.initial(prior)
     for t in range(rec['depths'].shape[0]):
-        info = f.step(rec['displacements'][t], rec['dts'][t], rec['depths'][t],
-                      rec['variances'][t])
-        got = {'theta': f.theta, 'theta_cov': f.theta_cov, 'position': f.position,
-               'position_cov': f.position_cov, 'innovation': info.innovation,
+        state = f.predict(state, rec['displacements'][t], rec['dts'][t])
+        state, info = f.update(state, rec['depths'][t], rec['variances'][t])
+        g = f.summary(state)
+        got = {'theta': g.theta, 'theta_cov': g.theta_cov, 'position': g.position,
+               'position_cov': g.position_cov, 'innovation': info.innovation,
                'innovation_var': info.innovation_var}
         for key in FIELDS:
             np.testing.assert_allclose(got[key], gold[key][t], rtol=1e-9, atol=1e-12,
@@ -61,19 +65,23 @@ def test_filter_reproduces_its_golden_trajectory(name: str, record: str) -> None
 @pytest.mark.parametrize('name', ['point_filter', 'joint_filter'])
 @pytest.mark.parametrize('record', RECORDS)
 def test_batched_filter_reproduces_the_golden_trajectory(name: str, record: str) -> None:
-    """The same record as a batch of one run (the batched code path)."""
+    """The same record as three runs of a batch (per-run priors and depths)."""
     rec = _load(name, f'{record}/')
     gold = _load(name, f'{record}/out/')
-    one = {k: (np.asarray(v)[None] if k in ('theta_mean', 'x0_mean') else v)
-           for k, v in rec.items()}
-    f = _make(name, one, batch_shape=(1,))
+    f, _ = _make(name, rec)
+    prior = FilterPrior(np.tile(rec['theta_mean'], (3, 1)), rec['theta_cov'],
+                        np.tile(rec['x0_mean'], (3, 1)), rec['x0_cov'])
+    state = f.initial(prior, (3,))
     for t in range(rec['depths'].shape[0]):
-        f.step(rec['displacements'][t][None], rec['dts'][t], rec['depths'][t][None],
-               rec['variances'][t])
-        np.testing.assert_allclose(f.theta[0], gold['theta'][t], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(f.position[0], gold['position'][t], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(f.position_cov[0], gold['position_cov'][t], rtol=1e-9,
-                                   atol=1e-12)
+        state = f.predict(state, np.tile(rec['displacements'][t], (3, 1)), rec['dts'][t])
+        state, info = f.update(state, np.full(3, rec['depths'][t]), rec['variances'][t])
+        g = f.summary(state)
+        for key, got in (('theta', g.theta), ('theta_cov', g.theta_cov), ('position', g.position),
+                         ('position_cov', g.position_cov), ('innovation', info.innovation),
+                         ('innovation_var', info.innovation_var)):
+            for run in range(3):
+                np.testing.assert_allclose(got[run], gold[key][t], rtol=1e-9, atol=1e-12,
+                                           err_msg=f'{name} {record}: {key} at step {t}')
 
 
 def test_dual_estimator_reproduces_its_golden_iterates() -> None:
@@ -122,16 +130,18 @@ def test_point_filter_updates_are_the_affine_mmse_of_sampled_moments() -> None:
         np.concatenate([[0.5], np.full(10, 0.03)]))
     sv2 = 0.01
     y_obs = float(BASIS.depth(theta, m)) + 1.5        # a large innovation: the θ update matters
-    f = PointFilter(BASIS, theta, sig, m, P, 0.0, sv2)
-    f.step([0.0, 0.0], 0.0, y_obs)
+    f = make_filter('thesis', BASIS, 0.0, sv2)
+    state = f.predict(f.initial(FilterPrior(theta, sig, m, P)), [0.0, 0.0], 0.0)
+    state, _ = f.update(state, y_obs)
+    g = f.summary(state)
     n = 2_000_000
     xs = rng.multivariate_normal(m, P, n)
     ths = rng.multivariate_normal(theta, sig, n)
     ys = np.einsum('sk,sk->s', BASIS.features(xs), ths) + np.sqrt(sv2) * rng.standard_normal(n)
     xhat, se = _mc_affine_update(xs, ys[:, None], np.array([y_obs]), m)
-    assert np.all(np.abs(f.position - xhat) < 5 * se + 1e-12), (f.position, xhat, se)
+    assert np.all(np.abs(g.position - xhat) < 5 * se + 1e-12), (g.position, xhat, se)
     that, tse = _mc_affine_update(ths, ys[:, None], np.array([y_obs]), theta)
-    assert np.all(np.abs(f.theta - that) < 5 * tse + 1e-12), (f.theta - that, tse)
+    assert np.all(np.abs(g.theta - that) < 5 * tse + 1e-12), (g.theta - that, tse)
 
 
 def test_dual_estimator_state_step_is_the_affine_mmse_of_the_trajectory() -> None:
@@ -178,7 +188,12 @@ def _make_golden_module():
 @pytest.mark.parametrize('filter_name', ['joint', 'thesis'])
 def test_online_mapper_reproduces_its_golden_run_on_the_sample_bag(filter_name: str) -> None:
     """Pairing, integration, rejections, gating and the filter together: every update of the
-    sample bag ``bags/lawnmower_2hz`` (stamp, status, position, covariance, θ̂) as recorded."""
+    sample bag ``bags/lawnmower_2hz`` (stamp, status, position, covariance, θ̂) as recorded.
+
+    Positions get an absolute floor of 1e-10 m: on the first leg the north coordinate is zero in
+    exact arithmetic (the prior's equal coefficients keep the y-terms of ``Cᵀθ̂`` cancelling),
+    and the golden holds the recording implementation's rounding noise there (up to 1.3e-11 m),
+    which no other summation order reproduces. Every other entry agrees to 1e-9 relative."""
     from wiener_mapping.stream.mapper import MapperConfig, OnlineMapper
     gen = _make_golden_module()
     inputs = gen.bag_inputs(GOLDEN.parents[2] / 'bags' / 'lawnmower_2hz')
@@ -187,5 +202,5 @@ def test_online_mapper_reproduces_its_golden_run_on_the_sample_bag(filter_name: 
     gold = _load('pipeline', f'{filter_name}/')
     np.testing.assert_array_equal(got['stamp_ns'], gold['stamp_ns'])
     np.testing.assert_array_equal(got['status'], gold['status'])
-    for key in ('position', 'position_cov', 'theta'):
-        np.testing.assert_allclose(got[key], gold[key], rtol=1e-9, atol=1e-12, err_msg=key)
+    for key, atol in (('position', 1e-10), ('position_cov', 1e-12), ('theta', 1e-12)):
+        np.testing.assert_allclose(got[key], gold[key], rtol=1e-9, atol=atol, err_msg=key)

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from scipy.linalg import cho_factor, cho_solve
 
-from wiener_mapping.models.fourier import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.thesis import FilterState
-from wiener_mapping.filters.rbpf import POSITION_COV_FLOOR, PROPOSALS, RaoBlackwellizedFilter
+from wiener_mapping.filters import FilterPrior
+from wiener_mapping.filters.rbpf import (POSITION_COV_FLOOR, PROPOSALS, RaoBlackwellizedFilter,
+                                         RbpfState)
+from wiener_mapping.models import FourierBasis, UniformPrior
 from wiener_mapping_sim.survey import multisine_input
 
 BASIS = FourierBasis.preset('thesis')
@@ -35,14 +36,28 @@ def _survey(n_steps: int, sigma_w2: float, seed: int,
     return theta, x, disp, dts, y
 
 
-def _filter(sigma_w2: float = 0.01, prior: UniformPrior = MILD, **kw: object) -> RaoBlackwellizedFilter:
-    return RaoBlackwellizedFilter(BASIS, prior.mean, prior.cov, [3.2, 2.8], sigma_w2 * np.eye(2),
-                                  sigma_w2 / 0.1 * np.eye(2), 0.01, **kw)  # type: ignore[arg-type]
+def _filter(sigma_w2: float = 0.01, prior: UniformPrior = MILD, seed: int = 0,
+            **kw: object) -> tuple[RaoBlackwellizedFilter, RbpfState]:
+    """A filter on the survey's model and its initial state (x₀ ~ N([3.2, 2.8], σw² I))."""
+    f = RaoBlackwellizedFilter(BASIS, sigma_w2 / 0.1 * np.eye(2), 0.01, **kw)  # type: ignore[arg-type]
+    return f, f.initial(FilterPrior(prior.mean, prior.cov, [3.2, 2.8], sigma_w2 * np.eye(2)),
+                        rng=seed)
 
 
-def _arrays(f: RaoBlackwellizedFilter) -> list[np.ndarray]:
-    return [f.particle_positions, f.particle_theta, f.particle_theta_cov, f.weights,
-            f.pending_noise]
+def _step(f: RaoBlackwellizedFilter, state: RbpfState, d: object, dt: float,
+          y: float) -> tuple[RbpfState, object]:
+    return f.update(f.predict(state, d, dt), y)
+
+
+def _run(f: RaoBlackwellizedFilter, state: RbpfState, disp: np.ndarray, dts: np.ndarray,
+         y: np.ndarray, steps: range) -> RbpfState:
+    for t in steps:
+        state, _ = _step(f, state, disp[t], dts[t], y[t])
+    return state
+
+
+def _arrays(state: RbpfState) -> list[np.ndarray]:
+    return [state.positions, state.theta, state.theta_cov, state.weights, state.pending]
 
 
 # ------------------------------------------------------------------------------ exactness
@@ -52,24 +67,26 @@ def test_known_state_reduces_to_bayesian_linear_regression(proposal: str) -> Non
     # filter is Bayesian linear regression on φ(x̄) and the weights stay uniform.
     _, x, _, _, y = _survey(150, 0.01, seed=4)
     steps = np.diff(x, axis=0, prepend=x[:1])         # the true displacements
-    f = RaoBlackwellizedFilter(BASIS, MILD.mean, MILD.cov, x[0], np.zeros((2, 2)), 0.0, 0.01,
-                               particles=16, outlier_probability=0.0, proposal=proposal)
+    f = RaoBlackwellizedFilter(BASIS, 0.0, 0.01, particles=16, outlier_probability=0.0,
+                               proposal=proposal)
+    state = f.initial(FilterPrior(MILD.mean, MILD.cov, x[0], np.zeros((2, 2))))
     for t in range(len(y)):
-        f.step(steps[t], 0.1, y[t])
+        state, _ = _step(f, state, steps[t], 0.1, y[t])
+    g = f.summary(state)
     phi = BASIS.features(x)
     prec0 = np.linalg.inv(MILD.cov)
     chol = cho_factor(prec0 + phi.T @ phi / 0.01)
     mean = cho_solve(chol, prec0 @ MILD.mean + phi.T @ y / 0.01)
     cov = cho_solve(chol, np.eye(11))
-    np.testing.assert_allclose(f.theta, mean, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(f.theta_cov, cov, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(f.particle_theta, np.broadcast_to(mean, (16, 11)), rtol=0, atol=1e-8)
-    np.testing.assert_allclose(f.position, x[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(g.theta, mean, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(g.theta_cov, cov, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(state.theta, np.broadcast_to(mean, (16, 11)), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(g.position, x[-1], rtol=0, atol=1e-9)
     # a collapsed cloud still reports a positive-definite position covariance (the floor)
-    np.testing.assert_allclose(f.position_cov, POSITION_COV_FLOOR * np.eye(2), rtol=1e-6, atol=0)
-    np.testing.assert_allclose(f.cross_cov, 0.0, rtol=0, atol=1e-20)
-    assert f.effective_sample_size == pytest.approx(16.0, rel=1e-12)
-    assert f.resamples == 0
+    np.testing.assert_allclose(g.position_cov, POSITION_COV_FLOOR * np.eye(2), rtol=1e-6, atol=0)
+    np.testing.assert_allclose(g.cross_cov, 0.0, rtol=0, atol=1e-20)
+    assert state.effective_sample_size == pytest.approx(16.0, rel=1e-12)
+    assert state.resamples == 0
 
 
 def _grid_posterior(theta: np.ndarray, m0: np.ndarray, p0: float, q: float, sv2: float,
@@ -118,17 +135,18 @@ def test_known_theta_position_posterior_matches_grid_bayes_filter(proposal: str)
     mean, var, m4 = _grid_posterior(theta, m0, p0, q, sv2, disps, dts, np.array(ys))
     # θ known (Σθ tiny), no resampling: self-normalized importance sampling on the path space,
     # whose Monte Carlo standard error is ≈ std/√ESS (Kong's approximation)
-    f = RaoBlackwellizedFilter(BASIS, theta, 1e-12 * np.eye(11), m0, p0, q, sv2, particles=20000,
-                               resample_threshold=0.0, outlier_probability=0.0, proposal=proposal,
-                               seed=11)
+    f = RaoBlackwellizedFilter(BASIS, q, sv2, particles=20000, resample_threshold=0.0,
+                               outlier_probability=0.0, proposal=proposal, seed=11)
+    state = f.initial(FilterPrior(theta, 1e-12 * np.eye(11), m0, p0))
     for d, dt, y in zip(disps, dts, ys):
-        f.step(d, dt, y)
-    ess = f.effective_sample_size
+        state, _ = _step(f, state, d, dt, y)
+    g = f.summary(state)
+    ess = state.effective_sample_size
     assert ess > 2000, f'weights degenerated (ESS {ess:.0f})'
-    np.testing.assert_array_less(np.abs(f.position - mean), 4.5 * np.sqrt(var / ess))
+    np.testing.assert_array_less(np.abs(g.position - mean), 4.5 * np.sqrt(var / ess))
     # variance: standard error of a weighted second moment ≈ √((μ4 − σ⁴)/ESS)
-    np.testing.assert_array_less(np.abs(np.diag(f.position_cov) - var), 4.5 * np.sqrt((m4 - var ** 2) / ess))
-    np.testing.assert_allclose(f.theta, theta, rtol=0, atol=1e-6)
+    np.testing.assert_array_less(np.abs(np.diag(g.position_cov) - var), 4.5 * np.sqrt((m4 - var ** 2) / ess))
+    np.testing.assert_allclose(g.theta, theta, rtol=0, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------- outliers
@@ -139,9 +157,10 @@ def test_contaminated_update_matches_the_two_component_posterior_moments() -> No
     phi = BASIS.features(x0)
     s = phi @ cov @ phi + sv2
     y = phi @ m + 4.0 * math.sqrt(s)
-    f = RaoBlackwellizedFilter(BASIS, m, cov, x0, 0.0, 0.0, sv2, particles=3, outlier_probability=eps,
+    f = RaoBlackwellizedFilter(BASIS, 0.0, sv2, particles=3, outlier_probability=eps,
                                outlier_span=span)
-    info = f.update(y)
+    state, info = f.update(f.initial(FilterPrior(m, cov, x0, 0.0)), y)
+    g = f.summary(state)
     assert (info.innovation, info.innovation_var) == (pytest.approx(4.0 * math.sqrt(s)), pytest.approx(s))
     inlier = (1 - eps) * math.exp(-8.0) / math.sqrt(2 * math.pi * s)
     rho = inlier / (inlier + eps / span)
@@ -151,8 +170,8 @@ def test_contaminated_update_matches_the_two_component_posterior_moments() -> No
     mean = rho * mean_k + (1 - rho) * m
     d = mean_k - m
     expected = rho * cov_k + (1 - rho) * cov + rho * (1 - rho) * np.outer(d, d)
-    np.testing.assert_allclose(f.theta, mean, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f.theta_cov, expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g.theta, mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g.theta_cov, expected, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize('proposal', PROPOSALS)
@@ -160,113 +179,100 @@ def test_gross_outlier_barely_moves_the_contaminated_filter(proposal: str) -> No
     theta, x, disp, dts, y = _survey(60, 0.001, seed=5)
     moves = {}
     for eps in (0.01, 0.0):
-        f = _filter(0.001, outlier_probability=eps, proposal=proposal, seed=3)
-        for t in range(60):
-            f.step(disp[t], dts[t], y[t])
-        f.predict(disp[60], dts[60])
-        th0, pos0 = f.theta, f.position
-        info = f.update(y[60] + 50.0)
+        f, state = _filter(0.001, seed=3, outlier_probability=eps, proposal=proposal)
+        state = f.predict(_run(f, state, disp, dts, y, range(60)), disp[60], dts[60])
+        before = f.summary(state)
+        state, info = f.update(state, y[60] + 50.0)
+        after = f.summary(state)
         assert info.accepted
         assert info.normalized > 20.0
-        assert all(np.isfinite(a).all() for a in _arrays(f))
-        assert np.isfinite(f.theta_cov).all() and np.isfinite(f.position_cov).all()
-        moves[eps] = (np.linalg.norm(f.theta - th0), np.linalg.norm(f.position - pos0))
+        assert all(np.isfinite(a).all() for a in _arrays(state))
+        assert np.isfinite(after.theta_cov).all() and np.isfinite(after.position_cov).all()
+        moves[eps] = (np.linalg.norm(after.theta - before.theta),
+                      np.linalg.norm(after.position - before.position))
     (dth_robust, dpos_robust), (dth_plain, dpos_plain) = moves[0.01], moves[0.0]
     assert dth_plain > 1.0 and dpos_plain > 0.05          # the plain filter is dragged ...
     assert dth_robust < 1e-6 * dth_plain                  # ... the contaminated one is not
     assert dpos_robust < 0.1 * dpos_plain
 
 
-def test_gate_rejects_without_changing_anything() -> None:
+@pytest.mark.parametrize('proposal', PROPOSALS)
+def test_gate_rejects_without_changing_anything(proposal: str) -> None:
     _, _, disp, dts, y = _survey(20, 0.01, seed=1)
-    f = _filter(gate=4.0, seed=2)
+    f, state = _filter(seed=2, gate=4.0, proposal=proposal)
     for t in range(20):
-        assert f.step(disp[t], dts[t], y[t]).accepted
-    f.predict(disp[1], 0.1)
-    before, steps, rng_state = _arrays(f), f.steps, f.checkpoint().rng_state
-    info = f.update(y[19] + 30.0)
+        state, info = _step(f, state, disp[t], dts[t], y[t])
+        assert info.accepted
+    state = f.predict(state, disp[1], 0.1)
+    after, info = f.update(state, y[19] + 30.0)
     assert not info.accepted and abs(info.normalized) > 4.0
-    for a, b in zip(before, _arrays(f)):
-        np.testing.assert_array_equal(a, b)
-    assert f.steps == steps + 1
-    assert f.checkpoint().rng_state == rng_state       # gated before the proposal's draw
+    assert after is state                    # the random stream included: nothing was drawn
 
 
 # ---------------------------------------------------------------------------- resampling
 def test_systematic_resampling_copies_each_particle_floor_or_ceil_of_n_w() -> None:
     _, _, disp, dts, y = _survey(30, 0.01, seed=2)
     n = 500
-    f = _filter(particles=n, resample_threshold=0.0, seed=4)
-    for t in range(30):
-        f.step(disp[t], dts[t], y[t])
-    w = f.weights
-    assert f.effective_sample_size < 0.9 * n          # the weights are far from uniform
-    x, mu, sig = f.particle_positions, f.particle_theta, f.particle_theta_cov
-    idx = f.resample()
+    f, state = _filter(seed=4, particles=n, resample_threshold=0.0)
+    state = _run(f, state, disp, dts, y, range(30))
+    w = state.weights
+    assert state.effective_sample_size < 0.9 * n          # the weights are far from uniform
+    new, idx = f.resample(state)
     counts = np.bincount(idx, minlength=n)
     nw = n * w
     assert np.all(counts >= np.floor(nw - 1e-9)) and np.all(counts <= np.ceil(nw + 1e-9))
     assert np.all(np.diff(idx) >= 0)
-    np.testing.assert_array_equal(f.particle_positions, x[idx])
-    np.testing.assert_array_equal(f.particle_theta, mu[idx])
-    np.testing.assert_array_equal(f.particle_theta_cov, sig[idx])
-    np.testing.assert_array_equal(f.weights, np.full(n, 1.0 / n))
-    assert f.resamples == 1
+    np.testing.assert_array_equal(new.positions, state.positions[idx])
+    np.testing.assert_array_equal(new.theta, state.theta[idx])
+    np.testing.assert_array_equal(new.theta_cov, state.theta_cov[idx])
+    np.testing.assert_array_equal(new.weights, np.full(n, 1.0 / n))
+    assert new.resamples == 1 and state.resamples == 0
 
 
 def test_resampling_is_triggered_by_the_effective_sample_size() -> None:
     _, _, disp, dts, y = _survey(40, 0.01, seed=2)
-    f = _filter(particles=100, resample_threshold=0.5, seed=4)
+    f, state = _filter(seed=4, particles=100, resample_threshold=0.5)
     for t in range(40):
-        before = f.resamples
-        f.step(disp[t], dts[t], y[t])
-        if f.resamples > before:
-            assert f.effective_sample_size == pytest.approx(100.0)
+        before = int(state.resamples)
+        state, _ = _step(f, state, disp[t], dts[t], y[t])
+        if state.resamples > before:
+            assert state.effective_sample_size == pytest.approx(100.0)
         else:
-            assert f.effective_sample_size >= 50.0
-    assert f.resamples > 0
+            assert state.effective_sample_size >= 50.0
+    assert state.resamples > 0
 
 
 # ------------------------------------------------------------------------ reproducibility
 @pytest.mark.parametrize('proposal', PROPOSALS)
-def test_checkpoint_restore_is_bit_exact(proposal: str) -> None:
+def test_a_state_with_pending_noise_replays_bit_exactly(proposal: str) -> None:
     _, _, disp, dts, y = _survey(120, 0.01, seed=7)
 
-    def run(f: RaoBlackwellizedFilter, ts: range) -> list[np.ndarray]:
+    def run(state: RbpfState) -> list[np.ndarray]:
         out = []
-        for t in ts:
-            info = f.step(disp[t], dts[t], y[t])
-            out += [f.theta, f.position, f.theta_cov, np.array([info.innovation, info.innovation_var])]
-        return out + _arrays(f) + [np.array([f.steps, f.time, f.resamples])]
+        for t in range(60, 120):
+            state, info = _step(f, state, disp[t], dts[t], y[t])
+            g = f.summary(state)
+            out += [g.theta, g.position, g.theta_cov, np.array([info.innovation, info.innovation_var])]
+        return out + _arrays(state) + [np.array(state.resamples)]
 
-    f = _filter(proposal=proposal, seed=5)
-    run(f, range(59))
-    f.predict(disp[59], dts[59])              # a checkpoint with pending process noise
-    f.inflate_position(0.02)
-    cp = f.checkpoint()
-    first = run(f, range(60, 120))
-    f.restore(cp)
-    second = run(f, range(60, 120))
-    f.restore(cp)                             # a checkpoint can be restored again
-    third = run(f, range(60, 120))
-    for a, b, c in zip(first, second, third):
+    f, state = _filter(seed=5, proposal=proposal)
+    state = _run(f, state, disp, dts, y, range(59))
+    state = f.predict(state, disp[59], dts[59], 0.02)     # a state with pending process noise
+    first, second = run(state), run(state)
+    for a, b in zip(first, second):
         np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a, c)
 
 
 def test_same_seed_identical_different_seed_different() -> None:
     _, _, disp, dts, y = _survey(50, 0.01, seed=8)
     runs = []
     for seed in (3, 3, 4):
-        f = _filter(seed=seed)
-        for t in range(50):
-            f.step(disp[t], dts[t], y[t])
-        runs.append(_arrays(f))
-    g = _filter(seed=3)                                  # predict + update is step
-    for t in range(50):
-        g.predict(disp[t], dts[t])
-        g.update(y[t])
-    runs.append(_arrays(g))
+        f, state = _filter(seed=seed)
+        runs.append(_arrays(_run(f, state, disp, dts, y, range(50))))
+    f, state = _filter(seed=0)
+    g = np.random.default_rng(3)                        # a Generator seeds the same stream
+    state = f.initial(FilterPrior(MILD.mean, MILD.cov, [3.2, 2.8], 0.01 * np.eye(2)), rng=g)
+    runs.append(_arrays(_run(f, state, disp, dts, y, range(50))))
     for a, b, c in zip(runs[0], runs[1], runs[3]):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
@@ -274,62 +280,43 @@ def test_same_seed_identical_different_seed_different() -> None:
     assert not np.array_equal(runs[0][1], runs[2][1])
 
 
-# ----------------------------------------------------------------------- moments and state
-def test_predict_and_inflate_move_the_moments_exactly() -> None:
-    f = _filter(seed=1)
-    m, p = f.position, f.position_cov
-    f.predict([0.5, -0.25], 0.3)
-    np.testing.assert_allclose(f.position, m + [0.5, -0.25], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f.position_cov, p + 0.1 * 0.3 * np.eye(2), rtol=0, atol=1e-15)
-    f.inflate_position(0.04)
-    np.testing.assert_allclose(f.position_cov, p + (0.03 + 0.04) * np.eye(2), rtol=0, atol=1e-15)
-    assert f.time == pytest.approx(0.3)
-
-
-def test_state_round_trip_and_reinitialisation_from_moments() -> None:
-    _, _, disp, dts, y = _survey(40, 0.01, seed=9)
-    f = _filter(particles=4000, seed=6)
-    for t in range(40):
-        f.step(disp[t], dts[t], y[t])
-    st = f.state
-    assert st.cross_cov is not None and np.abs(st.cross_cov).max() > 0
-    back = FilterState.from_dict(f.to_dict())           # validates shapes and PD covariances
-    np.testing.assert_array_equal(back.theta, st.theta)
-    np.testing.assert_array_equal(back.cross_cov, st.cross_cov)
-    assert (back.steps, back.time) == (40, pytest.approx(3.9))
-    f.state = st                                        # re-draw the cloud from the Gaussian
-    assert (f.steps, f.effective_sample_size) == (40, pytest.approx(4000.0))
-    sd_x = np.sqrt(np.diag(st.position_cov))
-    sd_th = np.sqrt(np.diag(st.theta_cov))
-    np.testing.assert_array_less(np.abs(f.position - st.position), 5 * sd_x / math.sqrt(4000))
-    np.testing.assert_array_less(np.abs(f.theta - st.theta), 5 * sd_th / math.sqrt(4000))
-    # the conditional Gaussians keep the joint moments: Σθ = E[Σθ|x] + Cov(E[θ|x])
-    np.testing.assert_allclose(f.theta_cov, st.theta_cov, rtol=0.1, atol=0.05 * sd_th.max() ** 2)
-    np.testing.assert_allclose(f.cross_cov, st.cross_cov, rtol=0,
-                               atol=5 * np.outer(sd_x, sd_th).max() / math.sqrt(4000))
+# ----------------------------------------------------------------------------- moments
+def test_predict_moves_the_moments_exactly() -> None:
+    f, state = _filter(seed=1)
+    before = f.summary(state)
+    state = f.predict(state, [0.5, -0.25], 0.3)
+    g = f.summary(state)
+    np.testing.assert_allclose(g.position, before.position + [0.5, -0.25], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g.position_cov, before.position_cov + 0.1 * 0.3 * np.eye(2),
+                               rtol=0, atol=1e-15)
+    state = f.predict(state, [0.0, 0.0], 0.0, 0.04)
+    np.testing.assert_allclose(f.summary(state).position_cov,
+                               before.position_cov + (0.03 + 0.04) * np.eye(2), rtol=0, atol=1e-15)
 
 
 # --------------------------------------------------------------------------- long runs
-def _check_covariances(f: RaoBlackwellizedFilter, t: int) -> None:
-    for name, cov in (('theta_cov', f.theta_cov), ('position_cov', f.position_cov)):
+def _check_covariances(f: RaoBlackwellizedFilter, state: RbpfState, t: int) -> None:
+    g = f.summary(state)
+    for name, cov in (('theta_cov', g.theta_cov), ('position_cov', g.position_cov)):
         np.testing.assert_array_equal(cov, cov.T, err_msg=f'{name} asymmetric at step {t}')
         assert np.linalg.eigvalsh(cov).min() > 0, f'{name} indefinite at step {t}'
 
 
 def test_long_run_stays_symmetric_positive_definite_and_learns_theta() -> None:
     theta, x, disp, dts, y = _survey(3000, 0.01, seed=1)
-    f = _filter(0.01, seed=1)
-    err0 = float(((f.theta - theta) ** 2).sum())
+    f, state = _filter(0.01, seed=1)
+    err0 = float(((f.summary(state).theta - theta) ** 2).sum())
     for t in range(len(y)):
-        f.step(disp[t], dts[t], y[t])
+        state, _ = _step(f, state, disp[t], dts[t], y[t])
         if t % 100 == 0:
-            _check_covariances(f, t)
-    sig = f.particle_theta_cov
+            _check_covariances(f, state, t)
+    sig = state.theta_cov
     np.testing.assert_array_equal(sig, np.swapaxes(sig, 1, 2))
     assert np.linalg.eigvalsh(sig).min() > 0, 'a particle covariance lost positive definiteness'
-    err = float(((f.theta - theta) ** 2).sum())
+    g = f.summary(state)
+    err = float(((g.theta - theta) ** 2).sum())
     assert err < 0.2 * err0, f'θ error {err0:.3g} → {err:.3g}'
-    assert np.linalg.norm(f.position - x[-1]) < 1.0
+    assert np.linalg.norm(g.position - x[-1]) < 1.0
 
 
 def test_thesis_relief_run_stays_finite_symmetric_positive_definite() -> None:
@@ -337,34 +324,23 @@ def test_thesis_relief_run_stays_finite_symmetric_positive_definite() -> None:
     # covariance downdates (s/σv² up to ~10⁴); θ is not asserted to converge here (module docs).
     thesis = UniformPrior.from_bounds(2.0, 8.0, 11)
     _, _, disp, dts, y = _survey(1500, 0.01, seed=0, prior=thesis)
-    f = _filter(0.01, prior=thesis, seed=2)
+    f, state = _filter(0.01, prior=thesis, seed=2)
     for t in range(len(y)):
-        f.step(disp[t], dts[t], y[t])
+        state, _ = _step(f, state, disp[t], dts[t], y[t])
         if t % 100 == 0:
-            _check_covariances(f, t)
-    assert np.linalg.eigvalsh(f.particle_theta_cov).min() > 0
+            _check_covariances(f, state, t)
+    assert np.linalg.eigvalsh(state.theta_cov).min() > 0
 
 
 # ------------------------------------------------------------------------------ arguments
-ARGS = (BASIS, np.full(11, 5.0), 3.0 * np.eye(11), [0.0, 0.0], 0.01, 0.1, 0.01)
-
-
-@pytest.mark.parametrize(('index', 'value', 'name'), [
-    (0, 'thesis', 'basis'),
-    (1, np.zeros(10), 'theta_mean'),
-    (1, np.full(11, np.nan), 'theta_mean'),
-    (2, -np.eye(11), 'theta_cov'),
-    (2, 3.0, 'theta_cov'),
-    (3, [0.0, 0.0, 0.0], 'x0_mean'),
-    (4, -1.0, 'x0_cov'),
-    (5, [[1.0, 2.0], [2.0, 1.0]], 'process_noise'),
-    (6, 0.0, 'measurement_variance'),
+@pytest.mark.parametrize(('args', 'name'), [
+    (('thesis', 0.1, 0.01), 'model'),
+    ((BASIS, [[1.0, 2.0], [2.0, 1.0]], 0.01), 'process_noise'),
+    ((BASIS, 0.1, 0.0), 'measurement_variance'),
 ])
-def test_invalid_constructor_arguments_name_the_argument(index: int, value: object, name: str) -> None:
-    args = list(ARGS)
-    args[index] = value
+def test_invalid_constructor_arguments_name_the_argument(args: tuple, name: str) -> None:
     with pytest.raises(ValidationError, match=name):
-        RaoBlackwellizedFilter(*args)  # type: ignore[arg-type]
+        RaoBlackwellizedFilter(*args)
 
 
 @pytest.mark.parametrize(('kwargs', 'name'), [
@@ -382,34 +358,12 @@ def test_invalid_constructor_arguments_name_the_argument(index: int, value: obje
 ])
 def test_invalid_keyword_arguments_name_the_argument(kwargs: dict[str, object], name: str) -> None:
     with pytest.raises(ValidationError, match=name):
-        RaoBlackwellizedFilter(*ARGS, **kwargs)  # type: ignore[arg-type]
+        RaoBlackwellizedFilter(BASIS, 0.1, 0.01, **kwargs)  # type: ignore[arg-type]
 
 
-def test_invalid_inputs_are_rejected_and_change_nothing() -> None:
-    f = RaoBlackwellizedFilter(*ARGS, particles=8)  # type: ignore[arg-type]
-    before = _arrays(f)
-    cases = [
-        (lambda: f.update(math.nan), 'depth'),
-        (lambda: f.update('deep'), 'depth'),
-        (lambda: f.update(1.0, 0.0), 'variance'),
-        (lambda: f.update(1.0, math.inf), 'variance'),
-        (lambda: f.step([0.0, math.nan], 0.1, 1.0), 'displacement'),
-        (lambda: f.step([0.0, 0.0, 0.0], 0.1, 1.0), 'displacement'),
-        (lambda: f.step([0.0, 0.0], -0.1, 1.0), 'dt'),
-        (lambda: f.step([0.0, 0.0], 0.1, math.inf), 'depth'),
-        (lambda: f.predict([0.0, 0.0], math.nan), 'dt'),
-        (lambda: f.inflate_position(-1.0), 'variance'),
-        (lambda: f.restore(f.state), 'checkpoint'),
-        (lambda: f.restore(RaoBlackwellizedFilter(*ARGS, particles=9).checkpoint()),  # type: ignore[arg-type]
-         'checkpoint'),
-    ]
-    for call, name in cases:
-        with pytest.raises(ValidationError, match=name):
-            call()
-    bad = f.state
-    bad.theta = np.zeros(10)
-    with pytest.raises(ValidationError, match='state.theta'):
-        f.state = bad
-    for a, b in zip(before, _arrays(f)):
-        np.testing.assert_array_equal(a, b)
-    assert (f.steps, f.time) == (0, 0.0)
+@pytest.mark.parametrize(('rng', 'shape'), [(-1, ()), ('abc', ()), ([1, 2], (3,)),
+                                            (np.random.default_rng(0), (2,))])
+def test_invalid_random_streams_are_named(rng: object, shape: tuple[int, ...]) -> None:
+    f = RaoBlackwellizedFilter(BASIS, 0.1, 0.01, particles=8)
+    with pytest.raises(ValidationError, match='rng'):
+        f.initial(FilterPrior(MILD.mean, MILD.cov, [0.0, 0.0], 0.01), shape, rng=rng)

@@ -1,8 +1,9 @@
-"""SMC baselines of docs/model.md §5 (thesis Chapter 4, Section 6-2, Appendix A) against known answers.
+"""SMC baselines of docs/model.md §5 (thesis Chapter 4, Appendix A) against known answers.
 
-The particle machinery (BPF, FFBSi, CPF-AS) is checked on a linear-Gaussian model, where the
-Kalman filter and the RTS smoother are exact; the θ samplers against closed-form truncated-normal
-moments and a quadrature reference; PSEM, PGAS and the dual BPF-KF on small seeded surveys.
+The particle machinery (BPF, FFBSi, CPF-AS, resampling) is checked on a linear-Gaussian model,
+where the Kalman filter and the RTS smoother are exact; the θ samplers against closed-form
+truncated-normal moments and a quadrature reference; PSEM and PGAS on small seeded surveys. The
+online dual BPF-KF is a filter: test/filters/test_dual_bpf_kf.py.
 """
 
 from __future__ import annotations
@@ -12,12 +13,14 @@ import pytest
 from scipy.optimize import lsq_linear
 from scipy.stats import kstest, truncnorm
 
-from wiener_mapping.models.fourier import FourierBasis, UniformPrior
-from wiener_mapping.smc.baselines import (ParticleFilterOutput, bootstrap_particle_filter,
-                                      conditional_pf_ancestor_sampling, dual_bpf_kf, ffbsi, pgas,
-                                      psem, psem_m_step, systematic_resample, theta_conditional,
-                                      truncated_gaussian_gibbs, truncated_normal)
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models import FourierBasis, UniformPrior
+from wiener_mapping.smc import (ParticleFilterOutput, bootstrap_particle_filter,
+                                conditional_pf_ancestor_sampling, ffbsi, pgas, psem, psem_m_step,
+                                systematic_indices, systematic_resample, theta_conditional,
+                                truncated_gaussian_gibbs, truncated_normal)
+from wiener_mapping.smc.resampling import (categorical_rows, effective_sample_size, logsumexp,
+                                           multinomial, normalize_log_weights)
 from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import (ThesisDesign, measure, record_from_inputs, simulate_states,
                                        uniform_input)
@@ -175,6 +178,32 @@ def test_ffbsi_follows_the_ancestry_across_point_mass_steps() -> None:
     trajs = ffbsi(out, rec, LIN_Q, 50, np.random.default_rng(33))
     np.testing.assert_allclose(trajs[:, 4] - trajs[:, 3], np.broadcast_to(rec.displacements[4], (50, 2)),
                                atol=1e-12)
+
+
+def test_batched_resampling_equals_each_row_alone() -> None:
+    rng = np.random.default_rng(43)
+    w = rng.random((5, 300)) ** 4
+    u = rng.random(5)
+    batch = systematic_indices(w, u)
+    for r in range(5):
+        np.testing.assert_array_equal(batch[r], systematic_indices(w[r], u[r]))
+
+
+def test_weights_in_the_log_domain() -> None:
+    lw = np.array([[-1e4, -1e4 + 1.0, -1e4 - 2.0], [0.0, 0.0, 0.0]])
+    logw, w = normalize_log_weights(lw)          # nothing underflows to 0/0
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=1e-15)
+    np.testing.assert_allclose(np.exp(logw), w, rtol=1e-14)
+    np.testing.assert_allclose(w[0], np.exp(lw[0] - lw[0].max()) / np.exp(lw[0] - lw[0].max()).sum())
+    np.testing.assert_allclose(effective_sample_size(w), [1.0 / (w[0] ** 2).sum(), 3.0])
+    assert logsumexp(np.array([-np.inf, -np.inf])) == -np.inf
+    assert logsumexp(np.array([1000.0, 1000.0])) == pytest.approx(1000.0 + np.log(2.0))
+    rng = np.random.default_rng(44)
+    draws = multinomial(np.log(np.array([0.2, 0.0, 0.8]) + 1e-300), 20_000, rng)
+    np.testing.assert_allclose(np.bincount(draws, minlength=3) / 20_000, [0.2, 0.0, 0.8],
+                               atol=0.015)
+    rows = categorical_rows(np.log(np.array([[1.0, 1e-300, 1e-300], [1e-300, 1e-300, 1.0]])), rng)
+    np.testing.assert_array_equal(rows, [0, 2])
 
 
 def test_systematic_resampling_is_unbiased_and_skips_zero_weights() -> None:
@@ -423,54 +452,6 @@ def test_pgas_on_a_thesis_design_record_with_tiny_process_noise() -> None:
     assert err < 0.05, err
 
 
-# ------------------------------------------------------------------ dual BPF-KF
-def test_dual_bpf_kf_with_exact_states_is_bayesian_linear_regression() -> None:
-    """Zero process and x₀ noise: every particle sits on the true path, H_t = φ(x_t), and the
-    Kalman filter over the record equals the closed-form Gaussian posterior."""
-    rec, _, x = _known_state_survey(60, 161)
-    mu0, sig0 = np.full(11, 5.0), 3.0 * np.eye(11)
-    res = dual_bpf_kf(BASIS, rec, (3.2, 2.8), 0.0, mu0, sig0, 0.0, 5, np.random.default_rng(162))
-    phi = BASIS.features(x)
-    post_cov = np.linalg.inv(np.linalg.inv(sig0) + phi.T @ phi / 0.01)
-    post_mean = post_cov @ (np.linalg.solve(sig0, mu0) + phi.T @ rec.depths / 0.01)
-    np.testing.assert_allclose(res.theta, post_mean, atol=1e-6)
-    np.testing.assert_allclose(res.theta_cov, post_cov, atol=1e-9)
-    np.testing.assert_allclose(res.position_history[-1], x[-1], atol=1e-9)
-
-
-def test_dual_bpf_kf_converges_on_a_thesis_design_record() -> None:
-    design = ThesisDesign(n_steps=2000, sigma_w2=1e-6, seed=3)
-    rec, theta = design.record(0, 0), design.theta(0)
-    res = dual_bpf_kf(design.basis, rec, design.x0_mean, design.step_cov, design.prior.mean,
-                      design.prior.cov, design.process_noise_density, 1000,
-                      np.random.default_rng(171), history_every=100)
-    assert res.history_steps[-1] == 2000 and res.theta_history.shape == (21, 11)
-    errs = np.sum((res.theta_history - theta) ** 2, axis=1)
-    assert errs[-1] < 0.05, errs[-1]
-    assert errs[-1] < 2e-3 * np.sum((design.prior.mean - theta) ** 2)
-    assert errs[-1] < errs[1]
-    np.testing.assert_array_equal(res.theta_cov, res.theta_cov.T)
-    assert np.linalg.eigvalsh(res.theta_cov).min() > 0
-    assert np.max(np.linalg.norm(res.position_history - design.trajectory(0)[res.history_steps],
-                                 axis=1)) < 0.05
-
-
-def test_dual_bpf_kf_batch_equals_single_runs() -> None:
-    design = ThesisDesign(n_steps=150, sigma_w2=0.001, seed=4)
-    recs = [design.record(i, i) for i in range(3)]
-    args = (design.x0_mean, design.step_cov, design.prior.mean, design.prior.cov,
-            design.process_noise_density, 200)
-    batch = dual_bpf_kf(design.basis, recs, *args, [np.random.default_rng(s) for s in (1, 2, 3)],
-                        history_every=50)
-    assert batch.theta.shape == (3, 11) and batch.theta_history.shape == (4, 3, 11)
-    for i, s in enumerate((1, 2, 3)):
-        one = dual_bpf_kf(design.basis, recs[i], *args, np.random.default_rng(s), history_every=50)
-        np.testing.assert_allclose(batch.theta[i], one.theta, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(batch.theta_cov[i], one.theta_cov, rtol=1e-9, atol=1e-12)
-    filt = dual_bpf_kf(design.basis, recs, *args, np.random.default_rng(5), h_weights='filtered')
-    assert np.all(np.isfinite(filt.theta)) and filt.theta_history.shape == (151, 3, 11)
-
-
 # ------------------------------------------------------------------ validation
 def test_arguments_are_validated_with_named_errors() -> None:
     rec, _, _ = _known_state_survey(10, 181)
@@ -496,10 +477,6 @@ def test_arguments_are_validated_with_named_errors() -> None:
         ('burn_in', lambda: pgas(BASIS, rec, (0, 0), q, (2, 8), q, 10, 5, 5, rng)),
         ('reference', lambda: conditional_pf_ancestor_sampling(BASIS, rec, th, np.zeros((3, 2)), (0, 0),
                                                                q, q, 10, rng)),
-        ('theta_cov', lambda: dual_bpf_kf(BASIS, rec, (0, 0), q, th, -np.eye(11), q, 10, rng)),
-        ('h_weights', lambda: dual_bpf_kf(BASIS, rec, (0, 0), q, th, np.eye(11), q, 10, rng,
-                                          h_weights='mean')),
-        ('rng', lambda: dual_bpf_kf(BASIS, [rec, rec], (0, 0), q, th, np.eye(11), q, 10, [rng])),
         ('theta', lambda: truncated_gaussian_gibbs(np.full(2, 9.0), np.eye(2), np.zeros(2), 0, 1, rng)),
     ]
     for name, call in cases:

@@ -8,14 +8,16 @@ Model (docs/model.md §1 with ``A = I`` and caller-supplied displacements, as in
 Given the trajectory, ``y`` is linear-Gaussian in θ, so ``p(x̄, θ | ȳ) = p(θ | x̄, ȳ) p(x̄ | ȳ)``:
 the position is carried by ``N`` weighted particles ``x⁽ⁱ⁾`` and θ, for each particle, by an exact
 Kalman filter ``N(μᵢ, Σᵢ)`` (θ is marginalised analytically; Monte Carlo covers only the two
-position dimensions). The x₀ prior ``N(μx0, Σx0)`` is sampled at construction and applies at the
-first depth after the first displacement (usually zero), as in the other filters.
+position dimensions). The x₀ prior ``N(μx0, Σx0)`` is sampled by
+:meth:`~RaoBlackwellizedFilter.initial` and applies at the first depth after the first displacement
+(usually zero), as in the other filters. Every array of the state carries leading batch axes
+(independent runs, each with its own random stream: :mod:`wiener_mapping.filters.streams`).
 
 Time update. :meth:`~RaoBlackwellizedFilter.predict` moves every particle by the displacement and
-adds ``Q·dt`` to a *pending* process-noise covariance ``Pw`` shared by all particles
-(:meth:`~RaoBlackwellizedFilter.inflate_position` adds ``variance·I`` to it); the draw of the noise
-is made at the next measurement update, where the proposal may use the depth. Until then the
-reported position covariance includes ``Pw``, so the moments are those of the predicted cloud.
+adds ``Q·dt`` (and ``extra_variance·I``) to a *pending* process-noise covariance ``Pw`` shared by
+all particles of a run; the draw of the noise is made at the next measurement update, where the
+proposal may use the depth. Until then the reported position covariance includes ``Pw``, so the
+moments are those of the predicted cloud.
 
 Measurement update (one depth y), vectorized over the particles:
 
@@ -53,7 +55,7 @@ Measurement update (one depth y), vectorized over the particles:
    copies ``xᵢ, μᵢ, Σᵢ`` of the ancestors and resets the weights to ``1/N``. Each particle is
    copied ``⌊Nwᵢ⌋`` or ``⌈Nwᵢ⌉`` times.
 
-The reported estimate (:attr:`RaoBlackwellizedFilter.state`) is the Gaussian summary of the
+The reported estimate (:meth:`RaoBlackwellizedFilter.summary`) is the Gaussian summary of the
 mixture: ``θ̄ = Σwᵢμᵢ``, ``Σθ = Σwᵢ(Σᵢ + (μᵢ−θ̄)(μᵢ−θ̄)ᵀ)``, ``x̄ = Σwᵢxᵢ``,
 ``P = Σwᵢ(xᵢ−x̄)(xᵢ−x̄)ᵀ + Pw + 10⁻¹² m²·I`` and ``Pxθ = Σwᵢ(xᵢ−x̄)(μᵢ−θ̄)ᵀ``.
 
@@ -62,6 +64,8 @@ mixture ``Σwᵢ N(ŷᵢ, sᵢ)`` before the update: ``e = y − Σwᵢŷᵢ``, 
 so ``e/√s`` is a normalized innovation comparable with the moment filters'; the optional gate
 tests it. For the bootstrap proposal the ``ŷᵢ, sᵢ`` are those at the drawn positions; for the
 linearized one they are ``ŷᵢ`` and ``Sᵢ`` (first order in the pending noise, like docs/model.md §8).
+A gated depth leaves the state as it was (the linearized proposal gates before its draw, the
+bootstrap one after; either way the returned state is the input state).
 
 Approximations, stated so that they can be measured:
 
@@ -96,17 +100,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Any
+from typing import ClassVar
 
 import numpy as np
 
-from wiener_mapping.smc.baselines import psd_sqrt
-from wiener_mapping.models.fourier import FourierBasis, check_basis
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.thesis import (FilterState, UpdateInfo, depth_and_variance, displacement2,
-                                         step_length)
-from wiener_mapping.validation import (as_count, as_covariance, as_float_array, as_fraction,
-                                       as_positive)
+from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
+from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
+                                           check_step, check_variance, column)
+from wiener_mapping.filters.streams import generators, initial_streams, snapshot
+from wiener_mapping.models.base import MapModel, check_model
+from wiener_mapping.smc.particle_filter import psd_sqrt
+from wiener_mapping.smc.resampling import normalize_log_weights, systematic_indices
+from wiener_mapping.validation import as_count, as_covariance, as_fraction, as_positive
 
 #: Default width L (metres) of the flat outlier density ``1/L`` of the contaminated likelihood:
 #: a ping that is an outlier is taken to land anywhere in a 100 m window (the thesis seabed swings
@@ -117,6 +123,9 @@ DEFAULT_OUTLIER_SPAN = 100.0
 #: cloud (all particles at one point, e.g. ``x0_cov = 0`` at the first update) still reports a
 #: positive-definite covariance. Far below any position uncertainty of interest (1 µm std).
 POSITION_COV_FLOOR = 1e-12
+
+#: Proposals accepted by :class:`RaoBlackwellizedFilter` (module docstring, step 1).
+PROPOSALS = ('linearized', 'bootstrap')
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -133,15 +142,36 @@ def _probability(value: object, name: str) -> float:
     return x
 
 
-#: Proposals accepted by :class:`RaoBlackwellizedFilter` (module docstring, step 1).
-PROPOSALS = ('linearized', 'bootstrap')
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``Σ_i a_i b_i`` over the last axis, row by row with the 1-D product, so that a run's
+    figures do not depend on the batch it is in (``a @ b`` for one run)."""
+    if a.ndim == 1:
+        return a @ b
+    a2, b2 = a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1])
+    return np.array([x @ y for x, y in zip(a2, b2)]).reshape(a.shape[:-1])
 
 
-@dataclass(frozen=True, eq=False)
-class RbpfCheckpoint:
-    """Opaque snapshot of a :class:`RaoBlackwellizedFilter` (every particle array, the weights,
-    the pending process noise, the random generator's state and the counters); pass it to
-    :meth:`RaoBlackwellizedFilter.restore`.
+def _per_run(rows: list[np.ndarray], batch_shape: tuple[int, ...]) -> np.ndarray:
+    """Stack per-run draws (flat batch order) into ``(*batch_shape, …)``."""
+    if not batch_shape:
+        return rows[0]
+    return np.stack(rows).reshape(*batch_shape, *rows[0].shape)
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class RbpfState:
+    """State of a :class:`RaoBlackwellizedFilter` (read-only arrays; ``...`` = batch axes).
+
+    Attributes:
+        positions: ``(..., N, 2)`` particle positions (m; the pending noise not drawn yet).
+        theta: ``(..., N, K)`` per-particle θ means μᵢ (m).
+        theta_cov: ``(..., N, K, K)`` per-particle θ covariances Σᵢ (m²).
+        log_weights: ``(..., N)`` normalized log-weights.
+        weights: ``(..., N)`` normalized weights.
+        pending: ``(..., 2, 2)`` process-noise covariance ``Pw`` (m²) added since the last
+            update, not drawn yet.
+        rng: ``(...)`` object array: each run's bit-generator state (:mod:`~wiener_mapping.filters.streams`).
+        resamples: ``(...)`` resamplings so far (int).
     """
 
     positions: np.ndarray
@@ -149,57 +179,61 @@ class RbpfCheckpoint:
     theta_cov: np.ndarray
     log_weights: np.ndarray
     weights: np.ndarray
-    pending: tuple[float, float, float]
-    rng_state: dict[str, Any]
-    steps: int
-    time: float
-    resamples: int
+    pending: np.ndarray
+    rng: np.ndarray
+    resamples: np.ndarray
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The leading batch axes (``()`` for one run)."""
+        return self.weights.shape[:-1]
+
+    @property
+    def particles(self) -> int:
+        """Number of particles N."""
+        return int(self.weights.shape[-1])
+
+    @property
+    def effective_sample_size(self) -> float | np.ndarray:
+        """``ESS = 1/Σwᵢ²`` per run (N right after a resampling)."""
+        return 1.0 / _rowdot(self.weights, self.weights)
 
 
 class RaoBlackwellizedFilter:
     """Rao-Blackwellized particle filter: particles for x, an exact Kalman filter on θ per particle.
 
-    Same API as :class:`~wiener_mapping.filters.joint.JointPointFilter` for a single run (no batch
-    axis); see the module docstring for the algorithm and its approximations.
+    See the module docstring for the algorithm and its approximations.
 
     Args:
-        basis: Seabed basis with K terms (docs/model.md §1).
-        theta_mean: ``(K,)`` prior mean of θ.
-        theta_cov: ``K×K`` prior covariance of θ (positive definite).
-        x0_mean: ``(2,)`` prior mean of the first position (metres).
-        x0_cov: ``2×2`` prior covariance of that position (scalar or diagonal accepted; may be 0).
+        model: the map model (K features, docs/model.md §1).
         process_noise: density ``Q`` in m²/s; a step of ``dt`` seconds adds ``N(0, Q·dt)``.
         measurement_variance: default σv² in m² (an update may pass its own).
-        particles: number of particles N (≥ 1).
+        particles: number of particles N per run (≥ 1).
         resample_threshold: resample when ``ESS < resample_threshold·N`` (0 never, in [0, 1]).
         outlier_probability: ε in [0, 1), the prior probability that a depth is an outlier
             (0: the plain Gaussian likelihood and the exact Kalman update).
         outlier_span: L in metres; the outlier density is ``1/L``.
-        seed: non-negative integer seed of ``numpy.random.default_rng``; the same seed gives
-            bit-identical results.
+        seed: non-negative integer seed of the random streams when :meth:`initial` gets no
+            ``rng``; the same seed gives bit-identical results.
         gate: optional innovation gate in standard deviations of the predictive mixture; a depth
-            with ``|e| > gate·√s`` is rejected (``accepted = False``) and changes nothing but the
-            step count (the pending process noise stays pending).
+            with ``|e| > gate·√s`` is rejected (``accepted = False``) and changes nothing.
         proposal: ``'linearized'`` (locally linearized optimal proposal) or ``'bootstrap'``
             (the dynamics); module docstring, step 1.
     """
 
-    def __init__(self, basis: FourierBasis, theta_mean: object, theta_cov: object,
-                 x0_mean: object, x0_cov: object, process_noise: object,
-                 measurement_variance: float, *, particles: int = 200,
-                 resample_threshold: float = 0.5, outlier_probability: float = 0.01,
-                 outlier_span: float = DEFAULT_OUTLIER_SPAN, seed: int = 0,
-                 gate: float | None = None, proposal: str = 'linearized') -> None:
-        self.basis = check_basis(basis)
-        k = basis.size
-        self._k = k
-        th = as_float_array(theta_mean, 'theta_mean', shape=(k,))
-        sig = as_covariance(theta_cov, 'theta_cov', k, allow_scalar=False)
-        mx = as_float_array(x0_mean, 'x0_mean', shape=(2,))
-        px = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
+    name: ClassVar[str] = 'rbpf'
+    stochastic: ClassVar[bool] = True
+
+    def __init__(self, model: MapModel, process_noise: object, measurement_variance: float, *,
+                 particles: int = 200, resample_threshold: float = 0.5,
+                 outlier_probability: float = 0.01, outlier_span: float = DEFAULT_OUTLIER_SPAN,
+                 seed: int = 0, gate: float | None = None,
+                 proposal: str = 'linearized') -> None:
+        self.model = check_model(model)
         self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+        readonly(self.process_noise)
         self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
-        n = as_count(particles, 'particles')
+        self.particles = as_count(particles, 'particles')
         self.resample_threshold = as_fraction(resample_threshold, 'resample_threshold')
         self.outlier_probability = _probability(outlier_probability, 'outlier_probability')
         self.outlier_span = as_positive(outlier_span, 'outlier_span')
@@ -212,331 +246,121 @@ class RaoBlackwellizedFilter:
             msg = f'proposal: expected one of {", ".join(PROPOSALS)}, got {proposal!r}'
             raise ValidationError(msg)
         self.proposal = proposal
-        self._n = n
-        self._rng = np.random.default_rng(self.seed)
-        f1 = basis.frequencies[1:]
-        self._grad_f = np.ascontiguousarray(-2.0 * f1)                   # ∂φₙ/∂x = −2 sin(fₙ·x) fₙ
-        self._f1t = np.ascontiguousarray(f1.T)                           # (2, K-1)
-        q = self.process_noise
-        self._q3 = (float(q[0, 0]), float(q[0, 1]), float(q[1, 1]))
-        self._pending = [0.0, 0.0, 0.0]              # Pw = (pxx, pxy, pyy), not yet drawn
         eps = self.outlier_probability
         self._robust = eps > 0.0
         # log ε/L − log((1−ε)/√(2π)): the outlier density relative to the inlier normalising
         # constant, which is dropped (it is common to all particles, so the weights lose nothing)
         self._c_out = (math.log(eps / self.outlier_span) - math.log1p(-eps) + 0.5 * _LOG_2PI
                        if self._robust else -math.inf)
-        # particle arrays and persistent work buffers (each step reuses them)
-        self._x = np.empty((n, 2))
-        self._mu = np.empty((n, k))
-        self._sig = np.empty((n, k, k))
-        self._spare = (np.empty((n, 2)), np.empty((n, k)), np.empty((n, k, k)))
-        self._xnew = np.empty((n, 2))
-        self._logw = np.full(n, -math.log(n))
-        self._w = np.full(n, 1.0 / n)
-        self._z = np.empty((n, 3))
-        self._u = np.empty(n)
-        self._delta = np.empty((n, 2))
-        self._g = np.empty((n, 2))
-        self._pg = np.empty((n, 2))
-        self._pw = np.zeros((2, 2))
-        self._lt = np.zeros((2, 2))
-        self._ticks = np.arange(n, dtype=float)
-        self._cum = np.empty(n)
-        self._arg = np.empty((n, k - 1))
-        self._sn = np.empty((n, k - 1))
-        self._phi = np.ones((n, k))
-        self._phi1 = self._phi[:, 1:]
-        self._v = np.empty((n, k))
-        self._outer = np.empty((n, k, k))
-        self._set_particles(mx, px, th, np.zeros((k, 2)), sig)
-        self.steps = 0
-        self.time = 0.0
-        self.resamples = 0
 
-    # ----------------------------------------------------------------------------------- state
-    @property
-    def particles(self) -> int:
-        """Number of particles N."""
-        return self._n
+    # ------------------------------------------------------------------------------- state
+    def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = (), *,
+                rng: object = None) -> RbpfState:
+        """Draw the x₀ cloud ``xᵢ ~ N(μx0, Σx0)`` per run (uniform weights, θ prior per particle).
 
-    @property
-    def weights(self) -> np.ndarray:
-        """``(N,)`` normalized particle weights (a copy)."""
-        return self._w.copy()
-
-    @property
-    def particle_positions(self) -> np.ndarray:
-        """``(N, 2)`` particle positions in metres (a copy; the pending process noise not drawn)."""
-        return self._x.copy()
-
-    @property
-    def particle_theta(self) -> np.ndarray:
-        """``(N, K)`` per-particle θ means μᵢ (a copy)."""
-        return self._mu.copy()
-
-    @property
-    def particle_theta_cov(self) -> np.ndarray:
-        """``(N, K, K)`` per-particle θ covariances Σᵢ (a copy)."""
-        return self._sig.copy()
-
-    @property
-    def pending_noise(self) -> np.ndarray:
-        """``(2, 2)`` process-noise covariance ``Pw`` (m²) added since the last update, not yet drawn."""
-        pxx, pxy, pyy = self._pending
-        return np.array(((pxx, pxy), (pxy, pyy)))
-
-    @property
-    def effective_sample_size(self) -> float:
-        """``ESS = 1/Σwᵢ²`` of the current weights (N right after a resampling)."""
-        w = self._w
-        return 1.0 / float(w @ w)
-
-    @property
-    def theta(self) -> np.ndarray:
-        """``(K,)`` mixture mean ``θ̄ = Σwᵢμᵢ``."""
-        return self._w @ self._mu
-
-    @property
-    def theta_cov(self) -> np.ndarray:
-        """``(K, K)`` mixture covariance ``Σwᵢ(Σᵢ + (μᵢ−θ̄)(μᵢ−θ̄)ᵀ)``, exactly symmetric."""
-        w = self._w
-        dmu = self._mu - w @ self._mu
-        cov = np.tensordot(w, self._sig, axes=1) + (dmu.T * w) @ dmu
-        return 0.5 * (cov + cov.T)
-
-    @property
-    def position(self) -> np.ndarray:
-        """``(2,)`` weighted particle mean ``x̄ = Σwᵢxᵢ`` (metres)."""
-        return self._w @ self._x
-
-    @property
-    def position_cov(self) -> np.ndarray:
-        """``(2, 2)`` weighted particle covariance + pending noise + :data:`POSITION_COV_FLOOR`·I (m²)."""
-        w = self._w
-        dx = self._x - w @ self._x
-        cov = (dx.T * w) @ dx
-        cov = 0.5 * (cov + cov.T) + self.pending_noise
-        cov[0, 0] += POSITION_COV_FLOOR
-        cov[1, 1] += POSITION_COV_FLOOR
-        return cov
-
-    @property
-    def cross_cov(self) -> np.ndarray:
-        """``(2, K)`` mixture cross-covariance ``Pxθ = Σwᵢ(xᵢ−x̄)(μᵢ−θ̄)ᵀ``."""
-        w = self._w
-        dx = self._x - w @ self._x
-        return (dx.T * w) @ (self._mu - w @ self._mu)
-
-    @property
-    def state(self) -> FilterState:
-        """The Gaussian summary of the mixture (docs/model.md §8's ``[x; θ]`` moments), incl. ``cross_cov``."""
-        return FilterState(self.theta, self.theta_cov, self.position, self.position_cov,
-                           self.steps, self.time, self.cross_cov)
-
-    @state.setter
-    def state(self, value: FilterState) -> None:
-        # Re-draws the cloud from the Gaussian N([x; θ]) of the given moments: x ~ N(position,
-        # position_cov), then each particle's θ Gaussian is the conditional given its x (uniform
-        # weights, no pending noise). Consumes random numbers; meant for rare re-initialisations.
-        k = self._k
-        cross = np.zeros((2, k)) if value.cross_cov is None else value.cross_cov
-        checked = []
-        for name, arr, core in (('theta', value.theta, (k,)), ('theta_cov', value.theta_cov, (k, k)),
-                                ('position', value.position, (2,)),
-                                ('position_cov', value.position_cov, (2, 2)),
-                                ('cross_cov', cross, (2, k))):
-            checked.append(as_float_array(arr, f'state.{name}', shape=core))
-        th, sig, m, p, cross = checked
-        sig = as_covariance(sig, 'state.theta_cov', k)
-        p = as_covariance(p, 'state.position_cov', 2, allow_singular=True)
-        gain = np.linalg.pinv(p) @ cross                       # (2, K): P⁻¹Pxθ
-        cond = sig - cross.T @ gain                            # Σθ − PθxP⁻¹Pxθ
-        cond = 0.5 * (cond + cond.T)
-        try:
-            np.linalg.cholesky(cond)
-        except np.linalg.LinAlgError:
-            msg = 'state: the joint covariance of [position; theta] is not positive definite'
-            raise ValidationError(msg) from None
-        self._set_particles(m, p, th, gain.T, cond)
-        self.steps = int(value.steps)
-        self.time = float(value.time)
-
-    def _set_particles(self, m: np.ndarray, p: np.ndarray, theta: np.ndarray,
-                       gain: np.ndarray, sig: np.ndarray) -> None:
-        # xᵢ ~ N(m, P); μᵢ = θ + gain (xᵢ − m); Σᵢ = sig; uniform weights; nothing pending.
-        dx = self._rng.standard_normal((self._n, 2)) @ psd_sqrt(p).T
-        self._x[:] = m + dx
-        self._mu[:] = theta + dx @ gain.T
-        self._sig[:] = sig
-        self._logw.fill(-math.log(self._n))
-        self._w.fill(1.0 / self._n)
-        self._pending = [0.0, 0.0, 0.0]
-
-    def to_dict(self) -> dict[str, Any]:
-        """Checkpoint of the mixture moments as :meth:`FilterState.to_dict` (incl. ``cross_cov``)."""
-        return self.state.to_dict()
-
-    def checkpoint(self) -> RbpfCheckpoint:
-        """An exact snapshot (copies) of the particles, weights, RNG state and counters."""
-        return RbpfCheckpoint(self._x.copy(), self._mu.copy(), self._sig.copy(), self._logw.copy(),
-                              self._w.copy(), tuple(self._pending),  # type: ignore[arg-type]
-                              self._rng.bit_generator.state,       # a new dict at every call
-                              self.steps, self.time, self.resamples)
-
-    def restore(self, checkpoint: RbpfCheckpoint) -> None:
-        """Return exactly to a :meth:`checkpoint` of this filter (the checkpoint stays reusable)."""
-        if not isinstance(checkpoint, RbpfCheckpoint):
-            msg = f'checkpoint: expected an RbpfCheckpoint, got {type(checkpoint).__name__}'
-            raise ValidationError(msg)
-        if checkpoint.theta_cov.shape != self._sig.shape:
-            msg = (f'checkpoint: holds {checkpoint.theta_cov.shape[0]} particles of '
-                   f'{checkpoint.theta_cov.shape[-1]} terms, this filter {self._n} of {self._k}')
-            raise ValidationError(msg)
-        self._x[:] = checkpoint.positions
-        self._mu[:] = checkpoint.theta
-        self._sig[:] = checkpoint.theta_cov
-        self._logw[:] = checkpoint.log_weights
-        self._w[:] = checkpoint.weights
-        self._pending = list(checkpoint.pending)
-        self._rng.bit_generator.state = checkpoint.rng_state     # read, not kept
-        self.steps = checkpoint.steps
-        self.time = checkpoint.time
-        self.resamples = checkpoint.resamples
-
-    # ------------------------------------------------------------------------------- recursion
-    def predict(self, displacement: object, dt: float) -> None:
-        """Time update: every particle moves by ``displacement`` (metres); ``Q·dt`` is added to the
-        pending noise, drawn at the next update (module docstring)."""
-        dx, dy = displacement2(displacement)
-        self._move(dx, dy, step_length(dt))
-
-    def _move(self, dx: float, dy: float, dt: float) -> None:
-        x = self._x
-        x[:, 0] += dx
-        x[:, 1] += dy
-        if dt > 0.0:
-            pend, (qxx, qxy, qyy) = self._pending, self._q3
-            pend[0] += qxx * dt
-            pend[1] += qxy * dt
-            pend[2] += qyy * dt
-        self.time += dt
-
-    def inflate_position(self, variance: float) -> None:
-        """Adds ``N(0, variance·I)`` (m²) to every particle (pending until the next update), e.g.
-        over a velocity gap."""
-        v = as_positive(variance, 'variance', allow_zero=True)
-        self._pending[0] += v
-        self._pending[2] += v
-
-    def step(self, displacement: object, dt: float, depth: object,
-             variance: object | None = None) -> UpdateInfo:
-        """One (displacement, depth) pair: :meth:`predict` then :meth:`update`."""
-        dx, dy = displacement2(displacement)
-        dt = step_length(dt)
-        y, r = depth_and_variance(depth, variance, self.measurement_variance)
-        self._move(dx, dy, dt)
-        return self._update(y, r)
-
-    def update(self, depth: object, variance: object | None = None) -> UpdateInfo:
-        """Measurement update with depth y (metres) and σv² (m², default: the filter's).
-
-        Returns the innovation and variance of the inlier predictive mixture (module docstring).
+        ``rng`` selects the random streams (:func:`~wiener_mapping.filters.streams.initial_streams`:
+        None uses the filter's ``seed``); the generators passed are not advanced.
         """
-        return self._update(*depth_and_variance(depth, variance, self.measurement_variance))
+        th, sig, mx, px = check_prior(prior, self.model.size, batch_shape)
+        bs = th.shape[:-1]
+        n, k = self.particles, self.model.size
+        gens = generators(initial_streams(rng, bs, self.seed))
+        flat_m, flat_p = mx.reshape(-1, 2), px.reshape(-1, 2, 2)
+        x = _per_run([flat_m[i] + g.standard_normal((n, 2)) @ psd_sqrt(flat_p[i]).T
+                      for i, g in enumerate(gens)], bs)
+        mu = np.broadcast_to(th[..., None, :], (*bs, n, k)).copy()
+        cov = np.broadcast_to(sig[..., None, :, :], (*bs, n, k, k))   # shared until updated
+        logw = np.full((*bs, n), -math.log(n))
+        w = np.full((*bs, n), 1.0 / n)
+        pending = np.zeros((*bs, 2, 2))
+        resamples = np.zeros(bs, dtype=np.int64)
+        readonly(x, mu, logw, w, pending, resamples)
+        return RbpfState(x, mu, cov, logw, w, pending, snapshot(gens, bs), resamples)
 
-    def resample(self) -> np.ndarray:
-        """Systematic resampling now, whatever the ESS; returns the ``(N,)`` ancestor indices.
+    def summary(self, state: RbpfState) -> Gaussian:
+        """The Gaussian summary of the mixture (module docstring): ``θ̄ = Σwᵢμᵢ``,
+        ``Σθ = Σwᵢ(Σᵢ + (μᵢ−θ̄)(μᵢ−θ̄)ᵀ)``, ``x̄ = Σwᵢxᵢ``, ``P = Σwᵢ(xᵢ−x̄)(xᵢ−x̄)ᵀ + Pw +
+        10⁻¹² m²·I`` and ``Pxθ = Σwᵢ(xᵢ−x̄)(μᵢ−θ̄)ᵀ``; every covariance exactly symmetric."""
+        w, x, mu, sig = state.weights, state.positions, state.theta, state.theta_cov
+        n, k = state.particles, self.model.size
+        wr = w[..., None, :]                                            # (..., 1, N)
+        xbar = (wr @ x)[..., 0, :]
+        tbar = (wr @ mu)[..., 0, :]
+        dx = x - xbar[..., None, :]
+        dmu = mu - tbar[..., None, :]
+        wdx = np.swapaxes(dx, -1, -2) * wr                              # (..., 2, N)
+        p = wdx @ dx
+        p = 0.5 * (p + np.swapaxes(p, -1, -2)) + state.pending
+        p[..., 0, 0] += POSITION_COV_FLOOR
+        p[..., 1, 1] += POSITION_COV_FLOOR
+        within = (wr @ sig.reshape(*sig.shape[:-2], k * k))[..., 0, :].reshape(*w.shape[:-1], k, k)
+        c = within + (np.swapaxes(dmu, -1, -2) * wr) @ dmu
+        c = 0.5 * (c + np.swapaxes(c, -1, -2))
+        cross = wdx @ dmu
+        del n
+        readonly(xbar, p, tbar, c, cross)
+        return Gaussian(xbar, p, tbar, c, cross)
 
-        One uniform ``u``: the positions ``(j + u)/N`` on the weight CDF pick the ancestors, so
-        particle i is copied ``⌊Nwᵢ⌋`` or ``⌈Nwᵢ⌉`` times; a zero-weight particle never is.
+    # --------------------------------------------------------------------------- recursion
+    def predict(self, state: RbpfState, displacement: object, dt: object,
+                extra_variance: object = 0.0) -> RbpfState:
+        """Time update: every particle moves by ``displacement`` (m); ``Q·dt + extra_variance·I``
+        (m²) is added to the pending noise, drawn at the next update (module docstring)."""
+        bs = state.batch_shape
+        d = check_displacement(displacement, bs)
+        dt = check_step(dt, bs)
+        extra = check_extra_variance(extra_variance, bs)
+        x = state.positions + d[..., None, :]
+        q = self.process_noise * dt if isinstance(dt, float) else (
+            self.process_noise * dt[..., None, None])
+        pending = state.pending + q
+        if not isinstance(extra, float) or extra:
+            pending = pending + column(column(extra)) * np.eye(2)
+        readonly(x, pending)
+        return RbpfState(x, state.theta, state.theta_cov, state.log_weights, state.weights,
+                         pending, state.rng, state.resamples)
+
+    def update(self, state: RbpfState, depth: object,
+               variance: object | None = None) -> tuple[RbpfState, UpdateInfo]:
+        """Measurement update with depth y (m) and σv² (m², default: the filter's).
+
+        Returns the new state and the innovation and variance of the inlier predictive mixture
+        (module docstring); a gated run keeps its state unchanged.
         """
-        cum = np.cumsum(self._w, out=self._cum)
-        pos = self._ticks + self._rng.random()
-        pos *= float(cum[-1]) / self._n
-        idx = np.searchsorted(cum, pos, side='right')
-        # mode='clip' maps an index N (rounding at the top of the CDF) to N − 1 and lets take
-        # write straight into the spare buffers (mode='raise' would buffer: 3× slower)
-        np.minimum(idx, self._n - 1, out=idx)
-        spare = self._spare
-        self._spare = (self._x, self._mu, self._sig)
-        self._x = np.take(self._x, idx, axis=0, out=spare[0], mode='clip')
-        self._mu = np.take(self._mu, idx, axis=0, out=spare[1], mode='clip')
-        self._sig = np.take(self._sig, idx, axis=0, out=spare[2], mode='clip')
-        self._logw.fill(-math.log(self._n))
-        self._w.fill(1.0 / self._n)
-        self.resamples += 1
-        return idx
-
-    # --------------------------------------------------------------------------- the maths
-    def _loglik(self, e: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per particle ``log[(1−ε)N(e; 0, s) + ε/L]``, its inlier part and ``e²/s``.
-
-        Both logs are up to the same constant ``−log((1−ε)/√(2π))`` (cancels in the weights).
-        """
-        q = e * e
-        q /= s
-        ll_in = np.log(s)
-        ll_in += q
-        ll_in *= -0.5
-        if not self._robust:
-            return ll_in, ll_in, q
-        return np.logaddexp(ll_in, self._c_out), ll_in, q
-
-    def _features(self, x: np.ndarray) -> np.ndarray:
-        """``φ(xᵢ) = [1, 2cos(f·xᵢ)]`` into the feature buffer; leaves ``f·xᵢ`` in ``_arg``."""
-        np.matmul(x, self._f1t, out=self._arg)
-        np.cos(self._arg, out=self._phi1)
-        self._phi1 *= 2.0
-        return self._phi
-
-    def _predictive(self, yhat: np.ndarray, s: np.ndarray) -> tuple[float, float]:
-        """Mean and variance of the mixture ``Σwᵢ N(ŷᵢ, sᵢ)``."""
-        w = self._w
-        ey = float(w @ yhat)
-        dev = yhat - ey
-        dev *= dev
-        dev += s
-        return ey, float(w @ dev)
-
-    def _pending_sqrt(self) -> np.ndarray | None:
-        """``Lᵀ`` with ``LLᵀ = Pw`` (closed-form 2×2 Cholesky, PSD-safe); None when Pw = 0."""
-        pxx, pxy, pyy = self._pending
-        if pxx <= 0.0 and pyy <= 0.0:
-            return None
-        l11 = math.sqrt(max(pxx, 0.0))
-        l21 = pxy / l11 if l11 > 0.0 else 0.0
-        lt = self._lt
-        lt[0, 0] = l11
-        lt[0, 1] = l21
-        lt[1, 1] = math.sqrt(max(pyy - l21 * l21, 0.0))
-        return lt
-
-    def _update(self, y: float, r: float) -> UpdateInfo:
-        mu, sig = self._mu, self._sig
-        self.steps += 1
-        lt = self._pending_sqrt()
+        bs = state.batch_shape
+        y = check_depth(depth, bs)
+        r = check_variance(variance, self.measurement_variance, bs)
+        yc, rc = column(y), column(r)
+        x, mu, sig = state.positions, state.theta, state.theta_cov
+        lt, noisy = _pending_factor(state.pending)
+        gens = generators(state.rng)
+        flat_noisy = np.reshape(noisy, -1)
         log_ratio = None
-        if lt is None:
-            xnew = self._x
+        innov = var = None
+        ok = np.ones(bs, dtype=bool)
+        if not flat_noisy.any():
+            xnew = x
         elif self.proposal == 'bootstrap':
-            xnew = np.matmul(self._rng.standard_normal(out=self._z)[:, :2], lt, out=self._xnew)
-            xnew += self._x
+            z = self._normals(gens, flat_noisy, bs)
+            xnew = np.matmul(z[..., :2], lt)
+            xnew += x
         else:
-            innov, var, xnew, log_ratio = self._propose(y, r, lt)
-            if xnew is None:                           # gated out before the draw
-                return UpdateInfo(innov, var, False)
-        phi = self._features(xnew)
-        v = np.einsum('nij,nj->ni', sig, phi, out=self._v)              # Σᵢφᵢ
-        s = np.einsum('ni,ni->n', phi, v)
-        s += r                                                          # sᵢ
-        yhat = np.einsum('ni,ni->n', phi, mu)                           # ŷᵢ
+            innov, var, ok, xnew, log_ratio = self._propose(state, gens, flat_noisy, yc, rc, lt)
+            if not ok.any():
+                return state, UpdateInfo(innov, var, ok)
+        phi = self.model.features(xnew, check=False)
+        v = np.einsum('...ij,...j->...i', sig, phi)                     # Σᵢφᵢ
+        s = np.einsum('...i,...i->...', phi, v)
+        s += rc                                                         # sᵢ
+        yhat = np.einsum('...i,...i->...', phi, mu)                     # ŷᵢ
         if log_ratio is None:
-            ey, var = self._predictive(yhat, s)
+            ey, var = self._predictive(state.weights, yhat, s)
             innov = y - ey
-            if self.gate is not None and abs(innov) > self.gate * math.sqrt(var):
-                return UpdateInfo(innov, var, False)
-        e = np.subtract(y, yhat, out=yhat)
+            if self.gate is not None:
+                ok = np.abs(innov) <= self.gate * np.sqrt(var)
+                if not ok.any():
+                    return state, UpdateInfo(innov, var, ok)
+        e = np.subtract(yc, yhat, out=yhat)
         ll, ll_in, q = self._loglik(e, s)
         inv_s = 1.0 / s
         if self._robust:
@@ -551,70 +375,187 @@ class RaoBlackwellizedFilter:
         else:
             c = inv_s
             gain = e * inv_s
-        # commit the draw, then the weights: log wᵢ += log ℓᵢ (+ proposal ratio), log-sum-exp
-        if xnew is not self._x:
-            self._x, self._xnew = xnew, self._x
-            self._pending = [0.0, 0.0, 0.0]
-        logw, w = self._logw, self._w
-        logw += ll
+        # the weights: log wᵢ += log ℓᵢ (+ the proposal ratio), normalized by log-sum-exp
+        logw = state.log_weights + ll
         if log_ratio is not None:
             logw += log_ratio
-        logw -= logw.max()
-        np.exp(logw, out=w)
-        total = float(w.sum())
-        w /= total
-        logw -= math.log(total)
+        logw, w = normalize_log_weights(logw)
         # θ: μᵢ += ρᵢkᵢeᵢ;  Σᵢ −= cᵢvᵢvᵢᵀ as ±aᵢaᵢᵀ (exactly symmetric), aᵢ = √|cᵢ| vᵢ
-        mu += gain[:, None] * v
+        mu2 = mu + gain[..., None] * v
         a = np.sqrt(np.abs(c))
         b = np.copysign(a, c) if self._robust else a
-        np.einsum('ni,nj->nij', v * a[:, None], v * b[:, None], out=self._outer)
-        sig -= self._outer
-        if self.resample_threshold > 0.0 and 1.0 / float(w @ w) < self.resample_threshold * self._n:
-            self.resample()
-        return UpdateInfo(innov, var, True)
+        sig2 = sig - np.einsum('...ni,...nj->...nij', v * a[..., None], v * b[..., None])
+        resamples = state.resamples
+        if self.resample_threshold > 0.0:
+            due = np.reshape(1.0 / _rowdot(w, w) < self.resample_threshold * self.particles, -1)
+            if due.any():
+                xnew, mu2, sig2, logw, w = self._resample(gens, due, bs, xnew, mu2, sig2, logw, w)
+                resamples = np.array(resamples + due.reshape(bs))
+        pending = np.zeros_like(state.pending)
+        new = RbpfState(xnew, mu2, sig2, logw, w, pending, snapshot(gens, bs), resamples)
+        if not ok.all():
+            new = _where_runs(ok, new, state)
+        readonly(new.positions, new.theta, new.theta_cov, new.log_weights, new.weights,
+                 new.pending, new.resamples)
+        return new, UpdateInfo(innov, var, ok)
 
-    def _propose(self, y: float, r: float, lt: np.ndarray
-                 ) -> tuple[float, float, np.ndarray | None, np.ndarray | None]:
+    def resample(self, state: RbpfState) -> tuple[RbpfState, np.ndarray]:
+        """Systematic resampling of every run now, whatever its ESS; returns the new state and
+        the ``(..., N)`` ancestor indices.
+
+        One uniform ``u`` per run: the positions ``(j + u)/N`` on the weight CDF pick the
+        ancestors, so particle i is copied ``⌊Nwᵢ⌋`` or ``⌈Nwᵢ⌉`` times; a zero-weight particle
+        never is.
+        """
+        bs = state.batch_shape
+        gens = generators(state.rng)
+        due = np.ones(max(1, int(np.prod(bs))), dtype=bool)
+        u = np.array([g.random() for g in gens])
+        idx = systematic_indices(state.weights.reshape(-1, state.particles), u)
+        x, mu, sig, logw, w = self._take(idx, due, bs, state.positions, state.theta,
+                                         state.theta_cov, state.log_weights, state.weights)
+        resamples = np.array(state.resamples + 1)
+        readonly(x, mu, sig, logw, w, resamples)
+        new = RbpfState(x, mu, sig, logw, w, state.pending, snapshot(gens, bs), resamples)
+        return new, idx.reshape(*bs, state.particles)
+
+    # --------------------------------------------------------------------------- the maths
+    def _normals(self, gens: list[np.random.Generator], noisy: np.ndarray,
+                 bs: tuple[int, ...]) -> np.ndarray:
+        """``(..., N, 3)`` standard normals, drawn only for the runs with pending noise."""
+        n = self.particles
+        zero = np.zeros((n, 3))
+        return _per_run([g.standard_normal((n, 3)) if d else zero
+                         for g, d in zip(gens, noisy)], bs)
+
+    def _resample(self, gens: list[np.random.Generator], due: np.ndarray, bs: tuple[int, ...],
+                  *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Systematic resampling of the runs ``due`` (flat order): one uniform each."""
+        n = self.particles
+        w = arrays[-1]
+        rows = np.flatnonzero(due)
+        u = np.array([gens[i].random() for i in rows])
+        idx = np.tile(np.arange(n), (due.shape[0], 1))
+        idx[rows] = systematic_indices(w.reshape(-1, n)[rows], u)
+        return self._take(idx, due, bs, *arrays)
+
+    def _take(self, idx: np.ndarray, due: np.ndarray, bs: tuple[int, ...],
+              x: np.ndarray, mu: np.ndarray, sig: np.ndarray, logw: np.ndarray,
+              w: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The particles ``idx`` ``(R, N)`` of the runs ``due``, uniform weights there."""
+        n = self.particles
+        out = []
+        for arr in (x, mu, sig):
+            if not bs:
+                out.append(np.take(arr, idx[0], axis=0))
+                continue
+            flat = np.array(arr.reshape(-1, *arr.shape[len(bs):]))
+            for r in np.flatnonzero(due):
+                flat[r] = np.take(flat[r], idx[r], axis=0)
+            out.append(flat.reshape(arr.shape))
+        if not bs:
+            return out[0], out[1], out[2], np.full(n, -math.log(n)), np.full(n, 1.0 / n)
+        logw = np.array(logw)
+        w = np.array(w)
+        logw[due.reshape(bs)] = -math.log(n)
+        w[due.reshape(bs)] = 1.0 / n
+        return out[0], out[1], out[2], logw, w
+
+    def _loglik(self, e: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per particle ``log[(1−ε)N(e; 0, s) + ε/L]``, its inlier part and ``e²/s``.
+
+        Both logs are up to the same constant ``−log((1−ε)/√(2π))`` (cancels in the weights).
+        """
+        q = e * e
+        q /= s
+        ll_in = np.log(s)
+        ll_in += q
+        ll_in *= -0.5
+        if not self._robust:
+            return ll_in, ll_in, q
+        return np.logaddexp(ll_in, self._c_out), ll_in, q
+
+    @staticmethod
+    def _predictive(w: np.ndarray, yhat: np.ndarray, s: np.ndarray) -> tuple[object, object]:
+        """Mean and variance of the mixture ``Σwᵢ N(ŷᵢ, sᵢ)`` per run."""
+        ey = _rowdot(w, yhat)
+        dev = yhat - column(ey)
+        dev *= dev
+        dev += s
+        return ey, _rowdot(w, dev)
+
+    def _propose(self, state: RbpfState, gens: list[np.random.Generator], noisy: np.ndarray,
+                 yc: np.ndarray, rc: np.ndarray, lt: np.ndarray
+                 ) -> tuple[object, object, np.ndarray, np.ndarray, np.ndarray]:
         """Draw from the linearized optimal proposal (module docstring, steps 1 and 3).
 
-        Returns the innovation and variance of the linearized predictive mixture, the drawn
-        positions and ``log ℓ̃(pred) − log ℓ̃(x')``; the last two are None when the gate rejects the
-        depth (then nothing is drawn).
+        Returns the innovation and variance of the linearized predictive mixture, the gate's
+        verdict per run, the drawn positions and ``log ℓ̃(pred) − log ℓ̃(x')``. Only runs with
+        pending noise that pass the gate draw random numbers.
         """
-        x, mu, sig = self._x, self._mu, self._sig
-        phi = self._features(x)
-        sn = np.sin(self._arg, out=self._sn)
-        sn *= mu[:, 1:]
-        g = np.matmul(sn, self._grad_f, out=self._g)                    # gᵢ = ∇ₓφ(xᵢ)ᵀμᵢ
-        v = np.einsum('nij,nj->ni', sig, phi, out=self._v)
-        sbar = np.einsum('ni,ni->n', phi, v)
-        sbar += r                                                       # s̄ᵢ
-        yhat = np.einsum('ni,ni->n', phi, mu)
-        pw = self._pw
-        pxx, pxy, pyy = self._pending
-        pw[0, 0], pw[0, 1], pw[1, 0], pw[1, 1] = pxx, pxy, pxy, pyy
-        pg = np.matmul(g, pw, out=self._pg)                            # Pw gᵢ
-        big_s = np.einsum('ni,ni->n', g, pg)
+        x, mu, sig = state.positions, state.theta, state.theta_cov
+        bs = state.batch_shape
+        phi = self.model.features(x, check=False)
+        g = self.model.gradient(mu, x, check=False)                     # gᵢ = ∇ₓφ(xᵢ)ᵀμᵢ
+        v = np.einsum('...ij,...j->...i', sig, phi)
+        sbar = np.einsum('...i,...i->...', phi, v)
+        sbar += rc                                                      # s̄ᵢ
+        yhat = np.einsum('...i,...i->...', phi, mu)
+        pw = state.pending
+        pg = np.matmul(g, pw)                                           # Pw gᵢ
+        big_s = np.einsum('...i,...i->...', g, pg)
         big_s += sbar                                                   # Sᵢ = gᵢᵀPw gᵢ + s̄ᵢ
-        ey, var = self._predictive(yhat, big_s)
-        innov = y - ey
-        if self.gate is not None and abs(innov) > self.gate * math.sqrt(var):
-            return innov, var, None, None
-        e = np.subtract(y, yhat, out=yhat)
+        ey, var = self._predictive(state.weights, yhat, big_s)
+        innov = yc[..., 0] - ey if bs else float(yc[0]) - ey
+        if self.gate is not None:
+            ok = np.abs(innov) <= self.gate * np.sqrt(var)
+        else:
+            ok = np.ones(bs, dtype=bool)
+        draw = noisy & np.reshape(ok, -1)
+        e = np.subtract(yc, yhat, out=yhat)
         ll_pred, ll_pred_in, _ = self._loglik(e, big_s)
         # Matheron's rule: condition a draw of the dynamics on a perturbed depth
-        z = self._rng.standard_normal(out=self._z)
-        delta = np.matmul(z[:, :2], lt, out=self._delta)                # δᵢ ~ N(0, Pw)
-        k_e = np.einsum('ni,ni->n', g, delta)
+        z = self._normals(gens, draw, bs)
+        delta = np.matmul(z[..., :2], lt)                               # δᵢ ~ N(0, Pw)
+        k_e = np.einsum('...i,...i->...', g, delta)
         np.subtract(e, k_e, out=k_e)
-        k_e -= np.sqrt(sbar) * z[:, 2]
+        k_e -= np.sqrt(sbar) * z[..., 2]
         k_e /= big_s                                                    # (y − ỹᵢ)/Sᵢ
         if self._robust:                                                # mixture: ρ̃ᵢ·optimal + dynamics
             rho_t = np.exp(ll_pred_in - ll_pred)
-            k_e *= self._rng.random(out=self._u) < rho_t
-        delta += pg * k_e[:, None]
-        e -= np.einsum('ni,ni->n', g, delta)                            # y − ŷᵢ − gᵢᵀ(xᵢ' − xᵢ)
+            n = self.particles
+            u = _per_run([gens[i].random(n) if d else np.zeros(n)
+                          for i, d in enumerate(draw)], bs)
+            k_e *= u < rho_t
+        delta += pg * k_e[..., None]
+        e -= np.einsum('...i,...i->...', g, delta)                      # y − ŷᵢ − gᵢᵀ(xᵢ' − xᵢ)
         ll_lin, _, _ = self._loglik(e, sbar)
         ll_pred -= ll_lin
-        return innov, var, np.add(x, delta, out=self._xnew), ll_pred
+        return innov, var, ok, np.add(x, delta), ll_pred
+
+
+def _pending_factor(pending: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(Lᵀ, noisy)``: the upper factor with ``LLᵀ = Pw`` per run (closed-form 2×2 Cholesky,
+    PSD-safe; zero where ``Pw = 0``) and whether a run has pending noise at all."""
+    pxx, pxy, pyy = pending[..., 0, 0], pending[..., 0, 1], pending[..., 1, 1]
+    noisy = (pxx > 0.0) | (pyy > 0.0)
+    l11 = np.sqrt(np.maximum(pxx, 0.0))
+    l21 = np.divide(pxy, l11, out=np.zeros_like(pxy), where=l11 > 0.0)
+    lt = np.zeros(pending.shape)
+    lt[..., 0, 0] = l11
+    lt[..., 0, 1] = l21
+    lt[..., 1, 1] = np.sqrt(np.maximum(pyy - l21 * l21, 0.0))
+    return lt, noisy
+
+
+def _where_runs(ok: np.ndarray, new: RbpfState, old: RbpfState) -> RbpfState:
+    """Per run: ``new`` where ``ok``, else ``old`` (a gated run keeps its whole state)."""
+    def pick(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        mask = ok.reshape(ok.shape + (1,) * (a.ndim - ok.ndim))
+        return np.where(mask, a, b)
+    rng = np.where(ok, new.rng, old.rng)
+    rng.flags.writeable = False
+    return RbpfState(pick(new.positions, old.positions), pick(new.theta, old.theta),
+                     pick(new.theta_cov, old.theta_cov), pick(new.log_weights, old.log_weights),
+                     pick(new.weights, old.weights), pick(new.pending, old.pending), rng,
+                     pick(new.resamples, old.resamples))

@@ -54,7 +54,7 @@ def _records() -> dict[str, dict[str, np.ndarray]]:
                              rng.standard_normal((t1, 2))) * np.sqrt(dts)[:, None]
     x = np.array([1.5, -0.5]) + np.cumsum(steps, axis=0)
     theta_true = np.concatenate([[40.0], rng.uniform(0.2, 0.8, 10)])
-    from wiener_mapping.models.fourier import FourierBasis
+    from wiener_mapping.models import FourierBasis
     basis = FourierBasis.preset('thesis')
     var = rng.uniform(0.005, 0.03, t1)
     y = basis.depth(theta_true, x) + np.sqrt(var) * rng.standard_normal(t1)
@@ -68,17 +68,22 @@ def _records() -> dict[str, dict[str, np.ndarray]]:
 
 
 def _run_filter(make, rec: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """θ̂, Σθ, m, P, innovation and its variance after every step of ``make(rec)``'s filter."""
+    from wiener_mapping.filters import FilterPrior
     f = make(rec)
+    state = f.initial(FilterPrior(rec['theta_mean'], rec['theta_cov'], rec['x0_mean'],
+                                  rec['x0_cov']))
     out: dict[str, list[np.ndarray]] = {'theta': [], 'theta_cov': [], 'position': [],
                                         'position_cov': [], 'innovation': [],
                                         'innovation_var': []}
     for t in range(rec['depths'].shape[0]):
-        info = f.step(rec['displacements'][t], rec['dts'][t], rec['depths'][t],
-                      rec['variances'][t])
-        out['theta'].append(np.array(f.theta))
-        out['theta_cov'].append(np.array(f.theta_cov))
-        out['position'].append(np.array(f.position))
-        out['position_cov'].append(np.array(f.position_cov))
+        state = f.predict(state, rec['displacements'][t], rec['dts'][t])
+        state, info = f.update(state, rec['depths'][t], rec['variances'][t])
+        g = f.summary(state)
+        out['theta'].append(np.array(g.theta))
+        out['theta_cov'].append(np.array(g.theta_cov))
+        out['position'].append(np.array(g.position))
+        out['position_cov'].append(np.array(g.position_cov))
         out['innovation'].append(np.float64(info.innovation))
         out['innovation_var'].append(np.float64(info.innovation_var))
     return {k: np.stack(v) for k, v in out.items()}
@@ -132,22 +137,20 @@ def run_pipeline(mapper, inputs: list[tuple[str, tuple]]) -> dict[str, np.ndarra
 
 
 def main() -> None:
-    from wiener_mapping.models.fourier import FourierBasis
     from wiener_mapping.batch.dual_estimator import dual_estimate
-    from wiener_mapping.filters.joint import JointPointFilter
-    from wiener_mapping.filters.thesis import PointFilter
+    from wiener_mapping.filters import make_filter
+    from wiener_mapping.models import FourierBasis
     from wiener_mapping.record import Record
 
     basis = FourierBasis.preset('thesis')
     records = _records()
 
     def args(rec: dict[str, np.ndarray]) -> tuple:
-        return (basis, rec['theta_mean'], rec['theta_cov'], rec['x0_mean'], rec['x0_cov'],
-                rec['process_noise'], float(np.median(rec['variances'])))
+        return (basis, rec['process_noise'], float(np.median(rec['variances'])))
 
-    for name, make in (('point_filter', lambda r: PointFilter(*args(r))),
-                       ('joint_filter', lambda r: JointPointFilter(*args(r), gate=4.0,
-                                                                   saturation=2.0))):
+    for name, make in (('point_filter', lambda r: make_filter('thesis', *args(r))),
+                       ('joint_filter', lambda r: make_filter('joint', *args(r), gate=4.0,
+                                                              saturation=2.0))):
         data: dict[str, np.ndarray] = {}
         for rname, rec in records.items():
             data.update({f'{rname}/{k}': v for k, v in rec.items()})
