@@ -92,11 +92,15 @@ estimator_node:
     # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
     # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
     # multimodal peer, but it needs far more particles than 200 on lawnmower surveys.
+    # dual_bpf_kf = the thesis's dual BPF-KF baseline (docs/model.md §5): a particle filter for
+    # the position and a Kalman filter on theta, no outlier handling; for comparisons only.
     filter: joint
     # rbpf settings:
     rbpf_particles: 200
     rbpf_outlier_probability: 0.01
     rbpf_seed: 0
+    # dual_bpf_kf settings:
+    dual_bpf_kf_particles: 1000
     # ---- robustness --------------------------------------------------------------------------
     # Outlier gate [standard deviations of the innovation]; 0 disables. A gated pair counts as
     # an outlier and is left out of the refine window; the thesis filter skips its update, the

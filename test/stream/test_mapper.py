@@ -12,7 +12,7 @@ import pytest
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.stream.mapper import (DEPTH_REJECTIONS, NS_PER_S, VELOCITY_REJECTIONS,
                                      MapperConfig, OnlineMapper, RefineUnavailable)
-from wiener_mapping.filters.thesis import FilterState
+from wiener_mapping.filters import Gaussian
 
 from helpers import T0_NS, Survey, synthetic_survey
 
@@ -36,7 +36,7 @@ def feed(mapper: OnlineMapper, survey: Survey, *, depth_first: bool = False,
     return updates
 
 
-def healthy(state: FilterState) -> bool:
+def healthy(state: Gaussian) -> bool:
     """Finite and symmetric positive-definite."""
     ok = all(np.all(np.isfinite(a)) for a in (state.theta, state.theta_cov, state.position,
                                              state.position_cov))
@@ -45,7 +45,7 @@ def healthy(state: FilterState) -> bool:
     return ok
 
 
-def same_state(a: FilterState, b: FilterState) -> bool:
+def same_state(a: Gaussian, b: Gaussian) -> bool:
     return all(np.array_equal(x, y) for x, y in ((a.theta, b.theta), (a.theta_cov, b.theta_cov),
                                                  (a.position, b.position),
                                                  (a.position_cov, b.position_cov)))
@@ -330,23 +330,22 @@ def test_small_backward_step_is_stale_not_a_time_jump() -> None:
     assert mapper.stats().rejected['depth']['stale'] == 1
 
 
-@pytest.mark.parametrize('filt_name', ['thesis', 'joint', 'rbpf'])
+@pytest.mark.parametrize('filt_name', ['thesis', 'joint', 'rbpf', 'dual_bpf_kf'])
 def test_numerical_guard_restores_the_previous_state(monkeypatch: pytest.MonkeyPatch,
                                                      filt_name: str) -> None:
     survey = synthetic_survey(40, seed=7)
-    mapper = OnlineMapper(replace(survey.config, filter=filt_name))
+    mapper = OnlineMapper(replace(survey.config, filter=filt_name, dual_bpf_kf_particles=200))
     feed(mapper, survey, stop=30)
     before = mapper.state
     filt = mapper._filter  # noqa: SLF001  (inject a failure the maths cannot produce)
     real_update = filt.update
 
-    def corrupt(depth: object, variance: object = None) -> object:
-        info = real_update(depth, variance)
-        if filt_name == 'rbpf':
-            filt._sig[0, 0, 0] = math.nan   # noqa: SLF001  (one particle's Σθ)
-        else:
-            filt.theta_cov[0, 0] = math.nan     # a view into the filter's state
-        return info
+    def corrupt(state: object, depth: object, variance: object = None) -> object:
+        new, info = real_update(state, depth, variance)
+        name = 'cov' if filt_name == 'joint' else 'theta_cov'   # the joint filter's [x; θ] Z
+        bad = np.array(getattr(new, name))
+        bad[(0,) * (bad.ndim - 2) + (2, 2) if filt_name == 'joint' else (0,) * bad.ndim] = math.nan
+        return replace(new, **{name: bad}), info
 
     monkeypatch.setattr(filt, 'update', corrupt)
     (u,) = feed(mapper, survey, start=30, stop=31)

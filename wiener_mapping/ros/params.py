@@ -80,13 +80,15 @@ MAPPER_PARAMETERS: dict[str, ParamSpec] = {
     'velocity_frame': ParamSpec('', '', "expected velocity frame_id ('' accepts any)"),
     'depth_frame': ParamSpec('', '', "expected sonar frame_id ('' accepts any)"),
     'filter': ParamSpec('joint', '', 'online filter: joint (default; keeps the x-theta '
-                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published) or rbpf '
-                        '(particle filter)',
+                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published), rbpf '
+                        '(particle filter) or dual_bpf_kf (the thesis baseline)',
                         choices=FILTERS),
     'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000),
     'rbpf_outlier_probability': ParamSpec(0.01, '', 'outlier probability in the rbpf '
                                           'likelihood', 0.0, 0.999),
     'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1),
+    'dual_bpf_kf_particles': ParamSpec(1000, 'particles', 'particle count of filter dual_bpf_kf',
+                                       1, 1_000_000),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the innovation (0 disables)',
                                  0.0, 1e6),
     'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '

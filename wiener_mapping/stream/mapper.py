@@ -10,7 +10,7 @@ Data flow (docs/model.md §1, §3)::
                                          └─> ApproximateTimeMatcher input 0
     add_depth(stamp, range, var, ...)   ───> ApproximateTimeMatcher input 1
     matched (velocity, depth) pair ──> displacement = ∫ v dt since the previous pair
-                                   ──> PointFilter.predict + update (parallel point filter)
+                                   ──> filter predict + update (wiener_mapping.filters), numerical guard
                                    ──> record buffer (for refine) + path + EstimateUpdate
 
 Conventions and policies
@@ -89,15 +89,14 @@ from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _potrf
 
 from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.batch.dual_estimator import DualResult, dual_estimate
 from wiener_mapping.errors import ValidationError, WienerMappingError
-from wiener_mapping.filters.joint import JointPointFilter
-from wiener_mapping.filters.thesis import FilterState, PointFilter
-from wiener_mapping.filters.rbpf import RaoBlackwellizedFilter
+from wiener_mapping.filters import FILTERS as FILTER_CLASSES
+from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
 from wiener_mapping.record import Record
+from wiener_mapping.stream.guard import healthy
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.validation import as_covariance, as_float_array
 
@@ -130,13 +129,12 @@ DEFAULT_PRIOR_UPPER: Final[tuple[float, ...]] = (45.0,) + (0.8,) * 10
 #: Accepted values of ``MapperConfig.velocity_integration``.
 INTEGRATION_RULES: Final[tuple[str, ...]] = ('zero_order_hold', 'trapezoid')
 
-FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
-"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, docs/model.md §3);
-``'joint'`` keeps the x–θ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`);
-``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`)."""
-
-OnlineFilter = PointFilter | JointPointFilter | RaoBlackwellizedFilter
-"""The filters :class:`OnlineMapper` runs; all share predict/update/inflate_position/checkpoint."""
+FILTERS: Final[tuple[str, ...]] = tuple(FILTER_CLASSES)
+"""Online filters (the registry names of :mod:`wiener_mapping.filters`): ``'thesis'`` is the
+parallel point filter (thesis Algorithm 6, docs/model.md §3); ``'joint'`` keeps the x–θ
+cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`); ``'rbpf'`` is the
+Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`); ``'dual_bpf_kf'`` the
+thesis's dual BPF-KF baseline (docs/model.md §5, :mod:`wiener_mapping.filters.dual_bpf_kf`)."""
 
 #: Hard cap on buffered velocity samples, so a stream without sonar cannot grow memory forever.
 VELOCITY_BUFFER_MAX: Final = 100_000
@@ -217,11 +215,13 @@ class MapperConfig:
         velocity_frame, depth_frame: expected ``header.frame_id`` values; ``''`` accepts any.
         filter: online filter, one of :data:`FILTERS` (``'thesis'``: Algorithm 6 as published;
             ``'joint'``: the same affine update of x and θ with their cross-covariance kept;
-            ``'rbpf'``: particles for x with a Kalman filter on θ per particle).
+            ``'rbpf'``: particles for x with a Kalman filter on θ per particle;
+            ``'dual_bpf_kf'``: the thesis's dual BPF-KF baseline, no outlier handling).
         rbpf_particles: particle count of the ``'rbpf'`` filter.
         rbpf_outlier_probability: prior probability that a depth is an outlier in the
             ``'rbpf'`` filter's contaminated likelihood.
         rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
+        dual_bpf_kf_particles: particle count of the ``'dual_bpf_kf'`` filter (seed 0).
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables);
             not used by ``'rbpf'``, whose likelihood models outliers.
         innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
@@ -260,6 +260,7 @@ class MapperConfig:
     rbpf_particles: int = 200
     rbpf_outlier_probability: float = 0.01
     rbpf_seed: int = 0
+    dual_bpf_kf_particles: int = 1000
     innovation_gate: float = 4.0
     innovation_saturation: float = 2.0
     velocity_integration: str = 'zero_order_hold'
@@ -333,6 +334,7 @@ class MapperConfig:
         _integer('innovation_window', self.innovation_window, 1)
         _integer('rbpf_particles', self.rbpf_particles, 1)
         _integer('rbpf_seed', self.rbpf_seed, 0)
+        _integer('dual_bpf_kf_particles', self.dual_bpf_kf_particles, 1)
         p_out = self.rbpf_outlier_probability
         if not (isinstance(p_out, (int, float)) and 0.0 <= p_out < 1.0):
             msg = f'rbpf_outlier_probability: expected a probability in [0, 1), got {p_out!r}'
@@ -504,14 +506,15 @@ class RefineResult:
 
 @dataclass(frozen=True)
 class _Sample:
-    """One accepted pair of the refine window, with the filter's predicted state at it."""
+    """One accepted pair of the refine window, with the Gaussian summary of the filter's
+    predicted state at it."""
 
     stamp_ns: int
     displacement: tuple[float, float]
     dt: float
     depth: float
     variance: float
-    prior: FilterState
+    prior: Gaussian
 
 
 class RefineJob:
@@ -522,7 +525,7 @@ class RefineJob:
     """
 
     def __init__(self, mapper: OnlineMapper, record: Record, stamps_ns: np.ndarray,
-                 prior: FilterState, epoch: int) -> None:
+                 prior: Gaussian, epoch: int) -> None:
         self._mapper = mapper
         self.record = record
         self.stamps_ns = stamps_ns
@@ -562,42 +565,6 @@ class RefineJob:
 # --------------------------------------------------------------------------------- mapper
 
 
-def _healthy(state: FilterState) -> bool:
-    """Finite estimate and symmetric positive-definite covariances.
-
-    Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
-    implies finite entries, an exactly symmetric matrix skips the tolerance test, positive
-    definiteness of Σθ is LAPACK's Cholesky factorization (``potrf``, the routine behind
-    ``np.linalg.cholesky``) called without numpy's per-call overhead, and the 2×2 position
-    state is checked on Python floats in closed form (the same two pivots a Cholesky
-    factorization tests).
-    """
-    cov = state.theta_cov
-    theta = state.theta
-    # A NaN or inf entry makes the sum (θ·θ) non-finite; only an overflow of finite entries
-    # needs the element-wise test.
-    if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
-        return False
-    if not math.isfinite(float(theta.dot(theta))) and not np.isfinite(theta).all():
-        return False
-    # Entries are finite here, so equal bytes mean an exactly symmetric matrix (bytes differ
-    # only for ±0.0, which the tolerance test then accepts).
-    if cov.tobytes() != cov.T.tobytes():
-        scale = float(np.abs(cov).max())
-        if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
-            return False
-    if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
-        return False
-    (pxx, pxy), (pyx, pyy) = state.position_cov.tolist()
-    x, y = state.position.tolist()
-    if not (math.isfinite(pxx) and math.isfinite(pxy) and math.isfinite(pyx)
-            and math.isfinite(pyy) and math.isfinite(x) and math.isfinite(y)):
-        return False
-    if abs(pxy - pyx) > 1e-9 * max(abs(pxx), abs(pxy), abs(pyx), abs(pyy)):
-        return False
-    return pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0
-
-
 def _frame_matches(expected: str, frame_id: str) -> bool:
     return not expected or expected.lstrip('/') == (frame_id or '').lstrip('/')
 
@@ -627,7 +594,8 @@ class OnlineMapper:
         self._q_iso = float(np.trace(q)) / 2.0
         self._jump_ns = round(config.time_jump_threshold * NS_PER_S)
         self._matcher = _make_matcher(config)
-        self._filter = self._new_filter()
+        self._filter, self._state = self._new_filter()
+        self._summary: Gaussian = self._filter.summary(self._state)
         self._velocity: deque[tuple[int, float, float]] = deque()
         self._samples: deque[_Sample] = deque(maxlen=config.refine_max_samples)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
@@ -729,15 +697,15 @@ class OnlineMapper:
     # ---------------------------------------------------------------------------- outputs
 
     @property
-    def state(self) -> FilterState:
-        """A copy of the current filter state."""
+    def state(self) -> Gaussian:
+        """The Gaussian summary of the current filter state (read-only arrays)."""
         with self._lock:
-            return self._filter.state
+            return self._summary
 
     def stats(self) -> MapperStats:
         """A consistent snapshot of all counters and health figures."""
         with self._lock:
-            st = self._filter
+            st = self._summary
             nis = np.asarray(self._nis)
             drops = self._matcher.drops
             return MapperStats(
@@ -796,8 +764,8 @@ class OnlineMapper:
             if not self._path:
                 return None
             xy = np.array([(p[1], p[2]) for p in self._path])
-            theta = self._filter.theta.copy()
-            sig = self._filter.theta_cov.copy()
+            theta = self._summary.theta
+            sig = self._summary.theta_cov
         lo = xy.min(axis=0) - pad
         hi = xy.max(axis=0) + pad
         span = hi - lo
@@ -862,21 +830,27 @@ class OnlineMapper:
 
     # ---------------------------------------------------------------------------- internals
 
-    def _new_filter(self) -> OnlineFilter:
+    def _new_filter(self) -> tuple[OnlineFilter, object]:
+        """The configured filter and its initial state (the priors of θ and of the first position)."""
         cfg = self.config
         gate = cfg.innovation_gate if cfg.innovation_gate > 0 else None
-        args = (cfg.basis, cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
-                cfg.initial_covariance_matrix, cfg.process_noise_matrix, cfg.measurement_variance)
         if cfg.filter == 'rbpf':
             # no gate: the particle filter's contaminated likelihood is its outlier model, and a
             # gate on its predictive mixture starves a cloud that has spread out
-            return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
-                                          outlier_probability=cfg.rbpf_outlier_probability,
-                                          seed=cfg.rbpf_seed)
-        if cfg.filter == 'joint':
+            options = {'particles': cfg.rbpf_particles,
+                       'outlier_probability': cfg.rbpf_outlier_probability, 'seed': cfg.rbpf_seed}
+        elif cfg.filter == 'dual_bpf_kf':
+            options = {'particles': cfg.dual_bpf_kf_particles}
+        elif cfg.filter == 'joint':
             sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
-            return JointPointFilter(*args, gate=gate, saturation=sat)
-        return PointFilter(*args, gate=gate)
+            options = {'gate': gate, 'saturation': sat}
+        else:
+            options = {'gate': gate}
+        filt = make_filter(cfg.filter, cfg.basis, cfg.process_noise_matrix,
+                           cfg.measurement_variance, **options)
+        prior = FilterPrior(cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
+                            cfg.initial_covariance_matrix)
+        return filt, filt.initial(prior)
 
     def _event(self, kind: str, message: str, once_key: tuple[str, str] | None = None) -> None:
         if once_key is not None:
@@ -931,7 +905,8 @@ class OnlineMapper:
         return None
 
     def _reset(self, reason: str) -> None:
-        self._filter = self._new_filter()
+        self._filter, self._state = self._new_filter()
+        self._summary = self._filter.summary(self._state)
         self._matcher.reset()
         self._velocity.clear()
         self._samples.clear()
@@ -1047,23 +1022,19 @@ class OnlineMapper:
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
         t_filter = time.perf_counter()
-        filt.predict(disp, dt)
-        if extra_var > 0.0:
-            filt.inflate_position(extra_var)
-        checkpoint = filt.checkpoint()
-        # The moment filters' checkpoint is their state; a particle filter's holds more.
-        prior = checkpoint if isinstance(checkpoint, FilterState) else filt.state
-        info = filt.update(y, var)
+        predicted = filt.predict(self._state, disp, dt, extra_var)
+        new, info = filt.update(predicted, y, var)
         status = 'accepted' if info.accepted else 'outlier'
-        after = filt.state
-        if not _healthy(after):
+        after = filt.summary(new)
+        if not healthy(after):
             self._numerical += 1
-            # The state after the time update: the same as re-applying it to the state before.
-            filt.restore(checkpoint)
-            after = filt.state
+            # states are values: undoing the update is keeping the predicted state
+            new = predicted
+            after = filt.summary(new)
             status = 'numerical'
             self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '
                         'estimate; it was undone (only the time update applied)')
+        self._state, self._summary = new, after
         self._filter_seconds += time.perf_counter() - t_filter
         dt_eff = dt + (extra_var / self._q_iso if self._q_iso > 0.0 else 0.0)
         self._pending_dt += dt_eff
@@ -1072,7 +1043,7 @@ class OnlineMapper:
             self._run_outliers = 0
             (px, py), (dx, dy) = self._pending_disp.tolist(), disp.tolist()
             self._samples.append(_Sample(t1, (px + dx, py + dy), self._pending_dt, y, var,
-                                         prior))
+                                         filt.summary(predicted)))
             self._pending_disp = np.zeros(2)
             self._pending_dt = 0.0
         else:

@@ -1,0 +1,54 @@
+"""The pipeline's numerical guard: is a filter's Gaussian summary usable?
+
+After every measurement update the online pipeline (:mod:`wiener_mapping.stream.mapper`) keeps
+the new state only if its summary is finite with symmetric positive-definite covariances;
+otherwise it keeps the predicted state (filter states are values, so that is all an undo takes).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf
+
+from wiener_mapping.filters.base import Gaussian
+
+
+def healthy(summary: Gaussian) -> bool:
+    """Finite estimate and symmetric positive-definite covariances (one run, unbatched).
+
+    Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
+    implies finite entries, an exactly symmetric matrix skips the tolerance test, positive
+    definiteness of Σθ is LAPACK's Cholesky factorization (``potrf``, the routine behind
+    ``np.linalg.cholesky``) called without numpy's per-call overhead, and the 2×2 position
+    covariance is checked on Python floats in closed form (the same two pivots a Cholesky
+    factorization tests).
+    """
+    cov = summary.theta_cov
+    theta = summary.theta
+    # A NaN or inf entry makes the sum (θ·θ) non-finite; only an overflow of finite entries
+    # needs the element-wise test.
+    if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
+        return False
+    if not math.isfinite(float(theta.dot(theta))) and not np.isfinite(theta).all():
+        return False
+    cross = summary.cross_cov
+    if not math.isfinite(float(cross.sum())) and not np.isfinite(cross).all():
+        return False
+    # Entries are finite here, so equal bytes mean an exactly symmetric matrix (bytes differ
+    # only for ±0.0, which the tolerance test then accepts).
+    if cov.tobytes() != cov.T.tobytes():
+        scale = float(np.abs(cov).max())
+        if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
+            return False
+    if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
+        return False
+    (pxx, pxy), (pyx, pyy) = summary.position_cov.tolist()
+    x, y = summary.position.tolist()
+    if not (math.isfinite(pxx) and math.isfinite(pxy) and math.isfinite(pyx)
+            and math.isfinite(pyy) and math.isfinite(x) and math.isfinite(y)):
+        return False
+    if abs(pxy - pyx) > 1e-9 * max(abs(pxx), abs(pxy), abs(pyx), abs(pyy)):
+        return False
+    return pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0
