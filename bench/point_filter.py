@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the point filters: the parallel point filter (thesis Algorithm 6) or the joint one.
 
-* single run, plain Python loop: µs per (displacement, depth) step;
+* single run, plain Python loop of ``predict`` + ``update``: µs per (displacement, depth) step;
 * batch-dimension path: run-steps per second in one process and across worker processes.
 
 Usage: ``python bench/point_filter.py [--filter thesis|joint] [--steps 20000] [--batch 1024]
@@ -18,31 +18,34 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from wiener_mapping.filters.joint import JointPointFilter
-from wiener_mapping.filters.thesis import PointFilter
+from wiener_mapping.filters import FilterPrior, OnlineFilter, make_filter
 from wiener_mapping_sim.survey import ThesisDesign
 
+#: The filters' options: the joint filter as the node runs it (4σ gate, 2σ saturation).
+OPTIONS = {'thesis': {}, 'joint': {'gate': 4.0, 'saturation': 2.0}}
 
-def _filter(design: ThesisDesign, name: str,
-            batch: tuple[int, ...] = ()) -> PointFilter | JointPointFilter:
-    args = (design.basis, design.prior.mean, design.prior.cov, design.x0_mean, design.step_cov,
-            design.process_noise_density, design.sigma_v2)
-    if name == 'joint':
-        return JointPointFilter(*args, batch_shape=batch, gate=4.0, saturation=2.0)
-    return PointFilter(*args, batch_shape=batch)
+
+def _filter(design: ThesisDesign, name: str) -> tuple[OnlineFilter, FilterPrior]:
+    filt = make_filter(name, design.basis, design.process_noise_density, design.sigma_v2,
+                       **OPTIONS[name])
+    return filt, FilterPrior(design.prior.mean, design.prior.cov, design.x0_mean,
+                             design.step_cov)
 
 
 def single_run(steps: int, repeats: int, name: str) -> list[float]:
-    """µs per step of one unbatched filter over a thesis record (best of ``repeats``)."""
+    """µs per step (predict + update) of one unbatched filter over a thesis record (each of
+    ``repeats`` runs)."""
     design = ThesisDesign(n_steps=steps, sigma_w2=0.001, seed=0)
     rec = design.record(0, 0)
     disp, dts, ys = rec.displacements, rec.dts.tolist(), rec.depths.tolist()
+    f, prior = _filter(design, name)
     out = []
     for _ in range(repeats):
-        f = _filter(design, name)
+        state = f.initial(prior)
         t0 = time.perf_counter()
         for t in range(len(ys)):
-            f.step(disp[t], dts[t], ys[t])
+            state = f.predict(state, disp[t], dts[t])
+            state, _ = f.update(state, ys[t])
         out.append((time.perf_counter() - t0) / len(ys) * 1e6)
     return out
 
@@ -54,10 +57,12 @@ def batch_run(args: tuple[int, int, int, str]) -> float:
     thetas = np.stack([design.theta(j) for j in range(batch)])
     y = design.basis.features(design.trajectory(0)) @ thetas.T + design.noise(0)[:, None]
     rec = design.record(0, 0)
-    f = _filter(design, name, (batch,))
+    f, prior = _filter(design, name)
+    state = f.initial(prior, (batch,))
     t0 = time.perf_counter()
     for t in range(len(rec)):
-        f.step(rec.displacements[t], rec.dts[t], y[t])
+        state = f.predict(state, rec.displacements[t], rec.dts[t])
+        state, _ = f.update(state, y[t])
     return len(rec) * batch / (time.perf_counter() - t0)
 
 

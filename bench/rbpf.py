@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Micro-benchmark of the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`).
 
-µs per :meth:`~wiener_mapping.filters.rbpf.RaoBlackwellizedFilter.step` (predict + update) over a thesis
+µs per step (:meth:`~wiener_mapping.filters.rbpf.RaoBlackwellizedFilter.predict` +
+:meth:`~wiener_mapping.filters.rbpf.RaoBlackwellizedFilter.update`) over a thesis
 record (preset K = 11, σw² = 0.01 per step, multisine input), best of ``--repeats``, for each
 proposal and particle count: wall-clock time (``time.perf_counter``) and this process's CPU time
 (``time.process_time``, which other processes on a shared machine disturb less). Run
@@ -23,7 +24,7 @@ import time
 
 import numpy as np
 
-from wiener_mapping.filters.rbpf import RaoBlackwellizedFilter
+from wiener_mapping.filters import FilterPrior, RaoBlackwellizedFilter
 from wiener_mapping_sim.survey import ThesisDesign
 
 
@@ -34,17 +35,18 @@ def per_step_us(particles: int, steps: int, repeats: int,
     rec = design.record(0, 0)
     disp, dts, ys = rec.displacements, rec.dts.tolist(), rec.depths.tolist()
     best, best_cpu, resamples = float('inf'), float('inf'), 0
+    f = RaoBlackwellizedFilter(design.basis, design.process_noise_density, design.sigma_v2,
+                               particles=particles, seed=1, proposal=proposal)
+    prior = FilterPrior(design.prior.mean, design.prior.cov, design.x0_mean, design.step_cov)
     for _ in range(repeats):
-        f = RaoBlackwellizedFilter(design.basis, design.prior.mean, design.prior.cov,
-                                   design.x0_mean, design.step_cov, design.process_noise_density,
-                                   design.sigma_v2, particles=particles, seed=1,
-                                   proposal=proposal)
+        state = f.initial(prior)
         t0, c0 = time.perf_counter(), time.process_time()
         for t in range(len(ys)):
-            f.step(disp[t], dts[t], ys[t])
+            state = f.predict(state, disp[t], dts[t])
+            state, _ = f.update(state, ys[t])
         best = min(best, (time.perf_counter() - t0) / len(ys) * 1e6)
         best_cpu = min(best_cpu, (time.process_time() - c0) / len(ys) * 1e6)
-        resamples = f.resamples
+        resamples = int(state.resamples)
     return best, best_cpu, resamples
 
 

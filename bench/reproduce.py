@@ -47,12 +47,11 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.smc.baselines import dual_bpf_kf, pgas, psem
 from wiener_mapping.batch.dual_estimator import dual_estimate
 from wiener_mapping.errors import EstimatorError
-from wiener_mapping.filters.joint import JointPointFilter
+from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.metrics import theta_error
-from wiener_mapping.filters.thesis import PointFilter
+from wiener_mapping.smc import pgas, psem
 from wiener_mapping_sim.survey import ThesisDesign
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -277,19 +276,29 @@ def _single_run(task: Task, i: int, j: int) -> dict[str, Any]:
         return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds,
                      s['n_iterations'])
     if task.method == 'bpfkf':
-        res = dual_bpf_kf(d.basis, rec, d.x0_mean, d.step_cov, d.prior.mean, d.prior.cov,
-                          d.process_noise_density, s['n_particles'], rng,
-                          h_weights=s['h_weights'], history_every=1)
+        filt = make_filter('dual_bpf_kf', d.basis, d.process_noise_density, d.sigma_v2,
+                           particles=s['n_particles'], h_weights=s['h_weights'])
         grid = history_grid(d.n_steps, s['history'])
-        hist = theta_error(theta, res.theta_history[grid]) if grid.size else None
-        return _line(task, i, j, float(theta_error(theta, res.theta)), res.seconds, len(rec),
-                     history=hist)
+        res = run(filt, filt.initial(_prior(d), rng=rng), rec.displacements, rec.dts,
+                  rec.depths, rec.variances, record_steps=grid if grid.size else None)
+        final = res.summary
+        if not (np.all(np.isfinite(final.theta)) and np.all(np.isfinite(final.theta_cov))):
+            msg = 'dual BPF-KF produced a non-finite estimate'
+            raise EstimatorError(msg)
+        hist = theta_error(theta, res.theta) if grid.size else None
+        return _line(task, i, j, float(theta_error(theta, final.theta)),
+                     time.perf_counter() - t0, len(rec), history=hist)
     msg = f'unknown method {task.method!r}'
     raise ValueError(msg)
 
 
 #: Time steps per block of synthesized depths in :func:`_filter_chunk` (bounds the memory).
 _Y_BLOCK = 2048
+
+
+def _prior(d: ThesisDesign) -> FilterPrior:
+    """The design's priors of θ (the box's moments) and of the first position."""
+    return FilterPrior(d.prior.mean, d.prior.cov, d.x0_mean, d.step_cov)
 
 
 def _filter_chunk(task: Task) -> list[dict[str, Any]]:
@@ -311,12 +320,12 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
     cols = {i: np.array([k for k, (ii, _) in enumerate(pairs) if ii == i]) for i in traj_ids}
     thetas = np.stack([d.theta(j) for _, j in pairs])             # (B, K)
     rec = d.record(*pairs[0], trajectory=states[pairs[0][0]])    # displacements, dts (shared)
-    disp, dts = rec.displacements, rec.dts.tolist()
-    cls = PointFilter if task.method == 'point' else JointPointFilter
-    extra = ({'gate': s.get('gate'), 'saturation': s.get('saturation')}
-             if task.method == 'joint' else {})
-    f = cls(d.basis, d.prior.mean, d.prior.cov, d.x0_mean, d.step_cov, d.process_noise_density,
-            d.sigma_v2, batch_shape=(b,), **extra)
+    disp, dts = rec.displacements, rec.dts
+    options = ({'gate': s.get('gate'), 'saturation': s.get('saturation')}
+               if task.method == 'joint' else {})
+    f = make_filter('thesis' if task.method == 'point' else 'joint', d.basis,
+                    d.process_noise_density, d.sigma_v2, **options)
+    state = f.initial(_prior(d), (b,))
     grid = history_grid(d.n_steps, int(s.get('history', 0)))
     hist = np.empty((grid.size, b))
     g = 0
@@ -327,14 +336,14 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
         for i in traj_ids:
             c = cols[i]
             y[:e - a, c] = d.basis.features(states[i][a:e]) @ thetas[c].T + noise[i][a:e, None]
-        t0 = time.perf_counter()
-        for t in range(a, e):
-            f.step(disp[t], dts[t], y[t - a])
-            if g < grid.size and grid[g] == t:
-                hist[g] = theta_error(thetas, f.theta)
-                g += 1
-        busy += time.perf_counter() - t0
-    final = theta_error(thetas, f.theta)
+        here = grid[(grid >= a) & (grid < e)]
+        out = run(f, state, disp[a:e], dts[a:e], y[:e - a], record_steps=here - a)
+        state = out.state
+        for row in out.theta:
+            hist[g] = theta_error(thetas, row)
+            g += 1
+        busy += out.seconds
+    final = theta_error(thetas, f.summary(state).theta)
     per_run = busy / b
     return [_line(task, i, j, float(final[k]), per_run, n1, None,
                   history=hist[:, k] if grid.size else None, batch=b)

@@ -5,9 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 
-CORE = ['wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
-        'wiener_mapping.filters.thesis', 'wiener_mapping.filters.joint', 'wiener_mapping.filters.rbpf',
-        'wiener_mapping.smc.baselines', 'wiener_mapping.batch.dual_estimator',
+CORE = ['wiener_mapping.models', 'wiener_mapping.models.fourier', 'wiener_mapping.models.moments',
+        'wiener_mapping.models.prior', 'wiener_mapping.models.frequencies',
+        'wiener_mapping.filters', 'wiener_mapping.filters.thesis', 'wiener_mapping.filters.joint',
+        'wiener_mapping.filters.rbpf', 'wiener_mapping.filters.dual_bpf_kf',
+        'wiener_mapping.filters.driver', 'wiener_mapping.smc', 'wiener_mapping.smc.resampling',
+        'wiener_mapping.smc.particle_filter', 'wiener_mapping.smc.psem', 'wiener_mapping.smc.pgas',
+        'wiener_mapping.stream.guard', 'wiener_mapping.batch.dual_estimator',
         'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
         'wiener_mapping.models.base', 'wiener_mapping.filters.base',
         'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
@@ -22,3 +26,26 @@ def test_core_modules_import_without_any_ros_package() -> None:
             'print(",".join(bad))\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True, timeout=60)
     assert out.stdout.strip() == '', f'core imports ROS modules: {out.stdout.strip()}'
+
+
+#: Packages of the estimation core in layer order: each imports only the ones before it
+#: (docs/architecture.md).
+LAYERS = ['models', 'smc', 'filters', 'batch']
+
+
+def test_models_smc_and_filters_import_only_the_layers_before_them() -> None:
+    import ast
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / 'wiener_mapping'
+    bad = []
+    for i, layer in enumerate(LAYERS):
+        later = {f'wiener_mapping.{name}' for name in LAYERS[i + 1:]} | {
+            'wiener_mapping.stream', 'wiener_mapping.io', 'wiener_mapping.tools',
+            'wiener_mapping.ros'}
+        for path in sorted((root / layer).glob('*.py')):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ''] if isinstance(node, ast.ImportFrom) else [])
+                bad += [f'{layer}/{path.name} imports {n}' for n in names
+                        if any(n == p or n.startswith(p + '.') for p in later)]
+    assert not bad, '\n'.join(bad)

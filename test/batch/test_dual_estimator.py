@@ -9,7 +9,7 @@ from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.models.moments import TrajectoryDBS
 from wiener_mapping.batch.dual_estimator import affine_parameter_step, dual_estimate
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.thesis import PointFilter
+from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -49,11 +49,11 @@ def test_batch_accuracy_beats_the_point_filter_on_the_same_records() -> None:
         res = _dual(design, rec)
         assert res.converged, f'run {i} did not converge in {res.iterations} iterations'
         dual_err.append(np.sum((res.theta - design.theta(i)) ** 2))
-        f = PointFilter(design.basis, design.prior.mean, design.prior.cov, design.x0_mean,
-                        design.step_cov, design.process_noise_density, design.sigma_v2)
-        for t in range(len(rec)):
-            f.step(rec.displacements[t], rec.dts[t], rec.depths[t])
-        pf_err.append(np.sum((f.theta - design.theta(i)) ** 2))
+        f = make_filter('thesis', design.basis, design.process_noise_density, design.sigma_v2)
+        state = f.initial(FilterPrior(design.prior.mean, design.prior.cov, design.x0_mean,
+                                      design.step_cov))
+        out = run(f, state, rec.displacements, rec.dts, rec.depths)
+        pf_err.append(np.sum((out.summary.theta - design.theta(i)) ** 2))
     assert np.median(dual_err) < 0.1, f'dual median {np.median(dual_err):.4g}'
     assert np.median(dual_err) < np.median(pf_err), (np.median(dual_err), np.median(pf_err))
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from helpers import load_bench_script
-from wiener_mapping.filters.thesis import PointFilter
+from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping_sim.survey import ThesisDesign
 
 
@@ -78,11 +78,11 @@ def test_tiny_online_study_history_and_batched_filter(rp: ModuleType, tmp_path: 
     design = ThesisDesign(n_steps=300, sigma_w2=0.01)
     for ln in (ln for ln in lines if ln['method'] == 'point'):
         rec = design.record(ln['i'], ln['j'])
-        f = PointFilter(design.basis, design.prior.mean, design.prior.cov, design.x0_mean,
-                        design.step_cov, design.process_noise_density, design.sigma_v2)
-        for t in range(len(rec)):
-            f.step(rec.displacements[t], rec.dts[t], rec.depths[t])
-        err = float(np.sum((f.theta - design.theta(ln['j'])) ** 2))
+        f = make_filter('thesis', design.basis, design.process_noise_density, design.sigma_v2)
+        state = f.initial(FilterPrior(design.prior.mean, design.prior.cov, design.x0_mean,
+                                      design.step_cov))
+        out = run(f, state, rec.displacements, rec.dts, rec.depths)
+        err = float(np.sum((out.summary.theta - design.theta(ln['j'])) ** 2))
         assert ln['error'] == pytest.approx(err, rel=1e-5)
     n = len(lines)
     assert rp.main([*ONLINE, '--results-dir', str(tmp_path)]) == 0

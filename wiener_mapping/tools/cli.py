@@ -22,7 +22,6 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,8 +31,8 @@ from wiener_mapping.errors import WienerMappingError
 
 def _survey(args: argparse.Namespace) -> int:
     from wiener_mapping.batch.dual_estimator import dual_estimate
+    from wiener_mapping.filters import FilterPrior, make_filter, run
     from wiener_mapping.metrics import position_rmse, theta_error
-    from wiener_mapping.filters.thesis import PointFilter
     from wiener_mapping.record import Record
     from wiener_mapping_sim.survey import ThesisDesign
 
@@ -45,17 +44,13 @@ def _survey(args: argparse.Namespace) -> int:
     print(f'survey: thesis preset ({basis.size} terms), T = {args.steps} steps of {design.dt} s, '
           f'sigma_w^2 = {args.sigma_w2}, sigma_v^2 = {design.sigma_v2}, seed {args.seed}')
 
-    f = PointFilter(basis, prior.mean, prior.cov, design.x0_mean, design.step_cov,
-                    design.process_noise_density, design.sigma_v2)
-    est = np.empty_like(x)
-    t0 = time.perf_counter()
-    for t in range(len(rec)):
-        f.step(rec.displacements[t], rec.dts[t], rec.depths[t])
-        est[t] = f.position
-    pf_s = time.perf_counter() - t0
+    f = make_filter('thesis', basis, design.process_noise_density, design.sigma_v2)
+    state = f.initial(FilterPrior(prior.mean, prior.cov, design.x0_mean, design.step_cov))
+    out = run(f, state, rec.displacements, rec.dts, rec.depths, record_steps=range(len(rec)))
+    pf_s = out.seconds
     dr = rec.dead_reckoning(np.array(design.x0_mean))
-    print(f'point filter : |theta - theta_hat|^2 = {theta_error(theta, f.theta):.3g}, '
-          f'position RMSE = {position_rmse(x, est):.3f} m (dead reckoning {position_rmse(x, dr):.3f} m), '
+    print(f'point filter : |theta - theta_hat|^2 = {theta_error(theta, out.summary.theta):.3g}, '
+          f'position RMSE = {position_rmse(x, out.position):.3f} m (dead reckoning {position_rmse(x, dr):.3f} m), '
           f'{pf_s:.2f} s ({pf_s / len(rec) * 1e6:.1f} us/step)')
 
     n = min(args.batch_steps + 1, len(rec))
