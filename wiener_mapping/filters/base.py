@@ -149,7 +149,7 @@ class OnlineFilter(Protocol[State]):
 def readonly(*arrays: np.ndarray) -> None:
     """Mark state arrays read-only, so that a returned state can never change under a caller."""
     for a in arrays:
-        a.flags.writeable = False
+        a.setflags(write=False)
 
 
 def check_prior(prior: object, size: int, batch_shape: tuple[int, ...]

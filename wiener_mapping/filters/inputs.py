@@ -101,31 +101,38 @@ def check_displacement(displacement: object, batch_shape: tuple[int, ...]) -> np
         got = np.shape(displacement) if d is None else d.shape
         msg = f'displacement: expected finite values of shape {shape}, got {got}'
         raise ValidationError(msg)
-    if not math.isfinite(float(d.sum())) and not np.isfinite(d).all():
+    if d.ndim == 1:
+        dx, dy = d.tolist()
+        finite = math.isfinite(dx) and math.isfinite(dy)
+    else:
+        finite = math.isfinite(float(d.sum())) or bool(np.isfinite(d).all())
+    if not finite:
         msg = f'displacement: expected finite values, got {d.tolist()}'
         raise ValidationError(msg)
     return d
 
 
 # ------------------------------------------------------------------------------- algebra
+# Unbatched operands take ndarray.dot, the cheapest numpy call for ten-element vectors (about
+# half the overhead of the matmul ufunc); batched ones the stacked matmul.
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``Σ_i a_i b_i`` over the last axis."""
     if a.ndim == 1 and b.ndim == 1:
-        return a @ b
+        return a.dot(b)
     return (a[..., None, :] @ b[..., :, None])[..., 0, 0]
 
 
 def matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``A x`` for ``(..., n, m)`` and ``(..., m)``."""
     if A.ndim == 2 and x.ndim == 1:
-        return A @ x
+        return A.dot(x)
     return (A @ x[..., :, None])[..., 0]
 
 
 def vecmat(x: np.ndarray, A: np.ndarray) -> np.ndarray:
     """``xᵀ A`` for ``(..., n)`` and ``(..., n, m)``."""
     if x.ndim == 1 and A.ndim == 2:
-        return x @ A
+        return x.dot(A)
     return (x[..., None, :] @ A)[..., 0, :]
 
 
@@ -138,9 +145,19 @@ def frobenius(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 def outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a bᵀ`` for ``(..., n)`` and ``(..., m)``; ``outer(a, a)`` is exactly symmetric."""
+    if b.ndim == 1:
+        return a[..., :, None] * b
     return a[..., :, None] * b[..., None, :]
 
 
-def column(x: object) -> np.ndarray:
-    """``x`` (a float, numpy scalar or array of the batch shape) with a trailing axis of 1."""
-    return np.asarray(x)[..., None]
+def column(x: object) -> np.ndarray | float:
+    """``x`` with a trailing axis of 1 when it is an array of the batch shape, so that it
+    broadcasts against per-run vectors; a scalar (one run) is returned as it is."""
+    if isinstance(x, (float, np.generic)):
+        return x  # type: ignore[return-value]
+    return x[..., None]  # type: ignore[index]
+
+
+def accept_all(batch_shape: tuple[int, ...]) -> bool | np.ndarray:
+    """The ``accepted`` flags of an ungated update: True, or an array of the batch shape."""
+    return True if not batch_shape else np.ones(batch_shape, dtype=bool)

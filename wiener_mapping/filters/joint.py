@@ -45,9 +45,9 @@ from typing import ClassVar
 import numpy as np
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
-from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
-                                           check_step, check_variance, column, dot, frobenius,
-                                           matvec, outer, vecmat)
+from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
+                                           check_extra_variance, check_step, check_variance,
+                                           column, dot, frobenius, matvec, outer, vecmat)
 from wiener_mapping.filters.thesis import position_noise
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
@@ -158,9 +158,9 @@ class JointFilter:
         s = dot(v, c) + np.maximum(tr - dot(g, matvec(P, g)), 0.0) + r
         e = y - ey
         if self.gate is None:
-            ok = np.ones(bs, dtype=bool)
+            ok = accept_all(bs)
         else:
-            ok = np.abs(e) <= self.gate * np.sqrt(s)
+            ok = np.abs(e) <= self.gate * s ** 0.5
         if self.saturation is not None:
             ginv = 1.0 / np.maximum(s, (e / self.saturation) ** 2)
         elif self.gate is None:
@@ -169,7 +169,7 @@ class JointFilter:
             if not ok.any():
                 return state, UpdateInfo(e, s, ok)
             ginv = np.where(ok, 1.0 / s, 0.0)        # a gated run: a zero gain changes nothing
-        cs = c * column(np.sqrt(ginv))               # (c√g)(c√g)ᵀ is exactly symmetric
+        cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
         z2 = z + c * column(ginv * e)
         Z2 = Z - outer(cs, cs)
         readonly(z2, Z2)

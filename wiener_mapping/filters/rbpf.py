@@ -345,7 +345,8 @@ class RaoBlackwellizedFilter:
             xnew = np.matmul(z[..., :2], lt)
             xnew += x
         else:
-            innov, var, ok, xnew, log_ratio = self._propose(state, gens, flat_noisy, yc, rc, lt)
+            innov, var, ok, xnew, log_ratio = self._propose(state, gens, flat_noisy, y, yc, rc,
+                                                            lt)
             if not ok.any():
                 return state, UpdateInfo(innov, var, ok)
         phi = self.model.features(xnew, check=False)
@@ -485,7 +486,7 @@ class RaoBlackwellizedFilter:
         return ey, _rowdot(w, dev)
 
     def _propose(self, state: RbpfState, gens: list[np.random.Generator], noisy: np.ndarray,
-                 yc: np.ndarray, rc: np.ndarray, lt: np.ndarray
+                 y: float | np.ndarray, yc: np.ndarray, rc: np.ndarray, lt: np.ndarray
                  ) -> tuple[object, object, np.ndarray, np.ndarray, np.ndarray]:
         """Draw from the linearized optimal proposal (module docstring, steps 1 and 3).
 
@@ -506,7 +507,7 @@ class RaoBlackwellizedFilter:
         big_s = np.einsum('...i,...i->...', g, pg)
         big_s += sbar                                                   # Sᵢ = gᵢᵀPw gᵢ + s̄ᵢ
         ey, var = self._predictive(state.weights, yhat, big_s)
-        innov = yc[..., 0] - ey if bs else float(yc[0]) - ey
+        innov = y - ey
         if self.gate is not None:
             ok = np.abs(innov) <= self.gate * np.sqrt(var)
         else:

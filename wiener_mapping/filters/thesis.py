@@ -26,9 +26,9 @@ from typing import ClassVar
 import numpy as np
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
-from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
-                                           check_step, check_variance, column, dot, frobenius,
-                                           matvec, outer, vecmat)
+from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
+                                           check_extra_variance, check_step, check_variance,
+                                           column, dot, frobenius, matvec, outer, vecmat)
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
 
@@ -130,16 +130,16 @@ class ThesisFilter:
         s = dot(mu, v) + frobenius(cov, sig) + dot(theta, matvec(cov, theta)) + r
         e = y - dot(mu, theta)
         if self.gate is None:
-            ok, g = np.ones(bs, dtype=bool), 1.0 / s
+            ok, g = accept_all(bs), 1.0 / s
         else:
-            ok = np.abs(e) <= self.gate * np.sqrt(s)
+            ok = np.abs(e) <= self.gate * s ** 0.5
             if not ok.any():
                 return state, UpdateInfo(e, s, ok)
             g = np.where(ok, 1.0 / s, 0.0)          # a gated run: a zero gain changes nothing
         c = vecmat(theta, jac)                      # Cᵀθ̂ with θ̂ before this step's update
         pc = matvec(P, c)
         ge = column(g * e)
-        sq = column(np.sqrt(g))
+        sq = column(g ** 0.5)
         vs = v * sq                                 # (v√g)(v√g)ᵀ is exactly symmetric
         pcs = pc * sq
         theta2 = theta + v * ge

@@ -63,21 +63,32 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     ca, sa = np.cos(a), np.sin(a)
     u, w = half * ca, half * sa
     if float(g.max(initial=0.0)) < DIRECT_FORM_MAX:
-        # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
-        # (in place: fresh (…, N, N) temporaries cost more than the arithmetic in a batch)
-        h = np.cosh(G)
-        h -= 1.0
-        h *= u[..., :, None] * u[..., None, :]
-        sh = np.sinh(G)
-        sh *= w[..., :, None] * w[..., None, :]
-        h += sh
-        return u, w, h
+        return u, w, _direct_form(u, w, G)
+    return u, w, _combined_exponents(g, ca, sa, G)
+
+
+def _direct_form(u: np.ndarray, w: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``uuᵀ∘(cosh G − 1) + wwᵀ∘sinh G`` (no overflow while ``max G_nn < DIRECT_FORM_MAX``).
+
+    In place: fresh ``(…, N, N)`` temporaries cost more than the arithmetic in a batch.
+    """
+    h = np.cosh(G)
+    h -= 1.0
+    h *= u[..., :, None] * u[..., None, :]
+    sh = np.sinh(G)
+    sh *= w[..., :, None] * w[..., None, :]
+    h += sh
+    return h
+
+
+def _combined_exponents(g: np.ndarray, ca: np.ndarray, sa: np.ndarray,
+                        G: np.ndarray) -> np.ndarray:
+    """:func:`_direct_form` with the factors combined in the exponent (any ``G``)."""
     ex = -0.5 * (g[..., :, None] + g[..., None, :])
     ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
     cc = ca[..., :, None] * ca[..., None, :]
     ss = sa[..., :, None] * sa[..., None, :]
-    h = cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
-    return u, w, h
+    return cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
 
 
 def pair_kernel(f1: np.ndarray) -> np.ndarray:
@@ -130,14 +141,22 @@ def point_moments(frequencies: np.ndarray, kernel: np.ndarray, m: np.ndarray,
     """
     k = frequencies.shape[0]
     batch = P.shape[:-2]
-    a = m @ frequencies.T
-    G = (P.reshape(*batch, 4) @ kernel).reshape(*batch, k, k)
-    u, w, h = relief_moments(a, G)
-    mean = np.multiply(u, 2.0, out=u)
+    a = np.dot(m, frequencies.T)
+    flat = np.dot(P.reshape(*batch, 4), kernel)          # (…, K·K)
+    G = flat.reshape(*batch, k, k)
+    g = flat[..., ::k + 1]                                # the diagonal f_nᵀPf_n, a view
+    if float(g.max()) >= DIRECT_FORM_MAX:                 # no fix yet: the stable form
+        u, w, h = relief_moments(a, G)
+        mean, nu = 2.0 * u, 2.0 * w
+        h *= 4.0
+    else:
+        # relief_moments' direct form with the factors 2u and 2w (so Σφ needs no factor 4)
+        half2 = np.exp(g * -0.5)
+        half2 *= 2.0
+        mean, nu = half2 * np.cos(a), half2 * np.sin(a)
+        h = _direct_form(mean, nu, G)
     mean[..., 0] = 1.0                                    # φ_0 = 1, not 2 cos 0
-    np.multiply(h, 4.0, out=h)
-    jac = np.multiply(w, -2.0, out=w)[..., :, None] * frequencies
-    return PointDBS(mean, h, jac)
+    return PointDBS(mean, h, nu[..., :, None] * -frequencies)
 
 
 class TrajectoryDBS:
