@@ -158,6 +158,13 @@ def column(x: object) -> np.ndarray | float:
     return x[..., None]  # type: ignore[index]
 
 
+def maximum(a: object, b: object) -> object:
+    """``max(a, b)`` elementwise; the builtin for two scalars (a ufunc call costs ten times more)."""
+    if isinstance(a, (float, np.generic)) and isinstance(b, (float, np.generic)):
+        return max(a, b)
+    return np.maximum(a, b)
+
+
 def accept_all(batch_shape: tuple[int, ...]) -> bool | np.ndarray:
     """The ``accepted`` flags of an ungated update: True, or an array of the batch shape."""
     return True if not batch_shape else np.ones(batch_shape, dtype=bool)

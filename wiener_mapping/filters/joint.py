@@ -47,7 +47,8 @@ import numpy as np
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
                                            check_extra_variance, check_step, check_variance,
-                                           column, dot, frobenius, matvec, outer, vecmat)
+                                           column, dot, frobenius, matvec, maximum, outer,
+                                           vecmat)
 from wiener_mapping.filters.thesis import position_noise
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
@@ -155,14 +156,14 @@ class JointFilter:
         c = matvec(Z, v)                                                # Cov(z, y) = Z v
         # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
         ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))
-        s = dot(v, c) + np.maximum(tr - dot(g, matvec(P, g)), 0.0) + r
+        s = dot(v, c) + maximum(tr - dot(g, matvec(P, g)), 0.0) + r
         e = y - ey
         if self.gate is None:
             ok = accept_all(bs)
         else:
             ok = np.abs(e) <= self.gate * s ** 0.5
         if self.saturation is not None:
-            ginv = 1.0 / np.maximum(s, (e / self.saturation) ** 2)
+            ginv = 1.0 / maximum(s, (e / self.saturation) ** 2)
         elif self.gate is None:
             ginv = 1.0 / s
         else:

@@ -129,6 +129,10 @@ PROPOSALS = ('linearized', 'bootstrap')
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
+#: The pending noise of one run right after an update (shared: state arrays are read-only).
+_NO_PENDING = np.zeros((2, 2))
+_NO_PENDING.setflags(write=False)
+
 
 def _probability(value: object, name: str) -> float:
     """A probability in [0, 1)."""
@@ -385,14 +389,15 @@ class RaoBlackwellizedFilter:
         mu2 = mu + gain[..., None] * v
         a = np.sqrt(np.abs(c))
         b = np.copysign(a, c) if self._robust else a
-        sig2 = sig - np.einsum('...ni,...nj->...nij', v * a[..., None], v * b[..., None])
+        sig2 = np.einsum('...ni,...nj->...nij', v * a[..., None], v * b[..., None])
+        np.subtract(sig, sig2, out=sig2)    # into the product's buffer: one (…, N, K, K) array
         resamples = state.resamples
         if self.resample_threshold > 0.0:
             due = np.reshape(1.0 / _rowdot(w, w) < self.resample_threshold * self.particles, -1)
             if due.any():
                 xnew, mu2, sig2, logw, w = self._resample(gens, due, bs, xnew, mu2, sig2, logw, w)
                 resamples = np.array(resamples + due.reshape(bs))
-        pending = np.zeros_like(state.pending)
+        pending = _NO_PENDING if not bs else np.zeros(state.pending.shape)
         new = RbpfState(xnew, mu2, sig2, logw, w, pending, snapshot(gens, bs), resamples)
         if not ok.all():
             new = _where_runs(ok, new, state)
@@ -447,12 +452,13 @@ class RaoBlackwellizedFilter:
         n = self.particles
         out = []
         for arr in (x, mu, sig):
+            # mode='clip' (the indices are valid): 'raise' buffers the copy, three times slower
             if not bs:
-                out.append(np.take(arr, idx[0], axis=0))
+                out.append(np.take(arr, idx[0], axis=0, mode='clip'))
                 continue
             flat = np.array(arr.reshape(-1, *arr.shape[len(bs):]))
             for r in np.flatnonzero(due):
-                flat[r] = np.take(flat[r], idx[r], axis=0)
+                flat[r] = np.take(flat[r], idx[r], axis=0, mode='clip')
             out.append(flat.reshape(arr.shape))
         if not bs:
             return out[0], out[1], out[2], np.full(n, -math.log(n)), np.full(n, 1.0 / n)
@@ -538,6 +544,13 @@ class RaoBlackwellizedFilter:
 def _pending_factor(pending: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(Lᵀ, noisy)``: the upper factor with ``LLᵀ = Pw`` per run (closed-form 2×2 Cholesky,
     PSD-safe; zero where ``Pw = 0``) and whether a run has pending noise at all."""
+    if pending.ndim == 2:
+        # one run: the same formulas on floats (a dozen ufunc calls on 0-d arrays cost more)
+        (fxx, fxy), (_, fyy) = pending.tolist()
+        f11 = math.sqrt(max(fxx, 0.0))
+        f21 = fxy / f11 if f11 > 0.0 else 0.0
+        upper = np.array(((f11, f21), (0.0, math.sqrt(max(fyy - f21 * f21, 0.0)))))
+        return upper, np.bool_(fxx > 0.0 or fyy > 0.0)
     pxx, pxy, pyy = pending[..., 0, 0], pending[..., 0, 1], pending[..., 1, 1]
     noisy = (pxx > 0.0) | (pyy > 0.0)
     l11 = np.sqrt(np.maximum(pxx, 0.0))

@@ -62,13 +62,15 @@ def systematic_indices(weights: np.ndarray, uniforms: object) -> np.ndarray:
     w = np.asarray(weights, dtype=np.float64)
     n = w.shape[-1]
     rows = w.reshape(-1, n)
-    u = np.asarray(uniforms, dtype=np.float64).reshape(-1)
+    u = np.asarray(uniforms, dtype=np.float64).reshape(-1).tolist()
     cum = np.cumsum(rows, axis=1)
     cum /= cum[:, -1:]                                   # x/x == 1 exactly: each row ends at 1
     ramp = np.arange(n)
     idx = np.empty(rows.shape, dtype=np.intp)
-    for r in range(rows.shape[0]):
-        idx[r] = np.searchsorted(cum[r], (u[r] + ramp) / n, side='right')
+    for r, ur in enumerate(u):
+        pos = ramp + ur
+        pos /= n
+        idx[r] = np.searchsorted(cum[r], pos, side='right')
     np.minimum(idx, n - 1, out=idx)                      # rounding at the top of the CDF
     return idx.reshape(w.shape)
 
