@@ -69,6 +69,21 @@ def test_online_accuracy_on_the_thesis_design() -> None:
     assert np.median(err) < 0.01, f'median error {np.median(err):.4g}'
 
 
+def test_a_large_batch_equals_its_runs_one_at_a_time() -> None:
+    """40 runs (a batch large enough for the one-exponential path of the point moments)."""
+    design = ThesisDesign(n_steps=150, sigma_w2=0.01, n_thetas=40, seed=6)
+    thetas = np.stack([design.theta(j) for j in range(40)])
+    y = BASIS.features(design.trajectory(0)) @ thetas.T + design.noise(0)[:, None]
+    rec = design.record(0, 0)
+    f, prior = _thesis_filter(design)
+    batch = _run(f, f.initial(prior, (40,)), rec, y)
+    for j in (0, 17, 39):
+        one = _run(f, f.initial(prior), rec, y[:, j])
+        for key in ('theta', 'theta_cov', 'position', 'position_cov'):
+            np.testing.assert_allclose(getattr(batch, key)[j], getattr(one, key), rtol=1e-10,
+                                       atol=1e-13, err_msg=key)
+
+
 def test_innovation_gate_rejects_an_outlier_and_keeps_the_predicted_state() -> None:
     design = ThesisDesign(n_steps=300, sigma_w2=0.001, seed=5)
     rec = design.record(0, 0)

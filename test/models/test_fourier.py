@@ -178,3 +178,19 @@ def test_prior_box_helpers() -> None:
     np.testing.assert_array_equal(check_inside_box([2.0, 5.0, 8.0], lo, hi), [2.0, 5.0, 8.0])
     with pytest.raises(ValidationError, match=r'theta: coefficient 1 \(9.0\) lies outside'):
         check_inside_box([2.0, 9.0, 8.0], lo, hi)
+
+
+def test_point_moments_of_a_large_batch_equal_those_of_each_point() -> None:
+    """A large batch takes cosh and sinh from one exponential; the moments agree with the
+    per-point ones (the direct cosh and sinh) to rounding."""
+    rng = np.random.default_rng(12)
+    basis = FourierBasis.preset('thesis')
+    m = rng.normal(size=(64, 2)) * 5
+    A = rng.normal(size=(64, 2, 2)) * np.array([0.05, 0.5, 3.0, 20.0]).repeat(16)[:, None, None]
+    P = A @ np.swapaxes(A, -1, -2)
+    batch = basis.point_moments(m, P)
+    for i in range(64):
+        one = basis.point_moments(m[i], P[i])
+        np.testing.assert_allclose(batch.mean[i], one.mean, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(batch.cov[i], one.cov, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(batch.jacobian[i], one.jacobian, rtol=0, atol=1e-13)

@@ -67,15 +67,32 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return u, w, _combined_exponents(g, ca, sa, G)
 
 
+#: Size of ``G`` from which :func:`_direct_form` takes cosh and sinh from one exponential: the
+#: two extra passes over the array cost less than a second transcendental function there, and
+#: more than it for one point (a ufunc call on 121 numbers is mostly call overhead).
+_ONE_EXP_MIN_SIZE = 4096
+
+
 def _direct_form(u: np.ndarray, w: np.ndarray, G: np.ndarray) -> np.ndarray:
     """``uuᵀ∘(cosh G − 1) + wwᵀ∘sinh G`` (no overflow while ``max G_nn < DIRECT_FORM_MAX``).
 
     In place: fresh ``(…, N, N)`` temporaries cost more than the arithmetic in a batch.
     """
-    h = np.cosh(G)
-    h -= 1.0
+    if G.size < _ONE_EXP_MIN_SIZE:
+        h = np.cosh(G)
+        h -= 1.0
+        sh = np.sinh(G)
+    else:
+        # a batch: cosh and sinh from one exponential (a transcendental function costs ten
+        # times an add); e^G ± e^{-G} keeps the absolute error of ~1e-16 of the direct calls
+        sh = np.exp(G)
+        inv = np.reciprocal(sh)
+        h = sh + inv
+        h *= 0.5
+        h -= 1.0
+        sh -= inv
+        sh *= 0.5
     h *= u[..., :, None] * u[..., None, :]
-    sh = np.sinh(G)
     sh *= w[..., :, None] * w[..., None, :]
     h += sh
     return h
