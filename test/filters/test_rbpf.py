@@ -362,7 +362,7 @@ def test_invalid_keyword_arguments_name_the_argument(kwargs: dict[str, object], 
 
 
 @pytest.mark.parametrize(('rng', 'shape'), [(-1, ()), ('abc', ()), ([1, 2], (3,)),
-                                            (np.random.default_rng(0), (2,))])
+                                            (np.random.default_rng(0), (2,)), ([True, 1], (2,))])
 def test_invalid_random_streams_are_named(rng: object, shape: tuple[int, ...]) -> None:
     f = RaoBlackwellizedFilter(BASIS, 0.1, 0.01, particles=8)
     with pytest.raises(ValidationError, match='rng'):

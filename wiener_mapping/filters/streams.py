@@ -28,14 +28,12 @@ def _seeded(value: object, name: str) -> dict[str, Any]:
     """The bit-generator state of a seed (``default_rng(seed)``) or of a Generator (not advanced)."""
     if isinstance(value, np.random.Generator):
         return value.bit_generator.state
-    if isinstance(value, (bool, np.bool_)):
-        value = None                    # a bool is not a seed
-    try:
-        return np.random.default_rng(value).bit_generator.state  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        pass
-    msg = (f'{name}: expected a non-negative integer seed (or a sequence of them) or a '
-           f'numpy.random.Generator, got {value!r}')
+    if value is not None and not isinstance(value, (bool, np.bool_)):   # a bool is no seed
+        try:
+            return np.random.default_rng(value).bit_generator.state  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            pass
+    msg = f'{name}: expected a non-negative integer seed or a numpy.random.Generator, got {value!r}'
     raise ValidationError(msg)
 
 
