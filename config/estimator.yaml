@@ -99,6 +99,8 @@ estimator_node:
     # rbpf = Rao-Blackwellized particle filter: particles for the position, an exact Kalman
     # filter on theta per particle, a contaminated likelihood for outliers (no gate); a
     # multimodal peer, but it needs far more particles than 200 on lawnmower surveys.
+    # dual_bpf_kf = the thesis's dual BPF-KF baseline (docs/model.md §5): a particle filter for
+    # the position and a Kalman filter on theta, no outlier handling; for comparisons only.
     filter: joint
     # rbpf only: number of position particles [particles].
     rbpf_particles: 200
@@ -106,6 +108,8 @@ estimator_node:
     rbpf_outlier_probability: 0.01
     # rbpf only: seed of its random numbers (runs are reproducible).
     rbpf_seed: 0
+    # dual_bpf_kf only: number of position particles [particles] (seed 0).
+    dual_bpf_kf_particles: 1000
     # ---- robustness --------------------------------------------------------------------------
     # Outlier gate [sigma: standard deviations of the innovation]; 0 disables. A gated pair
     # counts as an outlier and is left out of the refine window; the thesis filter skips its

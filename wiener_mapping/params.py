@@ -34,10 +34,12 @@ if TYPE_CHECKING:
 #: The estimator node's name (its parameter-file block is ``estimator_node:``).
 NODE_NAME: Final = 'estimator_node'
 
-FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf')
-"""Online filters: ``'thesis'`` is the parallel point filter (thesis Algorithm 6, docs/model.md §3);
-``'joint'`` keeps the x–θ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`);
-``'rbpf'`` is the Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`)."""
+FILTERS: Final[tuple[str, ...]] = ('thesis', 'joint', 'rbpf', 'dual_bpf_kf')
+"""Online filters (the registry names of :mod:`wiener_mapping.filters`): ``'thesis'`` is the
+parallel point filter (thesis Algorithm 6, docs/model.md §3); ``'joint'`` keeps the x–θ
+cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`); ``'rbpf'`` is the
+Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`); ``'dual_bpf_kf'`` the
+thesis's dual BPF-KF baseline (docs/model.md §5, :mod:`wiener_mapping.filters.dual_bpf_kf`)."""
 
 #: Input QoS choices of the node.
 QOS_CHOICES: Final[tuple[str, ...]] = ('reliable', 'sensor_data')
@@ -213,14 +215,17 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'depth_frame': ParamSpec('', '', "expected sonar header.frame_id ('' accepts any)",
                              group='inputs'),
     'filter': ParamSpec('joint', '', 'online filter: joint (keeps the x-theta '
-                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published) or '
-                        'rbpf (particle filter)', choices=FILTERS, group='filter'),
+                        'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published), '
+                        'rbpf (particle filter) or dual_bpf_kf (the thesis baseline)',
+                        choices=FILTERS, group='filter'),
     'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000,
                                 group='filter'),
     'rbpf_outlier_probability': ParamSpec(0.01, '', 'outlier probability in the rbpf '
                                           'likelihood', 0.0, 0.999, group='filter'),
     'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1,
                            group='filter'),
+    'dual_bpf_kf_particles': ParamSpec(1000, 'particles', 'particle count of filter '
+                                       'dual_bpf_kf (seed 0)', 1, 1_000_000, group='filter'),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the normalized innovation '
                                  '(0 disables)', 0.0, 1e6, group='robustness'),
     'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '

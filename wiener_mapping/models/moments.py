@@ -10,8 +10,10 @@ of the respective times), Lemma 3-2.1 becomes, for ``m, n ≥ 1``::
     C_n = E[∂φ_n/∂x] = -2 w_n f_nᵀ
 
 (row and column 0 of Σφ and row 0 of C are zero). This is the formula of docs/model.md §2 with
-``cos(α ∓ β) e^{±G}`` expanded; ``cosh - 1`` and ``sinh`` are evaluated from ``expm1`` so that
-small ``G`` keeps full relative precision.
+``cos(α ∓ β) e^{±G}`` expanded. The point moments (:func:`point_moments`, :func:`relief_moments`)
+combine the factors in the exponent where ``cosh G`` would overflow, so any position covariance
+gives finite moments; the random-walk contraction evaluates ``cosh - 1`` and ``sinh`` from
+``expm1`` so that small ``G`` keeps full relative precision.
 
 Trajectory contractions ``M^{tt'} = tr(Σφ^{tt'} Q)`` are computed block by block without forming
 the ``K(T+1)`` square matrix; for a dead-reckoning prior (random walk, ``Cov(x_t, x_t') =
@@ -24,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wiener_mapping.models.fourier import check_frequencies
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.frequencies import check_frequencies
 from wiener_mapping.validation import as_float_array
 
 #: Elements per block of the all-pairs contraction: about 3 MB per buffer, so blocks stay in cache.
@@ -57,20 +59,53 @@ def relief_moments(a: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray
     position, ``Var φ_n → 2``) instead of ``0·∞``.
     """
     g = np.diagonal(G, axis1=-2, axis2=-1)
-    half = np.exp(-0.5 * g)
+    half = np.exp(g * -0.5)
     ca, sa = np.cos(a), np.sin(a)
     u, w = half * ca, half * sa
     if float(g.max(initial=0.0)) < DIRECT_FORM_MAX:
-        # |G_mn| ≤ max G_nn: cosh and sinh cannot overflow, and the direct form is cheaper
-        uu = u[..., :, None] * u[..., None, :]
-        ww = w[..., :, None] * w[..., None, :]
-        return u, w, uu * (np.cosh(G) - 1.0) + ww * np.sinh(G)
+        return u, w, _direct_form(u, w, G)
+    return u, w, _combined_exponents(g, ca, sa, G)
+
+
+#: Size of ``G`` from which :func:`_direct_form` takes cosh and sinh from one exponential: the
+#: two extra passes over the array cost less than a second transcendental function there, and
+#: more than it for one point (a ufunc call on 121 numbers is mostly call overhead).
+_ONE_EXP_MIN_SIZE = 4096
+
+
+def _direct_form(u: np.ndarray, w: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``uuᵀ∘(cosh G − 1) + wwᵀ∘sinh G`` (no overflow while ``max G_nn < DIRECT_FORM_MAX``).
+
+    In place: fresh ``(…, N, N)`` temporaries cost more than the arithmetic in a batch.
+    """
+    if G.size < _ONE_EXP_MIN_SIZE:
+        h = np.cosh(G)
+        h -= 1.0
+        sh = np.sinh(G)
+    else:
+        # a batch: cosh and sinh from one exponential (a transcendental function costs ten
+        # times an add); e^G ± e^{-G} keeps the absolute error of ~1e-16 of the direct calls
+        sh = np.exp(G)
+        inv = np.reciprocal(sh)
+        h = sh + inv
+        h *= 0.5
+        h -= 1.0
+        sh -= inv
+        sh *= 0.5
+    h *= u[..., :, None] * u[..., None, :]
+    sh *= w[..., :, None] * w[..., None, :]
+    h += sh
+    return h
+
+
+def _combined_exponents(g: np.ndarray, ca: np.ndarray, sa: np.ndarray,
+                        G: np.ndarray) -> np.ndarray:
+    """:func:`_direct_form` with the factors combined in the exponent (any ``G``)."""
     ex = -0.5 * (g[..., :, None] + g[..., None, :])
     ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
     cc = ca[..., :, None] * ca[..., None, :]
     ss = sa[..., :, None] * sa[..., None, :]
-    h = cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
-    return u, w, h
+    return cc * (0.5 * (ep + em) - e0) + ss * (0.5 * (ep - em))
 
 
 def pair_kernel(f1: np.ndarray) -> np.ndarray:
@@ -96,6 +131,9 @@ class PointDBS:
 def point_dbs(frequencies: object, m: object, P: object) -> PointDBS:
     """DBS of ``x ~ N(m, P)`` (docs/model.md §2, Lemma 3-2.1), vectorized over leading batch axes.
 
+    Finite for every positive semi-definite ``P`` (:func:`relief_moments`). A map model calls
+    :func:`point_moments` with its validated frequencies instead (no per-call validation).
+
     Args:
         frequencies: ``(K, 2)`` rad/m with ``f_0 = 0``.
         m: ``(..., 2)`` mean position in metres.
@@ -107,22 +145,35 @@ def point_dbs(frequencies: object, m: object, P: object) -> PointDBS:
     if m.shape[-1:] != (2,) or P.shape[-2:] != (2, 2) or P.shape[:-2] != m.shape[:-1]:
         msg = f'm, P: expected shapes (..., 2) and (..., 2, 2) with equal batch axes, got {m.shape}, {P.shape}'
         raise ValidationError(msg)
-    f1 = f[1:]
-    n = f1.shape[0]
-    a = m @ f1.T
-    G = (P.reshape(*P.shape[:-2], 4) @ pair_kernel(f1)).reshape(*P.shape[:-2], n, n)
-    e = np.exp(-0.5 * np.diagonal(G, axis1=-2, axis2=-1))
-    u = e * np.cos(a)
-    w = e * np.sin(a)
-    ch, sh = _cosh_sinh_m1(G)
-    batch = m.shape[:-1]
-    mean = np.ones((*batch, n + 1))
-    mean[..., 1:] = 2.0 * u
-    cov = np.zeros((*batch, n + 1, n + 1))
-    cov[..., 1:, 1:] = 4.0 * (u[..., :, None] * u[..., None, :] * ch + w[..., :, None] * w[..., None, :] * sh)
-    jac = np.zeros((*batch, n + 1, 2))
-    jac[..., 1:, :] = -2.0 * w[..., :, None] * f1
-    return PointDBS(mean, cov, jac)
+    return point_moments(f, pair_kernel(f), m, P)
+
+
+def point_moments(frequencies: np.ndarray, kernel: np.ndarray, m: np.ndarray,
+                  P: np.ndarray) -> PointDBS:
+    """:func:`point_dbs` on checked arrays: ``kernel = pair_kernel(frequencies)`` (``(4, K·K)``).
+
+    The relief formulas run over all K terms, the constant one included: its frequency is zero,
+    so ``u_0 = 1``, ``w_0 = 0`` and row and column 0 of ``H`` come out exactly zero, and the
+    outputs need no padding.
+    """
+    k = frequencies.shape[0]
+    batch = P.shape[:-2]
+    a = np.dot(m, frequencies.T)
+    flat = np.dot(P.reshape(*batch, 4), kernel)          # (…, K·K)
+    G = flat.reshape(*batch, k, k)
+    g = flat[..., ::k + 1]                                # the diagonal f_nᵀPf_n, a view
+    if float(g.max()) >= DIRECT_FORM_MAX:                 # no fix yet: the stable form
+        u, w, h = relief_moments(a, G)
+        mean, nu = 2.0 * u, 2.0 * w
+        h *= 4.0
+    else:
+        # relief_moments' direct form with the factors 2u and 2w (so Σφ needs no factor 4)
+        half2 = np.exp(g * -0.5)
+        half2 *= 2.0
+        mean, nu = half2 * np.cos(a), half2 * np.sin(a)
+        h = _direct_form(mean, nu, G)
+    mean[..., 0] = 1.0                                    # φ_0 = 1, not 2 cos 0
+    return PointDBS(mean, h, nu[..., :, None] * -frequencies)
 
 
 class TrajectoryDBS:

@@ -48,11 +48,13 @@ class MapperConfig:
         velocity_frame, depth_frame: expected ``header.frame_id`` values; ``''`` accepts any.
         filter: online filter, one of :data:`FILTERS` (``'thesis'``: Algorithm 6 as published;
             ``'joint'``: the same affine update of x and θ with their cross-covariance kept;
-            ``'rbpf'``: particles for x with a Kalman filter on θ per particle).
+            ``'rbpf'``: particles for x with a Kalman filter on θ per particle;
+            ``'dual_bpf_kf'``: the thesis's dual BPF-KF baseline, no outlier handling).
         rbpf_particles: particle count of the ``'rbpf'`` filter.
         rbpf_outlier_probability: prior probability that a depth is an outlier in the
             ``'rbpf'`` filter's contaminated likelihood.
         rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
+        dual_bpf_kf_particles: particle count of the ``'dual_bpf_kf'`` filter (seed 0).
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables);
             not used by ``'rbpf'``, whose likelihood models outliers.
         innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
@@ -92,6 +94,7 @@ class MapperConfig:
     rbpf_particles: int = _default('rbpf_particles')
     rbpf_outlier_probability: float = _default('rbpf_outlier_probability')
     rbpf_seed: int = _default('rbpf_seed')
+    dual_bpf_kf_particles: int = _default('dual_bpf_kf_particles')
     innovation_gate: float = _default('innovation_gate')
     innovation_saturation: float = _default('innovation_saturation')
     velocity_integration: str = _default('velocity_integration')
@@ -132,7 +135,8 @@ class MapperConfig:
         for name, minimum in (('sync_queue_size', 1), ('refine_max_samples', 2),
                               ('refine_min_samples', 2), ('refine_max_iterations', 1),
                               ('path_max_poses', 1), ('innovation_window', 1),
-                              ('rbpf_particles', 1), ('rbpf_seed', 0)):
+                              ('rbpf_particles', 1), ('rbpf_seed', 0),
+                              ('dual_bpf_kf_particles', 1)):
             as_int(getattr(self, name), name, minimum)
         as_real(self.rbpf_outlier_probability, 'rbpf_outlier_probability', minimum=0.0,
                 maximum=1.0, open_maximum=True)

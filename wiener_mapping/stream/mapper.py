@@ -67,18 +67,16 @@ from dataclasses import dataclass
 from typing import Final, cast
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _potrf
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.joint import JointPointFilter
-from wiener_mapping.filters.thesis import FilterState, PointFilter
-from wiener_mapping.filters.rbpf import RaoBlackwellizedFilter
+from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
 from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, STREAMS, VELOCITY,
                                           VELOCITY_REJECTIONS, InputChecks, depth_variance)
 from wiener_mapping.stream.integration import (INTEGRATION_RULES, NS_PER_S, VELOCITY_BUFFER_MAX,
                                                VelocityIntegrator)
+from wiener_mapping.stream.guard import healthy
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, RefineResult,
                                                  RefineUnavailable, RefineWindow, window_record)
@@ -88,10 +86,6 @@ from wiener_mapping.validation import as_int, as_real
 
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
-
-OnlineFilter = PointFilter | JointPointFilter | RaoBlackwellizedFilter
-"""The filters :class:`OnlineMapper` runs; all share predict/update/inflate_position/checkpoint."""
-
 
 # --------------------------------------------------------------------------------- outputs
 
@@ -152,42 +146,6 @@ class SeabedGrid:
 # --------------------------------------------------------------------------------- mapper
 
 
-def _healthy(state: FilterState) -> bool:
-    """Finite estimate and symmetric positive-definite covariances.
-
-    Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
-    implies finite entries, an exactly symmetric matrix skips the tolerance test, positive
-    definiteness of Σθ is LAPACK's Cholesky factorization (``potrf``, the routine behind
-    ``np.linalg.cholesky``) called without numpy's per-call overhead, and the 2×2 position
-    state is checked on Python floats in closed form (the same two pivots a Cholesky
-    factorization tests).
-    """
-    cov = state.theta_cov
-    theta = state.theta
-    # A NaN or inf entry makes the sum (θ·θ) non-finite; only an overflow of finite entries
-    # needs the element-wise test.
-    if not math.isfinite(float(cov.sum())) and not np.isfinite(cov).all():
-        return False
-    if not math.isfinite(float(theta.dot(theta))) and not np.isfinite(theta).all():
-        return False
-    # Entries are finite here, so equal bytes mean an exactly symmetric matrix (bytes differ
-    # only for ±0.0, which the tolerance test then accepts).
-    if cov.tobytes() != cov.T.tobytes():
-        scale = float(np.abs(cov).max())
-        if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
-            return False
-    if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
-        return False
-    (pxx, pxy), (pyx, pyy) = state.position_cov.tolist()
-    x, y = state.position.tolist()
-    if not (math.isfinite(pxx) and math.isfinite(pxy) and math.isfinite(pyx)
-            and math.isfinite(pyy) and math.isfinite(x) and math.isfinite(y)):
-        return False
-    if abs(pxy - pyx) > 1e-9 * max(abs(pxx), abs(pxy), abs(pyx), abs(pyy)):
-        return False
-    return pxx > 0.0 and pyy - pyx * pyx / pxx > 0.0
-
-
 class OnlineMapper:
     """The online estimation pipeline (see the module docstring for every policy).
 
@@ -216,7 +174,8 @@ class OnlineMapper:
         self._matcher = _make_matcher(config)
         self._window = RefineWindow(config.refine_max_samples, config.refine_min_samples,
                                     float(np.trace(config.process_noise_matrix)) / 2.0)
-        self._filter = self._new_filter()
+        self._filter, self._state = self._new_filter()
+        self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
@@ -326,15 +285,15 @@ class OnlineMapper:
     # ---------------------------------------------------------------------------- outputs
 
     @property
-    def state(self) -> FilterState:
-        """A copy of the current filter state."""
+    def state(self) -> Gaussian:
+        """The Gaussian summary of the current filter state (read-only arrays)."""
         with self._lock:
-            return self._filter.state
+            return self._summary
 
     def stats(self) -> MapperStats:
         """A consistent snapshot of all counters and health figures."""
         with self._lock:
-            st = self._filter
+            st = self._summary
             drops = self._matcher.drops
             return self._stats.snapshot(
                 sync_drops={s: dict(drops[i]) for i, s in enumerate(STREAMS)},
@@ -381,8 +340,8 @@ class OnlineMapper:
             if not self._path:
                 return None
             xy = np.array([(p[1], p[2]) for p in self._path])
-            theta = self._filter.theta.copy()
-            sig = self._filter.theta_cov.copy()
+            theta = self._summary.theta
+            sig = self._summary.theta_cov
         lo = xy.min(axis=0) - pad
         hi = xy.max(axis=0) + pad
         span = hi - lo
@@ -434,32 +393,40 @@ class OnlineMapper:
     @staticmethod
     def _window_prior(prior: object) -> GaussianPrior:
         """The refinement's priors from the state stored with a window sample."""
-        # _process_pair stores the filter's predicted FilterState, which has the four moments.
-        return cast(FilterState, prior)
+        # _process_pair stores the Gaussian summary of the filter's predicted state.
+        return cast(Gaussian, prior)
 
     # ---------------------------------------------------------------------------- internals
 
-    def _new_filter(self) -> OnlineFilter:
+    def _new_filter(self) -> tuple[OnlineFilter, object]:
+        """The configured filter and its initial state (the priors of θ and of the first position)."""
         cfg = self.config
         gate = cfg.innovation_gate if cfg.innovation_gate > 0 else None
-        args = (cfg.basis, cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
-                cfg.initial_covariance_matrix, cfg.process_noise_matrix, cfg.measurement_variance)
         if cfg.filter == 'rbpf':
             # no gate: the particle filter's contaminated likelihood is its outlier model, and a
             # gate on its predictive mixture starves a cloud that has spread out
-            return RaoBlackwellizedFilter(*args, particles=cfg.rbpf_particles,
-                                          outlier_probability=cfg.rbpf_outlier_probability,
-                                          seed=cfg.rbpf_seed)
-        if cfg.filter == 'joint':
+            options: dict[str, object] = {
+                'particles': cfg.rbpf_particles,
+                'outlier_probability': cfg.rbpf_outlier_probability, 'seed': cfg.rbpf_seed}
+        elif cfg.filter == 'dual_bpf_kf':
+            options = {'particles': cfg.dual_bpf_kf_particles}
+        elif cfg.filter == 'joint':
             sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
-            return JointPointFilter(*args, gate=gate, saturation=sat)
-        return PointFilter(*args, gate=gate)
+            options = {'gate': gate, 'saturation': sat}
+        else:
+            options = {'gate': gate}
+        filt = make_filter(cfg.filter, cfg.basis, cfg.process_noise_matrix,
+                           cfg.measurement_variance, **options)
+        prior = FilterPrior(cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
+                            cfg.initial_covariance_matrix)
+        return filt, filt.initial(prior)
 
     def _event(self, kind: str, message: str, once_key: tuple[str, str] | None = None) -> None:
         self._stats.event(kind, message, once_key)
 
     def _reset(self, reason: str) -> None:
-        self._filter = self._new_filter()
+        self._filter, self._state = self._new_filter()
+        self._summary = self._filter.summary(self._state)
         self._matcher.reset()
         self._integrator.clear()
         self._window.clear()
@@ -480,25 +447,22 @@ class OnlineMapper:
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
         t_filter = time.perf_counter()
-        filt.predict(disp, dt)
-        if extra_var > 0.0:
-            filt.inflate_position(extra_var)
-        checkpoint = filt.checkpoint()
-        # The moment filters' checkpoint is their state; a particle filter's holds more.
-        prior = checkpoint if isinstance(checkpoint, FilterState) else filt.state
-        info = filt.update(y, var)
+        predicted = filt.predict(self._state, disp, dt, extra_var)
+        new, info = filt.update(predicted, y, var)
         status = 'accepted' if info.accepted else 'outlier'
-        after = filt.state
-        if not _healthy(after):
+        after = filt.summary(new)
+        if not healthy(after):
             self._numerical += 1
-            # The state after the time update: the same as re-applying it to the state before.
-            filt.restore(checkpoint)
-            after = filt.state
+            # states are values: undoing the update is keeping the predicted state
+            new = predicted
+            after = filt.summary(new)
             status = 'numerical'
             self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '
                         'estimate; it was undone (only the time update applied)')
+        self._state, self._summary = new, after
         self._filter_seconds += time.perf_counter() - t_filter
-        self._window.add(t1, disp, dt, extra_var, y, var, prior, status == 'accepted')
+        self._window.add(t1, disp, dt, extra_var, y, var, filt.summary(predicted),
+                         status == 'accepted')
         e, s = float(info.innovation), float(info.innovation_var)
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
         self._stats.count_update(status, nis)
