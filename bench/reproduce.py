@@ -39,10 +39,9 @@ import json
 import math
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -52,6 +51,7 @@ from wiener_mapping.errors import EstimatorError
 from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.smc import pgas, psem
+from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.survey import ThesisDesign
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -372,8 +372,8 @@ def build_tasks(study: str, a: argparse.Namespace, done: set[tuple[str, int, int
 
 def run_study(study: str, a: argparse.Namespace) -> int:
     """Run every pending run of ``study``; returns the number of failed tasks."""
-    if a.nice:
-        os.nice(a.nice)   # before the pool starts, so that every worker inherits it
+    if a.nice and a.workers <= 1 and a.scheduler is None:
+        os.nice(a.nice)   # in-process run; pool workers get the niceness from run_tasks
     writer = ResultWriter(a.results_dir)
     done: set[tuple[str, int, int, str]] = set()
     for sigma in a.sigma_w2:
@@ -397,37 +397,17 @@ def run_study(study: str, a: argparse.Namespace) -> int:
         if bar is not None:
             bar.update(len(lines))
 
-    if a.workers <= 1:
-        bar = start_bar()
-        for task in tasks:
-            finish(task, run_task(task))
-    else:
-        with ProcessPoolExecutor(a.workers) as pool:
-            pending: dict[Future[list[dict[str, Any]]], Task] = {}
-            queue: Iterator[Task] = iter(tasks)
-
-            def top_up() -> None:
-                # a bounded queue keeps the main process light and the order of work predictable
-                while len(pending) < 2 * a.workers:
-                    task = next(queue, None)
-                    if task is None:
-                        return
-                    pending[pool.submit(run_task, task)] = task
-
-            top_up()
-            # tqdm runs a monitor thread: start it after the workers are forked, not before
+    for done in run_tasks(run_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                          nice=a.nice):
+        if bar is None:   # tqdm's monitor thread starts after the workers are forked
             bar = start_bar()
-            while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    task = pending.pop(fut)
-                    try:
-                        finish(task, fut.result())
-                    except Exception as exc:   # report and keep going; the run stays pending
-                        failures += 1
-                        print(f'error: {task.method} σw²={task.sigma_w2} runs {task.pairs[:3]}…: '
-                              f'{exc!r}', file=sys.stderr)
-                top_up()
+        if done.error is not None:   # report and keep going; the runs stay pending
+            failures += 1
+            task = done.task
+            print(f'error: {task.method} σw²={task.sigma_w2} runs {task.pairs[:3]}…: '
+                  f'{done.error!r}', file=sys.stderr)
+        else:
+            finish(done.task, done.result)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t_start
@@ -802,6 +782,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument('--history', type=int, default=50 if study == 'online' else 0,
                        help='log-spaced points of the error-vs-t history (0: none)')
         s.add_argument('--nice', type=int, default=0, help='niceness increment for all processes')
+        s.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                       help='run the tasks on a dask.distributed cluster (tcp://host:8786) '
+                            'instead of local worker processes')
         s.add_argument('--results-dir', type=Path, default=RESULTS_DIR,
                        help='where the <study>_<σw²>.jsonl files are appended')
         s.add_argument('--quiet', action='store_true', help='no progress bar')

@@ -48,7 +48,6 @@ import math
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -57,6 +56,7 @@ from tqdm import tqdm
 
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
                                              SurveySimulator, VelocityProfile)
 
@@ -196,13 +196,18 @@ def cmd_run(a: argparse.Namespace) -> int:
              if (s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.results, 'a', encoding='utf-8') as out, \
-            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
-                                initargs=(a.nice,)) as pool:
-        futures = [pool.submit(_run_task, t) for t in tasks]
-        for fut in tqdm(as_completed(futures), total=len(futures), disable=a.quiet):
-            out.write(json.dumps(fut.result()) + '\n')
+    failures = 0
+    with open(a.results, 'a', encoding='utf-8') as out:
+        for done in tqdm(run_tasks(_run_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                                   nice=a.nice), total=len(tasks), disable=a.quiet):
+            if done.error is not None:   # report and keep going; the run stays to do
+                failures += 1
+                print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
+                continue
+            out.write(json.dumps(done.result) + '\n')
             out.flush()
+    if failures:
+        return 1
     return 0
 
 
@@ -318,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--seeds', type=int, default=20, help='seeds 0..n-1 per scenario')
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=0, help='niceness increment of the workers')
+    r.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='run on a dask.distributed cluster (tcp://host:8786) instead of local '
+                        'worker processes')
     r.add_argument('--quiet', action='store_true', help='no progress bar')
     r.add_argument('--results', type=Path, default=RESULTS)
     r.set_defaults(func=cmd_run)

@@ -81,6 +81,22 @@ def _map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _map_folder(args: argparse.Namespace) -> int:
+    from wiener_mapping.tools.offline import map_folder
+
+    failed = 0
+    for bag, out, summary, error in map_folder(args.folder, args.out, params_file=args.params,
+                                          refine=args.refine, overwrite=args.overwrite,
+                                          workers=args.workers, scheduler=args.scheduler):
+        if error is not None:
+            failed += 1
+            print(f'{bag}: error: {error}', file=sys.stderr)
+        else:
+            assert summary is not None
+            print(f'{bag}: {summary["samples"]} updates -> {out}')
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``wiener-mapping``."""
     parser = argparse.ArgumentParser(prog='wiener-mapping', description=__doc__.split('\n\n')[0])
@@ -112,6 +128,21 @@ def build_parser() -> argparse.ArgumentParser:
                    'output of this command')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     p.set_defaults(func=_map)
+    p = sub.add_parser('map-folder', help='map every bag of a folder (in parallel)',
+                       description='Run `map` on every bag directly inside FOLDER (rosbag2 '
+                       'folders and .mcap files), writing OUT/<bag name>/; local worker '
+                       'processes by default, a dask.distributed cluster with --scheduler.')
+    p.add_argument('folder', metavar='FOLDER', help='folder holding the bags')
+    p.add_argument('--out', required=True, metavar='DIR', help='parent of the output folders')
+    p.add_argument('--params', '--params-file', dest='params', metavar='FILE', default=None,
+                   help='estimator parameters YAML for every bag')
+    p.add_argument('--refine', action='store_true', help='also run the batch refinement')
+    p.add_argument('--overwrite', action='store_true', help='replace earlier output of map')
+    p.add_argument('--workers', type=int, default=None,
+                   help='local worker processes (default: the number of CPUs)')
+    p.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='dask.distributed scheduler (tcp://host:8786) to run the bags on')
+    p.set_defaults(func=_map_folder)
     from wiener_mapping.ros.demo import add_parser as add_demo_parser
     add_demo_parser(sub)
     return parser

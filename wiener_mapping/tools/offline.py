@@ -739,6 +739,62 @@ def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
     return summary, ignored
 
 
+def find_bags(folder: str | PathLike[str]) -> list[Path]:
+    """The bags directly inside ``folder``: rosbag2 folders (with ``metadata.yaml``) and loose
+    ``.mcap`` files, sorted by name."""
+    root = Path(folder)
+    if not root.is_dir():
+        msg = f'not a folder of bags: {root}'
+        raise OfflineError(msg)
+    return sorted(p for p in root.iterdir()
+                  if (p.is_dir() and (p / 'metadata.yaml').is_file())
+                  or (p.is_file() and p.suffix == '.mcap'))
+
+
+@dataclass(frozen=True)
+class FolderTask:
+    """One bag of :func:`map_folder` (picklable, for worker processes and dask workers)."""
+
+    bag: str
+    out: str
+    params_file: str | None
+    refine: bool
+    overwrite: bool
+
+
+def map_one(task: FolderTask) -> dict[str, Any]:
+    """:func:`run_map` of one bag without a progress bar; returns its summary."""
+    summary, _ = run_map(task.bag, task.out, params_file=task.params_file, refine=task.refine,
+                         overwrite=task.overwrite, progress=False)
+    return summary
+
+
+def map_folder(folder: str | PathLike[str], out: str | PathLike[str], *,
+               params_file: str | PathLike[str] | None = None, refine: bool = False,
+               overwrite: bool = False, workers: int | None = None,
+               scheduler: str | None = None
+               ) -> Iterator[tuple[Path, Path, dict[str, Any] | None, BaseException | None]]:
+    """``wiener-mapping map-folder``: map every bag of ``folder`` into ``out/<bag name>``.
+
+    The bags are independent tasks (:func:`wiener_mapping.tools.executor.run_tasks`): local
+    worker processes by default, a dask.distributed cluster with ``scheduler``. Yields
+    ``(bag, out_dir, summary, None)`` or ``(bag, out_dir, None, error)`` per bag as each
+    finishes; one bad bag
+    does not stop the others (and, like ``map``, leaves no output of its own).
+    """
+    from wiener_mapping.tools.executor import run_tasks
+    bags = find_bags(folder)
+    if not bags:
+        msg = f'no bags in {folder} (expected rosbag2 folders or .mcap files)'
+        raise OfflineError(msg)
+    root = Path(out)
+    tasks = [FolderTask(str(b), str(root / (b.stem if b.suffix == '.mcap' else b.name)),
+                        None if params_file is None else str(params_file), refine, overwrite)
+             for b in bags]
+    for done in run_tasks(map_one, tasks, workers=workers, scheduler=scheduler):
+        yield Path(done.task.bag), Path(done.task.out), done.result, done.error
+
+
 def summary_text(summary: Mapping[str, Any], out: str | PathLike[str]) -> str:
     """A few lines for the terminal: updates, rejections, θ errors, products, time."""
     rejected = sum(summary['rejected'].values())
