@@ -54,7 +54,7 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
@@ -95,7 +95,6 @@ OUTLIER = 0.02
 OUTLIER_M = 5.0
 START_NS = NS_PER_S              # stamps must be positive
 DIVERGED_M = 1.5
-CHI2_2_3SIGMA = 11.829           # χ²₂ quantile at 0.9973 (the 3σ probability)
 
 
 def velocity_profile(survey: str) -> VelocityProfile:
@@ -141,13 +140,14 @@ def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
         updates += mapper.add_velocity(stamp, float(vx), float(vy))
     wall = time.perf_counter() - t0
     stats = mapper.stats()
-    true = np.array([truth[u.stamp_ns] for u in updates])
-    est = np.array([u.position for u in updates])
-    cov = np.array([u.position_cov for u in updates])
-    err = wrap_to_lattice(est - true, seabed.basis)
-    dist = np.hypot(err[:, 0], err[:, 1])
+    stamps = np.array([u.stamp_ns for u in updates], dtype=np.int64)
+    errors = track_errors(stamps, np.array([u.position for u in updates]), ping_ns,
+                          log.sonar_positions, model=seabed.basis,
+                          covariances=np.array([u.position_cov for u in updates]))
+    dist = np.hypot(errors.wrapped[:, 0], errors.wrapped[:, 1])
     tail = dist[-max(1, len(dist) // 10):]
-    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    nees = errors.nees
+    true = np.array([truth[u.stamp_ns] for u in updates])
     dead = np.cumsum([u.displacement for u in updates], axis=0) - true
     th = updates[-1].theta
     final = float(tail.mean())

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from wiener_mapping import __version__
-from wiener_mapping.metrics import wrap_to_lattice
-from wiener_mapping.models.fourier import FourierBasis
+from wiener_mapping.metrics import track_errors
+from wiener_mapping.models.base import MapModel
 from wiener_mapping.stream.mapper import SeabedGrid
 
 __all__ = ['Track', 'grid_axes', 'json_safe', 'position_errors', 'write_netcdf', 'write_report',
@@ -50,25 +50,15 @@ class Track:
 
 
 def position_errors(track: Track, truth_stamps_ns: np.ndarray, truth_xy: np.ndarray,
-                    frequencies: np.ndarray) -> np.ndarray:
-    """``(n, 2)`` position errors (m) of the track: plain, and modulo the seabed's period lattice.
-
-    The true position at each update stamp is the linear interpolation of the ground-truth
-    track, which is what the simulator's sonar sees between its ticks.
-
-    Args:
-        track: the estimated track.
-        truth_stamps_ns: ``(m,)`` ground-truth stamps (ns), sorted.
-        truth_xy: ``(m, 2)`` true positions (m).
-        frequencies: ``(K, 2)`` basis frequencies (rad/m), for the lattice.
-    """
-    rel = (truth_stamps_ns - truth_stamps_ns[0]) / 1e9
-    at = (track.stamps - truth_stamps_ns[0]) / 1e9
-    truth_at = np.stack([np.interp(at, rel, truth_xy[:, 0]),
-                         np.interp(at, rel, truth_xy[:, 1])], axis=1)
-    err = track.position - truth_at
-    wrapped = wrap_to_lattice(err, FourierBasis(frequencies))
-    return np.stack([np.linalg.norm(err, axis=1), np.linalg.norm(wrapped, axis=1)], axis=1)
+                    model: MapModel) -> np.ndarray:
+    """``(n, 2)`` position errors (m) along the track, plain and modulo the map's period
+    lattice, for the report's panel (:func:`wiener_mapping.metrics.track_errors`; NaN where an
+    update lies outside the ground truth's time span)."""
+    e = track_errors(track.stamps, track.position, truth_stamps_ns, truth_xy, model=model)
+    out = np.full((track.stamps.shape[0], 2), np.nan)
+    out[e.inside, 0] = np.linalg.norm(e.error, axis=1)
+    out[e.inside, 1] = np.linalg.norm(e.wrapped, axis=1)
+    return out
 
 
 def grid_axes(grid: SeabedGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

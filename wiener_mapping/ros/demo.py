@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from wiener_mapping.models.fourier import FourierBasis
-from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
 from wiener_mapping.stream.mapper import FILTERS
 
 SIM_MODULE = 'wiener_mapping_sim.sim_node'
@@ -104,26 +104,22 @@ class _Observed:
 
 
 def _position_errors(obs: _Observed, stamps: np.ndarray, xy: np.ndarray,
-                     basis: FourierBasis | None) -> dict[str, float]:
-    """RMSE of estimates against ground truth interpolated at the estimate stamps (metres)."""
-    ts = np.asarray(obs.truth_stamps, dtype=np.int64)
-    if ts.size < 2 or stamps.size == 0:
+                     basis: FourierBasis | None, cov: np.ndarray | None = None
+                     ) -> dict[str, float]:
+    """RMSE and final error of estimates against the ground-truth track (metres), plain and
+    modulo the lattice, and the share of poses within 3σ when covariances are given."""
+    if len(obs.truth_stamps) < 2 or stamps.size == 0:
         return {}
-    order = np.argsort(ts)
-    ts, truth = ts[order], np.asarray(obs.truth_xy)[order]
-    inside = (stamps >= ts[0]) & (stamps <= ts[-1])
-    if not np.any(inside):
+    e = track_errors(stamps, xy, np.asarray(obs.truth_stamps, dtype=np.int64),
+                     np.asarray(obs.truth_xy), model=basis, covariances=cov)
+    if not e.inside.any():
         return {}
-    st = stamps[inside].astype(float)
-    true_at = np.stack([np.interp(st, ts.astype(float), truth[:, k]) for k in range(2)], axis=1)
-    err = xy[inside] - true_at
-    out = {'rmse': float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
-           'final': float(np.hypot(*err[-1])), 'n': int(inside.sum())}
+    out = {'rmse': e.rmse(), 'final': e.final(), 'n': int(e.inside.sum())}
     if basis is not None:
-        w = wrap_to_lattice(err, basis)
-        out['rmse_lattice'] = float(np.sqrt(np.mean(np.sum(w ** 2, axis=1))))
-        out['final_lattice'] = float(np.hypot(*w[-1]))
-    out['_err'] = err  # type: ignore[assignment]
+        out['rmse_lattice'] = e.rmse(wrapped=True)
+        out['final_lattice'] = e.final(wrapped=True)
+    if e.nees is not None:
+        out['within_3sigma'] = float(np.mean(e.nees <= CHI2_2_3SIGMA))
     return out
 
 
@@ -260,27 +256,22 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
         basis = FourierBasis(obs.frequencies) if obs.frequencies is not None else None
         est_stamps = np.asarray(obs.est_stamps, dtype=np.int64)
         est_xy = np.asarray(obs.est_xy, dtype=float).reshape(-1, 2)
-        filt = _position_errors(obs, est_stamps, est_xy, basis)
-        err = filt.pop('_err', None)
-        if err is not None and obs.est_cov:
-            cov = np.asarray(obs.est_cov)[-err.shape[0]:]
-            det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
-            d2 = (cov[:, 2] * err[:, 0] ** 2 - 2 * cov[:, 1] * err[:, 0] * err[:, 1]
-                  + cov[:, 0] * err[:, 1] ** 2) / det
-            filt['within_3sigma'] = float(np.mean(d2 <= 11.83))  # χ²₂ at the 3σ (99.73 %) level
+        cov = None
+        if obs.est_cov:
+            c = np.asarray(obs.est_cov)          # (xx, xy, yy) per pose
+            cov = np.stack([c[:, [0, 1]], c[:, [1, 2]]], axis=1)
+        filt = _position_errors(obs, est_stamps, est_xy, basis, cov)
         result['filter'] = filt
         if obs.theta_true is not None and obs.theta_est is not None:
             result['filter']['theta_error'] = float(theta_error(obs.theta_true, obs.theta_est))
         if obs.refined_path:
             rp = np.asarray(obs.refined_path)
             ref = _position_errors(obs, rp[:, 0].astype(np.int64), rp[:, 1:], basis)
-            ref.pop('_err', None)
             result['refined'] = ref
             # the filter over the same window, for a like-for-like comparison
             first = int(rp[0, 0])
             sel = est_stamps >= first
             same = _position_errors(obs, est_stamps[sel], est_xy[sel], basis)
-            same.pop('_err', None)
             result['filter_on_refine_window'] = same
         if obs.theta_true is not None and obs.refined_theta is not None:
             result.setdefault('refined', {})['theta_error'] = float(

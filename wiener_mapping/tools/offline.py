@@ -66,7 +66,7 @@ from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
                                         write_summary)
-from wiener_mapping.metrics import theta_error
+from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
@@ -626,11 +626,12 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         true_track = inputs.truth()
         if true_track is not None:
             true_xy = true_track[1]
-            position_err = position_errors(track, *true_track, basis.frequencies)
-            gt['final_position_error_m'] = float(position_err[-1, 0])
-            gt['final_position_error_wrapped_m'] = float(position_err[-1, 1])
-            gt['position_rmse_m'] = float(np.sqrt(np.mean(position_err[:, 0] ** 2)))
-            gt['position_rmse_wrapped_m'] = float(np.sqrt(np.mean(position_err[:, 1] ** 2)))
+            position_err = position_errors(track, *true_track, basis)
+            errors = track_errors(track.stamps, track.position, *true_track, model=basis)
+            gt['final_position_error_m'] = errors.final()
+            gt['final_position_error_wrapped_m'] = errors.final(wrapped=True)
+            gt['position_rmse_m'] = errors.rmse()
+            gt['position_rmse_wrapped_m'] = errors.rmse(wrapped=True)
         try:
             write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
                          theta_err=theta_err, position_err=position_err,
