@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.models.fourier import PRESETS
+from wiener_mapping.models.frequencies import PRESETS
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import as_choice, check_interval
 

@@ -151,8 +151,6 @@ def as_fraction(value: object, name: str) -> float:
     return x
 
 
-# ------------------------------------------------------------------------------ scalars
-
 def _in_unit(unit: str) -> str:
     return f' in {unit}' if unit else ''
 

@@ -81,11 +81,6 @@ def _as_times(t: object) -> np.ndarray:
     return as_float_array(t, 't', ndim=None)
 
 
-# --------------------------------------------------------------------------------------------
-# Velocity profiles
-# --------------------------------------------------------------------------------------------
-
-
 class VelocityProfile(Protocol):
     """A planar velocity as a function of time: ``v(t)`` in m/s for ``t`` in seconds.
 
@@ -406,11 +401,6 @@ def make_velocity_profile(kind: str, *, seed: int = 0, origin: Sequence[float] =
     raise ValidationError(msg)
 
 
-# --------------------------------------------------------------------------------------------
-# Seabeds
-# --------------------------------------------------------------------------------------------
-
-
 @dataclass(frozen=True)
 class DepthRange:
     """Extremes of a seabed's depth over the plane.
@@ -609,11 +599,6 @@ def check_ranges_representable(seabed: Seabed, min_range: float, max_range: floa
                'raise max_range')
         raise ValidationError(msg)
     return rng
-
-
-# --------------------------------------------------------------------------------------------
-# Survey simulator
-# --------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

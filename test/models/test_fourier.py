@@ -8,7 +8,7 @@ import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models import MapModel, check_model
-from wiener_mapping.models.fourier import FourierBasis, grid_frequencies, thesis_frequencies
+from wiener_mapping.models import FourierBasis, grid_frequencies, thesis_frequencies
 from wiener_mapping.models.moments import TrajectoryDBS, point_dbs
 from wiener_mapping.models.prior import UniformPrior, box_bounds, check_inside_box
 

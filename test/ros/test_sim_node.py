@@ -26,7 +26,7 @@ from ros_harness import (
     start_node,
     unique_namespace,
 )
-from wiener_mapping.models.fourier import FourierBasis, thesis_frequencies
+from wiener_mapping.models import FourierBasis, thesis_frequencies
 
 MODULE = 'wiener_mapping_sim.sim_node'
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'sim.yaml'

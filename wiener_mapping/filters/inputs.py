@@ -112,7 +112,6 @@ def check_displacement(displacement: object, batch_shape: tuple[int, ...]) -> np
     return d
 
 
-# ------------------------------------------------------------------------------- algebra
 # Unbatched operands take ndarray.dot, the cheapest numpy call for ten-element vectors (about
 # half the overhead of the matmul ufunc); batched ones the stacked matmul.
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

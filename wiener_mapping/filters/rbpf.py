@@ -257,7 +257,6 @@ class RaoBlackwellizedFilter:
         self._c_out = (math.log(eps / self.outlier_span) - math.log1p(-eps) + 0.5 * _LOG_2PI
                        if self._robust else -math.inf)
 
-    # ------------------------------------------------------------------------------- state
     def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = (), *,
                 rng: object = None) -> RbpfState:
         """Draw the x₀ cloud ``xᵢ ~ N(μx0, Σx0)`` per run (uniform weights, θ prior per particle).
@@ -305,7 +304,6 @@ class RaoBlackwellizedFilter:
         readonly(xbar, p, tbar, c, cross)
         return Gaussian(xbar, p, tbar, c, cross)
 
-    # --------------------------------------------------------------------------- recursion
     def predict(self, state: RbpfState, displacement: object, dt: object,
                 extra_variance: object = 0.0) -> RbpfState:
         """Time update: every particle moves by ``displacement`` (m); ``Q·dt + extra_variance·I``
@@ -425,7 +423,6 @@ class RaoBlackwellizedFilter:
         new = RbpfState(x, mu, sig, logw, w, state.pending, snapshot(gens, bs), resamples)
         return new, idx.reshape(*bs, state.particles)
 
-    # --------------------------------------------------------------------------- the maths
     def _normals(self, gens: list[np.random.Generator], noisy: np.ndarray,
                  bs: tuple[int, ...]) -> np.ndarray:
         """``(..., N, 3)`` standard normals, drawn only for the runs with pending noise."""

@@ -161,11 +161,6 @@ class DecodedMessage(NamedTuple):
     msg: Any
 
 
-# ---------------------------------------------------------------------------------------------
-# Types and (de)serialization
-# ---------------------------------------------------------------------------------------------
-
-
 @lru_cache(maxsize=1)
 def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (message definitions and rosbags dataclasses), built once."""
@@ -338,11 +333,6 @@ def _qos_yaml(profiles: Sequence[Qos]) -> str:
     return yaml.safe_dump(items, default_flow_style=None).strip()
 
 
-# ---------------------------------------------------------------------------------------------
-# Reading
-# ---------------------------------------------------------------------------------------------
-
-
 def _oneline(exc: BaseException) -> str:
     text = ' '.join(str(exc).split()).rstrip('.')
     return text or type(exc).__name__
@@ -443,7 +433,6 @@ class Bag:
         return (f'Bag({str(self.path)!r}, {self.message_count} messages, '
                 f'{len(self.topics)} topics, {self.duration_ns / NS_PER_S:.3f} s)')
 
-    # ------------------------------------------------------------------ checks
 
     def require(self, topics: Mapping[str, str | None] | Iterable[str]) -> None:
         """Check that the bag has ``topics`` (and, for a mapping, with those types).
@@ -468,7 +457,6 @@ class Bag:
                        f'expected {msgtype}')
                 raise BagError(msg)
 
-    # ------------------------------------------------------------------ reading
 
     def messages(self, topics: Iterable[str] | None = None, *,
                  start_offset_ns: int = 0) -> Iterator[RawMessage]:
@@ -647,11 +635,6 @@ def read_messages(path: str | PathLike[str],
     with open_bag(path, require=topics) as bag:
         names = None if topics is None else list(topics)
         return list(bag.decoded(names, start_offset_ns=start_offset_ns))
-
-
-# ---------------------------------------------------------------------------------------------
-# Writing
-# ---------------------------------------------------------------------------------------------
 
 
 def _is_bag_folder(path: Path) -> bool:

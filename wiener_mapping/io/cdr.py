@@ -200,8 +200,6 @@ class ArrayBlockEncoder:
         return raw
 
 
-# ------------------------------------------------------------------------------ decoding
-
 #: Trailing fields after the header: ``(name, numpy type)`` in order; only these are read.
 TWIST_STAMPED: Final = (('linear', '<f8', 3), ('angular', '<f8', 3))
 RANGE: Final = (('radiation_type', 'u1', 1), ('field_of_view', '<f4', 1), ('min_range', '<f4', 1),

@@ -78,9 +78,6 @@ class MessageTypes:
         self.byte = byte
 
 
-# ------------------------------------------------------------------------------ readers
-
-
 def stamp_to_ns(stamp: Any) -> int:
     """``builtin_interfaces/Time`` -> integer nanoseconds."""
     return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
@@ -120,9 +117,6 @@ def point_cloud_fields(msg: Any) -> dict[str, np.ndarray]:
                       'itemsize': int(msg.point_step)})
     rec = np.frombuffer(bytes(msg.data), dtype=dtype, count=int(msg.width) * int(msg.height))
     return {f.name: rec[f.name].astype(float) for f in msg.fields}
-
-
-# ------------------------------------------------------------------------------ builders
 
 
 def ns_to_stamp(t: MessageTypes, ns: int) -> Any:
@@ -299,9 +293,6 @@ def diagnostic_array(t: MessageTypes, stamp_ns: int, statuses: Sequence[Any]) ->
     _set_header(msg.header, stamp_ns, '')
     msg.status = list(statuses)
     return msg
-
-
-# ------------------------------------------------------------------------------ sinks
 
 
 class Output(NamedTuple):

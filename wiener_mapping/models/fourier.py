@@ -17,12 +17,9 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
                                                thesis_frequencies)
 from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, pair_kernel, point_moments
-# UniformPrior lives in models.prior; the name stays importable from here for older imports.
-from wiener_mapping.models.prior import UniformPrior
 from wiener_mapping.validation import as_float_array, check_finite
 
-__all__ = ['PRESETS', 'FourierBasis', 'UniformPrior', 'check_basis', 'check_frequencies',
-           'grid_frequencies', 'thesis_frequencies']
+__all__ = ['FourierBasis']
 
 
 def _points(x: object, name: str, check: bool = True) -> np.ndarray:
@@ -200,11 +197,3 @@ class FourierBasis:
     def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
         """Validate a parameter vector of length K."""
         return as_float_array(theta, name, shape=(self.size,))
-
-
-def check_basis(basis: object) -> FourierBasis:
-    """Return ``basis`` if it is a :class:`FourierBasis`, else raise a named ValidationError."""
-    if not isinstance(basis, FourierBasis):
-        msg = f'basis: expected a FourierBasis, got {type(basis).__name__}'
-        raise ValidationError(msg)
-    return basis

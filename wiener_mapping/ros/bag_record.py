@@ -65,11 +65,6 @@ DRAIN_MAX = 500
 _NS_PER_S = 1_000_000_000
 
 
-# ---------------------------------------------------------------------------------------------
-# Helpers shared with bag_replay
-# ---------------------------------------------------------------------------------------------
-
-
 def message_class(msgtype: str) -> Any:
     """Import the Python message class of ``pkg/msg/Name`` (None if it is not installed)."""
     parts = msgtype.split('/')
@@ -135,11 +130,6 @@ def _describe(q: QoSProfile) -> str:
 
 def _is_hidden(topic: str) -> bool:
     return any(part.startswith('_') for part in topic.split('/'))
-
-
-# ---------------------------------------------------------------------------------------------
-# Node
-# ---------------------------------------------------------------------------------------------
 
 
 class BagRecorder(Node):
@@ -275,11 +265,6 @@ class BagRecorder(Node):
             self.backlog = n >= DRAIN_MAX
 
         return on_message
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:

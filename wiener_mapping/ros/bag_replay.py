@@ -143,7 +143,6 @@ class BagPlayer:
         self.published = 0
         self.lateness_ns: list[int] = []
 
-    # ------------------------------------------------------------------ helpers
 
     def _wait_until(self, target_ns: int) -> bool:
         """Sleep until monotonic time ``target_ns``; False if stopped meanwhile."""
@@ -197,7 +196,6 @@ class BagPlayer:
             log.info(f'all topics matched after {time.monotonic() - t0:.2f} s')
         return unmatched
 
-    # ------------------------------------------------------------------ playback
 
     def play_once(self) -> bool:
         """Play from the start offset to the end once; False if stopped early."""
@@ -242,11 +240,6 @@ class BagPlayer:
         p95 = ms[min(len(ms) - 1, int(0.95 * len(ms)))]
         return (f'publish lateness median {statistics.median(ms):.3f} ms, p95 {p95:.3f} ms, '
                 f'max {ms[-1]:.3f} ms')
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------------------------
 
 
 def _positive(text: str) -> float:

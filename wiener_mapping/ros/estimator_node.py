@@ -163,7 +163,6 @@ class EstimatorNode(Node):
         self._publish_basis()
         self._log_configuration()
 
-    # ----------------------------------------------------------------------------- setup
 
     def _create_interfaces(self) -> None:
         s = self.settings
@@ -199,7 +198,6 @@ class EstimatorNode(Node):
     def _publish_basis(self) -> None:
         self.sink.basis(0, self.mapper.basis.frequencies)
 
-    # ----------------------------------------------------------------------------- inputs
 
     def _guarded(self, fn: Any) -> Any:
         # A callback must never take the node down: report and count instead.
@@ -237,7 +235,6 @@ class EstimatorNode(Node):
         for event in self.mapper.pop_events():
             self.get_logger().warning(event.message)
 
-    # ----------------------------------------------------------------------------- periodic
 
     def _publish_path(self) -> None:
         self.sink.path(*self.mapper.path())

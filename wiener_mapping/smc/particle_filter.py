@@ -48,7 +48,6 @@ _FFBSI_BLOCK = 1 << 21
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-# ============================================================================ argument checks
 def check_record(record: object, name: str = 'record') -> Record:
     """``record`` if it is a :class:`~wiener_mapping.record.Record`, else a named ValidationError."""
     if not isinstance(record, Record):
@@ -192,7 +191,6 @@ def gauss_loglik(pred: np.ndarray, y: float, var: float) -> np.ndarray:
     return -0.5 * (r * r / var + math.log(var) + _LOG_2PI)
 
 
-# ============================================================================ particle filter
 @dataclass(frozen=True)
 class ParticleFilterOutput:
     """Output of :func:`bootstrap_particle_filter` (thesis Algorithm 7).
@@ -321,7 +319,6 @@ def bootstrap_particle_filter(basis: MapModel | None, record: Record, theta: obj
     return run_bpf(h, m, n, check_rng(rng), as_fraction(resample_threshold, 'resample_threshold'))
 
 
-# ============================================================================ FFBSi smoother
 def ffbsi(pf_output: ParticleFilterOutput, record: Record, process_noise: object,
           n_trajectories: int, rng: np.random.Generator, *,
           max_rejection_trials: int = 16) -> np.ndarray:
@@ -415,8 +412,6 @@ def ffbsi(pf_output: ParticleFilterOutput, record: Record, process_noise: object
     return out
 
 
-
-# ============================================================================ CPF-AS and PGAS
 @dataclass(frozen=True)
 class CPFOutput:
     """Output of :func:`conditional_pf_ancestor_sampling`.

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
+from wiener_mapping.models import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS
 from wiener_mapping.params import mapper_default as _default
 from wiener_mapping.stream.integration import INTEGRATION_RULES

@@ -87,8 +87,6 @@ from wiener_mapping.validation import as_int, as_real
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
 
-# --------------------------------------------------------------------------------- outputs
-
 
 @dataclass(frozen=True, eq=False)
 class EstimateUpdate:
@@ -141,9 +139,6 @@ class SeabedGrid:
     depth: np.ndarray
     depth_std: np.ndarray
     resolution: float
-
-
-# --------------------------------------------------------------------------------- mapper
 
 
 class OnlineMapper:
@@ -203,7 +198,6 @@ class OnlineMapper:
     def _filter_seconds(self, value: float) -> None:
         self._stats.filter_seconds = value
 
-    # ---------------------------------------------------------------------------- inputs
 
     def add(self, sample: VelocitySample | DepthSample) -> list[EstimateUpdate]:
         """Offer one typed sample (:mod:`wiener_mapping.stream.samples`).
@@ -282,7 +276,6 @@ class OnlineMapper:
         with self._lock:
             self._reset(reason)
 
-    # ---------------------------------------------------------------------------- outputs
 
     @property
     def state(self) -> Gaussian:
@@ -361,7 +354,6 @@ class OnlineMapper:
         var = np.einsum('nk,kl,nl->n', phi, sig, phi)
         return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
 
-    # ---------------------------------------------------------------------------- refine
 
     def begin_refine(self) -> RefineJob:
         """Copy the refine window and mark a refinement as running.
@@ -396,7 +388,6 @@ class OnlineMapper:
         # _process_pair stores the Gaussian summary of the filter's predicted state.
         return cast(Gaussian, prior)
 
-    # ---------------------------------------------------------------------------- internals
 
     def _new_filter(self) -> tuple[OnlineFilter, object]:
         """The configured filter and its initial state (the priors of θ and of the first position)."""

@@ -165,7 +165,6 @@ class ApproximateTimeMatcher:
         self._released: list[tuple[Any, ...]] = []
         self._dropped: list[tuple[int, Any, str]] = []
 
-    # ------------------------------------------------------------------ public API
 
     @property
     def n_inputs(self) -> int:
@@ -273,7 +272,6 @@ class ApproximateTimeMatcher:
         self._last_emitted = [None] * self._n
         self._flush_drops()
 
-    # ------------------------------------------------------------------ arrival handling
 
     def _check_index(self, input_index: int) -> int:
         if isinstance(input_index, bool) or not isinstance(input_index, int) or not (
@@ -323,7 +321,6 @@ class ApproximateTimeMatcher:
                 self._abandon_candidate()
                 self._process()
 
-    # ------------------------------------------------------------------ C++ policy
 
     def _penalize(self, d: int) -> float:
         return d if self._age_penalty == 0.0 else d * (1.0 + self._age_penalty)
@@ -479,7 +476,6 @@ class ApproximateTimeMatcher:
                 count += 1
         self._num_non_empty = count
 
-    # ------------------------------------------------------------------ drop bookkeeping
 
     def _drop(self, k: int, item: Any, reason: str) -> None:
         counts = self._counts[k]

@@ -144,9 +144,6 @@ class OutputSettings:
                    settings.map_max_points, settings.unobserved_variance)
 
 
-# ------------------------------------------------------------------------------ output dir
-
-
 def _check_out_dir(out: Path, overwrite: bool) -> None:
     if not out.exists() and not out.is_symlink():
         return
@@ -185,9 +182,6 @@ def _install(tmp: Path, out: Path) -> None:
     os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-# ------------------------------------------------------------------------------ estimates/
 
 
 class BagSink(MessageSink):
@@ -270,9 +264,6 @@ class BagSink(MessageSink):
             return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
                          empty, empty)
         return Track(*(np.concatenate(c) for c in zip(*self._parts)))
-
-
-# ------------------------------------------------------------------------------ input
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
@@ -376,9 +367,6 @@ def _depth_samples(block: list[RawMessage]) -> list[DepthSample]:
     for i in got.undecoded:
         out[i] = msgs.depth_sample(deserialize(block[i].raw, block[i].msgtype))
     return out
-
-
-# ------------------------------------------------------------------------------ mapping
 
 
 class _Progress:
@@ -715,9 +703,6 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
     if fed.true_theta is not None or result['ground_truth']:
         summary['ground_truth'] = dict(result['ground_truth'])
     return summary
-
-
-# ------------------------------------------------------------------------------ command line
 
 
 def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
