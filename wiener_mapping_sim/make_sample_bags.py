@@ -98,9 +98,9 @@ SAMPLE_BAGS: tuple[SampleBag, ...] = (
 def sim_config(parameters: Mapping[str, Any]) -> SimConfig:
     """sim_node's configuration: its defaults with ``parameters`` applied.
 
-    The types are checked as strictly as the node's parameter declarations check them (a float
-    parameter needs a float, not an int); ranges and consistency are checked when the simulator
-    is built.
+    Each value is checked by its parameter spec, as strictly as the node's declaration checks
+    it (a float parameter needs a float, not an int; ranges and choices); the consistency of the
+    whole is checked when the simulator is built.
 
     Raises:
         ValidationError: an unknown parameter or a value of the wrong type.
@@ -114,20 +114,7 @@ def sim_config(parameters: Mapping[str, Any]) -> SimConfig:
         if spec is None:
             msg = f'{name}: not a sim_node parameter'
             raise ValidationError(msg)
-        want = list if spec.default is None else type(spec.default)
-        if isinstance(value, bool) != (want is bool) or not isinstance(value, want):
-            msg = f'{name}: expected {want.__name__}, got {value!r}'
-            raise ValidationError(msg)
-        values[name] = list(value) if want is list else value
-    for name, spec in PARAMETERS.items():
-        value = values[name]
-        if spec.choices and value not in spec.choices:
-            msg = f'{name}: expected one of {", ".join(spec.choices)}, got {value!r}'
-            raise ValidationError(msg)
-        if (spec.low is not None and spec.high is not None and not isinstance(value, bool)
-                and isinstance(value, (int, float)) and not spec.low <= value <= spec.high):
-            msg = f'{name}: {value!r} is outside [{spec.low:g}, {spec.high:g}]'
-            raise ValidationError(msg)
+        values[name] = spec.check(name, value)
     if values['start_time_sec'] <= 0.0:
         msg = 'start_time_sec: a bag needs a fixed start time (0 means wall time in sim_node)'
         raise ValidationError(msg)

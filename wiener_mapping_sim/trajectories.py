@@ -32,7 +32,7 @@ import numpy as np
 
 from wiener_mapping.models import FourierBasis, UniformPrior
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.validation import as_float_array, as_positive
+from wiener_mapping.validation import as_float_array, as_int, as_positive, as_real
 from wiener_mapping_sim.survey import MULTISINE_FREQUENCIES
 
 #: Seabed kinds accepted by :func:`make_seabed`.
@@ -63,18 +63,11 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 
 def _check_seed(seed: object) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        msg = f'seed: expected a non-negative integer, got {seed!r}'
-        raise ValidationError(msg)
-    return int(seed)
+    return as_int(seed, 'seed', 0)
 
 
 def _check_probability(value: object, name: str) -> float:
-    p = as_positive(value, name, allow_zero=True)
-    if p > 1.0:
-        msg = f'{name}: expected a probability in [0, 1], got {p}'
-        raise ValidationError(msg)
-    return p
+    return as_real(value, name, minimum=0.0, maximum=1.0)
 
 
 def _as_times(t: object) -> np.ndarray:
