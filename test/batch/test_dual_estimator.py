@@ -38,6 +38,7 @@ def test_parameter_step_with_known_states_is_bayesian_linear_regression() -> Non
     np.testing.assert_allclose(cov, post_cov, rtol=0, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_batch_accuracy_beats_the_point_filter_on_the_same_records() -> None:
     """Table 5-1 settings (T = 100, σw² = 0.001) with the documented substitute input: i.i.d.
     uniform in [-200, 200]² (the thesis's sequence is not available). 20 runs (trajectory i,
@@ -74,6 +75,7 @@ def test_result_shapes_symmetry_and_iteration_cap() -> None:
     assert capped.iterations == 2 and not capped.converged
 
 
+@pytest.mark.slow
 def test_position_estimate_improves_on_dead_reckoning() -> None:
     design = ThesisDesign(n_steps=100, sigma_w2=0.01, input_kind='uniform', seed=8)
     errs_dr, errs_dual = [], []

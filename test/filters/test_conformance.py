@@ -160,7 +160,12 @@ def _check_healthy(g: object, where: str) -> None:
         assert np.linalg.eigvalsh(c).min() > 0, f'{label} not positive definite {where}'
 
 
-@pytest.mark.parametrize('name', NAMES)
+#: The particle filters' long runs take seconds each: they run in the slow suite (CI runs both).
+LONG_RUN = [pytest.param(n, marks=pytest.mark.slow) if FILTERS[n].stochastic else n
+            for n in NAMES]
+
+
+@pytest.mark.parametrize('name', LONG_RUN)
 def test_long_run_stays_finite_symmetric_positive_definite(name: str) -> None:
     """3·10⁴ steps of the thesis design at σw² = 0.01 (its hard case, θ ∈ [2, 8]¹¹)."""
     design = ThesisDesign(n_steps=30_000, sigma_w2=0.01, seed=9)

@@ -53,6 +53,7 @@ def test_one_update_is_algorithm_6_with_c_from_the_pre_update_theta() -> None:
                                atol=1e-16)
 
 
+@pytest.mark.slow
 def test_online_accuracy_on_the_thesis_design() -> None:
     """Table 6-1 settings (σw² = 0.001, multisine with t in seconds), 50 runs (10 trajectories ×
     5 θ draws), T = 2·10⁴: the median final ‖θ - θ̂‖² must be below 0.01 (the thesis reports
