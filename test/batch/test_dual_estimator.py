@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
 from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.models.moments import TrajectoryDBS
 from wiener_mapping.batch.dual_estimator import affine_parameter_step, dual_estimate
-from wiener_mapping.errors import ValidationError
+from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import ThesisDesign
@@ -119,3 +121,42 @@ def test_bad_records_are_rejected(fields: dict, match: str) -> None:
     args.update(fields)
     with pytest.raises(ValidationError, match=match):
         Record.create(**args)
+
+
+@pytest.mark.parametrize('start_var', [15.0, 1e3, 1e8])
+def test_any_window_covariance_gives_a_finite_result_without_warnings(start_var: float) -> None:
+    """A window that starts without a fix (10⁸ m²) or after a long gap (≥ 15 m² used to divide by
+    zero in the random-walk contraction) converges to finite, symmetric moments."""
+    design = ThesisDesign(n_steps=60, sigma_w2=0.01, input_kind='uniform', seed=1)
+    rec = design.record(0, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        res = dual_estimate(design.basis, rec, design.x0_mean, start_var * np.eye(2),
+                            design.prior.mean, design.prior.cov, design.process_noise_density)
+    for a in (res.theta, res.theta_cov, res.states, res.states_cov):
+        assert np.all(np.isfinite(a))
+    assert np.all(np.linalg.eigvalsh(res.theta_cov) > 0)
+
+
+def test_a_data_gap_in_the_window_is_handled() -> None:
+    """A 10 s gap (the step's process noise alone adds 0.1 m²/s · 10 s · … of variance, and the
+    gap inflation more) inside a window: finite, no warnings."""
+    design = ThesisDesign(n_steps=80, sigma_w2=0.01, input_kind='uniform', seed=2)
+    rec = design.record(0, 0)
+    dts = rec.dts.copy()
+    dts[40] = 3000.0                       # Q·dt = 30 m² in one step
+    gap = Record.create(rec.displacements, dts, rec.depths, rec.variances)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        res = _dual(design, gap)
+    assert np.all(np.isfinite(res.theta)) and np.all(np.isfinite(res.states_cov))
+
+
+def test_overflow_is_an_estimator_error_with_the_reason() -> None:
+    design = ThesisDesign(n_steps=20, sigma_w2=0.01, input_kind='uniform', seed=3)
+    rec = design.record(0, 0)
+    huge = Record.create(rec.displacements, rec.dts, np.full(len(rec), 1e200), rec.variances)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with pytest.raises(EstimatorError, match='dual estimator: floating-point'):
+            _dual(design, huge)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from wiener_mapping.models.fourier import FourierBasis
-from wiener_mapping.models.moments import TrajectoryDBS, point_dbs, relief_moments
+from wiener_mapping.models.moments import (DIRECT_FORM_MAX, TrajectoryDBS, point_dbs,
+                                           relief_moments)
 from wiener_mapping.errors import ValidationError
 
 N_SAMPLES = 250_000
@@ -143,3 +144,67 @@ def test_relief_moments_are_continuous_across_the_switch_to_the_stable_form() ->
     above = relief_moments(a, base * scale * (1 + 1e-9))       # combined exponents
     for lo, hi in zip(below, above):
         np.testing.assert_allclose(lo, hi, rtol=1e-6, atol=1e-12)
+
+
+def _random_walk_case(scale: float) -> tuple[np.ndarray, ...]:
+    """Means, same-time covariances, joint covariance, times, a PSD contraction matrix and the
+    process-noise density of a seeded walk whose start covariance is ``scale`` m² (isotropic)."""
+    rng = np.random.default_rng(11)
+    t1 = 25
+    means = np.cumsum(rng.normal(size=(t1, 2)), axis=0)
+    q_noise = np.array([[0.3, 0.05], [0.05, 0.2]])
+    tau = np.cumsum(rng.uniform(0.1, 1.0, t1))
+    start = scale * np.eye(2)
+    same = start[None] + tau[:, None, None] * q_noise
+    tmin = np.minimum.outer(tau, tau)
+    joint = (start[None, :, None, :] + tmin[:, None, :, None]
+             * q_noise[None, :, None, :]).reshape(2 * t1, 2 * t1)
+    q = rng.normal(size=(11, 11))
+    return means, same, joint, tau, q @ q.T, q_noise
+
+
+def test_cosh_sinh_m1_has_no_division_by_zero_for_negative_arguments() -> None:
+    # 0.5 / (1 + expm1(G)) divided by zero for G < -37 (a window with ~15 m² of covariance)
+    from wiener_mapping.models.moments import _cosh_sinh_m1
+    G = np.array([-700.0, -40.0, -1e-9, 0.0, 1e-9, 3.0, 700.0])
+    with np.errstate(all='raise'):
+        ch, sh = _cosh_sinh_m1(G)
+    np.testing.assert_allclose(ch, 2.0 * np.sinh(0.5 * G) ** 2, rtol=1e-12, atol=0)   # cosh G − 1
+    np.testing.assert_allclose(sh, np.sinh(G), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize('kind', ['random_walk', 'joint'])
+def test_contractions_are_continuous_across_the_switch_to_the_stable_form(kind: str) -> None:
+    means, same, joint, _, q, _ = _random_walk_case(1.0)
+    f1 = BASIS.frequencies[1:]
+    scale = DIRECT_FORM_MAX / np.einsum('mi,tij,mj->tm', f1, same, f1).max()
+
+    def contract(s: float) -> np.ndarray:
+        if kind == 'random_walk':
+            return TrajectoryDBS.random_walk(BASIS.frequencies, means, same * s).contract(q)
+        return TrajectoryDBS.from_joint(BASIS.frequencies, means, joint * s).contract(q)
+
+    below, above = contract(scale * (1 - 1e-9)), contract(scale * (1 + 1e-9))
+    # both sides agree to the conditioning of the direct form's products (e^{±300} factors)
+    np.testing.assert_allclose(below, above, rtol=0, atol=1e-8 * np.abs(below).max())
+
+
+@pytest.mark.parametrize('scale', [1e3, 1e5, 1e8])
+def test_contractions_reach_the_no_fix_limit_without_overflow(scale: float) -> None:
+    """With a huge start covariance every feature's phase is uniform at every time, so only the
+    same-frequency difference term survives: ``E[φ_n(x_t) φ_n(x_t')] = 2 cos(f_n·(m_t − m_t'))
+    e^{−½ f_nᵀ Q f_n |τ_t − τ_t'|}`` (the walk between the two times) and the means vanish."""
+    means, same, joint, tau, q, q_noise = _random_walk_case(scale)
+    f = BASIS.frequencies
+    ref = np.zeros((len(tau), len(tau)))
+    for n in range(1, 11):
+        decay = np.exp(-0.5 * (f[n] @ q_noise @ f[n]) * np.abs(tau[:, None] - tau[None, :]))
+        phase = np.cos((means @ f[n])[:, None] - (means @ f[n])[None, :])
+        ref += q[n, n] * 2.0 * phase * decay
+    with np.errstate(over='raise', invalid='raise', divide='raise'):
+        rw = TrajectoryDBS.random_walk(f, means, same).contract(q)
+        jt = TrajectoryDBS.from_joint(f, means, joint).contract(q)
+    # the exponents are differences of numbers of size scale: absolute error ~ scale·1e-16
+    tol = 50 * scale * 1e-16 * np.abs(ref).max() + 1e-12
+    np.testing.assert_allclose(rw, ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(jt, ref, rtol=0, atol=tol)

@@ -112,7 +112,10 @@ def dual_estimate(basis: MapModel, record: Record, x0_mean: object, x0_cov: obje
 
     Raises:
         ValidationError: invalid arguments.
-        EstimatorError: a covariance became numerically indefinite.
+        EstimatorError: a covariance became numerically indefinite or an operation overflowed
+            (the message says which); the result is never non-finite. Any position
+            covariance is handled, up to 10⁸ m² and beyond (a window that starts without a fix
+            or holds a long data gap).
     """
     t_start = time.perf_counter()
     basis = check_model(basis, 'basis')
@@ -130,6 +133,22 @@ def dual_estimate(basis: MapModel, record: Record, x0_mean: object, x0_cov: obje
         msg = f'record: expected a Record, got {type(record).__name__}'
         raise ValidationError(msg)
 
+    try:
+        # Floating-point trouble becomes a reason, never a raw numpy warning or a NaN; an
+        # underflow (a feature decorrelated by a large covariance) is the exact limit.
+        with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
+            return _iterate(basis, record, mx0, px0, mu_th, sig_th, qw, eps,
+                            int(max_iterations), t_start)
+    except FloatingPointError as exc:
+        msg = (f'dual estimator: floating-point {exc} (the window is numerically degenerate; '
+               'its priors may have diverged)')
+        raise EstimatorError(msg) from None
+
+
+def _iterate(basis: MapModel, record: Record, mx0: np.ndarray, px0: np.ndarray,
+             mu_th: np.ndarray, sig_th: np.ndarray, qw: np.ndarray, eps: float,
+             max_iterations: int, t_start: float) -> DualResult:
+    """The iterations of :func:`dual_estimate` on checked arguments."""
     y = record.depths
     t1 = len(record)
     # Dead-reckoning trajectory prior: Cov(x_t, x_t') = Σx0 + min(τ_t, τ_t')·Q (A = I).
@@ -152,7 +171,7 @@ def dual_estimate(basis: MapModel, record: Record, x0_mean: object, x0_cov: obje
     norms: list[float] = []
     converged = False
     it = 0
-    for it in range(1, int(max_iterations) + 1):
+    for it in range(1, max_iterations + 1):
         # --- parameter step with DBS^(k-1) and the prior θ moments
         theta_new, sig_new = affine_parameter_step(dbs.mean, dbs.contract(q_prior), y,
                                                    record.variances, mu_th, sig_th)
@@ -171,7 +190,8 @@ def dual_estimate(basis: MapModel, record: Record, x0_mean: object, x0_cov: obje
         step = float(np.linalg.norm(theta_new - theta_prev))
         norms.append(step)
         theta_prev, sig_prev = theta_new, sig_new
-        if not (np.all(np.isfinite(theta_prev)) and np.all(np.isfinite(xhat))):
+        if not (np.all(np.isfinite(theta_prev)) and np.all(np.isfinite(xhat))
+                and np.all(np.isfinite(sig_prev)) and np.all(np.isfinite(phat))):
             msg = f'dual estimator produced a non-finite estimate at iteration {it}'
             raise EstimatorError(msg)
         if step < eps:

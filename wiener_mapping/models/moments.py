@@ -35,11 +35,18 @@ _BLOCK_ELEMENTS = 400_000
 
 
 def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(cosh G - 1, sinh G)`` from one ``expm1``, accurate for small ``G``."""
+    """Return ``(cosh G - 1, sinh G)`` from ``expm1``, accurate for small ``G``.
+
+    Finite for ``|G| < 709``. ``e^{-G}/2`` is its own exponential, not ``1/(2(1 + expm1 G))``:
+    for ``G < -37`` the sum ``1 + expm1 G`` rounds to zero (a division by zero once a window
+    holds about 15 m² of position covariance), and the products are ordered so that no
+    intermediate exceeds ``e^{|G|}``.
+    """
     e1 = np.expm1(G)
-    half_inv = 0.5 / (1.0 + e1)  # e^{-G} / 2
-    ch = e1 * e1 * half_inv
-    sh = e1 * (e1 + 2.0) * half_inv
+    half_inv = np.exp(-G)
+    half_inv *= 0.5                            # e^{-G} / 2
+    ch = e1 * (e1 * half_inv)
+    sh = e1 * ((e1 + 2.0) * half_inv)
     return ch, sh
 
 
@@ -254,6 +261,8 @@ class TrajectoryDBS:
         # M^{tt'} = 4 (r_t · u^{t'} + s_t · w^{t'}) with r_t = (Q∘Ch_t)ᵀ u^t, s_t = (Q∘Sh_t)ᵀ w^t.
         t1, n = self.length, self._n
         G = (self._same.reshape(t1, 4) @ self._kernel).reshape(t1, n, n)
+        if float(np.diagonal(G, axis1=1, axis2=2).max(initial=0.0)) >= DIRECT_FORM_MAX:
+            return self._contract_random_walk_stable(q1, G)
         ch, sh = _cosh_sinh_m1(G)
         r = np.einsum('tm,tmn->tn', self._u, ch * q1)
         s = np.einsum('tm,tmn->tn', self._w, sh * q1)
@@ -261,6 +270,37 @@ class TrajectoryDBS:
         out = np.triu(upper)
         out += np.triu(upper, 1).T
         return out
+
+    def _contract_random_walk_stable(self, q1: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """:meth:`_contract_random_walk` for any covariance (no overflow, no 0·∞).
+
+        ``u^t_m (cosh G^t_mn − 1) u^{t'}_n`` is written ``cos a^t_m E^t_mn cos a^{t'}_n
+        e^{−(g^{t'}_n − g^t_n)/2}`` with ``E^t_mn = e^{−(g^t_m + g^t_n)/2}(cosh G^t_mn − 1)``
+        (bounded: ``|G_mn| ≤ (g_m + g_n)/2``) and the last factor at most 1 because a random
+        walk's variances do not decrease; likewise for the sinh term. The price is a
+        ``(T+1, T+1, N)`` product, formed in row blocks.
+        """
+        t1, n = self.length, self._n
+        g = np.diagonal(G, axis1=1, axis2=2)                        # (T1, N)
+        a = self._means @ self._f1.T
+        ca, sa = np.cos(a), np.sin(a)
+        ex = -0.5 * (g[:, :, None] + g[:, None, :])
+        ep, em = np.exp(ex + G), np.exp(ex - G)
+        ech = 0.5 * (ep + em) - np.exp(ex)
+        esh = 0.5 * (ep - em)
+        r = np.einsum('tm,tmn->tn', ca, ech * q1)                   # (T1, N)
+        s = np.einsum('tm,tmn->tn', sa, esh * q1)
+        out = np.empty((t1, t1))
+        rows = max(1, _BLOCK_ELEMENTS // max(1, t1 * n))
+        for r0 in range(0, t1, rows):
+            r1 = min(t1, r0 + rows)
+            # decay[t, t', n] = e^{−(g^{t'}_n − g^t_n)/2}, used only for t <= t'
+            decay = np.exp(-0.5 * np.maximum(g[None, :, :] - g[r0:r1, None, :], 0.0))
+            out[r0:r1] = 4.0 * (np.einsum('rn,rcn,cn->rc', r[r0:r1], decay, ca)
+                                + np.einsum('rn,rcn,cn->rc', s[r0:r1], decay, sa))
+        upper = np.triu(out)
+        upper += np.triu(out, 1).T
+        return upper
 
     def _contract_joint(self, q1: np.ndarray) -> np.ndarray:
         # Σ_mn Q_mn [u^t_m u^t'_n (cosh G - 1) + w^t_m w^t'_n sinh G], block-wise over rows t with
@@ -270,6 +310,9 @@ class TrajectoryDBS:
         t1, n = self.length, self._n
         blocks = self._blocks
         assert blocks is not None
+        g_same = np.einsum('mi,tij,mj->tm', self._f1, self._same, self._f1)
+        if float(g_same.max(initial=0.0)) >= DIRECT_FORM_MAX:
+            return self._contract_joint_stable(q1, g_same)
         u, w = self._u, self._w
         wu = q1[None, :, :] * u[:, None, :]      # (T1, m, n): Q_mn u^t'_n
         ww = q1[None, :, :] * w[:, None, :]
@@ -292,6 +335,38 @@ class TrajectoryDBS:
             val = np.einsum('rcmn,rm->rc', ch, u[r0:r1])
             val += np.einsum('rcmn,rm->rc', sh, w[r0:r1])
             out[r0:r1, r0:] += val
+        out *= 4.0
+        upper = np.triu(out)
+        upper += np.triu(out, 1).T
+        return upper
+
+    def _contract_joint_stable(self, q1: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """:meth:`_contract_joint` for any covariance (no overflow, no 0·∞).
+
+        ``u^t_m u^{t'}_n cosh G + w^t_m w^{t'}_n sinh G = ½ e^{x+G} cos(a_m − a'_n) +
+        ½ e^{x−G} cos(a_m + a'_n)`` with ``x = −(g^t_m + g^{t'}_n)/2 ≤ −|G|`` (Cauchy–Schwarz
+        for a joint covariance), so every exponential is at most 1; the ``−1`` is the separable
+        ``uᵀQu'`` as in the direct form.
+        """
+        t1, n = self.length, self._n
+        blocks = self._blocks
+        assert blocks is not None
+        a = self._means @ self._f1.T
+        ca, sa = np.cos(a), np.sin(a)
+        u = self._u
+        out = -(u @ q1 @ u.T)
+        rows = max(1, _BLOCK_ELEMENTS // max(1, t1 * n * n))
+        for r0 in range(0, t1, rows):
+            r1 = min(t1, r0 + rows)
+            r, c = r1 - r0, t1 - r0
+            G = (blocks[r0:r1, r0:].reshape(r * c, 4) @ self._kernel).reshape(r, c, n, n)
+            x = -0.5 * (g[r0:r1, None, :, None] + g[None, r0:, None, :])
+            cc = ca[r0:r1, None, :, None] * ca[None, r0:, None, :]
+            ss = sa[r0:r1, None, :, None] * sa[None, r0:, None, :]
+            val = np.exp(x + G) * (cc + ss)
+            val += np.exp(x - G) * (cc - ss)
+            val *= 0.5 * q1
+            out[r0:r1, r0:] += val.sum(axis=(2, 3))
         out *= 4.0
         upper = np.triu(out)
         upper += np.triu(out, 1).T
