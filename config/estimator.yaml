@@ -27,9 +27,11 @@
 #   ~/map               sensor_msgs/PointCloud2 x, y, z = -depth (ENU, z = 0 at the sonar),
 #                       depth_std; map_rate_hz; reliable + transient-local
 #   ~/basis             std_msgs/Float64MultiArray (dims "term", "axis") [rad/m]; latched
-#   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path   after each ~/refine; latched
+#   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path, ~/refined/path_covariance
+#                       after each successful ~/refine; latched (docs/refinement.md §7)
 #   /diagnostics        diagnostic_msgs/DiagnosticArray, diagnostics_rate_hz
-# Service: ~/refine (std_srvs/Trigger) runs the batch dual estimator on the record window.
+# Services: ~/refine (std_srvs/Trigger) refines the map and the path over the refine window in a
+# worker process; ~/refine_cancel (std_srvs/Trigger) cancels a running refinement.
 estimator_node:
   ros__parameters:
     # ---- inputs --------------------------------------------------------------------------------
@@ -138,16 +140,23 @@ estimator_node:
     # "time jumped back by X s ...: reset" is logged [s].
     time_jump_threshold: 5.0
 
-    # ---- batch refinement (~/refine, docs/model.md §4) -------------------------------------------------
-    # Record window: the last refine_max_samples accepted pairs [pairs]. The dual estimator
-    # costs O(T^2 N^2) per iteration; 300 pairs take about 1-2 s.
-    refine_max_samples: 300
+    # ---- batch refinement (~/refine, docs/refinement.md, docs/model.md §4) -------------------
+    # survey: the smoother over the whole window (O(T) per iteration; 10^5 pairs in about 20 s);
+    # dual: thesis Algorithm 1 as published (O(T^3); windows of at most 2000 pairs).
+    refine_method: survey
+    # Refine window: the accepted pairs since the last reset, up to this many; when full, the
+    # oldest 1/16 are dropped. About 100 bytes per pair [pairs].
+    refine_max_samples: 1000000
     # Fewest pairs a refinement accepts (fewer: success=false with the reason) [pairs].
     refine_min_samples: 20
     # Convergence threshold on ||theta_k - theta_(k-1)|| [m] (thesis 1e-4).
     refine_epsilon: 0.0001
-    # Iteration cap of the dual estimator [iterations].
+    # Iteration cap of the refinement [iterations].
     refine_max_iterations: 100
+    # A ~/refine call while a refinement runs: reject (answered "busy" at once; cancel with
+    # ~/refine_cancel) or supersede (the running one is cancelled and answered "superseded",
+    # the new call refines the newer window).
+    refine_when_busy: reject
 
     # ---- outputs -------------------------------------------------------------------------------
     # Frame of every output (REP-105 map: z up, ENU).

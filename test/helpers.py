@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig
+from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 
 BENCH = Path(__file__).resolve().parents[1] / 'bench'
 
@@ -94,3 +94,23 @@ def synthetic_survey(n_pairs: int, seed: int, *, velocity_rate: float = 10.0,
     y = cfg.basis.depth(theta, xs) + math.sqrt(sigma_v2) * rng.standard_normal(xs.shape[0])
     ns = T0_NS + np.round(tv * NS_PER_S).astype(np.int64)
     return Survey(cfg, theta, ns, vel, ns[::sonar_every], y, xs)
+
+
+def feed(mapper: OnlineMapper, survey: Survey, *, depth_first: bool = False,
+         start: int = 0, stop: int | None = None) -> list:
+    """Offer pings ``start..stop`` and the velocity ticks up to each, in stamp order."""
+    updates = []
+    every = np.searchsorted(survey.velocity_ns, survey.depth_ns)
+    stop = len(survey.depth_ns) if stop is None else stop
+    first_v = 0 if start == 0 else every[start - 1] + 1
+    for j in range(start, stop):
+        for k in range(first_v, every[j] + 1):
+            if depth_first and k == every[j]:
+                updates += mapper.add_depth(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5,
+                                            200.0, 'sonar')
+            updates += mapper.add_velocity(int(survey.velocity_ns[k]), *survey.velocity[k], 'map')
+        if not depth_first:
+            updates += mapper.add_depth(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5,
+                                        200.0, 'sonar')
+        first_v = every[j] + 1
+    return updates

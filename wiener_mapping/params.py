@@ -41,6 +41,14 @@ cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`); ``'rb
 Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`); ``'dual_bpf_kf'`` the
 thesis's dual BPF-KF baseline (docs/model.md §5, :mod:`wiener_mapping.filters.dual_bpf_kf`)."""
 
+REFINE_METHODS: Final[tuple[str, ...]] = ('survey', 'dual')
+"""Refinement methods: ``'survey'`` is the survey-scale smoother (docs/refinement.md,
+:mod:`wiener_mapping.batch.smoother`), ``'dual'`` the dual estimator as published (thesis
+Algorithm 1, docs/model.md §4, :mod:`wiener_mapping.batch.dual_estimator`; short windows)."""
+
+#: What ``~/refine`` does when called while a refinement runs.
+REFINE_BUSY_CHOICES: Final[tuple[str, ...]] = ('reject', 'supersede')
+
 #: Input QoS choices of the node.
 QOS_CHOICES: Final[tuple[str, ...]] = ('reliable', 'sensor_data')
 
@@ -57,7 +65,7 @@ GROUPS: Final[dict[str, str]] = {
     'pairing': 'Pairing (approximate time synchronization)',
     'filter': 'Filter',
     'robustness': 'Robustness',
-    'refine': 'Batch refinement (~/refine, docs/model.md §4)',
+    'refine': 'Batch refinement (~/refine, docs/refinement.md, docs/model.md §4)',
     'outputs': 'Outputs',
 }
 
@@ -180,6 +188,10 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                 1, 10_000_000, group='outputs'),
     'unobserved_variance': ParamSpec(1e6, 'm^2 or rad^2', 'pose variance of z, roll, pitch, '
                                      'yaw (not estimated)', 1e-9, 1e12, group='outputs'),
+    'refine_when_busy': ParamSpec('reject', '', '~/refine called while a refinement runs: '
+                                  'reject (answer busy at once) or supersede (cancel the '
+                                  'running one, answer it superseded, refine the newer window)',
+                                  choices=REFINE_BUSY_CHOICES, group='refine'),
 }
 
 #: Estimator parameters: the fields of :class:`~wiener_mapping.stream.config.MapperConfig`.
@@ -239,13 +251,18 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                        'gap', 0.0, 1e6, group='robustness'),
     'time_jump_threshold': ParamSpec(5.0, 's', 'backward stamp jump that resets the estimator',
                                      1e-6, 1e9, group='robustness'),
-    'refine_max_samples': ParamSpec(300, 'pairs', 'refine window length', 2, 100000,
-                                    group='refine'),
-    'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2, 100000,
-                                    group='refine'),
-    'refine_epsilon': ParamSpec(1e-4, 'm', 'dual estimator convergence threshold on the theta '
+    'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
+                               'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
+                               'windows of at most 2000 pairs)', choices=REFINE_METHODS,
+                               group='refine'),
+    'refine_max_samples': ParamSpec(1_000_000, 'pairs', 'refine window: the accepted pairs '
+                                    'since the last reset, up to this many (then the oldest '
+                                    '1/16 are dropped)', 2, 10_000_000, group='refine'),
+    'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2,
+                                    10_000_000, group='refine'),
+    'refine_epsilon': ParamSpec(1e-4, 'm', 'refinement convergence threshold on the theta '
                                 'step', 1e-15, 1e3, group='refine'),
-    'refine_max_iterations': ParamSpec(100, 'iterations', 'dual estimator iteration cap',
+    'refine_max_iterations': ParamSpec(100, 'iterations', 'refinement iteration cap',
                                        1, 100000, group='refine'),
     'path_max_poses': ParamSpec(10000, 'poses', 'length of the filtered path history',
                                 1, 10_000_000, group='outputs'),
@@ -281,6 +298,7 @@ class NodeSettings:
     map_margin: float
     map_max_points: int
     unobserved_variance: float
+    refine_when_busy: str
 
 
 def node_settings(values: Mapping[str, Any]) -> NodeSettings:
@@ -366,7 +384,8 @@ def markdown() -> str:
 
 
 __all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'GROUPS', 'MAPPER_PARAMETERS',
-           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'TYPE_NAMES',
+           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'REFINE_BUSY_CHOICES',
+           'REFINE_METHODS', 'TYPE_NAMES',
            'NodeSettings', 'ParamSpec', 'mapper_default', 'markdown', 'node_settings']
 
 

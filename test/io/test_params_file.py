@@ -103,7 +103,8 @@ def test_unset_basis_frequencies_and_strict_types(tmp_path: Path) -> None:
     f = _file(tmp_path, 'estimator_node:\n  ros__parameters:\n    refine_epsilon: "1e-5"\n')
     with pytest.raises(ValidationError, match="refine_epsilon: expected a floating-point number"):
         load_node_settings(f)
-    f = _file(tmp_path, 'estimator_node:\n  ros__parameters:\n    refine_min_samples: 400\n')
+    f = _file(tmp_path, 'estimator_node:\n  ros__parameters:\n    refine_min_samples: 400\n'
+                        '    refine_max_samples: 300\n')
     with pytest.raises(ValidationError, match=r'p.yaml: refine_min_samples: 400 exceeds'):
         load_node_settings(f)
 

@@ -14,27 +14,7 @@ from wiener_mapping.stream.mapper import (DEPTH_REJECTIONS, NS_PER_S, VELOCITY_R
                                      MapperConfig, OnlineMapper, RefineUnavailable)
 from wiener_mapping.filters import Gaussian
 
-from helpers import T0_NS, Survey, synthetic_survey
-
-def feed(mapper: OnlineMapper, survey: Survey, *, depth_first: bool = False,
-         start: int = 0, stop: int | None = None) -> list:
-    """Offer pings ``start..stop`` and the velocity ticks up to each, in stamp order."""
-    updates = []
-    every = np.searchsorted(survey.velocity_ns, survey.depth_ns)
-    stop = len(survey.depth_ns) if stop is None else stop
-    first_v = 0 if start == 0 else every[start - 1] + 1
-    for j in range(start, stop):
-        for k in range(first_v, every[j] + 1):
-            if depth_first and k == every[j]:
-                updates += mapper.add_depth(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5,
-                                            200.0, 'sonar')
-            updates += mapper.add_velocity(int(survey.velocity_ns[k]), *survey.velocity[k], 'map')
-        if not depth_first:
-            updates += mapper.add_depth(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5,
-                                        200.0, 'sonar')
-        first_v = every[j] + 1
-    return updates
-
+from helpers import T0_NS, Survey, feed, synthetic_survey
 
 def healthy(state: Gaussian) -> bool:
     """Finite and symmetric positive-definite."""
@@ -71,7 +51,8 @@ def same_state(a: Gaussian, b: Gaussian) -> bool:
     ('velocity_integration', 'simpson', 'velocity_integration: expected one of'),
     ('max_velocity_gap', 0.0, 'max_velocity_gap: expected a finite positive'),
     ('time_jump_threshold', -1.0, 'time_jump_threshold'),
-    ('refine_min_samples', 400, 'refine_min_samples: 400 exceeds refine_max_samples'),
+    ('refine_min_samples', 2_000_000, 'refine_min_samples: 2000000 exceeds refine_max'),
+    ('refine_method', 'ekf', 'refine_method: expected one of'),
     ('velocity_frame', 3, 'velocity_frame: expected a string'),
 ])
 def test_config_rejects_bad_values_naming_the_field(field: str, value: object,
@@ -379,18 +360,22 @@ def test_particle_filter_runs_in_the_pipeline_and_learns_the_seabed() -> None:
 # ------------------------------------------------------------------------------ refinement
 
 
-def test_refine_has_lower_theta_error_than_the_thesis_filter_on_a_short_record() -> None:
-    # (the joint filter, the default, is usually better than a 100-pair refinement)
+@pytest.mark.parametrize('method', ['survey', 'dual'])
+def test_refine_has_lower_theta_error_than_the_thesis_filter_on_a_short_record(
+        method: str) -> None:
+    # (the joint filter, the default, is usually better than a 100-pair dual refinement)
     survey = synthetic_survey(100, seed=1)
-    mapper = OnlineMapper(replace(survey.config, filter='thesis'))
+    mapper = OnlineMapper(replace(survey.config, filter='thesis', refine_method=method))
     feed(mapper, survey)
     filter_err = float(np.sum((mapper.state.theta - survey.theta) ** 2))
     result = mapper.refine()
-    refine_err = float(np.sum((result.dual.theta - survey.theta) ** 2))
-    assert result.dual.converged
+    refine_err = float(np.sum((result.theta - survey.theta) ** 2))
+    assert result.estimate.converged and result.method == method
     assert result.samples == mapper.stats().accepted
     assert refine_err < 0.5 * filter_err, (refine_err, filter_err)
-    assert result.summary().startswith(f'samples={result.samples}, iterations=')
+    assert result.summary().startswith(f'method={method}, pairs={result.samples}, iterations=')
+    assert result.states.shape == (result.samples, 2)
+    assert result.states_cov.shape == (result.samples, 2, 2)
     # the refined trajectory is better than the filtered path, too
     np.testing.assert_array_equal(result.stamps_ns[-1], survey.depth_ns[-1])
 
@@ -406,10 +391,14 @@ def test_refine_window_slides_and_starts_from_the_filter_state_there() -> None:
         assert job.stamps_ns[0] == survey.depth_ns[35]
         np.testing.assert_array_equal(job.record.displacements[0], [0.0, 0.0])
         assert job.record.dts[0] == 0.0
-        np.testing.assert_array_equal(job.prior.theta, updates[34].theta)
-        np.testing.assert_allclose(job.prior.position,
-                                   updates[34].position + updates[35].displacement)
+        task = job.task
+        np.testing.assert_array_equal(task.theta_mean, updates[34].theta)
+        np.testing.assert_allclose(task.x0_mean, updates[34].position + updates[35].displacement)
         np.testing.assert_array_equal(job.record.displacements[1], updates[36].displacement)
+        # the first linearization: the filtered path and the filter's current θ
+        np.testing.assert_array_equal(task.initial_states[0], updates[35].position)
+        np.testing.assert_array_equal(task.initial_states_cov[-1], updates[-1].position_cov)
+        np.testing.assert_array_equal(task.initial_theta, updates[-1].theta)
     finally:
         job.cancel()
 
@@ -459,7 +448,7 @@ def test_refine_in_a_thread_sees_a_snapshot_while_updates_continue() -> None:
     assert during > 0, 'no update ran while the refinement was running'
     assert during + len(rest) == 60 and mapper.stats().updates == 160
     expected = reference.refine()
-    np.testing.assert_array_equal(result['r'].dual.theta, expected.dual.theta)
+    np.testing.assert_array_equal(result['r'].theta, expected.theta)
     assert not result['r'].stale and healthy(mapper.state)
 
 

@@ -193,7 +193,7 @@ class EstimatorNode(Node):
             f'{s.velocity_topic} + {s.depth_topic} ({s.qos}, depth {s.qos_depth}) -> '
             f'{self.get_fully_qualified_name()}/{{pose,theta,map,...}} in {s.map_frame}; '
             f'K={cfg.basis.size} terms, slop {cfg.sync_slop:g} s, gate {gate}, '
-            f'refine window {cfg.refine_max_samples} pairs')
+            f'refine: {cfg.refine_method}, window up to {cfg.refine_max_samples} pairs')
 
     def _publish_basis(self) -> None:
         self.sink.basis(0, self.mapper.basis.frequencies)

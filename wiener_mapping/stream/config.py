@@ -14,7 +14,8 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models import PRESETS, FourierBasis, UniformPrior, check_frequencies
-from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS
+from wiener_mapping.params import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
+                                   REFINE_METHODS)
 from wiener_mapping.params import mapper_default as _default
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import (as_choice, as_covariance_values, as_float_array, as_int,
@@ -68,10 +69,13 @@ class MapperConfig:
         velocity_gap_variance: velocity error variance assumed over a gap, m²/s².
         time_jump_threshold: a stamp this many seconds before the previous stamp on its stream
             is a backward time jump and resets the estimator.
-        refine_max_samples: length of the record window kept for refinement (pairs).
+        refine_method: ``'survey'`` (the smoother over the whole window, docs/refinement.md) or
+            ``'dual'`` (thesis Algorithm 1 as published, docs/model.md §4; short windows).
+        refine_max_samples: cap of the refine window, which holds the accepted pairs since the
+            last reset (:mod:`wiener_mapping.stream.refine_window`).
         refine_min_samples: fewest buffered pairs a refinement accepts.
-        refine_epsilon: dual-estimator convergence threshold on ‖Δθ̂‖ (docs/model.md §4, thesis 1e-4).
-        refine_max_iterations: dual-estimator iteration cap.
+        refine_epsilon: refinement convergence threshold on ‖Δθ̂‖ (m; thesis 1e-4).
+        refine_max_iterations: refinement iteration cap.
         path_max_poses: length of the filtered path history (poses).
         innovation_window: number of recent normalized innovations in the RMS statistic.
     """
@@ -101,6 +105,7 @@ class MapperConfig:
     max_velocity_gap: float = _default('max_velocity_gap')
     velocity_gap_variance: float = _default('velocity_gap_variance')
     time_jump_threshold: float = _default('time_jump_threshold')
+    refine_method: str = _default('refine_method')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
     refine_epsilon: float = _default('refine_epsilon')
@@ -145,6 +150,7 @@ class MapperConfig:
                    f'({self.refine_max_samples})')
             raise ValidationError(msg)
         as_choice(self.filter, 'filter', FILTERS)
+        as_choice(self.refine_method, 'refine_method', REFINE_METHODS)
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
         as_string(self.velocity_frame, 'velocity_frame')
         as_string(self.depth_frame, 'depth_frame')

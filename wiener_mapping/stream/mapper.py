@@ -70,6 +70,7 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
+from wiener_mapping.models.base import MapModel
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
 from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, STREAMS, VELOCITY,
@@ -79,7 +80,7 @@ from wiener_mapping.stream.integration import (INTEGRATION_RULES, NS_PER_S, VELO
 from wiener_mapping.stream.guard import healthy
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, RefineResult,
-                                                 RefineUnavailable, RefineWindow, window_record)
+                                                 RefineUnavailable, RefineWindow, make_task)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 from wiener_mapping.stream.stats import Counters, MapperEvent, MapperStats
 from wiener_mapping.validation import as_int, as_real
@@ -326,53 +327,38 @@ class OnlineMapper:
             margin: border around the path, metres (≥ 0).
             max_points: maximum number of grid points (≥ 1).
         """
-        res = as_real(resolution, 'resolution', minimum=0.0, open_minimum=True, unit='m')
-        pad = as_real(margin, 'margin', minimum=0.0, unit='m')
-        cap = as_int(max_points, 'max_points', 1)
         with self._lock:
             if not self._path:
                 return None
             xy = np.array([(p[1], p[2]) for p in self._path])
             theta = self._summary.theta
             sig = self._summary.theta_cov
-        lo = xy.min(axis=0) - pad
-        hi = xy.max(axis=0) + pad
-        span = hi - lo
-        n = np.floor(span / res).astype(int) + 1
-        if int(n[0]) * int(n[1]) > cap:
-            res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
-            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-            while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
-                res *= 1.01
-                n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-        gx = lo[0] + res * np.arange(n[0])
-        gy = lo[1] + res * np.arange(n[1])
-        xx, yy = np.meshgrid(gx, gy)
-        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
-        phi = self.basis.features(pts)
-        depth = phi @ theta
-        var = np.einsum('nk,kl,nl->n', phi, sig, phi)
-        return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
+        return seabed_grid(self.basis, xy, theta, sig, resolution, margin, max_points)
 
 
     def begin_refine(self) -> RefineJob:
         """Copy the refine window and mark a refinement as running.
 
+        The job's task starts from the window's first-sample priors, with the filtered path
+        and the filter's current θ moments as the first linearization
+        (:func:`~wiener_mapping.stream.refine_window.make_task`).
+
         Raises:
-            RefineUnavailable: one is already running (``'busy'``) or fewer than
-                ``refine_min_samples`` pairs are buffered (``'too_few_samples'``).
+            RefineUnavailable: one is already running (``'busy'``), fewer than
+                ``refine_min_samples`` pairs are buffered (``'too_few_samples'``), or the
+                window is too long for ``refine_method='dual'`` (``'too_many_samples'``).
         """
         with self._lock:
-            samples = self._window.begin()
+            window = self._window.begin(self.config.refine_method)
             epoch = self._stats.epoch
+            current = self._summary
         try:
-            record, stamps = window_record(samples)
-            prior = self._window_prior(samples[0].prior)
+            task = make_task(window, self._window_prior(window.prior), current, self.config)
         except BaseException:
             self._finish_refine()
             raise
-        return RefineJob(record, stamps, prior, epoch, self.config,
-                         current_epoch=lambda: self.epoch, release=self._finish_refine)
+        return RefineJob(task, epoch, current_epoch=lambda: self.epoch,
+                         release=self._finish_refine)
 
     def refine(self) -> RefineResult:
         """:meth:`begin_refine` and :meth:`RefineJob.run` in the calling thread."""
@@ -452,8 +438,9 @@ class OnlineMapper:
                         'estimate; it was undone (only the time update applied)')
         self._state, self._summary = new, after
         self._filter_seconds += time.perf_counter() - t_filter
-        self._window.add(t1, disp, dt, extra_var, y, var, filt.summary(predicted),
-                         status == 'accepted')
+        self._window.add(t1, disp, dt, extra_var, y, var, status == 'accepted',
+                         prior=lambda: filt.summary(predicted), position=after.position,
+                         position_cov=after.position_cov)
         e, s = float(info.innovation), float(info.innovation_var)
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
         self._stats.count_update(status, nis)
@@ -462,6 +449,38 @@ class OnlineMapper:
         return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
                               disp, dt, gap)
+
+
+def seabed_grid(model: MapModel, positions: np.ndarray, theta: np.ndarray,
+                theta_cov: np.ndarray, resolution: float, margin: float,
+                max_points: int) -> SeabedGrid:
+    """The seabed ``h_θ̂`` and its standard error ``√(φᵀΣθφ)`` on a grid over ``positions``.
+
+    The area is the bounding box of ``positions`` ``(n, 2)`` (m, n ≥ 1) grown by ``margin``;
+    the spacing is ``resolution``, coarsened if the grid would exceed ``max_points``.
+    """
+    res = as_real(resolution, 'resolution', minimum=0.0, open_minimum=True, unit='m')
+    pad = as_real(margin, 'margin', minimum=0.0, unit='m')
+    cap = as_int(max_points, 'max_points', 1)
+    xy = np.asarray(positions, dtype=float)
+    lo = xy.min(axis=0) - pad
+    hi = xy.max(axis=0) + pad
+    span = hi - lo
+    n = np.floor(span / res).astype(int) + 1
+    if int(n[0]) * int(n[1]) > cap:
+        res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
+        n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+        while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
+            res *= 1.01
+            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+    gx = lo[0] + res * np.arange(n[0])
+    gy = lo[1] + res * np.arange(n[1])
+    xx, yy = np.meshgrid(gx, gy)
+    pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    phi = model.features(pts)
+    depth = phi @ theta
+    var = np.einsum('nk,kl,nl->n', phi, theta_cov, phi)
+    return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
 
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:
@@ -476,5 +495,5 @@ __all__ = [
     'DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'DEPTH_REJECTIONS', 'FILTERS',
     'INTEGRATION_RULES', 'NS_PER_S', 'STREAMS', 'VELOCITY_BUFFER_MAX', 'VELOCITY_REJECTIONS',
     'EstimateUpdate', 'MapperConfig', 'MapperEvent', 'MapperStats', 'OnlineMapper', 'RefineJob',
-    'RefineResult', 'RefineUnavailable', 'SeabedGrid',
+    'RefineResult', 'RefineUnavailable', 'SeabedGrid', 'seabed_grid',
 ]

@@ -1,15 +1,21 @@
-"""The refine window: the last accepted pairs as a record for the batch dual estimator.
+"""The refine window: the accepted pairs since the last reset, as a record for a refinement.
 
 Policies
 --------
-* **Window.** The last ``refine_max_samples`` accepted pairs are kept, each with the filter's
-  predicted state at it (an object the mapper passes in and converts back when a refinement
-  starts; this module does not look inside it).
+* **Window.** Every accepted pair since the last reset is kept, up to ``refine_max_samples``;
+  when the window is full the oldest ``refine_max_samples // 16`` pairs (at least one) are
+  dropped at once, so a long survey keeps between 15/16 of the cap and the cap.
+* **What is stored** (memory-bounded: about 100 bytes per pair, whatever the map model): per
+  pair the stamp, the displacement and step length since the previous sample, the depth and
+  its variance, and the filter's *filtered* position and covariance (the refinement's first
+  linearization point). The filter's predicted state (its Gaussian summary, ``K × K``) is kept
+  only at *checkpoints*: the first sample, and every sample where a block drop can start a new
+  window, so at most 17 summaries exist at any time.
 * **Carry.** A pair that is not accepted (an outlier, or an update undone by the numerical
   guard) is not a record sample, but the vehicle still moved: its displacement and step length
-  are carried into the next accepted sample.
+  are carried into the next accepted sample. Outliers are therefore excluded as online.
 * **Velocity gaps.** A position-covariance inflation ``v`` (m², a velocity gap) enters the
-  record as extra step length ``v / (tr(Q)/2)`` seconds, so that the dual estimator's process
+  record as extra step length ``v / (tr(Q)/2)`` seconds, so that the refinement's process
   noise ``Q·dt`` carries the same extra variance.
 * **Start.** The window's first sample supplies the priors: the filter's predicted position
   ``N(m⁻, P⁻)`` and its ``(θ̂, Σθ)`` there (for a window that starts at the first pair these are
@@ -17,31 +23,47 @@ Policies
   nothing happens "before" it.
 * **One at a time.** :meth:`RefineWindow.begin` copies the window and marks it busy until
   :meth:`RefineWindow.finish`; a second refinement meanwhile is refused (``'busy'``), as is one
-  with fewer than ``refine_min_samples`` pairs (``'too_few_samples'``). :class:`RefineJob` runs
-  the dual estimator (docs/model.md §4) on the copy, so updates continue meanwhile.
+  with fewer than ``refine_min_samples`` pairs (``'too_few_samples'``), or a window longer than
+  :data:`DUAL_MAX_SAMPLES` for the dual estimator (``'too_many_samples'``).
+
+A refinement runs on a :class:`RefineTask` (plain data, picklable: it can be sent to a worker
+process) with :func:`run_task`; :class:`RefineJob` ties a task to the mapper's busy flag and
+epoch.
 """
 
 from __future__ import annotations
 
 import time
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Final, Protocol, Union
 
 import numpy as np
 
 from wiener_mapping.batch.dual_estimator import DualResult, dual_estimate
+from wiener_mapping.batch.smoother import SurveyEstimate, refine_survey
 from wiener_mapping.errors import ValidationError, WienerMappingError
+from wiener_mapping.models.base import MapModel
+from wiener_mapping.params import REFINE_METHODS
 from wiener_mapping.record import Record
 from wiener_mapping.validation import as_int, as_real
 
 if TYPE_CHECKING:
     from wiener_mapping.stream.config import MapperConfig
 
+#: Longest window the dual estimator accepts: it forms ``2(T+1)``-square matrices and costs
+#: ``O(T³)`` per iteration (2 000 pairs: 128 MB and about a second per iteration).
+DUAL_MAX_SAMPLES: Final = 2000
+
+#: A full window drops ``1 / DROP_FRACTION`` of its samples at once (module docstring).
+DROP_FRACTION: Final = 16
+
+Estimate = Union[SurveyEstimate, DualResult]
+
 
 class RefineUnavailable(WienerMappingError):
-    """A refinement cannot start now; :attr:`reason` is ``'busy'`` or ``'too_few_samples'``."""
+    """A refinement cannot start now; :attr:`reason` is ``'busy'``, ``'too_few_samples'`` or
+    ``'too_many_samples'``."""
 
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
@@ -62,32 +84,43 @@ class GaussianPrior(Protocol):
     def theta_cov(self) -> np.ndarray: ...
 
 
-@dataclass(frozen=True)
-class WindowSample:
-    """One accepted pair of the refine window.
+@dataclass(frozen=True, eq=False)
+class WindowCopy:
+    """A copy of the refine window (arrays owned by the copy).
 
     Attributes:
-        stamp_ns: depth stamp (ns).
-        displacement: displacement since the previous window sample, metres.
-        dt: step length since the previous window sample, seconds (gap inflation included).
-        depth: measured depth, metres.
-        variance: its variance, m².
-        prior: the filter's predicted state at this pair, as the mapper stored it.
+        stamps_ns: ``(n,)`` depth stamps (ns).
+        displacements: ``(n, 2)`` displacement since the previous sample (m).
+        dts: ``(n,)`` step length since the previous sample (s, gap inflation included).
+        depths, variances: ``(n,)`` measured depths (m) and their variances (m²).
+        positions, position_covs: ``(n, 2)``, ``(n, 2, 2)`` the filtered position after each
+            update (m, m²).
+        prior: the filter's predicted state at the first sample, as the mapper stored it.
     """
 
-    stamp_ns: int
-    displacement: tuple[float, float]
-    dt: float
-    depth: float
-    variance: float
+    stamps_ns: np.ndarray
+    displacements: np.ndarray
+    dts: np.ndarray
+    depths: np.ndarray
+    variances: np.ndarray
+    positions: np.ndarray
+    position_covs: np.ndarray
     prior: object
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+
+#: Columns of the float block of :class:`RefineWindow` (one row per sample).
+_DX, _DY, _DT, _DEPTH, _VAR, _PX, _PY, _P00, _P01, _P10, _P11 = range(11)
+_COLUMNS = 11
 
 
 class RefineWindow:
     """The window of accepted pairs, the carry over the others, and the busy flag.
 
     Args:
-        max_samples: window length (pairs, ≥ 2).
+        max_samples: window cap (pairs, ≥ 2).
         min_samples: fewest pairs a refinement accepts (≥ 2, ≤ ``max_samples``).
         noise_rate: ``tr(Q)/2`` in m²/s, the isotropic process-noise density that turns a
             variance inflation into step length (0: inflations are not carried).
@@ -99,14 +132,19 @@ class RefineWindow:
         self.max_samples = as_int(max_samples, 'refine_max_samples', 2)
         self.min_samples = as_int(min_samples, 'refine_min_samples', 2, self.max_samples)
         self._rate = as_real(noise_rate, 'noise_rate', minimum=0.0, unit='m^2/s')
-        self._samples: deque[WindowSample] = deque(maxlen=self.max_samples)
+        self._block = max(1, self.max_samples // DROP_FRACTION)
+        self._stamps = np.zeros(0, dtype=np.int64)
+        self._data = np.zeros((0, _COLUMNS))
+        self._n = 0
+        self._first = 0                      # absolute index of the first sample
+        self._priors: dict[int, object] = {}  # checkpoints: absolute index -> predicted state
         self._carry_x = 0.0
         self._carry_y = 0.0
         self._carry_dt = 0.0
         self._busy = False
 
     def __len__(self) -> int:
-        return len(self._samples)
+        return self._n
 
     @property
     def busy(self) -> bool:
@@ -114,7 +152,8 @@ class RefineWindow:
         return self._busy
 
     def add(self, stamp_ns: int, displacement: np.ndarray, dt: float, extra_variance: float,
-            depth: float, variance: float, prior: object, accepted: bool) -> None:
+            depth: float, variance: float, accepted: bool, *, prior: Callable[[], object],
+            position: np.ndarray, position_cov: np.ndarray) -> None:
         """Account for one processed pair.
 
         Args:
@@ -123,59 +162,186 @@ class RefineWindow:
             dt: its step length, seconds.
             extra_variance: position-covariance inflation applied in the step, m².
             depth, variance: the measurement (m, m²).
-            prior: the filter's predicted state at the pair (stored as given).
             accepted: whether the measurement update was applied; if not, the step is carried.
+            prior: returns the filter's predicted state at the pair (called only when the
+                sample is a checkpoint; stored as returned).
+            position, position_cov: the filtered position after the update (m, m²).
         """
         rate = self._rate
         self._carry_dt += dt + (extra_variance / rate if rate > 0.0 else 0.0)
         dx, dy = displacement.tolist()
-        if accepted:
-            self._samples.append(WindowSample(stamp_ns, (self._carry_x + dx, self._carry_y + dy),
-                                              self._carry_dt, depth, variance, prior))
-            self._carry_x = self._carry_y = self._carry_dt = 0.0
-        else:
+        if not accepted:
             self._carry_x += dx
             self._carry_y += dy
+            return
+        if self._n == self.max_samples:
+            self._drop(self._block)
+        if self._n == self._stamps.shape[0]:
+            self._grow()
+        i = self._n
+        index = self._first + i
+        if i == 0 or index % self._block == 0:
+            self._priors[index] = prior()
+        self._stamps[i] = stamp_ns
+        (p00, p01), (p10, p11) = position_cov.tolist()
+        px, py = position.tolist()
+        self._data[i] = (self._carry_x + dx, self._carry_y + dy, self._carry_dt, depth,
+                         variance, px, py, p00, p01, p10, p11)
+        self._n += 1
+        self._carry_x = self._carry_y = self._carry_dt = 0.0
+
+    def _grow(self) -> None:
+        size = min(self.max_samples, max(1024, 2 * self._stamps.shape[0]))
+        stamps = np.zeros(size, dtype=np.int64)
+        data = np.zeros((size, _COLUMNS))
+        stamps[:self._n] = self._stamps[:self._n]
+        data[:self._n] = self._data[:self._n]
+        self._stamps, self._data = stamps, data
+
+    def _drop(self, count: int) -> None:
+        """Drop the oldest samples up to the next checkpoint at least ``count`` ahead."""
+        first = self._first + count
+        first = -(-first // self._block) * self._block       # a checkpoint
+        count = min(first - self._first, self._n - 1)
+        n = self._n - count
+        self._stamps[:n] = self._stamps[count:self._n]
+        self._data[:n] = self._data[count:self._n]
+        self._first += count
+        self._n = n
+        self._priors = {i: p for i, p in self._priors.items() if i >= self._first}
+        if self._first not in self._priors:      # cannot happen: the new first is a checkpoint
+            msg = 'refine window: no prior at the first sample'
+            raise WienerMappingError(msg)
 
     def clear(self) -> None:
         """Drop every sample and the carry (a reset); a running refinement keeps the flag."""
-        self._samples.clear()
+        self._n = 0
+        self._first = 0
+        self._priors = {}
         self._carry_x = self._carry_y = self._carry_dt = 0.0
 
-    def begin(self) -> list[WindowSample]:
+    def begin(self, method: str = 'survey') -> WindowCopy:
         """Copy the window and mark it busy.
 
         Raises:
-            RefineUnavailable: busy, or fewer than ``min_samples`` pairs.
+            RefineUnavailable: busy, fewer than ``min_samples`` pairs, or more than
+                :data:`DUAL_MAX_SAMPLES` for ``method='dual'``.
         """
         if self._busy:
             msg = 'a refinement is already running; try again when it has finished'
             raise RefineUnavailable('busy', msg)
-        n = len(self._samples)
+        n = self._n
         if n < self.min_samples:
             msg = f'too few samples: {n} buffered, refine_min_samples is {self.min_samples}'
             raise RefineUnavailable('too_few_samples', msg)
+        if method == 'dual' and n > DUAL_MAX_SAMPLES:
+            msg = (f'too many samples for the dual estimator: {n} buffered, it accepts at most '
+                   f'{DUAL_MAX_SAMPLES} (use refine_method survey, or a refine_max_samples of '
+                   f'at most {DUAL_MAX_SAMPLES})')
+            raise RefineUnavailable('too_many_samples', msg)
         self._busy = True
-        return list(self._samples)
+        d = self._data[:n].copy()
+        return WindowCopy(self._stamps[:n].copy(), d[:, [_DX, _DY]], d[:, _DT], d[:, _DEPTH],
+                          d[:, _VAR], d[:, [_PX, _PY]],
+                          d[:, [_P00, _P01, _P10, _P11]].reshape(n, 2, 2),
+                          self._priors[self._first])
 
     def finish(self) -> None:
         """Release the busy flag."""
         self._busy = False
 
 
-def window_record(samples: Sequence[WindowSample]) -> tuple[Record, np.ndarray]:
-    """The record of ``samples`` (first step zeroed: its prior is the start) and their stamps."""
-    if not samples:
-        msg = 'samples: the refine window is empty'
+def window_record(window: WindowCopy) -> Record:
+    """The record of a window copy (first step zeroed: its prior is the start)."""
+    if not len(window):
+        msg = 'window: the refine window is empty'
         raise ValidationError(msg)
-    disp = np.array([s.displacement for s in samples], dtype=float)
-    dts = np.array([s.dt for s in samples], dtype=float)
+    disp = window.displacements.copy()
+    dts = window.dts.copy()
     # The window's first sample carries its prior, so nothing happens "before" it.
     disp[0] = 0.0
     dts[0] = 0.0
-    record = Record.create(disp, dts, [s.depth for s in samples], [s.variance for s in samples])
-    stamps = np.array([s.stamp_ns for s in samples], dtype=np.int64)
-    return record, stamps
+    return Record.create(disp, dts, window.depths, window.variances)
+
+
+# ------------------------------------------------------------------ tasks and results
+
+
+@dataclass(frozen=True, eq=False)
+class RefineTask:
+    """Everything a refinement needs, as plain data (picklable, for a worker process).
+
+    Attributes:
+        method: one of :data:`REFINE_METHODS`.
+        model: the map model.
+        record: the window's record.
+        stamps_ns: ``(T+1,)`` its depth stamps (ns).
+        x0_mean, x0_cov: prior of the first position (m, m²).
+        theta_mean, theta_cov: prior of θ at the first sample (m, m²).
+        process_noise: ``Q`` (m²/s).
+        initial_states, initial_states_cov: the filtered path, the survey method's first
+            linearization point (m, m²).
+        initial_theta, initial_theta_cov: the filter's current θ moments (m, m²).
+        saturation: robust threshold of the survey method (σ; None: off).
+        epsilon: convergence threshold on ``‖Δθ̂‖`` (m).
+        max_iterations: iteration cap.
+    """
+
+    method: str
+    model: MapModel
+    record: Record
+    stamps_ns: np.ndarray
+    x0_mean: np.ndarray
+    x0_cov: np.ndarray
+    theta_mean: np.ndarray
+    theta_cov: np.ndarray
+    process_noise: np.ndarray
+    initial_states: np.ndarray
+    initial_states_cov: np.ndarray
+    initial_theta: np.ndarray
+    initial_theta_cov: np.ndarray
+    saturation: float | None
+    epsilon: float
+    max_iterations: int
+
+    @property
+    def samples(self) -> int:
+        """Number of record samples (T+1)."""
+        return len(self.record)
+
+
+def run_task(task: RefineTask, should_stop: Callable[[], bool] | None = None
+             ) -> tuple[Estimate, float]:
+    """Run a task's refinement in this thread: ``(estimate, seconds)``.
+
+    ``'survey'`` is :func:`~wiener_mapping.batch.smoother.refine_survey` started from the
+    filtered path and the filter's θ; ``'dual'`` is thesis Algorithm 1 as published
+    (:func:`~wiener_mapping.batch.dual_estimator.dual_estimate`, from dead reckoning and the
+    window's priors; it cannot be cancelled).
+
+    Raises:
+        EstimatorError: the window is numerically degenerate (the message says why).
+        RefineCancelled: ``should_stop`` returned True (survey method).
+        ValidationError: the window's priors are invalid (e.g. a covariance lost PD).
+    """
+    t0 = time.perf_counter()
+    if task.method == 'dual':
+        est: Estimate = dual_estimate(task.model, task.record, task.x0_mean, task.x0_cov,
+                                      task.theta_mean, task.theta_cov, task.process_noise,
+                                      epsilon=task.epsilon, max_iterations=task.max_iterations)
+    elif task.method == 'survey':
+        est = refine_survey(task.model, task.record, task.x0_mean, task.x0_cov,
+                            task.theta_mean, task.theta_cov, task.process_noise,
+                            initial_states=task.initial_states,
+                            initial_states_cov=task.initial_states_cov,
+                            initial_theta=task.initial_theta,
+                            initial_theta_cov=task.initial_theta_cov,
+                            saturation=task.saturation, epsilon=task.epsilon,
+                            max_iterations=task.max_iterations, should_stop=should_stop)
+    else:
+        msg = f'method: expected one of {", ".join(REFINE_METHODS)}, got {task.method!r}'
+        raise ValidationError(msg)
+    return est, time.perf_counter() - t0
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,15 +349,18 @@ class RefineResult:
     """Output of a refinement run.
 
     Attributes:
-        dual: the dual estimator's result (θ̂, Σθ, trajectory and its covariance).
+        method: the method that ran (:data:`REFINE_METHODS`).
+        estimate: its result (:class:`~wiener_mapping.batch.smoother.SurveyEstimate` or
+            :class:`~wiener_mapping.batch.dual_estimator.DualResult`).
         stamps_ns: ``(T+1,)`` depth stamps of the record samples (ns).
         epoch: the mapper epoch the record came from.
         stale: the mapper was reset while the refinement ran (the result describes the record
             before the reset).
-        seconds: wall time of the whole run (s).
+        seconds: wall time of the computation (s).
     """
 
-    dual: DualResult
+    method: str
+    estimate: Estimate
     stamps_ns: np.ndarray
     epoch: int
     stale: bool
@@ -202,71 +371,116 @@ class RefineResult:
         """Number of record samples (T+1)."""
         return int(self.stamps_ns.shape[0])
 
+    @property
+    def theta(self) -> np.ndarray:
+        """``(K,)`` refined θ̂ (m)."""
+        return self.estimate.theta
+
+    @property
+    def theta_cov(self) -> np.ndarray:
+        """``(K, K)`` its covariance (m²)."""
+        return self.estimate.theta_cov
+
+    @property
+    def states(self) -> np.ndarray:
+        """``(T+1, 2)`` refined positions (m)."""
+        return self.estimate.states
+
+    @property
+    def states_cov(self) -> np.ndarray:
+        """``(T+1, 2, 2)`` per-pose covariances (m²)."""
+        return self.estimate.state_marginals()
+
     def summary(self) -> str:
-        """``"samples=…, iterations=…, converged=…, seconds=…"`` (plus a stale note)."""
-        text = (f'samples={self.samples}, iterations={self.dual.iterations}, '
-                f'converged={self.dual.converged}, seconds={self.seconds:.3f}')
+        """``"method=…, pairs=…, iterations=…, converged=…, seconds=…"`` (plus a stale note)."""
+        est = self.estimate
+        text = (f'method={self.method}, pairs={self.samples}, iterations={est.iterations}, '
+                f'converged={est.converged}, seconds={self.seconds:.3f}')
         if self.stale:
             text += ' (stale: the estimator was reset while refining)'
         return text
 
 
 class RefineJob:
-    """A refinement whose inputs are already copied; :meth:`run` may be called from any thread.
+    """A refinement whose inputs are already copied, tied to the mapper's busy flag.
 
-    Created by :meth:`OnlineMapper.begin_refine`, which marks the mapper busy until :meth:`run`
-    finishes or :meth:`cancel` is called (exactly one of them must be called).
+    Created by :meth:`OnlineMapper.begin_refine`, which marks the mapper busy until
+    :meth:`run` or :meth:`complete` finishes or :meth:`cancel` is called (one of them must be
+    called). :meth:`run` computes here (any thread); a worker process computes
+    :attr:`task` elsewhere and hands the estimate to :meth:`complete`.
 
     Args:
-        record: the window's record.
-        stamps_ns: its depth stamps (ns).
-        prior: the priors at the window's first sample.
+        task: the refinement's inputs.
         epoch: the mapper epoch the window belongs to.
-        config: the mapper's configuration (basis, ``Q``, dual-estimator settings).
         current_epoch: returns the mapper's epoch now (a different one marks the result stale).
         release: releases the mapper's busy flag.
     """
 
-    def __init__(self, record: Record, stamps_ns: np.ndarray, prior: GaussianPrior, epoch: int,
-                 config: MapperConfig, *, current_epoch: Callable[[], int],
+    def __init__(self, task: RefineTask, epoch: int, *, current_epoch: Callable[[], int],
                  release: Callable[[], None]) -> None:
-        self.record = record
-        self.stamps_ns = stamps_ns
-        self.prior = prior
+        self.task = task
         self.epoch = epoch
-        self._config = config
         self._current_epoch = current_epoch
         self._release = release
         self._done = False
 
-    def run(self) -> RefineResult:
-        """Run the dual estimator (docs/model.md §4) on the copied window.
+    @property
+    def record(self) -> Record:
+        """The window's record."""
+        return self.task.record
+
+    @property
+    def stamps_ns(self) -> np.ndarray:
+        """Its depth stamps (ns)."""
+        return self.task.stamps_ns
+
+    def run(self, should_stop: Callable[[], bool] | None = None) -> RefineResult:
+        """Run the refinement (:func:`run_task`) here and release the mapper.
 
         Raises:
-            EstimatorError: the record is numerically degenerate.
-            ValidationError: the window's priors are invalid (e.g. a covariance lost PD).
+            EstimatorError: the record is numerically degenerate, or the run was cancelled
+                (:class:`~wiener_mapping.batch.smoother.RefineCancelled`).
+            ValidationError: the window's priors are invalid.
         """
         if self._done:
             msg = 'RefineJob.run: this job has already finished'
             raise WienerMappingError(msg)
-        t0 = time.perf_counter()
-        cfg = self._config
         try:
-            dual = dual_estimate(cfg.basis, self.record, self.prior.position,
-                                 self.prior.position_cov, self.prior.theta, self.prior.theta_cov,
-                                 cfg.process_noise_matrix, epsilon=cfg.refine_epsilon,
-                                 max_iterations=cfg.refine_max_iterations)
+            est, seconds = run_task(self.task, should_stop)
         finally:
             self.cancel()
+        return self.complete(est, seconds)
+
+    def complete(self, estimate: Estimate, seconds: float) -> RefineResult:
+        """The result of an estimate computed for :attr:`task` (releases the mapper)."""
+        self.cancel()
         stale = self._current_epoch() != self.epoch
-        return RefineResult(dual, self.stamps_ns, self.epoch, stale, time.perf_counter() - t0)
+        return RefineResult(self.task.method, estimate, self.task.stamps_ns, self.epoch, stale,
+                            seconds)
 
     def cancel(self) -> None:
-        """Release the mapper's busy flag without running (idempotent)."""
+        """Release the mapper's busy flag without a result (idempotent)."""
         if not self._done:
             self._done = True
             self._release()
 
 
-__all__ = ['GaussianPrior', 'RefineJob', 'RefineResult', 'RefineUnavailable', 'RefineWindow',
-           'WindowSample', 'window_record']
+def make_task(window: WindowCopy, prior: GaussianPrior, current: GaussianPrior,
+              config: MapperConfig) -> RefineTask:
+    """The task of a window copy: priors from its first sample, the initialization from the
+    filtered path and the filter's current θ, settings from ``config``."""
+    sat = config.innovation_saturation if config.innovation_saturation > 0 else None
+    return RefineTask(
+        method=config.refine_method, model=config.basis, record=window_record(window),
+        stamps_ns=window.stamps_ns, x0_mean=np.array(prior.position),
+        x0_cov=np.array(prior.position_cov), theta_mean=np.array(prior.theta),
+        theta_cov=np.array(prior.theta_cov), process_noise=config.process_noise_matrix,
+        initial_states=window.positions, initial_states_cov=window.position_covs,
+        initial_theta=np.array(current.theta), initial_theta_cov=np.array(current.theta_cov),
+        saturation=sat, epsilon=config.refine_epsilon,
+        max_iterations=config.refine_max_iterations)
+
+
+__all__ = ['DROP_FRACTION', 'DUAL_MAX_SAMPLES', 'REFINE_METHODS', 'Estimate', 'GaussianPrior',
+           'RefineJob', 'RefineResult', 'RefineTask', 'RefineUnavailable', 'RefineWindow',
+           'WindowCopy', 'make_task', 'run_task', 'window_record']

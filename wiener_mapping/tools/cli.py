@@ -122,8 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                    '--params, else /auv/velocity)')
     p.add_argument('--depth-topic', metavar='TOPIC', help='Range topic (default: from --params, '
                    'else /auv/sonar/depth)')
-    p.add_argument('--refine', action='store_true', help='also run the batch refinement on '
-                   'the last refine_max_samples pairs')
+    p.add_argument('--refine', action='store_true', help='also refine the map and the path '
+                   '(refine_method over the refine window: the survey since the last reset)')
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it holds earlier '
                    'output of this command')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')

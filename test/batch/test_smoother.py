@@ -1,0 +1,199 @@
+"""The survey-scale refinement (docs/refinement.md): its linear algebra against dense
+references, its behaviour on simulated surveys, cancellation, and bad input."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import wiener_mapping.batch.smoother as sm
+from wiener_mapping.batch.smoother import (RefineCancelled, block_tridiagonal_marginals,
+                                           refine_survey)
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.metrics import wrap_to_lattice
+from wiener_mapping.models import FourierBasis
+from wiener_mapping.record import Record
+from wiener_mapping.stream.mapper import OnlineMapper
+
+from helpers import feed, synthetic_survey
+
+BASIS = FourierBasis.preset('thesis')
+
+
+def _dense(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
+    n = diag.shape[0]
+    a = np.zeros((2 * n, 2 * n))
+    for t in range(n):
+        a[2 * t:2 * t + 2, 2 * t:2 * t + 2] = diag[t]
+    for t in range(n - 1):
+        a[2 * t + 2:2 * t + 4, 2 * t:2 * t + 2] = sub[t]
+        a[2 * t:2 * t + 2, 2 * t + 2:2 * t + 4] = sub[t].T
+    return a
+
+
+@pytest.mark.parametrize('n', [1, 2, 3, 4, 5, 17, 64])
+def test_block_marginals_equal_the_dense_inverse(n: int) -> None:
+    """Every length (the prefix scan's passes cover 1, 2, 4, …): the diagonal blocks of the
+    inverse to rounding (the matrices are well conditioned)."""
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(n, 2, 2))
+    diag = x @ np.swapaxes(x, 1, 2) + 4.0 * np.eye(2)
+    sub = rng.normal(size=(n - 1, 2, 2))
+    inv = np.linalg.inv(_dense(diag, sub))
+    ref = np.array([inv[2 * t:2 * t + 2, 2 * t:2 * t + 2] for t in range(n)])
+    np.testing.assert_allclose(block_tridiagonal_marginals(diag, sub), ref, rtol=0, atol=1e-13)
+
+
+def _record_and_chain(n: int, seed: int) -> tuple[Record, sm._Chain, np.random.Generator]:
+    rng = np.random.default_rng(seed)
+    rec = Record.create(rng.normal(size=(n, 2)), rng.uniform(0.05, 0.5, n),
+                        40.0 + rng.normal(size=n), rng.uniform(0.005, 0.02, n))
+    chain = sm._Chain(rec, np.array([1.0, -2.0]), 0.3 * np.eye(2),
+                      np.array([[0.02, 0.004], [0.004, 0.01]]))
+    return rec, chain, rng
+
+
+def test_state_step_is_the_dense_gaussian_posterior_of_the_linearized_model() -> None:
+    rec, chain, rng = _record_and_chain(30, 1)
+    n, k = len(rec), BASIS.size
+    m = chain.dead_reckoning + 0.1 * rng.normal(size=(n, 2))
+    P = np.tile(0.05 * np.eye(2), (n, 1, 1))
+    theta = rng.uniform(0.2, 0.8, k)
+    sig = 0.01 * np.eye(k)
+    lin = sm._linearize(BASIS, m, P, theta, sig, rec.depths, rec.variances, None)
+    mean, cov = sm._state_step(chain, lin, theta, sig, m, P, rec.depths, rec.variances, True)
+    # the same posterior from dense algebra: prior precision + Σ g gᵀ/Ω, information vector
+    g = np.einsum('tkj,k->tj', lin.jac, theta)
+    omega = (np.einsum('tk,kl,tl->t', lin.mean, sig, lin.mean)
+             + np.maximum(lin.relief - np.einsum('ti,tij,tj->t', g, P, g), 0.0) + rec.variances)
+    lam = _dense(chain.diag, chain.sub)
+    eta = chain.eta.ravel().copy()
+    for t in range(n):
+        lam[2 * t:2 * t + 2, 2 * t:2 * t + 2] += np.outer(g[t], g[t]) / omega[t]
+        eta[2 * t:2 * t + 2] += g[t] * (rec.depths[t] - lin.mean[t] @ theta + g[t] @ m[t]) / omega[t]
+    inv = np.linalg.inv(lam)
+    np.testing.assert_allclose(mean.ravel(), inv @ eta, rtol=0, atol=1e-9)
+    ref = np.array([inv[2 * t:2 * t + 2, 2 * t:2 * t + 2] for t in range(n)])
+    np.testing.assert_allclose(cov, ref, rtol=0, atol=1e-12)
+
+
+def test_joint_covariances_are_the_dense_arrow_inverse() -> None:
+    rec, chain, rng = _record_and_chain(25, 2)
+    n, k = len(rec), BASIS.size
+    m = chain.dead_reckoning
+    P = np.tile(0.02 * np.eye(2), (n, 1, 1))
+    theta = rng.uniform(0.2, 0.8, k)
+    prior_info = np.eye(k) / 0.03
+    lin = sm._linearize(BASIS, m, P, theta, 0.01 * np.eye(k), rec.depths, rec.variances, None)
+    theta_cov, states_cov = sm._joint_covariances(chain, lin, theta, P, rec.variances,
+                                                  prior_info)
+    g = np.einsum('tkj,k->tj', lin.jac, theta)
+    w = 1.0 / (np.maximum(lin.relief - np.einsum('ti,tij,tj->t', g, P, g), 0.0)
+               + rec.variances)
+    big = np.zeros((2 * n + k, 2 * n + k))
+    big[:2 * n, :2 * n] = _dense(chain.diag, chain.sub)
+    big[2 * n:, 2 * n:] = prior_info
+    for t in range(n):
+        v = np.concatenate([g[t], lin.mean[t]])
+        idx = np.r_[2 * t, 2 * t + 1, 2 * n:2 * n + k]
+        big[np.ix_(idx, idx)] += np.outer(v, v) * w[t]
+    inv = np.linalg.inv(big)
+    np.testing.assert_allclose(theta_cov, inv[2 * n:, 2 * n:], rtol=1e-9, atol=1e-14)
+    ref = np.array([inv[2 * t:2 * t + 2, 2 * t:2 * t + 2] for t in range(n)])
+    np.testing.assert_allclose(states_cov, ref, rtol=1e-9, atol=1e-14)
+
+
+def _refine_from_mapper(n: int, seed: int, **kwargs: object):  # noqa: ANN202
+    survey = synthetic_survey(n, seed=seed, refine_min_samples=10)
+    mapper = OnlineMapper(survey.config)
+    updates = feed(mapper, survey)
+    job = mapper.begin_refine()
+    task = job.task
+    job.cancel()
+    res = refine_survey(BASIS, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
+                        task.theta_cov, task.process_noise, initial_states=task.initial_states,
+                        initial_states_cov=task.initial_states_cov,
+                        initial_theta=task.initial_theta,
+                        initial_theta_cov=task.initial_theta_cov, **kwargs)
+    return survey, updates, task, res
+
+
+def test_refined_path_beats_the_filtered_path_and_is_consistent() -> None:
+    """400 pairs of a seeded survey: the smoothed path is closer to the truth than the online
+    filter's (a smoother uses the future too), its NEES is near χ²₂'s mean of 2, and every
+    output is finite and symmetric positive definite."""
+    survey, updates, task, res = _refine_from_mapper(400, 3)
+    assert res.converged and 1 <= res.iterations < 100
+    truth = survey.positions
+    online = np.array([u.position for u in updates])
+    e_on = wrap_to_lattice(online - truth, BASIS)
+    e_ref = wrap_to_lattice(res.states - truth, BASIS)
+    rmse_on = np.sqrt(np.mean(np.sum(e_on ** 2, axis=1)))
+    rmse_ref = np.sqrt(np.mean(np.sum(e_ref ** 2, axis=1)))
+    assert rmse_ref < 0.9 * rmse_on, (rmse_ref, rmse_on)
+    nees = np.einsum('ti,ti->t', e_ref, np.linalg.solve(res.states_cov, e_ref[:, :, None])[..., 0])
+    # 400 correlated poses: the median of χ²₂ is 1.39; allow a wide band for the correlation
+    assert 0.5 < float(np.median(nees)) < 5.0, np.median(nees)
+    assert np.all(np.linalg.eigvalsh(res.states_cov) > 0)
+    assert np.all(np.linalg.eigvalsh(res.theta_cov) > 0)
+    np.testing.assert_array_equal(res.theta_cov, res.theta_cov.T)
+    assert res.weights.shape == (400,) and np.all((res.weights > 0) & (res.weights <= 1))
+
+
+def test_chunked_moments_equal_one_chunk(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The moments are formed a chunk of points at a time; the chunk size changes nothing."""
+    _, _, _, whole = _refine_from_mapper(120, 4, max_iterations=5)
+    monkeypatch.setattr(sm, '_CHUNK_ELEMENTS', 7 * BASIS.size ** 2)
+    _, _, _, chunked = _refine_from_mapper(120, 4, max_iterations=5)
+    np.testing.assert_allclose(chunked.theta, whole.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(chunked.states, whole.states, rtol=0, atol=1e-12)
+
+
+def test_a_huge_start_covariance_gives_finite_results_without_warnings() -> None:
+    """No fix at the start (10⁸ m²) and dead reckoning as the first linearization."""
+    survey = synthetic_survey(150, seed=5)
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey)
+    task = mapper.begin_refine().task
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        res = refine_survey(BASIS, task.record, task.x0_mean, 1e8 * np.eye(2),
+                            task.theta_mean, task.theta_cov, task.process_noise)
+    for a in (res.theta, res.theta_cov, res.states, res.states_cov):
+        assert np.all(np.isfinite(a))
+    assert np.all(np.linalg.eigvalsh(res.states_cov) > 0)
+
+
+def test_should_stop_cancels_between_iterations() -> None:
+    survey = synthetic_survey(60, seed=6)
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey)
+    task = mapper.begin_refine().task
+    calls = []
+
+    def stop() -> bool:
+        calls.append(1)
+        return len(calls) > 2
+
+    with pytest.raises(RefineCancelled, match='cancelled at iteration 3'):
+        refine_survey(BASIS, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
+                      task.theta_cov, task.process_noise, epsilon=1e-15, should_stop=stop)
+
+
+@pytest.mark.parametrize(('kwargs', 'match'), [
+    ({'epsilon': 0.0}, 'epsilon'), ({'max_iterations': 0}, 'max_iterations'),
+    ({'initial_states': np.zeros((3, 2))}, r'initial_states: expected shape \(5, 2\)'),
+    ({'initial_states_cov': np.zeros((5, 3, 3))}, 'initial_states_cov'),
+    ({'theta_cov': np.ones((11, 11))}, 'theta_cov: covariance is not positive definite'),
+    ({'saturation': -1.0}, 'saturation'),
+])
+def test_bad_arguments_are_named(kwargs: dict, match: str) -> None:
+    rec = Record.create(np.zeros((5, 2)), 0.1, np.full(5, 40.0), 0.01)
+    args = {'x0_mean': [0.0, 0.0], 'x0_cov': 0.01, 'theta_mean': np.full(11, 0.5),
+            'theta_cov': 0.01 * np.eye(11), 'process_noise': 0.01}
+    args.update({k: v for k, v in kwargs.items() if k in args})
+    rest = {k: v for k, v in kwargs.items() if k not in args}
+    with pytest.raises(ValidationError, match=match):
+        refine_survey(BASIS, rec, **args, **rest)
