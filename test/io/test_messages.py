@@ -59,6 +59,37 @@ def test_array_block_is_the_builder_serialized_by_rosbags(shape: tuple[int, ...]
         assert np.array_equal(M.multiarray_to_numpy(deserialize(raw, M.ARRAY_TYPE)), data[i])
 
 
+@pytest.mark.parametrize('frame', ['map', '', 'odom', 'abcd', 'odom_frame_with_a_long_name', 'ü'])
+@pytest.mark.parametrize('n', [0, 1, 2, 7])
+def test_path_encoding_is_the_builder_serialized_by_rosbags(frame: str, n: int) -> None:
+    # frame lengths of every residue modulo 8: the first pose's padding differs from the rest
+    rng = np.random.default_rng(RNG_SEED)
+    stamps, pos = _stamps(rng, n + 2)[2:], rng.normal(size=(n, 2)) * 100.0
+    raw = cdr.encode_path(stamps, pos, frame, 123 * M.NS_PER_S + 4)
+    assert raw == serialize(M.path_msg(B, stamps, pos, frame, 123 * M.NS_PER_S + 4),
+                            M.PATH_TYPE)
+
+
+def test_refined_encoding_is_the_sinks_messages_serialized_by_rosbags() -> None:
+    from wiener_mapping.batch.smoother import SurveyEstimate
+    from wiener_mapping.stream.refine_window import RefineResult
+    rng = np.random.default_rng(RNG_SEED)
+    n, k = 9, 11
+    cov = rng.normal(size=(n, 2, 2))
+    est = SurveyEstimate(rng.normal(size=k), rng.normal(size=(k, k)), rng.normal(size=(n, 2)),
+                         cov @ np.swapaxes(cov, 1, 2), np.ones(n), 3, True, np.zeros(3))
+    result = RefineResult('survey', est, _stamps(rng, n), 0, False, 1.0)
+    built: dict[str, Any] = {}
+    M.MessageSink(B, 'map', 1e6, lambda name, stamp, msg: built.setdefault(name, msg)).refined(
+        int(result.stamps_ns[-1]), result)
+    encoded = cdr.encode_refined(result, 'map', int(result.stamps_ns[-1]))
+    assert set(encoded) == set(built) == set(M.REFINED_OUTPUTS)
+    for name, msg in built.items():
+        assert encoded[name] == serialize(msg, M.OUTPUTS[name].msgtype), name
+    back = M.multiarray_to_numpy(deserialize(encoded['refined/path_covariance'], M.ARRAY_TYPE))
+    np.testing.assert_array_equal(back, result.states_cov)
+
+
 def test_block_encoders_refuse_what_a_message_cannot_hold() -> None:
     enc = cdr.PoseBlockEncoder('map', 1.0)
     with pytest.raises(ValueError, match='int32 seconds'):

@@ -5,11 +5,11 @@ the mapping is deterministic, so every figure below is exactly reproducible on o
 Measured with config/estimator.yaml (bags/README.md):
 
 ================  ==============  ===============  ==========================
-bag               theta error     refined (last    final position error
-                  (online, m^2)   300 pairs, m^2)
+bag               theta error     refined (whole   final position error
+                  (online, m^2)   survey, m^2)     (online)
 ================  ==============  ===============  ==========================
-lawnmower_2hz     5.0e-4          9.5e-4           0.01 m
-thesis_survey     3.3e-3          3.7e-3           0.04 m
+lawnmower_2hz     2.4e-4          1.5e-4           0.14 m
+thesis_survey     2.1e-4          2.6e-4           0.04 m
 ================  ==============  ===============  ==========================
 
 For scale: the prior mean of the box (theta_n = 0.5 m) is off by about 0.3 m^2 on these seabeds.
@@ -56,7 +56,7 @@ CONFIG = ROOT / 'config' / 'estimator.yaml'
 #: Upper bounds on |theta - theta_hat|^2 (m^2), online and refined (module docstring).
 THETA_ERROR_MAX = {'lawnmower_2hz': 2e-3, 'thesis_survey': 1e-2}
 REFINED_ERROR_MAX = {'lawnmower_2hz': 4e-3, 'thesis_survey': 1.5e-2}
-#: Upper bound on the final position error (m): measured 0.01 and 0.04 m.
+#: Upper bound on the final position error (m): measured 0.14 and 0.04 m.
 POSITION_ERROR_MAX = 0.3
 
 #: What the node publishes, with the types it publishes them with (estimator_node docstring).
@@ -72,7 +72,10 @@ REFINED_TOPICS = {
     '/estimator_node/refined/theta': 'std_msgs/msg/Float64MultiArray',
     '/estimator_node/refined/theta_covariance': 'std_msgs/msg/Float64MultiArray',
     '/estimator_node/refined/path': 'nav_msgs/msg/Path',
+    '/estimator_node/refined/path_covariance': 'std_msgs/msg/Float64MultiArray',
 }
+#: Offline only: one PoseWithCovarianceStamped per refined pose (docs/refinement.md §7).
+REFINED_POSE = {'/estimator_node/refined/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped'}
 LATCHED = {'/estimator_node/basis', '/estimator_node/map', *REFINED_TOPICS}
 
 SUMMARY_KEYS = {'samples', 'theta', 'theta_covariance', 'final_pose', 'final_pose_covariance',
@@ -159,9 +162,12 @@ def test_summary_has_every_key_and_consistent_values(mapped: dict) -> None:
         assert settings['refine'] is True and settings['map_frame'] == 'map'
         refined = s['refined']
         assert {'theta', 'theta_covariance', 'samples', 'iterations', 'converged'} <= set(refined)
-        assert refined['samples'] == 300 and refined['converged'] is True
+        # the refine window is the whole survey (no reset in these bags)
+        assert refined['samples'] == s['accepted'] and refined['converged'] is True
+        assert refined['method'] == 'survey'
         assert s['products'] == {'estimates': 'estimates/', 'summary': 'summary.json',
-                                 'map': 'map.nc', 'report': 'report.png'}
+                                 'map': 'map.nc', 'report': 'report.png',
+                                 'map_refined': 'map_refined.nc'}
     # the lawnmower bag carries 2 % outliers of 5 m: the innovation gate catches them
     lawn = mapped['lawnmower_2hz'][1]
     assert 10 <= lawn['outliers'] <= 60, lawn['outliers']
@@ -174,9 +180,12 @@ def _text(value: Any) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def test_map_nc_reads_back_with_cf_attributes_and_sane_values(mapped: dict) -> None:
+@pytest.mark.parametrize('product', ['map.nc', 'map_refined.nc'])
+def test_map_nc_reads_back_with_cf_attributes_and_sane_values(mapped: dict,
+                                                              product: str) -> None:
     for name, (out, s, _) in mapped.items():
-        with netcdf_file(out / 'map.nc', 'r', mmap=False) as nc:
+        theta_key = 'theta' if product == 'map.nc' else 'refined'
+        with netcdf_file(out / product, 'r', mmap=False) as nc:
             assert _text(nc.Conventions) == 'CF-1.8'
             assert name in _text(nc.title) and 'wiener_mapping' in _text(nc.history)
             x, y = nc.variables['x'], nc.variables['y']
@@ -199,7 +208,8 @@ def test_map_nc_reads_back_with_cf_attributes_and_sane_values(mapped: dict) -> N
         assert np.all(np.isfinite(d)) and 24.0 < d.min() and d.max() < 56.0
         assert np.all(np.isfinite(sd)) and np.all(sd > 0) and sd.max() < 1.0
         # the grid covers the estimated track and holds h(x) = phi(x)^T theta_hat
-        np.testing.assert_allclose(theta, s['theta'], rtol=0, atol=0)
+        expected = s['theta'] if theta_key == 'theta' else s['refined']['theta']
+        np.testing.assert_allclose(theta, expected, rtol=0, atol=0)
         assert gx[0] <= s['final_pose'][0] <= gx[-1] and gy[0] <= s['final_pose'][1] <= gy[-1]
         xx, yy = np.meshgrid(gx, gy)
         phi = FourierBasis.preset('thesis').features(np.stack([xx.ravel(), yy.ravel()], axis=1))
@@ -223,7 +233,7 @@ def test_report_is_a_png_of_the_expected_size(mapped: dict) -> None:
 def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped: dict) -> None:
     out, s, _ = mapped['lawnmower_2hz']
     bag_dir = out / 'estimates'
-    expected = {**NODE_TOPICS, **REFINED_TOPICS}
+    expected = {**NODE_TOPICS, **REFINED_TOPICS, **REFINED_POSE}
     with open_bag(bag_dir) as bag:
         assert {t: i.msgtype for t, i in bag.topics.items()} == expected
         for topic, info in bag.topics.items():
@@ -234,8 +244,10 @@ def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped:
         for topic in ('pose', 'theta', 'theta_covariance'):
             assert bag.topics[f'/estimator_node/{topic}'].count == n
         for topic in ('basis', 'path', 'map', *(f'refined/{t}' for t in
-                                                 ('theta', 'theta_covariance', 'path'))):
+                                                 ('theta', 'theta_covariance', 'path',
+                                                  'path_covariance'))):
             assert bag.topics[f'/estimator_node/{topic}'].count == 1
+        assert bag.topics['/estimator_node/refined/pose'].count == s['refined']['samples']
     msgs = read_messages(bag_dir)
     by_topic: dict[str, list] = {}
     for m in msgs:
@@ -267,6 +279,20 @@ def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped:
     assert cloud.width * cloud.point_step == len(cloud.data)
     np.testing.assert_array_equal(by_topic['/estimator_node/refined/theta'][0].msg.data,
                                   s['refined']['theta'])
+    # the refined path, its per-pose covariances and the per-pose messages agree
+    rpath = by_topic['/estimator_node/refined/path'][0].msg
+    rcov = messages.multiarray_to_numpy(by_topic['/estimator_node/refined/path_covariance'][0].msg)
+    rposes = by_topic['/estimator_node/refined/pose']
+    assert len(rpath.poses) == len(rposes) == rcov.shape[0] == s['refined']['samples']
+    assert rcov.shape[1:] == (2, 2)
+    last_pose = rposes[-1].msg
+    np.testing.assert_array_equal([last_pose.pose.pose.position.x, last_pose.pose.pose.position.y],
+                                  s['refined']['final_pose'])
+    np.testing.assert_array_equal(last_pose.pose.covariance.reshape(6, 6)[:2, :2],
+                                  s['refined']['final_pose_covariance'])
+    np.testing.assert_array_equal(rcov[-1], s['refined']['final_pose_covariance'])
+    assert [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in rpath.poses] == [
+        p.msg.header.stamp.sec * 10**9 + p.msg.header.stamp.nanosec for p in rposes]
 
     # independently: the mcap library with the ROS 2 decoder
     seen: dict[str, int] = {}
@@ -284,8 +310,9 @@ def test_estimates_bag_has_the_node_topics_and_reads_with_bagio_and_mcap(mapped:
 
 
 def test_block_encoded_estimates_equal_the_sink_messages(tmp_path: Path) -> None:
-    # BagSink encodes pose, theta and theta_covariance a block at a time; built one by one by
-    # the node's sink (fast=False) they must decode to the same messages, in the same order
+    # BagSink encodes pose, theta, theta_covariance and the refined outputs a block at a time;
+    # built one by one by the node's sink (fast=False) they must decode to the same messages,
+    # in the same order
     settings, _ = load_node_settings(CONFIG)
     mapper = OnlineMapper(settings.mapper)
     updates = []
@@ -296,13 +323,16 @@ def test_block_encoded_estimates_equal_the_sink_messages(tmp_path: Path) -> None
             else:
                 updates += mapper.add_depth(*messages.depth_sample(m.msg))
     assert len(updates) > 1000
+    refined = mapper.refine()
     for fast in (True, False):
         with BagWriter(tmp_path / str(fast)) as w:
             sink = offline.BagSink(w, 'map', 1e6, fast=fast)
             for start in range(0, len(updates), 300):
                 sink.updates(updates[start:start + 300])
+            sink.refined(updates[-1].stamp_ns, refined)
+            sink.refined_poses(updates[-1].stamp_ns, refined)
     a, b = read_messages(tmp_path / 'True'), read_messages(tmp_path / 'False')
-    assert len(a) == len(b) == 3 * len(updates)
+    assert len(a) == len(b) == 3 * len(updates) + 4 + refined.samples
     for ma, mb in zip(a, b):
         assert (ma.topic, ma.timestamp_ns, ma.msgtype) == (mb.topic, mb.timestamp_ns, mb.msgtype)
         assert plain(ma.msg) == plain(mb.msg), ma.topic

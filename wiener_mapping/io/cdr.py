@@ -8,8 +8,11 @@ header, padding bytes zero as rosbags writes them). The builders and readers of
 :mod:`wiener_mapping.io.messages` define the messages; the tests check these blocks against
 them, serialized and deserialized by rosbags and by rclpy.
 
-Encoders: :class:`PoseBlockEncoder` (``PoseWithCovarianceStamped`` of the node's ``~/pose``) and
-:class:`ArrayBlockEncoder` (``Float64MultiArray`` of ``~/theta`` and ``~/theta_covariance``).
+Encoders: :class:`PoseBlockEncoder` (``PoseWithCovarianceStamped`` of the node's ``~/pose``),
+:class:`ArrayBlockEncoder` (``Float64MultiArray`` of ``~/theta`` and ``~/theta_covariance``),
+:func:`encode_path` (one ``nav_msgs/Path`` of many poses) and :func:`encode_refined` (the
+refined outputs: a refinement's path of 10⁵ poses takes milliseconds here and seconds through
+the message classes, time the node would otherwise take from its filter thread).
 Decoders: :func:`decode_stamped` reads header stamp, frame id and fixed-size trailing fields of
 ``TwistStamped``, ``Range`` or ``PoseStamped`` messages; messages whose bytes do not have the
 expected layout are reported back, so that the caller decodes them one by one.
@@ -24,7 +27,9 @@ from typing import Final
 
 import numpy as np
 
-from wiener_mapping.io.messages import NS_PER_S, POSE_COV_INDEX, array_layout
+from wiener_mapping.io.messages import (NS_PER_S, PATH_COV_LABELS, POSE_COV_INDEX, THETA_COV_LABELS,
+                                        THETA_LABELS, array_layout)
+from wiener_mapping.stream.refine_window import RefineResult
 
 #: Encapsulation header of little-endian plain CDR (representation id 0x0001, options 0).
 CDR_LE: Final = b'\x00\x01\x00\x00'
@@ -198,6 +203,80 @@ class ArrayBlockEncoder:
         raw, out = _filled(self._template, arr.shape[0], self.dtype)
         out['data'] = arr.reshape(arr.shape[0], self.size)
         return raw
+
+
+def _pose_stamped_dtype(frame_len: int, start: int) -> tuple[np.dtype, int]:
+    """Record type of a ``geometry_msgs/PoseStamped`` whose CDR body starts at ``start``
+    (4-aligned) with a frame id of ``frame_len`` bytes (null included), and its size."""
+    pose = _align(start + 12 + frame_len, 8) - start       # offset of pose.position
+    return np.dtype({'names': ['sec', 'nanosec', 'frame_len', 'position', 'w'],
+                     'formats': ['<i4', '<u4', '<u4', ('<f8', 2), '<f8'],
+                     'offsets': [0, 4, 8, pose, pose + 48],
+                     'itemsize': pose + 56}), pose + 56
+
+
+def encode_path(stamps_ns: np.ndarray, positions: np.ndarray, frame_id: str,
+                stamp_ns: int) -> bytes:
+    """A ``nav_msgs/Path`` as built by :func:`wiener_mapping.io.messages.path_msg`, as CDR.
+
+    Args:
+        stamps_ns: ``(n,)`` stamp of each pose (ns).
+        positions: ``(n, 2)`` metres.
+        frame_id: frame of every pose and of the path.
+        stamp_ns: the path's header stamp (ns).
+
+    Raises:
+        ValueError: mis-shaped input or a stamp outside the int32-seconds range.
+    """
+    pos = np.asarray(positions, dtype=float)
+    n = pos.shape[0]
+    if pos.shape != (n, 2) or np.shape(stamps_ns) != (n,):
+        msg = f'path: expected (n,) stamps and (n, 2) positions, got {np.shape(stamps_ns)}, {pos.shape}'
+        raise ValueError(msg)
+    frame = frame_id.encode() + b'\x00'
+    head = _Prefix()
+    sec, nanosec = _stamp_fields(np.array([stamp_ns]))
+    head.body.extend(int(sec[0]).to_bytes(4, 'little', signed=True))
+    head.body.extend(int(nanosec[0]).to_bytes(4, 'little'))
+    head.string(frame_id)
+    head.uint32(n)
+    start = len(head.body)                                  # 4-aligned
+    sec, nanosec = _stamp_fields(stamps_ns)
+    first, size0 = _pose_stamped_dtype(len(frame), start)
+    rest, size = _pose_stamped_dtype(len(frame), 0)         # later poses start 8-aligned
+    total = start + (size0 + (n - 1) * size if n else 0)
+    raw = np.zeros(_HEAD + total, dtype=np.uint8)
+    raw[:_HEAD] = np.frombuffer(CDR_LE, dtype=np.uint8)
+    raw[_HEAD:_HEAD + start] = np.frombuffer(bytes(head.body), dtype=np.uint8)
+    for dtype, lo, hi, at in ((first, 0, min(n, 1), _HEAD + start),
+                              (rest, 1, n, _HEAD + start + size0)):
+        if hi <= lo:
+            continue
+        rec = raw[at:at + (hi - lo) * dtype.itemsize].view(dtype)
+        rec['sec'], rec['nanosec'] = sec[lo:hi], nanosec[lo:hi]
+        rec['frame_len'] = len(frame)
+        rec['position'] = pos[lo:hi]
+        rec['w'] = 1.0
+        chars = raw[at:at + (hi - lo) * dtype.itemsize].reshape(hi - lo, dtype.itemsize)
+        chars[:, 12:12 + len(frame)] = np.frombuffer(frame, dtype=np.uint8)
+    return raw.tobytes()
+
+
+def encode_refined(result: RefineResult, frame_id: str, stamp_ns: int) -> dict[str, bytes]:
+    """The refined outputs of :data:`wiener_mapping.io.messages.REFINED_OUTPUTS` as CDR, as
+    :meth:`wiener_mapping.io.messages.MessageSink.refined` builds them."""
+    k = result.theta.shape[0]
+    n = result.samples
+    out = {
+        'refined/theta': ArrayBlockEncoder((k,), THETA_LABELS).encode(result.theta[None]),
+        'refined/theta_covariance': ArrayBlockEncoder((k, k), THETA_COV_LABELS).encode(
+            result.theta_cov[None]),
+        'refined/path_covariance': ArrayBlockEncoder((n, 2, 2), PATH_COV_LABELS).encode(
+            result.states_cov[None]),
+    }
+    encoded = {name: block[0].tobytes() for name, block in out.items()}
+    encoded['refined/path'] = encode_path(result.stamps_ns, result.states, frame_id, stamp_ns)
+    return encoded
 
 
 #: Trailing fields after the header: ``(name, numpy type)`` in order; only these are read.

@@ -319,11 +319,20 @@ OUTPUTS: Final[dict[str, Output]] = {
     'refined/theta': Output(ARRAY_TYPE, True),
     'refined/theta_covariance': Output(ARRAY_TYPE, True),
     'refined/path': Output(PATH_TYPE, True),
+    'refined/path_covariance': Output(ARRAY_TYPE, True),
+    # one message per refined pose: written into offline bags, not published by the node
+    # (docs/refinement.md §7)
+    'refined/pose': Output(POSE_COV_TYPE, False),
 }
+
+#: The refined outputs the node publishes after a successful refinement (latched).
+REFINED_OUTPUTS: Final = ('refined/theta', 'refined/theta_covariance', 'refined/path',
+                          'refined/path_covariance')
 
 #: Dimension labels of the array outputs.
 THETA_LABELS: Final = ('coefficient',)
 THETA_COV_LABELS: Final = ('row', 'col')
+PATH_COV_LABELS: Final = ('pose', 'row', 'col')
 BASIS_LABELS: Final = ('term', 'axis')
 
 
@@ -347,7 +356,10 @@ class Sink(Protocol):
         """The seabed estimate on a grid (``~/map``)."""
 
     def refined(self, stamp_ns: int, result: RefineResult) -> None:
-        """A refinement's θ̂, Σθ and trajectory (``~/refined/...``)."""
+        """A refinement's θ̂, Σθ, path and per-pose covariances (:data:`REFINED_OUTPUTS`)."""
+
+    def refined_poses(self, stamp_ns: int, result: RefineResult) -> None:
+        """One ``~/refined/pose`` per refined pose (offline bags only)."""
 
 
 class MessageSink:
@@ -396,9 +408,17 @@ class MessageSink:
             'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
 
     def refined(self, stamp_ns: int, result: RefineResult) -> None:
-        t, dual = self.types, result.dual
-        self.emit('refined/theta', stamp_ns, multiarray(t, dual.theta, THETA_LABELS))
+        t = self.types
+        self.emit('refined/theta', stamp_ns, multiarray(t, result.theta, THETA_LABELS))
         self.emit('refined/theta_covariance', stamp_ns,
-                  multiarray(t, dual.theta_cov, THETA_COV_LABELS))
+                  multiarray(t, result.theta_cov, THETA_COV_LABELS))
         self.emit('refined/path', stamp_ns,
-                  path_msg(t, result.stamps_ns, dual.states, self.frame_id))
+                  path_msg(t, result.stamps_ns, result.states, self.frame_id, stamp_ns))
+        self.emit('refined/path_covariance', stamp_ns,
+                  multiarray(t, result.states_cov, PATH_COV_LABELS))
+
+    def refined_poses(self, stamp_ns: int, result: RefineResult) -> None:
+        t, emit = self.types, self.emit
+        for s, x, p in zip(result.stamps_ns.tolist(), result.states, result.states_cov):
+            emit('refined/pose', stamp_ns, pose_with_covariance(
+                t, s, self.frame_id, x, p, self.unobserved_variance))

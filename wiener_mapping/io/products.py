@@ -71,13 +71,14 @@ def grid_axes(grid: SeabedGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 
 
 def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, history: str,
-                 theta: np.ndarray, frequencies: np.ndarray) -> None:
+                 theta: np.ndarray, frequencies: np.ndarray, source: str | None = None) -> None:
     """The seabed estimate as a CF-1.8 NetCDF3 classic grid (readable by xarray and GMT).
 
     ``depth`` is ``h_θ̂(x)``, the depth of the seabed below the survey plane (``z = 0`` at the
     sonar) in metres, positive down. That is the height of the survey plane above the sea
     floor, hence the CF standard name ``height_above_sea_floor``; ``depth_std`` is its standard
-    error (the CF modifier) from Σθ alone, i.e. at a known position.
+    error (the CF modifier) from Σθ alone, i.e. at a known position. ``source`` says which
+    estimator made it (default: the online filter).
     """
     from scipy.io import netcdf_file
 
@@ -87,8 +88,8 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
         nc.title = title
         nc.history = history
         nc.institution = 'wiener_mapping'
-        nc.source = (f'wiener_mapping {__version__}: parallel point filter (OnlineMapper), '
-                     'Fourier seabed h(x) = sum_n theta_n phi_n(x)')
+        nc.source = source or (f'wiener_mapping {__version__}: parallel point filter '
+                               '(OnlineMapper), Fourier seabed h(x) = sum_n theta_n phi_n(x)')
         nc.references = 'Nonlinear Bayesian Estimation for the Wiener Model (MSc thesis)'
         nc.comment = (f'Planar coordinates in the {frame} frame (ENU, REP-103). depth is the '
                       'seabed below the survey plane (z = 0 at the sonar), positive down.')
@@ -161,7 +162,7 @@ def write_report(path: Path, grid: SeabedGrid, track: Track, *, title: str,
         ax.semilogy(t[sl], theta_err[sl], lw=0.8, label='online filter')
         if refined_err is not None:
             ax.axhline(refined_err, color='tab:green', ls='--', lw=1.0,
-                       label=f'refined (last window): {refined_err:.3g}')
+                       label=f'refined: {refined_err:.3g}')
         ax.set_ylabel('theta error |theta - theta_hat|^2 (m^2)')
         ax.legend(fontsize=8)
     else:

@@ -14,16 +14,20 @@ Products, written into ``out_dir``::
     estimates/     rosbag2 MCAP bag with the node's output topics and types:
                    /estimator_node/pose, /theta, /theta_covariance at every update (log time
                    and header stamp = the depth stamp), /basis once before the first update,
-                   /path and /map once after the last one, and /refined/{theta,
-                   theta_covariance,path} with refine=True. The messages are those of the
-                   node's sink (:class:`~wiener_mapping.io.messages.MessageSink`) built with
-                   rosbags' classes; the three per-update ones are encoded a block of updates
-                   at a time (:mod:`wiener_mapping.io.cdr`, the same bytes).
+                   /path and /map once after the last one, and with refine=True
+                   /refined/{theta,theta_covariance,path,path_covariance} (what the node
+                   publishes) plus /refined/pose, one PoseWithCovarianceStamped per refined
+                   pose (header stamp = the pose's depth stamp), all at the log time of the
+                   last update. The messages are those of the node's sink
+                   (:class:`~wiener_mapping.io.messages.MessageSink`) built with rosbags'
+                   classes; the per-update and refined ones are encoded a block at a time
+                   (:mod:`wiener_mapping.io.cdr`, the same bytes).
     summary.json   samples, theta, theta_covariance, final_pose (+ covariance), rejected
                    counts, seconds, the settings used; "refined" with refine=True; ground-truth
                    errors when the bag carries /auv/ground_truth/theta (and .../pose).
     map.nc         the seabed estimate on the ~/map grid: depth and its 1-sigma standard error
                    from Sigma_theta; CF-1.8, NetCDF3 classic (scipy.io.netcdf_file).
+    map_refined.nc with refine=True: the same grid from the refined theta and Sigma_theta.
     report.png     map, uncertainty and track (with ground truth: true track, theta error and
                    position error over time).
 
@@ -70,7 +74,7 @@ from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
-                                          RefineResult, RefineUnavailable)
+                                          RefineResult, RefineUnavailable, seabed_grid)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 
 if TYPE_CHECKING:
@@ -256,6 +260,32 @@ class BagSink(MessageSink):
         self.writer.write_block(stamps.tolist(), blocks)
         for topic in blocks:
             self.counts[topic] += len(updates)
+
+    def refined(self, stamp_ns: int, result: RefineResult) -> None:
+        if not self._fast:
+            super().refined(stamp_ns, result)
+            return
+        try:
+            encoded = cdr.encode_refined(result, self.frame_id, stamp_ns)
+        except ValueError as exc:
+            msg = f'cannot write the refined estimates: {exc}'
+            raise OfflineError(msg) from None
+        for name in msgs.REFINED_OUTPUTS:
+            self.writer.write_raw(self.topic(name), stamp_ns, encoded[name])
+            self.counts[self.topic(name)] += 1
+
+    def refined_poses(self, stamp_ns: int, result: RefineResult) -> None:
+        if not self._fast:
+            super().refined_poses(stamp_ns, result)
+            return
+        topic = self.topic('refined/pose')
+        try:
+            block = self._pose.encode(result.stamps_ns, result.states, result.states_cov)
+        except ValueError as exc:
+            msg = f'cannot write the refined poses: {exc}'
+            raise OfflineError(msg) from None
+        self.writer.write_block([stamp_ns] * result.samples, {topic: cdr.rows(block)})
+        self.counts[topic] += result.samples
 
     def track(self) -> Track:
         """The per-update history of everything :meth:`updates` received."""
@@ -455,7 +485,7 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         config: the estimator configuration (the node's estimator parameters).
         velocity_topic: ``geometry_msgs/msg/TwistStamped`` input topic.
         depth_topic: ``sensor_msgs/msg/Range`` input topic.
-        refine: also run the batch dual estimator on the last ``refine_max_samples`` pairs
+        refine: also run the refinement (``refine_method``) over the refine window
             (what ``~/refine`` does at the end of the bag) and write its products.
         progress: show a progress bar on stderr (only when it is a terminal).
         overwrite: replace an existing non-empty ``out_dir`` that holds earlier output.
@@ -584,6 +614,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         sink.map(last, grid)
         if refined is not None:
             sink.refined(last, refined)
+            sink.refined_poses(last, refined)
         writer.close()
         state = mapper.state
         basis = config.basis
@@ -601,8 +632,19 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
                          theta=state.theta, frequencies=basis.frequencies)
+            if refined is not None:
+                refined_grid = seabed_grid(basis, refined.states, refined.theta,
+                                           refined.theta_cov, out_settings.map_resolution,
+                                           out_settings.map_margin, out_settings.map_max_points)
+                write_netcdf(tmp / 'map_refined.nc', refined_grid, frame=frame,
+                             title=f'Refined seabed map from {bag_path.name} '
+                                   f'({refined.method} refinement of {refined.samples} pairs)',
+                             history=history, theta=refined.theta,
+                             frequencies=basis.frequencies,
+                             source=f'wiener_mapping {__version__}: {refined.method} refinement '
+                                    '(docs/refinement.md) of the online estimate')
         except OSError as exc:
-            msg = f'cannot write {tmp / "map.nc"}: {_oneline(exc)}'
+            msg = f'cannot write the map files in {tmp}: {_oneline(exc)}'
             raise OfflineError(msg) from None
         track = sink.track()
         gt: dict[str, Any] = {}
@@ -610,7 +652,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         if comparable and fed.true_theta is not None:
             theta_err = theta_error(fed.true_theta, track.theta)
             if refined is not None:
-                refined_err = float(theta_error(fed.true_theta, refined.dual.theta))
+                refined_err = float(theta_error(fed.true_theta, refined.theta))
         true_track = inputs.truth()
         if true_track is not None:
             true_xy = true_track[1]
@@ -646,10 +688,12 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['note'] = ("the bag's ground-truth seabed uses other frequencies than the "
                           'configured basis, so theta errors are not comparable')
         elif refined is not None and fed.true_theta is not None:
-            gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.dual.theta))
+            gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.theta))
         summary['theta_error'] = err
     summary['products'] = {'estimates': 'estimates/', 'summary': 'summary.json',
                            'map': 'map.nc', 'report': report}
+    if refined is not None:
+        summary['products']['map_refined'] = 'map_refined.nc'
     return summary
 
 
@@ -693,13 +737,14 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
         if refined is None:
             summary['refined'] = {'error': refine_note}
         else:
-            dual = refined.dual
+            est = refined.estimate
             summary['refined'] = {
-                'theta': dual.theta.tolist(), 'theta_covariance': dual.theta_cov.tolist(),
-                'samples': refined.samples, 'iterations': dual.iterations,
-                'converged': dual.converged, 'seconds': refined.seconds,
-                'final_pose': dual.states[-1].tolist(),
-                'final_pose_covariance': dual.state_marginals()[-1].tolist()}
+                'method': refined.method,
+                'theta': refined.theta.tolist(), 'theta_covariance': refined.theta_cov.tolist(),
+                'samples': refined.samples, 'iterations': est.iterations,
+                'converged': est.converged, 'seconds': refined.seconds,
+                'final_pose': refined.states[-1].tolist(),
+                'final_pose_covariance': refined.states_cov[-1].tolist()}
     if fed.true_theta is not None or result['ground_truth']:
         summary['ground_truth'] = dict(result['ground_truth'])
     return summary
