@@ -63,7 +63,8 @@ def test_state_step_is_the_dense_gaussian_posterior_of_the_linearized_model() ->
     theta = rng.uniform(0.2, 0.8, k)
     sig = 0.01 * np.eye(k)
     lin = sm._linearize(BASIS, m, P, theta, sig, rec.depths, rec.variances, None)
-    mean, cov = sm._state_step(chain, lin, theta, sig, m, P, rec.depths, rec.variances, True)
+    mean, cov, _, _, _ = sm._state_step(chain, lin, theta, sig, m, P, rec.depths, rec.variances,
+                                        True)
     # the same posterior from dense algebra: prior precision + Σ g gᵀ/Ω, information vector
     g = np.einsum('tkj,k->tj', lin.jac, theta)
     omega = (np.einsum('tk,kl,tl->t', lin.mean, sig, lin.mean)
@@ -188,6 +189,7 @@ def test_should_stop_cancels_between_iterations() -> None:
     ({'initial_states_cov': np.zeros((5, 3, 3))}, 'initial_states_cov'),
     ({'theta_cov': np.ones((11, 11))}, 'theta_cov: covariance is not positive definite'),
     ({'saturation': -1.0}, 'saturation'),
+    ({'acceleration': 'fast'}, 'acceleration: expected one of'),
 ])
 def test_bad_arguments_are_named(kwargs: dict, match: str) -> None:
     rec = Record.create(np.zeros((5, 2)), 0.1, np.full(5, 40.0), 0.01)
@@ -197,3 +199,25 @@ def test_bad_arguments_are_named(kwargs: dict, match: str) -> None:
     rest = {k: v for k, v in kwargs.items() if k not in args}
     with pytest.raises(ValidationError, match=match):
         refine_survey(BASIS, rec, **args, **rest)
+
+
+def test_the_coupled_step_has_the_alternations_fixed_point_and_gets_there_sooner() -> None:
+    """docs/refinement.md §4: δ = 0 exactly at a fixed point of the plain alternation."""
+    survey = synthetic_survey(150, seed=7)
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey)
+    task = mapper.begin_refine().task
+    args = (BASIS, task.record, task.x0_mean, task.x0_cov, task.theta_mean, task.theta_cov,
+            task.process_noise)
+    kw = {'initial_states': task.initial_states, 'initial_states_cov': task.initial_states_cov,
+          'initial_theta': task.initial_theta, 'initial_theta_cov': task.initial_theta_cov}
+    tight = {'epsilon': 1e-9, 'max_iterations': 2000}
+    coupled = refine_survey(*args, **kw, **tight)
+    plain = refine_survey(*args, **kw, acceleration='anderson', **tight)
+    assert coupled.converged and plain.converged
+    np.testing.assert_allclose(coupled.theta, plain.theta, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(coupled.states, plain.states, rtol=0, atol=1e-7)
+    fast = refine_survey(*args, **kw)
+    slow = refine_survey(*args, **kw, acceleration='none', max_iterations=1000)
+    assert fast.converged and fast.iterations < slow.iterations, (fast.iterations,
+                                                                   slow.iterations)

@@ -16,7 +16,11 @@ structure of the trajectory, ``O(T K²)`` per iteration (docs/refinement.md):
 * **Parameter step** (§3) — the EM update of θ from the *prior* moments (as in Algorithm 1) with
   the expected sufficient statistics ``E[φ] = μφ_t``, ``E[φφᵀ] = μφ_tμφ_tᵀ + Σφ_t`` of the
   marginals: ``θ̂ = (Σθ0⁻¹ + Σ_t w_t E[φφᵀ])⁻¹ (Σθ0⁻¹μθ0 + Σ_t w_t μφ_t y_t)``.
-* **Acceleration** (§4) — Anderson acceleration of the fixed-point map ``(θ̂, m) → (θ̂', m')``.
+* **Acceleration** (§4) — the two steps are taken together, as a damped Newton step of their
+  stationarity conditions linearized jointly (:func:`_coupled_step`: the plain alternation
+  crawls along a ridge where the path's drift and the map trade off), and Anderson
+  acceleration of the resulting fixed-point map ``(θ̂, m) → (θ̂', m')``. The fixed point is the
+  alternation's: convergence is ``‖θ_em − θ̂‖ < ε`` for the parameter step ``θ_em`` at θ̂.
 * **Covariances** (§5) — once at the end, from the joint linearization of ``(x̄, θ)`` (an
   "arrow" precision: block tridiagonal in x with a dense θ border), so that ``Σθ`` includes the
   path's uncertainty and each ``P_t`` the map's.
@@ -42,7 +46,8 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded, c
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.record import Record
-from wiener_mapping.validation import as_covariance, as_float_array, as_int, as_positive
+from wiener_mapping.validation import (as_choice, as_covariance, as_float_array, as_int,
+                                       as_positive)
 
 #: Elements of the ``(chunk, K, K)`` feature covariances formed at once (8 MB: cache-sized
 #: chunks were fastest on this machine, docs/refinement.md §6).
@@ -54,6 +59,13 @@ _STEP_VARIANCE_FLOOR = 1e-10
 
 #: Anderson acceleration: number of previous residuals combined (docs/refinement.md §4).
 ANDERSON_MEMORY = 5
+
+#: Fraction of the coupled Newton step taken (docs/refinement.md §4): the full step overshoots
+#: (its Jacobian leaves out the residual terms), half a step measured fastest.
+COUPLED_DAMPING = 0.5
+
+#: Choices of :func:`refine_survey`'s ``acceleration``.
+ACCELERATIONS = ('coupled', 'anderson', 'none')
 
 
 class RefineCancelled(EstimatorError):
@@ -71,8 +83,8 @@ class SurveyEstimate:
         states_cov: ``(T+1, 2, 2)`` per-pose covariances (m²), including the map's uncertainty.
         weights: ``(T+1,)`` final robust weights in (0, 1] (1: a depth used at full weight).
         iterations: alternations run.
-        converged: ``‖θ̂⁽ᵏ⁾ − θ̂⁽ᵏ⁻¹⁾‖ < epsilon`` reached.
-        step_norms: ``‖θ̂⁽ᵏ⁾ − θ̂⁽ᵏ⁻¹⁾‖`` per iteration (m).
+        converged: ``‖θ_em − θ̂‖ < epsilon`` reached (θ_em: the parameter step from θ̂).
+        step_norms: ``‖θ_em − θ̂‖`` per iteration (m).
         seconds: wall time (s).
     """
 
@@ -307,7 +319,8 @@ def _inv2(a: np.ndarray) -> np.ndarray:
 
 def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.ndarray,
                 m: np.ndarray, P: np.ndarray, depths: np.ndarray, variances: np.ndarray,
-                marginals: bool) -> tuple[np.ndarray, np.ndarray | None]:
+                marginals: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray,
+                                          np.ndarray]:
     """Smoothed means (and, if ``marginals``, covariances) of the linearized model (§2)."""
     t1 = m.shape[0]
     g = np.einsum('tkj,k->tj', lin.jac, theta)
@@ -320,7 +333,8 @@ def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.n
     eta = chain.eta + g * (w * z)[:, None]
     cb = _factor(diag, chain.sub)
     m_new = cho_solve_banded((cb, True), eta.reshape(2 * t1), check_finite=False)
-    return m_new.reshape(t1, 2), (_marginals_from_factor(cb) if marginals else None)
+    return (m_new.reshape(t1, 2), (_marginals_from_factor(cb) if marginals else None), cb, g,
+            w)
 
 
 def _parameter_step(lin: _Linearization, depths: np.ndarray, variances: np.ndarray,
@@ -381,7 +395,7 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
                   initial_states_cov: object | None = None,
                   initial_theta: object | None = None, initial_theta_cov: object | None = None,
                   saturation: float | None = 2.0, epsilon: float = 1e-4,
-                  max_iterations: int = 100,
+                  max_iterations: int = 100, acceleration: str = 'coupled',
                   should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
     """Refine a whole survey record: smoothed trajectory, θ and their covariances.
 
@@ -396,8 +410,12 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
         initial_theta, initial_theta_cov: the first θ moments (e.g. the online filter's final
             estimate); default the prior.
         saturation: robust threshold κ in standard deviations (None: plain Gaussian).
-        epsilon: convergence threshold on ``‖θ̂⁽ᵏ⁾ − θ̂⁽ᵏ⁻¹⁾‖`` (m).
+        epsilon: convergence threshold (m) on ``‖θ_em − θ̂‖``, the step the parameter step
+            would take from the current θ̂ (Algorithm 1's ``‖θ̂⁽ᵏ⁾ − θ̂⁽ᵏ⁻¹⁾‖``).
         max_iterations: alternation cap.
+        acceleration: ``'coupled'`` (the coupled step with Anderson acceleration, §4),
+            ``'anderson'`` (the plain alternation with Anderson acceleration) or ``'none'``
+            (the plain alternation; for studies of the convergence).
         should_stop: polled once per iteration; returning True raises
             :class:`RefineCancelled`.
 
@@ -420,6 +438,7 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
     q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
     eps = as_positive(epsilon, 'epsilon')
     cap = as_int(max_iterations, 'max_iterations', 1)
+    as_choice(acceleration, 'acceleration', ACCELERATIONS)
     kappa = None if saturation is None else as_positive(saturation, 'saturation')
     chain = _Chain(record, mx0, px0, q)
     m = (chain.dead_reckoning if initial_states is None
@@ -439,15 +458,55 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
     try:
         with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
             return _iterate(model, record, chain, m, P, theta, sig, prior_info,
-                            prior_info @ mu0, kappa, eps, cap, should_stop, t_start)
+                            prior_info @ mu0, kappa, eps, cap, acceleration, should_stop,
+                            t_start)
     except FloatingPointError as exc:
         msg = f'refinement: floating-point {exc} (the record is numerically degenerate)'
         raise EstimatorError(msg) from None
 
 
+def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.ndarray,
+                  m: np.ndarray, P: np.ndarray, depths: np.ndarray, variances: np.ndarray,
+                  prior_info: np.ndarray, prior_eta: np.ndarray, coupled: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One alternation with the coupling of the two steps (docs/refinement.md §4).
+
+    The EM parameter step gives ``θ_em`` and ``Σθ``; the state step at the current θ̂ gives
+    ``m_s`` and the marginals. The plain alternation moves θ̂ and m separately; here both
+    move by the (damped) Newton step of the two stationarity conditions linearized together:
+    with the state precision ``Λ``, the parameter information ``Λθ`` and the coupling blocks
+    ``B_t = g_t μφ_tᵀ / Ω_t`` (state step) and ``B'_t = ρ_t g_t μφ_tᵀ / r_t`` (parameter step),
+    ``δ = S⁻¹(Λθ(θ_em − θ̂) − B'ᵀ(m_s − m))``, ``S = Λθ − B'ᵀΛ⁻¹B``, and
+    ``m' = m_s − Λ⁻¹B δ``. With ``coupled=False`` it is the plain alternation
+    ``(θ_em, m_s)``.
+
+    Returns:
+        ``(θ̂', m', Σθ, P, θ_em)``.
+    """
+    t1, k = m.shape[0], theta.shape[0]
+    theta_em, sig_new = _parameter_step(lin, depths, variances, prior_info, prior_eta)
+    m_s, p_new, cb, g, w = _state_step(chain, lin, theta, sig, m, P, depths, variances,
+                                       marginals=True)
+    assert p_new is not None
+    if not coupled:
+        return theta_em, m_s, sig_new, p_new, theta_em
+    wr = lin.weight / variances
+    border = ((g * w[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
+    border_em = ((g * wr[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
+    y = cho_solve_banded((cb, True), border, check_finite=False)            # Λ⁻¹B
+    info = prior_info + (lin.mean * wr[:, None]).T @ lin.mean + lin.gram
+    rhs = info @ (theta_em - theta) - border_em.T @ (m_s - m).reshape(2 * t1)
+    try:
+        delta = COUPLED_DAMPING * np.linalg.solve(info - border_em.T @ y, rhs)
+    except LinAlgError:
+        msg = 'the coupled step is singular'
+        raise EstimatorError(msg) from None
+    return theta + delta, m_s - (y @ delta).reshape(t1, 2), sig_new, p_new, theta_em
+
+
 def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: np.ndarray,
              theta: np.ndarray, sig: np.ndarray, prior_info: np.ndarray, prior_eta: np.ndarray,
-             kappa: float | None, eps: float, cap: int,
+             kappa: float | None, eps: float, cap: int, acceleration: str,
              should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
     """The accelerated alternation of :func:`refine_survey` on checked arguments."""
     y, r = record.depths, record.variances
@@ -463,16 +522,18 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
             msg = f'refinement cancelled at iteration {it}'
             raise RefineCancelled(msg)
         lin = _linearize(model, m, P, theta, sig, y, r, kappa)
-        t_new, s_new = _parameter_step(lin, y, r, prior_info, prior_eta)
-        m_new, p_new = _state_step(chain, lin, t_new, s_new, m, P, y, r, marginals=True)
-        assert p_new is not None
-        step = float(np.linalg.norm(t_new - theta))
+        t_new, m_new, sig, P, theta_em = _coupled_step(chain, lin, theta, sig, m, P, y, r,
+                                                       prior_info, prior_eta,
+                                                       acceleration == 'coupled')
+        # converged: θ̂ is a fixed point of the alternation (its parameter step stays put)
+        step = float(np.linalg.norm(theta_em - theta))
         norms.append(step)
-        sig, P = s_new, p_new
         if step < eps:
-            theta, m = t_new, m_new
             converged = True
             break
+        if acceleration == 'none':
+            theta, m = t_new, m_new
+            continue
         # Anderson acceleration (type II) of (θ̂, m) -> (θ̂', m'); restart when it stops helping
         x = np.concatenate([theta, m.ravel()])
         gx = np.concatenate([t_new, m_new.ravel()])
@@ -503,5 +564,5 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
                           step_norms=np.array(norms), seconds=time.perf_counter() - t_start)
 
 
-__all__ = ['ANDERSON_MEMORY', 'RefineCancelled', 'SurveyEstimate', 'block_tridiagonal_marginals',
+__all__ = ['ACCELERATIONS', 'ANDERSON_MEMORY', 'COUPLED_DAMPING', 'RefineCancelled', 'SurveyEstimate', 'block_tridiagonal_marginals',
            'refine_survey']
