@@ -14,6 +14,7 @@ CORE = ['wiener_mapping.models', 'wiener_mapping.models.fourier', 'wiener_mappin
         'wiener_mapping.filters.dual_bpf_kf', 'wiener_mapping.filters.driver', 'wiener_mapping.smc',
         'wiener_mapping.smc.resampling', 'wiener_mapping.smc.particle_filter',
         'wiener_mapping.smc.psem', 'wiener_mapping.smc.pgas', 'wiener_mapping.batch.dual_estimator',
+        'wiener_mapping.batch.smoother', 'wiener_mapping.tools.refine_worker',
         'wiener_mapping.stream.mapper', 'wiener_mapping.stream.matcher', 'wiener_mapping.stream.samples',
         'wiener_mapping.stream.inputs', 'wiener_mapping.stream.integration', 'wiener_mapping.stream.guard',
         'wiener_mapping.stream.refine_window', 'wiener_mapping.stream.stats',

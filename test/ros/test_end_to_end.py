@@ -54,8 +54,8 @@ def test_sim_to_estimator_end_to_end(tmp_path: Path, filt: str, max_theta_error:
 
 def test_refine_from_another_process_beats_the_filter_on_a_short_record(tmp_path: Path) -> None:
     """30 s at 10 Hz: the refine window (300 pairs) is the whole record from the initial prior,
-    so the batch dual estimator and the filter see exactly the same data."""
+    so the refinement and the filter see exactly the same data."""
     res = _demo(tmp_path, '--duration', '30', '--speed', '10', '--seed', '0', '--filter', 'thesis')
     assert res['refine']['success'], res['refine']
-    assert 'samples=300' in res['refine']['message'] and 'converged=True' in res['refine']['message']
+    assert 'pairs=300' in res['refine']['message'] and 'converged=True' in res['refine']['message']
     assert res['refined']['theta_error'] < res['filter']['theta_error'], res

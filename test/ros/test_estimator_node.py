@@ -262,6 +262,8 @@ def test_refine_learns_the_seabed_and_updates_continue_meanwhile(session: Sessio
     assert client.wait_for_service(timeout_sec=15.0)
     refined = probe.subscribe(Float64MultiArray, f'{NODE}/refined/theta', latched_qos())
     refined_path = probe.subscribe(Path, f'{NODE}/refined/path', latched_qos())
+    refined_cov = probe.subscribe(Float64MultiArray, f'{NODE}/refined/path_covariance',
+                                  latched_qos())
     theta_true = session.survey.theta
     filter_err = float(np.sum((session.offline.state.theta - theta_true) ** 2))
     expected = session.offline.refine()
@@ -279,15 +281,15 @@ def test_refine_learns_the_seabed_and_updates_continue_meanwhile(session: Sessio
     answers = sorted([first.result(), second.result()], key=lambda r: not r.success)
     ok, busy = answers
     assert ok.success, ok.message
-    assert not busy.success and 'already running' in busy.message
+    assert not busy.success and busy.message.startswith('busy: a refinement of'), busy.message
     assert 'converged=True' in ok.message and 'seconds=' in ok.message
     # the filter kept publishing updates while the refinement ran
     assert at_answer and at_answer[0] > n_before, (at_answer, n_before)
     # no filter input lost while refining
     session.wait_updates()
     assert len(session.poses) == session.pairs_sent == N_SURVEY + N_DURING
-    probe.wait_for(lambda: len(refined) and len(refined_path), 15.0, what='refined outputs',
-                   process=session.proc)
+    probe.wait_for(lambda: len(refined) and len(refined_path) and len(refined_cov), 15.0,
+                   what='refined outputs', process=session.proc)
     # The window is copied when the service thread starts the job, which under load can be a
     # few pairs into the ones published meanwhile: rebuild the same window offline from the
     # refined path's last stamp.
@@ -297,9 +299,16 @@ def test_refine_learns_the_seabed_and_updates_continue_meanwhile(session: Sessio
         mirror = _offline_until(session.survey, last_ns)
         expected = mirror.refine()
         filter_err = float(np.sum((mirror.state.theta - theta_true) ** 2))
-    assert ok.message.startswith(f'samples={expected.samples}, iterations='), ok.message
+    assert ok.message.startswith(f'method=survey, pairs={expected.samples}, iterations='), \
+        ok.message
     theta_refined = np.asarray(refined.messages[-1].data)
-    np.testing.assert_allclose(theta_refined, expected.dual.theta, rtol=0, atol=1e-9)
+    # computed in the node's worker process: the same numbers as in this process
+    np.testing.assert_allclose(theta_refined, expected.theta, rtol=0, atol=1e-9)
+    path_cov = multiarray_to_numpy(refined_cov.messages[-1])
+    assert [d.label for d in refined_cov.messages[-1].layout.dim] == ['pose', 'row', 'col']
+    np.testing.assert_allclose(path_cov, expected.states_cov, rtol=0, atol=1e-12)
+    xy = [[p.pose.position.x, p.pose.position.y] for p in refined_path.messages[-1].poses]
+    np.testing.assert_allclose(xy, expected.states, rtol=0, atol=1e-9)
     refine_err = float(np.sum((theta_refined - theta_true) ** 2))
     prior_err = float(np.sum((session.offline.config.prior.mean - theta_true) ** 2))
     assert refine_err < 0.5 * prior_err, (refine_err, prior_err, filter_err)
@@ -404,12 +413,15 @@ def test_sigint_stops_the_node_cleanly(session: Session) -> None:
     assert_clean_exit(session.proc)
 
 
-def test_sensor_data_qos_inputs_and_sigint_during_a_running_refine() -> None:
-    # A tiny epsilon keeps the refinement iterating for minutes: shutdown must not wait for it.
+def test_sensor_data_qos_superseding_cancelling_and_sigint_during_a_refine() -> None:
+    """A tiny epsilon keeps a refinement iterating for minutes. With ``refine_when_busy:
+    supersede`` a second call supersedes the first (answered at once), ``~/refine_cancel``
+    cancels the second, and SIGINT during a third must not wait for it."""
     survey = synthetic_survey(300, SEED, velocity_frame='map', depth_frame='sonar',
                               refine_min_samples=20, refine_epsilon=1e-15,
                               refine_max_iterations=100000)
-    params = node_params(survey.config, qos='sensor_data', diagnostics_rate_hz=20.0)
+    params = node_params(survey.config, qos='sensor_data', diagnostics_rate_hz=20.0,
+                         refine_when_busy='supersede')
     with start_node(MODULE, params) as proc, ProbeNode('sensor_probe') as probe:
         s = Session(
             proc=proc, probe=probe, survey=survey, offline=OnlineMapper(survey.config),
@@ -435,12 +447,31 @@ def test_sensor_data_qos_inputs_and_sigint_during_a_running_refine() -> None:
         probe.wait_for(lambda: len(s.poses) >= 30, what='30 updates from best-effort inputs',
                        process=proc)
         client = probe.node.create_client(Trigger, f'{NODE}/refine')
+        cancel = probe.node.create_client(Trigger, f'{NODE}/refine_cancel')
         assert client.wait_for_service(timeout_sec=15.0)
-        answer = client.call_async(Trigger.Request())
+        assert cancel.wait_for_service(timeout_sec=15.0)
+        no_run = s.call(cancel, Trigger.Request(), 15.0)
+        assert not no_run.success and no_run.message == 'no refinement is running'
+        first = client.call_async(Trigger.Request())
+        probe.wait_for(lambda: s.diagnostics().get('refine_running') == 'True',
+                       what='a running refinement', process=proc)
+        second = client.call_async(Trigger.Request())
+        probe.wait_for(first.done, 15.0, what='the superseded answer', process=proc)
+        assert not first.result().success
+        assert first.result().message == 'superseded by a newer ~/refine call'
+        assert not second.done()
+        stopped = s.call(cancel, Trigger.Request(), 15.0)
+        assert stopped.success and stopped.message.startswith('cancelling: a refinement of')
+        probe.wait_for(second.done, 15.0, what='the cancelled answer', process=proc)
+        assert not second.result().success
+        assert second.result().message.startswith('cancelled: refinement cancelled at iteration')
+        probe.wait_for(lambda: s.diagnostics().get('refine_running') == 'False',
+                       what='the window released', process=proc)
+        third = client.call_async(Trigger.Request())
         probe.wait_for(lambda: s.diagnostics().get('refine_running') == 'True',
                        what='a running refinement', process=proc)
         assert proc.stop(signal.SIGINT) == 0
-        assert proc.signals_sent == ['SIGINT'] and not answer.done()
+        assert proc.signals_sent == ['SIGINT'] and not third.done()
         assert_clean_exit(proc)
 
 
@@ -475,7 +506,9 @@ def test_yaml_config_loads_refuses_early_refine_and_stops_on_sigterm() -> None:
     ({'qos_depth': 0}, 'qos_depth: 0 is outside [1, 100000]'),
     ({'sync_slop': 1}, 'sync_slop: expected a floating-point number'),
     ({'prior_lower': [1.0, 2.0]}, 'prior_lower: expected 1 value or 11'),
-    ({'refine_min_samples': 500}, 'refine_min_samples: 500 exceeds refine_max_samples'),
+    ({'refine_min_samples': 500, 'refine_max_samples': 300},
+     'refine_min_samples: 500 exceeds refine_max_samples'),
+    ({'refine_when_busy': 'queue'}, 'refine_when_busy: expected one of reject, supersede'),
 ])
 def test_invalid_parameters_exit_with_one_clear_line(params: dict[str, object],
                                                      message: str) -> None:

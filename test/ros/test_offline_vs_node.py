@@ -4,7 +4,10 @@ messages.
 The first test compares the node's rclpy message path with the offline bag without DDS: the
 bag's input messages are deserialized by rclpy, as the node receives them, fed to a mapper, and
 the node's own sink (``estimator_node.ros_sink``, publishing into lists) builds the messages;
-decoded, they must equal the offline bag's messages field by field.
+the refined outputs are the serialized messages the node's refine server publishes
+(``io.cdr.encode_refined``), and the sink's rclpy-built ones must decode to the same; decoded,
+they must equal the offline bag's messages field by field (the offline bag's per-pose
+``refined/pose`` messages, which the node does not publish, are checked against the path).
 
 A short survey bag (the lawnmower_2hz recipe at 5 Hz sonar for 40 s: stamp jitter, dropouts and
 outliers included) is replayed with ``bag_replay`` into an ``estimator_node`` process; a probe
@@ -40,8 +43,9 @@ from ros_harness import (NodeProcess, ProbeNode, assert_clean_exit, reliable_qos
 from std_msgs.msg import Float64MultiArray
 
 from helpers import plain
-from wiener_mapping.io import messages
+from wiener_mapping.io import cdr, messages
 from wiener_mapping.io.bags import deserialize, open_bag, read_messages
+from wiener_mapping.ros.conversions import message_class
 from wiener_mapping.ros.estimator_node import ros_sink
 from wiener_mapping.stream.mapper import OnlineMapper
 from wiener_mapping.tools.offline import OutputSettings, load_node_settings, map_bag
@@ -114,8 +118,24 @@ def test_offline_bag_holds_the_messages_the_node_builds(short_bag: Path, tmp_pat
     sink.path(stamps, positions)
     sink.map(int(stamps[-1]), mapper.seabed_grid(settings.map_resolution, settings.map_margin,
                                                  settings.map_max_points))
-    sink.refined(int(stamps[-1]), mapper.refine())
+    result = mapper.refine()
+    built: list[tuple[str, Any]] = []
+    ros_sink({name: _Collect(name, built) for name in messages.OUTPUTS}, settings.map_frame,
+             settings.unobserved_variance).refined(int(stamps[-1]), result)
+    raw = cdr.encode_refined(result, settings.map_frame, int(stamps[-1]))   # what the node sends
+    for name, msg in built:
+        cls = message_class(messages.OUTPUTS[name].msgtype)
+        node_msg = deserialize_message(raw[name], cls)
+        assert plain(deserialize(serialize_message(msg), messages.OUTPUTS[name].msgtype)) == \
+            plain(deserialize(raw[name], messages.OUTPUTS[name].msgtype)), name
+        published.append((name, node_msg))
 
+    per_pose = [m for m in offline if m.topic == '/estimator_node/refined/pose']
+    offline = [m for m in offline if m.topic != '/estimator_node/refined/pose']
+    assert len(per_pose) == result.samples
+    np.testing.assert_array_equal(
+        [[m.msg.pose.pose.position.x, m.msg.pose.pose.position.y] for m in per_pose],
+        result.states)
     assert len(offline) == len(published) > 3 * 150
     for (name, node_msg), m in zip(published, offline):
         assert m.topic == f'/estimator_node/{name}'

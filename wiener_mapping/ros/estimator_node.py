@@ -31,17 +31,26 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     ``/diagnostics`` ``diagnostic_msgs/DiagnosticArray`` at ``diagnostics_rate_hz``: two
     statuses, ``<node>: estimate`` and ``<node>: inputs``, with the keys listed in
     :meth:`EstimatorNode.diagnostics`.
-    ``~/refined/theta``, ``~/refined/theta_covariance``, ``~/refined/path`` after each
-    successful refinement, reliable + transient-local.
+    ``~/refined/theta``, ``~/refined/theta_covariance`` (``Float64MultiArray``, m, m²),
+    ``~/refined/path`` (``nav_msgs/Path``) and ``~/refined/path_covariance``
+    (``Float64MultiArray``, dims ``pose``, ``row``, ``col``: each pose's 2×2 covariance, m²)
+    after each successful refinement, reliable + transient-local (docs/refinement.md §7).
 
-Service:
-    ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (docs/model.md §4) on the buffered record
-    window and answers ``samples=…, iterations=…, converged=…, seconds=…``; answers
-    ``success=false`` with the reason while another refinement runs or with fewer than
-    ``refine_min_samples`` pairs. It is served by a second node (``<node>_refine``) with its
-    own SingleThreadedExecutor in its own thread, and the computation runs in a worker thread,
-    so the filter keeps processing (docs/ros.md §2-3: two single-threaded executors were
-    lossless where a MultiThreadedExecutor dropped messages).
+Services:
+    ``~/refine`` ``std_srvs/Trigger``: refines the map and the path over the refine window (the
+    accepted pairs since the last reset) with ``refine_method`` (docs/refinement.md) and answers
+    ``method=…, pairs=…, iterations=…, converged=…, seconds=…``. It answers ``success=false``
+    with the reason for a window that cannot be refined (too few pairs, numerically degenerate,
+    cancelled) and, at once, for a call while another refinement runs: "busy" with
+    ``refine_when_busy: reject``, or with ``supersede`` the running one is cancelled (its call
+    answered "superseded") and the new call refines the newer window.
+    ``~/refine_cancel`` ``std_srvs/Trigger``: cancels the running refinement (its ``~/refine``
+    call is answered "cancelled").
+    Both are served by a second node (``<node>_refine``) with its own SingleThreadedExecutor
+    in its own thread (docs/ros.md §2-3: two single-threaded executors were lossless where a
+    MultiThreadedExecutor dropped messages), and the computation runs in a worker process
+    (:mod:`wiener_mapping.tools.refine_worker`), so it does not compete with the filter for
+    the interpreter.
 
 Exit status: 0 after SIGINT/SIGTERM, 2 for an invalid configuration (one line on stderr).
 """
@@ -50,10 +59,10 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread unless the user says otherwise. The refinement already runs beside the filter
-# thread; multi-threaded OpenBLAS on top oversubscribed a 2-core machine and made a 200-pair
-# refinement 2-5x slower (0.47 s single-threaded). Must precede the first numpy import (rclpy's
-# message modules import numpy).
+# One BLAS thread unless the user says otherwise (the environment is inherited by the refine
+# worker process): the filter's small matrices gain nothing from threads, and multi-threaded
+# OpenBLAS beside a refinement oversubscribed a 2-core machine (a 200-pair refinement ran 2-5x
+# slower). Must precede the first numpy import (rclpy's message modules import numpy).
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
@@ -62,6 +71,7 @@ import sys
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -74,15 +84,16 @@ from rclpy.task import Future
 from sensor_msgs.msg import Range
 from std_srvs.srv import Trigger
 
-from wiener_mapping.errors import ValidationError
-from wiener_mapping.io import messages
+from wiener_mapping.errors import ValidationError, WienerMappingError
+from wiener_mapping.io import cdr, messages
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.params import NODE_NAME
 from wiener_mapping.ros.conversions import RCLPY, message_class
 from wiener_mapping.ros.params import NodeSettings, read_parameters, warn_about_params_files
 from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node  # noqa: F401 (re-exported)
-from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
+from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineJob, RefineResult,
                                           RefineUnavailable)
+from wiener_mapping.tools.refine_worker import Outcome, RefineWorker
 
 #: Normalized-innovation RMS above which the estimate status turns WARN (consistent filter: ≈ 1).
 INNOVATION_RMS_WARN = 3.0
@@ -90,9 +101,7 @@ INNOVATION_RMS_WARN = 3.0
 #: Run of gated-out pairs after which the estimate status turns WARN.
 CONSECUTIVE_OUTLIERS_WARN = 20
 
-#: How long shutdown waits for a running refinement (s). The dual estimator cannot be
-#: interrupted; after this its daemon worker is abandoned (it touches no rclpy object, so the
-#: nodes can be destroyed under it) and the process exits promptly on SIGINT/SIGTERM.
+#: How long shutdown waits for the refine worker process to exit before it is killed (s).
 REFINE_JOIN_TIMEOUT = 2.0
 
 
@@ -318,76 +327,136 @@ class EstimatorNode(Node):
         self._pub_diag.publish(self.diagnostics())
 
 
-class RefineServer:
-    """The ``~/refine`` service and refined outputs, on node B (see the module docstring).
+@dataclass
+class _Call:
+    """One ``~/refine`` call whose refinement runs in the worker."""
 
-    The service callback is a coroutine: it starts the dual estimator in a worker thread and
-    awaits it, so node B's executor stays free to answer a concurrent call with "busy".
+    job: RefineJob
+    future: Future
+    started: float
+    job_id: int = -1
+    superseded: bool = False
+
+
+class RefineServer:
+    """The ``~/refine`` and ``~/refine_cancel`` services and the refined outputs, on node B.
+
+    The refinement runs in a worker process (:class:`~wiener_mapping.tools.refine_worker.RefineWorker`,
+    started with the node): the ``~/refine`` callback is a coroutine that copies the window,
+    hands it to the worker and awaits the outcome, so node B's executor stays free to answer
+    further calls at once (busy, or superseding the running one, per ``refine_when_busy``)
+    and the filter thread keeps the interpreter (docs/refinement.md §7).
     """
 
     def __init__(self, node: Node, estimator: EstimatorNode) -> None:
         self._node = node
         self._mapper = estimator.mapper
-        base = estimator.get_fully_qualified_name()
         s = estimator.settings
-        self._sink = ros_sink(create_publishers(node, base, ['refined/theta',
-                                                             'refined/theta_covariance',
-                                                             'refined/path']),
-                              s.map_frame, s.unobserved_variance)
-        self._workers: list[threading.Thread] = []
+        self._frame = s.map_frame
+        self._policy = s.refine_when_busy
+        base = estimator.get_fully_qualified_name()
+        self._publishers = create_publishers(node, base, list(messages.REFINED_OUTPUTS))
+        self._lock = threading.Lock()
+        self._current: _Call | None = None
+        self._worker = RefineWorker()
+        try:
+            self._worker.start()
+        except (OSError, WienerMappingError) as exc:   # retried by the first call
+            node.get_logger().warning(f'cannot start the refine worker yet: {exc}')
         # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
-        # completes, which would queue a concurrent call instead of answering it "busy". With a
+        # completes, which would queue a concurrent call instead of answering it at once. With a
         # single-threaded executor this only lets calls interleave at the await.
-        node.create_service(Trigger, f'{base}/refine', self._on_refine,
-                            callback_group=ReentrantCallbackGroup())
+        group = ReentrantCallbackGroup()
+        node.create_service(Trigger, f'{base}/refine', self._on_refine, callback_group=group)
+        node.create_service(Trigger, f'{base}/refine_cancel', self._on_cancel,
+                            callback_group=group)
+
+    def _busy_text(self, call: _Call) -> str:
+        return (f'a refinement of {call.job.task.samples} pairs has been running for '
+                f'{time.monotonic() - call.started:.1f} s')
 
     async def _on_refine(self, request: Trigger.Request,
                          response: Trigger.Response) -> Trigger.Response:
         del request
-        try:
-            job = self._mapper.begin_refine()
-        except RefineUnavailable as exc:
-            response.success = False
-            response.message = str(exc)
-            return response
-        # The worker hands back (result, error) through a plain Future: it never touches rclpy.
-        done: Future = Future()
-
-        def work() -> None:
+        with self._lock:
+            running = self._current
+            if running is not None and self._policy == 'reject':
+                response.success = False
+                response.message = (f'busy: {self._busy_text(running)}; call again when it has '
+                                    'finished, or cancel it with ~/refine_cancel')
+                return response
+            if running is not None:            # supersede: the newer window wins
+                running.superseded = True
+                self._worker.cancel(running.job_id)
+                running.job.cancel()
+                running.future.set_result(('superseded', 'superseded by a newer ~/refine call'))
+                self._current = None
             try:
-                done.set_result((job.run(), None))
-            except Exception as exc:  # noqa: BLE001 - reported to the caller
-                done.set_result((None, exc))
-
-        worker = threading.Thread(target=work, name='refine_worker', daemon=True)
-        self._workers = [w for w in self._workers if w.is_alive()] + [worker]
-        try:
-            worker.start()
-        except RuntimeError as exc:
-            job.cancel()
+                job = self._mapper.begin_refine()
+            except RefineUnavailable as exc:
+                response.success = False
+                response.message = str(exc)
+                return response
+            call = _Call(job, Future(), time.monotonic())
+            try:
+                call.job_id = self._worker.submit(job.task, lambda out: self._finished(call, out))
+            except WienerMappingError as exc:
+                job.cancel()
+                response.success = False
+                response.message = str(exc)
+                return response
+            self._current = call
+        status, payload = await call.future
+        if status != 'done':
             response.success = False
-            response.message = f'cannot start the refinement: {exc}'
+            response.message = f'{status}: {payload}' if status != 'superseded' else payload
+            if status == 'failed':
+                self._node.get_logger().warning(f'refinement failed: {payload}')
             return response
-        result, error = await done
-        if error is not None:
-            response.success = False
-            response.message = f'refinement failed: {type(error).__name__}: {error}'
-            self._node.get_logger().warning(response.message)
-            return response
+        result: RefineResult = payload
         self._publish(result)
         response.success = True
         response.message = result.summary()
         self._node.get_logger().info(f'refined: {response.message}')
         return response
 
-    def _publish(self, result: RefineResult) -> None:
-        self._sink.refined(int(result.stamps_ns[-1]), result)
+    def _finished(self, call: _Call, outcome: Outcome) -> None:
+        """The worker's outcome (reader thread): release the window, wake the coroutine."""
+        with self._lock:
+            if self._current is call:
+                self._current = None
+            if call.superseded:
+                return
+        if outcome.status == 'done' and outcome.estimate is not None:
+            call.future.set_result(('done', call.job.complete(outcome.estimate,
+                                                              outcome.seconds)))
+        else:
+            call.job.cancel()
+            call.future.set_result((outcome.status, outcome.message))
 
-    def join(self, timeout: float) -> None:
-        """Wait up to ``timeout`` s in total for running refinements (shutdown)."""
-        deadline = time.monotonic() + timeout
-        for worker in self._workers:
-            worker.join(max(deadline - time.monotonic(), 0.0))
+    def _on_cancel(self, request: Trigger.Request,
+                   response: Trigger.Response) -> Trigger.Response:
+        del request
+        with self._lock:
+            call = self._current
+            if call is None:
+                response.success = False
+                response.message = 'no refinement is running'
+                return response
+            response.success = self._worker.cancel(call.job_id)
+            response.message = (f'cancelling: {self._busy_text(call)}' if response.success
+                                else 'the refinement has just finished')
+        return response
+
+    def _publish(self, result: RefineResult) -> None:
+        """Publish the refined outputs as serialized messages (docs/refinement.md §7)."""
+        stamp = int(result.stamps_ns[-1])
+        for name, raw in cdr.encode_refined(result, self._frame, stamp).items():
+            self._publishers[name].publish(raw)
+
+    def close(self, timeout: float) -> None:
+        """Stop the worker process (shutdown); a running refinement is abandoned."""
+        self._worker.close(timeout)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -404,7 +473,7 @@ def main(args: list[str] | None = None) -> int:
         refine_node = run.own(Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
                                    use_global_arguments=False, start_parameter_services=False))
         server = RefineServer(refine_node, node)
-        run.on_shutdown(lambda: server.join(REFINE_JOIN_TIMEOUT))
+        run.on_shutdown(lambda: server.close(REFINE_JOIN_TIMEOUT))
         exec_a = run.executor(node)
         run.spin_in_thread(run.executor(refine_node), 'refine executor')
         run.spin(exec_a)
