@@ -221,3 +221,21 @@ def test_the_coupled_step_has_the_alternations_fixed_point_and_gets_there_sooner
     slow = refine_survey(*args, **kw, acceleration='none', max_iterations=1000)
     assert fast.converged and fast.iterations < slow.iterations, (fast.iterations,
                                                                    slow.iterations)
+
+
+def test_a_theta_at_its_fixed_point_still_smooths_the_path() -> None:
+    """θ̂ known (a tiny prior at the truth) converges at once; the path returned is the state
+    step's at that θ̂, not the online filter's path it started from."""
+    survey, updates, task, _ = _refine_from_mapper(300, 5)
+    theta = survey.theta
+    res = refine_survey(BASIS, task.record, task.x0_mean, task.x0_cov, theta,
+                        1e-12 * np.eye(BASIS.size), task.process_noise,
+                        initial_states=task.initial_states,
+                        initial_states_cov=task.initial_states_cov, initial_theta=theta)
+    assert res.converged and res.iterations == 1
+    assert not np.allclose(res.states, task.initial_states)
+    truth = survey.positions
+    e_on = wrap_to_lattice(task.initial_states - truth, BASIS)
+    e_ref = wrap_to_lattice(res.states - truth, BASIS)
+    assert np.sqrt(np.mean(np.sum(e_ref ** 2, axis=1))) < np.sqrt(np.mean(np.sum(e_on ** 2,
+                                                                                  axis=1)))

@@ -103,9 +103,6 @@ class SurveyEstimate:
         return self.states_cov
 
 
-# ------------------------------------------------------------------ block-tridiagonal algebra
-
-
 def _banded(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
     """Lower banded storage (4 rows) of the ``2(T+1)``-square block-tridiagonal matrix with
     diagonal blocks ``diag`` ``(T+1, 2, 2)`` and sub-diagonal blocks ``sub`` ``(T, 2, 2)``."""
@@ -211,9 +208,6 @@ def block_tridiagonal_marginals(diag: np.ndarray, sub: np.ndarray) -> np.ndarray
     return _marginals_from_factor(_factor(diag, sub))
 
 
-# ------------------------------------------------------------------ the model's moments
-
-
 @dataclass(frozen=True, eq=False)
 class _Linearization:
     """Moments of every depth at the marginals ``N(m_t, P_t)`` and the current ``(θ̂, Σθ)``.
@@ -270,9 +264,6 @@ def _linearize(model: MapModel, m: np.ndarray, P: np.ndarray, theta: np.ndarray,
     return _Linearization(mean, jac, relief, weight, 0.5 * (gram + gram.T))
 
 
-# ------------------------------------------------------------------ the trajectory prior
-
-
 class _Chain:
     """The random-walk prior of the trajectory in information form (block tridiagonal).
 
@@ -312,9 +303,6 @@ def _inv2(a: np.ndarray) -> np.ndarray:
     out[:, 0, 1] = -a[:, 0, 1] / det
     out[:, 1, 0] = -a[:, 1, 0] / det
     return out
-
-
-# ------------------------------------------------------------------ the two steps
 
 
 def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.ndarray,
@@ -384,9 +372,6 @@ def _joint_covariances(chain: _Chain, lin: _Linearization, theta: np.ndarray,
     coupling = np.einsum('tik,tjk->tij', yb @ theta_cov, yb)
     states_cov = _marginals_from_factor(cb) + coupling
     return theta_cov, 0.5 * (states_cov + np.swapaxes(states_cov, -1, -2))
-
-
-# ------------------------------------------------------------------ the alternation
 
 
 def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: object,
@@ -468,7 +453,8 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
 def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.ndarray,
                   m: np.ndarray, P: np.ndarray, depths: np.ndarray, variances: np.ndarray,
                   prior_info: np.ndarray, prior_eta: np.ndarray, coupled: bool = True
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                             np.ndarray]:
     """One alternation with the coupling of the two steps (docs/refinement.md §4).
 
     The EM parameter step gives ``θ_em`` and ``Σθ``; the state step at the current θ̂ gives
@@ -481,7 +467,7 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
     ``(θ_em, m_s)``.
 
     Returns:
-        ``(θ̂', m', Σθ, P, θ_em)``.
+        ``(θ̂', m', Σθ, P, θ_em, m_s)``.
     """
     t1, k = m.shape[0], theta.shape[0]
     theta_em, sig_new = _parameter_step(lin, depths, variances, prior_info, prior_eta)
@@ -489,7 +475,7 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
                                        marginals=True)
     assert p_new is not None
     if not coupled:
-        return theta_em, m_s, sig_new, p_new, theta_em
+        return theta_em, m_s, sig_new, p_new, theta_em, m_s
     wr = lin.weight / variances
     border = ((g * w[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
     border_em = ((g * wr[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
@@ -501,7 +487,7 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
     except LinAlgError:
         msg = 'the coupled step is singular'
         raise EstimatorError(msg) from None
-    return theta + delta, m_s - (y @ delta).reshape(t1, 2), sig_new, p_new, theta_em
+    return theta + delta, m_s - (y @ delta).reshape(t1, 2), sig_new, p_new, theta_em, m_s
 
 
 def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: np.ndarray,
@@ -522,14 +508,17 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
             msg = f'refinement cancelled at iteration {it}'
             raise RefineCancelled(msg)
         lin = _linearize(model, m, P, theta, sig, y, r, kappa)
-        t_new, m_new, sig, P, theta_em = _coupled_step(chain, lin, theta, sig, m, P, y, r,
+        t_new, m_new, sig, P, theta_em, m_s = _coupled_step(chain, lin, theta, sig, m, P, y, r,
                                                        prior_info, prior_eta,
                                                        acceleration == 'coupled')
         # converged: θ̂ is a fixed point of the alternation (its parameter step stays put)
         step = float(np.linalg.norm(theta_em - theta))
         norms.append(step)
         if step < eps:
+            # the path is the state step's at the converged θ̂ (P is its marginals), as
+            # Algorithm 1 ends: m itself may still lag, e.g. when θ̂ starts at its fixed point
             converged = True
+            m = m_s
             break
         if acceleration == 'none':
             theta, m = t_new, m_new

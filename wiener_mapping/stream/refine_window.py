@@ -264,9 +264,6 @@ def window_record(window: WindowCopy) -> Record:
     return Record.create(disp, dts, window.depths, window.variances)
 
 
-# ------------------------------------------------------------------ tasks and results
-
-
 @dataclass(frozen=True, eq=False)
 class RefineTask:
     """Everything a refinement needs, as plain data (picklable, for a worker process).

@@ -65,9 +65,6 @@ HARD_CANCEL_S: Final = 2.0
 _LENGTH: Final = 8
 
 
-# ------------------------------------------------------------------ framing
-
-
 def _write_frame(stream: IO[bytes], obj: object) -> None:
     _write_bytes(stream, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
 
@@ -125,9 +122,6 @@ class _FrameReader:
             self._fill()
 
 
-# ------------------------------------------------------------------ the child
-
-
 def _child() -> int:
     """The worker process: run tasks from stdin until ``exit`` or end of file."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -180,9 +174,6 @@ def _child() -> int:
             return 0
 
 
-# ------------------------------------------------------------------ the parent
-
-
 @dataclass(frozen=True)
 class Outcome:
     """How a submitted task ended.
@@ -221,7 +212,6 @@ class RefineWorker:
         self._cancelling: set[int] = set()
         self._closed = False
 
-    # -------------------------------------------------------------- process
     def start(self) -> None:
         """Start the child now (it takes about a second to import numpy and scipy)."""
         with self._lock:
@@ -298,7 +288,6 @@ class RefineWorker:
         if entry is not None:
             entry[0](outcome)
 
-    # -------------------------------------------------------------- tasks
     def submit(self, task: RefineTask, on_done: Callable[[Outcome], None]) -> int:
         """Send ``task`` to the child; ``on_done(outcome)`` is called once when it ends.
 
