@@ -55,10 +55,10 @@ import numpy as np
 from tqdm import tqdm
 
 from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
-from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.stream.mapper import NS_PER_S, EstimateUpdate, MapperConfig, OnlineMapper
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
-                                             SurveySimulator, VelocityProfile)
+                                             SurveyLog, SurveySimulator, VelocityProfile)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'bench' / 'results' / 'surveys.jsonl'
@@ -107,27 +107,36 @@ def velocity_profile(survey: str) -> VelocityProfile:
     raise ValueError(msg)
 
 
-def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
-    """Simulate one survey, run ``method`` through the pipeline and measure it."""
+def simulate(survey: str, relief: str, seed: int, *, duration_s: float = DURATION_S,
+             **overrides: Any) -> tuple[Seabed, SurveyLog]:
+    """The seabed and the simulated log of one run (the settings above; ``overrides`` replace
+    :class:`SurveySimulator` arguments, e.g. ``outlier_probability``)."""
     seabed = Seabed.survey(seed=seed, mean_depth=MEAN_DEPTH[relief], relief=RELIEFS[relief])
-    sim = SurveySimulator(velocity_profile(survey), seabed, dt=VELOCITY_DT,
-                          process_noise_density=PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
-                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
-                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
-                          outlier_magnitude=OUTLIER_M, seed=seed)
-    log = sim.run(round(DURATION_S / VELOCITY_DT) + 1)
+    options: dict[str, Any] = {
+        'dt': VELOCITY_DT, 'process_noise_density': PROCESS_NOISE, 'sonar_rate_hz': SONAR_HZ,
+        'sonar_variance': SONAR_VARIANCE, 'sonar_jitter': JITTER_S,
+        'dropout_probability': DROPOUT, 'outlier_probability': OUTLIER,
+        'outlier_magnitude': OUTLIER_M, 'seed': seed, **overrides}
+    sim = SurveySimulator(velocity_profile(survey), seabed, **options)
+    return seabed, sim.run(round(duration_s / VELOCITY_DT) + 1)
+
+
+def mapper_config(seabed: Seabed, method: str, **extra: Any) -> MapperConfig:
+    """The pipeline's configuration for ``seabed`` (its prior box) and ``method``."""
     prior = seabed.prior
     assert prior is not None
-    cfg = MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
-                       measurement_variance=SONAR_VARIANCE, process_noise=PROCESS_NOISE,
-                       velocity_min_period=0.9 * VELOCITY_DT,
-                       depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
-                       **METHODS[method])
-    mapper = OnlineMapper(cfg)
+    return MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
+                        measurement_variance=SONAR_VARIANCE, process_noise=PROCESS_NOISE,
+                        velocity_min_period=0.9 * VELOCITY_DT,
+                        depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
+                        **{**METHODS[method], **extra})
+
+
+def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np.ndarray, float]:
+    """Feed a log to the pipeline message by message: ``(updates, ping stamps (ns), seconds)``."""
     ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
-    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
-    updates = []
+    updates: list[EstimateUpdate] = []
     j, n_ping = 0, len(ping_ns)
     t0 = time.perf_counter()
     for k, stamp in enumerate(tick_ns.tolist()):
@@ -138,7 +147,15 @@ def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
             j += 1
         vx, vy = log.velocities[k]
         updates += mapper.add_velocity(stamp, float(vx), float(vy))
-    wall = time.perf_counter() - t0
+    return updates, ping_ns, time.perf_counter() - t0
+
+
+def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
+    """Simulate one survey, run ``method`` through the pipeline and measure it."""
+    seabed, log = simulate(survey, relief, seed)
+    mapper = OnlineMapper(mapper_config(seabed, method))
+    updates, ping_ns, wall = feed(mapper, log)
+    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
     stats = mapper.stats()
     stamps = np.array([u.stamp_ns for u in updates], dtype=np.int64)
     errors = track_errors(stamps, np.array([u.position for u in updates]), ping_ns,

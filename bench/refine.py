@@ -1,0 +1,407 @@
+#!/usr/bin/env python3
+"""Refinement benchmark: the online filter against the survey-scale refinement, side by side.
+
+Every run simulates a survey of ``bench/surveys.py`` (lawnmower or multisine, 600 s; seabed
+relief ``mild`` or ``medium`` on the thesis frequencies), feeds it message by message through
+:class:`~wiener_mapping.stream.mapper.OnlineMapper` with the node's defaults (joint filter, 2σ
+saturation, 4σ gate), then refines the refine window — the whole survey — exactly as
+``~/refine`` does (``mapper.begin_refine().run()``, ``refine_method: survey``). Generators, so
+that the defaults are judged on data they were not tuned on:
+
+* ``default``: the survey bench's (process noise on the track, 5 Hz sonar with 20 ms stamp
+  jitter, 5 % dropouts, 2 % outliers of 5 m);
+* ``velocity_noise``: the vehicle follows the profile exactly and the *measured* velocity
+  carries the noise (white, the same density) plus an unmodelled constant current of
+  5 mm/s per axis, so the dead-reckoning error is not the model's random walk;
+* ``faults``: 15 % dropouts, 5 % outliers, and three sonar gaps of 15 s (the velocity goes
+  on), which put 15 m²-scale position covariances into the window.
+
+Measured per run, for the online filter (at the window's samples: the accepted pairs) and for
+the refinement: θ error ``‖θ − θ̂‖²`` (m²); map RMSE ``√mean (h_θ̂ − h_θ)²`` over a 0.25 m grid
+within 2 m of the true track (m); path RMSE with errors folded modulo the seabed's lattice
+(docs/model.md §7; m); the median NEES of the poses against their covariances (χ²₂: median
+1.39 when consistent); the refinement's iterations and seconds. For scale, ``known_map``: the
+same smoother with the true θ (the path's bound: what a perfect map allows). A run whose
+online estimate diverged (final error above 1.5 m, ``bench/surveys.py``) is reported but left
+out of the ratios: the refinement starts from its path and cannot repair it.
+
+Subcommands::
+
+    python bench/refine.py run --seeds 20 --workers 2 --nice 15   # results/refine.jsonl
+    python bench/refine.py summary                               # the table of docs/refinement.md
+    python bench/refine.py cost --sizes 1000 10000 100000        # seconds vs pairs, one run
+    python bench/refine.py convergence --seeds 5                 # coupled vs plain alternation
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+
+import argparse
+import dataclasses
+import json
+import math
+import platform
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import surveys as sv  # noqa: E402  (the survey bench's generator and pipeline feed)
+
+from wiener_mapping.batch.smoother import refine_survey  # noqa: E402
+from wiener_mapping.metrics import theta_error, track_errors  # noqa: E402
+from wiener_mapping.models import FourierBasis  # noqa: E402
+from wiener_mapping.stream.mapper import OnlineMapper  # noqa: E402
+from wiener_mapping.stream.refine_window import RefineTask, run_task  # noqa: E402
+from wiener_mapping.tools.executor import run_tasks  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'bench' / 'results' / 'refine.jsonl'
+COST = ROOT / 'bench' / 'results' / 'refine_cost.jsonl'
+CONVERGENCE = ROOT / 'bench' / 'results' / 'refine_convergence.jsonl'
+
+SURVEYS = ('lawnmower', 'multisine')
+RELIEFS = ('mild', 'medium')
+GENERATORS = ('default', 'velocity_noise', 'faults')
+#: Map error is measured this close to the true track (m), on a grid of this spacing (m).
+MAP_RADIUS_M = 2.0
+MAP_GRID_M = 0.25
+#: The unmodelled current of the velocity_noise generator (m/s per axis).
+CURRENT_MS = 0.005
+#: The faults generator's sonar gaps: count and length (s).
+GAPS, GAP_S = 3, 15.0
+#: Relinearizations of the known-map smoother (θ fixed, the state step only).
+KNOWN_MAP_PASSES = 3
+
+
+def simulate(survey: str, relief: str, seed: int, generator: str,
+             duration_s: float = sv.DURATION_S) -> tuple[Any, Any]:
+    """Seabed and log of one run of ``generator`` (module docstring)."""
+    if generator == 'default':
+        return sv.simulate(survey, relief, seed, duration_s=duration_s)
+    if generator == 'velocity_noise':
+        seabed, log = sv.simulate(survey, relief, seed, duration_s=duration_s,
+                                  process_noise_density=0.0)
+        rng = np.random.default_rng([seed, 1])
+        noise = rng.normal(size=log.velocities.shape) * math.sqrt(sv.PROCESS_NOISE
+                                                                  / sv.VELOCITY_DT)
+        return seabed, dataclasses.replace(log, velocities=log.velocities + noise + CURRENT_MS)
+    if generator == 'faults':
+        seabed, log = sv.simulate(survey, relief, seed, duration_s=duration_s,
+                                  dropout_probability=0.15, outlier_probability=0.05)
+        starts = np.linspace(0.2, 0.8, GAPS) * duration_s
+        keep = np.ones(log.sonar_times.shape, dtype=bool)
+        for t0 in starts:
+            keep &= ~((log.sonar_times >= t0) & (log.sonar_times < t0 + GAP_S))
+        fields = ('sonar_times', 'sonar_depths', 'sonar_true_depths', 'sonar_positions',
+                  'sonar_outliers')
+        return seabed, dataclasses.replace(log, **{f: getattr(log, f)[keep] for f in fields})
+    msg = f'unknown generator {generator!r}'
+    raise ValueError(msg)
+
+
+def map_rmse(model: Any, theta_true: np.ndarray, theta: np.ndarray,
+             track: np.ndarray) -> float:
+    """RMSE (m) of ``h_θ − h_θtrue`` on a grid within :data:`MAP_RADIUS_M` of ``track``."""
+    lo, hi = track.min(axis=0) - MAP_RADIUS_M, track.max(axis=0) + MAP_RADIUS_M
+    xx, yy = np.meshgrid(np.arange(lo[0], hi[0], MAP_GRID_M), np.arange(lo[1], hi[1], MAP_GRID_M))
+    pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    dist, _ = cKDTree(track).query(pts, distance_upper_bound=MAP_RADIUS_M)
+    pts = pts[np.isfinite(dist)]
+    return float(np.sqrt(np.mean((model.features(pts) @ (theta - theta_true)) ** 2)))
+
+
+def _path_figures(task: RefineTask, states: np.ndarray, covs: np.ndarray, ping_ns: np.ndarray,
+                  log: Any, model: Any) -> tuple[float, float]:
+    """Path RMSE (folded, m) and median NEES of ``states`` at the window's stamps."""
+    err = track_errors(task.stamps_ns, states, ping_ns, log.sonar_positions, model=model,
+                       covariances=covs)
+    assert err.nees is not None
+    return err.rmse(wrapped=True), float(np.median(err.nees))
+
+
+def run_one(survey: str, relief: str, generator: str, seed: int) -> dict[str, Any]:
+    """One run: online filter, refinement and the known-map smoother (module docstring)."""
+    seabed, log = simulate(survey, relief, seed, generator)
+    mapper = OnlineMapper(sv.mapper_config(seabed, 'joint'))
+    updates, ping_ns, _ = sv.feed(mapper, log)
+    job = mapper.begin_refine()
+    task = job.task
+    t0 = time.perf_counter()
+    result = job.run()
+    seconds = time.perf_counter() - t0
+    model = task.model
+    truth_at = track_errors(task.stamps_ns, task.initial_states, ping_ns, log.sonar_positions)
+    true_track = task.initial_states[truth_at.inside] - truth_at.error
+    on_rmse, on_nees = _path_figures(task, task.initial_states, task.initial_states_cov,
+                                     ping_ns, log, model)
+    ref_rmse, ref_nees = _path_figures(task, result.states, result.states_cov, ping_ns, log,
+                                       model)
+    known_states, known_cov = task.initial_states, task.initial_states_cov
+    for _ in range(KNOWN_MAP_PASSES):   # θ fixed: each call is one posterior relinearization
+        known = refine_survey(model, task.record, task.x0_mean, task.x0_cov, seabed.theta,
+                              1e-12 * np.eye(model.size), task.process_noise,
+                              initial_states=known_states, initial_states_cov=known_cov,
+                              initial_theta=seabed.theta, saturation=task.saturation)
+        known_states, known_cov = known.states, known.states_cov
+    known_rmse, _ = _path_figures(task, known.states, known.states_cov, ping_ns, log, model)
+    all_err = track_errors(np.array([u.stamp_ns for u in updates]),
+                           np.array([u.position for u in updates]), ping_ns,
+                           log.sonar_positions, model=model)
+    dist = np.hypot(all_err.wrapped[:, 0], all_err.wrapped[:, 1])
+    final = float(dist[-max(1, len(dist) // 10):].mean())
+    online_theta = updates[-1].theta
+    est = result.estimate
+    return {
+        'survey': survey, 'relief': relief, 'generator': generator, 'seed': seed,
+        'pairs': result.samples,
+        'online_diverged': bool(not math.isfinite(final) or final > sv.DIVERGED_M),
+        'online_theta_error': float(theta_error(seabed.theta, online_theta)),
+        'refined_theta_error': float(theta_error(seabed.theta, result.theta)),
+        'online_map_rmse': map_rmse(model, seabed.theta, online_theta, true_track),
+        'refined_map_rmse': map_rmse(model, seabed.theta, result.theta, true_track),
+        'online_path_rmse': on_rmse, 'refined_path_rmse': ref_rmse,
+        'known_map_path_rmse': known_rmse,
+        'online_nees_median': on_nees, 'refined_nees_median': ref_nees,
+        'iterations': est.iterations, 'converged': bool(est.converged), 'seconds': seconds,
+    }
+
+
+def _key(r: dict[str, Any]) -> tuple[Any, ...]:
+    return (r['survey'], r['relief'], r['generator'], int(r['seed']))
+
+
+def _run_task(task: tuple[str, str, str, int]) -> dict[str, Any]:
+    return run_one(*task)
+
+
+def _append(path: Path, records: Any, total: int, quiet: bool) -> int:
+    """Write each finished task's record to ``path`` as it arrives; the count of failures."""
+    failures = 0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, 'a', encoding='utf-8') as out:
+        for done in tqdm(records, total=total, disable=quiet):
+            if done.error is not None:
+                failures += 1
+                print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
+                continue
+            out.write(json.dumps(done.result) + '\n')
+            out.flush()
+    return failures
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    done = {_key(r) for r in sv.load(a.results)}
+    tasks = [(s, rel, g, seed) for s in a.surveys for rel in a.reliefs for g in a.generators
+             for seed in range(a.seeds) if (s, rel, g, seed) not in done]
+    print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
+    records = run_tasks(_run_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                        nice=a.nice)
+    return 1 if _append(a.results, records, len(tasks), a.quiet) else 0
+
+
+def _median(values: Sequence[float]) -> float:
+    return float(np.median(values)) if len(values) else math.nan
+
+
+def summary_table(records: list[dict[str, Any]]) -> str:
+    """Markdown: one row per (generator, survey, relief), medians over the seeds."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[(r['generator'], r['survey'], r['relief'])].append(r)
+    order = {n: i for i, n in enumerate((*GENERATORS, *SURVEYS, *RELIEFS))}
+    lines = ['| generator | survey | relief | runs | online diverged | path RMSE online → '
+             'refined, m | ratio | known map, m | map RMSE online → refined, m | map better | '
+             'θ error online → refined, m² | θ better | NEES online / refined | iterations | '
+             'seconds |', '|' + '---|' * 15]
+    for key in sorted(groups, key=lambda k: tuple(order.get(x, 99) for x in k)):
+        g = groups[key]
+        ok = [r for r in g if not r['online_diverged']]
+        div = len(g) - len(ok)
+
+        def med(field: str, rows: list[dict[str, Any]] = ok) -> float:
+            return _median([r[field] for r in rows])
+
+        ratio = _median([r['refined_path_rmse'] / r['online_path_rmse'] for r in ok])
+        map_better = sum(r['refined_map_rmse'] <= r['online_map_rmse'] for r in ok)
+        th_better = sum(r['refined_theta_error'] <= r['online_theta_error'] for r in ok)
+        n = max(len(ok), 1)
+        lines.append(
+            f'| {key[0]} | {key[1]} | {key[2]} | {len(g)} | {div} | '
+            f'{med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | {ratio:.2f} | '
+            f'{med("known_map_path_rmse"):.3f} | '
+            f'{med("online_map_rmse"):.4f} → {med("refined_map_rmse"):.4f} | '
+            f'{100 * map_better / n:.0f} % | '
+            f'{med("online_theta_error"):.2g} → {med("refined_theta_error"):.2g} | '
+            f'{100 * th_better / n:.0f} % | '
+            f'{med("online_nees_median"):.2f} / {med("refined_nees_median"):.2f} | '
+            f'{med("iterations", g):.0f} | {med("seconds", g):.2f} |')
+    ok = [r for r in records if not r['online_diverged']]
+    if ok:
+        ratio = _median([r['refined_path_rmse'] / r['online_path_rmse'] for r in ok])
+        known = _median([r['known_map_path_rmse'] / r['online_path_rmse'] for r in ok])
+        lines += ['', f'All {len(ok)} non-diverged runs ({len(records) - len(ok)} diverged '
+                      f'online): median path RMSE ratio refined/online {ratio:.2f} '
+                      f'(known map: {known:.2f}); refined map RMSE ≤ online in '
+                      f'{100 * np.mean([r["refined_map_rmse"] <= r["online_map_rmse"] for r in ok]):.0f} %'
+                      f', θ error in '
+                      f'{100 * np.mean([r["refined_theta_error"] <= r["online_theta_error"] for r in ok]):.0f} %'
+                      f'; median smoothed-pose NEES {_median([r["refined_nees_median"] for r in ok]):.2f}; '
+                      f'{sum(not r["converged"] for r in records)} runs not converged.']
+    return '\n'.join(lines)
+
+
+def cmd_summary(a: argparse.Namespace) -> int:
+    records = sv.load(a.results)
+    if not records:
+        print(f'no results in {a.results}', file=sys.stderr)
+        return 1
+    print(summary_table(records))
+    return 0
+
+
+def _cost_task(model_name: str, pairs: int, seed: int) -> tuple[RefineTask, float]:
+    """A refinement task of about ``pairs`` pairs (lawnmower, mild relief) and the seconds the
+    online filter took; ``grid545``: the same survey with a 545-term cosine grid containing the
+    thesis frequencies, started from the true path plus 0.1 m noise (the online filter with
+    that many terms costs minutes and is not what is timed here)."""
+    duration = pairs / (sv.SONAR_HZ * (1.0 - sv.DROPOUT))
+    seabed, log = simulate('lawnmower', 'mild', seed, 'default', duration)
+    mapper = OnlineMapper(sv.mapper_config(seabed, 'joint'))
+    t0 = time.perf_counter()
+    sv.feed(mapper, log)
+    online = time.perf_counter() - t0
+    job = mapper.begin_refine()
+    job.cancel()
+    task = job.task
+    if model_name == 'grid545':
+        model = FourierBasis.grid(16, 16, 10.0, 6.0)
+        ping_ns = sv.START_NS + np.round(log.sonar_times * sv.NS_PER_S).astype(np.int64)
+        err = track_errors(task.stamps_ns, task.initial_states, ping_ns, log.sonar_positions)
+        rng = np.random.default_rng(seed)
+        true = task.initial_states - err.error
+        k = model.size
+        mean = np.zeros(k)
+        mean[0] = sv.MEAN_DEPTH['mild']
+        cov = np.diag(np.r_[25.0, np.full(k - 1, 0.1)])
+        task = dataclasses.replace(task, model=model, theta_mean=mean, theta_cov=cov,
+                                   initial_theta=mean, initial_theta_cov=cov,
+                                   initial_states=true + 0.1 * rng.normal(size=true.shape))
+    return task, online
+
+
+def cmd_cost(a: argparse.Namespace) -> int:
+    """Refinement seconds against pairs in one process; the fitted exponent."""
+    rows = []
+    for pairs in a.sizes:
+        task, online = _cost_task(a.model, pairs, a.seed)
+        best, est = math.inf, None
+        for _ in range(a.repeat):
+            est, seconds = run_task(task)
+            best = min(best, seconds)
+        assert est is not None
+        row = {'model': a.model, 'K': task.model.size, 'pairs': task.samples,
+               'seconds_best': best, 'repeat': a.repeat, 'iterations': est.iterations,
+               'converged': bool(est.converged), 'seconds_per_iteration': best / est.iterations,
+               'online_seconds': online, 'load': os.getloadavg(), 'host': platform.node()}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    COST.parent.mkdir(parents=True, exist_ok=True)
+    with open(COST, 'a', encoding='utf-8') as out:
+        for row in rows:
+            out.write(json.dumps(row) + '\n')
+    if len(rows) > 1:
+        n = np.log([r['pairs'] for r in rows])
+        for field in ('seconds_best', 'seconds_per_iteration'):
+            slope = float(np.polyfit(n, np.log([r[field] for r in rows]), 1)[0])
+            print(f'{field}: fitted exponent {slope:.2f} over {rows[0]["pairs"]}..'
+                  f'{rows[-1]["pairs"]} pairs')
+    return 0
+
+
+def _convergence_one(task_args: tuple[str, str, int]) -> dict[str, Any]:
+    survey, relief, seed = task_args
+    seabed, log = simulate(survey, relief, seed, 'default')
+    mapper = OnlineMapper(sv.mapper_config(seabed, 'joint'))
+    sv.feed(mapper, log)
+    job = mapper.begin_refine()
+    job.cancel()
+    t = job.task
+    args = (t.model, t.record, t.x0_mean, t.x0_cov, t.theta_mean, t.theta_cov, t.process_noise)
+    kw: dict[str, Any] = {'initial_states': t.initial_states,
+                          'initial_states_cov': t.initial_states_cov,
+                          'initial_theta': t.initial_theta,
+                          'initial_theta_cov': t.initial_theta_cov, 'saturation': t.saturation}
+    fixed = refine_survey(*args, **kw, epsilon=1e-9, max_iterations=2000)
+    out: dict[str, Any] = {'survey': survey, 'relief': relief, 'seed': seed,
+                           'fixed_point_iterations': fixed.iterations}
+    for acc in ('coupled', 'anderson', 'none'):
+        est = refine_survey(*args, **kw, acceleration=acc, max_iterations=1000)
+        out[acc] = {'iterations': est.iterations, 'converged': bool(est.converged),
+                    'distance_m': float(np.linalg.norm(est.theta - fixed.theta))}
+    return out
+
+
+def cmd_convergence(a: argparse.Namespace) -> int:
+    tasks = [(s, rel, seed) for s in a.surveys for rel in a.reliefs for seed in range(a.seeds)]
+    records = run_tasks(_convergence_one, tasks, workers=a.workers, scheduler=a.scheduler,
+                        nice=a.nice)
+    failures = _append(CONVERGENCE, records, len(tasks), a.quiet)
+    rows = sv.load(CONVERGENCE)
+    for acc in ('coupled', 'anderson', 'none'):
+        its = [r[acc]['iterations'] for r in rows]
+        dist = [r[acc]['distance_m'] for r in rows]
+        print(f'{acc}: iterations median {np.median(its):.0f} (range {min(its)}–{max(its)}), '
+              f'distance to the fixed point median {np.median(dist):.2g} m (max '
+              f'{max(dist):.2g}), {sum(not r[acc]["converged"] for r in rows)} of {len(rows)} '
+              'not converged')
+    return 1 if failures else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest='cmd', required=True)
+
+    def pool(q: argparse.ArgumentParser) -> None:
+        q.add_argument('--workers', type=int, default=None)
+        q.add_argument('--scheduler', default=None, help='dask scheduler address')
+        q.add_argument('--nice', type=int, default=0)
+        q.add_argument('--quiet', action='store_true')
+        q.add_argument('--surveys', nargs='+', default=list(SURVEYS), choices=SURVEYS)
+        q.add_argument('--reliefs', nargs='+', default=list(RELIEFS), choices=RELIEFS)
+
+    q = sub.add_parser('run', help='online vs refined runs into results/refine.jsonl')
+    pool(q)
+    q.add_argument('--generators', nargs='+', default=list(GENERATORS), choices=GENERATORS)
+    q.add_argument('--seeds', type=int, default=20)
+    q.add_argument('--results', type=Path, default=RESULTS)
+    q.set_defaults(fn=cmd_run)
+    q = sub.add_parser('summary', help='the Markdown table')
+    q.add_argument('--results', type=Path, default=RESULTS)
+    q.set_defaults(fn=cmd_summary)
+    q = sub.add_parser('cost', help='seconds against pairs, one process')
+    q.add_argument('--sizes', nargs='+', type=int, default=[1000, 10_000, 100_000])
+    q.add_argument('--model', choices=('thesis', 'grid545'), default='thesis')
+    q.add_argument('--repeat', type=int, default=2, help='best of this many runs per size')
+    q.add_argument('--seed', type=int, default=0)
+    q.set_defaults(fn=cmd_cost)
+    q = sub.add_parser('convergence', help='coupled step vs plain alternation')
+    pool(q)
+    q.add_argument('--seeds', type=int, default=5)
+    q.set_defaults(fn=cmd_convergence)
+    a = p.parse_args(argv)
+    return int(a.fn(a))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
