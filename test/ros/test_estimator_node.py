@@ -20,7 +20,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
 from nav_msgs.msg import Path
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rcl_interfaces.srv import GetParameters
 from ros_harness import (NodeProcess, ProbeNode, assert_clean_exit, latched_qos, reliable_qos,
                          start_node, stamp_ns)
@@ -258,7 +258,9 @@ def _offline_until(survey: object, last_ns: int) -> OnlineMapper:
 def test_refine_learns_the_seabed_and_updates_continue_meanwhile(session: Session) -> None:
     session.ensure_survey()
     probe = session.probe
-    client = probe.node.create_client(Trigger, f'{NODE}/refine')
+    # deep enough for the burst of calls below (the default service QoS keeps 10 responses)
+    client = probe.node.create_client(Trigger, f'{NODE}/refine',
+                                      qos_profile=QoSProfile(depth=100))
     assert client.wait_for_service(timeout_sec=15.0)
     refined = probe.subscribe(Float64MultiArray, f'{NODE}/refined/theta', latched_qos())
     refined_path = probe.subscribe(Path, f'{NODE}/refined/path', latched_qos())
@@ -270,18 +272,23 @@ def test_refine_learns_the_seabed_and_updates_continue_meanwhile(session: Sessio
 
     n_before = len(session.poses)
     first = client.call_async(Trigger.Request())
-    second = client.call_async(Trigger.Request())       # while the first one runs
+    # while the first one runs: more calls than the default service QoS keeps (10)
+    others = [client.call_async(Trigger.Request()) for _ in range(14)]
     at_answer: list[int] = []
     first.add_done_callback(lambda _f: at_answer.append(len(session.poses)))
     session.publish_pairs(N_DURING)
-    probe.wait_for(lambda: first.done() and second.done(), 60.0, what='both refine answers',
-                   process=session.proc)
+    probe.wait_for(lambda: first.done() and all(f.done() for f in others), 60.0,
+                   what='all refine answers', process=session.proc)
     # rclpy runs done-callbacks as executor tasks, possibly one spin after done() turns True
     probe.wait_for(lambda: at_answer, 5.0, what='the done callback', process=session.proc)
-    answers = sorted([first.result(), second.result()], key=lambda r: not r.success)
-    ok, busy = answers
+    answers = sorted([first.result()] + [f.result() for f in others],
+                     key=lambda r: not r.success)
+    ok = answers[0]
     assert ok.success, ok.message
-    assert not busy.success and busy.message.startswith('busy: a refinement of'), busy.message
+    # every call is answered: busy while one runs, or refined again after it has finished
+    for b in answers[1:]:
+        assert b.success or b.message.startswith('busy: a refinement of'), b.message
+    assert any(not b.success for b in answers[1:])     # the burst met a running one
     assert 'converged=True' in ok.message and 'seconds=' in ok.message
     # the filter kept publishing updates while the refinement ran
     assert at_answer and at_answer[0] > n_before, (at_answer, n_before)
@@ -464,7 +471,12 @@ def test_sensor_data_qos_superseding_cancelling_and_sigint_during_a_refine() -> 
         assert stopped.success and stopped.message.startswith('cancelling: a refinement of')
         probe.wait_for(second.done, 15.0, what='the cancelled answer', process=proc)
         assert not second.result().success
-        assert second.result().message.startswith('cancelled: refinement cancelled at iteration')
+        # at the next iteration, or, when a loaded machine starves the niced worker for
+        # HARD_CANCEL_S, by stopping the worker: both answer the call cancelled
+        assert second.result().message.startswith(('cancelled: refinement cancelled at '
+                                                    'iteration',
+                                                    'cancelled: refinement cancelled (worker '
+                                                    'stopped)')), second.result().message
         probe.wait_for(lambda: s.diagnostics().get('refine_running') == 'False',
                        what='the window released', process=proc)
         third = client.call_async(Trigger.Request())

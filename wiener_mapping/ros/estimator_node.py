@@ -338,6 +338,10 @@ class _Call:
     superseded: bool = False
 
 
+#: Requests ``~/refine`` and ``~/refine_cancel`` keep while their callbacks are busy.
+REFINE_REQUEST_DEPTH = 1000
+
+
 class RefineServer:
     """The ``~/refine`` and ``~/refine_cancel`` services and the refined outputs, on node B.
 
@@ -367,8 +371,14 @@ class RefineServer:
         # completes, which would queue a concurrent call instead of answering it at once. With a
         # single-threaded executor this only lets calls interleave at the await.
         group = ReentrantCallbackGroup()
-        node.create_service(Trigger, f'{base}/refine', self._on_refine, callback_group=group)
-        node.create_service(Trigger, f'{base}/refine_cancel', self._on_cancel,
+        # The default service QoS keeps 10 requests: a burst of more concurrent calls would
+        # lose the rest unanswered instead of answering them busy.
+        qos = QoSProfile(depth=REFINE_REQUEST_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        node.create_service(Trigger, f'{base}/refine', self._on_refine, qos_profile=qos,
+                            callback_group=group)
+        node.create_service(Trigger, f'{base}/refine_cancel', self._on_cancel, qos_profile=qos,
                             callback_group=group)
 
     def _busy_text(self, call: _Call) -> str:
