@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,23 @@ def _start_estimator(rate: float, log: str) -> subprocess.Popen:
             '-p', 'sync_slop:=0.001', '-p', 'qos_depth:=1000', '-p', 'innovation_gate:=0.0',
             '-p', 'path_rate_hz:=0.2', '-p', 'map_rate_hz:=0.01', '-p', 'diagnostics_rate_hz:=0.2']
     return subprocess.Popen(argv, stdout=open(log, 'wb'), stderr=subprocess.STDOUT)
+
+
+def make_pair(stamp: int, rng: np.random.Generator) -> tuple[Any, Any]:
+    """The (TwistStamped, Range) pair stamped ``stamp`` (ns): 1 m/s along x over a 40 m flat
+    seabed, depth noise 0.1 m."""
+    from geometry_msgs.msg import TwistStamped
+    from sensor_msgs.msg import Range
+    tw = TwistStamped()
+    tw.header.stamp.sec, tw.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+    tw.header.frame_id = 'map'
+    tw.twist.linear.x = 1.0
+    r = Range()
+    r.header.stamp = tw.header.stamp
+    r.header.frame_id = 'sonar'
+    r.min_range, r.max_range, r.variance = 0.5, 200.0, 0.01
+    r.range = float(40.0 + rng.normal() * 0.1)
+    return tw, r
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -95,15 +113,7 @@ def run(rate: float, seconds: float) -> dict[str, float]:
                     break
                 ex.spin_once(timeout_sec=min(0.001, (due - now) / 1e9))
             stamp = stamp0 + k * period_ns
-            tw = TwistStamped()
-            tw.header.stamp.sec, tw.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            tw.header.frame_id = 'map'
-            tw.twist.linear.x = 1.0
-            r = Range()
-            r.header.stamp = tw.header.stamp
-            r.header.frame_id = 'sonar'
-            r.min_range, r.max_range, r.variance = 0.5, 200.0, 0.01
-            r.range = float(40.0 + rng.normal() * 0.1)
+            tw, r = make_pair(stamp, rng)
             pub_v.publish(tw)
             sent[stamp] = time.time_ns()
             pub_d.publish(r)
