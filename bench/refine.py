@@ -221,7 +221,7 @@ def summary_table(records: list[dict[str, Any]]) -> str:
         groups[(r['generator'], r['survey'], r['relief'])].append(r)
     order = {n: i for i, n in enumerate((*GENERATORS, *SURVEYS, *RELIEFS))}
     lines = ['| generator | survey | relief | runs | online diverged | path RMSE online → '
-             'refined, m | ratio | known map, m | map RMSE online → refined, m | map better | '
+             'refined, m | ratio | known map, m (ratio) | map RMSE online → refined, m | map better | '
              'θ error online → refined, m² | θ better | NEES online / refined | iterations | '
              'seconds |', '|' + '---|' * 15]
     for key in sorted(groups, key=lambda k: tuple(order.get(x, 99) for x in k)):
@@ -233,13 +233,14 @@ def summary_table(records: list[dict[str, Any]]) -> str:
             return _median([r[field] for r in rows])
 
         ratio = _median([r['refined_path_rmse'] / r['online_path_rmse'] for r in ok])
+        known = _median([r['known_map_path_rmse'] / r['online_path_rmse'] for r in ok])
         map_better = sum(r['refined_map_rmse'] <= r['online_map_rmse'] for r in ok)
         th_better = sum(r['refined_theta_error'] <= r['online_theta_error'] for r in ok)
         n = max(len(ok), 1)
         lines.append(
             f'| {key[0]} | {key[1]} | {key[2]} | {len(g)} | {div} | '
             f'{med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | {ratio:.2f} | '
-            f'{med("known_map_path_rmse"):.3f} | '
+            f'{med("known_map_path_rmse"):.3f} ({known:.2f}) | '
             f'{med("online_map_rmse"):.4f} → {med("refined_map_rmse"):.4f} | '
             f'{100 * map_better / n:.0f} % | '
             f'{med("online_theta_error"):.2g} → {med("refined_theta_error"):.2g} | '

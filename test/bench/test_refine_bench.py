@@ -1,0 +1,42 @@
+"""The refinement benchmark (bench/refine.py): one run, the generators and the summary."""
+
+from __future__ import annotations
+
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from helpers import load_bench_script
+
+
+@pytest.fixture(scope='module')
+def rb() -> ModuleType:
+    return load_bench_script('refine')
+
+
+def test_one_run_refines_the_path_to_its_known_map_bound(rb: ModuleType) -> None:
+    # seed 0, lawnmower, mild relief: ~2800 pairs; the refined path is the smoother's
+    r = rb.run_one('lawnmower', 'mild', 'default', 0)
+    assert not r['online_diverged'] and r['converged'] and r['pairs'] > 2500
+    assert r['refined_path_rmse'] < 0.8 * r['online_path_rmse']
+    # the known map bounds the path: the refined one is within 10 % of it
+    assert r['refined_path_rmse'] < 1.1 * r['known_map_path_rmse']
+    assert 0.5 < r['refined_nees_median'] < 5.0
+    table = rb.summary_table([r])
+    assert '| default | lawnmower | mild | 1 | 0 |' in table
+
+
+def test_the_generators_differ_as_documented(rb: ModuleType) -> None:
+    _, base = rb.simulate('multisine', 'mild', 1, 'default', 120.0)
+    _, faults = rb.simulate('multisine', 'mild', 1, 'faults', 120.0)
+    _, noisy = rb.simulate('multisine', 'mild', 1, 'velocity_noise', 120.0)
+    gaps = np.diff(faults.sonar_times)
+    assert np.sum(gaps >= rb.GAP_S - 0.5) == rb.GAPS
+    assert len(faults.sonar_times) < len(base.sonar_times)
+    # measured velocity = the profile's (the default generator's measured one) + white noise
+    # of density Q + the current; the mean to 5 standard errors of the noise
+    extra = noisy.velocities - base.velocities
+    std = np.sqrt(rb.sv.PROCESS_NOISE / rb.sv.VELOCITY_DT)
+    assert abs(float(np.mean(extra)) - rb.CURRENT_MS) < 5 * std / np.sqrt(extra.size)
+    assert abs(float(np.std(extra)) / std - 1.0) < 0.05
