@@ -306,6 +306,8 @@ def cmd_cost(a: argparse.Namespace) -> int:
     rows = []
     for pairs in a.sizes:
         task, online = _cost_task(a.model, pairs, a.seed)
+        if a.max_iterations is not None:
+            task = dataclasses.replace(task, max_iterations=a.max_iterations)
         best, est = math.inf, None
         for _ in range(a.repeat):
             est, seconds = run_task(task)
@@ -395,6 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--model', choices=('thesis', 'grid545'), default='thesis')
     q.add_argument('--repeat', type=int, default=2, help='best of this many runs per size')
     q.add_argument('--seed', type=int, default=0)
+    q.add_argument('--max-iterations', type=int, default=None,
+                   help='cap the iterations (per-iteration cost of large models)')
     q.set_defaults(fn=cmd_cost)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)
