@@ -15,6 +15,7 @@ a fifth of the poses.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -53,9 +54,12 @@ def test_sim_to_estimator_end_to_end(tmp_path: Path, filt: str, max_theta_error:
 
 
 def test_refine_from_another_process_beats_the_filter_on_a_short_record(tmp_path: Path) -> None:
-    """30 s at 10 Hz: the refine window (300 pairs) is the whole record from the initial prior,
+    """30 s at 10 Hz: the refine window (about 300 pairs) is the whole record from the initial prior,
     so the refinement and the filter see exactly the same data."""
     res = _demo(tmp_path, '--duration', '30', '--speed', '10', '--seed', '0', '--filter', 'thesis')
     assert res['refine']['success'], res['refine']
-    assert 'pairs=300' in res['refine']['message'] and 'converged=True' in res['refine']['message']
+    # 30 s at 10 Hz: about 300 pairs (the window holds all of them; one more or less at the
+    # ends depending on when the simulator's first and last messages are paired)
+    assert re.search(r'pairs=(299|30[01]),', res['refine']['message']), res['refine']
+    assert 'converged=True' in res['refine']['message']
     assert res['refined']['theta_error'] < res['filter']['theta_error'], res

@@ -346,7 +346,7 @@ class RefineServer:
     """The ``~/refine`` and ``~/refine_cancel`` services and the refined outputs, on node B.
 
     The refinement runs in a worker process (:class:`~wiener_mapping.tools.refine_worker.RefineWorker`,
-    started with the node): the ``~/refine`` callback is a coroutine that copies the window,
+    started by the first call): the ``~/refine`` callback is a coroutine that copies the window,
     hands it to the worker and awaits the outcome, so node B's executor stays free to answer
     further calls at once (busy, or superseding the running one, per ``refine_when_busy``)
     and the filter thread keeps the interpreter (docs/refinement.md §7).
@@ -362,11 +362,9 @@ class RefineServer:
         self._publishers = create_publishers(node, base, list(messages.REFINED_OUTPUTS))
         self._lock = threading.Lock()
         self._current: _Call | None = None
+        # Started by the first call, not with the node: its second of numpy and scipy imports
+        # would otherwise compete with the filter just when a survey starts.
         self._worker = RefineWorker()
-        try:
-            self._worker.start()
-        except (OSError, WienerMappingError) as exc:   # retried by the first call
-            node.get_logger().warning(f'cannot start the refine worker yet: {exc}')
         # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
         # completes, which would queue a concurrent call instead of answering it at once. With a
         # single-threaded executor this only lets calls interleave at the await.
