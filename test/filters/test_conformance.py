@@ -296,3 +296,50 @@ def test_the_registry_names_its_errors() -> None:
         make_filter('kalman', BASIS, 0.01, 0.01)
     with pytest.raises(ValidationError, match='thesis: invalid options'):
         make_filter('thesis', BASIS, 0.01, 0.01, saturation=2.0)
+
+
+# ----------------------------------------------------------------------------- multibeam
+@pytest.mark.parametrize('name', NAMES)
+def test_one_beam_at_zero_offset_is_the_scalar_update(name: str) -> None:
+    filt = _make(name)
+    prior = FilterPrior(MILD.mean, MILD.cov, [3.2, 2.8], np.diag([0.3, 0.2]))
+    state = _initial(filt, prior, seeds=5)
+    one, info = filt.update(state, 41.0, 0.02)
+    ping, pinfo = filt.update_points(state, [41.0], [[0.0, 0.0]], [0.02])
+    a, b = filt.summary(one), filt.summary(ping)
+    # the joint filter's vector form sums the same terms in another order
+    for field in ('position', 'position_cov', 'theta', 'theta_cov'):
+        np.testing.assert_allclose(getattr(b, field), getattr(a, field), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pinfo.innovation_var, [info.innovation_var], rtol=1e-12)
+    assert pinfo.innovation.shape == (1,)
+
+
+@pytest.mark.parametrize('name', NAMES)
+def test_a_ping_keeps_the_state_finite_and_the_input_unchanged(name: str) -> None:
+    filt = _make(name)
+    prior = FilterPrior(MILD.mean, MILD.cov, [3.2, 2.8], np.diag([0.3, 0.2]))
+    state = _initial(filt, prior, seeds=3)
+    before = {k: v.copy() for k, v in _arrays(state).items()}
+    rng = np.random.default_rng(4)
+    offsets = np.stack([np.zeros(16), np.linspace(-20.0, 20.0, 16)], axis=1)
+    y = BASIS.features(np.array([3.2, 2.8]) + offsets) @ MILD.sample(rng, 1)[0]
+    new, info = filt.update_points(state, y, offsets)
+    for k, v in _arrays(state).items():
+        np.testing.assert_array_equal(v, before[k])
+    g = filt.summary(new)
+    assert np.all(np.isfinite(g.theta)) and np.all(np.linalg.eigvalsh(g.theta_cov) > 0)
+    assert info.innovation.shape == info.innovation_var.shape == info.accepted.shape == (16,)
+
+
+@pytest.mark.parametrize('call, match', [
+    (lambda f, s: f.update_points(s, [40.0, 41.0], [[0.0, 0.0]]), 'offsets'),
+    (lambda f, s: f.update_points(s, [40.0, math.nan], np.zeros((2, 2))), 'depths'),
+    (lambda f, s: f.update_points(s, [40.0], [[math.inf, 0.0]]), 'offsets'),
+    (lambda f, s: f.update_points(s, [40.0], [[0.0, 0.0]], [0.0]), 'variances'),
+])
+@pytest.mark.parametrize('name', NAMES)
+def test_bad_ping_input_raises_a_named_error(name: str, call: object, match: str) -> None:
+    filt = _make(name)
+    state = _initial(filt, FilterPrior(MILD.mean, MILD.cov, [0.0, 0.0], 0.1), seeds=0)
+    with pytest.raises(ValidationError, match=match):
+        call(filt, state)  # type: ignore[operator]

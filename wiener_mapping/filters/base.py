@@ -141,6 +141,14 @@ class OnlineFilter(Protocol[State]):
         default when None); returns the new state and the update's diagnostics."""
         ...
 
+    def update_points(self, state: State, depths: object, offsets: object,
+                      variances: object | None = None) -> tuple[State, UpdateInfo]:
+        """Measurement update with the B depths of one multibeam ping: ``depths`` ``(..., B)``
+        (m) measured at the vehicle position plus ``offsets`` ``(..., B, 2)`` (m, map frame),
+        of ``variances`` ``(..., B)`` (m²; the filter's default when None). The diagnostics are
+        per beam, arrays ``(..., B)`` (docs/multibeam.md)."""
+        ...
+
     def summary(self, state: State) -> Gaussian:
         """The Gaussian summary (means and covariances of x and θ) of ``state``."""
         ...

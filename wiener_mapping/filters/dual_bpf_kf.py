@@ -33,6 +33,7 @@ from typing import ClassVar, Literal
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.points import SequentialPoints
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
                                            check_step, check_variance, column)
@@ -89,7 +90,7 @@ class DualBpfKfState:
         return self.theta.shape[:-1]
 
 
-class DualBpfKf:
+class DualBpfKf(SequentialPoints):
     """The dual BPF-KF baseline (module docstring).
 
     Args:

@@ -43,12 +43,14 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
                                            check_extra_variance, check_step, check_variance,
                                            column, dot, frobenius, matvec, maximum, outer,
                                            vecmat)
+from wiener_mapping.filters.points import check_points
 from wiener_mapping.filters.thesis import position_noise
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
@@ -175,6 +177,71 @@ class JointFilter:
         Z2 = Z - outer(cs, cs)
         readonly(z2, Z2)
         return JointState(z2, Z2), UpdateInfo(e, s, ok)
+
+    def update_points(self, state: JointState, depths: object, offsets: object,
+                      variances: object | None = None) -> tuple[JointState, UpdateInfo]:
+        """One vector update with the B depths of a ping (docs/multibeam.md §3).
+
+        ``y_i = h_θ(x + o_i) + v_i`` with offsets ``o_i`` (m, map frame) and independent beam
+        noise of variance ``variances[i]`` (m²). The moments of §8 of docs/model.md become, with
+        ``v_i = [g_i; μφ_i]`` stacked into ``V`` (B × (2+K)) and ``D`` the depth covariance beyond
+        its linearization in x (positive semi-definite, no floor needed)::
+
+            E[y_i] ≈ θ̂ᵀμφ_i + tr(C_i Pxθ),   Cov(z, y) ≈ Z Vᵀ,   S = V Z Vᵀ + D + diag(r)
+
+        and ``z += Z Vᵀ S⁻¹ e``, ``Z −= Z Vᵀ S⁻¹ V Z`` through a Cholesky factor of S. For one beam
+        at zero offset this is :meth:`update` (to rounding). Robustness acts per beam on
+        ``e_i / √S_ii``: saturation adds ``(e_i/c)² − S_ii`` to the beam's noise variance when
+        that is positive; a gate without saturation removes the gated beams from the update.
+
+        Returns:
+            The new state and per-beam diagnostics (``(..., B)`` innovations, their variances
+            ``S_ii`` and the gate's flags).
+        """
+        bs = state.batch_shape
+        y, o, r = check_points(depths, offsets, variances, self.measurement_variance, bs)
+        z, Z = state.mean, state.cov
+        m, theta = z[..., :2], z[..., 2:]
+        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+        mo = self.model.point_set_moments(m, P, o, check=False)
+        g = mo.depth_gradients(theta)                                   # (..., B, 2)
+        V = np.concatenate((g, mo.mean), axis=-1)                       # (..., B, 2+K)
+        c = Z @ np.swapaxes(V, -1, -2)                                  # Cov(z, y), (..., 2+K, B)
+        ey = (mo.mean @ theta[..., :, None])[..., 0] + np.einsum(
+            '...bkd,...dk->...b', mo.jacobian, pxt)
+        S = V @ c + mo.residual_covariance(theta, sig)
+        S = 0.5 * (S + np.swapaxes(S, -1, -2))
+        e = e_info = y - ey
+        s_diag = np.diagonal(S, axis1=-2, axis2=-1).copy()
+        s_diag += r
+        ok = (np.ones(y.shape, dtype=bool) if self.gate is None
+              else np.abs(e) <= self.gate * np.sqrt(s_diag))
+        noise = r.copy()
+        if self.saturation is not None:
+            noise += np.maximum((e / self.saturation) ** 2 - s_diag, 0.0)
+        elif self.gate is not None and not ok.all():
+            if not ok.any():
+                return state, UpdateInfo(e_info, s_diag, ok)
+            # a gated beam leaves the update: no gain, no coupling to the other beams
+            out = ~ok
+            c = c * ok[..., None, :]
+            e = np.where(ok, e, 0.0)
+            S = S * (ok[..., :, None] & ok[..., None, :])
+            noise = np.where(out, 1.0, noise)
+        idx = np.arange(y.shape[-1])
+        S[..., idx, idx] += noise
+        L = np.linalg.cholesky(S)
+        rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, 3+K)
+        if not bs:
+            X = solve_triangular(L, rhs, lower=True, check_finite=False)
+        else:
+            X = np.linalg.solve(L, rhs)
+        Y, w = X[..., :-1], X[..., -1]                                  # L⁻¹cᵀ, L⁻¹e
+        z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]
+        Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
+        Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
+        readonly(z2, Z2)
+        return JointState(z2, Z2), UpdateInfo(e_info, s_diag, ok)
 
     def summary(self, state: JointState) -> Gaussian:
         """Views of the means and covariance blocks of ``[x; θ]``."""

@@ -105,6 +105,7 @@ from typing import ClassVar
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.points import SequentialPoints
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
                                            check_step, check_variance, column)
@@ -203,7 +204,7 @@ class RbpfState:
         return 1.0 / _rowdot(self.weights, self.weights)
 
 
-class RaoBlackwellizedFilter:
+class RaoBlackwellizedFilter(SequentialPoints):
     """Rao-Blackwellized particle filter: particles for x, an exact Kalman filter on θ per particle.
 
     See the module docstring for the algorithm and its approximations.

@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from wiener_mapping.filters.points import SequentialPoints
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
                                            check_extra_variance, check_step, check_variance,
@@ -70,7 +71,7 @@ def position_noise(process_noise: np.ndarray, dt: float | np.ndarray,
     return noise
 
 
-class ThesisFilter:
+class ThesisFilter(SequentialPoints):
     """The parallel point filter (thesis Algorithm 6, docs/model.md §3) with ``A = I``.
 
     Args:

@@ -31,6 +31,32 @@ class PointMoments(Protocol):
     jacobian: np.ndarray
 
 
+class PointSetMoments(Protocol):
+    """Moments of the features at the points ``x + o_i`` of one ``x ~ N(m, P)`` (a multibeam
+    ping, docs/multibeam.md §2); arrays carry the batch axes of ``m``.
+
+    Attributes:
+        mean: ``(..., B, K)`` ``μφ_i = E[φ(x + o_i)]``.
+        jacobian: ``(..., B, K, 2)`` ``C_i = E[∂φ/∂x (x + o_i)]``.
+    """
+
+    mean: np.ndarray
+    jacobian: np.ndarray
+
+    def contract(self, Q: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` ``tr(Cov(φ(x + o_i), φ(x + o_j)) Q)`` for a symmetric ``Q``."""
+        ...
+
+    def depth_gradients(self, theta: np.ndarray) -> np.ndarray:
+        """``(..., B, 2)`` ``g_i = C_iᵀθ``."""
+        ...
+
+    def residual_covariance(self, theta: np.ndarray, theta_cov: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` ``tr(Σφ^{ij}(Σθ + θθᵀ)) − g_iᵀPg_j``: the depth covariance beyond its
+        linearization in x, positive semi-definite (docs/multibeam.md §3)."""
+        ...
+
+
 class TrajectoryMoments(Protocol):
     """Moments of the features along a Gaussian trajectory ``x_0..x_T`` (docs/model.md §2, §4)."""
 
@@ -103,6 +129,12 @@ class MapModel(Protocol):
         Finite for every positive semi-definite ``P``, however large (a start without a fix).
         ``check=False`` skips the finiteness tests (as for :meth:`features`).
         """
+        ...
+
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> PointSetMoments:
+        """Moments of ``φ`` at ``x + o_i`` for ``x ~ N(m, P)`` and offsets ``(..., B, 2)`` (m):
+        the B points of a multibeam ping share the position error (docs/multibeam.md §2)."""
         ...
 
     def trajectory_moments(self, means: object, cov: object) -> TrajectoryMoments:

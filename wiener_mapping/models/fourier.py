@@ -16,7 +16,8 @@ import numpy as np
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
                                                thesis_frequencies)
-from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, pair_kernel, point_moments
+from wiener_mapping.models.moments import (PointDBS, PointSetDBS, TrajectoryDBS, pair_kernel,
+                                           point_moments, point_set_moments)
 from wiener_mapping.validation import as_float_array, check_finite
 
 __all__ = ['FourierBasis']
@@ -182,6 +183,23 @@ class FourierBasis:
         if not math.isfinite(float(P.sum())):
             check_finite(P, 'P')
         return point_moments(self.frequencies, self._kernel, m, P)
+
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> PointSetDBS:
+        """Moments of ``φ`` at the points ``x + o_i`` for ``x ~ N(m, P)`` (a multibeam ping,
+        docs/multibeam.md §2): ``m`` ``(..., 2)`` m, ``P`` ``(..., 2, 2)`` m², ``offsets``
+        ``(..., B, 2)`` m. Finite for every positive semi-definite ``P``; ``check=False`` skips
+        the tests (a filter's own float64 arrays)."""
+        if check:
+            m = _points(m, 'm')
+            o = _points(offsets, 'offsets')
+            P = as_float_array(P, 'P', ndim=None)
+            if P.shape != (*m.shape[:-1], 2, 2) or o.ndim < 2:
+                msg = (f'm, P, offsets: expected shapes (..., 2), (..., 2, 2), (..., B, 2), got '
+                       f'{m.shape}, {P.shape}, {o.shape}')
+                raise ValidationError(msg)
+            return point_set_moments(self.frequencies, m, P, o)
+        return point_set_moments(self.frequencies, m, P, offsets)  # type: ignore[arg-type]
 
     def trajectory_moments(self, means: object, cov: object) -> TrajectoryDBS:
         """Moments along a Gaussian trajectory: means ``(T+1, 2)`` (m), joint covariance

@@ -296,3 +296,100 @@ class TrajectoryDBS:
         upper = np.triu(out)
         upper += np.triu(out, 1).T
         return upper
+
+
+#: Below this ``|G_mn|`` the residual kernel ``sinh G − G`` comes from its series (docs/multibeam.md §2):
+#: the direct difference loses all relative precision there.
+_SERIES_MAX = 1e-2
+
+
+class PointSetDBS:
+    """DBS of the points ``x + o_i`` of one Gaussian position ``x ~ N(m, P)`` (docs/multibeam.md §2).
+
+    A multibeam ping sees the seabed at ``B`` points offset from the vehicle by known ``o_i``;
+    they share the random ``x``, so ``x + o_i ~ N(m + o_i, P)`` are perfectly correlated. With
+    ``a_in = f_n·(m + o_i)`` (a shift adds ``f_n·o_i`` to the phase of every feature),
+    ``e_n = exp(−½ f_nᵀPf_n)`` and ``G = F P Fᵀ``::
+
+        μφ_i = [1, 2 e_n cos a_in]              C_i = −2 e_n sin a_in f_nᵀ (rows n ≥ 1)
+        Cov(φ_m(x+o_i), φ_n(x+o_j)) = 4 e_m e_n [cos a_im cos a_jn (cosh G_mn − 1)
+                                                + sin a_im sin a_jn sinh G_mn]
+
+    The factors ``e_m e_n e^{±G_mn}`` are combined in the exponent, as in
+    :func:`relief_moments`, so any position covariance gives finite moments. Arrays carry the
+    batch axes of ``m``.
+
+    Attributes:
+        mean: ``(..., B, K)`` ``μφ_i``.
+        jacobian: ``(..., B, K, 2)`` ``C_i = E[∂φ/∂x (x + o_i)]``.
+    """
+
+    def __init__(self, frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
+                 offsets: np.ndarray) -> None:
+        k = frequencies.shape[0]
+        self._f = frequencies
+        pts = m[..., None, :] + offsets                                  # (..., B, 2)
+        a = pts @ frequencies.T                                           # (..., B, K)
+        batch = P.shape[:-2]
+        G = (P.reshape(*batch, 4) @ pair_kernel(frequencies)).reshape(*batch, k, k)
+        g = np.diagonal(G, axis1=-2, axis2=-1)
+        self._G = G
+        self._g = g
+        self._cos = np.cos(a)
+        self._sin = np.sin(a)
+        e = np.exp(-0.5 * g)
+        self._e = e
+        mean = 2.0 * e[..., None, :] * self._cos
+        mean[..., 0] = 1.0                                                # φ_0 = 1
+        self.mean = mean
+        self.jacobian = (-2.0 * e[..., None, :] * self._sin)[..., None] * frequencies
+
+    def _kernels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``e_m e_n (cosh G − 1)``, ``e_m e_n sinh G`` and ``e_m e_n (sinh G − G)``, finite."""
+        G, g = self._G, self._g
+        ex = -0.5 * (g[..., :, None] + g[..., None, :])
+        ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
+        ch = 0.5 * (ep + em) - e0
+        sh = 0.5 * (ep - em)
+        small = np.abs(G) < _SERIES_MAX
+        g2 = G * G
+        series = G * g2 / 6.0 * (1.0 + g2 / 20.0)                          # sinh G − G
+        res = np.where(small, e0 * series, sh - e0 * G)
+        return ch, sh, res
+
+    def contract(self, Q: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` matrix ``tr(Σφ^{ij} Q)`` for symmetric ``(..., K, K)`` ``Q``, where
+        ``Σφ^{ij} = Cov(φ(x + o_i), φ(x + o_j))``."""
+        ch, sh, _ = self._kernels()
+        c, s = self._cos, self._sin
+        out = c @ (Q * ch) @ np.swapaxes(c, -1, -2)
+        out += s @ (Q * sh) @ np.swapaxes(s, -1, -2)
+        out *= 4.0
+        return out
+
+    def depth_gradients(self, theta: np.ndarray) -> np.ndarray:
+        """``(..., B, 2)`` ``g_i = C_iᵀθ`` (the expected seabed gradient at each point)."""
+        return ((-2.0 * self._e[..., None, :] * self._sin) * theta[..., None, :]) @ self._f
+
+    def residual_covariance(self, theta: np.ndarray, theta_cov: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` ``D_ij = tr(Σφ^{ij}(Σθ + θθᵀ)) − g_iᵀ P g_j``, positive semi-definite.
+
+        The covariance of the depths at the points beyond its linearization in x
+        (docs/multibeam.md §3): written as ``4 [cos a (M∘Ch) cos aᵀ + sin a (Σθ∘Sh +
+        θθᵀ∘(Sh − e eᵀ∘G)) sin aᵀ]`` with Hadamard products of positive semi-definite matrices
+        only, so it never needs the floor of the single-point filter.
+        """
+        ch, sh, res = self._kernels()
+        c, s = self._cos, self._sin
+        tt = theta[..., :, None] * theta[..., None, :]
+        out = c @ ((theta_cov + tt) * ch) @ np.swapaxes(c, -1, -2)
+        out += s @ (theta_cov * sh + tt * res) @ np.swapaxes(s, -1, -2)
+        out *= 4.0
+        return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def point_set_moments(frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
+                      offsets: np.ndarray) -> PointSetDBS:
+    """:class:`PointSetDBS` on checked arrays: frequencies ``(K, 2)`` rad/m, ``m`` ``(..., 2)``
+    m, ``P`` ``(..., 2, 2)`` m², ``offsets`` ``(..., B, 2)`` m (broadcasting to ``m``'s batch)."""
+    return PointSetDBS(frequencies, m, P, offsets)
