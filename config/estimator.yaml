@@ -149,9 +149,65 @@ estimator_node:
     # Iteration cap of the dual estimator [iterations].
     refine_max_iterations: 100
 
+    # ---- vehicle inputs (docs/vehicle.md, docs/multibeam.md) ------------------------------------
+    # Motion: map_twist (velocity_topic, a velocity in a frame aligned with map_frame),
+    # body_twist (velocity_topic in the body frame, rotated by the imu_topic yaw) or odometry
+    # (odometry_topic: its pose increments, twist covariance and orientation).
+    motion_input: map_twist
+    # Message type on velocity_topic: TwistStamped or TwistWithCovarianceStamped (with
+    # body_twist its linear covariance adds process noise).
+    velocity_message: TwistStamped
+    # sensor_msgs/Imu attitude (ENU, REP-145), for body_twist and multibeam.
+    imu_topic: /auv/imu
+    # nav_msgs/Odometry of motion_input odometry (odom axes taken as the map's).
+    odometry_topic: /auv/odometry
+    # Sonar: range (depth_topic, one Range per ping) or multibeam (multibeam_topic).
+    sonar_input: range
+    # sensor_msgs/PointCloud2 of beam returns (float x, y, z in the sonar frame, z up).
+    multibeam_topic: /auv/multibeam/points
+    # Vehicle depth: none (depths relative to the sonar's plane), pressure
+    # (sensor_msgs/FluidPressure) or depth (vehicle_depth_message, depth = -z). With one, the
+    # depth_topic Range is the altitude and the seabed depth is vehicle depth + altitude.
+    vehicle_depth_input: none
+    # Topic of the vehicle depth input.
+    vehicle_depth_topic: /auv/pressure
+    # Message type of vehicle_depth_input depth: PoseWithCovarianceStamped or Odometry.
+    vehicle_depth_message: PoseWithCovarianceStamped
+    # Heading error variance when Imu.orientation_covariance gives none [rad^2] (1 deg: 3e-4).
+    heading_variance: 0.0003
+    # Correlation time of the heading error [s]; 0: independent per velocity sample.
+    heading_correlation_time: 0.0
+    # Largest stamp distance of the attitude used for a velocity or a ping [s].
+    heading_max_age: 0.5
+    # Water density of pressure -> depth [kg/m^3].
+    water_density: 1025.0
+    # Pressure at the datum, subtracted from FluidPressure [Pa].
+    atmospheric_pressure: 101325.0
+    # Vehicle depth variance when its message gives none [m^2].
+    vehicle_depth_variance: 0.0001
+    # Largest stamp spread of a sounding and its vehicle depth [s].
+    vehicle_depth_slop: 0.05
+    # Range error variance of a beam (docs/multibeam.md §4) [m^2].
+    multibeam_range_variance: 0.0025
+    # Pointing error variance of a beam [rad^2].
+    multibeam_angle_variance: 1.2e-05
+    # Seabed slope bound of the heading term of the beam variance [m/m].
+    multibeam_slope: 1.0
+    # Beams used per ping, evenly decimated beyond [beams].
+    multibeam_max_beams: 256
+
+    # ---- georeferencing (docs/vehicle.md §4) ----------------------------------------------------
+    # Geographic origin of the map frame [latitude, longitude] [deg] (WGS 84); [] = unset.
+    # With it, map.nc carries lat/lon and a transverse Mercator grid mapping.
+    map_origin: []
+    # Datum of the vehicle depth, recorded in the products (sea_surface: below the surface).
+    vertical_datum: sea_surface
+
     # ---- outputs -------------------------------------------------------------------------------
     # Frame of every output (REP-105 map: z up, ENU).
     map_frame: map
+    # child_frame_id of ~/odometry (nav_msgs/Odometry of the corrected pose in map_frame).
+    base_frame: base_link
     # Rate of ~/path [Hz]; 0 disables.
     path_rate_hz: 1.0
     # Rate of ~/map [Hz]; 0 disables.

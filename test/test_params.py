@@ -9,7 +9,7 @@ import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.params import (GROUPS, MAPPER_PARAMETERS, NODE_PARAMETERS, PARAMETERS,
-                                   NodeSettings, ParamSpec, node_settings)
+                                   VEHICLE_PARAMETERS, NodeSettings, ParamSpec, node_settings)
 from wiener_mapping.stream.config import MapperConfig
 
 def test_mapper_config_fields_are_the_mapper_parameters_with_their_defaults() -> None:
@@ -20,9 +20,27 @@ def test_mapper_config_fields_are_the_mapper_parameters_with_their_defaults() ->
         assert f.default == (tuple(default) if isinstance(default, list) else default), f.name
 
 
+def test_vehicle_config_fields_are_the_vehicle_parameters_with_their_defaults() -> None:
+    from wiener_mapping.stream.vehicle import VehicleConfig
+
+    fields = [f for f in dataclasses.fields(VehicleConfig) if f.init]
+    assert [f.name for f in fields] == list(VEHICLE_PARAMETERS)
+    for f in fields:
+        assert f.default == VEHICLE_PARAMETERS[f.name].default, f.name
+
+
+def test_map_origin_is_checked() -> None:
+    values = {n: (list(s.default) if isinstance(s.default, list) else s.default)
+              for n, s in PARAMETERS.items()}
+    assert node_settings({**values, 'map_origin': [59.9, 10.7]}).map_origin == [59.9, 10.7]
+    for bad in ([91.0, 0.0], [0.0, 181.0], [1.0]):
+        with pytest.raises(ValidationError, match='map_origin'):
+            node_settings({**values, 'map_origin': bad})
+
+
 def test_node_settings_fields_are_the_node_parameters() -> None:
     names = [f.name for f in dataclasses.fields(NodeSettings)]
-    assert names == ['mapper', *NODE_PARAMETERS]
+    assert names == ['mapper', 'vehicle', *NODE_PARAMETERS]
     values = {n: (list(s.default) if isinstance(s.default, list) else s.default)
               for n, s in PARAMETERS.items()}
     settings = node_settings(values)
@@ -30,7 +48,8 @@ def test_node_settings_fields_are_the_node_parameters() -> None:
 
 
 def test_every_entry_is_grouped_described_and_typed() -> None:
-    assert set(PARAMETERS) == set(NODE_PARAMETERS) | set(MAPPER_PARAMETERS)
+    assert set(PARAMETERS) == set(NODE_PARAMETERS) | set(MAPPER_PARAMETERS) | set(
+        VEHICLE_PARAMETERS)
     for name, spec in PARAMETERS.items():
         assert spec.group in GROUPS, name
         assert spec.description and '\n' not in spec.description, name

@@ -30,6 +30,7 @@ from wiener_mapping.validation import as_choice, check_interval
 
 if TYPE_CHECKING:
     from wiener_mapping.stream.config import MapperConfig
+    from wiener_mapping.stream.vehicle import VehicleConfig
 
 #: The estimator node's name (its parameter-file block is ``estimator_node:``).
 NODE_NAME: Final = 'estimator_node'
@@ -58,8 +59,17 @@ GROUPS: Final[dict[str, str]] = {
     'filter': 'Filter',
     'robustness': 'Robustness',
     'refine': 'Batch refinement (~/refine, docs/model.md §4)',
+    'vehicle': 'Vehicle inputs (docs/vehicle.md, docs/multibeam.md)',
     'outputs': 'Outputs',
+    'georeference': 'Georeferencing of the products (docs/vehicle.md §4)',
 }
+
+#: Motion, sonar and vehicle-depth inputs (:mod:`wiener_mapping.stream.vehicle`).
+MOTION_INPUTS: Final[tuple[str, ...]] = ('map_twist', 'body_twist', 'odometry')
+SONAR_INPUTS: Final[tuple[str, ...]] = ('range', 'multibeam')
+VEHICLE_DEPTH_INPUTS: Final[tuple[str, ...]] = ('none', 'pressure', 'depth')
+VELOCITY_MESSAGES: Final[tuple[str, ...]] = ('TwistStamped', 'TwistWithCovarianceStamped')
+VEHICLE_DEPTH_MESSAGES: Final[tuple[str, ...]] = ('PoseWithCovarianceStamped', 'Odometry')
 
 #: ROS parameter type names of the Python types a parameter can have.
 TYPE_NAMES: Final[dict[type, str]] = {bool: 'bool', int: 'integer', float: 'double',
@@ -166,7 +176,32 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                      '(best effort, keep-last qos_depth)', choices=QOS_CHOICES, group='inputs'),
     'qos_depth': ParamSpec(50, 'messages', 'history depth of the input subscriptions', 1, 100000,
                            group='inputs'),
+    'velocity_message': ParamSpec('TwistStamped', '', 'message type on velocity_topic '
+                                  '(geometry_msgs; TwistWithCovarianceStamped: its covariance is '
+                                  'used with motion_input body_twist)', choices=VELOCITY_MESSAGES,
+                                  group='vehicle'),
+    'imu_topic': ParamSpec('/auv/imu', '', 'sensor_msgs/Imu input: attitude (ENU, REP-145) for '
+                           'body_twist and multibeam', group='vehicle'),
+    'odometry_topic': ParamSpec('/auv/odometry', '', 'nav_msgs/Odometry input of motion_input '
+                                'odometry (pose increments, twist covariance, orientation)',
+                                group='vehicle'),
+    'vehicle_depth_topic': ParamSpec('/auv/pressure', '', 'vehicle depth input: '
+                                     'sensor_msgs/FluidPressure (vehicle_depth_input pressure) or '
+                                     'vehicle_depth_message (depth: -z)', group='vehicle'),
+    'vehicle_depth_message': ParamSpec('PoseWithCovarianceStamped', '', 'message type of '
+                                       'vehicle_depth_input depth (depth = -z, ENU)',
+                                       choices=VEHICLE_DEPTH_MESSAGES, group='vehicle'),
+    'multibeam_topic': ParamSpec('/auv/multibeam/points', '', 'sensor_msgs/PointCloud2 input '
+                                 'of sonar_input multibeam: beam returns (x, y, z) in the sonar '
+                                 'frame', group='vehicle'),
     'map_frame': ParamSpec('map', '', 'frame of every output', group='outputs'),
+    'base_frame': ParamSpec('base_link', '', 'child_frame_id of ~/odometry', group='outputs'),
+    'map_origin': ParamSpec(None, 'deg', 'geographic origin of the map frame [latitude, '
+                            'longitude] (WGS 84); recorded in the products, which then carry '
+                            'lat/lon; [] = unset', group='georeference'),
+    'vertical_datum': ParamSpec('sea_surface', '', 'datum of the vehicle depth and so of the '
+                                'mapped depth (sea_surface: depth below the sea surface; any '
+                                'other name is recorded as given)', group='georeference'),
     'path_rate_hz': ParamSpec(1.0, 'Hz', 'rate of ~/path (0 disables)', 0.0, 1000.0,
                               group='outputs'),
     'map_rate_hz': ParamSpec(0.2, 'Hz', 'rate of ~/map (0 disables)', 0.0, 1000.0,
@@ -253,8 +288,47 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                    1, 1_000_000, group='outputs'),
 }
 
+#: Vehicle-input parameters: the fields of :class:`~wiener_mapping.stream.vehicle.VehicleConfig`.
+VEHICLE_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'motion_input': ParamSpec('map_twist', '', 'map_twist (velocity_topic in a frame aligned '
+                              'with map_frame), body_twist (velocity_topic in the body frame, '
+                              'rotated by the imu_topic yaw) or odometry (odometry_topic)',
+                              choices=MOTION_INPUTS, group='vehicle'),
+    'sonar_input': ParamSpec('range', '', 'range (depth_topic, sensor_msgs/Range) or multibeam '
+                             '(multibeam_topic)', choices=SONAR_INPUTS, group='vehicle'),
+    'vehicle_depth_input': ParamSpec('none', '', 'none (depths below the sonar plane), pressure '
+                                     'or depth (vehicle_depth_topic): the seabed depth is '
+                                     'vehicle depth + altitude', choices=VEHICLE_DEPTH_INPUTS,
+                                     group='vehicle'),
+    'heading_variance': ParamSpec(3e-4, 'rad^2', 'heading error variance when '
+                                  'Imu.orientation_covariance gives none', 0.0, 10.0,
+                                  group='vehicle'),
+    'heading_correlation_time': ParamSpec(0.0, 's', 'correlation time of the heading error (0: '
+                                          'independent per velocity sample)', 0.0, 1e6,
+                                          group='vehicle'),
+    'heading_max_age': ParamSpec(0.5, 's', 'largest stamp distance of the attitude used for a '
+                                 'velocity or a ping', 1e-6, 1e3, group='vehicle'),
+    'water_density': ParamSpec(1025.0, 'kg/m^3', 'density of the water column for pressure to '
+                               'depth', 900.0, 1100.0, group='vehicle'),
+    'atmospheric_pressure': ParamSpec(101325.0, 'Pa', 'pressure at the datum, subtracted from '
+                                      'FluidPressure', 0.0, 2e5, group='vehicle'),
+    'vehicle_depth_variance': ParamSpec(1e-4, 'm^2', 'vehicle depth variance when its message '
+                                        'gives none', 1e-12, 1e4, group='vehicle'),
+    'vehicle_depth_slop': ParamSpec(0.05, 's', 'largest stamp spread of a sounding and its '
+                                    'vehicle depth', 0.0, 10.0, group='vehicle'),
+    'multibeam_range_variance': ParamSpec(0.0025, 'm^2', 'range error variance of a beam',
+                                          0.0, 1e4, group='vehicle'),
+    'multibeam_angle_variance': ParamSpec(1.2e-5, 'rad^2', 'pointing error variance of a beam',
+                                          0.0, 1.0, group='vehicle'),
+    'multibeam_slope': ParamSpec(1.0, 'm/m', 'seabed slope bound for the heading term of the '
+                                 'beam variance', 0.0, 100.0, group='vehicle'),
+    'multibeam_max_beams': ParamSpec(256, 'beams', 'beams used per ping (evenly decimated '
+                                     'beyond)', 1, 100000, group='vehicle'),
+}
+
 #: Every parameter of the node, in declaration order.
-PARAMETERS: Final[dict[str, ParamSpec]] = {**NODE_PARAMETERS, **MAPPER_PARAMETERS}
+PARAMETERS: Final[dict[str, ParamSpec]] = {**NODE_PARAMETERS, **MAPPER_PARAMETERS,
+                                           **VEHICLE_PARAMETERS}
 
 
 def mapper_default(name: str) -> Any:
@@ -266,14 +340,24 @@ def mapper_default(name: str) -> Any:
 
 @dataclass(frozen=True)
 class NodeSettings:
-    """Validated node-level settings plus the estimator configuration."""
+    """Validated node-level settings plus the estimator and vehicle-input configurations."""
 
     mapper: MapperConfig
+    vehicle: VehicleConfig
     velocity_topic: str
     depth_topic: str
     qos: str
     qos_depth: int
+    velocity_message: str
+    imu_topic: str
+    odometry_topic: str
+    vehicle_depth_topic: str
+    vehicle_depth_message: str
+    multibeam_topic: str
     map_frame: str
+    base_frame: str
+    map_origin: list[float] | None
+    vertical_datum: str
     path_rate_hz: float
     map_rate_hz: float
     diagnostics_rate_hz: float
@@ -292,9 +376,32 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
     """
     # Imported here: stream.config imports this table for its defaults.
     from wiener_mapping.stream.config import MapperConfig
+    from wiener_mapping.stream.vehicle import VehicleConfig
 
     mapper = MapperConfig(**{k: values[k] for k in MAPPER_PARAMETERS})
-    return NodeSettings(mapper=mapper, **{k: values[k] for k in NODE_PARAMETERS})
+    vehicle = VehicleConfig(**{k: values[k] for k in VEHICLE_PARAMETERS})
+    origin = values['map_origin']
+    if origin is not None:
+        check_map_origin(origin)
+    return NodeSettings(mapper=mapper, vehicle=vehicle,
+                        **{k: values[k] for k in NODE_PARAMETERS})
+
+
+def check_map_origin(origin: object) -> list[float]:
+    """``[latitude, longitude]`` in degrees, latitude in [-90, 90], longitude in [-180, 180].
+
+    Raises:
+        ValidationError: anything else, naming ``map_origin``.
+    """
+    values = list(origin) if isinstance(origin, (list, tuple)) else None
+    if values is None or len(values) != 2 or not all(isinstance(v, (int, float)) for v in values):
+        msg = f'map_origin: expected [latitude, longitude] in degrees, got {origin!r}'
+        raise ValidationError(msg)
+    lat, lon = (float(v) for v in values)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        msg = f'map_origin: latitude must lie in [-90, 90] and longitude in [-180, 180], got {values}'
+        raise ValidationError(msg)
+    return [lat, lon]
 
 
 def _cell(text: str) -> str:
@@ -366,8 +473,10 @@ def markdown() -> str:
 
 
 __all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'GROUPS', 'MAPPER_PARAMETERS',
-           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'TYPE_NAMES',
-           'NodeSettings', 'ParamSpec', 'mapper_default', 'markdown', 'node_settings']
+           'MOTION_INPUTS', 'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES',
+           'SONAR_INPUTS', 'TYPE_NAMES', 'VEHICLE_DEPTH_INPUTS', 'VEHICLE_PARAMETERS',
+           'NodeSettings', 'ParamSpec', 'check_map_origin', 'mapper_default', 'markdown',
+           'node_settings']
 
 
 if __name__ == '__main__':

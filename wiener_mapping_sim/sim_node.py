@@ -21,6 +21,24 @@ Topics (names are relative, so they resolve to ``/auv/...`` in the root namespac
   rad/m) and, when known, the matching prior box (2 × K: lower, upper).
 * ``/clock`` (rosgraph_msgs/Clock) at every tick when ``publish_clock`` is true.
 
+With ``vehicle_sensors`` (docs/vehicle.md §5: terrain following at ``altitude``, heading along
+the track, :class:`~wiener_mapping_sim.trajectories.VehicleSimulator`), also:
+
+* ``auv/dvl/twist`` (geometry_msgs/TwistWithCovarianceStamped, frame ``base_frame``): the
+  measured velocity in the body frame, covariance ``dvl_variance`` on linear x, y;
+* ``auv/imu`` (sensor_msgs/Imu, frame ``base_frame``): orientation with the measured yaw
+  (``heading_std`` noise), ``orientation_covariance`` yaw entry ``heading_std²``; no angular
+  velocity or acceleration (covariance[0] = -1);
+* ``auv/odometry`` (nav_msgs/Odometry, frame ``odom``, child ``base_frame``): the dead-reckoned
+  pose (integrated measured velocity, measured yaw) and the body twist;
+* ``auv/altimeter`` (sensor_msgs/Range, frame ``sonar_frame``): range from the vehicle to the
+  seabed, at the sonar pings;
+* ``auv/pressure`` (sensor_msgs/FluidPressure): absolute pressure of the vehicle depth, Pa;
+* ``auv/multibeam/points`` (sensor_msgs/PointCloud2, frame ``multibeam_frame``, float32
+  x, y, z) when ``multibeam_beams`` > 0: the beam returns in the sonar frame at the pings
+  (NaN for a beam without a return);
+* ``auv/ground_truth/vehicle_depth`` (geometry_msgs/PoseStamped, z = -depth).
+
 Run::
 
     sim_node --ros-args --params-file config/sim.yaml -p speed_factor:=20.0
@@ -37,24 +55,27 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time as TimeMsg
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, TwistWithCovarianceStamped
+from nav_msgs.msg import Odometry
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Range
+from sensor_msgs.msg import FluidPressure, Imu, PointCloud2, PointField, Range
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.ros.params import ParamSpec
 from wiener_mapping.ros.params import declare as declare_parameter
-from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node
+from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node, usage_text
 from wiener_mapping_sim.trajectories import (
     SEABED_KINDS,
     TRAJECTORY_KINDS,
     Seabed,
     SurveySimulator,
     Tick,
+    VehicleSimulator,
+    VehicleTick,
     VelocityProfile,
     check_ranges_representable,
     make_seabed,
@@ -169,6 +190,33 @@ PARAMETERS: dict[str, ParameterSpec] = {
         200.0, 'm', 'Range.max_range', low=1e-3, high=1e5),
     'field_of_view': ParameterSpec(
         0.1, 'rad', 'Range.field_of_view (beam width)', low=1e-06, high=math.pi),
+    'vehicle_sensors': ParameterSpec(
+        False, '', 'also publish DVL, IMU, odometry, altimeter, pressure (and multibeam)'),
+    'base_frame': ParameterSpec('base_link', '', 'frame of the DVL, IMU and odometry child'),
+    'multibeam_frame': ParameterSpec('multibeam', '', 'frame of the multibeam returns'),
+    'altitude': ParameterSpec(
+        15.0, 'm', 'terrain-following target altitude above the seabed', low=0.1, high=1e4),
+    'depth_time_constant': ParameterSpec(
+        2.0, 's', 'lag of the vehicle depth behind the terrain', low=1e-3, high=1e6),
+    'heading_std': ParameterSpec(
+        0.005, 'rad', 'AHRS yaw noise standard deviation', low=0.0, high=1.0),
+    'dvl_variance': ParameterSpec(
+        1e-4, 'm^2/s^2', 'velocity variance written into the DVL twist covariance', low=0.0,
+        high=100.0),
+    'pressure_std': ParameterSpec(
+        50.0, 'Pa', 'pressure noise standard deviation', low=0.0, high=1e6),
+    'water_density': ParameterSpec(
+        1025.0, 'kg/m^3', 'water density of the pressure', low=900.0, high=1100.0),
+    'atmospheric_pressure': ParameterSpec(
+        101325.0, 'Pa', 'pressure at the surface', low=0.0, high=2e5),
+    'multibeam_beams': ParameterSpec(
+        0, 'beams', 'multibeam beam count (0: none)', low=0, high=4096),
+    'multibeam_swath': ParameterSpec(
+        2.0 * math.pi / 3.0, 'rad', 'multibeam swath angle', low=0.0, high=3.1),
+    'multibeam_range_std': ParameterSpec(
+        0.05, 'm', 'multibeam range noise standard deviation', low=0.0, high=100.0),
+    'multibeam_angle_std': ParameterSpec(
+        0.0035, 'rad', 'multibeam pointing noise standard deviation', low=0.0, high=1.0),
 }
 
 @dataclass(frozen=True)
@@ -197,6 +245,23 @@ def _multiarray(data: np.ndarray, labels: Sequence[str]) -> Float64MultiArray:
         msg.layout.dim.append(MultiArrayDimension(label=label, size=int(shape[i]),
                                                   stride=stride))
     msg.data = [float(v) for v in data.ravel()]
+    return msg
+
+
+def _cloud(stamp: TimeMsg, frame: str, points: np.ndarray) -> PointCloud2:
+    """An unorganized float32 ``x, y, z`` PointCloud2 of ``(n, 3)`` points (m)."""
+    msg = PointCloud2()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame
+    msg.height, msg.width = 1, int(points.shape[0])
+    msg.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+                  for i, n in enumerate('xyz')]
+    msg.is_bigendian = False
+    msg.point_step = 12
+    msg.row_step = 12 * msg.width
+    data = np.ascontiguousarray(points, dtype='<f4')
+    msg.is_dense = bool(np.isfinite(data).all())
+    msg.data = data.tobytes()
     return msg
 
 
@@ -243,6 +308,25 @@ class SimNode(Node):
                                                 'auv/ground_truth/prior_box', latched)
         self._pub_clock = (self.create_publisher(Clock, '/clock', QoSProfile(depth=10))
                            if cfg.publish_clock else None)
+        self.vehicle: VehicleSimulator | None = None
+        if cfg.vehicle_sensors:
+            self.vehicle = VehicleSimulator(
+                self.simulator, altitude=cfg.altitude,
+                depth_time_constant=cfg.depth_time_constant, heading_std=cfg.heading_std,
+                pressure_std=cfg.pressure_std, water_density=cfg.water_density,
+                atmospheric_pressure=cfg.atmospheric_pressure, beams=cfg.multibeam_beams,
+                swath=cfg.multibeam_swath, range_std=cfg.multibeam_range_std,
+                angle_std=cfg.multibeam_angle_std)
+            self._odom = np.array(cfg.initial_position, dtype=float)
+            self._pub_dvl = self.create_publisher(TwistWithCovarianceStamped, 'auv/dvl/twist', qos)
+            self._pub_imu = self.create_publisher(Imu, 'auv/imu', qos)
+            self._pub_odom = self.create_publisher(Odometry, 'auv/odometry', qos)
+            self._pub_alt = self.create_publisher(Range, 'auv/altimeter', qos)
+            self._pub_pressure = self.create_publisher(FluidPressure, 'auv/pressure', qos)
+            self._pub_vdepth = self.create_publisher(PoseStamped,
+                                                     'auv/ground_truth/vehicle_depth', qos)
+            self._pub_mb = (self.create_publisher(PointCloud2, 'auv/multibeam/points', qos)
+                            if cfg.multibeam_beams else None)
         self._publish_ground_truth()
         self._log_configuration()
 
@@ -272,7 +356,7 @@ class SimNode(Node):
         if values['seabed'] != 'explicit' and values['theta']:
             msg = f"theta: only used with seabed 'explicit', but seabed is {values['seabed']!r}"
             raise ValidationError(msg)
-        for name in ('map_frame', 'sonar_frame'):
+        for name in ('map_frame', 'sonar_frame', 'base_frame', 'multibeam_frame'):
             if not values[name]:
                 msg = f'{name}: must not be empty'
                 raise ValidationError(msg)
@@ -383,7 +467,12 @@ class SimNode(Node):
                 return False
             if self.next_deadline() > now:
                 break
-            self._publish_tick(self.simulator.tick())
+            if self.vehicle is None:
+                self._publish_tick(self.simulator.tick())
+            else:
+                vt = self.vehicle.tick()
+                self._publish_tick(vt.tick)
+                self._publish_vehicle(vt)
         lag = now - self.next_deadline()
         if lag > _LAG_WARN_SEC and now - self._last_lag_warning > 10.0:
             self._last_lag_warning = now
@@ -421,13 +510,80 @@ class SimNode(Node):
             rng.variance = cfg.sonar_variance
             self._pub_sonar.publish(rng)
 
+    def _publish_vehicle(self, vt: VehicleTick) -> None:
+        """The vehicle sensors of one tick (module docstring)."""
+        cfg = self.config
+        tick = vt.tick
+        stamp = _stamp(self._start_ns + round(tick.time * _NS))
+        qz, qw = math.sin(0.5 * vt.measured_heading), math.cos(0.5 * vt.measured_heading)
+        dvl = TwistWithCovarianceStamped()
+        dvl.header.stamp = stamp
+        dvl.header.frame_id = cfg.base_frame
+        dvl.twist.twist.linear.x = float(vt.body_velocity[0])
+        dvl.twist.twist.linear.y = float(vt.body_velocity[1])
+        cov = np.zeros(36)
+        cov[[0, 7]] = cfg.dvl_variance
+        cov[[14, 21, 28, 35]] = 1e6
+        dvl.twist.covariance = cov
+        imu = Imu()
+        imu.header = dvl.header
+        imu.orientation.z, imu.orientation.w = qz, qw
+        ocov = np.zeros(9)
+        ocov[[0, 4]] = 1e-4
+        ocov[8] = max(cfg.heading_std ** 2, 1e-12)
+        imu.orientation_covariance = ocov
+        imu.angular_velocity_covariance[0] = -1.0
+        imu.linear_acceleration_covariance[0] = -1.0
+        odom = Odometry()
+        odom.header.stamp = stamp
+        odom.header.frame_id = 'odom'
+        odom.child_frame_id = cfg.base_frame
+        odom.pose.pose.position.x = float(self._odom[0])
+        odom.pose.pose.position.y = float(self._odom[1])
+        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = qz, qw
+        odom.twist = dvl.twist
+        self._odom = self._odom + tick.velocity * self._dt
+        pressure = FluidPressure()
+        pressure.header.stamp = stamp
+        pressure.header.frame_id = cfg.base_frame
+        pressure.fluid_pressure = float(vt.pressure)
+        pressure.variance = float(cfg.pressure_std ** 2)
+        vdepth = PoseStamped()
+        vdepth.header.stamp = stamp
+        vdepth.header.frame_id = cfg.map_frame
+        vdepth.pose.position.x = float(tick.position[0])
+        vdepth.pose.position.y = float(tick.position[1])
+        vdepth.pose.position.z = -float(vt.vehicle_depth)
+        vdepth.pose.orientation.w = 1.0
+        self._pub_imu.publish(imu)
+        self._pub_dvl.publish(dvl)
+        self._pub_odom.publish(odom)
+        self._pub_pressure.publish(pressure)
+        self._pub_vdepth.publish(vdepth)
+        for ping in vt.pings:
+            pstamp = _stamp(self._start_ns + round(ping.sonar.time * _NS))
+            alt = Range()
+            alt.header.stamp = pstamp
+            alt.header.frame_id = cfg.sonar_frame
+            alt.radiation_type = Range.ULTRASOUND
+            alt.field_of_view = cfg.field_of_view
+            alt.min_range = 0.1
+            alt.max_range = cfg.max_range
+            alt.range = float(ping.altitude)
+            alt.variance = cfg.sonar_variance
+            self._pub_alt.publish(alt)
+            if self._pub_mb is not None and ping.returns is not None:
+                self._pub_mb.publish(_cloud(pstamp, cfg.multibeam_frame, ping.returns))
+
     def flush(self, timeout_sec: float = 2.0) -> None:
         """Wait until subscribers acknowledged the published data, ``timeout_sec`` s at most.
 
         Lets the last ticks of a finite run reach reliable subscribers before the node exits.
         """
         deadline = time.monotonic() + timeout_sec
-        for pub in (self._pub_velocity, self._pub_pose, self._pub_sonar, self._pub_clock):
+        extra = [] if self.vehicle is None else [self._pub_dvl, self._pub_imu, self._pub_odom,
+                                                 self._pub_alt, self._pub_pressure, self._pub_mb]
+        for pub in (self._pub_velocity, self._pub_pose, self._pub_sonar, self._pub_clock, *extra):
             remaining = deadline - time.monotonic()
             if pub is None or remaining <= 0:
                 continue
@@ -463,7 +619,7 @@ def main(args: list[str] | None = None) -> int:
             node.flush()
             node.get_logger().info(f'duration of {node.config.duration_sec:g} s reached')
 
-    return run_node(NODE_NAME, body, args)
+    return run_node(NODE_NAME, body, args, usage=usage_text('sim_node', __doc__ or '', PARAMETERS))
 
 
 if __name__ == '__main__':

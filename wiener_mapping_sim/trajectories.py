@@ -816,3 +816,198 @@ class SurveySimulator:
             sonar_positions=np.array([p.position for p in pings]).reshape(-1, 2),
             sonar_outliers=np.array([p.outlier for p in pings], dtype=bool),
         )
+
+
+# Vehicle sensors: heading, vehicle depth (terrain following), altitude, pressure, multibeam.
+# They extend a SurveySimulator without changing its realisation: their noise comes from
+# streams of their own.
+_STREAM_HEADING = 7
+_STREAM_PRESSURE = 8
+_STREAM_MULTIBEAM = 9
+
+#: Standard gravity (m/s²), as the estimator converts pressure (docs/vehicle.md §3).
+GRAVITY = 9.80665
+
+
+def beam_angles(beams: int, swath: float) -> np.ndarray:
+    """``(B,)`` across-track beam angles from the vertical (rad, positive to port), evenly over
+    ``swath`` (rad); one beam points straight down."""
+    b = as_int(beams, 'beams', 1)
+    width = as_real(swath, 'swath', minimum=0.0, maximum=math.pi, open_maximum=True)
+    return np.zeros(1) if b == 1 else np.linspace(-0.5 * width, 0.5 * width, b)
+
+
+def trace_beams(depth_of: object, position: np.ndarray, heading: float,
+                vehicle_depth: float, angles: np.ndarray, max_range: float | None = None,
+                step: float = 0.5) -> np.ndarray:
+    """Slant ranges (m) at which the beams of a vehicle at ``position`` (m), ``heading`` (rad,
+    ENU) and ``vehicle_depth`` (m, positive down) first meet the seabed ``depth_of(points)``.
+
+    Beam i runs across the track at ``angles[i]`` from the vertical (positive to port); the
+    first crossing is found by marching in ``step`` metres and bisecting (NaN: none within
+    ``max_range``, by default four times the flat-seabed range of the outer beam), so a steep
+    or rough seabed gives the nearest return, as a sonar would.
+    """
+    port = np.array([-math.sin(heading), math.cos(heading)])
+    s, c = np.sin(angles), np.cos(angles)
+    if max_range is None:
+        below = max(float(depth_of(position)) - vehicle_depth, step)
+        max_range = 4.0 * below / max(float(np.min(c)), 0.05) + 10.0
+    n = int(math.ceil(max_range / step)) + 1
+    rho = np.arange(n) * step                                          # (n,)
+    pts = position + (rho[:, None] * s[None, :])[..., None] * port     # (n, B, 2)
+    gap = depth_of(pts) - (vehicle_depth + rho[:, None] * c[None, :])  # > 0 above the seabed
+    below = gap <= 0.0
+    first = np.where(below.any(axis=0), below.argmax(axis=0), -1)
+    out = np.full(angles.shape, np.nan)
+    hit = first > 0
+    lo = rho[np.maximum(first - 1, 0)]
+    hi = rho[np.maximum(first, 0)]
+    for _ in range(30):                                               # bisection to step / 2³⁰
+        mid = 0.5 * (lo + hi)
+        g = depth_of(position + (mid * s)[:, None] * port) - (vehicle_depth + mid * c)
+        above = g > 0.0
+        lo = np.where(above, mid, lo)
+        hi = np.where(above, hi, mid)
+    out[hit] = 0.5 * (lo + hi)[hit]
+    return out
+
+
+@dataclass(frozen=True)
+class VehicleTick:
+    """The vehicle sensors at one base tick (see :class:`VehicleSimulator`).
+
+    Attributes:
+        tick: the survey tick (map-frame velocity, true position, sonar pings).
+        heading: true heading ψ (rad, ENU), along the measured velocity.
+        measured_heading: the AHRS yaw: ψ + noise (rad).
+        body_velocity: ``(2,)`` the measured velocity in the body frame (m/s): ``R(ψ)ᵀ v``.
+        vehicle_depth: true vehicle depth below the surface (m).
+        pressure: measured absolute pressure (Pa).
+        pings: per sonar ping of the tick, a :class:`VehiclePing`.
+    """
+
+    tick: Tick
+    heading: float
+    measured_heading: float
+    body_velocity: np.ndarray
+    vehicle_depth: float
+    pressure: float
+    pings: tuple[VehiclePing, ...]
+
+
+@dataclass(frozen=True)
+class VehiclePing:
+    """One ping seen from the vehicle.
+
+    Attributes:
+        sonar: the survey's ping (``depth``: the seabed depth below the surface, with noise).
+        altitude: measured range from the vehicle to the seabed below it (m):
+            ``sonar.depth − vehicle depth``.
+        vehicle_depth: true vehicle depth at the ping (m).
+        heading: true heading at the ping (rad).
+        returns: ``(B, 3)`` multibeam returns in the sonar frame (m, x forward, y left, z up;
+            NaN rows for beams without a return), or None without a multibeam.
+        true_points: ``(B, 2)`` true footprints in the map frame (m), or None.
+        true_depths: ``(B,)`` true seabed depths at the footprints (m), or None.
+    """
+
+    sonar: SonarSample
+    altitude: float
+    vehicle_depth: float
+    heading: float
+    returns: np.ndarray | None
+    true_points: np.ndarray | None
+    true_depths: np.ndarray | None
+
+
+class VehicleSimulator:
+    """A :class:`SurveySimulator` with the sensors of a real vehicle (docs/vehicle.md §5).
+
+    * **Heading** ψ points along the measured velocity (no crab); the AHRS reports
+      ``ψ + N(0, heading_std²)``, and the DVL the body-frame velocity ``R(ψ)ᵀ v``.
+    * **Terrain following**: the vehicle depth tracks ``h(x) − altitude`` through a first-order
+      lag of time constant ``depth_time_constant`` (s), so the vehicle changes depth along the
+      survey and its altitude varies around the target; the pressure sensor reads
+      ``p_atm + ρ g z + N(0, pressure_std²)``.
+    * **Multibeam** (``beams > 0``): ``beams`` beams across ``swath`` (rad), traced to the first
+      return on the true seabed (:func:`trace_beams`); each return gets range noise
+      ``N(0, range_std²)`` along its nominal beam, whose true direction is off by
+      ``N(0, angle_std²)`` (a pointing error).
+
+    The map-frame survey (``sonar.depth = h(x) + noise``) is unchanged, so the same truth can be
+    mapped from the map-frame inputs and from the vehicle's.
+    """
+
+    def __init__(self, survey: SurveySimulator, *, altitude: float = 15.0,
+                 depth_time_constant: float = 2.0, heading_std: float = 0.005,
+                 pressure_std: float = 50.0, water_density: float = 1025.0,
+                 atmospheric_pressure: float = 101325.0, beams: int = 0,
+                 swath: float = 2.0 * math.pi / 3.0, range_std: float = 0.05,
+                 angle_std: float = 0.0035) -> None:
+        self.survey = survey
+        self.altitude = as_positive(altitude, 'altitude')
+        self.depth_time_constant = as_positive(depth_time_constant, 'depth_time_constant')
+        self.heading_std = as_positive(heading_std, 'heading_std', allow_zero=True)
+        self.pressure_std = as_positive(pressure_std, 'pressure_std', allow_zero=True)
+        self.water_density = as_positive(water_density, 'water_density')
+        self.atmospheric_pressure = as_positive(atmospheric_pressure, 'atmospheric_pressure',
+                                                allow_zero=True)
+        self.beams = as_int(beams, 'beams', 0)
+        self.angles = beam_angles(self.beams, swath) if self.beams else np.zeros(0)
+        self.range_std = as_positive(range_std, 'range_std', allow_zero=True)
+        self.angle_std = as_positive(angle_std, 'angle_std', allow_zero=True)
+        seed = survey.seed
+        self._rng_heading = _rng(seed, _STREAM_HEADING)
+        self._rng_pressure = _rng(seed, _STREAM_PRESSURE)
+        self._rng_beams = _rng(seed, _STREAM_MULTIBEAM)
+        x0 = survey.initial_position
+        self._z = float(survey.seabed.depth(x0)) - self.altitude
+        self._z_prev = self._z
+        self._heading = 0.0
+
+    def tick(self) -> VehicleTick:
+        """Advance the survey one tick and read the vehicle's sensors."""
+        tick = self.survey.tick()
+        v = tick.velocity
+        speed = math.hypot(float(v[0]), float(v[1]))
+        if speed > 1e-9:
+            self._heading = math.atan2(float(v[1]), float(v[0]))
+        psi = self._heading
+        c, s = math.cos(psi), math.sin(psi)
+        body = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
+        dt = self.survey.dt
+        z_prev, z = self._z_prev, self._z
+        pings = tuple(self._ping(p, tick, z_prev, z, psi) for p in tick.sonar)
+        measured = psi + self._rng_heading.standard_normal() * self.heading_std
+        pressure = (self.atmospheric_pressure + self.water_density * GRAVITY * z
+                    + self._rng_pressure.standard_normal() * self.pressure_std)
+        out = VehicleTick(tick, psi, measured, body, z, pressure, pings)
+        # terrain following: the depth relaxes towards h(x) − altitude over the next tick
+        target = float(self.survey.seabed.depth(tick.position)) - self.altitude
+        self._z_prev = z
+        self._z = z + (target - z) * (1.0 - math.exp(-dt / self.depth_time_constant))
+        return out
+
+    def _ping(self, ping: SonarSample, tick: Tick, z_prev: float, z: float,
+              psi: float) -> VehiclePing:
+        # the vehicle depth at the ping: linear between the ticks, as the position
+        a = 1.0 if tick.index == 0 else min(max((ping.time - (tick.time - self.survey.dt))
+                                                / self.survey.dt, 0.0), 1.0)
+        zv = (1.0 - a) * z_prev + a * z if tick.index else z
+        altitude = ping.depth - zv
+        returns = points = depths = None
+        if self.beams:
+            rng = self._rng_beams
+            err_angle = rng.standard_normal(self.beams) * self.angle_std
+            err_range = rng.standard_normal(self.beams) * self.range_std
+            true_angles = self.angles + err_angle
+            rho = trace_beams(self.survey.seabed.depth, ping.position, psi, zv, true_angles)
+            port = np.array([-math.sin(psi), math.cos(psi)])
+            points = ping.position + (rho * np.sin(true_angles))[:, None] * port
+            depths = self.survey.seabed.depth(np.nan_to_num(points))
+            depths = np.where(np.isfinite(rho), depths, np.nan)
+            measured = rho + err_range
+            returns = np.stack([np.zeros(self.beams), measured * np.sin(self.angles),
+                                -measured * np.cos(self.angles)], axis=1)
+        return VehiclePing(ping, altitude, zv, psi, returns, points, depths)

@@ -213,7 +213,8 @@ def test_every_velocity_rejection_is_counted_and_leaves_the_estimate_alone(reaso
     assert len(feed(mapper, survey, start=30)) == 10
 
 
-@pytest.mark.parametrize('reason', [r for r in DEPTH_REJECTIONS if r != 'backward_stamp'])
+@pytest.mark.parametrize('reason', [r for r in DEPTH_REJECTIONS
+                                    if r not in ('backward_stamp', 'no_valid_beams')])
 def test_every_depth_rejection_is_counted_and_leaves_the_estimate_alone(reason: str) -> None:
     mapper, survey = _warm()
     t_depth, _ = _last(survey)
@@ -527,5 +528,5 @@ def test_typed_samples_give_the_same_updates_as_the_positional_calls() -> None:
         np.testing.assert_array_equal(u.theta, v.theta)
         np.testing.assert_array_equal(u.position_cov, v.position_cov)
     assert replace(a.stats(), filter_seconds=0.0) == replace(b.stats(), filter_seconds=0.0)
-    with pytest.raises(ValidationError, match='sample: expected a VelocitySample or a'):
+    with pytest.raises(ValidationError, match='sample: expected a VelocitySample, a DepthSample or a PingSample'):
         a.add((1, 2.0, 3.0))  # type: ignore[arg-type]

@@ -52,6 +52,7 @@ ARRAY_TYPE: Final = 'std_msgs/msg/Float64MultiArray'
 POSE_COV_TYPE: Final = 'geometry_msgs/msg/PoseWithCovarianceStamped'
 PATH_TYPE: Final = 'nav_msgs/msg/Path'
 CLOUD_TYPE: Final = 'sensor_msgs/msg/PointCloud2'
+ODOMETRY_TYPE: Final = 'nav_msgs/msg/Odometry'
 
 
 class MessageTypes:
@@ -94,6 +95,98 @@ def depth_sample(msg: Any) -> DepthSample:
     """A ``sensor_msgs/Range`` as a sonar reading (range and limits in m, variance in m²)."""
     return DepthSample(stamp_to_ns(msg.header.stamp), float(msg.range), float(msg.variance),
                        float(msg.min_range), float(msg.max_range), msg.header.frame_id)
+
+
+def _linear_xy(covariance: Any) -> np.ndarray | None:
+    """The 2×2 linear x/y block of a row-major 6×6 covariance (None if it is all zero or
+    malformed: unknown)."""
+    c = np.asarray(covariance, dtype=float).reshape(-1)
+    if c.size != 36:
+        return None
+    block = c[[0, 1, 6, 7]].reshape(2, 2)
+    return None if not np.any(block) else block
+
+
+def body_twist(msg: Any) -> tuple[int, float, float, np.ndarray | None, str]:
+    """``(stamp_ns, vx, vy, covariance 2×2 or None, frame_id)`` of a ``TwistStamped`` or a
+    ``TwistWithCovarianceStamped`` (m/s, m²/s²; only linear x, y are used)."""
+    twist = msg.twist
+    cov = None
+    if hasattr(twist, 'covariance'):        # TwistWithCovariance
+        cov = _linear_xy(twist.covariance)
+        twist = twist.twist
+    lin = twist.linear
+    return stamp_to_ns(msg.header.stamp), float(lin.x), float(lin.y), cov, msg.header.frame_id
+
+
+def velocity_with_covariance_sample(msg: Any) -> VelocitySample:
+    """A map-frame ``TwistWithCovarianceStamped`` as a planar velocity (its covariance is not
+    used: a map-frame velocity's noise is ``process_noise``)."""
+    stamp, vx, vy, _, frame = body_twist(msg)
+    return VelocitySample(stamp, vx, vy, frame)
+
+
+def imu_attitude(msg: Any) -> tuple[int, np.ndarray, float] | None:
+    """``(stamp_ns, quaternion (x, y, z, w), yaw variance rad²)`` of a ``sensor_msgs/Imu``;
+    None when it carries no orientation (``orientation_covariance[0] = -1``, REP-145)."""
+    cov = msg.orientation_covariance
+    if float(cov[0]) == -1.0:
+        return None
+    o = msg.orientation
+    return (stamp_to_ns(msg.header.stamp), np.array([o.x, o.y, o.z, o.w], dtype=float),
+            float(cov[8]))
+
+
+def odometry_sample(msg: Any) -> tuple[int, float, float, np.ndarray, np.ndarray | None, str]:
+    """``(stamp_ns, x, y, quaternion, twist covariance 2×2 or None, frame_id)`` of a
+    ``nav_msgs/Odometry`` (m, m²/s²)."""
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    return (stamp_to_ns(msg.header.stamp), float(p.x), float(p.y),
+            np.array([o.x, o.y, o.z, o.w], dtype=float), _linear_xy(msg.twist.covariance),
+            msg.header.frame_id)
+
+
+def fluid_pressure(msg: Any) -> tuple[int, float, float]:
+    """``(stamp_ns, pressure Pa, variance Pa²)`` of a ``sensor_msgs/FluidPressure``."""
+    return stamp_to_ns(msg.header.stamp), float(msg.fluid_pressure), float(msg.variance)
+
+
+def pose_depth(msg: Any) -> tuple[int, float, float]:
+    """``(stamp_ns, depth m, variance m²)`` of a ``PoseWithCovarianceStamped`` or an
+    ``Odometry``: depth is ``−z`` (ENU, z up), its variance the z entry of the covariance."""
+    pose = msg.pose
+    return (stamp_to_ns(msg.header.stamp), -float(pose.pose.position.z),
+            float(pose.covariance[14]))
+
+
+#: ``sensor_msgs/PointField`` datatypes that :func:`cloud_points` reads.
+_FIELD_DTYPES: Final = {7: 'f4', 8: 'f8'}
+
+
+def cloud_points(msg: Any) -> tuple[int, np.ndarray, str]:
+    """``(stamp_ns, points (n, 3) m, frame_id)`` of the ``x, y, z`` fields of a ``PointCloud2``
+    (float32 or float64, either byte order, organized or not).
+
+    Raises:
+        ValueError: a field is missing or of another type.
+    """
+    fields = {f.name: f for f in msg.fields}
+    order = '>' if msg.is_bigendian else '<'
+    names, formats, offsets = [], [], []
+    for name in ('x', 'y', 'z'):
+        f = fields.get(name)
+        if f is None or int(f.datatype) not in _FIELD_DTYPES:
+            msg_ = f'PointCloud2: needs float32 or float64 fields x, y, z (missing or bad: {name})'
+            raise ValueError(msg_)
+        names.append(name)
+        formats.append(order + _FIELD_DTYPES[int(f.datatype)])
+        offsets.append(int(f.offset))
+    dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                      'itemsize': int(msg.point_step)})
+    n = int(msg.width) * int(msg.height)
+    rec = np.frombuffer(bytes(msg.data), dtype=dtype, count=n)
+    pts = np.stack([rec[k].astype(float) for k in names], axis=1)
+    return stamp_to_ns(msg.header.stamp), pts, msg.header.frame_id
 
 
 def pose_stamped_xy(msg: Any) -> tuple[int, float, float]:
@@ -173,6 +266,21 @@ def pose_with_covariance(t: MessageTypes, stamp_ns: int, frame_id: str, position
     _set_header(msg.header, stamp_ns, frame_id)
     _set_pose(msg.pose.pose, x, y)
     msg.pose.covariance = pose_covariance(position_cov, unobserved_variance)
+    return msg
+
+
+def odometry(t: MessageTypes, stamp_ns: int, frame_id: str, child_frame_id: str,
+             position: np.ndarray, position_cov: np.ndarray, unobserved_variance: float) -> Any:
+    """A ``nav_msgs/Odometry`` of the corrected pose in ``frame_id``: the pose of
+    :func:`pose_with_covariance`; the twist is not estimated (zero, with
+    ``unobserved_variance`` on its diagonal)."""
+    x, y = np.asarray(position, dtype=float).tolist()
+    msg = t.new(ODOMETRY_TYPE)
+    _set_header(msg.header, stamp_ns, frame_id)
+    msg.child_frame_id = child_frame_id
+    _set_pose(msg.pose.pose, x, y)
+    msg.pose.covariance = pose_covariance(position_cov, unobserved_variance)
+    msg.twist.covariance = np.eye(6).ravel() * float(unobserved_variance)
     return msg
 
 
@@ -312,6 +420,7 @@ class Output(NamedTuple):
 OUTPUTS: Final[dict[str, Output]] = {
     'basis': Output(ARRAY_TYPE, True),
     'pose': Output(POSE_COV_TYPE, False),
+    'odometry': Output(ODOMETRY_TYPE, False),
     'theta': Output(ARRAY_TYPE, False),
     'theta_covariance': Output(ARRAY_TYPE, False),
     'path': Output(PATH_TYPE, False),
@@ -358,14 +467,18 @@ class MessageSink:
         frame_id: frame of every output.
         unobserved_variance: pose variance of z, roll, pitch and yaw (m², rad²).
         emit: called as ``emit(output, stamp_ns, msg)`` with an :data:`OUTPUTS` name.
+        odometry_child_frame: when given, :meth:`updates` also emits ``'odometry'``
+            (``nav_msgs/Odometry`` with this ``child_frame_id``).
     """
 
     def __init__(self, types: MessageTypes, frame_id: str, unobserved_variance: float,
-                 emit: Callable[[str, int, Any], None]) -> None:
+                 emit: Callable[[str, int, Any], None],
+                 odometry_child_frame: str | None = None) -> None:
         self.types = types
         self.frame_id = frame_id
         self.unobserved_variance = float(unobserved_variance)
         self.emit = emit
+        self.odometry_child_frame = odometry_child_frame
 
     def basis(self, stamp_ns: int, frequencies: np.ndarray) -> None:
         self.emit('basis', stamp_ns, multiarray(self.types, frequencies, BASIS_LABELS))
@@ -385,6 +498,10 @@ class MessageSink:
             emit('pose', u.stamp_ns, pose)
             emit('theta', u.stamp_ns, theta)
             emit('theta_covariance', u.stamp_ns, theta_cov)
+            if self.odometry_child_frame is not None:
+                emit('odometry', u.stamp_ns, odometry(
+                    self.types, u.stamp_ns, self.frame_id, self.odometry_child_frame,
+                    u.position, u.position_cov, self.unobserved_variance))
 
     def path(self, stamps_ns: np.ndarray, positions: np.ndarray) -> None:
         if len(stamps_ns):

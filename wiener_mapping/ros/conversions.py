@@ -14,8 +14,9 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import (Point, Pose, PoseStamped, PoseWithCovariance,
-                               PoseWithCovarianceStamped, Quaternion)
-from nav_msgs.msg import Path
+                               PoseWithCovarianceStamped, Quaternion, Twist,
+                               TwistWithCovariance)
+from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension, MultiArrayLayout
 
@@ -29,6 +30,7 @@ __all__ = ['RCLPY', 'message_class', 'multiarray_to_numpy', 'ns_to_stamp', 'poin
 _CLASSES = {f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}': cls for cls in (
     Time, Header, Point, Quaternion, Pose, PoseStamped, PoseWithCovariance,
     PoseWithCovarianceStamped, MultiArrayDimension, MultiArrayLayout, Float64MultiArray, Path,
+    Odometry, Twist, TwistWithCovariance,
     PointField, PointCloud2, KeyValue, DiagnosticStatus, DiagnosticArray)}
 
 

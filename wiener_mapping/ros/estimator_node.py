@@ -66,23 +66,23 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import TwistStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from sensor_msgs.msg import Range
 from std_srvs.srv import Trigger
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.io import messages
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.params import NODE_NAME
+from wiener_mapping.params import NODE_NAME, PARAMETERS
 from wiener_mapping.ros.conversions import RCLPY, message_class
+from wiener_mapping.ros.inputs import input_subscriptions
 from wiener_mapping.ros.params import NodeSettings, read_parameters, warn_about_params_files
-from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node  # noqa: F401 (re-exported)
+from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node, usage_text  # noqa: F401 (re-exported)
 from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
                                           RefineUnavailable)
+from wiener_mapping.stream.vehicle import VehicleInputs
 
 #: Normalized-innovation RMS above which the estimate status turns WARN (consistent filter: ≈ 1).
 INNOVATION_RMS_WARN = 3.0
@@ -121,14 +121,15 @@ def create_publishers(node: Node, base: str, names: list[str]) -> dict[str, Any]
             for name in names}
 
 
-def ros_sink(publishers: dict[str, Any], frame_id: str,
-             unobserved_variance: float) -> MessageSink:
-    """A sink that publishes each message on ``publishers[output]``."""
+def ros_sink(publishers: dict[str, Any], frame_id: str, unobserved_variance: float,
+             odometry_child_frame: str | None = None) -> MessageSink:
+    """A sink that publishes each message on ``publishers[output]`` (``~/odometry`` too when
+    ``odometry_child_frame`` is given)."""
     def emit(name: str, stamp_ns: int, msg: Any) -> None:
         del stamp_ns    # the header stamps are the message's own
         publishers[name].publish(msg)
 
-    return MessageSink(RCLPY, frame_id, unobserved_variance, emit)
+    return MessageSink(RCLPY, frame_id, unobserved_variance, emit, odometry_child_frame)
 
 
 def input_qos(kind: str, depth: int) -> QoSProfile:
@@ -156,6 +157,8 @@ class EstimatorNode(Node):
         try:
             self.settings: NodeSettings = read_parameters(self)
             self.mapper = OnlineMapper(self.settings.mapper)
+            self.vehicle = VehicleInputs(self.mapper, self.settings.vehicle,
+                                         self.settings.mapper.sync_queue_size)
             self._create_interfaces()
         except ValidationError:
             self.destroy_node()
@@ -167,18 +170,16 @@ class EstimatorNode(Node):
     def _create_interfaces(self) -> None:
         s = self.settings
         qos_in = input_qos(s.qos, s.qos_depth)
-        for name, kind, topic, cb in (('velocity_topic', TwistStamped, s.velocity_topic,
-                                       self._on_velocity),
-                                      ('depth_topic', Range, s.depth_topic, self._on_depth)):
+        for name, kind, topic, handler in input_subscriptions(s, self.mapper, self.vehicle):
             try:
-                self.create_subscription(kind, topic, cb, qos_in)
+                self.create_subscription(kind, topic, self._input_callback(name, handler), qos_in)
             except Exception as exc:  # noqa: BLE001 - an invalid name is a configuration error
                 first = (str(exc).splitlines() or [type(exc).__name__])[0].rstrip(':')
                 msg = f'{name}: {topic!r} is not a valid topic name ({first})'
                 raise ValidationError(msg) from None
-        publishers = create_publishers(self, '~', ['pose', 'theta', 'theta_covariance', 'path',
-                                                   'map', 'basis'])
-        self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance)
+        publishers = create_publishers(self, '~', ['pose', 'odometry', 'theta', 'theta_covariance',
+                                                   'path', 'map', 'basis'])
+        self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance, s.base_frame)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
         if s.path_rate_hz > 0:
             self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path))
@@ -211,23 +212,21 @@ class EstimatorNode(Node):
         call.__name__ = fn.__name__
         return call
 
-    def _on_velocity(self, msg: TwistStamped) -> None:
-        t0 = time.perf_counter()
-        try:
-            self._emit(self.mapper.add_velocity(*messages.velocity_sample(msg)))
-        except Exception as exc:  # noqa: BLE001 - see _guarded
-            self._internal_errors += 1
-            self.get_logger().error(f'velocity callback failed: {exc}', throttle_duration_sec=5.0)
-        self._latencies.append(time.perf_counter() - t0)
+    def _input_callback(self, name: str, handler: Any) -> Any:
+        """A subscription callback: the handler's updates are published, a failure is counted
+        and logged (never raised), the latency recorded."""
+        label = name.removesuffix('_topic')
 
-    def _on_depth(self, msg: Range) -> None:
-        t0 = time.perf_counter()
-        try:
-            self._emit(self.mapper.add_depth(*messages.depth_sample(msg)))
-        except Exception as exc:  # noqa: BLE001 - see _guarded
-            self._internal_errors += 1
-            self.get_logger().error(f'depth callback failed: {exc}', throttle_duration_sec=5.0)
-        self._latencies.append(time.perf_counter() - t0)
+        def callback(msg: Any) -> None:
+            t0 = time.perf_counter()
+            try:
+                self._emit(handler(msg))
+            except Exception as exc:  # noqa: BLE001 - see _guarded
+                self._internal_errors += 1
+                self.get_logger().error(f'{label} callback failed: {exc}',
+                                        throttle_duration_sec=5.0)
+            self._latencies.append(time.perf_counter() - t0)
+        return callback
 
     def _emit(self, updates: list[EstimateUpdate]) -> None:
         if updates:
@@ -306,7 +305,18 @@ class EstimatorNode(Node):
             last = st.last_stamp_ns[stream]
             inputs[f'stamp_age_s.{stream}'] = (float((now_ns - last) / 1e9) if last is not None
                                               else 'none')
-        rejected = sum(sum(r.values()) for r in st.rejected.values())
+        v = self.vehicle
+        for stream, n in v.received.items():
+            if n:
+                inputs[f'received.{stream}'] = n
+                for reason, count in v.rejected[stream].items():
+                    inputs[f'rejected.{stream}.{reason}'] = count
+        if self.settings.vehicle.vehicle_depth_input != 'none':
+            for stream, reasons in v.drops().items():
+                for reason, n in reasons.items():
+                    inputs[f'sync_drops.vertical.{stream}.{reason}'] = n
+        rejected = sum(sum(r.values()) for r in st.rejected.values()) + sum(
+            n for s_, r in v.rejected.items() if s_ != 'beams' for n in r.values())
         return messages.diagnostic_array(RCLPY, self.get_clock().now().nanoseconds, [
             messages.diagnostic_status(RCLPY, f'{name}: estimate', level, message, estimate),
             messages.diagnostic_status(
@@ -409,7 +419,9 @@ def main(args: list[str] | None = None) -> int:
         run.spin_in_thread(run.executor(refine_node), 'refine executor')
         run.spin(exec_a)
 
-    return run_node(NODE_NAME, body, args)
+    return run_node(NODE_NAME, body, args, usage=usage_text(
+        'estimator_node', __doc__ or '', PARAMETERS) + '\nEvery parameter with type and range: '
+        'docs/parameters.md.')
 
 
 if __name__ == '__main__':

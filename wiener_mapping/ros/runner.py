@@ -43,7 +43,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from wiener_mapping.errors import ValidationError
 
-__all__ = ['EXIT_CONFIG_ERROR', 'NodeRunner', 'run_node']
+__all__ = ['EXIT_CONFIG_ERROR', 'NodeRunner', 'run_node', 'usage_text', 'wants_help']
 
 #: Exit status for an invalid configuration (parameters or ROS arguments).
 EXIT_CONFIG_ERROR = 2
@@ -146,8 +146,33 @@ class NodeRunner:
             node.destroy_node()
 
 
+def usage_text(command: str, doc: str, parameters: dict[str, object]) -> str:
+    """``--help`` text: the command line, the first paragraph of ``doc`` and one line per
+    parameter (``name (type, default): meaning [unit]``) of ParamSpec-like ``parameters``."""
+    first = doc.strip().split('\n\n')[0].replace('\n', ' ')
+    lines = [f'usage: {command} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] '
+             '[-r FROM:=TO ...]]', '', first, '', 'parameters (-p NAME:=VALUE):']
+    for pname, spec in parameters.items():
+        unit = f' [{spec.unit}]' if getattr(spec, 'unit', '') else ''  # type: ignore[attr-defined]
+        default = spec.default  # type: ignore[attr-defined]
+        lines.append(f'  {pname} (default {default!r}){unit}: '
+                     f'{spec.description}')  # type: ignore[attr-defined]
+    lines += ['', 'Topics are ROS names: remap them with -r FROM:=TO as well.']
+    return '\n'.join(lines)
+
+
+def wants_help(args: Sequence[str]) -> bool:
+    """Whether ``-h`` or ``--help`` comes before any ``--ros-args`` in ``args`` (argv[1:])."""
+    for arg in args:
+        if arg == '--ros-args':
+            return False
+        if arg in ('-h', '--help'):
+            return True
+    return False
+
+
 def run_node(name: str, body: Callable[[NodeRunner], int | None],
-             args: Sequence[str] | None = None) -> int:
+             args: Sequence[str] | None = None, usage: str | None = None) -> int:
     """Run ``body`` as a node process with the pattern of docs/ros.md §3.
 
     Args:
@@ -156,11 +181,20 @@ def run_node(name: str, body: Callable[[NodeRunner], int | None],
             the exit status (None: 0). A :class:`ValidationError` it raises is an invalid
             configuration.
         args: command line for ``rclpy.init`` (None: ``sys.argv``).
+        usage: printed for ``-h``/``--help`` (before any ``--ros-args``), which then exits 0
+            without initialising ROS.
 
     Returns:
-        The exit status: the body's, 0 when stopped by a signal, :data:`EXIT_CONFIG_ERROR`
-        for an invalid configuration.
+        The exit status: the body's, 0 when stopped by a signal or after ``--help``,
+        :data:`EXIT_CONFIG_ERROR` for an invalid configuration.
     """
+    argv = list(sys.argv if args is None else args)
+    if usage is not None and wants_help(argv[1:] if args is None else argv):
+        try:
+            print(usage)
+        except BrokenPipeError:     # e.g. piped into head
+            pass
+        return 0
     runner = NodeRunner(name)
     signal.signal(signal.SIGINT, lambda _s, _f: runner.stop.set())
     signal.signal(signal.SIGTERM, lambda _s, _f: runner.stop.set())

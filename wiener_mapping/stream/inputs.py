@@ -49,9 +49,12 @@ VELOCITY_REJECTIONS: Final[tuple[str, ...]] = (
 
 DEPTH_REJECTIONS: Final[tuple[str, ...]] = (
     'zero_stamp', 'wrong_frame', 'range_nan', 'range_too_close', 'range_no_return',
-    'negative_range', 'below_min_range', 'above_max_range', 'duplicate_stamp', 'stale',
-    'backward_stamp')
-"""Reasons a depth (Range) reading is rejected (checked in this order).
+    'negative_range', 'below_min_range', 'above_max_range', 'no_valid_beams', 'duplicate_stamp',
+    'stale', 'backward_stamp')
+"""Reasons a depth (Range) reading or a multibeam ping is rejected (checked in this order).
+
+``no_valid_beams``: a ping without a finite sounding (its single beams are checked, and counted,
+where the returns are converted: :mod:`wiener_mapping.stream.vehicle`).
 
 ``range_nan``, ``range_too_close`` (-Inf) and ``range_no_return`` (+Inf) are the REP-117 special
 values; all are rejections here because none carries a usable depth.

@@ -23,6 +23,12 @@ Policies
 * **Velocity gap.** Every step also reports the longest interval without a velocity sample that
   the integration spans (seconds); the mapper counts a gap above ``max_velocity_gap`` and
   inflates the position covariance for it (:mod:`wiener_mapping.stream.mapper`).
+* **Velocity noise.** A sample may carry an extra process-noise density ``q_k`` (m²/s, per
+  axis) for the time it holds, e.g. from a DVL's covariance or the heading error of a rotated
+  body-frame velocity (docs/vehicle.md §2). A step's displacement then has the extra variance
+  ``Σ_k q_k · h_k`` with ``h_k`` the time sample k holds within the step
+  (:meth:`VelocityIntegrator.noise_variance`), which the mapper adds to the position
+  covariance.
 * **Trimming.** After a pair, only the last sample at or before it is kept from the older ones:
   it brackets the start of the next interval. The buffer is also capped at
   :data:`VELOCITY_BUFFER_MAX` samples, so a stream without sonar cannot grow memory forever.
@@ -67,24 +73,54 @@ class VelocityIntegrator:
         self._trapezoid = rule == 'trapezoid'
         self._max = max_samples
         self._buffer: deque[VelocityTuple] = deque()
+        #: ``(stamp_ns, density m²/s)`` of the buffered samples that carry extra noise.
+        self._noise: deque[tuple[int, float]] = deque()
         #: Depth stamp of the last pair (ns), the start of the next step; None before the first.
         self.last_pair_ns: int | None = None
 
     def __len__(self) -> int:
         return len(self._buffer)
 
-    def append(self, stamp_ns: int, vx: float, vy: float) -> VelocityTuple:
-        """Buffer one accepted sample (stamps strictly increasing) and return it as a tuple."""
+    def append(self, stamp_ns: int, vx: float, vy: float, variance: float = 0.0
+               ) -> VelocityTuple:
+        """Buffer one accepted sample (stamps strictly increasing) and return it as a tuple.
+
+        ``variance`` (m²/s, per axis) is the sample's extra process-noise density while it
+        holds (0: none beyond ``process_noise``)."""
         sample = (stamp_ns, vx, vy)
         buf = self._buffer
         buf.append(sample)
         if len(buf) > self._max:
             buf.popleft()
+        if variance > 0.0:
+            self._noise.append((stamp_ns, variance))
+            if len(self._noise) > self._max:
+                self._noise.popleft()
         return sample
+
+    def noise_variance(self, t0: int, t1: int, cap: int) -> float:
+        """``Σ_k q_k h_k`` (m²): the extra displacement variance over ``[t0, t1]`` (ns) of the
+        samples stamped ≤ ``cap`` (module docstring; 0 without any)."""
+        if not self._noise:
+            return 0.0
+        stamps = [s for s, _, _ in self._buffer if s <= cap]
+        total = 0.0
+        var_of = dict(self._noise)
+        for k, stamp in enumerate(stamps):
+            var = var_of.get(stamp)
+            if var is None:
+                continue
+            start = t0 if k == 0 else max(stamp, t0)   # the first sample also holds before it
+            end = stamps[k + 1] if k + 1 < len(stamps) else t1
+            end = min(end, t1)
+            if end > start:
+                total += var * (end - start) / NS_PER_S
+        return total
 
     def clear(self) -> None:
         """Forget every sample and the last pair (a reset)."""
         self._buffer.clear()
+        self._noise.clear()
         self.last_pair_ns = None
 
     def step(self, t1: int, cap: int) -> tuple[np.ndarray, float, float]:
@@ -187,6 +223,9 @@ class VelocityIntegrator:
         buf = self._buffer
         while len(buf) >= 2 and buf[1][0] <= t1:
             buf.popleft()
+        noise = self._noise
+        while noise and buf and noise[0][0] < buf[0][0]:
+            noise.popleft()
 
 
 __all__ = ['INTEGRATION_RULES', 'NS_PER_S', 'VELOCITY_BUFFER_MAX', 'VelocityIntegrator']

@@ -69,7 +69,7 @@ from typing import Final, cast
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
+from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
 from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, STREAMS, VELOCITY,
@@ -80,7 +80,7 @@ from wiener_mapping.stream.guard import healthy
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, RefineResult,
                                                  RefineUnavailable, RefineWindow, window_record)
-from wiener_mapping.stream.samples import DepthSample, VelocitySample
+from wiener_mapping.stream.samples import DepthSample, PingSample, VelocitySample
 from wiener_mapping.stream.stats import Counters, MapperEvent, MapperStats
 from wiener_mapping.validation import as_int, as_real
 
@@ -172,6 +172,7 @@ class OnlineMapper:
         self._filter, self._state = self._new_filter()
         self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
+        self._ping_nis = math.nan
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
     @property
@@ -199,7 +200,7 @@ class OnlineMapper:
         self._stats.filter_seconds = value
 
 
-    def add(self, sample: VelocitySample | DepthSample) -> list[EstimateUpdate]:
+    def add(self, sample: VelocitySample | DepthSample | PingSample) -> list[EstimateUpdate]:
         """Offer one typed sample (:mod:`wiener_mapping.stream.samples`).
 
         The same as :meth:`add_velocity` / :meth:`add_depth` with the sample's fields.
@@ -215,23 +216,32 @@ class OnlineMapper:
             return self.add_velocity(*sample)
         if isinstance(sample, DepthSample):
             return self.add_depth(*sample)
-        msg = f'sample: expected a VelocitySample or a DepthSample, got {type(sample).__name__}'
+        if isinstance(sample, PingSample):
+            return self.add_ping(sample)
+        msg = ('sample: expected a VelocitySample, a DepthSample or a PingSample, got '
+               f'{type(sample).__name__}')
         raise ValidationError(msg)
 
-    def add_velocity(self, stamp_ns: int, vx: float, vy: float,
-                     frame_id: str = '') -> list[EstimateUpdate]:
+    def add_velocity(self, stamp_ns: int, vx: float, vy: float, frame_id: str = '',
+                     variance: float = 0.0) -> list[EstimateUpdate]:
         """Offer one planar velocity sample.
 
         Args:
             stamp_ns: header stamp (ns).
             vx, vy: velocity in m/s, in a frame aligned with the map frame (ENU, REP-103).
             frame_id: header frame id (checked against ``velocity_frame``).
+            variance: extra process-noise density while the sample holds (m²/s per axis, ≥ 0;
+                a non-finite or negative value counts as 0), added to the position covariance
+                as the sample is integrated (:mod:`wiener_mapping.stream.integration`).
 
         Returns:
             The updates this sample released (usually none or one).
         """
         stamp = int(stamp_ns)
         vx, vy = float(vx), float(vy)
+        var = float(variance)
+        if not (var > 0.0 and math.isfinite(var)):
+            var = 0.0
         with self._lock:
             self._stats.received[_VEL] += 1
             reason = self._inputs.check_velocity(stamp, vx, vy, frame_id,
@@ -239,7 +249,7 @@ class OnlineMapper:
             if reason is not None:
                 self._stats.reject(_VEL, reason, stamp)
                 return []
-            sample = self._integrator.append(stamp, vx, vy)
+            sample = self._integrator.append(stamp, vx, vy, var)
             pairs = self._matcher.add(_VEL, stamp, sample)
             return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
@@ -269,6 +279,42 @@ class OnlineMapper:
                 self._stats.reject(_DEP, reason, stamp)
                 return []
             pairs = self._matcher.add(_DEP, stamp, (stamp, y, var))
+            return [self._process_pair(v, d) for v, d in pairs] if pairs else []
+
+    def add_ping(self, ping: PingSample) -> list[EstimateUpdate]:
+        """Offer one multibeam ping (its soundings in the map frame, docs/multibeam.md §1).
+
+        The ping is paired with velocity like a sonar reading and updates the filter with all
+        its beams at once (:meth:`~wiener_mapping.filters.base.OnlineFilter.update_points`).
+        Non-finite beams are dropped; a ping without a finite beam is rejected
+        (``no_valid_beams``), as are the stamp rejections of a reading.
+
+        Returns:
+            The updates this ping released (usually none or one).
+        """
+        stamp = int(ping.stamp_ns)
+        y = np.asarray(ping.depths, dtype=float).reshape(-1)
+        o = np.asarray(ping.offsets, dtype=float).reshape(-1, 2)
+        r = np.asarray(ping.variances, dtype=float).reshape(-1)
+        if not (y.shape[0] == o.shape[0] == r.shape[0]):
+            msg = (f'ping: depths, offsets and variances differ in length ({y.shape[0]}, '
+                   f'{o.shape[0]}, {r.shape[0]})')
+            raise ValidationError(msg)
+        r = np.where(np.isfinite(r) & (r > 0.0), r, self.config.measurement_variance)
+        good = np.isfinite(y) & np.isfinite(o).all(axis=1)
+        with self._lock:
+            self._stats.received[_DEP] += 1
+            if not good.any():
+                self._stats.reject(_DEP, 'no_valid_beams', stamp)
+                return []
+            y, o, r = y[good], o[good], r[good]
+            nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
+            reason = self._inputs.check_depth(stamp, abs(float(y[nadir])), 0.0, math.inf,
+                                              ping.frame_id, self._integrator.last_pair_ns)
+            if reason is not None:
+                self._stats.reject(_DEP, reason, stamp)
+                return []
+            pairs = self._matcher.add(_DEP, stamp, (stamp, y, r, o))
             return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
     def reset(self, reason: str = 'reset requested') -> None:
@@ -426,20 +472,26 @@ class OnlineMapper:
         self._stats.count_reset(reason)
 
     def _process_pair(self, vel: tuple[int, float, float],
-                      dep: tuple[int, float, float]) -> EstimateUpdate:
-        t1, y, var = dep
+                      dep: tuple[int, float, float] | tuple[int, np.ndarray, np.ndarray,
+                                                             np.ndarray]) -> EstimateUpdate:
+        t1, y, var = dep[:3]
+        t0 = self._integrator.last_pair_ns
+        noise = 0.0 if t0 is None else self._integrator.noise_variance(t0, t1, vel[0])
         disp, dt, gap = self._integrator.step(t1, vel[0])
         filt = self._filter
-        extra_var = 0.0
+        extra_var = noise
         if gap > self.config.max_velocity_gap:
             self._gaps += 1
-            extra_var = self.config.velocity_gap_variance * gap * gap
+            extra_var += self.config.velocity_gap_variance * gap * gap
             self._event('velocity_gap', f'no velocity for {gap:.3f} s before the pair at {t1} ns '
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
         t_filter = time.perf_counter()
         predicted = filt.predict(self._state, disp, dt, extra_var)
-        new, info = filt.update(predicted, y, var)
+        if len(dep) == 4:       # a multibeam ping: all beams in one update
+            new, info, y, var = self._update_ping(predicted, dep)
+        else:
+            new, info = filt.update(predicted, y, var)
         status = 'accepted' if info.accepted else 'outlier'
         after = filt.summary(new)
         if not healthy(after):
@@ -456,12 +508,37 @@ class OnlineMapper:
                          status == 'accepted')
         e, s = float(info.innovation), float(info.innovation_var)
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
+        if len(dep) == 4:
+            nis = self._ping_nis
         self._stats.count_update(status, nis)
         x, y_pos = after.position.tolist()
         self._path.append((t1, x, y_pos))
         return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
                               disp, dt, gap)
+
+    def _update_ping(self, predicted: object, dep: tuple[int, np.ndarray, np.ndarray,
+                                                       np.ndarray]) -> tuple[object, UpdateInfo,
+                                                                              float, float]:
+        """The vector update of a ping; returns the state, diagnostics of the beam nearest to
+        nadir (the refine window keeps that beam), its depth and variance.
+
+        ``accepted`` is true when any beam passed the gate; the normalized innovation counted
+        in the statistics is the RMS over the beams (kept in ``_ping_nis``), which is 1 for a
+        consistent filter like the single-beam one.
+        """
+        _, y, r, o = dep
+        new, info = self._filter.update_points(predicted, y, o, r)
+        e = np.asarray(info.innovation, dtype=float)
+        s = np.asarray(info.innovation_var, dtype=float)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            z = e / np.sqrt(s)
+        z = z[np.isfinite(z)]
+        self._ping_nis = float(np.sqrt(np.mean(z * z))) if z.size else math.nan
+        nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
+        accepted = bool(np.any(info.accepted))
+        return (new, UpdateInfo(float(e[nadir]), float(s[nadir]), accepted), float(y[nadir]),
+                float(r[nadir]))
 
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 
 class VelocitySample(NamedTuple):
     """A planar velocity in a frame aligned with the map frame (ENU, docs/ros.md §7).
@@ -19,12 +21,16 @@ class VelocitySample(NamedTuple):
         stamp_ns: header stamp (ns).
         vx, vy: velocity east and north (m/s).
         frame_id: header frame id.
+        variance: extra process-noise density while this sample holds, per axis (m²/s; 0:
+            covered by ``process_noise``), e.g. from a DVL's covariance or a heading error
+            (docs/vehicle.md §2).
     """
 
     stamp_ns: int
     vx: float
     vy: float
     frame_id: str = ''
+    variance: float = 0.0
 
 
 class DepthSample(NamedTuple):
@@ -46,4 +52,22 @@ class DepthSample(NamedTuple):
     frame_id: str = ''
 
 
-Sample = VelocitySample | DepthSample
+class PingSample(NamedTuple):
+    """The soundings of one multibeam ping, already in the map frame (docs/multibeam.md §1).
+
+    Attributes:
+        stamp_ns: header stamp (ns).
+        depths: ``(B,)`` seabed depths of the beams, positive down (m), finite.
+        offsets: ``(B, 2)`` horizontal footprint offsets from the vehicle, map frame (m).
+        variances: ``(B,)`` their variances (m², > 0).
+        frame_id: header frame id of the returns.
+    """
+
+    stamp_ns: int
+    depths: np.ndarray
+    offsets: np.ndarray
+    variances: np.ndarray
+    frame_id: str = ''
+
+
+Sample = VelocitySample | DepthSample | PingSample
