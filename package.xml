@@ -10,7 +10,11 @@
   <maintainer email="maintainers@wiener-mapping.invalid">wiener_mapping maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every package the code imports. rosbags and mcap are on PyPI only: with colcon, install
+       them with pip into the Python that runs the nodes (README, "With an installed ROS 2 Jazzy");
+       rosdep resolves their -pip keys where its sources list them. -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
@@ -22,8 +26,17 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- optional: report.png and progress bars (wiener-mapping map), a dask cluster -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-mcap-ros2-support-pip</test_depend>
+  <test_depend>python3-pyproj</test_depend>
+  <test_depend>python3-xarray</test_depend>
+  <test_depend>python3-cfchecker-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

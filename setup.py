@@ -30,7 +30,8 @@ setup(
         'mcap>=1.1',         # writing .mcap files with chunk CRCs, checking their structure
         'PyYAML>=5.4',       # metadata.yaml, parameter files
     ],
-    extras_require={'test': ['pytest'], 'reports': ['matplotlib', 'tqdm'],
+    extras_require={'test': ['pytest', 'pyproj', 'xarray', 'cfchecker'],
+                    'reports': ['matplotlib', 'tqdm'],
                     'cluster': ['distributed']},
     zip_safe=True,
     entry_points={

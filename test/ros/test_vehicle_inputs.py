@@ -13,7 +13,10 @@ input mode, map it at the same time:
 * ``multibeam``: PointCloud2 returns + Imu + FluidPressure.
 
 The vehicle changes depth all along (terrain following), so the two depth inputs must add the
-vehicle depth to be right. Each estimator's position RMSE against the ground truth must be
+vehicle depth to be right. The AHRS is noise-free here: on a 48 s survey the filter's transients
+make the RMSE sensitive to any perturbation of the velocities (a 0.03° white yaw noise already
+moves it by 20 %), so one survey cannot judge the heading noise; ``bench/vehicle_inputs.py``
+compares body-frame and map-frame inputs with yaw noise over many surveys. Each estimator's position RMSE against the ground truth must be
 within 1.2× the reference's on the same survey (plus 2 cm: the reference error is a few
 centimetres, and a 1.2 factor of it is below the position noise one sonar period adds,
 √(q·0.1 s) = 1.4 cm); the multibeam, which sees the seabed gradient, must not be worse.
@@ -33,13 +36,15 @@ from wiener_mapping.metrics import track_errors
 SIM = 'wiener_mapping_sim.sim_node'
 ESTIMATOR = 'wiener_mapping.ros.estimator_node'
 
-#: sim seconds of the survey; at speed 4 it takes 12 s of wall time.
+#: sim seconds of the survey; at speed 3 it takes 16 s of wall time.
 DURATION = 48.0
 
 
 def _modes(ns: str) -> dict[str, tuple[dict[str, object], dict[str, str]]]:
     """Per mode: the estimator's parameters and remaps (topics of the sim in ``ns``)."""
+    # deep input queues: a loaded machine delays the estimators but must not make them drop
     common: dict[str, object] = {'initial_covariance': [0.01], 'process_noise': [0.002],
+                                 'qos_depth': 5000, 'sync_queue_size': 200,
                                  'path_rate_hz': 0.0, 'map_rate_hz': 0.0,
                                  'velocity_topic': f'{ns}/auv/velocity',
                                  'depth_topic': f'{ns}/auv/sonar/depth',
@@ -63,8 +68,9 @@ def _modes(ns: str) -> dict[str, tuple[dict[str, object], dict[str, str]]]:
 def test_every_input_mode_localizes_as_well_as_the_map_frame_inputs(request) -> None:
     ns = unique_namespace(request.node.name)
     modes = _modes(ns)
-    sim_params = {'speed_factor': 4.0, 'duration_sec': DURATION, 'seed': 3,
+    sim_params = {'speed_factor': 3.0, 'duration_sec': DURATION, 'seed': 3, 'qos_depth': 5000,
                   'vehicle_sensors': True, 'multibeam_beams': 32, 'sonar_rate_hz': 10.0,
+                  'heading_std': 0.0,
                   'process_noise_density': 0.002, 'wait_for_subscribers': len(modes),
                   'wait_for_ground_truth_subscribers': 1,
                   'wait_for_subscribers_timeout_sec': 60.0}
@@ -88,11 +94,15 @@ def test_every_input_mode_localizes_as_well_as_the_map_frame_inputs(request) -> 
                 probe.wait_for(lambda: sim.poll() is not None, 120.0 + DURATION,
                                what='the end of the survey', process=None)
                 assert_clean_exit(sim)
-                # the last pings reach the estimators within a second or two
+                # every estimator works through its queue to the end of the survey (its pace
+                # depends on the free CPU, not what it computes)
+                end = stamp_ns(truth.messages[-1].header.stamp) - 300_000_000
+
+                def done() -> bool:
+                    return all(p.messages and stamp_ns(p.messages[-1].header.stamp) >= end
+                               for p in poses.values())
+                probe.wait_for(done, 120.0, what='every estimator at the end of the survey')
                 n_expected = int(DURATION * 10) - 10
-                probe.wait_for(lambda: all(len(p) >= n_expected for p in poses.values()), 30.0,
-                               what=f'{n_expected} poses from every estimator (have '
-                               f'{ {n: len(p) for n, p in poses.items()} })')
         truth_ns = np.array([stamp_ns(m.header.stamp) for m in truth.messages])
         truth_xy = np.array([[m.pose.position.x, m.pose.position.y] for m in truth.messages])
         rmse = {}

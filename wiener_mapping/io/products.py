@@ -19,11 +19,13 @@ from typing import Any
 import numpy as np
 
 from wiener_mapping import __version__
+from wiener_mapping.io.georef import (MapOrigin, depth_standard_name, grid_mapping_attributes,
+                                      tm_inverse)
 from wiener_mapping.metrics import track_errors
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.stream.mapper import SeabedGrid
 
-__all__ = ['Track', 'grid_axes', 'json_safe', 'position_errors', 'write_netcdf', 'write_report',
+__all__ = ['FILL_VALUE', 'MapOrigin', 'Track', 'grid_axes', 'grid_mask', 'json_safe', 'position_errors', 'write_netcdf', 'write_report',
            'write_summary']
 
 #: At most this many points per line in report.png (a plot cannot show more anyway).
@@ -61,6 +63,14 @@ def position_errors(track: Track, truth_stamps_ns: np.ndarray, truth_xy: np.ndar
     return out
 
 
+def grid_mask(grid: SeabedGrid) -> np.ndarray:
+    """``(ny, nx)`` observed flags of a flattened grid (all true when unknown)."""
+    n = grid.x.shape[0]
+    nx = int(np.searchsorted(grid.y, grid.y[0], side='right'))
+    obs = np.ones(n, dtype=bool) if grid.observed is None else np.asarray(grid.observed, bool)
+    return obs.reshape(n // nx, nx)
+
+
 def grid_axes(grid: SeabedGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(x (nx,), y (ny,), depth (ny, nx), depth_std (ny, nx))`` of a flattened grid."""
     n = grid.x.shape[0]
@@ -70,18 +80,34 @@ def grid_axes(grid: SeabedGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
             grid.depth_std.reshape(ny, nx))
 
 
+#: ``_FillValue`` of the float variables (the netCDF default fill of a float).
+FILL_VALUE = np.float32(9.96921e36)
+
+
 def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, history: str,
-                 theta: np.ndarray, frequencies: np.ndarray) -> None:
+                 theta: np.ndarray, frequencies: np.ndarray, origin: MapOrigin | None = None,
+                 datum: str | None = None) -> None:
     """The seabed estimate as a CF-1.8 NetCDF3 classic grid (readable by xarray and GMT).
 
-    ``depth`` is ``h_θ̂(x)``, the depth of the seabed below the survey plane (``z = 0`` at the
-    sonar) in metres, positive down. That is the height of the survey plane above the sea
-    floor, hence the CF standard name ``height_above_sea_floor``; ``depth_std`` is its standard
-    error (the CF modifier) from Σθ alone, i.e. at a known position.
+    ``depth`` is ``h_θ̂(x)`` in metres, positive down: below the vertical ``datum`` of the
+    vehicle depth when there is one (e.g. ``sea_surface``: CF's
+    ``sea_floor_depth_below_sea_surface``), otherwise below the survey plane (``z = 0`` at the
+    sonar: the height of that plane above the sea floor, CF's ``height_above_sea_floor``).
+    ``depth_std`` is its standard error from Σθ alone (at a known position). Cells no sounding
+    observed (:attr:`SeabedGrid.observed`) hold ``_FillValue`` in both and are 0 in ``mask``.
+
+    With ``origin`` the file also has the map frame's transverse Mercator ``crs`` variable as
+    the ``grid_mapping`` of both, and ``lat``/``lon`` auxiliary coordinates (docs/vehicle.md §4,
+    :mod:`wiener_mapping.io.georef`); the origin is recorded in the global attributes.
     """
     from scipy.io import netcdf_file
 
     gx, gy, depth, std = grid_axes(grid)
+    mask = grid_mask(grid)
+    depth = np.where(mask, depth, FILL_VALUE).astype('f4')
+    std = np.where(mask, std, FILL_VALUE).astype('f4')
+    name = depth_standard_name(datum)
+    where = 'the survey plane (z = 0 at the sonar)' if datum is None else f'the {datum} datum'
     with netcdf_file(path, 'w', version=1) as nc:
         nc.Conventions = 'CF-1.8'
         nc.title = title
@@ -91,33 +117,69 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
                      'Fourier seabed h(x) = sum_n theta_n phi_n(x)')
         nc.references = 'Nonlinear Bayesian Estimation for the Wiener Model (MSc thesis)'
         nc.comment = (f'Planar coordinates in the {frame} frame (ENU, REP-103). depth is the '
-                      'seabed below the survey plane (z = 0 at the sonar), positive down.')
+                      f'seabed below {where}, positive down; cells without a sounding are '
+                      'filled.')
         nc.frame_id = frame
         nc.grid_resolution_m = float(grid.resolution)
+        nc.vertical_datum = 'survey_plane' if datum is None else datum
+        if origin is not None:
+            nc.map_origin_latitude = float(origin.latitude)
+            nc.map_origin_longitude = float(origin.longitude)
         nc.theta = np.asarray(theta, dtype='f8')
         nc.basis_frequencies = np.asarray(frequencies, dtype='f8').ravel()
-        for name, values, direction in (('x', gx, 'easting'), ('y', gy, 'northing')):
-            nc.createDimension(name, values.size)
-            coord = nc.createVariable(name, 'f8', (name,))
+        for axis, values, direction in (('x', gx, 'easting'), ('y', gy, 'northing')):
+            nc.createDimension(axis, values.size)
+            coord = nc.createVariable(axis, 'f8', (axis,))
             coord[:] = values
             coord.units = 'm'
-            coord.axis = name.upper()
-            coord.standard_name = f'projection_{name}_coordinate'
+            coord.axis = axis.upper()
+            coord.standard_name = f'projection_{axis}_coordinate'
             coord.long_name = f'{direction} in the {frame} frame'
+        extra: dict[str, str] = {}
+        if origin is not None:
+            crs = nc.createVariable('crs', 'i4', ())
+            for key, value in grid_mapping_attributes(origin).items():
+                setattr(crs, key, value)
+            xx, yy = np.meshgrid(gx, gy)
+            lat, lon = tm_inverse(xx, yy, origin.latitude, origin.longitude)
+            for var, values, units, std_name in (('lat', lat, 'degrees_north', 'latitude'),
+                                                 ('lon', lon, 'degrees_east', 'longitude')):
+                v = nc.createVariable(var, 'f8', ('y', 'x'))
+                v[:] = values
+                v.units = units
+                v.standard_name = std_name
+                v.long_name = f'{std_name} (WGS 84)'
+            extra = {'grid_mapping': 'crs', 'coordinates': 'lat lon'}
         vd = nc.createVariable('depth', 'f4', ('y', 'x'))
-        vd[:] = depth.astype('f4')
+        vd._FillValue = FILL_VALUE
+        vd[:] = depth
         vd.units = 'm'
-        vd.standard_name = 'height_above_sea_floor'
-        vd.long_name = 'estimated seabed depth below the survey plane (positive down)'
-        vd.ancillary_variables = 'depth_std'
-        vd.actual_range = np.array([depth.min(), depth.max()], dtype='f4')
+        if name is not None:
+            vd.standard_name = name
+        vd.long_name = f'estimated seabed depth below {where} (positive down)'
+        vd.ancillary_variables = 'depth_std mask'
+        for key, value in extra.items():
+            setattr(vd, key, value)
+        ok = depth[mask]
+        vd.actual_range = np.array([ok.min(), ok.max()] if ok.size else [0.0, 0.0], dtype='f4')
         vs = nc.createVariable('depth_std', 'f4', ('y', 'x'))
-        vs[:] = std.astype('f4')
+        vs._FillValue = FILL_VALUE
+        vs[:] = std
         vs.units = 'm'
-        vs.standard_name = 'height_above_sea_floor standard_error'
+        if name is not None:
+            vs.standard_name = f'{name} standard_error'
         vs.long_name = '1-sigma uncertainty of depth from the parameter covariance'
-        vs.actual_range = np.array([std.min(), std.max()], dtype='f4')
-
+        for key, value in extra.items():
+            setattr(vs, key, value)
+        ok = std[mask]
+        vs.actual_range = np.array([ok.min(), ok.max()] if ok.size else [0.0, 0.0], dtype='f4')
+        vm = nc.createVariable('mask', 'i1', ('y', 'x'))
+        vm[:] = mask.astype('i1')
+        vm.long_name = 'a sounding observed this cell'
+        vm.flag_values = np.array([0, 1], dtype='i1')
+        vm.flag_meanings = 'unobserved observed'
+        for key, value in extra.items():
+            setattr(vm, key, value)
 
 
 def _decimate(n: int) -> slice:

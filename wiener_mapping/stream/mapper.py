@@ -132,6 +132,8 @@ class SeabedGrid:
         depth: ``(n,)`` ``h_θ̂(x)`` in metres (positive down, as the sonar measures it).
         depth_std: ``(n,)`` ``√(φᵀ Σθ φ)``, metres: parameter uncertainty at a known position.
         resolution: grid spacing actually used, metres.
+        observed: ``(n,)`` whether a sounding fell within ``resolution`` of the point (the
+            filtered path grown by the widest multibeam footprint seen); None if unknown.
     """
 
     x: np.ndarray
@@ -139,6 +141,7 @@ class SeabedGrid:
     depth: np.ndarray
     depth_std: np.ndarray
     resolution: float
+    observed: np.ndarray | None = None
 
 
 class OnlineMapper:
@@ -173,6 +176,8 @@ class OnlineMapper:
         self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
         self._ping_nis = math.nan
+        #: Largest horizontal distance of a sounding from the vehicle so far (m).
+        self._swath = 0.0
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
     @property
@@ -365,7 +370,9 @@ class OnlineMapper:
         """The current seabed estimate over the surveyed area (None before the first update).
 
         The area is the bounding box of the filtered path grown by ``margin``; the spacing is
-        ``resolution``, coarsened if the grid would exceed ``max_points``.
+        ``resolution``, coarsened if the grid would exceed ``max_points``. ``observed`` marks
+        the points within ``resolution`` of a sounding: of the path, grown by the widest
+        multibeam footprint seen (the swath's edge, an upper bound where the swath narrows).
 
         Args:
             resolution: grid spacing, metres (> 0).
@@ -381,6 +388,7 @@ class OnlineMapper:
             xy = np.array([(p[1], p[2]) for p in self._path])
             theta = self._summary.theta
             sig = self._summary.theta_cov
+            swath = self._swath
         lo = xy.min(axis=0) - pad
         hi = xy.max(axis=0) + pad
         span = hi - lo
@@ -398,7 +406,11 @@ class OnlineMapper:
         phi = self.basis.features(pts)
         depth = phi @ theta
         var = np.einsum('nk,kl,nl->n', phi, sig, phi)
-        return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
+        from scipy.spatial import cKDTree
+        near, _ = cKDTree(xy).query(pts, distance_upper_bound=swath + res)
+        observed = np.isfinite(near)
+        return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res,
+                          observed)
 
 
     def begin_refine(self) -> RefineJob:
@@ -468,6 +480,7 @@ class OnlineMapper:
         self._integrator.clear()
         self._window.clear()
         self._path.clear()
+        self._swath = 0.0
         self._inputs.reset()
         self._stats.count_reset(reason)
 
@@ -535,7 +548,9 @@ class OnlineMapper:
             z = e / np.sqrt(s)
         z = z[np.isfinite(z)]
         self._ping_nis = float(np.sqrt(np.mean(z * z))) if z.size else math.nan
-        nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
+        d2 = np.einsum('bi,bi->b', o, o)
+        nadir = int(np.argmin(d2))
+        self._swath = max(self._swath, float(np.sqrt(d2.max())))
         accepted = bool(np.any(info.accepted))
         return (new, UpdateInfo(float(e[nadir]), float(s[nadir]), accepted), float(y[nadir]),
                 float(r[nadir]))

@@ -64,7 +64,8 @@ from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
+from wiener_mapping.io.products import (MapOrigin, Track, position_errors, write_netcdf,
+                                        write_report,
                                         write_summary)
 from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
@@ -129,6 +130,8 @@ class OutputSettings:
         map_margin: border around the surveyed area, metres.
         map_max_points: cap on grid points (the grid is coarsened to stay below it).
         unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
+        map_origin: ``[latitude, longitude]`` of the map frame (degrees) or None: with it,
+            map.nc is georeferenced (docs/vehicle.md §4).
     """
 
     map_frame: str = NODE_PARAMETERS['map_frame'].default
@@ -136,12 +139,15 @@ class OutputSettings:
     map_margin: float = NODE_PARAMETERS['map_margin'].default
     map_max_points: int = NODE_PARAMETERS['map_max_points'].default
     unobserved_variance: float = NODE_PARAMETERS['unobserved_variance'].default
+    map_origin: tuple[float, float] | None = None
 
     @classmethod
     def from_node(cls, settings: NodeSettings) -> OutputSettings:
         """The output part of the node's settings."""
+        origin = None if settings.map_origin is None else (
+            float(settings.map_origin[0]), float(settings.map_origin[1]))
         return cls(settings.map_frame, settings.map_resolution, settings.map_margin,
-                   settings.map_max_points, settings.unobserved_variance)
+                   settings.map_max_points, settings.unobserved_variance, origin)
 
 
 def _check_out_dir(out: Path, overwrite: bool) -> None:
@@ -598,9 +604,11 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         history = (f'{datetime.now(timezone.utc).isoformat(timespec="seconds")}: '
                    f'wiener_mapping {__version__} offline map of {bag_path}')
         try:
+            origin = out_settings.map_origin
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
-                         theta=state.theta, frequencies=basis.frequencies)
+                         theta=state.theta, frequencies=basis.frequencies,
+                         origin=None if origin is None else MapOrigin(*origin))
         except OSError as exc:
             msg = f'cannot write {tmp / "map.nc"}: {_oneline(exc)}'
             raise OfflineError(msg) from None
