@@ -191,8 +191,6 @@ estimator_node:
     multibeam_range_variance: 0.0025
     # Pointing error variance of a beam [rad^2].
     multibeam_angle_variance: 1.2e-05
-    # Seabed slope bound of the heading term of the beam variance [m/m].
-    multibeam_slope: 1.0
     # Beams used per ping, evenly decimated beyond [beams].
     multibeam_max_beams: 256
 

@@ -320,8 +320,6 @@ VEHICLE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                           0.0, 1e4, group='vehicle'),
     'multibeam_angle_variance': ParamSpec(1.2e-5, 'rad^2', 'pointing error variance of a beam',
                                           0.0, 1.0, group='vehicle'),
-    'multibeam_slope': ParamSpec(1.0, 'm/m', 'seabed slope bound for the heading term of the '
-                                 'beam variance', 0.0, 100.0, group='vehicle'),
     'multibeam_max_beams': ParamSpec(256, 'beams', 'beams used per ping (evenly decimated '
                                      'beyond)', 1, 100000, group='vehicle'),
 }

@@ -10,6 +10,7 @@ import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FILTERS, FilterPrior, OnlineFilter, make_filter
+from wiener_mapping.filters.points import PingErrors
 from wiener_mapping.models import FourierBasis, UniformPrior
 from wiener_mapping_sim.survey import ThesisDesign, multisine_input
 
@@ -326,6 +327,12 @@ def test_a_ping_keeps_the_state_finite_and_the_input_unchanged(name: str) -> Non
     new, info = filt.update_points(state, y, offsets)
     for k, v in _arrays(state).items():
         np.testing.assert_array_equal(v, before[k])
+    # error sources acting through the slope (per beam and shared) are taken by every filter
+    errors = PingErrors(np.full((16, 1), 0.05), np.full((16, 2, 1), 0.02), np.full((16, 1), 0.1),
+                        np.stack([offsets[:, 1], -offsets[:, 0]], axis=1)[:, :, None] * 0.005)
+    with_errors, info_e = filt.update_points(state, y, offsets, None, errors)
+    assert np.all(info_e.innovation_var > info.innovation_var)
+    assert np.all(np.isfinite(filt.summary(with_errors).theta))
     g = filt.summary(new)
     assert np.all(np.isfinite(g.theta)) and np.all(np.linalg.eigvalsh(g.theta_cov) > 0)
     assert info.innovation.shape == info.innovation_var.shape == info.accepted.shape == (16,)

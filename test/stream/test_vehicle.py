@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from wiener_mapping.filters.points import error_covariance
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping.stream.samples import DepthSample
 from wiener_mapping.stream.vehicle import (STANDARD_GRAVITY, VehicleConfig, VehicleInputs,
@@ -118,8 +119,7 @@ def test_altitude_plus_vehicle_depth_is_the_seabed_depth() -> None:
 def test_multibeam_returns_become_a_ping_in_the_map_frame() -> None:
     rec = Recorder()
     cfg = VehicleConfig(sonar_input='multibeam', multibeam_range_variance=0.01,
-                        multibeam_angle_variance=1e-4, heading_variance=0.0,
-                        multibeam_slope=0.0)
+                        multibeam_angle_variance=1e-4, heading_variance=4e-6)
     v = VehicleInputs(rec.mapper, cfg)
     yaw = 0.5
     v.add_attitude(T0, yaw_quaternion(yaw))
@@ -133,9 +133,16 @@ def test_multibeam_returns_become_a_ping_in_the_map_frame() -> None:
     np.testing.assert_allclose(ping.depths, rho * np.cos(alpha))
     port = np.array([-math.sin(yaw), math.cos(yaw)])
     np.testing.assert_allclose(ping.offsets, (rho * np.sin(alpha))[:, None] * port, atol=1e-12)
-    # the variance grows with the beam angle: range term along the beam, pointing across
-    np.testing.assert_allclose(ping.variances, 0.01 * np.cos(alpha) ** 2
-                               + 1e-4 * (rho * np.sin(alpha)) ** 2)
+    # on a flat seabed (g = 0) the residual variance grows with the beam angle: the range
+    # error along the beam, the pointing error across it (docs/multibeam.md §4)
+    diag, dense = error_covariance(ping.errors, np.zeros((3, 2)))
+    np.testing.assert_allclose(diag, 0.01 * np.cos(alpha) ** 2 + 1e-4 * (rho * np.sin(alpha)) ** 2)
+    np.testing.assert_allclose(dense, 0.0, atol=1e-15)
+    # on a slope the heading error turns the footprints: a shared, rank-one term
+    g = np.tile([0.3, -0.2], (3, 1))
+    _, dense = error_covariance(ping.errors, g)
+    turn = np.einsum('bd,bd->b', g, np.stack([-ping.offsets[:, 1], ping.offsets[:, 0]], axis=1))
+    np.testing.assert_allclose(dense, 4e-6 * np.outer(turn, turn), rtol=1e-12, atol=1e-15)
     assert v.rejected['beams']['non_finite'] == 1 and v.rejected['beams']['above_sonar'] == 1
     # the mapper paired it like a reading (its first pair initializes the filter)
     assert rec.mapper.stats().received['depth'] == 1

@@ -142,11 +142,14 @@ class OnlineFilter(Protocol[State]):
         ...
 
     def update_points(self, state: State, depths: object, offsets: object,
-                      variances: object | None = None) -> tuple[State, UpdateInfo]:
+                      variances: object | None = None,
+                      errors: object | None = None) -> tuple[State, UpdateInfo]:
         """Measurement update with the B depths of one multibeam ping: ``depths`` ``(..., B)``
         (m) measured at the vehicle position plus ``offsets`` ``(..., B, 2)`` (m, map frame),
-        of ``variances`` ``(..., B)`` (m²; the filter's default when None). The diagnostics are
-        per beam, arrays ``(..., B)`` (docs/multibeam.md)."""
+        of ``variances`` ``(..., B)`` (m²; the filter's default when None), plus optional
+        error sources acting through the seabed slope
+        (:class:`~wiener_mapping.filters.points.PingErrors`). The diagnostics are per beam,
+        arrays ``(..., B)`` (docs/multibeam.md)."""
         ...
 
     def summary(self, state: State) -> Gaussian:

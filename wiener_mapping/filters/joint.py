@@ -50,7 +50,8 @@ from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displa
                                            check_extra_variance, check_step, check_variance,
                                            column, dot, frobenius, matvec, maximum, outer,
                                            vecmat)
-from wiener_mapping.filters.points import check_points
+from wiener_mapping.filters.points import (PingErrors, check_errors, check_points,
+                                           error_covariance)
 from wiener_mapping.filters.thesis import position_noise
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
@@ -179,7 +180,8 @@ class JointFilter:
         return JointState(z2, Z2), UpdateInfo(e, s, ok)
 
     def update_points(self, state: JointState, depths: object, offsets: object,
-                      variances: object | None = None) -> tuple[JointState, UpdateInfo]:
+                      variances: object | None = None,
+                      errors: PingErrors | None = None) -> tuple[JointState, UpdateInfo]:
         """One vector update with the B depths of a ping (docs/multibeam.md §3).
 
         ``y_i = h_θ(x + o_i) + v_i`` with offsets ``o_i`` (m, map frame) and independent beam
@@ -193,6 +195,10 @@ class JointFilter:
         at zero offset this is :meth:`update` (to rounding). Robustness acts per beam on
         ``e_i / √S_ii``: saturation adds ``(e_i/c)² − S_ii`` to the beam's noise variance when
         that is positive; a gate without saturation removes the gated beams from the update.
+        ``errors`` (:class:`~wiener_mapping.filters.points.PingErrors`) adds the covariance of
+        the error sources that act through the seabed's slope, at the expected gradients
+        ``g_i`` (docs/multibeam.md §4): diagonal for the per-beam sources, dense for the shared
+        ones.
 
         Returns:
             The new state and per-beam diagnostics (``(..., B)`` innovations, their variances
@@ -200,6 +206,7 @@ class JointFilter:
         """
         bs = state.batch_shape
         y, o, r = check_points(depths, offsets, variances, self.measurement_variance, bs)
+        errs = check_errors(errors, y.shape[-1])
         z, Z = state.mean, state.cov
         m, theta = z[..., :2], z[..., 2:]
         P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
@@ -210,6 +217,11 @@ class JointFilter:
         ey = (mo.mean @ theta[..., :, None])[..., 0] + np.einsum(
             '...bkd,...dk->...b', mo.jacobian, pxt)
         S = V @ c + mo.residual_covariance(theta, sig)
+        if errs is not None:
+            diag, dense = error_covariance(errs, g)
+            r = r + diag
+            if dense is not None:
+                S = S + dense
         S = 0.5 * (S + np.swapaxes(S, -1, -2))
         e = e_info = y - ey
         s_diag = np.diagonal(S, axis1=-2, axis2=-1).copy()

@@ -307,19 +307,25 @@ class OnlineMapper:
             raise ValidationError(msg)
         r = np.where(np.isfinite(r) & (r > 0.0), r, self.config.measurement_variance)
         good = np.isfinite(y) & np.isfinite(o).all(axis=1)
+        errors = ping.errors
         with self._lock:
             self._stats.received[_DEP] += 1
             if not good.any():
                 self._stats.reject(_DEP, 'no_valid_beams', stamp)
                 return []
-            y, o, r = y[good], o[good], r[good]
+            if not good.all():
+                y, o, r = y[good], o[good], r[good]
+                if errors is not None:
+                    e = errors  # type: ignore[assignment]
+                    errors = type(e)(e.beam_depth[good], e.beam_offset[good],  # type: ignore[attr-defined]
+                                     e.shared_depth[good], e.shared_offset[good])  # type: ignore[attr-defined]
             nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
             reason = self._inputs.check_depth(stamp, abs(float(y[nadir])), 0.0, math.inf,
                                               ping.frame_id, self._integrator.last_pair_ns)
             if reason is not None:
                 self._stats.reject(_DEP, reason, stamp)
                 return []
-            pairs = self._matcher.add(_DEP, stamp, (stamp, y, r, o))
+            pairs = self._matcher.add(_DEP, stamp, (stamp, y, r, o, errors))
             return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
     def reset(self, reason: str = 'reset requested') -> None:
@@ -486,7 +492,8 @@ class OnlineMapper:
 
     def _process_pair(self, vel: tuple[int, float, float],
                       dep: tuple[int, float, float] | tuple[int, np.ndarray, np.ndarray,
-                                                             np.ndarray]) -> EstimateUpdate:
+                                                             np.ndarray, object]
+                      ) -> EstimateUpdate:
         t1, y, var = dep[:3]
         t0 = self._integrator.last_pair_ns
         noise = 0.0 if t0 is None else self._integrator.noise_variance(t0, t1, vel[0])
@@ -501,7 +508,7 @@ class OnlineMapper:
                         'covariance inflated; further gaps are only counted', ('gap', 'gap'))
         t_filter = time.perf_counter()
         predicted = filt.predict(self._state, disp, dt, extra_var)
-        if len(dep) == 4:       # a multibeam ping: all beams in one update
+        if len(dep) == 5:       # a multibeam ping: all beams in one update
             new, info, y, var = self._update_ping(predicted, dep)
         else:
             new, info = filt.update(predicted, y, var)
@@ -521,7 +528,7 @@ class OnlineMapper:
                          status == 'accepted')
         e, s = float(info.innovation), float(info.innovation_var)
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
-        if len(dep) == 4:
+        if len(dep) == 5:
             nis = self._ping_nis
         self._stats.count_update(status, nis)
         x, y_pos = after.position.tolist()
@@ -531,8 +538,8 @@ class OnlineMapper:
                               disp, dt, gap)
 
     def _update_ping(self, predicted: object, dep: tuple[int, np.ndarray, np.ndarray,
-                                                       np.ndarray]) -> tuple[object, UpdateInfo,
-                                                                              float, float]:
+                                                       np.ndarray, object]
+                     ) -> tuple[object, UpdateInfo, float, float]:
         """The vector update of a ping; returns the state, diagnostics of the beam nearest to
         nadir (the refine window keeps that beam), its depth and variance.
 
@@ -540,8 +547,8 @@ class OnlineMapper:
         in the statistics is the RMS over the beams (kept in ``_ping_nis``), which is 1 for a
         consistent filter like the single-beam one.
         """
-        _, y, r, o = dep
-        new, info = self._filter.update_points(predicted, y, o, r)
+        _, y, r, o, errors = dep
+        new, info = self._filter.update_points(predicted, y, o, r, errors)
         e = np.asarray(info.innovation, dtype=float)
         s = np.asarray(info.innovation_var, dtype=float)
         with np.errstate(invalid='ignore', divide='ignore'):

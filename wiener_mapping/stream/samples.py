@@ -59,8 +59,11 @@ class PingSample(NamedTuple):
         stamp_ns: header stamp (ns).
         depths: ``(B,)`` seabed depths of the beams, positive down (m), finite.
         offsets: ``(B, 2)`` horizontal footprint offsets from the vehicle, map frame (m).
-        variances: ``(B,)`` their variances (m², > 0).
+        variances: ``(B,)`` their variances (m², > 0) beyond ``errors``.
         frame_id: header frame id of the returns.
+        errors: error sources acting through the seabed slope
+            (:class:`~wiener_mapping.filters.points.PingErrors`: range, pointing, heading,
+            vehicle depth; docs/multibeam.md §4), or None.
     """
 
     stamp_ns: int
@@ -68,6 +71,7 @@ class PingSample(NamedTuple):
     offsets: np.ndarray
     variances: np.ndarray
     frame_id: str = ''
+    errors: object | None = None
 
 
 Sample = VelocitySample | DepthSample | PingSample

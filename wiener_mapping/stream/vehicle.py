@@ -20,8 +20,9 @@ resets and diagnostics work unchanged (docs/vehicle.md):
   with the vehicle depth nearest in stamp (the package's approximate-time matcher, slop
   ``vehicle_depth_slop``), and the seabed depth is their sum with the sum of the variances;
 * **multibeam returns** (``sonar_input = 'multibeam'``): points in the sonar frame rotated by the
-  attitude, their horizontal offsets and depths (docs/multibeam.md §1), per-beam variances
-  growing with the beam angle (docs/multibeam.md §4).
+  attitude, their horizontal offsets and depths (docs/multibeam.md §1), with their error
+  sources: range and pointing per beam, heading and vehicle depth shared by the ping
+  (docs/multibeam.md §4).
 
 Rejections of the inputs this module reads itself are counted per stream and reason
 (:data:`REJECTIONS`), like the mapper's; the converted samples then pass the mapper's checks.
@@ -42,7 +43,7 @@ from typing import Final
 
 import numpy as np
 
-from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.points import PingErrors
 from wiener_mapping.params import (MOTION_INPUTS, SONAR_INPUTS, VEHICLE_DEPTH_INPUTS,
                                    VEHICLE_PARAMETERS)
 from wiener_mapping.stream.inputs import range_rejection
@@ -66,6 +67,10 @@ REJECTIONS: Final[dict[str, tuple[str, ...]]] = {
     'ping': ('zero_stamp', 'no_attitude'),
     'beams': ('non_finite', 'above_sonar', 'decimated'),
 }
+
+#: Variance (m²) of each beam beyond its error sources: a floor that keeps a ping's innovation
+#: covariance well conditioned when every source is configured away (1 mm standard deviation).
+BEAM_VARIANCE_FLOOR: Final = 1e-6
 
 #: Attitude samples kept for the nearest-in-time look-up.
 ATTITUDE_BUFFER: Final = 2000
@@ -93,7 +98,6 @@ class VehicleConfig:
     vehicle_depth_slop: float = _default('vehicle_depth_slop')  # type: ignore[assignment]
     multibeam_range_variance: float = _default('multibeam_range_variance')  # type: ignore[assignment]
     multibeam_angle_variance: float = _default('multibeam_angle_variance')  # type: ignore[assignment]
-    multibeam_slope: float = _default('multibeam_slope')  # type: ignore[assignment]
     multibeam_max_beams: int = _default('multibeam_max_beams')  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
@@ -101,7 +105,7 @@ class VehicleConfig:
         as_choice(self.sonar_input, 'sonar_input', SONAR_INPUTS)
         as_choice(self.vehicle_depth_input, 'vehicle_depth_input', VEHICLE_DEPTH_INPUTS)
         for name in ('heading_variance', 'heading_correlation_time', 'vehicle_depth_slop',
-                     'multibeam_range_variance', 'multibeam_angle_variance', 'multibeam_slope',
+                     'multibeam_range_variance', 'multibeam_angle_variance',
                      'atmospheric_pressure'):
             as_real(getattr(self, name), name, minimum=0.0)
         for name in ('heading_max_age', 'water_density', 'vehicle_depth_variance'):
@@ -415,17 +419,17 @@ class VehicleInputs:
                     return []
                 beams = self._beams(pts, att)
                 if self.config.vehicle_depth_input == 'none':
-                    depths, offsets, variances = beams
+                    depths, offsets, variances, errors = beams
                     return self.mapper.add(PingSample(stamp, depths, offsets, variances,
-                                                      frame_id))
+                                                      frame_id, errors))
                 return self._release(self._vertical.add(0, stamp, (stamp, beams, frame_id)))
 
             return self._wait_for_attitude(stamp, work)
 
     def _beams(self, p: np.ndarray, att: tuple[np.ndarray, float]
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Depths below the sonar, offsets (map frame) and variances of the valid returns
-        (docs/multibeam.md §1, §4), counting the dropped ones."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, PingErrors]:
+        """Depths below the sonar, offsets (map frame), variances and error sources of the
+        valid returns (docs/multibeam.md §1, §4), counting the dropped ones."""
         cfg = self.config
         R, yaw_var = att
         finite = np.isfinite(p).all(axis=1)
@@ -440,15 +444,22 @@ class VehicleInputs:
             keep = np.unique(np.round(np.linspace(0, n - 1, cfg.multibeam_max_beams)).astype(int))
             self.rejected['beams']['decimated'] += n - keep.size
             q, drop = q[keep], drop[keep]
-        offsets = q[:, :2]
-        rho2 = np.einsum('bi,bi->b', q, q)
-        cos2 = drop * drop / np.maximum(rho2, 1e-300)
-        horizontal2 = np.einsum('bi,bi->b', offsets, offsets)
-        var = (cfg.multibeam_range_variance * cos2
-               + cfg.multibeam_angle_variance * horizontal2           # ρ² sin²α = |o|²
-               + yaw_var * cfg.multibeam_slope ** 2 * horizontal2)
-        var = np.maximum(var, self.mapper.config.measurement_variance * 1e-6)
-        return drop, np.ascontiguousarray(offsets), var
+        n = q.shape[0]
+        offsets = np.ascontiguousarray(q[:, :2])
+        unit = q / np.maximum(np.linalg.norm(q, axis=1), 1e-300)[:, None]
+        # per-beam sources: the range error along the beam, the pointing error about the
+        # vehicle's forward axis (across the fan)
+        s_r = math.sqrt(cfg.multibeam_range_variance)
+        s_a = math.sqrt(cfg.multibeam_angle_variance)
+        turn = np.cross(R[:, 0], q)
+        beam_depth = np.stack([-s_r * unit[:, 2], s_a * turn[:, 2]], axis=1)
+        beam_offset = np.stack([-s_r * unit[:, :2], s_a * turn[:, :2]], axis=2)
+        # shared source: the heading error turns every footprint about the vehicle
+        s_h = math.sqrt(yaw_var)
+        shared_offset = (s_h * np.stack([offsets[:, 1], -offsets[:, 0]], axis=1))[:, :, None]
+        errors = PingErrors(beam_depth, beam_offset, np.zeros((n, 1)), shared_offset)
+        var = np.full(n, BEAM_VARIANCE_FLOOR)
+        return drop, offsets, var, errors
 
     def _release(self, pairs: list[tuple[object, ...]]) -> list[EstimateUpdate]:
         """Offer the soundings the vertical matcher paired with a vehicle depth."""
@@ -461,8 +472,15 @@ class VehicleInputs:
                 out += self.mapper.add(DepthSample(s.stamp_ns, s.range + z, var + z_var,
                                                    s.min_range + z, s.max_range + z, s.frame_id))
             else:
-                stamp, (drop, offsets, var), frame = sounding  # type: ignore[misc]
-                out += self.mapper.add(PingSample(stamp, drop + z, offsets, var + z_var, frame))
+                stamp, (drop, offsets, var, errors), frame = sounding  # type: ignore[misc]
+                # the vehicle-depth error is one more source shared by every beam
+                n = drop.shape[0]
+                errors = PingErrors(errors.beam_depth, errors.beam_offset,
+                                    np.concatenate([errors.shared_depth,
+                                                    np.full((n, 1), math.sqrt(z_var))], axis=1),
+                                    np.concatenate([errors.shared_offset,
+                                                    np.zeros((n, 2, 1))], axis=2))
+                out += self.mapper.add(PingSample(stamp, drop + z, offsets, var, frame, errors))
         return out
 
     def drops(self) -> dict[str, dict[str, int]]:
