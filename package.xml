@@ -31,6 +31,8 @@
   <!-- optional: report.png and progress bars (wiener-mapping map), a dask cluster -->
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <!-- optional: map.tif (wiener_mapping.io.geotiff) -->
+  <exec_depend>python3-rasterio</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-mcap-ros2-support-pip</test_depend>

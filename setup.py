@@ -30,8 +30,9 @@ setup(
         'mcap>=1.1',         # writing .mcap files with chunk CRCs, checking their structure
         'PyYAML>=5.4',       # metadata.yaml, parameter files
     ],
-    extras_require={'test': ['pytest', 'pyproj', 'xarray', 'cfchecker'],
+    extras_require={'test': ['pytest', 'pyproj', 'xarray', 'cfchecker', 'rasterio'],
                     'reports': ['matplotlib', 'tqdm'],
+                    'gis': ['rasterio'],      # map.tif (wiener_mapping.io.geotiff)
                     'cluster': ['distributed']},
     zip_safe=True,
     entry_points={

@@ -161,7 +161,8 @@ def test_summary_has_every_key_and_consistent_values(mapped: dict) -> None:
         assert {'theta', 'theta_covariance', 'samples', 'iterations', 'converged'} <= set(refined)
         assert refined['samples'] == 300 and refined['converged'] is True
         assert s['products'] == {'estimates': 'estimates/', 'summary': 'summary.json',
-                                 'map': 'map.nc', 'report': 'report.png'}
+                                 'map': 'map.nc', 'report': 'report.png',
+                                 'geotiff': 'skipped: map_origin is not set'}
     # the lawnmower bag carries 2 % outliers of 5 m: the innovation gate catches them
     lawn = mapped['lawnmower_2hz'][1]
     assert 10 <= lawn['outliers'] <= 60, lawn['outliers']
@@ -193,20 +194,47 @@ def test_map_nc_reads_back_with_cf_attributes_and_sane_values(mapped: dict) -> N
             assert _text(depth.standard_name) == 'height_above_sea_floor'
             assert _text(std.standard_name) == 'height_above_sea_floor standard_error'
             d, sd = depth[:].astype(float), std[:].astype(float)
+            observed = nc.variables['mask'][:] == 1
+            fill = float(depth._FillValue)
             theta = np.asarray(nc.theta, dtype=float)
         assert d.shape == (gy.size, gx.size) and 10 <= d.size <= 20000
+        # cells no sounding observed hold _FillValue (the grid's margin, at least)
+        assert 0 < observed.sum() < observed.size
+        assert np.all(d[~observed] == fill) and np.all(sd[~observed] == fill)
+        d_obs, sd_obs = d[observed], sd[observed]
         # the survey seabed: 40 m mean depth, relief within 2 * sum(theta_n) < 16 m
-        assert np.all(np.isfinite(d)) and 24.0 < d.min() and d.max() < 56.0
-        assert np.all(np.isfinite(sd)) and np.all(sd > 0) and sd.max() < 1.0
+        assert 24.0 < d_obs.min() and d_obs.max() < 56.0
+        assert np.all(sd_obs > 0) and sd_obs.max() < 1.0
         # the grid covers the estimated track and holds h(x) = phi(x)^T theta_hat
         np.testing.assert_allclose(theta, s['theta'], rtol=0, atol=0)
         assert gx[0] <= s['final_pose'][0] <= gx[-1] and gy[0] <= s['final_pose'][1] <= gy[-1]
         xx, yy = np.meshgrid(gx, gy)
         phi = FourierBasis.preset('thesis').features(np.stack([xx.ravel(), yy.ravel()], axis=1))
-        np.testing.assert_allclose(d.ravel(), phi @ theta, rtol=0, atol=1e-4)   # float32
+        np.testing.assert_allclose(d.ravel()[observed.ravel()], (phi @ theta)[observed.ravel()],
+                                   rtol=0, atol=1e-4)   # float32
 
 
 # --------------------------------------------------------------------------------- report
+
+
+def test_map_origin_adds_a_georeferenced_map_tif(tmp_path: Path) -> None:
+    rasterio = pytest.importorskip('rasterio')
+    params = tmp_path / 'p.yaml'
+    params.write_text('estimator_node:\n  ros__parameters:\n    map_origin: [59.91, 10.75]\n')
+    out = tmp_path / 'out'
+    stderr = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(stderr):
+        rc = cli.main(['map', str(BAGS / 'lawnmower_2hz'), '--out', str(out), '--params',
+                       str(params), '--no-progress'])
+    assert rc == 0, stderr.getvalue()
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['products']['geotiff'] == 'map.tif'
+    with rasterio.open(out / 'map.tif') as src, netcdf_file(out / 'map.nc', 'r', mmap=False) as nc:
+        depth = nc.variables['depth']
+        assert src.shape == depth.shape and src.crs is not None
+        # the same cells, north-up
+        np.testing.assert_array_equal(src.read(1, masked=True).mask[::-1],
+                                      nc.variables['mask'][:] == 0)
 
 
 def test_report_is_a_png_of_the_expected_size(mapped: dict) -> None:

@@ -24,7 +24,7 @@ from typing import Final
 import numpy as np
 
 __all__ = ['WGS84_A', 'WGS84_INVERSE_FLATTENING', 'MapOrigin', 'depth_standard_name',
-           'grid_mapping_attributes', 'tm_forward', 'tm_inverse']
+           'grid_mapping_attributes', 'tm_forward', 'tm_inverse', 'wkt']
 
 WGS84_A: Final = 6378137.0
 WGS84_INVERSE_FLATTENING: Final = 298.257223563
@@ -135,11 +135,12 @@ def grid_mapping_attributes(origin: MapOrigin) -> dict[str, object]:
         'semi_major_axis': WGS84_A,
         'inverse_flattening': WGS84_INVERSE_FLATTENING,
         'longitude_of_prime_meridian': 0.0,
-        'crs_wkt': _wkt(origin),
+        'crs_wkt': wkt(origin),
     }
 
 
-def _wkt(origin: MapOrigin) -> str:
+def wkt(origin: MapOrigin) -> str:
+    """OGC WKT 1 of the map frame's transverse Mercator projection about ``origin``."""
     return (
         'PROJCS["wiener_mapping local transverse Mercator",GEOGCS["WGS 84",DATUM["WGS_1984",'
         f'SPHEROID["WGS 84",{WGS84_A},{WGS84_INVERSE_FLATTENING}]],PRIMEM["Greenwich",0],'

@@ -26,6 +26,8 @@ Products, written into ``out_dir``::
                    from Sigma_theta; CF-1.8, NetCDF3 classic (scipy.io.netcdf_file).
     report.png     map, uncertainty and track (with ground truth: true track, theta error and
                    position error over time).
+    map.tif        with map_origin and rasterio installed: depth and depth_std as a GeoTIFF on
+                   the map frame's transverse Mercator CRS, for GIS (wiener_mapping.io.geotiff).
 
 ``/path`` and ``/map`` are written once, at the end, rather than at the node's wall-clock
 rates: each is cumulative, so the last one holds everything, and re-writing the whole path every
@@ -71,7 +73,7 @@ from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
-                                          RefineResult, RefineUnavailable)
+                                          RefineResult, RefineUnavailable, SeabedGrid)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 
 if TYPE_CHECKING:
@@ -612,6 +614,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         except OSError as exc:
             msg = f'cannot write {tmp / "map.nc"}: {_oneline(exc)}'
             raise OfflineError(msg) from None
+        geotiff = _write_geotiff(tmp / 'map.tif', grid, origin)
         track = sink.track()
         gt: dict[str, Any] = {}
         theta_err = refined_err = position_err = true_xy = None
@@ -657,9 +660,25 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.dual.theta))
         summary['theta_error'] = err
     summary['products'] = {'estimates': 'estimates/', 'summary': 'summary.json',
-                           'map': 'map.nc', 'report': report}
+                           'map': 'map.nc', 'report': report, 'geotiff': geotiff}
     return summary
 
+
+
+def _write_geotiff(path: Path, grid: SeabedGrid, origin: tuple[float, float] | None) -> str:
+    """map.tif for GIS when the map is georeferenced and rasterio is installed; the product
+    name or why it was skipped (docs/vehicle.md §4)."""
+    if origin is None:
+        return 'skipped: map_origin is not set'
+    try:
+        from wiener_mapping.io.geotiff import write_geotiff
+        write_geotiff(path, grid, MapOrigin(*origin))
+    except ImportError:
+        return 'skipped: rasterio is not installed (pip install wiener_mapping[gis])'
+    except OSError as exc:
+        msg = f'cannot write {path}: {_oneline(exc)}'
+        raise OfflineError(msg) from None
+    return path.name
 
 def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: dict[str, Any],
              refined: RefineResult | None, refine: bool, refine_note: str,
