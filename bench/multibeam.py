@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from wiener_mapping.filters import FilterPrior, make_filter
+from wiener_mapping.filters.points import PingErrors
 from wiener_mapping.metrics import track_errors
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping.stream.samples import DepthSample
@@ -189,11 +190,18 @@ def timing(beams: int = 128, repeats: int = 200) -> dict[str, float]:
     angles = np.linspace(-math.pi / 3, math.pi / 3, beams)
     offsets = np.stack([np.zeros(beams), 10.0 * np.tan(angles)], axis=1)
     y = seabed.depth(np.array([3.2, 2.8]) + offsets)
-    r = np.full(beams, 0.01)
+    r = np.full(beams, 1e-6)
+    # the error sources VehicleInputs attaches to a ping (docs/multibeam.md §4): range and
+    # pointing per beam, heading and vehicle depth shared, so S gets its dense term
+    rng = np.random.default_rng(0)
+    errors = PingErrors(rng.normal(0, 0.05, (beams, 2)), rng.normal(0, 0.05, (beams, 2, 2)),
+                        np.tile([0.0, 0.005], (beams, 1)),
+                        np.concatenate([0.005 * offsets[:, ::-1, None] * [[1.0], [-1.0]],
+                                        np.zeros((beams, 2, 1))], axis=2))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        filt.update_points(state, y, offsets, r)
+        filt.update_points(state, y, offsets, r, errors)
         times.append(time.perf_counter() - t0)
     return {'beams': beams, 'best_ms': 1e3 * min(times), 'median_ms': 1e3 * float(np.median(times))}
 
