@@ -94,3 +94,19 @@ def synthetic_survey(n_pairs: int, seed: int, *, velocity_rate: float = 10.0,
     y = cfg.basis.depth(theta, xs) + math.sqrt(sigma_v2) * rng.standard_normal(xs.shape[0])
     ns = T0_NS + np.round(tv * NS_PER_S).astype(np.int64)
     return Survey(cfg, theta, ns, vel, ns[::sonar_every], y, xs)
+
+
+def line_survey_grid(resolution: float = 0.25, margin: float = 3.0) -> tuple[Any, Any]:
+    """``(mapper, grid)`` after a short noise-free survey along a bent line: the grid's far
+    corners are unobserved, so its ``observed`` flags are mixed."""
+    from wiener_mapping.stream.mapper import OnlineMapper
+
+    mapper = OnlineMapper(MapperConfig(depth_min_period=0.0))
+    t0 = 1_700_000_000 * NS_PER_S
+    theta = mapper.config.prior.mean
+    for k in range(60):
+        t = t0 + k * NS_PER_S // 10
+        mapper.add_velocity(t, 1.0, 0.2 * (k > 30))
+        x = np.array([0.1 * k, 0.02 * max(k - 30, 0)])
+        mapper.add_depth(t, float(mapper.basis.features(x) @ theta), 0.01, 0.5, 200.0)
+    return mapper, mapper.seabed_grid(resolution, margin, 100_000)

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import line_survey_grid
 from wiener_mapping.io.georef import MapOrigin, tm_forward, tm_inverse
 from wiener_mapping.io.products import write_netcdf
-from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 
 ORIGIN = MapOrigin(59.91, 10.75)
 
@@ -50,22 +50,9 @@ def test_the_origin_maps_to_itself_and_a_metre_north_is_a_metre() -> None:
         pytest.approx(1.0, rel=1e-6)
 
 
-def _mapped_grid():
-    """A short survey along a line: the grid's far corners are unobserved."""
-    mapper = OnlineMapper(MapperConfig(depth_min_period=0.0))
-    t0 = 1_700_000_000 * NS_PER_S
-    theta = mapper.config.prior.mean
-    for k in range(60):
-        t = t0 + k * NS_PER_S // 10
-        mapper.add_velocity(t, 1.0, 0.2 * (k > 30))
-        x = np.array([0.1 * k, 0.02 * max(k - 30, 0)])
-        mapper.add_depth(t, float(mapper.basis.features(x) @ theta), 0.01, 0.5, 200.0)
-    return mapper, mapper.seabed_grid(0.25, 3.0, 100_000)
-
-
 def test_map_nc_opens_in_xarray_with_lat_lon_datum_and_mask(tmp_path: Path) -> None:
     xr = pytest.importorskip('xarray')
-    mapper, grid = _mapped_grid()
+    mapper, grid = line_survey_grid()
     assert grid is not None and grid.observed is not None
     assert 0 < grid.observed.sum() < grid.observed.size
     path = tmp_path / 'map.nc'
@@ -114,7 +101,7 @@ def test_map_nc_passes_the_cf_checker(tmp_path: Path, georeferenced: bool) -> No
     if exe is None:
         pytest.skip('cfchecker (and the UDUNITS-2 library) not installed: pip install '
                     'cfchecker; apt-get install libudunits2-0')
-    mapper, grid = _mapped_grid()
+    mapper, grid = line_survey_grid()
     path = tmp_path / 'map.nc'
     write_netcdf(path, grid, frame='map', title='t', history='h', theta=mapper.state.theta,
                  frequencies=mapper.basis.frequencies,

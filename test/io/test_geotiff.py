@@ -7,23 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import line_survey_grid
 from wiener_mapping.io.georef import MapOrigin, tm_inverse
-from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 
 ORIGIN = MapOrigin(-33.9, 151.2)
-
-
-def _mapped_grid():
-    """A short survey along a line: the grid's far corners are unobserved."""
-    mapper = OnlineMapper(MapperConfig(depth_min_period=0.0))
-    t0 = 1_700_000_000 * NS_PER_S
-    theta = mapper.config.prior.mean
-    for k in range(60):
-        t = t0 + k * NS_PER_S // 10
-        mapper.add_velocity(t, 1.0, 0.2 * (k > 30))
-        x = np.array([0.1 * k, 0.02 * max(k - 30, 0)])
-        mapper.add_depth(t, float(mapper.basis.features(x) @ theta), 0.01, 0.5, 200.0)
-    return mapper.seabed_grid(0.25, 3.0, 100_000)
 
 
 def test_map_tif_holds_the_grid_north_up_with_its_crs_and_nodata(tmp_path: Path) -> None:
@@ -31,7 +18,7 @@ def test_map_tif_holds_the_grid_north_up_with_its_crs_and_nodata(tmp_path: Path)
     pyproj = pytest.importorskip('pyproj')
     from wiener_mapping.io.geotiff import NODATA, write_geotiff
 
-    grid = _mapped_grid()
+    grid = line_survey_grid()[1]
     assert grid is not None and grid.observed is not None
     path = tmp_path / 'map.tif'
     write_geotiff(path, grid, ORIGIN, datum='sea_surface')
@@ -66,4 +53,4 @@ def test_an_unwritable_map_tif_is_an_os_error(tmp_path: Path) -> None:
     from wiener_mapping.io.geotiff import write_geotiff
 
     with pytest.raises(OSError):
-        write_geotiff(tmp_path / 'missing' / 'map.tif', _mapped_grid(), ORIGIN)
+        write_geotiff(tmp_path / 'missing' / 'map.tif', line_survey_grid()[1], ORIGIN)
