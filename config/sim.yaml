@@ -128,3 +128,34 @@ sim_node:
     max_range: 200.0
     # Range.field_of_view, the beam width [rad]. Default 0.1.
     field_of_view: 0.1
+
+    # ---- vehicle sensors (docs/vehicle.md §5) ---------------------------------------------
+    # Also publish the vehicle's own sensors: body-frame DVL twist, IMU, odometry, altimeter,
+    # pressure (and the multibeam with multibeam_beams > 0). Default false.
+    vehicle_sensors: false
+    # Frame of the DVL, IMU and the odometry child. Default base_link.
+    base_frame: base_link
+    # Frame of the multibeam returns. Default multibeam.
+    multibeam_frame: multibeam
+    # Terrain-following target altitude above the seabed [m]. Default 15.0.
+    altitude: 15.0
+    # Lag of the vehicle depth behind the terrain [s]. Default 2.0.
+    depth_time_constant: 2.0
+    # AHRS yaw noise standard deviation [rad]. Default 0.005.
+    heading_std: 0.005
+    # Velocity variance written into the DVL twist covariance [m^2/s^2]. Default 1e-4.
+    dvl_variance: 0.0001
+    # Pressure noise standard deviation [Pa]. Default 50.0.
+    pressure_std: 50.0
+    # Water density of the pressure [kg/m^3]. Default 1025.0.
+    water_density: 1025.0
+    # Pressure at the surface [Pa]. Default 101325.0.
+    atmospheric_pressure: 101325.0
+    # Multibeam beam count (0: none). Default 0.
+    multibeam_beams: 0
+    # Multibeam swath angle [rad]. Default 2.0943951023931953 (120 degrees).
+    multibeam_swath: 2.0943951023931953
+    # Multibeam range noise standard deviation [m]. Default 0.05.
+    multibeam_range_std: 0.05
+    # Multibeam pointing noise standard deviation [rad]. Default 0.0035.
+    multibeam_angle_std: 0.0035
