@@ -20,6 +20,9 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     ``~/pose`` ``PoseWithCovarianceStamped``, every update, stamped with the depth stamp; the
     position covariance fills the top-left 2×2 block of the row-major 6×6, z and rotations get
     ``unobserved_variance`` (see :mod:`wiener_mapping.io.messages`).
+    ``~/odometry`` ``nav_msgs/Odometry``, the pose of ``~/pose`` with ``child_frame_id``
+    ``base_frame`` (twist not estimated: zero with ``unobserved_variance``), every update while
+    it has a subscriber (for robot_localization or a controller).
     ``~/theta`` ``Float64MultiArray`` (dim ``coefficient``), every update, metres.
     ``~/theta_covariance`` ``Float64MultiArray`` (dims ``row``, ``col``), every update, m².
     ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``.
@@ -180,6 +183,7 @@ class EstimatorNode(Node):
         publishers = create_publishers(self, '~', ['pose', 'odometry', 'theta', 'theta_covariance',
                                                    'path', 'map', 'basis'])
         self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance, s.base_frame)
+        self._pub_odometry = publishers['odometry']
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
         if s.path_rate_hz > 0:
             self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path))
@@ -230,6 +234,11 @@ class EstimatorNode(Node):
 
     def _emit(self, updates: list[EstimateUpdate]) -> None:
         if updates:
+            # ~/odometry repeats ~/pose: built and published only while someone listens (it
+            # costs about as much as the pose, which matters at hundreds of updates per second)
+            self.sink.odometry_child_frame = (self.settings.base_frame
+                                              if self._pub_odometry.get_subscription_count()
+                                              else None)
             self.sink.updates(updates)
         for event in self.mapper.pop_events():
             self.get_logger().warning(event.message)
