@@ -30,6 +30,8 @@ Products, written into ``out_dir``::
     map_refined.nc with refine=True: the same grid from the refined theta and Sigma_theta.
     report.png     map, uncertainty and track (with ground truth: true track, theta error and
                    position error over time).
+    map.tif        with map_origin and rasterio installed: depth and depth_std as a GeoTIFF on
+                   the map frame's transverse Mercator CRS, for GIS (wiener_mapping.io.geotiff).
 
 ``/path`` and ``/map`` are written once, at the end, rather than at the node's wall-clock
 rates: each is cumulative, so the last one holds everything, and re-writing the whole path every
@@ -68,13 +70,15 @@ from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
+from wiener_mapping.io.products import (MapOrigin, Track, position_errors, write_netcdf,
+                                        write_report,
                                         write_summary)
 from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
-                                          RefineResult, RefineUnavailable, seabed_grid)
+                                          RefineResult, RefineUnavailable, SeabedGrid,
+                                          seabed_grid)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 
 if TYPE_CHECKING:
@@ -133,6 +137,8 @@ class OutputSettings:
         map_margin: border around the surveyed area, metres.
         map_max_points: cap on grid points (the grid is coarsened to stay below it).
         unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
+        map_origin: ``[latitude, longitude]`` of the map frame (degrees) or None: with it,
+            map.nc is georeferenced (docs/vehicle.md §4).
     """
 
     map_frame: str = NODE_PARAMETERS['map_frame'].default
@@ -140,12 +146,15 @@ class OutputSettings:
     map_margin: float = NODE_PARAMETERS['map_margin'].default
     map_max_points: int = NODE_PARAMETERS['map_max_points'].default
     unobserved_variance: float = NODE_PARAMETERS['unobserved_variance'].default
+    map_origin: tuple[float, float] | None = None
 
     @classmethod
     def from_node(cls, settings: NodeSettings) -> OutputSettings:
         """The output part of the node's settings."""
+        origin = None if settings.map_origin is None else (
+            float(settings.map_origin[0]), float(settings.map_origin[1]))
         return cls(settings.map_frame, settings.map_resolution, settings.map_margin,
-                   settings.map_max_points, settings.unobserved_variance)
+                   settings.map_max_points, settings.unobserved_variance, origin)
 
 
 def _check_out_dir(out: Path, overwrite: bool) -> None:
@@ -629,9 +638,11 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         history = (f'{datetime.now(timezone.utc).isoformat(timespec="seconds")}: '
                    f'wiener_mapping {__version__} offline map of {bag_path}')
         try:
+            origin = out_settings.map_origin
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
-                         theta=state.theta, frequencies=basis.frequencies)
+                         theta=state.theta, frequencies=basis.frequencies,
+                         origin=None if origin is None else MapOrigin(*origin))
             if refined is not None:
                 refined_grid = seabed_grid(basis, refined.states, refined.theta,
                                            refined.theta_cov, out_settings.map_resolution,
@@ -642,10 +653,12 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
                              history=history, theta=refined.theta,
                              frequencies=basis.frequencies,
                              source=f'wiener_mapping {__version__}: {refined.method} refinement '
-                                    '(docs/refinement.md) of the online estimate')
+                                    '(docs/refinement.md) of the online estimate',
+                             origin=None if origin is None else MapOrigin(*origin))
         except OSError as exc:
             msg = f'cannot write the map files in {tmp}: {_oneline(exc)}'
             raise OfflineError(msg) from None
+        geotiff = _write_geotiff(tmp / 'map.tif', grid, origin)
         track = sink.track()
         gt: dict[str, Any] = {}
         theta_err = refined_err = position_err = true_xy = None
@@ -691,11 +704,27 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.theta))
         summary['theta_error'] = err
     summary['products'] = {'estimates': 'estimates/', 'summary': 'summary.json',
-                           'map': 'map.nc', 'report': report}
+                           'map': 'map.nc', 'report': report, 'geotiff': geotiff}
     if refined is not None:
         summary['products']['map_refined'] = 'map_refined.nc'
     return summary
 
+
+
+def _write_geotiff(path: Path, grid: SeabedGrid, origin: tuple[float, float] | None) -> str:
+    """map.tif for GIS when the map is georeferenced and rasterio is installed; the product
+    name or why it was skipped (docs/vehicle.md §4)."""
+    if origin is None:
+        return 'skipped: map_origin is not set'
+    try:
+        from wiener_mapping.io.geotiff import write_geotiff
+        write_geotiff(path, grid, MapOrigin(*origin))
+    except ImportError:
+        return 'skipped: rasterio is not installed (pip install wiener_mapping[gis])'
+    except OSError as exc:
+        msg = f'cannot write {path}: {_oneline(exc)}'
+        raise OfflineError(msg) from None
+    return path.name
 
 def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: dict[str, Any],
              refined: RefineResult | None, refine: bool, refine_note: str,
