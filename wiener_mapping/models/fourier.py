@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.base import check_points as _points
+from wiener_mapping.models.base import out_buffer as _out
 from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
                                                thesis_frequencies)
 from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, pair_kernel, point_moments
@@ -23,36 +25,6 @@ from wiener_mapping.validation import as_float_array, check_finite
 
 __all__ = ['PRESETS', 'FourierBasis', 'UniformPrior', 'check_basis', 'check_frequencies',
            'grid_frequencies', 'thesis_frequencies']
-
-
-def _points(x: object, name: str, check: bool = True) -> np.ndarray:
-    """``x`` as a finite float array of shape ``(..., 2)`` (cheap on an already valid array).
-
-    ``check=False`` skips the finiteness test, for arrays a filter computed itself (a run of a
-    Monte Carlo batch that diverged must not stop the others).
-    """
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        msg = f'{name}: expected a numeric array of shape (..., 2), got {type(x).__name__}'
-        raise ValidationError(msg) from None
-    if arr.shape[-1:] != (2,):
-        msg = f'{name}: expected shape (..., 2), got {arr.shape}'
-        raise ValidationError(msg)
-    # a sum is finite when every entry is (an overflow of finite entries falls to the full test)
-    if check and not math.isfinite(float(arr.sum())):
-        check_finite(arr, name)
-    return arr
-
-
-def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
-    if out is None:
-        return np.empty(shape)
-    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float64:
-        got = getattr(out, 'shape', type(out).__name__)
-        msg = f'out: expected a float64 array of shape {shape}, got {got}'
-        raise ValidationError(msg)
-    return out
 
 
 @dataclass(frozen=True)

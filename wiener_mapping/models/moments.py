@@ -184,7 +184,7 @@ class TrajectoryDBS:
     """
 
     def __init__(self, frequencies: np.ndarray, means: np.ndarray, same_time_cov: np.ndarray,
-                 joint_blocks: np.ndarray | None) -> None:
+                 joint_blocks: np.ndarray | None, phases: np.ndarray | None = None) -> None:
         self._f1 = frequencies[1:]
         self._k = frequencies.shape[0]
         self._means = means
@@ -192,6 +192,8 @@ class TrajectoryDBS:
         self._blocks = joint_blocks  # (T1, T1, 2, 2) or None for the random-walk structure
         n = self._f1.shape[0]
         a = means @ self._f1.T
+        if phases is not None:           # φ_n = 2 cos(f_n·x + b_n) (docs/real_seabed.md §3)
+            a += phases[1:]
         g = np.einsum('mi,tij,mj->tm', self._f1, same_time_cov, self._f1)
         e = np.exp(-0.5 * g)
         self._u = e * np.cos(a)
@@ -200,23 +202,28 @@ class TrajectoryDBS:
         self._n = n
 
     @classmethod
-    def from_joint(cls, frequencies: object, means: object, cov: object) -> TrajectoryDBS:
-        """From means ``(T+1, 2)`` and a joint covariance ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``."""
+    def from_joint(cls, frequencies: object, means: object, cov: object,
+                   phases: np.ndarray | None = None) -> TrajectoryDBS:
+        """From means ``(T+1, 2)`` and a joint covariance ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``.
+
+        ``phases`` (``(K,)``, rad, row 0 zero) shifts the cosines: ``φ_n = 2 cos(f_n·x + b_n)``.
+        """
         f = check_frequencies(frequencies)
         mu = as_float_array(means, 'means', shape=(None, 2))
         t1 = mu.shape[0]
         c = as_float_array(cov, 'cov', shape=(2 * t1, 2 * t1))
         blocks = c.reshape(t1, 2, t1, 2).transpose(0, 2, 1, 3)
         same = np.ascontiguousarray(blocks[np.arange(t1), np.arange(t1)])
-        return cls(f, mu, same, np.ascontiguousarray(blocks))
+        return cls(f, mu, same, np.ascontiguousarray(blocks), phases)
 
     @classmethod
-    def random_walk(cls, frequencies: object, means: object, same_time_cov: object) -> TrajectoryDBS:
+    def random_walk(cls, frequencies: object, means: object, same_time_cov: object,
+                    phases: np.ndarray | None = None) -> TrajectoryDBS:
         """For a random walk: ``same_time_cov[t] = Cov(x_t)`` (non-decreasing), ``Cov(x_t, x_t') = Cov(x_min)``."""
         f = check_frequencies(frequencies)
         mu = as_float_array(means, 'means', shape=(None, 2))
         same = as_float_array(same_time_cov, 'same_time_cov', shape=(mu.shape[0], 2, 2))
-        return cls(f, mu, same, None)
+        return cls(f, mu, same, None, phases)
 
     @property
     def length(self) -> int:
