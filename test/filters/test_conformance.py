@@ -11,6 +11,7 @@ import pytest
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FILTERS, FilterPrior, OnlineFilter, make_filter
 from wiener_mapping.models import FourierBasis, UniformPrior
+from wiener_mapping.models.hilbert import HilbertGP
 from wiener_mapping_sim.survey import ThesisDesign, multisine_input
 
 BASIS = FourierBasis.preset('thesis')
@@ -291,3 +292,39 @@ def test_the_registry_names_its_errors() -> None:
         make_filter('kalman', BASIS, 0.01, 0.01)
     with pytest.raises(ValidationError, match='thesis: invalid options'):
         make_filter('thesis', BASIS, 0.01, 0.01, saturation=2.0)
+
+
+#: A real-seabed model with a Gaussian prior (docs/real_seabed.md §3), small enough for every filter.
+HSGP = HilbertGP((0.0, 12.0, 0.0, 8.0), 'se', 3.0, 1.0)
+
+
+@pytest.mark.parametrize('name', NAMES)
+def test_known_position_regression_on_the_hilbert_space_model(name: str) -> None:
+    """As the known-position test, with the Hilbert-space GP model: the filters see a map model
+    only through its interface."""
+    rng = np.random.default_rng(1)
+    t1 = 150
+    steps = np.vstack([np.zeros(2), rng.normal(scale=0.4, size=(t1 - 1, 2))])
+    x = np.array([6.0, 4.0]) + np.cumsum(steps, axis=0)
+    k = HSGP.size
+    mu0, var0 = HSGP.prior(40.0, 2.0)
+    theta_true = mu0 + np.sqrt(var0) * rng.standard_normal(k)
+    sv2 = 0.04
+    y = HSGP.depth(theta_true, x) + math.sqrt(sv2) * rng.standard_normal(t1)
+    options = dict(OPTIONS[name])
+    options.pop('gate', None)
+    options.pop('saturation', None)
+    if name == 'rbpf':
+        options['outlier_probability'] = 0.0
+    filt = make_filter(name, HSGP, 0.0, sv2, **options)
+    sig0 = np.diag(var0)
+    state = _initial(filt, FilterPrior(mu0, sig0, x[0], np.zeros((2, 2))), (), 5)
+    for t in range(t1):
+        state = filt.predict(state, steps[t], 0.1)
+        state, _ = filt.update(state, y[t])
+    g = filt.summary(state)
+    phi = HSGP.features(x)
+    prec = np.diag(1.0 / var0) + phi.T @ phi / sv2
+    post_mean = np.linalg.solve(prec, mu0 / var0 + phi.T @ y / sv2)
+    np.testing.assert_allclose(g.theta, post_mean, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(g.theta_cov, np.linalg.inv(prec), rtol=0, atol=1e-8)

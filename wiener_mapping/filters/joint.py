@@ -146,33 +146,12 @@ class JointFilter:
         y = check_depth(depth, bs)
         r = check_variance(variance, self.measurement_variance, bs)
         z, Z = state.mean, state.cov
-        m, theta = z[..., :2], z[..., 2:]
-        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
-        mo = self.model.point_moments(m, P, check=False)
-        mu, cov, jac = mo.mean, mo.cov, mo.jacobian
-        g = vecmat(theta, jac)                                          # E[∇h_θ̂] = Cᵀθ̂
-        tr = frobenius(cov, sig) + dot(theta, matvec(cov, theta))       # tr(Σφ(Σθ + θ̂θ̂ᵀ))
-        v = np.concatenate((g, mu), axis=-1)                            # [g; μφ]
-        c = matvec(Z, v)                                                # Cov(z, y) = Z v
-        # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
-        ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))
-        s = dot(v, c) + maximum(tr - dot(g, matvec(P, g)), 0.0) + r
-        e = y - ey
-        if self.gate is None:
-            ok = accept_all(bs)
-        else:
-            ok = np.abs(e) <= self.gate * s ** 0.5
-        if self.saturation is not None:
-            ginv = 1.0 / maximum(s, (e / self.saturation) ** 2)
-        elif self.gate is None:
-            ginv = 1.0 / s
-        else:
-            if not ok.any():
-                return state, UpdateInfo(e, s, ok)
-            ginv = np.where(ok, 1.0 / s, 0.0)        # a gated run: a zero gain changes nothing
-        cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
-        z2 = z + c * column(ginv * e)
-        Z2 = Z - outer(cs, cs)
+        mo = self.model.point_moments(z[..., :2], Z[..., :2, :2], check=False)
+        v, c, e, s, ok, ginv = joint_innovation(z, Z, mo.mean, mo.cov, mo.jacobian, y, r,
+                                                self.gate, self.saturation, bs)
+        if ginv is None:
+            return state, UpdateInfo(e, s, ok)
+        z2, Z2 = apply_gain(z, Z, c, ginv, e)
         readonly(z2, Z2)
         return JointState(z2, Z2), UpdateInfo(e, s, ok)
 
@@ -180,3 +159,46 @@ class JointFilter:
         """Views of the means and covariance blocks of ``[x; θ]``."""
         z, Z = state.mean, state.cov
         return Gaussian(z[..., :2], Z[..., :2, :2], z[..., 2:], Z[..., 2:, 2:], Z[..., :2, 2:])
+
+
+def joint_innovation(z: np.ndarray, Z: np.ndarray, mu: np.ndarray, cov: np.ndarray,
+                     jac: np.ndarray, y: object, r: object, gate: float | None,
+                     saturation: float | None, bs: tuple[int, ...]) -> tuple[
+                         np.ndarray, np.ndarray, object, object, object, object]:
+    """The joint affine update's moments for ``z = [m; θ]`` with ``Z = Cov(z)`` (module docstring).
+
+    ``mu``, ``cov``, ``jac`` are the feature moments ``μφ``, ``Σφ``, ``C`` at the position
+    (``(…, K)``, ``(…, K, K)``, ``(…, K, 2)``). Returns ``v = [Cᵀθ̂; μφ]``, ``c = Z v = Cov(z, y)``,
+    the innovation ``e``, its floored variance ``s``, the gate's verdict and the gain factor
+    ``1/s'`` (``s'`` saturated; zero for a gated run; None when every run was gated).
+    """
+    theta = z[..., 2:]
+    P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+    g = vecmat(theta, jac)                                          # E[∇h_θ̂] = Cᵀθ̂
+    tr = frobenius(cov, sig) + dot(theta, matvec(cov, theta))       # tr(Σφ(Σθ + θ̂θ̂ᵀ))
+    v = np.concatenate((g, mu), axis=-1)                            # [g; μφ]
+    c = matvec(Z, v)                                                # Cov(z, y) = Z v
+    # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
+    ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))
+    s = dot(v, c) + maximum(tr - dot(g, matvec(P, g)), 0.0) + r
+    e = y - ey
+    if gate is None:
+        ok = accept_all(bs)
+    else:
+        ok = np.abs(e) <= gate * s ** 0.5
+    if saturation is not None:
+        ginv = 1.0 / maximum(s, (e / saturation) ** 2)
+    elif gate is None:
+        ginv = 1.0 / s
+    else:
+        if not ok.any():
+            return v, c, e, s, ok, None
+        ginv = np.where(ok, 1.0 / s, 0.0)        # a gated run: a zero gain changes nothing
+    return v, c, e, s, ok, ginv
+
+
+def apply_gain(z: np.ndarray, Z: np.ndarray, c: np.ndarray, ginv: object,
+               e: object) -> tuple[np.ndarray, np.ndarray]:
+    """``z + c e/s'`` and ``Z − c cᵀ/s'`` (``ginv = 1/s'``), the downdate exactly symmetric."""
+    cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
+    return z + c * column(ginv * e), Z - outer(cs, cs)

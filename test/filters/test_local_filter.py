@@ -1,0 +1,129 @@
+"""The joint filter over the active tiles of a local map (docs/real_seabed.md §5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters import FilterPrior
+from wiener_mapping.filters.local import FIXED, LocalJointFilter
+from wiener_mapping.models.local import LocalBasis
+
+R = 0.01
+Q = 0.01
+
+
+def _model(side: float = 40.0) -> LocalBasis:
+    return LocalBasis((0.0, side, 0.0, side), 'matern32', 6.0, 1.5)
+
+
+def _truth(model: LocalBasis, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    theta = rng.standard_normal(model.size) * np.sqrt(model.prior_variance)
+    theta[0] = 40.0
+    return theta
+
+
+def _prior(model: LocalBasis, theta_mean: np.ndarray, var: np.ndarray,
+           x0: tuple[float, float]) -> FilterPrior:
+    return FilterPrior(theta_mean, var, np.array(x0), 0.01 * np.eye(2))
+
+
+def _track(n: int, seed: int, start=(5.0, 5.0), heading=(0.5, 0.0)):
+    """True positions and noisy displacements of a straight run at 0.5 m per step (dt 1 s)."""
+    rng = np.random.default_rng(seed)
+    d = np.tile(np.asarray(heading, float), (n, 1))
+    x = np.asarray(start, float) + np.vstack([np.zeros(2), np.cumsum(d, 0)[:-1]])
+    noisy = d + math.sqrt(Q) * rng.standard_normal((n, 2))
+    return x, noisy
+
+
+def _run(filt, state, model, theta, x, disp, seed):
+    rng = np.random.default_rng(seed)
+    errs, sizes = [], []
+    for t in range(len(x)):
+        if t:
+            state = filt.predict(state, disp[t - 1], 1.0)
+        y = float(model.features(x[t]) @ theta) + math.sqrt(R) * rng.standard_normal()
+        state, _ = filt.update(state, y)
+        errs.append(float(np.hypot(*(state.position - x[t]))))
+        sizes.append(state.features.size)
+        cov = state.cov
+        assert np.all(np.isfinite(state.mean))
+        np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+    return state, np.array(errs), np.array(sizes)
+
+
+def test_known_map_localizes_better_than_dead_reckoning() -> None:
+    model = _model()
+    theta = _truth(model, 0)
+    var = np.full(model.size, 1e-8)
+    filt = LocalJointFilter(model, Q, R, residual_std=0.0)
+    x, disp = _track(60, 1)
+    state, errs, _ = _run(filt, filt.initial(_prior(model, theta, var, (5.0, 5.0))), model,
+                          theta, x, disp, 2)
+    dr = np.hypot(*(x[0] + np.vstack([np.zeros(2), np.cumsum(disp, 0)[:-1]]) - x).T)
+    assert np.linalg.eigvalsh(state.cov[:2, :2]).min() > 0
+    # dead reckoning's error grows like √(2 Q t) (≈ 1.1 m after 60 s); the map holds it
+    assert errs[-10:].mean() < 0.5 * max(dr[-10:].mean(), math.sqrt(2 * Q * 50))
+
+
+def test_active_set_does_not_grow_with_the_area() -> None:
+    sizes = []
+    for side in (40.0, 160.0):
+        model = _model(side)
+        mean, var = model.prior(40.0, 2.0)
+        filt = LocalJointFilter(model, Q, R)
+        state = filt.initial(_prior(model, mean, var, (15.0, 15.0)))
+        sizes.append(state.features.size)
+    assert sizes[0] == sizes[1] > 0
+    assert sizes[1] < 0.05 * _model(160.0).size
+
+
+def test_a_revisit_reactivates_the_stored_tiles_and_corrects_the_position() -> None:
+    model = _model()
+    theta = _truth(model, 4)
+    mean, var = model.prior(40.0, 0.5)
+    mean[0] = 40.0
+    filt = LocalJointFilter(model, Q, R, residual_std=0.0)
+    state = filt.initial(_prior(model, mean, var, (5.0, 5.0)))
+    out, d_out = _track(50, 5, (5.0, 5.0), (0.5, 0.0))          # east to x = 30 m
+    state, _, _ = _run(filt, state, model, theta, out, d_out, 6)
+    stored = set(state.stored)
+    assert stored, 'tiles near the start left the active set'
+    back, d_back = _track(50, 7, (30.0, 5.0), (-0.5, 0.0))      # back over the same line
+    state = filt.predict(state, d_out[-1], 1.0)
+    p_far = float(np.trace(state.cov[:2, :2]))
+    state, errs, _ = _run(filt, state, model, theta, back, d_back, 8)
+    assert set(state.tiles) & stored, 'the return re-activated tiles mapped on the way out'
+    # the return over mapped ground shrinks the position uncertainty below the outbound peak
+    assert float(np.trace(state.cov[:2, :2])) < p_far
+    # and the error stays within the filter's own 3σ (a consistent covariance)
+    assert errs[-1] < 3.0 * math.sqrt(float(np.trace(state.cov[:2, :2])))
+
+
+def test_rejects_a_batch_and_a_foreign_model() -> None:
+    model = _model()
+    mean, var = model.prior(40.0, 2.0)
+    filt = LocalJointFilter(model, Q, R)
+    with pytest.raises(ValidationError, match='batch_shape'):
+        filt.initial(_prior(model, mean, var, (1.0, 1.0)), (3,))
+    from wiener_mapping.models import FourierBasis
+    with pytest.raises(ValidationError, match='LocalBasis'):
+        LocalJointFilter(FourierBasis.preset('thesis'), Q, R)  # type: ignore[arg-type]
+
+
+def test_summary_and_map_blocks_cover_the_active_map() -> None:
+    model = _model()
+    mean, var = model.prior(40.0, 2.0)
+    filt = LocalJointFilter(model, Q, R)
+    state = filt.initial(_prior(model, mean, var, (10.0, 10.0)))
+    state, _ = filt.update(state, 41.0)
+    s = filt.summary(state)
+    assert s.theta.shape == (1 + state.features.size,)
+    assert state.mean.shape == (FIXED + state.features.size,)
+    th = filt.map_mean(state)
+    assert th.shape == (model.size,) and th[0] == pytest.approx(float(s.theta[0]))

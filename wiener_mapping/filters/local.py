@@ -1,0 +1,325 @@
+"""Joint x–θ filter over the active tiles of a local map model (docs/real_seabed.md §5).
+
+The joint affine filter (:mod:`wiener_mapping.filters.joint`, docs/model.md §8) on a
+:class:`~wiener_mapping.models.local.LocalBasis`, whose bumps are negligible beyond a few widths.
+The state holds the position jointly with only the tiles near the vehicle::
+
+    z = [x (2); b; d0; θ_active],   Z = Cov(z)
+
+``d0`` is the mean depth (always active), ``b`` an optional *residual*: the part of the seabed
+finer than the model's finest bumps, seen along the track as an Ornstein-Uhlenbeck process in
+the distance travelled (``b' = ρ b + √(1 − ρ²) σ_b ε``, ``ρ = exp(−|d| / λ)``), independent between
+passes more than ``λ`` apart. Without it, the unresolved fine relief of a real seabed is
+explained by moving the vehicle along its track (docs/real_seabed.md §5 measures it).
+
+Per depth:
+
+1. **Activation.** The tiles holding a bump within ``3w + 3σ_x`` of the position mean are
+   needed. A tile that is needed and not active enters with its stored marginal ``(θ̂_t, Σ_t)``
+   (its prior the first time) and zero cross-covariance; an active tile that is no longer
+   needed within ``hysteresis`` tile widths leaves and keeps its marginal. A return to a stored
+   tile is a loop closure against what was mapped there. The cost of a depth depends on the
+   active tiles only, not on the mapped area.
+2. **Update.** The joint affine update of :func:`~wiener_mapping.filters.joint.joint_update`
+   over ``z``, with the moments of the bumps within reach of the position
+   (:func:`~wiener_mapping.models.local.bump_moments`): ``linearization = 'gaussian'`` takes them
+   at ``N(m, P)`` (the DBS, docs/model.md §2), ``'point'`` at ``m`` (the extended Kalman filter:
+   no position blur of the features; the position uncertainty enters through ``gᵀPg`` and the
+   cross-covariance only).
+
+Approximations beyond those of the joint filter: bumps beyond ``3w`` are dropped from an update
+(1.1 % of their peak); a tile that leaves the active set loses its cross-covariance with the
+position and the other tiles (its marginal is kept exactly).
+
+States are immutable values (arrays read-only; the stored tiles are shared between states), so
+keeping the previous state undoes an update. Batch axes are not supported: each run activates
+its own tiles (``batch_shape`` must be ``()``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import ClassVar, Mapping
+
+import numpy as np
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, readonly
+from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
+                                           check_step, check_variance)
+from wiener_mapping.filters.joint import apply_gain, joint_innovation
+from wiener_mapping.filters.thesis import position_noise
+from wiener_mapping.models.local import LocalBasis, bump_moments
+from wiener_mapping.validation import as_covariance, as_float_array, as_positive
+
+#: Linearizations of the bumps (module docstring, step 2).
+LINEARIZATIONS = ('point', 'gaussian')
+
+#: Number of fixed entries of the state before the active bumps: x (2), b, d0; the map part
+#: ``[d0; θ_active]`` is the contiguous tail ``z[3:]``, so a summary holds views.
+FIXED = 4
+_B, _D0 = 2, 3
+
+#: How many position standard deviations the activation and the update reach beyond the bumps.
+REACH_SIGMAS = 3.0
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class LocalState:
+    """State of a :class:`LocalJointFilter` (read-only arrays).
+
+    Attributes:
+        mean: ``(4 + n,)`` ``[x; b; d0; θ_active]`` (m).
+        cov: its covariance (m²).
+        features: ``(n,)`` indices (into θ) of the active bumps, in state order.
+        tiles: the active tiles, in state order.
+        stored: tile → ``(θ̂_t, Σ_t)`` of every inactive tile that has left the active set.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    features: np.ndarray
+    tiles: tuple[int, ...]
+    stored: Mapping[int, tuple[np.ndarray, np.ndarray]]
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """Always ``()`` (module docstring)."""
+        return ()
+
+    @property
+    def position(self) -> np.ndarray:
+        """``(2,)`` position mean (a view)."""
+        return self.mean[:2]
+
+
+class LocalJointFilter:
+    """The joint x–θ filter over the active tiles of a local model (module docstring).
+
+    Args:
+        model: the local map model.
+        process_noise: density ``Q`` in m²/s (scalar, diagonal or 2×2, PSD).
+        measurement_variance: default σv² in m².
+        gate: optional innovation gate in standard deviations (as :class:`~wiener_mapping.filters.joint.JointFilter`).
+        saturation: optional innovation saturation in standard deviations (as the joint filter).
+        residual_std: σ_b in metres (0 disables the residual).
+        residual_length: λ in metres of travel.
+        linearization: ``'point'`` or ``'gaussian'`` (module docstring).
+        hysteresis: an active tile leaves when it is this many tile widths beyond reach.
+    """
+
+    name: ClassVar[str] = 'joint'
+    stochastic: ClassVar[bool] = False
+
+    def __init__(self, model: LocalBasis, process_noise: object, measurement_variance: float, *,
+                 gate: float | None = None, saturation: float | None = None,
+                 residual_std: float = 0.0, residual_length: float = 2.0,
+                 linearization: str = 'point', hysteresis: float = 0.5) -> None:
+        if not isinstance(model, LocalBasis):
+            msg = f'model: the local filter needs a LocalBasis, got {type(model).__name__}'
+            raise ValidationError(msg)
+        self.model = model
+        self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+        readonly(self.process_noise)
+        self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
+        self.gate = None if gate is None else as_positive(gate, 'gate')
+        self.saturation = None if saturation is None else as_positive(saturation, 'saturation')
+        self.residual_std = as_positive(residual_std, 'residual_std', allow_zero=True)
+        self.residual_length = as_positive(residual_length, 'residual_length')
+        if linearization not in LINEARIZATIONS:
+            msg = f'linearization: expected one of {", ".join(LINEARIZATIONS)}, got {linearization!r}'
+            raise ValidationError(msg)
+        self.linearization = linearization
+        self.hysteresis = as_positive(hysteresis, 'hysteresis', allow_zero=True)
+        self._tile_width = np.array([float(model.tile_rects[t, 1] - model.tile_rects[t, 0])
+                                     for t in range(model.tiles)])
+
+    # ------------------------------------------------------------------------ interface
+    def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = ()) -> LocalState:
+        """The state at the first depth: ``d0`` and the position from ``prior``, every bump at
+        its prior. ``prior.theta_mean`` is ``(K,)``; ``prior.theta_cov`` the ``(K,)`` variances
+        of the independent prior (or a ``(K, K)`` matrix whose diagonal is used)."""
+        if tuple(batch_shape) != ():
+            msg = f'batch_shape: the local filter runs one survey at a time, got {batch_shape!r}'
+            raise ValidationError(msg)
+        if not isinstance(prior, FilterPrior):
+            msg = f'prior: expected a FilterPrior, got {type(prior).__name__}'
+            raise ValidationError(msg)
+        k = self.model.size
+        th = as_float_array(prior.theta_mean, 'prior.theta_mean', shape=(k,))
+        var = as_float_array(prior.theta_cov, 'prior.theta_cov', ndim=None)
+        if var.shape == (k, k):
+            var = np.diagonal(var).copy()
+        if var.shape != (k,) or np.any(var <= 0.0):
+            msg = (f'prior.theta_cov: expected {k} positive variances (or a {k} x {k} matrix), '
+                   f'got shape {var.shape}')
+            raise ValidationError(msg)
+        mx = as_float_array(prior.position_mean, 'prior.position_mean', shape=(2,))
+        px = as_covariance(prior.position_cov, 'prior.position_cov', 2, allow_singular=True)
+        self._prior_mean, self._prior_var = th.copy(), var.copy()
+        readonly(self._prior_mean, self._prior_var)
+        z = np.zeros(FIXED)
+        z[:2] = mx
+        z[_D0] = th[0]
+        Z = np.zeros((FIXED, FIXED))
+        Z[:2, :2] = px
+        Z[_D0, _D0] = var[0]
+        # without a residual b stays at zero with a unit variance and no regressor
+        Z[_B, _B] = self.residual_std ** 2 if self.residual_std > 0 else 1.0
+        readonly(z, Z)
+        empty = np.zeros(0, dtype=np.int64)
+        readonly(empty)
+        return self._activate(LocalState(z, Z, empty, (), MappingProxyType({})))
+
+    def predict(self, state: LocalState, displacement: object, dt: object,
+                extra_variance: object = 0.0) -> LocalState:
+        """Time update: ``m += d``, ``P += Q·dt + extra·I``; the residual decays over ``|d|``."""
+        d = check_displacement(displacement, ())
+        dt_ = check_step(dt, ())
+        extra = check_extra_variance(extra_variance, ())
+        z = state.mean.copy()
+        z[:2] += d
+        Z = state.cov.copy()
+        Z[:2, :2] += position_noise(self.process_noise, dt_, extra)
+        if self.residual_std > 0.0:
+            rho = math.exp(-math.hypot(float(d[0]), float(d[1])) / self.residual_length)
+            z[_B] *= rho
+            Z[_B, :] *= rho
+            Z[:, _B] *= rho
+            Z[_B, _B] += (1.0 - rho * rho) * self.residual_std ** 2
+        readonly(z, Z)
+        return LocalState(z, Z, state.features, state.tiles, state.stored)
+
+    def update(self, state: LocalState, depth: object,
+               variance: object | None = None) -> tuple[LocalState, UpdateInfo]:
+        """Activation, then the joint update with depth y (m) of variance σv² (m²)."""
+        y = check_depth(depth, ())
+        r = check_variance(variance, self.measurement_variance, ())
+        st = self._activate(state)
+        z, Z = st.mean, st.cov
+        m, P = z[:2], Z[:2, :2]
+        spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
+        sup = self.model.support(m, spread, st.features) if st.features.size else \
+            np.zeros(0, dtype=np.int64)
+        f = st.features[sup]
+        point = self.linearization == 'point'
+        eg, cov_g, grad = bump_moments(m, np.zeros((2, 2)) if point else P,
+                                       self.model.centres[f - 1], self.model.widths[f - 1] ** 2,
+                                       pairs=not point)
+        # regressors: d0, the residual b (when modelled) and the bumps within reach
+        res = 1 if self.residual_std > 0.0 else 0
+        lead = 1 + res
+        k = lead + sup.size
+        sel = np.empty(2 + k, dtype=np.int64)
+        sel[:3] = (0, 1, _D0)
+        if res:
+            sel[3] = _B
+        sel[2 + lead:] = FIXED + sup
+        mu = np.ones(k)
+        mu[lead:] = eg
+        jac = np.zeros((k, 2))
+        jac[lead:] = grad
+        sig_phi = np.zeros((k, k))
+        if cov_g is not None:
+            sig_phi[lead:, lead:] = cov_g
+        v, _c, e, s, ok, ginv = joint_innovation(z[sel], Z[np.ix_(sel, sel)], mu, sig_phi, jac,
+                                                 y, r, self.gate, self.saturation, ())
+        info = UpdateInfo(e, s, ok)
+        if ginv is None:
+            return st, info
+        z2, Z2 = apply_gain(z, Z, Z[:, sel] @ v, ginv, e)
+        readonly(z2, Z2)
+        return LocalState(z2, Z2, st.features, st.tiles, st.stored), info
+
+    def summary(self, state: LocalState) -> Gaussian:
+        """Position and the *active* part of the map: θ = ``[d0, θ_active]`` with its covariance
+        and cross-covariance (:meth:`map_blocks` gives the whole map)."""
+        z, Z = state.mean, state.cov
+        return Gaussian(z[:2], Z[:2, :2], z[_D0:], Z[_D0:, _D0:], Z[:2, _D0:])
+
+    # ------------------------------------------------------------------------ the map
+    def map_blocks(self, state: LocalState) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The map as independent blocks ``(features, mean, cov)``: ``d0`` with the active
+        bumps (one joint block), then every stored tile (for :meth:`LocalBasis.map_moments`)."""
+        z, Z = state.mean, state.cov
+        blocks = [(np.r_[0, state.features], z[_D0:], Z[_D0:, _D0:])]
+        for t, (mu, cov) in state.stored.items():
+            blocks.append((self.model.tile_features(t), mu, cov))
+        return blocks
+
+    def map_mean(self, state: LocalState) -> np.ndarray:
+        """θ̂ of every feature ``(K,)``: stored and active tiles, the prior elsewhere."""
+        th = self._prior_mean.copy()
+        th[0] = state.mean[_D0]
+        for t, (mu, _cov) in state.stored.items():
+            a, b = self.model.tile_slices[t]
+            th[a:b] = mu
+        th[state.features] = state.mean[FIXED:]
+        return th
+
+    # ------------------------------------------------------------------------ internals
+    def _activate(self, state: LocalState) -> LocalState:
+        """Bring the tiles near the position into the state and retire those beyond reach."""
+        z, Z = state.mean, state.cov
+        P = Z[:2, :2]
+        spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
+        need = self.model.tiles_near(z[:2], spread)
+        have = state.tiles
+        need_set = set(need.tolist())
+        add = [t for t in need.tolist() if t not in set(have)]
+        drop: list[int] = []
+        if have:
+            keep_far = set(self.model.tiles_near(
+                z[:2], spread + self.hysteresis * float(self._tile_width.max())).tolist())
+            drop = [t for t in have if t not in need_set and t not in keep_far]
+        if not add and not drop:
+            return state
+        stored = dict(state.stored)
+        keep_idx = list(range(FIXED))
+        tiles: list[int] = []
+        feats: list[np.ndarray] = []
+        off = FIXED
+        for t in have:
+            a, b = self.model.tile_slices[t]
+            n = int(b - a)
+            if t in drop:
+                mu = z[off:off + n].copy()
+                cov = Z[off:off + n, off:off + n].copy()
+                readonly(mu, cov)
+                stored[t] = (mu, cov)
+            else:
+                keep_idx.extend(range(off, off + n))
+                tiles.append(t)
+                feats.append(np.arange(a, b))
+            off += n
+        ki = np.array(keep_idx)
+        z_keep, Z_keep = z[ki], Z[np.ix_(ki, ki)]
+        new_means, new_covs = [], []
+        for t in add:
+            a, b = self.model.tile_slices[t]
+            if t in stored:
+                mu, cov = stored.pop(t)
+            else:
+                mu = self._prior_mean[a:b]
+                cov = np.diag(self._prior_var[a:b])
+            new_means.append(mu)
+            new_covs.append(cov)
+            tiles.append(t)
+            feats.append(np.arange(a, b))
+        n0 = z_keep.shape[0]
+        n1 = n0 + sum(m.shape[0] for m in new_means)
+        z2 = np.empty(n1)
+        z2[:n0] = z_keep
+        Z2 = np.zeros((n1, n1))
+        Z2[:n0, :n0] = Z_keep
+        off = n0
+        for mu, cov in zip(new_means, new_covs):
+            n = mu.shape[0]
+            z2[off:off + n] = mu
+            Z2[off:off + n, off:off + n] = cov
+            off += n
+        features = np.concatenate(feats) if feats else np.zeros(0, dtype=np.int64)
+        readonly(z2, Z2, features)
+        return LocalState(z2, Z2, features, tuple(tiles), MappingProxyType(stored))
