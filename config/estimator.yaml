@@ -65,6 +65,32 @@ estimator_node:
     # Upper bounds of that box [m], each above its lower bound.
     prior_upper: [45.0, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8]
 
+    # ---- real seabeds (docs/real_seabed.md; config/real_seabed.yaml sets them for a survey) -------
+    # Map model: fourier (the thesis series above), hsgp (Hilbert-space GP on a box around
+    # map_bounds) or local (Gaussian bumps over map_bounds, the filter holds the tiles near the
+    # vehicle: bounded cost per update).
+    map_model: fourier
+    # hsgp and local: area to map [m] as [x_min, x_max, y_min, y_max]; [] leaves it unset.
+    map_bounds: []
+    # hsgp and local: expected mean depth [m] (prior mean of d0).
+    seabed_mean_depth: 40.0
+    # hsgp and local: prior standard deviation of the mean depth [m].
+    seabed_mean_depth_std: 5.0
+    # hsgp and local: standard deviation of the depth about its mean, the relief [m].
+    seabed_relief_std: 1.5
+    # hsgp and local: correlation length of the relief [m].
+    seabed_length_scale: 8.0
+    # hsgp and local: correlation of the relief: matern12, matern32, matern52 or se.
+    seabed_kernel: matern32
+    # local: std of the relief finer than the finest bumps [m], an Ornstein-Uhlenbeck process
+    # along the track (0 disables).
+    residual_std: 0.25
+    # local: correlation length of that residual along the track [m].
+    residual_length: 2.0
+    # local: bump features at the position mean (point, an extended Kalman filter) or averaged
+    # over its Gaussian (gaussian, the DBS).
+    map_linearization: point
+
     # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
     # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.
     measurement_variance: 0.01
@@ -158,7 +184,7 @@ estimator_node:
     map_rate_hz: 0.2
     # Rate of /diagnostics [Hz].
     diagnostics_rate_hz: 1.0
-    # ~/map grid spacing [m].
+    # ~/map grid spacing [m]; 0 takes it from the map model (a quarter of its finest length scale).
     map_resolution: 0.5
     # Border of ~/map around the surveyed area [m].
     map_margin: 2.0

@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.local import LINEARIZATIONS
 from wiener_mapping.models.fourier import PRESETS
+from wiener_mapping.models.spectral import KERNELS
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import as_choice, check_interval
 
@@ -40,6 +42,14 @@ parallel point filter (thesis Algorithm 6, docs/model.md §3); ``'joint'`` keeps
 cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`); ``'rbpf'`` is the
 Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`); ``'dual_bpf_kf'`` the
 thesis's dual BPF-KF baseline (docs/model.md §5, :mod:`wiener_mapping.filters.dual_bpf_kf`)."""
+
+MAP_MODELS: Final[tuple[str, ...]] = ('fourier', 'hsgp', 'local')
+"""Map models (docs/real_seabed.md): ``'fourier'`` is the thesis's cosine series (``basis_preset``
+or ``basis_frequencies``, uniform prior box); ``'hsgp'`` the Hilbert-space GP on a box around
+``map_bounds`` (:mod:`wiener_mapping.models.hilbert`); ``'local'`` the Gaussian bumps on
+multi-scale lattices over ``map_bounds``, filtered over the tiles near the vehicle
+(:mod:`wiener_mapping.models.local`, :mod:`wiener_mapping.filters.local`). The two seabed models
+take their Gaussian prior from ``seabed_*``."""
 
 #: Input QoS choices of the node.
 QOS_CHOICES: Final[tuple[str, ...]] = ('reliable', 'sensor_data')
@@ -173,7 +183,9 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                              group='outputs'),
     'diagnostics_rate_hz': ParamSpec(1.0, 'Hz', 'rate of /diagnostics', 0.001, 1000.0,
                                      group='outputs'),
-    'map_resolution': ParamSpec(0.5, 'm', 'grid spacing of ~/map', 1e-3, 1e6, group='outputs'),
+    'map_resolution': ParamSpec(0.5, 'm', 'grid spacing of ~/map (0: from the map model, a '
+                                'quarter of its finest length scale)', 0.0, 1e6,
+                                group='outputs'),
     'map_margin': ParamSpec(2.0, 'm', 'border of ~/map around the surveyed area', 0.0, 1e6,
                             group='outputs'),
     'map_max_points': ParamSpec(20000, 'points', 'cap on ~/map points (coarsens the grid)',
@@ -181,6 +193,38 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'unobserved_variance': ParamSpec(1e6, 'm^2 or rad^2', 'pose variance of z, roll, pitch, '
                                      'yaw (not estimated)', 1e-9, 1e12, group='outputs'),
 }
+
+#: The map models of real seabeds (docs/real_seabed.md), part of :data:`MAPPER_PARAMETERS`.
+SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'map_model': ParamSpec('fourier', '', 'map model: fourier (the thesis series, basis_preset '
+                           'or basis_frequencies, prior_lower/upper), hsgp (Hilbert-space GP on a '
+                           'box around map_bounds) or local (Gaussian bumps over map_bounds, '
+                           'bounded cost; docs/real_seabed.md)', choices=MAP_MODELS,
+                           group='model'),
+    'map_bounds': ParamSpec(None, 'm', 'hsgp and local: area to map [x_min, x_max, y_min, '
+                            'y_max] (the survey area); [] = unset', group='model'),
+    'seabed_mean_depth': ParamSpec(40.0, 'm', 'hsgp and local: expected mean depth d0 (prior '
+                                   'mean)', 1e-3, 1.2e4, group='model'),
+    'seabed_mean_depth_std': ParamSpec(5.0, 'm', 'hsgp and local: prior standard deviation of '
+                                       'the mean depth', 1e-3, 1e4, group='model'),
+    'seabed_relief_std': ParamSpec(1.5, 'm', 'hsgp and local: standard deviation of the depth '
+                                   'about its mean (relief)', 1e-3, 1e4, group='model'),
+    'seabed_length_scale': ParamSpec(8.0, 'm', 'hsgp and local: correlation length of the '
+                                     'relief (wiener-mapping fit-prior estimates it)', 0.1, 1e5,
+                                     group='model'),
+    'seabed_kernel': ParamSpec('matern32', '', 'hsgp and local: correlation of the relief '
+                               '(matern12, matern32, matern52, se)', choices=tuple(KERNELS),
+                               group='model'),
+    'residual_std': ParamSpec(0.25, 'm', 'local: relief finer than the finest bumps, an '
+                              'Ornstein-Uhlenbeck process along the track (0 disables)', 0.0,
+                              1e3, group='model'),
+    'residual_length': ParamSpec(2.0, 'm', 'local: correlation length of that residual along '
+                                 'the track', 1e-3, 1e4, group='model'),
+    'map_linearization': ParamSpec('point', '', 'local: features at the position mean (point, '
+                                   'an extended Kalman filter) or averaged over its Gaussian '
+                                   '(gaussian, the DBS)', choices=LINEARIZATIONS, group='model'),
+}
+
 
 #: Estimator parameters: the fields of :class:`~wiener_mapping.stream.config.MapperConfig`.
 MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
@@ -251,6 +295,7 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                 1, 10_000_000, group='outputs'),
     'innovation_window': ParamSpec(50, 'updates', 'window of the normalized-innovation RMS',
                                    1, 1_000_000, group='outputs'),
+    **SEABED_PARAMETERS,
 }
 
 #: Every parameter of the node, in declaration order.
@@ -366,7 +411,8 @@ def markdown() -> str:
 
 
 __all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'GROUPS', 'MAPPER_PARAMETERS',
-           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'TYPE_NAMES',
+           'MAP_MODELS', 'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES',
+           'SEABED_PARAMETERS', 'TYPE_NAMES',
            'NodeSettings', 'ParamSpec', 'mapper_default', 'markdown', 'node_settings']
 
 

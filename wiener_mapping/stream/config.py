@@ -13,8 +13,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.local import LINEARIZATIONS
+from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
-from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS
+from wiener_mapping.models.hilbert import HilbertGP, check_box
+from wiener_mapping.models.local import LocalBasis
+from wiener_mapping.models.spectral import KERNELS
+from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS, MAP_MODELS
 from wiener_mapping.params import mapper_default as _default
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import (as_choice, as_covariance_values, as_float_array, as_int,
@@ -74,6 +79,17 @@ class MapperConfig:
         refine_max_iterations: dual-estimator iteration cap.
         path_max_poses: length of the filtered path history (poses).
         innovation_window: number of recent normalized innovations in the RMS statistic.
+        map_model: ``'fourier'``, ``'hsgp'`` or ``'local'`` (:data:`~wiener_mapping.params.MAP_MODELS`).
+        map_bounds: ``[x_min, x_max, y_min, y_max]`` of the area to map (m; hsgp, local).
+        seabed_mean_depth, seabed_mean_depth_std: prior of the mean depth d0 (m; hsgp, local).
+        seabed_relief_std, seabed_length_scale, seabed_kernel: the relief's standard deviation
+            (m), correlation length (m) and kernel (hsgp, local; docs/real_seabed.md §2).
+        residual_std, residual_length: the fine-scale residual of the local filter (m, m).
+        map_linearization: ``'point'`` or ``'gaussian'`` (local filter).
+
+    Derived: ``model`` (the map model; ``basis`` is the same object), ``theta_prior`` (the
+    prior mean of θ and its covariance: ``(K, K)`` for the fourier box, the ``(K,)`` variances
+    of the independent Gaussian prior otherwise) and, for the fourier model, ``prior`` (the box).
     """
 
     basis_preset: str = _default('basis_preset')
@@ -107,18 +123,40 @@ class MapperConfig:
     refine_max_iterations: int = _default('refine_max_iterations')
     path_max_poses: int = _default('path_max_poses')
     innovation_window: int = _default('innovation_window')
+    map_model: str = _default('map_model')
+    map_bounds: object | None = _default('map_bounds')
+    seabed_mean_depth: float = _default('seabed_mean_depth')
+    seabed_mean_depth_std: float = _default('seabed_mean_depth_std')
+    seabed_relief_std: float = _default('seabed_relief_std')
+    seabed_length_scale: float = _default('seabed_length_scale')
+    seabed_kernel: str = _default('seabed_kernel')
+    residual_std: float = _default('residual_std')
+    residual_length: float = _default('residual_length')
+    map_linearization: str = _default('map_linearization')
 
-    basis: FourierBasis = field(init=False, repr=False)
-    prior: UniformPrior = field(init=False, repr=False)
+    basis: MapModel = field(init=False, repr=False)
+    model: MapModel = field(init=False, repr=False)
+    prior: UniformPrior | None = field(init=False, repr=False)
+    theta_prior: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
     process_noise_matrix: np.ndarray = field(init=False, repr=False)
     initial_position_vector: np.ndarray = field(init=False, repr=False)
     initial_covariance_matrix: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        basis = self._basis()
+        as_choice(self.map_model, 'map_model', MAP_MODELS)
+        if self.map_model == 'fourier':
+            basis: MapModel = self._basis()
+            box = self._prior(basis.size)
+            set_(self, 'prior', box)
+            set_(self, 'theta_prior', (box.mean, box.cov))
+        else:
+            basis = self._seabed_model()
+            set_(self, 'prior', None)
+            set_(self, 'theta_prior', basis.prior(self.seabed_mean_depth,  # type: ignore[attr-defined]
+                                                  self.seabed_mean_depth_std))
         set_(self, 'basis', basis)
-        set_(self, 'prior', self._prior(basis.size))
+        set_(self, 'model', basis)
         as_real(self.measurement_variance, 'measurement_variance', minimum=0.0,
                 open_minimum=True, unit='m^2')
         set_(self, 'process_noise_matrix',
@@ -145,6 +183,14 @@ class MapperConfig:
                    f'({self.refine_max_samples})')
             raise ValidationError(msg)
         as_choice(self.filter, 'filter', FILTERS)
+        if self.map_model == 'local' and self.filter != 'joint':
+            msg = (f"filter: map_model 'local' runs the joint filter over the tiles near the "
+                   f"vehicle; filter {self.filter!r} needs a global model (fourier or hsgp)")
+            raise ValidationError(msg)
+        as_choice(self.map_linearization, 'map_linearization', LINEARIZATIONS)
+        as_real(self.residual_std, 'residual_std', minimum=0.0, unit='m')
+        as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
+                unit='m')
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
         as_string(self.velocity_frame, 'velocity_frame')
         as_string(self.depth_frame, 'depth_frame')
@@ -166,6 +212,23 @@ class MapperConfig:
             f = f.reshape(-1, 2)
         return FourierBasis(check_frequencies(f, 'basis_frequencies'))
 
+    def _seabed_model(self) -> MapModel:
+        """The hsgp or local model over ``map_bounds`` from the ``seabed_*`` parameters."""
+        if self.map_bounds is None or np.size(self.map_bounds) == 0:
+            msg = (f'map_bounds: map_model {self.map_model!r} needs the area to map, '
+                   '[x_min, x_max, y_min, y_max] in metres')
+            raise ValidationError(msg)
+        bounds = check_box(self.map_bounds, 'map_bounds')
+        as_choice(self.seabed_kernel, 'seabed_kernel', tuple(KERNELS))
+        for name in ('seabed_mean_depth', 'seabed_mean_depth_std', 'seabed_relief_std',
+                     'seabed_length_scale'):
+            as_real(getattr(self, name), name, minimum=0.0, open_minimum=True, unit='m')
+        kw = {'kernel': self.seabed_kernel, 'length_scale': float(self.seabed_length_scale),
+              'relief_std': float(self.seabed_relief_std)}
+        if self.map_model == 'hsgp':
+            return HilbertGP.around(bounds, **kw)  # type: ignore[arg-type]
+        return LocalBasis(bounds, **kw)  # type: ignore[arg-type]
+
     def _prior(self, k: int) -> UniformPrior:
         """The uniform box prior of the ``k`` coefficients (bounds: 1 value or ``k``)."""
         bounds = {}
@@ -184,4 +247,4 @@ class MapperConfig:
         return UniformPrior.from_bounds(bounds['prior_lower'], bounds['prior_upper'], k)
 
 
-__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'MapperConfig']
+__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'MAP_MODELS', 'MapperConfig']

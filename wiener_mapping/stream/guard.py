@@ -15,6 +15,12 @@ from scipy.linalg.lapack import dpotrf as _potrf
 from wiener_mapping.filters.base import Gaussian
 
 
+#: Largest Σθ whose positive definiteness is tested by a Cholesky factorization after every
+#: update; a larger one (the active tiles of a local map, docs/real_seabed.md §5) gets the test
+#: of a positive diagonal only: an O(K³) factorization would cost more than the update.
+FULL_CHECK_MAX = 64
+
+
 def healthy(summary: Gaussian) -> bool:
     """Finite estimate and symmetric positive-definite covariances (one run, unbatched).
 
@@ -42,7 +48,10 @@ def healthy(summary: Gaussian) -> bool:
         scale = float(np.abs(cov).max())
         if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False
-    if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
+    if cov.shape[0] <= FULL_CHECK_MAX:
+        if _potrf(cov, 1, 0)[1] != 0:     # lower=1, clean=0 (positional: cheaper to pass)
+            return False
+    elif not float(np.diagonal(cov).min()) > 0.0:
         return False
     (pxx, pxy), (pyx, pyy) = summary.position_cov.tolist()
     x, y = summary.position.tolist()

@@ -70,6 +70,9 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
+from wiener_mapping.filters.local import LocalJointFilter
+from wiener_mapping.models.hilbert import HilbertGP
+from wiener_mapping.models.local import LocalBasis
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
 from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, STREAMS, VELOCITY,
@@ -82,7 +85,7 @@ from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, Refin
                                                  RefineUnavailable, RefineWindow, window_record)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 from wiener_mapping.stream.stats import Counters, MapperEvent, MapperStats
-from wiener_mapping.validation import as_int, as_real
+from wiener_mapping.validation import as_float_array, as_int, as_real
 
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
@@ -108,6 +111,9 @@ class EstimateUpdate:
         displacement: ``(2,)`` integrated displacement of this step, metres.
         dt: step length in seconds.
         velocity_gap: longest interval without velocity samples in this step, seconds.
+        theta_index: None when ``theta`` is every coefficient; for the local map model the
+            indices (into the model's θ) of the active coefficients that ``theta`` and
+            ``theta_cov`` hold (docs/real_seabed.md §5).
     """
 
     stamp_ns: int
@@ -123,6 +129,7 @@ class EstimateUpdate:
     displacement: np.ndarray
     dt: float
     velocity_gap: float
+    theta_index: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,6 +141,13 @@ class SeabedGrid:
         depth: ``(n,)`` ``h_θ̂(x)`` in metres (positive down, as the sonar measures it).
         depth_std: ``(n,)`` ``√(φᵀ Σθ φ)``, metres: parameter uncertainty at a known position.
         resolution: grid spacing actually used, metres.
+        observed: ``(n,)`` whether the survey informed the depth there: for the seabed models
+            (hsgp, local) inside ``map_bounds`` with ``depth_std`` below
+            :data:`OBSERVED_STD_FRACTION` of the unobserved std (the relief at its prior plus
+            the learned d0's variance); None for the fourier
+            model (its coefficients are global).
+        prior_std: the median unobserved standard deviation of the depth (m; hsgp, local),
+            else None.
     """
 
     x: np.ndarray
@@ -141,6 +155,13 @@ class SeabedGrid:
     depth: np.ndarray
     depth_std: np.ndarray
     resolution: float
+    observed: np.ndarray | None = None
+    prior_std: float | None = None
+
+
+#: A grid point counts as observed when its depth std is below this fraction of the prior's
+#: (the data explain at least 1 − 0.8² = 36 % of the prior variance there).
+OBSERVED_STD_FRACTION: Final = 0.8
 
 
 # --------------------------------------------------------------------------------- mapper
@@ -160,12 +181,24 @@ class OnlineMapper:
             print(update.position, update.theta[0])
     """
 
-    def __init__(self, config: MapperConfig) -> None:
+    def __init__(self, config: MapperConfig, *,
+                 map_prior: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if not isinstance(config, MapperConfig):
             msg = f'config: expected a MapperConfig, got {type(config).__name__}'
             raise ValidationError(msg)
         self.config = config
         self.basis = config.basis
+        self.model = config.model
+        k = config.model.size
+        if map_prior is None:
+            self._map_prior = config.theta_prior
+        else:
+            mean = as_float_array(map_prior[0], 'map_prior mean', shape=(k,))
+            cov = as_float_array(map_prior[1], 'map_prior covariance', ndim=None)
+            if cov.shape not in ((k,), (k, k)):
+                msg = f'map_prior covariance: expected ({k},) or ({k}, {k}), got {cov.shape}'
+                raise ValidationError(msg)
+            self._map_prior = (mean, cov)
         self._lock = threading.Lock()
         self._stats = Counters(config.innovation_window)
         self._inputs = InputChecks(config.velocity_frame, config.depth_frame,
@@ -321,45 +354,70 @@ class OnlineMapper:
         positions = np.array([(p[1], p[2]) for p in data], dtype=float).reshape(-1, 2)
         return stamps, positions
 
-    def seabed_grid(self, resolution: float, margin: float,
-                    max_points: int) -> SeabedGrid | None:
+    def seabed_grid(self, resolution: float, margin: float, max_points: int, *,
+                    points: np.ndarray | None = None) -> SeabedGrid | None:
         """The current seabed estimate over the surveyed area (None before the first update).
 
         The area is the bounding box of the filtered path grown by ``margin``; the spacing is
-        ``resolution``, coarsened if the grid would exceed ``max_points``.
+        ``resolution`` (0: a quarter of the map model's finest length scale), coarsened if the
+        grid would exceed ``max_points``. ``points`` (``(n, 2)`` m) evaluates those points
+        instead (e.g. a benchmark's grid).
 
         Args:
-            resolution: grid spacing, metres (> 0).
+            resolution: grid spacing, metres (≥ 0).
             margin: border around the path, metres (≥ 0).
             max_points: maximum number of grid points (≥ 1).
         """
-        res = as_real(resolution, 'resolution', minimum=0.0, open_minimum=True, unit='m')
+        res = as_real(resolution, 'resolution', minimum=0.0, unit='m')
         pad = as_real(margin, 'margin', minimum=0.0, unit='m')
         cap = as_int(max_points, 'max_points', 1)
+        if res == 0.0:
+            res = self.auto_resolution()
         with self._lock:
             if not self._path:
                 return None
             xy = np.array([(p[1], p[2]) for p in self._path])
-            theta = self._summary.theta
-            sig = self._summary.theta_cov
-        lo = xy.min(axis=0) - pad
-        hi = xy.max(axis=0) + pad
-        span = hi - lo
-        n = np.floor(span / res).astype(int) + 1
-        if int(n[0]) * int(n[1]) > cap:
-            res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
-            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-            while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
-                res *= 1.01
-                n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-        gx = lo[0] + res * np.arange(n[0])
-        gy = lo[1] + res * np.arange(n[1])
-        xx, yy = np.meshgrid(gx, gy)
-        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
-        phi = self.basis.features(pts)
-        depth = phi @ theta
-        var = np.einsum('nk,kl,nl->n', phi, sig, phi)
-        return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
+            summary, state, filt = self._summary, self._state, self._filter
+        if points is not None:
+            pts = as_float_array(points, 'points', shape=(None, 2))
+        else:
+            pts, res = _grid(xy.min(axis=0) - pad, xy.max(axis=0) + pad, res, cap)
+        return self._grid_values(pts, res, summary, state, filt)
+
+    def auto_resolution(self) -> float:
+        """A quarter of the map model's finest length scale (m); 0.5 m for the fourier model."""
+        model = self.model
+        if isinstance(model, LocalBasis):
+            return float(math.sqrt(2.0) * model.scale_widths.min() / 4.0)
+        if isinstance(model, HilbertGP):
+            return float(math.pi / float(np.hypot(*model.omegas[-1])) / 4.0)
+        return 0.5
+
+    def _grid_values(self, pts: np.ndarray, res: float, summary: Gaussian, state: object,
+                     filt: OnlineFilter) -> SeabedGrid:
+        model = self.model
+        phi = None
+        if isinstance(filt, LocalJointFilter):
+            mean, var = model.map_moments(pts, filt.map_blocks(state))  # type: ignore[attr-defined,arg-type]
+        else:
+            phi = model.features(pts)
+            mean = phi @ summary.theta
+            var = np.einsum('nk,kl,nl->n', phi, summary.theta_cov, phi)
+        std = np.sqrt(np.maximum(var, 0.0))
+        if self.config.map_model == 'fourier':
+            return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res)
+        # unobserved: the relief at its prior, d0 as now learned (it is global)
+        d0_var = float(summary.theta_cov[0, 0])
+        if isinstance(model, LocalBasis):
+            relief = np.full(len(pts), self.config.seabed_relief_std ** 2
+                             * model.represented_fraction)
+        else:          # the sines are pinned at the box edge: their prior variance per point
+            relief = (phi[:, 1:] ** 2) @ model.prior_variance[1:]  # type: ignore[index,attr-defined]
+        prior = np.sqrt(d0_var + relief)
+        x0, x1, y0, y1 = (float(v) for v in np.asarray(self.config.map_bounds, dtype=float))
+        inside = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
+        return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
+                          inside & (std < OBSERVED_STD_FRACTION * prior), float(np.median(prior)))
 
     # ---------------------------------------------------------------------------- refine
 
@@ -370,6 +428,10 @@ class OnlineMapper:
             RefineUnavailable: one is already running (``'busy'``) or fewer than
                 ``refine_min_samples`` pairs are buffered (``'too_few_samples'``).
         """
+        if self.config.map_model == 'local':
+            msg = ("the local map model has no batch refinement (it needs a global basis: "
+                   "map_model hsgp or fourier)")
+            raise RefineUnavailable('not_supported', msg)
         with self._lock:
             samples = self._window.begin()
             epoch = self._stats.epoch
@@ -413,11 +475,22 @@ class OnlineMapper:
         elif cfg.filter == 'joint':
             sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
             options = {'gate': gate, 'saturation': sat}
+            if cfg.map_model == 'local':
+                options.update(residual_std=cfg.residual_std,
+                               residual_length=cfg.residual_length,
+                               linearization=cfg.map_linearization)
         else:
             options = {'gate': gate}
-        filt = make_filter(cfg.filter, cfg.basis, cfg.process_noise_matrix,
-                           cfg.measurement_variance, **options)
-        prior = FilterPrior(cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
+        if cfg.map_model == 'local':     # the joint filter over the tiles near the vehicle
+            filt: OnlineFilter = LocalJointFilter(cfg.model, cfg.process_noise_matrix,  # type: ignore[arg-type]
+                                                  cfg.measurement_variance, **options)  # type: ignore[arg-type]
+        else:
+            filt = make_filter(cfg.filter, cfg.model, cfg.process_noise_matrix,
+                               cfg.measurement_variance, **options)
+        mean, cov = self._map_prior
+        if cov.ndim == 1 and not isinstance(filt, LocalJointFilter):
+            cov = np.diag(cov)
+        prior = FilterPrior(mean, cov, cfg.initial_position_vector,
                             cfg.initial_covariance_matrix)
         return filt, filt.initial(prior)
 
@@ -468,9 +541,29 @@ class OnlineMapper:
         self._stats.count_update(status, nis)
         x, y_pos = after.position.tolist()
         self._path.append((t1, x, y_pos))
+        index = None
+        if isinstance(filt, LocalJointFilter):
+            index = np.concatenate(([0], new.features))  # type: ignore[attr-defined]
         return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
-                              disp, dt, gap)
+                              disp, dt, gap, index)
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, res: float, cap: int) -> tuple[np.ndarray, float]:
+    """Points of a regular grid over ``[lo, hi]`` (row-major in y then x) with at most ``cap``
+    points: the spacing ``res`` is coarsened when needed. Returns the points and the spacing."""
+    span = hi - lo
+    n = np.floor(span / res).astype(int) + 1
+    if int(n[0]) * int(n[1]) > cap:
+        res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
+        n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+        while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
+            res *= 1.01
+            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+    gx = lo[0] + res * np.arange(n[0])
+    gy = lo[1] + res * np.arange(n[1])
+    xx, yy = np.meshgrid(gx, gy)
+    return np.stack([xx.ravel(), yy.ravel()], axis=1), res
 
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:

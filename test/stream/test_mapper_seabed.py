@@ -1,0 +1,87 @@
+"""The online mapper with the real-seabed map models (docs/real_seabed.md §5, §8)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.stream.refine_window import RefineUnavailable
+from wiener_mapping_sim.terrain import make_terrain
+from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
+
+BOX = (0.0, 24.0, 0.0, 12.0)
+SETTINGS = dict(map_bounds=list(BOX), seabed_mean_depth=40.0, seabed_mean_depth_std=2.0,
+                seabed_relief_std=1.0, seabed_length_scale=5.0, initial_position=[0.0, 0.0],
+                initial_covariance=[0.01], measurement_variance=0.01, process_noise=[0.01])
+
+
+@pytest.fixture(scope='module')
+def survey():
+    seabed = make_terrain('fractal', relief_std=1.0, mean_depth=40.0, box=BOX, margin=8.0,
+                          length_scale=5.0, seed=3)
+    velocity = LawnmowerVelocity(leg_length=24.0, leg_spacing=4.0, n_legs=2, speed=1.0,
+                                 origin=(0.0, 0.0))
+    sim = SurveySimulator(velocity, seabed, dt=0.1, process_noise_density=0.01,
+                          sonar_rate_hz=5.0, sonar_variance=0.01, initial_position=(0.0, 0.0),
+                          seed=1)
+    return seabed, sim.run(450)
+
+
+def _feed(mapper: OnlineMapper, log) -> list:
+    ping_ns = NS_PER_S + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
+    tick_ns = NS_PER_S + np.round(log.times * NS_PER_S).astype(np.int64)
+    updates, j = [], 0
+    for k, stamp in enumerate(tick_ns.tolist()):
+        while j < len(ping_ns) and ping_ns[j] <= stamp:
+            updates += mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1,
+                                        1000.0)
+            j += 1
+        updates += mapper.add_velocity(stamp, float(log.velocities[k, 0]),
+                                       float(log.velocities[k, 1]))
+    return updates
+
+
+@pytest.mark.parametrize('model', ['local', 'hsgp'])
+def test_a_short_survey_maps_the_track_and_flags_coverage(survey, model: str) -> None:
+    seabed, log = survey
+    mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS))
+    updates = _feed(mapper, log)
+    assert len(updates) > 150
+    assert all(u.status == 'accepted' for u in updates[-50:])
+    for u in updates:
+        assert np.all(np.isfinite(u.position)) and np.linalg.eigvalsh(u.position_cov).min() > 0
+    if model == 'local':
+        assert updates[-1].theta_index is not None
+        assert updates[-1].theta.shape == updates[-1].theta_index.shape
+    else:
+        assert updates[-1].theta_index is None
+    grid = mapper.seabed_grid(0.0, 14.0, 100_000)
+    assert grid is not None and grid.observed is not None
+    assert grid.resolution == pytest.approx(mapper.auto_resolution())
+    track = log.positions
+    d = np.min(np.hypot(grid.x[:, None] - track[None, ::10, 0],
+                        grid.y[:, None] - track[None, ::10, 1]), axis=1)
+    inside = (grid.x >= BOX[0]) & (grid.x <= BOX[1]) & (grid.y >= BOX[2]) & (grid.y <= BOX[3])
+    on = (d < 0.5) & inside
+    # on the track the depth is learned; beyond 2ℓ from it and outside the bounds it is not
+    assert grid.observed[on].mean() > 0.9
+    assert not grid.observed[(d > 12.0) | ~inside].any()
+    err = grid.depth[on] - seabed.depth(np.stack([grid.x[on], grid.y[on]], -1))
+    assert math.sqrt(float(np.mean(err ** 2))) < 0.5        # relief std 1 m
+
+
+def test_local_model_needs_the_joint_filter_and_bounds() -> None:
+    with pytest.raises(ValidationError, match='filter'):
+        MapperConfig(map_model='local', filter='rbpf', **SETTINGS)
+    with pytest.raises(ValidationError, match='map_bounds'):
+        MapperConfig(map_model='hsgp', **{**SETTINGS, 'map_bounds': None})
+
+
+def test_local_model_has_no_batch_refinement() -> None:
+    mapper = OnlineMapper(MapperConfig(map_model='local', **SETTINGS))
+    with pytest.raises(RefineUnavailable):
+        mapper.begin_refine()
