@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.validation import check_finite
+from wiener_mapping.validation import as_float_array, check_finite
 
 
 def check_points(x: object, name: str, check: bool = True) -> np.ndarray:
@@ -48,6 +48,38 @@ def out_buffer(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
         msg = f'out: expected a float64 array of shape {shape}, got {got}'
         raise ValidationError(msg)
     return out
+
+
+class LinearInTheta:
+    """``depth``, ``gradient`` and ``check_theta`` of a model linear in θ, ``h_θ(x) = φ(x)ᵀθ``,
+    from its ``features``, ``feature_jacobian`` and ``size`` (the seabed models share them)."""
+
+    size: int
+
+    def features(self, x: object, out: np.ndarray | None = None, *,
+                 check: bool = True) -> np.ndarray:  # pragma: no cover - the model's own
+        raise NotImplementedError
+
+    def feature_jacobian(self, x: object, out: np.ndarray | None = None, *,
+                         check: bool = True) -> np.ndarray:  # pragma: no cover - the model's own
+        raise NotImplementedError
+
+    def depth(self, theta: object, x: object) -> np.ndarray:
+        """``h_θ(x)`` in metres for points ``(..., 2)``."""
+        return self.features(x) @ self.check_theta(theta)
+
+    def gradient(self, theta: object, x: object, *, check: bool = True) -> np.ndarray:
+        """``∇ₓh_θ(x)`` (m/m) for points ``(..., 2)`` and θ ``(K,)`` or ``(..., K)``."""
+        if check:
+            theta = as_float_array(theta, 'theta', ndim=None)
+            if theta.shape[-1:] != (self.size,):
+                msg = f'theta: expected shape ({self.size},) or (..., {self.size}), got {theta.shape}'
+                raise ValidationError(msg)
+        return np.einsum('...k,...ki->...i', theta, self.feature_jacobian(x, check=check))
+
+    def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
+        """Validate a parameter vector of length K."""
+        return as_float_array(theta, name, shape=(self.size,))
 
 
 class PointMoments(Protocol):

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.models.base import check_points, out_buffer
+from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
 from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, relief_moments
 from wiener_mapping.models.spectral import check_kernel, cutoff, spectral_density
 from wiener_mapping.validation import as_float_array, as_positive, check_finite
@@ -48,7 +48,7 @@ def check_box(box: object, name: str = 'box') -> tuple[float, float, float, floa
 
 
 @dataclass(frozen=True, eq=False)
-class HilbertGP:
+class HilbertGP(LinearInTheta):
     """The reduced-rank GP seabed on a box (module docstring); a :class:`~wiener_mapping.models.base.MapModel`.
 
     Feature 0 is the constant (the mean depth ``d0``); features ``1..n`` are the sines, ordered
@@ -158,19 +158,6 @@ class HilbertGP:
         jac[..., 0, :] = 0.0
         return jac
 
-    def depth(self, theta: object, x: object) -> np.ndarray:
-        """``h_θ(x)`` in metres for points ``(..., 2)``."""
-        return self.features(x) @ self.check_theta(theta)
-
-    def gradient(self, theta: object, x: object, *, check: bool = True) -> np.ndarray:
-        """``∇ₓh_θ(x)`` (m/m) for points ``(..., 2)`` and θ ``(K,)`` or ``(..., K)``."""
-        if check:
-            theta = as_float_array(theta, 'theta', ndim=None)
-            if theta.shape[-1:] != (self.size,):
-                msg = f'theta: expected shape ({self.size},) or (..., {self.size}), got {theta.shape}'
-                raise ValidationError(msg)
-        jac = self.feature_jacobian(x, check=check)
-        return np.einsum('...k,...ki->...i', theta, jac)
 
     def point_moments(self, m: object, P: object, *, check: bool = True) -> PointDBS:
         """``E φ``, ``Cov φ`` and ``E[∂φ/∂x]`` at ``x ~ N(m, P)`` (module docstring)."""
@@ -221,10 +208,6 @@ class HilbertGP:
         """Moments along a random walk (a dead-reckoning prior) from those of the cosines."""
         inner = TrajectoryDBS.random_walk(self._cos_f, means, same_time_cov, self._cos_b)
         return _Combined(inner, self._combine())
-
-    def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
-        """Validate a parameter vector of length K."""
-        return as_float_array(theta, name, shape=(self.size,))
 
     def prior(self, mean_depth: float, mean_depth_std: float) -> tuple[np.ndarray, np.ndarray]:
         """The Gaussian prior of θ: mean ``[d0, 0, …]`` (m) and the variances ``[σ_d0², S(ω)…]`` (m²)."""

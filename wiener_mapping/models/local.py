@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.models.base import check_points, out_buffer
+from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
 from wiener_mapping.models.hilbert import check_box
 from wiener_mapping.models.moments import PointDBS
 from wiener_mapping.models.spectral import KERNELS, check_kernel, se_mixture
@@ -58,7 +58,7 @@ SUPPORT_WIDTHS = 3.0
 
 
 @dataclass(frozen=True, eq=False)
-class LocalBasis:
+class LocalBasis(LinearInTheta):
     """Gaussian bumps on multi-scale lattices over the map bounds (module docstring).
 
     A :class:`~wiener_mapping.models.base.MapModel` (its dense methods evaluate every feature:
@@ -231,18 +231,6 @@ class LocalBasis:
         jac[..., 0, :] = 0.0
         return jac
 
-    def depth(self, theta: object, x: object) -> np.ndarray:
-        """``h_θ(x)`` in metres for points ``(..., 2)``."""
-        return self.features(x) @ self.check_theta(theta)
-
-    def gradient(self, theta: object, x: object, *, check: bool = True) -> np.ndarray:
-        """``∇ₓh_θ(x)`` (m/m) for points ``(..., 2)`` and θ ``(K,)`` or ``(..., K)``."""
-        if check:
-            theta = as_float_array(theta, 'theta', ndim=None)
-            if theta.shape[-1:] != (self.size,):
-                msg = f'theta: expected shape ({self.size},) or (..., {self.size}), got {theta.shape}'
-                raise ValidationError(msg)
-        return np.einsum('...k,...ki->...i', theta, self.feature_jacobian(x, check=check))
 
     def point_moments(self, m: object, P: object, *, check: bool = True) -> PointDBS:
         """``E φ``, ``Cov φ`` and ``E[∂φ/∂x]`` at ``x ~ N(m, P)`` over every bump (module
@@ -275,10 +263,6 @@ class LocalBasis:
     def random_walk_moments(self, means: object, same_time_cov: object) -> PointDBS:
         """Not available (see :meth:`trajectory_moments`)."""
         return self.trajectory_moments(means, same_time_cov)
-
-    def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
-        """Validate a parameter vector of length K."""
-        return as_float_array(theta, name, shape=(self.size,))
 
     def prior(self, mean_depth: float, mean_depth_std: float) -> tuple[np.ndarray, np.ndarray]:
         """The independent Gaussian prior of θ: mean ``[d0, 0, …]`` (m), variances ``[σ_d0², τ²…]`` (m²)."""
