@@ -1,0 +1,470 @@
+#!/usr/bin/env python3
+"""Real-seabed benchmark: map non-periodic terrain and stay localized (docs/real_seabed.md §6).
+
+Every run simulates a lawnmower survey over a real (or fractal) elevation model rescaled to a
+60 m × 60 m box (relief std 1.5 m, mean depth 40 m, 1 m per cell, bicubic interpolant as the
+truth; :mod:`wiener_mapping_sim.terrain`): 16 lines 4 m apart, 15 min, velocity at 10 Hz with
+process noise 0.012 m²/s (dead reckoning drifts ≈ 3 m RMS), a single beam at 5 Hz with σv² =
+0.01 m², ±20 ms stamp jitter, 5 % dropouts and 2 % outliers of ±5 m. The survey goes message by
+message through :class:`~wiener_mapping.stream.mapper.OnlineMapper`, the code ``estimator_node``
+runs, configured from ``config/real_seabed.yaml`` (with ``--params``) plus the method's settings.
+
+Measured per run: map RMSE over the surveyed box and within 2 m of the true track (0.5 m grid);
+position RMSE over all updates, final error (last update), median NEES (``eᵀP⁻¹e``; 2 for a
+consistent filter); filter cost per update (median and mean of each update's wall time). The
+references of the same survey (docs/real_seabed.md §6):
+
+* ``flat``: the best flat seabed (the relief's standard deviation over the box);
+* ``grid_true`` / ``grid_dr``: the depths (outliers removed) linearly interpolated at the true /
+  dead-reckoned ping positions (a survey processed without navigation errors / without SLAM);
+* ``dr``: dead reckoning (the integrated velocity);
+* ``known``: the same filter with the map known (fitted to the true terrain by ridge regression,
+  prior variance 1e-6 m²): terrain-aided navigation against a perfect map;
+* ``bound``: the filtering information bound: the Kalman filter of the model linearized at the
+  truth (true positions, true terrain gradient), i.e. what no filter of this model can beat.
+
+Results are appended per run to ``bench/results/real_seabed.jsonl``; reruns skip what is there.
+
+Usage::
+
+    python bench/real_seabed.py run --seeds 20 --nice 15
+    python bench/real_seabed.py summary
+    python bench/real_seabed.py cost            # 60 m and 240 m boxes in one run
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from wiener_mapping.io.params_file import read_blocks
+from wiener_mapping.params import MAPPER_PARAMETERS
+from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping_sim.terrain import GriddedSeabed, make_terrain
+from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'bench' / 'results' / 'real_seabed.jsonl'
+COST = ROOT / 'bench' / 'results' / 'real_seabed_cost.jsonl'
+
+#: Terrains: source, (row, col) of the window's south-west cell, seeded per run (fractal).
+TERRAINS: dict[str, dict[str, Any]] = {
+    'jacksboro_a': {'source': 'jacksboro', 'window': (0, 0)},
+    'jacksboro_b': {'source': 'jacksboro', 'window': (180, 250)},
+    'topobathy': {'source': 'topobathy', 'window': (0, 20)},
+    'fractal': {'source': 'fractal', 'window': (0, 0), 'length_scale': 8.0},
+}
+DEFAULT_TERRAINS = ('jacksboro_a', 'jacksboro_b', 'fractal')
+
+#: Methods: estimator parameters on top of the survey's (config/real_seabed.yaml's values).
+METHODS: dict[str, dict[str, Any]] = {
+    'local': {},
+    'local_nores': {'residual_std': 0.0},
+    'local_gauss': {'map_linearization': 'gaussian'},
+    'hsgp': {'map_model': 'hsgp'},
+}
+DEFAULT_METHODS = ('local',)
+
+BOX = (0.0, 60.0, 0.0, 60.0)
+LINE_SPACING = 4.0
+DURATION_S = 900.0
+VELOCITY_DT = 0.1
+SONAR_HZ = 5.0
+SONAR_VARIANCE = 0.01
+PROCESS_NOISE = 0.012
+JITTER_S = 0.02
+DROPOUT = 0.05
+OUTLIER = 0.02
+OUTLIER_M = 5.0
+RELIEF_STD = 1.5
+MEAN_DEPTH = 40.0
+START_NS = NS_PER_S
+GRID_STEP = 0.5
+NEAR_TRACK_M = 2.0
+FINAL_BAD_M = 2.0
+
+#: The estimator settings: config/real_seabed.yaml, with the simulated sensors' noise (the
+#: survey-specific entries of the file describe this benchmark's 60 m box).
+PARAMS_FILE = ROOT / 'config' / 'real_seabed.yaml'
+SURVEY_SETTINGS: dict[str, Any] = {
+    **next(iter(read_blocks(PARAMS_FILE).values())),
+    'measurement_variance': SONAR_VARIANCE, 'process_noise': [PROCESS_NOISE],
+}
+
+
+def terrain(name: str, seed: int, box: tuple[float, float, float, float] = BOX) -> GriddedSeabed:
+    """The seabed of a terrain (fractal: drawn with ``seed``)."""
+    spec = TERRAINS[name]
+    return make_terrain(spec['source'], window=spec['window'], relief_std=RELIEF_STD,
+                        mean_depth=MEAN_DEPTH, box=box, margin=15.0,
+                        length_scale=spec.get('length_scale', 8.0), seed=1000 + seed)
+
+
+def lawnmower(box: tuple[float, float, float, float] = BOX,
+              duration: float = DURATION_S) -> LawnmowerVelocity:
+    """Lines along x, ``LINE_SPACING`` apart, over ``box``, at the speed that takes ``duration``."""
+    n = int(round((box[3] - box[2]) / LINE_SPACING)) + 1
+    probe = LawnmowerVelocity(leg_length=box[1] - box[0], leg_spacing=LINE_SPACING, n_legs=n,
+                              speed=1.0, origin=(box[0], box[2]))
+    return LawnmowerVelocity(leg_length=box[1] - box[0], leg_spacing=LINE_SPACING, n_legs=n,
+                             speed=probe.path_length / duration, origin=(box[0], box[2]))
+
+
+def simulate(seabed: GriddedSeabed, seed: int, duration: float = DURATION_S,
+             box: tuple[float, float, float, float] = BOX) -> Any:
+    """The survey log (true track, velocities, pings)."""
+    sim = SurveySimulator(lawnmower(box), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
+                          process_noise_density=PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
+                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
+                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
+                          outlier_magnitude=OUTLIER_M, initial_position=(box[0], box[2]),
+                          seed=seed)
+    return sim.run(round(duration / VELOCITY_DT) + 1)
+
+
+def config(method: str, **extra: Any) -> MapperConfig:
+    """The mapper configuration of a method."""
+    settings = {k: v for k, v in {**SURVEY_SETTINGS, **METHODS[method], **extra}.items()
+                if k in MAPPER_PARAMETERS}           # the node's output settings do not apply
+    settings['map_bounds'] = tuple(settings['map_bounds'])
+    for key in ('initial_position', 'initial_covariance', 'process_noise'):
+        settings[key] = tuple(settings[key])
+    return MapperConfig(velocity_min_period=0.9 * VELOCITY_DT,
+                        depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S), **settings)
+
+
+def feed(mapper: OnlineMapper, log: Any) -> tuple[list[Any], np.ndarray]:
+    """Every message of the survey into the mapper in stamp order; the updates and the
+    filter's wall time of each (s)."""
+    ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
+    tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
+    updates: list[Any] = []
+    times: list[float] = []
+    j, n_ping = 0, len(ping_ns)
+    last = 0.0
+    for k, stamp in enumerate(tick_ns.tolist()):
+        while j < n_ping and ping_ns[j] <= stamp:
+            out = mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1, 1000.0)
+            j += 1
+            if out:
+                busy = mapper.stats().filter_seconds
+                times.append(busy - last)
+                last = busy
+                updates += out
+        vx, vy = log.velocities[k]
+        out = mapper.add_velocity(stamp, float(vx), float(vy))
+        if out:
+            busy = mapper.stats().filter_seconds
+            times.append(busy - last)
+            last = busy
+            updates += out
+    return updates, np.array(times)
+
+
+def grid_points(box: tuple[float, float, float, float] = BOX) -> np.ndarray:
+    """The evaluation grid over the box (``GRID_STEP`` m)."""
+    gx = np.arange(box[0], box[1] + 1e-9, GRID_STEP)
+    gy = np.arange(box[2], box[3] + 1e-9, GRID_STEP)
+    xx, yy = np.meshgrid(gx, gy)
+    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+
+
+def near_track(points: np.ndarray, track: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of the points within ``radius`` of the track (a KD-tree query)."""
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(track).query(points, distance_upper_bound=radius)
+    return np.isfinite(d)
+
+
+def gridding_rmse(xy: np.ndarray, depth: np.ndarray, points: np.ndarray,
+                  truth: np.ndarray) -> float:
+    """RMSE of depths linearly interpolated from scattered pings (inside their hull)."""
+    from scipy.interpolate import griddata
+    est = griddata(xy, depth, points, method='linear')
+    ok = np.isfinite(est)
+    return float(np.sqrt(np.mean((est[ok] - truth[ok]) ** 2)))
+
+
+def run_one(terrain_name: str, seed: int, method: str, references: bool = True) -> dict[str, Any]:
+    """Simulate one survey, map it with ``method`` and measure it against the truth."""
+    seabed = terrain(terrain_name, seed)
+    log = simulate(seabed, seed)
+    cfg = config(method)
+    mapper = OnlineMapper(cfg)
+    t0 = time.perf_counter()
+    updates, times = feed(mapper, log)
+    wall = time.perf_counter() - t0
+    truth_at = dict(zip((START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)).tolist(),
+                        log.sonar_positions))
+    true = np.array([truth_at[u.stamp_ns] for u in updates])
+    est = np.array([u.position for u in updates])
+    cov = np.array([u.position_cov for u in updates])
+    err = est - true
+    dist = np.hypot(err[:, 0], err[:, 1])
+    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    dead = np.cumsum([u.displacement for u in updates], axis=0) + true[0] - true
+    pts = grid_points()
+    h_true = seabed.depth(pts)
+    grid = mapper.seabed_grid(GRID_STEP, 0.0, 10**7, points=pts)
+    assert grid is not None
+    near = near_track(pts, log.positions, NEAR_TRACK_M)
+    e_map = grid.depth - h_true
+    rec: dict[str, Any] = {
+        'terrain': terrain_name, 'seed': seed, 'method': method, 'settings': METHODS[method],
+        'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+        'map_rmse_track': float(np.sqrt(np.mean(e_map[near] ** 2))),
+        'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
+        'final_error': float(dist[-1]),
+        'nees_median': float(np.median(nees)),
+        'dr_rmse': float(np.sqrt(np.mean(np.sum(dead ** 2, axis=1)))),
+        'updates': len(updates),
+        'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
+        'pipeline_us': 1e6 * wall / max(len(updates), 1),
+    }
+    if references:
+        rec.update(references_of(seabed, log, updates, pts, h_true, method))
+    return rec
+
+
+def references_of(seabed: GriddedSeabed, log: Any, updates: list[Any], pts: np.ndarray,
+                  h_true: np.ndarray, method: str) -> dict[str, float]:
+    """The references of docs/real_seabed.md §6 for one survey."""
+    good = np.isfinite(log.sonar_depths) & ~log.sonar_outliers
+    xy_true = log.sonar_positions[good]
+    y = log.sonar_depths[good]
+    # dead reckoning at every ping: the integrated velocity, zero-order hold
+    t = log.sonar_times
+    k = np.minimum(np.floor(t / VELOCITY_DT + 1e-9).astype(int), len(log.times) - 1)
+    steps = np.vstack([np.zeros(2), np.cumsum(log.velocities * VELOCITY_DT, axis=0)])
+    dr = log.positions[0] + steps[k] + log.velocities[k] * (t - k * VELOCITY_DT)[:, None]
+    out = {'flat': float(np.std(h_true)),
+           'grid_true': gridding_rmse(xy_true, y, pts, h_true),
+           'grid_dr': gridding_rmse(dr[good], y, pts, h_true)}
+    out.update(known_map_run(seabed, log, method))
+    out['bound'] = information_bound(seabed, log, method)
+    return out
+
+
+def known_map_run(seabed: GriddedSeabed, log: Any, method: str) -> dict[str, float]:
+    """The method with the map known: θ fitted to the truth, prior variance 1e-6 m²."""
+    cfg = config(method)
+    model = cfg.model
+    pts = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
+    theta = ridge_fit(model, pts, seabed.depth(pts))
+    mapper = OnlineMapper(cfg, map_prior=(theta, np.full(model.size, 1e-6)))
+    updates, _ = feed(mapper, log)
+    truth_at = dict(zip((START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)).tolist(),
+                        log.sonar_positions))
+    err = np.array([u.position for u in updates]) - np.array([truth_at[u.stamp_ns] for u in updates])
+    cov = np.array([u.position_cov for u in updates])
+    dist = np.hypot(err[:, 0], err[:, 1])
+    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    return {'known_rmse': float(np.sqrt(np.mean(dist ** 2))), 'known_final': float(dist[-1]),
+            'known_nees': float(np.median(nees))}
+
+
+def ridge_fit(model: Any, pts: np.ndarray, depth: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
+    """θ minimising ``‖Φθ − h‖² + ridge·‖θ‖²`` (the bumps; d0 is the mean)."""
+    phi = model.features(pts)
+    a = phi.T @ phi + ridge * np.eye(model.size)
+    return np.linalg.solve(a, phi.T @ depth)
+
+
+def information_bound(seabed: GriddedSeabed, log: Any, method: str) -> float:
+    """RMS of ``√tr P`` of the filter linearized at the truth (module docstring), m.
+
+    The covariance recursion of the Kalman filter on ``[x; θ]`` (every bump, dense) with the
+    measurement Jacobian at the true position: ``∂y/∂x`` the true terrain gradient, ``∂y/∂θ``
+    the features there. No filter of this model and survey has a smaller expected error.
+    """
+    cfg = config(method)
+    model = cfg.model
+    _, var = cfg.theta_prior
+    good = np.isfinite(log.sonar_depths)
+    xs = log.sonar_positions[good]
+    ts = log.sonar_times[good]
+    k = model.size
+    Z = np.zeros((2 + k, 2 + k))
+    Z[:2, :2] = np.diag(cfg.initial_covariance_matrix.diagonal())
+    Z[2:, 2:] = np.diag(var)
+    r = cfg.measurement_variance
+    q = PROCESS_NOISE
+    out = np.empty(len(xs))
+    prev = 0.0
+    grads = seabed.gradient(xs)
+    for i, (x, tt) in enumerate(zip(xs, ts)):
+        Z[0, 0] += q * (tt - prev)
+        Z[1, 1] += q * (tt - prev)
+        prev = tt
+        h = np.concatenate((grads[i], model.features(x)))
+        nz = np.flatnonzero(np.abs(h) > 1e-6)
+        c = Z[:, nz] @ h[nz]
+        s = float(h[nz] @ c[nz]) + r
+        Z -= np.outer(c, c) / s
+        out[i] = math.sqrt(max(Z[0, 0] + Z[1, 1], 0.0))
+    return float(np.sqrt(np.mean(out ** 2)))
+
+
+# ------------------------------------------------------------------------------ records
+def _key(r: dict[str, Any]) -> tuple[Any, ...]:
+    return (r['terrain'], int(r['seed']), r['method'], json.dumps(r['settings'], sort_keys=True))
+
+
+def load(path: Path = RESULTS) -> list[dict[str, Any]]:
+    """All run records in ``path`` (a missing file is empty; a torn last line is skipped)."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def _task(task: tuple[str, int, str, bool]) -> dict[str, Any]:
+    return run_one(*task)
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    done = {_key(r) for r in load(a.results)}
+    tasks = [(t, seed, m, not a.no_references) for t in a.terrains for m in a.methods
+             for seed in range(a.seeds)
+             if (t, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
+    print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
+    a.results.parent.mkdir(parents=True, exist_ok=True)
+    with open(a.results, 'a', encoding='utf-8') as out, \
+            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
+                                initargs=(a.nice,)) as pool:
+        futures = [pool.submit(_task, t) for t in tasks]
+        for i, fut in enumerate(as_completed(futures)):
+            rec = fut.result()
+            out.write(json.dumps(rec) + '\n')
+            out.flush()
+            if not a.quiet:
+                print(f'[{i + 1}/{len(tasks)}] {rec["terrain"]} seed {rec["seed"]} '
+                      f'{rec["method"]}: map {rec["map_rmse"]:.3f} m, position '
+                      f'{rec["position_rmse"]:.2f} m (DR {rec["dr_rmse"]:.2f}), NEES '
+                      f'{rec["nees_median"]:.2f}', file=sys.stderr, flush=True)
+    return 0
+
+
+def _med(values: Sequence[float]) -> float:
+    return float(np.median(values)) if len(values) else math.nan
+
+
+def summary_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table: one row per (terrain, method), medians over seeds, references beside."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[(r['terrain'], r['method'])].append(r)
+    head = ('| terrain | method | runs | map RMSE box, m | map RMSE ≤ 2 m of track, m | '
+            'grid_true | grid_dr | flat | map < grid_dr | position RMSE, m | known map | '
+            'bound | DR | final > 2 m | NEES | known NEES | µs/update median (mean) |')
+    lines = [head, '|' + '---|' * 17]
+    for key in sorted(groups):
+        g = groups[key]
+
+        def col(name: str) -> float:
+            return _med([r[name] for r in g if name in r])
+        below = sum(r['map_rmse'] < r.get('grid_dr', math.inf) for r in g)
+        bad = sum(r['final_error'] > FINAL_BAD_M for r in g)
+        lines.append(
+            f'| {key[0]} | {key[1]} | {len(g)} | {col("map_rmse"):.3f} | '
+            f'{col("map_rmse_track"):.3f} | {col("grid_true"):.3f} | {col("grid_dr"):.3f} | '
+            f'{col("flat"):.2f} | {below}/{len(g)} | {col("position_rmse"):.2f} | '
+            f'{col("known_rmse"):.2f} | {col("bound"):.2f} | {col("dr_rmse"):.2f} | '
+            f'{bad}/{len(g)} | {col("nees_median"):.2f} | {col("known_nees"):.2f} | '
+            f'{col("us_median"):.0f} ({col("us_mean"):.0f}) |')
+    return '\n'.join(lines)
+
+
+def cmd_summary(a: argparse.Namespace) -> int:
+    records = [r for r in load(a.results) if (a.seeds is None or r['seed'] < a.seeds)
+               and (not a.methods or r['method'] in a.methods)
+               and (not a.terrains or r['terrain'] in a.terrains)]
+    if not records:
+        print(f'no results in {a.results}', file=sys.stderr)
+        return 1
+    print(summary_table(records))
+    return 0
+
+
+def cmd_cost(a: argparse.Namespace) -> int:
+    """Cost per update on the 60 m and the 240 m box, same spacing and ℓ, one process."""
+    rows = []
+    for side, duration in ((60.0, a.duration), (240.0, a.duration)):
+        box = (0.0, side, 0.0, side)
+        seabed = make_terrain('jacksboro', window=(0, 0), relief_std=RELIEF_STD,
+                              mean_depth=MEAN_DEPTH, box=box, margin=15.0)
+        sim = SurveySimulator(lawnmower(box, duration=DURATION_S * side / 60.0 * (side / 60.0)),
+                              seabed, dt=VELOCITY_DT, process_noise_density=PROCESS_NOISE,
+                              sonar_rate_hz=SONAR_HZ, sonar_variance=SONAR_VARIANCE,
+                              sonar_jitter=JITTER_S, dropout_probability=DROPOUT,
+                              outlier_probability=OUTLIER, outlier_magnitude=OUTLIER_M,
+                              initial_position=(0.0, 0.0), seed=0)
+        log = sim.run(round(duration / VELOCITY_DT) + 1)
+        cfg = config(a.method, map_bounds=box)
+        mapper = OnlineMapper(cfg)
+        _, times = feed(mapper, log)
+        row = {'box_m': side, 'features': cfg.model.size, 'updates': len(times),
+               'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
+               'us_p95': 1e6 * float(np.percentile(times, 95)), 'method': a.method,
+               'load_average': os.getloadavg()[0], 'cpus': os.cpu_count()}
+        rows.append(row)
+        print(f'{side:5.0f} m box, {row["features"]} features: {row["us_median"]:.0f} µs median, '
+              f'{row["us_mean"]:.0f} µs mean, {row["us_p95"]:.0f} µs p95 per update over '
+              f'{len(times)} updates (load {row["load_average"]:.2f})', flush=True)
+    print(f'ratio 240 m / 60 m (median): {rows[1]["us_median"] / rows[0]["us_median"]:.2f}')
+    COST.parent.mkdir(parents=True, exist_ok=True)
+    with open(COST, 'a', encoding='utf-8') as out:
+        for row in rows:
+            out.write(json.dumps(row) + '\n')
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    sub = p.add_subparsers(dest='cmd', required=True)
+    r = sub.add_parser('run', help='run surveys and append the records')
+    r.add_argument('--terrains', nargs='+', default=list(DEFAULT_TERRAINS), choices=TERRAINS)
+    r.add_argument('--methods', nargs='+', default=list(DEFAULT_METHODS), choices=METHODS)
+    r.add_argument('--seeds', type=int, default=20)
+    r.add_argument('--workers', type=int, default=2)
+    r.add_argument('--nice', type=int, default=15)
+    r.add_argument('--no-references', action='store_true')
+    r.add_argument('--quiet', action='store_true')
+    r.add_argument('--results', type=Path, default=RESULTS)
+    r.set_defaults(func=cmd_run)
+    s = sub.add_parser('summary', help='print the table of medians')
+    s.add_argument('--terrains', nargs='+', choices=TERRAINS)
+    s.add_argument('--methods', nargs='+', choices=METHODS)
+    s.add_argument('--seeds', type=int)
+    s.add_argument('--results', type=Path, default=RESULTS)
+    s.set_defaults(func=cmd_summary)
+    c = sub.add_parser('cost', help='cost per update, 60 m and 240 m boxes, one process')
+    c.add_argument('--method', default='local', choices=METHODS)
+    c.add_argument('--duration', type=float, default=1800.0,
+                   help='simulated seconds of each survey (s)')
+    c.set_defaults(func=cmd_cost)
+    a = p.parse_args(argv)
+    return int(a.func(a))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
