@@ -61,6 +61,8 @@ def test_hsgp_features_are_the_dirichlet_sines() -> None:
     np.testing.assert_allclose(phi[:, 1:], expect, atol=1e-12)
     assert np.all(phi[:, 0] == 1.0)
     np.testing.assert_allclose(phi[1:, 1:], 0.0, atol=1e-12)       # pinned at the box edge
+    np.testing.assert_allclose(HS.frequencies[1:], np.stack([i * math.pi / dx, j * math.pi / dy], 1))
+    assert HS.frequencies.shape == (HS.size, 2) and not HS.frequencies[0].any()
 
 
 def test_hsgp_prior_variance_approaches_the_relief_inside_the_box() -> None:

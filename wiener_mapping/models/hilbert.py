@@ -127,6 +127,11 @@ class HilbertGP(LinearInTheta):
         return 1 + int(self.omegas.shape[0])
 
     @property
+    def frequencies(self) -> np.ndarray:
+        """``(K, 2)`` rad/m: ``[0, 0]`` for d0, then ``(ω_i, ω_j)`` of each sine."""
+        return np.vstack([np.zeros(2), self.omegas])
+
+    @property
     def periods(self) -> np.ndarray:
         """``[2Dx, 2Dy]``: the sines repeat (with alternating sign) beyond the box."""
         return np.array([2.0 * (self.box[1] - self.box[0]), 2.0 * (self.box[3] - self.box[2])])

@@ -197,7 +197,10 @@ class EstimatorNode(Node):
             f'refine window {cfg.refine_max_samples} pairs')
 
     def _publish_basis(self) -> None:
-        self.sink.basis(0, self.mapper.basis.frequencies)
+        # the local map model has no frequencies (its features are bumps): no ~/basis then
+        frequencies = getattr(self.mapper.basis, 'frequencies', None)
+        if frequencies is not None:
+            self.sink.basis(0, frequencies)
 
     # ----------------------------------------------------------------------------- inputs
 
