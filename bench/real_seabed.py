@@ -459,8 +459,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.set_defaults(func=cmd_summary)
     c = sub.add_parser('cost', help='cost per update, 60 m and 240 m boxes, one process')
     c.add_argument('--method', default='local', choices=METHODS)
-    c.add_argument('--duration', type=float, default=1800.0,
-                   help='simulated seconds of each survey (s)')
+    c.add_argument('--duration', type=float, default=DURATION_S,
+                   help='simulated seconds of each survey (s; at most the 60 m plan, 900 s)')
     c.set_defaults(func=cmd_cost)
     a = p.parse_args(argv)
     return int(a.func(a))
