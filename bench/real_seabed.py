@@ -421,15 +421,19 @@ def cmd_cost(a: argparse.Namespace) -> int:
         log = sim.run(round(duration / VELOCITY_DT) + 1)
         cfg = config(a.method, map_bounds=box)
         mapper = OnlineMapper(cfg)
-        _, times = feed(mapper, log)
+        updates, times = feed(mapper, log)
+        last = updates[-1]
         row = {'box_m': side, 'features': cfg.model.size, 'updates': len(times),
+               'active_final': int(last.theta.size),
+               'position_std_final': float(np.sqrt(np.trace(last.position_cov))),
                'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
                'us_p95': 1e6 * float(np.percentile(times, 95)), 'method': a.method,
                'load_average': os.getloadavg()[0], 'cpus': os.cpu_count()}
         rows.append(row)
         print(f'{side:5.0f} m box, {row["features"]} features: {row["us_median"]:.0f} µs median, '
               f'{row["us_mean"]:.0f} µs mean, {row["us_p95"]:.0f} µs p95 per update over '
-              f'{len(times)} updates (load {row["load_average"]:.2f})', flush=True)
+              f'{len(times)} updates (load {row["load_average"]:.2f}); at the end {row["active_final"]} '
+              f'active coefficients, position std {row["position_std_final"]:.2f} m', flush=True)
     print(f'ratio 240 m / 60 m (median): {rows[1]["us_median"] / rows[0]["us_median"]:.2f}')
     COST.parent.mkdir(parents=True, exist_ok=True)
     with open(COST, 'a', encoding='utf-8') as out:
