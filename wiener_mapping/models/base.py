@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.validation import as_float_array, check_finite
+from wiener_mapping.validation import as_float_array, as_positive, check_finite
 
 
 def check_points(x: object, name: str, check: bool = True) -> np.ndarray:
@@ -80,6 +80,15 @@ class LinearInTheta:
     def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
         """Validate a parameter vector of length K."""
         return as_float_array(theta, name, shape=(self.size,))
+
+    def prior(self, mean_depth: float, mean_depth_std: float) -> tuple[np.ndarray, np.ndarray]:
+        """The independent Gaussian prior of θ: mean ``[d0, 0, …]`` (m) and the variances
+        ``[σ_d0², prior_variance[1:]…]`` (m²; the model's ``prior_variance`` of the relief terms)."""
+        mean = np.zeros(self.size)
+        mean[0] = float(mean_depth)
+        var = np.array(self.prior_variance, dtype=np.float64)  # type: ignore[attr-defined]
+        var[0] = as_positive(mean_depth_std, 'mean_depth_std') ** 2
+        return mean, var
 
 
 class PointMoments(Protocol):

@@ -214,14 +214,6 @@ class HilbertGP(LinearInTheta):
         inner = TrajectoryDBS.random_walk(self._cos_f, means, same_time_cov, self._cos_b)
         return _Combined(inner, self._combine())
 
-    def prior(self, mean_depth: float, mean_depth_std: float) -> tuple[np.ndarray, np.ndarray]:
-        """The Gaussian prior of θ: mean ``[d0, 0, …]`` (m) and the variances ``[σ_d0², S(ω)…]`` (m²)."""
-        mean = np.zeros(self.size)
-        mean[0] = float(mean_depth)
-        var = self.prior_variance.copy()
-        var[0] = as_positive(mean_depth_std, 'mean_depth_std') ** 2
-        return mean, var
-
     def describe(self) -> str:
         """One line: box, kernel, ℓ, σh, number of terms."""
         b = self.box

@@ -264,14 +264,6 @@ class LocalBasis(LinearInTheta):
         """Not available (see :meth:`trajectory_moments`)."""
         return self.trajectory_moments(means, same_time_cov)
 
-    def prior(self, mean_depth: float, mean_depth_std: float) -> tuple[np.ndarray, np.ndarray]:
-        """The independent Gaussian prior of θ: mean ``[d0, 0, …]`` (m), variances ``[σ_d0², τ²…]`` (m²)."""
-        mean = np.zeros(self.size)
-        mean[0] = float(mean_depth)
-        var = self.prior_variance.copy()
-        var[0] = as_positive(mean_depth_std, 'mean_depth_std') ** 2
-        return mean, var
-
     def map_moments(self, points: object, blocks: object) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of ``h`` at ``points`` (n, 2) for a θ held in independent blocks.
 
