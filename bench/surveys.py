@@ -48,15 +48,15 @@ import math
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
                                              SurveySimulator, VelocityProfile)
 
@@ -95,7 +95,6 @@ OUTLIER = 0.02
 OUTLIER_M = 5.0
 START_NS = NS_PER_S              # stamps must be positive
 DIVERGED_M = 1.5
-CHI2_2_3SIGMA = 11.829           # χ²₂ quantile at 0.9973 (the 3σ probability)
 
 
 def velocity_profile(survey: str) -> VelocityProfile:
@@ -141,13 +140,14 @@ def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
         updates += mapper.add_velocity(stamp, float(vx), float(vy))
     wall = time.perf_counter() - t0
     stats = mapper.stats()
-    true = np.array([truth[u.stamp_ns] for u in updates])
-    est = np.array([u.position for u in updates])
-    cov = np.array([u.position_cov for u in updates])
-    err = wrap_to_lattice(est - true, seabed.basis)
-    dist = np.hypot(err[:, 0], err[:, 1])
+    stamps = np.array([u.stamp_ns for u in updates], dtype=np.int64)
+    errors = track_errors(stamps, np.array([u.position for u in updates]), ping_ns,
+                          log.sonar_positions, model=seabed.basis,
+                          covariances=np.array([u.position_cov for u in updates]))
+    dist = np.hypot(errors.wrapped[:, 0], errors.wrapped[:, 1])
     tail = dist[-max(1, len(dist) // 10):]
-    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    nees = errors.nees
+    true = np.array([truth[u.stamp_ns] for u in updates])
     dead = np.cumsum([u.displacement for u in updates], axis=0) - true
     th = updates[-1].theta
     final = float(tail.mean())
@@ -196,13 +196,18 @@ def cmd_run(a: argparse.Namespace) -> int:
              if (s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.results, 'a', encoding='utf-8') as out, \
-            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
-                                initargs=(a.nice,)) as pool:
-        futures = [pool.submit(_run_task, t) for t in tasks]
-        for fut in tqdm(as_completed(futures), total=len(futures), disable=a.quiet):
-            out.write(json.dumps(fut.result()) + '\n')
+    failures = 0
+    with open(a.results, 'a', encoding='utf-8') as out:
+        for done in tqdm(run_tasks(_run_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                                   nice=a.nice), total=len(tasks), disable=a.quiet):
+            if done.error is not None:   # report and keep going; the run stays to do
+                failures += 1
+                print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
+                continue
+            out.write(json.dumps(done.result) + '\n')
             out.flush()
+    if failures:
+        return 1
     return 0
 
 
@@ -318,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--seeds', type=int, default=20, help='seeds 0..n-1 per scenario')
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=0, help='niceness increment of the workers')
+    r.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='run on a dask.distributed cluster (tcp://host:8786) instead of local '
+                        'worker processes')
     r.add_argument('--quiet', action='store_true', help='no progress bar')
     r.add_argument('--results', type=Path, default=RESULTS)
     r.set_defaults(func=cmd_run)

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.local import LINEARIZATIONS
-from wiener_mapping.models.fourier import PRESETS
+from wiener_mapping.models.frequencies import PRESETS
 from wiener_mapping.models.spectral import KERNELS
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import as_choice, check_interval

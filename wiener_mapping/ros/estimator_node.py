@@ -163,7 +163,6 @@ class EstimatorNode(Node):
         self._publish_basis()
         self._log_configuration()
 
-    # ----------------------------------------------------------------------------- setup
 
     def _create_interfaces(self) -> None:
         s = self.settings
@@ -202,7 +201,6 @@ class EstimatorNode(Node):
         if frequencies is not None:
             self.sink.basis(0, frequencies)
 
-    # ----------------------------------------------------------------------------- inputs
 
     def _guarded(self, fn: Any) -> Any:
         # A callback must never take the node down: report and count instead.
@@ -240,7 +238,6 @@ class EstimatorNode(Node):
         for event in self.mapper.pop_events():
             self.get_logger().warning(event.message)
 
-    # ----------------------------------------------------------------------------- periodic
 
     def _publish_path(self) -> None:
         self.sink.path(*self.mapper.path())

@@ -14,8 +14,8 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.local import LINEARIZATIONS
+from wiener_mapping.models import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.models.base import MapModel
-from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.models.hilbert import HilbertGP, check_box
 from wiener_mapping.models.local import LocalBasis
 from wiener_mapping.models.spectral import KERNELS

@@ -90,8 +90,6 @@ from wiener_mapping.validation import as_float_array, as_int, as_real
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
 
-# --------------------------------------------------------------------------------- outputs
-
 
 @dataclass(frozen=True, eq=False)
 class EstimateUpdate:
@@ -164,9 +162,6 @@ class SeabedGrid:
 OBSERVED_STD_FRACTION: Final = 0.8
 
 
-# --------------------------------------------------------------------------------- mapper
-
-
 class OnlineMapper:
     """The online estimation pipeline (see the module docstring for every policy).
 
@@ -236,7 +231,6 @@ class OnlineMapper:
     def _filter_seconds(self, value: float) -> None:
         self._stats.filter_seconds = value
 
-    # ---------------------------------------------------------------------------- inputs
 
     def add(self, sample: VelocitySample | DepthSample) -> list[EstimateUpdate]:
         """Offer one typed sample (:mod:`wiener_mapping.stream.samples`).
@@ -315,7 +309,6 @@ class OnlineMapper:
         with self._lock:
             self._reset(reason)
 
-    # ---------------------------------------------------------------------------- outputs
 
     @property
     def state(self) -> Gaussian:
@@ -419,7 +412,6 @@ class OnlineMapper:
         return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
                           inside & (std < OBSERVED_STD_FRACTION * prior), float(np.median(prior)))
 
-    # ---------------------------------------------------------------------------- refine
 
     def begin_refine(self) -> RefineJob:
         """Copy the refine window and mark a refinement as running.
@@ -458,7 +450,6 @@ class OnlineMapper:
         # _process_pair stores the Gaussian summary of the filter's predicted state.
         return cast(Gaussian, prior)
 
-    # ---------------------------------------------------------------------------- internals
 
     def _new_filter(self) -> tuple[OnlineFilter, object]:
         """The configured filter and its initial state (the priors of θ and of the first position)."""

@@ -66,7 +66,7 @@ from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
                                         write_summary)
-from wiener_mapping.metrics import theta_error
+from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
@@ -144,9 +144,6 @@ class OutputSettings:
                    settings.map_max_points, settings.unobserved_variance)
 
 
-# ------------------------------------------------------------------------------ output dir
-
-
 def _check_out_dir(out: Path, overwrite: bool) -> None:
     if not out.exists() and not out.is_symlink():
         return
@@ -185,9 +182,6 @@ def _install(tmp: Path, out: Path) -> None:
     os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-# ------------------------------------------------------------------------------ estimates/
 
 
 class BagSink(MessageSink):
@@ -270,9 +264,6 @@ class BagSink(MessageSink):
             return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
                          empty, empty)
         return Track(*(np.concatenate(c) for c in zip(*self._parts)))
-
-
-# ------------------------------------------------------------------------------ input
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
@@ -376,9 +367,6 @@ def _depth_samples(block: list[RawMessage]) -> list[DepthSample]:
     for i in got.undecoded:
         out[i] = msgs.depth_sample(deserialize(block[i].raw, block[i].msgtype))
     return out
-
-
-# ------------------------------------------------------------------------------ mapping
 
 
 class _Progress:
@@ -626,11 +614,12 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         true_track = inputs.truth()
         if true_track is not None:
             true_xy = true_track[1]
-            position_err = position_errors(track, *true_track, basis.frequencies)
-            gt['final_position_error_m'] = float(position_err[-1, 0])
-            gt['final_position_error_wrapped_m'] = float(position_err[-1, 1])
-            gt['position_rmse_m'] = float(np.sqrt(np.mean(position_err[:, 0] ** 2)))
-            gt['position_rmse_wrapped_m'] = float(np.sqrt(np.mean(position_err[:, 1] ** 2)))
+            position_err = position_errors(track, *true_track, basis)
+            errors = track_errors(track.stamps, track.position, *true_track, model=basis)
+            gt['final_position_error_m'] = errors.final()
+            gt['final_position_error_wrapped_m'] = errors.final(wrapped=True)
+            gt['position_rmse_m'] = errors.rmse()
+            gt['position_rmse_wrapped_m'] = errors.rmse(wrapped=True)
         try:
             write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
                          theta_err=theta_err, position_err=position_err,
@@ -716,9 +705,6 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
     return summary
 
 
-# ------------------------------------------------------------------------------ command line
-
-
 def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
             params_file: str | PathLike[str] | None = None, velocity_topic: str | None = None,
             depth_topic: str | None = None, refine: bool = False, overwrite: bool = False,
@@ -737,6 +723,62 @@ def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
                       progress=progress, overwrite=overwrite,
                       output=OutputSettings.from_node(settings), params_file=params_file)
     return summary, ignored
+
+
+def find_bags(folder: str | PathLike[str]) -> list[Path]:
+    """The bags directly inside ``folder``: rosbag2 folders (with ``metadata.yaml``) and loose
+    ``.mcap`` files, sorted by name."""
+    root = Path(folder)
+    if not root.is_dir():
+        msg = f'not a folder of bags: {root}'
+        raise OfflineError(msg)
+    return sorted(p for p in root.iterdir()
+                  if (p.is_dir() and (p / 'metadata.yaml').is_file())
+                  or (p.is_file() and p.suffix == '.mcap'))
+
+
+@dataclass(frozen=True)
+class FolderTask:
+    """One bag of :func:`map_folder` (picklable, for worker processes and dask workers)."""
+
+    bag: str
+    out: str
+    params_file: str | None
+    refine: bool
+    overwrite: bool
+
+
+def map_one(task: FolderTask) -> dict[str, Any]:
+    """:func:`run_map` of one bag without a progress bar; returns its summary."""
+    summary, _ = run_map(task.bag, task.out, params_file=task.params_file, refine=task.refine,
+                         overwrite=task.overwrite, progress=False)
+    return summary
+
+
+def map_folder(folder: str | PathLike[str], out: str | PathLike[str], *,
+               params_file: str | PathLike[str] | None = None, refine: bool = False,
+               overwrite: bool = False, workers: int | None = None,
+               scheduler: str | None = None
+               ) -> Iterator[tuple[Path, Path, dict[str, Any] | None, BaseException | None]]:
+    """``wiener-mapping map-folder``: map every bag of ``folder`` into ``out/<bag name>``.
+
+    The bags are independent tasks (:func:`wiener_mapping.tools.executor.run_tasks`): local
+    worker processes by default, a dask.distributed cluster with ``scheduler``. Yields
+    ``(bag, out_dir, summary, None)`` or ``(bag, out_dir, None, error)`` per bag as each
+    finishes; one bad bag
+    does not stop the others (and, like ``map``, leaves no output of its own).
+    """
+    from wiener_mapping.tools.executor import run_tasks
+    bags = find_bags(folder)
+    if not bags:
+        msg = f'no bags in {folder} (expected rosbag2 folders or .mcap files)'
+        raise OfflineError(msg)
+    root = Path(out)
+    tasks = [FolderTask(str(b), str(root / (b.stem if b.suffix == '.mcap' else b.name)),
+                        None if params_file is None else str(params_file), refine, overwrite)
+             for b in bags]
+    for done in run_tasks(map_one, tasks, workers=workers, scheduler=scheduler):
+        yield Path(done.task.bag), Path(done.task.out), done.result, done.error
 
 
 def summary_text(summary: Mapping[str, Any], out: str | PathLike[str]) -> str:
