@@ -43,6 +43,7 @@ from typing import Final
 
 import numpy as np
 
+from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.points import PingErrors
 from wiener_mapping.params import (MOTION_INPUTS, SONAR_INPUTS, VEHICLE_DEPTH_INPUTS,
                                    VEHICLE_PARAMETERS)
@@ -169,6 +170,12 @@ class VehicleInputs:
                  queue_size: int = 50) -> None:
         self.mapper = mapper
         self.config = VehicleConfig() if config is None else config
+        if self.config.sonar_input == 'multibeam' and mapper.config.map_model != 'fourier':
+            # the ping update needs the moments of shifted points, closed form for the Fourier
+            # features only (docs/multibeam.md §2)
+            msg = (f"sonar_input: 'multibeam' needs map_model 'fourier' "
+                   f"(got {mapper.config.map_model!r})")
+            raise ValidationError(msg)
         self._lock = threading.RLock()
         self.received = dict.fromkeys(REJECTIONS, 0)
         self.rejected = {s: dict.fromkeys(r, 0) for s, r in REJECTIONS.items()}
