@@ -46,7 +46,7 @@ estimator_node:
     # never reaches a reliable subscriber: if nothing arrives, check this first.
     qos: reliable
     # History depth of the input subscriptions [messages]; >= 50 absorbs scheduler hiccups.
-    qos_depth: 50
+    qos_depth: 1000
     # Expected header.frame_id of the velocity input; "" accepts any. Others are rejected and
     # counted (rejected.velocity.wrong_frame in /diagnostics). Built-in default: "".
     velocity_frame: map

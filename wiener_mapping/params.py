@@ -191,7 +191,8 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                              'seabed', group='inputs'),
     'qos': ParamSpec('reliable', '', 'input QoS: reliable (keep-last qos_depth) or sensor_data '
                      '(best effort, keep-last qos_depth)', choices=QOS_CHOICES, group='inputs'),
-    'qos_depth': ParamSpec(50, 'messages', 'history depth of the input subscriptions', 1, 100000,
+    'qos_depth': ParamSpec(1000, 'messages', 'history depth of the input subscriptions (absorbs '
+                           'bursts while the pipeline catches up)', 1, 100000,
                            group='inputs'),
     'velocity_message': ParamSpec('TwistStamped', '', 'message type on velocity_topic '
                                   '(geometry_msgs; TwistWithCovarianceStamped: its covariance is '
