@@ -500,7 +500,7 @@ def test_yaml_config_loads_refuses_early_refine_and_stops_on_sigterm() -> None:
         values = future.result().values
         assert values[0].string_value == 'map'          # built-in default is ''
         assert values[1].string_value == 'sonar'
-        assert values[2].integer_value == 50
+        assert values[2].integer_value == 1000
         assert list(values[3].double_array_value) == [45.0] + [0.8] * 10
         assert values[4].string_value == 'zero_order_hold'
         future = refine.call_async(Trigger.Request())
