@@ -23,13 +23,15 @@
 #   ~/pose              geometry_msgs/PoseWithCovarianceStamped, every update, depth stamp
 #   ~/theta             std_msgs/Float64MultiArray (dim "coefficient"), every update [m]
 #   ~/theta_covariance  std_msgs/Float64MultiArray (dims "row", "col"), every update [m^2]
-#   ~/path              nav_msgs/Path, path_rate_hz
+#   ~/path              nav_msgs/Path, path_rate_hz, at most path_max_published poses
 #   ~/map               sensor_msgs/PointCloud2 x, y, z = -depth (ENU, z = 0 at the sonar),
 #                       depth_std; map_rate_hz; reliable + transient-local
 #   ~/basis             std_msgs/Float64MultiArray (dims "term", "axis") [rad/m]; latched
 #   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path   after each ~/refine; latched
 #   /diagnostics        diagnostic_msgs/DiagnosticArray, diagnostics_rate_hz
 # Service: ~/refine (std_srvs/Trigger) runs the batch dual estimator on the record window.
+# Position fixes: ~/set_pose topic (geometry_msgs/PoseWithCovarianceStamped) and service
+# (nav_msgs/srv/SetMap, its initial_pose; the map must be empty) set the position, keep the map.
 estimator_node:
   ros__parameters:
     # ---- inputs --------------------------------------------------------------------------------
@@ -43,8 +45,19 @@ estimator_node:
     # sensor_data (best effort, keep-last qos_depth; for lossy drivers). A best-effort publisher
     # never reaches a reliable subscriber: if nothing arrives, check this first.
     qos: reliable
-    # History depth of the input subscriptions [messages]; >= 50 absorbs scheduler hiccups.
-    qos_depth: 50
+    # History depth of the input subscriptions [messages]. The callbacks only enqueue and a
+    # worker thread runs the filter, so this only has to absorb the executor's own hiccups;
+    # 1000 (as the recorder's) lost nothing at 10x the simulator's rates on a loaded 2-core
+    # machine (bench/node_load.py).
+    qos_depth: 1000
+    # Depths queued for the worker beyond which depths are shed [depths]: their pairs get the
+    # time update only (every velocity is still integrated), they still join the refine window,
+    # and /diagnostics counts them (shed).
+    shed_backlog: 200
+    # Longest wall time a sample waits for the other input topic [s]. Samples are processed in
+    # stamp order across the two topics (DDS orders each topic, not the two), so a topic that
+    # arrives late never makes the other look like it ran alone.
+    reorder_timeout: 0.5
     # Expected header.frame_id of the velocity input; "" accepts any. Others are rejected and
     # counted (rejected.velocity.wrong_frame in /diagnostics). Built-in default: "".
     velocity_frame: map
@@ -110,6 +123,9 @@ estimator_node:
     rbpf_seed: 0
     # dual_bpf_kf only: number of position particles [particles] (seed 0).
     dual_bpf_kf_particles: 1000
+    # Startup warning when one filter update, measured on the configured filter, costs more
+    # than this [s] (a large basis or particle count).
+    update_cost_warn: 0.01
     # ---- robustness --------------------------------------------------------------------------
     # Outlier gate [sigma: standard deviations of the innovation]; 0 disables. A gated pair
     # counts as an outlier and is left out of the refine window; the thesis filter skips its
@@ -128,15 +144,87 @@ estimator_node:
     # simulator) or trapezoid (linear interpolation; better for a smooth real DVL stream).
     velocity_integration: zero_order_hold
     # Longest tolerated interval without velocity samples inside a step [s]. A longer gap is
-    # counted (velocity_gaps) and the pair is still used, with the position covariance
-    # inflated by velocity_gap_variance * gap^2.
+    # counted (velocity_gaps), bridged with the mean of the velocities on both sides, and the
+    # pair is still used, with the position covariance inflated by velocity_gap_variance * gap^2.
     max_velocity_gap: 0.5
     # Velocity error variance assumed during such a gap [m^2/s^2].
     velocity_gap_variance: 0.25
-    # A stamp this much earlier than the previous stamp of its stream is a backward time jump
-    # (bag loop or seek): filter, queues, record and path are reset to the initial prior and
-    # "time jumped back by X s ...: reset" is logged [s].
+    # A stamp this far ahead of the newest stamp of either stream, or this far behind the
+    # newest of its own stream, is held, not obeyed [s]: a lone message stamped in the future
+    # or the past is rejected (rejected.<stream>.time_outlier) and never moves the estimate.
     time_jump_threshold: 5.0
+    # Consecutive, mutually consistent held messages that confirm a time jump [messages].
+    # Forward on one stream (the other silent): a gap in the data. Backward on both streams (a
+    # bag loop or seek): a new epoch that keeps the learned map and re-initializes the position.
+    time_jump_confirm: 10
+    # Position variance after a confirmed backward jump [m^2], around initial_position; the
+    # estimate is ERROR in /diagnostics until it is relocalized.
+    reset_position_variance: 100.0
+    # Largest plausible speed [m/s]; faster velocity samples are rejected (too_fast). The default
+    # admits the thesis's multisine survey (22.5 m/s); set your vehicle's limit.
+    max_speed: 30.0
+    # Largest plausible change of velocity per second [m/s^2] (too_accelerating). The default
+    # admits the thesis's multisine (about 620 m/s^2); an AUV needs about 1.
+    max_acceleration: 1000.0
+    # A depth this far ahead of the newest velocity sample is used without it [s]: the last
+    # velocity holds for at most max_velocity_gap, then the position covariance grows with the
+    # time without velocity instead of extrapolating it.
+    velocity_timeout: 2.0
+
+    # ---- health (/diagnostics levels, docs/health.md) ----------------------------------------
+    # Window of the health statistics [pairs].
+    health_window: 50
+    # Share of gated depths (|innovation| beyond innovation_gate) in the window that gives WARN;
+    # a consistent filter gates about its true outliers (2 % in the benches).
+    health_gated_warn: 0.2
+    # Share of gated depths that gives ERROR: the estimate is lost.
+    health_gated_error: 0.5
+    # Two-sided tail probability of the chi-square bounds of the mean NIS in the window.
+    health_nis_alpha: 0.001
+    # Position standard deviation (largest axis) that gives WARN [m].
+    health_position_std_warn: 2.0
+    # Position standard deviation that gives ERROR [m].
+    health_position_std_error: 5.0
+    # Velocity gap that gives ERROR [s]; WARN above max_velocity_gap.
+    health_gap_error: 10.0
+    # Stream time over which input rates are measured [s].
+    health_rate_window: 10.0
+    # A stream whose rate falls below this share of its learned nominal rate gives WARN.
+    health_rate_warn: 0.5
+    # A relocalization that moves the estimate farther than this from where it dead-reckons
+    # gives ERROR until the window is clean [m].
+    health_jump_error: 1.5
+
+    # ---- recovery (docs/health.md §3) --------------------------------------------------------
+    # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis
+    # filters; the particle filters already hold competing positions).
+    recovery: true
+    # Share of gated depths in the health window that starts a relocalization.
+    recovery_trigger: 0.2
+    # Pairs kept, rewound and replayed by a relocalization [pairs] (50 s at 5 Hz).
+    recovery_rewind: 250
+    # Pairs after a relocalization before the next one may start [pairs].
+    recovery_cooldown: 100
+    # Half-width of the grid of hypotheses around the rewound position [m]; capped at half
+    # the map's lattice periods (beyond, a periodic map cannot tell positions apart).
+    recovery_half_width: 3.0
+    # Grid spacing [m]; each hypothesis starts with a standard deviation of half of it.
+    recovery_spacing: 0.5
+    # Most hypotheses seeded or kept [hypotheses]; the grid is coarsened to fit.
+    recovery_max_hypotheses: 200
+    # A hypothesis whose log-weight falls this far below the best one's is dropped.
+    recovery_prune: 12.0
+    # Of two hypotheses closer than this, the lighter one is dropped [m].
+    recovery_merge_distance: 0.25
+    # Normalized weight of the best hypothesis that ends the relocalization.
+    recovery_collapse_weight: 0.99
+    # Allowance for the error of the rewound estimate in the dead-reckoning term of the
+    # weights [m^2].
+    recovery_reference_variance: 1.0
+    # Outlier probability of the hypotheses' robust likelihood.
+    recovery_outlier_probability: 0.02
+    # Width of its uniform outlier density [m].
+    recovery_outlier_width: 20.0
 
     # ---- batch refinement (~/refine, docs/model.md §4) -------------------------------------------------
     # Record window: the last refine_max_samples accepted pairs [pairs]. The dual estimator
@@ -154,6 +242,9 @@ estimator_node:
     map_frame: map
     # Rate of ~/path [Hz]; 0 disables.
     path_rate_hz: 1.0
+    # Most poses in one ~/path message [poses]: the history is decimated (the newest pose always
+    # included), so publishing costs the same however long the survey.
+    path_max_published: 1000
     # Rate of ~/map [Hz]; 0 disables.
     map_rate_hz: 0.2
     # Rate of /diagnostics [Hz].

@@ -26,7 +26,7 @@ def test_node_settings_fields_are_the_node_parameters() -> None:
     values = {n: (list(s.default) if isinstance(s.default, list) else s.default)
               for n, s in PARAMETERS.items()}
     settings = node_settings(values)
-    assert settings.qos_depth == 50 and settings.mapper.sync_slop == 0.05
+    assert settings.qos_depth == 1000 and settings.mapper.sync_slop == 0.05
 
 
 def test_every_entry_is_grouped_described_and_typed() -> None:

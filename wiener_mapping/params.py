@@ -57,6 +57,8 @@ GROUPS: Final[dict[str, str]] = {
     'pairing': 'Pairing (approximate time synchronization)',
     'filter': 'Filter',
     'robustness': 'Robustness',
+    'health': 'Health (/diagnostics levels, docs/health.md)',
+    'recovery': 'Recovery (relocalization and set_pose, docs/health.md §3)',
     'refine': 'Batch refinement (~/refine, docs/model.md §4)',
     'outputs': 'Outputs',
 }
@@ -164,11 +166,23 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                              'seabed', group='inputs'),
     'qos': ParamSpec('reliable', '', 'input QoS: reliable (keep-last qos_depth) or sensor_data '
                      '(best effort, keep-last qos_depth)', choices=QOS_CHOICES, group='inputs'),
-    'qos_depth': ParamSpec(50, 'messages', 'history depth of the input subscriptions', 1, 100000,
-                           group='inputs'),
+    'qos_depth': ParamSpec(1000, 'messages', 'history depth of the input subscriptions (absorbs '
+                           'bursts while the worker catches up)', 1, 100000, group='inputs'),
+    'shed_backlog': ParamSpec(200, 'depths', 'depths queued for the worker beyond which depths '
+                              'get the time update only (shed, still in the refine window)',
+                              1, 10_000_000, group='inputs'),
+    'reorder_timeout': ParamSpec(0.5, 's', 'longest wall time a sample waits for the other input '
+                                 'topic before it is processed (stamp-order merge)', 0.0, 60.0,
+                                 group='inputs'),
+    'update_cost_warn': ParamSpec(0.01, 's', 'startup warning when one filter update costs more '
+                                  '(measured on the configured filter)', 1e-6, 1e3,
+                                  group='filter'),
     'map_frame': ParamSpec('map', '', 'frame of every output', group='outputs'),
     'path_rate_hz': ParamSpec(1.0, 'Hz', 'rate of ~/path (0 disables)', 0.0, 1000.0,
                               group='outputs'),
+    'path_max_published': ParamSpec(1000, 'poses', 'most poses in one ~/path message (the '
+                                    'history is decimated, the newest pose kept)', 2,
+                                    10_000_000, group='outputs'),
     'map_rate_hz': ParamSpec(0.2, 'Hz', 'rate of ~/map (0 disables)', 0.0, 1000.0,
                              group='outputs'),
     'diagnostics_rate_hz': ParamSpec(1.0, 'Hz', 'rate of /diagnostics', 0.001, 1000.0,
@@ -218,14 +232,14 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                         'cross-covariance, docs/model.md §8), thesis (Algorithm 6 as published), '
                         'rbpf (particle filter) or dual_bpf_kf (the thesis baseline)',
                         choices=FILTERS, group='filter'),
-    'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 1_000_000,
+    'rbpf_particles': ParamSpec(200, 'particles', 'particle count of filter rbpf', 1, 100_000,
                                 group='filter'),
     'rbpf_outlier_probability': ParamSpec(0.01, '', 'outlier probability in the rbpf '
                                           'likelihood', 0.0, 0.999, group='filter'),
     'rbpf_seed': ParamSpec(0, '', 'seed of the rbpf random numbers', 0, 2**31 - 1,
                            group='filter'),
     'dual_bpf_kf_particles': ParamSpec(1000, 'particles', 'particle count of filter '
-                                       'dual_bpf_kf (seed 0)', 1, 1_000_000, group='filter'),
+                                       'dual_bpf_kf (seed 0)', 1, 100_000, group='filter'),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the normalized innovation '
                                  '(0 disables)', 0.0, 1e6, group='robustness'),
     'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '
@@ -237,8 +251,70 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                   1e-6, 1e6, group='robustness'),
     'velocity_gap_variance': ParamSpec(0.25, 'm^2/s^2', 'velocity error variance over a longer '
                                        'gap', 0.0, 1e6, group='robustness'),
-    'time_jump_threshold': ParamSpec(5.0, 's', 'backward stamp jump that resets the estimator',
+    'time_jump_threshold': ParamSpec(5.0, 's', 'a stamp this far ahead of the newest stamp, or '
+                                     'behind its own stream, is held until confirmed',
                                      1e-6, 1e9, group='robustness'),
+    'time_jump_confirm': ParamSpec(10, 'messages', 'consecutive consistent held messages that '
+                                   'confirm a time jump (backward: on both streams)', 1, 10000,
+                                   group='robustness'),
+    'reset_position_variance': ParamSpec(100.0, 'm^2', 'position variance after a confirmed '
+                                         'backward time jump (the map is kept)', 1e-6, 1e12,
+                                         group='robustness'),
+    'max_speed': ParamSpec(30.0, 'm/s', 'faster velocity samples are rejected (too_fast)',
+                           1e-3, 1e6, group='robustness'),
+    'max_acceleration': ParamSpec(1000.0, 'm/s^2', 'velocity changes faster than this are '
+                                  'rejected (too_accelerating)', 1e-3, 1e9, group='robustness'),
+    'velocity_timeout': ParamSpec(2.0, 's', 'a depth this far ahead of the newest velocity is '
+                                  'used without it; the position covariance grows with the time '
+                                  'since', 1e-3, 1e6, group='robustness'),
+    'health_window': ParamSpec(50, 'pairs', 'window of the health statistics', 5, 100000,
+                               group='health'),
+    'health_gated_warn': ParamSpec(0.2, '', 'share of gated depths in the window that gives WARN',
+                                   0.0, 1.0, group='health'),
+    'health_gated_error': ParamSpec(0.5, '', 'share of gated depths that gives ERROR (lost)',
+                                    0.0, 1.0, group='health'),
+    'health_nis_alpha': ParamSpec(1e-3, '', 'tail probability of the NIS chi-square bounds',
+                                  1e-12, 0.5, group='health'),
+    'health_position_std_warn': ParamSpec(2.0, 'm', 'position standard deviation that gives WARN',
+                                          1e-6, 1e9, group='health'),
+    'health_position_std_error': ParamSpec(5.0, 'm', 'position standard deviation that gives '
+                                           'ERROR', 1e-6, 1e9, group='health'),
+    'health_gap_error': ParamSpec(10.0, 's', 'velocity gap that gives ERROR (WARN: '
+                                  'max_velocity_gap)', 1e-6, 1e9, group='health'),
+    'health_rate_window': ParamSpec(10.0, 's', 'stream time over which input rates are measured',
+                                    1e-3, 1e6, group='health'),
+    'health_rate_warn': ParamSpec(0.5, '', 'share of the learned nominal input rate below which '
+                                  'a stream gives WARN', 0.0, 1.0, group='health'),
+    'health_jump_error': ParamSpec(1.5, 'm', 'a relocalization that moves the estimate farther '
+                                   'gives ERROR until the window is clean', 1e-6, 1e9,
+                                   group='health'),
+    'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
+                          'estimate is lost (moment filters: joint, thesis)', group='recovery'),
+    'recovery_trigger': ParamSpec(0.2, '', 'share of gated depths in the health window that '
+                                  'starts a relocalization', 0.0, 1.0, group='recovery'),
+    'recovery_rewind': ParamSpec(250, 'pairs', 'pairs kept, rewound and replayed by a '
+                                 'relocalization', 1, 100000, group='recovery'),
+    'recovery_cooldown': ParamSpec(100, 'pairs', 'pairs after a relocalization before the next',
+                                   0, 1000000, group='recovery'),
+    'recovery_half_width': ParamSpec(3.0, 'm', 'half-width of the hypothesis grid (capped at '
+                                     'half the map lattice)', 0.0, 1e6, group='recovery'),
+    'recovery_spacing': ParamSpec(0.5, 'm', 'hypothesis grid spacing', 1e-3, 1e6,
+                                  group='recovery'),
+    'recovery_max_hypotheses': ParamSpec(200, 'hypotheses', 'most hypotheses seeded or kept',
+                                         1, 5000, group='recovery'),
+    'recovery_prune': ParamSpec(12.0, '', 'log-weight ratio below the best at which a '
+                                'hypothesis is dropped', 0.0, 1e6, group='recovery'),
+    'recovery_merge_distance': ParamSpec(0.25, 'm', 'of two closer hypotheses the lighter is '
+                                         'dropped', 0.0, 1e6, group='recovery'),
+    'recovery_collapse_weight': ParamSpec(0.99, '', 'weight of the best hypothesis that ends '
+                                          'the bank', 0.0, 1.0, group='recovery'),
+    'recovery_reference_variance': ParamSpec(1.0, 'm^2', 'allowance for the error of the '
+                                             'rewound estimate in the dead-reckoning term',
+                                             0.0, 1e12, group='recovery'),
+    'recovery_outlier_probability': ParamSpec(0.02, '', 'outlier probability of the bank '
+                                              'likelihood', 0.0, 0.999, group='recovery'),
+    'recovery_outlier_width': ParamSpec(20.0, 'm', 'width of its uniform outlier density',
+                                        1e-6, 1e9, group='recovery'),
     'refine_max_samples': ParamSpec(300, 'pairs', 'refine window length', 2, 100000,
                                     group='refine'),
     'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2, 100000,
@@ -273,8 +349,12 @@ class NodeSettings:
     depth_topic: str
     qos: str
     qos_depth: int
+    shed_backlog: int
+    reorder_timeout: float
+    update_cost_warn: float
     map_frame: str
     path_rate_hz: float
+    path_max_published: int
     map_rate_hz: float
     diagnostics_rate_hz: float
     map_resolution: float

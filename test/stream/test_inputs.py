@@ -1,4 +1,4 @@
-"""Per-stream input checks on their own: each rejection reason, its order, the time jump."""
+"""Per-stream input checks on their own: each rejection reason, its order, the stamp gate."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import math
 import pytest
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, REJECTIONS, VELOCITY,
-                                          VELOCITY_REJECTIONS, InputChecks, depth_variance,
-                                          frame_matches, range_rejection)
+from wiener_mapping.stream.inputs import (ACCELERATION_REANCHOR, DEPTH, DEPTH_REJECTIONS,
+                                          REJECTIONS, VELOCITY, VELOCITY_REJECTIONS, InputChecks,
+                                          StampGate, depth_variance, frame_matches,
+                                          range_rejection)
 
 S = 1_000_000_000
 T = 1_700_000_000 * S
@@ -19,8 +20,8 @@ def test_rejection_tables_are_per_stream_and_in_check_order() -> None:
     assert REJECTIONS[VELOCITY] == VELOCITY_REJECTIONS
     assert REJECTIONS[DEPTH] == DEPTH_REJECTIONS
     assert VELOCITY_REJECTIONS[:2] == DEPTH_REJECTIONS[:2] == ('zero_stamp', 'wrong_frame')
-    assert VELOCITY_REJECTIONS[-3:] == DEPTH_REJECTIONS[-3:] == (
-        'duplicate_stamp', 'stale', 'backward_stamp')
+    assert VELOCITY_REJECTIONS[-4:] == DEPTH_REJECTIONS[-4:] == (
+        'duplicate_stamp', 'stale', 'backward_stamp', 'time_outlier')
 
 
 @pytest.mark.parametrize(('expected', 'frame', 'ok'), [
@@ -47,74 +48,117 @@ def test_depth_variance_falls_back_unless_finite_and_positive() -> None:
 
 
 def test_velocity_checks_in_order_and_accepted_stamps_are_remembered() -> None:
-    c = InputChecks('map', 'sonar')
-    assert c.check_velocity(0, 1.0, 0.0, 'map', None) == 'zero_stamp'
-    assert c.check_velocity(0, math.nan, 0.0, 'odom', None) == 'zero_stamp'   # first applies
-    assert c.check_velocity(T, math.nan, 0.0, 'odom', None) == 'wrong_frame'
-    assert c.check_velocity(T, math.nan, 0.0, 'map', None) == 'non_finite'
+    c = InputChecks('map', 'sonar', max_speed=10.0, max_acceleration=5.0)
+    assert c.check_velocity_value(0, 1.0, 0.0, 'map') == 'zero_stamp'
+    assert c.check_velocity_value(0, math.nan, 0.0, 'odom') == 'zero_stamp'   # first applies
+    assert c.check_velocity_value(T, math.nan, 0.0, 'odom') == 'wrong_frame'
+    assert c.check_velocity_value(T, math.nan, 0.0, 'map') == 'non_finite'
+    assert c.check_velocity_value(T, 8.0, 6.1, 'map') == 'too_fast'          # 10.06 m/s
+    assert c.check_velocity_value(T, 8.0, 6.0, '/map') is None               # exactly 10
     assert c.last_stamp == [None, None]
-    assert c.check_velocity(T, 1.0, 0.0, '/map', None) is None
+    assert c.check_velocity(T, 1.0, 0.0, None) is None
     assert c.last_stamp == [T, None]
-    assert c.check_velocity(T, 1.0, 0.0, 'map', None) == 'duplicate_stamp'
-    assert c.check_velocity(T - 1, 1.0, 0.0, 'map', None) == 'backward_stamp'
+    assert c.check_velocity(T, 1.0, 0.0, None) == 'duplicate_stamp'
+    assert c.check_velocity(T - 1, 1.0, 0.0, None) == 'backward_stamp'
     # stale: strictly before the last pair (a sample at the pair time shapes the next step)
-    assert c.check_velocity(T + 5, 1.0, 0.0, 'map', T + 6) == 'stale'
-    assert c.check_velocity(T + 6, 1.0, 0.0, 'map', T + 6) is None
+    assert c.check_velocity(T + 5, 1.0, 0.0, T + 6) == 'stale'
+    assert c.check_velocity(T + 6, 1.0, 0.0, T + 6) is None
 
 
 def test_depth_checks_in_order() -> None:
     c = InputChecks('map', 'sonar')
-    assert c.check_depth(T, math.nan, 0.5, 200.0, 'base_link', None) == 'wrong_frame'
-    assert c.check_depth(T, math.nan, 0.5, 200.0, 'sonar', None) == 'range_nan'
-    assert c.check_depth(T, 40.0, 0.5, 200.0, 'sonar', None) is None
-    assert c.check_depth(T, 40.0, 0.5, 200.0, 'sonar', None) == 'duplicate_stamp'
+    assert c.check_depth_value(T, math.nan, 0.5, 200.0, 'base_link') == 'wrong_frame'
+    assert c.check_depth_value(T, math.nan, 0.5, 200.0, 'sonar') == 'range_nan'
+    assert c.check_depth_value(T, 40.0, 0.5, 200.0, 'sonar') is None
+    assert c.check_depth(T, None) is None
+    assert c.check_depth(T, None) == 'duplicate_stamp'
     # stale: at or before the last pair
-    assert c.check_depth(T + 5, 40.0, 0.5, 200.0, 'sonar', T + 5) == 'stale'
-    assert c.check_depth(T - 1, 40.0, 0.5, 200.0, 'sonar', None) == 'backward_stamp'
+    assert c.check_depth(T + 5, T + 5) == 'stale'
+    assert c.check_depth(T - 1, None) == 'backward_stamp'
     assert c.last_stamp == [None, T]
 
 
-def test_a_backward_jump_calls_the_hook_then_checks_the_message_as_new() -> None:
-    messages: list[str] = []
-    c = InputChecks(time_jump_threshold=5.0)
-
-    def hook(message: str) -> None:
-        messages.append(message)
-        c.reset()
-
-    c = InputChecks(time_jump_threshold=5.0, on_time_jump=hook)
-    assert c.check_velocity(T, 1.0, 0.0, '', None) is None
-    assert c.check_depth(T, 40.0, 0.0, math.inf, '', None) is None
-    # 4.9 s back: an ordinary backward stamp
-    assert c.check_velocity(T - 49 * S // 10, 1.0, 0.0, '', T) == 'stale'
-    assert messages == []
-    # 6 s back: a new epoch; the message is then checked against nothing (not stale)
-    assert c.check_velocity(T - 6 * S, 1.0, 0.0, '', T) is None
-    assert messages == ['time jumped back by 6.000 s on velocity: reset']
-    assert c.last_stamp == [T - 6 * S, None]
-    # the jump is detected before the value checks: a bad reading still resets, then is rejected
-    assert c.check_depth(T - 7 * S, math.nan, 0.0, math.inf, '', None) == 'range_nan'
-    assert messages == messages[:1]      # depth had no stamp left after the first reset
-    # zero stamps and wrong frames never reset
-    c2 = InputChecks('map', time_jump_threshold=1.0, on_time_jump=hook)
-    assert c2.check_velocity(T, 1.0, 0.0, 'map', None) is None
-    assert c2.check_velocity(T - 10 * S, 1.0, 0.0, 'odom', None) == 'wrong_frame'
-    assert len(messages) == 1
+def test_acceleration_limit_rejects_a_jump_and_reanchors_after_a_run() -> None:
+    c = InputChecks(max_acceleration=5.0)
+    assert c.check_velocity(T, 1.0, 0.0, None) is None
+    # 0.6 m/s in 0.1 s = 6 m/s^2: too much; 0.5 m/s in 0.1 s is exactly the limit
+    assert c.check_velocity(T + S // 10, 1.6, 0.0, None) == 'too_accelerating'
+    assert c.check_velocity(T + 2 * S // 10, 2.0, 0.0, None) is None     # 1 m/s in 0.2 s
+    # a lasting change (the sensor was right): rejected ACCELERATION_REANCHOR times, then taken
+    reasons = [c.check_velocity(T + S // 5 + (1 + k) * S // 100, 9.0, 0.0, None)
+               for k in range(7)]
+    assert reasons == ['too_accelerating'] * ACCELERATION_REANCHOR + [None, None]
 
 
-def test_without_a_hook_a_jump_only_forgets_the_stamps() -> None:
-    c = InputChecks(time_jump_threshold=1.0)
-    assert c.check_velocity(T, 1.0, 0.0, '', None) is None
-    assert c.check_depth(T, 40.0, 0.0, math.inf, '', None) is None
-    assert c.check_depth(T - 2 * S, 40.0, 0.0, math.inf, '', T) is None
-    assert c.last_stamp == [None, T - 2 * S]
+def _gate_run(gate: StampGate, items: list[tuple[int, int]]) -> list:
+    return [gate.offer(stream, stamp, (stream, stamp)) for stream, stamp in items]
+
+
+def test_a_lone_far_stamp_is_held_then_voided_by_the_next_normal_message() -> None:
+    g = StampGate(threshold=5.0, confirm=4)
+    assert g.offer(VELOCITY, T, 'a').released == [(VELOCITY, T, 'a')]
+    for far in (T + 10**6 * S, T - 10 * S):
+        res = g.offer(VELOCITY, far, 'x')
+        assert res.released == [] and res.outliers == [] and g.held(VELOCITY) == 1
+        res = g.offer(DEPTH, T + S // 10, 'b')     # a normal message on either stream
+        assert res.released == [(DEPTH, T + S // 10, 'b')]
+        assert res.outliers == [(VELOCITY, far)] and res.jump is None
+    # three pairs stamped 10 s back, then the streams go on: all six are outliers
+    back = [(s, T - 10 * S + k * S // 10) for k in range(3) for s in (VELOCITY, DEPTH)]
+    held = _gate_run(g, back)
+    assert all(r.released == [] for r in held)
+    res = g.offer(VELOCITY, T + 2 * S // 10, 'c')
+    assert sorted(res.outliers) == sorted(back) and res.jump is None
+
+
+def test_a_forward_run_on_one_stream_confirms_a_gap_and_releases_every_held_message() -> None:
+    g = StampGate(threshold=5.0, confirm=3)
+    _gate_run(g, [(VELOCITY, T), (DEPTH, T)])
+    later = [(VELOCITY, T + 60 * S + k * S // 10) for k in range(3)]
+    res = _gate_run(g, later)
+    assert [r.jump for r in res] == [None, None, 'forward']
+    assert res[-1].released == [(s, t, (s, t)) for s, t in later]
+    assert res[-1].jump_s == pytest.approx(60.0)
+    # the depth stream then resumes normally (within the threshold of the velocity)
+    assert g.offer(DEPTH, T + 60 * S, 'd').released == [(DEPTH, T + 60 * S, 'd')]
+
+
+def test_a_backward_jump_needs_a_consistent_run_on_both_streams() -> None:
+    g = StampGate(threshold=5.0, confirm=3)
+    _gate_run(g, [(VELOCITY, T), (DEPTH, T)])
+    back = T - 60 * S
+    res = _gate_run(g, [(VELOCITY, back + k * S // 10) for k in range(4)])
+    assert all(r.jump is None and not r.released for r in res)    # velocity alone: held
+    res = _gate_run(g, [(DEPTH, back + k * S // 10 + 1) for k in range(3)])
+    assert [r.jump for r in res] == [None, None, 'backward']
+    released = res[-1].released
+    assert len(released) == 7 and [m[1] for m in released] == sorted(m[1] for m in released)
+    assert res[-1].jump_s == pytest.approx(-60.0)
+    assert g.newest == [back + 3 * S // 10, back + 2 * S // 10 + 1]
+
+
+def test_the_held_run_is_bounded_and_restarts_on_an_inconsistent_stamp() -> None:
+    g = StampGate(threshold=5.0, confirm=2, max_held=8)
+    _gate_run(g, [(VELOCITY, T), (DEPTH, T)])
+    # backward on velocity only: at most max_held held, the oldest become outliers
+    res = _gate_run(g, [(VELOCITY, T - 60 * S + k) for k in range(10)])
+    assert g.held(VELOCITY) == 8 and sum(len(r.outliers) for r in res) == 2
+    # a held stamp that does not continue the run (far from it) starts it over
+    res = g.offer(VELOCITY, T - 30 * S, 'x')
+    assert len(res.outliers) == 8 and g.held(VELOCITY) == 1
 
 
 @pytest.mark.parametrize(('kwargs', 'match'), [
     ({'velocity_frame': 3}, 'velocity_frame: expected a string'),
     ({'depth_frame': None}, 'depth_frame: expected a string'),
-    ({'time_jump_threshold': 0.0}, 'time_jump_threshold: expected a finite positive'),
+    ({'max_speed': 0.0}, 'max_speed: expected a finite positive'),
+    ({'max_acceleration': -1.0}, 'max_acceleration: expected a finite positive'),
 ])
 def test_bad_settings_name_the_parameter(kwargs: dict, match: str) -> None:
     with pytest.raises(ValidationError, match=match):
         InputChecks(**kwargs)
+
+
+def test_bad_gate_settings_name_the_parameter() -> None:
+    with pytest.raises(ValidationError, match='time_jump_threshold: expected a finite positive'):
+        StampGate(threshold=0.0)

@@ -173,6 +173,9 @@ VELOCITY_CASES = {
     'zero_stamp': lambda m, t: m.add_velocity(0, 1.0, 0.0, 'map'),
     'wrong_frame': lambda m, t: m.add_velocity(t + 10**8, 1.0, 0.0, 'base_link'),
     'non_finite': lambda m, t: m.add_velocity(t + 10**8, math.nan, 0.0, 'map'),
+    'too_fast': lambda m, t: m.add_velocity(t + 10**8, 100.0, 0.0, 'map'),
+    # 20 m/s more within 1 ms: 2·10⁴ m/s² against the default limit of 1000
+    'too_accelerating': lambda m, t: m.add_velocity(t + 10**6, 20.0, 0.0, 'map'),
     'stale': lambda m, t: m.add_velocity(t - NS_PER_S, 1.0, 0.0, 'map'),
     'duplicate_stamp': lambda m, t: m.add_velocity(t, 1.0, 0.0, 'map'),
     'backward_stamp': None,   # needs a queued velocity first, see below
@@ -192,7 +195,7 @@ DEPTH_CASES = {
 }
 
 
-@pytest.mark.parametrize('reason', VELOCITY_REJECTIONS)
+@pytest.mark.parametrize('reason', [r for r in VELOCITY_REJECTIONS if r != 'time_outlier'])
 def test_every_velocity_rejection_is_counted_and_leaves_the_estimate_alone(reason: str) -> None:
     mapper, survey = _warm()
     t_depth, t_vel = _last(survey)
@@ -213,7 +216,8 @@ def test_every_velocity_rejection_is_counted_and_leaves_the_estimate_alone(reaso
     assert len(feed(mapper, survey, start=30)) == 10
 
 
-@pytest.mark.parametrize('reason', [r for r in DEPTH_REJECTIONS if r != 'backward_stamp'])
+@pytest.mark.parametrize('reason', [r for r in DEPTH_REJECTIONS
+                                    if r not in ('backward_stamp', 'time_outlier')])
 def test_every_depth_rejection_is_counted_and_leaves_the_estimate_alone(reason: str) -> None:
     mapper, survey = _warm()
     t_depth, _ = _last(survey)
@@ -297,29 +301,133 @@ def test_velocity_gap_is_counted_and_inflates_the_position_covariance() -> None:
     assert np.trace(p_gap) > np.trace(ref.state.position_cov) + 0.25 * 2.2 ** 2
 
 
-def test_backward_time_jump_resets_cleanly_to_the_initial_prior() -> None:
+def test_backward_time_jump_on_both_streams_keeps_the_map_and_reinitializes_the_position(
+        ) -> None:
     survey = synthetic_survey(60, seed=6, time_jump_threshold=5.0)
     mapper = OnlineMapper(survey.config)
     feed(mapper, survey, stop=40)
+    learned = mapper.state
     assert mapper.stats().record_samples > 0
     jump = 30 * NS_PER_S
     looped = replace(survey, velocity_ns=survey.velocity_ns - jump,
                      depth_ns=survey.depth_ns - jump)
-    (first, *rest) = feed(mapper, looped, start=0, stop=10)
+    # the jump is confirmed by time_jump_confirm (10) consistent messages on both streams:
+    # nothing is processed before, nothing is lost after
+    updates = feed(mapper, looped, start=0, stop=12)
     st = mapper.stats()
     assert st.resets == 1 and st.epoch == 1
-    back = (survey.depth_ns[39] - looped.velocity_ns[0]) / NS_PER_S     # 19.5 s + 30 s
-    assert st.last_reset_reason == f'time jumped back by {back:.3f} s on velocity: reset'
+    back = (survey.depth_ns[39] - looped.depth_ns[0]) / NS_PER_S
+    assert st.last_reset_reason == (f'time jumped back by {back:.3f} s on both streams: new '
+                                    'epoch; the map is kept, the position re-initialized')
     assert [e.kind for e in mapper.pop_events()].count('reset') == 1
-    # the first pair of the new epoch starts from the initial prior with zero displacement
+    assert sum(st.rejected['velocity'].values()) == sum(st.rejected['depth'].values()) == 0
+    assert len(updates) == 12
+    first = updates[0]
+    # the first pair of the new epoch: zero displacement, the learned map as its prior, the
+    # position from initial_position with reset_position_variance, relocalizing
     np.testing.assert_array_equal(first.displacement, [0.0, 0.0])
-    fresh = OnlineMapper(survey.config)
-    (ref, *_) = feed(fresh, survey, stop=10)
-    np.testing.assert_array_equal(first.theta, ref.theta)
-    np.testing.assert_array_equal(first.position, ref.position)
-    assert len(rest) == 9 and st.record_samples <= 10 and healthy(mapper.state)
+    assert first.hypotheses > 1
+    (fresh, *_) = feed(OnlineMapper(survey.config), survey, stop=1)
+    # kept: one update away from the learned map, where a fresh start is at the prior
+    assert (np.linalg.norm(first.theta - learned.theta)
+            < 0.1 * np.linalg.norm(fresh.theta - learned.theta))
+    assert np.trace(first.theta_cov) < 0.5 * np.trace(fresh.theta_cov)
+    assert np.trace(first.position_cov) > 10.0       # from reset_position_variance = 100 m²
+    assert healthy(mapper.state)
     stamps, _ = mapper.path()
     assert stamps.min() >= looped.depth_ns[0]
+    assert mapper.health().level == 2 or mapper.health().position_std > 2.0
+
+
+def _undisturbed(survey: Survey) -> OnlineMapper:
+    ref = OnlineMapper(survey.config)
+    feed(ref, survey)
+    return ref
+
+
+@pytest.mark.parametrize('stream', ['velocity', 'depth', 'pair'])
+@pytest.mark.parametrize('offset_s', [1e6, -10.0])
+def test_a_message_stamped_far_from_the_stream_is_rejected_not_obeyed(stream: str,
+                                                                      offset_s: float) -> None:
+    survey = synthetic_survey(40, seed=4, velocity_frame='map', depth_frame='sonar')
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey, stop=30)
+    t = int(survey.depth_ns[29]) + round(offset_s * NS_PER_S)
+    before = mapper.state
+    if stream in ('velocity', 'pair'):
+        assert mapper.add_velocity(t, 1.0, 0.0, 'map') == []
+    if stream in ('depth', 'pair'):
+        assert mapper.add_depth(t, 40.0, 0.01, 0.5, 200.0, 'sonar') == []
+    assert same_state(before, mapper.state)
+    assert len(feed(mapper, survey, start=30)) == 10
+    st = mapper.stats()
+    assert st.resets == 0
+    n_v, n_d = (stream != 'depth'), (stream != 'velocity')
+    assert st.rejected['velocity']['time_outlier'] == n_v
+    assert st.rejected['depth']['time_outlier'] == n_d
+    # the estimate is exactly the one of the same survey without the bad message
+    assert same_state(_undisturbed(survey).state, mapper.state)
+
+
+def test_three_pairs_stamped_ten_seconds_back_do_not_reset_the_estimate() -> None:
+    survey = synthetic_survey(40, seed=4, velocity_frame='map', depth_frame='sonar')
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey, stop=30)
+    t = int(survey.depth_ns[29]) - 10 * NS_PER_S
+    for k in range(3):
+        mapper.add_velocity(t + k * 10**8, 1.0, 0.0, 'map')
+        mapper.add_depth(t + k * 10**8, 40.0, 0.01, 0.5, 200.0, 'sonar')
+    feed(mapper, survey, start=30)
+    st = mapper.stats()
+    assert st.resets == 0 and st.rejected['velocity']['time_outlier'] == 3
+    assert same_state(_undisturbed(survey).state, mapper.state)
+
+
+def test_a_long_data_gap_is_bridged_counted_and_reported_as_lost() -> None:
+    cfg = MapperConfig(innovation_gate=0.0)
+    m = OnlineMapper(cfg)
+    for k in range(51):                      # 5 s at 10 Hz, a depth every 0.5 s
+        m.add_velocity(T0_NS + k * 10**8, 1.0, 0.0)
+        if k % 5 == 0:
+            m.add_depth(T0_NS + k * 10**8, 40.0)
+    assert m.health().level < 2
+    t1 = T0_NS + 65 * NS_PER_S               # 60 s without any message, then both resume
+    out = []
+    for k in range(20):
+        out += m.add_velocity(t1 + k * 10**8, 1.0, 0.0)
+        if k % 5 == 0:
+            out += m.add_depth(t1 + k * 10**8, 40.0)
+    assert out, 'the messages after the gap were not processed'
+    gap = out[0]
+    assert gap.velocity_gap == pytest.approx(60.0)
+    # bridged from the neighbouring velocities (both 1 m/s): 60 m along x
+    assert gap.displacement[0] == pytest.approx(60.0, abs=1e-6)
+    assert np.trace(gap.position_cov) >= 2 * 0.25 * 60.0 ** 2
+    h = m.health()
+    assert h.level == 2 and any('no velocity for 60' in r for r in h.reasons), h.reasons
+    st = m.stats()
+    assert st.resets == 0 and st.velocity_gaps >= 1
+
+
+def test_depths_without_velocity_grow_the_uncertainty_instead_of_extrapolating() -> None:
+    m = OnlineMapper(MapperConfig(innovation_gate=0.0))
+    for k in range(100):
+        m.add_velocity(T0_NS + k * 10**8, 1.0, 0.0)
+        if k % 2 == 0:
+            m.add_depth(T0_NS + k * 10**8, 40.0)
+    x_last = m.state.position.copy()
+    out = []
+    t2 = T0_NS + 100 * 10**8
+    for k in range(5000):                    # 500 s of depths, no velocity
+        out += m.add_depth(t2 + k * 10**8, 40.0)
+    assert len(out) > 4900      # used, not queued and dropped
+    # the last velocity held for max_velocity_gap (0.5 s) at most: 0.5 m, not 500 m
+    assert abs(m.state.position[0] - x_last[0]) < 1.0
+    stds = [math.sqrt(np.max(np.linalg.eigvalsh(u.position_cov))) for u in out]
+    assert stds[-1] > 200.0 and all(b >= a - 1e-6 for a, b in zip(stds[::100], stds[100::100]))
+    h = m.health()
+    assert h.level == 2 and any('no velocity' in r for r in h.reasons)
+    assert healthy(m.state)
 
 
 def test_small_backward_step_is_stale_not_a_time_jump() -> None:

@@ -16,9 +16,15 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.fourier import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.params import DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS
 from wiener_mapping.params import mapper_default as _default
+from wiener_mapping.stream.health import HealthThresholds
 from wiener_mapping.stream.integration import INTEGRATION_RULES
+from wiener_mapping.stream.recovery import RecoverySettings
 from wiener_mapping.validation import (as_choice, as_covariance_values, as_float_array, as_int,
                                        as_real, as_string)
+
+
+#: Most basis terms a configuration accepts (the kept states hold a K×K covariance each).
+MAX_BASIS_TERMS = 401
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,8 +72,19 @@ class MapperConfig:
             (:mod:`wiener_mapping.stream.integration`).
         max_velocity_gap: longest tolerated interval without velocity samples, seconds.
         velocity_gap_variance: velocity error variance assumed over a gap, m²/s².
-        time_jump_threshold: a stamp this many seconds before the previous stamp on its stream
-            is a backward time jump and resets the estimator.
+        time_jump_threshold: a stamp this many seconds ahead of the newest stamp of either
+            stream, or behind the newest of its own, is held until ``time_jump_confirm``
+            consistent messages confirm a jump (:class:`~wiener_mapping.stream.inputs.StampGate`).
+        time_jump_confirm: messages that confirm a time jump.
+        reset_position_variance: position variance (m², isotropic) after a confirmed backward
+            jump; θ and Σθ are kept.
+        max_speed: faster velocity samples are rejected (m/s).
+        max_acceleration: velocity changes faster than this are rejected (m/s²).
+        velocity_timeout: a depth this many seconds ahead of the newest velocity sample is
+            processed without one (displacement held at most ``max_velocity_gap``, position
+            covariance growing with the time since).
+        health_*: thresholds of :class:`~wiener_mapping.stream.health.HealthThresholds`.
+        recovery, recovery_*: :class:`~wiener_mapping.stream.recovery.RecoverySettings`.
         refine_max_samples: length of the record window kept for refinement (pairs).
         refine_min_samples: fewest buffered pairs a refinement accepts.
         refine_epsilon: dual-estimator convergence threshold on ‖Δθ̂‖ (docs/model.md §4, thesis 1e-4).
@@ -101,6 +118,34 @@ class MapperConfig:
     max_velocity_gap: float = _default('max_velocity_gap')
     velocity_gap_variance: float = _default('velocity_gap_variance')
     time_jump_threshold: float = _default('time_jump_threshold')
+    time_jump_confirm: int = _default('time_jump_confirm')
+    reset_position_variance: float = _default('reset_position_variance')
+    max_speed: float = _default('max_speed')
+    max_acceleration: float = _default('max_acceleration')
+    velocity_timeout: float = _default('velocity_timeout')
+    health_window: int = _default('health_window')
+    health_gated_warn: float = _default('health_gated_warn')
+    health_gated_error: float = _default('health_gated_error')
+    health_nis_alpha: float = _default('health_nis_alpha')
+    health_position_std_warn: float = _default('health_position_std_warn')
+    health_position_std_error: float = _default('health_position_std_error')
+    health_gap_error: float = _default('health_gap_error')
+    health_rate_window: float = _default('health_rate_window')
+    health_rate_warn: float = _default('health_rate_warn')
+    health_jump_error: float = _default('health_jump_error')
+    recovery: bool = _default('recovery')
+    recovery_trigger: float = _default('recovery_trigger')
+    recovery_rewind: int = _default('recovery_rewind')
+    recovery_cooldown: int = _default('recovery_cooldown')
+    recovery_half_width: float = _default('recovery_half_width')
+    recovery_spacing: float = _default('recovery_spacing')
+    recovery_max_hypotheses: int = _default('recovery_max_hypotheses')
+    recovery_prune: float = _default('recovery_prune')
+    recovery_merge_distance: float = _default('recovery_merge_distance')
+    recovery_collapse_weight: float = _default('recovery_collapse_weight')
+    recovery_reference_variance: float = _default('recovery_reference_variance')
+    recovery_outlier_probability: float = _default('recovery_outlier_probability')
+    recovery_outlier_width: float = _default('recovery_outlier_width')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
     refine_epsilon: float = _default('refine_epsilon')
@@ -113,6 +158,8 @@ class MapperConfig:
     process_noise_matrix: np.ndarray = field(init=False, repr=False)
     initial_position_vector: np.ndarray = field(init=False, repr=False)
     initial_covariance_matrix: np.ndarray = field(init=False, repr=False)
+    health_thresholds: HealthThresholds = field(init=False, repr=False)
+    recovery_settings: RecoverySettings = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -128,10 +175,30 @@ class MapperConfig:
         set_(self, 'initial_covariance_matrix',
              as_covariance_values(self.initial_covariance, 'initial_covariance'))
         for name in ('sync_slop', 'velocity_min_period', 'depth_min_period',
-                     'velocity_gap_variance', 'innovation_gate', 'innovation_saturation'):
+                     'velocity_gap_variance', 'innovation_gate', 'innovation_saturation',
+                     'recovery_half_width', 'recovery_prune', 'recovery_merge_distance',
+                     'recovery_reference_variance'):
             as_real(getattr(self, name), name, minimum=0.0)
-        for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon'):
+        for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon',
+                     'reset_position_variance', 'max_speed', 'max_acceleration',
+                     'velocity_timeout', 'health_position_std_warn', 'health_position_std_error',
+                     'health_gap_error', 'health_rate_window', 'health_jump_error',
+                     'recovery_spacing', 'recovery_outlier_width'):
             as_real(getattr(self, name), name, minimum=0.0, open_minimum=True)
+        for name in ('health_gated_warn', 'health_gated_error', 'health_rate_warn',
+                     'recovery_trigger', 'recovery_collapse_weight'):
+            as_real(getattr(self, name), name, minimum=0.0, maximum=1.0)
+        as_real(self.health_nis_alpha, 'health_nis_alpha', minimum=0.0, maximum=0.5,
+                open_minimum=True)
+        as_real(self.recovery_outlier_probability, 'recovery_outlier_probability', minimum=0.0,
+                maximum=1.0, open_maximum=True)
+        if not isinstance(self.recovery, (bool, np.bool_)):
+            msg = f'recovery: expected a boolean, got {self.recovery!r}'
+            raise ValidationError(msg)
+        for name, minimum in (('time_jump_confirm', 1), ('health_window', 1),
+                              ('recovery_rewind', 1), ('recovery_cooldown', 0),
+                              ('recovery_max_hypotheses', 1)):
+            as_int(getattr(self, name), name, minimum)
         for name, minimum in (('sync_queue_size', 1), ('refine_max_samples', 2),
                               ('refine_min_samples', 2), ('refine_max_iterations', 1),
                               ('path_max_poses', 1), ('innovation_window', 1),
@@ -148,6 +215,26 @@ class MapperConfig:
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
         as_string(self.velocity_frame, 'velocity_frame')
         as_string(self.depth_frame, 'depth_frame')
+        gate = self.innovation_gate if self.innovation_gate > 0 else 4.0
+        set_(self, 'health_thresholds', HealthThresholds(
+            window=int(self.health_window), gate=float(gate),
+            gated_warn=float(self.health_gated_warn), gated_error=float(self.health_gated_error),
+            nis_alpha=float(self.health_nis_alpha),
+            position_std_warn=float(self.health_position_std_warn),
+            position_std_error=float(self.health_position_std_error),
+            gap_warn=float(self.max_velocity_gap), gap_error=float(self.health_gap_error),
+            rate_window=float(self.health_rate_window), rate_warn=float(self.health_rate_warn),
+            jump_error=float(self.health_jump_error)))
+        set_(self, 'recovery_settings', RecoverySettings(
+            enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
+            rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),
+            half_width=float(self.recovery_half_width), spacing=float(self.recovery_spacing),
+            max_hypotheses=int(self.recovery_max_hypotheses), prune=float(self.recovery_prune),
+            merge_distance=float(self.recovery_merge_distance),
+            collapse_weight=float(self.recovery_collapse_weight),
+            reference_variance=float(self.recovery_reference_variance),
+            outlier_probability=float(self.recovery_outlier_probability),
+            outlier_width=float(self.recovery_outlier_width)))
 
     def _basis(self) -> FourierBasis:
         """The preset's basis, or the one of ``basis_frequencies`` when that is given."""
@@ -164,6 +251,11 @@ class MapperConfig:
                        f'[fx0, fy0, fx1, fy1, ...], got {f.shape[0]}')
                 raise ValidationError(msg)
             f = f.reshape(-1, 2)
+        if f.shape[0] > MAX_BASIS_TERMS:
+            msg = (f'basis_frequencies: {f.shape[0]} terms exceed the limit of '
+                   f'{MAX_BASIS_TERMS}: the filter state grows as K² (one update of 2001 terms '
+                   'took about 1 s and the kept states 1.4 GB)')
+            raise ValidationError(msg)
         return FourierBasis(check_frequencies(f, 'basis_frequencies'))
 
     def _prior(self, k: int) -> UniformPrior:
@@ -184,4 +276,5 @@ class MapperConfig:
         return UniformPrior.from_bounds(bounds['prior_lower'], bounds['prior_upper'], k)
 
 
-__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'MapperConfig']
+__all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'MAX_BASIS_TERMS',
+           'MapperConfig']

@@ -23,6 +23,11 @@ Policies
 * **Velocity gap.** Every step also reports the longest interval without a velocity sample that
   the integration spans (seconds); the mapper counts a gap above ``max_velocity_gap`` and
   inflates the position covariance for it (:mod:`wiener_mapping.stream.mapper`).
+* **Bridging.** Under ``'zero_order_hold'``, an interval between two samples longer than
+  ``bridge_gap`` seconds is integrated with the mean of its two neighbouring samples instead of
+  holding the earlier one (a sample that is not followed by another within the step holds, as
+  always): over a real gap the displacement comes from the velocities on both sides.
+  ``'trapezoid'`` interpolates between the neighbours anyway.
 * **Trimming.** After a pair, only the last sample at or before it is kept from the older ones:
   it brackets the start of the next interval. The buffer is also capped at
   :data:`VELOCITY_BUFFER_MAX` samples, so a stream without sonar cannot grow memory forever.
@@ -59,11 +64,14 @@ class VelocityIntegrator:
     Args:
         rule: one of :data:`INTEGRATION_RULES`.
         max_samples: cap on buffered samples (the oldest is dropped beyond it).
+        bridge_gap: sample interval (s) beyond which ``'zero_order_hold'`` bridges with the mean
+            of the neighbours (``inf``: never).
     """
 
-    def __init__(self, rule: str = 'zero_order_hold', max_samples: int = VELOCITY_BUFFER_MAX
-                 ) -> None:
+    def __init__(self, rule: str = 'zero_order_hold', max_samples: int = VELOCITY_BUFFER_MAX,
+                 bridge_gap: float = math.inf) -> None:
         self.rule = as_choice(rule, 'velocity_integration', INTEGRATION_RULES)
+        self._bridge = float(bridge_gap)
         self._trapezoid = rule == 'trapezoid'
         self._max = max_samples
         self._buffer: deque[VelocityTuple] = deque()
@@ -81,6 +89,10 @@ class VelocityIntegrator:
         if len(buf) > self._max:
             buf.popleft()
         return sample
+
+    def last_sample(self) -> VelocityTuple | None:
+        """The newest buffered sample (None when the buffer is empty)."""
+        return self._buffer[-1] if self._buffer else None
 
     def clear(self) -> None:
         """Forget every sample and the last pair (a reset)."""
@@ -123,28 +135,35 @@ class VelocityIntegrator:
         vx = vy = math.nan
         held = False            # a sample holds the velocity (vx, vy) from knot on
         edge = 0.0              # last sample at or before t0 (else t0), then the last inner one
+        sampled = False         # edge is a sample's time (not t0)
         knot = 0.0
         dx = dy = 0.0
         gap = -math.inf         # longest interval between edges: lo, inner samples, hi
         hi = span               # first sample at or after t1 (else t1)
+        hvx = hvy = math.nan    # its velocity
+        bridge = self._bridge
         for stamp, svx, svy in self._buffer:
             if stamp > cap:
                 break
             t = (stamp - t0) / NS_PER_S
             if t <= 0.0:
-                edge, vx, vy, held = t, svx, svy, True
+                edge, vx, vy, held, sampled = t, svx, svy, True, True
                 continue
             if not held:        # no sample before t0: the first one holds from t0 on
                 vx, vy, held = svx, svy, True
             if t >= span:
-                hi = t
+                hi, hvx, hvy = t, svx, svy
                 break
             if t - edge > gap:
                 gap = t - edge
-            edge = t
             h = t - knot
-            dx += h * vx
-            dy += h * vy
+            if sampled and t - edge > bridge:     # a real gap: the neighbours' mean
+                dx += h * 0.5 * (vx + svx)
+                dy += h * 0.5 * (vy + svy)
+            else:
+                dx += h * vx
+                dy += h * vy
+            edge, sampled = t, True
             knot = t
             vx, vy = svx, svy
         if not held:
@@ -152,6 +171,8 @@ class VelocityIntegrator:
         if hi - edge > gap:
             gap = hi - edge
         h = span - knot
+        if sampled and math.isfinite(hvx) and hi - edge > bridge:
+            return np.array([dx + h * 0.5 * (vx + hvx), dy + h * 0.5 * (vy + hvy)]), gap
         return np.array([dx + h * vx, dy + h * vy]), gap
 
     def _integrate_trapezoid(self, t0: int, span: float, cap: int) -> tuple[np.ndarray, float]:

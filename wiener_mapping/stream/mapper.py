@@ -7,19 +7,21 @@ estimate. The node only converts messages and publishes what :class:`OnlineMappe
 Data flow (docs/model.md §1, §3)::
 
     add(VelocitySample) / add_velocity(stamp, vx, vy, frame)
-        ──> input checks ──┬─> velocity buffer (by stamp)
-                           └─> ApproximateTimeMatcher input 0
+        ──> value checks ──> stamp gate ──> order checks ──┬─> velocity buffer (by stamp)
+                                                           └─> ApproximateTimeMatcher input 0
     add(DepthSample) / add_depth(stamp, range, var, ...)
-        ──> input checks ───> ApproximateTimeMatcher input 1
+        ──> value checks ──> stamp gate ──> order checks ───> ApproximateTimeMatcher input 1
     matched (velocity, depth) pair ──> displacement = ∫ v dt since the previous pair
-                                   ──> filter predict + update, numerical guard
-                                   ──> refine window + path + statistics + EstimateUpdate
+                                   ──> filter (or hypothesis bank) predict + update, guard
+                                   ──> kept pairs, refine window, health, statistics, path
+                                   ──> relocalization trigger, EstimateUpdate
 
 Where each policy lives
 -----------------------
-* :mod:`~wiener_mapping.stream.inputs`: rejections (zero stamp, frame, non-finite velocity,
-  REP-117 ranges, duplicate/stale/backward stamps, with the reason tables), the backward time
-  jump that resets the pipeline, and which variance a reading gets.
+* :mod:`~wiener_mapping.stream.inputs`: rejections (zero stamp, frame, non-finite,
+  implausible speed or acceleration, REP-117 ranges, duplicate/stale/backward stamps, stamp
+  outliers, with the reason tables), the stamp gate that holds far stamps until a consistent
+  run confirms a jump, and which variance a reading gets.
 * :mod:`~wiener_mapping.stream.matcher`: pairing by header stamp (``sync_slop``,
   ``sync_queue_size``, minimum periods ``velocity_min_period``/``depth_min_period`` so that a
   complete pair is released without waiting for the next message). A depth with no velocity
@@ -30,7 +32,10 @@ Where each policy lives
   rules (``velocity_integration``), the longest velocity gap, the buffer trimming.
 * :mod:`~wiener_mapping.stream.refine_window`: the window of accepted pairs, the carry over the
   others, the busy flag, the record and priors of a refinement.
-* :mod:`~wiener_mapping.stream.stats`: counters, health figures and log events.
+* :mod:`~wiener_mapping.stream.stats`: counters and log events.
+* :mod:`~wiener_mapping.stream.health`: the health statistics and levels (docs/health.md).
+* :mod:`~wiener_mapping.stream.recovery`: the kept pairs and the bank of position hypotheses
+  of a relocalization.
 * :mod:`~wiener_mapping.stream.config`: the configuration and its validation.
 
 In this module:
@@ -40,18 +45,32 @@ In this module:
   (docs/model.md §3 "Start").
 * **Velocity gap.** If the longest interval without a velocity sample in a step exceeds
   ``max_velocity_gap`` seconds, the pair is still used (the vehicle moved; skipping it would not
-  remove the unknown displacement), the gap is counted, and the position covariance is inflated
-  by ``velocity_gap_variance · gap²`` (m², isotropic): a velocity error of standard deviation
+  remove the unknown displacement), the gap is bridged with the mean of the neighbouring
+  velocities, counted, and the position covariance is inflated by
+  ``velocity_gap_variance · gap²`` (m², isotropic): a velocity error of standard deviation
   √velocity_gap_variance held over the gap.
+* **No velocity.** A depth more than ``velocity_timeout`` seconds ahead of the newest velocity
+  sample is processed without one: the last velocity holds for at most ``max_velocity_gap``
+  past its stamp, the position covariance grows with the time without velocity, and the health
+  check reports the silence (:meth:`OnlineMapper._process_without_velocity`).
 * **Outliers.** The filter's innovation gate (``innovation_gate`` standard deviations, 0
   disables) skips the measurement update; the time update still applies, the pair counts as an
   outlier, and its displacement is carried into the next record sample.
 * **Numerical guard.** After every update the estimate must be finite and both covariances
   symmetric positive definite; otherwise (not expected) the previous state is restored, only the
   time update is applied, and ``numerical`` is counted.
-* **Reset.** A backward time jump (or :meth:`OnlineMapper.reset`) returns filter, matcher
-  queues, velocity buffer, refine window and path to the initial prior; ``resets`` counts it and
-  :attr:`MapperStats.last_reset_reason` says why.
+* **Relocalization.** When the share of gated depths in the health window reaches
+  ``recovery_trigger``, a bank of position hypotheses is seeded at the oldest kept pair and the
+  kept pairs are replayed (:mod:`~wiener_mapping.stream.recovery`); while it runs, outputs are
+  its best hypothesis with the covariance of the whole bank.
+* **New epoch.** A backward time jump confirmed on both streams (the stamp gate) drops the
+  queued data and re-initializes the position at ``initial_position`` with
+  ``reset_position_variance``, keeping θ and Σθ; a relocalization starts with the first pair.
+  ``resets`` counts it and :attr:`MapperStats.last_reset_reason` says why.
+* **Reset.** :meth:`OnlineMapper.reset` returns everything, the map included, to the initial
+  prior.
+* **Set pose.** :meth:`OnlineMapper.set_pose` replaces the position (an operator or a USBL
+  fix), keeping the map.
 
 Thread safety: every public method may be called from any thread; one internal lock serializes
 them. The stream inputs are meant to come from one thread (the ROS executor thread).
@@ -59,6 +78,7 @@ them. The stream inputs are meant to come from one thread (the ROS executor thre
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -72,20 +92,25 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
+from wiener_mapping.stream.health import Health, HealthMonitor
 from wiener_mapping.stream.inputs import (DEPTH, DEPTH_REJECTIONS, STREAMS, VELOCITY,
-                                          VELOCITY_REJECTIONS, InputChecks, depth_variance)
+                                          VELOCITY_REJECTIONS, InputChecks, StampGate,
+                                          depth_variance)
 from wiener_mapping.stream.integration import (INTEGRATION_RULES, NS_PER_S, VELOCITY_BUFFER_MAX,
                                                VelocityIntegrator)
 from wiener_mapping.stream.guard import healthy
+from wiener_mapping.stream.recovery import History, HypothesisBank, PairRecord
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, RefineResult,
                                                  RefineUnavailable, RefineWindow, window_record)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 from wiener_mapping.stream.stats import Counters, MapperEvent, MapperStats
-from wiener_mapping.validation import as_int, as_real
+from wiener_mapping.validation import as_covariance_values, as_float_array, as_int, as_real
 
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
+#: bounding box (xmin, ymin, xmax, ymax) of an empty path
+_EMPTY_BOX: Final = (math.inf, math.inf, -math.inf, -math.inf)
 
 # --------------------------------------------------------------------------------- outputs
 
@@ -104,10 +129,14 @@ class EstimateUpdate:
         innovation_var: ``s`` in m².
         normalized_innovation: ``e / √s``.
         accepted: whether the measurement update was applied.
-        status: ``'accepted'``, ``'outlier'`` (gated) or ``'numerical'`` (update undone).
+        status: ``'accepted'``, ``'outlier'`` (gated), ``'numerical'`` (update undone) or
+            ``'shed'`` (time update only, under overload; the depth still joins the refine
+            window).
         displacement: ``(2,)`` integrated displacement of this step, metres.
         dt: step length in seconds.
         velocity_gap: longest interval without velocity samples in this step, seconds.
+        hypotheses: position hypotheses the estimate is the best of (1 outside a
+            relocalization).
     """
 
     stamp_ns: int
@@ -123,6 +152,7 @@ class EstimateUpdate:
     displacement: np.ndarray
     dt: float
     velocity_gap: float
+    hypotheses: int = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -169,14 +199,27 @@ class OnlineMapper:
         self._lock = threading.Lock()
         self._stats = Counters(config.innovation_window)
         self._inputs = InputChecks(config.velocity_frame, config.depth_frame,
-                                   config.time_jump_threshold, on_time_jump=self._reset)
-        self._integrator = VelocityIntegrator(config.velocity_integration)
+                                   config.max_speed, config.max_acceleration)
+        self._gate = StampGate(config.time_jump_threshold, config.time_jump_confirm)
+        self._integrator = VelocityIntegrator(config.velocity_integration,
+                                              bridge_gap=config.max_velocity_gap)
         self._matcher = _make_matcher(config)
         self._window = RefineWindow(config.refine_max_samples, config.refine_min_samples,
                                     float(np.trace(config.process_noise_matrix)) / 2.0)
         self._filter, self._state = self._new_filter()
         self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
+        self._bbox = _EMPTY_BOX
+        self._health = HealthMonitor(config.health_thresholds)
+        self._recovery = config.recovery_settings
+        # a bank of particle filters would multiply their cost; their particles already
+        # hold competing positions (stream.recovery)
+        self._can_recover = self._recovery.enabled and not self._filter.stochastic
+        self._history = History(self._recovery.rewind + 1)
+        self._bank: HypothesisBank | None = None
+        self._since_seed = self._recovery.cooldown
+        self._seed_next: np.ndarray | None = None     # grid half-width for the next pair
+        self._bank_forced = False
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
     @property
@@ -240,18 +283,15 @@ class OnlineMapper:
         vx, vy = float(vx), float(vy)
         with self._lock:
             self._stats.received[_VEL] += 1
-            reason = self._inputs.check_velocity(stamp, vx, vy, frame_id,
-                                                 self._integrator.last_pair_ns)
+            reason = self._inputs.check_velocity_value(stamp, vx, vy, frame_id)
             if reason is not None:
                 self._stats.reject(_VEL, reason, stamp)
                 return []
-            sample = self._integrator.append(stamp, vx, vy)
-            pairs = self._matcher.add(_VEL, stamp, sample)
-            return [self._process_pair(v, d) for v, d in pairs] if pairs else []
+            return self._gated(_VEL, stamp, (vx, vy))
 
     def add_depth(self, stamp_ns: int, range_m: float, variance: float = 0.0,
                   min_range: float = 0.0, max_range: float = math.inf,
-                  frame_id: str = '') -> list[EstimateUpdate]:
+                  frame_id: str = '', *, shed: bool = False) -> list[EstimateUpdate]:
         """Offer one sonar depth reading (the fields of a ``sensor_msgs/Range``).
 
         Args:
@@ -260,6 +300,9 @@ class OnlineMapper:
             variance: its variance in m²; 0 (unknown) or invalid uses ``measurement_variance``.
             min_range, max_range: the sensor's valid interval, metres (REP-117).
             frame_id: header frame id (checked against ``depth_frame``).
+            shed: process the pair with the time update only (an overloaded node sheds the
+                measurement updates, never the velocity integration); the depth still joins
+                the refine window and is counted under ``shed``.
 
         Returns:
             The updates this reading released (usually none or one).
@@ -269,13 +312,54 @@ class OnlineMapper:
         var = depth_variance(float(variance), self.config.measurement_variance)
         with self._lock:
             self._stats.received[_DEP] += 1
-            reason = self._inputs.check_depth(stamp, y, float(min_range), float(max_range),
-                                              frame_id, self._integrator.last_pair_ns)
+            reason = self._inputs.check_depth_value(stamp, y, float(min_range),
+                                                    float(max_range), frame_id)
             if reason is not None:
                 self._stats.reject(_DEP, reason, stamp)
                 return []
-            pairs = self._matcher.add(_DEP, stamp, (stamp, y, var))
-            return [self._process_pair(v, d) for v, d in pairs] if pairs else []
+            return self._gated(_DEP, stamp, (y, var, bool(shed)))
+
+    def _gated(self, stream: int, stamp: int, payload: tuple) -> list[EstimateUpdate]:
+        """Pass a checked message through the stamp gate, then into the pipeline."""
+        res = self._gate.offer(stream, stamp, payload)
+        for s, st in res.outliers:
+            self._stats.reject(s, 'time_outlier', st)
+        if res.jump == 'backward':
+            self._new_epoch(f'time jumped back by {-res.jump_s:.3f} s on both streams: new '
+                            'epoch; the map is kept, the position re-initialized')
+        elif res.jump == 'forward':
+            self._event('time_jump', f'{STREAMS[stream]} stamps jumped {res.jump_s:.3f} s ahead, '
+                        f'confirmed by {len(res.released)} messages: a gap in the data')
+        out: list[EstimateUpdate] = []
+        for s, st, p in res.released:
+            out += self._accept(s, st, p)
+        return out
+
+    def _accept(self, stream: int, stamp: int, payload: tuple) -> list[EstimateUpdate]:
+        """Ordering checks, then the velocity buffer and matcher (module docstring)."""
+        last_pair = self._integrator.last_pair_ns
+        if stream == _VEL:
+            vx, vy = payload
+            reason = self._inputs.check_velocity(stamp, vx, vy, last_pair)
+            if reason is not None:
+                self._stats.reject(_VEL, reason, stamp)
+                return []
+            self._health.observe_input(_VEL, stamp)
+            sample = self._integrator.append(stamp, vx, vy)
+            pairs = self._matcher.add(_VEL, stamp, sample)
+        else:
+            y, var, shed = payload
+            reason = self._inputs.check_depth(stamp, last_pair)
+            if reason is not None:
+                self._stats.reject(_DEP, reason, stamp)
+                return []
+            self._health.observe_input(_DEP, stamp)
+            newest = self._inputs.last_stamp[_VEL]
+            if (newest is not None and len(self._integrator)
+                    and stamp - newest > self.config.velocity_timeout * NS_PER_S):
+                return [self._process_without_velocity(stamp, y, var, shed, newest)]
+            pairs = self._matcher.add(_DEP, stamp, (stamp, y, var, shed))
+        return [self._process_pair(v, d) for v, d in pairs] if pairs else []
 
     def reset(self, reason: str = 'reset requested') -> None:
         """Return to the initial prior and drop all queued data (counted in ``resets``)."""
@@ -300,7 +384,47 @@ class OnlineMapper:
                 theta_cov_trace=float(np.trace(st.theta_cov)),
                 position_cov_trace=float(np.trace(st.position_cov)),
                 record_samples=len(self._window), refine_running=self._window.busy,
-                last_stamp=self._inputs.last_stamp)
+                last_stamp=self._inputs.last_stamp, health=self._health.assess())
+
+    def health(self) -> Health:
+        """The health assessment of the current estimate (:mod:`wiener_mapping.stream.health`)."""
+        with self._lock:
+            return self._health.assess()
+
+    def set_pose(self, stamp_ns: int, position: object, covariance: object) -> None:
+        """Set the position from outside (an operator or a USBL fix; ``~/set_pose``).
+
+        The map (θ, Σθ) is kept; a running relocalization ends; the position becomes
+        ``N(position, covariance)`` at ``stamp_ns``, moved by the displacement integrated since
+        then when ``stamp_ns`` lies within the kept pairs (a late fix), and the health windows
+        start again. Counted under ``pose_resets``.
+
+        Args:
+            stamp_ns: stamp of the fix (ns).
+            position: ``(2,)`` m, map frame.
+            covariance: ``(2, 2)`` m², positive definite (or 1 or 2 values as for
+                ``initial_covariance``).
+
+        Raises:
+            ValidationError: a non-finite position or an invalid covariance.
+        """
+        pos = as_float_array(position, 'position', shape=(2,))
+        cov = as_covariance_values(covariance, 'covariance')
+        with self._lock:
+            moved = self._history.displacement_since(int(stamp_ns))
+            if moved is not None:
+                pos = pos + moved
+            self._bank = None
+            self._seed_next = None
+            self._state = self._reseat(self._summary, pos, cov)
+            self._summary = self._filter.summary(self._state)
+            self._history.clear()
+            self._health.reset()
+            self._since_seed = self._recovery.cooldown
+            self._stats.pose_resets += 1
+            self._event('set_pose', f'position set to ({pos[0]:.3f}, {pos[1]:.3f}) m '
+                        f'(std {math.sqrt(float(np.max(np.linalg.eigvalsh(cov)))):.3g} m) '
+                        f'from a fix stamped {int(stamp_ns)} ns')
 
     @property
     def epoch(self) -> int:
@@ -313,13 +437,48 @@ class OnlineMapper:
         with self._lock:
             return self._stats.pop_events()
 
-    def path(self) -> tuple[np.ndarray, np.ndarray]:
-        """Filtered path since the last reset: ``(stamps_ns (n,), positions (n, 2) metres)``."""
+    def path(self, max_poses: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Filtered path since the last reset: ``(stamps_ns (n,), positions (n, 2) metres)``.
+
+        Args:
+            max_poses: at most this many poses (≥ 2): every k-th of the history, oldest first,
+                and always the newest one; None returns the whole history.
+        """
         with self._lock:
-            data = list(self._path)
+            n = len(self._path)
+            if max_poses is None or n <= max_poses:
+                data = list(self._path)
+            else:
+                step = math.ceil((n - 1) / (max(int(max_poses), 2) - 1))
+                data = list(itertools.islice(self._path, 0, n - 1, step))
+                data.append(self._path[-1])
         stamps = np.array([p[0] for p in data], dtype=np.int64)
         positions = np.array([(p[1], p[2]) for p in data], dtype=float).reshape(-1, 2)
         return stamps, positions
+
+    def last_update_stamp(self) -> int | None:
+        """Stamp (ns) of the newest pose in the path (None before the first update)."""
+        with self._lock:
+            return self._path[-1][0] if self._path else None
+
+    def hypotheses(self) -> int:
+        """Position hypotheses held (1 outside a relocalization)."""
+        with self._lock:
+            return self._bank.size if self._bank is not None else 1
+
+    def update_cost(self, repeats: int = 3) -> float:
+        """Wall time (s) of one time and measurement update of the configured filter, the
+        best of ``repeats`` on the current state (the node's startup check)."""
+        with self._lock:
+            state = self._state
+            filt = self._filter
+            best = math.inf
+            y = float(self._summary.theta[0])
+            for _ in range(max(int(repeats), 1)):
+                t0 = time.perf_counter()
+                filt.update(filt.predict(state, np.zeros(2), 0.1), y)
+                best = min(best, time.perf_counter() - t0)
+            return best
 
     def seabed_grid(self, resolution: float, margin: float,
                     max_points: int) -> SeabedGrid | None:
@@ -339,11 +498,11 @@ class OnlineMapper:
         with self._lock:
             if not self._path:
                 return None
-            xy = np.array([(p[1], p[2]) for p in self._path])
+            box = self._bbox
             theta = self._summary.theta
             sig = self._summary.theta_cov
-        lo = xy.min(axis=0) - pad
-        hi = xy.max(axis=0) + pad
+        lo = np.array(box[:2]) - pad
+        hi = np.array(box[2:]) + pad
         span = hi - lo
         n = np.floor(span / res).astype(int) + 1
         if int(n[0]) * int(n[1]) > cap:
@@ -424,54 +583,218 @@ class OnlineMapper:
     def _event(self, kind: str, message: str, once_key: tuple[str, str] | None = None) -> None:
         self._stats.event(kind, message, once_key)
 
-    def _reset(self, reason: str) -> None:
-        self._filter, self._state = self._new_filter()
-        self._summary = self._filter.summary(self._state)
+    def _clear_streams(self) -> None:
+        """Drop queued data of every stage (a reset or a new epoch)."""
         self._matcher.reset()
         self._integrator.clear()
         self._window.clear()
         self._path.clear()
+        self._bbox = _EMPTY_BOX
         self._inputs.reset()
+        self._history.clear()
+        self._health.reset()
+        self._bank = None
+        self._seed_next = None
+        self._since_seed = self._recovery.cooldown
+
+    def _reset(self, reason: str) -> None:
+        self._filter, self._state = self._new_filter()
+        self._summary = self._filter.summary(self._state)
+        self._gate.reset()
+        self._clear_streams()
         self._stats.count_reset(reason)
 
+    def _new_epoch(self, reason: str) -> None:
+        """A confirmed backward jump: keep θ and Σθ, re-initialize the position at
+        ``initial_position`` with ``reset_position_variance``, and relocalize from the first
+        pair of the new epoch (docs/health.md §4)."""
+        g = self._current()
+        var = self.config.reset_position_variance
+        self._state = self._reseat(g, self.config.initial_position_vector, var * np.eye(2))
+        self._summary = self._filter.summary(self._state)
+        self._clear_streams()
+        if self._can_recover:
+            self._seed_next = np.full(2, 3.0 * math.sqrt(var))
+        self._stats.count_reset(reason)
+
+    def _current(self) -> Gaussian:
+        """The Gaussian of the current estimate (the best hypothesis during a relocalization)."""
+        return self._summary
+
+    def _reseat(self, g: Gaussian, position: np.ndarray, cov: np.ndarray) -> object:
+        """A filter state with the map of ``g`` (θ, Σθ) and a new position Gaussian (the
+        cross-covariance is dropped: the new position is independent of the map)."""
+        prior = FilterPrior(np.array(g.theta), np.array(g.theta_cov), np.asarray(position),
+                            np.asarray(cov))
+        return self._filter.initial(prior)
+
     def _process_pair(self, vel: tuple[int, float, float],
-                      dep: tuple[int, float, float]) -> EstimateUpdate:
-        t1, y, var = dep
+                      dep: tuple[int, float, float, bool]) -> EstimateUpdate:
+        t1, y, var, shed = dep
         disp, dt, gap = self._integrator.step(t1, vel[0])
-        filt = self._filter
         extra_var = 0.0
         if gap > self.config.max_velocity_gap:
             self._gaps += 1
             extra_var = self.config.velocity_gap_variance * gap * gap
             self._event('velocity_gap', f'no velocity for {gap:.3f} s before the pair at {t1} ns '
-                        f'(max_velocity_gap {self.config.max_velocity_gap:g} s): position '
-                        'covariance inflated; further gaps are only counted', ('gap', 'gap'))
+                        f'(max_velocity_gap {self.config.max_velocity_gap:g} s): bridged from the '
+                        'neighbouring samples, position covariance inflated; further gaps are '
+                        'only counted', ('gap', 'gap'))
+        return self._step(PairRecord(t1, disp, dt, extra_var, y, var, None), gap, shed)
+
+    def _process_without_velocity(self, t1: int, y: float, var: float, shed: bool,
+                                  newest_ns: int) -> EstimateUpdate:
+        """A depth with no velocity for ``velocity_timeout``: the last velocity holds for at
+        most ``max_velocity_gap`` past its stamp, nothing after; the covariance grows as a
+        velocity error of variance ``velocity_gap_variance + |v_last|²/2`` per axis held over
+        the time without velocity (docs/health.md §4)."""
+        integ = self._integrator
+        t0 = integ.last_pair_ns
+        hold_ns = newest_ns + round(self.config.max_velocity_gap * NS_PER_S)
+        if t0 is None:
+            disp, dt = np.zeros(2), 0.0
+            start = t1
+        else:
+            end = min(t1, max(hold_ns, t0))
+            disp = integ.integrate(t0, end, newest_ns)[0] if end > t0 else np.zeros(2)
+            dt = (t1 - t0) / NS_PER_S
+            start = max(t0, hold_ns)
+        integ.last_pair_ns = t1
+        integ.trim(t1)
+        _, vx, vy = integ.last_sample() or (0, 0.0, 0.0)
+        rate = self.config.velocity_gap_variance + 0.5 * (vx * vx + vy * vy)
+        a = max((start - hold_ns) / NS_PER_S, 0.0)
+        b = max((t1 - hold_ns) / NS_PER_S, 0.0)
+        extra = rate * (b * b - a * a)
+        silence = (t1 - newest_ns) / NS_PER_S
+        self._gaps += 1
+        self._event('velocity_timeout', f'no velocity for {silence:.3f} s at the depth {t1} ns '
+                    f'(velocity_timeout {self.config.velocity_timeout:g} s): depths are used '
+                    'without it, the position covariance grows with the time without velocity; '
+                    'further ones are only counted', ('gap', 'timeout'))
+        return self._step(PairRecord(t1, disp, dt, extra, y, var, None), silence, shed)
+
+    def _step(self, rec: PairRecord, gap: float, shed: bool) -> EstimateUpdate:
+        """Filter (or bank) time and measurement update of one pair, the guard, the window,
+        health, statistics, path and the relocalization trigger."""
+        if self._seed_next is not None and self._bank is None:
+            self._seed_bank(self._state, self._seed_next, [], reason='new epoch')
+            self._seed_next = None
         t_filter = time.perf_counter()
-        predicted = filt.predict(self._state, disp, dt, extra_var)
-        new, info = filt.update(predicted, y, var)
-        status = 'accepted' if info.accepted else 'outlier'
-        after = filt.summary(new)
-        if not healthy(after):
-            self._numerical += 1
-            # states are values: undoing the update is keeping the predicted state
-            new = predicted
-            after = filt.summary(new)
-            status = 'numerical'
-            self._event('numerical', f'update at {t1} ns gave a non-finite or indefinite '
-                        'estimate; it was undone (only the time update applied)')
-        self._state, self._summary = new, after
+        if self._bank is not None:
+            status, e, s, after, predicted = self._bank_step(rec, shed)
+        else:
+            status, e, s, after, predicted = self._filter_step(rec, shed)
         self._filter_seconds += time.perf_counter() - t_filter
-        self._window.add(t1, disp, dt, extra_var, y, var, filt.summary(predicted),
-                         status == 'accepted')
-        e, s = float(info.innovation), float(info.innovation_var)
+        self._history.append(rec._replace(predicted=predicted))
+        self._window.add(rec.stamp_ns, rec.displacement, rec.dt, rec.extra_variance, rec.depth,
+                         rec.variance, self._filter.summary(predicted),
+                         status in ('accepted', 'shed'))
         nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
         self._stats.count_update(status, nis)
+        if status != 'shed':
+            self._health.observe(nis, after.position_cov, gap)
         x, y_pos = after.position.tolist()
-        self._path.append((t1, x, y_pos))
-        return EstimateUpdate(t1, after.theta, after.theta_cov, after.position,
+        self._path.append((rec.stamp_ns, x, y_pos))
+        b = self._bbox
+        # the surveyed area grows with every pose, in O(1) (~/map's extent)
+        self._bbox = (min(b[0], x), min(b[1], y_pos), max(b[2], x), max(b[3], y_pos))
+        self._since_seed += 1
+        hyps = self._bank.size if self._bank is not None else 1
+        if (self._bank is None and self._can_recover and status != 'shed'
+                and self._since_seed >= self._recovery.cooldown
+                and self._health.window_pairs >= self._health.thresholds.window
+                and self._health.gated_share >= self._recovery.trigger):
+            self._relocalize()
+        return EstimateUpdate(rec.stamp_ns, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
-                              disp, dt, gap)
+                              rec.displacement, rec.dt, gap, hyps)
 
+    def _filter_step(self, rec: PairRecord, shed: bool
+                     ) -> tuple[str, float, float, Gaussian, object]:
+        filt = self._filter
+        predicted = filt.predict(self._state, rec.displacement, rec.dt, rec.extra_variance)
+        if shed:
+            new, status, e, s = predicted, 'shed', math.nan, math.nan
+            after = filt.summary(new)
+        else:
+            new, info = filt.update(predicted, rec.depth, rec.variance)
+            status = 'accepted' if info.accepted else 'outlier'
+            e, s = float(info.innovation), float(info.innovation_var)
+            after = filt.summary(new)
+            if not healthy(after):
+                self._numerical += 1
+                # states are values: undoing the update is keeping the predicted state
+                new = predicted
+                after = filt.summary(new)
+                status = 'numerical'
+                self._event('numerical', f'update at {rec.stamp_ns} ns gave a non-finite or '
+                            'indefinite estimate; it was undone (only the time update applied)')
+        self._state, self._summary = new, after
+        return status, e, s, after, predicted
+
+    def _bank_step(self, rec: PairRecord, shed: bool
+                   ) -> tuple[str, float, float, Gaussian, object]:
+        bank = self._bank
+        assert bank is not None
+        info = bank.step(rec, measure=not shed)
+        best = bank.best
+        predicted = bank.best_predicted()
+        if info is None:
+            status, e, s = 'shed', math.nan, math.nan
+        else:
+            e, s = float(info.innovation[best]), float(info.innovation_var[best])
+            status = 'accepted' if bool(np.asarray(info.accepted)[best]) else 'outlier'
+        after = bank.summary()
+        if not healthy(after):
+            # a hypothesis went non-finite: keep the others, report the predicted best
+            self._numerical += 1
+            status = 'numerical'
+            after = self._filter.summary(predicted)
+        self._state, self._summary = bank.best_state(), after
+        forced = bank.pairs >= 2 * max(self._recovery.rewind, 1)
+        if bank.converged() or forced:
+            self._collapse(forced)
+        else:
+            self._health.relocalizing(bank.describe())
+        return status, e, s, after, predicted
+
+    def _seed_bank(self, base: object, half_width: np.ndarray | None,
+                   replay: list[PairRecord], reason: str) -> None:
+        bank = HypothesisBank.seed(self._filter, base, self._recovery, half_width)
+        for i, rec in enumerate(replay):
+            bank.step(rec, predict=i > 0, prune=False)
+        bank.prune()
+        self._bank = bank
+        self._since_seed = 0
+        self._stats.relocalizations += 1
+        self._health.relocalizing(bank.describe())
+        self._event('relocalizing', f'relocalizing ({reason}): {bank.describe()}')
+        if replay:
+            self._state = bank.best_state()
+            self._summary = bank.summary()
+            if bank.converged():
+                self._collapse(False)
+
+    def _relocalize(self) -> None:
+        """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
+        pairs = self._history.pairs()
+        share = self._health.gated_share
+        self._seed_bank(pairs[0].predicted, None, pairs,
+                        f'{100 * share:.0f} % of the last {self._health.window_pairs} depths '
+                        f'gated; rewound {len(pairs)} pairs')
+
+    def _collapse(self, forced: bool) -> None:
+        bank = self._bank
+        assert bank is not None
+        jump = bank.jump()
+        self._state = bank.best_state()
+        self._summary = self._filter.summary(self._state)
+        self._bank = None
+        self._health.relocalized(math.inf if forced else jump)
+        self._event('relocalized', f'relocalized after {bank.pairs} depths: the estimate moved '
+                    f'{jump:.3f} m from its dead-reckoned position'
+                    + (' (did not converge; the best hypothesis was taken)' if forced else ''))
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:
     """A fresh velocity (input 0) / depth (input 1) matcher for ``config``."""

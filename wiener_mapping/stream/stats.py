@@ -4,7 +4,8 @@ Policies
 --------
 * Every offered message is counted (``received``); every rejection per stream and reason
   (all reasons present, zeros included); every processed pair by its status: ``accepted``,
-  ``outlier`` (the filter's innovation gate) or ``numerical`` (undone by the numerical guard).
+  ``outlier`` (the filter's innovation gate), ``numerical`` (undone by the numerical guard) or
+  ``shed`` (time update only, under overload).
 * ``consecutive_outliers`` counts gated pairs since the last accepted one: a long run means the
   gate locks the estimate out (e.g. a wrong ``initial_position``).
 * ``innovation_rms`` is the RMS of the last ``innovation_window`` finite normalized innovations.
@@ -24,6 +25,7 @@ from typing import Final
 
 import numpy as np
 
+from wiener_mapping.stream.health import Health
 from wiener_mapping.stream.inputs import REJECTIONS, STREAMS
 
 #: Events kept until they are popped; older ones are dropped.
@@ -33,7 +35,9 @@ EVENTS_MAX: Final = 100
 @dataclass(frozen=True)
 class MapperEvent:
     """Something worth a log line: ``kind`` is ``'reset'``, ``'rejected'``, ``'velocity_gap'``,
-    ``'numerical'``; rejections and gaps are reported on their first occurrence only."""
+    ``'velocity_timeout'``, ``'time_jump'``, ``'numerical'``, ``'relocalizing'``,
+    ``'relocalized'`` or ``'set_pose'``; rejections and gaps are reported on their first
+    occurrence only."""
 
     kind: str
     message: str
@@ -66,6 +70,10 @@ class MapperStats:
         last_stamp_ns: last accepted stamp per stream (None before the first).
         filter_seconds: wall time spent in the filter's time and measurement updates (s), for
             the cost per update of the chosen ``filter``.
+        shed: pairs processed with the time update only (an overloaded node).
+        relocalizations: relocalizations started (stream.recovery).
+        pose_resets: positions set from outside (``set_pose``).
+        health: the health assessment (stream.health), None if not computed.
     """
 
     received: dict[str, int]
@@ -87,6 +95,10 @@ class MapperStats:
     epoch: int
     last_stamp_ns: dict[str, int | None]
     filter_seconds: float = 0.0
+    shed: int = 0
+    relocalizations: int = 0
+    pose_resets: int = 0
+    health: Health | None = None
 
 
 class Counters:
@@ -111,6 +123,9 @@ class Counters:
         self.epoch = 0
         self.last_reset_reason = ''
         self.filter_seconds = 0.0
+        self.shed = 0
+        self.relocalizations = 0
+        self.pose_resets = 0
         self._nis: deque[float] = deque(maxlen=innovation_window)
         self._events: deque[MapperEvent] = deque(maxlen=EVENTS_MAX)
         self._reported: set[tuple[str, str]] = set()
@@ -153,6 +168,8 @@ class Counters:
         elif status == 'outlier':
             self.outliers += 1
             self.consecutive_outliers += 1
+        elif status == 'shed':
+            self.shed += 1
         self.updates += 1
         if math.isfinite(normalized_innovation):
             self._nis.append(normalized_innovation)
@@ -164,7 +181,7 @@ class Counters:
 
     def snapshot(self, *, sync_drops: dict[str, dict[str, int]], theta_cov_trace: float,
                  position_cov_trace: float, record_samples: int, refine_running: bool,
-                 last_stamp: list[int | None]) -> MapperStats:
+                 last_stamp: list[int | None], health: Health | None = None) -> MapperStats:
         """The counters with the figures other parts hold, as one :class:`MapperStats`."""
         return MapperStats(
             received=dict(zip(STREAMS, self.received)),
@@ -178,7 +195,8 @@ class Counters:
             theta_cov_trace=theta_cov_trace, position_cov_trace=position_cov_trace,
             record_samples=record_samples, refine_running=refine_running,
             epoch=self.epoch, last_stamp_ns=dict(zip(STREAMS, last_stamp)),
-            filter_seconds=self.filter_seconds)
+            filter_seconds=self.filter_seconds, shed=self.shed,
+            relocalizations=self.relocalizations, pose_resets=self.pose_resets, health=health)
 
 
 __all__ = ['EVENTS_MAX', 'Counters', 'MapperEvent', 'MapperStats']

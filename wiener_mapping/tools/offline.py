@@ -69,6 +69,7 @@ from wiener_mapping.io.products import (Track, position_errors, write_netcdf, wr
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
+from wiener_mapping.stream.reorder import StampMerge
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
                                           RefineResult, RefineUnavailable)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
@@ -423,31 +424,42 @@ class _Fed:
 
 
 def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSink) -> _Fed:
-    """Feed the input records (log-time order) to the mapper; hand every update to ``sink``."""
+    """Feed the input records (log-time order) to the mapper in stamp order across the two
+    input topics, as the node's inbox does (:class:`~wiener_mapping.stream.reorder.StampMerge`);
+    hand every update to ``sink``."""
     fed = _Fed()
     batch: list[EstimateUpdate] = []
     add_velocity, add_depth = mapper.add_velocity, mapper.add_depth
+    merge = StampMerge(2)
+
+    def process(ready: list[tuple[int, int, Any, float]]) -> None:
+        nonlocal batch
+        for _, stream, value, _ in ready:
+            updates = add_velocity(*value) if stream == 0 else add_depth(*value)
+            if updates:
+                if fed.updates == 0:   # the node latches ~/basis at startup: before every update
+                    sink.basis(updates[0].stamp_ns, mapper.basis.frequencies)
+                fed.updates += len(updates)
+                batch.extend(updates)
+                if len(batch) >= _BATCH:
+                    sink.updates(batch)
+                    batch = []
+
     for i, (kind, value) in enumerate(records):
         if kind == _VELOCITY:
-            updates = add_velocity(*value)
+            merge.put(0, int(value[0]), value)
         elif kind == _DEPTH:
-            updates = add_depth(*value)
+            merge.put(1, int(value[0]), value)
         else:
             if kind == _TRUE_THETA:
                 fed.true_theta = value
             else:
                 fed.true_frequencies = value
             continue
-        if updates:
-            if fed.updates == 0:   # the node latches ~/basis at startup: before every update
-                sink.basis(updates[0].stamp_ns, mapper.basis.frequencies)
-            fed.updates += len(updates)
-            batch.extend(updates)
-            if len(batch) >= _BATCH:
-                sink.updates(batch)
-                batch = []
+        process(merge.pop_ready())
         if not i % _INPUT_BLOCK:
             fed.events.extend(e.message for e in mapper.pop_events())
+    process(merge.flush())
     sink.updates(batch)
     fed.events.extend(e.message for e in mapper.pop_events())
     return fed

@@ -1,0 +1,351 @@
+"""Health of the online estimate from measured statistics (docs/health.md).
+
+The pipeline (:mod:`wiener_mapping.stream.mapper`) feeds every processed pair to a
+:class:`HealthMonitor`; :meth:`HealthMonitor.assess` turns the statistics of the last
+``health_window`` pairs into a level and the reasons for it. The node publishes both on
+``/diagnostics``; the offline mapper writes them into ``summary.json``.
+
+Statistics (all over the last ``window`` processed pairs unless said otherwise):
+
+* **gated share**: the fraction of pairs whose normalized innovation ``|ν| = |e|/√s`` exceeds
+  the gate. A consistent filter gates only the true outliers plus a tail of
+  ``2·(1 − Φ(gate))`` (6·10⁻⁵ at 4σ); a lost filter sees large innovations everywhere.
+* **NIS**: the mean of ``ν²`` over the pairs inside the gate, against the two-sided χ² bounds
+  of that many degrees of freedom at probability ``1 − nis_alpha`` (docs/health.md §1).
+* **position standard deviation**: ``√λmax(P)`` of the current position covariance (m).
+* **velocity gap**: the longest interval without a velocity sample spanned by a pair in the
+  window, and the time the depth stream has run ahead of the last velocity sample (s).
+* **input rates**: per stream, the accepted messages over the last ``rate_window`` seconds of
+  stream time against the nominal rate, learned as the median stamp interval of the stream's
+  first :data:`RATE_LEARN_SAMPLES` intervals.
+
+Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
+threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
+``gated_error``, a position standard deviation beyond ``position_std_error``, a velocity gap
+beyond ``gap_error``, or a relocalization that had to move the estimate by more than
+``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
+detection rates are in docs/health.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+from scipy.stats import chi2
+
+from wiener_mapping.stream.inputs import STREAMS
+
+OK: Final = 0
+WARN: Final = 1
+ERROR: Final = 2
+LEVEL_NAMES: Final[tuple[str, ...]] = ('OK', 'WARN', 'ERROR')
+
+#: Stamp intervals a stream's nominal rate is learned from (the median of the first ones).
+RATE_LEARN_SAMPLES: Final = 20
+
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class HealthThresholds:
+    """Thresholds of :class:`HealthMonitor` (the ``health_*`` parameters, docs/health.md).
+
+    Attributes:
+        window: pairs in the windowed statistics.
+        gate: normalized-innovation gate of the gated share (standard deviations).
+        gated_warn, gated_error: gated share (0..1) that gives WARN / ERROR.
+        nis_alpha: two-sided tail probability of the NIS χ² bounds.
+        position_std_warn, position_std_error: position standard deviation (m) that gives
+            WARN / ERROR.
+        gap_warn, gap_error: velocity gap (s) that gives WARN / ERROR.
+        rate_window: stream time (s) over which input rates are measured.
+        rate_warn: fraction of the nominal rate below which a stream gives WARN.
+        jump_error: a relocalization that moved the estimate by more than this (m) gives ERROR
+            until the window is clean.
+    """
+
+    window: int = 50
+    gate: float = 4.0
+    gated_warn: float = 0.2
+    gated_error: float = 0.5
+    nis_alpha: float = 1e-3
+    position_std_warn: float = 2.0
+    position_std_error: float = 5.0
+    gap_warn: float = 0.5
+    gap_error: float = 10.0
+    rate_window: float = 10.0
+    rate_warn: float = 0.5
+    jump_error: float = 1.5
+
+
+@dataclass(frozen=True)
+class Health:
+    """One assessment (see :meth:`HealthMonitor.assess`).
+
+    Attributes:
+        level: :data:`OK`, :data:`WARN` or :data:`ERROR`.
+        message: one line: the most severe reason, or ``'tracking'``.
+        reasons: every reason, most severe first.
+        window_pairs: pairs in the window.
+        gated_share: share of gated pairs in the window (NaN when empty).
+        nis_mean: mean ν² of the pairs inside the gate (NaN when none).
+        nis_bounds: its χ² bounds ``(low, high)`` (NaN when none).
+        position_std: ``√λmax(P)`` in m.
+        longest_gap: longest velocity gap in the window (s).
+        velocity_silence: how far the newest depth stamp is ahead of the newest velocity (s).
+        rates_hz: recent accepted rate per stream (Hz, NaN before the nominal rate is known).
+        nominal_rates_hz: learned nominal rate per stream (Hz, NaN before it is known).
+        missing: messages missing per stream by the stamp intervals (an interval of n nominal
+            periods counts n − 1), since the nominal rate was learned.
+        lost: whether the estimate is considered lost (the ERROR conditions).
+        relocalizations: relocalizations started so far.
+        last_jump: distance (m) the last relocalization moved the estimate (NaN if none).
+        codes: a short code per reason (``gated``, ``position_std``, ``gap``, ``jump``,
+            ``relocalizing``, ``nis``, ``rate``).
+        errors: how many of the reasons are ERROR reasons (they come first).
+    """
+
+    level: int
+    message: str
+    reasons: tuple[str, ...]
+    window_pairs: int
+    gated_share: float
+    nis_mean: float
+    nis_bounds: tuple[float, float]
+    position_std: float
+    longest_gap: float
+    velocity_silence: float
+    rates_hz: dict[str, float]
+    nominal_rates_hz: dict[str, float]
+    missing: dict[str, int]
+    lost: bool
+    relocalizations: int = 0
+    last_jump: float = math.nan
+    codes: tuple[str, ...] = ()
+    errors: int = 0
+
+    @property
+    def level_name(self) -> str:
+        """``'OK'``, ``'WARN'`` or ``'ERROR'``."""
+        return LEVEL_NAMES[self.level]
+
+
+@dataclass
+class _Rate:
+    """Accepted stamps of one stream: the nominal interval and the recent count."""
+
+    learned: list[int] = field(default_factory=list)
+    nominal_ns: float = math.nan
+    recent: deque[int] = field(default_factory=lambda: deque(maxlen=100_000))
+    last: int | None = None
+    first: int | None = None
+    missing: int = 0
+
+    def add(self, stamp: int, window_ns: int) -> None:
+        if self.first is None:
+            self.first = stamp
+        if self.last is not None and math.isfinite(self.nominal_ns):
+            # an interval of n nominal periods (rounded) means n - 1 messages are missing
+            n = round((stamp - self.last) / self.nominal_ns)
+            if n >= 2:
+                self.missing += n - 1
+        if self.last is not None and stamp > self.last and len(self.learned) < RATE_LEARN_SAMPLES:
+            self.learned.append(stamp - self.last)
+            if len(self.learned) == RATE_LEARN_SAMPLES:
+                self.nominal_ns = float(np.median(self.learned))
+        self.last = stamp
+        self.recent.append(stamp)
+        while self.recent and self.recent[0] < stamp - window_ns:
+            self.recent.popleft()
+
+
+class HealthMonitor:
+    """Windowed statistics of the processed pairs and their assessment (module docstring).
+
+    Args:
+        thresholds: the :class:`HealthThresholds`.
+
+    Not thread-safe: the mapper calls it under its lock. ``observe`` is O(1).
+    """
+
+    def __init__(self, thresholds: HealthThresholds | None = None) -> None:
+        self.thresholds = thresholds if thresholds is not None else HealthThresholds()
+        # (gated, ν² if inside the gate else 0, velocity gap) per pair, with running sums
+        self._win: deque[tuple[bool, float, float]] = deque()
+        self._n_gated = 0
+        self._n_inside = 0
+        self._nis_sum = 0.0
+        self._position_std = 0.0
+        self._rates = [_Rate(), _Rate()]
+        self._newest = [0, 0]
+        self._relocalizing = ''
+        self._jump_pending = False
+        self.relocalizations = 0
+        self.last_jump = math.nan
+        self._bounds_cache: dict[int, tuple[float, float]] = {}
+
+    # ------------------------------------------------------------------------------ inputs
+
+    def reset(self) -> None:
+        """Forget the windows (a new epoch); the learned nominal rates are kept."""
+        self._clear_window()
+        self._newest = [0, 0]
+        self._jump_pending = False
+        self._relocalizing = ''
+        for r in self._rates:
+            r.recent.clear()
+            r.last = r.first = None
+
+    def observe_input(self, stream: int, stamp_ns: int) -> None:
+        """An accepted message on ``stream`` (index of :data:`STREAMS`) stamped ``stamp_ns``."""
+        self._rates[stream].add(stamp_ns, round(self.thresholds.rate_window * _NS))
+        if stamp_ns > self._newest[stream]:
+            self._newest[stream] = stamp_ns
+
+    def observe(self, normalized_innovation: float, position_cov: np.ndarray,
+                velocity_gap: float) -> None:
+        """One processed pair: its ``ν = e/√s``, the new position covariance (m²), the
+        longest velocity gap of its step (s)."""
+        nu = normalized_innovation
+        gated = not math.isfinite(nu) or abs(nu) > self.thresholds.gate
+        nu2 = 0.0 if gated else nu * nu
+        self._win.append((gated, nu2, float(velocity_gap)))
+        self._n_gated += gated
+        self._n_inside += not gated
+        self._nis_sum += nu2
+        if len(self._win) > self.thresholds.window:
+            g, v, _ = self._win.popleft()
+            self._n_gated -= g
+            self._n_inside -= not g
+            self._nis_sum -= v
+        (a, b), (_, d) = np.asarray(position_cov, dtype=float).tolist()
+        # √λmax of a symmetric 2×2 in closed form
+        half = 0.5 * (a + d)
+        rad = math.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0))
+        self._position_std = math.sqrt(max(half + rad, 0.0))
+        if self._jump_pending and not self._relocalizing and self._clean():
+            self._jump_pending = False
+
+    def relocalizing(self, message: str) -> None:
+        """A relocalization is running (``message`` says how far it is); '' when done."""
+        if message and not self._relocalizing:
+            self.relocalizations += 1
+        self._relocalizing = message
+
+    def relocalized(self, jump_m: float) -> None:
+        """The relocalization ended and moved the estimate by ``jump_m`` metres."""
+        self._relocalizing = ''
+        self.last_jump = float(jump_m)
+        if jump_m > self.thresholds.jump_error:
+            self._jump_pending = True
+            self._clear_window()    # the window must fill again with clean pairs
+
+    # ------------------------------------------------------------------------------ output
+
+    def _clear_window(self) -> None:
+        self._win.clear()
+        self._n_gated = self._n_inside = 0
+        self._nis_sum = 0.0
+
+    def _clean(self) -> bool:
+        th = self.thresholds
+        n = len(self._win)
+        return n >= th.window and self._n_gated / n < th.gated_warn
+
+    @property
+    def gated_share(self) -> float:
+        """Share of gated pairs in the window (NaN when it is empty); O(1)."""
+        n = len(self._win)
+        return self._n_gated / n if n else math.nan
+
+    @property
+    def window_pairs(self) -> int:
+        """Pairs in the window."""
+        return len(self._win)
+
+    def nis_bounds(self, n: int) -> tuple[float, float]:
+        """Two-sided χ² bounds of the mean of ``n`` squared standard normals."""
+        if n <= 0:
+            return (math.nan, math.nan)
+        got = self._bounds_cache.get(n)
+        if got is None:
+            a = self.thresholds.nis_alpha
+            got = (float(chi2.ppf(0.5 * a, n)) / n, float(chi2.ppf(1.0 - 0.5 * a, n)) / n)
+            self._bounds_cache[n] = got
+        return got
+
+    def assess(self) -> Health:
+        """The level and reasons from the current statistics (see the module docstring)."""
+        th = self.thresholds
+        n = len(self._win)
+        share = self._n_gated / n if n else math.nan
+        k = self._n_inside
+        nis = max(self._nis_sum, 0.0) / k if k else math.nan
+        lo, hi = self.nis_bounds(k)
+        gap = max((w[2] for w in self._win), default=0.0)
+        silence = max((self._newest[1] - self._newest[0]) / _NS, 0.0) if self._newest[0] else 0.0
+        if not self._newest[0] and self._newest[1]:
+            silence = math.inf
+        rates, nominal = {}, {}
+        low_rate = []
+        for i, name in enumerate(STREAMS):
+            r = self._rates[i]
+            nominal[name] = 1e9 / r.nominal_ns if math.isfinite(r.nominal_ns) else math.nan
+            newest = max(self._newest)
+            # only once the stream has run for a whole window in this epoch
+            if (math.isfinite(r.nominal_ns) and newest and r.first is not None
+                    and newest - r.first >= th.rate_window * _NS):
+                # messages within the window ending at the newest stamp of any stream
+                start = newest - th.rate_window * _NS
+                count = sum(1 for s in r.recent if s > start)
+                rates[name] = count / th.rate_window
+                if rates[name] < th.rate_warn * nominal[name]:
+                    low_rate.append(f'{name} rate {rates[name]:.3g} Hz, expected '
+                                    f'{nominal[name]:.3g} Hz')
+            else:
+                rates[name] = math.nan
+        errors: list[tuple[str, str]] = []
+        warns: list[tuple[str, str]] = []
+        std = self._position_std
+        if n >= min(th.window, 10) and share >= th.gated_error:
+            errors.append(('gated', f'lost: {100 * share:.0f} % of the last {n} depths gated '
+                           f'(>= {100 * th.gated_error:.0f} %)'))
+        elif n >= min(th.window, 10) and share >= th.gated_warn:
+            warns.append(('gated', f'inconsistent: {100 * share:.0f} % of the last {n} depths '
+                          'gated'))
+        if std > th.position_std_error:
+            errors.append(('position_std', f'lost: position std {std:.3g} m '
+                           f'(> {th.position_std_error:g} m)'))
+        elif std > th.position_std_warn:
+            warns.append(('position_std', f'position std {std:.3g} m '
+                          f'(> {th.position_std_warn:g} m)'))
+        worst_gap = max(gap, silence)
+        if worst_gap > th.gap_error:
+            errors.append(('gap', f'lost: no velocity for {worst_gap:.3g} s '
+                           f'(> {th.gap_error:g} s)'))
+        elif worst_gap > th.gap_warn:
+            warns.append(('gap', f'velocity gap {worst_gap:.3g} s (> {th.gap_warn:g} s)'))
+        if self._jump_pending:
+            errors.append(('jump', f'lost: relocalized by {self.last_jump:.3g} m '
+                           f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
+        if self._relocalizing:
+            warns.insert(0, ('relocalizing', f'relocalizing: {self._relocalizing}'))
+        if k >= 10 and nis > hi:
+            warns.append(('nis', f'innovations larger than the model expects: NIS {nis:.3g} '
+                          f'above its bound {hi:.3g}'))
+        warns += [('rate', r) for r in low_rate]
+        reasons = tuple(r for _, r in errors + warns)
+        codes = tuple(c for c, _ in errors + warns)
+        level = ERROR if errors else WARN if warns else OK
+        missing = {name: self._rates[i].missing for i, name in enumerate(STREAMS)}
+        return Health(level, reasons[0] if reasons else 'tracking', reasons, n, share, nis,
+                      (lo, hi), std, gap, silence, rates, nominal, missing, bool(errors),
+                      self.relocalizations, self.last_jump, codes, len(errors))
+
+
+__all__ = ['ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES', 'WARN', 'Health',
+           'HealthMonitor', 'HealthThresholds']
