@@ -10,6 +10,7 @@ estimate can be compared with the ROS-free pipeline fed the very same messages.
 from __future__ import annotations
 
 import math
+import re
 import signal
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -327,33 +328,44 @@ def test_every_bad_input_is_counted_and_the_estimate_stays_sane(session: Session
     s.depth(t_next, float(survey.depth[j]), frame='base_link')
     s.depth(t_next, float(survey.depth[j]))               # valid, waits for its velocity
     s.depth(t_next, float(survey.depth[j]))               # duplicate
-    s.depth(t_next - 2 * 10**8, 40.0)                     # backward (after the last pair)
-    # The executor interleaves the two topics, so the velocity that completes the waiting pair
-    # must only be sent once the depth cases were taken (else "backward" would become "stale").
+    # The node merges the topics in stamp order (a sample waits up to reorder_timeout for the
+    # other topic), so a backward stamp queued with the later one would simply be put first:
+    # it is sent once the valid depth was taken (its duplicate counted).
     depth_reasons = ('range_nan', 'range_too_close', 'range_no_return', 'negative_range',
                      'below_min_range', 'above_max_range', 'zero_stamp', 'stale', 'wrong_frame',
-                     'duplicate_stamp', 'backward_stamp')
+                     'duplicate_stamp')
     expected = {f'rejected.depth.{r}': int(base[f'rejected.depth.{r}']) + 1
                 for r in depth_reasons}
-    expected['received.depth'] = int(base['received.depth']) + 12
+    expected['received.depth'] = int(base['received.depth']) + 11
+    s.wait_diag(expected, 'the depth rejection reasons counted once')
+    s.depth(t_next - 2 * 10**8, 40.0)                     # backward (after the last pair)
+    expected['rejected.depth.backward_stamp'] = int(base['rejected.depth.backward_stamp']) + 1
+    expected['received.depth'] += 1
     s.wait_diag(expected, 'every depth rejection reason counted once')
     # -- velocity
     s.velocity(0, 1.0, 0.0)
     s.velocity(t_last + 10**8, math.nan, 0.0)
     s.velocity(t_last + 10**8, 1.0, 0.0, frame='base_link')
+    s.velocity(t_last + 10**8, 100.0, 0.0)                # beyond max_speed
     s.velocity(t_last - NS_PER_S, 1.0, 0.0)               # old
-    # the valid ping's velocity ticks, with a duplicate and a backward sample in between
+    # the valid ping's velocity ticks, with a duplicate in between
     ticks = np.searchsorted(survey.velocity_ns, survey.depth_ns)
     for k in range(ticks[j - 1] + 1, ticks[j] + 1):
         s.velocity(int(survey.velocity_ns[k]), *survey.velocity[k])
         if k == ticks[j - 1] + 2:
             s.velocity(int(survey.velocity_ns[k]), *survey.velocity[k])
-            s.velocity(int(survey.velocity_ns[k - 1]) + 10**7, 1.0, 0.0)
     s.next_pair += 1
     s.pairs_sent += 1
     s.wait_updates()
+    # a backward sample: behind the newest velocity, after the last pair (sent once that
+    # newest one was taken, for the reason above)
+    k_next = ticks[j] + 1
+    s.velocity(int(survey.velocity_ns[k_next]), *survey.velocity[k_next])
+    s.wait_diag({'received.velocity': int(base['received.velocity']) + 5 + (k_next - ticks[j - 1])
+                 + 1}, 'the next velocity sample taken')
+    s.velocity(int(survey.velocity_ns[k_next]) - 10**7, 1.0, 0.0)
     expected.update({f'rejected.velocity.{r}': int(base[f'rejected.velocity.{r}']) + 1 for r in (
-        'zero_stamp', 'non_finite', 'wrong_frame', 'stale', 'duplicate_stamp',
+        'zero_stamp', 'non_finite', 'wrong_frame', 'too_fast', 'stale', 'duplicate_stamp',
         'backward_stamp')})
     expected['updates'] = s.pairs_sent
     s.wait_diag(expected, 'every velocity rejection reason counted once')
@@ -382,14 +394,15 @@ def test_every_bad_input_is_counted_and_the_estimate_stays_sane(session: Session
     d = s.wait_diag({'updates': s.pairs_sent, 'velocity_gaps': int(base['velocity_gaps']) + 1,
                      'sync_drops.depth.unmatched': unmatched + 4}, 'velocity gap counted')
 
-    # -- a backward time jump (bag loop): reset, logged, and the node carries on
-    s.publish_pairs(10, offset_ns=60 * NS_PER_S)
+    # -- a backward time jump (bag loop), confirmed on both streams: a new epoch that keeps the
+    # map, logged, and the node carries on
+    s.publish_pairs(12, offset_ns=60 * NS_PER_S, window=20)   # held until confirmed
     s.wait_updates()
     d = s.wait_diag({'updates': s.pairs_sent, 'resets': 1}, 'time jump reset')
-    # measured from the last velocity stamp: 60 s minus one 0.1 s tick
-    assert d['last_reset'] == 'time jumped back by 59.900 s on velocity: reset'
+    assert re.fullmatch(r'time jumped back by 59\.\d{3} s on both streams: new epoch; the map '
+                        r'is kept, the position re-initialized', d['last_reset']), d['last_reset']
     assert 'time jumped back by' in s.proc.stderr_text()
-    assert int(d['refine_samples']) <= 10
+    assert int(d['refine_samples']) <= 12
     assert s.proc.poll() is None
     for msg in s.poses.snapshot():
         _assert_pose_ok(msg)
@@ -457,7 +470,7 @@ def test_yaml_config_loads_refuses_early_refine_and_stops_on_sigterm() -> None:
         values = future.result().values
         assert values[0].string_value == 'map'          # built-in default is ''
         assert values[1].string_value == 'sonar'
-        assert values[2].integer_value == 50
+        assert values[2].integer_value == 1000
         assert list(values[3].double_array_value) == [45.0] + [0.8] * 10
         assert values[4].string_value == 'zero_order_hold'
         future = refine.call_async(Trigger.Request())

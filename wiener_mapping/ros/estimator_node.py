@@ -1,17 +1,24 @@
 """ROS 2 estimator node: online seabed mapping and localization from velocity and sonar.
 
 A thin adapter around :class:`wiener_mapping.stream.mapper.OnlineMapper` (all estimation logic,
-pairing, integration, rejection and reset policies live there): it reads messages with the
-readers of :mod:`wiener_mapping.io.messages`, feeds the pipeline, and publishes what the pipeline
-returns through a :class:`~wiener_mapping.io.messages.MessageSink` bound to rclpy's classes (the
-offline mapper writes the same sink's messages to a bag).
+pairing, integration, rejection, health and recovery policies live there): it reads messages
+with the readers of :mod:`wiener_mapping.io.messages`, feeds the pipeline, and publishes what the
+pipeline returns through a :class:`~wiener_mapping.io.messages.MessageSink` bound to rclpy's
+classes (the offline mapper writes the same sink's messages to a bag).
+
+Threads (docs/ros.md §2): the subscription callbacks only read the message into a sample and
+enqueue it (:class:`Inbox`); a worker thread drains the queue in stamp order through the
+pipeline and publishes the updates, so a slow update never holds up the executor that takes
+messages from DDS. Under overload (more than ``shed_backlog`` depths queued) every velocity is
+still integrated and depths are *shed*: their pairs get the time update only, they join the
+refine window all the same, and ``/diagnostics`` counts them (``shed``); docs/health.md §6.
 
 Run::
 
     estimator_node --ros-args --params-file config/estimator.yaml
     python -m wiener_mapping.ros.estimator_node --ros-args -p qos:=sensor_data
 
-Inputs (QoS ``qos``: reliable keep-last ``qos_depth`` by default, or best-effort sensor data):
+Inputs (QoS ``qos``: reliable keep-last ``qos_depth`` (1000) by default, or best-effort sensor data):
     ``velocity_topic`` (default ``/auv/velocity``): ``geometry_msgs/TwistStamped``, planar
     velocity in a frame aligned with ``map_frame`` (only ``linear.x``/``linear.y`` are used).
     ``depth_topic`` (default ``/auv/sonar/depth``): ``sensor_msgs/Range`` seabed range, metres.
@@ -22,17 +29,26 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     ``unobserved_variance`` (see :mod:`wiener_mapping.io.messages`).
     ``~/theta`` ``Float64MultiArray`` (dim ``coefficient``), every update, metres.
     ``~/theta_covariance`` ``Float64MultiArray`` (dims ``row``, ``col``), every update, m².
-    ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``.
+    ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``, decimated to at
+    most ``path_max_published`` poses (the newest always included).
     ``~/map`` ``PointCloud2`` (fields ``x, y, z, depth_std``, float32; ``z = -depth`` in ENU
     with ``z = 0`` at the sonar) over the surveyed area, at ``map_rate_hz``, reliable +
     transient-local (REP-2003 map QoS).
     ``~/basis`` ``Float64MultiArray`` (dims ``term``, ``axis``) of the frequencies in rad/m,
     reliable + transient-local (latched), once at startup.
     ``/diagnostics`` ``diagnostic_msgs/DiagnosticArray`` at ``diagnostics_rate_hz``: two
-    statuses, ``<node>: estimate`` and ``<node>: inputs``, with the keys listed in
-    :meth:`EstimatorNode.diagnostics`.
+    statuses, ``<node>: estimate`` (level from :mod:`wiener_mapping.stream.health`: OK, WARN when
+    the estimate is inconsistent, ERROR when it is lost; docs/health.md) and ``<node>: inputs``,
+    with the keys listed in :meth:`EstimatorNode.diagnostics`.
     ``~/refined/theta``, ``~/refined/theta_covariance``, ``~/refined/path`` after each
     successful refinement, reliable + transient-local.
+
+Position fixes (an operator or a USBL fix; robot_localization's ``set_pose``):
+    ``~/set_pose`` topic ``geometry_msgs/PoseWithCovarianceStamped`` and service
+    ``nav_msgs/srv/SetMap`` (its ``initial_pose``; the ``map`` field must be empty — the only
+    standard service type that carries a ``PoseWithCovarianceStamped``): the position becomes
+    the fix (x, y and the top-left 2×2 of the covariance), the map is kept
+    (:meth:`OnlineMapper.set_pose`).
 
 Service:
     ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (docs/model.md §4) on the buffered record
@@ -42,6 +58,9 @@ Service:
     own SingleThreadedExecutor in its own thread, and the computation runs in a worker thread,
     so the filter keeps processing (docs/ros.md §2-3: two single-threaded executors were
     lossless where a MultiThreadedExecutor dropped messages).
+
+The timers (path, map, diagnostics) run on the steady clock, so they keep firing whatever the
+node clock does; ``use_sim_time`` is read at startup and refused afterwards.
 
 Exit status: 0 after SIGINT/SIGTERM, 2 for an invalid configuration (one line on stderr).
 """
@@ -66,8 +85,12 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import TwistStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+from nav_msgs.srv import SetMap
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -81,14 +104,19 @@ from wiener_mapping.params import NODE_NAME
 from wiener_mapping.ros.conversions import RCLPY, message_class
 from wiener_mapping.ros.params import NodeSettings, read_parameters, warn_about_params_files
 from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node  # noqa: F401 (re-exported)
+from wiener_mapping.stream.health import ERROR, OK, WARN
 from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
                                           RefineUnavailable)
+from wiener_mapping.stream.reorder import StampMerge
 
-#: Normalized-innovation RMS above which the estimate status turns WARN (consistent filter: ≈ 1).
-INNOVATION_RMS_WARN = 3.0
+#: Diagnostic levels of the health levels (stream.health): OK, WARN, ERROR.
+_LEVELS = {OK: messages.OK, WARN: messages.WARN, ERROR: messages.ERROR}
 
-#: Run of gated-out pairs after which the estimate status turns WARN.
-CONSECUTIVE_OUTLIERS_WARN = 20
+#: Samples the worker takes from the inbox per round.
+_DRAIN_BATCH = 64
+
+#: Inbox kinds, in the order they are processed for equal stamps.
+VELOCITY, DEPTH, POSE = 0, 1, 2
 
 #: How long shutdown waits for a running refinement (s). The dual estimator cannot be
 #: interrupted; after this its daemon worker is abandoned (it touches no rclpy object, so the
@@ -140,6 +168,67 @@ def input_qos(kind: str, depth: int) -> QoSProfile:
     return _reliable(depth)
 
 
+class Inbox:
+    """Received samples not yet processed, taken in stamp order (thread-safe).
+
+    The subscription callbacks :meth:`put`; the worker :meth:`take` s. Samples are merged in
+    stamp order across the two input topics (:class:`~wiener_mapping.stream.reorder.StampMerge`:
+    a sample is handed out once both topics have been received past its stamp, or after
+    ``timeout`` seconds), so a topic that DDS delivers late never makes the other look like it
+    ran alone. Fixes (``~/set_pose``) go out at once.
+
+    Args:
+        timeout: wall seconds a sample waits for the other topic at most.
+    """
+
+    def __init__(self, timeout: float) -> None:
+        self._merge = StampMerge(2, timeout)
+        self._cond = threading.Condition()
+        self._timeout = timeout
+        self.depths = 0            # depth samples queued
+        self.peak = 0              # largest backlog seen
+        self.received = 0
+
+    def put(self, stamp_ns: int, kind: int, sample: Any) -> None:
+        """Queue one sample (called from a subscription callback)."""
+        with self._cond:
+            self._merge.put(kind, stamp_ns, sample, time.perf_counter())
+            self.received += 1
+            if kind == DEPTH:
+                self.depths += 1
+            n = len(self._merge)
+            if n > self.peak:
+                self.peak = n
+            self._cond.notify()
+
+    def take(self, limit: int, timeout: float) -> list[tuple[int, int, Any, float]]:
+        """Up to ``limit`` samples ``(stamp, kind, sample, put_time)`` in stamp order, waiting
+        at most ``timeout`` s for one to become ready."""
+        with self._cond:
+            out = self._merge.pop_ready(time.perf_counter(), limit)
+            if not out:
+                self._cond.wait(min(timeout, self._timeout))
+                out = self._merge.pop_ready(time.perf_counter(), limit)
+            self.depths -= sum(1 for item in out if item[1] == DEPTH)
+            return out
+
+    def flush(self) -> list[tuple[int, int, Any, float]]:
+        """Every queued sample in stamp order (shutdown)."""
+        with self._cond:
+            out = self._merge.flush()
+            self.depths = 0
+            return out
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._merge)
+
+    def wake(self) -> None:
+        """Wake a waiting :meth:`take` (shutdown)."""
+        with self._cond:
+            self._cond.notify_all()
+
+
 class EstimatorNode(Node):
     """Node A: input subscriptions, per-update outputs, periodic outputs and diagnostics.
 
@@ -149,43 +238,139 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._latencies: deque[float] = deque(maxlen=10_000)
+        self._latencies: deque[float] = deque(maxlen=10_000)      # queue + processing, s
+        self._processing: deque[float] = deque(maxlen=10_000)     # processing only, s
         self._internal_errors = 0
         self._diag_updates = 0
         self._diag_time = time.monotonic()
+        self._diag_received = 0
+        self._lost_events = [0, 0]
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
         try:
             self.settings: NodeSettings = read_parameters(self)
+            self.inbox = Inbox(self.settings.reorder_timeout)
             self.mapper = OnlineMapper(self.settings.mapper)
             self._create_interfaces()
         except ValidationError:
             self.destroy_node()
             raise
+        self._started_sim_time = bool(self.get_parameter('use_sim_time').value)
+        self.add_on_set_parameters_callback(self._refuse_sim_time)
         self._publish_basis()
         self._log_configuration()
+        self._warn_about_cost()
 
     # ----------------------------------------------------------------------------- setup
 
     def _create_interfaces(self) -> None:
         s = self.settings
         qos_in = input_qos(s.qos, s.qos_depth)
-        for name, kind, topic, cb in (('velocity_topic', TwistStamped, s.velocity_topic,
-                                       self._on_velocity),
-                                      ('depth_topic', Range, s.depth_topic, self._on_depth)):
+        for i, (name, kind, topic, cb) in enumerate((
+                ('velocity_topic', TwistStamped, s.velocity_topic, self._on_velocity),
+                ('depth_topic', Range, s.depth_topic, self._on_depth))):
+            # DDS reports samples it knows it lost (best effort); counted in /diagnostics
+            events = SubscriptionEventCallbacks(message_lost=self._counter(i))
             try:
-                self.create_subscription(kind, topic, cb, qos_in)
+                self.create_subscription(kind, topic, cb, qos_in, event_callbacks=events)
             except Exception as exc:  # noqa: BLE001 - an invalid name is a configuration error
                 first = (str(exc).splitlines() or [type(exc).__name__])[0].rstrip(':')
                 msg = f'{name}: {topic!r} is not a valid topic name ({first})'
                 raise ValidationError(msg) from None
+        self.create_subscription(PoseWithCovarianceStamped, '~/set_pose', self._on_set_pose,
+                                 _reliable(10))
+        self.create_service(SetMap, '~/set_pose', self._on_set_pose_service)
         publishers = create_publishers(self, '~', ['pose', 'theta', 'theta_covariance', 'path',
                                                    'map', 'basis'])
         self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
+        # the steady clock: the periodic outputs must not stop with a node clock that stalls
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
         if s.path_rate_hz > 0:
-            self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path))
+            self.create_timer(1.0 / s.path_rate_hz, self._guarded(self._publish_path),
+                              clock=steady)
         if s.map_rate_hz > 0:
-            self.create_timer(1.0 / s.map_rate_hz, self._guarded(self._publish_map))
-        self.create_timer(1.0 / s.diagnostics_rate_hz, self._guarded(self._publish_diagnostics))
+            self.create_timer(1.0 / s.map_rate_hz, self._guarded(self._publish_map),
+                              clock=steady)
+        self.create_timer(1.0 / s.diagnostics_rate_hz, self._guarded(self._publish_diagnostics),
+                          clock=steady)
+
+    def _counter(self, stream: int) -> Any:
+        def lost(status: Any) -> None:
+            self._lost_events[stream] += int(getattr(status, 'total_count_change', 1))
+        return lost
+
+    def _refuse_sim_time(self, params: list[Any]) -> SetParametersResult:
+        for p in params:
+            if p.name == 'use_sim_time' and bool(p.value) != self._started_sim_time:
+                return SetParametersResult(
+                    successful=False,
+                    reason='use_sim_time is read at startup and cannot change while the node '
+                           'runs (restart the node with --ros-args -p use_sim_time:=...)')
+        return SetParametersResult(successful=True)
+
+    def _warn_about_cost(self) -> None:
+        cost = self.mapper.update_cost()
+        budget = self.settings.update_cost_warn
+        if cost > budget:
+            cfg = self.settings.mapper
+            self.get_logger().warning(
+                f'one filter update costs {1e3 * cost:.3g} ms here ({cfg.filter}, '
+                f'{cfg.basis.size} terms'
+                + (f', {cfg.rbpf_particles} particles' if cfg.filter == 'rbpf' else '')
+                + (f', {cfg.dual_bpf_kf_particles} particles' if cfg.filter == 'dual_bpf_kf'
+                   else '')
+                + f'): above update_cost_warn ({1e3 * budget:.3g} ms), so at most '
+                f'{1.0 / cost:.3g} depths/s can be processed; further depths are shed')
+
+    # ----------------------------------------------------------------------------- worker
+
+    def start_worker(self) -> threading.Thread:
+        """Start the thread that drains the inbox through the pipeline (once)."""
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._work, name='estimator_worker',
+                                            daemon=True)
+            self._worker.start()
+        return self._worker
+
+    def stop_worker(self, timeout: float = 5.0) -> None:
+        """Stop the worker after the queued samples (up to ``timeout`` s); before the node
+        is destroyed (it publishes through this node)."""
+        self._stop.set()
+        self.inbox.wake()
+        if self._worker is not None:
+            self._worker.join(timeout)
+
+    def _work(self) -> None:
+        inbox = self.inbox
+        shed_at = self.settings.shed_backlog
+        while True:
+            items = inbox.take(_DRAIN_BATCH, 0.1)
+            if not items:
+                if self._stop.is_set():
+                    items = inbox.flush()       # what is left, in stamp order
+                    if not items:
+                        return
+                else:
+                    continue
+            for stamp, kind, sample, queued in items:
+                t0 = time.perf_counter()
+                try:
+                    if kind == VELOCITY:
+                        updates = self.mapper.add_velocity(*sample)
+                    elif kind == DEPTH:
+                        updates = self.mapper.add_depth(*sample, shed=inbox.depths > shed_at)
+                    else:
+                        self.mapper.set_pose(stamp, *sample)
+                        updates = []
+                    self._emit(updates)
+                except Exception as exc:  # noqa: BLE001 - the worker must survive anything
+                    self._internal_errors += 1
+                    self.get_logger().error(f'processing failed: {type(exc).__name__}: {exc}',
+                                            throttle_duration_sec=5.0)
+                t1 = time.perf_counter()
+                self._processing.append(t1 - t0)
+                self._latencies.append(t1 - queued)
 
     def _log_configuration(self) -> None:
         s, cfg = self.settings, self.settings.mapper
@@ -214,94 +399,167 @@ class EstimatorNode(Node):
         return call
 
     def _on_velocity(self, msg: TwistStamped) -> None:
-        t0 = time.perf_counter()
+        # only read and enqueue: the worker runs the pipeline
         try:
-            self._emit(self.mapper.add_velocity(*messages.velocity_sample(msg)))
+            sample = messages.velocity_sample(msg)
         except Exception as exc:  # noqa: BLE001 - see _guarded
             self._internal_errors += 1
             self.get_logger().error(f'velocity callback failed: {exc}', throttle_duration_sec=5.0)
-        self._latencies.append(time.perf_counter() - t0)
+            return
+        self.inbox.put(int(sample[0]), VELOCITY, sample)
 
     def _on_depth(self, msg: Range) -> None:
-        t0 = time.perf_counter()
         try:
-            self._emit(self.mapper.add_depth(*messages.depth_sample(msg)))
+            sample = messages.depth_sample(msg)
         except Exception as exc:  # noqa: BLE001 - see _guarded
             self._internal_errors += 1
             self.get_logger().error(f'depth callback failed: {exc}', throttle_duration_sec=5.0)
-        self._latencies.append(time.perf_counter() - t0)
+            return
+        self.inbox.put(int(sample[0]), DEPTH, sample)
+
+    def _pose_fix(self, msg: PoseWithCovarianceStamped) -> tuple[int, tuple[Any, Any]]:
+        c = msg.pose.covariance
+        cov = np.array([[c[0], c[1]], [c[6], c[7]]], dtype=float)
+        pos = np.array([msg.pose.pose.position.x, msg.pose.pose.position.y], dtype=float)
+        frame = msg.header.frame_id.lstrip('/')
+        if frame and frame != self.settings.map_frame.lstrip('/'):
+            msg_ = (f'set_pose: frame {msg.header.frame_id!r} is not the map frame '
+                    f'{self.settings.map_frame!r}')
+            raise ValidationError(msg_)
+        # validated here, so the caller gets the error; applied in stamp order by the worker
+        from wiener_mapping.validation import as_covariance, as_float_array  # noqa: PLC0415
+        as_float_array(pos, 'position', shape=(2,))
+        as_covariance(cov, 'covariance', 2)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        return stamp, (pos, cov)
+
+    def _on_set_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        try:
+            stamp, fix = self._pose_fix(msg)
+        except ValidationError as exc:
+            self.get_logger().warning(f'~/set_pose message ignored: {exc}')
+            return
+        # a fix applies now: queue it behind what is already queued
+        self.inbox.put(stamp, POSE, fix)
+
+    def _on_set_pose_service(self, request: SetMap.Request,
+                             response: SetMap.Response) -> SetMap.Response:
+        if request.map.data or request.map.info.width or request.map.info.height:
+            self.get_logger().warning('~/set_pose: the map field must be empty (only '
+                                      'initial_pose is used); request refused')
+            response.success = False
+            return response
+        try:
+            stamp, fix = self._pose_fix(request.initial_pose)
+        except ValidationError as exc:
+            self.get_logger().warning(f'~/set_pose refused: {exc}')
+            response.success = False
+            return response
+        self.inbox.put(stamp, POSE, fix)
+        response.success = True
+        return response
 
     def _emit(self, updates: list[EstimateUpdate]) -> None:
         if updates:
             self.sink.updates(updates)
         for event in self.mapper.pop_events():
-            self.get_logger().warning(event.message)
+            if event.kind in ('relocalizing', 'relocalized', 'set_pose'):
+                self.get_logger().info(event.message)
+            else:
+                self.get_logger().warning(event.message)
 
     # ----------------------------------------------------------------------------- periodic
 
     def _publish_path(self) -> None:
-        self.sink.path(*self.mapper.path())
+        self.sink.path(*self.mapper.path(self.settings.path_max_published))
 
     def _publish_map(self) -> None:
         s = self.settings
         grid = self.mapper.seabed_grid(s.map_resolution, s.map_margin, s.map_max_points)
         if grid is None:
             return
-        stamps, _ = self.mapper.path()
-        stamp = int(stamps[-1]) if stamps.size else self.get_clock().now().nanoseconds
+        last = self.mapper.last_update_stamp()
+        stamp = last if last is not None else self.get_clock().now().nanoseconds
         self.sink.map(stamp, grid)
 
     def diagnostics(self) -> DiagnosticArray:
-        """The diagnostics message.
+        """The diagnostics message (levels and thresholds: docs/health.md).
 
-        Status ``<node>: estimate`` keys: ``updates``, ``accepted``, ``update_rate_hz``,
-        ``outliers``, ``consecutive_outliers``, ``numerical``, ``velocity_gaps``, ``resets``, ``last_reset``,
-        ``normalized_innovation_rms``, ``theta_cov_trace`` (m²), ``position_cov_trace`` (m²),
-        ``filter_update_mean_us`` (filter cost per update), ``callback_latency_mean_ms``,
-        ``callback_latency_max_ms`` (since the previous message),
-        ``refine_samples``, ``refine_running``, ``internal_errors``.
+        Status ``<node>: estimate``: level and message from the health check
+        (:mod:`wiener_mapping.stream.health`; WARN ``waiting for velocity/depth pairs`` before
+        the first pair; WARN when callbacks failed). Keys: ``updates``, ``accepted``,
+        ``update_rate_hz``, ``outliers``, ``consecutive_outliers``, ``numerical``, ``shed``,
+        ``velocity_gaps``, ``resets``, ``last_reset``, ``relocalizations``, ``hypotheses``,
+        ``pose_resets``, ``reasons`` (every health reason, ``; ``-separated),
+        ``gated_share``, ``nis_mean``, ``nis_bound_low``, ``nis_bound_high``,
+        ``position_std_m``, ``longest_velocity_gap_s``, ``velocity_silence_s``,
+        ``last_relocalization_jump_m``, ``normalized_innovation_rms``, ``theta_cov_trace``
+        (m²), ``position_cov_trace`` (m²), ``filter_update_mean_us`` (filter cost per update),
+        ``processing_latency_mean_ms``, ``processing_latency_max_ms`` (pipeline time per
+        sample), ``queue_latency_mean_ms``, ``queue_latency_max_ms`` (from the callback to the
+        end of processing; since the previous message), ``backlog`` and ``backlog_peak``
+        (samples queued for the worker), ``refine_samples``, ``refine_running``,
+        ``internal_errors``.
 
-        Status ``<node>: inputs`` keys: ``received.<stream>``, ``rejected.<stream>.<reason>``,
-        ``sync_drops.<stream>.<reason>`` (velocity ``unmatched`` samples are still integrated),
-        ``stamp_age_s.<stream>`` (node clock minus the last accepted stamp: a large value
-        means stale stamps or a clock mismatch, e.g. a bag played without ``use_sim_time``).
+        Status ``<node>: inputs`` keys: ``received.<stream>``, ``rate_hz.<stream>`` (accepted
+        per second of stream time) and ``nominal_rate_hz.<stream>`` (learned), ``missing.<stream>``
+        (messages the stamp intervals say are missing), ``dds_lost.<stream>`` (samples DDS
+        reported lost), ``rejected.<stream>.<reason>``, ``sync_drops.<stream>.<reason>``
+        (velocity ``unmatched`` samples are still integrated), ``stamp_age_s.<stream>`` (node
+        clock minus the last accepted stamp: a large value means stale stamps or a clock
+        mismatch, e.g. a bag played without ``use_sim_time``). WARN when a message was
+        rejected or an input rate fell below ``health_rate_warn`` of its nominal rate.
         """
         st = self.mapper.stats()
+        h = st.health
+        assert h is not None
         now = time.monotonic()
         rate = (st.updates - self._diag_updates) / max(now - self._diag_time, 1e-9)
         self._diag_updates, self._diag_time = st.updates, now
         lat = np.array(self._latencies) * 1e3
+        proc = np.array(self._processing) * 1e3
         self._latencies.clear()
+        self._processing.clear()
         name = self.get_fully_qualified_name()
         estimate = {
             'updates': st.updates, 'accepted': st.accepted, 'update_rate_hz': float(rate),
             'outliers': st.outliers, 'consecutive_outliers': st.consecutive_outliers,
-            'numerical': st.numerical,
+            'numerical': st.numerical, 'shed': st.shed,
             'velocity_gaps': st.velocity_gaps, 'resets': st.resets,
             'last_reset': st.last_reset_reason or 'none',
+            'relocalizations': st.relocalizations, 'hypotheses': self.mapper.hypotheses(),
+            'pose_resets': st.pose_resets,
+            'reasons': '; '.join(h.reasons) or 'none',
+            'gated_share': h.gated_share, 'nis_mean': h.nis_mean,
+            'nis_bound_low': h.nis_bounds[0], 'nis_bound_high': h.nis_bounds[1],
+            'position_std_m': h.position_std, 'longest_velocity_gap_s': h.longest_gap,
+            'velocity_silence_s': h.velocity_silence,
+            'last_relocalization_jump_m': h.last_jump,
             'normalized_innovation_rms': st.innovation_rms,
             'theta_cov_trace': st.theta_cov_trace, 'position_cov_trace': st.position_cov_trace,
             'filter_update_mean_us': 1e6 * st.filter_seconds / st.updates if st.updates else 0.0,
-            'callback_latency_mean_ms': float(lat.mean()) if lat.size else 0.0,
-            'callback_latency_max_ms': float(lat.max()) if lat.size else 0.0,
+            'processing_latency_mean_ms': float(proc.mean()) if proc.size else 0.0,
+            'processing_latency_max_ms': float(proc.max()) if proc.size else 0.0,
+            'queue_latency_mean_ms': float(lat.mean()) if lat.size else 0.0,
+            'queue_latency_max_ms': float(lat.max()) if lat.size else 0.0,
+            'backlog': len(self.inbox), 'backlog_peak': self.inbox.peak,
             'refine_samples': st.record_samples, 'refine_running': st.refine_running,
             'internal_errors': self._internal_errors,
         }
         if st.updates == 0:
             level, message = messages.WARN, 'waiting for velocity/depth pairs'
-        elif st.consecutive_outliers >= CONSECUTIVE_OUTLIERS_WARN:
-            level, message = (messages.WARN, f'the last {st.consecutive_outliers} '
-                              'pairs were gated out: the estimate may be lost')
-        elif st.numerical or self._internal_errors:
-            level, message = messages.WARN, 'updates were undone or callbacks failed'
-        elif math.isfinite(st.innovation_rms) and st.innovation_rms > INNOVATION_RMS_WARN:
-            level, message = messages.WARN, 'innovations larger than the model expects'
         else:
-            level, message = messages.OK, 'tracking'
+            level, message = _LEVELS[h.level], h.message
+            if self._internal_errors and level == messages.OK:
+                level, message = messages.WARN, 'callbacks failed (see internal_errors)'
         inputs: dict[str, object] = {}
         now_ns = self.get_clock().now().nanoseconds
-        for stream in st.received:
+        for i, stream in enumerate(st.received):
             inputs[f'received.{stream}'] = st.received[stream]
+            inputs[f'rate_hz.{stream}'] = h.rates_hz[stream]
+            inputs[f'nominal_rate_hz.{stream}'] = h.nominal_rates_hz[stream]
+            inputs[f'missing.{stream}'] = h.missing[stream]
+            inputs[f'dds_lost.{stream}'] = self._lost_events[i]
             for reason, n in st.rejected[stream].items():
                 inputs[f'rejected.{stream}.{reason}'] = n
             for reason, n in st.sync_drops[stream].items():
@@ -310,11 +568,16 @@ class EstimatorNode(Node):
             inputs[f'stamp_age_s.{stream}'] = (float((now_ns - last) / 1e9) if last is not None
                                               else 'none')
         rejected = sum(sum(r.values()) for r in st.rejected.values())
+        low = [r for r in h.reasons if ' rate ' in r]
+        if low:
+            in_level, in_message = messages.WARN, low[0]
+        elif rejected:
+            in_level, in_message = messages.WARN, f'{rejected} messages rejected'
+        else:
+            in_level, in_message = messages.OK, 'all inputs accepted'
         return messages.diagnostic_array(RCLPY, self.get_clock().now().nanoseconds, [
             messages.diagnostic_status(RCLPY, f'{name}: estimate', level, message, estimate),
-            messages.diagnostic_status(
-                RCLPY, f'{name}: inputs', messages.WARN if rejected else messages.OK,
-                f'{rejected} messages rejected' if rejected else 'all inputs accepted', inputs),
+            messages.diagnostic_status(RCLPY, f'{name}: inputs', in_level, in_message, inputs),
         ])
 
     def _publish_diagnostics(self) -> None:
@@ -402,6 +665,8 @@ def main(args: list[str] | None = None) -> int:
     def body(run: NodeRunner) -> None:
         node = run.own(EstimatorNode())
         warn_about_params_files(node, sys.argv if args is None else args)
+        node.start_worker()
+        run.on_shutdown(node.stop_worker)
         # Node B ignores global remaps (a -r __node:=x would otherwise rename it too) and has
         # no parameters of its own; its names are built from node A's.
         refine_node = run.own(Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
