@@ -10,9 +10,11 @@ directly::
     estimator_node --ros-args --params-file config/estimator.yaml &
     sim_node --ros-args --params-file config/sim.yaml
 
-The simulator is started ``sim_delay`` seconds after the estimator: the estimator's
-``initial_position`` prior applies to the first pair it receives, so it must be subscribed
-before the vehicle starts moving (discovery of a late joiner can take 2.5 to 3.6 s).
+The simulator starts moving only once the estimator is subscribed to both of its topics
+(``wait_for_subscribers: 1``, the same wait ``wiener-mapping demo`` uses): the estimator's
+``initial_position`` prior applies to the first pair it receives, and discovery of a late joiner
+can take 2.5 to 3.6 s, so a fixed delay alone began some runs with a burst of gated depths.
+``sim_delay`` (default 0 s) only delays the simulator's process start.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ PACKAGE = 'wiener_mapping'
 
 
 def generate_launch_description() -> LaunchDescription:
-    """Estimator first, the simulator ``sim_delay`` seconds later."""
+    """Estimator first; the simulator, which waits for the estimator's subscriptions."""
     config = os.path.join(get_package_share_directory(PACKAGE), 'config')
     use_sim_time = LaunchConfiguration('use_sim_time')
     estimator = Node(
@@ -38,7 +40,9 @@ def generate_launch_description() -> LaunchDescription:
     sim = Node(
         package=PACKAGE, executable='sim_node', name='sim_node', output='screen',
         parameters=[LaunchConfiguration('sim_params'),
-                    {'publish_clock': use_sim_time, 'use_sim_time': False}])
+                    {'publish_clock': use_sim_time, 'use_sim_time': False,
+                     # no vehicle motion before the estimator listens on both input topics
+                     'wait_for_subscribers': 1}])
     return LaunchDescription([
         DeclareLaunchArgument('estimator_params',
                               default_value=os.path.join(config, 'estimator.yaml'),
@@ -47,8 +51,9 @@ def generate_launch_description() -> LaunchDescription:
                               description='parameters file of sim_node'),
         DeclareLaunchArgument('use_sim_time', default_value='false',
                               description='estimator on the simulator clock (/clock)'),
-        DeclareLaunchArgument('sim_delay', default_value='3.0',
-                              description='seconds between estimator and simulator start'),
+        DeclareLaunchArgument('sim_delay', default_value='0.0',
+                              description='seconds between estimator and simulator process '
+                              'start (the simulator waits for the estimator in any case)'),
         estimator,
         TimerAction(period=LaunchConfiguration('sim_delay'), actions=[sim]),
     ])

@@ -39,6 +39,11 @@ SIM_MODULE = 'wiener_mapping_sim.sim_node'
 ESTIMATOR_MODULE = 'wiener_mapping.ros.estimator_node'
 RECORD_MODULE = 'wiener_mapping.ros.bag_record'
 
+#: After the simulator stopped, estimates are drained until none came for this long (s) ...
+DRAIN_QUIET_S = 2.0
+#: ... or for at most this long (s).
+DRAIN_MAX_S = 60.0
+
 
 def config_file(name: str) -> Path:
     """Locate ``config/<name>``: the source tree (editable install) or ``share/wiener_mapping``."""
@@ -245,9 +250,14 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
             raise RuntimeError(msg)
         n_before = len(obs.est_stamps)
         spin_until(lambda: True, 0.0, '')
-        deadline = time.monotonic() + 2.0     # drain the last estimates
-        while time.monotonic() < deadline:
+        # drain the last estimates: on a loaded machine the estimator's worker can run behind
+        # the simulator by seconds, so wait until no new estimate came for DRAIN_QUIET_S
+        quiet_since, seen = time.monotonic(), len(obs.est_stamps)
+        deadline = quiet_since + DRAIN_MAX_S
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < DRAIN_QUIET_S:
             executor.spin_once(timeout_sec=0.05)
+            if len(obs.est_stamps) != seen:
+                quiet_since, seen = time.monotonic(), len(obs.est_stamps)
         print(f'demo: simulation done in {time.monotonic() - t0:.1f} s wall, '
               f'{len(obs.est_stamps)} pose estimates ({n_before} when the sim stopped)')
         future = client.call_async(Trigger.Request())
