@@ -54,9 +54,10 @@ estimator_node:
     # time update only (every velocity is still integrated), they still join the refine window,
     # and /diagnostics counts them (shed).
     shed_backlog: 200
-    # Longest wall time a sample waits for the other input topic [s]. Samples are processed in
-    # stamp order across the two topics (DDS orders each topic, not the two), so a topic that
-    # arrives late never makes the other look like it ran alone.
+    # Wall time without any message on the other input topic after which a sample waiting for
+    # it is processed [s]. Samples are processed in stamp order across the two topics (DDS
+    # orders each topic, not the two), so a topic that arrives late never makes the other look
+    # like it ran alone; a topic that still delivers is waited for.
     reorder_timeout: 0.5
     # Expected header.frame_id of the velocity input; "" accepts any. Others are rejected and
     # counted (rejected.velocity.wrong_frame in /diagnostics). Built-in default: "".

@@ -171,9 +171,9 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'shed_backlog': ParamSpec(200, 'depths', 'depths queued for the worker beyond which depths '
                               'get the time update only (shed, still in the refine window)',
                               1, 10_000_000, group='inputs'),
-    'reorder_timeout': ParamSpec(0.5, 's', 'longest wall time a sample waits for the other input '
-                                 'topic before it is processed (stamp-order merge)', 0.0, 60.0,
-                                 group='inputs'),
+    'reorder_timeout': ParamSpec(0.5, 's', 'wall time without any message on the other input '
+                                 'topic after which a sample waiting for it is processed '
+                                 '(stamp-order merge)', 0.0, 60.0, group='inputs'),
     'update_cost_warn': ParamSpec(0.01, 's', 'startup warning when one filter update costs more '
                                   '(measured on the configured filter)', 1e-6, 1e3,
                                   group='filter'),

@@ -43,3 +43,15 @@ def test_after_a_backward_jump_the_watermark_follows_the_new_stamps() -> None:
     assert _stamps(m.pop_ready()) == [10]
     m.put(V, 20, 'v20')
     assert _stamps(m.pop_ready()) == [15]
+
+
+def test_a_late_stream_that_still_delivers_is_waited_for() -> None:
+    m = StampMerge(2, timeout=0.5)
+    m.put(V, 10, 'v10', now=0.0)
+    m.put(D, 100, 'd100', now=0.0)
+    # velocity keeps arriving (late, behind the depth): the depth waits past the timeout
+    for k in range(1, 9):
+        m.put(V, 10 + 10 * k, 'v', now=0.3 * k)
+        assert all(it[1] == V for it in m.pop_ready(now=0.3 * k))
+    assert m.pop_ready(now=2.4 + 0.49) == []
+    assert _stamps(m.pop_ready(now=2.4 + 0.5)) == [100]    # then silent for the timeout

@@ -173,12 +173,13 @@ class Inbox:
 
     The subscription callbacks :meth:`put`; the worker :meth:`take` s. Samples are merged in
     stamp order across the two input topics (:class:`~wiener_mapping.stream.reorder.StampMerge`:
-    a sample is handed out once both topics have been received past its stamp, or after
-    ``timeout`` seconds), so a topic that DDS delivers late never makes the other look like it
+    a sample is handed out once both topics have been received past its stamp, or once the
+    lagging topic delivered nothing for ``timeout`` seconds), so a topic that DDS delivers late never makes the other look like it
     ran alone. Fixes (``~/set_pose``) go out at once.
 
     Args:
-        timeout: wall seconds a sample waits for the other topic at most.
+        timeout: wall seconds without a message on the lagging topic after which a waiting
+            sample is handed out.
     """
 
     def __init__(self, timeout: float) -> None:
