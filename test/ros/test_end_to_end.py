@@ -26,7 +26,7 @@ def _demo(tmp_path: Path, *args: str) -> dict:
     out = tmp_path / 'demo.json'
     cmd = [sys.executable, '-m', 'wiener_mapping.tools.cli', 'demo', '--json', str(out),
            '--log-dir', str(tmp_path / 'logs'), *args]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert 'Traceback' not in proc.stderr
     result = json.loads(out.read_text())

@@ -39,6 +39,9 @@ SIM_MODULE = 'wiener_mapping_sim.sim_node'
 ESTIMATOR_MODULE = 'wiener_mapping.ros.estimator_node'
 RECORD_MODULE = 'wiener_mapping.ros.bag_record'
 
+#: Longest wait for the estimator's services (s): its imports alone took over 30 s on a
+#: 2-core machine at load 11.
+STARTUP_S = 120.0
 #: After the simulator stopped, estimates are drained until none came for this long (s) ...
 DRAIN_QUIET_S = 2.0
 #: ... or for at most this long (s).
@@ -224,7 +227,7 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
         if args.filter:
             est_argv += ['-p', f'filter:={args.filter}']
         procs.append(_Process('estimator_node', est_argv, log_dir, env))
-        spin_until(lambda: client.service_is_ready(), 30.0, 'the estimator node')
+        spin_until(lambda: client.service_is_ready(), STARTUP_S, 'the estimator node')
         if args.record:
             rec_argv = [py, '-m', RECORD_MODULE, '--output', str(args.record), '--all']
             procs.append(_Process('bag_record', rec_argv, log_dir, env))

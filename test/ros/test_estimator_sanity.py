@@ -1,0 +1,142 @@
+"""Time and motion sanity of estimator_node over real DDS (docs/health.md §4).
+
+The reproductions: one pair stamped 10⁶ s ahead, or three pairs stamped 10 s back, must not move
+the estimate (the node is compared with the ROS-free pipeline fed only the good messages); a
+100 m/s velocity sample is rejected; a 60 s data gap is flagged ERROR on /diagnostics; and
+``use_sim_time`` cannot change while the node runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+from helpers import synthetic_survey
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from ros_harness import ProbeNode, reliable_qos, start_node
+from sensor_msgs.msg import Range
+from std_msgs.msg import Float64MultiArray
+from test_estimator_node import MODULE, NODE, Session, _assert_pose_ok, node_params
+
+from wiener_mapping.stream.mapper import NS_PER_S, OnlineMapper
+
+# a stamp outlier must not move the estimate by more than this (m); the node and the offline
+# pipeline process the same good messages, so they agree to rounding
+MAX_MOVE_M = 0.1
+#: Startup wait (s): imports and discovery take tens of seconds on a loaded 2-core machine.
+STARTUP_S = 120.0
+
+
+@pytest.fixture(scope='module')
+def session() -> Iterator[Session]:
+    survey = synthetic_survey(200, 8, velocity_frame='map', depth_frame='sonar',
+                              time_jump_threshold=5.0)
+    params = node_params(survey.config, diagnostics_rate_hz=20.0, path_rate_hz=1.0,
+                         map_rate_hz=0.2)
+    with start_node(MODULE, params) as proc, ProbeNode('sanity_test') as probe:
+        qos = reliable_qos(2000)
+        s = Session(
+            proc=proc, probe=probe, survey=survey, offline=OnlineMapper(survey.config),
+            poses=probe.subscribe(PoseWithCovarianceStamped, f'{NODE}/pose', qos),
+            thetas=probe.subscribe(Float64MultiArray, f'{NODE}/theta', qos),
+            diags=probe.subscribe(DiagnosticArray, '/diagnostics', reliable_qos(50)),
+            vel_pub=probe.node.create_publisher(TwistStamped, '/auv/velocity', qos),
+            dep_pub=probe.node.create_publisher(Range, '/auv/sonar/depth', qos))
+        probe.wait_for(lambda: (s.vel_pub.get_subscription_count() > 0
+                                and s.dep_pub.get_subscription_count() > 0
+                                and probe.node.count_publishers(f'{NODE}/pose') > 0
+                                and len(s.diags) > 0),
+                       timeout=STARTUP_S, what='matching with estimator_node', process=proc)
+        s.publish_pairs(40)
+        s.wait_updates()
+        yield s
+
+
+def _position(s: Session) -> np.ndarray:
+    p = s.poses.messages[-1].pose.pose.position
+    return np.array([p.x, p.y])
+
+
+def _estimate_status(s: Session) -> tuple[int, str]:
+    for status in s.diags.messages[-1].status:
+        if status.name.endswith(': estimate'):
+            return int.from_bytes(status.level, 'little') if isinstance(status.level, bytes) \
+                else int(status.level), status.message
+    raise AssertionError('no estimate status')
+
+
+def _next_stamps(s: Session) -> tuple[int, int]:
+    """Stamps of the next ping and of its first velocity tick."""
+    j = s.next_pair
+    ticks = np.searchsorted(s.survey.velocity_ns, s.survey.depth_ns)
+    return int(s.survey.depth_ns[j]), int(s.survey.velocity_ns[ticks[j - 1] + 1])
+
+
+@pytest.mark.parametrize(('offset_s', 'pairs'), [(1e6, 1), (-10.0, 3)])
+def test_far_stamped_pairs_are_rejected_not_obeyed(session: Session, offset_s: float,
+                                                   pairs: int) -> None:
+    s = session
+    base = s.diagnostics()
+    t_dep, t_vel = _next_stamps(s)
+    off = round(offset_s * NS_PER_S)
+    for k in range(pairs):
+        s.velocity(t_vel + off + k * NS_PER_S // 5, 1.0, 0.0)
+        s.depth(t_dep + off + k * NS_PER_S // 5, 40.0)
+    s.publish_pairs(10)
+    s.wait_updates()
+    d = s.wait_diag({'resets': int(base['resets']), 'updates': s.pairs_sent},
+                    'the pairs after the far stamps processed, no reset')
+    # the far velocities are voided by the next normal one; a far depth that DDS delivers
+    # after the next velocities waits in the stamp-order merge behind them and is counted
+    # once it is voided in turn (never obeyed either way)
+    outliers = [int(d[f'rejected.{st}.time_outlier']) - int(base[f'rejected.{st}.time_outlier'])
+                for st in ('velocity', 'depth')]
+    assert outliers[0] == pairs and 0 <= outliers[1] <= pairs, outliers
+    move = float(np.hypot(*(_position(s) - s.offline.state.position)))
+    assert move < MAX_MOVE_M, move
+    np.testing.assert_allclose(np.asarray(s.thetas.messages[-1].data), s.offline.state.theta,
+                               rtol=0, atol=1e-9)
+
+
+def test_an_implausible_velocity_is_rejected(session: Session) -> None:
+    s = session
+    base = s.diagnostics()
+    _, t_vel = _next_stamps(s)
+    s.velocity(t_vel - NS_PER_S // 100, 1e9, 0.0)          # 10⁹ m/s, after the last pair
+    s.publish_pairs(5)
+    s.wait_updates()
+    s.wait_diag({'rejected.velocity.too_fast': int(base['rejected.velocity.too_fast']) + 1,
+                 'updates': s.pairs_sent}, 'the fast sample rejected')
+    assert float(np.hypot(*(_position(s) - s.offline.state.position))) < MAX_MOVE_M
+
+
+def test_use_sim_time_cannot_change_at_runtime(session: Session) -> None:
+    s = session
+    client = s.probe.node.create_client(SetParameters, f'{NODE}/set_parameters')
+    s.probe.wait_for(client.service_is_ready, 15.0, what='set_parameters', process=s.proc)
+    req = SetParameters.Request(parameters=[Parameter(
+        name='use_sim_time', value=ParameterValue(type=ParameterType.PARAMETER_BOOL,
+                                                  bool_value=True))])
+    res = s.call(client, req).results[0]
+    assert not res.successful and 'use_sim_time' in res.reason
+    n = len(s.diags)
+    s.probe.wait_for(lambda: len(s.diags) > n + 2, 15.0, what='diagnostics keep coming',
+                     process=s.proc)
+
+
+def test_a_60_s_gap_is_flagged_error(session: Session) -> None:
+    s = session
+    s.publish_pairs(12, offset_ns=-60 * NS_PER_S, window=20)    # forward: held until confirmed
+    s.wait_updates()
+
+    def lost() -> bool:
+        level, _ = _estimate_status(s)
+        return level == 2 and 'no velocity for 60' in s.diagnostics().get('reasons', '')
+    s.probe.wait_for(lost, 15.0, what='ERROR with the velocity gap', process=s.proc)
+    assert s.proc.poll() is None
+    for msg in s.poses.snapshot():
+        _assert_pose_ok(msg)
