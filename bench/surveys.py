@@ -1,37 +1,55 @@
 #!/usr/bin/env python3
 """Survey benchmark: does each online filter keep the vehicle localized on realistic surveys?
 
-Every run simulates a survey with :class:`~wiener_mapping_sim.trajectories.SurveySimulator`
-(10 Hz velocity, 5 Hz sonar with stamp jitter, dropouts and outliers, process noise on the true
-track) and feeds it, message by message, through :class:`~wiener_mapping.stream.mapper.OnlineMapper`
-— the code ``estimator_node`` runs — with the chosen ``filter``. Scenarios:
+Every run generates a survey and feeds it, message by message, through
+:class:`~wiener_mapping.stream.mapper.OnlineMapper` — the code ``estimator_node`` runs — with
+the chosen ``filter``. Two independent generators (docs/health.md §5):
+
+* ``A``: :class:`~wiener_mapping_sim.trajectories.SurveySimulator` (the simulator node's code):
+  process noise on the true track, exact velocities, pings at jittered times on the velocity
+  clock (10 Hz velocity, 5 Hz sonar, ±20 ms), exact stamps, 5 % dropouts, 2 % outliers of ±5 m,
+  the vehicle starts exactly at the prior mean.
+* ``B``: written here, sharing nothing with A but the velocity profile: the true track is the
+  exact path, the *measured* velocity carries white noise of variance ``q/Δt`` per axis (so
+  dead reckoning drifts with density ``q``), velocity (10 Hz) and sonar (5 Hz) run on unrelated
+  clocks (each with its own phase and a rate error up to ±200 ppm), every stamp carries its own
+  error (±2 ms velocity, ±10 ms sonar), 2 % dropouts, 1 % outliers of 2–5 m of random sign, and
+  the start position is drawn from the prior the mapper is given (σ = 0.5 m per axis).
+
+Variants: ``nominal`` (the above) and ``5x`` (process noise ×5, 5 % outliers, 10 % dropouts).
+
+Scenarios:
 
 * surveys: ``lawnmower`` (600 s, 30 m legs 2.3 m apart, 1 m/s) and ``multisine`` (the thesis's
   online input, docs/model.md §6, up to 22.5 m/s);
 * seabed relief: ``mild`` (θₙ ∈ [0.2, 0.8] m), ``medium`` ([0.5, 2]) and ``thesis`` ([2, 8]) on
   the thesis frequencies, mean depth 40 m (60 m and 180 m for the larger reliefs so every range
   stays positive), prior box θ₀ ± 5 m and θₙ ∈ relief;
-* methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with the
-  4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation: the node's default;
-  ``joint_sat3`` with 3σ),
+* methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with
+  the 4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation and relocalization: the
+  node's default), ``joint_norecovery`` (the same without relocalization), ``joint_sat3`` (3σ),
   ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500).
 
-Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); position RMSE over all
-updates with errors folded modulo the seabed's period lattice (10 m × 6 m: a slip by a whole
-period fits the depths equally well); the mean folded error over the last 10 % of updates; the
-fraction of updates whose folded error lies inside the filter's 3σ ellipse (χ²₂ ≤ 11.83); the
-dead-reckoning RMSE (integrated velocity only) for reference; filter µs per update (from
-``MapperStats.filter_seconds``) and pipeline µs per update. A run **diverged** when its final
-error (last 10 %) exceeds :data:`DIVERGED_M` metres: a quarter of the lattice diagonal, well
-above any tracking error and below the 2.4 m that a uniformly wrong position would average.
+Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
+final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
+failure) and the same folded modulo the seabed's period lattice; position RMSE over all
+updates (folded); the fraction of updates whose folded error lies inside the filter's 3σ
+ellipse (χ²₂ ≤ 11.83); the dead-reckoning RMSE; the health levels the pipeline reported after
+every update (first WARN and ERROR, the time spent in each) and the relocalizations; filter µs
+per update (from ``MapperStats.filter_seconds``) and pipeline µs per update. A run is **lost**
+when its raw final error exceeds :data:`DIVERGED_M` metres; ``diverged`` keeps the folded
+criterion of earlier results.
 
 Results are appended per run to ``bench/results/surveys.jsonl``; reruns skip what is there.
 
 Usage::
 
     python bench/surveys.py run --seeds 20 --nice 19
-    python bench/surveys.py run --surveys lawnmower --reliefs mild --methods joint --seeds 3
+    python bench/surveys.py run --generators A B --surveys lawnmower --reliefs mild medium \
+        --methods joint --seeds 100 --workers 1
+    python bench/surveys.py run --variants 5x --surveys lawnmower --methods joint --seeds 100
     python bench/surveys.py summary            # Markdown table + docs/figures/robustness.png
+    python bench/surveys.py health             # detection and false-alarm rates of the flags
     python bench/surveys.py timing --seeds 3   # µs per update, one process (idle machine)
 """
 
@@ -49,6 +67,7 @@ import sys
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -56,6 +75,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.stream.health import ERROR, WARN
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
                                              SurveySimulator, VelocityProfile)
@@ -65,25 +85,28 @@ RESULTS = ROOT / 'bench' / 'results' / 'surveys.jsonl'
 FIGURE = ROOT / 'docs' / 'figures' / 'robustness.png'
 TIMING = ROOT / 'bench' / 'results' / 'surveys_timing.jsonl'
 
+GENERATORS = ('A', 'B')
+VARIANTS = ('nominal', '5x')
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = {'mild': (0.2, 0.8), 'medium': (0.5, 2.0), 'thesis': (2.0, 8.0)}
 MEAN_DEPTH = {'mild': 40.0, 'medium': 60.0, 'thesis': 180.0}
 METHODS: dict[str, dict[str, Any]] = {
-    'thesis': {'filter': 'thesis'},
+    'thesis': {'filter': 'thesis', 'recovery': False},
     'joint': {'filter': 'joint', 'innovation_saturation': 2.0},
-    'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0},
-    'joint_gate': {'filter': 'joint', 'innovation_saturation': 0.0},
+    'joint_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0, 'recovery': False},
+    'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0, 'recovery': False},
+    'joint_gate': {'filter': 'joint', 'innovation_saturation': 0.0, 'recovery': False},
     # the saturation sweep of docs/robustness.md
-    'joint_sat1': {'filter': 'joint', 'innovation_saturation': 1.0},
-    'joint_sat1.5': {'filter': 'joint', 'innovation_saturation': 1.5},
-    'joint_sat2.5': {'filter': 'joint', 'innovation_saturation': 2.5},
-    'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0},
+    'joint_sat1': {'filter': 'joint', 'innovation_saturation': 1.0, 'recovery': False},
+    'joint_sat1.5': {'filter': 'joint', 'innovation_saturation': 1.5, 'recovery': False},
+    'joint_sat2.5': {'filter': 'joint', 'innovation_saturation': 2.5, 'recovery': False},
+    'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0, 'recovery': False},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
 }
 DEFAULT_METHODS = ('thesis', 'joint_gate', 'joint', 'rbpf')
 
-#: Survey settings (the simulator's and the mapper's).
+#: Survey settings (the simulators' and the mapper's).
 DURATION_S = 600.0
 VELOCITY_DT = 0.1
 SONAR_HZ = 5.0
@@ -97,6 +120,20 @@ START_NS = NS_PER_S              # stamps must be positive
 DIVERGED_M = 1.5
 CHI2_2_3SIGMA = 11.829           # χ²₂ quantile at 0.9973 (the 3σ probability)
 
+#: Generator B's settings (module docstring).
+B_VELOCITY_STAMP_S = 0.002
+B_SONAR_STAMP_S = 0.010
+B_CLOCK_PPM = 200.0
+B_DROPOUT = 0.02
+B_OUTLIER = 0.01
+B_OUTLIER_M = (2.0, 5.0)
+B_START_STD = 0.5
+
+#: The ``5x`` variant: process noise ×5, these outlier and dropout probabilities.
+X5_NOISE = 5.0
+X5_OUTLIER = 0.05
+X5_DROPOUT = 0.10
+
 
 def velocity_profile(survey: str) -> VelocityProfile:
     """The velocity of a ``survey`` kind (module docstring)."""
@@ -108,68 +145,206 @@ def velocity_profile(survey: str) -> VelocityProfile:
     raise ValueError(msg)
 
 
-def run_one(survey: str, relief: str, seed: int, method: str) -> dict[str, Any]:
-    """Simulate one survey, run ``method`` through the pipeline and measure it."""
+@dataclass(frozen=True)
+class Survey:
+    """One generated survey: the messages, the truth and what the mapper is told.
+
+    Attributes:
+        velocity_ns: ``(n,)`` velocity stamps (ns), increasing.
+        velocities: ``(n, 2)`` measured velocities (m/s).
+        ping_ns: ``(m,)`` sonar stamps (ns), increasing.
+        depths: ``(m,)`` measured depths (m).
+        truth: ``(m, 2)`` true positions at the pings (m).
+        seabed: the true seabed (θ, basis, prior box).
+        process_noise: ``q`` the mapper is given (m²/s).
+        initial_position: ``(2,)`` prior mean of the first position (m).
+        initial_variance: its variance per axis (m²).
+        outliers: number of outlier depths generated.
+    """
+
+    velocity_ns: np.ndarray
+    velocities: np.ndarray
+    ping_ns: np.ndarray
+    depths: np.ndarray
+    truth: np.ndarray
+    seabed: Seabed
+    process_noise: float
+    initial_position: np.ndarray
+    initial_variance: float
+    outliers: int
+
+
+def _noise(variant: str) -> tuple[float, float, float]:
+    """(process-noise factor, outlier probability or None, dropout probability or None)."""
+    if variant == 'nominal':
+        return 1.0, math.nan, math.nan
+    if variant == '5x':
+        return X5_NOISE, X5_OUTLIER, X5_DROPOUT
+    msg = f'unknown variant {variant!r}'
+    raise ValueError(msg)
+
+
+def generate_a(survey: str, relief: str, seed: int, variant: str = 'nominal') -> Survey:
+    """Generator A: the simulator node's :class:`SurveySimulator` (module docstring)."""
+    factor, outlier, dropout = _noise(variant)
+    q = PROCESS_NOISE * factor
     seabed = Seabed.survey(seed=seed, mean_depth=MEAN_DEPTH[relief], relief=RELIEFS[relief])
     sim = SurveySimulator(velocity_profile(survey), seabed, dt=VELOCITY_DT,
-                          process_noise_density=PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
+                          process_noise_density=q, sonar_rate_hz=SONAR_HZ,
                           sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
-                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
+                          dropout_probability=DROPOUT if math.isnan(dropout) else dropout,
+                          outlier_probability=OUTLIER if math.isnan(outlier) else outlier,
                           outlier_magnitude=OUTLIER_M, seed=seed)
     log = sim.run(round(DURATION_S / VELOCITY_DT) + 1)
+    return Survey(START_NS + np.round(log.times * NS_PER_S).astype(np.int64), log.velocities,
+                  START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64),
+                  log.sonar_depths, log.sonar_positions, seabed, q, np.zeros(2), 0.01,
+                  int(log.sonar_outliers.sum()))
+
+
+def generate_b(survey: str, relief: str, seed: int, variant: str = 'nominal') -> Survey:
+    """Generator B: noise on the measured velocity, unrelated clocks, stamp errors, a start
+    position drawn from the prior (module docstring)."""
+    factor, outlier, dropout = _noise(variant)
+    q = PROCESS_NOISE * factor
+    p_out = B_OUTLIER if math.isnan(outlier) else outlier
+    p_drop = B_DROPOUT if math.isnan(dropout) else dropout
+    # independent streams of one seed; B's seabed is drawn from its own stream as well
+    rng = np.random.default_rng([seed, 0xB0B])
+    lo, hi = RELIEFS[relief]
+    base = Seabed.survey(seed=0, mean_depth=MEAN_DEPTH[relief], relief=RELIEFS[relief])
+    theta = np.array(base.theta)
+    theta[1:] = rng.uniform(lo, hi, size=theta.size - 1)
+    seabed = Seabed(base.basis, theta, 'survey', base.prior)
+    profile = velocity_profile(survey)
+    start = rng.normal(0.0, B_START_STD, size=2)
+    # two clocks, each with its own phase and rate error
+    ppm_v, ppm_s = rng.uniform(-B_CLOCK_PPM, B_CLOCK_PPM, size=2) * 1e-6
+    phase_v, phase_s = rng.uniform(0.0, VELOCITY_DT), rng.uniform(0.0, 1.0 / SONAR_HZ)
+    tv = phase_v + np.arange(int(DURATION_S / VELOCITY_DT) + 1) * VELOCITY_DT * (1.0 + ppm_v)
+    ts = phase_s + np.arange(int(DURATION_S * SONAR_HZ)) / SONAR_HZ * (1.0 + ppm_s)
+    ts = ts[ts < tv[-1]]
+    v_true = np.asarray(profile(tv), dtype=float).reshape(-1, 2)
+    v_meas = v_true + rng.normal(0.0, math.sqrt(q / VELOCITY_DT), size=v_true.shape)
+    truth = start + np.asarray(profile.position(ts), dtype=float).reshape(-1, 2) \
+        - np.asarray(profile.position(np.zeros(1)), dtype=float).reshape(2)
+    depth = seabed.depth(truth) + rng.normal(0.0, math.sqrt(SONAR_VARIANCE), size=ts.size)
+    is_out = rng.uniform(size=ts.size) < p_out
+    mags = rng.uniform(*B_OUTLIER_M, size=ts.size) * rng.choice([-1.0, 1.0], size=ts.size)
+    depth = np.where(is_out, depth + mags, depth)
+    keep = rng.uniform(size=ts.size) >= p_drop
+    stamp_v = tv + rng.uniform(-B_VELOCITY_STAMP_S, B_VELOCITY_STAMP_S, size=tv.size)
+    stamp_s = ts + rng.uniform(-B_SONAR_STAMP_S, B_SONAR_STAMP_S, size=ts.size)
+    # the stamp errors must keep each stream in order (they are far below its period)
+    vel_ns = START_NS + np.round(stamp_v * NS_PER_S).astype(np.int64)
+    ping_ns = START_NS + np.round(stamp_s[keep] * NS_PER_S).astype(np.int64)
+    # the mapper is told the prior the start was drawn from (correct noise parameters)
+    return Survey(vel_ns, v_meas, ping_ns, depth[keep], truth[keep], seabed, q, np.zeros(2),
+                  B_START_STD ** 2, int((is_out & keep).sum()))
+
+
+GENERATE = {'A': generate_a, 'B': generate_b}
+
+
+def run_one(survey: str, relief: str, seed: int, method: str, generator: str = 'A',
+            variant: str = 'nominal', overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Generate one survey, run ``method`` through the pipeline and measure it."""
+    data = GENERATE[generator](survey, relief, seed, variant)
+    seabed = data.seabed
     prior = seabed.prior
     assert prior is not None
+    settings = {**METHODS[method], **(overrides or {})}
     cfg = MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
-                       measurement_variance=SONAR_VARIANCE, process_noise=PROCESS_NOISE,
+                       measurement_variance=SONAR_VARIANCE, process_noise=data.process_noise,
+                       initial_position=tuple(data.initial_position),
+                       initial_covariance=(data.initial_variance,),
                        velocity_min_period=0.9 * VELOCITY_DT,
                        depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
-                       **METHODS[method])
+                       **settings)
     mapper = OnlineMapper(cfg)
-    ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
-    tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
-    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
+    ping_ns, tick_ns = data.ping_ns, data.velocity_ns
+    truth = dict(zip(ping_ns.tolist(), data.truth))
     updates = []
+    levels = []
+    error_codes: set[str] = set()
+    warn_codes: set[str] = set()
+
+    def assess(count: int) -> None:
+        h = mapper.health()
+        levels.extend([h.level] * count)
+        error_codes.update(h.codes[:h.errors])
+        warn_codes.update(h.codes[h.errors:])
+
     j, n_ping = 0, len(ping_ns)
-    t0 = time.perf_counter()
+    wall = 0.0
     for k, stamp in enumerate(tick_ns.tolist()):
         # a ping at or before this tick arrives before the tick's velocity sample
         while j < n_ping and ping_ns[j] <= stamp:
-            updates += mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0,
-                                        0.1, 1000.0)
+            t0 = time.perf_counter()
+            new = mapper.add_depth(int(ping_ns[j]), float(data.depths[j]), 0.0, 0.1, 1000.0)
+            wall += time.perf_counter() - t0
+            updates += new
+            if new:
+                assess(len(new))
             j += 1
-        vx, vy = log.velocities[k]
-        updates += mapper.add_velocity(stamp, float(vx), float(vy))
-    wall = time.perf_counter() - t0
+        vx, vy = data.velocities[k]
+        t0 = time.perf_counter()
+        new = mapper.add_velocity(stamp, float(vx), float(vy))
+        wall += time.perf_counter() - t0
+        updates += new
+        if new:
+            assess(len(new))
     stats = mapper.stats()
     true = np.array([truth[u.stamp_ns] for u in updates])
     est = np.array([u.position for u in updates])
     cov = np.array([u.position_cov for u in updates])
-    err = wrap_to_lattice(est - true, seabed.basis)
+    stamps = np.array([u.stamp_ns for u in updates])
+    raw = est - true
+    err = wrap_to_lattice(raw, seabed.basis)
     dist = np.hypot(err[:, 0], err[:, 1])
-    tail = dist[-max(1, len(dist) // 10):]
+    raw_dist = np.hypot(raw[:, 0], raw[:, 1])
+    tail = max(1, len(dist) // 10)
     nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
-    dead = np.cumsum([u.displacement for u in updates], axis=0) - true
+    dead = np.cumsum([u.displacement for u in updates], axis=0) + data.initial_position - true
     th = updates[-1].theta
-    final = float(tail.mean())
+    final = float(dist[-tail:].mean())
+    final_raw = float(raw_dist[-tail:].mean())
+    lv = np.array(levels)
+    t_rel = (stamps - START_NS) / NS_PER_S
+
+    def first(level: int) -> float | None:
+        idx = np.flatnonzero(lv >= level)
+        return float(t_rel[idx[0]]) if idx.size else None
+
     return {
+        'generator': generator, 'variant': variant,
         'survey': survey, 'relief': relief, 'seed': seed, 'method': method,
-        'settings': METHODS[method],
+        'settings': settings,
         'theta_error': float(theta_error(seabed.theta, th)),
         'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
         'final_position_error': final,
+        'final_raw_error': final_raw,
+        'max_raw_error': float(raw_dist.max()),
         'diverged': bool(not math.isfinite(final) or final > DIVERGED_M),
+        'lost': bool(not math.isfinite(final_raw) or final_raw > DIVERGED_M),
         'within_3sigma': float(np.mean(nees <= CHI2_2_3SIGMA)),
         'dead_reckoning_rmse': float(np.sqrt(np.mean(np.sum(dead ** 2, axis=1)))),
+        'first_warn_s': first(WARN), 'first_error_s': first(ERROR),
+        'warn_share': float(np.mean(lv == WARN)), 'error_share': float(np.mean(lv == ERROR)),
+        'final_level': int(lv[-1]),
+        'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
+        'relocalizations': stats.relocalizations,
         'updates': stats.updates, 'accepted': stats.accepted, 'outliers': stats.outliers,
-        'numerical': stats.numerical, 'true_outliers': int(log.sonar_outliers.sum()),
+        'numerical': stats.numerical, 'true_outliers': data.outliers,
+        'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
     }
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
-    return (r['survey'], r['relief'], int(r['seed']), r['method'],
-            json.dumps(r['settings'], sort_keys=True))
+    return (r.get('generator', 'A'), r.get('variant', 'nominal'), r['survey'], r['relief'],
+            int(r['seed']), r['method'], json.dumps(r['settings'], sort_keys=True))
 
 
 def load(path: Path = RESULTS) -> list[dict[str, Any]]:
@@ -185,15 +360,16 @@ def load(path: Path = RESULTS) -> list[dict[str, Any]]:
     return out
 
 
-def _run_task(task: tuple[str, str, int, str]) -> dict[str, Any]:
+def _run_task(task: tuple[str, str, int, str, str, str]) -> dict[str, Any]:
     return run_one(*task)
 
 
 def cmd_run(a: argparse.Namespace) -> int:
     done = {_key(r) for r in load(a.results)}
-    tasks = [(s, rel, seed, m) for s in a.surveys for rel in a.reliefs
-             for m in a.methods for seed in range(a.seeds)
-             if (s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
+    tasks = [(s, rel, seed, m, g, v) for g in a.generators for v in a.variants
+             for s in a.surveys for rel in a.reliefs
+             for m in a.methods for seed in range(a.first_seed, a.seeds)
+             if (g, v, s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     with open(a.results, 'a', encoding='utf-8') as out, \
@@ -210,30 +386,65 @@ def _median(values: Sequence[float]) -> float:
     return float(np.median(values)) if len(values) else math.nan
 
 
-def summary_table(records: list[dict[str, Any]]) -> str:
-    """Markdown table: one row per (survey, relief, method), medians over seeds."""
-    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+def _groups(records: list[dict[str, Any]]) -> list[tuple[tuple[str, ...], list[dict[str, Any]]]]:
+    """Records by (generator, variant, survey, relief, method), in table order."""
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
-        groups[(r['survey'], r['relief'], r['method'])].append(r)
-    order = {name: i for i, name in enumerate((*SURVEYS, *RELIEFS, *METHODS))}
-    lines = ['| survey | relief | method | runs | θ error (median) | θ error Q1–Q3 | '
-             'position RMSE, m (median) | final error, m (median) | diverged | within 3σ | '
-             'dead reckoning RMSE, m | filter µs/update | pipeline µs/update |',
-             '|' + '---|' * 13]
-    for key in sorted(groups, key=lambda k: tuple(order.get(x, 99) for x in k)):
-        g = groups[key]
+        groups[(r.get('generator', 'A'), r.get('variant', 'nominal'), r['survey'], r['relief'],
+                r['method'])].append(r)
+    order = {name: i for i, name in enumerate((*GENERATORS, *VARIANTS, *SURVEYS, *RELIEFS,
+                                               *METHODS))}
+    return [(k, groups[k]) for k in sorted(groups, key=lambda k: tuple(order.get(x, 99)
+                                                                          for x in k))]
+
+
+def _share(n: int, total: int) -> str:
+    return f'{n} ({100 * n / total:.0f} %)' if total else '–'
+
+
+def summary_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table: one row per (generator, variant, survey, relief, method), medians over
+    seeds; ``lost`` counts runs whose raw final error exceeds :data:`DIVERGED_M`."""
+    lines = ['| generator | variant | survey | relief | method | runs | θ error (median) | '
+             'θ error Q1–Q3 | position RMSE, m (median) | final raw error, m (median) | lost '
+             '(raw > 1.5 m) | diverged (folded) | within 3σ | dead reckoning RMSE, m | '
+             'filter µs/update | pipeline µs/update |',
+             '|' + '---|' * 16]
+    for key, g in _groups(records):
         te = [r['theta_error'] for r in g]
         q1, q3 = np.percentile(te, [25, 75])
         div = sum(r['diverged'] for r in g)
+        lost = [r['lost'] for r in g if 'lost' in r]
+        raw = [r['final_raw_error'] for r in g if 'final_raw_error' in r]
         lines.append(
-            f'| {key[0]} | {key[1]} | {key[2]} | {len(g)} | {_median(te):.3g} | '
+            f'| {" | ".join(key)} | {len(g)} | {_median(te):.3g} | '
             f'{q1:.3g}–{q3:.3g} | {_median([r["position_rmse"] for r in g]):.3g} | '
-            f'{_median([r["final_position_error"] for r in g]):.3g} | '
-            f'{div} ({100 * div / len(g):.0f} %) | '
+            f'{_median(raw):.3g} | {_share(sum(lost), len(lost))} | '
+            f'{_share(div, len(g))} | '
             f'{100 * _median([r["within_3sigma"] for r in g]):.0f} % | '
             f'{_median([r["dead_reckoning_rmse"] for r in g]):.2f} | '
             f'{_median([r["filter_us"] for r in g]):.0f} | '
             f'{_median([r["pipeline_us"] for r in g]):.0f} |')
+    return '\n'.join(lines)
+
+
+def health_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table of the health flags: detection (lost runs flagged ERROR before they
+    end) and false alarms (good runs flagged ERROR, or WARN), per scenario."""
+    lines = ['| generator | variant | survey | relief | method | runs | lost | lost flagged '
+             'ERROR | good flagged ERROR | good flagged WARN | relocalizations (runs with one) |',
+             '|' + '---|' * 11]
+    for key, g in _groups([r for r in records if 'lost' in r]):
+        lost = [r for r in g if r['lost']]
+        good = [r for r in g if not r['lost']]
+        flagged = sum(r['first_error_s'] is not None for r in lost)
+        false_err = sum(r['first_error_s'] is not None for r in good)
+        false_warn = sum(r['first_warn_s'] is not None for r in good)
+        reloc = sum(r['relocalizations'] > 0 for r in g)
+        lines.append(f'| {" | ".join(key)} | {len(g)} | {len(lost)} | '
+                     f'{flagged} of {len(lost)} | {_share(false_err, len(good))} | '
+                     f'{_share(false_warn, len(good))} | '
+                     f'{sum(r["relocalizations"] for r in g)} ({reloc}) |')
     return '\n'.join(lines)
 
 
@@ -269,11 +480,7 @@ def make_figure(records: list[dict[str, Any]], path: Path) -> None:
 
 
 def cmd_summary(a: argparse.Namespace) -> int:
-    records = [r for r in load(a.results)
-               if (a.seeds is None or r['seed'] < a.seeds)
-               and (not a.methods or r['method'] in a.methods)
-               and (not a.surveys or r['survey'] in a.surveys)
-               and (not a.reliefs or r['relief'] in a.reliefs)]
+    records = _select(a)
     if not records:
         print(f'no results in {a.results}', file=sys.stderr)
         return 1
@@ -284,11 +491,30 @@ def cmd_summary(a: argparse.Namespace) -> int:
     return 0
 
 
+def _select(a: argparse.Namespace) -> list[dict[str, Any]]:
+    return [r for r in load(a.results)
+            if (a.seeds is None or r['seed'] < a.seeds)
+            and (not a.methods or r['method'] in a.methods)
+            and (not a.surveys or r['survey'] in a.surveys)
+            and (not a.reliefs or r['relief'] in a.reliefs)
+            and (not a.generators or r.get('generator', 'A') in a.generators)
+            and (not a.variants or r.get('variant', 'nominal') in a.variants)]
+
+
+def cmd_health(a: argparse.Namespace) -> int:
+    records = _select(a)
+    if not records:
+        print(f'no results in {a.results}', file=sys.stderr)
+        return 1
+    print(health_table(records))
+    return 0
+
+
 def cmd_timing(a: argparse.Namespace) -> int:
     """Cost per update, one process, runs in sequence (run it on an otherwise idle machine)."""
     rows = []
     for m in a.methods:
-        runs = [run_one(a.survey, a.relief, seed, m) for seed in range(a.seeds)]
+        runs = [run_one(a.survey, a.relief, seed, m, a.generator) for seed in range(a.seeds)]
         row = {'method': m, 'survey': a.survey, 'relief': a.relief, 'runs': a.seeds,
                'updates': int(sum(r['updates'] for r in runs)),
                'filter_us': float(np.median([r['filter_us'] for r in runs])),
@@ -315,7 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--surveys', nargs='+', choices=SURVEYS, default=list(SURVEYS))
     r.add_argument('--reliefs', nargs='+', choices=tuple(RELIEFS), default=list(RELIEFS))
     r.add_argument('--methods', nargs='+', choices=tuple(METHODS), default=list(DEFAULT_METHODS))
-    r.add_argument('--seeds', type=int, default=20, help='seeds 0..n-1 per scenario')
+    r.add_argument('--generators', nargs='+', choices=GENERATORS, default=['A'])
+    r.add_argument('--variants', nargs='+', choices=VARIANTS, default=['nominal'])
+    r.add_argument('--seeds', type=int, default=20, help='seeds first..n-1 per scenario')
+    r.add_argument('--first-seed', type=int, default=0)
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=0, help='niceness increment of the workers')
     r.add_argument('--quiet', action='store_true', help='no progress bar')
@@ -326,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument('--methods', nargs='+', choices=tuple(METHODS), default=list(DEFAULT_METHODS))
     t.add_argument('--survey', choices=SURVEYS, default='lawnmower')
     t.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    t.add_argument('--generator', choices=GENERATORS, default='A')
     t.add_argument('--seeds', type=int, default=3)
     t.add_argument('--output', type=Path, default=TIMING, help='JSONL file the rows are appended to')
     t.set_defaults(func=cmd_timing)
@@ -338,7 +568,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--methods', nargs='+', default=None, help='only these methods')
     s.add_argument('--surveys', nargs='+', default=None, help='only these surveys')
     s.add_argument('--reliefs', nargs='+', default=None, help='only these reliefs')
+    s.add_argument('--generators', nargs='+', default=None, help='only these generators')
+    s.add_argument('--variants', nargs='+', default=None, help='only these variants')
     s.set_defaults(func=cmd_summary)
+    h = sub.add_parser('health', help='detection and false-alarm rates of the health flags',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for action in s._actions:      # the summary's filters
+        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
+                           'variants'):
+            h._add_action(action)
+    h.set_defaults(func=cmd_health)
     return p
 
 
