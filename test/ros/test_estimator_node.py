@@ -13,6 +13,7 @@ import math
 import re
 import signal
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 
@@ -166,14 +167,12 @@ class Session:
         return future.result()
 
 
-@pytest.fixture(scope='module')
-def session() -> Iterator[Session]:
-    survey = synthetic_survey(400, SEED, velocity_frame='map', depth_frame='sonar',
-                              refine_max_samples=N_SURVEY, refine_min_samples=30,
-                              time_jump_threshold=5.0)
-    params = node_params(survey.config, diagnostics_rate_hz=20.0, path_rate_hz=5.0,
-                         map_rate_hz=5.0, map_max_points=2000)
-    with start_node(MODULE, params) as proc, ProbeNode('estimator_test') as probe:
+@contextmanager
+def open_session(survey: Survey, params: dict[str, object], probe_name: str,
+                 startup: float = 15.0) -> Iterator[Session]:
+    """Start the node with ``params``, a probe publishing its inputs and recording its outputs,
+    and wait until they matched (at most ``startup`` s)."""
+    with start_node(MODULE, params) as proc, ProbeNode(probe_name) as probe:
         qos = reliable_qos(2000)
         s = Session(
             proc=proc, probe=probe, survey=survey, offline=OnlineMapper(survey.config),
@@ -186,7 +185,18 @@ def session() -> Iterator[Session]:
                                 and s.dep_pub.get_subscription_count() > 0
                                 and probe.node.count_publishers(f'{NODE}/pose') > 0
                                 and len(s.diags) > 0),
-                       what='matching with estimator_node', process=proc)
+                       timeout=startup, what='matching with estimator_node', process=proc)
+        yield s
+
+
+@pytest.fixture(scope='module')
+def session() -> Iterator[Session]:
+    survey = synthetic_survey(400, SEED, velocity_frame='map', depth_frame='sonar',
+                              refine_max_samples=N_SURVEY, refine_min_samples=30,
+                              time_jump_threshold=5.0)
+    params = node_params(survey.config, diagnostics_rate_hz=20.0, path_rate_hz=5.0,
+                         map_rate_hz=5.0, map_max_points=2000)
+    with open_session(survey, params, 'estimator_test') as s:
         yield s
 
 

@@ -12,17 +12,12 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
 from helpers import synthetic_survey
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from ros_harness import ProbeNode, reliable_qos, start_node
-from sensor_msgs.msg import Range
-from std_msgs.msg import Float64MultiArray
-from test_estimator_node import MODULE, NODE, Session, _assert_pose_ok, node_params
+from test_estimator_node import NODE, Session, _assert_pose_ok, node_params, open_session
 
-from wiener_mapping.stream.mapper import NS_PER_S, OnlineMapper
+from wiener_mapping.stream.mapper import NS_PER_S
 
 # a stamp outlier must not move the estimate by more than this (m); the node and the offline
 # pipeline process the same good messages, so they agree to rounding
@@ -37,20 +32,7 @@ def session() -> Iterator[Session]:
                               time_jump_threshold=5.0)
     params = node_params(survey.config, diagnostics_rate_hz=20.0, path_rate_hz=1.0,
                          map_rate_hz=0.2)
-    with start_node(MODULE, params) as proc, ProbeNode('sanity_test') as probe:
-        qos = reliable_qos(2000)
-        s = Session(
-            proc=proc, probe=probe, survey=survey, offline=OnlineMapper(survey.config),
-            poses=probe.subscribe(PoseWithCovarianceStamped, f'{NODE}/pose', qos),
-            thetas=probe.subscribe(Float64MultiArray, f'{NODE}/theta', qos),
-            diags=probe.subscribe(DiagnosticArray, '/diagnostics', reliable_qos(50)),
-            vel_pub=probe.node.create_publisher(TwistStamped, '/auv/velocity', qos),
-            dep_pub=probe.node.create_publisher(Range, '/auv/sonar/depth', qos))
-        probe.wait_for(lambda: (s.vel_pub.get_subscription_count() > 0
-                                and s.dep_pub.get_subscription_count() > 0
-                                and probe.node.count_publishers(f'{NODE}/pose') > 0
-                                and len(s.diags) > 0),
-                       timeout=STARTUP_S, what='matching with estimator_node', process=proc)
+    with open_session(survey, params, 'sanity_test', STARTUP_S) as s:
         s.publish_pairs(40)
         s.wait_updates()
         yield s
