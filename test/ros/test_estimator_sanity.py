@@ -72,12 +72,12 @@ def test_far_stamped_pairs_are_rejected_not_obeyed(session: Session, offset_s: f
     s.wait_updates()
     d = s.wait_diag({'resets': int(base['resets']), 'updates': s.pairs_sent},
                     'the pairs after the far stamps processed, no reset')
-    # the far velocities are voided by the next normal one; a far depth that DDS delivers
-    # after the next velocities waits in the stamp-order merge behind them and is counted
-    # once it is voided in turn (never obeyed either way)
+    # a far message is voided by the next normal one of either stream (time_outlier); one that
+    # the other topic overtook waits in the stamp-order merge until that topic goes silent,
+    # and is counted only then: the count depends on delivery order, the estimate must not
     outliers = [int(d[f'rejected.{st}.time_outlier']) - int(base[f'rejected.{st}.time_outlier'])
                 for st in ('velocity', 'depth')]
-    assert outliers[0] == pairs and 0 <= outliers[1] <= pairs, outliers
+    assert all(0 <= n <= pairs for n in outliers), outliers
     move = float(np.hypot(*(_position(s) - s.offline.state.position)))
     assert move < MAX_MOVE_M, move
     np.testing.assert_allclose(np.asarray(s.thetas.messages[-1].data), s.offline.state.theta,
