@@ -66,7 +66,6 @@ import math
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -74,11 +73,12 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.metrics import theta_error, wrap_to_lattice
+from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, wrap_to_lattice
 from wiener_mapping.stream.health import ERROR, WARN
-from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.stream.mapper import NS_PER_S, EstimateUpdate, MapperConfig, OnlineMapper
+from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
-                                             SurveySimulator, VelocityProfile)
+                                             SurveyLog, SurveySimulator, VelocityProfile)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'bench' / 'results' / 'surveys.jsonl'
@@ -118,7 +118,6 @@ OUTLIER = 0.02
 OUTLIER_M = 5.0
 START_NS = NS_PER_S              # stamps must be positive
 DIVERGED_M = 1.5
-CHI2_2_3SIGMA = 11.829           # χ²₂ quantile at 0.9973 (the 3σ probability)
 
 #: Generator B's settings (module docstring).
 B_VELOCITY_STAMP_S = 0.002
@@ -241,6 +240,50 @@ def generate_b(survey: str, relief: str, seed: int, variant: str = 'nominal') ->
     # the mapper is told the prior the start was drawn from (correct noise parameters)
     return Survey(vel_ns, v_meas, ping_ns, depth[keep], truth[keep], seabed, q, np.zeros(2),
                   B_START_STD ** 2, int((is_out & keep).sum()))
+
+
+def simulate(survey: str, relief: str, seed: int, *, duration_s: float = DURATION_S,
+             **overrides: Any) -> tuple[Seabed, SurveyLog]:
+    """The seabed and the simulated log of one generator-A run with the nominal settings
+    above (``overrides`` replace :class:`SurveySimulator` arguments, e.g.
+    ``outlier_probability``); bench/refine.py builds on it."""
+    seabed = Seabed.survey(seed=seed, mean_depth=MEAN_DEPTH[relief], relief=RELIEFS[relief])
+    options: dict[str, Any] = {
+        'dt': VELOCITY_DT, 'process_noise_density': PROCESS_NOISE, 'sonar_rate_hz': SONAR_HZ,
+        'sonar_variance': SONAR_VARIANCE, 'sonar_jitter': JITTER_S,
+        'dropout_probability': DROPOUT, 'outlier_probability': OUTLIER,
+        'outlier_magnitude': OUTLIER_M, 'seed': seed, **overrides}
+    sim = SurveySimulator(velocity_profile(survey), seabed, **options)
+    return seabed, sim.run(round(duration_s / VELOCITY_DT) + 1)
+
+
+def mapper_config(seabed: Seabed, method: str, **extra: Any) -> MapperConfig:
+    """The pipeline's configuration for ``seabed`` (its prior box) and ``method``."""
+    prior = seabed.prior
+    assert prior is not None
+    return MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
+                        measurement_variance=SONAR_VARIANCE, process_noise=PROCESS_NOISE,
+                        velocity_min_period=0.9 * VELOCITY_DT,
+                        depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
+                        **{**METHODS[method], **extra})
+
+
+def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np.ndarray, float]:
+    """Feed a log to the pipeline message by message: ``(updates, ping stamps (ns), seconds)``."""
+    ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
+    tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
+    updates: list[EstimateUpdate] = []
+    j, n_ping = 0, len(ping_ns)
+    t0 = time.perf_counter()
+    for k, stamp in enumerate(tick_ns.tolist()):
+        # a ping at or before this tick arrives before the tick's velocity sample
+        while j < n_ping and ping_ns[j] <= stamp:
+            updates += mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0,
+                                        0.1, 1000.0)
+            j += 1
+        vx, vy = log.velocities[k]
+        updates += mapper.add_velocity(stamp, float(vx), float(vy))
+    return updates, ping_ns, time.perf_counter() - t0
 
 
 GENERATE = {'A': generate_a, 'B': generate_b}
@@ -372,13 +415,18 @@ def cmd_run(a: argparse.Namespace) -> int:
              if (g, v, s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.results, 'a', encoding='utf-8') as out, \
-            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
-                                initargs=(a.nice,)) as pool:
-        futures = [pool.submit(_run_task, t) for t in tasks]
-        for fut in tqdm(as_completed(futures), total=len(futures), disable=a.quiet):
-            out.write(json.dumps(fut.result()) + '\n')
+    failures = 0
+    with open(a.results, 'a', encoding='utf-8') as out:
+        for done in tqdm(run_tasks(_run_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                                   nice=a.nice), total=len(tasks), disable=a.quiet):
+            if done.error is not None:   # report and keep going; the run stays to do
+                failures += 1
+                print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
+                continue
+            out.write(json.dumps(done.result) + '\n')
             out.flush()
+    if failures:
+        return 1
     return 0
 
 
@@ -547,6 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--first-seed', type=int, default=0)
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=0, help='niceness increment of the workers')
+    r.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='run on a dask.distributed cluster (tcp://host:8786) instead of local '
+                        'worker processes')
     r.add_argument('--quiet', action='store_true', help='no progress bar')
     r.add_argument('--results', type=Path, default=RESULTS)
     r.set_defaults(func=cmd_run)

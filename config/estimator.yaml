@@ -27,9 +27,11 @@
 #   ~/map               sensor_msgs/PointCloud2 x, y, z = -depth (ENU, z = 0 at the sonar),
 #                       depth_std; map_rate_hz; reliable + transient-local
 #   ~/basis             std_msgs/Float64MultiArray (dims "term", "axis") [rad/m]; latched
-#   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path   after each ~/refine; latched
+#   ~/refined/theta, ~/refined/theta_covariance, ~/refined/path, ~/refined/path_covariance
+#                       after each successful ~/refine; latched (docs/refinement.md §7)
 #   /diagnostics        diagnostic_msgs/DiagnosticArray, diagnostics_rate_hz
-# Service: ~/refine (std_srvs/Trigger) runs the batch dual estimator on the record window.
+# Services: ~/refine (std_srvs/Trigger) refines the map and the path over the refine window in a
+# worker process; ~/refine_cancel (std_srvs/Trigger) cancels a running refinement.
 # Position fixes: ~/set_pose topic (geometry_msgs/PoseWithCovarianceStamped) and service
 # (nav_msgs/srv/SetMap, its initial_pose; the map must be empty) set the position, keep the map.
 estimator_node:
@@ -78,6 +80,32 @@ estimator_node:
     prior_lower: [35.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
     # Upper bounds of that box [m], each above its lower bound.
     prior_upper: [45.0, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8]
+
+    # ---- real seabeds (docs/real_seabed.md; config/real_seabed.yaml sets them for a survey) -------
+    # Map model: fourier (the thesis series above), hsgp (Hilbert-space GP on a box around
+    # map_bounds) or local (Gaussian bumps over map_bounds, the filter holds the tiles near the
+    # vehicle: bounded cost per update).
+    map_model: fourier
+    # hsgp and local: area to map [m] as [x_min, x_max, y_min, y_max]; [] leaves it unset.
+    map_bounds: []
+    # hsgp and local: expected mean depth [m] (prior mean of d0).
+    seabed_mean_depth: 40.0
+    # hsgp and local: prior standard deviation of the mean depth [m].
+    seabed_mean_depth_std: 5.0
+    # hsgp and local: standard deviation of the depth about its mean, the relief [m].
+    seabed_relief_std: 1.5
+    # hsgp and local: correlation length of the relief [m].
+    seabed_length_scale: 8.0
+    # hsgp and local: correlation of the relief: matern12, matern32, matern52 or se.
+    seabed_kernel: matern32
+    # local: std of the relief finer than the finest bumps [m], an Ornstein-Uhlenbeck process
+    # along the track (0 disables).
+    residual_std: 0.25
+    # local: correlation length of that residual along the track [m].
+    residual_length: 2.0
+    # local: bump features at the position mean (point, an extended Kalman filter) or averaged
+    # over its Gaussian (gaussian, the DBS).
+    map_linearization: point
 
     # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
     # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.
@@ -227,20 +255,81 @@ estimator_node:
     # Width of its uniform outlier density [m].
     recovery_outlier_width: 20.0
 
-    # ---- batch refinement (~/refine, docs/model.md §4) -------------------------------------------------
-    # Record window: the last refine_max_samples accepted pairs [pairs]. The dual estimator
-    # costs O(T^2 N^2) per iteration; 300 pairs take about 1-2 s.
-    refine_max_samples: 300
+    # ---- batch refinement (~/refine, docs/refinement.md, docs/model.md §4) -------------------
+    # survey: the smoother over the whole window (O(T) per iteration; 10^5 pairs in about 20 s);
+    # dual: thesis Algorithm 1 as published (O(T^3); windows of at most 2000 pairs).
+    refine_method: survey
+    # Refine window: the accepted pairs since the last reset, up to this many; when full, the
+    # oldest 1/16 are dropped. About 100 bytes per pair [pairs].
+    refine_max_samples: 1000000
     # Fewest pairs a refinement accepts (fewer: success=false with the reason) [pairs].
     refine_min_samples: 20
     # Convergence threshold on ||theta_k - theta_(k-1)|| [m] (thesis 1e-4).
     refine_epsilon: 0.0001
-    # Iteration cap of the dual estimator [iterations].
+    # Iteration cap of the refinement [iterations].
     refine_max_iterations: 100
+    # A ~/refine call while a refinement runs: reject (answered "busy" at once; cancel with
+    # ~/refine_cancel) or supersede (the running one is cancelled and answered "superseded",
+    # the new call refines the newer window).
+    refine_when_busy: reject
+
+    # ---- vehicle inputs (docs/vehicle.md, docs/multibeam.md) ------------------------------------
+    # Motion: map_twist (velocity_topic, a velocity in a frame aligned with map_frame),
+    # body_twist (velocity_topic in the body frame, rotated by the imu_topic yaw) or odometry
+    # (odometry_topic: its pose increments, twist covariance and orientation).
+    motion_input: map_twist
+    # Message type on velocity_topic: TwistStamped or TwistWithCovarianceStamped (with
+    # body_twist its linear covariance adds process noise).
+    velocity_message: TwistStamped
+    # sensor_msgs/Imu attitude (ENU, REP-145), for body_twist and multibeam.
+    imu_topic: /auv/imu
+    # nav_msgs/Odometry of motion_input odometry (odom axes taken as the map's).
+    odometry_topic: /auv/odometry
+    # Sonar: range (depth_topic, one Range per ping) or multibeam (multibeam_topic).
+    sonar_input: range
+    # sensor_msgs/PointCloud2 of beam returns (float x, y, z in the sonar frame, z up).
+    multibeam_topic: /auv/multibeam/points
+    # Vehicle depth: none (depths relative to the sonar's plane), pressure
+    # (sensor_msgs/FluidPressure) or depth (vehicle_depth_message, depth = -z). With one, the
+    # depth_topic Range is the altitude and the seabed depth is vehicle depth + altitude.
+    vehicle_depth_input: none
+    # Topic of the vehicle depth input.
+    vehicle_depth_topic: /auv/pressure
+    # Message type of vehicle_depth_input depth: PoseWithCovarianceStamped or Odometry.
+    vehicle_depth_message: PoseWithCovarianceStamped
+    # Heading error variance when Imu.orientation_covariance gives none [rad^2] (1 deg: 3e-4).
+    heading_variance: 0.0003
+    # Correlation time of the heading error [s]; 0: independent per velocity sample.
+    heading_correlation_time: 0.0
+    # Largest stamp distance of the attitude used for a velocity or a ping [s].
+    heading_max_age: 0.5
+    # Water density of pressure -> depth [kg/m^3].
+    water_density: 1025.0
+    # Pressure at the datum, subtracted from FluidPressure [Pa].
+    atmospheric_pressure: 101325.0
+    # Vehicle depth variance when its message gives none [m^2].
+    vehicle_depth_variance: 0.0001
+    # Largest stamp spread of a sounding and its vehicle depth [s].
+    vehicle_depth_slop: 0.05
+    # Range error variance of a beam (docs/multibeam.md §4) [m^2].
+    multibeam_range_variance: 0.0025
+    # Pointing error variance of a beam [rad^2].
+    multibeam_angle_variance: 1.2e-05
+    # Beams used per ping, evenly decimated beyond [beams].
+    multibeam_max_beams: 256
+
+    # ---- georeferencing (docs/vehicle.md §4) ----------------------------------------------------
+    # Geographic origin of the map frame [latitude, longitude] [deg] (WGS 84); [] = unset.
+    # With it, map.nc carries lat/lon and a transverse Mercator grid mapping.
+    map_origin: []
+    # Datum of the vehicle depth, recorded in the products (sea_surface: below the surface).
+    vertical_datum: sea_surface
 
     # ---- outputs -------------------------------------------------------------------------------
     # Frame of every output (REP-105 map: z up, ENU).
     map_frame: map
+    # child_frame_id of ~/odometry (nav_msgs/Odometry of the corrected pose in map_frame).
+    base_frame: base_link
     # Rate of ~/path [Hz]; 0 disables.
     path_rate_hz: 1.0
     # Most poses in one ~/path message [poses]: the history is decimated (the newest pose always
@@ -250,7 +339,7 @@ estimator_node:
     map_rate_hz: 0.2
     # Rate of /diagnostics [Hz].
     diagnostics_rate_hz: 1.0
-    # ~/map grid spacing [m].
+    # ~/map grid spacing [m]; 0 takes it from the map model (a quarter of its finest length scale).
     map_resolution: 0.5
     # Border of ~/map around the surveyed area [m].
     map_margin: 2.0

@@ -24,12 +24,15 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.models.fourier import PRESETS
+from wiener_mapping.filters.local import LINEARIZATIONS
+from wiener_mapping.models.frequencies import PRESETS
+from wiener_mapping.models.spectral import KERNELS
 from wiener_mapping.stream.integration import INTEGRATION_RULES
 from wiener_mapping.validation import as_choice, check_interval
 
 if TYPE_CHECKING:
     from wiener_mapping.stream.config import MapperConfig
+    from wiener_mapping.stream.vehicle import VehicleConfig
 
 #: The estimator node's name (its parameter-file block is ``estimator_node:``).
 NODE_NAME: Final = 'estimator_node'
@@ -40,6 +43,21 @@ parallel point filter (thesis Algorithm 6, docs/model.md §3); ``'joint'`` keeps
 cross-covariance (docs/model.md §8, :mod:`wiener_mapping.filters.joint`); ``'rbpf'`` is the
 Rao-Blackwellized particle filter (:mod:`wiener_mapping.filters.rbpf`); ``'dual_bpf_kf'`` the
 thesis's dual BPF-KF baseline (docs/model.md §5, :mod:`wiener_mapping.filters.dual_bpf_kf`)."""
+
+REFINE_METHODS: Final[tuple[str, ...]] = ('survey', 'dual')
+"""Refinement methods: ``'survey'`` is the survey-scale smoother (docs/refinement.md,
+:mod:`wiener_mapping.batch.smoother`), ``'dual'`` the dual estimator as published (thesis
+Algorithm 1, docs/model.md §4, :mod:`wiener_mapping.batch.dual_estimator`; short windows)."""
+
+#: What ``~/refine`` does when called while a refinement runs.
+REFINE_BUSY_CHOICES: Final[tuple[str, ...]] = ('reject', 'supersede')
+MAP_MODELS: Final[tuple[str, ...]] = ('fourier', 'hsgp', 'local')
+"""Map models (docs/real_seabed.md): ``'fourier'`` is the thesis's cosine series (``basis_preset``
+or ``basis_frequencies``, uniform prior box); ``'hsgp'`` the Hilbert-space GP on a box around
+``map_bounds`` (:mod:`wiener_mapping.models.hilbert`); ``'local'`` the Gaussian bumps on
+multi-scale lattices over ``map_bounds``, filtered over the tiles near the vehicle
+(:mod:`wiener_mapping.models.local`, :mod:`wiener_mapping.filters.local`). The two seabed models
+take their Gaussian prior from ``seabed_*``."""
 
 #: Input QoS choices of the node.
 QOS_CHOICES: Final[tuple[str, ...]] = ('reliable', 'sensor_data')
@@ -59,9 +77,18 @@ GROUPS: Final[dict[str, str]] = {
     'robustness': 'Robustness',
     'health': 'Health (/diagnostics levels, docs/health.md)',
     'recovery': 'Recovery (relocalization and set_pose, docs/health.md §3)',
-    'refine': 'Batch refinement (~/refine, docs/model.md §4)',
+    'refine': 'Batch refinement (~/refine, docs/refinement.md, docs/model.md §4)',
+    'vehicle': 'Vehicle inputs (docs/vehicle.md, docs/multibeam.md)',
     'outputs': 'Outputs',
+    'georeference': 'Georeferencing of the products (docs/vehicle.md §4)',
 }
+
+#: Motion, sonar and vehicle-depth inputs (:mod:`wiener_mapping.stream.vehicle`).
+MOTION_INPUTS: Final[tuple[str, ...]] = ('map_twist', 'body_twist', 'odometry')
+SONAR_INPUTS: Final[tuple[str, ...]] = ('range', 'multibeam')
+VEHICLE_DEPTH_INPUTS: Final[tuple[str, ...]] = ('none', 'pressure', 'depth')
+VELOCITY_MESSAGES: Final[tuple[str, ...]] = ('TwistStamped', 'TwistWithCovarianceStamped')
+VEHICLE_DEPTH_MESSAGES: Final[tuple[str, ...]] = ('PoseWithCovarianceStamped', 'Odometry')
 
 #: ROS parameter type names of the Python types a parameter can have.
 TYPE_NAMES: Final[dict[type, str]] = {bool: 'bool', int: 'integer', float: 'double',
@@ -177,7 +204,32 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'update_cost_warn': ParamSpec(0.01, 's', 'startup warning when one filter update costs more '
                                   '(measured on the configured filter)', 1e-6, 1e3,
                                   group='filter'),
+    'velocity_message': ParamSpec('TwistStamped', '', 'message type on velocity_topic '
+                                  '(geometry_msgs; TwistWithCovarianceStamped: its covariance is '
+                                  'used with motion_input body_twist)', choices=VELOCITY_MESSAGES,
+                                  group='vehicle'),
+    'imu_topic': ParamSpec('/auv/imu', '', 'sensor_msgs/Imu input: attitude (ENU, REP-145) for '
+                           'body_twist and multibeam', group='vehicle'),
+    'odometry_topic': ParamSpec('/auv/odometry', '', 'nav_msgs/Odometry input of motion_input '
+                                'odometry (pose increments, twist covariance, orientation)',
+                                group='vehicle'),
+    'vehicle_depth_topic': ParamSpec('/auv/pressure', '', 'vehicle depth input: '
+                                     'sensor_msgs/FluidPressure (vehicle_depth_input pressure) or '
+                                     'vehicle_depth_message (depth: -z)', group='vehicle'),
+    'vehicle_depth_message': ParamSpec('PoseWithCovarianceStamped', '', 'message type of '
+                                       'vehicle_depth_input depth (depth = -z, ENU)',
+                                       choices=VEHICLE_DEPTH_MESSAGES, group='vehicle'),
+    'multibeam_topic': ParamSpec('/auv/multibeam/points', '', 'sensor_msgs/PointCloud2 input '
+                                 'of sonar_input multibeam: beam returns (x, y, z) in the sonar '
+                                 'frame', group='vehicle'),
     'map_frame': ParamSpec('map', '', 'frame of every output', group='outputs'),
+    'base_frame': ParamSpec('base_link', '', 'child_frame_id of ~/odometry', group='outputs'),
+    'map_origin': ParamSpec(None, 'deg', 'geographic origin of the map frame [latitude, '
+                            'longitude] (WGS 84); recorded in the products, which then carry '
+                            'lat/lon; [] = unset', group='georeference'),
+    'vertical_datum': ParamSpec('sea_surface', '', 'datum of the vehicle depth and so of the '
+                                'mapped depth (sea_surface: depth below the sea surface; any '
+                                'other name is recorded as given)', group='georeference'),
     'path_rate_hz': ParamSpec(1.0, 'Hz', 'rate of ~/path (0 disables)', 0.0, 1000.0,
                               group='outputs'),
     'path_max_published': ParamSpec(1000, 'poses', 'most poses in one ~/path message (the '
@@ -187,14 +239,52 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                              group='outputs'),
     'diagnostics_rate_hz': ParamSpec(1.0, 'Hz', 'rate of /diagnostics', 0.001, 1000.0,
                                      group='outputs'),
-    'map_resolution': ParamSpec(0.5, 'm', 'grid spacing of ~/map', 1e-3, 1e6, group='outputs'),
+    'map_resolution': ParamSpec(0.5, 'm', 'grid spacing of ~/map (0: from the map model, a '
+                                'quarter of its finest length scale)', 0.0, 1e6,
+                                group='outputs'),
     'map_margin': ParamSpec(2.0, 'm', 'border of ~/map around the surveyed area', 0.0, 1e6,
                             group='outputs'),
     'map_max_points': ParamSpec(20000, 'points', 'cap on ~/map points (coarsens the grid)',
                                 1, 10_000_000, group='outputs'),
     'unobserved_variance': ParamSpec(1e6, 'm^2 or rad^2', 'pose variance of z, roll, pitch, '
                                      'yaw (not estimated)', 1e-9, 1e12, group='outputs'),
+    'refine_when_busy': ParamSpec('reject', '', '~/refine called while a refinement runs: '
+                                  'reject (answer busy at once) or supersede (cancel the '
+                                  'running one, answer it superseded, refine the newer window)',
+                                  choices=REFINE_BUSY_CHOICES, group='refine'),
 }
+
+#: The map models of real seabeds (docs/real_seabed.md), part of :data:`MAPPER_PARAMETERS`.
+SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'map_model': ParamSpec('fourier', '', 'map model: fourier (the thesis series, basis_preset '
+                           'or basis_frequencies, prior_lower/upper), hsgp (Hilbert-space GP on a '
+                           'box around map_bounds) or local (Gaussian bumps over map_bounds, '
+                           'bounded cost; docs/real_seabed.md)', choices=MAP_MODELS,
+                           group='model'),
+    'map_bounds': ParamSpec(None, 'm', 'hsgp and local: area to map [x_min, x_max, y_min, '
+                            'y_max] (the survey area); [] = unset', group='model'),
+    'seabed_mean_depth': ParamSpec(40.0, 'm', 'hsgp and local: expected mean depth d0 (prior '
+                                   'mean)', 1e-3, 1.2e4, group='model'),
+    'seabed_mean_depth_std': ParamSpec(5.0, 'm', 'hsgp and local: prior standard deviation of '
+                                       'the mean depth', 1e-3, 1e4, group='model'),
+    'seabed_relief_std': ParamSpec(1.5, 'm', 'hsgp and local: standard deviation of the depth '
+                                   'about its mean (relief)', 1e-3, 1e4, group='model'),
+    'seabed_length_scale': ParamSpec(8.0, 'm', 'hsgp and local: correlation length of the '
+                                     'relief (wiener-mapping fit-prior estimates it)', 0.1, 1e5,
+                                     group='model'),
+    'seabed_kernel': ParamSpec('matern32', '', 'hsgp and local: correlation of the relief '
+                               '(matern12, matern32, matern52, se)', choices=tuple(KERNELS),
+                               group='model'),
+    'residual_std': ParamSpec(0.25, 'm', 'local: relief finer than the finest bumps, an '
+                              'Ornstein-Uhlenbeck process along the track (0 disables)', 0.0,
+                              1e3, group='model'),
+    'residual_length': ParamSpec(2.0, 'm', 'local: correlation length of that residual along '
+                                 'the track', 1e-3, 1e4, group='model'),
+    'map_linearization': ParamSpec('point', '', 'local: features at the position mean (point, '
+                                   'an extended Kalman filter) or averaged over its Gaussian '
+                                   '(gaussian, the DBS)', choices=LINEARIZATIONS, group='model'),
+}
+
 
 #: Estimator parameters: the fields of :class:`~wiener_mapping.stream.config.MapperConfig`.
 MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
@@ -315,22 +405,65 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                               'likelihood', 0.0, 0.999, group='recovery'),
     'recovery_outlier_width': ParamSpec(20.0, 'm', 'width of its uniform outlier density',
                                         1e-6, 1e9, group='recovery'),
-    'refine_max_samples': ParamSpec(300, 'pairs', 'refine window length', 2, 100000,
-                                    group='refine'),
-    'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2, 100000,
-                                    group='refine'),
-    'refine_epsilon': ParamSpec(1e-4, 'm', 'dual estimator convergence threshold on the theta '
+    'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
+                               'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
+                               'windows of at most 2000 pairs)', choices=REFINE_METHODS,
+                               group='refine'),
+    'refine_max_samples': ParamSpec(1_000_000, 'pairs', 'refine window: the accepted pairs '
+                                    'since the last reset, up to this many (then the oldest '
+                                    '1/16 are dropped)', 2, 10_000_000, group='refine'),
+    'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2,
+                                    10_000_000, group='refine'),
+    'refine_epsilon': ParamSpec(1e-4, 'm', 'refinement convergence threshold on the theta '
                                 'step', 1e-15, 1e3, group='refine'),
-    'refine_max_iterations': ParamSpec(100, 'iterations', 'dual estimator iteration cap',
+    'refine_max_iterations': ParamSpec(100, 'iterations', 'refinement iteration cap',
                                        1, 100000, group='refine'),
     'path_max_poses': ParamSpec(10000, 'poses', 'length of the filtered path history',
                                 1, 10_000_000, group='outputs'),
     'innovation_window': ParamSpec(50, 'updates', 'window of the normalized-innovation RMS',
                                    1, 1_000_000, group='outputs'),
+    **SEABED_PARAMETERS,
+}
+
+#: Vehicle-input parameters: the fields of :class:`~wiener_mapping.stream.vehicle.VehicleConfig`.
+VEHICLE_PARAMETERS: Final[dict[str, ParamSpec]] = {
+    'motion_input': ParamSpec('map_twist', '', 'map_twist (velocity_topic in a frame aligned '
+                              'with map_frame), body_twist (velocity_topic in the body frame, '
+                              'rotated by the imu_topic yaw) or odometry (odometry_topic)',
+                              choices=MOTION_INPUTS, group='vehicle'),
+    'sonar_input': ParamSpec('range', '', 'range (depth_topic, sensor_msgs/Range) or multibeam '
+                             '(multibeam_topic)', choices=SONAR_INPUTS, group='vehicle'),
+    'vehicle_depth_input': ParamSpec('none', '', 'none (depths below the sonar plane), pressure '
+                                     'or depth (vehicle_depth_topic): the seabed depth is '
+                                     'vehicle depth + altitude', choices=VEHICLE_DEPTH_INPUTS,
+                                     group='vehicle'),
+    'heading_variance': ParamSpec(3e-4, 'rad^2', 'heading error variance when '
+                                  'Imu.orientation_covariance gives none', 0.0, 10.0,
+                                  group='vehicle'),
+    'heading_correlation_time': ParamSpec(0.0, 's', 'correlation time of the heading error (0: '
+                                          'independent per velocity sample)', 0.0, 1e6,
+                                          group='vehicle'),
+    'heading_max_age': ParamSpec(0.5, 's', 'largest stamp distance of the attitude used for a '
+                                 'velocity or a ping', 1e-6, 1e3, group='vehicle'),
+    'water_density': ParamSpec(1025.0, 'kg/m^3', 'density of the water column for pressure to '
+                               'depth', 900.0, 1100.0, group='vehicle'),
+    'atmospheric_pressure': ParamSpec(101325.0, 'Pa', 'pressure at the datum, subtracted from '
+                                      'FluidPressure', 0.0, 2e5, group='vehicle'),
+    'vehicle_depth_variance': ParamSpec(1e-4, 'm^2', 'vehicle depth variance when its message '
+                                        'gives none', 1e-12, 1e4, group='vehicle'),
+    'vehicle_depth_slop': ParamSpec(0.05, 's', 'largest stamp spread of a sounding and its '
+                                    'vehicle depth', 0.0, 10.0, group='vehicle'),
+    'multibeam_range_variance': ParamSpec(0.0025, 'm^2', 'range error variance of a beam',
+                                          0.0, 1e4, group='vehicle'),
+    'multibeam_angle_variance': ParamSpec(1.2e-5, 'rad^2', 'pointing error variance of a beam',
+                                          0.0, 1.0, group='vehicle'),
+    'multibeam_max_beams': ParamSpec(256, 'beams', 'beams used per ping (evenly decimated '
+                                     'beyond)', 1, 100000, group='vehicle'),
 }
 
 #: Every parameter of the node, in declaration order.
-PARAMETERS: Final[dict[str, ParamSpec]] = {**NODE_PARAMETERS, **MAPPER_PARAMETERS}
+PARAMETERS: Final[dict[str, ParamSpec]] = {**NODE_PARAMETERS, **MAPPER_PARAMETERS,
+                                           **VEHICLE_PARAMETERS}
 
 
 def mapper_default(name: str) -> Any:
@@ -342,9 +475,10 @@ def mapper_default(name: str) -> Any:
 
 @dataclass(frozen=True)
 class NodeSettings:
-    """Validated node-level settings plus the estimator configuration."""
+    """Validated node-level settings plus the estimator and vehicle-input configurations."""
 
     mapper: MapperConfig
+    vehicle: VehicleConfig
     velocity_topic: str
     depth_topic: str
     qos: str
@@ -352,7 +486,16 @@ class NodeSettings:
     shed_backlog: int
     reorder_timeout: float
     update_cost_warn: float
+    velocity_message: str
+    imu_topic: str
+    odometry_topic: str
+    vehicle_depth_topic: str
+    vehicle_depth_message: str
+    multibeam_topic: str
     map_frame: str
+    base_frame: str
+    map_origin: list[float] | None
+    vertical_datum: str
     path_rate_hz: float
     path_max_published: int
     map_rate_hz: float
@@ -361,6 +504,7 @@ class NodeSettings:
     map_margin: float
     map_max_points: int
     unobserved_variance: float
+    refine_when_busy: str
 
 
 def node_settings(values: Mapping[str, Any]) -> NodeSettings:
@@ -372,9 +516,32 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
     """
     # Imported here: stream.config imports this table for its defaults.
     from wiener_mapping.stream.config import MapperConfig
+    from wiener_mapping.stream.vehicle import VehicleConfig
 
     mapper = MapperConfig(**{k: values[k] for k in MAPPER_PARAMETERS})
-    return NodeSettings(mapper=mapper, **{k: values[k] for k in NODE_PARAMETERS})
+    vehicle = VehicleConfig(**{k: values[k] for k in VEHICLE_PARAMETERS})
+    origin = values['map_origin']
+    if origin is not None:
+        check_map_origin(origin)
+    return NodeSettings(mapper=mapper, vehicle=vehicle,
+                        **{k: values[k] for k in NODE_PARAMETERS})
+
+
+def check_map_origin(origin: object) -> list[float]:
+    """``[latitude, longitude]`` in degrees, latitude in [-90, 90], longitude in [-180, 180].
+
+    Raises:
+        ValidationError: anything else, naming ``map_origin``.
+    """
+    values = list(origin) if isinstance(origin, (list, tuple)) else None
+    if values is None or len(values) != 2 or not all(isinstance(v, (int, float)) for v in values):
+        msg = f'map_origin: expected [latitude, longitude] in degrees, got {origin!r}'
+        raise ValidationError(msg)
+    lat, lon = (float(v) for v in values)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        msg = f'map_origin: latitude must lie in [-90, 90] and longitude in [-180, 180], got {values}'
+        raise ValidationError(msg)
+    return [lat, lon]
 
 
 def _cell(text: str) -> str:
@@ -446,8 +613,11 @@ def markdown() -> str:
 
 
 __all__ = ['DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'FILTERS', 'GROUPS', 'MAPPER_PARAMETERS',
-           'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS', 'QOS_CHOICES', 'TYPE_NAMES',
-           'NodeSettings', 'ParamSpec', 'mapper_default', 'markdown', 'node_settings']
+           'MAP_MODELS', 'MOTION_INPUTS', 'NODE_NAME', 'NODE_PARAMETERS', 'PARAMETERS',
+           'QOS_CHOICES', 'REFINE_BUSY_CHOICES', 'REFINE_METHODS', 'SEABED_PARAMETERS',
+           'SONAR_INPUTS', 'TYPE_NAMES', 'VEHICLE_DEPTH_INPUTS', 'VEHICLE_PARAMETERS',
+           'NodeSettings', 'ParamSpec', 'check_map_origin', 'mapper_default', 'markdown',
+           'node_settings']
 
 
 if __name__ == '__main__':

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
 from wiener_mapping.models.fourier import FourierBasis
 from wiener_mapping.models.moments import TrajectoryDBS
 from wiener_mapping.batch.dual_estimator import affine_parameter_step, dual_estimate
-from wiener_mapping.errors import ValidationError
+from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import ThesisDesign
@@ -38,6 +40,7 @@ def test_parameter_step_with_known_states_is_bayesian_linear_regression() -> Non
     np.testing.assert_allclose(cov, post_cov, rtol=0, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_batch_accuracy_beats_the_point_filter_on_the_same_records() -> None:
     """Table 5-1 settings (T = 100, σw² = 0.001) with the documented substitute input: i.i.d.
     uniform in [-200, 200]² (the thesis's sequence is not available). 20 runs (trajectory i,
@@ -74,6 +77,7 @@ def test_result_shapes_symmetry_and_iteration_cap() -> None:
     assert capped.iterations == 2 and not capped.converged
 
 
+@pytest.mark.slow
 def test_position_estimate_improves_on_dead_reckoning() -> None:
     design = ThesisDesign(n_steps=100, sigma_w2=0.01, input_kind='uniform', seed=8)
     errs_dr, errs_dual = [], []
@@ -117,3 +121,42 @@ def test_bad_records_are_rejected(fields: dict, match: str) -> None:
     args.update(fields)
     with pytest.raises(ValidationError, match=match):
         Record.create(**args)
+
+
+@pytest.mark.parametrize('start_var', [15.0, 1e3, 1e8])
+def test_any_window_covariance_gives_a_finite_result_without_warnings(start_var: float) -> None:
+    """A window that starts without a fix (10⁸ m²) or after a long gap (≥ 15 m² used to divide by
+    zero in the random-walk contraction) converges to finite, symmetric moments."""
+    design = ThesisDesign(n_steps=60, sigma_w2=0.01, input_kind='uniform', seed=1)
+    rec = design.record(0, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        res = dual_estimate(design.basis, rec, design.x0_mean, start_var * np.eye(2),
+                            design.prior.mean, design.prior.cov, design.process_noise_density)
+    for a in (res.theta, res.theta_cov, res.states, res.states_cov):
+        assert np.all(np.isfinite(a))
+    assert np.all(np.linalg.eigvalsh(res.theta_cov) > 0)
+
+
+def test_a_data_gap_in_the_window_is_handled() -> None:
+    """A 10 s gap (the step's process noise alone adds 0.1 m²/s · 10 s · … of variance, and the
+    gap inflation more) inside a window: finite, no warnings."""
+    design = ThesisDesign(n_steps=80, sigma_w2=0.01, input_kind='uniform', seed=2)
+    rec = design.record(0, 0)
+    dts = rec.dts.copy()
+    dts[40] = 3000.0                       # Q·dt = 30 m² in one step
+    gap = Record.create(rec.displacements, dts, rec.depths, rec.variances)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        res = _dual(design, gap)
+    assert np.all(np.isfinite(res.theta)) and np.all(np.isfinite(res.states_cov))
+
+
+def test_overflow_is_an_estimator_error_with_the_reason() -> None:
+    design = ThesisDesign(n_steps=20, sigma_w2=0.01, input_kind='uniform', seed=3)
+    rec = design.record(0, 0)
+    huge = Record.create(rec.displacements, rec.dts, np.full(len(rec), 1e200), rec.variances)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with pytest.raises(EstimatorError, match='dual estimator: floating-point'):
+            _dual(design, huge)

@@ -10,7 +10,9 @@ import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FILTERS, FilterPrior, OnlineFilter, make_filter
+from wiener_mapping.filters.points import PingErrors
 from wiener_mapping.models import FourierBasis, UniformPrior
+from wiener_mapping.models.hilbert import HilbertGP
 from wiener_mapping_sim.survey import ThesisDesign, multisine_input
 
 BASIS = FourierBasis.preset('thesis')
@@ -160,7 +162,12 @@ def _check_healthy(g: object, where: str) -> None:
         assert np.linalg.eigvalsh(c).min() > 0, f'{label} not positive definite {where}'
 
 
-@pytest.mark.parametrize('name', NAMES)
+#: The particle filters' long runs take seconds each: they run in the slow suite (CI runs both).
+LONG_RUN = [pytest.param(n, marks=pytest.mark.slow) if FILTERS[n].stochastic else n
+            for n in NAMES]
+
+
+@pytest.mark.parametrize('name', LONG_RUN)
 def test_long_run_stays_finite_symmetric_positive_definite(name: str) -> None:
     """3·10⁴ steps of the thesis design at σw² = 0.01 (its hard case, θ ∈ [2, 8]¹¹)."""
     design = ThesisDesign(n_steps=30_000, sigma_w2=0.01, seed=9)
@@ -291,3 +298,90 @@ def test_the_registry_names_its_errors() -> None:
         make_filter('kalman', BASIS, 0.01, 0.01)
     with pytest.raises(ValidationError, match='thesis: invalid options'):
         make_filter('thesis', BASIS, 0.01, 0.01, saturation=2.0)
+
+
+# ----------------------------------------------------------------------------- multibeam
+@pytest.mark.parametrize('name', NAMES)
+def test_one_beam_at_zero_offset_is_the_scalar_update(name: str) -> None:
+    filt = _make(name)
+    prior = FilterPrior(MILD.mean, MILD.cov, [3.2, 2.8], np.diag([0.3, 0.2]))
+    state = _initial(filt, prior, seeds=5)
+    one, info = filt.update(state, 41.0, 0.02)
+    ping, pinfo = filt.update_points(state, [41.0], [[0.0, 0.0]], [0.02])
+    a, b = filt.summary(one), filt.summary(ping)
+    # the joint filter's vector form sums the same terms in another order
+    for field in ('position', 'position_cov', 'theta', 'theta_cov'):
+        np.testing.assert_allclose(getattr(b, field), getattr(a, field), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pinfo.innovation_var, [info.innovation_var], rtol=1e-12)
+    assert pinfo.innovation.shape == (1,)
+
+
+@pytest.mark.parametrize('name', NAMES)
+def test_a_ping_keeps_the_state_finite_and_the_input_unchanged(name: str) -> None:
+    filt = _make(name)
+    prior = FilterPrior(MILD.mean, MILD.cov, [3.2, 2.8], np.diag([0.3, 0.2]))
+    state = _initial(filt, prior, seeds=3)
+    before = {k: v.copy() for k, v in _arrays(state).items()}
+    rng = np.random.default_rng(4)
+    offsets = np.stack([np.zeros(16), np.linspace(-20.0, 20.0, 16)], axis=1)
+    y = BASIS.features(np.array([3.2, 2.8]) + offsets) @ MILD.sample(rng, 1)[0]
+    new, info = filt.update_points(state, y, offsets)
+    for k, v in _arrays(state).items():
+        np.testing.assert_array_equal(v, before[k])
+    # error sources acting through the slope (per beam and shared) are taken by every filter
+    errors = PingErrors(np.full((16, 1), 0.05), np.full((16, 2, 1), 0.02), np.full((16, 1), 0.1),
+                        np.stack([offsets[:, 1], -offsets[:, 0]], axis=1)[:, :, None] * 0.005)
+    with_errors, info_e = filt.update_points(state, y, offsets, None, errors)
+    assert np.all(info_e.innovation_var > info.innovation_var)
+    assert np.all(np.isfinite(filt.summary(with_errors).theta))
+    g = filt.summary(new)
+    assert np.all(np.isfinite(g.theta)) and np.all(np.linalg.eigvalsh(g.theta_cov) > 0)
+    assert info.innovation.shape == info.innovation_var.shape == info.accepted.shape == (16,)
+
+
+@pytest.mark.parametrize('call, match', [
+    (lambda f, s: f.update_points(s, [40.0, 41.0], [[0.0, 0.0]]), 'offsets'),
+    (lambda f, s: f.update_points(s, [40.0, math.nan], np.zeros((2, 2))), 'depths'),
+    (lambda f, s: f.update_points(s, [40.0], [[math.inf, 0.0]]), 'offsets'),
+    (lambda f, s: f.update_points(s, [40.0], [[0.0, 0.0]], [0.0]), 'variances'),
+])
+@pytest.mark.parametrize('name', NAMES)
+def test_bad_ping_input_raises_a_named_error(name: str, call: object, match: str) -> None:
+    filt = _make(name)
+    state = _initial(filt, FilterPrior(MILD.mean, MILD.cov, [0.0, 0.0], 0.1), seeds=0)
+    with pytest.raises(ValidationError, match=match):
+        call(filt, state)  # type: ignore[operator]
+#: A real-seabed model with a Gaussian prior (docs/real_seabed.md §3), small enough for every filter.
+HSGP = HilbertGP((0.0, 12.0, 0.0, 8.0), 'se', 3.0, 1.0)
+
+
+@pytest.mark.parametrize('name', NAMES)
+def test_known_position_regression_on_the_hilbert_space_model(name: str) -> None:
+    """As the known-position test, with the Hilbert-space GP model: the filters see a map model
+    only through its interface."""
+    rng = np.random.default_rng(1)
+    t1 = 150
+    steps = np.vstack([np.zeros(2), rng.normal(scale=0.4, size=(t1 - 1, 2))])
+    x = np.array([6.0, 4.0]) + np.cumsum(steps, axis=0)
+    k = HSGP.size
+    mu0, var0 = HSGP.prior(40.0, 2.0)
+    theta_true = mu0 + np.sqrt(var0) * rng.standard_normal(k)
+    sv2 = 0.04
+    y = HSGP.depth(theta_true, x) + math.sqrt(sv2) * rng.standard_normal(t1)
+    options = dict(OPTIONS[name])
+    options.pop('gate', None)
+    options.pop('saturation', None)
+    if name == 'rbpf':
+        options['outlier_probability'] = 0.0
+    filt = make_filter(name, HSGP, 0.0, sv2, **options)
+    sig0 = np.diag(var0)
+    state = _initial(filt, FilterPrior(mu0, sig0, x[0], np.zeros((2, 2))), (), 5)
+    for t in range(t1):
+        state = filt.predict(state, steps[t], 0.1)
+        state, _ = filt.update(state, y[t])
+    g = filt.summary(state)
+    phi = HSGP.features(x)
+    prec = np.diag(1.0 / var0) + phi.T @ phi / sv2
+    post_mean = np.linalg.solve(prec, mu0 / var0 + phi.T @ y / sv2)
+    np.testing.assert_allclose(g.theta, post_mean, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(g.theta_cov, np.linalg.inv(prec), rtol=0, atol=1e-8)

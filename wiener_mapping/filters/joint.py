@@ -43,14 +43,18 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
                                            check_extra_variance, check_step, check_variance,
                                            column, dot, frobenius, matvec, maximum, outer,
                                            vecmat)
+from wiener_mapping.filters.points import (PingErrors, check_errors, check_points,
+                                           error_covariance)
 from wiener_mapping.filters.thesis import position_noise
-from wiener_mapping.models.base import MapModel, check_model
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.base import MapModel, PointSetModel, check_model
 from wiener_mapping.validation import as_covariance, as_positive
 
 
@@ -146,37 +150,139 @@ class JointFilter:
         y = check_depth(depth, bs)
         r = check_variance(variance, self.measurement_variance, bs)
         z, Z = state.mean, state.cov
-        m, theta = z[..., :2], z[..., 2:]
-        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
-        mo = self.model.point_moments(m, P, check=False)
-        mu, cov, jac = mo.mean, mo.cov, mo.jacobian
-        g = vecmat(theta, jac)                                          # E[∇h_θ̂] = Cᵀθ̂
-        tr = frobenius(cov, sig) + dot(theta, matvec(cov, theta))       # tr(Σφ(Σθ + θ̂θ̂ᵀ))
-        v = np.concatenate((g, mu), axis=-1)                            # [g; μφ]
-        c = matvec(Z, v)                                                # Cov(z, y) = Z v
-        # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
-        ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))
-        s = dot(v, c) + maximum(tr - dot(g, matvec(P, g)), 0.0) + r
-        e = y - ey
-        if self.gate is None:
-            ok = accept_all(bs)
-        else:
-            ok = np.abs(e) <= self.gate * s ** 0.5
-        if self.saturation is not None:
-            ginv = 1.0 / maximum(s, (e / self.saturation) ** 2)
-        elif self.gate is None:
-            ginv = 1.0 / s
-        else:
-            if not ok.any():
-                return state, UpdateInfo(e, s, ok)
-            ginv = np.where(ok, 1.0 / s, 0.0)        # a gated run: a zero gain changes nothing
-        cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
-        z2 = z + c * column(ginv * e)
-        Z2 = Z - outer(cs, cs)
+        mo = self.model.point_moments(z[..., :2], Z[..., :2, :2], check=False)
+        v, c, e, s, ok, ginv = joint_innovation(z, Z, mo.mean, mo.cov, mo.jacobian, y, r,
+                                                self.gate, self.saturation, bs)
+        if ginv is None:
+            return state, UpdateInfo(e, s, ok)
+        z2, Z2 = apply_gain(z, Z, c, ginv, e)
         readonly(z2, Z2)
         return JointState(z2, Z2), UpdateInfo(e, s, ok)
+
+    def update_points(self, state: JointState, depths: object, offsets: object,
+                      variances: object | None = None,
+                      errors: PingErrors | None = None) -> tuple[JointState, UpdateInfo]:
+        """One vector update with the B depths of a ping (docs/multibeam.md §3).
+
+        ``y_i = h_θ(x + o_i) + v_i`` with offsets ``o_i`` (m, map frame) and independent beam
+        noise of variance ``variances[i]`` (m²). The moments of §8 of docs/model.md become, with
+        ``v_i = [g_i; μφ_i]`` stacked into ``V`` (B × (2+K)) and ``D`` the depth covariance beyond
+        its linearization in x (positive semi-definite, no floor needed)::
+
+            E[y_i] ≈ θ̂ᵀμφ_i + tr(C_i Pxθ),   Cov(z, y) ≈ Z Vᵀ,   S = V Z Vᵀ + D + diag(r)
+
+        and ``z += Z Vᵀ S⁻¹ e``, ``Z −= Z Vᵀ S⁻¹ V Z`` through a Cholesky factor of S. For one beam
+        at zero offset this is :meth:`update` (to rounding). Robustness acts per beam on
+        ``e_i / √S_ii``: saturation adds ``(e_i/c)² − S_ii`` to the beam's noise variance when
+        that is positive; a gate without saturation removes the gated beams from the update.
+        ``errors`` (:class:`~wiener_mapping.filters.points.PingErrors`) adds the covariance of
+        the error sources that act through the seabed's slope, at the expected gradients
+        ``g_i`` (docs/multibeam.md §4): diagonal for the per-beam sources, dense for the shared
+        ones.
+
+        Returns:
+            The new state and per-beam diagnostics (``(..., B)`` innovations, their variances
+            ``S_ii`` and the gate's flags).
+        """
+        if not isinstance(self.model, PointSetModel):
+            msg = (f'update_points: the {type(self.model).__name__} model has no closed-form '
+                   'moments at shifted points (docs/multibeam.md §2)')
+            raise ValidationError(msg)
+        bs = state.batch_shape
+        y, o, r = check_points(depths, offsets, variances, self.measurement_variance, bs)
+        errs = check_errors(errors, y.shape[-1])
+        z, Z = state.mean, state.cov
+        m, theta = z[..., :2], z[..., 2:]
+        P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+        mo = self.model.point_set_moments(m, P, o, check=False)
+        g = mo.depth_gradients(theta)                                   # (..., B, 2)
+        V = np.concatenate((g, mo.mean), axis=-1)                       # (..., B, 2+K)
+        c = Z @ np.swapaxes(V, -1, -2)                                  # Cov(z, y), (..., 2+K, B)
+        ey = (mo.mean @ theta[..., :, None])[..., 0] + np.einsum(
+            '...bkd,...dk->...b', mo.jacobian, pxt)
+        S = V @ c + mo.residual_covariance(theta, sig)
+        if errs is not None:
+            diag, dense = error_covariance(errs, g)
+            r = r + diag
+            if dense is not None:
+                S = S + dense
+        S = 0.5 * (S + np.swapaxes(S, -1, -2))
+        e = e_info = y - ey
+        s_diag = np.diagonal(S, axis1=-2, axis2=-1).copy()
+        s_diag += r
+        ok = (np.ones(y.shape, dtype=bool) if self.gate is None
+              else np.abs(e) <= self.gate * np.sqrt(s_diag))
+        noise = r.copy()
+        if self.saturation is not None:
+            noise += np.maximum((e / self.saturation) ** 2 - s_diag, 0.0)
+        elif self.gate is not None and not ok.all():
+            if not ok.any():
+                return state, UpdateInfo(e_info, s_diag, ok)
+            # a gated beam leaves the update: no gain, no coupling to the other beams
+            out = ~ok
+            c = c * ok[..., None, :]
+            e = np.where(ok, e, 0.0)
+            S = S * (ok[..., :, None] & ok[..., None, :])
+            noise = np.where(out, 1.0, noise)
+        idx = np.arange(y.shape[-1])
+        S[..., idx, idx] += noise
+        L = np.linalg.cholesky(S)
+        rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, 3+K)
+        if not bs:
+            X = solve_triangular(L, rhs, lower=True, check_finite=False)
+        else:
+            X = np.linalg.solve(L, rhs)
+        Y, w = X[..., :-1], X[..., -1]                                  # L⁻¹cᵀ, L⁻¹e
+        z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]
+        Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
+        Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
+        readonly(z2, Z2)
+        return JointState(z2, Z2), UpdateInfo(e_info, s_diag, ok)
 
     def summary(self, state: JointState) -> Gaussian:
         """Views of the means and covariance blocks of ``[x; θ]``."""
         z, Z = state.mean, state.cov
         return Gaussian(z[..., :2], Z[..., :2, :2], z[..., 2:], Z[..., 2:, 2:], Z[..., :2, 2:])
+
+
+def joint_innovation(z: np.ndarray, Z: np.ndarray, mu: np.ndarray, cov: np.ndarray,
+                     jac: np.ndarray, y: object, r: object, gate: float | None,
+                     saturation: float | None, bs: tuple[int, ...]) -> tuple[
+                         np.ndarray, np.ndarray, object, object, object, object]:
+    """The joint affine update's moments for ``z = [m; θ]`` with ``Z = Cov(z)`` (module docstring).
+
+    ``mu``, ``cov``, ``jac`` are the feature moments ``μφ``, ``Σφ``, ``C`` at the position
+    (``(…, K)``, ``(…, K, K)``, ``(…, K, 2)``). Returns ``v = [Cᵀθ̂; μφ]``, ``c = Z v = Cov(z, y)``,
+    the innovation ``e``, its floored variance ``s``, the gate's verdict and the gain factor
+    ``1/s'`` (``s'`` saturated; zero for a gated run; None when every run was gated).
+    """
+    theta = z[..., 2:]
+    P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
+    g = vecmat(theta, jac)                                          # E[∇h_θ̂] = Cᵀθ̂
+    tr = frobenius(cov, sig) + dot(theta, matvec(cov, theta))       # tr(Σφ(Σθ + θ̂θ̂ᵀ))
+    v = np.concatenate((g, mu), axis=-1)                            # [g; μφ]
+    c = matvec(Z, v)                                                # Cov(z, y) = Z v
+    # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
+    ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))
+    s = dot(v, c) + maximum(tr - dot(g, matvec(P, g)), 0.0) + r
+    e = y - ey
+    if gate is None:
+        ok = accept_all(bs)
+    else:
+        ok = np.abs(e) <= gate * s ** 0.5
+    if saturation is not None:
+        ginv = 1.0 / maximum(s, (e / saturation) ** 2)
+    elif gate is None:
+        ginv = 1.0 / s
+    else:
+        if not ok.any():
+            return v, c, e, s, ok, None
+        ginv = np.where(ok, 1.0 / s, 0.0)        # a gated run: a zero gain changes nothing
+    return v, c, e, s, ok, ginv
+
+
+def apply_gain(z: np.ndarray, Z: np.ndarray, c: np.ndarray, ginv: object,
+               e: object) -> tuple[np.ndarray, np.ndarray]:
+    """``z + c e/s'`` and ``Z − c cᵀ/s'`` (``ginv = 1/s'``), the downdate exactly symmetric."""
+    cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
+    return z + c * column(ginv * e), Z - outer(cs, cs)

@@ -105,6 +105,7 @@ from typing import ClassVar
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.filters.points import SequentialPoints
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
                                            check_step, check_variance, column)
@@ -203,7 +204,7 @@ class RbpfState:
         return 1.0 / _rowdot(self.weights, self.weights)
 
 
-class RaoBlackwellizedFilter:
+class RaoBlackwellizedFilter(SequentialPoints):
     """Rao-Blackwellized particle filter: particles for x, an exact Kalman filter on θ per particle.
 
     See the module docstring for the algorithm and its approximations.
@@ -257,7 +258,6 @@ class RaoBlackwellizedFilter:
         self._c_out = (math.log(eps / self.outlier_span) - math.log1p(-eps) + 0.5 * _LOG_2PI
                        if self._robust else -math.inf)
 
-    # ------------------------------------------------------------------------------- state
     def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = (), *,
                 rng: object = None) -> RbpfState:
         """Draw the x₀ cloud ``xᵢ ~ N(μx0, Σx0)`` per run (uniform weights, θ prior per particle).
@@ -305,7 +305,6 @@ class RaoBlackwellizedFilter:
         readonly(xbar, p, tbar, c, cross)
         return Gaussian(xbar, p, tbar, c, cross)
 
-    # --------------------------------------------------------------------------- recursion
     def predict(self, state: RbpfState, displacement: object, dt: object,
                 extra_variance: object = 0.0) -> RbpfState:
         """Time update: every particle moves by ``displacement`` (m); ``Q·dt + extra_variance·I``
@@ -425,7 +424,6 @@ class RaoBlackwellizedFilter:
         new = RbpfState(x, mu, sig, logw, w, state.pending, snapshot(gens, bs), resamples)
         return new, idx.reshape(*bs, state.particles)
 
-    # --------------------------------------------------------------------------- the maths
     def _normals(self, gens: list[np.random.Generator], noisy: np.ndarray,
                  bs: tuple[int, ...]) -> np.ndarray:
         """``(..., N, 3)`` standard normals, drawn only for the runs with pending noise."""

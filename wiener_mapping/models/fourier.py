@@ -14,45 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.base import check_points as _points
+from wiener_mapping.models.base import out_buffer as _out
 from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
                                                thesis_frequencies)
-from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, pair_kernel, point_moments
-# UniformPrior lives in models.prior; the name stays importable from here for older imports.
-from wiener_mapping.models.prior import UniformPrior
+from wiener_mapping.models.moments import (PointDBS, PointSetDBS, TrajectoryDBS, pair_kernel,
+                                           point_moments, point_set_moments)
 from wiener_mapping.validation import as_float_array, check_finite
 
-__all__ = ['PRESETS', 'FourierBasis', 'UniformPrior', 'check_basis', 'check_frequencies',
-           'grid_frequencies', 'thesis_frequencies']
-
-
-def _points(x: object, name: str, check: bool = True) -> np.ndarray:
-    """``x`` as a finite float array of shape ``(..., 2)`` (cheap on an already valid array).
-
-    ``check=False`` skips the finiteness test, for arrays a filter computed itself (a run of a
-    Monte Carlo batch that diverged must not stop the others).
-    """
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        msg = f'{name}: expected a numeric array of shape (..., 2), got {type(x).__name__}'
-        raise ValidationError(msg) from None
-    if arr.shape[-1:] != (2,):
-        msg = f'{name}: expected shape (..., 2), got {arr.shape}'
-        raise ValidationError(msg)
-    # a sum is finite when every entry is (an overflow of finite entries falls to the full test)
-    if check and not math.isfinite(float(arr.sum())):
-        check_finite(arr, name)
-    return arr
-
-
-def _out(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
-    if out is None:
-        return np.empty(shape)
-    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float64:
-        got = getattr(out, 'shape', type(out).__name__)
-        msg = f'out: expected a float64 array of shape {shape}, got {got}'
-        raise ValidationError(msg)
-    return out
+__all__ = ['FourierBasis']
 
 
 @dataclass(frozen=True)
@@ -186,6 +156,23 @@ class FourierBasis:
             check_finite(P, 'P')
         return point_moments(self.frequencies, self._kernel, m, P)
 
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> PointSetDBS:
+        """Moments of ``φ`` at the points ``x + o_i`` for ``x ~ N(m, P)`` (a multibeam ping,
+        docs/multibeam.md §2): ``m`` ``(..., 2)`` m, ``P`` ``(..., 2, 2)`` m², ``offsets``
+        ``(..., B, 2)`` m. Finite for every positive semi-definite ``P``; ``check=False`` skips
+        the tests (a filter's own float64 arrays)."""
+        if check:
+            m = _points(m, 'm')
+            o = _points(offsets, 'offsets')
+            P = as_float_array(P, 'P', ndim=None)
+            if P.shape != (*m.shape[:-1], 2, 2) or o.ndim < 2:
+                msg = (f'm, P, offsets: expected shapes (..., 2), (..., 2, 2), (..., B, 2), got '
+                       f'{m.shape}, {P.shape}, {o.shape}')
+                raise ValidationError(msg)
+            return point_set_moments(self.frequencies, m, P, o)
+        return point_set_moments(self.frequencies, m, P, offsets)  # type: ignore[arg-type]
+
     def trajectory_moments(self, means: object, cov: object) -> TrajectoryDBS:
         """Moments along a Gaussian trajectory: means ``(T+1, 2)`` (m), joint covariance
         ``(2(T+1), 2(T+1))`` (m²) ordered ``[x_0; x_1; …]`` (docs/model.md §2, §4)."""
@@ -200,11 +187,3 @@ class FourierBasis:
     def check_theta(self, theta: object, name: str = 'theta') -> np.ndarray:
         """Validate a parameter vector of length K."""
         return as_float_array(theta, name, shape=(self.size,))
-
-
-def check_basis(basis: object) -> FourierBasis:
-    """Return ``basis`` if it is a :class:`FourierBasis`, else raise a named ValidationError."""
-    if not isinstance(basis, FourierBasis):
-        msg = f'basis: expected a FourierBasis, got {type(basis).__name__}'
-        raise ValidationError(msg)
-    return basis

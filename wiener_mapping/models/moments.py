@@ -35,11 +35,18 @@ _BLOCK_ELEMENTS = 400_000
 
 
 def _cosh_sinh_m1(G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(cosh G - 1, sinh G)`` from one ``expm1``, accurate for small ``G``."""
+    """Return ``(cosh G - 1, sinh G)`` from ``expm1``, accurate for small ``G``.
+
+    Finite for ``|G| < 709``. ``e^{-G}/2`` is its own exponential, not ``1/(2(1 + expm1 G))``:
+    for ``G < -37`` the sum ``1 + expm1 G`` rounds to zero (a division by zero once a window
+    holds about 15 m² of position covariance), and the products are ordered so that no
+    intermediate exceeds ``e^{|G|}``.
+    """
     e1 = np.expm1(G)
-    half_inv = 0.5 / (1.0 + e1)  # e^{-G} / 2
-    ch = e1 * e1 * half_inv
-    sh = e1 * (e1 + 2.0) * half_inv
+    half_inv = np.exp(-G)
+    half_inv *= 0.5                            # e^{-G} / 2
+    ch = e1 * (e1 * half_inv)
+    sh = e1 * ((e1 + 2.0) * half_inv)
     return ch, sh
 
 
@@ -184,7 +191,7 @@ class TrajectoryDBS:
     """
 
     def __init__(self, frequencies: np.ndarray, means: np.ndarray, same_time_cov: np.ndarray,
-                 joint_blocks: np.ndarray | None) -> None:
+                 joint_blocks: np.ndarray | None, phases: np.ndarray | None = None) -> None:
         self._f1 = frequencies[1:]
         self._k = frequencies.shape[0]
         self._means = means
@@ -192,6 +199,8 @@ class TrajectoryDBS:
         self._blocks = joint_blocks  # (T1, T1, 2, 2) or None for the random-walk structure
         n = self._f1.shape[0]
         a = means @ self._f1.T
+        if phases is not None:           # φ_n = 2 cos(f_n·x + b_n) (docs/real_seabed.md §3)
+            a += phases[1:]
         g = np.einsum('mi,tij,mj->tm', self._f1, same_time_cov, self._f1)
         e = np.exp(-0.5 * g)
         self._u = e * np.cos(a)
@@ -200,23 +209,28 @@ class TrajectoryDBS:
         self._n = n
 
     @classmethod
-    def from_joint(cls, frequencies: object, means: object, cov: object) -> TrajectoryDBS:
-        """From means ``(T+1, 2)`` and a joint covariance ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``."""
+    def from_joint(cls, frequencies: object, means: object, cov: object,
+                   phases: np.ndarray | None = None) -> TrajectoryDBS:
+        """From means ``(T+1, 2)`` and a joint covariance ``(2(T+1), 2(T+1))`` ordered ``[x_0; x_1; …]``.
+
+        ``phases`` (``(K,)``, rad, row 0 zero) shifts the cosines: ``φ_n = 2 cos(f_n·x + b_n)``.
+        """
         f = check_frequencies(frequencies)
         mu = as_float_array(means, 'means', shape=(None, 2))
         t1 = mu.shape[0]
         c = as_float_array(cov, 'cov', shape=(2 * t1, 2 * t1))
         blocks = c.reshape(t1, 2, t1, 2).transpose(0, 2, 1, 3)
         same = np.ascontiguousarray(blocks[np.arange(t1), np.arange(t1)])
-        return cls(f, mu, same, np.ascontiguousarray(blocks))
+        return cls(f, mu, same, np.ascontiguousarray(blocks), phases)
 
     @classmethod
-    def random_walk(cls, frequencies: object, means: object, same_time_cov: object) -> TrajectoryDBS:
+    def random_walk(cls, frequencies: object, means: object, same_time_cov: object,
+                    phases: np.ndarray | None = None) -> TrajectoryDBS:
         """For a random walk: ``same_time_cov[t] = Cov(x_t)`` (non-decreasing), ``Cov(x_t, x_t') = Cov(x_min)``."""
         f = check_frequencies(frequencies)
         mu = as_float_array(means, 'means', shape=(None, 2))
         same = as_float_array(same_time_cov, 'same_time_cov', shape=(mu.shape[0], 2, 2))
-        return cls(f, mu, same, None)
+        return cls(f, mu, same, None, phases)
 
     @property
     def length(self) -> int:
@@ -254,6 +268,8 @@ class TrajectoryDBS:
         # M^{tt'} = 4 (r_t · u^{t'} + s_t · w^{t'}) with r_t = (Q∘Ch_t)ᵀ u^t, s_t = (Q∘Sh_t)ᵀ w^t.
         t1, n = self.length, self._n
         G = (self._same.reshape(t1, 4) @ self._kernel).reshape(t1, n, n)
+        if float(np.diagonal(G, axis1=1, axis2=2).max(initial=0.0)) >= DIRECT_FORM_MAX:
+            return self._contract_random_walk_stable(q1, G)
         ch, sh = _cosh_sinh_m1(G)
         r = np.einsum('tm,tmn->tn', self._u, ch * q1)
         s = np.einsum('tm,tmn->tn', self._w, sh * q1)
@@ -261,6 +277,37 @@ class TrajectoryDBS:
         out = np.triu(upper)
         out += np.triu(upper, 1).T
         return out
+
+    def _contract_random_walk_stable(self, q1: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """:meth:`_contract_random_walk` for any covariance (no overflow, no 0·∞).
+
+        ``u^t_m (cosh G^t_mn − 1) u^{t'}_n`` is written ``cos a^t_m E^t_mn cos a^{t'}_n
+        e^{−(g^{t'}_n − g^t_n)/2}`` with ``E^t_mn = e^{−(g^t_m + g^t_n)/2}(cosh G^t_mn − 1)``
+        (bounded: ``|G_mn| ≤ (g_m + g_n)/2``) and the last factor at most 1 because a random
+        walk's variances do not decrease; likewise for the sinh term. The price is a
+        ``(T+1, T+1, N)`` product, formed in row blocks.
+        """
+        t1, n = self.length, self._n
+        g = np.diagonal(G, axis1=1, axis2=2)                        # (T1, N)
+        a = self._means @ self._f1.T
+        ca, sa = np.cos(a), np.sin(a)
+        ex = -0.5 * (g[:, :, None] + g[:, None, :])
+        ep, em = np.exp(ex + G), np.exp(ex - G)
+        ech = 0.5 * (ep + em) - np.exp(ex)
+        esh = 0.5 * (ep - em)
+        r = np.einsum('tm,tmn->tn', ca, ech * q1)                   # (T1, N)
+        s = np.einsum('tm,tmn->tn', sa, esh * q1)
+        out = np.empty((t1, t1))
+        rows = max(1, _BLOCK_ELEMENTS // max(1, t1 * n))
+        for r0 in range(0, t1, rows):
+            r1 = min(t1, r0 + rows)
+            # decay[t, t', n] = e^{−(g^{t'}_n − g^t_n)/2}, used only for t <= t'
+            decay = np.exp(-0.5 * np.maximum(g[None, :, :] - g[r0:r1, None, :], 0.0))
+            out[r0:r1] = 4.0 * (np.einsum('rn,rcn,cn->rc', r[r0:r1], decay, ca)
+                                + np.einsum('rn,rcn,cn->rc', s[r0:r1], decay, sa))
+        upper = np.triu(out)
+        upper += np.triu(out, 1).T
+        return upper
 
     def _contract_joint(self, q1: np.ndarray) -> np.ndarray:
         # Σ_mn Q_mn [u^t_m u^t'_n (cosh G - 1) + w^t_m w^t'_n sinh G], block-wise over rows t with
@@ -270,6 +317,9 @@ class TrajectoryDBS:
         t1, n = self.length, self._n
         blocks = self._blocks
         assert blocks is not None
+        g_same = np.einsum('mi,tij,mj->tm', self._f1, self._same, self._f1)
+        if float(g_same.max(initial=0.0)) >= DIRECT_FORM_MAX:
+            return self._contract_joint_stable(q1, g_same)
         u, w = self._u, self._w
         wu = q1[None, :, :] * u[:, None, :]      # (T1, m, n): Q_mn u^t'_n
         ww = q1[None, :, :] * w[:, None, :]
@@ -296,3 +346,131 @@ class TrajectoryDBS:
         upper = np.triu(out)
         upper += np.triu(out, 1).T
         return upper
+
+    def _contract_joint_stable(self, q1: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """:meth:`_contract_joint` for any covariance (no overflow, no 0·∞).
+
+        ``u^t_m u^{t'}_n cosh G + w^t_m w^{t'}_n sinh G = ½ e^{x+G} cos(a_m − a'_n) +
+        ½ e^{x−G} cos(a_m + a'_n)`` with ``x = −(g^t_m + g^{t'}_n)/2 ≤ −|G|`` (Cauchy–Schwarz
+        for a joint covariance), so every exponential is at most 1; the ``−1`` is the separable
+        ``uᵀQu'`` as in the direct form.
+        """
+        t1, n = self.length, self._n
+        blocks = self._blocks
+        assert blocks is not None
+        a = self._means @ self._f1.T
+        ca, sa = np.cos(a), np.sin(a)
+        u = self._u
+        out = -(u @ q1 @ u.T)
+        rows = max(1, _BLOCK_ELEMENTS // max(1, t1 * n * n))
+        for r0 in range(0, t1, rows):
+            r1 = min(t1, r0 + rows)
+            r, c = r1 - r0, t1 - r0
+            G = (blocks[r0:r1, r0:].reshape(r * c, 4) @ self._kernel).reshape(r, c, n, n)
+            x = -0.5 * (g[r0:r1, None, :, None] + g[None, r0:, None, :])
+            cc = ca[r0:r1, None, :, None] * ca[None, r0:, None, :]
+            ss = sa[r0:r1, None, :, None] * sa[None, r0:, None, :]
+            val = np.exp(x + G) * (cc + ss)
+            val += np.exp(x - G) * (cc - ss)
+            val *= 0.5 * q1
+            out[r0:r1, r0:] += val.sum(axis=(2, 3))
+        out *= 4.0
+        upper = np.triu(out)
+        upper += np.triu(out, 1).T
+        return upper
+
+#: Below this ``|G_mn|`` the residual kernel ``sinh G − G`` comes from its series (docs/multibeam.md §2):
+#: the direct difference loses all relative precision there.
+_SERIES_MAX = 1e-2
+
+
+class PointSetDBS:
+    """DBS of the points ``x + o_i`` of one Gaussian position ``x ~ N(m, P)`` (docs/multibeam.md §2).
+
+    A multibeam ping sees the seabed at ``B`` points offset from the vehicle by known ``o_i``;
+    they share the random ``x``, so ``x + o_i ~ N(m + o_i, P)`` are perfectly correlated. With
+    ``a_in = f_n·(m + o_i)`` (a shift adds ``f_n·o_i`` to the phase of every feature),
+    ``e_n = exp(−½ f_nᵀPf_n)`` and ``G = F P Fᵀ``::
+
+        μφ_i = [1, 2 e_n cos a_in]              C_i = −2 e_n sin a_in f_nᵀ (rows n ≥ 1)
+        Cov(φ_m(x+o_i), φ_n(x+o_j)) = 4 e_m e_n [cos a_im cos a_jn (cosh G_mn − 1)
+                                                + sin a_im sin a_jn sinh G_mn]
+
+    The factors ``e_m e_n e^{±G_mn}`` are combined in the exponent, as in
+    :func:`relief_moments`, so any position covariance gives finite moments. Arrays carry the
+    batch axes of ``m``.
+
+    Attributes:
+        mean: ``(..., B, K)`` ``μφ_i``.
+        jacobian: ``(..., B, K, 2)`` ``C_i = E[∂φ/∂x (x + o_i)]``.
+    """
+
+    def __init__(self, frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
+                 offsets: np.ndarray) -> None:
+        k = frequencies.shape[0]
+        self._f = frequencies
+        pts = m[..., None, :] + offsets                                  # (..., B, 2)
+        a = pts @ frequencies.T                                           # (..., B, K)
+        batch = P.shape[:-2]
+        G = (P.reshape(*batch, 4) @ pair_kernel(frequencies)).reshape(*batch, k, k)
+        g = np.diagonal(G, axis1=-2, axis2=-1)
+        self._G = G
+        self._g = g
+        self._cos = np.cos(a)
+        self._sin = np.sin(a)
+        e = np.exp(-0.5 * g)
+        self._e = e
+        mean = 2.0 * e[..., None, :] * self._cos
+        mean[..., 0] = 1.0                                                # φ_0 = 1
+        self.mean = mean
+        self.jacobian = (-2.0 * e[..., None, :] * self._sin)[..., None] * frequencies
+
+    def _kernels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``e_m e_n (cosh G − 1)``, ``e_m e_n sinh G`` and ``e_m e_n (sinh G − G)``, finite."""
+        G, g = self._G, self._g
+        ex = -0.5 * (g[..., :, None] + g[..., None, :])
+        ep, em, e0 = np.exp(ex + G), np.exp(ex - G), np.exp(ex)
+        ch = 0.5 * (ep + em) - e0
+        sh = 0.5 * (ep - em)
+        small = np.abs(G) < _SERIES_MAX
+        g2 = G * G
+        series = G * g2 / 6.0 * (1.0 + g2 / 20.0)                          # sinh G − G
+        res = np.where(small, e0 * series, sh - e0 * G)
+        return ch, sh, res
+
+    def contract(self, Q: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` matrix ``tr(Σφ^{ij} Q)`` for symmetric ``(..., K, K)`` ``Q``, where
+        ``Σφ^{ij} = Cov(φ(x + o_i), φ(x + o_j))``."""
+        ch, sh, _ = self._kernels()
+        c, s = self._cos, self._sin
+        out = c @ (Q * ch) @ np.swapaxes(c, -1, -2)
+        out += s @ (Q * sh) @ np.swapaxes(s, -1, -2)
+        out *= 4.0
+        return out
+
+    def depth_gradients(self, theta: np.ndarray) -> np.ndarray:
+        """``(..., B, 2)`` ``g_i = C_iᵀθ`` (the expected seabed gradient at each point)."""
+        return ((-2.0 * self._e[..., None, :] * self._sin) * theta[..., None, :]) @ self._f
+
+    def residual_covariance(self, theta: np.ndarray, theta_cov: np.ndarray) -> np.ndarray:
+        """``(..., B, B)`` ``D_ij = tr(Σφ^{ij}(Σθ + θθᵀ)) − g_iᵀ P g_j``, positive semi-definite.
+
+        The covariance of the depths at the points beyond its linearization in x
+        (docs/multibeam.md §3): written as ``4 [cos a (M∘Ch) cos aᵀ + sin a (Σθ∘Sh +
+        θθᵀ∘(Sh − e eᵀ∘G)) sin aᵀ]`` with Hadamard products of positive semi-definite matrices
+        only, so it never needs the floor of the single-point filter.
+        """
+        ch, sh, res = self._kernels()
+        c, s = self._cos, self._sin
+        tt = theta[..., :, None] * theta[..., None, :]
+        out = c @ ((theta_cov + tt) * ch) @ np.swapaxes(c, -1, -2)
+        out += s @ (theta_cov * sh + tt * res) @ np.swapaxes(s, -1, -2)
+        out *= 4.0
+        return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def point_set_moments(frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
+                      offsets: np.ndarray) -> PointSetDBS:
+    """:class:`PointSetDBS` on checked arrays: frequencies ``(K, 2)`` rad/m, ``m`` ``(..., 2)``
+    m, ``P`` ``(..., 2, 2)`` m², ``offsets`` ``(..., B, 2)`` m (broadcasting to ``m``'s batch)."""
+    return PointSetDBS(frequencies, m, P, offsets)

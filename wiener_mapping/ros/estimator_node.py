@@ -27,6 +27,9 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     ``~/pose`` ``PoseWithCovarianceStamped``, every update, stamped with the depth stamp; the
     position covariance fills the top-left 2×2 block of the row-major 6×6, z and rotations get
     ``unobserved_variance`` (see :mod:`wiener_mapping.io.messages`).
+    ``~/odometry`` ``nav_msgs/Odometry``, the pose of ``~/pose`` with ``child_frame_id``
+    ``base_frame`` (twist not estimated: zero with ``unobserved_variance``), every update while
+    it has a subscriber (for robot_localization or a controller).
     ``~/theta`` ``Float64MultiArray`` (dim ``coefficient``), every update, metres.
     ``~/theta_covariance`` ``Float64MultiArray`` (dims ``row``, ``col``), every update, m².
     ``~/path`` ``nav_msgs/Path`` of the filtered positions, at ``path_rate_hz``, decimated to at
@@ -40,8 +43,10 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     statuses, ``<node>: estimate`` (level from :mod:`wiener_mapping.stream.health`: OK, WARN when
     the estimate is inconsistent, ERROR when it is lost; docs/health.md) and ``<node>: inputs``,
     with the keys listed in :meth:`EstimatorNode.diagnostics`.
-    ``~/refined/theta``, ``~/refined/theta_covariance``, ``~/refined/path`` after each
-    successful refinement, reliable + transient-local.
+    ``~/refined/theta``, ``~/refined/theta_covariance`` (``Float64MultiArray``, m, m²),
+    ``~/refined/path`` (``nav_msgs/Path``) and ``~/refined/path_covariance``
+    (``Float64MultiArray``, dims ``pose``, ``row``, ``col``: each pose's 2×2 covariance, m²)
+    after each successful refinement, reliable + transient-local (docs/refinement.md §7).
 
 Position fixes (an operator or a USBL fix; robot_localization's ``set_pose``):
     ``~/set_pose`` topic ``geometry_msgs/PoseWithCovarianceStamped`` and service
@@ -50,14 +55,21 @@ Position fixes (an operator or a USBL fix; robot_localization's ``set_pose``):
     the fix (x, y and the top-left 2×2 of the covariance), the map is kept
     (:meth:`OnlineMapper.set_pose`).
 
-Service:
-    ``~/refine`` ``std_srvs/Trigger``: runs the dual estimator (docs/model.md §4) on the buffered record
-    window and answers ``samples=…, iterations=…, converged=…, seconds=…``; answers
-    ``success=false`` with the reason while another refinement runs or with fewer than
-    ``refine_min_samples`` pairs. It is served by a second node (``<node>_refine``) with its
-    own SingleThreadedExecutor in its own thread, and the computation runs in a worker thread,
-    so the filter keeps processing (docs/ros.md §2-3: two single-threaded executors were
-    lossless where a MultiThreadedExecutor dropped messages).
+Services:
+    ``~/refine`` ``std_srvs/Trigger``: refines the map and the path over the refine window (the
+    accepted pairs since the last reset) with ``refine_method`` (docs/refinement.md) and answers
+    ``method=…, pairs=…, iterations=…, converged=…, seconds=…``. It answers ``success=false``
+    with the reason for a window that cannot be refined (too few pairs, numerically degenerate,
+    cancelled) and, at once, for a call while another refinement runs: "busy" with
+    ``refine_when_busy: reject``, or with ``supersede`` the running one is cancelled (its call
+    answered "superseded") and the new call refines the newer window.
+    ``~/refine_cancel`` ``std_srvs/Trigger``: cancels the running refinement (its ``~/refine``
+    call is answered "cancelled").
+    Both are served by a second node (``<node>_refine``) with its own SingleThreadedExecutor
+    in its own thread (docs/ros.md §2-3: two single-threaded executors were lossless where a
+    MultiThreadedExecutor dropped messages), and the computation runs in a worker process
+    (:mod:`wiener_mapping.tools.refine_worker`), so it does not compete with the filter for
+    the interpreter.
 
 The timers (path, map, diagnostics) run on the steady clock, so they keep firing whatever the
 node clock does; ``use_sim_time`` is read at startup and refused afterwards.
@@ -69,10 +81,10 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread unless the user says otherwise. The refinement already runs beside the filter
-# thread; multi-threaded OpenBLAS on top oversubscribed a 2-core machine and made a 200-pair
-# refinement 2-5x slower (0.47 s single-threaded). Must precede the first numpy import (rclpy's
-# message modules import numpy).
+# One BLAS thread unless the user says otherwise (the environment is inherited by the refine
+# worker process): the filter's small matrices gain nothing from threads, and multi-threaded
+# OpenBLAS beside a refinement oversubscribed a 2-core machine (a 200-pair refinement ran 2-5x
+# slower). Must precede the first numpy import (rclpy's message modules import numpy).
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
@@ -81,11 +93,12 @@ import sys
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.srv import SetMap
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -94,20 +107,22 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from sensor_msgs.msg import Range
 from std_srvs.srv import Trigger
 
-from wiener_mapping.errors import ValidationError
-from wiener_mapping.io import messages
+from wiener_mapping.errors import ValidationError, WienerMappingError
+from wiener_mapping.io import cdr, messages
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.params import NODE_NAME
+from wiener_mapping.params import NODE_NAME, PARAMETERS
 from wiener_mapping.ros.conversions import RCLPY, message_class
+from wiener_mapping.ros.inputs import input_subscriptions
 from wiener_mapping.ros.params import NodeSettings, read_parameters, warn_about_params_files
-from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node  # noqa: F401 (re-exported)
+from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node, usage_text  # noqa: F401 (re-exported)
 from wiener_mapping.stream.health import ERROR, OK, WARN
-from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineResult,
+from wiener_mapping.stream.mapper import (EstimateUpdate, OnlineMapper, RefineJob, RefineResult,
                                           RefineUnavailable)
 from wiener_mapping.stream.reorder import StampMerge
+from wiener_mapping.stream.vehicle import VehicleInputs
+from wiener_mapping.tools.refine_worker import Outcome, RefineWorker
 
 #: Diagnostic levels of the health levels (stream.health): OK, WARN, ERROR.
 _LEVELS = {OK: messages.OK, WARN: messages.WARN, ERROR: messages.ERROR}
@@ -115,12 +130,16 @@ _LEVELS = {OK: messages.OK, WARN: messages.WARN, ERROR: messages.ERROR}
 #: Samples the worker takes from the inbox per round.
 _DRAIN_BATCH = 64
 
-#: Inbox kinds, in the order they are processed for equal stamps.
-VELOCITY, DEPTH, POSE = 0, 1, 2
+#: Inbox kinds, in the order they are processed for equal stamps: the motion topic and the
+#: sonar topic are merged in stamp order (StampMerge streams 0 and 1); fixes and the other
+#: inputs (IMU, vehicle depth) are released at once, in stamp order with the rest.
+VELOCITY, DEPTH, POSE, OTHER = 0, 1, 2, 3
 
-#: How long shutdown waits for a running refinement (s). The dual estimator cannot be
-#: interrupted; after this its daemon worker is abandoned (it touches no rclpy object, so the
-#: nodes can be destroyed under it) and the process exits promptly on SIGINT/SIGTERM.
+#: Inbox kind of each input subscription (by its topic parameter).
+_STREAM_OF = {'velocity_topic': VELOCITY, 'odometry_topic': VELOCITY,
+              'depth_topic': DEPTH, 'multibeam_topic': DEPTH}
+
+#: How long shutdown waits for the refine worker process to exit before it is killed (s).
 REFINE_JOIN_TIMEOUT = 2.0
 
 
@@ -149,14 +168,15 @@ def create_publishers(node: Node, base: str, names: list[str]) -> dict[str, Any]
             for name in names}
 
 
-def ros_sink(publishers: dict[str, Any], frame_id: str,
-             unobserved_variance: float) -> MessageSink:
-    """A sink that publishes each message on ``publishers[output]``."""
+def ros_sink(publishers: dict[str, Any], frame_id: str, unobserved_variance: float,
+             odometry_child_frame: str | None = None) -> MessageSink:
+    """A sink that publishes each message on ``publishers[output]`` (``~/odometry`` too when
+    ``odometry_child_frame`` is given)."""
     def emit(name: str, stamp_ns: int, msg: Any) -> None:
         del stamp_ns    # the header stamps are the message's own
         publishers[name].publish(msg)
 
-    return MessageSink(RCLPY, frame_id, unobserved_variance, emit)
+    return MessageSink(RCLPY, frame_id, unobserved_variance, emit, odometry_child_frame)
 
 
 def input_qos(kind: str, depth: int) -> QoSProfile:
@@ -252,6 +272,8 @@ class EstimatorNode(Node):
             self.settings: NodeSettings = read_parameters(self)
             self.inbox = Inbox(self.settings.reorder_timeout)
             self.mapper = OnlineMapper(self.settings.mapper)
+            self.vehicle = VehicleInputs(self.mapper, self.settings.vehicle,
+                                         self.settings.mapper.sync_queue_size)
             self._create_interfaces()
         except ValidationError:
             self.destroy_node()
@@ -262,18 +284,21 @@ class EstimatorNode(Node):
         self._log_configuration()
         self._warn_about_cost()
 
-    # ----------------------------------------------------------------------------- setup
 
     def _create_interfaces(self) -> None:
         s = self.settings
         qos_in = input_qos(s.qos, s.qos_depth)
-        for i, (name, kind, topic, cb) in enumerate((
-                ('velocity_topic', TwistStamped, s.velocity_topic, self._on_velocity),
-                ('depth_topic', Range, s.depth_topic, self._on_depth))):
+        shed_at = s.shed_backlog
+        subs = input_subscriptions(s, self.mapper, self.vehicle,
+                                   shed=lambda: self.inbox.depths > shed_at)
+        for name, kind, topic, handler in subs:
+            stream = _STREAM_OF.get(name, OTHER)
             # DDS reports samples it knows it lost (best effort); counted in /diagnostics
-            events = SubscriptionEventCallbacks(message_lost=self._counter(i))
+            events = SubscriptionEventCallbacks(
+                message_lost=self._counter(stream)) if stream in (VELOCITY, DEPTH) else None
             try:
-                self.create_subscription(kind, topic, cb, qos_in, event_callbacks=events)
+                self.create_subscription(kind, topic, self._input_callback(name, stream, handler),
+                                         qos_in, event_callbacks=events)
             except Exception as exc:  # noqa: BLE001 - an invalid name is a configuration error
                 first = (str(exc).splitlines() or [type(exc).__name__])[0].rstrip(':')
                 msg = f'{name}: {topic!r} is not a valid topic name ({first})'
@@ -281,9 +306,10 @@ class EstimatorNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, '~/set_pose', self._on_set_pose,
                                  _reliable(10))
         self.create_service(SetMap, '~/set_pose', self._on_set_pose_service)
-        publishers = create_publishers(self, '~', ['pose', 'theta', 'theta_covariance', 'path',
-                                                   'map', 'basis'])
-        self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance)
+        publishers = create_publishers(self, '~', ['pose', 'odometry', 'theta', 'theta_covariance',
+                                                   'path', 'map', 'basis'])
+        self.sink = ros_sink(publishers, s.map_frame, s.unobserved_variance, s.base_frame)
+        self._pub_odometry = publishers['odometry']
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', _reliable(10))
         # the steady clock: the periodic outputs must not stop with a node clock that stalls
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -344,7 +370,6 @@ class EstimatorNode(Node):
 
     def _work(self) -> None:
         inbox = self.inbox
-        shed_at = self.settings.shed_backlog
         while True:
             items = inbox.take(_DRAIN_BATCH, 0.1)
             if not items:
@@ -357,13 +382,12 @@ class EstimatorNode(Node):
             for stamp, kind, sample, queued in items:
                 t0 = time.perf_counter()
                 try:
-                    if kind == VELOCITY:
-                        updates = self.mapper.add_velocity(*sample)
-                    elif kind == DEPTH:
-                        updates = self.mapper.add_depth(*sample, shed=inbox.depths > shed_at)
-                    else:
+                    if kind == POSE:
                         self.mapper.set_pose(stamp, *sample)
                         updates = []
+                    else:       # an input message: its handler (ros.inputs) feeds the mapper
+                        handler, msg = sample
+                        updates = handler(msg)
                     self._emit(updates)
                 except Exception as exc:  # noqa: BLE001 - the worker must survive anything
                     self._internal_errors += 1
@@ -380,12 +404,14 @@ class EstimatorNode(Node):
             f'{s.velocity_topic} + {s.depth_topic} ({s.qos}, depth {s.qos_depth}) -> '
             f'{self.get_fully_qualified_name()}/{{pose,theta,map,...}} in {s.map_frame}; '
             f'K={cfg.basis.size} terms, slop {cfg.sync_slop:g} s, gate {gate}, '
-            f'refine window {cfg.refine_max_samples} pairs')
+            f'refine: {cfg.refine_method}, window up to {cfg.refine_max_samples} pairs')
 
     def _publish_basis(self) -> None:
-        self.sink.basis(0, self.mapper.basis.frequencies)
+        # the local map model has no frequencies (its features are bumps): no ~/basis then
+        frequencies = getattr(self.mapper.basis, 'frequencies', None)
+        if frequencies is not None:
+            self.sink.basis(0, frequencies)
 
-    # ----------------------------------------------------------------------------- inputs
 
     def _guarded(self, fn: Any) -> Any:
         # A callback must never take the node down: report and count instead.
@@ -399,24 +425,20 @@ class EstimatorNode(Node):
         call.__name__ = fn.__name__
         return call
 
-    def _on_velocity(self, msg: TwistStamped) -> None:
-        # only read and enqueue: the worker runs the pipeline
-        try:
-            sample = messages.velocity_sample(msg)
-        except Exception as exc:  # noqa: BLE001 - see _guarded
-            self._internal_errors += 1
-            self.get_logger().error(f'velocity callback failed: {exc}', throttle_duration_sec=5.0)
-            return
-        self.inbox.put(int(sample[0]), VELOCITY, sample)
+    def _input_callback(self, name: str, stream: int, handler: Any) -> Any:
+        """A subscription callback: it only enqueues ``(handler, msg)`` with the header stamp
+        (the worker runs the handler in stamp order); a failure is counted and logged."""
+        label = name.removesuffix('_topic')
 
-    def _on_depth(self, msg: Range) -> None:
-        try:
-            sample = messages.depth_sample(msg)
-        except Exception as exc:  # noqa: BLE001 - see _guarded
-            self._internal_errors += 1
-            self.get_logger().error(f'depth callback failed: {exc}', throttle_duration_sec=5.0)
-            return
-        self.inbox.put(int(sample[0]), DEPTH, sample)
+        def callback(msg: Any) -> None:
+            try:
+                stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                self.inbox.put(int(stamp), stream, (handler, msg))
+            except Exception as exc:  # noqa: BLE001 - see _guarded
+                self._internal_errors += 1
+                self.get_logger().error(f'{label} callback failed: {exc}',
+                                        throttle_duration_sec=5.0)
+        return callback
 
     def _pose_fix(self, msg: PoseWithCovarianceStamped) -> tuple[int, tuple[Any, Any]]:
         c = msg.pose.covariance
@@ -462,6 +484,11 @@ class EstimatorNode(Node):
 
     def _emit(self, updates: list[EstimateUpdate]) -> None:
         if updates:
+            # ~/odometry repeats ~/pose: built and published only while someone listens (it
+            # costs about as much as the pose, which matters at hundreds of updates per second)
+            self.sink.odometry_child_frame = (self.settings.base_frame
+                                              if self._pub_odometry.get_subscription_count()
+                                              else None)
             self.sink.updates(updates)
         for event in self.mapper.pop_events():
             if event.kind in ('relocalizing', 'relocalized', 'set_pose'):
@@ -469,7 +496,6 @@ class EstimatorNode(Node):
             else:
                 self.get_logger().warning(event.message)
 
-    # ----------------------------------------------------------------------------- periodic
 
     def _publish_path(self) -> None:
         self.sink.path(*self.mapper.path(self.settings.path_max_published))
@@ -568,7 +594,18 @@ class EstimatorNode(Node):
             last = st.last_stamp_ns[stream]
             inputs[f'stamp_age_s.{stream}'] = (float((now_ns - last) / 1e9) if last is not None
                                               else 'none')
-        rejected = sum(sum(r.values()) for r in st.rejected.values())
+        v = self.vehicle
+        for stream, n in v.received.items():
+            if n:
+                inputs[f'received.{stream}'] = n
+                for reason, count in v.rejected[stream].items():
+                    inputs[f'rejected.{stream}.{reason}'] = count
+        if self.settings.vehicle.vehicle_depth_input != 'none':
+            for stream, reasons in v.drops().items():
+                for reason, n in reasons.items():
+                    inputs[f'sync_drops.vertical.{stream}.{reason}'] = n
+        rejected = sum(sum(r.values()) for r in st.rejected.values()) + sum(
+            n for s_, r in v.rejected.items() if s_ != 'beams' for n in r.values())
         low = [r for r in h.reasons if ' rate ' in r]
         if low:
             in_level, in_message = messages.WARN, low[0]
@@ -585,76 +622,144 @@ class EstimatorNode(Node):
         self._pub_diag.publish(self.diagnostics())
 
 
-class RefineServer:
-    """The ``~/refine`` service and refined outputs, on node B (see the module docstring).
+@dataclass
+class _Call:
+    """One ``~/refine`` call whose refinement runs in the worker."""
 
-    The service callback is a coroutine: it starts the dual estimator in a worker thread and
-    awaits it, so node B's executor stays free to answer a concurrent call with "busy".
+    job: RefineJob
+    future: Future
+    started: float
+    job_id: int = -1
+    superseded: bool = False
+
+
+#: Requests ``~/refine`` and ``~/refine_cancel`` keep while their callbacks are busy.
+REFINE_REQUEST_DEPTH = 1000
+
+
+class RefineServer:
+    """The ``~/refine`` and ``~/refine_cancel`` services and the refined outputs, on node B.
+
+    The refinement runs in a worker process (:class:`~wiener_mapping.tools.refine_worker.RefineWorker`,
+    started by the first call): the ``~/refine`` callback is a coroutine that copies the window,
+    hands it to the worker and awaits the outcome, so node B's executor stays free to answer
+    further calls at once (busy, or superseding the running one, per ``refine_when_busy``)
+    and the filter thread keeps the interpreter (docs/refinement.md §7).
     """
 
     def __init__(self, node: Node, estimator: EstimatorNode) -> None:
         self._node = node
         self._mapper = estimator.mapper
-        base = estimator.get_fully_qualified_name()
         s = estimator.settings
-        self._sink = ros_sink(create_publishers(node, base, ['refined/theta',
-                                                             'refined/theta_covariance',
-                                                             'refined/path']),
-                              s.map_frame, s.unobserved_variance)
-        self._workers: list[threading.Thread] = []
+        self._frame = s.map_frame
+        self._policy = s.refine_when_busy
+        base = estimator.get_fully_qualified_name()
+        self._publishers = create_publishers(node, base, list(messages.REFINED_OUTPUTS))
+        self._lock = threading.Lock()
+        self._current: _Call | None = None
+        # Started by the first call, not with the node: its second of numpy and scipy imports
+        # would otherwise compete with the filter just when a survey starts.
+        self._worker = RefineWorker()
         # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
-        # completes, which would queue a concurrent call instead of answering it "busy". With a
+        # completes, which would queue a concurrent call instead of answering it at once. With a
         # single-threaded executor this only lets calls interleave at the await.
-        node.create_service(Trigger, f'{base}/refine', self._on_refine,
-                            callback_group=ReentrantCallbackGroup())
+        group = ReentrantCallbackGroup()
+        # The default service QoS keeps 10 requests: a burst of more concurrent calls would
+        # lose the rest unanswered instead of answering them busy.
+        qos = QoSProfile(depth=REFINE_REQUEST_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        node.create_service(Trigger, f'{base}/refine', self._on_refine, qos_profile=qos,
+                            callback_group=group)
+        node.create_service(Trigger, f'{base}/refine_cancel', self._on_cancel, qos_profile=qos,
+                            callback_group=group)
+
+    def _busy_text(self, call: _Call) -> str:
+        return (f'a refinement of {call.job.task.samples} pairs has been running for '
+                f'{time.monotonic() - call.started:.1f} s')
 
     async def _on_refine(self, request: Trigger.Request,
                          response: Trigger.Response) -> Trigger.Response:
         del request
-        try:
-            job = self._mapper.begin_refine()
-        except RefineUnavailable as exc:
-            response.success = False
-            response.message = str(exc)
-            return response
-        # The worker hands back (result, error) through a plain Future: it never touches rclpy.
-        done: Future = Future()
-
-        def work() -> None:
+        with self._lock:
+            running = self._current
+            if running is not None and self._policy == 'reject':
+                response.success = False
+                response.message = (f'busy: {self._busy_text(running)}; call again when it has '
+                                    'finished, or cancel it with ~/refine_cancel')
+                return response
+            if running is not None:            # supersede: the newer window wins
+                running.superseded = True
+                self._worker.cancel(running.job_id)
+                running.job.cancel()
+                running.future.set_result(('superseded', 'superseded by a newer ~/refine call'))
+                self._current = None
             try:
-                done.set_result((job.run(), None))
-            except Exception as exc:  # noqa: BLE001 - reported to the caller
-                done.set_result((None, exc))
-
-        worker = threading.Thread(target=work, name='refine_worker', daemon=True)
-        self._workers = [w for w in self._workers if w.is_alive()] + [worker]
-        try:
-            worker.start()
-        except RuntimeError as exc:
-            job.cancel()
+                job = self._mapper.begin_refine()
+            except RefineUnavailable as exc:
+                response.success = False
+                response.message = str(exc)
+                return response
+            call = _Call(job, Future(), time.monotonic())
+            try:
+                call.job_id = self._worker.submit(job.task, lambda out: self._finished(call, out))
+            except WienerMappingError as exc:
+                job.cancel()
+                response.success = False
+                response.message = str(exc)
+                return response
+            self._current = call
+        status, payload = await call.future
+        if status != 'done':
             response.success = False
-            response.message = f'cannot start the refinement: {exc}'
+            response.message = f'{status}: {payload}' if status != 'superseded' else payload
+            if status == 'failed':
+                self._node.get_logger().warning(f'refinement failed: {payload}')
             return response
-        result, error = await done
-        if error is not None:
-            response.success = False
-            response.message = f'refinement failed: {type(error).__name__}: {error}'
-            self._node.get_logger().warning(response.message)
-            return response
+        result: RefineResult = payload
         self._publish(result)
         response.success = True
         response.message = result.summary()
         self._node.get_logger().info(f'refined: {response.message}')
         return response
 
-    def _publish(self, result: RefineResult) -> None:
-        self._sink.refined(int(result.stamps_ns[-1]), result)
+    def _finished(self, call: _Call, outcome: Outcome) -> None:
+        """The worker's outcome (reader thread): release the window, wake the coroutine."""
+        with self._lock:
+            if self._current is call:
+                self._current = None
+            if call.superseded:
+                return
+        if outcome.status == 'done' and outcome.estimate is not None:
+            call.future.set_result(('done', call.job.complete(outcome.estimate,
+                                                              outcome.seconds)))
+        else:
+            call.job.cancel()
+            call.future.set_result((outcome.status, outcome.message))
 
-    def join(self, timeout: float) -> None:
-        """Wait up to ``timeout`` s in total for running refinements (shutdown)."""
-        deadline = time.monotonic() + timeout
-        for worker in self._workers:
-            worker.join(max(deadline - time.monotonic(), 0.0))
+    def _on_cancel(self, request: Trigger.Request,
+                   response: Trigger.Response) -> Trigger.Response:
+        del request
+        with self._lock:
+            call = self._current
+            if call is None:
+                response.success = False
+                response.message = 'no refinement is running'
+                return response
+            response.success = self._worker.cancel(call.job_id)
+            response.message = (f'cancelling: {self._busy_text(call)}' if response.success
+                                else 'the refinement has just finished')
+        return response
+
+    def _publish(self, result: RefineResult) -> None:
+        """Publish the refined outputs as serialized messages (docs/refinement.md §7)."""
+        stamp = int(result.stamps_ns[-1])
+        for name, raw in cdr.encode_refined(result, self._frame, stamp).items():
+            self._publishers[name].publish(raw)
+
+    def close(self, timeout: float) -> None:
+        """Stop the worker process (shutdown); a running refinement is abandoned."""
+        self._worker.close(timeout)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -673,12 +778,14 @@ def main(args: list[str] | None = None) -> int:
         refine_node = run.own(Node(f'{node.get_name()}_refine', namespace=node.get_namespace(),
                                    use_global_arguments=False, start_parameter_services=False))
         server = RefineServer(refine_node, node)
-        run.on_shutdown(lambda: server.join(REFINE_JOIN_TIMEOUT))
+        run.on_shutdown(lambda: server.close(REFINE_JOIN_TIMEOUT))
         exec_a = run.executor(node)
         run.spin_in_thread(run.executor(refine_node), 'refine executor')
         run.spin(exec_a)
 
-    return run_node(NODE_NAME, body, args)
+    return run_node(NODE_NAME, body, args, usage=usage_text(
+        'estimator_node', __doc__ or '', PARAMETERS) + '\nEvery parameter with type and range: '
+        'docs/parameters.md.')
 
 
 if __name__ == '__main__':

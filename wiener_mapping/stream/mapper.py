@@ -10,6 +10,7 @@ Data flow (docs/model.md §1, §3)::
         ──> value checks ──> stamp gate ──> order checks ──┬─> velocity buffer (by stamp)
                                                            └─> ApproximateTimeMatcher input 0
     add(DepthSample) / add_depth(stamp, range, var, ...)
+    add(PingSample) / add_ping(ping)        (a multibeam ping: its beams, offsets, variances)
         ──> value checks ──> stamp gate ──> order checks ───> ApproximateTimeMatcher input 1
     matched (velocity, depth) pair ──> displacement = ∫ v dt since the previous pair
                                    ──> filter (or hypothesis bank) predict + update, guard
@@ -63,6 +64,17 @@ In this module:
   ``recovery_trigger``, a bank of position hypotheses is seeded at the oldest kept pair and the
   kept pairs are replayed (:mod:`~wiener_mapping.stream.recovery`); while it runs, outputs are
   its best hypothesis with the covariance of the whole bank.
+  The bank weighs each hypothesis with a scalar depth per pair: for a multibeam ping that is
+  its beam nearest to nadir (the one the kept pairs and the refine window hold), so while a
+  relocalization runs the other beams of a ping are not used; once the bank collapses, pings
+  update the filter with all their beams again. The local map model (one survey at a time,
+  no batch of hypotheses) is not relocalized.
+* **Multibeam pings.** A ping is paired like a reading and updates the filter with all its
+  beams at once (``update_points``); the refine window keeps its nadir beam, and the counted
+  normalized innovation is the RMS over its beams.
+* **Velocity noise.** A velocity sample's own noise density (``add_velocity(variance=)``,
+  e.g. a DVL's covariance) adds ``Σ q_k h_k`` to the position covariance of the step
+  (:meth:`~wiener_mapping.stream.integration.VelocityIntegrator.noise_variance`).
 * **New epoch.** A backward time jump confirmed on both streams (the stamp gate) drops the
   queued data and re-initializes the position at ``initial_position`` with
   ``reset_position_variance``, keeping θ and Σθ; a relocalization starts with the first pair.
@@ -87,9 +99,14 @@ from dataclasses import dataclass
 from typing import Final, cast
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, make_filter
+from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
+from wiener_mapping.filters.local import LocalJointFilter, LocalState
+from wiener_mapping.models.base import MapModel
+from wiener_mapping.models.hilbert import HilbertGP
+from wiener_mapping.models.local import LocalBasis
 from wiener_mapping.stream.config import (DEFAULT_PRIOR_LOWER, DEFAULT_PRIOR_UPPER, FILTERS,
                                           MapperConfig)
 from wiener_mapping.stream.health import Health, HealthMonitor
@@ -102,17 +119,13 @@ from wiener_mapping.stream.guard import healthy
 from wiener_mapping.stream.recovery import History, HypothesisBank, PairRecord
 from wiener_mapping.stream.matcher import ApproximateTimeMatcher
 from wiener_mapping.stream.refine_window import (GaussianPrior, RefineJob, RefineResult,
-                                                 RefineUnavailable, RefineWindow, window_record)
-from wiener_mapping.stream.samples import DepthSample, VelocitySample
+                                                 RefineUnavailable, RefineWindow, make_task)
+from wiener_mapping.stream.samples import DepthSample, PingSample, VelocitySample
 from wiener_mapping.stream.stats import Counters, MapperEvent, MapperStats
 from wiener_mapping.validation import as_covariance_values, as_float_array, as_int, as_real
 
 _VEL: Final = VELOCITY
 _DEP: Final = DEPTH
-#: bounding box (xmin, ymin, xmax, ymax) of an empty path
-_EMPTY_BOX: Final = (math.inf, math.inf, -math.inf, -math.inf)
-
-# --------------------------------------------------------------------------------- outputs
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +150,9 @@ class EstimateUpdate:
         velocity_gap: longest interval without velocity samples in this step, seconds.
         hypotheses: position hypotheses the estimate is the best of (1 outside a
             relocalization).
+        theta_index: None when ``theta`` is every coefficient; for the local map model the
+            indices (into the model's θ) of the active coefficients that ``theta`` and
+            ``theta_cov`` hold (docs/real_seabed.md §5).
     """
 
     stamp_ns: int
@@ -153,6 +169,7 @@ class EstimateUpdate:
     dt: float
     velocity_gap: float
     hypotheses: int = 1
+    theta_index: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +181,14 @@ class SeabedGrid:
         depth: ``(n,)`` ``h_θ̂(x)`` in metres (positive down, as the sonar measures it).
         depth_std: ``(n,)`` ``√(φᵀ Σθ φ)``, metres: parameter uncertainty at a known position.
         resolution: grid spacing actually used, metres.
+        observed: ``(n,)`` whether the survey informed the depth there. For the fourier
+            model (its coefficients are global): a sounding fell within ``resolution`` of the
+            point (the filtered path grown by the widest multibeam footprint seen). For the
+            seabed models (hsgp, local): inside ``map_bounds`` with ``depth_std`` below
+            :data:`OBSERVED_STD_FRACTION` of the unobserved std (the relief at its prior plus
+            the learned d0's variance). None if unknown.
+        prior_std: the median unobserved standard deviation of the depth (m; hsgp, local),
+            else None.
     """
 
     x: np.ndarray
@@ -171,9 +196,13 @@ class SeabedGrid:
     depth: np.ndarray
     depth_std: np.ndarray
     resolution: float
+    observed: np.ndarray | None = None
+    prior_std: float | None = None
 
 
-# --------------------------------------------------------------------------------- mapper
+#: A grid point counts as observed when its depth std is below this fraction of the prior's
+#: (the data explain at least 1 − 0.8² = 36 % of the prior variance there).
+OBSERVED_STD_FRACTION: Final = 0.8
 
 
 class OnlineMapper:
@@ -190,12 +219,24 @@ class OnlineMapper:
             print(update.position, update.theta[0])
     """
 
-    def __init__(self, config: MapperConfig) -> None:
+    def __init__(self, config: MapperConfig, *,
+                 map_prior: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if not isinstance(config, MapperConfig):
             msg = f'config: expected a MapperConfig, got {type(config).__name__}'
             raise ValidationError(msg)
         self.config = config
         self.basis = config.basis
+        self.model = config.model
+        k = config.model.size
+        if map_prior is None:
+            self._map_prior = config.theta_prior
+        else:
+            mean = as_float_array(map_prior[0], 'map_prior mean', shape=(k,))
+            cov = as_float_array(map_prior[1], 'map_prior covariance', ndim=None)
+            if cov.shape not in ((k,), (k, k)):
+                msg = f'map_prior covariance: expected ({k},) or ({k}, {k}), got {cov.shape}'
+                raise ValidationError(msg)
+            self._map_prior = (mean, cov)
         self._lock = threading.Lock()
         self._stats = Counters(config.innovation_window)
         self._inputs = InputChecks(config.velocity_frame, config.depth_frame,
@@ -209,17 +250,20 @@ class OnlineMapper:
         self._filter, self._state = self._new_filter()
         self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
-        self._bbox = _EMPTY_BOX
         self._health = HealthMonitor(config.health_thresholds)
         self._recovery = config.recovery_settings
         # a bank of particle filters would multiply their cost; their particles already
         # hold competing positions (stream.recovery)
-        self._can_recover = self._recovery.enabled and not self._filter.stochastic
+        # nor of the local filter, which runs one survey at a time (no batch axis)
+        self._can_recover = (self._recovery.enabled and not self._filter.stochastic
+                             and not isinstance(self._filter, LocalJointFilter))
         self._history = History(self._recovery.rewind + 1)
         self._bank: HypothesisBank | None = None
         self._since_seed = self._recovery.cooldown
         self._seed_next: np.ndarray | None = None     # grid half-width for the next pair
         self._bank_forced = False
+        #: Largest horizontal distance of a sounding from the vehicle so far (m).
+        self._swath = 0.0
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
     @property
@@ -246,12 +290,13 @@ class OnlineMapper:
     def _filter_seconds(self, value: float) -> None:
         self._stats.filter_seconds = value
 
-    # ---------------------------------------------------------------------------- inputs
 
-    def add(self, sample: VelocitySample | DepthSample) -> list[EstimateUpdate]:
+    def add(self, sample: VelocitySample | DepthSample | PingSample, *,
+            shed: bool = False) -> list[EstimateUpdate]:
         """Offer one typed sample (:mod:`wiener_mapping.stream.samples`).
 
-        The same as :meth:`add_velocity` / :meth:`add_depth` with the sample's fields.
+        The same as :meth:`add_velocity` / :meth:`add_depth` / :meth:`add_ping` with the
+        sample's fields (``shed``: as for :meth:`add_depth`; ignored for a velocity).
 
         Returns:
             The updates this sample released (usually none or one).
@@ -263,31 +308,40 @@ class OnlineMapper:
         if isinstance(sample, VelocitySample):
             return self.add_velocity(*sample)
         if isinstance(sample, DepthSample):
-            return self.add_depth(*sample)
-        msg = f'sample: expected a VelocitySample or a DepthSample, got {type(sample).__name__}'
+            return self.add_depth(*sample, shed=shed)
+        if isinstance(sample, PingSample):
+            return self.add_ping(sample, shed=shed)
+        msg = ('sample: expected a VelocitySample, a DepthSample or a PingSample, got '
+               f'{type(sample).__name__}')
         raise ValidationError(msg)
 
-    def add_velocity(self, stamp_ns: int, vx: float, vy: float,
-                     frame_id: str = '') -> list[EstimateUpdate]:
+    def add_velocity(self, stamp_ns: int, vx: float, vy: float, frame_id: str = '',
+                     variance: float = 0.0) -> list[EstimateUpdate]:
         """Offer one planar velocity sample.
 
         Args:
             stamp_ns: header stamp (ns).
             vx, vy: velocity in m/s, in a frame aligned with the map frame (ENU, REP-103).
             frame_id: header frame id (checked against ``velocity_frame``).
+            variance: extra process-noise density while the sample holds (m²/s per axis, ≥ 0;
+                a non-finite or negative value counts as 0), added to the position covariance
+                as the sample is integrated (:mod:`wiener_mapping.stream.integration`).
 
         Returns:
             The updates this sample released (usually none or one).
         """
         stamp = int(stamp_ns)
         vx, vy = float(vx), float(vy)
+        var = float(variance)
+        if not (var > 0.0 and math.isfinite(var)):
+            var = 0.0
         with self._lock:
             self._stats.received[_VEL] += 1
             reason = self._inputs.check_velocity_value(stamp, vx, vy, frame_id)
             if reason is not None:
                 self._stats.reject(_VEL, reason, stamp)
                 return []
-            return self._gated(_VEL, stamp, (vx, vy))
+            return self._gated(_VEL, stamp, (vx, vy, var))
 
     def add_depth(self, stamp_ns: int, range_m: float, variance: float = 0.0,
                   min_range: float = 0.0, max_range: float = math.inf,
@@ -339,16 +393,15 @@ class OnlineMapper:
         """Ordering checks, then the velocity buffer and matcher (module docstring)."""
         last_pair = self._integrator.last_pair_ns
         if stream == _VEL:
-            vx, vy = payload
+            vx, vy, var = payload
             reason = self._inputs.check_velocity(stamp, vx, vy, last_pair)
             if reason is not None:
                 self._stats.reject(_VEL, reason, stamp)
                 return []
             self._health.observe_input(_VEL, stamp)
-            sample = self._integrator.append(stamp, vx, vy)
+            sample = self._integrator.append(stamp, vx, vy, var)
             pairs = self._matcher.add(_VEL, stamp, sample)
         else:
-            y, var, shed = payload
             reason = self._inputs.check_depth(stamp, last_pair)
             if reason is not None:
                 self._stats.reject(_DEP, reason, stamp)
@@ -357,16 +410,59 @@ class OnlineMapper:
             newest = self._inputs.last_stamp[_VEL]
             if (newest is not None and len(self._integrator)
                     and stamp - newest > self.config.velocity_timeout * NS_PER_S):
-                return [self._process_without_velocity(stamp, y, var, shed, newest)]
-            pairs = self._matcher.add(_DEP, stamp, (stamp, y, var, shed))
+                return [self._process_without_velocity((stamp, *payload), newest)]
+            pairs = self._matcher.add(_DEP, stamp, (stamp, *payload))
         return [self._process_pair(v, d) for v, d in pairs] if pairs else []
+
+    def add_ping(self, ping: PingSample, *, shed: bool = False) -> list[EstimateUpdate]:
+        """Offer one multibeam ping (its soundings in the map frame, docs/multibeam.md §1).
+
+        The ping passes the stamp gate and is paired with velocity like a sonar reading and
+        updates the filter with all its beams at once
+        (:meth:`~wiener_mapping.filters.base.OnlineFilter.update_points`). Non-finite beams are
+        dropped; a ping without a finite beam is rejected (``no_valid_beams``), as are the
+        value and stamp rejections of a reading. ``shed`` as for :meth:`add_depth`. While a
+        relocalization runs, the hypotheses are weighted with the beam nearest to nadir only
+        (the one the refine window and the kept pairs hold).
+
+        Returns:
+            The updates this ping released (usually none or one).
+        """
+        stamp = int(ping.stamp_ns)
+        y = np.asarray(ping.depths, dtype=float).reshape(-1)
+        o = np.asarray(ping.offsets, dtype=float).reshape(-1, 2)
+        r = np.asarray(ping.variances, dtype=float).reshape(-1)
+        if not (y.shape[0] == o.shape[0] == r.shape[0]):
+            msg = (f'ping: depths, offsets and variances differ in length ({y.shape[0]}, '
+                   f'{o.shape[0]}, {r.shape[0]})')
+            raise ValidationError(msg)
+        r = np.where(np.isfinite(r) & (r > 0.0), r, self.config.measurement_variance)
+        good = np.isfinite(y) & np.isfinite(o).all(axis=1)
+        errors = ping.errors
+        with self._lock:
+            self._stats.received[_DEP] += 1
+            if not good.any():
+                self._stats.reject(_DEP, 'no_valid_beams', stamp)
+                return []
+            if not good.all():
+                y, o, r = y[good], o[good], r[good]
+                if errors is not None:
+                    e = errors  # type: ignore[assignment]
+                    errors = type(e)(e.beam_depth[good], e.beam_offset[good],  # type: ignore[attr-defined]
+                                     e.shared_depth[good], e.shared_offset[good])  # type: ignore[attr-defined]
+            nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
+            reason = self._inputs.check_depth_value(stamp, abs(float(y[nadir])), 0.0, math.inf,
+                                                    ping.frame_id)
+            if reason is not None:
+                self._stats.reject(_DEP, reason, stamp)
+                return []
+            return self._gated(_DEP, stamp, (y, r, bool(shed), o, errors))
 
     def reset(self, reason: str = 'reset requested') -> None:
         """Return to the initial prior and drop all queued data (counted in ``resets``)."""
         with self._lock:
             self._reset(reason)
 
-    # ---------------------------------------------------------------------------- outputs
 
     @property
     def state(self) -> Gaussian:
@@ -480,66 +576,102 @@ class OnlineMapper:
                 best = min(best, time.perf_counter() - t0)
             return best
 
-    def seabed_grid(self, resolution: float, margin: float,
-                    max_points: int) -> SeabedGrid | None:
+    def seabed_grid(self, resolution: float, margin: float, max_points: int, *,
+                    points: np.ndarray | None = None) -> SeabedGrid | None:
         """The current seabed estimate over the surveyed area (None before the first update).
 
         The area is the bounding box of the filtered path grown by ``margin``; the spacing is
-        ``resolution``, coarsened if the grid would exceed ``max_points``.
+        ``resolution`` (0: a quarter of the map model's finest length scale), coarsened if the
+        grid would exceed ``max_points``. ``points`` (``(n, 2)`` m) evaluates those points
+        instead (e.g. a benchmark's grid). ``observed`` is described at :class:`SeabedGrid`
+        (for the fourier model the swath's edge is an upper bound where the swath narrows).
 
         Args:
-            resolution: grid spacing, metres (> 0).
+            resolution: grid spacing, metres (≥ 0).
             margin: border around the path, metres (≥ 0).
             max_points: maximum number of grid points (≥ 1).
         """
-        res = as_real(resolution, 'resolution', minimum=0.0, open_minimum=True, unit='m')
+        res = as_real(resolution, 'resolution', minimum=0.0, unit='m')
         pad = as_real(margin, 'margin', minimum=0.0, unit='m')
         cap = as_int(max_points, 'max_points', 1)
+        if res == 0.0:
+            res = self.auto_resolution()
         with self._lock:
             if not self._path:
                 return None
-            box = self._bbox
-            theta = self._summary.theta
-            sig = self._summary.theta_cov
-        lo = np.array(box[:2]) - pad
-        hi = np.array(box[2:]) + pad
-        span = hi - lo
-        n = np.floor(span / res).astype(int) + 1
-        if int(n[0]) * int(n[1]) > cap:
-            res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
-            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-            while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
-                res *= 1.01
-                n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
-        gx = lo[0] + res * np.arange(n[0])
-        gy = lo[1] + res * np.arange(n[1])
-        xx, yy = np.meshgrid(gx, gy)
-        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
-        phi = self.basis.features(pts)
-        depth = phi @ theta
-        var = np.einsum('nk,kl,nl->n', phi, sig, phi)
-        return SeabedGrid(pts[:, 0], pts[:, 1], depth, np.sqrt(np.maximum(var, 0.0)), res)
+            xy = np.array([(p[1], p[2]) for p in self._path])
+            summary, state, filt = self._summary, self._state, self._filter
+            swath = self._swath
+        if points is not None:
+            pts = as_float_array(points, 'points', shape=(None, 2))
+        else:
+            pts, res = _grid(xy.min(axis=0) - pad, xy.max(axis=0) + pad, res, cap)
+        return self._grid_values(pts, res, summary, state, filt, xy, swath)
 
-    # ---------------------------------------------------------------------------- refine
+    def auto_resolution(self) -> float:
+        """A quarter of the map model's finest length scale (m); 0.5 m for the fourier model."""
+        model = self.model
+        if isinstance(model, LocalBasis):
+            return float(math.sqrt(2.0) * model.scale_widths.min() / 4.0)
+        if isinstance(model, HilbertGP):
+            return float(math.pi / float(np.hypot(*model.omegas[-1])) / 4.0)
+        return 0.5
+
+    def _grid_values(self, pts: np.ndarray, res: float, summary: Gaussian, state: object,
+                     filt: OnlineFilter, path: np.ndarray, swath: float) -> SeabedGrid:
+        model = self.model
+        phi = None
+        if isinstance(filt, LocalJointFilter):
+            mean, var = model.map_moments(pts, filt.map_blocks(state))  # type: ignore[attr-defined,arg-type]
+        else:
+            phi = model.features(pts)
+            mean = phi @ summary.theta
+            var = np.einsum('nk,kl,nl->n', phi, summary.theta_cov, phi)
+        std = np.sqrt(np.maximum(var, 0.0))
+        if self.config.map_model == 'fourier':
+            return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
+                              _near(pts, path, swath + res))
+        # unobserved: the relief at its prior, d0 as now learned (it is global)
+        d0_var = float(summary.theta_cov[0, 0])
+        if isinstance(model, LocalBasis):
+            relief = np.full(len(pts), self.config.seabed_relief_std ** 2
+                             * model.represented_fraction)
+        else:          # the sines are pinned at the box edge: their prior variance per point
+            relief = (phi[:, 1:] ** 2) @ model.prior_variance[1:]  # type: ignore[index,attr-defined]
+        prior = np.sqrt(d0_var + relief)
+        x0, x1, y0, y1 = (float(v) for v in np.asarray(self.config.map_bounds, dtype=float))
+        inside = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
+        return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
+                          inside & (std < OBSERVED_STD_FRACTION * prior), float(np.median(prior)))
+
 
     def begin_refine(self) -> RefineJob:
         """Copy the refine window and mark a refinement as running.
 
+        The job's task starts from the window's first-sample priors, with the filtered path
+        and the filter's current θ moments as the first linearization
+        (:func:`~wiener_mapping.stream.refine_window.make_task`).
+
         Raises:
-            RefineUnavailable: one is already running (``'busy'``) or fewer than
-                ``refine_min_samples`` pairs are buffered (``'too_few_samples'``).
+            RefineUnavailable: one is already running (``'busy'``), fewer than
+                ``refine_min_samples`` pairs are buffered (``'too_few_samples'``), or the
+                window is too long for ``refine_method='dual'`` (``'too_many_samples'``).
         """
+        if self.config.map_model == 'local':
+            msg = ("the local map model has no batch refinement (it needs a global basis: "
+                   "map_model hsgp or fourier)")
+            raise RefineUnavailable('not_supported', msg)
         with self._lock:
-            samples = self._window.begin()
+            window = self._window.begin(self.config.refine_method)
             epoch = self._stats.epoch
+            current = self._summary
         try:
-            record, stamps = window_record(samples)
-            prior = self._window_prior(samples[0].prior)
+            task = make_task(window, self._window_prior(window.prior), current, self.config)
         except BaseException:
             self._finish_refine()
             raise
-        return RefineJob(record, stamps, prior, epoch, self.config,
-                         current_epoch=lambda: self.epoch, release=self._finish_refine)
+        return RefineJob(task, epoch, current_epoch=lambda: self.epoch,
+                         release=self._finish_refine)
 
     def refine(self) -> RefineResult:
         """:meth:`begin_refine` and :meth:`RefineJob.run` in the calling thread."""
@@ -555,7 +687,6 @@ class OnlineMapper:
         # _process_pair stores the Gaussian summary of the filter's predicted state.
         return cast(Gaussian, prior)
 
-    # ---------------------------------------------------------------------------- internals
 
     def _new_filter(self) -> tuple[OnlineFilter, object]:
         """The configured filter and its initial state (the priors of θ and of the first position)."""
@@ -572,11 +703,22 @@ class OnlineMapper:
         elif cfg.filter == 'joint':
             sat = cfg.innovation_saturation if cfg.innovation_saturation > 0 else None
             options = {'gate': gate, 'saturation': sat}
+            if cfg.map_model == 'local':
+                options.update(residual_std=cfg.residual_std,
+                               residual_length=cfg.residual_length,
+                               linearization=cfg.map_linearization)
         else:
             options = {'gate': gate}
-        filt = make_filter(cfg.filter, cfg.basis, cfg.process_noise_matrix,
-                           cfg.measurement_variance, **options)
-        prior = FilterPrior(cfg.prior.mean, cfg.prior.cov, cfg.initial_position_vector,
+        if cfg.map_model == 'local':     # the joint filter over the tiles near the vehicle
+            filt: OnlineFilter = LocalJointFilter(cfg.model, cfg.process_noise_matrix,  # type: ignore[arg-type]
+                                                  cfg.measurement_variance, **options)  # type: ignore[arg-type]
+        else:
+            filt = make_filter(cfg.filter, cfg.model, cfg.process_noise_matrix,
+                               cfg.measurement_variance, **options)
+        mean, cov = self._map_prior
+        if cov.ndim == 1 and not isinstance(filt, LocalJointFilter):
+            cov = np.diag(cov)
+        prior = FilterPrior(mean, cov, cfg.initial_position_vector,
                             cfg.initial_covariance_matrix)
         return filt, filt.initial(prior)
 
@@ -589,7 +731,7 @@ class OnlineMapper:
         self._integrator.clear()
         self._window.clear()
         self._path.clear()
-        self._bbox = _EMPTY_BOX
+        self._swath = 0.0
         self._inputs.reset()
         self._history.clear()
         self._health.reset()
@@ -624,83 +766,100 @@ class OnlineMapper:
     def _reseat(self, g: Gaussian, position: np.ndarray, cov: np.ndarray) -> object:
         """A filter state with the map of ``g`` (θ, Σθ) and a new position Gaussian (the
         cross-covariance is dropped: the new position is independent of the map)."""
+        if isinstance(self._state, LocalState):
+            # the local filter's summary holds the active tiles only: reseat its own state
+            return _reseat_local(self._state, position, cov)
         prior = FilterPrior(np.array(g.theta), np.array(g.theta_cov), np.asarray(position),
                             np.asarray(cov))
         return self._filter.initial(prior)
 
-    def _process_pair(self, vel: tuple[int, float, float],
-                      dep: tuple[int, float, float, bool]) -> EstimateUpdate:
-        t1, y, var, shed = dep
+    def _process_pair(self, vel: tuple[int, float, float], dep: tuple) -> EstimateUpdate:
+        """One matched pair: the step's displacement and its variance, then :meth:`_step`.
+
+        ``dep`` is ``(stamp, depth, variance, shed)`` for a reading or ``(stamp, depths,
+        variances, shed, offsets, errors)`` for a multibeam ping."""
+        t1, shed = dep[0], dep[3]
+        t0 = self._integrator.last_pair_ns
+        noise = 0.0 if t0 is None else self._integrator.noise_variance(t0, t1, vel[0])
         disp, dt, gap = self._integrator.step(t1, vel[0])
-        extra_var = 0.0
+        extra_var = noise
         if gap > self.config.max_velocity_gap:
             self._gaps += 1
-            extra_var = self.config.velocity_gap_variance * gap * gap
+            extra_var += self.config.velocity_gap_variance * gap * gap
             self._event('velocity_gap', f'no velocity for {gap:.3f} s before the pair at {t1} ns '
                         f'(max_velocity_gap {self.config.max_velocity_gap:g} s): bridged from the '
                         'neighbouring samples, position covariance inflated; further gaps are '
                         'only counted', ('gap', 'gap'))
-        return self._step(PairRecord(t1, disp, dt, extra_var, y, var, None), gap, shed)
+        y, var, beams = _measurement(dep)
+        return self._step(PairRecord(t1, disp, dt, extra_var, y, var, None), gap, shed, beams)
 
-    def _process_without_velocity(self, t1: int, y: float, var: float, shed: bool,
-                                  newest_ns: int) -> EstimateUpdate:
-        """A depth with no velocity for ``velocity_timeout``: the last velocity holds for at
-        most ``max_velocity_gap`` past its stamp, nothing after; the covariance grows as a
-        velocity error of variance ``velocity_gap_variance + |v_last|²/2`` per axis held over
-        the time without velocity (docs/health.md §4)."""
+    def _process_without_velocity(self, dep: tuple, newest_ns: int) -> EstimateUpdate:
+        """A depth (``dep`` as for :meth:`_process_pair`) with no velocity for
+        ``velocity_timeout``: the last velocity holds for at most ``max_velocity_gap`` past its
+        stamp, nothing after; the covariance grows as a velocity error of variance
+        ``velocity_gap_variance + |v_last|²/2`` per axis held over the time without velocity
+        (docs/health.md §4)."""
+        t1, shed = dep[0], dep[3]
         integ = self._integrator
         t0 = integ.last_pair_ns
         hold_ns = newest_ns + round(self.config.max_velocity_gap * NS_PER_S)
         if t0 is None:
             disp, dt = np.zeros(2), 0.0
             start = t1
+            extra = 0.0
         else:
             end = min(t1, max(hold_ns, t0))
             disp = integ.integrate(t0, end, newest_ns)[0] if end > t0 else np.zeros(2)
             dt = (t1 - t0) / NS_PER_S
             start = max(t0, hold_ns)
+            extra = integ.noise_variance(t0, end, newest_ns) if end > t0 else 0.0
         integ.last_pair_ns = t1
         integ.trim(t1)
         _, vx, vy = integ.last_sample() or (0, 0.0, 0.0)
         rate = self.config.velocity_gap_variance + 0.5 * (vx * vx + vy * vy)
         a = max((start - hold_ns) / NS_PER_S, 0.0)
         b = max((t1 - hold_ns) / NS_PER_S, 0.0)
-        extra = rate * (b * b - a * a)
+        extra += rate * (b * b - a * a)
         silence = (t1 - newest_ns) / NS_PER_S
         self._gaps += 1
         self._event('velocity_timeout', f'no velocity for {silence:.3f} s at the depth {t1} ns '
                     f'(velocity_timeout {self.config.velocity_timeout:g} s): depths are used '
                     'without it, the position covariance grows with the time without velocity; '
                     'further ones are only counted', ('gap', 'timeout'))
-        return self._step(PairRecord(t1, disp, dt, extra, y, var, None), silence, shed)
+        y, var, beams = _measurement(dep)
+        return self._step(PairRecord(t1, disp, dt, extra, y, var, None), silence, shed, beams)
 
-    def _step(self, rec: PairRecord, gap: float, shed: bool) -> EstimateUpdate:
+    def _step(self, rec: PairRecord, gap: float, shed: bool,
+              beams: tuple | None = None) -> EstimateUpdate:
         """Filter (or bank) time and measurement update of one pair, the guard, the window,
-        health, statistics, path and the relocalization trigger."""
+        health, statistics, path and the relocalization trigger. ``beams`` ``(depths,
+        variances, offsets, errors)`` of a multibeam ping (``rec`` holds its nadir beam)."""
         if self._seed_next is not None and self._bank is None:
             self._seed_bank(self._state, self._seed_next, [], reason='new epoch')
             self._seed_next = None
         t_filter = time.perf_counter()
         if self._bank is not None:
-            status, e, s, after, predicted = self._bank_step(rec, shed)
+            # the hypotheses are weighted with the nadir beam of a ping (module docstring)
+            status, e, s, nis, after, predicted = self._bank_step(rec, shed)
         else:
-            status, e, s, after, predicted = self._filter_step(rec, shed)
+            status, e, s, nis, after, predicted = self._filter_step(rec, shed, beams)
         self._filter_seconds += time.perf_counter() - t_filter
         self._history.append(rec._replace(predicted=predicted))
+        filt = self._filter
         self._window.add(rec.stamp_ns, rec.displacement, rec.dt, rec.extra_variance, rec.depth,
-                         rec.variance, self._filter.summary(predicted),
-                         status in ('accepted', 'shed'))
-        nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
+                         rec.variance, status in ('accepted', 'shed'),
+                         prior=lambda: filt.summary(predicted), position=after.position,
+                         position_cov=after.position_cov)
         self._stats.count_update(status, nis)
         if status != 'shed':
             self._health.observe(nis, after.position_cov, gap)
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
-        b = self._bbox
-        # the surveyed area grows with every pose, in O(1) (~/map's extent)
-        self._bbox = (min(b[0], x), min(b[1], y_pos), max(b[2], x), max(b[3], y_pos))
         self._since_seed += 1
         hyps = self._bank.size if self._bank is not None else 1
+        index = None
+        if isinstance(filt, LocalJointFilter):
+            index = np.concatenate(([0], self._state.features))  # type: ignore[attr-defined]
         if (self._bank is None and self._can_recover and status != 'shed'
                 and self._since_seed >= self._recovery.cooldown
                 and self._health.window_pairs >= self._health.thresholds.window
@@ -708,19 +867,25 @@ class OnlineMapper:
             self._relocalize()
         return EstimateUpdate(rec.stamp_ns, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
-                              rec.displacement, rec.dt, gap, hyps)
+                              rec.displacement, rec.dt, gap, hypotheses=hyps,
+                              theta_index=index)
 
-    def _filter_step(self, rec: PairRecord, shed: bool
-                     ) -> tuple[str, float, float, Gaussian, object]:
+    def _filter_step(self, rec: PairRecord, shed: bool, beams: tuple | None
+                     ) -> tuple[str, float, float, float, Gaussian, object]:
         filt = self._filter
         predicted = filt.predict(self._state, rec.displacement, rec.dt, rec.extra_variance)
         if shed:
-            new, status, e, s = predicted, 'shed', math.nan, math.nan
+            new, status, e, s, nis = predicted, 'shed', math.nan, math.nan, math.nan
             after = filt.summary(new)
         else:
-            new, info = filt.update(predicted, rec.depth, rec.variance)
+            if beams is not None:       # a multibeam ping: all beams in one update
+                new, info, nis = self._update_ping(predicted, beams)
+            else:
+                new, info = filt.update(predicted, rec.depth, rec.variance)
             status = 'accepted' if info.accepted else 'outlier'
             e, s = float(info.innovation), float(info.innovation_var)
+            if beams is None:
+                nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
             after = filt.summary(new)
             if not healthy(after):
                 self._numerical += 1
@@ -731,10 +896,10 @@ class OnlineMapper:
                 self._event('numerical', f'update at {rec.stamp_ns} ns gave a non-finite or '
                             'indefinite estimate; it was undone (only the time update applied)')
         self._state, self._summary = new, after
-        return status, e, s, after, predicted
+        return status, e, s, nis, after, predicted
 
     def _bank_step(self, rec: PairRecord, shed: bool
-                   ) -> tuple[str, float, float, Gaussian, object]:
+                   ) -> tuple[str, float, float, float, Gaussian, object]:
         bank = self._bank
         assert bank is not None
         info = bank.step(rec, measure=not shed)
@@ -757,7 +922,32 @@ class OnlineMapper:
             self._collapse(forced)
         else:
             self._health.relocalizing(bank.describe())
-        return status, e, s, after, predicted
+        nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
+        return status, e, s, nis, after, predicted
+
+    def _update_ping(self, predicted: object, beams: tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                           object]
+                     ) -> tuple[object, UpdateInfo, float]:
+        """The vector update of a ping ``(depths, variances, offsets, errors)``; returns the
+        state, diagnostics of the beam nearest to nadir (the refine window keeps that beam) and
+        the normalized innovation counted in the statistics.
+
+        ``accepted`` is true when any beam passed the gate; the normalized innovation is the
+        RMS over the beams, which is 1 for a consistent filter like the single-beam one.
+        """
+        y, r, o, errors = beams
+        new, info = self._filter.update_points(predicted, y, o, r, errors)
+        e = np.asarray(info.innovation, dtype=float)
+        s = np.asarray(info.innovation_var, dtype=float)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            z = e / np.sqrt(s)
+        z = z[np.isfinite(z)]
+        nis = float(np.sqrt(np.mean(z * z))) if z.size else math.nan
+        d2 = np.einsum('bi,bi->b', o, o)
+        nadir = int(np.argmin(d2))
+        self._swath = max(self._swath, float(np.sqrt(d2.max())))
+        accepted = bool(np.any(info.accepted))
+        return new, UpdateInfo(float(e[nadir]), float(s[nadir]), accepted), nis
 
     def _seed_bank(self, base: object, half_width: np.ndarray | None,
                    replay: list[PairRecord], reason: str) -> None:
@@ -796,6 +986,74 @@ class OnlineMapper:
                     f'{jump:.3f} m from its dead-reckoned position'
                     + (' (did not converge; the best hypothesis was taken)' if forced else ''))
 
+def _reseat_local(state: LocalState, position: np.ndarray, cov: np.ndarray) -> LocalState:
+    """``state`` of the local filter with the position ``N(position, cov)``, independent of
+    the map (its cross-covariances zeroed); the map blocks are kept."""
+    z = np.array(state.mean)
+    Z = np.array(state.cov)
+    z[:2] = position
+    Z[:2, :] = 0.0
+    Z[:, :2] = 0.0
+    Z[:2, :2] = cov
+    z.setflags(write=False)
+    Z.setflags(write=False)
+    return LocalState(z, Z, state.features, state.tiles, state.stored)
+
+
+def _measurement(dep: tuple) -> tuple[float, float, tuple | None]:
+    """The depth and variance a pair keeps (a ping's beam nearest to nadir) and the beams
+    ``(depths, variances, offsets, errors)`` of a ping (None for a single reading)."""
+    if len(dep) == 4:
+        return dep[1], dep[2], None
+    _, y, r, _, o, errors = dep
+    nadir = int(np.argmin(np.einsum('bi,bi->b', o, o)))
+    return float(y[nadir]), float(r[nadir]), (y, r, o, errors)
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, res: float, cap: int) -> tuple[np.ndarray, float]:
+    """Points of a regular grid over ``[lo, hi]`` (row-major in y then x) with at most ``cap``
+    points: the spacing ``res`` is coarsened when needed. Returns the points and the spacing."""
+    span = hi - lo
+    n = np.floor(span / res).astype(int) + 1
+    if int(n[0]) * int(n[1]) > cap:
+        res *= math.sqrt(int(n[0]) * int(n[1]) / cap)
+        n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+        while int(n[0]) * int(n[1]) > cap:   # floor rounding can still overshoot by a row
+            res *= 1.01
+            n = np.maximum(np.floor(span / res).astype(int) + 1, 1)
+    gx = lo[0] + res * np.arange(n[0])
+    gy = lo[1] + res * np.arange(n[1])
+    xx, yy = np.meshgrid(gx, gy)
+    return np.stack([xx.ravel(), yy.ravel()], axis=1), res
+
+
+def _near(pts: np.ndarray, path: np.ndarray, radius: float) -> np.ndarray:
+    """``(n,)`` whether each of ``pts`` ``(n, 2)`` lies within ``radius`` (m) of ``path``."""
+    dist, _ = cKDTree(path).query(pts, distance_upper_bound=radius)
+    return np.isfinite(dist)
+
+
+def seabed_grid(model: MapModel, positions: np.ndarray, theta: np.ndarray,
+                theta_cov: np.ndarray, resolution: float, margin: float,
+                max_points: int, *, swath: float = 0.0) -> SeabedGrid:
+    """The seabed ``h_θ̂`` and its standard error ``√(φᵀΣθφ)`` on a grid over ``positions``.
+
+    The area is the bounding box of ``positions`` ``(n, 2)`` (m, n ≥ 1) grown by ``margin``;
+    the spacing is ``resolution``, coarsened if the grid would exceed ``max_points``.
+    ``observed`` marks the points within ``swath + resolution`` of a position (``swath``:
+    the widest sounding footprint from the vehicle, m; 0 for a single beam).
+    """
+    res = as_real(resolution, 'resolution', minimum=0.0, open_minimum=True, unit='m')
+    pad = as_real(margin, 'margin', minimum=0.0, unit='m')
+    cap = as_int(max_points, 'max_points', 1)
+    xy = np.asarray(positions, dtype=float)
+    pts, res = _grid(xy.min(axis=0) - pad, xy.max(axis=0) + pad, res, cap)
+    phi = model.features(pts)
+    var = np.einsum('nk,kl,nl->n', phi, theta_cov, phi)
+    return SeabedGrid(pts[:, 0], pts[:, 1], phi @ theta, np.sqrt(np.maximum(var, 0.0)), res,
+                      _near(pts, xy, float(swath) + res))
+
+
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:
     """A fresh velocity (input 0) / depth (input 1) matcher for ``config``."""
     return ApproximateTimeMatcher(
@@ -808,5 +1066,5 @@ __all__ = [
     'DEFAULT_PRIOR_LOWER', 'DEFAULT_PRIOR_UPPER', 'DEPTH_REJECTIONS', 'FILTERS',
     'INTEGRATION_RULES', 'NS_PER_S', 'STREAMS', 'VELOCITY_BUFFER_MAX', 'VELOCITY_REJECTIONS',
     'EstimateUpdate', 'MapperConfig', 'MapperEvent', 'MapperStats', 'OnlineMapper', 'RefineJob',
-    'RefineResult', 'RefineUnavailable', 'SeabedGrid',
+    'RefineResult', 'RefineUnavailable', 'SeabedGrid', 'seabed_grid',
 ]

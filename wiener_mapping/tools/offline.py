@@ -14,18 +14,24 @@ Products, written into ``out_dir``::
     estimates/     rosbag2 MCAP bag with the node's output topics and types:
                    /estimator_node/pose, /theta, /theta_covariance at every update (log time
                    and header stamp = the depth stamp), /basis once before the first update,
-                   /path and /map once after the last one, and /refined/{theta,
-                   theta_covariance,path} with refine=True. The messages are those of the
-                   node's sink (:class:`~wiener_mapping.io.messages.MessageSink`) built with
-                   rosbags' classes; the three per-update ones are encoded a block of updates
-                   at a time (:mod:`wiener_mapping.io.cdr`, the same bytes).
+                   /path and /map once after the last one, and with refine=True
+                   /refined/{theta,theta_covariance,path,path_covariance} (what the node
+                   publishes) plus /refined/pose, one PoseWithCovarianceStamped per refined
+                   pose (header stamp = the pose's depth stamp), all at the log time of the
+                   last update. The messages are those of the node's sink
+                   (:class:`~wiener_mapping.io.messages.MessageSink`) built with rosbags'
+                   classes; the per-update and refined ones are encoded a block at a time
+                   (:mod:`wiener_mapping.io.cdr`, the same bytes).
     summary.json   samples, theta, theta_covariance, final_pose (+ covariance), rejected
                    counts, seconds, the settings used; "refined" with refine=True; ground-truth
                    errors when the bag carries /auv/ground_truth/theta (and .../pose).
     map.nc         the seabed estimate on the ~/map grid: depth and its 1-sigma standard error
                    from Sigma_theta; CF-1.8, NetCDF3 classic (scipy.io.netcdf_file).
+    map_refined.nc with refine=True: the same grid from the refined theta and Sigma_theta.
     report.png     map, uncertainty and track (with ground truth: true track, theta error and
                    position error over time).
+    map.tif        with map_origin and rasterio installed: depth and depth_std as a GeoTIFF on
+                   the map frame's transverse Mercator CRS, for GIS (wiener_mapping.io.geotiff).
 
 ``/path`` and ``/map`` are written once, at the end, rather than at the node's wall-clock
 rates: each is cumulative, so the last one holds everything, and re-writing the whole path every
@@ -64,14 +70,16 @@ from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.io.products import (Track, position_errors, write_netcdf, write_report,
+from wiener_mapping.io.products import (MapOrigin, Track, position_errors, write_netcdf,
+                                        write_report,
                                         write_summary)
-from wiener_mapping.metrics import theta_error
+from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
 from wiener_mapping.stream.reorder import StampMerge
 from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMapper,
-                                          RefineResult, RefineUnavailable)
+                                          RefineResult, RefineUnavailable, SeabedGrid,
+                                          seabed_grid)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
 
 if TYPE_CHECKING:
@@ -130,6 +138,8 @@ class OutputSettings:
         map_margin: border around the surveyed area, metres.
         map_max_points: cap on grid points (the grid is coarsened to stay below it).
         unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
+        map_origin: ``[latitude, longitude]`` of the map frame (degrees) or None: with it,
+            map.nc is georeferenced (docs/vehicle.md §4).
     """
 
     map_frame: str = NODE_PARAMETERS['map_frame'].default
@@ -137,15 +147,15 @@ class OutputSettings:
     map_margin: float = NODE_PARAMETERS['map_margin'].default
     map_max_points: int = NODE_PARAMETERS['map_max_points'].default
     unobserved_variance: float = NODE_PARAMETERS['unobserved_variance'].default
+    map_origin: tuple[float, float] | None = None
 
     @classmethod
     def from_node(cls, settings: NodeSettings) -> OutputSettings:
         """The output part of the node's settings."""
+        origin = None if settings.map_origin is None else (
+            float(settings.map_origin[0]), float(settings.map_origin[1]))
         return cls(settings.map_frame, settings.map_resolution, settings.map_margin,
-                   settings.map_max_points, settings.unobserved_variance)
-
-
-# ------------------------------------------------------------------------------ output dir
+                   settings.map_max_points, settings.unobserved_variance, origin)
 
 
 def _check_out_dir(out: Path, overwrite: bool) -> None:
@@ -186,9 +196,6 @@ def _install(tmp: Path, out: Path) -> None:
     os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-# ------------------------------------------------------------------------------ estimates/
 
 
 class BagSink(MessageSink):
@@ -264,6 +271,32 @@ class BagSink(MessageSink):
         for topic in blocks:
             self.counts[topic] += len(updates)
 
+    def refined(self, stamp_ns: int, result: RefineResult) -> None:
+        if not self._fast:
+            super().refined(stamp_ns, result)
+            return
+        try:
+            encoded = cdr.encode_refined(result, self.frame_id, stamp_ns)
+        except ValueError as exc:
+            msg = f'cannot write the refined estimates: {exc}'
+            raise OfflineError(msg) from None
+        for name in msgs.REFINED_OUTPUTS:
+            self.writer.write_raw(self.topic(name), stamp_ns, encoded[name])
+            self.counts[self.topic(name)] += 1
+
+    def refined_poses(self, stamp_ns: int, result: RefineResult) -> None:
+        if not self._fast:
+            super().refined_poses(stamp_ns, result)
+            return
+        topic = self.topic('refined/pose')
+        try:
+            block = self._pose.encode(result.stamps_ns, result.states, result.states_cov)
+        except ValueError as exc:
+            msg = f'cannot write the refined poses: {exc}'
+            raise OfflineError(msg) from None
+        self.writer.write_block([stamp_ns] * result.samples, {topic: cdr.rows(block)})
+        self.counts[topic] += result.samples
+
     def track(self) -> Track:
         """The per-update history of everything :meth:`updates` received."""
         if not self._parts:
@@ -271,9 +304,6 @@ class BagSink(MessageSink):
             return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
                          empty, empty)
         return Track(*(np.concatenate(c) for c in zip(*self._parts)))
-
-
-# ------------------------------------------------------------------------------ input
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
@@ -379,9 +409,6 @@ def _depth_samples(block: list[RawMessage]) -> list[DepthSample]:
     return out
 
 
-# ------------------------------------------------------------------------------ mapping
-
-
 class _Progress:
     """A tqdm bar on stderr, only on a terminal (and only if tqdm is installed)."""
 
@@ -479,7 +506,7 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         config: the estimator configuration (the node's estimator parameters).
         velocity_topic: ``geometry_msgs/msg/TwistStamped`` input topic.
         depth_topic: ``sensor_msgs/msg/Range`` input topic.
-        refine: also run the batch dual estimator on the last ``refine_max_samples`` pairs
+        refine: also run the refinement (``refine_method``) over the refine window
             (what ``~/refine`` does at the end of the bag) and write its products.
         progress: show a progress bar on stderr (only when it is a terminal).
         overwrite: replace an existing non-empty ``out_dir`` that holds earlier output.
@@ -608,6 +635,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         sink.map(last, grid)
         if refined is not None:
             sink.refined(last, refined)
+            sink.refined_poses(last, refined)
         writer.close()
         state = mapper.state
         basis = config.basis
@@ -622,27 +650,43 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         history = (f'{datetime.now(timezone.utc).isoformat(timespec="seconds")}: '
                    f'wiener_mapping {__version__} offline map of {bag_path}')
         try:
+            origin = out_settings.map_origin
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
-                         theta=state.theta, frequencies=basis.frequencies)
+                         theta=state.theta, frequencies=basis.frequencies,
+                         origin=None if origin is None else MapOrigin(*origin))
+            if refined is not None:
+                refined_grid = seabed_grid(basis, refined.states, refined.theta,
+                                           refined.theta_cov, out_settings.map_resolution,
+                                           out_settings.map_margin, out_settings.map_max_points)
+                write_netcdf(tmp / 'map_refined.nc', refined_grid, frame=frame,
+                             title=f'Refined seabed map from {bag_path.name} '
+                                   f'({refined.method} refinement of {refined.samples} pairs)',
+                             history=history, theta=refined.theta,
+                             frequencies=basis.frequencies,
+                             source=f'wiener_mapping {__version__}: {refined.method} refinement '
+                                    '(docs/refinement.md) of the online estimate',
+                             origin=None if origin is None else MapOrigin(*origin))
         except OSError as exc:
-            msg = f'cannot write {tmp / "map.nc"}: {_oneline(exc)}'
+            msg = f'cannot write the map files in {tmp}: {_oneline(exc)}'
             raise OfflineError(msg) from None
+        geotiff = _write_geotiff(tmp / 'map.tif', grid, origin)
         track = sink.track()
         gt: dict[str, Any] = {}
         theta_err = refined_err = position_err = true_xy = None
         if comparable and fed.true_theta is not None:
             theta_err = theta_error(fed.true_theta, track.theta)
             if refined is not None:
-                refined_err = float(theta_error(fed.true_theta, refined.dual.theta))
+                refined_err = float(theta_error(fed.true_theta, refined.theta))
         true_track = inputs.truth()
         if true_track is not None:
             true_xy = true_track[1]
-            position_err = position_errors(track, *true_track, basis.frequencies)
-            gt['final_position_error_m'] = float(position_err[-1, 0])
-            gt['final_position_error_wrapped_m'] = float(position_err[-1, 1])
-            gt['position_rmse_m'] = float(np.sqrt(np.mean(position_err[:, 0] ** 2)))
-            gt['position_rmse_wrapped_m'] = float(np.sqrt(np.mean(position_err[:, 1] ** 2)))
+            position_err = position_errors(track, *true_track, basis)
+            errors = track_errors(track.stamps, track.position, *true_track, model=basis)
+            gt['final_position_error_m'] = errors.final()
+            gt['final_position_error_wrapped_m'] = errors.final(wrapped=True)
+            gt['position_rmse_m'] = errors.rmse()
+            gt['position_rmse_wrapped_m'] = errors.rmse(wrapped=True)
         try:
             write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
                          theta_err=theta_err, position_err=position_err,
@@ -669,12 +713,30 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['note'] = ("the bag's ground-truth seabed uses other frequencies than the "
                           'configured basis, so theta errors are not comparable')
         elif refined is not None and fed.true_theta is not None:
-            gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.dual.theta))
+            gt['theta_error_refined'] = float(theta_error(fed.true_theta, refined.theta))
         summary['theta_error'] = err
     summary['products'] = {'estimates': 'estimates/', 'summary': 'summary.json',
-                           'map': 'map.nc', 'report': report}
+                           'map': 'map.nc', 'report': report, 'geotiff': geotiff}
+    if refined is not None:
+        summary['products']['map_refined'] = 'map_refined.nc'
     return summary
 
+
+
+def _write_geotiff(path: Path, grid: SeabedGrid, origin: tuple[float, float] | None) -> str:
+    """map.tif for GIS when the map is georeferenced and rasterio is installed; the product
+    name or why it was skipped (docs/vehicle.md §4)."""
+    if origin is None:
+        return 'skipped: map_origin is not set'
+    try:
+        from wiener_mapping.io.geotiff import write_geotiff
+        write_geotiff(path, grid, MapOrigin(*origin))
+    except ImportError:
+        return 'skipped: rasterio is not installed (pip install wiener_mapping[gis])'
+    except OSError as exc:
+        msg = f'cannot write {path}: {_oneline(exc)}'
+        raise OfflineError(msg) from None
+    return path.name
 
 def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: dict[str, Any],
              refined: RefineResult | None, refine: bool, refine_note: str,
@@ -716,19 +778,17 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
         if refined is None:
             summary['refined'] = {'error': refine_note}
         else:
-            dual = refined.dual
+            est = refined.estimate
             summary['refined'] = {
-                'theta': dual.theta.tolist(), 'theta_covariance': dual.theta_cov.tolist(),
-                'samples': refined.samples, 'iterations': dual.iterations,
-                'converged': dual.converged, 'seconds': refined.seconds,
-                'final_pose': dual.states[-1].tolist(),
-                'final_pose_covariance': dual.state_marginals()[-1].tolist()}
+                'method': refined.method,
+                'theta': refined.theta.tolist(), 'theta_covariance': refined.theta_cov.tolist(),
+                'samples': refined.samples, 'iterations': est.iterations,
+                'converged': est.converged, 'seconds': refined.seconds,
+                'final_pose': refined.states[-1].tolist(),
+                'final_pose_covariance': refined.states_cov[-1].tolist()}
     if fed.true_theta is not None or result['ground_truth']:
         summary['ground_truth'] = dict(result['ground_truth'])
     return summary
-
-
-# ------------------------------------------------------------------------------ command line
 
 
 def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
@@ -749,6 +809,62 @@ def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
                       progress=progress, overwrite=overwrite,
                       output=OutputSettings.from_node(settings), params_file=params_file)
     return summary, ignored
+
+
+def find_bags(folder: str | PathLike[str]) -> list[Path]:
+    """The bags directly inside ``folder``: rosbag2 folders (with ``metadata.yaml``) and loose
+    ``.mcap`` files, sorted by name."""
+    root = Path(folder)
+    if not root.is_dir():
+        msg = f'not a folder of bags: {root}'
+        raise OfflineError(msg)
+    return sorted(p for p in root.iterdir()
+                  if (p.is_dir() and (p / 'metadata.yaml').is_file())
+                  or (p.is_file() and p.suffix == '.mcap'))
+
+
+@dataclass(frozen=True)
+class FolderTask:
+    """One bag of :func:`map_folder` (picklable, for worker processes and dask workers)."""
+
+    bag: str
+    out: str
+    params_file: str | None
+    refine: bool
+    overwrite: bool
+
+
+def map_one(task: FolderTask) -> dict[str, Any]:
+    """:func:`run_map` of one bag without a progress bar; returns its summary."""
+    summary, _ = run_map(task.bag, task.out, params_file=task.params_file, refine=task.refine,
+                         overwrite=task.overwrite, progress=False)
+    return summary
+
+
+def map_folder(folder: str | PathLike[str], out: str | PathLike[str], *,
+               params_file: str | PathLike[str] | None = None, refine: bool = False,
+               overwrite: bool = False, workers: int | None = None,
+               scheduler: str | None = None
+               ) -> Iterator[tuple[Path, Path, dict[str, Any] | None, BaseException | None]]:
+    """``wiener-mapping map-folder``: map every bag of ``folder`` into ``out/<bag name>``.
+
+    The bags are independent tasks (:func:`wiener_mapping.tools.executor.run_tasks`): local
+    worker processes by default, a dask.distributed cluster with ``scheduler``. Yields
+    ``(bag, out_dir, summary, None)`` or ``(bag, out_dir, None, error)`` per bag as each
+    finishes; one bad bag
+    does not stop the others (and, like ``map``, leaves no output of its own).
+    """
+    from wiener_mapping.tools.executor import run_tasks
+    bags = find_bags(folder)
+    if not bags:
+        msg = f'no bags in {folder} (expected rosbag2 folders or .mcap files)'
+        raise OfflineError(msg)
+    root = Path(out)
+    tasks = [FolderTask(str(b), str(root / (b.stem if b.suffix == '.mcap' else b.name)),
+                        None if params_file is None else str(params_file), refine, overwrite)
+             for b in bags]
+    for done in run_tasks(map_one, tasks, workers=workers, scheduler=scheduler):
+        yield Path(done.task.bag), Path(done.task.out), done.result, done.error
 
 
 def summary_text(summary: Mapping[str, Any], out: str | PathLike[str]) -> str:
