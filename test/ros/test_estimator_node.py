@@ -220,7 +220,10 @@ def test_survey_updates_match_the_offline_pipeline_exactly(session: Session) -> 
         _assert_pose_ok(msg)
     # stamped with the depth stamps, in order
     assert [stamp_ns(m.header.stamp) for m in poses] == session.survey.depth_ns[:N_SURVEY].tolist()
-    # same messages -> same estimate
+    # same messages -> same estimate; ~/theta is a topic of its own, whose last message may
+    # arrive after the last pose
+    session.probe.wait_for(lambda: len(session.thetas) >= N_SURVEY, 15.0,
+                           what=f'{N_SURVEY} theta messages', process=session.proc)
     theta = np.asarray(session.thetas.messages[-1].data)
     np.testing.assert_allclose(theta, session.offline.state.theta, rtol=0, atol=1e-10)
     last = poses[-1].pose.pose.position
