@@ -85,3 +85,19 @@ def test_local_model_has_no_batch_refinement() -> None:
     mapper = OnlineMapper(MapperConfig(map_model='local', **SETTINGS))
     with pytest.raises(RefineUnavailable):
         mapper.begin_refine()
+
+
+@pytest.mark.parametrize('model', ['local', 'hsgp'])
+def test_set_pose_keeps_the_seabed_models_map(survey, model: str) -> None:
+    _, log = survey
+    mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS))
+    updates = _feed(mapper, log)
+    before = mapper.state
+    mapper.set_pose(updates[-1].stamp_ns, [3.0, 4.0], [[0.25, 0.0], [0.0, 0.25]])
+    after = mapper.state
+    np.testing.assert_array_equal(after.theta, before.theta)
+    np.testing.assert_array_equal(after.theta_cov, before.theta_cov)
+    np.testing.assert_allclose(after.position, [3.0, 4.0])
+    np.testing.assert_allclose(after.position_cov, 0.25 * np.eye(2))
+    np.testing.assert_array_equal(after.cross_cov, 0.0)
+    assert mapper.stats().pose_resets == 1

@@ -27,9 +27,9 @@ class Recorder:
         self.samples: list[object] = []
         add = self.mapper.add
 
-        def record(sample: object) -> list[object]:
+        def record(sample: object, **options: object) -> list[object]:
             self.samples.append(sample)
-            return add(sample)  # type: ignore[arg-type]
+            return add(sample, **options)  # type: ignore[arg-type]
 
         self.mapper.add = record  # type: ignore[method-assign]
 
@@ -166,3 +166,36 @@ def test_a_ping_updates_the_mapper_and_an_empty_one_is_rejected() -> None:
     mapper.add(PingSample(T0 + 30 * 100 * MS, np.full(3, math.nan), np.zeros((3, 2)),
                           np.ones(3)))
     assert mapper.stats().rejected['depth']['no_valid_beams'] == before + 1
+
+
+def _ping_survey(mapper: OnlineMapper, n: int, start: int = 0) -> list[object]:
+    from wiener_mapping.stream.samples import PingSample
+    offsets = np.stack([np.zeros(8), np.linspace(-5.0, 5.0, 8)], axis=1)
+    theta = mapper.config.prior.mean
+    updates: list[object] = []
+    for k in range(start, start + n):
+        t = T0 + k * 100 * MS
+        updates += mapper.add_velocity(t, 0.5, 0.0)
+        y = mapper.basis.features(np.array([0.05 * k, 0.0]) + offsets) @ theta
+        updates += mapper.add(PingSample(t, y, offsets, np.full(8, 0.01), ''),
+                              shed=k == start + n - 1 and start > 0)
+    return updates
+
+
+def test_pings_pass_the_stamp_gate_and_can_be_shed() -> None:
+    from wiener_mapping.stream.samples import PingSample
+    mapper = OnlineMapper(MapperConfig(depth_min_period=0.0, sync_slop=0.06))
+    assert len(_ping_survey(mapper, 20)) >= 18
+    before = mapper.state
+    # a lone ping stamped an hour ahead is held by the gate, never processed ...
+    far = T0 + 3600 * 10**9
+    offsets = np.zeros((2, 2))
+    assert mapper.add(PingSample(far, np.full(2, 40.0), offsets, np.full(2, 0.01), '')) == []
+    # ... and rejected as a time outlier once the streams carry on; a shed ping gets the
+    # time update only
+    updates = _ping_survey(mapper, 5, start=20)
+    assert mapper.stats().rejected['depth']['time_outlier'] == 1
+    assert updates[-1].status == 'shed' and not updates[-1].accepted
+    assert mapper.stats().shed == 1
+    assert all(u.status == 'accepted' for u in updates[:-1])
+    assert np.isfinite(mapper.state.position).all() and before is not mapper.state

@@ -4,7 +4,9 @@
 Each subscription reads its message with a reader of :mod:`wiener_mapping.io.messages` and
 hands the values to the mapper (map-frame twist, Range) or to
 :class:`~wiener_mapping.stream.vehicle.VehicleInputs` (body twist + IMU, odometry, vehicle
-depth, multibeam returns). Topic names are parameters and also ordinary ROS names, so
+depth, multibeam returns). ``shed`` (optional) says whether the node is overloaded: sonar
+readings and pings offered while it is true get the time update only
+(:meth:`~wiener_mapping.stream.mapper.OnlineMapper.add_depth`). Topic names are parameters and also ordinary ROS names, so
 ``--ros-args -r /auv/imu:=/my/imu`` remaps them as well.
 """
 
@@ -41,8 +43,12 @@ def _none(_updates: object = None) -> list[EstimateUpdate]:
     return []
 
 
-def input_subscriptions(s: NodeSettings, mapper: OnlineMapper,
-                        vehicle: VehicleInputs) -> list[Subscription]:
+def _never() -> bool:
+    return False
+
+
+def input_subscriptions(s: NodeSettings, mapper: OnlineMapper, vehicle: VehicleInputs,
+                        shed: Callable[[], bool] = _never) -> list[Subscription]:
     """The subscriptions the settings ask for (see the module docstring)."""
     v = s.vehicle
     subs: list[Subscription] = []
@@ -74,11 +80,12 @@ def input_subscriptions(s: NodeSettings, mapper: OnlineMapper,
         subs.append(Subscription('imu_topic', Imu, s.imu_topic, on_imu))
     if v.sonar_input == 'range':
         subs.append(Subscription('depth_topic', Range, s.depth_topic,
-                                 lambda m: vehicle.add_altitude(messages.depth_sample(m))))
+                                 lambda m: vehicle.add_altitude(messages.depth_sample(m),
+                                                                shed=shed())))
     else:
         def on_cloud(m: Any) -> list[EstimateUpdate]:
             stamp, pts, frame = messages.cloud_points(m)
-            return vehicle.add_returns(stamp, pts, frame)
+            return vehicle.add_returns(stamp, pts, frame, shed=shed())
 
         subs.append(Subscription('multibeam_topic', PointCloud2, s.multibeam_topic, on_cloud))
     if v.vehicle_depth_input == 'pressure':

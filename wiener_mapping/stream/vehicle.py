@@ -393,12 +393,14 @@ class VehicleInputs:
                 self.config.vehicle_depth_variance
             return self._release(self._vertical.add(1, int(stamp_ns), (float(depth), float(var))))
 
-    def add_altitude(self, sample: DepthSample) -> list[EstimateUpdate]:
+    def add_altitude(self, sample: DepthSample, *, shed: bool = False) -> list[EstimateUpdate]:
         """Offer one altitude (``sensor_msgs/Range`` from the vehicle to the seabed): with a
         vehicle-depth input it waits for the vehicle depth nearest in stamp and becomes the
-        reading ``vehicle depth + altitude`` (variances added, the limits shifted alike)."""
+        reading ``vehicle depth + altitude`` (variances added, the limits shifted alike).
+        ``shed`` as for :meth:`OnlineMapper.add_depth` (without a vehicle-depth input; a
+        reading paired with a vehicle depth is never shed)."""
         if self.config.vehicle_depth_input == 'none':
-            return self.mapper.add(sample)
+            return self.mapper.add(sample, shed=shed)
         with self._lock:
             self.received['altitude'] += 1
             if sample.stamp_ns <= 0 or range_rejection(sample.range, sample.min_range,
@@ -408,10 +410,10 @@ class VehicleInputs:
             return self._release(self._vertical.add(0, int(sample.stamp_ns), sample))
 
     def add_returns(self, stamp_ns: int, points: np.ndarray,
-                    frame_id: str = '') -> list[EstimateUpdate]:
+                    frame_id: str = '', *, shed: bool = False) -> list[EstimateUpdate]:
         """Offer the returns of one multibeam ping: ``points`` ``(B, 3)`` in the sonar frame
         (m, REP-103 axes, z up; a return below the sonar has z < 0), rotated by the attitude
-        nearest in time (docs/multibeam.md §1)."""
+        nearest in time (docs/multibeam.md §1). ``shed`` as for :meth:`add_altitude`."""
         with self._lock:
             self.received['ping'] += 1
             stamp = int(stamp_ns)
@@ -428,7 +430,7 @@ class VehicleInputs:
                 if self.config.vehicle_depth_input == 'none':
                     depths, offsets, variances, errors = beams
                     return self.mapper.add(PingSample(stamp, depths, offsets, variances,
-                                                      frame_id, errors))
+                                                      frame_id, errors), shed=shed)
                 return self._release(self._vertical.add(0, stamp, (stamp, beams, frame_id)))
 
             return self._wait_for_attitude(stamp, work)
