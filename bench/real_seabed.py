@@ -45,7 +45,6 @@ import math
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -55,7 +54,11 @@ from wiener_mapping.io.params_file import read_blocks
 from wiener_mapping.params import MAPPER_PARAMETERS
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping_sim.terrain import GriddedSeabed, make_terrain
+from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import surveys as sv  # noqa: E402  (the survey bench's results file format)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'bench' / 'results' / 'real_seabed.jsonl'
@@ -325,16 +328,8 @@ def _key(r: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def load(path: Path = RESULTS) -> list[dict[str, Any]]:
-    """All run records in ``path`` (a missing file is empty; a torn last line is skipped)."""
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+    """All run records in ``path`` (as :func:`surveys.load`)."""
+    return sv.load(path)
 
 
 def _task(task: tuple[str, int, str, bool]) -> dict[str, Any]:
@@ -348,12 +343,15 @@ def cmd_run(a: argparse.Namespace) -> int:
              if (t, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.results, 'a', encoding='utf-8') as out, \
-            ProcessPoolExecutor(max_workers=a.workers, initializer=os.nice,
-                                initargs=(a.nice,)) as pool:
-        futures = [pool.submit(_task, t) for t in tasks]
-        for i, fut in enumerate(as_completed(futures)):
-            rec = fut.result()
+    failures = 0
+    with open(a.results, 'a', encoding='utf-8') as out:
+        for i, done_ in enumerate(run_tasks(_task, tasks, workers=a.workers,
+                                            scheduler=a.scheduler, nice=a.nice)):
+            if done_.error is not None:   # report and keep going; the run stays to do
+                failures += 1
+                print(f'error: {done_.task}: {done_.error!r}', file=sys.stderr)
+                continue
+            rec = done_.result
             out.write(json.dumps(rec) + '\n')
             out.flush()
             if not a.quiet:
@@ -361,6 +359,8 @@ def cmd_run(a: argparse.Namespace) -> int:
                       f'{rec["method"]}: map {rec["map_rmse"]:.3f} m, position '
                       f'{rec["position_rmse"]:.2f} m (DR {rec["dr_rmse"]:.2f}), NEES '
                       f'{rec["nees_median"]:.2f}', file=sys.stderr, flush=True)
+    if failures:
+        return 1
     return 0
 
 
@@ -451,6 +451,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument('--seeds', type=int, default=20)
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=15)
+    r.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='run on a dask.distributed cluster (tcp://host:8786) instead of local '
+                        'worker processes')
     r.add_argument('--no-references', action='store_true')
     r.add_argument('--quiet', action='store_true')
     r.add_argument('--results', type=Path, default=RESULTS)
