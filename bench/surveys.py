@@ -73,7 +73,7 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, wrap_to_lattice
+from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
 from wiener_mapping.stream.health import ERROR, WARN
 from wiener_mapping.stream.mapper import NS_PER_S, EstimateUpdate, MapperConfig, OnlineMapper
 from wiener_mapping.tools.executor import run_tasks
@@ -342,12 +342,12 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     est = np.array([u.position for u in updates])
     cov = np.array([u.position_cov for u in updates])
     stamps = np.array([u.stamp_ns for u in updates])
-    raw = est - true
-    err = wrap_to_lattice(raw, seabed.basis)
+    # the truth is known at every update's stamp, so no estimate falls outside it
+    errors = track_errors(stamps, est, stamps, true, model=seabed.basis, covariances=cov)
+    raw, err, nees = errors.error, errors.wrapped, errors.nees
     dist = np.hypot(err[:, 0], err[:, 1])
     raw_dist = np.hypot(raw[:, 0], raw[:, 1])
     tail = max(1, len(dist) // 10)
-    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
     dead = np.cumsum([u.displacement for u in updates], axis=0) + data.initial_position - true
     th = updates[-1].theta
     final = float(dist[-tail:].mean())
