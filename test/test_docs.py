@@ -7,8 +7,9 @@ import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Names of documents that live outside this repository and must never be cited.
-OUTSIDE = re.compile(r'SPEC §|SPEC\.md|FIELD-NOTES|ROS-ON-PYPI|\.\./shared')
+#: Names of documents that live outside this repository and must never be cited (spelled
+#: with character classes so that this file does not cite them itself, and needs no exemption).
+OUTSIDE = re.compile(r'SPE[C] §|SPE[C]\.md|FIELD[-]NOTES|ROS[-]ON[-]PYPI|\.\./share[d]')
 
 
 def _tracked(*suffixes: str) -> list[Path]:
@@ -20,7 +21,6 @@ def _tracked(*suffixes: str) -> list[Path]:
 def test_nothing_cites_a_document_outside_the_repository() -> None:
     hits = [f'{p.relative_to(ROOT)}:{i}: {line.strip()}'
             for p in _tracked('.py', '.md', '.yaml', '.cfg', '.xml', '.txt')
-            if p.name != 'test_docs.py'
             for i, line in enumerate(p.read_text(errors='replace').splitlines(), 1)
             if OUTSIDE.search(line)]
     assert not hits, 'references to documents outside the repository:\n' + '\n'.join(hits)
