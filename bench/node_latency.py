@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -66,65 +67,105 @@ def _stop(proc: subprocess.Popen) -> None:
             pass
 
 
-def run(rate: float, seconds: float) -> dict[str, float]:
-    """Send ``rate`` pairs/s for ``seconds``; return latency statistics and the loss."""
-    import rclpy
-    from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Range
+class Probe:
+    """The bench side over DDS: an estimator process, a node publishing (TwistStamped, Range)
+    pairs to it and recording the DDS reception time (ns) of its ``~/pose`` per stamp in
+    :attr:`got` (``received_timestamp``, so this process's callback queue does not count).
 
-    log = tempfile.mktemp(prefix='estimator-', suffix='.log')
-    proc = _start_estimator(rate, log)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('latency_bench', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    pub_v = node.create_publisher(TwistStamped, '/auv/velocity', qos)
-    pub_d = node.create_publisher(Range, '/auv/sonar/depth', qos)
-    sent: dict[int, int] = {}
-    got: dict[int, int] = {}
+    Use as a context manager; :meth:`close` stops the node and the estimator.
+    """
 
-    def on_pose(msg: PoseWithCovarianceStamped, info: dict) -> None:
-        got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = int(
-            info['received_timestamp'])
+    def __init__(self, rate: float, name: str) -> None:
+        import rclpy
+        from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Range
 
-    node.create_subscription(PoseWithCovarianceStamped, '/estimator_node/pose', on_pose, qos)
-    try:
-        deadline = time.monotonic() + 30
-        while (pub_v.get_subscription_count() < 1 or pub_d.get_subscription_count() < 1
-               or node.count_publishers('/estimator_node/pose') < 1):
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError('estimator_node did not come up:\n' + open(log).read()[-2000:])
-            ex.spin_once(timeout_sec=0.05)
+        self.rate = rate
+        self.log = tempfile.mktemp(prefix='estimator-', suffix='.log')
+        self.proc = _start_estimator(rate, self.log)
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node(name, context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_v = self.node.create_publisher(TwistStamped, '/auv/velocity', qos)
+        self.pub_d = self.node.create_publisher(Range, '/auv/sonar/depth', qos)
+        self.got: dict[int, int] = {}
+
+        def on_pose(msg: PoseWithCovarianceStamped, info: dict) -> None:
+            self.got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = int(
+                info['received_timestamp'])
+
+        self.node.create_subscription(PoseWithCovarianceStamped, '/estimator_node/pose',
+                                      on_pose, qos)
+
+    def __enter__(self) -> Probe:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_ready(self, ready: Callable[[], bool] = lambda: True, timeout: float = 30.0) -> None:
+        """Spin until the estimator subscribes, publishes ``~/pose`` and ``ready()`` holds."""
+        deadline = time.monotonic() + timeout
+        while (self.pub_v.get_subscription_count() < 1 or self.pub_d.get_subscription_count() < 1
+               or self.node.count_publishers('/estimator_node/pose') < 1 or not ready()):
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError('estimator_node did not come up:\n'
+                                   + open(self.log).read()[-2000:])
+            self.ex.spin_once(timeout_sec=0.05)
         time.sleep(0.5)
-        n = int(rate * seconds)
-        period_ns = round(1e9 / rate)
+
+    def send(self, n: int, before: Callable[[int], None] = lambda k: None) -> dict[int, int]:
+        """Publish ``n`` pairs at :attr:`rate`, spinning between them, calling ``before(k)``
+        ahead of pair ``k``; returns the system time (ns) just before each Range, by stamp."""
+        period_ns = round(1e9 / self.rate)
         t0 = time.perf_counter_ns()
         stamp0 = time.time_ns()
         rng = np.random.default_rng(0)
+        sent: dict[int, int] = {}
         for k in range(n):
             due = t0 + k * period_ns
             while True:
                 now = time.perf_counter_ns()
                 if now >= due:
                     break
-                ex.spin_once(timeout_sec=min(0.001, (due - now) / 1e9))
+                self.ex.spin_once(timeout_sec=min(0.001, (due - now) / 1e9))
+            before(k)
             stamp = stamp0 + k * period_ns
             tw, r = make_pair(stamp, rng)
-            pub_v.publish(tw)
+            self.pub_v.publish(tw)
             sent[stamp] = time.time_ns()
-            pub_d.publish(r)
-        end = time.monotonic() + 5.0
-        while len(got) < n and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
-    finally:
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-        _stop(proc)
+            self.pub_d.publish(r)
+        return sent
+
+    def spin_until(self, done: Callable[[], bool], seconds: float,
+                   each: Callable[[], None] = lambda: None) -> None:
+        """Spin until ``done()`` or for at most ``seconds``, calling ``each()`` per round."""
+        end = time.monotonic() + seconds
+        while not done() and time.monotonic() < end:
+            self.ex.spin_once(timeout_sec=0.01)
+            each()
+
+    def close(self) -> None:
+        import rclpy
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        _stop(self.proc)
+
+
+def run(rate: float, seconds: float) -> dict[str, float]:
+    """Send ``rate`` pairs/s for ``seconds``; return latency statistics and the loss."""
+    n = int(rate * seconds)
+    with Probe(rate, 'latency_bench') as probe:
+        probe.wait_ready()
+        sent = probe.send(n)
+        probe.spin_until(lambda: len(probe.got) >= n, 5.0)
+    got = probe.got
     lat = np.array([got[s] - sent[s] for s in sent if s in got], dtype=float) / 1e6
     return {'rate': rate, 'sent': len(sent), 'received': len(lat),
             'p50': float(np.percentile(lat, 50)) if lat.size else float('nan'),

@@ -26,7 +26,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from node_latency import _start_estimator, _stop, make_pair  # noqa: E402
+from node_latency import Probe  # noqa: E402
 
 PHASES = ('quiet', 'refining', 'concurrent')
 
@@ -51,93 +50,47 @@ def _status(success: bool, message: str) -> str:
 
 def run(rate: float, phase_seconds: float, concurrent: int) -> dict[str, Any]:
     """One estimator, three phases (module docstring); the statistics per phase."""
-    import rclpy
-    from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Range
+    from rclpy.qos import QoSProfile
     from std_srvs.srv import Trigger
 
-    log = tempfile.mktemp(prefix='estimator-', suffix='.log')
-    proc = _start_estimator(rate, log)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('refine_latency_bench', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    pub_v = node.create_publisher(TwistStamped, '/auv/velocity', qos)
-    pub_d = node.create_publisher(Range, '/auv/sonar/depth', qos)
-    # deep enough for a burst of concurrent calls (the default service QoS keeps 10 responses)
-    client = node.create_client(Trigger, '/estimator_node/refine',
-                                qos_profile=QoSProfile(depth=1000))
-    sent: dict[int, tuple[int, str]] = {}
-    got: dict[int, int] = {}
     calls: list[dict[str, Any]] = []
     pending: list[tuple[Any, dict[str, Any]]] = []
+    per_phase = int(rate * phase_seconds)
+    n = per_phase * len(PHASES)
+    with Probe(rate, 'refine_latency_bench') as probe:
+        # deep enough for a burst of concurrent calls (the default service QoS keeps 10 responses)
+        client = probe.node.create_client(Trigger, '/estimator_node/refine',
+                                          qos_profile=QoSProfile(depth=1000))
 
-    def on_pose(msg: PoseWithCovarianceStamped, info: dict) -> None:
-        got[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = int(
-            info['received_timestamp'])
+        def call(phase: str) -> None:
+            rec: dict[str, Any] = {'phase': phase, 't0': time.monotonic()}
+            pending.append((client.call_async(Trigger.Request()), rec))
 
-    def call(phase: str) -> None:
-        rec: dict[str, Any] = {'phase': phase, 't0': time.monotonic()}
-        pending.append((client.call_async(Trigger.Request()), rec))
+        def collect() -> None:
+            for fut, rec in list(pending):
+                if fut.done():
+                    pending.remove((fut, rec))
+                    res = fut.result()
+                    rec['seconds'] = time.monotonic() - rec['t0']
+                    rec['status'] = _status(res.success, res.message)
+                    rec['message'] = res.message[:200]
+                    calls.append(rec)
 
-    def collect() -> None:
-        for fut, rec in list(pending):
-            if fut.done():
-                pending.remove((fut, rec))
-                res = fut.result()
-                rec['seconds'] = time.monotonic() - rec['t0']
-                rec['status'] = _status(res.success, res.message)
-                rec['message'] = res.message[:200]
-                calls.append(rec)
-
-    node.create_subscription(PoseWithCovarianceStamped, '/estimator_node/pose', on_pose, qos)
-    try:
-        deadline = time.monotonic() + 30
-        while (pub_v.get_subscription_count() < 1 or pub_d.get_subscription_count() < 1
-               or node.count_publishers('/estimator_node/pose') < 1
-               or not client.service_is_ready()):
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError('estimator_node did not come up:\n' + open(log).read()[-2000:])
-            ex.spin_once(timeout_sec=0.05)
-        time.sleep(0.5)
-        per_phase = int(rate * phase_seconds)
-        n = per_phase * len(PHASES)
-        period_ns = round(1e9 / rate)
-        t0 = time.perf_counter_ns()
-        stamp0 = time.time_ns()
-        rng = np.random.default_rng(0)
-        for k in range(n):
+        def before(k: int) -> None:
             phase = PHASES[k // per_phase]
-            due = t0 + k * period_ns
-            while True:
-                now = time.perf_counter_ns()
-                if now >= due:
-                    break
-                ex.spin_once(timeout_sec=min(0.001, (due - now) / 1e9))
             collect()
             if phase == 'refining' and not pending:
                 call(phase)
             elif phase == 'concurrent' and not pending:
                 for _ in range(concurrent):
                     call(phase)
-            stamp = stamp0 + k * period_ns
-            tw, r = make_pair(stamp, rng)
-            pub_v.publish(tw)
-            sent[stamp] = (time.time_ns(), phase)
-            pub_d.publish(r)
-        end = time.monotonic() + 120.0
-        while (len(got) < n or pending) and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
-            collect()
-    finally:
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-        _stop(proc)
+
+        probe.wait_ready(client.service_is_ready)
+        sent_at = probe.send(n, before)
+        probe.spin_until(lambda: len(probe.got) >= n and not pending, 120.0, collect)
+    got = probe.got
+    # pair k was sent in phase k // per_phase, and stamps increase with k
+    sent = {s: (t, PHASES[k // per_phase]) for k, (s, t) in enumerate(sorted(sent_at.items()))}
     out: dict[str, Any] = {'rate': rate, 'phase_seconds': phase_seconds,
                            'concurrent': concurrent, 'unanswered': len(pending)}
     for phase in PHASES:
