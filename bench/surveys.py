@@ -187,14 +187,9 @@ def generate_a(survey: str, relief: str, seed: int, variant: str = 'nominal') ->
     """Generator A: the simulator node's :class:`SurveySimulator` (module docstring)."""
     factor, outlier, dropout = _noise(variant)
     q = PROCESS_NOISE * factor
-    seabed = Seabed.survey(seed=seed, mean_depth=MEAN_DEPTH[relief], relief=RELIEFS[relief])
-    sim = SurveySimulator(velocity_profile(survey), seabed, dt=VELOCITY_DT,
-                          process_noise_density=q, sonar_rate_hz=SONAR_HZ,
-                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
-                          dropout_probability=DROPOUT if math.isnan(dropout) else dropout,
-                          outlier_probability=OUTLIER if math.isnan(outlier) else outlier,
-                          outlier_magnitude=OUTLIER_M, seed=seed)
-    log = sim.run(round(DURATION_S / VELOCITY_DT) + 1)
+    seabed, log = simulate(survey, relief, seed, process_noise_density=q,
+                           dropout_probability=DROPOUT if math.isnan(dropout) else dropout,
+                           outlier_probability=OUTLIER if math.isnan(outlier) else outlier)
     return Survey(START_NS + np.round(log.times * NS_PER_S).astype(np.int64), log.velocities,
                   START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64),
                   log.sonar_depths, log.sonar_positions, seabed, q, np.zeros(2), 0.01,
@@ -258,14 +253,17 @@ def simulate(survey: str, relief: str, seed: int, *, duration_s: float = DURATIO
 
 
 def mapper_config(seabed: Seabed, method: str, **extra: Any) -> MapperConfig:
-    """The pipeline's configuration for ``seabed`` (its prior box) and ``method``."""
+    """The pipeline's configuration for ``seabed`` (its prior box) and ``method``; ``extra``
+    replaces any setting (e.g. ``process_noise``, ``initial_position``)."""
     prior = seabed.prior
     assert prior is not None
-    return MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
-                        measurement_variance=SONAR_VARIANCE, process_noise=PROCESS_NOISE,
-                        velocity_min_period=0.9 * VELOCITY_DT,
-                        depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
-                        **{**METHODS[method], **extra})
+    options: dict[str, Any] = {
+        'prior_lower': tuple(prior.lower), 'prior_upper': tuple(prior.upper),
+        'measurement_variance': SONAR_VARIANCE, 'process_noise': PROCESS_NOISE,
+        'velocity_min_period': 0.9 * VELOCITY_DT,
+        'depth_min_period': 0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
+        **METHODS[method], **extra}
+    return MapperConfig(**options)
 
 
 def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np.ndarray, float]:
@@ -294,16 +292,10 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     """Generate one survey, run ``method`` through the pipeline and measure it."""
     data = GENERATE[generator](survey, relief, seed, variant)
     seabed = data.seabed
-    prior = seabed.prior
-    assert prior is not None
     settings = {**METHODS[method], **(overrides or {})}
-    cfg = MapperConfig(prior_lower=tuple(prior.lower), prior_upper=tuple(prior.upper),
-                       measurement_variance=SONAR_VARIANCE, process_noise=data.process_noise,
-                       initial_position=tuple(data.initial_position),
-                       initial_covariance=(data.initial_variance,),
-                       velocity_min_period=0.9 * VELOCITY_DT,
-                       depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
-                       **settings)
+    cfg = mapper_config(seabed, method, process_noise=data.process_noise,
+                        initial_position=tuple(data.initial_position),
+                        initial_covariance=(data.initial_variance,), **(overrides or {}))
     mapper = OnlineMapper(cfg)
     ping_ns, tick_ns = data.ping_ns, data.velocity_ns
     truth = dict(zip(ping_ns.tolist(), data.truth))
