@@ -101,3 +101,25 @@ def test_set_pose_keeps_the_seabed_models_map(survey, model: str) -> None:
     np.testing.assert_allclose(after.position_cov, 0.25 * np.eye(2))
     np.testing.assert_array_equal(after.cross_cov, 0.0)
     assert mapper.stats().pose_resets == 1
+
+
+@pytest.mark.parametrize('model', ['hsgp', 'local'])
+def test_multibeam_on_a_seabed_model_is_refused_with_a_named_error(model: str) -> None:
+    """The ping update needs closed-form moments at shifted points, which only the Fourier
+    features have: the vehicle inputs refuse the combination when they are built."""
+    from wiener_mapping.stream.vehicle import VehicleConfig, VehicleInputs
+    mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS))
+    with pytest.raises(ValidationError, match="sonar_input: 'multibeam' needs map_model 'fourier'"):
+        VehicleInputs(mapper, VehicleConfig(sonar_input='multibeam'))
+    VehicleInputs(mapper, VehicleConfig(sonar_input='range'))   # a single beam is fine
+
+
+def test_the_joint_filters_ping_update_refuses_a_model_without_point_set_moments() -> None:
+    from wiener_mapping.filters import FilterPrior, make_filter
+    from wiener_mapping.models.hilbert import HilbertGP
+    model = HilbertGP((0.0, 12.0, 0.0, 8.0), 'se', 3.0, 1.0)
+    mean, var = model.prior(40.0, 2.0)
+    filt = make_filter('joint', model, 0.01, 0.01)
+    state = filt.initial(FilterPrior(mean, np.diag(var), [6.0, 4.0], 0.01))
+    with pytest.raises(ValidationError, match='no closed-form moments at shifted points'):
+        filt.update_points(state, [40.0], [[0.0, 0.0]])

@@ -45,6 +45,7 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.points import PingErrors
+from wiener_mapping.models.base import PointSetModel
 from wiener_mapping.params import (MOTION_INPUTS, SONAR_INPUTS, VEHICLE_DEPTH_INPUTS,
                                    VEHICLE_PARAMETERS)
 from wiener_mapping.stream.inputs import range_rejection
@@ -170,7 +171,8 @@ class VehicleInputs:
                  queue_size: int = 50) -> None:
         self.mapper = mapper
         self.config = VehicleConfig() if config is None else config
-        if self.config.sonar_input == 'multibeam' and mapper.config.map_model != 'fourier':
+        if self.config.sonar_input == 'multibeam' and not isinstance(mapper.model,
+                                                                       PointSetModel):
             # the ping update needs the moments of shifted points, closed form for the Fourier
             # features only (docs/multibeam.md §2)
             msg = (f"sonar_input: 'multibeam' needs map_model 'fourier' "
