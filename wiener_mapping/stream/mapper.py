@@ -623,11 +623,9 @@ class OnlineMapper:
         phi = None
         if isinstance(filt, LocalJointFilter):
             mean, var = model.map_moments(pts, filt.map_blocks(state))  # type: ignore[attr-defined,arg-type]
+            std = np.sqrt(np.maximum(var, 0.0))
         else:
-            phi = model.features(pts)
-            mean = phi @ summary.theta
-            var = np.einsum('nk,kl,nl->n', phi, summary.theta_cov, phi)
-        std = np.sqrt(np.maximum(var, 0.0))
+            phi, mean, std = _linear_depths(model, pts, summary.theta, summary.theta_cov)
         if self.config.map_model == 'fourier':
             return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
                               _near(pts, path, swath + res))
@@ -643,7 +641,6 @@ class OnlineMapper:
         inside = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
         return SeabedGrid(pts[:, 0], pts[:, 1], mean, std, res,
                           inside & (std < OBSERVED_STD_FRACTION * prior), float(np.median(prior)))
-
 
     def begin_refine(self) -> RefineJob:
         """Copy the refine window and mark a refinement as running.
@@ -1027,6 +1024,14 @@ def _grid(lo: np.ndarray, hi: np.ndarray, res: float, cap: int) -> tuple[np.ndar
     return np.stack([xx.ravel(), yy.ravel()], axis=1), res
 
 
+def _linear_depths(model: MapModel, pts: np.ndarray, theta: np.ndarray,
+                   theta_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(φ (n, K), h_θ̂ (n,), √(φᵀΣθφ) (n,))`` at the points ``pts`` ``(n, 2)`` (m)."""
+    phi = model.features(pts)
+    var = np.einsum('nk,kl,nl->n', phi, theta_cov, phi)
+    return phi, phi @ theta, np.sqrt(np.maximum(var, 0.0))
+
+
 def _near(pts: np.ndarray, path: np.ndarray, radius: float) -> np.ndarray:
     """``(n,)`` whether each of ``pts`` ``(n, 2)`` lies within ``radius`` (m) of ``path``."""
     dist, _ = cKDTree(path).query(pts, distance_upper_bound=radius)
@@ -1048,10 +1053,8 @@ def seabed_grid(model: MapModel, positions: np.ndarray, theta: np.ndarray,
     cap = as_int(max_points, 'max_points', 1)
     xy = np.asarray(positions, dtype=float)
     pts, res = _grid(xy.min(axis=0) - pad, xy.max(axis=0) + pad, res, cap)
-    phi = model.features(pts)
-    var = np.einsum('nk,kl,nl->n', phi, theta_cov, phi)
-    return SeabedGrid(pts[:, 0], pts[:, 1], phi @ theta, np.sqrt(np.maximum(var, 0.0)), res,
-                      _near(pts, xy, float(swath) + res))
+    _, depth, std = _linear_depths(model, pts, theta, theta_cov)
+    return SeabedGrid(pts[:, 0], pts[:, 1], depth, std, res, _near(pts, xy, float(swath) + res))
 
 
 def _make_matcher(config: MapperConfig) -> ApproximateTimeMatcher:
