@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from wiener_mapping.models import FourierBasis
+from wiener_mapping.record import Record
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 
 BENCH = Path(__file__).resolve().parents[1] / 'bench'
@@ -128,3 +130,18 @@ def line_survey_grid(resolution: float = 0.25, margin: float = 3.0) -> tuple[Any
         x = np.array([0.1 * k, 0.02 * max(k - 30, 0)])
         mapper.add_depth(t, float(mapper.basis.features(x) @ theta), 0.01, 0.5, 200.0)
     return mapper, mapper.seabed_grid(resolution, margin, 100_000)
+
+
+def known_state_survey(n: int, seed: int) -> tuple[Record, np.ndarray, np.ndarray]:
+    """``(record, θ, positions)``: ``n`` thesis-basis depths (noise 0.1 m) along large random
+    steps from (3.2, 2.8), θ ~ U[2, 8]^11 (a survey whose states the depths pin down)."""
+    basis = FourierBasis.preset('thesis')
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(2, 8, 11)
+    disp = np.zeros((n, 2))
+    disp[1:] = rng.uniform(-20, 20, size=(n - 1, 2))
+    x = np.array([3.2, 2.8]) + np.cumsum(disp, axis=0)
+    y = basis.depth(theta, x) + 0.1 * rng.standard_normal(n)
+    dts = np.full(n, 0.1)
+    dts[0] = 0.0
+    return Record.create(disp, dts, y, 0.01), theta, x

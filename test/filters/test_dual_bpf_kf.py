@@ -13,19 +13,9 @@ from wiener_mapping.models import FourierBasis
 from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import ThesisDesign
 
+from helpers import known_state_survey
+
 BASIS = FourierBasis.preset('thesis')
-
-
-def _known_state_survey(n: int, seed: int) -> tuple[Record, np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    theta = rng.uniform(2, 8, 11)
-    disp = np.zeros((n, 2))
-    disp[1:] = rng.uniform(-20, 20, size=(n - 1, 2))
-    x = np.array([3.2, 2.8]) + np.cumsum(disp, axis=0)
-    y = BASIS.depth(theta, x) + 0.1 * rng.standard_normal(n)
-    dts = np.full(n, 0.1)
-    dts[0] = 0.0
-    return Record.create(disp, dts, y, 0.01), theta, x
 
 
 def _prior(design: ThesisDesign) -> FilterPrior:
@@ -35,7 +25,7 @@ def _prior(design: ThesisDesign) -> FilterPrior:
 def test_with_exact_states_it_is_bayesian_linear_regression() -> None:
     """Zero process and x₀ noise: every particle sits on the true path, H_t = φ(x_t), and the
     Kalman filter over the record equals the closed-form Gaussian posterior."""
-    rec, _, x = _known_state_survey(60, 161)
+    rec, _, x = known_state_survey(60, 161)
     mu0, sig0 = np.full(11, 5.0), 3.0 * np.eye(11)
     res = run_records(DualBpfKf(BASIS, 0.0, 0.01, particles=5),
                       FilterPrior(mu0, sig0, (3.2, 2.8), 0.0), rec, rng=162)
@@ -109,7 +99,7 @@ def test_options_are_validated() -> None:
         DualBpfKf(BASIS, 0.01, 0.01, particles=0)
     with pytest.raises(ValidationError, match='seed'):
         DualBpfKf(BASIS, 0.01, 0.01, seed=-3)
-    rec, _, _ = _known_state_survey(10, 181)
+    rec, _, _ = known_state_survey(10, 181)
     f = DualBpfKf(BASIS, 0.01, 0.01, particles=10)
     prior = FilterPrior(np.full(11, 5.0), np.eye(11), (0.0, 0.0), 0.01)
     with pytest.raises(ValidationError, match='rng'):

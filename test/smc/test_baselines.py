@@ -25,6 +25,8 @@ from wiener_mapping.record import Record
 from wiener_mapping_sim.survey import (ThesisDesign, measure, record_from_inputs, simulate_states,
                                        uniform_input)
 
+from helpers import known_state_survey
+
 BASIS = FourierBasis.preset('thesis')
 #: A mild seabed (docs/model.md §7): 40 m mean depth, metre-scale relief; per-coefficient prior box.
 MILD_LOW = np.r_[35.0, np.full(10, 0.2)]
@@ -391,21 +393,9 @@ def test_psem_m_step_equals_bounded_least_squares() -> None:
     assert obj(est2) <= obj(ref2) + 1e-8
 
 
-def _known_state_survey(n: int, seed: int) -> tuple[Record, np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    theta = rng.uniform(2, 8, 11)
-    disp = np.zeros((n, 2))
-    disp[1:] = rng.uniform(-20, 20, size=(n - 1, 2))
-    x = np.array([3.2, 2.8]) + np.cumsum(disp, axis=0)
-    y = BASIS.depth(theta, x) + 0.1 * rng.standard_normal(n)
-    dts = np.full(n, 0.1)
-    dts[0] = 0.0
-    return Record.create(disp, dts, y, 0.01), theta, x
-
-
 @pytest.mark.parametrize('noise', [0.0, 1e-10])
 def test_psem_with_known_states_is_the_bounded_least_squares_fit(noise: float) -> None:
-    rec, _, x = _known_state_survey(25, 131)
+    rec, _, x = known_state_survey(25, 131)
     ref = lsq_linear(BASIS.features(x) / 0.1, rec.depths / 0.1, bounds=(2.0, 8.0), method='bvls').x
     res = psem(BASIS, rec, (3.2, 2.8), noise, (2.0, 8.0), noise, 50, 20, 3,
                np.random.default_rng(132))
@@ -454,7 +444,7 @@ def test_pgas_on_a_thesis_design_record_with_tiny_process_noise() -> None:
 
 # ------------------------------------------------------------------ validation
 def test_arguments_are_validated_with_named_errors() -> None:
-    rec, _, _ = _known_state_survey(10, 181)
+    rec, _, _ = known_state_survey(10, 181)
     rng = np.random.default_rng(0)
     th = np.full(11, 5.0)
     q = 0.01
