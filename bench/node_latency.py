@@ -25,17 +25,19 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 
-def _start_estimator(rate: float, log: str) -> subprocess.Popen:
+def _start_estimator(rate: float, log: str, params: Sequence[str] = ()) -> subprocess.Popen:
     half = 0.5 / rate
     argv = [sys.executable, '-m', 'wiener_mapping.ros.estimator_node', '--ros-args',
             '-p', f'velocity_min_period:={half}', '-p', f'depth_min_period:={half}',
             '-p', 'sync_slop:=0.001', '-p', 'qos_depth:=1000', '-p', 'innovation_gate:=0.0',
             '-p', 'path_rate_hz:=0.2', '-p', 'map_rate_hz:=0.01', '-p', 'diagnostics_rate_hz:=0.2']
+    for p in params:
+        argv += ['-p', p]
     return subprocess.Popen(argv, stdout=open(log, 'wb'), stderr=subprocess.STDOUT)
 
 
@@ -72,10 +74,11 @@ class Probe:
     pairs to it and recording the DDS reception time (ns) of its ``~/pose`` per stamp in
     :attr:`got` (``received_timestamp``, so this process's callback queue does not count).
 
+    ``params``: further ``name:=value`` parameters of the estimator.
     Use as a context manager; :meth:`close` stops the node and the estimator.
     """
 
-    def __init__(self, rate: float, name: str) -> None:
+    def __init__(self, rate: float, name: str, params: Sequence[str] = ()) -> None:
         import rclpy
         from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped
         from rclpy.executors import SingleThreadedExecutor
@@ -84,7 +87,7 @@ class Probe:
 
         self.rate = rate
         self.log = tempfile.mktemp(prefix='estimator-', suffix='.log')
-        self.proc = _start_estimator(rate, self.log)
+        self.proc = _start_estimator(rate, self.log, params)
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node(name, context=self.ctx)

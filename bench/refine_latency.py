@@ -16,7 +16,8 @@ time of ``~/pose`` minus the system time just before its Range was published, as
 answered with which status (``refined`` = success, ``busy``, ``superseded``, other failures)
 and the seconds each took to answer (median, max).
 
-Usage: ``ROS_DOMAIN_ID=43 python bench/refine_latency.py [--rate 100] [--phase-seconds 30]``
+Usage: ``ROS_DOMAIN_ID=43 python bench/refine_latency.py [--rate 100] [--phase-seconds 30]
+[--priority idle|low|normal]``
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def _status(success: bool, message: str) -> str:
     return 'failed'
 
 
-def run(rate: float, phase_seconds: float, concurrent: int) -> dict[str, Any]:
+def run(rate: float, phase_seconds: float, concurrent: int,
+        priority: str | None = None) -> dict[str, Any]:
     """One estimator, three phases (module docstring); the statistics per phase."""
     from rclpy.qos import QoSProfile
     from std_srvs.srv import Trigger
@@ -57,7 +59,8 @@ def run(rate: float, phase_seconds: float, concurrent: int) -> dict[str, Any]:
     pending: list[tuple[Any, dict[str, Any]]] = []
     per_phase = int(rate * phase_seconds)
     n = per_phase * len(PHASES)
-    with Probe(rate, 'refine_latency_bench') as probe:
+    params = [] if priority is None else [f'refine_priority:={priority}']
+    with Probe(rate, 'refine_latency_bench', params) as probe:
         # deep enough for a burst of concurrent calls (the default service QoS keeps 10 responses)
         client = probe.node.create_client(Trigger, '/estimator_node/refine',
                                           qos_profile=QoSProfile(depth=1000))
@@ -91,7 +94,7 @@ def run(rate: float, phase_seconds: float, concurrent: int) -> dict[str, Any]:
     got = probe.got
     # pair k was sent in phase k // per_phase, and stamps increase with k
     sent = {s: (t, PHASES[k // per_phase]) for k, (s, t) in enumerate(sorted(sent_at.items()))}
-    out: dict[str, Any] = {'rate': rate, 'phase_seconds': phase_seconds,
+    out: dict[str, Any] = {'rate': rate, 'phase_seconds': phase_seconds, 'priority': priority,
                            'concurrent': concurrent, 'unanswered': len(pending)}
     for phase in PHASES:
         stamps = sorted(s for s, (_, p) in sent.items() if p == phase)
@@ -119,12 +122,14 @@ def main() -> None:
     parser.add_argument('--rate', type=float, default=100.0)
     parser.add_argument('--phase-seconds', type=float, default=30.0)
     parser.add_argument('--concurrent', type=int, default=20)
+    parser.add_argument('--priority', choices=('idle', 'low', 'normal'), default=None,
+                        help='refine_priority of the estimator (default: its default)')
     a = parser.parse_args()
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     print(f'machine: {platform.machine()}, {os.cpu_count()} cores, python '
           f'{platform.python_version()}, ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}, '
           f'load {os.getloadavg()[0]:.2f}')
-    res = run(a.rate, a.phase_seconds, a.concurrent)
+    res = run(a.rate, a.phase_seconds, a.concurrent, a.priority)
     for phase in PHASES:
         s = res[phase]
         print(f'{phase:>10}: {s["received"]}/{s["sent"]} poses, latency p50 {s["p50_ms"]:.1f} ms, '

@@ -272,6 +272,10 @@ estimator_node:
     # ~/refine_cancel) or supersede (the running one is cancelled and answered "superseded",
     # the new call refines the newer window).
     refine_when_busy: reject
+    # CPU priority of the refinement's worker process: low (nice 10 above the node, so the
+    # filter gets the cores first), idle (SCHED_IDLE: runs only on CPU time nothing else wants;
+    # on a saturated machine a refinement may not progress at all) or normal (the node's own).
+    refine_priority: low
 
     # ---- vehicle inputs (docs/vehicle.md, docs/multibeam.md) ------------------------------------
     # Motion: map_twist (velocity_topic, a velocity in a frame aligned with map_frame),

@@ -51,6 +51,10 @@ Algorithm 1, docs/model.md §4, :mod:`wiener_mapping.batch.dual_estimator`; shor
 
 #: What ``~/refine`` does when called while a refinement runs.
 REFINE_BUSY_CHOICES: Final[tuple[str, ...]] = ('reject', 'supersede')
+REFINE_PRIORITY_CHOICES: Final[tuple[str, ...]] = ('idle', 'low', 'normal')
+"""Scheduling of the refine worker process (docs/refinement.md §7): ``'idle'`` (Linux
+``SCHED_IDLE``: it runs only on CPU time no other process wants), ``'low'`` (``nice`` 10 above
+the node) or ``'normal'`` (the node's own priority)."""
 MAP_MODELS: Final[tuple[str, ...]] = ('fourier', 'hsgp', 'local')
 """Map models (docs/real_seabed.md): ``'fourier'`` is the thesis's cosine series (``basis_preset``
 or ``basis_frequencies``, uniform prior box); ``'hsgp'`` the Hilbert-space GP on a box around
@@ -252,6 +256,11 @@ NODE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                   'reject (answer busy at once) or supersede (cancel the '
                                   'running one, answer it superseded, refine the newer window)',
                                   choices=REFINE_BUSY_CHOICES, group='refine'),
+    'refine_priority': ParamSpec('low', '', 'CPU priority of the refine worker process: low '
+                                 '(nice 10 above the node), idle (SCHED_IDLE: only CPU time '
+                                 'nothing else wants; starves on a saturated machine) or '
+                                 'normal (the node\'s own)',
+                                 choices=REFINE_PRIORITY_CHOICES, group='refine'),
 }
 
 #: The map models of real seabeds (docs/real_seabed.md), part of :data:`MAPPER_PARAMETERS`.
@@ -505,6 +514,7 @@ class NodeSettings:
     map_max_points: int
     unobserved_variance: float
     refine_when_busy: str
+    refine_priority: str
 
 
 def node_settings(values: Mapping[str, Any]) -> NodeSettings:

@@ -134,3 +134,37 @@ def test_a_closed_worker_refuses_tasks(task: RefineTask) -> None:
     assert pid is not None
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+@pytest.mark.parametrize(('priority', 'policy', 'nice'), [
+    ('idle', getattr(os, 'SCHED_IDLE', None), 0), ('low', os.SCHED_OTHER, 10),
+    ('normal', os.SCHED_OTHER, 0)])
+def test_the_child_runs_at_the_configured_priority(priority: str, policy: int | None,
+                                                   nice: int) -> None:
+    if policy is None:
+        pytest.skip('no SCHED_IDLE on this platform')
+    import time
+    w = RefineWorker(priority=priority)
+    try:
+        w.start()
+        assert w.pid is not None
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        want = (policy, min(own + nice, 19))
+        # the child sets it first thing; an idle child may then wait long for CPU time, so
+        # this polls the kernel instead of waiting for a task
+        deadline = time.monotonic() + WAIT_S
+        got = None
+        while time.monotonic() < deadline:
+            got = (os.sched_getscheduler(w.pid), os.getpriority(os.PRIO_PROCESS, w.pid))
+            if got == want:
+                break
+            time.sleep(0.05)
+        assert got == want
+    finally:
+        w.close()
+
+
+def test_an_unknown_priority_is_refused() -> None:
+    from wiener_mapping.errors import ValidationError
+    with pytest.raises(ValidationError, match='priority: expected one of idle, low, normal'):
+        RefineWorker(priority='high')

@@ -658,7 +658,7 @@ class RefineServer:
         self._current: _Call | None = None
         # Started by the first call, not with the node: its second of numpy and scipy imports
         # would otherwise compete with the filter just when a survey starts.
-        self._worker = RefineWorker()
+        self._worker = RefineWorker(priority=s.refine_priority)
         # Reentrant: rclpy keeps a mutually exclusive group busy until a coroutine callback
         # completes, which would queue a concurrent call instead of answering it at once. With a
         # single-threaded executor this only lets calls interleave at the await.

@@ -18,8 +18,14 @@ stderr is the parent's)::
   cancel takes effect within one iteration; the dual estimator cannot poll, so a cancel that
   is not acknowledged within :data:`HARD_CANCEL_S` kills the child (the next task starts a new
   one).
-* The child runs at a lower priority (``nice`` :data:`NICE`) with one BLAS thread, so on a
-  loaded machine the filter's process gets the cores first.
+* The child runs with one BLAS thread and at the priority ``priority``
+  (:data:`~wiener_mapping.params.REFINE_PRIORITY_CHOICES`, docs/refinement.md §7): by default
+  ``'low'``, ``nice`` :data:`NICE` above the parent, so on a loaded machine the filter's process
+  gets the cores first; ``'idle'`` is Linux ``SCHED_IDLE`` (it runs only on CPU time that no
+  other process wants, and a waking filter thread always preempts it; but any other busy
+  process starves it: on a saturated machine a refinement may not progress at all); where
+  ``SCHED_IDLE`` is not available ``'idle'`` is ``nice`` :data:`IDLE_NICE`. ``'normal'``
+  keeps the parent's priority.
 * The child exits when its stdin closes (the parent ended, even by SIGKILL) and ignores SIGINT
   (a Ctrl-C to the terminal's process group stops the parent, which then closes the child).
 * A child that dies (killed, out of memory) fails the running task with the exit status; the
@@ -30,16 +36,36 @@ from __future__ import annotations
 
 import os
 
-#: Priority increment of the child process.
+#: Priority increment of the child process with ``priority='low'``.
 NICE = 10
+#: Priority increment with ``priority='idle'`` where ``SCHED_IDLE`` is not available.
+IDLE_NICE = 19
+
+
+def set_priority(priority: str) -> str:
+    """Lower this process's CPU priority (module docstring): ``'idle'``, ``'low'`` or
+    ``'normal'``. Returns what was applied (``'SCHED_IDLE'``, ``'nice N'`` or ``'normal'``)."""
+    if priority == 'idle':
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return 'SCHED_IDLE'
+        except (AttributeError, OSError):
+            increment = IDLE_NICE
+    elif priority == 'low':
+        increment = NICE
+    else:
+        return 'normal'
+    try:
+        os.nice(increment)
+    except OSError:
+        return 'normal'
+    return f'nice {increment}'
+
 
 if __name__ == '__main__':
     # The child: lower priority before its imports (a second of numpy and scipy) compete with
     # the node, and one BLAS thread (set before numpy is imported below).
-    try:
-        os.nice(NICE)
-    except OSError:
-        pass
+    set_priority(os.environ.get('WIENER_MAPPING_REFINE_PRIORITY', 'low'))
     os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
     os.environ.setdefault('OMP_NUM_THREADS', '1')
 
@@ -57,7 +83,9 @@ from typing import IO, Any, Final
 
 from wiener_mapping.batch.smoother import RefineCancelled
 from wiener_mapping.errors import WienerMappingError
+from wiener_mapping.params import REFINE_PRIORITY_CHOICES
 from wiener_mapping.stream.refine_window import Estimate, RefineTask, run_task
+from wiener_mapping.validation import as_choice
 
 #: Seconds a cancelled task may run on before the child is killed (the dual estimator).
 HARD_CANCEL_S: Final = 2.0
@@ -196,13 +224,19 @@ class RefineWorker:
 
     Args:
         python: interpreter of the child (default: this one).
+        priority: the child's CPU priority, one of
+            :data:`~wiener_mapping.params.REFINE_PRIORITY_CHOICES` (module docstring).
+
+    Raises:
+        ValidationError: an unknown ``priority``.
 
     Thread-safe: :meth:`submit`, :meth:`cancel` and :meth:`close` may be called from any
     thread; ``on_done`` callbacks run in the reader thread.
     """
 
-    def __init__(self, python: str | None = None) -> None:
+    def __init__(self, python: str | None = None, priority: str = 'low') -> None:
         self._python = python or sys.executable
+        self._priority = as_choice(priority, 'priority', REFINE_PRIORITY_CHOICES)
         self._lock = threading.Lock()
         self._proc: subprocess.Popen[bytes] | None = None
         self._reader: threading.Thread | None = None
@@ -224,9 +258,10 @@ class RefineWorker:
         if self._closed:
             msg = 'the refine worker is closed'
             raise WienerMappingError(msg)
+        env = {**os.environ, 'WIENER_MAPPING_REFINE_PRIORITY': self._priority}
         proc = subprocess.Popen([self._python, '-m', 'wiener_mapping.tools.refine_worker'],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                close_fds=True)
+                                close_fds=True, env=env)
         self._proc = proc
         reader = threading.Thread(target=self._read, args=(proc,), name='refine_worker_reader',
                                   daemon=True)
