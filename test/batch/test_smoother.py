@@ -190,6 +190,7 @@ def test_should_stop_cancels_between_iterations() -> None:
     ({'theta_cov': np.ones((11, 11))}, 'theta_cov: covariance is not positive definite'),
     ({'saturation': -1.0}, 'saturation'),
     ({'acceleration': 'fast'}, 'acceleration: expected one of'),
+    ({'moments': 'taylor'}, 'moments: expected one of'),
 ])
 def test_bad_arguments_are_named(kwargs: dict, match: str) -> None:
     rec = Record.create(np.zeros((5, 2)), 0.1, np.full(5, 40.0), 0.01)
@@ -239,3 +240,56 @@ def test_a_theta_at_its_fixed_point_still_smooths_the_path() -> None:
     e_ref = wrap_to_lattice(res.states - truth, BASIS)
     assert np.sqrt(np.mean(np.sum(e_ref ** 2, axis=1))) < np.sqrt(np.mean(np.sum(e_on ** 2,
                                                                                   axis=1)))
+
+
+def test_point_moments_are_the_dbs_to_first_order_in_the_position_covariance() -> None:
+    """``moments='point'`` (docs/refinement.md §6): features and gradient at the mean and
+    ``Σφ ≈ C P Cᵀ``. Against the exact moments, the means differ by the first-order factor
+    ``e^{−ωᵀPω/2} − 1`` (quadrupling P quadruples the difference), while ``Σφ`` and the
+    relief ``tr(Σφ(Σθ + θ̂θ̂ᵀ))``, themselves first order in P, are exact to first order:
+    their difference is second order (quadrupling P multiplies it by 16)."""
+    rng = np.random.default_rng(11)
+    n, k = 40, BASIS.size
+    m = rng.uniform(0.0, 10.0, (n, 2))
+    a = rng.normal(size=(n, 2, 2))
+    shape = (a @ np.swapaxes(a, 1, 2) + np.eye(2)) / 3.0
+    theta = np.concatenate([[40.0], rng.normal(0.3, 0.1, k - 1)])
+    sig = 1e-3 * np.eye(k)
+    y = 40.0 + rng.normal(size=n)
+    r = np.full(n, 0.01)
+
+    def differences(scale: float) -> np.ndarray:
+        P = scale * shape
+        exact = sm._linearize(BASIS, m, P, theta, sig, y, r, None, 'dbs')
+        point = sm._linearize(BASIS, m, P, theta, sig, y, r, None, 'point')
+        return np.array([np.abs(point.mean - exact.mean).max(),
+                         np.abs(point.jac - exact.jac).max(),
+                         np.abs(point.relief - exact.relief).max(),
+                         np.abs(point.gram - exact.gram).max()])
+
+    # ωᵀPω ≤ 4.4·10⁻³ at the larger scale (ω ≤ 2.1 rad/m): the next orders are below 1 %
+    small, large = differences(2.5e-4), differences(1e-3)
+    np.testing.assert_allclose(large[:2] / small[:2], 4.0, rtol=0.02)
+    np.testing.assert_allclose(large[2:] / small[2:], 16.0, rtol=0.03)
+
+
+def test_auto_moments_take_the_point_moments_above_64_terms() -> None:
+    """A 9 × 9 cosine grid (more than POINT_MOMENTS_MIN_TERMS terms): ``'auto'`` is
+    ``'point'``, for the thesis preset it is ``'dbs'``."""
+    survey = synthetic_survey(80, seed=8)
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey)
+    task = mapper.begin_refine().task
+    grid = FourierBasis.grid(9, 9, 10.0, 6.0)
+    assert grid.size > sm.POINT_MOMENTS_MIN_TERMS >= BASIS.size
+    for model in (grid, BASIS):
+        k = model.size
+        args = (model, task.record, task.x0_mean, task.x0_cov, np.full(k, 0.1),
+                0.01 * np.eye(k), task.process_noise)
+        opts = {'initial_states': task.initial_states,
+                'initial_states_cov': task.initial_states_cov, 'max_iterations': 3}
+        auto = refine_survey(*args, **opts)
+        same = refine_survey(*args, moments='point' if k > 64 else 'dbs', **opts)
+        other = refine_survey(*args, moments='dbs' if k > 64 else 'point', **opts)
+        np.testing.assert_array_equal(auto.theta, same.theta)
+        assert not np.array_equal(auto.theta, other.theta)

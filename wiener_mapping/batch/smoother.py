@@ -67,6 +67,16 @@ COUPLED_DAMPING = 0.5
 #: Choices of :func:`refine_survey`'s ``acceleration``.
 ACCELERATIONS = ('coupled', 'anderson', 'none')
 
+#: Choices of :func:`refine_survey`'s ``moments`` (docs/refinement.md §6): ``'dbs'`` the
+#: model's point moments (``K × K`` ``Σφ`` per depth), ``'point'`` the features and their
+#: gradient at the mean with ``Σφ ≈ C P Cᵀ`` (``O(K)`` per depth plus BLAS products),
+#: ``'auto'`` the first up to :data:`POINT_MOMENTS_MIN_TERMS` terms and the second above.
+MOMENTS = ('auto', 'dbs', 'point')
+
+#: ``moments='auto'`` uses the point moments for models with more terms than this (the
+#: real-seabed models, hundreds of terms) and the DBS for the thesis-sized presets.
+POINT_MOMENTS_MIN_TERMS = 64
+
 
 class RefineCancelled(EstimatorError):
     """The refinement was cancelled (or superseded) before it finished."""
@@ -233,10 +243,18 @@ def _quad2(g: np.ndarray, P: np.ndarray) -> np.ndarray:
     return g0 * g0 * P[:, 0, 0] + g0 * g1 * (P[:, 0, 1] + P[:, 1, 0]) + g1 * g1 * P[:, 1, 1]
 
 
+def _quad_k(mu: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    """``μ_tᵀ Σ μ_t`` for ``(n, K)`` rows (a BLAS product: a three-operand einsum loops in C
+    without it, ``O(n K²)`` slowly)."""
+    return np.einsum('tk,tk->t', mu @ sig, mu)
+
+
 def _linearize(model: MapModel, m: np.ndarray, P: np.ndarray, theta: np.ndarray,
                sig: np.ndarray, depths: np.ndarray, variances: np.ndarray,
-               saturation: float | None) -> _Linearization:
+               saturation: float | None, moments: str = 'dbs') -> _Linearization:
     """The moments the two steps need, chunk by chunk of points (no ``(T+1, K, K)`` array)."""
+    if moments == 'point':
+        return _linearize_point(model, m, P, theta, sig, depths, variances, saturation)
     t1, k = m.shape[0], model.size
     mean = np.empty((t1, k))
     jac = np.empty((t1, k, 2))
@@ -255,12 +273,64 @@ def _linearize(model: MapModel, m: np.ndarray, P: np.ndarray, theta: np.ndarray,
         relief[a:b] = rel
         if saturation is not None:
             g = np.einsum('tkj,k->tj', jc, theta)
-            s = (np.einsum('tk,kl,tl->t', mu, sig, mu) + np.maximum(rel, _quad2(g, P[a:b]))
-                 + variances[a:b])
-            e = depths[a:b] - mu @ theta
-            weight[a:b] = np.minimum(1.0, saturation * saturation * s / np.maximum(e * e, 1e-300))
+            weight[a:b] = _robust_weights(mu, g, P[a:b], rel, sig, theta, depths[a:b],
+                                          variances[a:b], saturation)
         gram += (weight[a:b] / variances[a:b]) @ cov
     gram = gram.reshape(k, k)
+    return _Linearization(mean, jac, relief, weight, 0.5 * (gram + gram.T))
+
+
+def _robust_weights(mu: np.ndarray, g: np.ndarray, P: np.ndarray, rel: np.ndarray,
+                    sig: np.ndarray, theta: np.ndarray, depths: np.ndarray,
+                    variances: np.ndarray, saturation: float) -> np.ndarray:
+    """ρ_t of docs/refinement.md §4 for a chunk of depths."""
+    s = _quad_k(mu, sig) + np.maximum(rel, _quad2(g, P)) + variances
+    e = depths - mu @ theta
+    return np.minimum(1.0, saturation * saturation * s / np.maximum(e * e, 1e-300))
+
+
+def _linearize_point(model: MapModel, m: np.ndarray, P: np.ndarray, theta: np.ndarray,
+                     sig: np.ndarray, depths: np.ndarray, variances: np.ndarray,
+                     saturation: float | None) -> _Linearization:
+    """The moments of :func:`_linearize` to first order in ``P`` (docs/refinement.md §6).
+
+    ``μφ_t = φ(m_t)``, ``C_t = ∂φ/∂x(m_t)`` and ``Σφ_t ≈ C_t P_t C_tᵀ``, so
+    ``tr(Σφ_t(Σθ + θ̂θ̂ᵀ)) = tr(P_t C_tᵀΣθC_t) + g_tᵀP_t g_t`` and
+    ``Σ_t ρ_t Σφ_t / r_t = Σ_t F_t F_tᵀ`` with ``F_t = C_t L_t √(ρ_t / r_t)``, ``L_t L_tᵀ = P_t``:
+    two ``K × K × 2(T+1)`` matrix products instead of a ``K × K`` DBS per depth.
+    """
+    t1, k = m.shape[0], model.size
+    mean = np.empty((t1, k))
+    jac = np.empty((t1, k, 2))
+    relief = np.empty(t1)
+    weight = np.ones(t1)
+    gram = np.zeros((k, k))
+    # (2, 2) Cholesky factors of the P_t, closed form (P_t is PSD; a zero pivot gives zeros)
+    l00 = np.sqrt(np.maximum(P[:, 0, 0], 0.0))
+    l10 = np.divide(P[:, 1, 0], l00, out=np.zeros(t1), where=l00 > 0.0)
+    l11 = np.sqrt(np.maximum(P[:, 1, 1] - l10 * l10, 0.0))
+    chunk = max(1, _CHUNK_ELEMENTS // (2 * k))
+    for a in range(0, t1, chunk):
+        b = min(t1, a + chunk)
+        mu = model.features(m[a:b], check=False)
+        jc = model.feature_jacobian(m[a:b], check=False)
+        mean[a:b], jac[a:b] = mu, jc
+        g = np.einsum('tkj,k->tj', jc, theta)                 # (n, 2)
+        sc = (sig @ jc.transpose(1, 0, 2).reshape(k, -1)).reshape(k, b - a, 2)
+        csc = np.einsum('kti,tkj->tij', sc, jc)                     # C_tᵀ Σθ C_t
+        pb = P[a:b]
+        rel = np.einsum('tij,tji->t', pb, csc) + _quad2(g, pb)
+        relief[a:b] = rel
+        if saturation is not None:
+            weight[a:b] = _robust_weights(mu, g, pb, rel, sig, theta, depths[a:b],
+                                          variances[a:b], saturation)
+        scale = np.sqrt(weight[a:b] / variances[a:b])
+        f = np.empty((b - a, k, 2))
+        f[:, :, 0] = jc[:, :, 0] * (l00[a:b] * scale)[:, None] + jc[:, :, 1] * (
+            l10[a:b] * scale)[:, None]
+        f[:, :, 1] = jc[:, :, 1] * (l11[a:b] * scale)[:, None]
+        ft = f.transpose(1, 0, 2).reshape(k, -1)
+        gram += ft @ ft.T
     return _Linearization(mean, jac, relief, weight, 0.5 * (gram + gram.T))
 
 
@@ -313,8 +383,8 @@ def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.n
     t1 = m.shape[0]
     g = np.einsum('tkj,k->tj', lin.jac, theta)
     mean = lin.mean
-    omega = (np.einsum('tk,kl,tl->t', mean, sig, mean)
-             + np.maximum(lin.relief - _quad2(g, P), 0.0) + variances) / lin.weight
+    omega = (_quad_k(mean, sig) + np.maximum(lin.relief - _quad2(g, P), 0.0)
+             + variances) / lin.weight
     w = 1.0 / omega
     diag = chain.diag + (g[:, :, None] * g[:, None, :]) * w[:, None, None]
     z = depths - mean @ theta + np.einsum('ti,ti->t', g, m)
@@ -381,6 +451,7 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
                   initial_theta: object | None = None, initial_theta_cov: object | None = None,
                   saturation: float | None = 2.0, epsilon: float = 1e-4,
                   max_iterations: int = 100, acceleration: str = 'coupled',
+                  moments: str = 'auto',
                   should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
     """Refine a whole survey record: smoothed trajectory, θ and their covariances.
 
@@ -401,6 +472,9 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
         acceleration: ``'coupled'`` (the coupled step with Anderson acceleration, §4),
             ``'anderson'`` (the plain alternation with Anderson acceleration) or ``'none'``
             (the plain alternation; for studies of the convergence).
+        moments: the feature moments of a depth, :data:`MOMENTS`: ``'dbs'`` (exact under the
+            Gaussian marginal), ``'point'`` (first order in ``P``, for models with hundreds
+            of terms) or ``'auto'`` (``'point'`` above :data:`POINT_MOMENTS_MIN_TERMS` terms).
         should_stop: polled once per iteration; returning True raises
             :class:`RefineCancelled`.
 
@@ -424,6 +498,9 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
     eps = as_positive(epsilon, 'epsilon')
     cap = as_int(max_iterations, 'max_iterations', 1)
     as_choice(acceleration, 'acceleration', ACCELERATIONS)
+    as_choice(moments, 'moments', MOMENTS)
+    if moments == 'auto':
+        moments = 'point' if k > POINT_MOMENTS_MIN_TERMS else 'dbs'
     kappa = None if saturation is None else as_positive(saturation, 'saturation')
     chain = _Chain(record, mx0, px0, q)
     m = (chain.dead_reckoning if initial_states is None
@@ -443,8 +520,8 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
     try:
         with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
             return _iterate(model, record, chain, m, P, theta, sig, prior_info,
-                            prior_info @ mu0, kappa, eps, cap, acceleration, should_stop,
-                            t_start)
+                            prior_info @ mu0, kappa, eps, cap, acceleration, moments,
+                            should_stop, t_start)
     except FloatingPointError as exc:
         msg = f'refinement: floating-point {exc} (the record is numerically degenerate)'
         raise EstimatorError(msg) from None
@@ -492,7 +569,7 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
 
 def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: np.ndarray,
              theta: np.ndarray, sig: np.ndarray, prior_info: np.ndarray, prior_eta: np.ndarray,
-             kappa: float | None, eps: float, cap: int, acceleration: str,
+             kappa: float | None, eps: float, cap: int, acceleration: str, moments: str,
              should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
     """The accelerated alternation of :func:`refine_survey` on checked arguments."""
     y, r = record.depths, record.variances
@@ -507,7 +584,7 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
         if should_stop is not None and should_stop():
             msg = f'refinement cancelled at iteration {it}'
             raise RefineCancelled(msg)
-        lin = _linearize(model, m, P, theta, sig, y, r, kappa)
+        lin = _linearize(model, m, P, theta, sig, y, r, kappa, moments)
         t_new, m_new, sig, P, theta_em, m_s = _coupled_step(chain, lin, theta, sig, m, P, y, r,
                                                        prior_info, prior_eta,
                                                        acceleration == 'coupled')
@@ -542,7 +619,7 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
         gamma = np.linalg.lstsq(np.diff(f, axis=1), f[:, -1], rcond=None)[0]
         xa = gs[-1] - np.diff(np.stack(gs, axis=1), axis=1) @ gamma
         theta, m = xa[:k], xa[k:].reshape(m.shape)
-    lin = _linearize(model, m, P, theta, sig, y, r, kappa)
+    lin = _linearize(model, m, P, theta, sig, y, r, kappa, moments)
     theta_cov, states_cov = _joint_covariances(chain, lin, theta, P, r, prior_info)
     out = (theta, theta_cov, m, states_cov)
     if not all(np.all(np.isfinite(a)) for a in out):
@@ -553,5 +630,6 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
                           step_norms=np.array(norms), seconds=time.perf_counter() - t_start)
 
 
-__all__ = ['ACCELERATIONS', 'ANDERSON_MEMORY', 'COUPLED_DAMPING', 'RefineCancelled', 'SurveyEstimate', 'block_tridiagonal_marginals',
-           'refine_survey']
+__all__ = ['ACCELERATIONS', 'ANDERSON_MEMORY', 'COUPLED_DAMPING', 'MOMENTS',
+           'POINT_MOMENTS_MIN_TERMS', 'RefineCancelled', 'SurveyEstimate',
+           'block_tridiagonal_marginals', 'refine_survey']
