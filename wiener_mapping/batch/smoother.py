@@ -315,22 +315,23 @@ def _linearize_point(model: MapModel, m: np.ndarray, P: np.ndarray, theta: np.nd
         mu = model.features(m[a:b], check=False)
         jc = model.feature_jacobian(m[a:b], check=False)
         mean[a:b], jac[a:b] = mu, jc
-        g = np.einsum('tkj,k->tj', jc, theta)                 # (n, 2)
-        sc = (sig @ jc.transpose(1, 0, 2).reshape(k, -1)).reshape(k, b - a, 2)
-        csc = np.einsum('kti,tkj->tij', sc, jc)                     # C_tᵀ Σθ C_t
+        j0, j1 = jc[:, :, 0], jc[:, :, 1]                           # (n, K) each
+        g = np.stack([j0 @ theta, j1 @ theta], axis=1)              # (n, 2)
+        s0, s1 = j0 @ sig, j1 @ sig                                 # rows of C_tᵀ Σθ
         pb = P[a:b]
-        rel = np.einsum('tij,tji->t', pb, csc) + _quad2(g, pb)
+        # tr(P_t C_tᵀΣθC_t) + g_tᵀ P_t g_t
+        rel = (pb[:, 0, 0] * np.einsum('tk,tk->t', s0, j0)
+               + (pb[:, 0, 1] + pb[:, 1, 0]) * np.einsum('tk,tk->t', s0, j1)
+               + pb[:, 1, 1] * np.einsum('tk,tk->t', s1, j1) + _quad2(g, pb))
         relief[a:b] = rel
         if saturation is not None:
             weight[a:b] = _robust_weights(mu, g, pb, rel, sig, theta, depths[a:b],
                                           variances[a:b], saturation)
         scale = np.sqrt(weight[a:b] / variances[a:b])
-        f = np.empty((b - a, k, 2))
-        f[:, :, 0] = jc[:, :, 0] * (l00[a:b] * scale)[:, None] + jc[:, :, 1] * (
-            l10[a:b] * scale)[:, None]
-        f[:, :, 1] = jc[:, :, 1] * (l11[a:b] * scale)[:, None]
-        ft = f.transpose(1, 0, 2).reshape(k, -1)
-        gram += ft @ ft.T
+        f0 = j0 * (l00[a:b] * scale)[:, None] + j1 * (l10[a:b] * scale)[:, None]
+        f1 = j1 * (l11[a:b] * scale)[:, None]
+        gram += f0.T @ f0
+        gram += f1.T @ f1
     return _Linearization(mean, jac, relief, weight, 0.5 * (gram + gram.T))
 
 
@@ -397,15 +398,16 @@ def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.n
 
 def _parameter_step(lin: _Linearization, depths: np.ndarray, variances: np.ndarray,
                     prior_info: np.ndarray, prior_eta: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """EM update of ``(θ̂, Σθ)`` from the prior moments (§3)."""
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """EM update of ``(θ̂, Σθ)`` from the prior moments (§3); also its information matrix
+    ``Λθ``."""
     k = prior_info.shape[0]
     wy = lin.weight / variances
     info = prior_info + (lin.mean * wy[:, None]).T @ lin.mean + lin.gram
     cf = _cho(info, 'the parameter-step information matrix')
     theta = cho_solve(cf, prior_eta + lin.mean.T @ (wy * depths), check_finite=False)
     cov = cho_solve(cf, np.eye(k), check_finite=False)
-    return theta, 0.5 * (cov + cov.T)
+    return theta, 0.5 * (cov + cov.T), info
 
 
 def _cho(a: np.ndarray, what: str) -> tuple[np.ndarray, bool]:
@@ -547,7 +549,7 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
         ``(θ̂', m', Σθ, P, θ_em, m_s)``.
     """
     t1, k = m.shape[0], theta.shape[0]
-    theta_em, sig_new = _parameter_step(lin, depths, variances, prior_info, prior_eta)
+    theta_em, sig_new, info = _parameter_step(lin, depths, variances, prior_info, prior_eta)
     m_s, p_new, cb, g, w = _state_step(chain, lin, theta, sig, m, P, depths, variances,
                                        marginals=True)
     assert p_new is not None
@@ -557,7 +559,6 @@ def _coupled_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np
     border = ((g * w[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
     border_em = ((g * wr[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
     y = cho_solve_banded((cb, True), border, check_finite=False)            # Λ⁻¹B
-    info = prior_info + (lin.mean * wr[:, None]).T @ lin.mean + lin.gram
     rhs = info @ (theta_em - theta) - border_em.T @ (m_s - m).reshape(2 * t1)
     try:
         delta = COUPLED_DAMPING * np.linalg.solve(info - border_em.T @ y, rhs)
