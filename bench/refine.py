@@ -31,6 +31,8 @@ Subcommands::
     python bench/refine.py summary                               # the table of docs/refinement.md
     python bench/refine.py cost --sizes 1000 10000 100000        # seconds vs pairs, one run
     python bench/refine.py convergence --seeds 5                 # coupled vs plain alternation
+    python bench/refine.py theta --seeds 8 --workers 2 --nice 15  # the θ diagnosis
+    python bench/refine.py seabed --seeds 2 --nice 15             # real-seabed rows (hsgp)
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'bench' / 'results' / 'refine.jsonl'
 COST = ROOT / 'bench' / 'results' / 'refine_cost.jsonl'
 CONVERGENCE = ROOT / 'bench' / 'results' / 'refine_convergence.jsonl'
+THETA = ROOT / 'bench' / 'results' / 'refine_theta.jsonl'
+SEABED = ROOT / 'bench' / 'results' / 'refine_seabed.jsonl'
 
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = ('mild', 'medium')
@@ -162,6 +166,8 @@ def run_one(survey: str, relief: str, generator: str, seed: int) -> dict[str, An
     final = float(dist[-max(1, len(dist) // 10):].mean())
     online_theta = updates[-1].theta
     est = result.estimate
+    known_theta, known_bound = known_position_theta(task, true_track, truth_at.inside,
+                                                    est.weights)
     return {
         'survey': survey, 'relief': relief, 'generator': generator, 'seed': seed,
         'pairs': result.samples,
@@ -172,9 +178,205 @@ def run_one(survey: str, relief: str, generator: str, seed: int) -> dict[str, An
         'refined_map_rmse': map_rmse(model, seabed.theta, result.theta, true_track),
         'online_path_rmse': on_rmse, 'refined_path_rmse': ref_rmse,
         'known_map_path_rmse': known_rmse,
+        'known_position_theta_error': float(theta_error(seabed.theta, known_theta)),
+        'known_position_theta_bound': known_bound,
         'online_nees_median': on_nees, 'refined_nees_median': ref_nees,
         'iterations': est.iterations, 'converged': bool(est.converged), 'seconds': seconds,
     }
+
+
+def known_position_theta(task: RefineTask, true_track: np.ndarray, inside: np.ndarray,
+                         weights: np.ndarray) -> tuple[np.ndarray, float]:
+    """The Bayesian linear regression of θ on the window's depths at the *true* positions
+    (the window's θ prior, the refinement's robust weights): the θ no estimator that must also
+    find the path can beat on average, and its expected error ``tr Σ`` (m²)."""
+    phi = task.model.features(true_track)
+    y, r = task.record.depths[inside], task.record.variances[inside]
+    w = weights[inside] / r
+    prior_info = np.linalg.inv(task.theta_cov)
+    info = prior_info + (phi * w[:, None]).T @ phi
+    theta = np.linalg.solve(info, prior_info @ task.theta_mean + phi.T @ (w * y))
+    return theta, float(np.trace(np.linalg.inv(info)))
+
+
+def _joint_gauss_newton_theta(task: RefineTask, est: Any) -> np.ndarray:
+    """θ of the joint Gaussian of (path, θ) linearized at the refinement's solution (the
+    θ-marginal mean of the arrow precision, docs/refinement.md §5): one Gauss–Newton step."""
+    from scipy.linalg import cho_solve_banded
+
+    import wiener_mapping.batch.smoother as sm
+    rec = task.record
+    y, r = rec.depths, rec.variances
+    chain = sm._Chain(rec, task.x0_mean, task.x0_cov, task.process_noise)
+    prior_info = np.linalg.inv(task.theta_cov)
+    m, P, th = est.states, est.states_cov, est.theta
+    lin = sm._linearize(task.model, m, P, th, est.theta_cov, y, r, task.saturation)
+    g = np.einsum('tkj,k->tj', lin.jac, th)
+    w = lin.weight / (np.maximum(lin.relief - sm._quad2(g, P), 0.0) + r)
+    t1, k = m.shape[0], task.model.size
+    cb = sm._factor(chain.diag + (g[:, :, None] * g[:, None, :]) * w[:, None, None], chain.sub)
+    z = y + np.einsum('ti,ti->t', g, m)
+    eta_x = (chain.eta + g * (w * z)[:, None]).reshape(2 * t1)
+    border = ((g * w[:, None])[:, :, None] * lin.mean[:, None, :]).reshape(2 * t1, k)
+    schur = (prior_info + (lin.mean * w[:, None]).T @ lin.mean
+             - border.T @ cho_solve_banded((cb, True), border, check_finite=False))
+    rhs = (prior_info @ task.theta_mean + lin.mean.T @ (w * z)
+           - border.T @ cho_solve_banded((cb, True), eta_x, check_finite=False))
+    return np.linalg.solve(schur, rhs)
+
+
+def theta_one(survey: str, relief: str, generator: str, seed: int) -> dict[str, Any]:
+    """Why the refined θ is not better than the online filter's (docs/refinement.md §8): the
+    θ errors (m²) of the online filter, the refinement, the refinement with ε = 10⁻⁷ (the
+    stopping rule), without robust weights, the joint Gauss–Newton θ at its solution, the
+    regression on the refined path, the known-position regression with the refined path's
+    mean error added (the frame shift alone), and the known-position regression with its
+    bound."""
+    seabed, log = simulate(survey, relief, seed, generator)
+    mapper = OnlineMapper(sv.mapper_config(seabed, 'joint'))
+    updates, ping_ns, _ = sv.feed(mapper, log)
+    task = mapper.begin_refine().task
+    est, _ = run_task(task)
+    at = track_errors(task.stamps_ns, task.initial_states, ping_ns, log.sonar_positions)
+    true_track = task.initial_states[at.inside] - at.error
+
+    def err(theta: np.ndarray) -> float:
+        return float(theta_error(seabed.theta, theta))
+
+    def variant(**kw: Any) -> np.ndarray:
+        t = dataclasses.replace(task, **kw)
+        return run_task(t)[0].theta
+
+    known, bound = known_position_theta(task, true_track, at.inside, est.weights)
+    on_path, _ = known_position_theta(task, est.states[at.inside], at.inside, est.weights)
+    # the refined path's mean error (a shift of the whole frame, which a map absorbs) alone
+    shift = np.mean(est.states[at.inside] - true_track, axis=0)
+    shifted, _ = known_position_theta(task, true_track + shift, at.inside, est.weights)
+    return {'survey': survey, 'relief': relief, 'generator': generator, 'seed': seed,
+            'online': err(updates[-1].theta), 'refined': err(est.theta),
+            'refined_eps_1e-7': err(variant(epsilon=1e-7, max_iterations=1000)),
+            'refined_no_saturation': err(variant(saturation=None)),
+            'joint_gauss_newton': err(_joint_gauss_newton_theta(task, est)),
+            'regression_on_refined_path': err(on_path),
+            'known_position_shifted': err(shifted), 'frame_shift_m': float(np.hypot(*shift)),
+            'known_position': err(known), 'known_position_bound': bound}
+
+
+def _theta_task(task: tuple[str, str, str, int]) -> dict[str, Any]:
+    return theta_one(*task)
+
+
+def cmd_theta(a: argparse.Namespace) -> int:
+    """The θ diagnosis of :func:`theta_one`: medians and how often each beats the online θ."""
+    done = {_key(r) for r in sv.load(THETA)}
+    tasks = [(s, rel, g, seed) for s in a.surveys for rel in a.reliefs for g in a.generators
+             for seed in range(a.seeds) if (s, rel, g, seed) not in done]
+    failures = _append(THETA, run_tasks(_theta_task, tasks, workers=a.workers,
+                                        scheduler=a.scheduler, nice=a.nice), len(tasks), a.quiet)
+    rows = sv.load(THETA)
+    fields = ('online', 'refined', 'refined_eps_1e-7', 'refined_no_saturation',
+              'joint_gauss_newton', 'regression_on_refined_path', 'known_position_shifted',
+              'known_position', 'known_position_bound')
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r['survey'], r['relief'])].append(r)
+    groups[('all', '')] = rows
+    print('| survey | relief | runs | ' + ' | '.join(fields) + ' |')
+    print('|' + '---|' * (3 + len(fields)))
+    for (survey, relief), g in groups.items():
+        cells = []
+        for f in fields:
+            med = _median([r[f] for r in g])
+            better = 100 * np.mean([r[f] <= r['online'] for r in g])
+            cells.append(f'{med:.2g}' + ('' if f in ('online', 'known_position_bound')
+                                         else f' ({better:.0f} %)'))
+        print(f'| {survey} | {relief} | {len(g)} | ' + ' | '.join(cells) + ' |')
+    return 1 if failures else 0
+
+
+def seabed_one(terrain: str, seed: int, method: str = 'hsgp') -> dict[str, Any]:
+    """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box) mapped online
+    with ``method`` and refined as ``~/refine`` does: map RMSE over the box and within 2 m of
+    the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds."""
+    import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
+
+    seabed = rs.terrain(terrain, seed)
+    log = rs.simulate(seabed, seed)
+    mapper = OnlineMapper(rs.config(method))
+    t0 = time.perf_counter()
+    updates, _ = rs.feed(mapper, log)
+    online_seconds = time.perf_counter() - t0
+    job = mapper.begin_refine()
+    task = job.task
+    result = job.run()
+    est = result.estimate
+    pts = rs.grid_points()
+    h_true = seabed.depth(pts)
+    near = rs.near_track(pts, log.positions, rs.NEAR_TRACK_M)
+    phi = task.model.features(pts)
+    ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
+    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
+    true = np.array([truth[s] for s in task.stamps_ns.tolist()])
+
+    def path(states: np.ndarray, covs: np.ndarray) -> tuple[float, float]:
+        e = states - true
+        nees = np.einsum('ti,ti->t', e, np.linalg.solve(covs, e[:, :, None])[..., 0])
+        return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
+
+    out: dict[str, Any] = {'terrain': terrain, 'seed': seed, 'method': method,
+                           'K': task.model.size, 'pairs': result.samples,
+                           'online_seconds': online_seconds}
+    for name, theta, states, covs in (
+            ('online', np.array(updates[-1].theta), task.initial_states,
+             task.initial_states_cov),
+            ('refined', result.theta, est.states, est.states_cov)):
+        e_map = phi @ theta - h_true
+        rmse, nees = path(states, covs)
+        out.update({f'{name}_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+                    f'{name}_map_rmse_track': float(np.sqrt(np.mean(e_map[near] ** 2))),
+                    f'{name}_path_rmse': rmse, f'{name}_nees_median': nees})
+    out.update({'iterations': est.iterations, 'converged': bool(est.converged),
+                'seconds': result.seconds, 'load': os.getloadavg()[0]})
+    return out
+
+
+def _seabed_task(task: tuple[str, int, str]) -> dict[str, Any]:
+    return seabed_one(*task)
+
+
+def seabed_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one row per (terrain, method), medians over the seeds."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r['terrain'], r['method'])].append(r)
+    lines = ['| terrain | model (K) | runs | pairs | map RMSE online → refined, m | near track, m '
+             '| map better | path RMSE online → refined, m | NEES refined | iterations | '
+             'seconds | load |', '|' + '---|' * 12]
+    for (terrain, method), g in sorted(groups.items()):
+        def med(f: str, g: list[dict[str, Any]] = g) -> float:
+            return _median([r[f] for r in g])
+        better = 100 * np.mean([r['refined_map_rmse'] <= r['online_map_rmse'] for r in g])
+        lines.append(
+            f'| {terrain} | {method} ({g[0]["K"]}) | {len(g)} | {med("pairs"):.0f} | '
+            f'{med("online_map_rmse"):.3f} → {med("refined_map_rmse"):.3f} | '
+            f'{med("online_map_rmse_track"):.3f} → {med("refined_map_rmse_track"):.3f} | '
+            f'{better:.0f} % | {med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | '
+            f'{med("refined_nees_median"):.2f} | {med("iterations"):.0f} | '
+            f'{med("seconds"):.1f} (max {max(r["seconds"] for r in g):.1f}) | '
+            f'{min(r["load"] for r in g):.0f}–{max(r["load"] for r in g):.0f} |')
+    return '\n'.join(lines)
+
+
+def cmd_seabed(a: argparse.Namespace) -> int:
+    """Real-seabed rows: :func:`seabed_one` per terrain and seed, then the table."""
+    done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(SEABED)}
+    tasks = [(t, seed, a.method) for t in a.terrains for seed in range(a.seeds)
+             if (t, seed, a.method) not in done]
+    failures = _append(SEABED, run_tasks(_seabed_task, tasks, workers=a.workers,
+                                         scheduler=a.scheduler, nice=a.nice),
+                       len(tasks), a.quiet)
+    print(seabed_table(sv.load(SEABED)))
+    return 1 if failures else 0
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
@@ -400,6 +602,19 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--max-iterations', type=int, default=None,
                    help='cap the iterations (per-iteration cost of large models)')
     q.set_defaults(fn=cmd_cost)
+    q = sub.add_parser('theta', help='why the refined θ is not better: candidates and the '
+                                     'known-position bound (results/refine_theta.jsonl)')
+    pool(q)
+    q.add_argument('--generators', nargs='+', default=['default'], choices=GENERATORS)
+    q.add_argument('--seeds', type=int, default=8)
+    q.set_defaults(fn=cmd_theta)
+    q = sub.add_parser('seabed', help='real-seabed surveys (bench/real_seabed.py), online vs '
+                                      'refined (results/refine_seabed.jsonl)')
+    pool(q)
+    q.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'jacksboro_b', 'fractal'])
+    q.add_argument('--method', default='hsgp')
+    q.add_argument('--seeds', type=int, default=2)
+    q.set_defaults(fn=cmd_seabed)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)
     q.add_argument('--seeds', type=int, default=5)

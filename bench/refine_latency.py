@@ -14,7 +14,7 @@ Per phase: the pairs sent, the poses received, pose latency p50/p99/max (the DDS
 time of ``~/pose`` minus the system time just before its Range was published, as in
 ``bench/node_latency.py``) and the longest gap between poses; for the calls: how many were
 answered with which status (``refined`` = success, ``busy``, ``superseded``, other failures)
-and the seconds each took to answer (median, max).
+and the seconds each took to answer (median, max; overall and per status).
 
 Usage: ``ROS_DOMAIN_ID=43 python bench/refine_latency.py [--rate 100] [--phase-seconds 30]
 [--priority idle|low|normal]``
@@ -111,6 +111,10 @@ def run(rate: float, phase_seconds: float, concurrent: int,
             'calls': dict(Counter(c['status'] for c in mine)),
             'answer_s_median': float(np.median(secs)) if secs else float('nan'),
             'answer_s_max': float(max(secs)) if secs else float('nan'),
+            'answer_s_by_status': {
+                st: {'median': float(np.median(v)), 'max': float(max(v))}
+                for st in sorted({c['status'] for c in mine})
+                for v in [[c['seconds'] for c in mine if c['status'] == st]]},
             'refined_messages': [c['message'] for c in mine if c['status'] == 'refined'][-1:],
             'failures': [c['message'] for c in mine if c['status'] == 'failed'][:3],
         }
@@ -135,7 +139,9 @@ def main() -> None:
         print(f'{phase:>10}: {s["received"]}/{s["sent"]} poses, latency p50 {s["p50_ms"]:.1f} ms, '
               f'p99 {s["p99_ms"]:.1f} ms, max {s["max_ms"]:.1f} ms, longest gap '
               f'{s["max_gap_s"]:.3f} s; calls {s["calls"]}, answered in median '
-              f'{s["answer_s_median"]:.2f} s (max {s["answer_s_max"]:.2f} s)')
+              f'{s["answer_s_median"]:.2f} s (max {s["answer_s_max"]:.2f} s); by status '
+              + ', '.join(f'{k} {v["median"]:.3f}/{v["max"]:.3f} s'
+                          for k, v in s['answer_s_by_status'].items()))
     print(json.dumps(res))
     print(f'load after: {os.getloadavg()[0]:.2f}')
 

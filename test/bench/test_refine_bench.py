@@ -23,6 +23,11 @@ def test_one_run_refines_the_path_to_its_known_map_bound(rb: ModuleType) -> None
     # the known map bounds the path: the refined one is within 10 % of it
     assert r['refined_path_rmse'] < 1.1 * r['known_map_path_rmse']
     assert 0.5 < r['refined_nees_median'] < 5.0
+    # the regression on the true positions bounds θ: both estimates that must also find the
+    # path are far above it (docs/refinement.md §8: 10–30× on this bench)
+    assert r['known_position_theta_error'] < 0.3 * min(r['online_theta_error'],
+                                                      r['refined_theta_error'])
+    assert 0.5 < r['known_position_theta_error'] / r['known_position_theta_bound'] < 2.0
     table = rb.summary_table([r])
     assert '| default | lawnmower | mild | 1 | 0 |' in table
 
@@ -40,3 +45,13 @@ def test_the_generators_differ_as_documented(rb: ModuleType) -> None:
     std = np.sqrt(rb.sv.PROCESS_NOISE / rb.sv.VELOCITY_DT)
     assert abs(float(np.mean(extra)) - rb.CURRENT_MS) < 5 * std / np.sqrt(extra.size)
     assert abs(float(np.std(extra)) / std - 1.0) < 0.05
+
+
+def test_the_seabed_table_has_one_row_per_terrain_and_model(rb: ModuleType) -> None:
+    row = {'terrain': 'fractal', 'seed': 0, 'method': 'hsgp', 'K': 378, 'pairs': 4300,
+           'online_map_rmse': 0.4, 'refined_map_rmse': 0.3, 'online_map_rmse_track': 0.3,
+           'refined_map_rmse_track': 0.2, 'online_path_rmse': 0.5, 'refined_path_rmse': 0.4,
+           'online_nees_median': 2.0, 'refined_nees_median': 1.5, 'iterations': 20,
+           'converged': True, 'seconds': 30.0, 'load': 3.0}
+    table = rb.seabed_table([row, {**row, 'seed': 1, 'refined_map_rmse': 0.5}])
+    assert '| fractal | hsgp (378) | 2 | 4300 | 0.400 → 0.400 | 0.300 → 0.200 | 50 % |' in table
