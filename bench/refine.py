@@ -294,17 +294,36 @@ def cmd_theta(a: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
-def seabed_one(terrain: str, seed: int, method: str = 'hsgp') -> dict[str, Any]:
+class _WithoutThetaCov:
+    """The mapper, with the ``K × K`` θ covariance left out of the updates it returns: a
+    15-minute survey with a 378-term map otherwise keeps 5 GB of them."""
+
+    def __init__(self, mapper: OnlineMapper) -> None:
+        self._mapper = mapper
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._mapper, name)
+
+    def add_depth(self, *args: Any) -> list[Any]:
+        return [dataclasses.replace(u, theta_cov=None) for u in self._mapper.add_depth(*args)]
+
+    def add_velocity(self, *args: Any) -> list[Any]:
+        return [dataclasses.replace(u, theta_cov=None)
+                for u in self._mapper.add_velocity(*args)]
+
+
+def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
+               duration_s: float | None = None) -> dict[str, Any]:
     """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box) mapped online
     with ``method`` and refined as ``~/refine`` does: map RMSE over the box and within 2 m of
     the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds."""
     import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
 
     seabed = rs.terrain(terrain, seed)
-    log = rs.simulate(seabed, seed)
+    log = rs.simulate(seabed, seed, rs.DURATION_S if duration_s is None else duration_s)
     mapper = OnlineMapper(rs.config(method))
     t0 = time.perf_counter()
-    updates, _ = rs.feed(mapper, log)
+    updates, _ = rs.feed(_WithoutThetaCov(mapper), log)
     online_seconds = time.perf_counter() - t0
     job = mapper.begin_refine()
     task = job.task
