@@ -295,8 +295,9 @@ def cmd_theta(a: argparse.Namespace) -> int:
 
 
 class _WithoutThetaCov:
-    """The mapper, with the ``K × K`` θ covariance left out of the updates it returns: a
-    15-minute survey with a 378-term map otherwise keeps 5 GB of them."""
+    """The mapper, with the updates it returns cut down to copies of their small arrays: an
+    update's arrays are views into the filter's state (``(K+2)²`` floats, 1.2 MB with a
+    378-term map), so a 15-minute survey's list of updates otherwise keeps 10 GB of states."""
 
     def __init__(self, mapper: OnlineMapper) -> None:
         self._mapper = mapper
@@ -304,12 +305,18 @@ class _WithoutThetaCov:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._mapper, name)
 
+    @staticmethod
+    def _slim(updates: list[Any]) -> list[Any]:
+        return [dataclasses.replace(u, **{
+            f.name: None if f.name == 'theta_cov' else np.array(getattr(u, f.name))
+            for f in dataclasses.fields(u) if isinstance(getattr(u, f.name), np.ndarray)})
+            for u in updates]
+
     def add_depth(self, *args: Any) -> list[Any]:
-        return [dataclasses.replace(u, theta_cov=None) for u in self._mapper.add_depth(*args)]
+        return self._slim(self._mapper.add_depth(*args))
 
     def add_velocity(self, *args: Any) -> list[Any]:
-        return [dataclasses.replace(u, theta_cov=None)
-                for u in self._mapper.add_velocity(*args)]
+        return self._slim(self._mapper.add_velocity(*args))
 
 
 def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
