@@ -32,7 +32,7 @@ Subcommands::
     python bench/refine.py cost --sizes 1000 10000 100000        # seconds vs pairs, one run
     python bench/refine.py convergence --seeds 5                 # coupled vs plain alternation
     python bench/refine.py theta --seeds 8 --workers 2 --nice 15  # the θ diagnosis
-    python bench/refine.py seabed --seeds 2 --nice 15             # real-seabed rows (hsgp)
+    python bench/refine.py seabed --method local_to_hsgp --seeds 1 --nice 15  # real seabeds
 """
 
 from __future__ import annotations
@@ -319,27 +319,54 @@ class _WithoutThetaCov:
         return self._slim(self._mapper.add_velocity(*args))
 
 
+def _window_task(mapper: OnlineMapper) -> RefineTask:
+    """The refine window's task as :meth:`OnlineMapper.begin_refine` makes it, also for the
+    local model (which the mapper refuses to refine: its θ moments are the active tiles')."""
+    from wiener_mapping.stream.refine_window import make_task  # noqa: PLC0415
+
+    window = mapper._window.begin(mapper.config.refine_method)          # noqa: SLF001
+    try:
+        return make_task(window, mapper._window_prior(window.prior),     # noqa: SLF001
+                         mapper._summary, mapper.config)                 # noqa: SLF001
+    finally:
+        mapper._finish_refine()                                          # noqa: SLF001
+
+
 def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                duration_s: float | None = None) -> dict[str, Any]:
-    """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box) mapped online
-    with ``method`` and refined as ``~/refine`` does: map RMSE over the box and within 2 m of
-    the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds."""
+    """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box), mapped online and
+    refined with the hsgp model as ``~/refine`` does: map RMSE over the box and within 2 m of
+    the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds.
+
+    ``method``: ``'hsgp'`` maps online with the hsgp model and refines its window;
+    ``'local_to_hsgp'`` maps online with the local model (the real-seabed default, seconds
+    instead of minutes online) and refines its window — the same record, its filtered path as
+    the first linearization — with the hsgp model from that model's prior.
+    """
     import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
 
     seabed = rs.terrain(terrain, seed)
     log = rs.simulate(seabed, seed, rs.DURATION_S if duration_s is None else duration_s)
-    mapper = OnlineMapper(rs.config(method))
+    online_method = 'local' if method == 'local_to_hsgp' else method
+    mapper = OnlineMapper(rs.config(online_method))
     t0 = time.perf_counter()
-    updates, _ = rs.feed(_WithoutThetaCov(mapper), log)
+    rs.feed(_WithoutThetaCov(mapper), log)
     online_seconds = time.perf_counter() - t0
-    job = mapper.begin_refine()
-    task = job.task
-    result = job.run()
-    est = result.estimate
     pts = rs.grid_points()
+    online_map = mapper.seabed_grid(rs.GRID_STEP, 0.0, 10**7, points=pts)
+    assert online_map is not None
+    if method == 'local_to_hsgp':
+        hsgp = rs.config('hsgp')
+        mean, cov = hsgp.theta_prior
+        task = dataclasses.replace(_window_task(mapper), model=hsgp.model, theta_mean=mean,
+                                   theta_cov=cov, initial_theta=mean, initial_theta_cov=cov)
+    else:
+        job = mapper.begin_refine()
+        job.cancel()
+        task = job.task
+    est, seconds = run_task(task)
     h_true = seabed.depth(pts)
     near = rs.near_track(pts, log.positions, rs.NEAR_TRACK_M)
-    phi = task.model.features(pts)
     ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
     truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
     true = np.array([truth[s] for s in task.stamps_ns.tolist()])
@@ -350,19 +377,18 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
 
     out: dict[str, Any] = {'terrain': terrain, 'seed': seed, 'method': method,
-                           'K': task.model.size, 'pairs': result.samples,
+                           'K': task.model.size, 'pairs': task.samples,
                            'online_seconds': online_seconds}
-    for name, theta, states, covs in (
-            ('online', np.array(updates[-1].theta), task.initial_states,
-             task.initial_states_cov),
-            ('refined', result.theta, est.states, est.states_cov)):
-        e_map = phi @ theta - h_true
+    for name, depth, states, covs in (
+            ('online', online_map.depth, task.initial_states, task.initial_states_cov),
+            ('refined', task.model.features(pts) @ est.theta, est.states, est.states_cov)):
+        e_map = depth - h_true
         rmse, nees = path(states, covs)
         out.update({f'{name}_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
                     f'{name}_map_rmse_track': float(np.sqrt(np.mean(e_map[near] ** 2))),
                     f'{name}_path_rmse': rmse, f'{name}_nees_median': nees})
     out.update({'iterations': est.iterations, 'converged': bool(est.converged),
-                'seconds': result.seconds, 'load': os.getloadavg()[0]})
+                'seconds': seconds, 'load': os.getloadavg()[0]})
     return out
 
 
@@ -638,7 +664,8 @@ def main(argv: list[str] | None = None) -> int:
                                       'refined (results/refine_seabed.jsonl)')
     pool(q)
     q.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'jacksboro_b', 'fractal'])
-    q.add_argument('--method', default='hsgp')
+    q.add_argument('--method', default='hsgp', choices=('hsgp', 'local_to_hsgp'),
+                   help='online model (and refined with hsgp); see seabed_one')
     q.add_argument('--seeds', type=int, default=2)
     q.set_defaults(fn=cmd_seabed)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
