@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import ModuleType
 
 import numpy as np
@@ -42,3 +43,22 @@ def test_summary_table_has_a_row_per_terrain_and_method(rs: ModuleType) -> None:
     table = rs.summary_table([rec, {**rec, 'seed': 1, 'final_error': 1.0}])
     lines = table.splitlines()
     assert len(lines) == 3 and '| t | local | 2 |' in lines[2] and '| 1/2 |' in lines[2]
+
+
+def test_the_diagnosis_runs_the_filter_as_the_mapper_does(rs: ModuleType, tmp_path: Path) -> None:
+    """bench/real_seabed_diagnose.py drives the local filter ping by ping without the mapper;
+    on a short survey it gives the mapper's positions (the same filter and integration)."""
+    dg = load_bench_script('real_seabed_diagnose')
+    out = tmp_path / 'd.jsonl'
+    assert dg.main(['--duration', '60', '--trace', '--results', str(out)]) == 0
+    true, est, _cov = dg.run.last
+    seabed = rs.terrain('jacksboro_a', 0)
+    log = rs.simulate(seabed, 0, duration=60.0)
+    updates, _ = rs.feed(OnlineMapper(rs.config('local')), log)
+    accepted = np.array([u.position for u in updates])
+    # the mapper drops a ping whose velocity has not arrived yet at the end; compare the common part
+    n = min(len(accepted), len(est)) - 5
+    assert n > 200
+    assert np.max(np.abs(accepted[:n] - est[:n])) < 0.05
+    line = out.read_text().splitlines()
+    assert len(line) == 1 and '"trace"' in line[0]
