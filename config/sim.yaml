@@ -92,6 +92,9 @@ sim_node:
     # thesis:   theta ~ U[2, 8]^11 (Monte Carlo setting); negative at ~40 % of positions, so the
     #           node refuses it unless allow_negative_ranges is true.
     # explicit: theta below (11 values, thesis frequencies).
+    # real:     a gridded elevation model (terrain_* below), rescaled to survey scale; its
+    #           bicubic interpolant is the truth (docs/real_seabed.md §1). No coefficients are
+    #           published: the ground truth is the pose.
     # Default survey.
     seabed: survey
     # Seabed coefficients [m] for seabed explicit, e.g. [40.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5,
@@ -104,6 +107,27 @@ sim_node:
     # Bounds of theta_1..theta_10 of seabed survey [m]. Defaults 0.2 and 0.8.
     survey_relief_min: 0.2
     survey_relief_max: 0.8
+    # Elevation model of seabed real: jacksboro or topobathy (matplotlib's sample data),
+    # fractal (a Matern-3/2 field drawn with seed) or the path of a .npz / netCDF grid.
+    # Default jacksboro.
+    terrain_source: jacksboro
+    # Array (netCDF variable) of a file source; empty = its only 2-D array. Default empty.
+    terrain_array: ''
+    # Grid row and column [cells] of the south-west corner of the window used. Defaults 0, 0.
+    terrain_window_row: 0
+    terrain_window_col: 0
+    # Metres per grid cell [m]. Default 1.0.
+    terrain_cell_size: 1.0
+    # Relief std and mean depth over terrain_box [m]. Defaults 1.5 and 40.0.
+    terrain_relief_std: 1.5
+    terrain_mean_depth: 40.0
+    # Area [m] [x_min, x_max, y_min, y_max] over which the relief is scaled; unset = the
+    # lawnmower's rectangle (needed for the other trajectories).
+    # terrain_box: [0.0, 60.0, 0.0, 60.0]
+    # Terrain kept around terrain_box [m] (the true track drifts out of it). Default 15.0.
+    terrain_margin: 15.0
+    # Correlation length of terrain_source fractal [m]. Default 8.0.
+    terrain_length_scale: 8.0
     # Publish raw depths even if negative or outside [min_range, max_range]. REP-117 makes such
     # ranges invalid; only for feeding the thesis seabed to code that expects raw values.
     # Default false.

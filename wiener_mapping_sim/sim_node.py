@@ -18,7 +18,8 @@ Topics (names are relative, so they resolve to ``/auv/...`` in the root namespac
   the velocity stamps; orientation is not simulated (identity).
 * ``auv/ground_truth/theta``, ``auv/ground_truth/frequencies``, ``auv/ground_truth/prior_box``
   (std_msgs/Float64MultiArray, reliable + transient-local): true θ (K), the frequencies (K × 2,
-  rad/m) and, when known, the matching prior box (2 × K: lower, upper).
+  rad/m) and, when known, the matching prior box (2 × K: lower, upper). Not published for
+  ``seabed: real`` (a gridded elevation model, ``terrain_*``: it has no coefficients).
 * ``/clock`` (rosgraph_msgs/Clock) at every tick when ``publish_clock`` is true.
 
 With ``vehicle_sensors`` (docs/vehicle.md §5: terrain following at ``altitude``, heading along
@@ -68,6 +69,7 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.ros.params import ParamSpec
 from wiener_mapping.ros.params import declare as declare_parameter
 from wiener_mapping.ros.runner import EXIT_CONFIG_ERROR, NodeRunner, run_node, usage_text
+from wiener_mapping_sim.terrain import GriddedSeabed, make_terrain
 from wiener_mapping_sim.trajectories import (
     SEABED_KINDS,
     TRAJECTORY_KINDS,
@@ -90,6 +92,10 @@ _MAX_TICKS_PER_ITERATION = 200
 # Wall-clock lag (s) after which the node warns that it cannot keep up with speed_factor.
 _LAG_WARN_SEC = 1.0
 
+
+#: Seabeds of the node: the Fourier seabeds of :func:`make_seabed` and ``'real'``, a gridded
+#: elevation model rescaled to survey scale (:func:`~wiener_mapping_sim.terrain.make_terrain`).
+SIM_SEABEDS = (*SEABED_KINDS, 'real')
 
 #: Parameter specification (default, unit, meaning, range, choices): the estimator node's type.
 ParameterSpec = ParamSpec
@@ -159,7 +165,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
         [0.0, 0.0], 'm', 'true start position [x, y] (lawnmower: SW corner of the rectangle)'),
     'seabed': ParameterSpec(
         'survey', '', "'survey' (40 m mean depth, positive), 'thesis' (theta ~ U[2,8]^11, "
-        "negative depths) or 'explicit' (theta)", choices=SEABED_KINDS),
+        "negative depths), 'explicit' (theta) or 'real' (a gridded elevation model, terrain_*; "
+        "docs/real_seabed.md §1)", choices=SIM_SEABEDS),
     'theta': ParameterSpec(
         None, 'm', "the 11 coefficients for seabed 'explicit' (thesis frequencies)"),
     'seed': ParameterSpec(
@@ -170,6 +177,34 @@ PARAMETERS: dict[str, ParameterSpec] = {
         0.2, 'm', "lower bound of theta_1..N of seabed 'survey'", low=0.0, high=1000.0),
     'survey_relief_max': ParameterSpec(
         0.8, 'm', "upper bound of theta_1..N of seabed 'survey'", low=0.0, high=1000.0),
+    'terrain_source': ParameterSpec(
+        'jacksboro', '', "seabed 'real': jacksboro or topobathy (matplotlib's sample elevation "
+        "models), fractal (a Matern-3/2 field drawn with seed) or the path of a .npz / netCDF "
+        "grid"),
+    'terrain_array': ParameterSpec(
+        '', '', "seabed 'real' from a file: the array (netCDF variable) holding the elevations; "
+        "empty = the only 2-D one"),
+    'terrain_window_row': ParameterSpec(
+        0, 'cells', "seabed 'real': grid row of the south-west corner of the window used",
+        low=0, high=10**7),
+    'terrain_window_col': ParameterSpec(
+        0, 'cells', "seabed 'real': grid column of that corner", low=0, high=10**7),
+    'terrain_cell_size': ParameterSpec(
+        1.0, 'm', "seabed 'real': metres per grid cell", low=1e-3, high=1e4),
+    'terrain_relief_std': ParameterSpec(
+        1.5, 'm', "seabed 'real': standard deviation of the depth over terrain_box",
+        low=1e-3, high=1e4),
+    'terrain_mean_depth': ParameterSpec(
+        40.0, 'm', "seabed 'real': mean depth over terrain_box", low=1e-3, high=1.1e4),
+    'terrain_box': ParameterSpec(
+        None, 'm', "seabed 'real': area [x_min, x_max, y_min, y_max] over which the relief is "
+        "scaled; unset = the lawnmower's rectangle"),
+    'terrain_margin': ParameterSpec(
+        15.0, 'm', "seabed 'real': terrain kept around terrain_box (the true track leaves the "
+        "box by the drift; beyond the grid the edge depth is held)", low=0.0, high=1e5),
+    'terrain_length_scale': ParameterSpec(
+        8.0, 'm', "seabed 'real', terrain_source fractal: correlation length of the field",
+        low=1e-3, high=1e5),
     'allow_negative_ranges': ParameterSpec(
         False, '', 'publish raw depths even if negative or outside [min_range, max_range] '
         '(REP-117-invalid; thesis seabed only)'),
@@ -230,6 +265,44 @@ class SimConfig:
             return self.values[name]
         except KeyError:
             raise AttributeError(name) from None
+
+
+def real_seabed(cfg: SimConfig) -> GriddedSeabed:
+    """The seabed ``'real'`` of the node's ``terrain_*`` parameters (docs/real_seabed.md §1).
+
+    The box over which the relief is scaled is ``terrain_box``, or the lawnmower's rectangle
+    (``initial_position``, ``lawnmower_leg_length``, ``(lawnmower_n_legs − 1) ·
+    lawnmower_leg_spacing``).
+
+    Raises:
+        ValidationError: no box (another trajectory without ``terrain_box``), a window that does
+            not fit in the grid, an unreadable file.
+    """
+    if cfg.terrain_box:
+        if len(cfg.terrain_box) != 4:
+            msg = f'terrain_box: expected [x_min, x_max, y_min, y_max] in metres, got {cfg.terrain_box}'
+            raise ValidationError(msg)
+        box = tuple(float(v) for v in cfg.terrain_box)
+    elif cfg.trajectory == 'lawnmower':
+        x0, y0 = (float(v) for v in cfg.initial_position)
+        box = (x0, x0 + cfg.lawnmower_leg_length, y0,
+               y0 + max(cfg.lawnmower_n_legs - 1, 1) * cfg.lawnmower_leg_spacing)
+    else:
+        msg = f"terrain_box: seabed 'real' with trajectory {cfg.trajectory!r} needs the box"
+        raise ValidationError(msg)
+    try:
+        return make_terrain(cfg.terrain_source, window=(cfg.terrain_window_row,
+                                                        cfg.terrain_window_col),
+                            cell_size=cfg.terrain_cell_size, relief_std=cfg.terrain_relief_std,
+                            mean_depth=cfg.terrain_mean_depth, box=box,  # type: ignore[arg-type]
+                            margin=cfg.terrain_margin, length_scale=cfg.terrain_length_scale,
+                            seed=cfg.seed, array=cfg.terrain_array)
+    except ValidationError as exc:
+        msg = f'terrain_*: {exc}'
+        raise ValidationError(msg) from None
+    except OSError as exc:
+        msg = f'terrain_source: cannot read {cfg.terrain_source!r}: {exc}'
+        raise ValidationError(msg) from None
 
 
 def _stamp(ns: int) -> TimeMsg:
@@ -363,7 +436,7 @@ class SimNode(Node):
         return SimConfig(values)
 
     @staticmethod
-    def _build_simulator(cfg: SimConfig) -> tuple[Seabed, SurveySimulator]:
+    def _build_simulator(cfg: SimConfig) -> tuple[Seabed | GriddedSeabed, SurveySimulator]:
         options: dict[str, dict[str, float]] = {
             'multisine': {'amplitude': cfg.multisine_amplitude},
             'lawnmower': {'leg_length': cfg.lawnmower_leg_length,
@@ -383,14 +456,24 @@ class SimNode(Node):
             # the library names its arguments; say which parameter group they come from
             msg = f'{cfg.trajectory}_* parameters: {exc}'
             raise ValidationError(msg) from None
-        seabed = make_seabed(cfg.seabed, seed=cfg.seed, theta=cfg.theta or None,
-                             mean_depth=cfg.survey_mean_depth,
-                             relief=(cfg.survey_relief_min, cfg.survey_relief_max))
-        if not cfg.allow_negative_ranges:
-            check_ranges_representable(seabed, cfg.min_range, cfg.max_range)
+        seabed: Seabed | GriddedSeabed
+        if cfg.seabed == 'real':
+            seabed = real_seabed(cfg)
+            lo, hi = seabed.depth_range()
+            if not cfg.allow_negative_ranges and (lo < cfg.min_range or hi > cfg.max_range):
+                msg = (f"seabed 'real': depths in [{lo:.2f}, {hi:.2f}] m do not fit in "
+                       f"[min_range, max_range] = [{cfg.min_range:g}, {cfg.max_range:g}] m; "
+                       'change terrain_mean_depth or terrain_relief_std')
+                raise ValidationError(msg)
+        else:
+            seabed = make_seabed(cfg.seabed, seed=cfg.seed, theta=cfg.theta or None,
+                                 mean_depth=cfg.survey_mean_depth,
+                                 relief=(cfg.survey_relief_min, cfg.survey_relief_max))
+            if not cfg.allow_negative_ranges:
+                check_ranges_representable(seabed, cfg.min_range, cfg.max_range)
         try:
             simulator = SurveySimulator(
-                velocity, seabed, dt=1.0 / cfg.velocity_rate_hz,
+                velocity, seabed, dt=1.0 / cfg.velocity_rate_hz,  # type: ignore[arg-type]
                 process_noise_density=cfg.process_noise_density,
                 sonar_rate_hz=cfg.sonar_rate_hz, sonar_variance=cfg.sonar_variance,
                 sonar_jitter=cfg.sonar_jitter_sec,
@@ -420,6 +503,8 @@ class SimNode(Node):
                      'or outside [min_range, max_range], which REP-117 consumers discard')
 
     def _publish_ground_truth(self) -> None:
+        if isinstance(self.seabed, GriddedSeabed):
+            return      # a gridded seabed has no coefficients: the truth is the pose topic
         msg = _multiarray(np.asarray(self.seabed.theta), ['theta'])
         self._pub_theta.publish(msg)
         self._pub_freq.publish(_multiarray(np.asarray(self.seabed.basis.frequencies),

@@ -283,3 +283,44 @@ def test_config_file_lists_every_parameter_with_its_default():
     assert set(params) <= set(PARAMETERS)
     assert '/**/sim_node:' in text
     assert PARAMETERS['lawnmower_leg_spacing'].default == 2.3
+
+
+def test_real_seabed_pings_are_the_rescaled_elevation_model(request):
+    """seabed 'real': the depths are the bicubic interpolant of the rescaled DEM at the true
+    positions (docs/real_seabed.md §1), within the sonar noise; no coefficients are latched."""
+    from wiener_mapping_sim.sim_node import PARAMETERS, SimConfig, real_seabed
+
+    params = {'seabed': 'real', 'terrain_source': 'jacksboro', 'terrain_window_row': 40,
+              'terrain_window_col': 60, 'terrain_relief_std': 1.5, 'terrain_mean_depth': 30.0,
+              'lawnmower_leg_length': 40.0, 'lawnmower_leg_spacing': 4.0, 'lawnmower_n_legs': 6,
+              'speed_factor': SPEED, 'sonar_rate_hz': 2.0, 'sonar_variance': SONAR_VAR,
+              'seed': 5}
+    values = {k: ([] if v.default is None else v.default) for k, v in PARAMETERS.items()}
+    seabed = real_seabed(SimConfig({**values, **params}))
+    ns = _namespace(request)
+    with start_node(MODULE, params, remaps=ns) as proc, ProbeNode() as probe:
+        son = probe.subscribe(Range, ns['__ns'] + '/auv/sonar/depth')
+        pose = probe.subscribe(PoseStamped, ns['__ns'] + '/auv/ground_truth/pose')
+        theta = probe.subscribe(Float64MultiArray, ns['__ns'] + '/auv/ground_truth/theta',
+                                latched_qos())
+        probe.wait_for(lambda: len(son) >= 30 and len(pose) >= 160, timeout=30.0,
+                       what='30 pings over the real seabed', process=proc)
+        assert 'seabed \'real\'' in proc.stderr_text() and 'jacksboro' in proc.stderr_text()
+        assert proc.stop() == 0
+        assert len(theta) == 0
+    at = {stamp_ns(m.header.stamp): (m.pose.position.x, m.pose.position.y) for m in pose.snapshot()}
+    pairs = [(m.range, at[stamp_ns(m.header.stamp)]) for m in son.snapshot()
+             if stamp_ns(m.header.stamp) in at]
+    assert len(pairs) >= 25
+    depth = np.array([p[0] for p in pairs])
+    truth = seabed.depth(np.array([p[1] for p in pairs]))
+    # the noise is N(0, 0.04 m²): beyond 5 σ = 1 m in 30 pings has probability ~1e-5
+    assert np.max(np.abs(depth - truth)) < 5.0 * math.sqrt(SONAR_VAR)
+    assert np.std(truth) > 0.3     # the track crosses relief, not a flat patch
+
+
+def test_real_seabed_without_a_box_is_refused_for_other_trajectories(request):
+    proc = _run_to_exit({'seabed': 'real', 'trajectory': 'random_walk'}, request)
+    assert_clean_exit(proc, expected=2)
+    assert "terrain_box: seabed 'real' with trajectory 'random_walk' needs the box" in \
+        proc.stderr_text()
