@@ -92,6 +92,19 @@ SAMPLE_BAGS: tuple[SampleBag, ...] = (
         {'trajectory': 'lawnmower', 'seabed': 'survey', 'velocity_rate_hz': 10.0,
          'sonar_rate_hz': 2.0, 'sonar_jitter_sec': 0.05, 'dropout_probability': 0.05,
          'outlier_probability': 0.02, 'outlier_magnitude': 5.0, 'seed': 2}),
+    SampleBag(
+        'real_seabed',
+        "lawnmower survey (40 m legs, 4 m apart, 1.5 m/s) over a real elevation model "
+        "(matplotlib's jacksboro DEM, 1 m per cell, relief std 1.5 m, mean depth 40 m), 10 Hz "
+        'velocity, 5 Hz sonar with +-20 ms stamp jitter, 5 % dropouts and 2 % outliers of 5 m, '
+        '150 s; no coefficients (the truth is the pose and the terrain parameters)',
+        150.0,
+        {'trajectory': 'lawnmower', 'seabed': 'real', 'terrain_source': 'jacksboro',
+         'terrain_relief_std': 1.5, 'terrain_mean_depth': 40.0, 'lawnmower_leg_length': 40.0,
+         'lawnmower_leg_spacing': 4.0, 'lawnmower_n_legs': 5, 'velocity_rate_hz': 10.0,
+         'sonar_rate_hz': 5.0, 'sonar_jitter_sec': 0.02, 'process_noise_density': 0.012,
+         'dropout_probability': 0.05, 'outlier_probability': 0.02, 'outlier_magnitude': 5.0,
+         'seed': 3}),
 )
 
 

@@ -98,10 +98,13 @@ def _leftovers(out: Path) -> list[str]:
 
 @pytest.fixture(scope='module')
 def mapped(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any], str]]:
-    """Each sample bag mapped once through the CLI with config/estimator.yaml and --refine."""
+    """Each sample bag of the Fourier seabed mapped once through the CLI with
+    config/estimator.yaml and --refine (the real-seabed bag: test_real_seabed_bag_*)."""
     base = tmp_path_factory.mktemp('mapped')
     results = {}
     for sample in SAMPLE_BAGS:
+        if sample.name not in THETA_ERROR_MAX:
+            continue
         out = base / sample.name
         stdout, stderr = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
@@ -582,3 +585,37 @@ def test_sample_bags_carry_what_sim_node_publishes() -> None:
     np.testing.assert_allclose(speeds, 1.5, atol=1e-9)   # lawnmower at 1.5 m/s
     # 2 Hz for 600 s with 5 % dropouts
     assert 1100 <= len(ranges) <= 1160
+
+
+# ------------------------------------------------------------------------------ real seabed
+
+
+def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_path: Path) -> None:
+    """bags/real_seabed (sim_node over a rescaled DEM) through ``wiener-mapping map`` with
+    config/real_seabed.yaml: the local model's map.nc opens in xarray with its mask, unobserved
+    cells are _FillValue (NaN there), and the position errors come from the true pose."""
+    xr = pytest.importorskip('xarray')
+    with open_bag(BAGS / 'real_seabed') as bag:
+        assert set(bag.topics) == {'/auv/velocity', '/auv/sonar/depth', '/auv/ground_truth/pose'}
+    out = tmp_path / 'real'
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = cli.main(['map', str(BAGS / 'real_seabed'), '--out', str(out), '--params',
+                       str(ROOT / 'config' / 'real_seabed.yaml'), '--no-progress'])
+    assert rc == 0, stderr.getvalue()
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['products']['report'] == 'report.png' and (out / 'report.png').stat().st_size
+    gt = summary['ground_truth']
+    # 150 s of dead reckoning at q = 0.012 m²/s drifts ~1.9 m RMS: the estimate stays near it
+    assert 0.0 < gt['position_rmse_m'] < 5.0 and 'theta_error' not in gt
+    with xr.open_dataset(out / 'map.nc') as ds:
+        mask = ds['mask'].values.astype(bool)
+        depth, std = ds['depth'].values, ds['depth_std'].values
+        assert ds.attrs['map_model'].startswith('local:') and 'basis_frequencies' not in ds.attrs
+        # resolution from ℓ: a quarter of the finest bump scale (0.35 ℓ, ℓ = 8 m)
+        assert ds.attrs['grid_resolution_m'] == pytest.approx(0.7, abs=0.05)
+    assert 0.3 < mask.mean() < 1.0                    # the track is observed, the corners not
+    assert np.isnan(depth[~mask]).all() and np.isnan(std[~mask]).all()
+    assert np.isfinite(depth[mask]).all() and (std[mask] > 0).all()
+    # over the observed cells the map is the seabed's depth (40 m mean, relief std 1.5 m)
+    assert abs(float(np.mean(depth[mask])) - 40.0) < 1.5

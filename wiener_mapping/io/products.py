@@ -85,8 +85,9 @@ FILL_VALUE = np.float32(9.96921e36)
 
 
 def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, history: str,
-                 theta: np.ndarray, frequencies: np.ndarray, source: str | None = None,
-                 origin: MapOrigin | None = None, datum: str | None = None) -> None:
+                 theta: np.ndarray, frequencies: np.ndarray | None, source: str | None = None,
+                 origin: MapOrigin | None = None, datum: str | None = None,
+                 model: str | None = None) -> None:
     """The seabed estimate as a CF-1.8 NetCDF3 classic grid (readable by xarray and GMT).
 
     ``depth`` is ``h_θ̂(x)`` in metres, positive down: below the vertical ``datum`` of the
@@ -95,7 +96,9 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
     sonar: the height of that plane above the sea floor, CF's ``height_above_sea_floor``).
     ``depth_std`` is its standard error from Σθ alone (at a known position). Cells no sounding
     observed (:attr:`SeabedGrid.observed`) hold ``_FillValue`` in both and are 0 in ``mask``.
-    ``source`` says which estimator made it (default: the online filter).
+    ``source`` says which estimator made it (default: the online filter). A seabed model
+    without frequencies (``frequencies`` None: the local bumps, docs/real_seabed.md §4) is
+    named by ``model`` (its one-line description) in place of ``theta`` and the frequencies.
 
     With ``origin`` the file also has the map frame's transverse Mercator ``crs`` variable as
     the ``grid_mapping`` of both, and ``lat``/``lon`` auxiliary coordinates (docs/vehicle.md §4,
@@ -115,7 +118,10 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
         nc.history = history
         nc.institution = 'wiener_mapping'
         nc.source = source or (f'wiener_mapping {__version__}: parallel point filter '
-                               '(OnlineMapper), Fourier seabed h(x) = sum_n theta_n phi_n(x)')
+                               '(OnlineMapper), Fourier seabed h(x) = sum_n theta_n phi_n(x)'
+                               if frequencies is not None else
+                               f'wiener_mapping {__version__}: joint filter (OnlineMapper), '
+                               f'{model or "seabed model"}')
         nc.references = 'Nonlinear Bayesian Estimation for the Wiener Model (MSc thesis)'
         nc.comment = (f'Planar coordinates in the {frame} frame (ENU, REP-103). depth is the '
                       f'seabed below {where}, positive down; cells without a sounding are '
@@ -126,8 +132,11 @@ def write_netcdf(path: Path, grid: SeabedGrid, *, frame: str, title: str, histor
         if origin is not None:
             nc.map_origin_latitude = float(origin.latitude)
             nc.map_origin_longitude = float(origin.longitude)
-        nc.theta = np.asarray(theta, dtype='f8')
-        nc.basis_frequencies = np.asarray(frequencies, dtype='f8').ravel()
+        if frequencies is not None:
+            nc.theta = np.asarray(theta, dtype='f8')
+            nc.basis_frequencies = np.asarray(frequencies, dtype='f8').ravel()
+        elif model is not None:
+            nc.map_model = model
         for axis, values, direction in (('x', gx, 'easting'), ('y', gy, 'northing')):
             nc.createDimension(axis, values.size)
             coord = nc.createVariable(axis, 'f8', (axis,))

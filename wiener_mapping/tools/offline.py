@@ -243,6 +243,14 @@ class BagSink(MessageSink):
     def updates(self, updates: Sequence[EstimateUpdate]) -> None:
         if not updates:
             return
+        # the local map model's θ holds the active bumps, whose number changes as tiles come and
+        # go: encode each run of equal shapes as one block (the messages are the node's)
+        shape = updates[0].theta.shape
+        cut = next((i for i, u in enumerate(updates) if u.theta.shape != shape), None)
+        if cut is not None:
+            self.updates(updates[:cut])
+            self.updates(updates[cut:])
+            return
         stamps = np.fromiter((u.stamp_ns for u in updates), dtype=np.int64, count=len(updates))
         theta = np.stack([u.theta for u in updates])
         theta_cov = np.stack([u.theta_cov for u in updates])
@@ -303,7 +311,11 @@ class BagSink(MessageSink):
             empty = np.zeros(0)
             return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
                          empty, empty)
-        return Track(*(np.concatenate(c) for c in zip(*self._parts)))
+        cols = list(zip(*self._parts))
+        if len({t.shape[1] for t in cols[1]}) > 1:
+            # the local model's active θ changes size: no θ history (it has no θ error either)
+            cols[1] = [np.zeros((t.shape[0], 0)) for t in cols[1]]
+        return Track(*(np.concatenate(c) for c in cols))
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
@@ -464,8 +476,11 @@ def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSin
         for _, stream, value, _ in ready:
             updates = add_velocity(*value) if stream == 0 else add_depth(*value)
             if updates:
-                if fed.updates == 0:   # the node latches ~/basis at startup: before every update
-                    sink.basis(updates[0].stamp_ns, mapper.basis.frequencies)
+                # the node latches ~/basis at startup, before every update; the local model
+                # has no frequencies and no ~/basis (as estimator_node)
+                frequencies = getattr(mapper.basis, 'frequencies', None)
+                if fed.updates == 0 and frequencies is not None:
+                    sink.basis(updates[0].stamp_ns, frequencies)
                 fed.updates += len(updates)
                 batch.extend(updates)
                 if len(batch) >= _BATCH:
@@ -639,10 +654,13 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         writer.close()
         state = mapper.state
         basis = config.basis
-        comparable = fed.true_theta is not None and fed.true_theta.shape == (basis.size,) and (
-            fed.true_frequencies is None
-            or (fed.true_frequencies.shape == basis.frequencies.shape
-                and bool(np.allclose(fed.true_frequencies, basis.frequencies))))
+        # the local model has no frequencies (bumps; docs/real_seabed.md §4): no θ to compare
+        frequencies = getattr(basis, 'frequencies', None)
+        comparable = (fed.true_theta is not None and frequencies is not None
+                      and fed.true_theta.shape == (basis.size,) and (
+                          fed.true_frequencies is None
+                          or (fed.true_frequencies.shape == frequencies.shape
+                              and bool(np.allclose(fed.true_frequencies, frequencies)))))
         err = (float(theta_error(fed.true_theta, state.theta)) if comparable
                and fed.true_theta is not None else None)
         title = (f'{bag_path.name}: {fed.updates} updates'
@@ -653,8 +671,9 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             origin = out_settings.map_origin
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
-                         theta=state.theta, frequencies=basis.frequencies,
-                         origin=None if origin is None else MapOrigin(*origin))
+                         theta=state.theta, frequencies=frequencies,
+                         origin=None if origin is None else MapOrigin(*origin),
+                         model=basis.describe() if frequencies is None else None)
             if refined is not None:
                 refined_grid = seabed_grid(basis, refined.states, refined.theta,
                                            refined.theta_cov, out_settings.map_resolution,
