@@ -65,3 +65,17 @@ def test_refine_from_another_process_beats_the_filter_on_a_short_record(tmp_path
     assert re.search(r'pairs=(299|30[01]),', res['refine']['message']), res['refine']
     assert 'converged=True' in res['refine']['message']
     assert res['refined']['theta_error'] < res['filter']['theta_error'], res
+
+
+def test_demo_on_a_real_seabed_maps_with_the_local_model(tmp_path: Path) -> None:
+    """``--seabed real``: sim_node over a rescaled DEM, estimator_node with
+    config/real_seabed.yaml; no refinement (the local model has none), poses matched to truth."""
+    res = _demo(tmp_path, '--seabed', 'real', '--duration', '30', '--speed', '10', '--seed', '0')
+    assert res['seabed'] == 'real'
+    assert not res['refine']['success'] and 'no batch refinement' in res['refine']['message']
+    f = res['filter']
+    assert f['n'] >= 200, f
+    # 30 s of dead reckoning at q = 0.01 m²/s drift ~0.8 m RMS; the estimate stays near it
+    assert f['rmse'] < 3.0, f
+    logs = {p.name: p.read_text() for p in (tmp_path / 'logs').glob('*.log')}
+    assert any("seabed 'real'" in text for text in logs.values()), list(logs)

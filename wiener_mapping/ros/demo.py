@@ -12,6 +12,11 @@ full ROS install and then evaluates the run:
    (SIGINT, then SIGTERM, then SIGKILL) and returns 0 on success.
 
 Position errors are also given modulo the seabed's period lattice (docs/model.md §7).
+
+``--seabed real`` flies a rescaled elevation model instead (``sim_node`` ``seabed: real``,
+docs/real_seabed.md §1) with the lawnmower of ``config/real_seabed.yaml``'s box
+(:data:`REAL_SURVEY`) and maps it with that file's local model. That model has no batch
+refinement, so step 3 is skipped and the map RMSE is not measured (no coefficients to compare).
 """
 
 from __future__ import annotations
@@ -46,6 +51,24 @@ STARTUP_S = 120.0
 DRAIN_QUIET_S = 2.0
 #: ... or for at most this long (s).
 DRAIN_MAX_S = 60.0
+
+
+#: sim_node settings of ``--seabed real``: the 60 m x 60 m box of config/real_seabed.yaml,
+#: lines 4 m apart (docs/real_seabed.md §6), with the benchmark's relief.
+REAL_SURVEY: dict[str, object] = {
+    'seabed': 'real', 'terrain_source': 'jacksboro', 'terrain_relief_std': 1.5,
+    'terrain_mean_depth': 40.0, 'terrain_box': [0.0, 60.0, 0.0, 60.0],
+    'lawnmower_leg_length': 60.0, 'lawnmower_leg_spacing': 4.0, 'lawnmower_n_legs': 16,
+}
+
+
+def _ros_value(value: object) -> str:
+    """``value`` as the right-hand side of ``-p name:=value`` (floats keep their point)."""
+    if isinstance(value, list):
+        return '[' + ', '.join(_ros_value(v) for v in value) + ']'
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
 
 
 def config_file(name: str) -> Path:
@@ -149,7 +172,9 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix='wiener-mapping-demo-'))
     log_dir.mkdir(parents=True, exist_ok=True)
     sim_cfg = Path(args.sim_params) if args.sim_params else config_file('sim.yaml')
-    est_cfg = Path(args.estimator_params) if args.estimator_params else config_file('estimator.yaml')
+    real = args.seabed == 'real'
+    est_cfg = Path(args.estimator_params) if args.estimator_params else config_file(
+        'real_seabed.yaml' if real else 'estimator.yaml')
     py = sys.executable
     procs: list[_Process] = []
     obs = _Observed()
@@ -237,6 +262,9 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                     # initial-position prior applies to the first ping it receives
                     '-p', f'wait_for_subscribers:={2 if args.record else 1}',
                     '-p', f'wait_for_ground_truth_subscribers:={2 if args.record else 1}']
+        if real:
+            for name, value in REAL_SURVEY.items():
+                sim_argv += ['-p', f'{name}:={_ros_value(value)}']
         sim = _Process('sim_node', sim_argv, log_dir, env)
         procs.append(sim)
         t0 = time.monotonic()
@@ -259,12 +287,19 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                 quiet_since, seen = time.monotonic(), len(obs.est_stamps)
         print(f'demo: simulation done in {time.monotonic() - t0:.1f} s wall, '
               f'{len(obs.est_stamps)} pose estimates ({n_before} when the sim stopped)')
-        future = client.call_async(Trigger.Request())
-        spin_until(future.done, 300.0, 'the refinement')
-        resp = future.result()
-        spin_until(lambda: obs.refined_theta is not None or not resp.success, 10.0, 'the refined theta')
-        spin_until(lambda: bool(obs.refined_path) or not resp.success, 10.0, 'the refined path')
-        result['refine'] = {'success': bool(resp.success), 'message': resp.message}
+        refined = not real            # the local model of a real seabed has no refinement
+        if refined:
+            future = client.call_async(Trigger.Request())
+            spin_until(future.done, 300.0, 'the refinement')
+            resp = future.result()
+            spin_until(lambda: obs.refined_theta is not None or not resp.success, 10.0,
+                       'the refined theta')
+            spin_until(lambda: bool(obs.refined_path) or not resp.success, 10.0,
+                       'the refined path')
+            result['refine'] = {'success': bool(resp.success), 'message': resp.message}
+        else:
+            result['refine'] = {'success': False, 'message': 'skipped: the local map model of '
+                                'a real seabed has no batch refinement'}
 
         basis = FourierBasis(obs.frequencies) if obs.frequencies is not None else None
         est_stamps = np.asarray(obs.est_stamps, dtype=np.int64)
@@ -289,8 +324,13 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
         if obs.theta_true is not None and obs.refined_theta is not None:
             result.setdefault('refined', {})['theta_error'] = float(
                 theta_error(obs.theta_true, obs.refined_theta))
+        result['seabed'] = args.seabed
         _print_result(result)
-        if not resp.success:
+        if refined and not result['refine']['success']:
+            code = 1
+        elif not result['filter']:
+            print('wiener-mapping demo: error: no pose estimate matched the ground truth',
+                  file=sys.stderr)
             code = 1
     except (TimeoutError, RuntimeError, FileNotFoundError) as exc:
         print(f'wiener-mapping demo: error: {exc}', file=sys.stderr)
@@ -331,6 +371,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument('--duration', type=float, default=120.0, help='simulated seconds (default 120)')
     p.add_argument('--speed', type=float, default=10.0, help='simulation speed factor (default 10)')
     p.add_argument('--trajectory', default='lawnmower', choices=['lawnmower', 'multisine', 'random_walk'])
+    p.add_argument('--seabed', default='fourier', choices=['fourier', 'real'],
+                   help="fourier: config/sim.yaml's periodic seabed and config/estimator.yaml; real: a "
+                        "rescaled elevation model mapped with config/real_seabed.yaml (module "
+                        "docstring; default fourier)")
     p.add_argument('--sonar-rate', type=float, default=10.0, help='sonar rate in Hz (default 10)')
     p.add_argument('--seed', type=int, default=0, help='simulator seed (default 0)')
     p.add_argument('--filter', choices=FILTERS,
