@@ -12,7 +12,8 @@ integration) and lets the filter's own options vary, one at a time:
 * ``--hysteresis H``: tiles leave the active set ``H`` tile widths beyond reach (a large value
   keeps every tile active: the dense joint filter over the whole map, no retirement);
 * ``--linearization``, ``--residual-std``, ``--measurement-variance``,
-  ``--process-noise-scale`` (the filter's Q as a multiple of the simulated one);
+  ``--process-noise-scale`` (the filter's Q as a multiple of the simulated one), ``--gate``,
+  ``--saturation``;
 * ``--known``: the map fitted to the true terrain, prior variance 1e-6 m² (terrain-aided
   navigation against a perfect map, as the benchmark's ``known`` reference).
 
@@ -77,8 +78,9 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     residual = cfg.residual_std if a.residual_std is None else a.residual_std
     r = cfg.measurement_variance if a.measurement_variance is None else a.measurement_variance
     filt = LocalJointFilter(model, cfg.process_noise_matrix * a.process_noise_scale, r,
-                            gate=cfg.innovation_gate or None,
-                            saturation=cfg.innovation_saturation or None,
+                            gate=(cfg.innovation_gate if a.gate is None else a.gate) or None,
+                            saturation=(cfg.innovation_saturation if a.saturation is None
+                                        else a.saturation) or None,
                             residual_std=residual, residual_length=cfg.residual_length,
                             linearization=a.linearization, hysteresis=a.hysteresis)
     state = filt.initial(FilterPrior(theta, var, cfg.initial_position_vector,
@@ -108,6 +110,7 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         'terrain': a.terrain, 'seed': a.seed, 'known': bool(a.known),
         'hysteresis': a.hysteresis, 'linearization': a.linearization, 'residual_std': residual,
         'measurement_variance': r, 'process_noise_scale': a.process_noise_scale,
+        'gate': a.gate, 'saturation': a.saturation,
         'map_rmse': float(np.sqrt(np.mean((depth - seabed.depth(pts)) ** 2))),
         'position_rmse': float(np.sqrt(np.mean(dist ** 2))), 'final_error': float(dist[-1]),
         'nees_median': float(np.median(nees)),
@@ -143,6 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('--measurement-variance', type=float, default=None,
                    help='m² (default: the simulated sonar variance)')
     p.add_argument('--process-noise-scale', type=float, default=1.0)
+    p.add_argument('--gate', type=float, default=None,
+                   help='innovation gate in σ (0 disables; default: the file)')
+    p.add_argument('--saturation', type=float, default=None,
+                   help='innovation saturation in σ (0 disables; default: the file)')
     p.add_argument('--trace', action='store_true', help='one row per survey line')
     p.add_argument('--duration', type=float, default=rs.DURATION_S,
                    help='simulated seconds (s; the survey plan is 900 s)')
