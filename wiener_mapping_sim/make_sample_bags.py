@@ -52,6 +52,7 @@ _PUBLISHERS: dict[str, tuple[str, bool]] = {
     '_pub_theta': ('/auv/ground_truth/theta', True),
     '_pub_freq': ('/auv/ground_truth/frequencies', True),
     '_pub_prior': ('/auv/ground_truth/prior_box', True),
+    '_pub_seabed': ('/auv/ground_truth/seabed', True),
 }
 _CLOCK = ('/clock', False)
 
@@ -97,7 +98,7 @@ SAMPLE_BAGS: tuple[SampleBag, ...] = (
         "lawnmower survey (40 m legs, 4 m apart, 1.5 m/s) over a real elevation model "
         "(matplotlib's jacksboro DEM, 1 m per cell, relief std 1.5 m, mean depth 40 m), 10 Hz "
         'velocity, 5 Hz sonar with +-20 ms stamp jitter, 5 % dropouts and 2 % outliers of 5 m, '
-        '150 s; no coefficients (the truth is the pose and the terrain parameters)',
+        '150 s; no coefficients: the truth is the pose and the depth grid (ground_truth/seabed)',
         150.0,
         {'trajectory': 'lawnmower', 'seabed': 'real', 'terrain_source': 'jacksboro',
          'terrain_relief_std': 1.5, 'terrain_mean_depth': 40.0, 'lawnmower_leg_length': 40.0,

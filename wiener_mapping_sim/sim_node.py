@@ -20,6 +20,10 @@ Topics (names are relative, so they resolve to ``/auv/...`` in the root namespac
   (std_msgs/Float64MultiArray, reliable + transient-local): true θ (K), the frequencies (K × 2,
   rad/m) and, when known, the matching prior box (2 × K: lower, upper). Not published for
   ``seabed: real`` (a gridded elevation model, ``terrain_*``: it has no coefficients).
+* ``auv/ground_truth/seabed`` (sensor_msgs/PointCloud2, frame ``map_frame``, float32 x, y, z,
+  reliable + transient-local), ``seabed: real`` only: the true depth (z, m, positive down) at
+  every node of the rescaled grid, row by row in y then x; its bicubic interpolant is the
+  seabed the pings measure (docs/real_seabed.md §1).
 * ``/clock`` (rosgraph_msgs/Clock) at every tick when ``publish_clock`` is true.
 
 With ``vehicle_sensors`` (docs/vehicle.md §5: terrain following at ``altitude``, heading along
@@ -379,6 +383,7 @@ class SimNode(Node):
                                                'auv/ground_truth/frequencies', latched)
         self._pub_prior = self.create_publisher(Float64MultiArray,
                                                 'auv/ground_truth/prior_box', latched)
+        self._pub_seabed = self.create_publisher(PointCloud2, 'auv/ground_truth/seabed', latched)
         self._pub_clock = (self.create_publisher(Clock, '/clock', QoSProfile(depth=10))
                            if cfg.publish_clock else None)
         self.vehicle: VehicleSimulator | None = None
@@ -504,7 +509,14 @@ class SimNode(Node):
 
     def _publish_ground_truth(self) -> None:
         if isinstance(self.seabed, GriddedSeabed):
-            return      # a gridded seabed has no coefficients: the truth is the pose topic
+            # no coefficients: the truth is the grid itself (and the pose topic)
+            grid = self.seabed
+            ny, nx = grid.depths.shape
+            yy, xx = np.meshgrid(grid.origin[1] + grid.cell_size * np.arange(ny),
+                                 grid.origin[0] + grid.cell_size * np.arange(nx), indexing='ij')
+            nodes = np.stack([xx.ravel(), yy.ravel(), grid.depths.ravel()], axis=1)
+            self._pub_seabed.publish(_cloud(_stamp(self._start_ns), self.config.map_frame, nodes))
+            return
         msg = _multiarray(np.asarray(self.seabed.theta), ['theta'])
         self._pub_theta.publish(msg)
         self._pub_freq.publish(_multiarray(np.asarray(self.seabed.basis.frequencies),

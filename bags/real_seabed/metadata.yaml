@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 150000000000
-    message_count: 3716
+    message_count: 3717
     path: real_seabed.mcap
     starting_time:
       nanoseconds_since_epoch: 1767225600000000000
-  message_count: 3716
+  message_count: 3717
   relative_file_paths:
   - real_seabed.mcap
   ros_distro: jazzy
@@ -19,6 +19,16 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1767225600000000000
   storage_identifier: mcap
   topics_with_message_count:
+  - message_count: 1
+    topic_metadata:
+      name: /auv/ground_truth/seabed
+      offered_qos_profiles: "- avoid_ros_namespace_conventions: false\n  deadline:\
+        \ {nsec: 854775807, sec: 9223372036}\n  depth: 1\n  durability: 1\n  history:\
+        \ 1\n  lifespan: {nsec: 854775807, sec: 9223372036}\n  liveliness: 1\n  liveliness_lease_duration:\
+        \ {nsec: 854775807, sec: 9223372036}\n  reliability: 1"
+      serialization_format: cdr
+      type: sensor_msgs/msg/PointCloud2
+      type_description_hash: RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5
   - message_count: 1501
     topic_metadata:
       name: /auv/velocity

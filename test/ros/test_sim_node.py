@@ -14,7 +14,7 @@ import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Range
+from sensor_msgs.msg import PointCloud2, Range
 from std_msgs.msg import Float64MultiArray
 
 from ros_harness import (
@@ -26,6 +26,7 @@ from ros_harness import (
     start_node,
     unique_namespace,
 )
+from wiener_mapping.io.messages import cloud_points
 from wiener_mapping.models import FourierBasis, thesis_frequencies
 
 MODULE = 'wiener_mapping_sim.sim_node'
@@ -303,11 +304,18 @@ def test_real_seabed_pings_are_the_rescaled_elevation_model(request):
         pose = probe.subscribe(PoseStamped, ns['__ns'] + '/auv/ground_truth/pose')
         theta = probe.subscribe(Float64MultiArray, ns['__ns'] + '/auv/ground_truth/theta',
                                 latched_qos())
-        probe.wait_for(lambda: len(son) >= 30 and len(pose) >= 160, timeout=30.0,
+        grid = probe.subscribe(PointCloud2, ns['__ns'] + '/auv/ground_truth/seabed',
+                               latched_qos())
+        probe.wait_for(lambda: len(son) >= 30 and len(pose) >= 160 and len(grid) == 1,
+                       timeout=30.0,
                        what='30 pings over the real seabed', process=proc)
         assert 'seabed \'real\'' in proc.stderr_text() and 'jacksboro' in proc.stderr_text()
         assert proc.stop() == 0
         assert len(theta) == 0
+    # the latched truth: every node of the rescaled grid (float32), rows in y then x
+    _, nodes, frame = cloud_points(grid.snapshot()[0])
+    assert frame == 'map' and nodes.shape == (seabed.depths.size, 3)
+    assert np.allclose(nodes[:, 2], seabed.depths.ravel(), atol=1e-4)
     at = {stamp_ns(m.header.stamp): (m.pose.position.x, m.pose.position.y) for m in pose.snapshot()}
     pairs = [(m.range, at[stamp_ns(m.header.stamp)]) for m in son.snapshot()
              if stamp_ns(m.header.stamp) in at]

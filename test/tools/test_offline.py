@@ -596,7 +596,8 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     cells are _FillValue (NaN there), and the position errors come from the true pose."""
     xr = pytest.importorskip('xarray')
     with open_bag(BAGS / 'real_seabed') as bag:
-        assert set(bag.topics) == {'/auv/velocity', '/auv/sonar/depth', '/auv/ground_truth/pose'}
+        assert set(bag.topics) == {'/auv/velocity', '/auv/sonar/depth', '/auv/ground_truth/pose',
+                                   '/auv/ground_truth/seabed'}
     out = tmp_path / 'real'
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
@@ -608,6 +609,9 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     gt = summary['ground_truth']
     # 150 s of dead reckoning at q = 0.012 m²/s drifts ~1.9 m RMS: the estimate stays near it
     assert 0.0 < gt['position_rmse_m'] < 5.0 and 'theta_error' not in gt
+    # the bag carries the true depth grid: the map error over the observed cells, below the
+    # relief's std (a flat seabed's error, 1.5 m)
+    assert 0.0 < gt['map_rmse_m'] < 1.5 and gt['map_rmse_all_m'] > 0.0
     with xr.open_dataset(out / 'map.nc') as ds:
         mask = ds['mask'].values.astype(bool)
         depth, std = ds['depth'].values, ds['depth_std'].values

@@ -63,6 +63,29 @@ def position_errors(track: Track, truth_stamps_ns: np.ndarray, truth_xy: np.ndar
     return out
 
 
+def truth_depth(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """True depth (m) at ``points`` ``(n, 2)`` from the nodes ``(m, 3)`` (x, y, depth) of a
+    regular grid, row by row in y then x (``sim_node``'s ``auv/ground_truth/seabed``): the
+    bicubic interpolant through the nodes, the simulator's own seabed (docs/real_seabed.md §1);
+    beyond the nodes the edge depth is held.
+
+    Raises:
+        ValueError: the nodes are not a regular grid of at least 4 x 4.
+    """
+    from scipy.interpolate import RectBivariateSpline
+
+    xs, ys = np.unique(nodes[:, 0]), np.unique(nodes[:, 1])
+    if xs.size < 4 or ys.size < 4 or xs.size * ys.size != nodes.shape[0]:
+        msg = f'the {nodes.shape[0]} ground-truth nodes are not a regular grid of at least 4 x 4'
+        raise ValueError(msg)
+    order = np.lexsort((nodes[:, 0], nodes[:, 1]))         # rows in y, then x along a row
+    spline = RectBivariateSpline(ys, xs, nodes[order, 2].reshape(ys.size, xs.size),
+                                 kx=3, ky=3, s=0)
+    px = np.clip(points[:, 0], xs[0], xs[-1])
+    py = np.clip(points[:, 1], ys[0], ys[-1])
+    return np.asarray(spline.ev(py, px), dtype=np.float64)
+
+
 def grid_mask(grid: SeabedGrid) -> np.ndarray:
     """``(ny, nx)`` observed flags of a flattened grid (all true when unknown)."""
     n = grid.x.shape[0]
@@ -198,8 +221,12 @@ def _decimate(n: int) -> slice:
 
 def write_report(path: Path, grid: SeabedGrid, track: Track, *, title: str,
                  true_track: np.ndarray | None, theta_err: np.ndarray | None,
-                 position_err: np.ndarray | None, refined_err: float | None) -> None:
+                 position_err: np.ndarray | None, refined_err: float | None,
+                 depth_err: np.ndarray | None = None) -> None:
     """report.png: map, uncertainty and track, plus error curves when ground truth exists.
+
+    With ``depth_err`` (``(n,)`` estimated minus true depth at the grid points, m: a bag with
+    the true seabed) a third column shows it over the observed cells and its histogram.
 
     Raises:
         ImportError: matplotlib is not installed.
@@ -211,9 +238,9 @@ def write_report(path: Path, grid: SeabedGrid, track: Track, *, title: str,
     t = (track.stamps - track.stamps[0]) / 1e9
     sl = _decimate(n)
     xy = track.position[sl]
-    fig = Figure(figsize=(13, 9.5), layout='constrained')
+    fig = Figure(figsize=(13 if depth_err is None else 19, 9.5), layout='constrained')
     fig.suptitle(title)
-    axes = fig.subplots(2, 2)
+    axes = fig.subplots(2, 2 if depth_err is None else 3)
     for ax, data, label, cmap in ((axes[0, 0], depth, 'depth below the survey plane (m)',
                                    'viridis_r'),
                                   (axes[0, 1], std, '1-sigma depth uncertainty (m)', 'magma')):
@@ -253,6 +280,25 @@ def write_report(path: Path, grid: SeabedGrid, track: Track, *, title: str,
         ax.set_ylabel('position standard deviation sqrt(tr P) (m)')
     ax.set_xlabel('time since the first update (s)')
     ax.grid(True, alpha=0.3)
+    if depth_err is not None:
+        mask = grid_mask(grid)
+        err = np.where(mask, depth_err.reshape(mask.shape), np.nan)
+        ok = err[np.isfinite(err)]
+        rmse = float(np.sqrt(np.mean(ok ** 2))) if ok.size else math.nan
+        lim = float(np.percentile(np.abs(ok), 99)) if ok.size else 1.0
+        ax = axes[0, 2]
+        mesh = ax.pcolormesh(gx, gy, err, shading='nearest', cmap='RdBu_r', vmin=-lim, vmax=lim)
+        fig.colorbar(mesh, ax=ax, label='depth error, estimate - truth (m)')
+        ax.plot(xy[:, 0], xy[:, 1], color='black', lw=0.4, alpha=0.6)
+        ax.set_title(f'observed cells: RMSE {rmse:.3f} m', fontsize=10)
+        ax.set_xlabel('x / east (m)')
+        ax.set_ylabel('y / north (m)')
+        ax.set_aspect('equal')
+        ax = axes[1, 2]
+        ax.hist(ok, bins=50, color='tab:blue')
+        ax.set_xlabel('depth error over the observed cells (m)')
+        ax.set_ylabel('cells')
+        ax.grid(True, alpha=0.3)
     fig.savefig(path, dpi=100)
 
 

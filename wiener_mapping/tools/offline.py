@@ -50,6 +50,7 @@ Parameters: :func:`load_node_settings` reads the node's ``--params-file`` YAML
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -70,9 +71,8 @@ from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.io.products import (MapOrigin, Track, position_errors, write_netcdf,
-                                        write_report,
-                                        write_summary)
+from wiener_mapping.io.products import (MapOrigin, Track, position_errors, truth_depth,
+                                        write_netcdf, write_report, write_summary)
 from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
@@ -100,9 +100,11 @@ GROUND_TRUTH_TOPICS: Final[dict[str, str]] = {
     '/auv/ground_truth/theta': ARRAY_TYPE,
     '/auv/ground_truth/frequencies': ARRAY_TYPE,
     '/auv/ground_truth/pose': POSE_TYPE,
+    '/auv/ground_truth/seabed': msgs.CLOUD_TYPE,
 }
 _TRUE_THETA_TOPIC: Final = '/auv/ground_truth/theta'
 _TRUE_POSE_TOPIC: Final = '/auv/ground_truth/pose'
+_TRUE_SEABED_TOPIC: Final = '/auv/ground_truth/seabed'
 
 #: The node's outputs are named ``/estimator_node/<output>`` (``~`` = ``/estimator_node``).
 NODE: Final = '/' + NODE_NAME
@@ -339,6 +341,7 @@ class _Inputs:
         self._pose = pose_topic
         self.truth_stamps: list[np.ndarray] = []
         self.truth_xy: list[np.ndarray] = []
+        self.seabed_nodes: np.ndarray | None = None   # (n, 3) true depth grid (seabed 'real')
         self.notes: list[str] = []
 
     def records(self, messages: Iterable[RawMessage],
@@ -369,6 +372,11 @@ class _Inputs:
                 out.append((_VELOCITY, next(v_iter)))
             elif topic == self._depth:
                 out.append((_DEPTH, next(d_iter)))
+            elif topic == _TRUE_SEABED_TOPIC:
+                try:
+                    self.seabed_nodes = msgs.cloud_points(deserialize(m.raw, m.msgtype))[1]
+                except ValueError as exc:
+                    self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
             elif topic != self._pose:
                 try:
                     data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
@@ -706,10 +714,23 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['final_position_error_wrapped_m'] = errors.final(wrapped=True)
             gt['position_rmse_m'] = errors.rmse()
             gt['position_rmse_wrapped_m'] = errors.rmse(wrapped=True)
+        depth_err = None
+        if inputs.seabed_nodes is not None:
+            try:
+                depth_err = grid.depth - truth_depth(inputs.seabed_nodes,
+                                                     np.stack([grid.x, grid.y], axis=1))
+            except ValueError as exc:
+                fed.events.append(f'ignored {_TRUE_SEABED_TOPIC}: {_oneline(exc)}')
+        if depth_err is not None:
+            seen = np.ones(depth_err.shape, dtype=bool) if grid.observed is None else \
+                grid.observed
+            gt['map_rmse_m'] = float(np.sqrt(np.mean(depth_err[seen] ** 2))) if seen.any() \
+                else math.nan
+            gt['map_rmse_all_m'] = float(np.sqrt(np.mean(depth_err ** 2)))
         try:
             write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
                          theta_err=theta_err, position_err=position_err,
-                         refined_err=refined_err)
+                         refined_err=refined_err, depth_err=depth_err)
             report = 'report.png'
         except ImportError:
             report = 'skipped: matplotlib is not installed'
