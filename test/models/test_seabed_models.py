@@ -168,3 +168,25 @@ def test_local_map_moments_match_the_dense_sums() -> None:
     sig[tile] = 0.01
     np.testing.assert_allclose(mean, phi @ th, atol=0.03)                # bumps cut at 3 widths
     np.testing.assert_allclose(var, (phi ** 2) @ sig, rtol=0.03)
+
+
+def test_local_tiles_within_every_spread_are_the_tiles_in_reach() -> None:
+    """One pass for several spreads gives, for each, exactly the tiles whose rectangle lies
+    within 3 w_s + spread of the point (brute force over every tile)."""
+    model = LocalBasis((0.0, 60.0, 0.0, 40.0), length_scale=6.0)
+    rect = model.tile_rects
+    reach = 3.0 * model.scale_widths[model.tile_scale]
+    rng = np.random.default_rng(7)
+    spreads = (0.3, 2.0, 7.5)
+    for m in rng.uniform((-10.0, -10.0), (70.0, 50.0), size=(40, 2)):
+        dx = np.maximum(np.maximum(rect[:, 0] - m[0], m[0] - rect[:, 1]), 0.0)
+        dy = np.maximum(np.maximum(rect[:, 2] - m[1], m[1] - rect[:, 3]), 0.0)
+        d = np.hypot(dx, dy)
+        got = model.tiles_within(m, spreads)
+        for tiles, spread in zip(got, spreads):
+            want = np.flatnonzero(d <= reach + spread)
+            # a tile exactly at the boundary may fall either way by rounding
+            assert np.setxor1d(tiles, want).size == 0 or np.all(
+                np.abs(d[np.setxor1d(tiles, want)] - (reach + spread)[np.setxor1d(tiles, want)])
+                < 1e-9)
+        assert np.array_equal(got[0], model.tiles_near(m, spreads[0]))

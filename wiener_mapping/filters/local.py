@@ -265,15 +265,16 @@ class LocalJointFilter:
         z, Z = state.mean, state.cov
         P = Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
-        need = self.model.tiles_near(z[:2], spread)
         have = state.tiles
-        need_set = set(need.tolist())
-        add = [t for t in need.tolist() if t not in set(have)]
+        # the reach and the hysteresis' wider reach from one pass over the lattices
+        need, far = self.model.tiles_within(
+            z[:2], (spread, spread + self.hysteresis * float(self._tile_width.max())))
+        have_set = set(have)
+        add = [t for t in need.tolist() if t not in have_set]
         drop: list[int] = []
         if have:
-            keep_far = set(self.model.tiles_near(
-                z[:2], spread + self.hysteresis * float(self._tile_width.max())).tolist())
-            drop = [t for t in have if t not in need_set and t not in keep_far]
+            keep_far = set(far.tolist())     # ⊇ need: a needed tile is never dropped
+            drop = [t for t in have if t not in keep_far]
         if not add and not drop:
             return state
         stored = dict(state.stored)

@@ -178,10 +178,17 @@ class LocalBasis(LinearInTheta):
 
     def tiles_near(self, m: object, spread: float) -> np.ndarray:
         """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of ``m`` (sorted)."""
+        return self.tiles_within(m, (spread,))[0]
+
+    def tiles_within(self, m: object, spreads: tuple[float, ...]) -> list[np.ndarray]:
+        """:meth:`tiles_near` for several spreads (m) at once, from one pass over the lattices
+        with the largest (the local filter asks for its reach and its hysteresis together)."""
         mx, my = (float(v) for v in np.asarray(m, dtype=np.float64))
-        out = []
+        wide = max(spreads)
+        out: list[list[np.ndarray]] = [[] for _ in spreads]
         for s, (x0, y0, h, _nx, _ny, tx, ty, first) in enumerate(self._lattices):
-            r = SUPPORT_WIDTHS * float(self.scale_widths[s]) + spread
+            base = SUPPORT_WIDTHS * float(self.scale_widths[s])
+            r = base + wide
             t = h * int(self.tile_size)
             j0 = max(int(math.floor((mx - r - x0 + 0.5 * h) / t)), 0)
             j1 = min(int(math.floor((mx + r - x0 + 0.5 * h) / t)), tx - 1)
@@ -194,8 +201,10 @@ class LocalBasis(LinearInTheta):
             rect = self.tile_rects[ids]
             dx = np.maximum(np.maximum(rect[:, 0] - mx, mx - rect[:, 1]), 0.0)
             dy = np.maximum(np.maximum(rect[:, 2] - my, my - rect[:, 3]), 0.0)
-            out.append(ids[dx * dx + dy * dy <= r * r])
-        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+            d2 = dx * dx + dy * dy
+            for k, spread in enumerate(spreads):
+                out[k].append(ids[d2 <= (base + spread) ** 2])
+        return [np.sort(np.concatenate(o)) if o else np.zeros(0, dtype=np.int64) for o in out]
 
     def tile_features(self, tile: int) -> np.ndarray:
         """Feature indices (into θ) of a tile."""
