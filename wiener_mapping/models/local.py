@@ -196,8 +196,9 @@ class LocalBasis(LinearInTheta):
             i1 = min(int(math.floor((my + r - y0 + 0.5 * h) / t)), ty - 1)
             if j1 < j0 or i1 < i0:
                 continue
-            ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing='ij')
-            ids = first + (ii * tx + jj).ravel()
+            # row-major tile ids of the block [i0, i1] x [j0, j1] (broadcast: no meshgrid)
+            ids = (first + np.arange(i0, i1 + 1)[:, None] * tx
+                   + np.arange(j0, j1 + 1)[None, :]).ravel()
             rect = self.tile_rects[ids]
             dx = np.maximum(np.maximum(rect[:, 0] - mx, mx - rect[:, 1]), 0.0)
             dy = np.maximum(np.maximum(rect[:, 2] - my, my - rect[:, 3]), 0.0)
