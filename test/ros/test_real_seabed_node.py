@@ -50,5 +50,8 @@ def test_node_maps_with_the_local_model_and_stops_cleanly() -> None:
         assert 2.0 < last.pose.pose.position.x < 6.0          # 1 m/s for ~4 s from x = 0
         cloud = point_cloud_fields(maps.messages[-1])
         assert cloud['x'].size > 0 and np.all(np.isfinite(cloud['z']))
+        # the seabed models mark the cells the survey informed (map.nc's mask)
+        assert set(cloud) == {'x', 'y', 'z', 'depth_std', 'observed'}
+        assert set(np.unique(cloud['observed'])) <= {0.0, 1.0}
         assert proc.stop(signal.SIGTERM) == 0
         assert_clean_exit(proc)

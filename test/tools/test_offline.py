@@ -619,6 +619,12 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
         # resolution from ℓ: a quarter of the finest bump scale (0.35 ℓ, ℓ = 8 m)
         assert ds.attrs['grid_resolution_m'] == pytest.approx(0.7, abs=0.05)
     assert 0.3 < mask.mean() < 1.0                    # the track is observed, the corners not
+    # ~/map in the estimates bag: the same grid, with the mask as its 'observed' field
+    with open_bag(out / 'estimates') as est:
+        (cloud,) = [m.msg for m in est.decoded(['/estimator_node/map'])]
+    fields = messages.point_cloud_fields(cloud)
+    assert list(fields) == ['x', 'y', 'z', 'depth_std', 'observed']
+    assert np.array_equal(fields['observed'].astype(bool), mask.ravel())
     assert np.isnan(depth[~mask]).all() and np.isnan(std[~mask]).all()
     assert np.isfinite(depth[mask]).all() and (std[mask] > 0).all()
     # over the observed cells the map is the seabed's depth (40 m mean, relief std 1.5 m)

@@ -521,8 +521,12 @@ class MessageSink:
                       path_msg(self.types, stamps_ns, positions, self.frame_id))
 
     def map(self, stamp_ns: int, grid: SeabedGrid) -> None:
-        self.emit('map', stamp_ns, point_cloud(self.types, stamp_ns, self.frame_id, {
-            'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}))
+        fields = {'x': grid.x, 'y': grid.y, 'z': -grid.depth, 'depth_std': grid.depth_std}
+        if grid.prior_std is not None and grid.observed is not None:
+            # the seabed models (hsgp, local) cover map_bounds: 'observed' (1/0) masks the
+            # cells the survey informed, as map.nc's mask (docs/real_seabed.md §8)
+            fields['observed'] = grid.observed.astype(np.float32)
+        self.emit('map', stamp_ns, point_cloud(self.types, stamp_ns, self.frame_id, fields))
 
     def refined(self, stamp_ns: int, result: RefineResult) -> None:
         t = self.types

@@ -36,7 +36,8 @@ Outputs (``~`` is the node name; every frame is ``map_frame``):
     most ``path_max_published`` poses (the newest always included).
     ``~/map`` ``PointCloud2`` (fields ``x, y, z, depth_std``, float32; ``z = -depth`` in ENU
     with ``z = 0`` at the sonar) over the surveyed area, at ``map_rate_hz``, reliable +
-    transient-local (REP-2003 map QoS).
+    transient-local (REP-2003 map QoS). The seabed models (``map_model`` hsgp, local) add
+    ``observed`` (1 where the survey informed the depth, 0 elsewhere: map.nc's mask).
     ``~/basis`` ``Float64MultiArray`` (dims ``term``, ``axis``) of the frequencies in rad/m,
     reliable + transient-local (latched), once at startup.
     ``/diagnostics`` ``diagnostic_msgs/DiagnosticArray`` at ``diagnostics_rate_hz``: two
