@@ -50,6 +50,7 @@ Parameters: :func:`load_node_settings` reads the node's ``--params-file`` YAML
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -70,9 +71,8 @@ from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
-from wiener_mapping.io.products import (MapOrigin, Track, position_errors, write_netcdf,
-                                        write_report,
-                                        write_summary)
+from wiener_mapping.io.products import (MapOrigin, Track, position_errors, truth_depth,
+                                        write_netcdf, write_report, write_summary)
 from wiener_mapping.metrics import theta_error, track_errors
 from wiener_mapping.io.params_file import load_node_settings
 from wiener_mapping.params import MAPPER_PARAMETERS, NODE_NAME, NODE_PARAMETERS, NodeSettings
@@ -100,9 +100,11 @@ GROUND_TRUTH_TOPICS: Final[dict[str, str]] = {
     '/auv/ground_truth/theta': ARRAY_TYPE,
     '/auv/ground_truth/frequencies': ARRAY_TYPE,
     '/auv/ground_truth/pose': POSE_TYPE,
+    '/auv/ground_truth/seabed': msgs.CLOUD_TYPE,
 }
 _TRUE_THETA_TOPIC: Final = '/auv/ground_truth/theta'
 _TRUE_POSE_TOPIC: Final = '/auv/ground_truth/pose'
+_TRUE_SEABED_TOPIC: Final = '/auv/ground_truth/seabed'
 
 #: The node's outputs are named ``/estimator_node/<output>`` (``~`` = ``/estimator_node``).
 NODE: Final = '/' + NODE_NAME
@@ -243,6 +245,14 @@ class BagSink(MessageSink):
     def updates(self, updates: Sequence[EstimateUpdate]) -> None:
         if not updates:
             return
+        # the local map model's θ holds the active bumps, whose number changes as tiles come and
+        # go: encode each run of equal shapes as one block (the messages are the node's)
+        shape = updates[0].theta.shape
+        cut = next((i for i, u in enumerate(updates) if u.theta.shape != shape), None)
+        if cut is not None:
+            self.updates(updates[:cut])
+            self.updates(updates[cut:])
+            return
         stamps = np.fromiter((u.stamp_ns for u in updates), dtype=np.int64, count=len(updates))
         theta = np.stack([u.theta for u in updates])
         theta_cov = np.stack([u.theta_cov for u in updates])
@@ -303,7 +313,11 @@ class BagSink(MessageSink):
             empty = np.zeros(0)
             return Track(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 2)),
                          empty, empty)
-        return Track(*(np.concatenate(c) for c in zip(*self._parts)))
+        cols = list(zip(*self._parts))
+        if len({t.shape[1] for t in cols[1]}) > 1:
+            # the local model's active θ changes size: no θ history (it has no θ error either)
+            cols[1] = [np.zeros((t.shape[0], 0)) for t in cols[1]]
+        return Track(*(np.concatenate(c) for c in cols))
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
@@ -327,6 +341,7 @@ class _Inputs:
         self._pose = pose_topic
         self.truth_stamps: list[np.ndarray] = []
         self.truth_xy: list[np.ndarray] = []
+        self.seabed_nodes: np.ndarray | None = None   # (n, 3) true depth grid (seabed 'real')
         self.notes: list[str] = []
 
     def records(self, messages: Iterable[RawMessage],
@@ -357,6 +372,11 @@ class _Inputs:
                 out.append((_VELOCITY, next(v_iter)))
             elif topic == self._depth:
                 out.append((_DEPTH, next(d_iter)))
+            elif topic == _TRUE_SEABED_TOPIC:
+                try:
+                    self.seabed_nodes = msgs.cloud_points(deserialize(m.raw, m.msgtype))[1]
+                except ValueError as exc:
+                    self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
             elif topic != self._pose:
                 try:
                     data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
@@ -464,8 +484,11 @@ def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSin
         for _, stream, value, _ in ready:
             updates = add_velocity(*value) if stream == 0 else add_depth(*value)
             if updates:
-                if fed.updates == 0:   # the node latches ~/basis at startup: before every update
-                    sink.basis(updates[0].stamp_ns, mapper.basis.frequencies)
+                # the node latches ~/basis at startup, before every update; the local model
+                # has no frequencies and no ~/basis (as estimator_node)
+                frequencies = getattr(mapper.basis, 'frequencies', None)
+                if fed.updates == 0 and frequencies is not None:
+                    sink.basis(updates[0].stamp_ns, frequencies)
                 fed.updates += len(updates)
                 batch.extend(updates)
                 if len(batch) >= _BATCH:
@@ -639,10 +662,13 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         writer.close()
         state = mapper.state
         basis = config.basis
-        comparable = fed.true_theta is not None and fed.true_theta.shape == (basis.size,) and (
-            fed.true_frequencies is None
-            or (fed.true_frequencies.shape == basis.frequencies.shape
-                and bool(np.allclose(fed.true_frequencies, basis.frequencies))))
+        # the local model has no frequencies (bumps; docs/real_seabed.md §4): no θ to compare
+        frequencies = getattr(basis, 'frequencies', None)
+        comparable = (fed.true_theta is not None and frequencies is not None
+                      and fed.true_theta.shape == (basis.size,) and (
+                          fed.true_frequencies is None
+                          or (fed.true_frequencies.shape == frequencies.shape
+                              and bool(np.allclose(fed.true_frequencies, frequencies)))))
         err = (float(theta_error(fed.true_theta, state.theta)) if comparable
                and fed.true_theta is not None else None)
         title = (f'{bag_path.name}: {fed.updates} updates'
@@ -653,8 +679,9 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             origin = out_settings.map_origin
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
-                         theta=state.theta, frequencies=basis.frequencies,
-                         origin=None if origin is None else MapOrigin(*origin))
+                         theta=state.theta, frequencies=frequencies,
+                         origin=None if origin is None else MapOrigin(*origin),
+                         model=basis.describe() if frequencies is None else None)
             if refined is not None:
                 refined_grid = seabed_grid(basis, refined.states, refined.theta,
                                            refined.theta_cov, out_settings.map_resolution,
@@ -687,10 +714,23 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             gt['final_position_error_wrapped_m'] = errors.final(wrapped=True)
             gt['position_rmse_m'] = errors.rmse()
             gt['position_rmse_wrapped_m'] = errors.rmse(wrapped=True)
+        depth_err = None
+        if inputs.seabed_nodes is not None:
+            try:
+                depth_err = grid.depth - truth_depth(inputs.seabed_nodes,
+                                                     np.stack([grid.x, grid.y], axis=1))
+            except ValueError as exc:
+                fed.events.append(f'ignored {_TRUE_SEABED_TOPIC}: {_oneline(exc)}')
+        if depth_err is not None:
+            seen = np.ones(depth_err.shape, dtype=bool) if grid.observed is None else \
+                grid.observed
+            gt['map_rmse_m'] = float(np.sqrt(np.mean(depth_err[seen] ** 2))) if seen.any() \
+                else math.nan
+            gt['map_rmse_all_m'] = float(np.sqrt(np.mean(depth_err ** 2)))
         try:
             write_report(tmp / 'report.png', grid, track, title=title, true_track=true_xy,
                          theta_err=theta_err, position_err=position_err,
-                         refined_err=refined_err)
+                         refined_err=refined_err, depth_err=depth_err)
             report = 'report.png'
         except ImportError:
             report = 'skipped: matplotlib is not installed'
