@@ -415,3 +415,91 @@ def test_reader_order_matches_the_mcap_reader(tmp_path, shuffled):
                     f, validate_crcs=True).iter_messages(topics, log_time_order=True,
                                                          starting_at=bag.start_ns + offset)]
             assert ours == theirs and len(ours) > 100
+
+
+# ---------------------------------------------------------------------------------------------
+# Crash safety: flushed chunks and bag-recover
+# ---------------------------------------------------------------------------------------------
+
+
+def _unfinished(path: Path, msgs: list[tuple[str, int, Any]], flush_every: int) -> tuple[Path, list[int]]:
+    """A bag written with a flush after every ``flush_every`` messages and never closed (as a
+    killed recorder leaves it: the writer's file is copied, then the writer is dropped); the
+    message counts at each flush."""
+    w = BagWriter(path).open()
+    for topic, msgtype in TOPICS.items():
+        w.add_topic(topic, msgtype, QOS[topic])
+    flushed = []
+    for i, (topic, t, msg) in enumerate(msgs, 1):
+        w.write(topic, t, msg)
+        if i % flush_every == 0:
+            w.flush()
+            flushed.append(i)
+    w.write(*msgs[0][:2], msgs[0][2])   # unflushed: lost with the process
+    copy = path.parent / (path.name + '_killed')
+    shutil.copytree(path, copy)
+    w.close()
+    return copy, flushed
+
+
+def test_unfinished_bag_is_refused_with_a_pointer_to_bag_recover(sample, tmp_path):
+    killed, _ = _unfinished(tmp_path / 'rec', sample[1], 25)
+    assert not (killed / 'metadata.yaml').exists()
+    with pytest.raises(BagError, match=r'not finalized\).*wiener-mapping bag-recover'):
+        open_bag(killed)
+
+
+@pytest.mark.parametrize('cut', [0, 1, 17, 400, 4000])
+def test_recover_keeps_every_flushed_message_in_order_with_types_and_qos(sample, tmp_path, cut):
+    msgs = sample[1]
+    killed, flushed = _unfinished(tmp_path / 'rec', msgs, 25)
+    mcap = killed / 'rec.mcap'
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) - cut])       # a cut inside the last flushed chunk, too
+    report = bagio.recover_bag(killed, tmp_path / 'out')
+    # whole flushes survive: the last one if the cut missed it, else the one before
+    assert report.messages in (flushed[-1], flushed[-2])
+    assert report.messages == flushed[-1] or cut > 0
+    assert report.stopped is not None
+    assert report.bytes_total == len(data) - cut
+    got = read_messages(tmp_path / 'out')
+    assert [(m.topic, m.timestamp_ns) for m in got] == [(t, s) for t, s, _ in msgs[:report.messages]]
+    assert [plain(m.msg) for m in got] == [plain(m) for _, _, m in msgs[:report.messages]]
+    with open_bag(tmp_path / 'out') as bag:
+        assert {t: i.msgtype for t, i in bag.topics.items()} == TOPICS
+        assert {t: i.offered_qos for t, i in bag.topics.items()} == {t: (q,) for t, q in QOS.items()}
+
+
+def test_recover_of_a_finalized_bag_copies_it_and_bad_inputs_are_one_line_errors(sample, tmp_path):
+    report = bagio.recover_bag(sample[0], tmp_path / 'copy')
+    assert report.stopped is None and report.messages == len(sample[1])
+    assert report.bytes_read == report.bytes_total
+    (tmp_path / 'empty.mcap').write_bytes(b'')
+    with pytest.raises(BagError, match='no complete message'):
+        bagio.recover_bag(tmp_path / 'empty.mcap', tmp_path / 'o1')
+    assert not (tmp_path / 'o1').exists()
+    with pytest.raises(BagError, match='exists already'):
+        bagio.recover_bag(sample[0], tmp_path / 'copy')
+    with pytest.raises(BagError, match='bag not found'):
+        bagio.recover_bag(tmp_path / 'nothing', tmp_path / 'o2')
+
+
+def test_flush_period_writes_through_without_explicit_flushes(tmp_path, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(bagio.time, 'monotonic', lambda: clock[0])
+    w = BagWriter(tmp_path / 'p', flush_period_s=0.5).open()
+    w.add_topic('/auv/altimeter', RANGE)
+    msg = T[RANGE](_header(T0, 's'), 0, 0.1, 0.1, 100.0, 1.0, 0.0)
+    w.write('/auv/altimeter', T0, msg)
+    clock[0] += 0.4
+    assert not w.maybe_flush() and w.flushes == 0
+    clock[0] += 0.2
+    assert w.maybe_flush() and w.flushes == 1       # idle recorder: its loop flushes
+    w.write('/auv/altimeter', T0 + 1, msg)
+    clock[0] += 0.6
+    w.write('/auv/altimeter', T0 + 2, msg)           # a write past the period flushes
+    assert w.flushes == 2
+    assert bagio.recover_bag(w.path, tmp_path / 'r').messages == 3
+    w.close()
+    with pytest.raises(BagError, match='flush period must be > 0'):
+        BagWriter(tmp_path / 'q', flush_period_s=0.0)

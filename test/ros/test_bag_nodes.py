@@ -290,3 +290,53 @@ def test_record_refuses_an_existing_output(replay_bag):
     assert res.stderr.strip().splitlines() == [
         f'bag_record: error: output {replay_bag} exists already; choose a new path '
         '(or overwrite it)']
+
+
+# ---------------------------------------------------------------------------------------------
+# Crash safety: a SIGKILLed recorder
+# ---------------------------------------------------------------------------------------------
+
+
+def test_sigkilled_recording_is_recovered_and_mapped(tmp_path):
+    """sim_node at 10x (velocity and sonar at 100 Hz each: 200 msg/s) recorded by bag_record,
+    which is SIGKILLed about 10 s after the first message. The recorder writes through to the
+    disk every FLUSH_PERIOD_S (0.5 s), so bag-recover must return at least 90 % of what a
+    second subscriber (the probe) received before the kill: 5 % at most for the last flush
+    period, the rest is slack for the recorder's receive lag. `map` then runs on the result."""
+    from wiener_mapping.ros.bag_record import FLUSH_PERIOD_S
+
+    topics = ['/auv/velocity', '/auv/sonar/depth']
+    out, recovered, mapped = tmp_path / 'rec', tmp_path / 'recovered', tmp_path / 'map'
+    with ProbeNode('test_kill_probe') as probe:
+        got = {t: Received(probe, TwistStamped if t == topics[0] else Range, t) for t in topics}
+        sim_args = ['-m', 'wiener_mapping_sim.sim_node', '--ros-args',
+                    '-p', 'speed_factor:=10.0', '-p', 'wait_for_subscribers:=2',
+                    '-p', 'duration_sec:=600.0']
+        with NodeProcess(_argv('bag_record', '--output', out, '--topics', *topics)) as rec, \
+                NodeProcess([sys.executable, *sim_args]) as sim:
+            probe.wait_for(lambda: len(got[topics[0]]) > 0, 3 * DISCOVERY_TIMEOUT,
+                           what='the first velocity message', process=sim)
+            probe.spin_for(10.0)
+            rec.send_signal(signal.SIGKILL)
+            t_kill = time.time_ns()
+            assert rec.wait(10.0) == -signal.SIGKILL
+            probe.spin_for(1.0)   # take what DDS received before the kill
+            sent = sum(sum(1 for _, ts in r.items if ts < t_kill) for r in got.values())
+            sim.stop(signal.SIGINT)
+    assert sent >= 0.9 * 10.0 * 200, sent   # the publisher kept its rate
+    assert not (out / 'metadata.yaml').exists()
+    with pytest.raises(bagio.BagError, match='bag-recover'):
+        open_bag(out)
+
+    cli = [sys.executable, '-m', 'wiener_mapping.tools.cli']
+    done = subprocess.run([*cli, 'bag-recover', str(out), str(recovered)], capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    with open_bag(recovered, require=topics) as bag:
+        count = sum(1 for _ in bag.messages())
+        assert count == bag.message_count
+    assert 0.9 * sent <= count <= sent, (count, sent, FLUSH_PERIOD_S)
+    done = subprocess.run([*cli, 'map', str(recovered), '--out', str(mapped), '--no-progress'],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    assert (mapped / 'summary.json').is_file()

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from functools import lru_cache, partial
 from pathlib import Path
@@ -46,6 +47,8 @@ from typing import IO, TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import yaml
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import (
@@ -77,6 +80,7 @@ __all__ = [
     'Bag',
     'BagError',
     'BagWriter',
+    'RecoveryReport',
     'DecodedMessage',
     'RawMessage',
     'TopicInfo',
@@ -85,6 +89,7 @@ __all__ = [
     'message_types',
     'open_bag',
     'read_messages',
+    'recover_bag',
     'serialize',
     'typestore',
 ]
@@ -103,6 +108,10 @@ _MCAP_MIN_SIZE = 2 * len(_MCAP_MAGIC) + _MCAP_FOOTER_LEN
 
 #: Chunks are closed once they hold this many bytes (rosbag2's and rosbags' default, 1 MiB).
 CHUNK_BYTES = 1 << 20
+
+#: What an unfinished or cut-short bag's error message says to do about it.
+RECOVER_HINT = ('; `wiener-mapping bag-recover BAG OUT` rewrites its complete messages into '
+                'a valid bag')
 
 
 class BagError(WienerMappingError):
@@ -351,18 +360,19 @@ def _check_mcap_file(file: Path, bag: Path) -> None:
         size = file.stat().st_size
         with file.open('rb') as f:
             if size == 0:
-                msg = f'{where}: the .mcap file is empty (0 bytes)'
+                msg = (f'{where}: the .mcap file is empty (0 bytes: the recording wrote '
+                       'nothing, or was killed before its first flush)')
                 raise BagError(msg)
             if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
                 msg = f'{where}: not an MCAP file (bad magic at the start)'
                 raise BagError(msg)
             if size < _MCAP_MIN_SIZE:
-                msg = f'{where}: truncated .mcap file ({size} bytes, no footer)'
+                msg = f'{where}: truncated .mcap file ({size} bytes, no footer){RECOVER_HINT}'
                 raise BagError(msg)
             f.seek(size - len(_MCAP_MAGIC))
             if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
                 msg = (f'{where}: truncated or corrupted .mcap file (no valid footer: the file '
-                       'was cut short, or the recording was not finalized)')
+                       f'was cut short, or the recording was not finalized){RECOVER_HINT}')
                 raise BagError(msg)
             _check_summary(f, size, where)
     except OSError as exc:
@@ -501,7 +511,7 @@ class Bag:
                 return
             except Exception as exc:  # corrupt data shows up as many builtin error types
                 msg = (f'bag {self.path}: corrupted or truncated data after {n} messages '
-                       f'(log time {last} ns): {_oneline(exc)}')
+                       f'(log time {last} ns): {_oneline(exc)}{RECOVER_HINT}')
                 raise BagError(msg) from None
             n += 1
             last = ts
@@ -668,17 +678,34 @@ class BagWriter:
     finalized on exit (index, footer, ``metadata.yaml``), also when the body raised, so that
     everything written so far stays readable.
 
+    Crash safety: with ``flush_period_s`` set, the chunk in progress is closed, written and
+    ``os.fsync``-ed at most that long after its first message (checked on every write and by
+    :meth:`maybe_flush`), so a process killed without finalizing loses at most the last
+    ``flush_period_s`` of messages; :func:`recover_bag` rewrites the rest into a valid bag
+    (docs/bags.md, "Crash safety").
+
     Args:
         path: the bag folder to create (its parents are created as needed).
         overwrite: replace an existing *bag* folder at ``path`` (anything else is refused).
+        flush_period_s: longest time (s) a written message waits in memory before it reaches
+            the file and the disk; None: only when a chunk is full (1 MiB) and on close.
 
     Raises:
-        BagError: ``path`` exists (and ``overwrite`` is false or it is not a bag).
+        BagError: ``path`` exists (and ``overwrite`` is false or it is not a bag), or a
+            non-positive ``flush_period_s``.
     """
 
-    def __init__(self, path: str | PathLike[str], overwrite: bool = False) -> None:
+    def __init__(self, path: str | PathLike[str], overwrite: bool = False, *,
+                 flush_period_s: float | None = None) -> None:
+        if flush_period_s is not None and not flush_period_s > 0:
+            msg = f'flush period must be > 0 s, got {flush_period_s}'
+            raise BagError(msg)
         self.path = Path(path)
         self._overwrite = overwrite
+        self._flush_period = flush_period_s
+        #: monotonic time (s) by which the unflushed messages must be on disk (inf: none)
+        self._flush_due = float('inf')
+        self.flushes = 0
         self._file: IO[bytes] | None = None
         self._mcap: McapWriter | None = None
         self._topics: dict[str, _Topic] = {}
@@ -802,6 +829,46 @@ class BagWriter:
             self._start = stamp_ns
         if stamp_ns > self._end:
             self._end = stamp_ns
+        if self._flush_period is not None:
+            self._schedule_flush()
+
+    def _schedule_flush(self) -> None:
+        now = time.monotonic()
+        if self._flush_due == float('inf'):
+            self._flush_due = now + self._flush_period   # type: ignore[operator]
+        elif now >= self._flush_due:
+            self.flush()
+
+    def maybe_flush(self) -> bool:
+        """:meth:`flush` if the oldest unflushed message is ``flush_period_s`` old; True if it did.
+
+        A recorder calls it when idle too, so the last messages before a pause reach the disk.
+        """
+        if time.monotonic() >= self._flush_due:
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """Close the chunk in progress and write it through to the disk (``os.fsync``).
+
+        Everything written before the call is then readable by :func:`recover_bag` even if the
+        process dies before :meth:`close`. Each call costs a chunk record and its message
+        indexes (about 100 bytes per topic) and an fsync.
+
+        Raises:
+            BagError: the file could not be written, or the bag is not open.
+        """
+        w = self._w()
+        self._flush_due = float('inf')
+        try:
+            w.flush()
+            assert self._file is not None
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            msg = f'bag {self.path}: cannot write to {self.mcap_path.name}: {_oneline(exc)}'
+            raise BagError(msg) from None
+        self.flushes += 1
 
     def write_block(self, stamps_ns: Sequence[int],
                     blocks: Mapping[str, Sequence[bytes | memoryview]]) -> None:
@@ -839,6 +906,8 @@ class BagWriter:
         self.message_count += n * len(topics)
         self._start = min(self._start, lo)
         self._end = max(self._end, hi)
+        if self._flush_period is not None:
+            self._schedule_flush()
 
     def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
         """Serialize a rosbags dataclass and append it to ``topic`` at ``stamp_ns`` (ns).
@@ -913,3 +982,155 @@ class BagWriter:
         # Finalize also on errors: a recording that was interrupted must stay readable up to
         # the last message written.
         self.close()
+
+
+class RecoveryReport(NamedTuple):
+    """What :func:`recover_bag` rewrote.
+
+    Attributes:
+        messages: messages written to the new bag.
+        topics: ``{topic: messages}`` of the new bag.
+        bytes_read: bytes of the input files up to the end of the last complete record.
+        bytes_total: size of the input files (bytes).
+        stopped: why reading stopped before the end of the input (None: it did not).
+    """
+
+    messages: int
+    topics: dict[str, int]
+    bytes_read: int
+    bytes_total: int
+    stopped: str | None
+
+
+_QOS_HISTORY = {int(v.value): v for v in QosHistory}
+_QOS_RELIABILITY = {int(v.value): v for v in QosReliability}
+_QOS_DURABILITY = {int(v.value): v for v in QosDurability}
+_QOS_LIVELINESS = {int(v.value): v for v in QosLiveliness}
+
+
+def _qos_from_yaml(text: str) -> list[Qos]:
+    """The inverse of :func:`_qos_yaml` (an MCAP channel's ``offered_qos_profiles``); profiles
+    it cannot read are dropped (they only guide a player's QoS)."""
+    try:
+        items = yaml.safe_load(text) if text else []
+    except yaml.YAMLError:
+        return []
+    out: list[Qos] = []
+
+    def t(d: Any) -> QosTime:
+        return QosTime(int(d['sec']), int(d['nsec']))
+
+    for q in items if isinstance(items, list) else []:
+        try:
+            out.append(Qos(_QOS_HISTORY[int(q['history'])], int(q['depth']),
+                           _QOS_RELIABILITY[int(q['reliability'])],
+                           _QOS_DURABILITY[int(q['durability'])], t(q['deadline']),
+                           t(q['lifespan']), _QOS_LIVELINESS[int(q['liveliness'])],
+                           t(q['liveliness_lease_duration']),
+                           bool(q['avoid_ros_namespace_conventions'])))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
+
+
+def _recover_inputs(path: Path) -> list[Path]:
+    if not path.exists():
+        msg = f'bag not found: {path}'
+        raise BagError(msg)
+    if path.is_dir():
+        files = sorted(path.glob('*.mcap'))
+        if not files:
+            msg = f'{path}: no .mcap file to recover'
+            raise BagError(msg)
+        return files
+    if path.name == 'metadata.yaml':
+        return _recover_inputs(path.parent)
+    return [path]
+
+
+def recover_bag(src: str | PathLike[str], dst: str | PathLike[str], *,
+                overwrite: bool = False) -> RecoveryReport:
+    """Rewrite every complete message of a (possibly unfinished or cut-short) bag into a new one.
+
+    The ``.mcap`` file(s) of ``src`` are read front to back with the mcap library's stream
+    reader (chunk CRCs checked), so neither a footer, a summary nor ``metadata.yaml`` is
+    needed. Reading stops at the first incomplete or damaged record: what a killed recorder
+    had not yet flushed is lost, everything before it is kept. The new bag at ``dst`` is
+    written by :class:`BagWriter` (finalized, with ``metadata.yaml``), in the input's order.
+    Topics keep their type, message definition and offered QoS.
+
+    Args:
+        src: the bag folder (with or without ``metadata.yaml``) or a ``.mcap`` file.
+        dst: the bag folder to create (see :class:`BagWriter`).
+        overwrite: replace an existing bag folder at ``dst``.
+
+    Returns:
+        A :class:`RecoveryReport`.
+
+    Raises:
+        BagError: ``src`` is missing or not an MCAP file, ``dst`` exists, no complete message
+            was found, or the new bag could not be written.
+    """
+    source = Path(src)
+    files = _recover_inputs(source)
+    if Path(dst).resolve() == source.resolve():
+        msg = f'bag-recover: the output must differ from the input ({source})'
+        raise BagError(msg)
+    total = sum(f.stat().st_size for f in files)
+    read_bytes = 0
+    stopped: str | None = None
+    writer = BagWriter(dst, overwrite=overwrite)
+    counts: dict[str, int] = {}
+    with writer:
+        for file in files:
+            with file.open('rb') as f:
+                schemas: dict[int, Schema] = {}
+                channels: dict[int, str] = {}
+                done = 0
+                try:
+                    for record in StreamReader(f, validate_crcs=True).records:
+                        if isinstance(record, Message):
+                            topic = channels.get(record.channel_id)
+                            if topic is None:
+                                continue    # a message of a channel never declared: unusable
+                            writer.write_raw(topic, record.log_time, record.data)
+                            counts[topic] = counts.get(topic, 0) + 1
+                        elif isinstance(record, Schema):
+                            schemas[record.id] = record
+                        elif isinstance(record, Channel):
+                            if record.id not in channels:
+                                channels[record.id] = _recover_topic(writer, record, schemas)
+                        done = f.tell()
+                    done = f.tell()
+                except BagError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - the reader raises many kinds at a cut
+                    size = file.stat().st_size
+                    stopped = (f'{file.name} ends after {done} bytes without a footer (the '
+                               'recording was not finalized)' if done == size else
+                               f'{file.name}: incomplete or damaged record at byte {done} of '
+                               f'{size} ({_oneline(exc)})')
+                read_bytes += done
+                if stopped is not None:
+                    break
+        if not counts:
+            msg = f'bag-recover: no complete message in {source}' + (
+                f' ({stopped})' if stopped else '')
+            writer.close()
+            shutil.rmtree(writer.path, ignore_errors=True)
+            raise BagError(msg)
+    return RecoveryReport(sum(counts.values()), counts, read_bytes, total, stopped)
+
+
+def _recover_topic(writer: BagWriter, channel: Channel, schemas: Mapping[int, Schema]) -> str:
+    """Declare ``channel``'s topic in ``writer`` from its MCAP schema and metadata; its name."""
+    schema = schemas.get(channel.schema_id)
+    msgtype = schema.name if schema is not None else ''
+    qos = _qos_from_yaml(channel.metadata.get('offered_qos_profiles', ''))
+    if msgtype in typestore().fielddefs:
+        writer.add_topic(channel.topic, msgtype, qos)
+    else:
+        msgdef = schema.data.decode('utf8', 'replace') if schema is not None else ''
+        writer.add_topic(channel.topic, msgtype or 'unknown/msg/Unknown', qos, msgdef=msgdef,
+                         rihs01='RIHS01_' + '0' * 64)
+    return channel.topic

@@ -19,6 +19,9 @@ Behaviour:
   (ns), as rosbag2 does; the header stamp inside the message is left untouched.
 * SIGINT/SIGTERM (or ``--max-duration``) stop the recording and finalize the bag (index,
   footer, ``metadata.yaml``), then the process exits with status 0.
+* Crash safety: every message is written through to the disk (chunk closed, ``os.fsync``)
+  within :data:`FLUSH_PERIOD_S` of its reception, so after a SIGKILL or a power loss
+  ``wiener-mapping bag-recover`` gets back all but at most the last 0.5 s.
 """
 
 from __future__ import annotations
@@ -61,6 +64,11 @@ BATCH_PERIOD_S = 0.005
 #: At most this many queued messages are taken per callback before yielding to the executor,
 #: so one busy topic cannot starve the others (or the graph polling).
 DRAIN_MAX = 500
+
+#: Longest time (s) a received message stays in memory before it is written through to the
+#: disk (chunk closed, ``os.fsync``): a SIGKILL or a power loss costs at most this much of the
+#: recording (docs/bags.md, "Crash safety"); at most two fsyncs per second.
+FLUSH_PERIOD_S = 0.5
 
 _NS_PER_S = 1_000_000_000
 
@@ -303,7 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f'--max-duration must be > 0 s, got {args.max_duration}')
 
     try:
-        writer = BagWriter(args.output, overwrite=args.overwrite).open()
+        writer = BagWriter(args.output, overwrite=args.overwrite,
+                           flush_period_s=FLUSH_PERIOD_S).open()
     except BagError as exc:
         return _error(str(exc))
 
@@ -320,6 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 executor.spin_once(timeout_sec=0.1)
                 if node.total != before and not node.backlog:
                     run.stop.wait(BATCH_PERIOD_S)
+                writer.maybe_flush()   # also when no message came: the last ones reach the disk
                 if deadline is not None and time.monotonic() >= deadline:
                     node.get_logger().info(f'--max-duration {args.max_duration:g} s reached')
                     break

@@ -9,6 +9,8 @@ Subcommands:
   first samples; prints θ error, position error and timing.
 * ``map``: map a bag offline with the estimator node's pipeline (no DDS) and write its products
   (estimates bag, summary.json, map.nc, report.png); see :mod:`wiener_mapping.tools.offline`.
+* ``bag-recover``: rewrite the complete messages of an unfinished or cut-short bag (a killed
+  recorder's) into a valid bag; see :func:`wiener_mapping.io.bags.recover_bag`.
 """
 
 from __future__ import annotations
@@ -97,6 +99,20 @@ def _map_folder(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _bag_recover(args: argparse.Namespace) -> int:
+    from wiener_mapping.io.bags import NS_PER_S, open_bag, recover_bag
+
+    report = recover_bag(args.bag, args.out, overwrite=args.overwrite)
+    with open_bag(args.out) as bag:
+        span = bag.duration_ns / NS_PER_S
+    per_topic = ', '.join(f'{t} {n}' for t, n in sorted(report.topics.items()))
+    print(f'{args.out}: {report.messages} messages ({per_topic}), {span:.3f} s of log time, '
+          f'from {report.bytes_read} of {report.bytes_total} bytes of {args.bag}')
+    if report.stopped:
+        print(f'wiener-mapping: note: {report.stopped}; what followed is lost', file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``wiener-mapping``."""
     parser = argparse.ArgumentParser(prog='wiener-mapping', description=__doc__.split('\n\n')[0])
@@ -143,6 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--scheduler', default=None, metavar='ADDRESS',
                    help='dask.distributed scheduler (tcp://host:8786) to run the bags on')
     p.set_defaults(func=_map_folder)
+    p = sub.add_parser('bag-recover', help='rewrite the complete messages of an unfinished '
+                       'bag into a valid one',
+                       description='Read the .mcap file(s) of BAG front to back (no footer, '
+                       'index or metadata.yaml needed) and write every complete message into a '
+                       'new, finalized bag OUT, e.g. after bag_record was killed (SIGKILL, '
+                       'power loss). Reading stops at the first incomplete or damaged record.')
+    p.add_argument('bag', metavar='BAG', help='bag folder or .mcap file to recover')
+    p.add_argument('out', metavar='OUT', help='bag folder to create (must not exist)')
+    p.add_argument('--overwrite', action='store_true', help='replace an existing bag at OUT')
+    p.set_defaults(func=_bag_recover)
     from wiener_mapping.ros.demo import add_parser as add_demo_parser
     add_demo_parser(sub)
     return parser
