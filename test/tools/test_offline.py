@@ -21,13 +21,16 @@ and BLAS builds, which shift such figures by far less than a factor of 2.
 from __future__ import annotations
 
 import contextlib
+import os
 import io
 import json
 import re
 import shutil
+import signal
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -582,3 +585,38 @@ def test_sample_bags_carry_what_sim_node_publishes() -> None:
     np.testing.assert_allclose(speeds, 1.5, atol=1e-9)   # lawnmower at 1.5 m/s
     # 2 Hz for 600 s with 5 % dropouts
     assert 1100 <= len(ranges) <= 1160
+
+
+def test_sigterm_removes_the_partial_output_and_killed_runs_are_cleaned_next_time(
+        tmp_path: Path) -> None:
+    out = tmp_path / 'out'
+    argv = [sys.executable, '-m', 'wiener_mapping.tools.cli', 'map', str(BAGS / 'lawnmower_2hz'),
+            '--out', str(out), '--no-progress']
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # SIGTERM once the work folder exists (the run is mapping)
+        deadline = time.monotonic() + 120
+        while not _leftovers(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc.poll() is None, 'map ended before it could be interrupted'
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert 'Traceback' not in err and _leftovers(out) == []
+
+    # what a SIGKILLed run leaves: a work folder of a process that no longer exists
+    dead = subprocess.run([sys.executable, '-c', 'import os; print(os.getpid())'],
+                          capture_output=True, text=True, check=True)
+    stale = tmp_path / f'.out.partial-{int(dead.stdout)}-x1y2'
+    live = tmp_path / f'.out.partial-{os.getpid()}-live'    # a run still going: kept
+    other = tmp_path / '.other.partial-1-zz'                  # another output's: kept
+    for p in (stale, live, other):
+        p.mkdir()
+        (p / 'summary.json').write_text('{}')
+    rc = cli.main(['map', str(BAGS / 'lawnmower_2hz'), '--out', str(out), '--no-progress'])
+    assert rc == 0
+    assert not stale.exists() and live.is_dir() and other.is_dir()
+    assert (out / 'summary.json').is_file()

@@ -65,9 +65,20 @@ def _survey(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interrupt_on_sigterm() -> None:
+    """SIGTERM raises KeyboardInterrupt like SIGINT, so ``map`` removes its partial output."""
+    import signal
+
+    def raise_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, raise_interrupt)
+
+
 def _map(args: argparse.Namespace) -> int:
     from wiener_mapping.tools.offline import run_map, summary_text
 
+    _interrupt_on_sigterm()
     try:
         summary, ignored = run_map(args.bag, args.out, params_file=args.params,
                                    velocity_topic=args.velocity_topic,

@@ -176,6 +176,37 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
         raise OfflineError(msg)
 
 
+def _partial_prefix(out: Path) -> str:
+    """Name prefix of the hidden work folders of ``out``: ``.NAME.partial-PID-``."""
+    return f'.{out.name}.partial-'
+
+
+def _remove_stale_partials(out: Path) -> list[Path]:
+    """Remove the work folders of ``out`` left by runs that were killed (SIGKILL, power loss):
+    those whose process (the PID in their name) no longer exists. Returns what was removed."""
+    removed: list[Path] = []
+    if not out.parent.is_dir():
+        return removed
+    prefix = _partial_prefix(out)
+    for p in out.parent.glob(prefix + '*'):
+        pid_text = p.name[len(prefix):].split('-', 1)[0]
+        if not pid_text.isdigit() or not p.is_dir():
+            continue
+        pid = int(pid_text)
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+            continue            # that run is still going
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue            # another user's live process
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
 def _make_parents(path: Path) -> list[Path]:
     """Create the missing parents of ``path``; return the ones created (outermost first)."""
     missing = [p for p in reversed(path.parents) if not p.exists()]
@@ -549,7 +580,9 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         topics = [velocity_topic, depth_topic, *truth]
         try:
             created = _make_parents(out)
-            tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.partial-', dir=out.parent))
+            _remove_stale_partials(out)
+            tmp = Path(tempfile.mkdtemp(prefix=f'{_partial_prefix(out)}{os.getpid()}-',
+                                        dir=out.parent))
         except OSError as exc:
             msg = f'cannot create the output directory {out}: {_oneline(exc)}'
             raise OfflineError(msg) from None
