@@ -470,22 +470,36 @@ def summary_table(records: list[dict[str, Any]]) -> str:
 
 def health_table(records: list[dict[str, Any]]) -> str:
     """Markdown table of the health flags: detection (lost runs flagged ERROR before they
-    end) and false alarms (good runs flagged ERROR, or WARN), per scenario."""
+    end) and false alarms, per scenario.
+
+    A good run (raw final error ≤ :data:`DIVERGED_M`) may still have been lost for a while and
+    recovered (its raw error exceeded :data:`DIVERGED_M` at some update, ``max_raw_error``):
+    ERROR is then a correct detection (column "recovered"). A *false* ERROR is one on a run
+    whose raw error never exceeded :data:`DIVERGED_M`."""
     lines = ['| generator | variant | survey | relief | method | runs | lost | lost flagged '
-             'ERROR | good flagged ERROR | good flagged WARN | relocalizations (runs with one) |',
-             '|' + '---|' * 11]
+             'ERROR | recovered (off > 1.5 m for a while) flagged ERROR | never off: flagged '
+             'ERROR (false) | good flagged WARN | relocalizations (runs with one) |',
+             '|' + '---|' * 12]
     for key, g in _groups([r for r in records if 'lost' in r]):
         lost = [r for r in g if r['lost']]
         good = [r for r in g if not r['lost']]
+        recovered = [r for r in good if r['max_raw_error'] > DIVERGED_M]
+        never = [r for r in good if r['max_raw_error'] <= DIVERGED_M]
         flagged = sum(r['first_error_s'] is not None for r in lost)
-        false_err = sum(r['first_error_s'] is not None for r in good)
+        rec_err = sum(r['first_error_s'] is not None for r in recovered)
+        false_err = sum(r['first_error_s'] is not None for r in never)
         false_warn = sum(r['first_warn_s'] is not None for r in good)
         reloc = sum(r['relocalizations'] > 0 for r in g)
         lines.append(f'| {" | ".join(key)} | {len(g)} | {len(lost)} | '
-                     f'{flagged} of {len(lost)} | {_share(false_err, len(good))} | '
+                     f'{flagged} of {len(lost)} | {rec_err} of {len(recovered)} | '
+                     f'{false_err} of {len(never)} ({_pct(false_err, len(never))}) | '
                      f'{_share(false_warn, len(good))} | '
                      f'{sum(r["relocalizations"] for r in g)} ({reloc}) |')
     return '\n'.join(lines)
+
+
+def _pct(n: int, total: int) -> str:
+    return f'{100 * n / total:.0f} %' if total else '–'
 
 
 def make_figure(records: list[dict[str, Any]], path: Path) -> None:

@@ -46,3 +46,18 @@ def test_run_resumes_and_summary_tables_the_records(sv: ModuleType, tmp_path: Pa
     assert sv.main(['summary', '--results', str(out), '--no-figure']) == 0
     table = capsys.readouterr().out
     assert '| multisine | mild | joint | 2 |' in table
+
+
+def test_health_table_counts_a_recovered_loss_as_detected_not_as_a_false_alarm(
+        sv: ModuleType) -> None:
+    def rec(seed: int, final: float, worst: float, error: bool) -> dict:
+        return {'generator': 'B', 'variant': 'nominal', 'survey': 'lawnmower', 'relief': 'mild',
+                'method': 'joint', 'seed': seed, 'lost': final > sv.DIVERGED_M,
+                'max_raw_error': worst, 'first_error_s': 10.0 if error else None,
+                'first_warn_s': 5.0, 'relocalizations': 1}
+
+    records = [rec(0, 0.1, 0.3, False), rec(1, 0.1, 0.4, True),      # never off: 1 false of 2
+               rec(2, 0.2, 4.0, True), rec(3, 0.2, 3.0, False),      # recovered: 1 of 2 flagged
+               rec(4, 6.0, 6.5, True)]                                # lost: 1 of 1 flagged
+    row = sv.health_table(records).splitlines()[2]
+    assert '| 5 | 1 | 1 of 1 | 1 of 2 | 1 of 2 (50 %) | 4 (100 %) | 5 (5) |' in row
