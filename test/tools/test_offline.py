@@ -620,3 +620,30 @@ def test_sigterm_removes_the_partial_output_and_killed_runs_are_cleaned_next_tim
     assert rc == 0
     assert not stale.exists() and live.is_dir() and other.is_dir()
     assert (out / 'summary.json').is_file()
+
+
+def test_a_corrupt_message_is_named_by_topic_and_index_and_skipped_with_skip_corrupt(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a valid bag whose depth message 7 is cut to 10 bytes (not a Range any more)
+    src, dst = BAGS / 'lawnmower_2hz', tmp_path / 'corrupt_message'
+    n_depth = 0
+    with open_bag(src) as bag, BagWriter(dst) as w:
+        for m in bag.messages(['/auv/velocity', '/auv/sonar/depth']):
+            if m.topic not in w.topics:
+                w.add_topic(m.topic, m.msgtype)
+            raw = m.raw
+            if m.topic == '/auv/sonar/depth':
+                if n_depth == 7:
+                    raw, bad_time = raw[:10], m.timestamp_ns
+                n_depth += 1
+            w.write_raw(m.topic, m.timestamp_ns, raw)
+    rc, _, err = _run_cli([dst, '--out', tmp_path / 'a', '--no-progress'], capsys)
+    assert rc == 2 and err.count('\n') == 1, err
+    assert (f'/auv/sonar/depth message 7 (0-based; log time {bad_time} ns)' in err
+            and '--skip-corrupt' in err), err
+    rc, out, err = _run_cli([dst, '--out', tmp_path / 'b', '--no-progress', '--skip-corrupt'],
+                            capsys)
+    assert rc == 0, err
+    summary = json.loads((tmp_path / 'b' / 'summary.json').read_text())
+    assert summary['corrupt_skipped'] == {'/auv/velocity': 0, '/auv/sonar/depth': 1}
+    assert any('skipped corrupt /auv/sonar/depth message 7' in e for e in summary['events'])

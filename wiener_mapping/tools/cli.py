@@ -83,7 +83,8 @@ def _map(args: argparse.Namespace) -> int:
         summary, ignored = run_map(args.bag, args.out, params_file=args.params,
                                    velocity_topic=args.velocity_topic,
                                    depth_topic=args.depth_topic, refine=args.refine,
-                                   overwrite=args.overwrite, progress=not args.no_progress)
+                                   overwrite=args.overwrite, progress=not args.no_progress,
+                                   skip_corrupt=args.skip_corrupt)
     except KeyboardInterrupt:
         print('wiener-mapping: interrupted; nothing was written', file=sys.stderr)
         return 130
@@ -154,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it holds earlier '
                    'output of this command')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.add_argument('--skip-corrupt', action='store_true', help='skip velocity and depth '
+                   'messages that cannot be decoded (counted in summary.json '
+                   '"corrupt_skipped") instead of stopping at the first one')
     p.set_defaults(func=_map)
     p = sub.add_parser('map-folder', help='map every bag of a folder (in parallel)',
                        description='Run `map` on every bag directly inside FOLDER (rosbag2 '

@@ -55,7 +55,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -352,10 +352,16 @@ class _Inputs:
     track (``/auv/ground_truth/pose``) is collected on the way.
     """
 
-    def __init__(self, velocity_topic: str, depth_topic: str, pose_topic: str | None) -> None:
+    def __init__(self, velocity_topic: str, depth_topic: str, pose_topic: str | None,
+                 skip_corrupt: bool = False) -> None:
         self._velocity = velocity_topic
         self._depth = depth_topic
         self._pose = pose_topic
+        self._skip_corrupt = skip_corrupt
+        #: messages read so far per input topic (the index of the next one)
+        self._seen = {velocity_topic: 0, depth_topic: 0}
+        #: undecodable input messages skipped (``skip_corrupt``), per topic
+        self.corrupt = {velocity_topic: 0, depth_topic: 0}
         self.truth_stamps: list[np.ndarray] = []
         self.truth_xy: list[np.ndarray] = []
         self.notes: list[str] = []
@@ -377,17 +383,21 @@ class _Inputs:
         velocity = [m for m in block if m.topic == self._velocity]
         depth = [m for m in block if m.topic == self._depth]
         pose = [m for m in block if m.topic == self._pose]
-        v_iter = iter(_velocity_samples(velocity))
-        d_iter = iter(_depth_samples(depth))
+        v_iter = iter(self._samples(velocity, _velocity_samples))
+        d_iter = iter(self._samples(depth, _depth_samples))
         if pose:
             self._truth(pose)
         out: list[tuple[int, Any]] = []
         for m in block:
             topic = m.topic
             if topic == self._velocity:
-                out.append((_VELOCITY, next(v_iter)))
+                sample = next(v_iter)
+                if sample is not None:
+                    out.append((_VELOCITY, sample))
             elif topic == self._depth:
-                out.append((_DEPTH, next(d_iter)))
+                sample = next(d_iter)
+                if sample is not None:
+                    out.append((_DEPTH, sample))
             elif topic != self._pose:
                 try:
                     data = msgs.multiarray_to_numpy(deserialize(m.raw, m.msgtype))
@@ -398,6 +408,29 @@ class _Inputs:
                 except ValueError as exc:   # ground truth is optional: note it and go on
                     self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
         return out
+
+    def _samples(self, block: list[RawMessage], decode: Callable[[list[RawMessage], Callable[
+            [int, RawMessage, BagError], None]], list[Any]]) -> list[Any]:
+        """``decode(block)``; an undecodable message raises a :class:`BagError` naming its
+        topic, index on that topic and log time, or (``skip_corrupt``) becomes None, counted
+        and noted."""
+        if not block:
+            return []
+        topic = block[0].topic
+        first = self._seen[topic]
+        self._seen[topic] += len(block)
+
+        def bad(i: int, m: RawMessage, exc: BagError) -> None:
+            where = (f'{topic} message {first + i} (0-based; log time {m.timestamp_ns} ns): '
+                     f'{exc}')
+            if not self._skip_corrupt:
+                msg = f'{where}; --skip-corrupt skips and counts such messages'
+                raise BagError(msg)
+            self.corrupt[topic] += 1
+            if self.corrupt[topic] <= 10:
+                self.notes.append(f'skipped corrupt {where}')
+
+        return decode(block, bad)
 
     def _truth(self, pose: list[RawMessage]) -> None:
         got = cdr.decode_stamped([m.raw for m in pose], cdr.POSE_STAMPED)
@@ -418,26 +451,39 @@ class _Inputs:
         return stamps[order], xy[order]
 
 
-def _velocity_samples(block: list[RawMessage]) -> list[VelocitySample]:
+#: ``bad(index in block, message, error)``: what to do with an undecodable message.
+_OnCorrupt = Callable[[int, RawMessage, BagError], None]
+
+
+def _fallback(out: list[Any], block: list[RawMessage], undecoded: Iterable[int],
+              read: Callable[[Any], Any], bad: _OnCorrupt) -> list[Any]:
+    """Decode the ``undecoded`` messages of ``block`` through rosbags and ``read``; the ones
+    rosbags cannot decode either go to ``bad`` and become None."""
+    for i in undecoded:
+        try:
+            out[i] = read(deserialize(block[i].raw, block[i].msgtype))
+        except BagError as exc:
+            bad(i, block[i], exc)
+            out[i] = None
+    return out
+
+
+def _velocity_samples(block: list[RawMessage], bad: _OnCorrupt) -> list[VelocitySample | None]:
     got = cdr.decode_stamped([m.raw for m in block], cdr.TWIST_STAMPED)
     lin = got.fields['linear']
     out = list(map(VelocitySample, got.stamps_ns.tolist(), lin[:, 0].tolist(),
                    lin[:, 1].tolist(), got.frame_ids))
-    for i in got.undecoded:
-        out[i] = msgs.velocity_sample(deserialize(block[i].raw, block[i].msgtype))
-    return out
+    return _fallback(out, block, got.undecoded, msgs.velocity_sample, bad)
 
 
-def _depth_samples(block: list[RawMessage]) -> list[DepthSample]:
+def _depth_samples(block: list[RawMessage], bad: _OnCorrupt) -> list[DepthSample | None]:
     got = cdr.decode_stamped([m.raw for m in block], cdr.RANGE)
     f = got.fields
     # float32 -> Python float is exact: the values rosbags and rclpy give
     out = list(map(DepthSample, got.stamps_ns.tolist(), f['range'].tolist(),
                    f['variance'].tolist(), f['min_range'].tolist(), f['max_range'].tolist(),
                    got.frame_ids))
-    for i in got.undecoded:
-        out[i] = msgs.depth_sample(deserialize(block[i].raw, block[i].msgtype))
-    return out
+    return _fallback(out, block, got.undecoded, msgs.depth_sample, bad)
 
 
 class _Progress:
@@ -528,7 +574,8 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
             depth_topic: str = '/auv/sonar/depth', refine: bool = False,
             progress: bool = True, overwrite: bool = False,
             output: OutputSettings | None = None,
-            params_file: str | PathLike[str] | None = None) -> dict[str, Any]:
+            params_file: str | PathLike[str] | None = None,
+            skip_corrupt: bool = False) -> dict[str, Any]:
     """Map a bag offline with the estimator node's pipeline; write the products into ``out_dir``.
 
     Args:
@@ -543,6 +590,8 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         overwrite: replace an existing non-empty ``out_dir`` that holds earlier output.
         output: frame, grid and pose-covariance settings (default: the node's defaults).
         params_file: recorded in the summary as the origin of the settings.
+        skip_corrupt: skip velocity and depth messages that cannot be decoded (counted in the
+            summary's ``corrupt_skipped``) instead of stopping at the first one.
 
     Returns:
         The summary (also written to ``summary.json``).
@@ -590,7 +639,8 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
                                  bag_path.name)
         try:
             summary = _map_into(bag, bag_path, tmp, topics, velocity_topic, depth_topic,
-                                config, out_settings, refine, progress_bar, params_file)
+                                config, out_settings, refine, progress_bar, params_file,
+                                skip_corrupt)
         finally:
             progress_bar.close()
         try:
@@ -625,7 +675,8 @@ def _umask() -> int:
 def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_topic: str,
               depth_topic: str, config: MapperConfig, out_settings: OutputSettings,
               refine: bool, progress: _Progress,
-              params_file: str | PathLike[str] | None) -> dict[str, Any]:
+              params_file: str | PathLike[str] | None,
+              skip_corrupt: bool = False) -> dict[str, Any]:
     mapper = OnlineMapper(config)
     try:
         writer = BagWriter(tmp / 'estimates').open()
@@ -635,7 +686,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
     frame = out_settings.map_frame
     sink = BagSink(writer, frame, out_settings.unobserved_variance)
     inputs = _Inputs(velocity_topic, depth_topic,
-                     _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None)
+                     _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None, skip_corrupt)
     try:
         fed = _feed(inputs.records(bag.messages(topics), progress), mapper, sink)
         fed.events.extend(inputs.notes)
@@ -738,6 +789,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
     result = {'estimates': dict(sink.counts), 'ground_truth': gt}
     summary = _summary(bag, bag_path, mapper, fed, result, refined, refine, refine_note,
                        velocity_topic, depth_topic, config, out_settings, params_file)
+    summary['corrupt_skipped'] = dict(inputs.corrupt)
     if fed.true_theta is not None:
         gt = summary['ground_truth']
         gt['theta'] = fed.true_theta.tolist()
@@ -827,7 +879,7 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
 def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
             params_file: str | PathLike[str] | None = None, velocity_topic: str | None = None,
             depth_topic: str | None = None, refine: bool = False, overwrite: bool = False,
-            progress: bool = True) -> tuple[dict[str, Any], list[str]]:
+            progress: bool = True, skip_corrupt: bool = False) -> tuple[dict[str, Any], list[str]]:
     """``wiener-mapping map``: load the node's settings, then :func:`map_bag`.
 
     Topics given here override those of the parameters file.
@@ -840,7 +892,8 @@ def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
                       velocity_topic=velocity_topic or settings.velocity_topic,
                       depth_topic=depth_topic or settings.depth_topic, refine=refine,
                       progress=progress, overwrite=overwrite,
-                      output=OutputSettings.from_node(settings), params_file=params_file)
+                      output=OutputSettings.from_node(settings), params_file=params_file,
+                      skip_corrupt=skip_corrupt)
     return summary, ignored
 
 
