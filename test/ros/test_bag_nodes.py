@@ -299,10 +299,11 @@ def test_record_refuses_an_existing_output(replay_bag):
 
 def test_sigkilled_recording_is_recovered_and_mapped(tmp_path):
     """sim_node at 10x (velocity and sonar at 100 Hz each: 200 msg/s) recorded by bag_record,
-    which is SIGKILLed about 10 s after the first message. The recorder writes through to the
-    disk every FLUSH_PERIOD_S (0.5 s), so bag-recover must return at least 90 % of what a
-    second subscriber (the probe) received before the kill: 5 % at most for the last flush
-    period, the rest is slack for the recorder's receive lag. `map` then runs on the result."""
+    which is SIGKILLed once a second subscriber (the probe) got 2,000 messages (10 s). The
+    recorder writes through to the disk every FLUSH_PERIOD_S (0.5 s), so bag-recover must
+    return at least 90 % of what the probe received before the kill: 5 % at most for the last
+    flush period, the rest is slack for the recorder's receive lag. `map` then runs on the
+    result."""
     from wiener_mapping.ros.bag_record import FLUSH_PERIOD_S
 
     topics = ['/auv/velocity', '/auv/sonar/depth']
@@ -314,16 +315,16 @@ def test_sigkilled_recording_is_recovered_and_mapped(tmp_path):
                     '-p', 'duration_sec:=600.0']
         with NodeProcess(_argv('bag_record', '--output', out, '--topics', *topics)) as rec, \
                 NodeProcess([sys.executable, *sim_args]) as sim:
-            probe.wait_for(lambda: len(got[topics[0]]) > 0, 3 * DISCOVERY_TIMEOUT,
-                           what='the first velocity message', process=sim)
-            probe.spin_for(10.0)
+            # 10 s of data at 200 msg/s, counted rather than timed: a loaded machine may
+            # slow the simulator down
+            probe.wait_for(lambda: sum(map(len, got.values())) >= 10 * 200, 120.0,
+                           what='10 s of survey messages', process=sim)
             rec.send_signal(signal.SIGKILL)
             t_kill = time.time_ns()
             assert rec.wait(10.0) == -signal.SIGKILL
             probe.spin_for(1.0)   # take what DDS received before the kill
             sent = sum(sum(1 for _, ts in r.items if ts < t_kill) for r in got.values())
             sim.stop(signal.SIGINT)
-    assert sent >= 0.9 * 10.0 * 200, sent   # the publisher kept its rate
     assert not (out / 'metadata.yaml').exists()
     with pytest.raises(bagio.BagError, match='bag-recover'):
         open_bag(out)
