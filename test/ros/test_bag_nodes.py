@@ -258,6 +258,7 @@ def test_replay_loop_repeats_until_sigint(replay_bag):
 @pytest.mark.parametrize(('case', 'pattern'), [
     ('missing', 'bag not found'),
     ('truncated', 'truncated or corrupted .mcap file'),
+    ('truncated', '`wiener-mapping bag-recover BAG OUT` rewrites its complete messages'),
     ('topic', 'missing topic /nav/odom'),
     ('offset', 'beyond the end of bag'),
 ])

@@ -418,7 +418,7 @@ def _bad_bag(case: str, tmp: Path) -> Path:
 BAD_CASES = {
     'missing': r'bag not found: .*no_such_bag',
     'not_a_bag': r'not a bag: .*notes\.txt',
-    'truncated': r'truncated or corrupted \.mcap file',
+    'truncated': r'truncated or corrupted \.mcap file .*wiener-mapping bag-recover BAG OUT',
     'corrupted': r'corrupted or truncated data after \d+ messages.*checksum',
     'missing_topic': r'missing topic /auv/sonar/depth; it has /auv/velocity',
     'wrong_type': r'topic /auv/sonar/depth has type geometry_msgs/msg/PoseStamped, '
