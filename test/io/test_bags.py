@@ -468,6 +468,10 @@ def test_recover_keeps_every_flushed_message_in_order_with_types_and_qos(sample,
     with open_bag(tmp_path / 'out') as bag:
         assert {t: i.msgtype for t, i in bag.topics.items()} == TOPICS
         assert {t: i.offered_qos for t, i in bag.topics.items()} == {t: (q,) for t, q in QOS.items()}
+    # the mcap library reads it too, through its index (footer, summary), with CRCs checked
+    with (tmp_path / 'out' / 'out.mcap').open('rb') as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert sum(1 for _ in reader.iter_messages()) == report.messages
 
 
 def test_recover_of_a_finalized_bag_copies_it_and_bad_inputs_are_one_line_errors(sample, tmp_path):
