@@ -26,7 +26,7 @@ Reported (and appended to ``bench/results/node_load.jsonl``):
 Usage::
 
     python bench/node_load.py                        # 600 s of survey at 10x, 2 busy loops
-    python bench/node_load.py --duration 120 --load 0
+    python bench/node_load.py --duration 120 --load 0 --keep    # keep bag, mapping and logs
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -182,8 +183,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         'max_pose_diff_m': float(diffs.max()) if diffs.size else None,
         'node_final_error_m': err(node[last]),
         'offline_final_error_m': err(offline[last]) if last in offline else None,
-        'offline_map_s': round(offline_s, 1), 'work': str(work),
+        'offline_map_s': round(offline_s, 1),
     }
+    if args.keep:
+        result['work'] = str(work)
+    else:
+        shutil.rmtree(work, ignore_errors=True)
     return result
 
 
@@ -195,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--settle', type=float, default=15.0,
                    help='wall seconds between the end of the survey and stopping the nodes')
     p.add_argument('--results', type=Path, default=RESULTS)
+    p.add_argument('--keep', action='store_true',
+                   help='keep the work folder (recorded bag, offline mapping, node logs)')
     args = p.parse_args(argv)
     result = run(args)
     print(json.dumps(result, indent=1))
