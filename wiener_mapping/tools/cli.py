@@ -23,8 +23,9 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -65,26 +66,38 @@ def _survey(args: argparse.Namespace) -> int:
     return 0
 
 
-def _interrupt_on_sigterm() -> None:
-    """SIGTERM raises KeyboardInterrupt like SIGINT, so ``map`` removes its partial output."""
+@contextlib.contextmanager
+def _interrupt_on_sigterm() -> Iterator[None]:
+    """While inside, SIGTERM raises KeyboardInterrupt like SIGINT, so ``map`` removes its
+    partial output; the previous handler is restored on exit (only in the main thread)."""
     import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
 
     def raise_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, raise_interrupt)
+    previous = signal.signal(signal.SIGTERM, raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _map(args: argparse.Namespace) -> int:
     from wiener_mapping.tools.offline import run_map, summary_text
 
-    _interrupt_on_sigterm()
     try:
-        summary, ignored = run_map(args.bag, args.out, params_file=args.params,
-                                   velocity_topic=args.velocity_topic,
-                                   depth_topic=args.depth_topic, refine=args.refine,
-                                   overwrite=args.overwrite, progress=not args.no_progress,
-                                   skip_corrupt=args.skip_corrupt)
+        with _interrupt_on_sigterm():
+            summary, ignored = run_map(args.bag, args.out, params_file=args.params,
+                                       velocity_topic=args.velocity_topic,
+                                       depth_topic=args.depth_topic, refine=args.refine,
+                                       overwrite=args.overwrite,
+                                       progress=not args.no_progress,
+                                       skip_corrupt=args.skip_corrupt)
     except KeyboardInterrupt:
         print('wiener-mapping: interrupted; nothing was written', file=sys.stderr)
         return 130
