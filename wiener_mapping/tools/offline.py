@@ -409,8 +409,8 @@ class _Inputs:
                     self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
         return out
 
-    def _samples(self, block: list[RawMessage], decode: Callable[[list[RawMessage], Callable[
-            [int, RawMessage, BagError], None]], list[Any]]) -> list[Any]:
+    def _samples(self, block: list[RawMessage],
+                 decode: Callable[[list[RawMessage], _OnCorrupt], list[Any]]) -> list[Any]:
         """``decode(block)``; an undecodable message raises a :class:`BagError` naming its
         topic, index on that topic and log time, or (``skip_corrupt``) becomes None, counted
         and noted."""
