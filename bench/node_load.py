@@ -8,7 +8,8 @@ One run:
 2. ``estimator_node`` with ``config/estimator.yaml`` and ``bag_record`` of the inputs, the ground
    truth, the estimator's ``~/pose`` and ``/diagnostics``;
 3. ``sim_node`` with ``config/sim.yaml`` at ``--speed`` (10x: velocity, sonar and ground truth
-   at 100 Hz each) for ``--duration`` s of survey time (600), started once both listen;
+   at 100 Hz each) for ``--duration`` s of survey time (600), its reliable publishers keeping
+   ``--sim-qos-depth`` samples (1000), started once both listen;
 4. after the simulator ends, ``--settle`` s for the estimator to drain, then the recorder and the
    estimator are stopped with SIGINT (the bag is finalized);
 5. offline: ``wiener-mapping map`` of the recorded bag with the same parameters file.
@@ -43,7 +44,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from wiener_mapping.io.bags import deserialize, open_bag
 from wiener_mapping.ros.demo import _Process, config_file
@@ -120,6 +120,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                     '--params-file', str(sim_cfg),
                                     '-p', f'duration_sec:={float(args.duration)}',
                                     '-p', f'speed_factor:={float(args.speed)}',
+                                    '-p', f'qos_depth:={args.sim_qos_depth}',
                                     '-p', 'wait_for_subscribers:=2',
                                     '-p', 'wait_for_ground_truth_subscribers:=1'], work, env)
         procs.append(sim)
@@ -161,10 +162,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     def err(p: tuple[float, float]) -> float:
         return float(np.hypot(p[0] - truth[t_near][0], p[1] - truth[t_near][1]))
 
-    sim_depth = yaml.safe_load(sim_cfg.read_text())['sim_node']['ros__parameters']['qos_depth']
     result = {
         'duration_s': args.duration, 'speed': args.speed, 'load_processes': args.load,
-        'sim_qos_depth': sim_depth,
+        'sim_qos_depth': args.sim_qos_depth,
         'sim_wall_s': round(wall, 1), 'cpus': os.cpu_count(),
         'loadavg_before': [round(x, 2) for x in load_before],
         'loadavg_end': [round(x, 2) for x in load_end],
@@ -197,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--duration', type=float, default=600.0, help='survey time (s), default 600')
     p.add_argument('--speed', type=float, default=10.0, help='speed factor, default 10')
     p.add_argument('--load', type=int, default=2, help='busy processes, default 2')
+    p.add_argument('--sim-qos-depth', type=int, default=1000,
+                   help="history depth of the simulator's reliable publishers (default 1000; "
+                        "its built-in default 50 is 0.5 s at 10x: docs/health.md §6)")
     p.add_argument('--settle', type=float, default=15.0,
                    help='wall seconds between the end of the survey and stopping the nodes')
     p.add_argument('--results', type=Path, default=RESULTS)

@@ -38,10 +38,7 @@ sim_node:
     # Default false.
     publish_clock: false
     # History depth of the reliable publishers [messages]. Default 50.
-    # A reliable keep-last writer drops the samples a stalled subscriber has not acknowledged
-    # once its history is full: 50 messages are 0.5 s at speed_factor 10 (100 Hz). 1000 rides
-    # out a 10 s stall of a subscriber at 10x (bench/node_load.py; docs/health.md §6).
-    qos_depth: 1000
+    qos_depth: 50
     # Before the first tick, wait until auv/velocity and auv/sonar/depth each have this many
     # subscribers [subscribers], so that an estimator sees the survey from its first ping (its
     # initial-position prior applies to the first pair it receives). 0 = start at once. Default 0.
