@@ -21,13 +21,16 @@ and BLAS builds, which shift such figures by far less than a factor of 2.
 from __future__ import annotations
 
 import contextlib
+import os
 import io
 import json
 import re
 import shutil
+import signal
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -418,7 +421,7 @@ def _bad_bag(case: str, tmp: Path) -> Path:
 BAD_CASES = {
     'missing': r'bag not found: .*no_such_bag',
     'not_a_bag': r'not a bag: .*notes\.txt',
-    'truncated': r'truncated or corrupted \.mcap file',
+    'truncated': r'truncated or corrupted \.mcap file .*wiener-mapping bag-recover BAG OUT',
     'corrupted': r'corrupted or truncated data after \d+ messages.*checksum',
     'missing_topic': r'missing topic /auv/sonar/depth; it has /auv/velocity',
     'wrong_type': r'topic /auv/sonar/depth has type geometry_msgs/msg/PoseStamped, '
@@ -629,3 +632,65 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     assert np.isfinite(depth[mask]).all() and (std[mask] > 0).all()
     # over the observed cells the map is the seabed's depth (40 m mean, relief std 1.5 m)
     assert abs(float(np.mean(depth[mask])) - 40.0) < 1.5
+
+
+def test_sigterm_removes_the_partial_output_and_killed_runs_are_cleaned_next_time(
+        tmp_path: Path) -> None:
+    out = tmp_path / 'out'
+    argv = [sys.executable, '-m', 'wiener_mapping.tools.cli', 'map', str(BAGS / 'lawnmower_2hz'),
+            '--out', str(out), '--no-progress']
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # SIGTERM once the work folder exists (the run is mapping)
+        deadline = time.monotonic() + 120
+        while not _leftovers(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc.poll() is None, 'map ended before it could be interrupted'
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert 'Traceback' not in err and _leftovers(out) == []
+
+    # what a SIGKILLed run leaves: a work folder of a process that no longer exists
+    dead = subprocess.run([sys.executable, '-c', 'import os; print(os.getpid())'],
+                          capture_output=True, text=True, check=True)
+    stale = tmp_path / f'.out.partial-{int(dead.stdout)}-x1y2'
+    live = tmp_path / f'.out.partial-{os.getpid()}-live'    # a run still going: kept
+    other = tmp_path / '.other.partial-1-zz'                  # another output's: kept
+    for p in (stale, live, other):
+        p.mkdir()
+        (p / 'summary.json').write_text('{}')
+    rc = cli.main(['map', str(BAGS / 'lawnmower_2hz'), '--out', str(out), '--no-progress'])
+    assert rc == 0
+    assert not stale.exists() and live.is_dir() and other.is_dir()
+    assert (out / 'summary.json').is_file()
+
+
+def test_a_corrupt_message_is_named_by_topic_and_index_and_skipped_with_skip_corrupt(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a valid bag whose depth message 7 is cut to 10 bytes (not a Range any more)
+    src, dst = BAGS / 'lawnmower_2hz', tmp_path / 'corrupt_message'
+    n_depth = 0
+    with open_bag(src) as bag, BagWriter(dst) as w:
+        for m in bag.messages(['/auv/velocity', '/auv/sonar/depth']):
+            if m.topic not in w.topics:
+                w.add_topic(m.topic, m.msgtype)
+            raw = m.raw
+            if m.topic == '/auv/sonar/depth':
+                if n_depth == 7:
+                    raw, bad_time = raw[:10], m.timestamp_ns
+                n_depth += 1
+            w.write_raw(m.topic, m.timestamp_ns, raw)
+    rc, _, err = _run_cli([dst, '--out', tmp_path / 'a', '--no-progress'], capsys)
+    assert rc == 2 and err.count('\n') == 1, err
+    assert (f'/auv/sonar/depth message 7 (0-based; log time {bad_time} ns)' in err
+            and '--skip-corrupt' in err), err
+    rc, out, err = _run_cli([dst, '--out', tmp_path / 'b', '--no-progress', '--skip-corrupt'],
+                            capsys)
+    assert rc == 0, err
+    summary = json.loads((tmp_path / 'b' / 'summary.json').read_text())
+    assert summary['corrupt_skipped'] == {'/auv/velocity': 0, '/auv/sonar/depth': 1}
+    assert any('skipped corrupt /auv/sonar/depth message 7' in e for e in summary['events'])
