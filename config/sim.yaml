@@ -37,8 +37,8 @@ sim_node:
     # Publish rosgraph_msgs/Clock on /clock at every tick (for use_sim_time consumers).
     # Default false.
     publish_clock: false
-    # History depth of the reliable publishers [messages]. Default 50.
-    qos_depth: 50
+    # History depth of the reliable publishers [messages]. Default 1000.
+    qos_depth: 1000
     # Before the first tick, wait until auv/velocity and auv/sonar/depth each have this many
     # subscribers [subscribers], so that an estimator sees the survey from its first ping (its
     # initial-position prior applies to the first pair it receives). 0 = start at once. Default 0.

@@ -137,7 +137,8 @@ PARAMETERS: dict[str, ParameterSpec] = {
     'publish_clock': ParameterSpec(
         False, '', 'publish rosgraph_msgs/Clock on /clock at every tick'),
     'qos_depth': ParameterSpec(
-        50, 'messages', 'history depth of the reliable publishers', low=1, high=10000),
+        1000, 'messages', 'history depth of the reliable publishers (10 s of a stream '
+        'at 10× speed: room for a subscriber that stalls)', low=1, high=10000),
     'map_frame': ParameterSpec(
         'map', '', 'frame of velocity and ground-truth pose (ENU)'),
     'sonar_frame': ParameterSpec(

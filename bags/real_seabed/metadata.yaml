@@ -33,7 +33,7 @@ rosbag2_bagfile_information:
     topic_metadata:
       name: /auv/velocity
       offered_qos_profiles: "- avoid_ros_namespace_conventions: false\n  deadline:\
-        \ {nsec: 854775807, sec: 9223372036}\n  depth: 50\n  durability: 2\n  history:\
+        \ {nsec: 854775807, sec: 9223372036}\n  depth: 1000\n  durability: 2\n  history:\
         \ 1\n  lifespan: {nsec: 854775807, sec: 9223372036}\n  liveliness: 1\n  liveliness_lease_duration:\
         \ {nsec: 854775807, sec: 9223372036}\n  reliability: 1"
       serialization_format: cdr
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
     topic_metadata:
       name: /auv/ground_truth/pose
       offered_qos_profiles: "- avoid_ros_namespace_conventions: false\n  deadline:\
-        \ {nsec: 854775807, sec: 9223372036}\n  depth: 50\n  durability: 2\n  history:\
+        \ {nsec: 854775807, sec: 9223372036}\n  depth: 1000\n  durability: 2\n  history:\
         \ 1\n  lifespan: {nsec: 854775807, sec: 9223372036}\n  liveliness: 1\n  liveliness_lease_duration:\
         \ {nsec: 854775807, sec: 9223372036}\n  reliability: 1"
       serialization_format: cdr
@@ -53,7 +53,7 @@ rosbag2_bagfile_information:
     topic_metadata:
       name: /auv/sonar/depth
       offered_qos_profiles: "- avoid_ros_namespace_conventions: false\n  deadline:\
-        \ {nsec: 854775807, sec: 9223372036}\n  depth: 50\n  durability: 2\n  history:\
+        \ {nsec: 854775807, sec: 9223372036}\n  depth: 1000\n  durability: 2\n  history:\
         \ 1\n  lifespan: {nsec: 854775807, sec: 9223372036}\n  liveliness: 1\n  liveliness_lease_duration:\
         \ {nsec: 854775807, sec: 9223372036}\n  reliability: 1"
       serialization_format: cdr

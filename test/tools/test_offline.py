@@ -573,7 +573,7 @@ def test_sample_bags_carry_what_sim_node_publishes() -> None:
             (qos,) = info.offered_qos
             latched = topic.split('/')[-1] in ('theta', 'frequencies', 'prior_box')
             assert qos.durability.name == ('TRANSIENT_LOCAL' if latched else 'VOLATILE')
-            assert qos.depth == (1 if latched else 50) and qos.reliability.name == 'RELIABLE'
+            assert qos.depth == (1 if latched else 1000) and qos.reliability.name == 'RELIABLE'
         msgs = list(bag.decoded(['/auv/sonar/depth', '/auv/velocity']))
     ranges = [m.msg for m in msgs if m.topic == '/auv/sonar/depth']
     assert all(r.header.frame_id == 'sonar' and r.radiation_type == 0 for r in ranges)
