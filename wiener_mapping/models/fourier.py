@@ -15,6 +15,7 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.base import check_points as _points
+from wiener_mapping.models.pointset import check_point_set
 from wiener_mapping.models.base import out_buffer as _out
 from wiener_mapping.models.frequencies import (PRESETS, check_frequencies, grid_frequencies,
                                                thesis_frequencies)
@@ -163,14 +164,7 @@ class FourierBasis:
         ``(..., B, 2)`` m. Finite for every positive semi-definite ``P``; ``check=False`` skips
         the tests (a filter's own float64 arrays)."""
         if check:
-            m = _points(m, 'm')
-            o = _points(offsets, 'offsets')
-            P = as_float_array(P, 'P', ndim=None)
-            if P.shape != (*m.shape[:-1], 2, 2) or o.ndim < 2:
-                msg = (f'm, P, offsets: expected shapes (..., 2), (..., 2, 2), (..., B, 2), got '
-                       f'{m.shape}, {P.shape}, {o.shape}')
-                raise ValidationError(msg)
-            return point_set_moments(self.frequencies, m, P, o)
+            return point_set_moments(self.frequencies, *check_point_set(m, P, offsets))
         return point_set_moments(self.frequencies, m, P, offsets)  # type: ignore[arg-type]
 
     def trajectory_moments(self, means: object, cov: object) -> TrajectoryDBS:

@@ -31,7 +31,8 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
-from wiener_mapping.models.moments import PointDBS, TrajectoryDBS, relief_moments
+from wiener_mapping.models.moments import PointDBS, PointSetDBS, TrajectoryDBS, relief_moments
+from wiener_mapping.models.pointset import CombinedPointSet, check_point_set
 from wiener_mapping.models.spectral import check_kernel, cutoff, spectral_density
 from wiener_mapping.validation import as_float_array, as_positive, check_finite
 
@@ -194,6 +195,18 @@ class HilbertGP(LinearInTheta):
         jac = np.zeros((*batch, n + 1, 2))
         jac[..., 1:, :] = al * (wf2[..., 0, :] - wf2[..., 1, :])
         return PointDBS(mean, cov, jac)
+
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> CombinedPointSet:
+        """Moments of ``φ`` at the points ``x + o_i`` of ``x ~ N(m, P)`` (a multibeam ping,
+        docs/multibeam.md §7.1): ``m`` ``(..., 2)`` m, ``P`` ``(..., 2, 2)`` m², offsets
+        ``(..., B, 2)`` m; those of the phase-shifted cosines mapped through ``T``."""
+        if check:
+            m, P, offsets = check_point_set(m, P, offsets)
+        inner = PointSetDBS(self._cos_f, np.asarray(m, dtype=np.float64),
+                            np.asarray(P, dtype=np.float64),
+                            np.asarray(offsets, dtype=np.float64), self._cos_b)
+        return CombinedPointSet(inner, self._alpha)
 
     def _combine(self) -> np.ndarray:
         """``T`` with ``φ = T c`` for ``c = [1, φ⁻_1, φ⁺_1, …]``: ``(K, 1 + 2n)``."""

@@ -40,6 +40,7 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
 from wiener_mapping.models.hilbert import check_box
 from wiener_mapping.models.moments import PointDBS
+from wiener_mapping.models.pointset import BumpPointSet, check_point_set
 from wiener_mapping.models.spectral import KERNELS, check_kernel, se_mixture
 from wiener_mapping.validation import as_float_array, as_positive
 
@@ -253,6 +254,21 @@ class LocalBasis(LinearInTheta):
             jac[i + (slice(1, None),)] = g
         mean[..., 0] = 1.0
         return PointDBS(mean, cov, jac)
+
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> BumpPointSet:
+        """Moments of ``φ`` at the points ``x + o_i`` of ``x ~ N(m, P)`` over every bump (a
+        multibeam ping, docs/multibeam.md §7.2): ``m`` ``(2,)`` m, ``P`` ``(2, 2)`` m², offsets
+        ``(B, 2)`` m. ``O(B² K²)``: for small models; the local filter forms them over the
+        bumps within reach of the swath only."""
+        if check:
+            m, P, offsets = check_point_set(m, P, offsets)
+        m_ = np.asarray(m, dtype=np.float64)
+        if m_.shape != (2,):
+            msg = f'm: the local model takes one position (2,), got shape {m_.shape}'
+            raise ValidationError(msg)
+        return BumpPointSet(self.centres, self._w2, m_, np.asarray(P, dtype=np.float64),
+                            np.asarray(offsets, dtype=np.float64))
 
     def trajectory_moments(self, means: object, cov: object) -> PointDBS:
         """Not available: the batch estimator needs a global basis (``map_model: hsgp``)."""

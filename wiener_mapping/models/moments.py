@@ -389,7 +389,8 @@ class PointSetDBS:
 
     A multibeam ping sees the seabed at ``B`` points offset from the vehicle by known ``o_i``;
     they share the random ``x``, so ``x + o_i ~ N(m + o_i, P)`` are perfectly correlated. With
-    ``a_in = f_n·(m + o_i)`` (a shift adds ``f_n·o_i`` to the phase of every feature),
+    ``a_in = f_n·(m + o_i) + b_n`` (a shift adds ``f_n·o_i`` to the phase of every feature;
+    ``phases`` ``b`` ``(K,)`` rad, row 0 zero, default zero),
     ``e_n = exp(−½ f_nᵀPf_n)`` and ``G = F P Fᵀ``::
 
         μφ_i = [1, 2 e_n cos a_in]              C_i = −2 e_n sin a_in f_nᵀ (rows n ≥ 1)
@@ -406,11 +407,13 @@ class PointSetDBS:
     """
 
     def __init__(self, frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
-                 offsets: np.ndarray) -> None:
+                 offsets: np.ndarray, phases: np.ndarray | None = None) -> None:
         k = frequencies.shape[0]
         self._f = frequencies
         pts = m[..., None, :] + offsets                                  # (..., B, 2)
         a = pts @ frequencies.T                                           # (..., B, K)
+        if phases is not None:           # φ_n = 2 cos(f_n·x + b_n) (docs/real_seabed.md §3)
+            a += phases
         batch = P.shape[:-2]
         G = (P.reshape(*batch, 4) @ pair_kernel(frequencies)).reshape(*batch, k, k)
         g = np.diagonal(G, axis1=-2, axis2=-1)
@@ -470,7 +473,8 @@ class PointSetDBS:
 
 
 def point_set_moments(frequencies: np.ndarray, m: np.ndarray, P: np.ndarray,
-                      offsets: np.ndarray) -> PointSetDBS:
+                      offsets: np.ndarray, phases: np.ndarray | None = None) -> PointSetDBS:
     """:class:`PointSetDBS` on checked arrays: frequencies ``(K, 2)`` rad/m, ``m`` ``(..., 2)``
-    m, ``P`` ``(..., 2, 2)`` m², ``offsets`` ``(..., B, 2)`` m (broadcasting to ``m``'s batch)."""
-    return PointSetDBS(frequencies, m, P, offsets)
+    m, ``P`` ``(..., 2, 2)`` m², ``offsets`` ``(..., B, 2)`` m (broadcasting to ``m``'s batch),
+    optional ``phases`` ``(K,)`` rad."""
+    return PointSetDBS(frequencies, m, P, offsets, phases)
