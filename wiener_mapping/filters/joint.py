@@ -206,38 +206,12 @@ class JointFilter:
             r = r + diag
             if dense is not None:
                 S = S + dense
-        S = 0.5 * (S + np.swapaxes(S, -1, -2))
-        e = e_info = y - ey
-        s_diag = np.diagonal(S, axis1=-2, axis2=-1).copy()
-        s_diag += r
-        ok = (np.ones(y.shape, dtype=bool) if self.gate is None
-              else np.abs(e) <= self.gate * np.sqrt(s_diag))
-        noise = r.copy()
-        if self.saturation is not None:
-            noise += np.maximum((e / self.saturation) ** 2 - s_diag, 0.0)
-        elif self.gate is not None and not ok.all():
-            if not ok.any():
-                return state, UpdateInfo(e_info, s_diag, ok)
-            # a gated beam leaves the update: no gain, no coupling to the other beams
-            out = ~ok
-            c = c * ok[..., None, :]
-            e = np.where(ok, e, 0.0)
-            S = S * (ok[..., :, None] & ok[..., None, :])
-            noise = np.where(out, 1.0, noise)
-        idx = np.arange(y.shape[-1])
-        S[..., idx, idx] += noise
-        L = np.linalg.cholesky(S)
-        rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, 3+K)
-        if not bs:
-            X = solve_triangular(L, rhs, lower=True, check_finite=False)
-        else:
-            X = np.linalg.solve(L, rhs)
-        Y, w = X[..., :-1], X[..., -1]                                  # L⁻¹cᵀ, L⁻¹e
-        z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]
-        Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
-        Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
+        out = ping_update(z, Z, c, S, y - ey, r, self.gate, self.saturation, bs)
+        if out[0] is None:
+            return state, out[2]
+        z2, Z2, info = out
         readonly(z2, Z2)
-        return JointState(z2, Z2), UpdateInfo(e_info, s_diag, ok)
+        return JointState(z2, Z2), info
 
     def summary(self, state: JointState) -> Gaussian:
         """Views of the means and covariance blocks of ``[x; θ]``."""
@@ -286,3 +260,48 @@ def apply_gain(z: np.ndarray, Z: np.ndarray, c: np.ndarray, ginv: object,
     """``z + c e/s'`` and ``Z − c cᵀ/s'`` (``ginv = 1/s'``), the downdate exactly symmetric."""
     cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
     return z + c * column(ginv * e), Z - outer(cs, cs)
+
+
+def ping_update(z: np.ndarray, Z: np.ndarray, c: np.ndarray, S: np.ndarray, e: np.ndarray,
+                r: np.ndarray, gate: float | None, saturation: float | None,
+                bs: tuple[int, ...]) -> tuple[np.ndarray | None, np.ndarray | None, UpdateInfo]:
+    """The vector update of one ping (docs/multibeam.md §3) from its moments.
+
+    ``z`` ``(..., N)`` and ``Z`` the state, ``c = Cov(z, y)`` ``(..., N, B)``, ``S`` the
+    covariance of the depths without the beams' own noise ``(..., B, B)``, ``e = y − E[y]``
+    ``(..., B)`` and the beams' noise variances ``r`` ``(..., B)`` (m²). Robustness per beam on
+    ``e_i/√S_ii``: saturation raises the beam's noise by ``max((e_i/κ)² − S_ii, 0)``; a gate
+    without saturation removes the gated beams. Returns ``(z', Z', info)``, or
+    ``(None, None, info)`` when every beam was gated.
+    """
+    S = 0.5 * (S + np.swapaxes(S, -1, -2))
+    e_info = e
+    s_diag = np.diagonal(S, axis1=-2, axis2=-1).copy()
+    s_diag += r
+    ok = (np.ones(e.shape, dtype=bool) if gate is None
+          else np.abs(e) <= gate * np.sqrt(s_diag))
+    noise = r.copy()
+    if saturation is not None:
+        noise += np.maximum((e / saturation) ** 2 - s_diag, 0.0)
+    elif gate is not None and not ok.all():
+        if not ok.any():
+            return None, None, UpdateInfo(e_info, s_diag, ok)
+        # a gated beam leaves the update: no gain, no coupling to the other beams
+        out = ~ok
+        c = c * ok[..., None, :]
+        e = np.where(ok, e, 0.0)
+        S = S * (ok[..., :, None] & ok[..., None, :])
+        noise = np.where(out, 1.0, noise)
+    idx = np.arange(e.shape[-1])
+    S[..., idx, idx] += noise
+    L = np.linalg.cholesky(S)
+    rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, N+1)
+    if not bs:
+        X = solve_triangular(L, rhs, lower=True, check_finite=False)
+    else:
+        X = np.linalg.solve(L, rhs)
+    Y, w = X[..., :-1], X[..., -1]                                      # L⁻¹cᵀ, L⁻¹e
+    z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]
+    Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
+    Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
+    return z2, Z2, UpdateInfo(e_info, s_diag, ok)

@@ -49,9 +49,12 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, readonly
 from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
                                            check_step, check_variance)
-from wiener_mapping.filters.joint import apply_gain, joint_innovation
+from wiener_mapping.filters.joint import apply_gain, joint_innovation, ping_update
+from wiener_mapping.filters.points import PingErrors, check_errors, error_covariance
+from wiener_mapping.filters.points import check_points as check_ping
 from wiener_mapping.filters.thesis import position_noise
 from wiener_mapping.models.local import LocalBasis, bump_moments
+from wiener_mapping.models.pointset import BumpPointSet
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 
 #: Linearizations of the bumps (module docstring, step 2).
@@ -233,6 +236,64 @@ class LocalJointFilter:
         readonly(z2, Z2)
         return LocalState(z2, Z2, st.features, st.tiles, st.stored), info
 
+    def update_points(self, state: LocalState, depths: object, offsets: object,
+                      variances: object | None = None,
+                      errors: PingErrors | None = None) -> tuple[LocalState, UpdateInfo]:
+        """Activation over the swath, then one vector update with the B depths of a ping
+        (docs/multibeam.md §3, §8).
+
+        ``y_i = h_θ(x + o_i) + v_i`` with offsets ``o_i`` (m, map frame) and noise variances
+        ``variances[i]`` (m²). The tiles near every footprint are activated (not only those
+        near the vehicle), and the regressors of beam i are ``d0``, the bumps within reach of
+        any footprint at the shifted centres ``c − o_i`` (docs/multibeam.md §7.2) and, with a
+        residual, ``b`` with weight ``ρ_i = exp(−|o_i|/λ)``: ``b`` is the unresolved relief
+        under the vehicle, and a footprint ``|o_i|`` away sees it correlated by ``ρ_i``, plus
+        its own part of covariance ``σ_b²(exp(−|o_i − o_j|/λ) − ρ_iρ_j)`` between beams
+        (docs/multibeam.md §8). For one beam at zero offset this is :meth:`update` (to
+        rounding). ``errors`` and the robustness per beam as for
+        :meth:`~wiener_mapping.filters.joint.JointFilter.update_points`.
+        """
+        y, o, r = check_ping(depths, offsets, variances, self.measurement_variance, ())
+        errs = check_errors(errors, y.shape[-1])
+        st = self._activate(state, offsets=o)
+        z, Z = st.mean, st.cov
+        m, P = z[:2], Z[:2, :2]
+        spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
+        sup = self.model.support_points(m + o, spread, st.features) if st.features.size else \
+            np.zeros(0, dtype=np.int64)
+        f = st.features[sup]
+        point = self.linearization == 'point'
+        mo = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m,
+                          np.zeros((2, 2)) if point else P, o, pairs=not point)
+        # the map regressors [d0, bumps] and their block of the state
+        idx = np.concatenate(([_D0], FIXED + sup))
+        theta = z[idx]
+        g = mo.depth_gradients(theta)                                   # (B, 2)
+        ey = mo.mean @ theta + np.einsum('bkd,dk->b', mo.jacobian, Z[np.ix_((0, 1), idx)])
+        D = mo.residual_covariance(theta, Z[np.ix_(idx, idx)])
+        sel = np.concatenate(((0, 1), idx))
+        V = np.concatenate((g, mo.mean), axis=1)                        # (B, 2 + 1 + n)
+        if self.residual_std > 0.0:
+            lam, sb2 = self.residual_length, self.residual_std ** 2
+            rho = np.exp(-np.hypot(o[:, 0], o[:, 1]) / lam)
+            sel = np.concatenate((sel, [_B]))
+            V = np.concatenate((V, rho[:, None]), axis=1)
+            ey = ey + rho * z[_B]
+            gap = np.hypot(o[:, None, 0] - o[None, :, 0], o[:, None, 1] - o[None, :, 1])
+            D = D + sb2 * (np.exp(-gap / lam) - np.outer(rho, rho))
+        c = Z[:, sel] @ V.T                                             # Cov(z, y), (N, B)
+        S = V @ c[sel] + D
+        if errs is not None:
+            diag, dense = error_covariance(errs, g)
+            r = r + diag
+            if dense is not None:
+                S = S + dense
+        z2, Z2, info = ping_update(z, Z, c, S, y - ey, r, self.gate, self.saturation, ())
+        if z2 is None or Z2 is None:
+            return st, info
+        readonly(z2, Z2)
+        return LocalState(z2, Z2, st.features, st.tiles, st.stored), info
+
     def summary(self, state: LocalState) -> Gaussian:
         """Position and the *active* part of the map: θ = ``[d0, θ_active]`` with its covariance
         and cross-covariance (:meth:`map_blocks` gives the whole map)."""
@@ -260,19 +321,27 @@ class LocalJointFilter:
         return th
 
     # ------------------------------------------------------------------------ internals
-    def _activate(self, state: LocalState) -> LocalState:
-        """Bring the tiles near the position into the state and retire those beyond reach."""
+    def _activate(self, state: LocalState, offsets: np.ndarray | None = None) -> LocalState:
+        """Bring the tiles near the position (and near ``position + offsets``, a ping's
+        footprints, when given) into the state and retire those beyond reach."""
         z, Z = state.mean, state.cov
         P = Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
-        need = self.model.tiles_near(z[:2], spread)
+        if offsets is None:
+            def near(reach: float) -> np.ndarray:
+                return self.model.tiles_near(z[:2], reach)
+        else:
+            pts = np.vstack((z[:2], z[:2] + offsets))
+
+            def near(reach: float) -> np.ndarray:
+                return self.model.tiles_near_points(pts, reach)
+        need = near(spread)
         have = state.tiles
         need_set = set(need.tolist())
         add = [t for t in need.tolist() if t not in set(have)]
         drop: list[int] = []
         if have:
-            keep_far = set(self.model.tiles_near(
-                z[:2], spread + self.hysteresis * float(self._tile_width.max())).tolist())
+            keep_far = set(near(spread + self.hysteresis * float(self._tile_width.max())).tolist())
             drop = [t for t in have if t not in need_set and t not in keep_far]
         if not add and not drop:
             return state

@@ -198,6 +198,40 @@ class LocalBasis(LinearInTheta):
             out.append(ids[dx * dx + dy * dy <= r * r])
         return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
 
+    def tiles_near_points(self, points: object, spread: float) -> np.ndarray:
+        """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of any of
+        ``points`` ``(B, 2)`` (sorted): the tiles a multibeam swath reaches."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        out = []
+        for s, (x0, y0, h, _nx, _ny, tx, ty, first) in enumerate(self._lattices):
+            r = SUPPORT_WIDTHS * float(self.scale_widths[s]) + spread
+            t = h * int(self.tile_size)
+            j0 = max(int(math.floor((lo[0] - r - x0 + 0.5 * h) / t)), 0)
+            j1 = min(int(math.floor((hi[0] + r - x0 + 0.5 * h) / t)), tx - 1)
+            i0 = max(int(math.floor((lo[1] - r - y0 + 0.5 * h) / t)), 0)
+            i1 = min(int(math.floor((hi[1] + r - y0 + 0.5 * h) / t)), ty - 1)
+            if j1 < j0 or i1 < i0:
+                continue
+            ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing='ij')
+            ids = first + (ii * tx + jj).ravel()
+            rect = self.tile_rects[ids]                                 # (n, 4)
+            dx = np.maximum(np.maximum(rect[:, None, 0] - pts[:, 0], pts[:, 0] - rect[:, None, 1]),
+                            0.0)
+            dy = np.maximum(np.maximum(rect[:, None, 2] - pts[:, 1], pts[:, 1] - rect[:, None, 3]),
+                            0.0)
+            out.append(ids[(dx * dx + dy * dy).min(axis=1) <= r * r])
+        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+
+    def support_points(self, points: object, spread: float, features: np.ndarray) -> np.ndarray:
+        """Positions within ``features`` (indices into θ, ≥ 1) of the bumps within
+        ``SUPPORT_WIDTHS·w + spread`` of any of ``points`` ``(B, 2)``."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        c = self.centres[features - 1]
+        r = SUPPORT_WIDTHS * self.widths[features - 1] + spread
+        d2 = ((c[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1).min(axis=1)
+        return np.flatnonzero(d2 <= r * r)
+
     def tile_features(self, tile: int) -> np.ndarray:
         """Feature indices (into θ) of a tile."""
         a, b = self.tile_slices[int(tile)]

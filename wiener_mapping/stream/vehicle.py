@@ -173,10 +173,10 @@ class VehicleInputs:
         self.config = VehicleConfig() if config is None else config
         if self.config.sonar_input == 'multibeam' and not isinstance(mapper.model,
                                                                        PointSetModel):
-            # the ping update needs the moments of shifted points, closed form for the Fourier
-            # features only (docs/multibeam.md §2)
-            msg = (f"sonar_input: 'multibeam' needs map_model 'fourier' "
-                   f"(got {mapper.config.map_model!r})")
+            # the ping update needs the moments of shifted points in closed form
+            # (docs/multibeam.md §2, §7): every built-in map model has them
+            msg = (f"sonar_input: 'multibeam' needs a map model with point-set moments "
+                   f"(got {type(mapper.model).__name__})")
             raise ValidationError(msg)
         self._lock = threading.RLock()
         self.received = dict.fromkeys(REJECTIONS, 0)

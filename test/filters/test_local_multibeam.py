@@ -1,0 +1,125 @@
+"""The local filter's vector update of a multibeam ping (docs/multibeam.md §3, §7.2, §8) and
+the joint filter's on the Hilbert-space GP."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wiener_mapping.filters import FilterPrior, JointFilter
+from wiener_mapping.filters.local import LocalJointFilter
+from wiener_mapping.models.hilbert import HilbertGP
+from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
+
+R = 0.01
+Q = 0.01
+MODEL = LocalBasis((0.0, 40.0, 0.0, 40.0), 'matern32', 6.0, 1.5)
+
+
+def _truth(model: object, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    theta = rng.standard_normal(model.size) * np.sqrt(model.prior_variance)  # type: ignore[attr-defined]
+    theta[0] = 40.0
+    return theta
+
+
+def _state(filt: LocalJointFilter, x0=(15.0, 12.0), p=0.05):
+    mean, var = MODEL.prior(40.0, 0.5)
+    mean[0] = 40.0
+    return filt.initial(FilterPrior(mean, var, np.array(x0), p * np.eye(2)))
+
+
+def _swath(b: int, half: float = 8.0) -> np.ndarray:
+    return np.stack([np.zeros(b), np.linspace(-half, half, b)], axis=1)
+
+
+@pytest.mark.parametrize('linearization', ['point', 'gaussian'])
+@pytest.mark.parametrize('residual', [0.0, 0.2])
+def test_one_beam_at_nadir_equals_the_single_point_update(linearization: str,
+                                                          residual: float) -> None:
+    filt = LocalJointFilter(MODEL, Q, R, residual_std=residual, linearization=linearization,
+                            saturation=2.0)
+    state = _state(filt)
+    # a few updates first, so that x, b and θ are correlated
+    theta = _truth(MODEL, 1)
+    for k in range(5):
+        state = filt.predict(state, [0.5, 0.0], 1.0)
+        state, _ = filt.update(state, float(MODEL.features(state.position) @ theta) + 0.05 * k)
+    y = float(MODEL.features(state.position + [0.3, 0.1]) @ theta)
+    a, ia = filt.update(state, y)
+    b, ib = filt.update_points(state, [y], np.zeros((1, 2)))
+    assert a.tiles == b.tiles
+    np.testing.assert_allclose(b.mean, a.mean, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.cov, a.cov, rtol=0, atol=1e-10)
+    assert float(ib.innovation[0]) == pytest.approx(float(ia.innovation), abs=1e-10)
+    assert float(ib.innovation_var[0]) == pytest.approx(float(ia.innovation_var), rel=1e-10)
+
+
+def test_the_active_tiles_cover_the_whole_swath() -> None:
+    filt = LocalJointFilter(MODEL, Q, R)
+    state = _state(filt, p=1e-4)
+    offsets = _swath(64, 12.0)
+    y = np.full(64, 40.0)
+    new, _ = filt.update_points(state, y, offsets)
+    assert len(new.tiles) > len(state.tiles)
+    active = set(new.features.tolist())
+    pts = new.position + offsets
+    d = np.hypot(*(MODEL.centres[:, None, :] - pts[None, :, :]).transpose(2, 0, 1)).min(axis=1)
+    # every bump within its support of any footprint is in the state
+    reach = np.flatnonzero(d <= SUPPORT_WIDTHS * MODEL.widths) + 1
+    assert set(reach.tolist()) <= active
+    assert np.all(np.isfinite(new.mean))
+    np.testing.assert_allclose(new.cov, new.cov.T, atol=1e-12)
+    assert np.linalg.eigvalsh(new.cov).min() > 0.0
+
+
+def test_a_ping_maps_and_localizes_better_than_its_nadir_beam() -> None:
+    """Along one 20 m line with a position error, 32 beams over a 16 m swath end with a smaller
+    position error and a smaller map error over the swath than the nadir beam alone."""
+    theta = _truth(MODEL, 7)
+    rng = np.random.default_rng(3)
+    results = {}
+    for beams in (1, 32):
+        filt = LocalJointFilter(MODEL, Q, R, residual_std=0.0, saturation=2.0)
+        state = _state(filt, x0=(8.0, 20.0), p=1.0)
+        truth = np.array([8.0, 20.0]) + rng.standard_normal(2)
+        offsets = _swath(beams) if beams > 1 else np.zeros((1, 2))
+        noise = np.random.default_rng(11)
+        for _ in range(25):
+            y = MODEL.features(truth + offsets) @ theta + math.sqrt(R) * noise.standard_normal(beams)
+            state, _ = filt.update_points(state, y, offsets)
+            truth = truth + [0.5, 0.0]
+            state = filt.predict(state, [0.5, 0.0], 1.0)
+        gx, gy = np.meshgrid(np.arange(8.0, 20.0, 0.5), np.arange(14.0, 26.0, 0.5))
+        pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        h = MODEL.features(pts)
+        map_rmse = float(np.sqrt(np.mean((h @ filt.map_mean(state) - h @ theta) ** 2)))
+        results[beams] = (float(np.hypot(*(state.position - truth))), map_rmse)
+        assert np.linalg.eigvalsh(state.cov).min() > 0.0
+    assert results[32][0] < results[1][0]
+    assert results[32][1] < 0.5 * results[1][1]
+
+
+def test_hsgp_joint_filter_updates_a_ping() -> None:
+    """The joint filter on the Hilbert-space GP: one beam at nadir equals its single update,
+    and a ping over a known map leaves a finite, symmetric, positive-definite state with a
+    smaller position covariance than the nadir beam's."""
+    model = HilbertGP((0.0, 30.0, 0.0, 30.0), 'matern32', 6.0, 1.5)
+    theta = _truth(model, 2)
+    filt = JointFilter(model, Q, R, saturation=2.0)
+    state = filt.initial(FilterPrior(theta, 1e-4 * np.eye(model.size), np.array([12.0, 14.0]),
+                                     0.2 * np.eye(2)))
+    y0 = float(model.features(np.array([12.3, 13.8])) @ theta)
+    a, _ = filt.update(state, y0)
+    b, _ = filt.update_points(state, [y0], np.zeros((1, 2)))
+    np.testing.assert_allclose(b.mean, a.mean, atol=1e-10)
+    np.testing.assert_allclose(b.cov, a.cov, atol=1e-10)
+    offsets = _swath(32)
+    c, info = filt.update_points(state, model.features(np.array([12.3, 13.8]) + offsets) @ theta,
+                                 offsets)
+    assert np.all(np.isfinite(c.mean)) and np.all(np.isfinite(info.innovation_var))
+    np.testing.assert_allclose(c.cov, c.cov.T, atol=1e-12)
+    assert np.linalg.eigvalsh(c.cov).min() > 0.0
+    assert np.trace(c.cov[:2, :2]) < np.trace(a.cov[:2, :2])
