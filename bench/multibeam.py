@@ -23,7 +23,8 @@ Measured per run:
 The terrain comes from :func:`terrain`, a switch: ``survey`` is the thesis-frequency seabed of the
 simulator (the model's own frequencies); ``detail`` adds relief the model cannot represent
 (short-wavelength terms at 1.7 m and 2.9 m periods, 0.3 m amplitude), so the map cannot fit
-it exactly. A real-terrain seabed (a DEM) plugs in here.
+it exactly. The real-terrain seabeds (DEMs) are measured by ``bench/real_seabed.py beams``
+(docs/multibeam.md §9).
 
 Usage::
 

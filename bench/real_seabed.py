@@ -30,6 +30,14 @@ Usage::
     python bench/real_seabed.py run --seeds 20 --nice 15
     python bench/real_seabed.py summary
     python bench/real_seabed.py cost            # 60 m and 240 m boxes in one run
+    python bench/real_seabed.py beams --seeds 5  # single beam against 32 and 128 beams
+    python bench/real_seabed.py beams --summary  # the table of the beams records
+
+``beams`` maps the same surveys from a vehicle's sensors (docs/multibeam.md §9): terrain
+following at ``ALTITUDE`` m, a pressure sensor, an AHRS, and either the altimeter (single
+beam: the survey's pings, with their jitter, dropouts and outliers) or a multibeam of 32 or 128
+beams over a 120° swath (the same pings; ``BEAM_OUTLIER`` of the beams get a ±5 m range
+error), through :class:`~wiener_mapping.stream.vehicle.VehicleInputs`.
 """
 
 from __future__ import annotations
@@ -442,6 +450,196 @@ def cmd_cost(a: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------ multibeam
+BEAMS_RESULTS = ROOT / 'bench' / 'results' / 'real_seabed_beams.jsonl'
+#: Vehicle altitude (m) for the beams runs: the 120° swath is 2·tan 60°·4 ≈ 14 m wide, so
+#: neighbouring lines (4 m apart) overlap by about 70 %.
+ALTITUDE = 4.0
+SWATH = 2.0 * math.pi / 3.0
+HEADING_STD = 0.005
+PRESSURE_STD = 50.0
+BEAM_OUTLIER = 0.02
+
+
+def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
+              **extra: Any) -> dict[str, Any]:
+    """One survey of ``terrain_name`` mapped from the vehicle's altimeter (``beams = 0``) or
+    multibeam (module docstring); map RMSE over the box, position RMSE, cost per ping."""
+    from wiener_mapping.stream.samples import DepthSample
+    from wiener_mapping.stream.vehicle import VehicleConfig, VehicleInputs, yaw_quaternion
+    from wiener_mapping_sim.trajectories import VehicleSimulator
+    seabed = terrain(terrain_name, seed)
+    sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
+                          process_noise_density=PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
+                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
+                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
+                          outlier_magnitude=OUTLIER_M, initial_position=(BOX[0], BOX[2]),
+                          seed=seed)
+    vehicle = VehicleSimulator(sim, altitude=ALTITUDE, beams=beams, swath=SWATH,
+                               heading_std=HEADING_STD, pressure_std=PRESSURE_STD)
+    mapper = OnlineMapper(config(method, **extra))
+    inputs = VehicleInputs(mapper, VehicleConfig(
+        sonar_input='multibeam' if beams else 'range', vehicle_depth_input='pressure',
+        heading_variance=HEADING_STD ** 2))
+    rng = np.random.default_rng([seed, 5])
+    truth_at: dict[int, np.ndarray] = {}
+    kept: list[tuple[int, np.ndarray, np.ndarray]] = []      # stamp, position, covariance
+
+    def keep(out: list[Any]) -> None:      # the updates hold the active map: keep the pose
+        kept.extend((u.stamp_ns, u.position, u.position_cov) for u in out)
+    n_ticks = round(DURATION_S / VELOCITY_DT) + 1
+    t0 = time.perf_counter()
+    for _ in range(n_ticks):
+        vt = vehicle.tick()
+        tk = vt.tick
+        stamp = START_NS + round(tk.time * NS_PER_S)
+        keep(inputs.add_attitude(stamp, yaw_quaternion(vt.measured_heading), HEADING_STD ** 2))
+        keep(inputs.add_pressure(stamp, vt.pressure, PRESSURE_STD ** 2))
+        keep(mapper.add_velocity(stamp, float(tk.velocity[0]), float(tk.velocity[1])))
+        for ping in vt.pings:
+            ps = START_NS + round(ping.sonar.time * NS_PER_S)
+            truth_at[ps] = ping.sonar.position
+            if beams:
+                pts = ping.returns.copy()
+                bad = rng.uniform(size=beams) < BEAM_OUTLIER
+                if bad.any():   # a ±5 m range error along the beam
+                    rng_ = np.linalg.norm(pts[bad], axis=1, keepdims=True)
+                    sign = rng.choice([-1.0, 1.0], size=(int(bad.sum()), 1))
+                    pts[bad] *= 1.0 + sign * OUTLIER_M / np.maximum(rng_, 1e-6)
+                keep(inputs.add_returns(ps, pts))
+            else:
+                keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
+                                                     1000.0)))
+    wall = time.perf_counter() - t0
+    est = np.array([k[1] for k in kept])
+    true = np.array([truth_at[k[0]] for k in kept])
+    cov = np.array([k[2] for k in kept])
+    err = est - true
+    dist = np.hypot(err[:, 0], err[:, 1])
+    nees = np.einsum('ni,ni->n', err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    pts_ = grid_points()
+    grid = mapper.seabed_grid(GRID_STEP, 0.0, 10**7, points=pts_)
+    assert grid is not None
+    e_map = grid.depth - seabed.depth(pts_)
+    st = mapper.stats()
+    return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
+            'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
+            'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+            'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
+            'final_error': float(dist[-1]), 'nees_median': float(np.median(nees)),
+            'updates': len(kept),
+            'filter_ms_per_ping': 1e3 * st.filter_seconds / max(st.updates, 1),
+            'pipeline_ms_per_ping': 1e3 * wall / max(len(kept), 1),
+            'load_average': os.getloadavg()[0]}
+
+
+def time_ping(beams: int = 128, repeats: int = 50, method: str = 'local',
+              **extra: Any) -> dict[str, float]:
+    """Best-of-``repeats`` and median wall time (ms) of one ``update_points`` with ``beams``
+    beams over the 120° swath at ``ALTITUDE``, on the local filter's state after a minute of a
+    jacksboro survey (the active tiles of a survey in progress)."""
+    from wiener_mapping.filters.points import PingErrors
+    rec_mapper = OnlineMapper(config(method, **extra))
+    seabed = terrain('jacksboro_a', 0)
+    log = simulate(seabed, 0, duration=60.0)
+    feed(rec_mapper, log)
+    filt, state = rec_mapper._filter, rec_mapper._state   # noqa: SLF001 (a bench probe)
+    angles = np.linspace(-SWATH / 2, SWATH / 2, beams)
+    offsets = np.stack([np.zeros(beams), ALTITUDE * np.tan(angles)], axis=1)
+    x = np.asarray(state.position)
+    y = seabed.depth(x + offsets)
+    r = np.full(beams, SONAR_VARIANCE)
+    rng = np.random.default_rng(0)
+    errors = PingErrors(rng.normal(0, 0.05, (beams, 2)), rng.normal(0, 0.05, (beams, 2, 2)),
+                        np.tile([0.0, 0.005], (beams, 1)),
+                        np.concatenate([HEADING_STD * offsets[:, ::-1, None] * [[1.0], [-1.0]],
+                                        np.zeros((beams, 2, 1))], axis=2))
+    filt.update_points(state, y, offsets, r, errors)          # the tiles of the swath, once
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        new, _ = filt.update_points(state, y, offsets, r, errors)
+        times.append(time.perf_counter() - t0)
+    return {'beams': beams, 'best_ms': 1e3 * min(times),
+            'median_ms': 1e3 * float(np.median(times)),
+            'active': int(getattr(new, 'features', np.zeros(0)).size),
+            'load_average': os.getloadavg()[0]}
+
+
+def beams_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table: single beam against multibeam, medians over seeds, and the medians of
+    the per-survey ratios single / multibeam (× better)."""
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True), r['beams'])].append(r)
+    lines = ['| terrain | settings | beams | runs | map RMSE box, m | position RMSE, m | '
+             'map ×better | position ×better | NEES | filter ms/ping |', '|' + '---|' * 10]
+    # the single-beam run of the same survey (terrain and seed) is the reference of a row
+    single = {(r['terrain'], r['seed']): r for r in records if r['beams'] == 0}
+    for key in sorted(groups):
+        g = groups[key]
+
+        def ratio(name: str) -> str:
+            rs = [single[(r['terrain'], r['seed'])][name] / r[name] for r in g
+                  if (r['terrain'], r['seed']) in single]
+            return f'{_med(rs):.1f}' if rs and key[2] else '—'
+        lines.append(
+            f'| {key[0]} | {key[1]} | {key[2] or "single"} | {len(g)} | '
+            f'{_med([r["map_rmse"] for r in g]):.3f} | {_med([r["position_rmse"] for r in g]):.2f} | '
+            f'{ratio("map_rmse")} | {ratio("position_rmse")} | '
+            f'{_med([r["nees_median"] for r in g]):.2f} | '
+            f'{_med([r["filter_ms_per_ping"] for r in g]):.2f} |')
+    return '\n'.join(lines)
+
+
+def _beams_task(task: tuple[str, int, int, str, dict[str, Any]]) -> dict[str, Any]:
+    t, seed, b, m, extra = task
+    return run_beams(t, seed, b, m, **extra)
+
+
+def cmd_beams(a: argparse.Namespace) -> int:
+    base = json.loads(a.set) if a.set else {}
+    multi = json.loads(a.beam_set) if a.beam_set else {}
+    if a.summary:
+        recs = [r for r in load(a.results) if a.seeds is None or r['seed'] < a.seeds]
+        print(beams_table(recs))
+        return 0
+    if a.timing:
+        for b in a.beams:
+            if b:
+                t = time_ping(b, method=a.method, **{**base, **multi})
+                print(f'update_points, {b} beams, {t["active"]} active coefficients: best '
+                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 50 (load '
+                      f'{t["load_average"]:.2f}, {os.cpu_count()} CPUs)', flush=True)
+        return 0
+    def extra(b: int) -> dict[str, Any]:
+        return {**base, **multi} if b else base
+    done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True))
+            for r in load(a.results)}
+    tasks = [(t, seed, b, a.method, extra(b)) for seed in range(a.seeds) for t in a.terrains
+             for b in a.beams
+             if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True))
+             not in done]
+    print(f'{len(tasks)} runs to do', file=sys.stderr)
+    a.results.parent.mkdir(parents=True, exist_ok=True)
+    failures = 0
+    with open(a.results, 'a', encoding='utf-8') as out:
+        for i, d in enumerate(run_tasks(_beams_task, tasks, workers=a.workers, nice=a.nice)):
+            if d.error is not None:
+                failures += 1
+                print(f'error: {d.task}: {d.error!r}', file=sys.stderr)
+                continue
+            rec = d.result
+            out.write(json.dumps(rec) + '\n')
+            out.flush()
+            print(f'[{i + 1}/{len(tasks)}] {rec["terrain"]} seed {rec["seed"]} beams '
+                  f'{rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
+                  f'{rec["position_rmse"]:.2f} m, NEES {rec["nees_median"]:.2f}, '
+                  f'{rec["filter_ms_per_ping"]:.2f} ms/ping', file=sys.stderr, flush=True)
+    print(beams_table([r for r in load(a.results) if r['seed'] < a.seeds]))
+    return 1 if failures else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     sub = p.add_subparsers(dest='cmd', required=True)
@@ -469,6 +667,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument('--duration', type=float, default=DURATION_S,
                    help='simulated seconds of each survey (s; at most the 60 m plan, 900 s)')
     c.set_defaults(func=cmd_cost)
+    b = sub.add_parser('beams', help='single beam against multibeam on the same surveys')
+    b.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'], choices=TERRAINS)
+    b.add_argument('--beams', nargs='+', type=int, default=[0, 32, 128],
+                   help='0: the single-beam altimeter')
+    b.add_argument('--method', default='local', choices=METHODS)
+    b.add_argument('--set', default=None, metavar='JSON',
+                   help='extra estimator parameters, e.g. \'{"residual_std": 0.0}\'')
+    b.add_argument('--beam-set', default=None, metavar='JSON',
+                   help='extra estimator parameters of the multibeam runs only')
+    b.add_argument('--seeds', type=int, default=5)
+    b.add_argument('--workers', type=int, default=2)
+    b.add_argument('--nice', type=int, default=15)
+    b.add_argument('--timing', action='store_true', help='only time one ping update per B')
+    b.add_argument('--summary', action='store_true', help='only print the table')
+    b.add_argument('--results', type=Path, default=BEAMS_RESULTS)
+    b.set_defaults(func=cmd_beams)
     a = p.parse_args(argv)
     return int(a.func(a))
 

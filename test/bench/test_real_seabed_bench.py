@@ -42,3 +42,35 @@ def test_summary_table_has_a_row_per_terrain_and_method(rs: ModuleType) -> None:
     table = rs.summary_table([rec, {**rec, 'seed': 1, 'final_error': 1.0}])
     lines = table.splitlines()
     assert len(lines) == 3 and '| t | local | 2 |' in lines[2] and '| 1/2 |' in lines[2]
+
+
+def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType,
+                                                                  monkeypatch) -> None:
+    monkeypatch.setattr(rs, 'DURATION_S', 8.0)
+    rec = rs.run_beams('fractal', 0, 16)
+    assert rec['beams'] == 16 and rec['updates'] >= 30
+    assert np.isfinite(rec['map_rmse']) and np.isfinite(rec['position_rmse'])
+    single = {**rec, 'beams': 0, 'map_rmse': 2 * rec['map_rmse'],
+              'position_rmse': 3 * rec['position_rmse']}
+    lines = rs.beams_table([single, rec]).splitlines()
+    assert len(lines) == 4 and '| 2.0 | 3.0 |' in lines[3]
+
+
+def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
+    from wiener_mapping.filters.local import footprint_cover
+    from wiener_mapping.models.local import LocalBasis
+    model = LocalBasis((0.0, 30.0, 0.0, 30.0), 'matern32', 6.0, 1.5)
+    rng = np.random.default_rng(2)
+    offsets = np.stack([rng.normal(0, 0.05, 128), np.linspace(-7.0, 7.0, 128)], axis=1)
+    cover, slack = footprint_cover(offsets, 0.25)
+    assert cover.shape[0] < 64 and slack == 0.25
+    d = np.linalg.norm(offsets[:, None, :] - cover[None, :, :], axis=-1).min(axis=1)
+    assert d.max() <= slack
+    m = np.array([15.0, 15.0])
+    feats = np.arange(1, model.size)
+    full = set(model.support_points(m + offsets, 0.5, feats).tolist())
+    assert full <= set(model.support_points(m + cover, 0.5 + slack, feats).tolist())
+    assert set(model.tiles_near_points(m + offsets, 0.5).tolist()) <= \
+        set(model.tiles_near_points(m + cover, 0.5 + slack).tolist())
+    few = offsets[:4]
+    assert footprint_cover(few, 0.25)[0] is few

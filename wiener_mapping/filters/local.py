@@ -69,6 +69,29 @@ _B, _D0 = 2, 3
 REACH_SIGMAS = 3.0
 
 
+#: Largest distance (m) of a footprint from the cover a ping's reach is computed from.
+COVER_SPACING = 0.25
+
+
+def footprint_cover(offsets: np.ndarray, tol: float) -> tuple[np.ndarray, float]:
+    """A subset of ``offsets`` ``(B, 2)`` (m) with every offset within ``tol`` of one of them,
+    and that slack (0 when the subset is the whole set). Greedy in beam order, which follows
+    the swath; the reach of a ping grows by the slack, so no bump within reach is missed."""
+    b = offsets.shape[0]
+    if b <= 8:
+        return offsets, 0.0
+    keep = [0]
+    ref = offsets[0]
+    for i in range(1, b):
+        d = offsets[i] - ref
+        if d[0] * d[0] + d[1] * d[1] > tol * tol:
+            keep.append(i)
+            ref = offsets[i]
+    if len(keep) == b:
+        return offsets, 0.0
+    return offsets[keep], tol
+
+
 @dataclass(frozen=True, eq=False, slots=True)
 class LocalState:
     """State of a :class:`LocalJointFilter` (read-only arrays).
@@ -255,12 +278,15 @@ class LocalJointFilter:
         """
         y, o, r = check_ping(depths, offsets, variances, self.measurement_variance, ())
         errs = check_errors(errors, y.shape[-1])
-        st = self._activate(state, offsets=o)
+        # the reach of the swath from a cover of its footprints: a bump within reach of a
+        # footprint is within reach + slack of the cover (the triangle inequality)
+        cover, slack = footprint_cover(o, COVER_SPACING)
+        st = self._activate(state, offsets=cover, slack=slack)
         z, Z = st.mean, st.cov
         m, P = z[:2], Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
-        sup = self.model.support_points(m + o, spread, st.features) if st.features.size else \
-            np.zeros(0, dtype=np.int64)
+        sup = self.model.support_points(m + cover, spread + slack, st.features) \
+            if st.features.size else np.zeros(0, dtype=np.int64)
         f = st.features[sup]
         point = self.linearization == 'point'
         mo = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m,
@@ -321,12 +347,14 @@ class LocalJointFilter:
         return th
 
     # ------------------------------------------------------------------------ internals
-    def _activate(self, state: LocalState, offsets: np.ndarray | None = None) -> LocalState:
-        """Bring the tiles near the position (and near ``position + offsets``, a ping's
-        footprints, when given) into the state and retire those beyond reach."""
+    def _activate(self, state: LocalState, offsets: np.ndarray | None = None,
+                  slack: float = 0.0) -> LocalState:
+        """Bring the tiles near the position (and within ``slack`` more of ``position +
+        offsets``, a ping's footprints, when given) into the state and retire those beyond
+        reach."""
         z, Z = state.mean, state.cov
         P = Z[:2, :2]
-        spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
+        spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0)) + slack
         if offsets is None:
             def near(reach: float) -> np.ndarray:
                 return self.model.tiles_near(z[:2], reach)
