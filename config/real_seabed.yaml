@@ -29,6 +29,10 @@ estimator_node:
     # Correlation length of the relief [m]: the size of its hills and hollows.
     seabed_length_scale: 8.0
 
+    # With a multibeam (the vehicle input sonar_input: multibeam) add "residual_std: 2.0": the
+    # relief the bumps cannot follow then weighs the beams by their spacing instead of as
+    # independent soundings (docs/multibeam.md §8, measured in §9).
+
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
     map_model: local

@@ -218,8 +218,9 @@ class MapModel(Protocol):
 @runtime_checkable
 class PointSetModel(Protocol):
     """A map model whose features at shifted points have closed-form moments: what the joint
-    filter's vector update of a multibeam ping needs (the Fourier features; docs/multibeam.md
-    §2). Other models update a ping beam by beam."""
+    filter's vector update of a multibeam ping needs (the Fourier features, docs/multibeam.md
+    §2; the Hilbert-space GP and the local bumps, §7). Other models update a ping beam by
+    beam."""
 
     def point_set_moments(self, m: object, P: object, offsets: object, *,
                           check: bool = True) -> PointSetMoments:
