@@ -524,6 +524,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     st = mapper.stats()
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
+            'beam_outlier': BEAM_OUTLIER,
             'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
             'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
             'final_error': float(dist[-1]), 'nees_median': float(np.median(nees)),
@@ -533,7 +534,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'load_average': os.getloadavg()[0]}
 
 
-def time_ping(beams: int = 128, repeats: int = 50, method: str = 'local',
+def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
               **extra: Any) -> dict[str, float]:
     """Best-of-``repeats`` and median wall time (ms) of one ``update_points`` with ``beams``
     beams over the 120° swath at ``ALTITUDE``, on the local filter's state after a minute of a
@@ -569,11 +570,13 @@ def time_ping(beams: int = 128, repeats: int = 50, method: str = 'local',
 def beams_table(records: list[dict[str, Any]]) -> str:
     """Markdown table: single beam against multibeam, medians over seeds, and the medians of
     the per-survey ratios single / multibeam (× better)."""
-    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    groups: dict[tuple[str, str, float, int], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
-        groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True), r['beams'])].append(r)
-    lines = ['| terrain | settings | beams | runs | map RMSE box, m | position RMSE, m | '
-             'map ×better | position ×better | NEES | filter ms/ping |', '|' + '---|' * 10]
+        groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True),
+                r.get('beam_outlier', BEAM_OUTLIER), r['beams'])].append(r)
+    lines = ['| terrain | settings | beam outliers | beams | runs | map RMSE box, m | '
+             'position RMSE, m | map ×better | position ×better | NEES | filter ms/ping |',
+             '|' + '---|' * 11]
     # the single-beam run of the same survey (terrain and seed) is the reference of a row
     single = {(r['terrain'], r['seed']): r for r in records if r['beams'] == 0}
     for key in sorted(groups):
@@ -582,9 +585,10 @@ def beams_table(records: list[dict[str, Any]]) -> str:
         def ratio(name: str) -> str:
             rs = [single[(r['terrain'], r['seed'])][name] / r[name] for r in g
                   if (r['terrain'], r['seed']) in single]
-            return f'{_med(rs):.1f}' if rs and key[2] else '—'
+            return f'{_med(rs):.1f}' if rs and key[3] else '—'
         lines.append(
-            f'| {key[0]} | {key[1]} | {key[2] or "single"} | {len(g)} | '
+            f'| {key[0]} | {key[1]} | {"—" if not key[3] else f"{100 * key[2]:g} %"} | '
+            f'{key[3] or "single"} | {len(g)} | '
             f'{_med([r["map_rmse"] for r in g]):.3f} | {_med([r["position_rmse"] for r in g]):.2f} | '
             f'{ratio("map_rmse")} | {ratio("position_rmse")} | '
             f'{_med([r["nees_median"] for r in g]):.2f} | '
@@ -609,17 +613,19 @@ def cmd_beams(a: argparse.Namespace) -> int:
             if b:
                 t = time_ping(b, method=a.method, **{**base, **multi})
                 print(f'update_points, {b} beams, {t["active"]} active coefficients: best '
-                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 50 (load '
+                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 200 (load '
                       f'{t["load_average"]:.2f}, {os.cpu_count()} CPUs)', flush=True)
         return 0
     def extra(b: int) -> dict[str, Any]:
         return {**base, **multi} if b else base
-    done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True))
-            for r in load(a.results)}
+    global BEAM_OUTLIER
+    BEAM_OUTLIER = a.beam_outlier             # before the worker processes fork
+    done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
+             r.get('beam_outlier', 0.02) if r['beams'] else 0.0) for r in load(a.results)}
     tasks = [(t, seed, b, a.method, extra(b)) for seed in range(a.seeds) for t in a.terrains
              for b in a.beams
-             if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True))
-             not in done]
+             if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
+                 a.beam_outlier if b else 0.0) not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     failures = 0
@@ -676,6 +682,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help='extra estimator parameters, e.g. \'{"residual_std": 0.0}\'')
     b.add_argument('--beam-set', default=None, metavar='JSON',
                    help='extra estimator parameters of the multibeam runs only')
+    b.add_argument('--beam-outlier', type=float, default=BEAM_OUTLIER,
+                   help='share of the beams with a ±5 m range error')
     b.add_argument('--seeds', type=int, default=5)
     b.add_argument('--workers', type=int, default=2)
     b.add_argument('--nice', type=int, default=15)
