@@ -525,6 +525,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'beam_outlier': BEAM_OUTLIER,
+            'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
             'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
             'final_error': float(dist[-1]), 'nees_median': float(np.median(nees)),
@@ -572,11 +573,13 @@ def beams_table(records: list[dict[str, Any]]) -> str:
     the per-survey ratios single / multibeam (× better)."""
     groups: dict[tuple[str, str, float, int], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
+        # runs before these fields existed had 2 % beam outliers and no spike test
         groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True),
-                r.get('beam_outlier', BEAM_OUTLIER), r['beams'])].append(r)
-    lines = ['| terrain | settings | beam outliers | beams | runs | map RMSE box, m | '
-             'position RMSE, m | map ×better | position ×better | NEES | filter ms/ping |',
-             '|' + '---|' * 11]
+                r.get('beam_outlier', 0.02), r['beams'], r.get('spike_threshold', 0.0))
+               ].append(r)
+    lines = ['| terrain | settings | beam outliers | spike test, m | beams | runs | '
+             'map RMSE box, m | position RMSE, m | map ×better | position ×better | NEES | '
+             'filter ms/ping |', '|' + '---|' * 12]
     # the single-beam run of the same survey (terrain and seed) is the reference of a row
     single = {(r['terrain'], r['seed']): r for r in records if r['beams'] == 0}
     for key in sorted(groups):
@@ -588,6 +591,7 @@ def beams_table(records: list[dict[str, Any]]) -> str:
             return f'{_med(rs):.1f}' if rs and key[3] else '—'
         lines.append(
             f'| {key[0]} | {key[1]} | {"—" if not key[3] else f"{100 * key[2]:g} %"} | '
+            f'{key[4] or "—"} | '
             f'{key[3] or "single"} | {len(g)} | '
             f'{_med([r["map_rmse"] for r in g]):.3f} | {_med([r["position_rmse"] for r in g]):.2f} | '
             f'{ratio("map_rmse")} | {ratio("position_rmse")} | '
@@ -620,12 +624,15 @@ def cmd_beams(a: argparse.Namespace) -> int:
         return {**base, **multi} if b else base
     global BEAM_OUTLIER
     BEAM_OUTLIER = a.beam_outlier             # before the worker processes fork
+    from wiener_mapping.stream.vehicle import VehicleConfig
+    spike = VehicleConfig().multibeam_spike_threshold
     done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
-             r.get('beam_outlier', 0.02) if r['beams'] else 0.0) for r in load(a.results)}
+             r.get('beam_outlier', 0.02) if r['beams'] else 0.0,
+             r.get('spike_threshold', 0.0) if r['beams'] else 0.0) for r in load(a.results)}
     tasks = [(t, seed, b, a.method, extra(b)) for seed in range(a.seeds) for t in a.terrains
              for b in a.beams
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
-                 a.beam_outlier if b else 0.0) not in done]
+                 a.beam_outlier if b else 0.0, spike if b else 0.0) not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     failures = 0

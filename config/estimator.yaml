@@ -317,6 +317,9 @@ estimator_node:
     multibeam_angle_variance: 1.2e-05
     # Beams used per ping, evenly decimated beyond [beams].
     multibeam_max_beams: 256
+    # A beam deeper or shallower than the median of its 5 neighbours in the fan by more is
+    # dropped (docs/multibeam.md §10); 0 = keep all [m].
+    multibeam_spike_threshold: 1.0
 
     # ---- georeferencing (docs/vehicle.md §4) ----------------------------------------------------
     # Geographic origin of the map frame [latitude, longitude] [deg] (WGS 84); [] = unset.

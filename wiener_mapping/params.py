@@ -459,6 +459,10 @@ VEHICLE_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                           0.0, 1.0, group='vehicle'),
     'multibeam_max_beams': ParamSpec(256, 'beams', 'beams used per ping (evenly decimated '
                                      'beyond)', 1, 100000, group='vehicle'),
+    'multibeam_spike_threshold': ParamSpec(1.0, 'm', 'a beam deeper or shallower than the median '
+                                           'of its 5 neighbours in the fan by more is dropped '
+                                           '(docs/multibeam.md §10); 0 = keep all', 0.0, 1e4,
+                                           group='vehicle'),
 }
 
 #: Every parameter of the node, in declaration order.

@@ -199,3 +199,14 @@ def test_pings_pass_the_stamp_gate_and_can_be_shed() -> None:
     assert mapper.stats().shed == 1
     assert all(u.status == 'accepted' for u in updates[:-1])
     assert np.isfinite(mapper.state.position).all() and before is not mapper.state
+
+
+def test_the_spike_test_drops_gross_range_errors_and_counts_them() -> None:
+    """A beam 5 m off the median of its fan neighbours is dropped (docs/multibeam.md §10); a
+    sloping fan and a single beam are left alone."""
+    from wiener_mapping.stream.vehicle import spikes
+    depths = 40.0 + 0.3 * np.linspace(-7.0, 7.0, 32)          # a 0.3 slope across the fan
+    assert not spikes(depths, 1.0).any()
+    bad = depths.copy()
+    bad[[0, 10, 11, 31]] += [5.0, -4.0, 3.0, 2.5]
+    assert np.flatnonzero(spikes(bad, 1.0)).tolist() == [0, 10, 11, 31]

@@ -67,12 +67,32 @@ REJECTIONS: Final[dict[str, tuple[str, ...]]] = {
     'vehicle_depth': ('zero_stamp', 'non_finite'),
     'altitude': (),
     'ping': ('zero_stamp', 'no_attitude'),
-    'beams': ('non_finite', 'above_sonar', 'decimated'),
+    'beams': ('non_finite', 'above_sonar', 'spike', 'decimated'),
 }
 
 #: Variance (m²) of each beam beyond its error sources: a floor that keeps a ping's innovation
 #: covariance well conditioned when every source is configured away (1 mm standard deviation).
 BEAM_VARIANCE_FLOOR: Final = 1e-6
+
+#: Beams in the running median of the spike test (the beam and two on each side in the fan).
+SPIKE_WINDOW: Final = 5
+
+
+def spikes(depths: np.ndarray, threshold: float) -> np.ndarray:
+    """``(B,)`` mask of the beams whose depth (m) differs by more than ``threshold`` (m) from
+    the median of the ``SPIKE_WINDOW`` beams around it in fan order (docs/multibeam.md §10).
+
+    Neighbouring beams see neighbouring seabed, so a gross range error stands out against
+    them whatever the filter's estimate; a median of five tolerates two bad beams in a row.
+    The window is cut at the ends of the fan (edge beams are compared with the nearest five).
+    """
+    b = depths.shape[0]
+    h = SPIKE_WINDOW // 2
+    start = np.clip(np.arange(b) - h, 0, b - SPIKE_WINDOW)
+    idx = start[:, None] + np.arange(SPIKE_WINDOW)[None, :]
+    med = np.median(depths[idx], axis=1)
+    return np.abs(depths - med) > threshold
+
 
 #: Attitude samples kept for the nearest-in-time look-up.
 ATTITUDE_BUFFER: Final = 2000
@@ -101,6 +121,7 @@ class VehicleConfig:
     multibeam_range_variance: float = _default('multibeam_range_variance')  # type: ignore[assignment]
     multibeam_angle_variance: float = _default('multibeam_angle_variance')  # type: ignore[assignment]
     multibeam_max_beams: int = _default('multibeam_max_beams')  # type: ignore[assignment]
+    multibeam_spike_threshold: float = _default('multibeam_spike_threshold')  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         as_choice(self.motion_input, 'motion_input', MOTION_INPUTS)
@@ -108,7 +129,7 @@ class VehicleConfig:
         as_choice(self.vehicle_depth_input, 'vehicle_depth_input', VEHICLE_DEPTH_INPUTS)
         for name in ('heading_variance', 'heading_correlation_time', 'vehicle_depth_slop',
                      'multibeam_range_variance', 'multibeam_angle_variance',
-                     'atmospheric_pressure'):
+                     'atmospheric_pressure', 'multibeam_spike_threshold'):
             as_real(getattr(self, name), name, minimum=0.0)
         for name in ('heading_max_age', 'water_density', 'vehicle_depth_variance'):
             as_real(getattr(self, name), name, minimum=0.0, open_minimum=True)
@@ -450,6 +471,10 @@ class VehicleInputs:
         self.rejected['beams']['non_finite'] += int((~finite).sum())
         self.rejected['beams']['above_sonar'] += int((~below).sum())
         q, drop = q[below], drop[below]
+        if cfg.multibeam_spike_threshold > 0.0 and drop.shape[0] >= SPIKE_WINDOW:
+            ok = ~spikes(drop, cfg.multibeam_spike_threshold)
+            self.rejected['beams']['spike'] += int((~ok).sum())
+            q, drop = q[ok], drop[ok]
         n = q.shape[0]
         if n > cfg.multibeam_max_beams:
             keep = np.unique(np.round(np.linspace(0, n - 1, cfg.multibeam_max_beams)).astype(int))
