@@ -466,7 +466,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     """One survey of ``terrain_name`` mapped from the vehicle's altimeter (``beams = 0``) or
     multibeam (module docstring); map RMSE over the box, position RMSE, cost per ping."""
     from wiener_mapping.stream.samples import DepthSample
-    from wiener_mapping.stream.vehicle import VehicleConfig, VehicleInputs, yaw_quaternion
+    from wiener_mapping.stream.vehicle import (SPIKE_SIGMAS, VehicleConfig, VehicleInputs,
+                                               yaw_quaternion)
     from wiener_mapping_sim.trajectories import VehicleSimulator
     seabed = terrain(terrain_name, seed)
     sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
@@ -526,6 +527,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'beam_outlier': BEAM_OUTLIER,
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
+            'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,
             'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
             'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
             'final_error': float(dist[-1]), 'nees_median': float(np.median(nees)),
@@ -568,16 +570,25 @@ def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
             'load_average': os.getloadavg()[0]}
 
 
+def _spike(threshold: float, sigmas: float) -> str:
+    """The spike test of a run: ``—`` (none), ``1 m`` (fixed) or ``1 m, 4σ`` (with its robust
+    scale)."""
+    if not threshold:
+        return '—'
+    return f'{threshold:g} m' + (f', {sigmas:g}σ' if sigmas else '')
+
+
 def beams_table(records: list[dict[str, Any]]) -> str:
     """Markdown table: single beam against multibeam, medians over seeds, and the medians of
     the per-survey ratios single / multibeam (× better)."""
     groups: dict[tuple[str, str, float, int], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
         # runs before these fields existed had 2 % beam outliers and no spike test
+        # a spike test before its robust scale had a fixed threshold only (spike_sigmas 0)
         groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True),
-                r.get('beam_outlier', 0.02), r['beams'], r.get('spike_threshold', 0.0))
-               ].append(r)
-    lines = ['| terrain | settings | beam outliers | spike test, m | beams | runs | '
+                r.get('beam_outlier', 0.02), r['beams'],
+                _spike(r.get('spike_threshold', 0.0), r.get('spike_sigmas', 0.0)))].append(r)
+    lines = ['| terrain | settings | beam outliers | spike test | beams | runs | '
              'map RMSE box, m | position RMSE, m | map ×better | position ×better | NEES | '
              'filter ms/ping |', '|' + '---|' * 12]
     # the single-beam run of the same survey (terrain and seed) is the reference of a row
@@ -591,7 +602,7 @@ def beams_table(records: list[dict[str, Any]]) -> str:
             return f'{_med(rs):.1f}' if rs and key[3] else '—'
         lines.append(
             f'| {key[0]} | {key[1]} | {"—" if not key[3] else f"{100 * key[2]:g} %"} | '
-            f'{key[4] or "—"} | '
+            f'{key[4]} | '
             f'{key[3] or "single"} | {len(g)} | '
             f'{_med([r["map_rmse"] for r in g]):.3f} | {_med([r["position_rmse"] for r in g]):.2f} | '
             f'{ratio("map_rmse")} | {ratio("position_rmse")} | '
@@ -624,15 +635,16 @@ def cmd_beams(a: argparse.Namespace) -> int:
         return {**base, **multi} if b else base
     global BEAM_OUTLIER
     BEAM_OUTLIER = a.beam_outlier             # before the worker processes fork
-    from wiener_mapping.stream.vehicle import VehicleConfig
-    spike = VehicleConfig().multibeam_spike_threshold
+    from wiener_mapping.stream.vehicle import SPIKE_SIGMAS, VehicleConfig
+    spike = _spike(VehicleConfig().multibeam_spike_threshold, SPIKE_SIGMAS)
     done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
              r.get('beam_outlier', 0.02) if r['beams'] else 0.0,
-             r.get('spike_threshold', 0.0) if r['beams'] else 0.0) for r in load(a.results)}
+             _spike(r.get('spike_threshold', 0.0), r.get('spike_sigmas', 0.0)) if r['beams']
+             else '—') for r in load(a.results)}
     tasks = [(t, seed, b, a.method, extra(b)) for seed in range(a.seeds) for t in a.terrains
              for b in a.beams
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
-                 a.beam_outlier if b else 0.0, spike if b else 0.0) not in done]
+                 a.beam_outlier if b else 0.0, spike if b else '—') not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     failures = 0

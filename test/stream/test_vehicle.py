@@ -210,3 +210,16 @@ def test_the_spike_test_drops_gross_range_errors_and_counts_them() -> None:
     bad = depths.copy()
     bad[[0, 10, 11, 31]] += [5.0, -4.0, 3.0, 2.5]
     assert np.flatnonzero(spikes(bad, 1.0)).tolist() == [0, 10, 11, 31]
+
+
+def test_the_spike_test_does_not_take_coarsely_sampled_relief_for_spikes() -> None:
+    """32 beams 1.6 m apart over relief of 3 m periods differ from their neighbours' median by
+    metres everywhere: the robust scale of those differences keeps every beam, and a 10 m
+    range error still stands out."""
+    from wiener_mapping.stream.vehicle import spikes
+    x = np.linspace(-26.0, 26.0, 32)
+    depths = 40.0 + 1.5 * np.sin(2 * np.pi * x / 3.1) + 0.8 * np.cos(2 * np.pi * x / 4.7)
+    assert spikes(depths, 1.0).sum() == 0
+    bad = depths.copy()
+    bad[7] += 10.0
+    assert np.flatnonzero(spikes(bad, 1.0)).tolist() == [7]

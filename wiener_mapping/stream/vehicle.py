@@ -78,20 +78,30 @@ BEAM_VARIANCE_FLOOR: Final = 1e-6
 SPIKE_WINDOW: Final = 5
 
 
+#: Robust deviations (1.4826 × the median absolute deviation) a spike must exceed as well.
+SPIKE_SIGMAS: Final = 4.0
+
+
 def spikes(depths: np.ndarray, threshold: float) -> np.ndarray:
-    """``(B,)`` mask of the beams whose depth (m) differs by more than ``threshold`` (m) from
-    the median of the ``SPIKE_WINDOW`` beams around it in fan order (docs/multibeam.md §10).
+    """``(B,)`` mask of the beams whose depth (m) differs from the median of the
+    ``SPIKE_WINDOW`` beams around it in fan order by more than ``threshold`` (m) and by more
+    than ``SPIKE_SIGMAS`` robust deviations of those differences over the ping
+    (docs/multibeam.md §10).
 
     Neighbouring beams see neighbouring seabed, so a gross range error stands out against
     them whatever the filter's estimate; a median of five tolerates two bad beams in a row.
-    The window is cut at the ends of the fan (edge beams are compared with the nearest five).
+    Where the fan samples the relief coarsely (wide beam spacing over rough seabed) the
+    differences are large for every beam, and the robust deviation keeps the test from taking
+    relief for spikes. The window is cut at the ends of the fan (edge beams are compared with
+    the nearest five).
     """
     b = depths.shape[0]
     h = SPIKE_WINDOW // 2
     start = np.clip(np.arange(b) - h, 0, b - SPIKE_WINDOW)
     idx = start[:, None] + np.arange(SPIKE_WINDOW)[None, :]
-    med = np.median(depths[idx], axis=1)
-    return np.abs(depths - med) > threshold
+    dev = np.abs(depths - np.median(depths[idx], axis=1))
+    scale = 1.4826 * float(np.median(dev))
+    return dev > max(threshold, SPIKE_SIGMAS * scale)
 
 
 #: Attitude samples kept for the nearest-in-time look-up.
