@@ -148,6 +148,7 @@ def run(t: Terrain, seed: int, sonar: str, duration: float,
     inputs = VehicleInputs(mapper, vcfg)
     p_var = 50.0 ** 2
     truth_ns, truth_xy = [], []
+    n_pings = sum(len(vt.pings) for vt in ticks)
     for vt in ticks:
         tk = vt.tick
         stamp = T0_NS + round(tk.time * NS_PER_S)
@@ -178,6 +179,8 @@ def run(t: Terrain, seed: int, sonar: str, duration: float,
         'map_rmse_m': float(np.sqrt(np.mean((h_hat - t.depth(pts)) ** 2))),
         'position_rmse_m': float(np.sqrt(np.mean(np.sum(err.error ** 2, axis=1)))),
         'filter_ms_per_ping': 1e3 * st.filter_seconds / max(st.updates, 1),
+        # share of the returned beams the spike test dropped (docs/multibeam.md §10)
+        'spike_share': inputs.rejected['beams']['spike'] / max(beams * n_pings, 1),
     }
 
 
