@@ -23,7 +23,8 @@ Measured per run:
 The terrain comes from :func:`terrain`, a switch: ``survey`` is the thesis-frequency seabed of the
 simulator (the model's own frequencies); ``detail`` adds relief the model cannot represent
 (short-wavelength terms at 1.7 m and 2.9 m periods, 0.3 m amplitude), so the map cannot fit
-it exactly. A real-terrain seabed (a DEM) plugs in here.
+it exactly. The real-terrain seabeds (DEMs) are measured by ``bench/real_seabed.py beams``
+(docs/multibeam.md §9).
 
 Usage::
 
@@ -147,6 +148,7 @@ def run(t: Terrain, seed: int, sonar: str, duration: float,
     inputs = VehicleInputs(mapper, vcfg)
     p_var = 50.0 ** 2
     truth_ns, truth_xy = [], []
+    n_pings = sum(len(vt.pings) for vt in ticks)
     for vt in ticks:
         tk = vt.tick
         stamp = T0_NS + round(tk.time * NS_PER_S)
@@ -177,6 +179,8 @@ def run(t: Terrain, seed: int, sonar: str, duration: float,
         'map_rmse_m': float(np.sqrt(np.mean((h_hat - t.depth(pts)) ** 2))),
         'position_rmse_m': float(np.sqrt(np.mean(np.sum(err.error ** 2, axis=1)))),
         'filter_ms_per_ping': 1e3 * st.filter_seconds / max(st.updates, 1),
+        # share of the returned beams the spike test dropped (docs/multibeam.md §10)
+        'spike_share': inputs.rejected['beams']['spike'] / max(beams * n_pings, 1),
     }
 
 

@@ -40,6 +40,7 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
 from wiener_mapping.models.hilbert import check_box
 from wiener_mapping.models.moments import PointDBS
+from wiener_mapping.models.pointset import BumpPointSet, check_point_set
 from wiener_mapping.models.spectral import KERNELS, check_kernel, se_mixture
 from wiener_mapping.validation import as_float_array, as_positive
 
@@ -207,6 +208,40 @@ class LocalBasis(LinearInTheta):
                 out[k].append(ids[d2 <= (base + spread) ** 2])
         return [np.sort(np.concatenate(o)) if o else np.zeros(0, dtype=np.int64) for o in out]
 
+    def tiles_near_points(self, points: object, spread: float) -> np.ndarray:
+        """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of any of
+        ``points`` ``(B, 2)`` (sorted): the tiles a multibeam swath reaches."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        out = []
+        for s, (x0, y0, h, _nx, _ny, tx, ty, first) in enumerate(self._lattices):
+            r = SUPPORT_WIDTHS * float(self.scale_widths[s]) + spread
+            t = h * int(self.tile_size)
+            j0 = max(int(math.floor((lo[0] - r - x0 + 0.5 * h) / t)), 0)
+            j1 = min(int(math.floor((hi[0] + r - x0 + 0.5 * h) / t)), tx - 1)
+            i0 = max(int(math.floor((lo[1] - r - y0 + 0.5 * h) / t)), 0)
+            i1 = min(int(math.floor((hi[1] + r - y0 + 0.5 * h) / t)), ty - 1)
+            if j1 < j0 or i1 < i0:
+                continue
+            ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing='ij')
+            ids = first + (ii * tx + jj).ravel()
+            rect = self.tile_rects[ids]                                 # (n, 4)
+            dx = np.maximum(np.maximum(rect[:, None, 0] - pts[:, 0], pts[:, 0] - rect[:, None, 1]),
+                            0.0)
+            dy = np.maximum(np.maximum(rect[:, None, 2] - pts[:, 1], pts[:, 1] - rect[:, None, 3]),
+                            0.0)
+            out.append(ids[(dx * dx + dy * dy).min(axis=1) <= r * r])
+        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+
+    def support_points(self, points: object, spread: float, features: np.ndarray) -> np.ndarray:
+        """Positions within ``features`` (indices into θ, ≥ 1) of the bumps within
+        ``SUPPORT_WIDTHS·w + spread`` of any of ``points`` ``(B, 2)``."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        c = self.centres[features - 1]
+        r = SUPPORT_WIDTHS * self.widths[features - 1] + spread
+        d2 = ((c[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1).min(axis=1)
+        return np.flatnonzero(d2 <= r * r)
+
     def tile_features(self, tile: int) -> np.ndarray:
         """Feature indices (into θ) of a tile."""
         a, b = self.tile_slices[int(tile)]
@@ -263,6 +298,21 @@ class LocalBasis(LinearInTheta):
             jac[i + (slice(1, None),)] = g
         mean[..., 0] = 1.0
         return PointDBS(mean, cov, jac)
+
+    def point_set_moments(self, m: object, P: object, offsets: object, *,
+                          check: bool = True) -> BumpPointSet:
+        """Moments of ``φ`` at the points ``x + o_i`` of ``x ~ N(m, P)`` over every bump (a
+        multibeam ping, docs/multibeam.md §7.2): ``m`` ``(2,)`` m, ``P`` ``(2, 2)`` m², offsets
+        ``(B, 2)`` m. ``O(B² K²)``: for small models; the local filter forms them over the
+        bumps within reach of the swath only."""
+        if check:
+            m, P, offsets = check_point_set(m, P, offsets)
+        m_ = np.asarray(m, dtype=np.float64)
+        if m_.shape != (2,):
+            msg = f'm: the local model takes one position (2,), got shape {m_.shape}'
+            raise ValidationError(msg)
+        return BumpPointSet(self.centres, self._w2, m_, np.asarray(P, dtype=np.float64),
+                            np.asarray(offsets, dtype=np.float64))
 
     def trajectory_moments(self, means: object, cov: object) -> PointDBS:
         """Not available: the batch estimator needs a global basis (``map_model: hsgp``)."""
