@@ -350,11 +350,25 @@ def cmd_run(a: argparse.Namespace) -> int:
              for seed in range(a.seeds)
              if (t, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
+
+    def line(rec: dict[str, Any]) -> str | None:
+        return None if a.quiet else (
+            f'{rec["method"]}: map {rec["map_rmse"]:.3f} m, position '
+            f'{rec["position_rmse"]:.2f} m (DR {rec["dr_rmse"]:.2f}), NEES {rec["nees_median"]:.2f}')
+    failures = _append_records(_task, tasks, a, line, scheduler=a.scheduler)
+    return 1 if failures else 0
+
+
+def _append_records(fn: Any, tasks: list[Any], a: argparse.Namespace,
+                    line: Any, scheduler: str | None = None) -> int:
+    """Run ``fn`` over ``tasks`` (``a.workers``, ``a.nice``), append each record to
+    ``a.results`` as it arrives and print ``line(record)`` after its terrain and seed; a task
+    that fails is reported and stays to do. Returns the number of failures."""
     a.results.parent.mkdir(parents=True, exist_ok=True)
     failures = 0
     with open(a.results, 'a', encoding='utf-8') as out:
-        for i, done_ in enumerate(run_tasks(_task, tasks, workers=a.workers,
-                                            scheduler=a.scheduler, nice=a.nice)):
+        for i, done_ in enumerate(run_tasks(fn, tasks, workers=a.workers,
+                                            scheduler=scheduler, nice=a.nice)):
             if done_.error is not None:   # report and keep going; the run stays to do
                 failures += 1
                 print(f'error: {done_.task}: {done_.error!r}', file=sys.stderr)
@@ -362,14 +376,11 @@ def cmd_run(a: argparse.Namespace) -> int:
             rec = done_.result
             out.write(json.dumps(rec) + '\n')
             out.flush()
-            if not a.quiet:
-                print(f'[{i + 1}/{len(tasks)}] {rec["terrain"]} seed {rec["seed"]} '
-                      f'{rec["method"]}: map {rec["map_rmse"]:.3f} m, position '
-                      f'{rec["position_rmse"]:.2f} m (DR {rec["dr_rmse"]:.2f}), NEES '
-                      f'{rec["nees_median"]:.2f}', file=sys.stderr, flush=True)
-    if failures:
-        return 1
-    return 0
+            text = line(rec)
+            if text is not None:
+                print(f'[{i + 1}/{len(tasks)}] {rec["terrain"]} seed {rec["seed"]} {text}',
+                      file=sys.stderr, flush=True)
+    return failures
 
 
 def _med(values: Sequence[float]) -> float:
@@ -646,21 +657,10 @@ def cmd_beams(a: argparse.Namespace) -> int:
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
                  a.beam_outlier if b else 0.0, spike if b else '—') not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
-    a.results.parent.mkdir(parents=True, exist_ok=True)
-    failures = 0
-    with open(a.results, 'a', encoding='utf-8') as out:
-        for i, d in enumerate(run_tasks(_beams_task, tasks, workers=a.workers, nice=a.nice)):
-            if d.error is not None:
-                failures += 1
-                print(f'error: {d.task}: {d.error!r}', file=sys.stderr)
-                continue
-            rec = d.result
-            out.write(json.dumps(rec) + '\n')
-            out.flush()
-            print(f'[{i + 1}/{len(tasks)}] {rec["terrain"]} seed {rec["seed"]} beams '
-                  f'{rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
-                  f'{rec["position_rmse"]:.2f} m, NEES {rec["nees_median"]:.2f}, '
-                  f'{rec["filter_ms_per_ping"]:.2f} ms/ping', file=sys.stderr, flush=True)
+    failures = _append_records(_beams_task, tasks, a, lambda rec: (
+        f'beams {rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
+        f'{rec["position_rmse"]:.2f} m, NEES {rec["nees_median"]:.2f}, '
+        f'{rec["filter_ms_per_ping"]:.2f} ms/ping'))
     print(beams_table([r for r in load(a.results) if r['seed'] < a.seeds]))
     return 1 if failures else 0
 
