@@ -32,6 +32,7 @@ of a tile are one contiguous range (:attr:`LocalBasis.tile_slices`).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -184,26 +185,9 @@ class LocalBasis(LinearInTheta):
     def tiles_within(self, m: object, spreads: tuple[float, ...]) -> list[np.ndarray]:
         """:meth:`tiles_near` for several spreads (m) at once, from one pass over the lattices
         with the largest (the local filter asks for its reach and its hysteresis together)."""
-        mx, my = (float(v) for v in np.asarray(m, dtype=np.float64))
-        wide = max(spreads)
+        pt = np.asarray(m, dtype=np.float64).reshape(1, 2)
         out: list[list[np.ndarray]] = [[] for _ in spreads]
-        for s, (x0, y0, h, _nx, _ny, tx, ty, first) in enumerate(self._lattices):
-            base = SUPPORT_WIDTHS * float(self.scale_widths[s])
-            r = base + wide
-            t = h * int(self.tile_size)
-            j0 = max(int(math.floor((mx - r - x0 + 0.5 * h) / t)), 0)
-            j1 = min(int(math.floor((mx + r - x0 + 0.5 * h) / t)), tx - 1)
-            i0 = max(int(math.floor((my - r - y0 + 0.5 * h) / t)), 0)
-            i1 = min(int(math.floor((my + r - y0 + 0.5 * h) / t)), ty - 1)
-            if j1 < j0 or i1 < i0:
-                continue
-            # row-major tile ids of the block [i0, i1] x [j0, j1] (broadcast: no meshgrid)
-            ids = (first + np.arange(i0, i1 + 1)[:, None] * tx
-                   + np.arange(j0, j1 + 1)[None, :]).ravel()
-            rect = self.tile_rects[ids]
-            dx = np.maximum(np.maximum(rect[:, 0] - mx, mx - rect[:, 1]), 0.0)
-            dy = np.maximum(np.maximum(rect[:, 2] - my, my - rect[:, 3]), 0.0)
-            d2 = dx * dx + dy * dy
+        for base, ids, d2 in self._tile_distances(pt, max(spreads)):
             for k, spread in enumerate(spreads):
                 out[k].append(ids[d2 <= (base + spread) ** 2])
         return [np.sort(np.concatenate(o)) if o else np.zeros(0, dtype=np.int64) for o in out]
@@ -212,26 +196,35 @@ class LocalBasis(LinearInTheta):
         """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of any of
         ``points`` ``(B, 2)`` (sorted): the tiles a multibeam swath reaches."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = [ids[d2 <= (base + spread) ** 2]
+               for base, ids, d2 in self._tile_distances(pts, spread)]
+        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+
+    def _tile_distances(self, pts: np.ndarray,
+                        spread: float) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
+        """Per lattice with tiles within ``SUPPORT_WIDTHS·w_s + spread`` of the bounding box of
+        ``pts`` ``(B, 2)``: ``(SUPPORT_WIDTHS·w_s, ids, d2)``, the candidate tile ids of that
+        block and each one's squared distance (m²) from its rectangle to the nearest point."""
         lo, hi = pts.min(axis=0), pts.max(axis=0)
-        out = []
         for s, (x0, y0, h, _nx, _ny, tx, ty, first) in enumerate(self._lattices):
-            r = SUPPORT_WIDTHS * float(self.scale_widths[s]) + spread
+            base = SUPPORT_WIDTHS * float(self.scale_widths[s])
+            r = base + spread
             t = h * int(self.tile_size)
-            j0 = max(int(math.floor((lo[0] - r - x0 + 0.5 * h) / t)), 0)
-            j1 = min(int(math.floor((hi[0] + r - x0 + 0.5 * h) / t)), tx - 1)
-            i0 = max(int(math.floor((lo[1] - r - y0 + 0.5 * h) / t)), 0)
-            i1 = min(int(math.floor((hi[1] + r - y0 + 0.5 * h) / t)), ty - 1)
+            j0 = max(int(math.floor((float(lo[0]) - r - x0 + 0.5 * h) / t)), 0)
+            j1 = min(int(math.floor((float(hi[0]) + r - x0 + 0.5 * h) / t)), tx - 1)
+            i0 = max(int(math.floor((float(lo[1]) - r - y0 + 0.5 * h) / t)), 0)
+            i1 = min(int(math.floor((float(hi[1]) + r - y0 + 0.5 * h) / t)), ty - 1)
             if j1 < j0 or i1 < i0:
                 continue
-            ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing='ij')
-            ids = first + (ii * tx + jj).ravel()
+            # row-major tile ids of the block [i0, i1] x [j0, j1] (broadcast: no meshgrid)
+            ids = (first + np.arange(i0, i1 + 1)[:, None] * tx
+                   + np.arange(j0, j1 + 1)[None, :]).ravel()
             rect = self.tile_rects[ids]                                 # (n, 4)
             dx = np.maximum(np.maximum(rect[:, None, 0] - pts[:, 0], pts[:, 0] - rect[:, None, 1]),
                             0.0)
             dy = np.maximum(np.maximum(rect[:, None, 2] - pts[:, 1], pts[:, 1] - rect[:, None, 3]),
                             0.0)
-            out.append(ids[(dx * dx + dy * dy).min(axis=1) <= r * r])
-        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+            yield base, ids, (dx * dx + dy * dy).min(axis=1)
 
     def support_points(self, points: object, spread: float, features: np.ndarray) -> np.ndarray:
         """Positions within ``features`` (indices into θ, ≥ 1) of the bumps within
