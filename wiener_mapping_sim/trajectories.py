@@ -971,6 +971,7 @@ class VehicleSimulator:
         tick = self.survey.tick()
         v = tick.velocity
         speed = math.hypot(float(v[0]), float(v[1]))
+        psi_prev = self._heading
         if speed > 1e-9:
             self._heading = math.atan2(float(v[1]), float(v[0]))
         psi = self._heading
@@ -978,7 +979,7 @@ class VehicleSimulator:
         body = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
         dt = self.survey.dt
         z_prev, z = self._z_prev, self._z
-        pings = tuple(self._ping(p, tick, z_prev, z, psi) for p in tick.sonar)
+        pings = tuple(self._ping(p, tick, z_prev, z, psi_prev, psi) for p in tick.sonar)
         measured = psi + self._rng_heading.standard_normal() * self.heading_std
         pressure = (self.atmospheric_pressure + self.water_density * GRAVITY * z
                     + self._rng_pressure.standard_normal() * self.pressure_std)
@@ -990,11 +991,15 @@ class VehicleSimulator:
         return out
 
     def _ping(self, ping: SonarSample, tick: Tick, z_prev: float, z: float,
-              psi: float) -> VehiclePing:
-        # the vehicle depth at the ping: linear between the ticks, as the position
+              psi_prev: float, psi: float) -> VehiclePing:
+        # the vehicle depth and heading at the ping: linear between the ticks, as the position
+        # (the heading the shortest way round); a ping between two ticks must not take the
+        # later tick's heading, which a jittered ping time would turn into a pointing error of
+        # the yaw rate times the offset from the tick
         a = 1.0 if tick.index == 0 else min(max((ping.time - (tick.time - self.survey.dt))
                                                 / self.survey.dt, 0.0), 1.0)
         zv = (1.0 - a) * z_prev + a * z if tick.index else z
+        psi = psi_prev + a * math.remainder(psi - psi_prev, 2.0 * math.pi)
         altitude = ping.depth - zv
         returns = points = depths = None
         if self.beams:

@@ -379,3 +379,41 @@ def test_tick_contract_and_argument_validation():
         with pytest.raises(ValidationError, match=match):
             _sim(**kwargs)
     assert isinstance(Seabed.survey(), Seabed)
+
+
+# -- vehicle sensors ----------------------------------------------------------------------------
+
+
+def test_a_jittered_ping_sees_the_heading_interpolated_between_the_ticks() -> None:
+    """A ping between two ticks takes the heading of its own time (linear between the ticks'
+    headings, as the position), so the returns rotated by the interpolated AHRS yaw (what
+    ``VehicleInputs`` does, docs/vehicle.md §1) land on the true footprints. Noise-free beams
+    (range and pointing std 0): the footprints must agree to rounding; a ping that took the
+    later tick's heading would be off by the yaw rate × the offset × the beam's reach (cm on
+    this fast-turning multisine survey)."""
+    from wiener_mapping_sim.trajectories import VehicleSimulator
+    velocity = MultisineVelocity(amplitude=1.0)
+    survey = SurveySimulator(velocity, Seabed.survey(seed=1), dt=0.1, sonar_rate_hz=10.0,
+                             sonar_jitter=0.03, seed=4)
+    vehicle = VehicleSimulator(survey, altitude=10.0, heading_std=0.0, beams=16,
+                               range_std=0.0, angle_std=0.0)
+    prev = None
+    worst = checked = 0
+    for _ in range(300):
+        vt = vehicle.tick()
+        for ping in vt.pings:
+            if prev is None or ping.returns is None:
+                continue
+            t0, t1 = vt.tick.time - survey.dt, vt.tick.time
+            a = (ping.sonar.time - t0) / (t1 - t0)
+            yaw = prev + a * math.remainder(vt.heading - prev, 2.0 * math.pi)
+            assert ping.heading == pytest.approx(yaw, abs=1e-12)
+            c, s = math.cos(yaw), math.sin(yaw)
+            ok = np.isfinite(ping.returns).all(axis=1)
+            across = ping.returns[ok, 1]
+            points = ping.sonar.position + across[:, None] * np.array([-s, c])
+            worst = max(worst, float(np.abs(points - ping.true_points[ok]).max()))
+            checked += 1
+        prev = vt.heading
+    assert checked > 200
+    assert worst < 1e-9
