@@ -20,6 +20,7 @@ CORE = ['wiener_mapping.models', 'wiener_mapping.models.fourier', 'wiener_mappin
         'wiener_mapping.stream.refine_window', 'wiener_mapping.stream.stats',
         'wiener_mapping.stream.config', 'wiener_mapping.params', 'wiener_mapping.io.params_file',
         'wiener_mapping.io.messages', 'wiener_mapping.io.cdr', 'wiener_mapping.io.products',
+        'wiener_mapping.io.inputs', 'wiener_mapping.stream.vehicle',
         'wiener_mapping.record', 'wiener_mapping.metrics', 'wiener_mapping.validation',
         'wiener_mapping_sim.survey']
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from rclpy.serialization import serialize_message
 
 from wiener_mapping.io.bags import BagWriter, make_qos
@@ -53,6 +54,17 @@ _PUBLISHERS: dict[str, tuple[str, bool]] = {
     '_pub_freq': ('/auv/ground_truth/frequencies', True),
     '_pub_prior': ('/auv/ground_truth/prior_box', True),
     '_pub_seabed': ('/auv/ground_truth/seabed', True),
+}
+
+#: The vehicle sensors' publishers (``vehicle_sensors``, docs/vehicle.md §5).
+_VEHICLE_PUBLISHERS: dict[str, tuple[str, bool]] = {
+    '_pub_dvl': ('/auv/dvl/twist', False),
+    '_pub_imu': ('/auv/imu', False),
+    '_pub_odom': ('/auv/odometry', False),
+    '_pub_alt': ('/auv/altimeter', False),
+    '_pub_pressure': ('/auv/pressure', False),
+    '_pub_vdepth': ('/auv/ground_truth/vehicle_depth', False),
+    '_pub_mb': ('/auv/multibeam/points', False),
 }
 _CLOCK = ('/clock', False)
 
@@ -157,6 +169,14 @@ class _NodeStandIn:
         for attr, (topic, _) in _PUBLISHERS.items():
             setattr(self, attr, _Capture(topic, sink))
         self._pub_clock = _Capture(_CLOCK[0], sink) if config.publish_clock else None
+        if config.vehicle_sensors:
+            # the node's vehicle state: its odometry starts at the initial position
+            self._dt = 1.0 / config.velocity_rate_hz
+            self._odom = np.array(config.initial_position, dtype=float)
+            for attr, (topic, _) in _VEHICLE_PUBLISHERS.items():
+                setattr(self, attr, _Capture(topic, sink))
+            if not config.multibeam_beams:
+                self._pub_mb = None
 
 
 def msgtype_of(msg: Any) -> str:
@@ -183,11 +203,16 @@ def survey_messages(config: SimConfig, duration_sec: float) -> Iterator[tuple[st
     for topic, msg in sink:
         yield topic, start_ns, msg
     dt = 1.0 / config.velocity_rate_hz
+    vehicle = (SimNode._build_vehicle(config, simulator)  # noqa: SLF001
+               if config.vehicle_sensors else None)
     # sim_node's stopping rule: every tick with t_k <= duration is published.
     while simulator.time <= duration_sec + 1e-9 * dt:
         sink.clear()
-        tick = simulator.tick()
+        vt = None if vehicle is None else vehicle.tick()
+        tick = simulator.tick() if vt is None else vt.tick
         SimNode._publish_tick(node, tick)  # type: ignore[arg-type]  # noqa: SLF001
+        if vt is not None:
+            SimNode._publish_vehicle(node, vt)  # type: ignore[arg-type]  # noqa: SLF001
         log_ns = start_ns + round(tick.time * _NS)
         for topic, msg in sink:
             yield topic, log_ns, msg
@@ -225,8 +250,8 @@ def write_survey_bag(path: str | Path, parameters: Mapping[str, Any], duration_s
     messages = survey_messages(config, float(duration_sec))
     stream = make_qos('reliable', 'volatile', 'keep_last', depth=int(config.qos_depth))
     latched = make_qos('reliable', 'transient_local', 'keep_last', depth=1)
-    qos_of = {topic: (latched if is_latched else stream)
-              for topic, is_latched in [*_PUBLISHERS.values(), _CLOCK]}
+    qos_of = {topic: (latched if is_latched else stream) for topic, is_latched in
+              [*_PUBLISHERS.values(), *_VEHICLE_PUBLISHERS.values(), _CLOCK]}
     counts: dict[str, int] = {}
     out = Path(path)
     with BagWriter(out, overwrite=overwrite) as writer:

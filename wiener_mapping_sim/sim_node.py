@@ -389,13 +389,7 @@ class SimNode(Node):
                            if cfg.publish_clock else None)
         self.vehicle: VehicleSimulator | None = None
         if cfg.vehicle_sensors:
-            self.vehicle = VehicleSimulator(
-                self.simulator, altitude=cfg.altitude,
-                depth_time_constant=cfg.depth_time_constant, heading_std=cfg.heading_std,
-                pressure_std=cfg.pressure_std, water_density=cfg.water_density,
-                atmospheric_pressure=cfg.atmospheric_pressure, beams=cfg.multibeam_beams,
-                swath=cfg.multibeam_swath, range_std=cfg.multibeam_range_std,
-                angle_std=cfg.multibeam_angle_std)
+            self.vehicle = self._build_vehicle(cfg, self.simulator)
             self._odom = np.array(cfg.initial_position, dtype=float)
             self._pub_dvl = self.create_publisher(TwistWithCovarianceStamped, 'auv/dvl/twist', qos)
             self._pub_imu = self.create_publisher(Imu, 'auv/imu', qos)
@@ -440,6 +434,16 @@ class SimNode(Node):
                 msg = f'{name}: must not be empty'
                 raise ValidationError(msg)
         return SimConfig(values)
+
+    @staticmethod
+    def _build_vehicle(cfg: SimConfig, simulator: SurveySimulator) -> VehicleSimulator:
+        """The vehicle's sensors on ``simulator`` (``vehicle_sensors``, docs/vehicle.md §5)."""
+        return VehicleSimulator(
+            simulator, altitude=cfg.altitude, depth_time_constant=cfg.depth_time_constant,
+            heading_std=cfg.heading_std, pressure_std=cfg.pressure_std,
+            water_density=cfg.water_density, atmospheric_pressure=cfg.atmospheric_pressure,
+            beams=cfg.multibeam_beams, swath=cfg.multibeam_swath,
+            range_std=cfg.multibeam_range_std, angle_std=cfg.multibeam_angle_std)
 
     @staticmethod
     def _build_simulator(cfg: SimConfig) -> tuple[Seabed | GriddedSeabed, SurveySimulator]:

@@ -111,6 +111,8 @@ from std_srvs.srv import Trigger
 
 from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.io import cdr, messages
+from wiener_mapping.io.inputs import MOTION, SOUNDING
+from wiener_mapping.io.inputs import OTHER as INPUT_OTHER
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.params import NODE_NAME, PARAMETERS
 from wiener_mapping.ros.conversions import RCLPY, message_class
@@ -132,12 +134,9 @@ _DRAIN_BATCH = 64
 
 #: Inbox kinds, in the order they are processed for equal stamps: the motion topic and the
 #: sonar topic are merged in stamp order (StampMerge streams 0 and 1); fixes and the other
-#: inputs (IMU, vehicle depth) are released at once, in stamp order with the rest.
-VELOCITY, DEPTH, POSE, OTHER = 0, 1, 2, 3
-
-#: Inbox kind of each input subscription (by its topic parameter).
-_STREAM_OF = {'velocity_topic': VELOCITY, 'odometry_topic': VELOCITY,
-              'depth_topic': DEPTH, 'multibeam_topic': DEPTH}
+#: inputs (IMU, vehicle depth) are released at once, in stamp order with the rest. Each input
+#: subscription names its kind (wiener_mapping.io.inputs, which the offline mapper merges by).
+VELOCITY, DEPTH, POSE, OTHER = MOTION, SOUNDING, 2, INPUT_OTHER
 
 #: How long shutdown waits for the refine worker process to exit before it is killed (s).
 REFINE_JOIN_TIMEOUT = 2.0
@@ -291,8 +290,7 @@ class EstimatorNode(Node):
         shed_at = s.shed_backlog
         subs = input_subscriptions(s, self.mapper, self.vehicle,
                                    shed=lambda: self.inbox.depths > shed_at)
-        for name, kind, topic, handler in subs:
-            stream = _STREAM_OF.get(name, OTHER)
+        for name, kind, topic, handler, stream in subs:
             # DDS reports samples it knows it lost (best effort); counted in /diagnostics
             events = SubscriptionEventCallbacks(
                 message_lost=self._counter(stream)) if stream in (VELOCITY, DEPTH) else None

@@ -151,7 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser('map', help='map a bag offline with the estimator pipeline (no DDS)',
                        description='Run the estimator node\'s pipeline on a bag and write '
                        'estimates/ (the node\'s output topics), summary.json, map.nc and '
-                       'report.png into DIR.')
+                       'report.png into DIR. The inputs are the node\'s: --params chooses '
+                       'them as for estimator_node (motion_input, sonar_input, '
+                       'vehicle_depth_input and their topics; docs/vehicle.md).')
     p.add_argument('bag', metavar='BAG',
                    help='rosbag2 folder (metadata.yaml + .mcap) or .mcap file')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory (must not '
@@ -159,10 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--params', '--params-file', dest='params', metavar='FILE', default=None,
                    help='estimator parameters YAML, '
                    'as for estimator_node --params-file (e.g. config/estimator.yaml)')
-    p.add_argument('--velocity-topic', metavar='TOPIC', help='TwistStamped topic (default: from '
-                   '--params, else /auv/velocity)')
-    p.add_argument('--depth-topic', metavar='TOPIC', help='Range topic (default: from --params, '
-                   'else /auv/sonar/depth)')
+    p.add_argument('--velocity-topic', metavar='TOPIC', help='velocity (DVL) topic (default: '
+                   'from --params, else /auv/velocity)')
+    p.add_argument('--depth-topic', metavar='TOPIC', help='Range (altimeter) topic (default: '
+                   'from --params, else /auv/sonar/depth)')
     p.add_argument('--refine', action='store_true', help='also refine the map and the path '
                    '(refine_method over the refine window: the survey since the last reset)')
     p.add_argument('--overwrite', action='store_true', help='replace DIR if it holds earlier '

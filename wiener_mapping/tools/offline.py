@@ -9,6 +9,14 @@ in the order a replay delivers them, it computes what ``estimator_node`` compute
 replay (same updates, same θ̂; ``test/ros/test_offline_vs_node.py``). It imports no rclpy: bags
 are read and written with rosbags and mcap (:mod:`wiener_mapping.io.bags`).
 
+The vehicle input modes (body-frame DVL + IMU, odometry, altitude + vehicle depth, multibeam;
+docs/vehicle.md) read the topics the node subscribes to with the same settings, deserialized by
+rosbags, through the node's own handlers (:func:`wiener_mapping.io.inputs.input_subscriptions`
+and a :class:`~wiener_mapping.stream.vehicle.VehicleInputs`) merged in the node's streams; the
+result equals the node's on the same messages (``test/ros/test_offline_vehicle_inputs.py``).
+With a vehicle-depth input the depths are below ``vertical_datum``, which map.nc, map.tif and
+summary.json record with the map origin.
+
 Products, written into ``out_dir``::
 
     estimates/     rosbag2 MCAP bag with the node's output topics and types:
@@ -57,7 +65,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -70,6 +78,7 @@ from wiener_mapping.io import cdr
 from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
+from wiener_mapping.io.inputs import Handler, input_subscriptions, input_topics, is_map_frame
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.io.products import (MapOrigin, Track, position_errors, truth_depth,
                                         write_netcdf, write_report, write_summary)
@@ -81,6 +90,7 @@ from wiener_mapping.stream.mapper import (EstimateUpdate, MapperConfig, OnlineMa
                                           RefineResult, RefineUnavailable, SeabedGrid,
                                           seabed_grid)
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
+from wiener_mapping.stream.vehicle import VehicleInputs
 
 if TYPE_CHECKING:
     from os import PathLike
@@ -142,6 +152,8 @@ class OutputSettings:
         unobserved_variance: pose variance of z, roll, pitch, yaw (m², rad²).
         map_origin: ``[latitude, longitude]`` of the map frame (degrees) or None: with it,
             map.nc is georeferenced (docs/vehicle.md §4).
+        vertical_datum: datum of the depths (``vertical_datum`` with a vehicle-depth input:
+            seabed depth = vehicle depth + altitude), or None: depths below the survey plane.
     """
 
     map_frame: str = NODE_PARAMETERS['map_frame'].default
@@ -150,14 +162,17 @@ class OutputSettings:
     map_max_points: int = NODE_PARAMETERS['map_max_points'].default
     unobserved_variance: float = NODE_PARAMETERS['unobserved_variance'].default
     map_origin: tuple[float, float] | None = None
+    vertical_datum: str | None = None
 
     @classmethod
     def from_node(cls, settings: NodeSettings) -> OutputSettings:
         """The output part of the node's settings."""
         origin = None if settings.map_origin is None else (
             float(settings.map_origin[0]), float(settings.map_origin[1]))
+        datum = (None if settings.vehicle.vehicle_depth_input == 'none'
+                 else settings.vertical_datum)
         return cls(settings.map_frame, settings.map_resolution, settings.map_margin,
-                   settings.map_max_points, settings.unobserved_variance, origin)
+                   settings.map_max_points, settings.unobserved_variance, origin, datum)
 
 
 def _check_out_dir(out: Path, overwrite: bool) -> None:
@@ -352,7 +367,17 @@ class BagSink(MessageSink):
 
 
 #: Kinds of input record (the first item of each, see :class:`_Inputs`).
-_VELOCITY, _DEPTH, _TRUE_THETA, _TRUE_FREQUENCIES = range(4)
+_VELOCITY, _DEPTH, _TRUE_THETA, _TRUE_FREQUENCIES, _MESSAGE = range(5)
+
+
+@dataclass(frozen=True)
+class _Handled:
+    """An input message for one of the node's handlers (vehicle input modes): its merge
+    stream, header stamp, handler and topic (:mod:`wiener_mapping.io.inputs`)."""
+
+    stream: int
+    handler: Handler
+    topic: str
 
 
 class _Inputs:
@@ -364,18 +389,27 @@ class _Inputs:
     (which also report undecodable bytes). The values are those rosbags and rclpy give (the
     float32 Range fields included), so the mapper sees what the node sees. The ground-truth
     track (``/auv/ground_truth/pose``) is collected on the way.
+
+    With ``handlers`` (the vehicle input modes: ``{topic: _Handled}``) the messages of those
+    topics are deserialized by rosbags and become ``(_MESSAGE, (handled, stamp, message))``
+    records for the node's handlers, and the velocity and depth topics are not read.
     """
 
     def __init__(self, velocity_topic: str, depth_topic: str, pose_topic: str | None,
-                 skip_corrupt: bool = False) -> None:
+                 skip_corrupt: bool = False,
+                 handlers: Mapping[str, _Handled] | None = None) -> None:
+        self._handlers = dict(handlers or {})
+        if self._handlers:
+            velocity_topic = depth_topic = ''
         self._velocity = velocity_topic
         self._depth = depth_topic
         self._pose = pose_topic
         self._skip_corrupt = skip_corrupt
+        inputs = list(self._handlers) or [velocity_topic, depth_topic]
         #: messages read so far per input topic (the index of the next one)
-        self._seen = {velocity_topic: 0, depth_topic: 0}
+        self._seen = dict.fromkeys(inputs, 0)
         #: undecodable input messages skipped (``skip_corrupt``), per topic
-        self.corrupt = {velocity_topic: 0, depth_topic: 0}
+        self.corrupt = dict.fromkeys(inputs, 0)
         self.truth_stamps: list[np.ndarray] = []
         self.truth_xy: list[np.ndarray] = []
         self.seabed_nodes: np.ndarray | None = None   # (n, 3) true depth grid (seabed 'real')
@@ -403,9 +437,15 @@ class _Inputs:
         if pose:
             self._truth(pose)
         out: list[tuple[int, Any]] = []
-        for m in block:
+        handled = self._handled(block) if self._handlers else {}
+        for i, m in enumerate(block):
             topic = m.topic
-            if topic == self._velocity:
+            if topic in self._handlers:
+                msg = handled.get(i)
+                if msg is not None:
+                    h = self._handlers[topic]
+                    out.append((_MESSAGE, (h, msgs.stamp_to_ns(msg.header.stamp), msg)))
+            elif topic == self._velocity:
                 sample = next(v_iter)
                 if sample is not None:
                     out.append((_VELOCITY, sample))
@@ -427,6 +467,24 @@ class _Inputs:
                         out.append((_TRUE_FREQUENCIES, data.reshape(-1, 2)))
                 except ValueError as exc:   # ground truth is optional: note it and go on
                     self.notes.append(f'ignored a {topic} message: {_oneline(exc)}')
+        return out
+
+    def _handled(self, block: list[RawMessage]) -> dict[int, Any]:
+        """The handled topics' messages of ``block`` deserialized by rosbags, by index in the
+        block (undecodable ones as :meth:`_samples` treats them)."""
+        out: dict[int, Any] = {}
+        for topic in self._handlers:
+            index = [i for i, m in enumerate(block) if m.topic == topic]
+            if not index:
+                continue
+
+            def read(part: list[RawMessage], bad: _OnCorrupt) -> list[Any]:
+                got: list[Any] = [None] * len(part)
+                return _fallback(got, part, range(len(part)), lambda msg: msg, bad)
+
+            for i, msg in zip(index, self._samples([block[i] for i in index], read)):
+                if msg is not None:
+                    out[i] = msg
         return out
 
     def _samples(self, block: list[RawMessage],
@@ -545,21 +603,39 @@ class _Fed:
     true_theta: np.ndarray | None = None
     true_frequencies: np.ndarray | None = None
     events: list[str] = field(default_factory=list)
+    #: input messages a handler could not read (a malformed PointCloud2 …), per topic: the
+    #: node logs and counts them as internal errors and goes on
+    unreadable: dict[str, int] = field(default_factory=dict)
 
 
 def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSink) -> _Fed:
     """Feed the input records (log-time order) to the mapper in stamp order across the two
-    input topics, as the node's inbox does (:class:`~wiener_mapping.stream.reorder.StampMerge`);
-    hand every update to ``sink``."""
+    input topics, as the node's inbox does (:class:`~wiener_mapping.stream.reorder.StampMerge`;
+    the vehicle inputs' messages to the node's handlers, in the node's streams); hand every
+    update to ``sink``."""
     fed = _Fed()
     batch: list[EstimateUpdate] = []
     add_velocity, add_depth = mapper.add_velocity, mapper.add_depth
     merge = StampMerge(2)
 
+    def handle(item: tuple[_Handled, Any]) -> list[EstimateUpdate]:
+        h, msg = item
+        try:
+            return h.handler(msg)
+        except (ValueError, WienerMappingError) as exc:
+            n = fed.unreadable.get(h.topic, 0) + 1
+            fed.unreadable[h.topic] = n
+            if n <= 10:
+                fed.events.append(f'ignored a {h.topic} message: {_oneline(exc)}')
+            return []
+
     def process(ready: list[tuple[int, int, Any, float]]) -> None:
         nonlocal batch
         for _, stream, value, _ in ready:
-            updates = add_velocity(*value) if stream == 0 else add_depth(*value)
+            if isinstance(value[0], _Handled):
+                updates = handle(value)
+            else:
+                updates = add_velocity(*value) if stream == 0 else add_depth(*value)
             if updates:
                 # the node latches ~/basis at startup, before every update; the local model
                 # has no frequencies and no ~/basis (as estimator_node)
@@ -577,6 +653,9 @@ def _feed(records: Iterable[tuple[int, Any]], mapper: OnlineMapper, sink: BagSin
             merge.put(0, int(value[0]), value)
         elif kind == _DEPTH:
             merge.put(1, int(value[0]), value)
+        elif kind == _MESSAGE:
+            h, stamp, msg = value
+            merge.put(h.stream, stamp, (h, msg))
         else:
             if kind == _TRUE_THETA:
                 fed.true_theta = value
@@ -598,7 +677,7 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
             progress: bool = True, overwrite: bool = False,
             output: OutputSettings | None = None,
             params_file: str | PathLike[str] | None = None,
-            skip_corrupt: bool = False) -> dict[str, Any]:
+            skip_corrupt: bool = False, node: NodeSettings | None = None) -> dict[str, Any]:
     """Map a bag offline with the estimator node's pipeline; write the products into ``out_dir``.
 
     Args:
@@ -615,6 +694,13 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         params_file: recorded in the summary as the origin of the settings.
         skip_corrupt: skip velocity and depth messages that cannot be decoded (counted in the
             summary's ``corrupt_skipped``) instead of stopping at the first one.
+        node: the node's settings. When they choose a vehicle input mode (``motion_input``,
+            ``sonar_input``, ``vehicle_depth_input``, or a ``TwistWithCovarianceStamped``
+            velocity; docs/vehicle.md) the bag's inputs are those the node subscribes to, on
+            its topics (``velocity_topic`` and ``depth_topic`` are then ignored), and their
+            messages go through the node's own handlers
+            (:func:`wiener_mapping.io.inputs.input_subscriptions`, a
+            :class:`~wiener_mapping.stream.vehicle.VehicleInputs`) in the node's merge order.
 
     Returns:
         The summary (also written to ``summary.json``).
@@ -634,22 +720,25 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         if not isinstance(topic, str) or not topic.strip('/'):
             msg = f'{name}: expected a topic name, got {topic!r}'
             raise ValidationError(msg)
-    if velocity_topic == depth_topic:
+    if node is not None and is_map_frame(node):
+        node = None         # the map-frame inputs: the block decoders below
+    if node is None and velocity_topic == depth_topic:
         msg = f'velocity_topic and depth_topic are the same topic {velocity_topic!r}'
         raise ValidationError(msg)
+    require = ({velocity_topic: VELOCITY_TYPE, depth_topic: DEPTH_TYPE} if node is None
+               else input_topics(node))
     out_settings = output or OutputSettings()
     bag_path = Path(bag_path)
     out = Path(out_dir).absolute()
     _check_out_dir(out, overwrite)
-    bag = open_bag(bag_path, require={velocity_topic: VELOCITY_TYPE, depth_topic: DEPTH_TYPE})
+    bag = open_bag(bag_path, require=require)
     created: list[Path] = []
     tmp: Path | None = None
     try:
         # ground truth is optional: used when present with the type sim_node publishes
         truth = [t for t, ty in GROUND_TRUTH_TOPICS.items()
-                 if t in bag.topics and bag.topics[t].msgtype == ty
-                 and t not in (velocity_topic, depth_topic)]
-        topics = [velocity_topic, depth_topic, *truth]
+                 if t in bag.topics and bag.topics[t].msgtype == ty and t not in require]
+        topics = [*require, *truth]
         try:
             created = _make_parents(out)
             _remove_stale_partials(out)
@@ -663,7 +752,7 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         try:
             summary = _map_into(bag, bag_path, tmp, topics, velocity_topic, depth_topic,
                                 config, out_settings, refine, progress_bar, params_file,
-                                skip_corrupt)
+                                skip_corrupt, node)
         finally:
             progress_bar.close()
         try:
@@ -699,8 +788,15 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
               depth_topic: str, config: MapperConfig, out_settings: OutputSettings,
               refine: bool, progress: _Progress,
               params_file: str | PathLike[str] | None,
-              skip_corrupt: bool = False) -> dict[str, Any]:
+              skip_corrupt: bool = False, node: NodeSettings | None = None) -> dict[str, Any]:
     mapper = OnlineMapper(config)
+    vehicle: VehicleInputs | None = None
+    subs = []
+    if node is not None:
+        # the node's inputs and handlers, fed in the node's merge streams (io.inputs)
+        vehicle = VehicleInputs(mapper, node.vehicle, config.sync_queue_size)
+        subs = input_subscriptions(node, mapper, vehicle)
+    handlers = {sub.topic: _Handled(sub.stream, sub.handler, sub.topic) for sub in subs}
     try:
         writer = BagWriter(tmp / 'estimates').open()
     except BagError as exc:
@@ -709,7 +805,8 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
     frame = out_settings.map_frame
     sink = BagSink(writer, frame, out_settings.unobserved_variance)
     inputs = _Inputs(velocity_topic, depth_topic,
-                     _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None, skip_corrupt)
+                     _TRUE_POSE_TOPIC if _TRUE_POSE_TOPIC in topics else None, skip_corrupt,
+                     handlers)
     try:
         fed = _feed(inputs.records(bag.messages(topics), progress), mapper, sink)
         fed.events.extend(inputs.notes)
@@ -718,6 +815,13 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
             rej = {f'{s}.{r}': n for s, rs in st.rejected.items() for r, n in rs.items() if n}
             drops = {f'{s}.{r}': n for s, rs in st.sync_drops.items() for r, n in rs.items()
                      if n}
+            if vehicle is not None:
+                rej.update({f'{s}.{r}': n for s, rs in vehicle.rejected.items()
+                            for r, n in rs.items() if n})
+                drops.update({f'vertical.{s}.{r}': n for s, rs in vehicle.drops().items()
+                              for r, n in rs.items() if n})
+                velocity_topic, depth_topic = (
+                    next(t for t, h in handlers.items() if h.stream == k) for k in (0, 1))
             msg = (f'bag {bag_path}: no velocity/depth pair could be formed from '
                    f'{st.received["velocity"]} {velocity_topic} and {st.received["depth"]} '
                    f'{depth_topic} messages (rejected: {rej or "none"}; unpaired: '
@@ -756,15 +860,18 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
         err = (float(theta_error(fed.true_theta, state.theta)) if comparable
                and fed.true_theta is not None else None)
         title = (f'{bag_path.name}: {fed.updates} updates'
-                 + (f', theta error {err:.3g} m^2' if err is not None else ''))
+                 + (f', theta error {err:.3g} m^2' if err is not None else '')
+                 + ('' if out_settings.vertical_datum is None
+                    else f', depth below {out_settings.vertical_datum}'))
         history = (f'{datetime.now(timezone.utc).isoformat(timespec="seconds")}: '
                    f'wiener_mapping {__version__} offline map of {bag_path}')
         try:
             origin = out_settings.map_origin
+            datum = out_settings.vertical_datum
             write_netcdf(tmp / 'map.nc', grid, frame=frame,
                          title=f'Seabed map from {bag_path.name}', history=history,
                          theta=state.theta, frequencies=frequencies,
-                         origin=None if origin is None else MapOrigin(*origin),
+                         origin=None if origin is None else MapOrigin(*origin), datum=datum,
                          model=basis.describe() if frequencies is None else None)
             if refined is not None:
                 refined_grid = seabed_grid(basis, refined.states, refined.theta,
@@ -777,11 +884,11 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
                              frequencies=basis.frequencies,
                              source=f'wiener_mapping {__version__}: {refined.method} refinement '
                                     '(docs/refinement.md) of the online estimate',
-                             origin=None if origin is None else MapOrigin(*origin))
+                             origin=None if origin is None else MapOrigin(*origin), datum=datum)
         except OSError as exc:
             msg = f'cannot write the map files in {tmp}: {_oneline(exc)}'
             raise OfflineError(msg) from None
-        geotiff = _write_geotiff(tmp / 'map.tif', grid, origin)
+        geotiff = _write_geotiff(tmp / 'map.tif', grid, origin, datum)
         track = sink.track()
         gt: dict[str, Any] = {}
         theta_err = refined_err = position_err = true_xy = None
@@ -830,6 +937,19 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
     summary = _summary(bag, bag_path, mapper, fed, result, refined, refine, refine_note,
                        velocity_topic, depth_topic, config, out_settings, params_file)
     summary['corrupt_skipped'] = dict(inputs.corrupt)
+    summary['unreadable'] = dict(fed.unreadable)
+    if vehicle is not None and node is not None:
+        summary['vehicle'] = {
+            'received': dict(vehicle.received),
+            'rejected': {f'{s}.{r}': n for s, rs in vehicle.rejected.items()
+                         for r, n in rs.items()},
+            'sync_drops': {f'vertical.{s}.{r}': n for s, rs in vehicle.drops().items()
+                           for r, n in rs.items()}}
+        summary['settings']['inputs'] = {p.parameter: p.topic for p in subs}
+        summary['settings'].update(
+            {k: _listify(v) for k, v in vars(node.vehicle).items()},
+            velocity_message=node.velocity_message,
+            vehicle_depth_message=node.vehicle_depth_message)
     if fed.true_theta is not None:
         gt = summary['ground_truth']
         gt['theta'] = fed.true_theta.tolist()
@@ -848,14 +968,15 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
 
 
 
-def _write_geotiff(path: Path, grid: SeabedGrid, origin: tuple[float, float] | None) -> str:
+def _write_geotiff(path: Path, grid: SeabedGrid, origin: tuple[float, float] | None,
+                   datum: str | None = None) -> str:
     """map.tif for GIS when the map is georeferenced and rasterio is installed; the product
     name or why it was skipped (docs/vehicle.md §4)."""
     if origin is None:
         return 'skipped: map_origin is not set'
     try:
         from wiener_mapping.io.geotiff import write_geotiff
-        write_geotiff(path, grid, MapOrigin(*origin))
+        write_geotiff(path, grid, MapOrigin(*origin), datum=datum)
     except ImportError:
         return 'skipped: rasterio is not installed (pip install wiener_mapping[gis])'
     except OSError as exc:
@@ -928,12 +1049,14 @@ def run_map(bag: str | PathLike[str], out: str | PathLike[str], *,
         The summary and the parameter names in the file that were ignored.
     """
     settings, ignored = load_node_settings(params_file)
+    settings = replace(settings, velocity_topic=velocity_topic or settings.velocity_topic,
+                       depth_topic=depth_topic or settings.depth_topic)
     summary = map_bag(bag, out, config=settings.mapper,
-                      velocity_topic=velocity_topic or settings.velocity_topic,
-                      depth_topic=depth_topic or settings.depth_topic, refine=refine,
+                      velocity_topic=settings.velocity_topic,
+                      depth_topic=settings.depth_topic, refine=refine,
                       progress=progress, overwrite=overwrite,
                       output=OutputSettings.from_node(settings), params_file=params_file,
-                      skip_corrupt=skip_corrupt)
+                      skip_corrupt=skip_corrupt, node=settings)
     return summary, ignored
 
 
