@@ -569,14 +569,27 @@ def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
                         np.tile([0.0, 0.005], (beams, 1)),
                         np.concatenate([HEADING_STD * offsets[:, ::-1, None] * [[1.0], [-1.0]],
                                         np.zeros((beams, 2, 1))], axis=2))
-    filt.update_points(state, y, offsets, r, errors)          # the tiles of the swath, once
-    times = []
+    # a ping whose swath brings tiles into the state (the vehicle's first ping over them),
+    # and the pings after it, whose tiles are already active (most pings: the swath moves
+    # by a fraction of a tile from one ping to the next)
+    activating = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         new, _ = filt.update_points(state, y, offsets, r, errors)
+        activating.append(time.perf_counter() - t0)
+    # wall time, and the process's CPU time: on a shared machine the wall median grows with
+    # the load (the process waits for a CPU), the CPU time is the cost itself
+    times, cpu = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        filt.update_points(new, y, offsets, r, errors)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return {'beams': beams, 'best_ms': 1e3 * min(times),
             'median_ms': 1e3 * float(np.median(times)),
+            'cpu_median_ms': 1e3 * float(np.median(cpu)),
+            'activating_best_ms': 1e3 * min(activating),
+            'activating_median_ms': 1e3 * float(np.median(activating)),
             'active': int(getattr(new, 'features', np.zeros(0)).size),
             'load_average': os.getloadavg()[0]}
 
@@ -639,7 +652,10 @@ def cmd_beams(a: argparse.Namespace) -> int:
             if b:
                 t = time_ping(b, method=a.method, **{**base, **multi})
                 print(f'update_points, {b} beams, {t["active"]} active coefficients: best '
-                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 200 (load '
+                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 200 (CPU time '
+                      f'median {t["cpu_median_ms"]:.2f} ms); a ping '
+                      f'that activates its tiles: best {t["activating_best_ms"]:.2f} ms, '
+                      f'median {t["activating_median_ms"]:.2f} ms (load '
                       f'{t["load_average"]:.2f}, {os.cpu_count()} CPUs)', flush=True)
         return 0
     def extra(b: int) -> dict[str, Any]:

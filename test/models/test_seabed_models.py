@@ -190,3 +190,25 @@ def test_local_tiles_within_every_spread_are_the_tiles_in_reach() -> None:
                 np.abs(d[np.setxor1d(tiles, want)] - (reach + spread)[np.setxor1d(tiles, want)])
                 < 1e-9)
         assert np.array_equal(got[0], model.tiles_near(m, spreads[0]))
+
+
+def test_local_tiles_within_of_a_swath_are_the_tiles_in_reach_of_any_footprint() -> None:
+    """For points ``(B, 2)`` (a ping's footprints, the local filter's activation), each
+    spread gives exactly the tiles within 3 w_s + spread of the nearest point (brute force)."""
+    model = LocalBasis((0.0, 60.0, 0.0, 40.0), length_scale=6.0)
+    rect = model.tile_rects
+    reach = 3.0 * model.scale_widths[model.tile_scale]
+    rng = np.random.default_rng(8)
+    spreads = (0.3, 7.5)
+    for m in rng.uniform((-10.0, -10.0), (70.0, 50.0), size=(20, 2)):
+        pts = m + np.stack([rng.normal(0, 0.1, 33), np.linspace(-7.0, 7.0, 33)], axis=1)
+        dx = np.maximum(np.maximum(rect[:, None, 0] - pts[:, 0], pts[:, 0] - rect[:, None, 1]),
+                        0.0)
+        dy = np.maximum(np.maximum(rect[:, None, 2] - pts[:, 1], pts[:, 1] - rect[:, None, 3]),
+                        0.0)
+        d = np.hypot(dx, dy).min(axis=1)
+        got = model.tiles_within(pts, spreads)
+        for tiles, spread in zip(got, spreads):
+            odd = np.setxor1d(tiles, np.flatnonzero(d <= reach + spread))
+            assert np.all(np.abs(d[odd] - (reach + spread)[odd]) < 1e-9)
+            assert np.array_equal(tiles, model.tiles_near_points(pts, spread))

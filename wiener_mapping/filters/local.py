@@ -81,12 +81,15 @@ def footprint_cover(offsets: np.ndarray, tol: float) -> tuple[np.ndarray, float]
     if b <= 8:
         return offsets, 0.0
     keep = [0]
-    ref = offsets[0]
+    # on Python floats: indexing numpy scalars beam by beam would cost more than the search
+    xs, ys = offsets[:, 0].tolist(), offsets[:, 1].tolist()
+    rx, ry = xs[0], ys[0]
+    tol2 = tol * tol
     for i in range(1, b):
-        d = offsets[i] - ref
-        if d[0] * d[0] + d[1] * d[1] > tol * tol:
+        dx, dy = xs[i] - rx, ys[i] - ry
+        if dx * dx + dy * dy > tol2:
             keep.append(i)
-            ref = offsets[i]
+            rx, ry = xs[i], ys[i]
     if len(keep) == b:
         return offsets, 0.0
     return offsets[keep], tol
@@ -357,13 +360,9 @@ class LocalJointFilter:
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0)) + slack
         wide = spread + self.hysteresis * float(self._tile_width.max())
         have = state.tiles
-        if offsets is None:
-            # the reach and the hysteresis' wider reach from one pass over the lattices
-            need, far = self.model.tiles_within(z[:2], (spread, wide))
-        else:
-            pts = np.vstack((z[:2], z[:2] + offsets))
-            need = self.model.tiles_near_points(pts, spread)
-            far = self.model.tiles_near_points(pts, wide)
+        # the reach and the hysteresis' wider reach from one pass over the lattices
+        pts = z[:2] if offsets is None else np.vstack((z[:2], z[:2] + offsets))
+        need, far = self.model.tiles_within(pts, (spread, wide))
         have_set = set(have)
         add = [t for t in need.tolist() if t not in have_set]
         drop: list[int] = []

@@ -183,11 +183,12 @@ class LocalBasis(LinearInTheta):
         return self.tiles_within(m, (spread,))[0]
 
     def tiles_within(self, m: object, spreads: tuple[float, ...]) -> list[np.ndarray]:
-        """:meth:`tiles_near` for several spreads (m) at once, from one pass over the lattices
-        with the largest (the local filter asks for its reach and its hysteresis together)."""
-        pt = np.asarray(m, dtype=np.float64).reshape(1, 2)
+        """:meth:`tiles_near` (or, for points ``m`` ``(B, 2)``, :meth:`tiles_near_points`) for
+        several spreads (m) at once, from one pass over the lattices with the largest (the
+        local filter asks for its reach and its hysteresis together)."""
+        pts = np.asarray(m, dtype=np.float64).reshape(-1, 2)
         out: list[list[np.ndarray]] = [[] for _ in spreads]
-        for base, ids, d2 in self._tile_distances(pt, max(spreads)):
+        for base, ids, d2 in self._tile_distances(pts, max(spreads)):
             for k, spread in enumerate(spreads):
                 out[k].append(ids[d2 <= (base + spread) ** 2])
         return [np.sort(np.concatenate(o)) if o else np.zeros(0, dtype=np.int64) for o in out]
@@ -195,10 +196,7 @@ class LocalBasis(LinearInTheta):
     def tiles_near_points(self, points: object, spread: float) -> np.ndarray:
         """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of any of
         ``points`` ``(B, 2)`` (sorted): the tiles a multibeam swath reaches."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        out = [ids[d2 <= (base + spread) ** 2]
-               for base, ids, d2 in self._tile_distances(pts, spread)]
-        return np.sort(np.concatenate(out)) if out else np.zeros(0, dtype=np.int64)
+        return self.tiles_within(points, (spread,))[0]
 
     def _tile_distances(self, pts: np.ndarray,
                         spread: float) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
