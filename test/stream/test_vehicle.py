@@ -116,6 +116,24 @@ def test_altitude_plus_vehicle_depth_is_the_seabed_depth() -> None:
     assert rec.mapper.stats().rejected['depth']['range_no_return'] == 1
 
 
+def test_the_vehicle_depth_is_interpolated_to_the_sounding_stamp() -> None:
+    """A vehicle diving at 1 m/s sampled at 10 Hz: a sounding 30 ms after a sample is paired
+    with it (the nearest) but gets the depth 30 ms later, linear between the two samples; a
+    sounding after the newest sample keeps the paired one."""
+    rec = Recorder(measurement_variance=0.02)
+    v = VehicleInputs(rec.mapper, VehicleConfig(vehicle_depth_input='depth',
+                                                vehicle_depth_slop=0.05))
+    for k in range(3):
+        v.add_vehicle_depth(T0 + k * 100 * MS, 30.0 + 0.1 * k, 1e-4)
+        if k == 0:
+            v.add_altitude(DepthSample(T0 + 30 * MS, 8.0, 0.01, 0.5, 100.0, 'alt'))
+    (d,) = rec.samples
+    assert d.range == pytest.approx(38.03, abs=1e-12)
+    assert d.variance == pytest.approx(0.01 + 1e-4)
+    assert v.vehicle_depth_at(T0 + 230 * MS, 30.2) == 30.2
+    assert v.vehicle_depth_at(T0 + 150 * MS, 0.0) == pytest.approx(30.15, abs=1e-12)
+
+
 def test_multibeam_returns_become_a_ping_in_the_map_frame() -> None:
     rec = Recorder()
     cfg = VehicleConfig(sonar_input='multibeam', multibeam_range_variance=0.01,

@@ -18,7 +18,9 @@ resets and diagnostics work unchanged (docs/vehicle.md):
 * **vehicle depth** (``vehicle_depth_input``): a pressure ``p`` gives
   ``(p − p_atm)/(ρ g)`` (docs/vehicle.md §3), a depth message its value; each sounding is paired
   with the vehicle depth nearest in stamp (the package's approximate-time matcher, slop
-  ``vehicle_depth_slop``), and the seabed depth is their sum with the sum of the variances;
+  ``vehicle_depth_slop``), the vehicle depth is interpolated linearly to the sounding's stamp
+  between the samples around it, and the seabed depth is their sum with the sum of the
+  variances;
 * **multibeam returns** (``sonar_input = 'multibeam'``): points in the sonar frame rotated by the
   attitude, their horizontal offsets and depths (docs/multibeam.md §1), with their error
   sources: range and pointing per beam, heading and vehicle depth shared by the ping
@@ -106,6 +108,9 @@ def spikes(depths: np.ndarray, threshold: float) -> np.ndarray:
 
 #: Attitude samples kept for the nearest-in-time look-up.
 ATTITUDE_BUFFER: Final = 2000
+
+#: Vehicle depths kept to interpolate a sounding's vehicle depth.
+VEHICLE_DEPTH_BUFFER: Final = 64
 
 
 def _default(name: str) -> object:
@@ -221,6 +226,9 @@ class VehicleInputs:
         self._odom_prev: tuple[int, float, float] | None = None
         self._vertical = ApproximateTimeMatcher(
             2, queue_size, round(self.config.vehicle_depth_slop * NS_PER_S))
+        #: accepted vehicle depths ``(stamp, depth)`` in stamp order, for the interpolation
+        self._depth_stamps: deque[int] = deque(maxlen=VEHICLE_DEPTH_BUFFER)
+        self._depths: deque[float] = deque(maxlen=VEHICLE_DEPTH_BUFFER)
 
     # -- attitude ---------------------------------------------------------------------------
 
@@ -424,7 +432,32 @@ class VehicleInputs:
                 return []
             var = variance if math.isfinite(variance) and variance > 0.0 else \
                 self.config.vehicle_depth_variance
-            return self._release(self._vertical.add(1, int(stamp_ns), (float(depth), float(var))))
+            stamp = int(stamp_ns)
+            if self._depth_stamps and stamp <= self._depth_stamps[-1]:
+                # out of order or a jump back: keep the buffer sorted by starting over
+                self._depth_stamps.clear()
+                self._depths.clear()
+            self._depth_stamps.append(stamp)
+            self._depths.append(float(depth))
+            return self._release(self._vertical.add(1, stamp, (float(depth), float(var))))
+
+    def vehicle_depth_at(self, stamp_ns: int, nearest: float) -> float:
+        """The vehicle depth (m) at ``stamp_ns``: linear between the two buffered vehicle depths
+        around it, else ``nearest`` (the one the matcher paired the sounding with).
+
+        The matcher pairs a sounding with the vehicle depth nearest in stamp; a vehicle that
+        climbs or dives at ``ż`` m/s then makes an error of up to ``ż`` times half the
+        sampling period, shared by every beam of a ping, which a multibeam turns into a
+        position error through the seabed slope (docs/vehicle.md §3). The interpolation
+        leaves the curvature of the depth between two samples.
+        """
+        stamps = self._depth_stamps
+        i = bisect_left(stamps, stamp_ns)
+        if 0 < i < len(stamps):
+            t0, t1 = stamps[i - 1], stamps[i]
+            a = (stamp_ns - t0) / (t1 - t0)
+            return (1.0 - a) * self._depths[i - 1] + a * self._depths[i]
+        return nearest
 
     def add_altitude(self, sample: DepthSample, *, shed: bool = False) -> list[EstimateUpdate]:
         """Offer one altitude (``sensor_msgs/Range`` from the vehicle to the seabed): with a
@@ -513,12 +546,14 @@ class VehicleInputs:
         for sounding, (z, z_var) in pairs:  # type: ignore[misc]
             if isinstance(sounding, DepthSample):
                 s = sounding
+                z = self.vehicle_depth_at(s.stamp_ns, z)
                 var = s.variance if math.isfinite(s.variance) and s.variance > 0 else \
                     self.mapper.config.measurement_variance
                 out += self.mapper.add(DepthSample(s.stamp_ns, s.range + z, var + z_var,
                                                    s.min_range + z, s.max_range + z, s.frame_id))
             else:
                 stamp, (drop, offsets, var, errors), frame = sounding  # type: ignore[misc]
+                z = self.vehicle_depth_at(stamp, z)
                 # the vehicle-depth error is one more source shared by every beam
                 n = drop.shape[0]
                 errors = PingErrors(errors.beam_depth, errors.beam_offset,
@@ -545,6 +580,8 @@ class VehicleInputs:
             self._pending.clear()
             self._newest_ns = 0
             self._vertical.reset()
+            self._depth_stamps.clear()
+            self._depths.clear()
 
 
 __all__ = ['MOTION_INPUTS', 'REJECTIONS', 'SONAR_INPUTS', 'STANDARD_GRAVITY',
