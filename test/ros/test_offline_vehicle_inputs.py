@@ -15,6 +15,11 @@ only by the floating-point reduction order inside numpy (below 1e-12 m over a fe
 updates); 1e-9 m on every position is three orders above that, and any message lost,
 reordered or read differently fails it.
 
+The last test is the accuracy acceptance of ``test/ros/test_vehicle_inputs.py`` offline, on
+this bag: each mode's position RMSE within 1.2× the map-frame inputs' (+2 cm). Measured: every
+single-beam mode 0.058 m, the multibeam 0.066 m (with the vehicle depth taken at the nearest
+sample instead of interpolated, docs/vehicle.md §3, the multibeam was at 0.65 m).
+
 The products record the vertical datum and the map origin: with a vehicle-depth input the
 depths are below ``vertical_datum`` (map.nc ``vertical_datum`` and the CF standard name, the
 summary's settings), without one below the survey plane.
@@ -45,8 +50,10 @@ from wiener_mapping_sim.make_sample_bags import write_survey_bag
 TOLERANCE_M = 1e-9
 ORIGIN = [43.6, 7.3]
 
-#: sim_node parameters of the survey (20 s at 10 Hz, sonar stamps jittered by ±20 ms and 5 %
-#: of the pings lost, so the merge reorders and the vertical matcher pairs).
+#: sim_node parameters of the survey: 20 s at 10 Hz, pings at times jittered by ±20 ms between
+#: the ticks and 5 % of them lost (so the merge reorders and the vertical matcher pairs and
+#: interpolates), the AHRS noise-free as in test/ros/test_vehicle_inputs.py (so the accuracy
+#: test below compares like with like).
 SIM = {'vehicle_sensors': True, 'multibeam_beams': 32, 'sonar_rate_hz': 10.0, 'seed': 5,
        'heading_std': 0.0, 'process_noise_density': 0.002, 'sonar_jitter_sec': 0.02,
        'dropout_probability': 0.05}
@@ -141,3 +148,17 @@ def test_offline_map_equals_the_node_in_every_vehicle_input_mode(
     if with_depth:
         assert name == 'sea_floor_depth_below_sea_surface'
 
+
+
+def test_every_vehicle_input_mode_localizes_offline_as_the_map_frame_inputs(
+        vehicle_bag: Path, tmp_path: Path) -> None:
+    """The acceptance of test/ros/test_vehicle_inputs.py, offline: each mode's position RMSE
+    within 1.2× the map-frame inputs' on the same survey (+2 cm, see that test)."""
+    rmse = {}
+    for mode in MODES:
+        summary, _ = run_map(vehicle_bag, tmp_path / mode, params_file=_params(tmp_path, mode),
+                             progress=False)
+        rmse[mode] = summary['ground_truth']['position_rmse_m']
+    assert rmse['map'] < 0.2, rmse
+    for mode, value in rmse.items():
+        assert value <= 1.2 * rmse['map'] + 0.02, (mode, rmse)
