@@ -471,6 +471,10 @@ HEADING_STD = 0.005
 PRESSURE_STD = 50.0
 BEAM_OUTLIER = 0.02
 
+#: Velocity process-noise density of the simulated vehicle in ``beams`` runs (m²/s;
+#: ``--sim-process-noise``; the filter's is ``process_noise`` of the settings).
+SIM_PROCESS_NOISE = PROCESS_NOISE
+
 
 def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
               **extra: Any) -> dict[str, Any]:
@@ -482,7 +486,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     from wiener_mapping_sim.trajectories import VehicleSimulator
     seabed = terrain(terrain_name, seed)
     sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
-                          process_noise_density=PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
+                          process_noise_density=SIM_PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
                           sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
                           dropout_probability=DROPOUT, outlier_probability=OUTLIER,
                           outlier_magnitude=OUTLIER_M, initial_position=(BOX[0], BOX[2]),
@@ -536,7 +540,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     st = mapper.stats()
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
-            'beam_outlier': BEAM_OUTLIER,
+            'beam_outlier': BEAM_OUTLIER, 'sim_process_noise': SIM_PROCESS_NOISE,
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,
             'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
@@ -660,8 +664,9 @@ def cmd_beams(a: argparse.Namespace) -> int:
         return 0
     def extra(b: int) -> dict[str, Any]:
         return {**base, **multi} if b else base
-    global BEAM_OUTLIER
+    global BEAM_OUTLIER, SIM_PROCESS_NOISE
     BEAM_OUTLIER = a.beam_outlier             # before the worker processes fork
+    SIM_PROCESS_NOISE = a.sim_process_noise
     from wiener_mapping.stream.vehicle import SPIKE_SIGMAS, VehicleConfig
     spike = _spike(VehicleConfig().multibeam_spike_threshold, SPIKE_SIGMAS)
     done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
@@ -719,6 +724,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help='extra estimator parameters of the multibeam runs only')
     b.add_argument('--beam-outlier', type=float, default=BEAM_OUTLIER,
                    help='share of the beams with a ±5 m range error')
+    b.add_argument('--sim-process-noise', type=float, default=PROCESS_NOISE,
+                   help='velocity process-noise density of the simulated vehicle (m^2/s); '
+                   'give the filter the same with --set \'{"process_noise": [Q]}\'')
     b.add_argument('--seeds', type=int, default=5)
     b.add_argument('--workers', type=int, default=2)
     b.add_argument('--nice', type=int, default=15)
