@@ -162,3 +162,12 @@ def test_every_vehicle_input_mode_localizes_offline_as_the_map_frame_inputs(
     assert rmse['map'] < 0.2, rmse
     for mode, value in rmse.items():
         assert value <= 1.2 * rmse['map'] + 0.02, (mode, rmse)
+
+
+def test_a_bag_without_the_inputs_of_the_mode_is_refused_by_topic(tmp_path: Path) -> None:
+    """The map-frame sample bag has no IMU: body-frame mapping names the missing topic."""
+    from wiener_mapping.io.bags import BagError
+    bag = Path(__file__).resolve().parents[2] / 'bags' / 'lawnmower_2hz'
+    with pytest.raises(BagError, match='/auv/imu'):
+        run_map(bag, tmp_path / 'out', params_file=_params(tmp_path, 'body'), progress=False)
+    assert not (tmp_path / 'out').exists()

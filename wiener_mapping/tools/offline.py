@@ -78,7 +78,8 @@ from wiener_mapping.io import cdr
 from wiener_mapping.io import messages as msgs
 from wiener_mapping.io.bags import (BagError, BagWriter, RawMessage, deserialize, make_qos,
                                     message_types, open_bag)
-from wiener_mapping.io.inputs import Handler, input_subscriptions, input_topics, is_map_frame
+from wiener_mapping.io.inputs import (Handler, Subscription, input_subscriptions, input_topics,
+                                      is_map_frame)
 from wiener_mapping.io.messages import OUTPUTS, MessageSink
 from wiener_mapping.io.products import (MapOrigin, Track, position_errors, truth_depth,
                                         write_netcdf, write_report, write_summary)
@@ -372,8 +373,8 @@ _VELOCITY, _DEPTH, _TRUE_THETA, _TRUE_FREQUENCIES, _MESSAGE = range(5)
 
 @dataclass(frozen=True)
 class _Handled:
-    """An input message for one of the node's handlers (vehicle input modes): its merge
-    stream, header stamp, handler and topic (:mod:`wiener_mapping.io.inputs`)."""
+    """What an input topic's messages go to in the vehicle input modes: the merge stream,
+    the node's handler and the topic (:mod:`wiener_mapping.io.inputs`)."""
 
     stream: int
     handler: Handler
@@ -791,7 +792,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
               skip_corrupt: bool = False, node: NodeSettings | None = None) -> dict[str, Any]:
     mapper = OnlineMapper(config)
     vehicle: VehicleInputs | None = None
-    subs = []
+    subs: list[Subscription] = []
     if node is not None:
         # the node's inputs and handlers, fed in the node's merge streams (io.inputs)
         vehicle = VehicleInputs(mapper, node.vehicle, config.sync_queue_size)
