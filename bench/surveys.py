@@ -304,9 +304,14 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     error_codes: set[str] = set()
     warn_codes: set[str] = set()
 
+    jumps: list[float] = []
+
     def assess(count: int) -> None:
         h = mapper.health()
         levels.extend([h.level] * count)
+        if h.relocalizations and not math.isnan(h.last_jump) and (
+                not jumps or h.last_jump != jumps[-1]):
+            jumps.append(h.last_jump)     # the published move of each relocalization (m)
         error_codes.update(h.codes[:h.errors])
         warn_codes.update(h.codes[h.errors:])
 
@@ -369,6 +374,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
         'relocalizations': stats.relocalizations,
+        'jumps': [j if math.isfinite(j) else None for j in jumps],
         'updates': stats.updates, 'accepted': stats.accepted, 'outliers': stats.outliers,
         'numerical': stats.numerical, 'true_outliers': data.outliers,
         'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),

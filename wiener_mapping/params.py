@@ -384,8 +384,8 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                     1e-3, 1e6, group='health'),
     'health_rate_warn': ParamSpec(0.5, '', 'share of the learned nominal input rate below which '
                                   'a stream gives WARN', 0.0, 1.0, group='health'),
-    'health_jump_error': ParamSpec(1.5, 'm', 'a relocalization that moves the estimate farther '
-                                   'gives ERROR until the window is clean', 1e-6, 1e9,
+    'health_jump_error': ParamSpec(1.5, 'm', 'a relocalization that moves the published estimate '
+                                   'farther gives ERROR until the window is clean', 1e-6, 1e9,
                                    group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),

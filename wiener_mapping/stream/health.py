@@ -22,8 +22,8 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
 ``gated_error``, a position standard deviation beyond ``position_std_error``, a velocity gap
-beyond ``gap_error``, or a relocalization that had to move the estimate by more than
-``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
+beyond ``gap_error``, or a relocalization that had to move the published estimate by more
+than ``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
 detection rates are in docs/health.md.
 """
 
@@ -237,7 +237,8 @@ class HealthMonitor:
         self._relocalizing = message
 
     def relocalized(self, jump_m: float) -> None:
-        """The relocalization ended and moved the estimate by ``jump_m`` metres."""
+        """The relocalization ended and moved the published estimate by ``jump_m`` metres
+        (``HypothesisBank.jump``, docs/health.md §3)."""
         self._relocalizing = ''
         self.last_jump = float(jump_m)
         if jump_m > self.thresholds.jump_error:

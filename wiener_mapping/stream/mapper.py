@@ -952,6 +952,8 @@ class OnlineMapper:
         for i, rec in enumerate(replay):
             bank.step(rec, predict=i > 0, prune=False)
         bank.prune()
+        # the jump is measured from what was published at the end of the replay
+        bank.published_at(self._summary.position)
         self._bank = bank
         self._since_seed = 0
         self._stats.relocalizations += 1
@@ -979,8 +981,9 @@ class OnlineMapper:
         self._summary = self._filter.summary(self._state)
         self._bank = None
         self._health.relocalized(math.inf if forced else jump)
-        self._event('relocalized', f'relocalized after {bank.pairs} depths: the estimate moved '
-                    f'{jump:.3f} m from its dead-reckoned position'
+        self._event('relocalized', f'relocalized after {bank.pairs} depths: the published '
+                    f'estimate moved {jump:.3f} m ({bank.rewound_jump():.3f} m from the '
+                    'dead-reckoned rewound estimate)'
                     + (' (did not converge; the best hypothesis was taken)' if forced else ''))
 
 def _reseat_local(state: LocalState, position: np.ndarray, cov: np.ndarray) -> LocalState:

@@ -193,6 +193,10 @@ class HypothesisBank:
         self.settings = settings
         #: position of the estimate the bank started from (m), to measure the jump.
         self.start_position = start_position
+        #: the position the pipeline published when the bank started (m), moved by the
+        #: displacements of the pairs since (set by :meth:`published_at`; the rewound start
+        #: until then): what the published estimate would be had no relocalization run.
+        self.published_ref = np.array(start_position, dtype=float)
         self.pairs = 0
         #: the hypotheses' states after the last time update (before its measurement update)
         self.predicted = state
@@ -259,6 +263,7 @@ class HypothesisBank:
             self.state = filt.predict(self.state, record.displacement, record.dt,
                                       record.extra_variance)
             self.ref_mean = self.ref_mean + record.displacement
+            self.published_ref = self.published_ref + record.displacement
             self.ref_cov = (self.ref_cov + filt.process_noise * record.dt
                             + record.extra_variance * np.eye(2))
         self.predicted = self.state
@@ -322,9 +327,22 @@ class HypothesisBank:
         """The best hypothesis's state after the last time update, unbatched."""
         return take(self.predicted, self.best)
 
+    def published_at(self, position: np.ndarray) -> None:
+        """The pipeline published ``position`` (m) at the last pair the bank has seen (the end
+        of its replay); :meth:`jump` measures the move from there."""
+        self.published_ref = np.array(position, dtype=float)
+
     def jump(self) -> float:
-        """Distance (m) from the best hypothesis to the dead-reckoned position of the estimate
-        the bank started from: how far the relocalization moved the estimate."""
+        """Distance (m) from the best hypothesis to the published reference
+        (:attr:`published_ref`): how far the relocalization moved the *published* estimate
+        (docs/health.md §3)."""
+        pos = self.filter.summary(self.state).position[self.best]
+        return float(np.hypot(*(pos - self.published_ref)))
+
+    def rewound_jump(self) -> float:
+        """Distance (m) from the best hypothesis to the dead-reckoned position of the rewound
+        estimate the bank was seeded from (``x_ref``): the move including the corrections the
+        depths of the replayed stretch would have made anyway."""
         pos = self.filter.summary(self.state).position[self.best]
         return float(np.hypot(*(pos - self.ref_mean)))
 

@@ -1,0 +1,32 @@
+"""The relocalization bank (stream.recovery): what its jump measures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wiener_mapping.filters import FilterPrior, make_filter
+from wiener_mapping.models import FourierBasis
+from wiener_mapping.stream.recovery import HypothesisBank, PairRecord, RecoverySettings
+
+
+def _bank() -> HypothesisBank:
+    model = FourierBasis.preset('thesis')
+    filt = make_filter('joint', model, 0.01 * np.eye(2), 0.01)
+    k = model.size
+    base = filt.initial(FilterPrior(np.full(k, 0.5), 0.01 * np.eye(k), np.zeros(2),
+                                    0.04 * np.eye(2)))
+    return HypothesisBank.seed(filt, base, RecoverySettings())
+
+
+def test_the_jump_is_the_move_of_the_published_estimate_not_of_the_rewound_one() -> None:
+    bank = _bank()
+    # the bank was seeded at the rewound estimate (0, 0); by the end of its replay the
+    # pipeline had corrected its estimate to (0.8, 0) and published that
+    bank.published_at(np.array([0.8, 0.0]))
+    bank.step(PairRecord(0, np.array([1.0, 0.0]), 1.0, 0.0, 0.0, 0.01, None), measure=False,
+              prune=False)
+    best = bank.filter.summary(bank.best_state()).position
+    # both references follow the displacement since: (1.8, 0) and (1, 0)
+    assert bank.jump() == pytest.approx(float(np.hypot(*(best - [1.8, 0.0]))))
+    assert bank.rewound_jump() == pytest.approx(float(np.hypot(*(best - [1.0, 0.0]))))
