@@ -220,9 +220,14 @@ estimator_node:
     health_rate_window: 10.0
     # A stream whose rate falls below this share of its learned nominal rate gives WARN.
     health_rate_warn: 0.5
-    # A relocalization that moves the estimate farther than this from where it dead-reckons
-    # gives ERROR until the window is clean [m].
+    # A relocalization that moves the published estimate farther than this gives ERROR until
+    # the window is clean [m].
     health_jump_error: 1.5
+    # Window over which the estimate's move is compared with dead reckoning [pairs].
+    health_drift_window: 50
+    # Tail probability of the chi-square bound of that comparison: beyond it the estimate is
+    # drifting (WARN) and a relocalization starts; 0 turns the test off.
+    health_drift_alpha: 0.0001
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------
     # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis

@@ -387,6 +387,11 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'health_jump_error': ParamSpec(1.5, 'm', 'a relocalization that moves the published estimate '
                                    'farther gives ERROR until the window is clean', 1e-6, 1e9,
                                    group='health'),
+    'health_drift_window': ParamSpec(50, 'pairs', 'window over which the estimate\'s move is '
+                                     'compared with dead reckoning', 2, 100000, group='health'),
+    'health_drift_alpha': ParamSpec(1e-4, '', 'tail probability of the chi-square bound of that '
+                                    'comparison: beyond it WARN and a relocalization (0: off)',
+                                    0.0, 0.5, group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
     'recovery_trigger': ParamSpec(0.2, '', 'share of gated depths in the health window that '

@@ -153,6 +153,8 @@ class MapperConfig:
     health_rate_window: float = _default('health_rate_window')
     health_rate_warn: float = _default('health_rate_warn')
     health_jump_error: float = _default('health_jump_error')
+    health_drift_window: int = _default('health_drift_window')
+    health_drift_alpha: float = _default('health_drift_alpha')
     recovery: bool = _default('recovery')
     recovery_trigger: float = _default('recovery_trigger')
     recovery_rewind: int = _default('recovery_rewind')
@@ -233,12 +235,14 @@ class MapperConfig:
             as_real(getattr(self, name), name, minimum=0.0, maximum=1.0)
         as_real(self.health_nis_alpha, 'health_nis_alpha', minimum=0.0, maximum=0.5,
                 open_minimum=True)
+        as_real(self.health_drift_alpha, 'health_drift_alpha', minimum=0.0, maximum=0.5)
         as_real(self.recovery_outlier_probability, 'recovery_outlier_probability', minimum=0.0,
                 maximum=1.0, open_maximum=True)
         if not isinstance(self.recovery, (bool, np.bool_)):
             msg = f'recovery: expected a boolean, got {self.recovery!r}'
             raise ValidationError(msg)
         for name, minimum in (('time_jump_confirm', 1), ('health_window', 1),
+                              ('health_drift_window', 2),
                               ('recovery_rewind', 1), ('recovery_cooldown', 0),
                               ('recovery_max_hypotheses', 1)):
             as_int(getattr(self, name), name, minimum)
@@ -276,7 +280,9 @@ class MapperConfig:
             position_std_error=float(self.health_position_std_error),
             gap_warn=float(self.max_velocity_gap), gap_error=float(self.health_gap_error),
             rate_window=float(self.health_rate_window), rate_warn=float(self.health_rate_warn),
-            jump_error=float(self.health_jump_error)))
+            jump_error=float(self.health_jump_error),
+            drift_window=int(self.health_drift_window),
+            drift_alpha=float(self.health_drift_alpha)))
         set_(self, 'recovery_settings', RecoverySettings(
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
             rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),

@@ -18,6 +18,11 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 * **input rates**: per stream, the accepted messages over the last ``rate_window`` seconds of
   stream time against the nominal rate, learned as the median stamp interval of the stream's
   first :data:`RATE_LEARN_SAMPLES` intervals.
+* **drift**: over the last ``drift_window`` pairs, the estimate's move minus the integrated
+  displacements (the filter's own corrections), ``d = (x_t − x_0) − Σu``, against
+  ``S = P_t + P_0 + Σ(Q·Δt + gap inflation)`` as ``dᵀS⁻¹d``, χ²₂ for a consistent filter; beyond
+  ``χ²₂(1 − drift_alpha)`` the estimate slid away from dead reckoning faster than the process
+  noise allows (docs/health.md §1).
 
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
@@ -66,6 +71,8 @@ class HealthThresholds:
         rate_warn: fraction of the nominal rate below which a stream gives WARN.
         jump_error: a relocalization that moved the estimate by more than this (m) gives ERROR
             until the window is clean.
+        drift_window: pairs over which the filter's move is compared with dead reckoning.
+        drift_alpha: tail probability of the χ²₂ bound of that comparison (0: not tested).
     """
 
     window: int = 50
@@ -80,6 +87,8 @@ class HealthThresholds:
     rate_window: float = 10.0
     rate_warn: float = 0.5
     jump_error: float = 1.5
+    drift_window: int = 50
+    drift_alpha: float = 1e-4
 
 
 @dataclass(frozen=True)
@@ -102,10 +111,14 @@ class Health:
         missing: messages missing per stream by the stamp intervals (an interval of n nominal
             periods counts n − 1), since the nominal rate was learned.
         lost: whether the estimate is considered lost (the ERROR conditions).
+        drift: the filter's move against dead reckoning over the drift window, as the
+            Mahalanobis statistic ``dᵀ S⁻¹ d`` (χ²₂ for a consistent filter; NaN until the window
+            is full).
+        drift_bound: its bound ``χ²₂(1 − drift_alpha)``.
         relocalizations: relocalizations started so far.
         last_jump: distance (m) the last relocalization moved the estimate (NaN if none).
         codes: a short code per reason (``gated``, ``position_std``, ``gap``, ``jump``,
-            ``relocalizing``, ``nis``, ``rate``).
+            ``relocalizing``, ``drift``, ``nis``, ``rate``).
         errors: how many of the reasons are ERROR reasons (they come first).
     """
 
@@ -123,6 +136,8 @@ class Health:
     nominal_rates_hz: dict[str, float]
     missing: dict[str, int]
     lost: bool
+    drift: float = math.nan
+    drift_bound: float = math.inf
     relocalizations: int = 0
     last_jump: float = math.nan
     codes: tuple[str, ...] = ()
@@ -187,12 +202,21 @@ class HealthMonitor:
         self.relocalizations = 0
         self.last_jump = math.nan
         self._bounds_cache: dict[int, tuple[float, float]] = {}
+        # (position, its covariance, summed displacement, summed step covariance) per pair
+        self._track: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque()
+        self._disp_sum = np.zeros(2)
+        self._step_cov_sum = np.zeros((2, 2))
+        self._drift = math.nan
+        a = self.thresholds.drift_alpha
+        # χ²₂ quantile in closed form: P(χ²₂ > c) = exp(−c/2)
+        self.drift_bound = -2.0 * math.log(a) if a > 0.0 else math.inf
 
     # ------------------------------------------------------------------------------ inputs
 
     def reset(self) -> None:
         """Forget the windows (a new epoch); the learned nominal rates are kept."""
         self._clear_window()
+        self._clear_track()
         self._newest = [0, 0]
         self._jump_pending = False
         self._relocalizing = ''
@@ -207,9 +231,15 @@ class HealthMonitor:
             self._newest[stream] = stamp_ns
 
     def observe(self, normalized_innovation: float, position_cov: np.ndarray,
-                velocity_gap: float) -> None:
+                velocity_gap: float, position: np.ndarray | None = None,
+                displacement: np.ndarray | None = None,
+                step_cov: np.ndarray | None = None) -> None:
         """One processed pair: its ``ν = e/√s``, the new position covariance (m²), the
-        longest velocity gap of its step (s)."""
+        longest velocity gap of its step (s); with ``position`` (m), the step's integrated
+        ``displacement`` (m) and the covariance it adds (``step_cov``, m²: process noise and
+        gap inflation), the drift test (docs/health.md §1)."""
+        if position is not None and displacement is not None and step_cov is not None:
+            self._observe_track(position, position_cov, displacement, step_cov)
         nu = normalized_innovation
         gated = not math.isfinite(nu) or abs(nu) > self.thresholds.gate
         nu2 = 0.0 if gated else nu * nu
@@ -236,11 +266,48 @@ class HealthMonitor:
             self.relocalizations += 1
         self._relocalizing = message
 
+    def _observe_track(self, position: np.ndarray, position_cov: np.ndarray,
+                       displacement: np.ndarray, step_cov: np.ndarray) -> None:
+        """The drift statistic over the last ``drift_window`` pairs: ``d = (x_t − x_0) − Σ u``
+        (the filter's own corrections), ``S = P_t + P_0 + Σ(Q·Δt + gap)``."""
+        self._disp_sum = self._disp_sum + displacement
+        self._step_cov_sum = self._step_cov_sum + step_cov
+        x = np.array(position, dtype=float)
+        p = np.array(position_cov, dtype=float)
+        self._track.append((x, p, self._disp_sum, self._step_cov_sum))
+        n = self.thresholds.drift_window
+        if len(self._track) > n + 1:
+            self._track.popleft()
+        if len(self._track) <= n:
+            self._drift = math.nan
+            return
+        x0, p0, d0, c0 = self._track[0]
+        d = (x - x0) - (self._disp_sum - d0)
+        cov = p + p0 + (self._step_cov_sum - c0)
+        try:
+            low = np.linalg.cholesky(0.5 * (cov + cov.T))
+        except np.linalg.LinAlgError:
+            self._drift = math.nan
+            return
+        z = np.linalg.solve(low, d)
+        self._drift = float(z @ z)
+
+    def _clear_track(self) -> None:
+        self._track.clear()
+        self._drift = math.nan
+
+    @property
+    def drifting(self) -> bool:
+        """Whether the filter moved against dead reckoning beyond the χ²₂ bound over the
+        drift window (O(1))."""
+        return math.isfinite(self._drift) and self._drift > self.drift_bound
+
     def relocalized(self, jump_m: float) -> None:
         """The relocalization ended and moved the published estimate by ``jump_m`` metres
         (``HypothesisBank.jump``, docs/health.md §3)."""
         self._relocalizing = ''
         self.last_jump = float(jump_m)
+        self._clear_track()     # the published estimate moved on purpose
         if jump_m > self.thresholds.jump_error:
             self._jump_pending = True
             self._clear_window()    # the window must fill again with clean pairs
@@ -335,6 +402,10 @@ class HealthMonitor:
                            f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
         if self._relocalizing:
             warns.insert(0, ('relocalizing', f'relocalizing: {self._relocalizing}'))
+        elif self.drifting:
+            warns.append(('drift', f'inconsistent: the estimate moved against dead reckoning '
+                          f'by χ² {self._drift:.3g} over {th.drift_window} depths (bound '
+                          f'{self.drift_bound:.3g})'))
         if k >= 10 and nis > hi:
             warns.append(('nis', f'innovations larger than the model expects: NIS {nis:.3g} '
                           f'above its bound {hi:.3g}'))
@@ -345,7 +416,7 @@ class HealthMonitor:
         missing = {name: self._rates[i].missing for i, name in enumerate(STREAMS)}
         return Health(level, reasons[0] if reasons else 'tracking', reasons, n, share, nis,
                       (lo, hi), std, gap, silence, rates, nominal, missing, bool(errors),
-                      self.relocalizations, self.last_jump, codes, len(errors))
+                      self._drift, self.drift_bound, self.relocalizations, self.last_jump, codes, len(errors))
 
 
 __all__ = ['ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES', 'WARN', 'Health',

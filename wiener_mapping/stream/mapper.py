@@ -849,7 +849,8 @@ class OnlineMapper:
                          position_cov=after.position_cov)
         self._stats.count_update(status, nis)
         if status != 'shed':
-            self._health.observe(nis, after.position_cov, gap)
+            self._health.observe(nis, after.position_cov, gap, after.position, rec.displacement,
+                                 filt.process_noise * rec.dt + rec.extra_variance * np.eye(2))
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
@@ -860,7 +861,8 @@ class OnlineMapper:
         if (self._bank is None and self._can_recover and status != 'shed'
                 and self._since_seed >= self._recovery.cooldown
                 and self._health.window_pairs >= self._health.thresholds.window
-                and self._health.gated_share >= self._recovery.trigger):
+                and (self._health.gated_share >= self._recovery.trigger
+                     or self._health.drifting)):
             self._relocalize()
         return EstimateUpdate(rec.stamp_ns, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
@@ -969,9 +971,10 @@ class OnlineMapper:
         """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
         pairs = self._history.pairs()
         share = self._health.gated_share
-        self._seed_bank(pairs[0].predicted, None, pairs,
-                        f'{100 * share:.0f} % of the last {self._health.window_pairs} depths '
-                        f'gated; rewound {len(pairs)} pairs')
+        why = ('the estimate drifted against dead reckoning' if self._health.drifting
+               and share < self._recovery.trigger else
+               f'{100 * share:.0f} % of the last {self._health.window_pairs} depths gated')
+        self._seed_bank(pairs[0].predicted, None, pairs, f'{why}; rewound {len(pairs)} pairs')
 
     def _collapse(self, forced: bool) -> None:
         bank = self._bank
