@@ -849,7 +849,8 @@ class OnlineMapper:
                          position_cov=after.position_cov)
         self._stats.count_update(status, nis)
         if status != 'shed':
-            self._health.observe(nis, after.position_cov, gap)
+            self._health.observe(nis, after.position_cov, gap, after.position, rec.displacement,
+                                 filt.process_noise * rec.dt + rec.extra_variance * np.eye(2))
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
@@ -860,7 +861,8 @@ class OnlineMapper:
         if (self._bank is None and self._can_recover and status != 'shed'
                 and self._since_seed >= self._recovery.cooldown
                 and self._health.window_pairs >= self._health.thresholds.window
-                and self._health.gated_share >= self._recovery.trigger):
+                and (self._health.gated_share >= self._recovery.trigger
+                     or self._health.drifting)):
             self._relocalize()
         return EstimateUpdate(rec.stamp_ns, after.theta, after.theta_cov, after.position,
                               after.position_cov, e, s, nis, status == 'accepted', status,
@@ -952,6 +954,8 @@ class OnlineMapper:
         for i, rec in enumerate(replay):
             bank.step(rec, predict=i > 0, prune=False)
         bank.prune()
+        # the jump is measured from what was published at the end of the replay
+        bank.published_at(self._summary.position)
         self._bank = bank
         self._since_seed = 0
         self._stats.relocalizations += 1
@@ -967,9 +971,10 @@ class OnlineMapper:
         """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
         pairs = self._history.pairs()
         share = self._health.gated_share
-        self._seed_bank(pairs[0].predicted, None, pairs,
-                        f'{100 * share:.0f} % of the last {self._health.window_pairs} depths '
-                        f'gated; rewound {len(pairs)} pairs')
+        why = ('the estimate drifted against dead reckoning' if self._health.drifting
+               and share < self._recovery.trigger else
+               f'{100 * share:.0f} % of the last {self._health.window_pairs} depths gated')
+        self._seed_bank(pairs[0].predicted, None, pairs, f'{why}; rewound {len(pairs)} pairs')
 
     def _collapse(self, forced: bool) -> None:
         bank = self._bank
@@ -979,8 +984,9 @@ class OnlineMapper:
         self._summary = self._filter.summary(self._state)
         self._bank = None
         self._health.relocalized(math.inf if forced else jump)
-        self._event('relocalized', f'relocalized after {bank.pairs} depths: the estimate moved '
-                    f'{jump:.3f} m from its dead-reckoned position'
+        self._event('relocalized', f'relocalized after {bank.pairs} depths: the published '
+                    f'estimate moved {jump:.3f} m ({bank.rewound_jump():.3f} m from the '
+                    'dead-reckoned rewound estimate)'
                     + (' (did not converge; the best hypothesis was taken)' if forced else ''))
 
 def _reseat_local(state: LocalState, position: np.ndarray, cov: np.ndarray) -> LocalState:
