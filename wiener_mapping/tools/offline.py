@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import math
 import os
+import secrets
 import shutil
 import sys
 import tempfile
@@ -743,8 +744,9 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
         try:
             created = _make_parents(out)
             _remove_stale_partials(out)
-            tmp = Path(tempfile.mkdtemp(prefix=f'{_partial_prefix(out)}{os.getpid()}-',
-                                        dir=out.parent))
+            # named before it exists, so a signal right after the mkdir still finds it to remove
+            tmp = out.parent / f'{_partial_prefix(out)}{os.getpid()}-{secrets.token_hex(4)}'
+            tmp.mkdir(mode=0o700)
         except OSError as exc:
             msg = f'cannot create the output directory {out}: {_oneline(exc)}'
             raise OfflineError(msg) from None
@@ -761,7 +763,7 @@ def map_bag(bag_path: str | PathLike[str], out_dir: str | PathLike[str], *,
             summary['seconds'] = time.perf_counter() - t_start
             summary = write_summary(tmp / 'summary.json', summary)
             mode = 0o777 & ~_umask()
-            os.chmod(tmp, mode)   # mkdtemp makes it private; the result is an ordinary dir
+            os.chmod(tmp, mode)   # the work folder is private; the result is an ordinary dir
             _install(tmp, out)
         except OSError as exc:
             msg = f'cannot write the results into {out}: {_oneline(exc)}'
