@@ -338,7 +338,9 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
     refined with the hsgp model as ``~/refine`` does: map RMSE over the box and within 2 m of
     the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds.
 
-    ``method``: ``'hsgp'`` maps online with the hsgp model and refines its window;
+    ``method``: ``'local'`` maps online with the local model (the real-seabed default) and
+    refines the local model itself over its window (docs/refinement.md §10); ``'hsgp'`` maps
+    online with the hsgp model and refines its window;
     ``'local_to_hsgp'`` maps online with the local model (the real-seabed default, seconds
     instead of minutes online) and refines its window — the same record, its filtered path as
     the first linearization — with the hsgp model from that model's prior.
@@ -347,7 +349,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
 
     seabed = rs.terrain(terrain, seed)
     log = rs.simulate(seabed, seed, rs.DURATION_S if duration_s is None else duration_s)
-    online_method = 'local' if method == 'local_to_hsgp' else method
+    online_method = 'local' if method in ('local', 'local_to_hsgp') else method
     mapper = OnlineMapper(rs.config(online_method))
     t0 = time.perf_counter()
     rs.feed(_WithoutThetaCov(mapper), log)
@@ -664,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
                                       'refined (results/refine_seabed.jsonl)')
     pool(q)
     q.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'jacksboro_b', 'fractal'])
-    q.add_argument('--method', default='hsgp', choices=('hsgp', 'local_to_hsgp'),
+    q.add_argument('--method', default='local', choices=('local', 'hsgp', 'local_to_hsgp'),
                    help='online model (and refined with hsgp); see seabed_one')
     q.add_argument('--seeds', type=int, default=2)
     q.set_defaults(fn=cmd_seabed)

@@ -268,6 +268,9 @@ estimator_node:
     refine_epsilon: 0.0001
     # Iteration cap of the refinement [iterations].
     refine_max_iterations: 100
+    # Local map model: the along-track residual of the refinement [m] (it can move the whole
+    # path to explain a misfit, so it needs a larger one than the filter; 0 = residual_std).
+    refine_residual_std: 0.75
     # A ~/refine call while a refinement runs: reject (answered "busy" at once; cancel with
     # ~/refine_cancel) or supersede (the running one is cancelled and answered "superseded",
     # the new call refines the newer window).

@@ -427,6 +427,11 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                 'step', 1e-15, 1e3, group='refine'),
     'refine_max_iterations': ParamSpec(100, 'iterations', 'refinement iteration cap',
                                        1, 100000, group='refine'),
+    'refine_residual_std': ParamSpec(0.75, 'm', 'local map model: the along-track residual '
+                                     'of the refinement (it can move the whole path to explain '
+                                     'a misfit, so it needs a larger one than the filter; '
+                                     'docs/refinement.md §10); 0 = residual_std', 0.0, 1e3,
+                                     group='refine'),
     'path_max_poses': ParamSpec(10000, 'poses', 'length of the filtered path history',
                                 1, 10_000_000, group='outputs'),
     'innovation_window': ParamSpec(50, 'updates', 'window of the normalized-innovation RMS',

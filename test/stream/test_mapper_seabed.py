@@ -81,10 +81,29 @@ def test_local_model_needs_the_joint_filter_and_bounds() -> None:
         MapperConfig(map_model='hsgp', **{**SETTINGS, 'map_bounds': None})
 
 
-def test_local_model_has_no_batch_refinement() -> None:
+def test_local_model_refines_its_whole_map_and_refuses_the_dual_estimator(survey) -> None:
+    """``refine_method: survey`` refines the local model itself (docs/refinement.md §10): θ
+    over every feature, finite, a pose and a PD covariance per pair; Algorithm 1 (a global
+    basis) is refused with the reason."""
+    seabed, log = survey
+    dual = OnlineMapper(MapperConfig(map_model='local', refine_method='dual', **SETTINGS))
+    with pytest.raises(RefineUnavailable, match='survey'):
+        dual.begin_refine()
     mapper = OnlineMapper(MapperConfig(map_model='local', **SETTINGS))
-    with pytest.raises(RefineUnavailable):
+    with pytest.raises(RefineUnavailable, match='too few'):
         mapper.begin_refine()
+    _feed(mapper, log)
+    result = mapper.refine()
+    k = mapper.model.size
+    assert result.theta.shape == (k,) and result.theta_cov.shape == (k, k)
+    assert result.states.shape == (result.samples, 2)
+    assert np.all(np.isfinite(result.theta)) and np.all(np.isfinite(result.states))
+    assert np.linalg.eigvalsh(result.states_cov).min() > 0.0
+    assert result.estimate.converged
+    # along the true track the refined map explains most of the relief
+    track = log.sonar_positions
+    err = mapper.model.features(track) @ result.theta - seabed.depth(track)
+    assert np.sqrt(np.mean(err ** 2)) < 0.5 * np.std(seabed.depth(track))
 
 
 @pytest.mark.parametrize('model', ['local', 'hsgp'])

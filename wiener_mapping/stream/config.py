@@ -98,6 +98,8 @@ class MapperConfig:
         refine_min_samples: fewest buffered pairs a refinement accepts.
         refine_epsilon: refinement convergence threshold on ‖Δθ̂‖ (m; thesis 1e-4).
         refine_max_iterations: refinement iteration cap.
+        refine_residual_std: the local model's along-track residual σ_b in the refinement (m;
+            0: ``residual_std``; docs/refinement.md §10).
         path_max_poses: length of the filtered path history (poses).
         innovation_window: number of recent normalized innovations in the RMS statistic.
         map_model: ``'fourier'``, ``'hsgp'`` or ``'local'`` (:data:`~wiener_mapping.params.MAP_MODELS`).
@@ -171,6 +173,7 @@ class MapperConfig:
     refine_min_samples: int = _default('refine_min_samples')
     refine_epsilon: float = _default('refine_epsilon')
     refine_max_iterations: int = _default('refine_max_iterations')
+    refine_residual_std: float = _default('refine_residual_std')
     path_max_poses: int = _default('path_max_poses')
     innovation_window: int = _default('innovation_window')
     map_model: str = _default('map_model')
@@ -262,6 +265,7 @@ class MapperConfig:
             raise ValidationError(msg)
         as_choice(self.map_linearization, 'map_linearization', LINEARIZATIONS)
         as_real(self.residual_std, 'residual_std', minimum=0.0, unit='m')
+        as_real(self.refine_residual_std, 'refine_residual_std', minimum=0.0, unit='m')
         as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
                 unit='m')
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)

@@ -654,16 +654,27 @@ class OnlineMapper:
                 ``refine_min_samples`` pairs are buffered (``'too_few_samples'``), or the
                 window is too long for ``refine_method='dual'`` (``'too_many_samples'``).
         """
-        if self.config.map_model == 'local':
-            msg = ("the local map model has no batch refinement (it needs a global basis: "
-                   "map_model hsgp or fourier)")
+        local = self.config.map_model == 'local'
+        if local and self.config.refine_method == 'dual':
+            msg = ("the local map model has no dual (Algorithm 1) refinement: it needs a global "
+                   "basis; use refine_method survey")
             raise RefineUnavailable('not_supported', msg)
         with self._lock:
             window = self._window.begin(self.config.refine_method)
             epoch = self._stats.epoch
             current = self._summary
+            # the local filter's summary holds the active tiles only: the whole map's mean
+            full = (self._filter.map_mean(self._state)  # type: ignore[attr-defined]
+                    if local else None)
         try:
-            task = make_task(window, self._window_prior(window.prior), current, self.config)
+            local_map = None
+            if full is not None:
+                # the configured prior: a window that starts after a reset does not carry the
+                # map learned before it (docs/refinement.md §10)
+                mean, var = self._map_prior
+                local_map = (mean, var if var.ndim == 1 else np.diagonal(var), full)
+            task = make_task(window, self._window_prior(window.prior), current, self.config,
+                             local_map)
         except BaseException:
             self._finish_refine()
             raise
@@ -1028,7 +1039,8 @@ def _linear_depths(model: MapModel, pts: np.ndarray, theta: np.ndarray,
                    theta_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(φ (n, K), h_θ̂ (n,), √(φᵀΣθφ) (n,))`` at the points ``pts`` ``(n, 2)`` (m)."""
     phi = model.features(pts)
-    var = np.einsum('nk,kl,nl->n', phi, theta_cov, phi)
+    # a BLAS product: the three-operand einsum loops over n·K² in C (minutes for 10³ terms)
+    var = np.einsum('nk,nk->n', phi @ theta_cov, phi)
     return phi, phi @ theta, np.sqrt(np.maximum(var, 0.0))
 
 

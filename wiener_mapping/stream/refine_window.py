@@ -41,9 +41,11 @@ from typing import TYPE_CHECKING, Final, Protocol, Union
 import numpy as np
 
 from wiener_mapping.batch.dual_estimator import DualResult, dual_estimate
+from wiener_mapping.batch.local_map import refine_local
 from wiener_mapping.batch.smoother import SurveyEstimate, refine_survey
 from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.models.base import MapModel
+from wiener_mapping.models.local import LocalBasis
 from wiener_mapping.params import REFINE_METHODS
 from wiener_mapping.record import Record
 from wiener_mapping.validation import as_int, as_real
@@ -282,6 +284,11 @@ class RefineTask:
         saturation: robust threshold of the survey method (σ; None: off).
         epsilon: convergence threshold on ``‖Δθ̂‖`` (m).
         max_iterations: iteration cap.
+        residual_std, residual_length: the local model's along-track residual σ_b (m; 0:
+            none) and its correlation length λ (m); unused by the global models.
+
+    For the local map model ``theta_mean``/``initial_theta`` hold every feature (``(K,)``)
+    and ``theta_cov``/``initial_theta_cov`` the ``(K,)`` prior variances.
     """
 
     method: str
@@ -300,6 +307,8 @@ class RefineTask:
     saturation: float | None
     epsilon: float
     max_iterations: int
+    residual_std: float = 0.0
+    residual_length: float = 2.0
 
     @property
     def samples(self) -> int:
@@ -312,7 +321,8 @@ def run_task(task: RefineTask, should_stop: Callable[[], bool] | None = None
     """Run a task's refinement in this thread: ``(estimate, seconds)``.
 
     ``'survey'`` is :func:`~wiener_mapping.batch.smoother.refine_survey` started from the
-    filtered path and the filter's θ; ``'dual'`` is thesis Algorithm 1 as published
+    filtered path and the filter's θ (for the local map model
+    :func:`~wiener_mapping.batch.local_map.refine_local`, docs/refinement.md §10); ``'dual'`` is thesis Algorithm 1 as published
     (:func:`~wiener_mapping.batch.dual_estimator.dual_estimate`, from dead reckoning and the
     window's priors; it cannot be cancelled).
 
@@ -326,6 +336,13 @@ def run_task(task: RefineTask, should_stop: Callable[[], bool] | None = None
         est: Estimate = dual_estimate(task.model, task.record, task.x0_mean, task.x0_cov,
                                       task.theta_mean, task.theta_cov, task.process_noise,
                                       epsilon=task.epsilon, max_iterations=task.max_iterations)
+    elif task.method == 'survey' and isinstance(task.model, LocalBasis):
+        est = refine_local(task.model, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
+                           task.theta_cov, task.process_noise,
+                           residual_std=task.residual_std, residual_length=task.residual_length,
+                           initial_states=task.initial_states, initial_theta=task.initial_theta,
+                           saturation=task.saturation, epsilon=task.epsilon,
+                           max_iterations=task.max_iterations, should_stop=should_stop)
     elif task.method == 'survey':
         est = refine_survey(task.model, task.record, task.x0_mean, task.x0_cov,
                             task.theta_mean, task.theta_cov, task.process_noise,
@@ -463,10 +480,27 @@ class RefineJob:
 
 
 def make_task(window: WindowCopy, prior: GaussianPrior, current: GaussianPrior,
-              config: MapperConfig) -> RefineTask:
+              config: MapperConfig,
+              local_map: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> RefineTask:
     """The task of a window copy: priors from its first sample, the initialization from the
-    filtered path and the filter's current θ, settings from ``config``."""
+    filtered path and the filter's current θ, settings from ``config``.
+
+    ``local_map``: for the local map model, whose filter summaries hold only the active
+    tiles, ``(prior mean (K,), prior variances (K,), current θ̂ (K,))`` of every feature.
+    """
     sat = config.innovation_saturation if config.innovation_saturation > 0 else None
+    if local_map is not None:
+        mean, var, now = (np.array(a, dtype=np.float64) for a in local_map)
+        return RefineTask(
+            method=config.refine_method, model=config.basis, record=window_record(window),
+            stamps_ns=window.stamps_ns, x0_mean=np.array(prior.position),
+            x0_cov=np.array(prior.position_cov), theta_mean=mean, theta_cov=var,
+            process_noise=config.process_noise_matrix, initial_states=window.positions,
+            initial_states_cov=window.position_covs, initial_theta=now, initial_theta_cov=var,
+            saturation=sat, epsilon=config.refine_epsilon,
+            max_iterations=config.refine_max_iterations,
+            residual_std=config.refine_residual_std or config.residual_std,
+            residual_length=config.residual_length)
     return RefineTask(
         method=config.refine_method, model=config.basis, record=window_record(window),
         stamps_ns=window.stamps_ns, x0_mean=np.array(prior.position),

@@ -1,0 +1,169 @@
+"""The local-model refinement (docs/refinement.md §10): its sparse linear algebra against dense
+references, its behaviour on a simulated survey of a seabed drawn from the model, bad input
+and cancellation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import wiener_mapping.batch.local_map as lm
+from wiener_mapping.batch.local_map import refine_local
+from wiener_mapping.batch.smoother import RefineCancelled
+from wiener_mapping.errors import EstimatorError, ValidationError
+from wiener_mapping.models import FourierBasis
+from wiener_mapping.models.local import LocalBasis
+from wiener_mapping.record import Record
+
+MODEL = LocalBasis((0.0, 12.0, 0.0, 8.0), kernel='matern32', length_scale=4.0, relief_std=1.0)
+Q = 0.01          # m²/s
+R = 0.01          # m²
+
+
+def _dense(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
+    n, nb = diag.shape[0], diag.shape[1]
+    a = np.zeros((nb * n, nb * n))
+    for t in range(n):
+        a[nb * t:nb * t + nb, nb * t:nb * t + nb] = diag[t]
+    for t in range(n - 1):
+        a[nb * (t + 1):nb * (t + 2), nb * t:nb * t + nb] = sub[t]
+        a[nb * t:nb * t + nb, nb * (t + 1):nb * (t + 2)] = sub[t].T
+    return a
+
+
+@pytest.mark.parametrize('nb', [2, 3])
+@pytest.mark.parametrize('n', [1, 2, 7])
+def test_block_marginals_equal_the_dense_inverse(nb: int, n: int) -> None:
+    rng = np.random.default_rng(10 * nb + n)
+    x = rng.normal(size=(n, nb, nb))
+    diag = x @ np.swapaxes(x, 1, 2) + 4.0 * nb * np.eye(nb)
+    sub = rng.normal(size=(n - 1, nb, nb))
+    inv = np.linalg.inv(_dense(diag, sub))
+    ref = np.array([inv[nb * t:nb * t + nb, nb * t:nb * t + nb] for t in range(n)])
+    got = lm._block_marginals(lm._factor(diag, sub), nb)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
+
+
+#: Waypoints (m): three rows along x, then three columns along y across them (the crossings
+#: are what make the path's drift observable against a map that is learned with it).
+WAYPOINTS = np.array([[0.5, 1.0], [11.5, 1.0], [11.5, 4.0], [0.5, 4.0], [0.5, 7.0], [11.5, 7.0],
+                      [10.0, 7.5], [10.0, 0.5], [6.0, 0.5], [6.0, 7.5], [2.0, 7.5], [2.0, 0.5]])
+
+
+def _survey(seed: int, n: int = 400, speed: float = 0.6) -> tuple[Record, np.ndarray,
+                                                                    np.ndarray]:
+    """The waypoint survey at ``speed`` m/s, a depth every 0.2 s from θ drawn from the model's
+    prior; the odometry is the nominal track (the truth adds the random walk of ``Q``)."""
+    rng = np.random.default_rng(seed)
+    dt = 0.2
+    seg = np.hypot(*np.diff(WAYPOINTS, axis=0).T)
+    arc = np.r_[0.0, np.cumsum(seg)]
+    s = np.minimum(np.arange(n) * dt * speed, arc[-1])
+    nominal = np.stack([np.interp(s, arc, WAYPOINTS[:, 0]), np.interp(s, arc, WAYPOINTS[:, 1])],
+                       axis=1)
+    odo = np.diff(nominal, axis=0)
+    true = nominal[0] + np.vstack([np.zeros((1, 2)), np.cumsum(
+        odo + math.sqrt(Q * dt) * rng.standard_normal((n - 1, 2)), axis=0)])
+    theta = np.zeros(MODEL.size)
+    theta[0] = 20.0
+    theta[1:] = rng.standard_normal(MODEL.size - 1) * np.sqrt(MODEL.prior_variance[1:])
+    depth = MODEL.features(true) @ theta + math.sqrt(R) * rng.standard_normal(n)
+    disp = np.vstack([np.zeros((1, 2)), odo])
+    rec = Record.create(disp, np.r_[0.0, np.full(n - 1, dt)], depth, np.full(n, R))
+    return rec, true, theta
+
+
+def _prior() -> tuple[np.ndarray, np.ndarray]:
+    mean = np.zeros(MODEL.size)
+    mean[0] = 20.0
+    var = MODEL.prior_variance.copy()
+    var[0] = 4.0
+    return mean, var
+
+
+def _refine(rec: Record, true: np.ndarray, **kw: object):
+    mean, var = _prior()
+    return refine_local(MODEL, rec, true[0], 1e-4 * np.eye(2), mean, var, Q * np.eye(2), **kw)
+
+
+def test_normal_equations_solve_and_covariances_equal_the_dense_reference() -> None:
+    """The sparse LU solve and the Schur-complement covariances against the dense inverse of
+    the same linearized system (with the residual: 3 × 3 path blocks)."""
+    rec, true, theta = _survey(1, n=120)
+    mean, var = _prior()
+    prior = lm._Prior(rec, true[0], 1e-4 * np.eye(2), Q * np.eye(2), 0.25, 2.0)
+    design = lm._Design(MODEL, lm._trees(MODEL), true, theta)
+    w = np.full(len(rec), 1.0 / R)
+    ne = lm._Normal(prior, design, w, var[design.features])
+    nb, t1 = prior.nb, len(rec)
+    uu = _dense(ne.diag, prior.sub)
+    border = ne.border.toarray()
+    full = np.block([[uu, border], [border.T, ne.info_theta]])
+    z = rec.depths + np.einsum('ti,ti->t', design.grad, true)
+    eta = np.concatenate([(prior.eta + ne.ju * (w * z)[:, None]).ravel(),
+                          mean[design.features] / var[design.features] + design.phi.T @ (w * z)])
+    ref = np.linalg.solve(full, eta)
+    u, th = ne.solve(z, mean[design.features])
+    np.testing.assert_allclose(np.concatenate([u.ravel(), th]), ref, rtol=0, atol=1e-8)
+    inv = np.linalg.inv(full)
+    sig, pos = ne.covariances()
+    n = nb * t1
+    np.testing.assert_allclose(sig, inv[n:, n:], rtol=0, atol=1e-10)
+    ref_pos = np.array([inv[nb * t:nb * t + 2, nb * t:nb * t + 2] for t in range(t1)])
+    np.testing.assert_allclose(pos, ref_pos, rtol=0, atol=1e-10)
+
+
+def test_refinement_beats_dead_reckoning_and_is_consistent_on_a_model_seabed() -> None:
+    """Seabed drawn from the model's prior, odometry without its noise, the residual as the
+    refinement uses it on real seabeds: the refined path is closer to the truth than dead
+    reckoning, the map explains most of the relief along the track, and the smoothed poses are
+    consistent (median NEES of χ²₂ is 1.39; over 400 strongly correlated poses the median of
+    one run is far from that — the drift is one slow error — so the bound is a factor of 3)."""
+    for seed in (0, 1, 2):
+        rec, true, theta = _survey(seed)
+        est = _refine(rec, true, residual_std=0.5)
+        assert est.converged
+        dr = true[0] + np.cumsum(rec.displacements, axis=0)
+        rmse = np.sqrt(np.mean(np.sum((est.states - true) ** 2, axis=1)))
+        rmse_dr = np.sqrt(np.mean(np.sum((dr - true) ** 2, axis=1)))
+        assert rmse < rmse_dr, (seed, rmse, rmse_dr)
+        h_err = MODEL.features(true) @ (est.theta - theta)
+        relief = MODEL.features(true)[:, 1:] @ theta[1:]
+        assert np.sqrt(np.mean(h_err ** 2)) < 0.5 * np.std(relief)
+        e = est.states - true
+        nees = np.einsum('ti,ti->t', e, np.linalg.solve(est.states_cov, e[..., None])[..., 0])
+        assert 1.39 / 3 < np.median(nees) < 1.39 * 3, (seed, np.median(nees))
+        assert np.all(np.linalg.eigvalsh(est.states_cov) > 0.0)
+        np.testing.assert_allclose(est.theta_cov, est.theta_cov.T)
+
+
+def test_the_residual_and_the_stages_run_and_untouched_bumps_keep_their_prior() -> None:
+    rec, true, _ = _survey(4, n=200)
+    mean, var = _prior()
+    for kw in ({'residual_std': 0.25}, {'coarse_to_fine': False}):
+        est = _refine(rec, true, **kw)
+        assert np.all(np.isfinite(est.theta)) and np.all(np.isfinite(est.states))
+        # a bump far from every pose is untouched: prior mean, prior variance, no correlation
+        far = np.flatnonzero(np.hypot(*(MODEL.centres - [12.0, 8.0]).T) > 8.0)
+        far = far[np.min(np.hypot(*(MODEL.centres[far, None] - true[None]).transpose(2, 0, 1)),
+                         axis=1) > 3.0 * MODEL.widths[far] + 2.0] + 1
+        if far.size:
+            np.testing.assert_array_equal(est.theta[far], mean[far])
+            np.testing.assert_array_equal(np.diagonal(est.theta_cov)[far], var[far])
+
+
+def test_bad_input_is_a_clear_error_and_cancellation_stops() -> None:
+    rec, true, _ = _survey(5, n=60)
+    mean, var = _prior()
+    with pytest.raises(ValidationError, match='LocalBasis'):
+        refine_local(FourierBasis.preset('thesis'), rec, true[0], np.eye(2), mean, var, Q)
+    with pytest.raises(ValidationError, match='theta_var'):
+        refine_local(MODEL, rec, true[0], np.eye(2), mean, np.zeros_like(var), Q)
+    with pytest.raises(RefineCancelled):
+        _refine(rec, true, should_stop=lambda: True)
+    # depths of 10¹⁵⁵ m: the squared residuals overflow, an error with the reason, never NaN
+    huge = Record.create(rec.displacements, rec.dts, np.full(len(rec), 1e155), rec.variances)
+    with pytest.raises(EstimatorError, match='degenerate'):
+        _refine(huge, true)

@@ -1,0 +1,491 @@
+"""Survey refinement of the local (bump) map model: Gauss–Newton MAP over path, residual and map.
+
+The online local filter (:mod:`wiener_mapping.filters.local`) linearizes each depth once, at
+the position it has when the depth arrives, and then forgets the bumps that leave its active
+set. Here the whole survey is one least-squares problem (docs/refinement.md §10):
+
+* unknowns ``u_t = [x_t (2); b_t]`` per record sample (position in m, the along-track residual
+  in m; without a residual ``u_t = x_t``) and the map ``θ = [d0; θ_bumps]`` over every bump
+  that some depth reaches;
+* the random-walk prior of the path and the Ornstein–Uhlenbeck prior of the residual (block
+  tridiagonal in ``u``), the independent bump prior ``N(μθ0, diag τ²)``;
+* the depths ``y_t = d0 + Σ_c θ_c g_c(x_t) + b_t + v_t``, each touching only the bumps within
+  ``SUPPORT_WIDTHS`` widths of its position (as online).
+
+Each Gauss–Newton iteration relinearizes every depth at the current estimate — what the
+online filter cannot do — and solves the normal equations by a Schur complement onto the map:
+the path block is banded (LAPACK ``pbtrf``), the border sparse, the map's Schur complement a
+dense Cholesky of the touched bumps. A backtracking line search on the MAP cost keeps each
+iteration a descent; robust weights are the joint filter's innovation saturation. The per-pose
+covariances and θ's covariance come from the same factors at the solution (block Takahashi
+recursion plus the Schur correction).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+from scipy import sparse
+from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded, cholesky_banded
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+
+from wiener_mapping.batch.smoother import RefineCancelled, SurveyEstimate
+from wiener_mapping.errors import EstimatorError, ValidationError
+from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
+from wiener_mapping.record import Record
+from wiener_mapping.validation import (as_covariance, as_float_array, as_int, as_positive)
+
+__all__ = ['refine_local']
+
+#: Variance floor (m²) of a step of the path or the residual (a pair with ``dt = 0`` or no
+#: travel still has a finite precision).
+_STEP_VARIANCE_FLOOR = 1e-10
+
+#: Step lengths tried by the line search (fractions of the Gauss–Newton step).
+_LINE_SEARCH = (1.0, 0.5, 0.25, 0.125, 0.0625)
+
+#: Relative decrease of the MAP cost below which the iteration has converged (with the θ step).
+_COST_TOLERANCE = 1e-9
+
+
+class _Prior:
+    """The Gaussian prior of ``u = [u_0 … u_T]`` in information form (block tridiagonal,
+    ``nb × nb`` blocks): the random walk of the path and the OU residual along the track."""
+
+    def __init__(self, record: Record, x0_mean: np.ndarray, x0_cov: np.ndarray, q: np.ndarray,
+                 residual_std: float, residual_length: float) -> None:
+        disp, dts = record.displacements, record.dts
+        t1 = len(record)
+        nb = 3 if residual_std > 0.0 else 2
+        floor = _STEP_VARIANCE_FLOOR * np.eye(2)
+        winv = np.linalg.inv(q[None] * dts[1:, None, None] + floor)            # (T, 2, 2)
+        p0inv = np.linalg.inv(x0_cov + q * dts[0] + floor)
+        diag = np.zeros((t1, nb, nb))
+        sub = np.zeros((max(t1 - 1, 0), nb, nb))
+        diag[0, :2, :2] += p0inv
+        diag[:-1, :2, :2] += winv
+        diag[1:, :2, :2] += winv
+        sub[:, :2, :2] = -winv
+        eta = np.zeros((t1, nb))
+        eta[0, :2] += p0inv @ (x0_mean + disp[0])
+        wd = np.einsum('tij,tj->ti', winv, disp[1:])
+        eta[1:, :2] += wd
+        eta[:-1, :2] -= wd
+        self.rho = np.ones(max(t1 - 1, 0))
+        if nb == 3:
+            # b_t = ρ_t b_{t−1} + √(1 − ρ_t²) σ_b ε,  ρ_t = exp(−|d_t| / λ)
+            s2 = residual_std * residual_std
+            rho = np.exp(-np.hypot(disp[1:, 0], disp[1:, 1]) / residual_length)
+            qb = 1.0 / ((1.0 - rho * rho) * s2 + _STEP_VARIANCE_FLOOR)
+            diag[0, 2, 2] += 1.0 / s2
+            diag[1:, 2, 2] += qb
+            diag[:-1, 2, 2] += rho * rho * qb
+            sub[:, 2, 2] = -rho * qb
+            self.rho = rho
+        self.nb, self.diag, self.sub, self.eta = nb, diag, sub, eta
+        self.dead_reckoning = x0_mean + np.cumsum(disp, axis=0)
+
+    def cost(self, u: np.ndarray) -> float:
+        """``½ uᵀΛ0u − η0ᵀu`` (the prior's part of the MAP cost, up to a constant)."""
+        quad = np.einsum('ti,tij,tj->', u, self.diag, u) \
+            + 2.0 * np.einsum('ti,tij,tj->', u[1:], self.sub, u[:-1])
+        return 0.5 * float(quad) - float(np.sum(self.eta * u))
+
+
+def _banded(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
+    """Lower banded storage of the block-tridiagonal matrix with ``nb × nb`` blocks ``diag``
+    ``(T+1, nb, nb)`` and ``sub`` ``(T, nb, nb)`` (``sub[t]`` is block ``(t+1, t)``)."""
+    t1, nb = diag.shape[0], diag.shape[1]
+    n = nb * t1
+    ab = np.zeros((2 * nb, n))
+    for i in range(nb):
+        for j in range(i + 1):               # diagonal blocks: row i ≥ column j
+            ab[i - j, j::nb] = diag[:, i, j]
+        for j in range(nb):                  # sub-diagonal blocks: row nb + i, column j
+            off = nb + i - j
+            if off < 2 * nb and t1 > 1:
+                ab[off, j:n - nb:nb] = sub[:, i, j]
+    return ab
+
+
+def _factor(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
+    try:
+        return cholesky_banded(_banded(diag, sub), lower=True, check_finite=False)
+    except LinAlgError:
+        msg = 'the path precision of the local refinement is not positive definite'
+        raise EstimatorError(msg) from None
+
+
+def _block_marginals(cb: np.ndarray, nb: int) -> np.ndarray:
+    """Diagonal ``nb × nb`` blocks of ``A⁻¹`` from the banded Cholesky factor of ``A``:
+    Takahashi's recursion ``Σ_T = (D_T D_Tᵀ)⁻¹``, ``Σ_t = (D_t D_tᵀ)⁻¹ + M_tᵀΣ_{t+1}M_t``,
+    ``M_t = B_t D_t⁻¹`` (docs/refinement.md §2), with ``D_t``, ``B_t`` the diagonal and
+    sub-diagonal blocks of the factor."""
+    n = cb.shape[1]
+    t1 = n // nb
+    D = np.zeros((t1, nb, nb))
+    B = np.zeros((t1, nb, nb))
+    for i in range(nb):
+        for j in range(i + 1):
+            D[:, i, j] = cb[i - j, j::nb]
+        for j in range(nb):
+            off = nb + i - j
+            if off < cb.shape[0] and t1 > 1:
+                B[:-1, i, j] = cb[off, j:n - nb:nb]
+    dinv = np.linalg.inv(D)
+    A = np.swapaxes(dinv, -1, -2) @ dinv
+    M = B @ dinv
+    out = np.empty_like(A)
+    s = A[-1]
+    out[-1] = s
+    for t in range(t1 - 2, -1, -1):
+        s = A[t] + M[t].T @ s @ M[t]
+        out[t] = s
+    return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+class _Design:
+    """The depths' model at a linearization point: ``h_t = θ_0 + Σ_c θ_c g_c(x_t)``, its
+    gradient in ``x_t`` and the sparse feature rows over the touched bumps."""
+
+    def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
+                 x: np.ndarray, theta: np.ndarray) -> None:
+        t1 = x.shape[0]
+        rows, cols, vals, gx, gy = [], [], [], [], []
+        pts = cKDTree(x)
+        for tree, ids, w in trees:
+            pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w, output_type='ndarray')
+            r, c = pairs['i'].astype(np.int64), ids[pairs['j']]
+            d = x[r] - model.centres[c - 1]
+            g = np.exp(-0.5 * np.einsum('ij,ij->i', d, d) / (w * w))
+            rows.append(r)
+            cols.append(c)
+            vals.append(g)
+            tg = theta[c] * g / (w * w)
+            gx.append(-tg * d[:, 0])
+            gy.append(-tg * d[:, 1])
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        v = np.concatenate(vals)
+        # the touched features (d0 always), compressed to columns 0 … n−1
+        self.features = np.unique(np.concatenate(([0], c)))
+        col = np.searchsorted(self.features, c)
+        self.phi = sparse.csr_matrix(
+            (np.concatenate((np.ones(t1), v)), (np.concatenate((np.arange(t1), r)),
+                                                np.concatenate((np.zeros(t1, np.int64), col)))),
+            shape=(t1, self.features.size))
+        self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
+                              np.bincount(r, np.concatenate(gy), t1)], axis=1)
+        self.depth = self.phi @ theta[self.features]
+
+
+def _trees(model: LocalBasis) -> list[tuple[cKDTree, np.ndarray, float]]:
+    """One KD-tree of bump centres per scale, with the bumps' feature indices and width (m)."""
+    out = []
+    for w in np.unique(model.widths):
+        ids = np.flatnonzero(model.widths == w) + 1
+        out.append((cKDTree(model.centres[ids - 1]), ids, float(w)))
+    return out
+
+
+def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: object,
+                 theta_mean: object, theta_var: object, process_noise: object, *,
+                 residual_std: float = 0.0, residual_length: float = 2.0,
+                 initial_states: object | None = None, initial_theta: object | None = None,
+                 saturation: float | None = 2.0, epsilon: float = 1e-4,
+                 max_iterations: int = 100, coarse_to_fine: bool = True,
+                 should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
+    """MAP refinement of path, residual and local map over a whole record (module docstring).
+
+    Args:
+        model: the local map model (K = 1 + bumps).
+        record: the accepted (displacement, depth) pairs.
+        x0_mean, x0_cov: prior of the first position (m, m²).
+        theta_mean: ``(K,)`` prior mean of ``[d0, θ_bumps]`` (m).
+        theta_var: ``(K,)`` prior variances (m²; a ``(K, K)`` matrix: its diagonal).
+        process_noise: density ``Q`` (m²/s).
+        residual_std, residual_length: σ_b (m; 0: no residual) and λ (m of travel).
+        initial_states: ``(T+1, 2)`` first linearization of the path (default dead reckoning).
+        initial_theta: ``(K,)`` first map (default the prior mean).
+        saturation: robust threshold κ (σ; None: plain least squares).
+        epsilon: convergence threshold (m) on the largest change of θ in an iteration.
+        max_iterations: Gauss–Newton cap (all stages).
+        coarse_to_fine: solve for the coarsest scale first, then add the finer ones
+            (:func:`_stages`); False: all scales from the start.
+        should_stop: polled once per iteration; True raises :class:`RefineCancelled`.
+
+    Returns:
+        a :class:`~wiener_mapping.batch.smoother.SurveyEstimate` over all K features (bumps
+        no depth reaches keep their prior).
+
+    Raises:
+        ValidationError: invalid arguments.
+        EstimatorError: the record is numerically degenerate; the result is never non-finite.
+        RefineCancelled: ``should_stop`` returned True.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(model, LocalBasis):
+        msg = f'model: the local refinement needs a LocalBasis, got {type(model).__name__}'
+        raise ValidationError(msg)
+    if not isinstance(record, Record):
+        msg = f'record: expected a Record, got {type(record).__name__}'
+        raise ValidationError(msg)
+    k, t1 = model.size, len(record)
+    mx0 = as_float_array(x0_mean, 'x0_mean', shape=(2,))
+    px0 = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
+    mu0 = as_float_array(theta_mean, 'theta_mean', shape=(k,))
+    var0 = as_float_array(theta_var, 'theta_var', ndim=None)
+    if var0.shape == (k, k):
+        var0 = np.diagonal(var0).copy()
+    if var0.shape != (k,) or not np.all(var0 > 0.0) or not np.all(np.isfinite(var0)):
+        msg = f'theta_var: expected {k} positive variances, got shape {var0.shape}'
+        raise ValidationError(msg)
+    q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
+    sb = as_positive(residual_std, 'residual_std', allow_zero=True)
+    lam = as_positive(residual_length, 'residual_length')
+    eps = as_positive(epsilon, 'epsilon')
+    cap = as_int(max_iterations, 'max_iterations', 1)
+    kappa = None if saturation is None else as_positive(saturation, 'saturation')
+    prior = _Prior(record, mx0, px0, q, sb, lam)
+    x = (prior.dead_reckoning.copy() if initial_states is None
+         else as_float_array(initial_states, 'initial_states', shape=(t1, 2)).copy())
+    theta = (mu0.copy() if initial_theta is None
+             else as_float_array(initial_theta, 'initial_theta', shape=(k,)).copy())
+    try:
+        with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
+            return _iterate(model, record, prior, x, theta, mu0, var0, kappa, eps, cap,
+                            coarse_to_fine, should_stop, t_start)
+    except FloatingPointError as exc:
+        msg = f'local refinement: floating-point {exc} (the record is numerically degenerate)'
+        raise EstimatorError(msg) from None
+
+
+def _weights(e: np.ndarray, r: np.ndarray, kappa: float | None) -> np.ndarray:
+    """Robust weights ``ρ_t = min(1, κ² r_t / e_t²)`` (a residual beyond κ σ counts as κ σ)."""
+    if kappa is None:
+        return np.ones_like(e)
+    return np.minimum(1.0, kappa * kappa * r / np.maximum(e * e, 1e-300))
+
+
+def _cost(prior: _Prior, u: np.ndarray, theta_f: np.ndarray, mu0_f: np.ndarray,
+          var0_f: np.ndarray, e: np.ndarray, r: np.ndarray, kappa: float | None) -> float:
+    """MAP cost (up to a constant): the priors plus the robust (Huber) loss of the depths."""
+    a = np.abs(e) / np.sqrt(r)
+    if kappa is None:
+        loss = 0.5 * a * a
+    else:
+        loss = np.where(a <= kappa, 0.5 * a * a, kappa * a - 0.5 * kappa * kappa)
+    dth = theta_f - mu0_f
+    return prior.cost(u) + 0.5 * float(np.sum(dth * dth / var0_f)) + float(np.sum(loss))
+
+
+def _stages(model: LocalBasis, coarse_to_fine: bool) -> list[tuple[np.ndarray, float]]:
+    """The scales solved for in each stage and the depth variance (m²) the others add.
+
+    Coarse to fine (docs/refinement.md §10): a stage leaves out the finer scales, whose
+    relief (variance ``σh² a_s`` each) then counts as depth noise; the fine bumps' many local
+    minima at a wrong position are met only once the coarse ones have placed the path."""
+    widths = model.scale_widths
+    order = np.argsort(widths)[::-1]                        # coarsest first
+    var_s = model.relief_std ** 2 * model.weights
+    if not coarse_to_fine:
+        return [(widths, 0.0)]
+    return [(widths[order[:n]], float(var_s[order[n:]].sum()))
+            for n in range(1, widths.size + 1)]
+
+
+def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
+             theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
+             eps: float, cap: int, coarse_to_fine: bool,
+             should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
+    """The stages of Gauss–Newton, then the covariances, on checked arguments."""
+    t1, nb = x.shape[0], prior.nb
+    u = np.zeros((t1, nb))
+    u[:, :2] = x
+    norms: list[float] = []
+    it_total = 0
+    converged = False
+    stages = _stages(model, coarse_to_fine)
+    for n, (widths, extra) in enumerate(stages):
+        trees = [tr for tr in _trees(model) if np.any(np.isclose(tr[2], widths))]
+        last = n == len(stages) - 1
+        if not last:
+            # the finer scales start (and stay, in this stage) at their prior mean
+            fine = ~np.isin(np.arange(model.size), np.concatenate([tr[1] for tr in trees]))
+            fine[0] = False
+            theta = theta.copy()
+            theta[fine] = mu0[fine]
+        u, theta, design, e, its, conv = _gauss_newton(
+            model, trees, record.depths, record.variances + extra, prior, u, theta, mu0, var0,
+            kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
+            norms, should_stop)
+        it_total += its
+        converged = conv
+    # covariances at the solution
+    r = record.variances
+    f = design.features
+    w = _weights(e, r, kappa) / r
+    solve = _Normal(prior, design, w, var0[f])
+    theta_cov_f, states_cov = solve.covariances()
+    theta_cov = np.diag(var0)
+    theta_cov[np.ix_(f, f)] = theta_cov_f
+    out = (theta, theta_cov, u[:, :2], states_cov)
+    if not all(np.all(np.isfinite(a)) for a in out):
+        msg = f'local refinement produced a non-finite estimate at iteration {it_total}'
+        raise EstimatorError(msg)
+    return SurveyEstimate(theta=theta, theta_cov=theta_cov, states=u[:, :2].copy(),
+                          states_cov=states_cov, weights=w * r, iterations=it_total,
+                          converged=converged, step_norms=np.array(norms),
+                          seconds=time.perf_counter() - t_start)
+
+
+def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
+                  y: np.ndarray, r: np.ndarray, prior: _Prior, u: np.ndarray,
+                  theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
+                  eps: float, cap: int, norms: list[float],
+                  should_stop: Callable[[], bool] | None
+                  ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool]:
+    """Gauss–Newton with a backtracking line search over the scales of ``trees``:
+    ``(u, θ, design, residuals, iterations, converged)``; appends the θ steps to ``norms``."""
+    nb = prior.nb
+    design = _Design(model, trees, u[:, :2], theta)
+    e = y - design.depth - (u[:, 2] if nb == 3 else 0.0)
+    cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
+    converged = False
+    it = 0
+    for it in range(1, cap + 1):
+        if should_stop is not None and should_stop():
+            msg = f'local refinement cancelled at iteration {len(norms) + 1}'
+            raise RefineCancelled(msg)
+        f = design.features
+        w = _weights(e, r, kappa) / r
+        solve = _Normal(prior, design, w, var0[f])
+        # linearized depths: y_t + g_tᵀx̄_t = g_tᵀx_t + φ_tᵀθ + b_t
+        z = y + np.einsum('ti,ti->t', design.grad, u[:, :2])
+        u_new, th_new = solve.solve(z, mu0[f])
+        du, dth = u_new - u, th_new - theta[f]
+        accepted = False
+        for alpha in _LINE_SEARCH:
+            u_try = u + alpha * du
+            th_try = theta.copy()
+            th_try[f] += alpha * dth
+            d_try = _Design(model, trees, u_try[:, :2], th_try)
+            e_try = y - d_try.depth - (u_try[:, 2] if nb == 3 else 0.0)
+            c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
+            if c_try <= cost:
+                accepted = True
+                break
+        step = float(np.max(np.abs(dth))) * (alpha if accepted else 0.0)
+        norms.append(step)
+        if not accepted:
+            converged = True        # no descent along the Gauss–Newton step: a minimum
+            break
+        gain = cost - c_try
+        u, theta, design, e, cost = u_try, th_try, d_try, e_try, c_try
+        if step < eps or gain <= _COST_TOLERANCE * max(abs(c_try), 1.0):
+            converged = True
+            break
+    return u, theta, design, e, it, converged
+
+
+class _Normal:
+    """The Gauss–Newton normal equations of one linearization, solved by a Schur complement
+    onto the map: ``[Λuu Λuθ; Λθu Λθθ]``, ``Λuu`` block tridiagonal (banded Cholesky),
+    ``Λuθ`` sparse, ``S = Λθθ − ΛθuΛuu⁻¹Λuθ`` dense over the touched features."""
+
+    def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray) -> None:
+        nb = prior.nb
+        t1 = w.shape[0]
+        # regressors of u_t in depth t: [g_t; 1] (the residual enters with weight 1)
+        ju = np.zeros((t1, nb))
+        ju[:, :2] = design.grad
+        if nb == 3:
+            ju[:, 2] = 1.0
+        self.diag = prior.diag + (ju[:, :, None] * ju[:, None, :]) * w[:, None, None]
+        self.cb = _factor(self.diag, prior.sub)
+        self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
+        phi = design.phi.tocoo()
+        # Λuθ: row nb·t + i, column c, value w_t ju_ti φ_tc
+        rows = (nb * phi.row[:, None] + np.arange(nb)[None, :]).ravel()
+        cols = np.repeat(phi.col, nb)
+        vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
+        self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
+        wphi = sparse.diags(w) @ design.phi
+        self.info_theta = (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0)
+        self.phi = design.phi
+        self.prior_info = 1.0 / var0
+        self._y: np.ndarray | None = None
+        self._schur: tuple[np.ndarray, bool] | None = None
+
+    def _cross(self) -> tuple[np.ndarray, tuple[np.ndarray, bool]]:
+        """``Y = Λuu⁻¹Λuθ`` (dense) and the Cholesky factor of the Schur complement."""
+        if self._y is None or self._schur is None:
+            y = cho_solve_banded((self.cb, True), self.border.toarray(), check_finite=False)
+            s = self.info_theta - (self.border.T @ y)
+            try:
+                self._schur = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
+            except LinAlgError:
+                msg = 'the map precision of the local refinement is not positive definite'
+                raise EstimatorError(msg) from None
+            self._y = y
+        return self._y, self._schur
+
+    def _lu(self) -> object:
+        """Sparse LU of the whole precision ``[Λuu Λuθ; Λθu Λθθ]`` with a minimum-degree
+        ordering of ``A + Aᵀ`` (symmetric mode): the path and the bumps it passes stay sparse in
+        the factor, so an iteration costs far less than forming the dense Schur complement."""
+        nb, t1 = self.nb, self.diag.shape[0]
+        n = nb * t1
+        i, j = np.meshgrid(np.arange(nb), np.arange(nb), indexing='ij')
+        t = np.arange(t1)[:, None, None]
+        rows = [(nb * t + i).ravel()]
+        cols = [(nb * t + j).ravel()]
+        vals = [self.diag.ravel()]
+        if t1 > 1:
+            s = np.arange(t1 - 1)[:, None, None]
+            sub = self.prior.sub.ravel()
+            rows += [(nb * (s + 1) + i).ravel(), (nb * s + j).ravel()]
+            cols += [(nb * s + j).ravel(), (nb * (s + 1) + i).ravel()]
+            vals += [sub, sub]
+        uu = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                      np.concatenate(cols))), shape=(n, n))
+        full = sparse.bmat([[uu, self.border], [self.border.T,
+                                                 sparse.csc_matrix(self.info_theta)]],
+                           format='csc')
+        try:
+            return splu(full, permc_spec='MMD_AT_PLUS_A', diag_pivot_thresh=0.0,
+                        options={'SymmetricMode': True})
+        except RuntimeError:
+            msg = 'the precision of the local refinement is singular'
+            raise EstimatorError(msg) from None
+
+    def solve(self, z: np.ndarray, mu0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The minimizer ``(u, θ_f)`` of the linearized problem with pseudo-depths ``z``."""
+        nb, t1 = self.nb, z.shape[0]
+        wz = self.w * z
+        eta_u = (self.prior.eta + self.ju * wz[:, None]).reshape(nb * t1)
+        eta_t = self.prior_info * mu0 + self.phi.T @ wz
+        sol = self._lu().solve(np.concatenate((eta_u, eta_t)))  # type: ignore[attr-defined]
+        if not np.all(np.isfinite(sol)):
+            msg = 'the precision of the local refinement is singular'
+            raise EstimatorError(msg)
+        return sol[:nb * t1].reshape(t1, nb), sol[nb * t1:]
+
+    def covariances(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Σθ over the touched features, P_t (T+1, 2, 2))`` of the linearized posterior:
+        ``Σθ = S⁻¹``, ``P_t = [Λuu⁻¹]_tt + Y_t Σθ Y_tᵀ`` (position part)."""
+        nb = self.nb
+        y, schur = self._cross()
+        n = schur[0].shape[0]
+        sig = cho_solve(schur, np.eye(n), check_finite=False)
+        sig = 0.5 * (sig + sig.T)
+        t1 = y.shape[0] // nb
+        yx = y.reshape(t1, nb, n)[:, :2, :]                                 # position rows
+        ys = (yx.reshape(2 * t1, n) @ sig).reshape(t1, 2, n)
+        coupling = np.einsum('tik,tjk->tij', ys, yx)
+        pos = _block_marginals(self.cb, nb)[:, :2, :2] + coupling
+        return sig, 0.5 * (pos + np.swapaxes(pos, -1, -2))
