@@ -32,7 +32,7 @@ Subcommands::
     python bench/refine.py cost --sizes 1000 10000 100000        # seconds vs pairs, one run
     python bench/refine.py convergence --seeds 5                 # coupled vs plain alternation
     python bench/refine.py theta --seeds 8 --workers 2 --nice 15  # the θ diagnosis
-    python bench/refine.py seabed --method local_to_hsgp --seeds 1 --nice 15  # real seabeds
+    python bench/refine.py seabed --method local --seeds 5 --workers 1 --nice 15  # real seabeds
 """
 
 from __future__ import annotations

@@ -69,7 +69,8 @@ def test_refine_from_another_process_beats_the_filter_on_a_short_record(tmp_path
 
 def test_demo_on_a_real_seabed_maps_with_the_local_model(tmp_path: Path) -> None:
     """``--seabed real``: sim_node over a rescaled DEM, estimator_node with
-    config/real_seabed.yaml; no refinement (the local model has none), poses matched to truth."""
+    config/real_seabed.yaml; the demo skips the refinement there (its module docstring), poses
+    matched to truth."""
     res = _demo(tmp_path, '--seabed', 'real', '--duration', '30', '--speed', '10', '--seed', '0')
     assert res['seabed'] == 'real'
     assert not res['refine']['success'] and 'no batch refinement' in res['refine']['message']

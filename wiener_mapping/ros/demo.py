@@ -15,8 +15,10 @@ Position errors are also given modulo the seabed's period lattice (docs/model.md
 
 ``--seabed real`` flies a rescaled elevation model instead (``sim_node`` ``seabed: real``,
 docs/real_seabed.md §1) with the lawnmower of ``config/real_seabed.yaml``'s box
-(:data:`REAL_SURVEY`) and maps it with that file's local model. That model has no batch
-refinement, so step 3 is skipped and the map RMSE is not measured (no coefficients to compare).
+(:data:`REAL_SURVEY`) and maps it with that file's local model. Step 3 is skipped there:
+after a refinement of the local model (docs/refinement.md §10) the estimator did not stop
+within the 5 s SIGINT grace of :meth:`_Process.stop` (twice of twice, not yet understood). The
+map RMSE is not measured (no true coefficients to compare).
 """
 
 from __future__ import annotations
@@ -287,7 +289,7 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                 quiet_since, seen = time.monotonic(), len(obs.est_stamps)
         print(f'demo: simulation done in {time.monotonic() - t0:.1f} s wall, '
               f'{len(obs.est_stamps)} pose estimates ({n_before} when the sim stopped)')
-        refined = not real            # the local model of a real seabed has no refinement
+        refined = not real            # module docstring: skipped on a real seabed
         if refined:
             future = client.call_async(Trigger.Request())
             spin_until(future.done, 300.0, 'the refinement')
@@ -298,8 +300,8 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                        'the refined path')
             result['refine'] = {'success': bool(resp.success), 'message': resp.message}
         else:
-            result['refine'] = {'success': False, 'message': 'skipped: the local map model of '
-                                'a real seabed has no batch refinement'}
+            result['refine'] = {'success': False, 'message': 'skipped: no batch refinement in '
+                                'the demo of a real seabed'}
 
         basis = FourierBasis(obs.frequencies) if obs.frequencies is not None else None
         est_stamps = np.asarray(obs.est_stamps, dtype=np.int64)
