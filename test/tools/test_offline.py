@@ -605,7 +605,7 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         rc = cli.main(['map', str(BAGS / 'real_seabed'), '--out', str(out), '--params',
-                       str(ROOT / 'config' / 'real_seabed.yaml'), '--no-progress'])
+                       str(ROOT / 'config' / 'real_seabed.yaml'), '--refine', '--no-progress'])
     assert rc == 0, stderr.getvalue()
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['products']['report'] == 'report.png' and (out / 'report.png').stat().st_size
@@ -632,6 +632,17 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     assert np.isfinite(depth[mask]).all() and (std[mask] > 0).all()
     # over the observed cells the map is the seabed's depth (40 m mean, relief std 1.5 m)
     assert abs(float(np.mean(depth[mask])) - 40.0) < 1.5
+    # --refine refines the local model itself (docs/refinement.md §10): every feature, the
+    # whole window, and its map_refined.nc with the model's description
+    refined = summary['refined']
+    assert refined['method'] == 'survey' and refined['converged'] is True
+    assert refined['samples'] == summary['accepted']
+    with xr.open_dataset(out / 'map_refined.nc') as ds:
+        assert ds.attrs['map_model'].startswith('local:')
+        assert np.isfinite(ds['depth'].values[ds['mask'].values.astype(bool)]).all()
+    with open_bag(out / 'estimates') as est:
+        poses = list(est.decoded(['/estimator_node/refined/pose']))
+    assert len(poses) == refined['samples']
 
 
 def test_sigterm_removes_the_partial_output_and_killed_runs_are_cleaned_next_time(

@@ -767,17 +767,21 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
                          origin=None if origin is None else MapOrigin(*origin),
                          model=basis.describe() if frequencies is None else None)
             if refined is not None:
+                # map_resolution 0: the online map's spacing from the model
                 refined_grid = seabed_grid(basis, refined.states, refined.theta,
-                                           refined.theta_cov, out_settings.map_resolution,
+                                           refined.theta_cov,
+                                           out_settings.map_resolution
+                                           or mapper.auto_resolution(),
                                            out_settings.map_margin, out_settings.map_max_points)
                 write_netcdf(tmp / 'map_refined.nc', refined_grid, frame=frame,
                              title=f'Refined seabed map from {bag_path.name} '
                                    f'({refined.method} refinement of {refined.samples} pairs)',
                              history=history, theta=refined.theta,
-                             frequencies=basis.frequencies,
+                             frequencies=frequencies,
                              source=f'wiener_mapping {__version__}: {refined.method} refinement '
                                     '(docs/refinement.md) of the online estimate',
-                             origin=None if origin is None else MapOrigin(*origin))
+                             origin=None if origin is None else MapOrigin(*origin),
+                             model=basis.describe() if frequencies is None else None)
         except OSError as exc:
             msg = f'cannot write the map files in {tmp}: {_oneline(exc)}'
             raise OfflineError(msg) from None
