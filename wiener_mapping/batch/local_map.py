@@ -23,7 +23,6 @@ recursion plus the Schur correction).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 
@@ -33,7 +32,7 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded, c
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from wiener_mapping.batch.smoother import RefineCancelled, SurveyEstimate
+from wiener_mapping.batch.smoother import RefineCancelled, SurveyEstimate, check_start
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
 from wiener_mapping.record import Record
@@ -231,12 +230,8 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
     if not isinstance(model, LocalBasis):
         msg = f'model: the local refinement needs a LocalBasis, got {type(model).__name__}'
         raise ValidationError(msg)
-    if not isinstance(record, Record):
-        msg = f'record: expected a Record, got {type(record).__name__}'
-        raise ValidationError(msg)
+    mx0, px0 = check_start(record, x0_mean, x0_cov)
     k, t1 = model.size, len(record)
-    mx0 = as_float_array(x0_mean, 'x0_mean', shape=(2,))
-    px0 = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
     mu0 = as_float_array(theta_mean, 'theta_mean', shape=(k,))
     var0 = as_float_array(theta_var, 'theta_var', ndim=None)
     if var0.shape == (k, k):

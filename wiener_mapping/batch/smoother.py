@@ -446,6 +446,21 @@ def _joint_covariances(chain: _Chain, lin: _Linearization, theta: np.ndarray,
     return theta_cov, 0.5 * (states_cov + np.swapaxes(states_cov, -1, -2))
 
 
+def check_start(record: object, x0_mean: object, x0_cov: object) -> tuple[np.ndarray,
+                                                                         np.ndarray]:
+    """A refinement's record and first-position prior, checked: ``(μx0 (2,) m, Σx0 (2, 2) m²)``.
+
+    Raises:
+        ValidationError: ``record`` is not a :class:`~wiener_mapping.record.Record` or the
+            prior is not a 2-vector with a PSD covariance.
+    """
+    if not isinstance(record, Record):
+        msg = f'record: expected a Record, got {type(record).__name__}'
+        raise ValidationError(msg)
+    return (as_float_array(x0_mean, 'x0_mean', shape=(2,)),
+            as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True))
+
+
 def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: object,
                   theta_mean: object, theta_cov: object, process_noise: object, *,
                   initial_states: object | None = None,
@@ -488,12 +503,8 @@ def refine_survey(model: MapModel, record: Record, x0_mean: object, x0_cov: obje
     """
     t_start = time.perf_counter()
     model = check_model(model)
-    if not isinstance(record, Record):
-        msg = f'record: expected a Record, got {type(record).__name__}'
-        raise ValidationError(msg)
+    mx0, px0 = check_start(record, x0_mean, x0_cov)
     k, t1 = model.size, len(record)
-    mx0 = as_float_array(x0_mean, 'x0_mean', shape=(2,))
-    px0 = as_covariance(x0_cov, 'x0_cov', 2, allow_singular=True)
     mu0 = as_float_array(theta_mean, 'theta_mean', shape=(k,))
     sig0 = as_covariance(theta_cov, 'theta_cov', k)
     q = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
@@ -633,4 +644,4 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
 
 __all__ = ['ACCELERATIONS', 'ANDERSON_MEMORY', 'COUPLED_DAMPING', 'MOMENTS',
            'POINT_MOMENTS_MIN_TERMS', 'RefineCancelled', 'SurveyEstimate',
-           'block_tridiagonal_marginals', 'refine_survey']
+           'block_tridiagonal_marginals', 'check_start', 'refine_survey']
