@@ -69,11 +69,13 @@ def test_refine_from_another_process_beats_the_filter_on_a_short_record(tmp_path
 
 def test_demo_on_a_real_seabed_maps_with_the_local_model(tmp_path: Path) -> None:
     """``--seabed real``: sim_node over a rescaled DEM, estimator_node with
-    config/real_seabed.yaml; the demo skips the refinement there (its module docstring), poses
+    config/real_seabed.yaml; ~/refine refines the local model (docs/refinement.md §10), poses
     matched to truth."""
     res = _demo(tmp_path, '--seabed', 'real', '--duration', '30', '--speed', '10', '--seed', '0')
     assert res['seabed'] == 'real'
-    assert not res['refine']['success'] and 'no batch refinement' in res['refine']['message']
+    assert res['refine']['success'], res['refine']
+    assert 'method=survey' in res['refine']['message'], res['refine']
+    assert res['refined']['n'] >= 200, res['refined']
     f = res['filter']
     assert f['n'] >= 200, f
     # 30 s of dead reckoning at q = 0.01 m²/s drift ~0.8 m RMS; the estimate stays near it

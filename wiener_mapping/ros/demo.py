@@ -15,10 +15,8 @@ Position errors are also given modulo the seabed's period lattice (docs/model.md
 
 ``--seabed real`` flies a rescaled elevation model instead (``sim_node`` ``seabed: real``,
 docs/real_seabed.md §1) with the lawnmower of ``config/real_seabed.yaml``'s box
-(:data:`REAL_SURVEY`) and maps it with that file's local model. Step 3 is skipped there:
-after a refinement of the local model (docs/refinement.md §10) the estimator did not stop
-within the 5 s SIGINT grace of :meth:`_Process.stop` (twice of twice, not yet understood). The
-map RMSE is not measured (no true coefficients to compare).
+(:data:`REAL_SURVEY`) and maps it with that file's local model, which step 3 refines as well
+(docs/refinement.md §10); the map RMSE is not measured (no true coefficients to compare).
 """
 
 from __future__ import annotations
@@ -289,19 +287,13 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                 quiet_since, seen = time.monotonic(), len(obs.est_stamps)
         print(f'demo: simulation done in {time.monotonic() - t0:.1f} s wall, '
               f'{len(obs.est_stamps)} pose estimates ({n_before} when the sim stopped)')
-        refined = not real            # module docstring: skipped on a real seabed
-        if refined:
-            future = client.call_async(Trigger.Request())
-            spin_until(future.done, 300.0, 'the refinement')
-            resp = future.result()
-            spin_until(lambda: obs.refined_theta is not None or not resp.success, 10.0,
-                       'the refined theta')
-            spin_until(lambda: bool(obs.refined_path) or not resp.success, 10.0,
-                       'the refined path')
-            result['refine'] = {'success': bool(resp.success), 'message': resp.message}
-        else:
-            result['refine'] = {'success': False, 'message': 'skipped: no batch refinement in '
-                                'the demo of a real seabed'}
+        future = client.call_async(Trigger.Request())
+        spin_until(future.done, 300.0, 'the refinement')
+        resp = future.result()
+        spin_until(lambda: obs.refined_theta is not None or not resp.success, 10.0,
+                   'the refined theta')
+        spin_until(lambda: bool(obs.refined_path) or not resp.success, 10.0, 'the refined path')
+        result['refine'] = {'success': bool(resp.success), 'message': resp.message}
 
         basis = FourierBasis(obs.frequencies) if obs.frequencies is not None else None
         est_stamps = np.asarray(obs.est_stamps, dtype=np.int64)
@@ -328,7 +320,7 @@ def run_demo(args: argparse.Namespace) -> int:  # noqa: C901, PLR0915
                 theta_error(obs.theta_true, obs.refined_theta))
         result['seabed'] = args.seabed
         _print_result(result)
-        if refined and not result['refine']['success']:
+        if not result['refine']['success']:
             code = 1
         elif not result['filter']:
             print('wiener-mapping demo: error: no pose estimate matched the ground truth',
