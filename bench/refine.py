@@ -333,7 +333,8 @@ def _window_task(mapper: OnlineMapper) -> RefineTask:
 
 
 def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
-               duration_s: float | None = None) -> dict[str, Any]:
+               duration_s: float | None = None, residual_std: float | None = None,
+               coarse_to_fine: bool = True) -> dict[str, Any]:
     """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box), mapped online and
     refined with the hsgp model as ``~/refine`` does: map RMSE over the box and within 2 m of
     the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds.
@@ -344,6 +345,10 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
     ``'local_to_hsgp'`` maps online with the local model (the real-seabed default, seconds
     instead of minutes online) and refines its window — the same record, its filtered path as
     the first linearization — with the hsgp model from that model's prior.
+
+    ``residual_std`` (m) and ``coarse_to_fine`` override the local refinement's residual
+    (``refine_residual_std``) and stages (docs/refinement.md §10); the record's ``method``
+    then names them (:func:`seabed_label`).
     """
     import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
 
@@ -366,7 +371,21 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         job = mapper.begin_refine()
         job.cancel()
         task = job.task
-    est, seconds = run_task(task)
+    if method == 'local' and (residual_std is not None or not coarse_to_fine):
+        from wiener_mapping.batch.local_map import refine_local  # noqa: PLC0415
+
+        task = dataclasses.replace(task, residual_std=task.residual_std
+                                   if residual_std is None else residual_std)
+        t0 = time.perf_counter()
+        est = refine_local(task.model, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
+                           task.theta_cov, task.process_noise, residual_std=task.residual_std,
+                           residual_length=task.residual_length,
+                           initial_states=task.initial_states, initial_theta=task.initial_theta,
+                           saturation=task.saturation, epsilon=task.epsilon,
+                           max_iterations=task.max_iterations, coarse_to_fine=coarse_to_fine)
+        seconds = time.perf_counter() - t0
+    else:
+        est, seconds = run_task(task)
     h_true = seabed.depth(pts)
     near = rs.near_track(pts, log.positions, rs.NEAR_TRACK_M)
     ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
@@ -378,7 +397,8 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         nees = np.einsum('ti,ti->t', e, np.linalg.solve(covs, e[:, :, None])[..., 0])
         return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
 
-    out: dict[str, Any] = {'terrain': terrain, 'seed': seed, 'method': method,
+    out: dict[str, Any] = {'terrain': terrain, 'seed': seed,
+                           'method': seabed_label(method, residual_std, coarse_to_fine),
                            'K': task.model.size, 'pairs': task.samples,
                            'online_seconds': online_seconds}
     for name, depth, states, covs in (
@@ -394,8 +414,15 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
     return out
 
 
-def _seabed_task(task: tuple[str, int, str]) -> dict[str, Any]:
-    return seabed_one(*task)
+def seabed_label(method: str, residual_std: float | None, coarse_to_fine: bool) -> str:
+    """The record's method: ``method``, plus the local refinement's overrides."""
+    return (method + ('' if residual_std is None else f' sigma_b {residual_std:g}')
+            + ('' if coarse_to_fine else ' one stage'))
+
+
+def _seabed_task(task: tuple[str, int, str, float | None, bool]) -> dict[str, Any]:
+    terrain, seed, method, residual_std, c2f = task
+    return seabed_one(terrain, seed, method, residual_std=residual_std, coarse_to_fine=c2f)
 
 
 def seabed_table(rows: list[dict[str, Any]]) -> str:
@@ -424,8 +451,9 @@ def seabed_table(rows: list[dict[str, Any]]) -> str:
 def cmd_seabed(a: argparse.Namespace) -> int:
     """Real-seabed rows: :func:`seabed_one` per terrain and seed, then the table."""
     done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(SEABED)}
-    tasks = [(t, seed, a.method) for t in a.terrains for seed in range(a.seeds)
-             if (t, seed, a.method) not in done]
+    label = seabed_label(a.method, a.residual_std, not a.one_stage)
+    tasks = [(t, seed, a.method, a.residual_std, not a.one_stage) for t in a.terrains
+             for seed in range(a.seeds) if (t, seed, label) not in done]
     failures = _append(SEABED, run_tasks(_seabed_task, tasks, workers=a.workers,
                                          scheduler=a.scheduler, nice=a.nice),
                        len(tasks), a.quiet)
@@ -669,6 +697,10 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--method', default='local', choices=('local', 'hsgp', 'local_to_hsgp'),
                    help='online model (and refined with hsgp); see seabed_one')
     q.add_argument('--seeds', type=int, default=2)
+    q.add_argument('--residual-std', type=float, default=None,
+                   help='local: the refinement residual sigma_b in m (default refine_residual_std)')
+    q.add_argument('--one-stage', action='store_true',
+                   help='local: all scales from the start (no coarse-to-fine stages)')
     q.set_defaults(fn=cmd_seabed)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)
