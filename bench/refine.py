@@ -334,7 +334,7 @@ def _window_task(mapper: OnlineMapper) -> RefineTask:
 
 def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                duration_s: float | None = None, residual_std: float | None = None,
-               coarse_to_fine: bool = True) -> dict[str, Any]:
+               coarse_to_fine: bool = False) -> dict[str, Any]:
     """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box), mapped online and
     refined with the hsgp model as ``~/refine`` does: map RMSE over the box and within 2 m of
     the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds.
@@ -371,7 +371,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         job = mapper.begin_refine()
         job.cancel()
         task = job.task
-    if method == 'local' and (residual_std is not None or not coarse_to_fine):
+    if method == 'local' and (residual_std is not None or coarse_to_fine):
         from wiener_mapping.batch.local_map import refine_local  # noqa: PLC0415
 
         task = dataclasses.replace(task, residual_std=task.residual_std
@@ -417,7 +417,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
 def seabed_label(method: str, residual_std: float | None, coarse_to_fine: bool) -> str:
     """The record's method: ``method``, plus the local refinement's overrides."""
     return (method + ('' if residual_std is None else f' sigma_b {residual_std:g}')
-            + ('' if coarse_to_fine else ' one stage'))
+            + (' coarse to fine' if coarse_to_fine else ''))
 
 
 def _seabed_task(task: tuple[str, int, str, float | None, bool]) -> dict[str, Any]:
@@ -451,8 +451,8 @@ def seabed_table(rows: list[dict[str, Any]]) -> str:
 def cmd_seabed(a: argparse.Namespace) -> int:
     """Real-seabed rows: :func:`seabed_one` per terrain and seed, then the table."""
     done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(SEABED)}
-    label = seabed_label(a.method, a.residual_std, not a.one_stage)
-    tasks = [(t, seed, a.method, a.residual_std, not a.one_stage) for t in a.terrains
+    label = seabed_label(a.method, a.residual_std, a.coarse_to_fine)
+    tasks = [(t, seed, a.method, a.residual_std, a.coarse_to_fine) for t in a.terrains
              for seed in range(a.seeds) if (t, seed, label) not in done]
     failures = _append(SEABED, run_tasks(_seabed_task, tasks, workers=a.workers,
                                          scheduler=a.scheduler, nice=a.nice),
@@ -699,8 +699,8 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--seeds', type=int, default=2)
     q.add_argument('--residual-std', type=float, default=None,
                    help='local: the refinement residual sigma_b in m (default refine_residual_std)')
-    q.add_argument('--one-stage', action='store_true',
-                   help='local: all scales from the start (no coarse-to-fine stages)')
+    q.add_argument('--coarse-to-fine', action='store_true',
+                   help='local: the coarse-to-fine stages (default: all scales from the start)')
     q.set_defaults(fn=cmd_seabed)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)

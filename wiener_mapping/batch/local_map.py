@@ -196,7 +196,7 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
                  residual_std: float = 0.0, residual_length: float = 2.0,
                  initial_states: object | None = None, initial_theta: object | None = None,
                  saturation: float | None = 2.0, epsilon: float = 1e-4,
-                 max_iterations: int = 100, coarse_to_fine: bool = True,
+                 max_iterations: int = 100, coarse_to_fine: bool = False,
                  should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
     """MAP refinement of path, residual and local map over a whole record (module docstring).
 
@@ -214,7 +214,8 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
         epsilon: convergence threshold (m) on the largest change of θ in an iteration.
         max_iterations: Gauss–Newton cap (all stages).
         coarse_to_fine: solve for the coarsest scale first, then add the finer ones
-            (:func:`_stages`); False: all scales from the start.
+            (:func:`_stages`); False (the default, docs/refinement.md §8): all scales from the
+            start.
         should_stop: polled once per iteration; True raises :class:`RefineCancelled`.
 
     Returns:
