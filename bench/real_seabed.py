@@ -84,6 +84,7 @@ DEFAULT_TERRAINS = ('jacksboro_a', 'jacksboro_b', 'fractal')
 #: Methods: estimator parameters on top of the survey's (config/real_seabed.yaml's values).
 METHODS: dict[str, dict[str, Any]] = {
     'local': {},
+    'local_nolag': {'jacobian_lag': 0.0},
     'local_nores': {'residual_std': 0.0},
     'local_gauss': {'map_linearization': 'gaussian'},
     'hsgp': {'map_model': 'hsgp'},

@@ -11,6 +11,8 @@ integration) and lets the filter's own options vary, one at a time:
 
 * ``--hysteresis H``: tiles leave the active set ``H`` tile widths beyond reach (a large value
   keeps every tile active: the dense joint filter over the whole map, no retirement);
+* ``--jacobian-lag L``: the position's Jacobian from the map as it was ``L`` s ago (0: the
+  current map, the filter before docs/real_seabed.md §6.2);
 * ``--linearization``, ``--residual-std``, ``--measurement-variance``,
   ``--process-noise-scale`` (the filter's Q as a multiple of the simulated one), ``--gate``,
   ``--saturation``;
@@ -77,12 +79,14 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         theta, var = rs.ridge_fit(model, pts, seabed.depth(pts)), np.full(model.size, 1e-6)
     residual = cfg.residual_std if a.residual_std is None else a.residual_std
     r = cfg.measurement_variance if a.measurement_variance is None else a.measurement_variance
+    lag = cfg.jacobian_lag if a.jacobian_lag is None else a.jacobian_lag
     filt = LocalJointFilter(model, cfg.process_noise_matrix * a.process_noise_scale, r,
                             gate=(cfg.innovation_gate if a.gate is None else a.gate) or None,
                             saturation=(cfg.innovation_saturation if a.saturation is None
                                         else a.saturation) or None,
                             residual_std=residual, residual_length=cfg.residual_length,
-                            linearization=a.linearization, hysteresis=a.hysteresis)
+                            linearization=a.linearization, hysteresis=a.hysteresis,
+                            jacobian_lag=lag)
     state = filt.initial(FilterPrior(theta, var, cfg.initial_position_vector,
                                      cfg.initial_covariance_matrix))
     dr = dead_reckoning(log)
@@ -110,7 +114,7 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         'terrain': a.terrain, 'seed': a.seed, 'known': bool(a.known),
         'hysteresis': a.hysteresis, 'linearization': a.linearization, 'residual_std': residual,
         'measurement_variance': r, 'process_noise_scale': a.process_noise_scale,
-        'gate': a.gate, 'saturation': a.saturation,
+        'gate': a.gate, 'saturation': a.saturation, 'jacobian_lag': lag,
         'map_rmse': float(np.sqrt(np.mean((depth - seabed.depth(pts)) ** 2))),
         'position_rmse': float(np.sqrt(np.mean(dist ** 2))), 'final_error': float(dist[-1]),
         'nees_median': float(np.median(nees)),
@@ -141,6 +145,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--known', action='store_true', help='the map known (module docstring)')
     p.add_argument('--hysteresis', type=float, default=0.5)
+    p.add_argument('--jacobian-lag', type=float, default=None,
+                   help='s: the position Jacobian from the map this old (0: the current map; '
+                        'default: the file)')
     p.add_argument('--linearization', default='point', choices=LINEARIZATIONS)
     p.add_argument('--residual-std', type=float, default=None, help='m (default: the file)')
     p.add_argument('--measurement-variance', type=float, default=None,

@@ -106,6 +106,9 @@ estimator_node:
     # local: bump features at the position mean (point, an extended Kalman filter) or averaged
     # over its Gaussian (gaussian, the DBS).
     map_linearization: point
+    # local: the position is linearized on the map as it was this long ago [s], so a first
+    # pass over new ground gives no position information (0: the current map).
+    jacobian_lag: 60.0
 
     # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
     # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.

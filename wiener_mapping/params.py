@@ -292,6 +292,10 @@ SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'map_linearization': ParamSpec('point', '', 'local: features at the position mean (point, '
                                    'an extended Kalman filter) or averaged over its Gaussian '
                                    '(gaussian, the DBS)', choices=LINEARIZATIONS, group='model'),
+    'jacobian_lag': ParamSpec(60.0, 's', 'local: the position is linearized on the map as it '
+                              'was this long ago, so a first pass over new ground gives no '
+                              'position information (0: the current map; docs/real_seabed.md '
+                              '§6.2)', 0.0, 1e5, group='model'),
 }
 
 

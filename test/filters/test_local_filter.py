@@ -83,12 +83,14 @@ def test_active_set_does_not_grow_with_the_area() -> None:
     assert sizes[1] < 0.05 * _model(160.0).size
 
 
-def test_a_revisit_reactivates_the_stored_tiles_and_corrects_the_position() -> None:
+@pytest.mark.parametrize('lag', [0.0, 30.0])
+def test_a_revisit_reactivates_the_stored_tiles_and_corrects_the_position(lag: float) -> None:
     model = _model()
     theta = _truth(model, 4)
     mean, var = model.prior(40.0, 0.5)
     mean[0] = 40.0
-    filt = LocalJointFilter(model, Q, R, residual_std=0.0)
+    # with a lag the return (50–100 s) is linearized on the map of the way out: still a fix
+    filt = LocalJointFilter(model, Q, R, residual_std=0.0, jacobian_lag=lag)
     state = filt.initial(_prior(model, mean, var, (5.0, 5.0)))
     out, d_out = _track(50, 5, (5.0, 5.0), (0.5, 0.0))          # east to x = 30 m
     state, _, _ = _run(filt, state, model, theta, out, d_out, 6)
@@ -96,13 +98,35 @@ def test_a_revisit_reactivates_the_stored_tiles_and_corrects_the_position() -> N
     assert stored, 'tiles near the start left the active set'
     back, d_back = _track(50, 7, (30.0, 5.0), (-0.5, 0.0))      # back over the same line
     state = filt.predict(state, d_out[-1], 1.0)
-    p_far = float(np.trace(state.cov[:2, :2]))
+    p_far = float(state.cov[0, 0])
     state, errs, _ = _run(filt, state, model, theta, back, d_back, 8)
     assert set(state.tiles) & stored, 'the return re-activated tiles mapped on the way out'
-    # the return over mapped ground shrinks the position uncertainty below the outbound peak
-    assert float(np.trace(state.cov[:2, :2])) < p_far
+    # the return over mapped ground shrinks the along-track uncertainty below the outbound
+    # peak (a single beam on one line says nothing across it), which dead reckoning doubles
+    assert float(state.cov[0, 0]) < p_far
     # and the error stays within the filter's own 3σ (a consistent covariance)
     assert errs[-1] < 3.0 * math.sqrt(float(np.trace(state.cov[:2, :2])))
+
+
+def test_a_first_pass_gives_no_position_information_with_a_lagged_jacobian() -> None:
+    # one pass over unknown ground: shifting the track and the profile together explains the
+    # depths equally well, so the position may only follow dead reckoning (P0 + Q t), while
+    # the current map's gradient credits it with information along the track
+    model = _model()
+    theta = _truth(model, 9)
+    mean, var = model.prior(40.0, 0.5)
+    mean[0] = 40.0
+    x, disp = _track(40, 10)
+    dead = 0.01 * np.eye(2) + Q * (len(x) - 1) * np.eye(2)
+    lagged = LocalJointFilter(model, Q, R, residual_std=0.0, jacobian_lag=60.0)
+    state, _, _ = _run(lagged, lagged.initial(_prior(model, mean, var, (5.0, 5.0))), model,
+                       theta, x, disp, 11)
+    np.testing.assert_allclose(state.cov[:2, :2], dead, rtol=1e-9, atol=1e-12)
+    assert len(state.snapshots) >= 2 and state.clock == pytest.approx(len(x) - 1)
+    current = LocalJointFilter(model, Q, R, residual_std=0.0)
+    state, _, _ = _run(current, current.initial(_prior(model, mean, var, (5.0, 5.0))), model,
+                       theta, x, disp, 11)
+    assert state.cov[0, 0] < 0.8 * dead[0, 0]
 
 
 def test_rejects_a_batch_and_a_foreign_model() -> None:

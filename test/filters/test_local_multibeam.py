@@ -37,10 +37,12 @@ def _swath(b: int, half: float = 8.0) -> np.ndarray:
 
 @pytest.mark.parametrize('linearization', ['point', 'gaussian'])
 @pytest.mark.parametrize('residual', [0.0, 0.2])
+@pytest.mark.parametrize('lag', [0.0, 2.0])
 def test_one_beam_at_nadir_equals_the_single_point_update(linearization: str,
-                                                          residual: float) -> None:
+                                                          residual: float, lag: float) -> None:
+    # lag 2 s: after 5 s the position's Jacobian comes from a map of 2–2.5 s ago
     filt = LocalJointFilter(MODEL, Q, R, residual_std=residual, linearization=linearization,
-                            saturation=2.0)
+                            saturation=2.0, jacobian_lag=lag)
     state = _state(filt)
     # a few updates first, so that x, b and θ are correlated
     theta = _truth(MODEL, 1)

@@ -221,7 +221,8 @@ class JointFilter:
 
 def joint_innovation(z: np.ndarray, Z: np.ndarray, mu: np.ndarray, cov: np.ndarray,
                      jac: np.ndarray, y: object, r: object, gate: float | None,
-                     saturation: float | None, bs: tuple[int, ...]) -> tuple[
+                     saturation: float | None, bs: tuple[int, ...],
+                     gradient: np.ndarray | None = None) -> tuple[
                          np.ndarray, np.ndarray, object, object, object, object]:
     """The joint affine update's moments for ``z = [m; θ]`` with ``Z = Cov(z)`` (module docstring).
 
@@ -229,12 +230,15 @@ def joint_innovation(z: np.ndarray, Z: np.ndarray, mu: np.ndarray, cov: np.ndarr
     (``(…, K)``, ``(…, K, K)``, ``(…, K, 2)``). Returns ``v = [Cᵀθ̂; μφ]``, ``c = Z v = Cov(z, y)``,
     the innovation ``e``, its floored variance ``s``, the gate's verdict and the gain factor
     ``1/s'`` (``s'`` saturated; zero for a gated run; None when every run was gated).
+    ``gradient`` ``(…, 2)`` replaces ``Cᵀθ̂`` as the position's regressor (the local filter's
+    lagged Jacobian, docs/real_seabed.md §6.2).
     """
     theta = z[..., 2:]
     P, pxt, sig = Z[..., :2, :2], Z[..., :2, 2:], Z[..., 2:, 2:]
     g = vecmat(theta, jac)                                          # E[∇h_θ̂] = Cᵀθ̂
     tr = frobenius(cov, sig) + dot(theta, matvec(cov, theta))       # tr(Σφ(Σθ + θ̂θ̂ᵀ))
-    v = np.concatenate((g, mu), axis=-1)                            # [g; μφ]
+    # the floor below keeps Cᵀθ̂: it is the features' own spread, whatever the regressor
+    v = np.concatenate((g if gradient is None else gradient, mu), axis=-1)   # [g; μφ]
     c = matvec(Z, v)                                                # Cov(z, y) = Z v
     # E[y] ≈ θ̂ᵀμφ + tr(C Pxθ); Var(y) floored at the projection bound vᵀZv + σv²
     ey = dot(theta, mu) + frobenius(jac, np.swapaxes(pxt, -1, -2))

@@ -25,7 +25,12 @@ Per depth:
    (:func:`~wiener_mapping.models.local.bump_moments`): ``linearization = 'gaussian'`` takes them
    at ``N(m, P)`` (the DBS, docs/model.md §2), ``'point'`` at ``m`` (the extended Kalman filter:
    no position blur of the features; the position uncertainty enters through ``gᵀPg`` and the
-   cross-covariance only).
+   cross-covariance only). With ``jacobian_lag = L > 0`` the position's regressor is the
+   gradient of the map *as it was L seconds ago* (``g = Cᵀθ_lag``, the prior mean before the
+   first snapshot), the innovation and the map's regressors stay at the current estimate, and
+   the depth's variance gains ``tr(P Cᵀ(Σθ + δδᵀ)C)`` (``δ = θ̂ − θ_lag``) for the gradient
+   left out (:func:`lag_variance`): a first pass over new ground then gives the position no
+   information, a return to ground mapped earlier does (docs/real_seabed.md §6.2).
 
 Approximations beyond those of the joint filter: bumps beyond ``3w`` are dropped from an update
 (1.1 % of their peak); a tile that leaves the active set loses its cross-covariance with the
@@ -39,7 +44,7 @@ its own tiles (``batch_shape`` must be ``()``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import MappingProxyType
 from typing import ClassVar, Mapping
 
@@ -69,6 +74,10 @@ _B, _D0 = 2, 3
 REACH_SIGMAS = 3.0
 
 
+#: Snapshots of the map kept per lag of the position Jacobian: the lag used is between L and
+#: ``L (1 + 1/SNAPSHOTS_PER_LAG)``.
+SNAPSHOTS_PER_LAG = 4
+
 #: Largest distance (m) of a footprint from the cover a ping's reach is computed from.
 COVER_SPACING = 0.25
 
@@ -92,6 +101,24 @@ def footprint_cover(offsets: np.ndarray, tol: float) -> tuple[np.ndarray, float]
     return offsets[keep], tol
 
 
+def lag_variance(jac: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
+                 P: np.ndarray) -> np.ndarray:
+    """``(B, B)`` covariance (m²) of the depths' position error through the part of the map's
+    gradient the lagged Jacobian leaves out (docs/real_seabed.md §6.2).
+
+    Beam i's gradient is ``C_iᵀθ`` with ``C_i = jac[i]`` ``(k, 2)``; the update uses
+    ``C_iᵀθ_lag``. With ``θ − θ_lag ~ (δ, Σθ)``, ``delta = θ̂ − θ_lag`` ``(k,)`` and
+    ``theta_cov = Σθ`` ``(k, k)``, and the position error ``~ N(0, P)`` independent of it:
+    ``K_ij = tr(P C_jᵀ(Σθ + δδᵀ)C_i)`` (positive semi-definite).
+    """
+    b, k = jac.shape[0], jac.shape[1]
+    cm = np.swapaxes(jac, 0, 1).reshape(k, 2 * b)                     # columns (i, d)
+    M = theta_cov + np.outer(delta, delta)
+    W = (cm.T @ M @ cm).reshape(b, 2, b, 2)
+    K = np.einsum('idje,de->ij', W, P)
+    return 0.5 * (K + K.T)
+
+
 @dataclass(frozen=True, eq=False, slots=True)
 class LocalState:
     """State of a :class:`LocalJointFilter` (read-only arrays).
@@ -102,6 +129,9 @@ class LocalState:
         features: ``(n,)`` indices (into θ) of the active bumps, in state order.
         tiles: the active tiles, in state order.
         stored: tile → ``(θ̂_t, Σ_t)`` of every inactive tile that has left the active set.
+        clock: seconds since the first depth (the sum of the prediction steps).
+        snapshots: ``(time, θ̂)`` of the whole map ``(K,)``, oldest first, for the lagged
+            position Jacobian (module docstring, step 2; empty without a lag).
     """
 
     mean: np.ndarray
@@ -109,6 +139,8 @@ class LocalState:
     features: np.ndarray
     tiles: tuple[int, ...]
     stored: Mapping[int, tuple[np.ndarray, np.ndarray]]
+    clock: float = 0.0
+    snapshots: tuple[tuple[float, np.ndarray], ...] = ()
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -134,6 +166,8 @@ class LocalJointFilter:
         residual_length: λ in metres of travel.
         linearization: ``'point'`` or ``'gaussian'`` (module docstring).
         hysteresis: an active tile leaves when it is this many tile widths beyond reach.
+        jacobian_lag: L in seconds: the position's Jacobian from the map as it was L s ago
+            (module docstring, step 2; 0 takes the current estimate).
     """
 
     name: ClassVar[str] = 'joint'
@@ -142,7 +176,8 @@ class LocalJointFilter:
     def __init__(self, model: LocalBasis, process_noise: object, measurement_variance: float, *,
                  gate: float | None = None, saturation: float | None = None,
                  residual_std: float = 0.0, residual_length: float = 2.0,
-                 linearization: str = 'point', hysteresis: float = 0.5) -> None:
+                 linearization: str = 'point', hysteresis: float = 0.5,
+                 jacobian_lag: float = 0.0) -> None:
         if not isinstance(model, LocalBasis):
             msg = f'model: the local filter needs a LocalBasis, got {type(model).__name__}'
             raise ValidationError(msg)
@@ -159,6 +194,7 @@ class LocalJointFilter:
             raise ValidationError(msg)
         self.linearization = linearization
         self.hysteresis = as_positive(hysteresis, 'hysteresis', allow_zero=True)
+        self.jacobian_lag = as_positive(jacobian_lag, 'jacobian_lag', allow_zero=True)
         self._tile_width = np.array([float(model.tile_rects[t, 1] - model.tile_rects[t, 0])
                                      for t in range(model.tiles)])
 
@@ -216,7 +252,11 @@ class LocalJointFilter:
             Z[:, _B] *= rho
             Z[_B, _B] += (1.0 - rho * rho) * self.residual_std ** 2
         readonly(z, Z)
-        return LocalState(z, Z, state.features, state.tiles, state.stored)
+        clock = state.clock + float(dt_)
+        out = replace(state, mean=z, cov=Z, clock=clock)
+        if self.jacobian_lag > 0.0:
+            out = replace(out, snapshots=self._snapshots(out))
+        return out
 
     def update(self, state: LocalState, depth: object,
                variance: object | None = None) -> tuple[LocalState, UpdateInfo]:
@@ -250,14 +290,22 @@ class LocalJointFilter:
         sig_phi = np.zeros((k, k))
         if cov_g is not None:
             sig_phi[lead:, lead:] = cov_g
+        grad_x = None
+        if self.jacobian_lag > 0.0:
+            lag_f = self._lagged(st)[f]
+            grad_x = lag_f @ grad
+            isup = FIXED + sup
+            r = r + float(lag_variance(grad[None], z[isup] - lag_f, Z[np.ix_(isup, isup)],
+                                       P)[0, 0])
         v, _c, e, s, ok, ginv = joint_innovation(z[sel], Z[np.ix_(sel, sel)], mu, sig_phi, jac,
-                                                 y, r, self.gate, self.saturation, ())
+                                                 y, r, self.gate, self.saturation, (),
+                                                 gradient=grad_x)
         info = UpdateInfo(e, s, ok)
         if ginv is None:
             return st, info
         z2, Z2 = apply_gain(z, Z, Z[:, sel] @ v, ginv, e)
         readonly(z2, Z2)
-        return LocalState(z2, Z2, st.features, st.tiles, st.stored), info
+        return replace(st, mean=z2, cov=Z2), info
 
     def update_points(self, state: LocalState, depths: object, offsets: object,
                       variances: object | None = None,
@@ -294,9 +342,17 @@ class LocalJointFilter:
         # the map regressors [d0, bumps] and their block of the state
         idx = np.concatenate(([_D0], FIXED + sup))
         theta = z[idx]
-        g = mo.depth_gradients(theta)                                   # (B, 2)
+        if self.jacobian_lag > 0.0:
+            lagged = np.concatenate(([z[_D0]], self._lagged(st)[f]))   # d0 has no gradient
+            g = mo.depth_gradients(lagged)                              # (B, 2)
+            lag_cov = lag_variance(mo.jacobian, theta - lagged, Z[np.ix_(idx, idx)], P)
+        else:
+            g = mo.depth_gradients(theta)                               # (B, 2)
+            lag_cov = None
         ey = mo.mean @ theta + np.einsum('bkd,dk->b', mo.jacobian, Z[np.ix_((0, 1), idx)])
         D = mo.residual_covariance(theta, Z[np.ix_(idx, idx)])
+        if lag_cov is not None:
+            D = D + lag_cov
         sel = np.concatenate(((0, 1), idx))
         V = np.concatenate((g, mo.mean), axis=1)                        # (B, 2 + 1 + n)
         if self.residual_std > 0.0:
@@ -318,7 +374,7 @@ class LocalJointFilter:
         if z2 is None or Z2 is None:
             return st, info
         readonly(z2, Z2)
-        return LocalState(z2, Z2, st.features, st.tiles, st.stored), info
+        return replace(st, mean=z2, cov=Z2), info
 
     def summary(self, state: LocalState) -> Gaussian:
         """Position and the *active* part of the map: θ = ``[d0, θ_active]`` with its covariance
@@ -418,4 +474,26 @@ class LocalJointFilter:
             off += n
         features = np.concatenate(feats) if feats else np.zeros(0, dtype=np.int64)
         readonly(z2, Z2, features)
-        return LocalState(z2, Z2, features, tuple(tiles), MappingProxyType(stored))
+        return replace(state, mean=z2, cov=Z2, features=features, tiles=tuple(tiles),
+                       stored=MappingProxyType(stored))
+
+    def _snapshots(self, state: LocalState) -> tuple[tuple[float, np.ndarray], ...]:
+        """``state.snapshots`` with θ̂ of the whole map added every ``L/SNAPSHOTS_PER_LAG``
+        seconds, without those older than the newest one at least ``L`` old."""
+        snaps = state.snapshots
+        t = state.clock
+        if not snaps or t - snaps[-1][0] >= self.jacobian_lag / SNAPSHOTS_PER_LAG:
+            th = self.map_mean(state)
+            readonly(th)
+            snaps = snaps + ((t, th),)
+        old = [i for i, (ts, _th) in enumerate(snaps) if ts <= t - self.jacobian_lag]
+        return snaps[old[-1]:] if old else snaps
+
+    def _lagged(self, state: LocalState) -> np.ndarray:
+        """θ̂ ``(K,)`` as it was at least ``L`` seconds ago: the newest snapshot that old, the
+        prior mean before the first (what was known before the survey)."""
+        t = state.clock - self.jacobian_lag
+        for ts, th in reversed(state.snapshots):
+            if ts <= t:
+                return th
+        return self._prior_mean

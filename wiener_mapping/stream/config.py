@@ -107,6 +107,7 @@ class MapperConfig:
             (m), correlation length (m) and kernel (hsgp, local; docs/real_seabed.md §2).
         residual_std, residual_length: the fine-scale residual of the local filter (m, m).
         map_linearization: ``'point'`` or ``'gaussian'`` (local filter).
+        jacobian_lag: age (s) of the map the local filter linearizes the position on.
 
     Derived: ``model`` (the map model; ``basis`` is the same object), ``theta_prior`` (the
     prior mean of θ and its covariance: ``(K, K)`` for the fourier box, the ``(K,)`` variances
@@ -183,6 +184,7 @@ class MapperConfig:
     residual_std: float = _default('residual_std')
     residual_length: float = _default('residual_length')
     map_linearization: str = _default('map_linearization')
+    jacobian_lag: float = _default('jacobian_lag')
 
     basis: MapModel = field(init=False, repr=False)
     model: MapModel = field(init=False, repr=False)
@@ -264,6 +266,7 @@ class MapperConfig:
         as_real(self.residual_std, 'residual_std', minimum=0.0, unit='m')
         as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
                 unit='m')
+        as_real(self.jacobian_lag, 'jacobian_lag', minimum=0.0, unit='s')
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
         as_string(self.velocity_frame, 'velocity_frame')
         as_string(self.depth_frame, 'depth_frame')

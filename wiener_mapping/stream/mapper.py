@@ -95,7 +95,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final, cast
 
 import numpy as np
@@ -703,7 +703,8 @@ class OnlineMapper:
             if cfg.map_model == 'local':
                 options.update(residual_std=cfg.residual_std,
                                residual_length=cfg.residual_length,
-                               linearization=cfg.map_linearization)
+                               linearization=cfg.map_linearization,
+                               jacobian_lag=cfg.jacobian_lag)
         else:
             options = {'gate': gate}
         if cfg.map_model == 'local':     # the joint filter over the tiles near the vehicle
@@ -994,7 +995,7 @@ def _reseat_local(state: LocalState, position: np.ndarray, cov: np.ndarray) -> L
     Z[:2, :2] = cov
     z.setflags(write=False)
     Z.setflags(write=False)
-    return LocalState(z, Z, state.features, state.tiles, state.stored)
+    return replace(state, mean=z, cov=Z)
 
 
 def _measurement(dep: tuple) -> tuple[float, float, tuple | None]:
