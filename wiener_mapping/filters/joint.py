@@ -263,7 +263,11 @@ def apply_gain(z: np.ndarray, Z: np.ndarray, c: np.ndarray, ginv: object,
                e: object) -> tuple[np.ndarray, np.ndarray]:
     """``z + c e/s'`` and ``Z − c cᵀ/s'`` (``ginv = 1/s'``), the downdate exactly symmetric."""
     cs = c * column(ginv ** 0.5)                 # (c√g)(c√g)ᵀ is exactly symmetric
-    return z + c * column(ginv * e), Z - outer(cs, cs)
+    # Z + (−cs csᵀ) in place of Z − cs csᵀ: the same bits (a − b = a + (−b) in IEEE
+    # arithmetic) with one fresh N×N buffer instead of two
+    down = outer(cs, -cs)
+    down += Z
+    return z + c * column(ginv * e), down
 
 
 def ping_update(z: np.ndarray, Z: np.ndarray, c: np.ndarray, S: np.ndarray, e: np.ndarray,

@@ -446,8 +446,11 @@ class LocalJointFilter:
                 tiles.append(t)
                 feats.append(np.arange(a, b))
             off += n
-        ki = np.array(keep_idx)
-        z_keep, Z_keep = z[ki], Z[np.ix_(ki, ki)]
+        if drop:
+            ki = np.array(keep_idx)
+            z_keep, Z_keep = z[ki], Z[np.ix_(ki, ki)]
+        else:                    # only additions: the kept part is the leading block
+            z_keep, Z_keep = z, Z
         new_means, new_covs = [], []
         for t in add:
             a, b = self.model.tile_slices[t]

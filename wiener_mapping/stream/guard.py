@@ -25,7 +25,8 @@ def healthy(summary: Gaussian) -> bool:
     """Finite estimate and symmetric positive-definite covariances (one run, unbatched).
 
     Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
-    implies finite entries, an exactly symmetric matrix skips the tolerance test, positive
+    implies finite entries, an exactly symmetric matrix (an element-wise comparison without
+    copies) skips the tolerance test, positive
     definiteness of Σθ is LAPACK's Cholesky factorization (``potrf``, the routine behind
     ``np.linalg.cholesky``) called without numpy's per-call overhead, and the 2×2 position
     covariance is checked on Python floats in closed form (the same two pivots a Cholesky
@@ -42,9 +43,10 @@ def healthy(summary: Gaussian) -> bool:
     cross = summary.cross_cov
     if not math.isfinite(float(cross.sum())) and not np.isfinite(cross).all():
         return False
-    # Entries are finite here, so equal bytes mean an exactly symmetric matrix (bytes differ
-    # only for ±0.0, which the tolerance test then accepts).
-    if cov.tobytes() != cov.T.tobytes():
+    # Entries are finite here: an exactly symmetric matrix (the usual case) skips the
+    # tolerance test. array_equal compares in place; two byte copies of a few hundred kB
+    # cost ten times more (page faults of the fresh buffers).
+    if not np.array_equal(cov, cov.T):
         scale = float(np.abs(cov).max())
         if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False
