@@ -159,27 +159,37 @@ def config(method: str, **extra: Any) -> MapperConfig:
                         depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S), **settings)
 
 
-def feed(mapper: OnlineMapper, log: Any) -> tuple[list[Any], np.ndarray]:
+def feed(mapper: OnlineMapper, log: Any,
+         cpu: list[float] | None = None) -> tuple[list[Any], np.ndarray]:
     """Every message of the survey into the mapper in stamp order; the updates and the
-    filter's wall time of each (s)."""
+    filter's wall time of each (s). With ``cpu``, the CPU time of this thread (s) of every
+    message call that gave an update is appended to it: the whole pipeline of that update,
+    less sensitive than the wall time to other jobs on the machine."""
     ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
     updates: list[Any] = []
     times: list[float] = []
     j, n_ping = 0, len(ping_ns)
     last = 0.0
+    clock = time.thread_time
     for k, stamp in enumerate(tick_ns.tolist()):
         while j < n_ping and ping_ns[j] <= stamp:
+            c0 = clock()
             out = mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1, 1000.0)
             j += 1
             if out:
+                if cpu is not None:
+                    cpu.append(clock() - c0)
                 busy = mapper.stats().filter_seconds
                 times.append(busy - last)
                 last = busy
                 updates += out
         vx, vy = log.velocities[k]
+        c0 = clock()
         out = mapper.add_velocity(stamp, float(vx), float(vy))
         if out:
+            if cpu is not None:
+                cpu.append(clock() - c0)
             busy = mapper.stats().filter_seconds
             times.append(busy - last)
             last = busy
@@ -441,20 +451,37 @@ def cmd_cost(a: argparse.Namespace) -> int:
         log = sim.run(round(duration / VELOCITY_DT) + 1)
         cfg = config(a.method, map_bounds=box)
         mapper = OnlineMapper(cfg)
-        updates, times = feed(mapper, log)
+        cpu: list[float] = []
+        if a.profile:       # where an update's CPU time goes (the thread clock)
+            import cProfile
+            import pstats
+            prof = cProfile.Profile(time.thread_time)
+            prof.enable()
+        updates, times = feed(mapper, log, cpu)
+        if a.profile:
+            prof.disable()
+            pstats.Stats(prof).sort_stats('cumulative').print_stats(30)
         last = updates[-1]
         row = {'box_m': side, 'features': cfg.model.size, 'updates': len(times),
                'active_final': int(last.theta.size),
                'position_std_final': float(np.sqrt(np.trace(last.position_cov))),
                'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
                'us_p95': 1e6 * float(np.percentile(times, 95)), 'method': a.method,
+               'cpu_us_median': 1e6 * float(np.median(cpu)),
+               'active_median': float(np.median([u.theta.size for u in updates])),
+               'settings': METHODS[a.method],
                'load_average': os.getloadavg()[0], 'cpus': os.cpu_count()}
         rows.append(row)
         print(f'{side:5.0f} m box, {row["features"]} features: {row["us_median"]:.0f} µs median, '
               f'{row["us_mean"]:.0f} µs mean, {row["us_p95"]:.0f} µs p95 per update over '
-              f'{len(times)} updates (load {row["load_average"]:.2f}); at the end {row["active_final"]} '
-              f'active coefficients, position std {row["position_std_final"]:.2f} m', flush=True)
-    print(f'ratio 240 m / 60 m (median): {rows[1]["us_median"] / rows[0]["us_median"]:.2f}')
+              f'{len(times)} updates (load {row["load_average"]:.2f}); pipeline CPU time '
+              f'{row["cpu_us_median"]:.0f} µs median; {row["active_median"]:.0f} active '
+              f'coefficients median, {row["active_final"]} at the end, position std '
+              f'{row["position_std_final"]:.2f} m', flush=True)
+    print(f'ratio 240 m / 60 m (median): {rows[1]["us_median"] / rows[0]["us_median"]:.2f} wall, '
+          f'{rows[1]["cpu_us_median"] / rows[0]["cpu_us_median"]:.2f} CPU')
+    if a.profile:           # the profiler's overhead makes these no cost records
+        return 0
     COST.parent.mkdir(parents=True, exist_ok=True)
     with open(COST, 'a', encoding='utf-8') as out:
         for row in rows:
@@ -692,6 +719,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument('--method', default='local', choices=METHODS)
     c.add_argument('--duration', type=float, default=DURATION_S,
                    help='simulated seconds of each survey (s; at most the 60 m plan, 900 s)')
+    c.add_argument('--profile', action='store_true',
+                   help='print a profile of each box (thread CPU time; slows the updates)')
     c.set_defaults(func=cmd_cost)
     b = sub.add_parser('beams', help='single beam against multibeam on the same surveys')
     b.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'], choices=TERRAINS)
