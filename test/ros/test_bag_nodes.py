@@ -93,8 +93,9 @@ def replay_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _run_to_exit(probe: ProbeNode, proc: NodeProcess, timeout: float = 30.0) -> None:
-    """Spin the probe until ``proc`` exits by itself."""
+def _run_to_exit(probe: ProbeNode, proc: NodeProcess, timeout: float = 60.0) -> None:
+    """Spin the probe until ``proc`` exits by itself (the bound covers a node's start-up on a
+    loaded machine, which can take longer than the playback itself)."""
     probe.wait_for(lambda: proc.poll() is not None, timeout, what=f'{proc.argv[2]} to finish')
 
 
@@ -247,7 +248,8 @@ def test_replay_loop_repeats_until_sigint(replay_bag):
         vel = Received(probe, TwistStamped, '/auv/velocity')
         with NodeProcess(_argv('bag_replay', replay_bag, '--rate', 8.0, '--loop',
                                '--topics', '/auv/velocity', '--wait-for-subscribers', 15)) as proc:
-            probe.wait_for(lambda: len(vel) >= 2 * N_BAG + 5, what='more than two passes',
+            # 0.5 s of playback; the bound is for the node's start-up on a loaded machine
+            probe.wait_for(lambda: len(vel) >= 2 * N_BAG + 5, 60.0, what='more than two passes',
                            process=proc)
             assert proc.stop(signal.SIGINT) == 0
             assert proc.signals_sent == ['SIGINT']
