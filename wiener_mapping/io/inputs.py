@@ -43,8 +43,8 @@ OTHER: Final = 3
 
 TWIST: Final = 'geometry_msgs/msg/TwistStamped'
 TWIST_COV: Final = 'geometry_msgs/msg/TwistWithCovarianceStamped'
-POSE_COV: Final = 'geometry_msgs/msg/PoseWithCovarianceStamped'
-ODOMETRY: Final = 'nav_msgs/msg/Odometry'
+POSE_COV: Final = messages.POSE_COV_TYPE
+ODOMETRY: Final = messages.ODOMETRY_TYPE
 IMU: Final = 'sensor_msgs/msg/Imu'
 RANGE: Final = 'sensor_msgs/msg/Range'
 PRESSURE: Final = 'sensor_msgs/msg/FluidPressure'
