@@ -399,6 +399,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
 
     out: dict[str, Any] = {'terrain': terrain, 'seed': seed,
                            'method': seabed_label(method, residual_std, coarse_to_fine),
+                           'online_jacobian_lag': mapper.config.jacobian_lag,
                            'K': task.model.size, 'pairs': task.samples,
                            'online_seconds': online_seconds}
     for name, depth, states, covs in (
@@ -450,14 +451,14 @@ def seabed_table(rows: list[dict[str, Any]]) -> str:
 
 def cmd_seabed(a: argparse.Namespace) -> int:
     """Real-seabed rows: :func:`seabed_one` per terrain and seed, then the table."""
-    done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(SEABED)}
+    done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(a.results)}
     label = seabed_label(a.method, a.residual_std, a.coarse_to_fine)
     tasks = [(t, seed, a.method, a.residual_std, a.coarse_to_fine) for t in a.terrains
              for seed in range(a.seeds) if (t, seed, label) not in done]
-    failures = _append(SEABED, run_tasks(_seabed_task, tasks, workers=a.workers,
-                                         scheduler=a.scheduler, nice=a.nice),
+    failures = _append(a.results, run_tasks(_seabed_task, tasks, workers=a.workers,
+                                            scheduler=a.scheduler, nice=a.nice),
                        len(tasks), a.quiet)
-    print(seabed_table(sv.load(SEABED)))
+    print(seabed_table(sv.load(a.results)))
     return 1 if failures else 0
 
 
@@ -701,6 +702,8 @@ def main(argv: list[str] | None = None) -> int:
                    help='local: the refinement residual sigma_b in m (default refine_residual_std)')
     q.add_argument('--coarse-to-fine', action='store_true',
                    help='local: the coarse-to-fine stages (default: all scales from the start)')
+    q.add_argument('--results', type=Path, default=SEABED,
+                   help='records file (default results/refine_seabed.jsonl)')
     q.set_defaults(fn=cmd_seabed)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)
