@@ -42,7 +42,7 @@ def test_block_marginals_equal_the_dense_inverse(nb: int, n: int) -> None:
     sub = rng.normal(size=(n - 1, nb, nb))
     inv = np.linalg.inv(_dense(diag, sub))
     ref = np.array([inv[nb * t:nb * t + nb, nb * t:nb * t + nb] for t in range(n)])
-    got = lm._block_marginals(lm._factor(diag, sub), nb)
+    got = lm._block_marginals(lm.block_tridiagonal_factor(diag, sub), nb)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
 
 

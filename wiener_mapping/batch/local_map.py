@@ -28,11 +28,12 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy import sparse
-from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded, cholesky_banded
+from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from wiener_mapping.batch.smoother import RefineCancelled, SurveyEstimate, check_start
+from wiener_mapping.batch.smoother import (RefineCancelled, SurveyEstimate,
+                                           block_tridiagonal_factor, check_start)
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
 from wiener_mapping.record import Record
@@ -93,30 +94,6 @@ class _Prior:
         quad = np.einsum('ti,tij,tj->', u, self.diag, u) \
             + 2.0 * np.einsum('ti,tij,tj->', u[1:], self.sub, u[:-1])
         return 0.5 * float(quad) - float(np.sum(self.eta * u))
-
-
-def _banded(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
-    """Lower banded storage of the block-tridiagonal matrix with ``nb × nb`` blocks ``diag``
-    ``(T+1, nb, nb)`` and ``sub`` ``(T, nb, nb)`` (``sub[t]`` is block ``(t+1, t)``)."""
-    t1, nb = diag.shape[0], diag.shape[1]
-    n = nb * t1
-    ab = np.zeros((2 * nb, n))
-    for i in range(nb):
-        for j in range(i + 1):               # diagonal blocks: row i ≥ column j
-            ab[i - j, j::nb] = diag[:, i, j]
-        for j in range(nb):                  # sub-diagonal blocks: row nb + i, column j
-            off = nb + i - j
-            if off < 2 * nb and t1 > 1:
-                ab[off, j:n - nb:nb] = sub[:, i, j]
-    return ab
-
-
-def _factor(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
-    try:
-        return cholesky_banded(_banded(diag, sub), lower=True, check_finite=False)
-    except LinAlgError:
-        msg = 'the path precision of the local refinement is not positive definite'
-        raise EstimatorError(msg) from None
 
 
 def _block_marginals(cb: np.ndarray, nb: int) -> np.ndarray:
@@ -402,7 +379,8 @@ class _Normal:
         if nb == 3:
             ju[:, 2] = 1.0
         self.diag = prior.diag + (ju[:, :, None] * ju[:, None, :]) * w[:, None, None]
-        self.cb = _factor(self.diag, prior.sub)
+        self.cb = block_tridiagonal_factor(self.diag, prior.sub,
+                                           'the path precision of the local refinement')
         self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
         phi = design.phi.tocoo()
         # Λuθ: row nb·t + i, column c, value w_t ju_ti φ_tc

@@ -114,30 +114,32 @@ class SurveyEstimate:
 
 
 def _banded(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
-    """Lower banded storage (4 rows) of the ``2(T+1)``-square block-tridiagonal matrix with
-    diagonal blocks ``diag`` ``(T+1, 2, 2)`` and sub-diagonal blocks ``sub`` ``(T, 2, 2)``."""
-    n = 2 * diag.shape[0]
-    ab = np.zeros((4, n))
-    ab[0, 0::2] = diag[:, 0, 0]
-    ab[0, 1::2] = diag[:, 1, 1]
-    ab[1, 0::2] = diag[:, 1, 0]
-    ab[1, 1:-1:2] = sub[:, 0, 1]
-    ab[2, 0:-2:2] = sub[:, 0, 0]
-    ab[2, 1:-2:2] = sub[:, 1, 1]
-    ab[3, 0:-3:2] = sub[:, 1, 0]
+    """Lower banded storage of the block-tridiagonal matrix with ``nb × nb`` blocks ``diag``
+    ``(T+1, nb, nb)`` and ``sub`` ``(T, nb, nb)`` (``sub[t]`` is block ``(t+1, t)``)."""
+    t1, nb = diag.shape[0], diag.shape[1]
+    n = nb * t1
+    ab = np.zeros((2 * nb, n))
+    for i in range(nb):
+        for j in range(i + 1):               # diagonal blocks: row i ≥ column j
+            ab[i - j, j::nb] = diag[:, i, j]
+        for j in range(nb):                  # sub-diagonal blocks: row nb + i, column j
+            off = nb + i - j
+            if off < 2 * nb and t1 > 1:
+                ab[off, j:n - nb:nb] = sub[:, i, j]
     return ab
 
 
-def _factor(diag: np.ndarray, sub: np.ndarray) -> np.ndarray:
+def block_tridiagonal_factor(diag: np.ndarray, sub: np.ndarray,
+                             what: str = 'the smoother precision') -> np.ndarray:
     """Banded Cholesky factor of the block-tridiagonal SPD matrix (LAPACK ``pbtrf``).
 
     Raises:
-        EstimatorError: the matrix is not positive definite.
+        EstimatorError: the matrix (named ``what`` in the message) is not positive definite.
     """
     try:
         return cholesky_banded(_banded(diag, sub), lower=True, check_finite=False)
     except LinAlgError:
-        msg = 'the smoother precision is not positive definite'
+        msg = f'{what} is not positive definite'
         raise EstimatorError(msg) from None
 
 
@@ -215,7 +217,7 @@ def block_tridiagonal_marginals(diag: np.ndarray, sub: np.ndarray) -> np.ndarray
     Raises:
         EstimatorError: ``A`` is not positive definite.
     """
-    return _marginals_from_factor(_factor(diag, sub))
+    return _marginals_from_factor(block_tridiagonal_factor(diag, sub))
 
 
 @dataclass(frozen=True, eq=False)
@@ -390,7 +392,7 @@ def _state_step(chain: _Chain, lin: _Linearization, theta: np.ndarray, sig: np.n
     diag = chain.diag + (g[:, :, None] * g[:, None, :]) * w[:, None, None]
     z = depths - mean @ theta + np.einsum('ti,ti->t', g, m)
     eta = chain.eta + g * (w * z)[:, None]
-    cb = _factor(diag, chain.sub)
+    cb = block_tridiagonal_factor(diag, chain.sub)
     m_new = cho_solve_banded((cb, True), eta.reshape(2 * t1), check_finite=False)
     return (m_new.reshape(t1, 2), (_marginals_from_factor(cb) if marginals else None), cb, g,
             w)
@@ -433,7 +435,7 @@ def _joint_covariances(chain: _Chain, lin: _Linearization, theta: np.ndarray,
     g = np.einsum('tkj,k->tj', lin.jac, theta)
     w = lin.weight / (np.maximum(lin.relief - _quad2(g, P), 0.0) + variances)
     diag = chain.diag + (g[:, :, None] * g[:, None, :]) * w[:, None, None]
-    cb = _factor(diag, chain.sub)
+    cb = block_tridiagonal_factor(diag, chain.sub)
     border = ((g * w[:, None])[:, :, None] * mean[:, None, :]).reshape(2 * t1, k)
     y = cho_solve_banded((cb, True), border, check_finite=False)
     schur = prior_info + (mean * w[:, None]).T @ mean - border.T @ y
@@ -644,4 +646,4 @@ def _iterate(model: MapModel, record: Record, chain: _Chain, m: np.ndarray, P: n
 
 __all__ = ['ACCELERATIONS', 'ANDERSON_MEMORY', 'COUPLED_DAMPING', 'MOMENTS',
            'POINT_MOMENTS_MIN_TERMS', 'RefineCancelled', 'SurveyEstimate',
-           'block_tridiagonal_marginals', 'check_start', 'refine_survey']
+           'block_tridiagonal_factor', 'block_tridiagonal_marginals', 'check_start', 'refine_survey']
