@@ -133,8 +133,12 @@ def test_multibeam_on_a_seabed_model_maps_the_swath(survey, model: str) -> None:
     offsets = np.stack([np.zeros(16), np.linspace(-4.0, 4.0, 16)], axis=1)
     rng = np.random.default_rng(4)
     rmse = {}
+    # the relocalization bank (docs/health.md §3) is not what this test measures: with the
+    # global model it runs the full 156-term joint filter for each of its position hypotheses,
+    # and the multibeam survey relocalizes once, which made this the suite's longest test
+    settings = dict(SETTINGS, recovery=model != 'hsgp')
     for sonar in ('range', 'multibeam'):
-        mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS))
+        mapper = OnlineMapper(MapperConfig(map_model=model, **settings))
         VehicleInputs(mapper, VehicleConfig(sonar_input=sonar))
         if sonar == 'range':
             updates = _feed(mapper, log)
