@@ -54,7 +54,7 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -159,12 +159,15 @@ def config(method: str, **extra: Any) -> MapperConfig:
                         depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S), **settings)
 
 
-def feed(mapper: OnlineMapper, log: Any,
-         cpu: list[float] | None = None) -> tuple[list[Any], np.ndarray]:
+def feed(mapper: OnlineMapper, log: Any, cpu: list[float] | None = None,
+         keep: Callable[[Any], Any] | None = None) -> tuple[list[Any], np.ndarray]:
     """Every message of the survey into the mapper in stamp order; the updates and the
     filter's wall time of each (s). With ``cpu``, the CPU time of this thread (s) of every
     message call that gave an update is appended to it: the whole pipeline of that update,
-    less sensitive than the wall time to other jobs on the machine."""
+    less sensitive than the wall time to other jobs on the machine. With ``keep``, each update
+    is stored as ``keep(update)``: a record holds views of the whole active covariance, and
+    keeping thousands of them (hundreds of MB) would make every new state fresh memory from
+    the system, a cost of the benchmark that a node (which keeps none) does not pay."""
     ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
     updates: list[Any] = []
@@ -183,7 +186,7 @@ def feed(mapper: OnlineMapper, log: Any,
                 busy = mapper.stats().filter_seconds
                 times.append(busy - last)
                 last = busy
-                updates += out
+                updates += out if keep is None else [keep(u) for u in out]
         vx, vy = log.velocities[k]
         c0 = clock()
         out = mapper.add_velocity(stamp, float(vx), float(vy))
@@ -193,7 +196,7 @@ def feed(mapper: OnlineMapper, log: Any,
             busy = mapper.stats().filter_seconds
             times.append(busy - last)
             last = busy
-            updates += out
+            updates += out if keep is None else [keep(u) for u in out]
     return updates, np.array(times)
 
 
@@ -457,18 +460,20 @@ def cmd_cost(a: argparse.Namespace) -> int:
             import pstats
             prof = cProfile.Profile(time.thread_time)
             prof.enable()
-        updates, times = feed(mapper, log, cpu)
+        # (active coefficients, position covariance) of each update: what a node keeps
+        updates, times = feed(mapper, log, cpu,
+                              keep=lambda u: (u.theta.size, np.array(u.position_cov)))
         if a.profile:
             prof.disable()
             pstats.Stats(prof).sort_stats('cumulative').print_stats(30)
         last = updates[-1]
         row = {'box_m': side, 'features': cfg.model.size, 'updates': len(times),
-               'active_final': int(last.theta.size),
-               'position_std_final': float(np.sqrt(np.trace(last.position_cov))),
+               'active_final': int(last[0]),
+               'position_std_final': float(np.sqrt(np.trace(last[1]))),
                'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
                'us_p95': 1e6 * float(np.percentile(times, 95)), 'method': a.method,
                'cpu_us_median': 1e6 * float(np.median(cpu)),
-               'active_median': float(np.median([u.theta.size for u in updates])),
+               'active_median': float(np.median([u[0] for u in updates])),
                'settings': METHODS[a.method],
                'load_average': os.getloadavg()[0], 'cpus': os.cpu_count()}
         rows.append(row)

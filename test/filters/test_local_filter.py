@@ -151,3 +151,86 @@ def test_summary_and_map_blocks_cover_the_active_map() -> None:
     assert state.mean.shape == (FIXED + state.features.size,)
     th = filt.map_mean(state)
     assert th.shape == (model.size,) and th[0] == pytest.approx(float(s.theta[0]))
+
+
+def _lawn(n: int, seed: int):
+    """A short zig-zag over the 40 m model (0.5 m steps, turning every 20 steps) with noisy
+    displacements: tiles enter and leave the active set."""
+    rng = np.random.default_rng(seed)
+    heading = np.where((np.arange(n) // 20) % 2 == 0, 0.5, -0.5)
+    d = np.stack([heading, np.full(n, 0.1)], axis=1)
+    x = np.array([8.0, 6.0]) + np.vstack([np.zeros(2), np.cumsum(d, 0)[:-1]])
+    return x, d + math.sqrt(Q) * rng.standard_normal((n, 2))
+
+
+def test_the_memoized_active_set_is_the_one_computed_afresh() -> None:
+    # _activate skips the pass over the lattices while the position stays within the margin
+    # of the last one; a filter that forgets that memo before every depth must give the same
+    # bits, tiles and stored marginals
+    model = _model()
+    theta = _truth(model, 12)
+    mean, var = model.prior(40.0, 0.5)
+    mean[0] = 40.0
+    x, disp = _lawn(120, 13)
+    fast = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
+    fresh = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
+    a = fast.initial(_prior(model, mean, var, tuple(x[0])))
+    b = fresh.initial(_prior(model, mean, var, tuple(x[0])))
+    rng = np.random.default_rng(14)
+    skipped = changed = 0
+    for t in range(len(x)):
+        if t:
+            a = fast.predict(a, disp[t - 1], 1.0)
+            b = fresh.predict(b, disp[t - 1], 1.0)
+        y = float(model.features(x[t]) @ theta) + math.sqrt(R) * rng.standard_normal()
+        memo = fast._reach_memo
+        tiles = a.tiles
+        a, _ = fast.update(a, y)
+        skipped += fast._reach_memo is memo
+        changed += a.tiles != tiles
+        fresh._reach_memo = None
+        b, _ = fresh.update(b, y)
+        assert a.tiles == b.tiles
+        assert np.array_equal(a.mean, b.mean) and np.array_equal(a.cov, b.cov)
+        assert a.stored.keys() == b.stored.keys()
+    assert skipped > 10 and changed > 3, (skipped, changed)
+
+
+def test_covariances_are_exactly_symmetric_through_depths_pings_and_activation() -> None:
+    # the pipeline's guard skips its symmetry test for this filter (exact_symmetry)
+    assert LocalJointFilter.exact_symmetry
+    model = _model()
+    theta = _truth(model, 15)
+    mean, var = model.prior(40.0, 0.5)
+    mean[0] = 40.0
+    x, disp = _lawn(60, 16)
+    filt = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
+    state = filt.initial(_prior(model, mean, var, tuple(x[0])))
+    rng = np.random.default_rng(17)
+    offsets = np.stack([np.zeros(5), np.linspace(-3.0, 3.0, 5)], axis=1)
+    for t in range(len(x)):
+        if t:
+            state = filt.predict(state, disp[t - 1], 1.0)
+            assert np.array_equal(state.cov, state.cov.T)
+        if t % 3:
+            y = float(model.features(x[t]) @ theta) + math.sqrt(R) * rng.standard_normal()
+            state, _ = filt.update(state, y)
+        else:
+            ys = model.features(x[t] + offsets) @ theta + math.sqrt(R) * rng.standard_normal(5)
+            state, _ = filt.update_points(state, ys, offsets)
+        assert np.array_equal(state.cov, state.cov.T)
+    assert state.stored, 'tiles left the active set'
+
+
+def test_lag_variance_is_the_trace_of_its_definition() -> None:
+    from wiener_mapping.filters.local import lag_variance
+    rng = np.random.default_rng(18)
+    b, k = 3, 7
+    jac = rng.standard_normal((b, k, 2))
+    delta = rng.standard_normal(k)
+    a = rng.standard_normal((k, k))
+    sig = a @ a.T
+    P = np.array([[0.5, 0.1], [0.1, 0.3]])
+    M = sig + np.outer(delta, delta)
+    want = np.array([[np.trace(P @ jac[j].T @ M @ jac[i]) for j in range(b)] for i in range(b)])
+    np.testing.assert_allclose(lag_variance(jac, delta, sig, P), want, rtol=1e-12, atol=1e-12)

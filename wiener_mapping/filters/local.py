@@ -78,6 +78,11 @@ REACH_SIGMAS = 3.0
 #: ``L (1 + 1/SNAPSHOTS_PER_LAG)``.
 SNAPSHOTS_PER_LAG = 4
 
+#: Largest margin (m) by which a position's active set is memoized: the set is computed again
+#: once the position and its reach have moved by this much (or less: the distance of the
+#: nearest tile from a reach, :meth:`~wiener_mapping.models.local.LocalBasis.tiles_within_margin`).
+REACH_PAD = 1.0
+
 #: Largest distance (m) of a footprint from the cover a ping's reach is computed from.
 COVER_SPACING = 0.25
 
@@ -116,8 +121,9 @@ def lag_variance(jac: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
     """
     b, k = jac.shape[0], jac.shape[1]
     cm = np.swapaxes(jac, 0, 1).reshape(k, 2 * b)                     # columns (i, d)
-    M = theta_cov + np.outer(delta, delta)
-    W = (cm.T @ M @ cm).reshape(b, 2, b, 2)
+    # Cᵀ(Σθ + δδᵀ)C as CᵀΣθC + (Cᵀδ)(Cᵀδ)ᵀ: no k × k sum to form
+    u = delta @ cm
+    W = (cm.T @ (theta_cov @ cm) + np.outer(u, u)).reshape(b, 2, b, 2)
     K = np.einsum('idje,de->ij', W, P)
     return 0.5 * (K + K.T)
 
@@ -175,6 +181,12 @@ class LocalJointFilter:
 
     name: ClassVar[str] = 'joint'
     stochastic: ClassVar[bool] = False
+    #: Every covariance is exactly symmetric (the same bits at (i, j) and (j, i)): the
+    #: prediction adds a symmetric 2×2 and scales the residual's row and column by the same
+    #: factor, activation copies symmetric blocks, a depth's downdate is ``Z + cs(−cs)ᵀ``
+    #: (IEEE products commute) and a ping's is symmetrized; the pipeline's guard relies on it
+    #: (:func:`~wiener_mapping.stream.guard.healthy`).
+    exact_symmetry: ClassVar[bool] = True
 
     def __init__(self, model: LocalBasis, process_noise: object, measurement_variance: float, *,
                  gate: float | None = None, saturation: float | None = None,
@@ -200,6 +212,11 @@ class LocalJointFilter:
         self.jacobian_lag = as_positive(jacobian_lag, 'jacobian_lag', allow_zero=True)
         self._tile_width = np.array([float(model.tile_rects[t, 1] - model.tile_rects[t, 0])
                                      for t in range(model.tiles)])
+        self._hysteresis_m = self.hysteresis * float(self._tile_width.max())
+        # (active tiles, x, y, spread, margin) of the last activation at a position: a state
+        # with these tiles within the margin keeps them (_remember_reach); a pure function
+        # of its arguments, so any state may use it
+        self._reach_memo: tuple[tuple[int, ...], float, float, float, float] | None = None
 
     # ------------------------------------------------------------------------ interface
     def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = ()) -> LocalState:
@@ -294,13 +311,14 @@ class LocalJointFilter:
         if cov_g is not None:
             sig_phi[lead:, lead:] = cov_g
         grad_x = None
+        Zs = Z[np.ix_(sel, sel)]
         if self.jacobian_lag > 0.0:
             lag_f = self._lagged(st)[f]
             grad_x = lag_f @ grad
-            isup = FIXED + sup
-            r = r + float(lag_variance(grad[None], z[isup] - lag_f, Z[np.ix_(isup, isup)],
-                                       P)[0, 0])
-        v, _c, e, s, ok, ginv = joint_innovation(z[sel], Z[np.ix_(sel, sel)], mu, sig_phi, jac,
+            # Σθ of the bumps in reach: the trailing block of the regressors' covariance
+            sig_f = np.ascontiguousarray(Zs[2 + lead:, 2 + lead:])
+            r = r + float(lag_variance(grad[None], z[FIXED + sup] - lag_f, sig_f, P)[0, 0])
+        v, _c, e, s, ok, ginv = joint_innovation(z[sel], Zs, mu, sig_phi, jac,
                                                  y, r, self.gate, self.saturation, (),
                                                  gradient=grad_x)
         info = UpdateInfo(e, s, ok)
@@ -414,17 +432,27 @@ class LocalJointFilter:
         z, Z = state.mean, state.cov
         P = Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0)) + slack
-        wide = spread + self.hysteresis * float(self._tile_width.max())
+        wide = spread + self._hysteresis_m
         have = state.tiles
+        x, y = float(z[0]), float(z[1])
+        memo = self._reach_memo
+        if (offsets is None and memo is not None and memo[0] == have
+                and math.hypot(x - memo[1], y - memo[2]) + abs(spread - memo[3])
+                < memo[4] - 1e-9):      # 1 nm of slack for the rounding of the distances
+            return state
         # the reach and the hysteresis' wider reach from one pass over the lattices
         pts = z[:2] if offsets is None else np.vstack((z[:2], z[:2] + offsets))
-        need, far = self.model.tiles_within(pts, (spread, wide))
+        pad = REACH_PAD if offsets is None else 0.0
+        ids, base, d2 = self.model.tile_reach(pts, wide + pad)
+        need_l = np.sort(ids[d2 <= (base + spread) ** 2]).tolist()
+        keep_far = set(ids[d2 <= (base + wide) ** 2].tolist())
         have_set = set(have)
-        add = [t for t in need.tolist() if t not in have_set]
-        drop: list[int] = []
-        if have:
-            keep_far = set(far.tolist())     # ⊇ need: a needed tile is never dropped
-            drop = [t for t in have if t not in keep_far]
+        add = [t for t in need_l if t not in have_set]
+        # keep_far ⊇ need: a needed tile is never dropped
+        drop = [t for t in have if t not in keep_far]
+        if offsets is None:
+            self._remember_reach(state if not add and not drop else None, have, add, drop,
+                                 x, y, spread, wide, ids, base, d2)
         if not add and not drop:
             return state
         stored = dict(state.stored)
@@ -478,6 +506,27 @@ class LocalJointFilter:
         readonly(z2, Z2, features)
         return replace(state, mean=z2, cov=Z2, features=features, tiles=tuple(tiles),
                        stored=MappingProxyType(stored))
+
+    def _remember_reach(self, same: LocalState | None, have: tuple[int, ...], add: list[int],
+                        drop: list[int], x: float, y: float, spread: float, wide: float,
+                        ids: np.ndarray, base: np.ndarray, d2: np.ndarray) -> None:
+        """Memoize that the active set after this activation at ``(x, y)`` (m) with the reach
+        ``spread`` stays as it is while the position and the reach move by less than ``μ``:
+        the smallest distance (m) of an inactive tile beyond the reach and of an active tile
+        within the hysteresis' reach ``wide`` from that reach (a tile's distance moves by at
+        most ``|Δm|``, the reaches by ``|Δspread|``; tiles not listed by ``tile_reach`` are
+        ``REACH_PAD`` beyond the wider reach). ``same`` is None when tiles were added or
+        dropped (the new set is ``have`` less ``drop`` plus ``add``, in state order)."""
+        tiles = have if same is not None else \
+            tuple(t for t in have if t not in set(drop)) + tuple(add)
+        d = np.sqrt(d2)
+        active = np.isin(ids, np.fromiter(tiles, dtype=np.int64, count=len(tiles)))
+        mu = REACH_PAD
+        if active.any():
+            mu = min(mu, float((base[active] + wide - d[active]).min()))
+        if not active.all():
+            mu = min(mu, float((d[~active] - base[~active] - spread).min()))
+        self._reach_memo = (tiles, x, y, spread, max(mu, 0.0))
 
     def _snapshots(self, state: LocalState) -> tuple[tuple[float, np.ndarray], ...]:
         """``state.snapshots`` with θ̂ of the whole map added every ``L/SNAPSHOTS_PER_LAG``

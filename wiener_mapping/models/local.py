@@ -186,12 +186,24 @@ class LocalBasis(LinearInTheta):
         """:meth:`tiles_near` (or, for points ``m`` ``(B, 2)``, :meth:`tiles_near_points`) for
         several spreads (m) at once, from one pass over the lattices with the largest (the
         local filter asks for its reach and its hysteresis together)."""
+        ids, base, d2 = self.tile_reach(m, max(spreads))
+        return [np.sort(ids[d2 <= (base + spread) ** 2]) for spread in spreads]
+
+    def tile_reach(self, m: object, spread: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every tile holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` of the bounding box
+        of ``m`` (a point ``(2,)`` or points ``(B, 2)``), and maybe a few more: ``(ids, base,
+        d2)``, its ids, its scale's ``SUPPORT_WIDTHS·w_s`` (m) and its squared distance (m²)
+        from its rectangle to the nearest point. A tile that is not listed is farther than
+        ``base + spread`` from every point."""
         pts = np.asarray(m, dtype=np.float64).reshape(-1, 2)
-        out: list[list[np.ndarray]] = [[] for _ in spreads]
-        for base, ids, d2 in self._tile_distances(pts, max(spreads)):
-            for k, spread in enumerate(spreads):
-                out[k].append(ids[d2 <= (base + spread) ** 2])
-        return [np.sort(np.concatenate(o)) if o else np.zeros(0, dtype=np.int64) for o in out]
+        ids, base, d2 = [], [], []
+        for b, i, d in self._tile_distances(pts, spread):
+            ids.append(i)
+            base.append(np.full(i.shape[0], b))
+            d2.append(d)
+        if not ids:
+            return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
+        return np.concatenate(ids), np.concatenate(base), np.concatenate(d2)
 
     def tiles_near_points(self, points: object, spread: float) -> np.ndarray:
         """Tiles holding a bump within ``SUPPORT_WIDTHS·w_s + spread`` metres of any of

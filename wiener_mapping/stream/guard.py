@@ -21,8 +21,13 @@ from wiener_mapping.filters.base import Gaussian
 FULL_CHECK_MAX = 64
 
 
-def healthy(summary: Gaussian) -> bool:
+def healthy(summary: Gaussian, symmetric: bool = False) -> bool:
     """Finite estimate and symmetric positive-definite covariances (one run, unbatched).
+
+    ``symmetric=True`` skips the symmetry test of Σθ: for a filter whose covariances are
+    exactly symmetric by construction (every operation of its updates gives the same bits at
+    ``(i, j)`` and ``(j, i)``, ``LocalJointFilter.exact_symmetry``), where the comparison would
+    read a few hundred kB twice per update to find nothing.
 
     Runs after every update, so the usual case is kept cheap: a finite sum (or dot product)
     implies finite entries, an exactly symmetric matrix (an element-wise comparison without
@@ -46,7 +51,7 @@ def healthy(summary: Gaussian) -> bool:
     # Entries are finite here: an exactly symmetric matrix (the usual case) skips the
     # tolerance test. array_equal compares in place; two byte copies of a few hundred kB
     # cost ten times more (page faults of the fresh buffers).
-    if not np.array_equal(cov, cov.T):
+    if not symmetric and not np.array_equal(cov, cov.T):
         scale = float(np.abs(cov).max())
         if float(np.abs(cov - cov.T).max()) > 1e-9 * scale:
             return False

@@ -898,7 +898,7 @@ class OnlineMapper:
             if beams is None:
                 nis = e / math.sqrt(s) if s > 0.0 and math.isfinite(s) else math.nan
             after = filt.summary(new)
-            if not healthy(after):
+            if not healthy(after, getattr(filt, 'exact_symmetry', False)):
                 self._numerical += 1
                 # states are values: undoing the update is keeping the predicted state
                 new = predicted
