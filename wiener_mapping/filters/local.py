@@ -58,7 +58,7 @@ from wiener_mapping.filters.joint import apply_gain, joint_innovation, ping_upda
 from wiener_mapping.filters.points import PingErrors, check_errors, error_covariance
 from wiener_mapping.filters.points import check_points as check_ping
 from wiener_mapping.filters.thesis import position_noise
-from wiener_mapping.models.local import LocalBasis, bump_moments
+from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis, bump_moments
 from wiener_mapping.models.pointset import BumpPointSet
 from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 
@@ -217,6 +217,7 @@ class LocalJointFilter:
         # with these tiles within the margin keeps them (_remember_reach); a pure function
         # of its arguments, so any state may use it
         self._reach_memo: tuple[tuple[int, ...], float, float, float, float] | None = None
+        self._geometry_memo: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------------ interface
     def initial(self, prior: FilterPrior, batch_shape: tuple[int, ...] = ()) -> LocalState:
@@ -287,12 +288,13 @@ class LocalJointFilter:
         z, Z = st.mean, st.cov
         m, P = z[:2], Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
-        sup = self.model.support(m, spread, st.features) if st.features.size else \
-            np.zeros(0, dtype=np.int64)
+        cen, reach, w2 = self._geometry(st.features)
+        # the bumps within reach (LocalBasis.support, on the active bumps' cached geometry)
+        sup = np.flatnonzero((cen[:, 0] - float(m[0])) ** 2 + (cen[:, 1] - float(m[1])) ** 2
+                             <= (reach + spread) ** 2)
         f = st.features[sup]
         point = self.linearization == 'point'
-        eg, cov_g, grad = bump_moments(m, np.zeros((2, 2)) if point else P,
-                                       self.model.centres[f - 1], self.model.widths[f - 1] ** 2,
+        eg, cov_g, grad = bump_moments(m, np.zeros((2, 2)) if point else P, cen[sup], w2[sup],
                                        pairs=not point)
         # regressors: d0, the residual b (when modelled) and the bumps within reach
         res = 1 if self.residual_std > 0.0 else 0
@@ -311,7 +313,10 @@ class LocalJointFilter:
         if cov_g is not None:
             sig_phi[lead:, lead:] = cov_g
         grad_x = None
-        Zs = Z[np.ix_(sel, sel)]
+        # the regressors' rows of Z (contiguous: cheaper than a column or an ix_ gather);
+        # Z is symmetric, so Z[:, sel] = rows.T
+        rows = Z[sel]
+        Zs = rows[:, sel]
         if self.jacobian_lag > 0.0:
             lag_f = self._lagged(st)[f]
             grad_x = lag_f @ grad
@@ -324,7 +329,7 @@ class LocalJointFilter:
         info = UpdateInfo(e, s, ok)
         if ginv is None:
             return st, info
-        z2, Z2 = apply_gain(z, Z, Z[:, sel] @ v, ginv, e)
+        z2, Z2 = apply_gain(z, Z, v @ rows, ginv, e)
         readonly(z2, Z2)
         return replace(st, mean=z2, cov=Z2), info
 
@@ -506,6 +511,17 @@ class LocalJointFilter:
         readonly(z2, Z2, features)
         return replace(state, mean=z2, cov=Z2, features=features, tiles=tuple(tiles),
                        stored=MappingProxyType(stored))
+
+    def _geometry(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centres ``(n, 2)`` (m), ``SUPPORT_WIDTHS·w`` ``(n,)`` (m) and ``w²`` ``(n,)`` (m²) of
+        the active bumps ``features``: gathered once per active set (the array changes only
+        when tiles enter or leave) instead of at every depth."""
+        memo = self._geometry_memo
+        if memo is None or memo[0] is not features:
+            w = self.model.widths[features - 1]
+            memo = (features, self.model.centres[features - 1], SUPPORT_WIDTHS * w, w * w)
+            self._geometry_memo = memo
+        return memo[1], memo[2], memo[3]
 
     def _remember_reach(self, same: LocalState | None, have: tuple[int, ...], add: list[int],
                         drop: list[int], x: float, y: float, spread: float, wide: float,
