@@ -108,6 +108,15 @@ def _map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fit_prior(args: argparse.Namespace) -> int:
+    from wiener_mapping.tools.fit_prior import fit_bag, yaml_lines
+
+    fit, depths = fit_bag(args.bag, args.params, length_range=tuple(args.length_range),
+                          max_samples=args.max_samples)
+    print(yaml_lines(fit, depths), end='')
+    return 0
+
+
 def _map_folder(args: argparse.Namespace) -> int:
     from wiener_mapping.tools.offline import map_folder
 
@@ -174,6 +183,21 @@ def build_parser() -> argparse.ArgumentParser:
                    'messages that cannot be decoded (counted in summary.json '
                    '"corrupt_skipped") instead of stopping at the first one')
     p.set_defaults(func=_map)
+    p = sub.add_parser('fit-prior', help="estimate the seabed prior (length scale, relief "
+                       "std, mean depth) from a bag's depths",
+                       description='Maximum marginal likelihood of the depths at their '
+                       'dead-reckoned positions under the reduced-rank GP (docs/real_seabed.md '
+                       '§8); prints the lines to paste into config/real_seabed.yaml.')
+    p.add_argument('bag', metavar='BAG', help='rosbag2 folder (metadata.yaml + .mcap) or '
+                   '.mcap file')
+    p.add_argument('--params', '--params-file', dest='params', metavar='FILE', default=None,
+                   help='estimator parameters YAML: topics, initial_position, seabed_kernel, '
+                   'map_bounds')
+    p.add_argument('--length-range', type=float, nargs=2, default=(2.0, 40.0),
+                   metavar=('MIN', 'MAX'), help='length scales searched, m (default 2 40)')
+    p.add_argument('--max-samples', type=int, default=3000,
+                   help='depths used at most, evenly along the track (default 3000)')
+    p.set_defaults(func=_fit_prior)
     p = sub.add_parser('map-folder', help='map every bag of a folder (in parallel)',
                        description='Run `map` on every bag directly inside FOLDER (rosbag2 '
                        'folders and .mcap files), writing OUT/<bag name>/; local worker '

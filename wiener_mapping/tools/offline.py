@@ -1145,3 +1145,26 @@ def summary_text(summary: Mapping[str, Any], out: str | PathLike[str]) -> str:
     return '\n'.join(lines)
 
 
+
+
+def survey_samples(bag_path: str | PathLike[str], velocity_topic: str = '/auv/velocity',
+                   depth_topic: str = '/auv/sonar/depth'
+                   ) -> tuple[list[VelocitySample], list[DepthSample]]:
+    """The velocity and depth samples of a bag as the mapper would receive them (the same
+    decoding as :func:`map_bag`), in log-time order.
+
+    Raises:
+        BagError: missing, unreadable or corrupted bag, or a missing topic.
+    """
+    bag = open_bag(Path(bag_path), require={velocity_topic: VELOCITY_TYPE,
+                                             depth_topic: DEPTH_TYPE})
+    inputs = _Inputs(velocity_topic, depth_topic, None)
+    vel: list[VelocitySample] = []
+    dep: list[DepthSample] = []
+    for kind, value in inputs.records(bag.messages([velocity_topic, depth_topic]),
+                                      _Progress(0, False, '')):
+        if kind == _VELOCITY:
+            vel.append(value)
+        elif kind == _DEPTH:
+            dep.append(value)
+    return vel, dep

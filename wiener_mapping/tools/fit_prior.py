@@ -1,0 +1,103 @@
+"""``wiener-mapping fit-prior BAG``: the seabed prior of a survey from its bag (docs/real_seabed.md §8).
+
+The depths at their dead-reckoned positions (the initial position of the parameters plus the
+integrated velocity, linear between samples) go to
+:func:`~wiener_mapping.models.prior_fit.fit_prior`; the result is printed as the YAML lines
+of ``config/real_seabed.yaml`` it estimates (``seabed_length_scale``, ``seabed_relief_std``,
+``seabed_mean_depth``). Depths outside the sonar's valid interval are dropped, and so are
+spikes: depths farther than ``SPIKE_SIGMAS`` robust standard deviations (1.4826 × the median
+absolute deviation), and ``SPIKE_MIN`` m, from the running median of ``SPIKE_WINDOW`` depths
+along the track.
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+from wiener_mapping.errors import ValidationError
+from wiener_mapping.models.prior_fit import PriorFit, fit_prior
+
+#: Running-median window (depths) and threshold (robust standard deviations) of the spikes;
+#: a depth within ``SPIKE_MIN`` m of the running median is never one (a smooth, noiseless
+#: profile has a robust deviation near zero).
+SPIKE_WINDOW = 9
+SPIKE_SIGMAS = 5.0
+SPIKE_MIN = 0.5
+
+
+def dead_reckoned_depths(velocity: np.ndarray, depth: np.ndarray,
+                         start: object = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Dead-reckoned positions ``(n, 2)`` (m) of the depths and the depths kept (m).
+
+    Args:
+        velocity: ``(m, 3)`` rows ``(stamp s, vx, vy m/s)``, map frame.
+        depth: ``(n, 2)`` rows ``(stamp s, depth m)`` of the valid ranges.
+        start: the position (m) at the first velocity stamp.
+
+    Depths outside the velocity's time span and spikes (module docstring) are dropped.
+    """
+    v = np.asarray(velocity, dtype=np.float64)
+    d = np.asarray(depth, dtype=np.float64)
+    if v.ndim != 2 or v.shape[0] < 2 or v.shape[1] != 3:
+        msg = f'velocity: expected at least 2 samples (stamp, vx, vy), got shape {v.shape}'
+        raise ValidationError(msg)
+    v = v[np.argsort(v[:, 0], kind='stable')]
+    d = d[np.argsort(d[:, 0], kind='stable')]
+    dt = np.diff(v[:, 0])
+    # the trapezoid rule: the integral of the velocity interpolated linearly between samples
+    steps = 0.5 * (v[1:, 1:] + v[:-1, 1:]) * dt[:, None]
+    track = np.vstack([np.zeros(2), np.cumsum(steps, axis=0)]) + np.asarray(start, float)
+    inside = (d[:, 0] >= v[0, 0]) & (d[:, 0] <= v[-1, 0]) & np.isfinite(d[:, 1])
+    d = d[inside]
+    t = d[:, 0]
+    # position at t: the track at the sample before plus the partial step (linear velocity)
+    i = np.clip(np.searchsorted(v[:, 0], t, side='right') - 1, 0, v.shape[0] - 2)
+    h = t - v[i, 0]
+    span = np.maximum(v[i + 1, 0] - v[i, 0], 1e-12)
+    vel_t = v[i, 1:] + (v[i + 1, 1:] - v[i, 1:]) * (h / span)[:, None]
+    pos = track[i] + 0.5 * (v[i, 1:] + vel_t) * h[:, None]
+    y = d[:, 1]
+    if y.size >= SPIKE_WINDOW:
+        res = y - median_filter(y, size=SPIKE_WINDOW, mode='nearest')
+        scale = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        keep = np.abs(res) <= max(SPIKE_SIGMAS * scale, SPIKE_MIN)
+        pos, y = pos[keep], y[keep]
+    return pos, y
+
+
+def fit_bag(bag: str | PathLike[str], params_file: str | PathLike[str] | None = None,
+            *, length_range: tuple[float, float] = (2.0, 40.0),
+            max_samples: int = 3000) -> tuple[PriorFit, int]:
+    """The prior of the bag's seabed (module docstring) and the depths it was fitted to.
+
+    The topics, the initial position, the kernel and the map bounds (the basis box when set)
+    come from the parameters file (the node's defaults without one)."""
+    from wiener_mapping.io.params_file import load_node_settings
+    from wiener_mapping.tools.offline import survey_samples
+
+    settings, _ = load_node_settings(params_file)
+    vel, dep = survey_samples(bag, settings.velocity_topic, settings.depth_topic)
+    v = np.array([(s.stamp_ns * 1e-9, s.vx, s.vy) for s in vel], dtype=np.float64).reshape(-1, 3)
+    d = np.array([(s.stamp_ns * 1e-9, s.range) for s in dep
+                  if s.min_range <= s.range <= s.max_range], dtype=np.float64).reshape(-1, 2)
+    cfg = settings.mapper
+    pos, y = dead_reckoned_depths(v, d, np.asarray(cfg.initial_position, dtype=float))
+    bounds = getattr(cfg, 'map_bounds', None)
+    if bounds is not None and len(bounds) != 4:
+        bounds = None
+    fit = fit_prior(pos, y, bounds=bounds, kernel=cfg.seabed_kernel,
+                    length_range=length_range, max_samples=max_samples)
+    return fit, int(y.size)
+
+
+def yaml_lines(fit: PriorFit, depths: int) -> str:
+    """The parameters' lines to paste into ``config/real_seabed.yaml``, with what they rest on."""
+    return (f'# fit-prior: maximum marginal likelihood over {fit.samples} of {depths} depths '
+            f'at dead-reckoned positions,\n# {fit.kernel} basis of {fit.terms} terms; noise std '
+            f'{fit.noise_std:.3g} m, log likelihood {fit.log_likelihood:.1f}\n'
+            f'seabed_length_scale: {fit.length_scale:.3g}\n'
+            f'seabed_relief_std: {fit.relief_std:.3g}\n'
+            f'seabed_mean_depth: {fit.mean_depth:.4g}\n')
