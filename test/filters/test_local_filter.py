@@ -27,6 +27,14 @@ def _truth(model: LocalBasis, seed: int) -> np.ndarray:
     return theta
 
 
+def _unknown_map(seed: int) -> tuple[LocalBasis, np.ndarray, np.ndarray, np.ndarray]:
+    """The 40 m model, a seabed drawn from it, and a prior of mean depth 40 m (std 0.5 m)."""
+    model = _model()
+    mean, var = model.prior(40.0, 0.5)
+    mean[0] = 40.0
+    return model, _truth(model, seed), mean, var
+
+
 def _prior(model: LocalBasis, theta_mean: np.ndarray, var: np.ndarray,
            x0: tuple[float, float]) -> FilterPrior:
     return FilterPrior(theta_mean, var, np.array(x0), 0.01 * np.eye(2))
@@ -85,10 +93,7 @@ def test_active_set_does_not_grow_with_the_area() -> None:
 
 @pytest.mark.parametrize('lag', [0.0, 30.0])
 def test_a_revisit_reactivates_the_stored_tiles_and_corrects_the_position(lag: float) -> None:
-    model = _model()
-    theta = _truth(model, 4)
-    mean, var = model.prior(40.0, 0.5)
-    mean[0] = 40.0
+    model, theta, mean, var = _unknown_map(4)
     # with a lag the return (50–100 s) is linearized on the map of the way out: still a fix
     filt = LocalJointFilter(model, Q, R, residual_std=0.0, jacobian_lag=lag)
     state = filt.initial(_prior(model, mean, var, (5.0, 5.0)))
@@ -112,10 +117,7 @@ def test_a_first_pass_gives_no_position_information_with_a_lagged_jacobian() -> 
     # one pass over unknown ground: shifting the track and the profile together explains the
     # depths equally well, so the position may only follow dead reckoning (P0 + Q t), while
     # the current map's gradient credits it with information along the track
-    model = _model()
-    theta = _truth(model, 9)
-    mean, var = model.prior(40.0, 0.5)
-    mean[0] = 40.0
+    model, theta, mean, var = _unknown_map(9)
     x, disp = _track(40, 10)
     dead = 0.01 * np.eye(2) + Q * (len(x) - 1) * np.eye(2)
     lagged = LocalJointFilter(model, Q, R, residual_std=0.0, jacobian_lag=60.0)
@@ -167,10 +169,7 @@ def test_the_memoized_active_set_is_the_one_computed_afresh() -> None:
     # _activate skips the pass over the lattices while the position stays within the margin
     # of the last one; a filter that forgets that memo before every depth must give the same
     # bits, tiles and stored marginals
-    model = _model()
-    theta = _truth(model, 12)
-    mean, var = model.prior(40.0, 0.5)
-    mean[0] = 40.0
+    model, theta, mean, var = _unknown_map(12)
     x, disp = _lawn(120, 13)
     fast = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
     fresh = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
@@ -199,10 +198,7 @@ def test_the_memoized_active_set_is_the_one_computed_afresh() -> None:
 def test_covariances_are_exactly_symmetric_through_depths_pings_and_activation() -> None:
     # the pipeline's guard skips its symmetry test for this filter (exact_symmetry)
     assert LocalJointFilter.exact_symmetry
-    model = _model()
-    theta = _truth(model, 15)
-    mean, var = model.prior(40.0, 0.5)
-    mean[0] = 40.0
+    model, theta, mean, var = _unknown_map(15)
     x, disp = _lawn(60, 16)
     filt = LocalJointFilter(model, Q, R, residual_std=0.2, jacobian_lag=10.0)
     state = filt.initial(_prior(model, mean, var, tuple(x[0])))
