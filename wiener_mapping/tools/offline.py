@@ -1156,15 +1156,15 @@ def survey_samples(bag_path: str | PathLike[str], velocity_topic: str = '/auv/ve
     Raises:
         BagError: missing, unreadable or corrupted bag, or a missing topic.
     """
-    bag = open_bag(Path(bag_path), require={velocity_topic: VELOCITY_TYPE,
-                                             depth_topic: DEPTH_TYPE})
     inputs = _Inputs(velocity_topic, depth_topic, None)
     vel: list[VelocitySample] = []
     dep: list[DepthSample] = []
-    for kind, value in inputs.records(bag.messages([velocity_topic, depth_topic]),
-                                      _Progress(0, False, '')):
-        if kind == _VELOCITY:
-            vel.append(value)
-        elif kind == _DEPTH:
-            dep.append(value)
+    with open_bag(Path(bag_path), require={velocity_topic: VELOCITY_TYPE,
+                                           depth_topic: DEPTH_TYPE}) as bag:
+        for kind, value in inputs.records(bag.messages([velocity_topic, depth_topic]),
+                                          _Progress(0, False, '')):
+            if kind == _VELOCITY:
+                vel.append(value)
+            elif kind == _DEPTH:
+                dep.append(value)
     return vel, dep
