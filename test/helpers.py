@@ -3,6 +3,7 @@ bench scripts as modules."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 import sys
@@ -145,3 +146,27 @@ def known_state_survey(n: int, seed: int) -> tuple[Record, np.ndarray, np.ndarra
     dts = np.full(n, 0.1)
     dts[0] = 0.0
     return Record.create(disp, dts, y, 0.01), theta, x
+
+
+def filter_arrays(mapper: OnlineMapper) -> list[np.ndarray]:
+    """Every array of the mapper's filter state, its summary and (during a relocalization) the
+    hypothesis bank's state: what an update record must not share memory with."""
+    out: list[np.ndarray] = []
+    bank = mapper._bank  # noqa: SLF001
+    for obj in (mapper._state, mapper._summary, None if bank is None else bank.state):  # noqa: SLF001
+        if obj is not None:
+            values = [getattr(obj, f.name) for f in dataclasses.fields(obj)]
+            out += [v for v in values if isinstance(v, np.ndarray)]
+    return out
+
+
+def record_arrays(update: Any) -> list[np.ndarray]:
+    """The arrays an :class:`~wiener_mapping.stream.mapper.EstimateUpdate` holds."""
+    return [a for a in (update.theta, update.theta_cov, update.position, update.position_cov,
+                        update.displacement, update.theta_index) if a is not None]
+
+
+def shares_filter_memory(update: Any, mapper: OnlineMapper) -> bool:
+    """Whether a record holds a view of the mapper's current filter state."""
+    return any(np.shares_memory(a, b) for a in record_arrays(update)
+               for b in filter_arrays(mapper))

@@ -102,7 +102,7 @@ def test_offline_bag_holds_the_messages_the_node_builds(short_bag: Path, tmp_pat
     published: list[tuple[str, Any]] = []
     sink = ros_sink({name: _Collect(name, published) for name in messages.OUTPUTS},
                     settings.map_frame, settings.unobserved_variance)
-    mapper = OnlineMapper(settings.mapper)
+    mapper = OnlineMapper(settings.mapper, theta_cov_in_updates=True)   # as the node
     with open_bag(short_bag) as bag:
         for m in bag.messages([settings.velocity_topic, settings.depth_topic]):
             if m.topic == settings.velocity_topic:

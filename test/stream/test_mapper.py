@@ -14,7 +14,7 @@ from wiener_mapping.stream.mapper import (DEPTH_REJECTIONS, NS_PER_S, VELOCITY_R
                                      MapperConfig, OnlineMapper, RefineUnavailable)
 from wiener_mapping.filters import Gaussian
 
-from helpers import T0_NS, Survey, feed, synthetic_survey
+from helpers import T0_NS, Survey, feed, shares_filter_memory, synthetic_survey
 
 def healthy(state: Gaussian) -> bool:
     """Finite and symmetric positive-definite."""
@@ -285,7 +285,7 @@ def test_velocity_gap_is_counted_and_inflates_the_position_covariance() -> None:
 def test_backward_time_jump_on_both_streams_keeps_the_map_and_reinitializes_the_position(
         ) -> None:
     survey = synthetic_survey(60, seed=6, time_jump_threshold=5.0)
-    mapper = OnlineMapper(survey.config)
+    mapper = OnlineMapper(survey.config, theta_cov_in_updates=True)
     feed(mapper, survey, stop=40)
     learned = mapper.state
     assert mapper.stats().record_samples > 0
@@ -308,7 +308,7 @@ def test_backward_time_jump_on_both_streams_keeps_the_map_and_reinitializes_the_
     # position from initial_position with reset_position_variance, relocalizing
     np.testing.assert_array_equal(first.displacement, [0.0, 0.0])
     assert first.hypotheses > 1
-    (fresh, *_) = feed(OnlineMapper(survey.config), survey, stop=1)
+    (fresh, *_) = feed(OnlineMapper(survey.config, theta_cov_in_updates=True), survey, stop=1)
     # kept: one update away from the learned map, where a fresh start is at the prior
     assert (np.linalg.norm(first.theta - learned.theta)
             < 0.1 * np.linalg.norm(fresh.theta - learned.theta))
@@ -626,3 +626,35 @@ def test_typed_samples_give_the_same_updates_as_the_positional_calls() -> None:
     assert replace(a.stats(), filter_seconds=0.0) == replace(b.stats(), filter_seconds=0.0)
     with pytest.raises(ValidationError, match='sample: expected a VelocitySample, a DepthSample or a PingSample'):
         a.add((1, 2.0, 3.0))  # type: ignore[arg-type]
+
+
+def test_update_records_are_copies_and_carry_the_theta_covariance_only_when_asked() -> None:
+    """A record shares no memory with the filter state (nor with the hypothesis bank's while a
+    relocalization runs), so keeping every record costs only what it holds; Σθ is in it only
+    for a consumer that publishes it, and everything else is the same either way."""
+    survey = synthetic_survey(60, seed=6, time_jump_threshold=5.0)
+    jump = 30 * NS_PER_S
+    looped = replace(survey, velocity_ns=survey.velocity_ns - jump,
+                     depth_ns=survey.depth_ns - jump)
+    runs = []
+    for with_cov in (False, True):
+        mapper = OnlineMapper(survey.config, theta_cov_in_updates=with_cov)
+        records = []
+        # the backward jump seeds a bank (hypotheses > 1): its records are checked too
+        for part, start, stop in ((survey, 0, 40), (looped, 0, 12)):
+            for j in range(start, stop):
+                new = feed(mapper, part, start=j, stop=j + 1)
+                for u in new:
+                    assert not shares_filter_memory(u, mapper)
+                    assert (u.theta_cov is not None) == with_cov
+                if with_cov and new:        # the last one of a call is the current estimate
+                    np.testing.assert_array_equal(new[-1].theta_cov, mapper.state.theta_cov)
+                records += new
+        assert any(u.hypotheses > 1 for u in records)
+        runs.append(records)
+    plain, full = runs
+    assert len(plain) == len(full) == 52
+    for a, b in zip(plain, full):
+        for name in ('theta', 'position', 'position_cov', 'displacement'):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert (a.stamp_ns, a.status, a.hypotheses) == (b.stamp_ns, b.status, b.hypotheses)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
 from wiener_mapping.stream.refine_window import RefineUnavailable
 from wiener_mapping_sim.terrain import make_terrain
 from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
+
+from helpers import shares_filter_memory
 
 BOX = (0.0, 24.0, 0.0, 12.0)
 SETTINGS = dict(map_bounds=list(BOX), seabed_mean_depth=40.0, seabed_mean_depth_std=2.0,
@@ -31,18 +34,48 @@ def survey():
     return seabed, sim.run(450)
 
 
-def _feed(mapper: OnlineMapper, log) -> list:
+def _feed(mapper: OnlineMapper, log, check: Callable[[list], None] | None = None) -> list:
+    """Feed the simulator's log in stamp order; ``check`` sees the updates of each call."""
     ping_ns = NS_PER_S + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = NS_PER_S + np.round(log.times * NS_PER_S).astype(np.int64)
     updates, j = [], 0
     for k, stamp in enumerate(tick_ns.tolist()):
         while j < len(ping_ns) and ping_ns[j] <= stamp:
-            updates += mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1,
-                                        1000.0)
+            new = mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1,
+                                   1000.0)
+            if check is not None:
+                check(new)
+            updates += new
             j += 1
-        updates += mapper.add_velocity(stamp, float(log.velocities[k, 0]),
-                                       float(log.velocities[k, 1]))
+        new = mapper.add_velocity(stamp, float(log.velocities[k, 0]),
+                                  float(log.velocities[k, 1]))
+        if check is not None:
+            check(new)
+        updates += new
     return updates
+
+
+@pytest.mark.parametrize('model', ['local', 'hsgp'])
+def test_update_records_share_no_memory_with_the_filter(survey, model: str) -> None:
+    """The seabed models' records are copies (docs/architecture.md, *Update records*): with Σθ
+    when asked for, equal to the state's at the time, and without it by default."""
+    _, log = survey
+    mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS), theta_cov_in_updates=True)
+
+    def check(new: list) -> None:
+        for u in new:
+            assert not shares_filter_memory(u, mapper)
+        if new:
+            np.testing.assert_array_equal(new[-1].theta_cov, mapper.state.theta_cov)
+            np.testing.assert_array_equal(new[-1].theta, mapper.state.theta)
+
+    full = _feed(mapper, log, check)
+    plain = _feed(OnlineMapper(MapperConfig(map_model=model, **SETTINGS)), log)
+    assert len(plain) == len(full) > 150
+    assert all(u.theta_cov is None for u in plain)
+    for a, b in zip(plain, full):
+        np.testing.assert_array_equal(a.position, b.position)
+        np.testing.assert_array_equal(a.theta, b.theta)
 
 
 @pytest.mark.parametrize('model', ['local', 'hsgp'])

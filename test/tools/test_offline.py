@@ -348,7 +348,7 @@ def test_block_encoded_estimates_equal_the_sink_messages(tmp_path: Path) -> None
     # built one by one by the node's sink (fast=False) they must decode to the same messages,
     # in the same order
     settings, _ = load_node_settings(CONFIG)
-    mapper = OnlineMapper(settings.mapper)
+    mapper = OnlineMapper(settings.mapper, theta_cov_in_updates=True)   # as the offline mapper
     updates = []
     with open_bag(BAGS / 'lawnmower_2hz') as bag:
         for m in bag.decoded(['/auv/velocity', '/auv/sonar/depth']):

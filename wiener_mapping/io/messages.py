@@ -496,8 +496,13 @@ class MessageSink:
         self.emit('basis', stamp_ns, multiarray(self.types, frequencies, BASIS_LABELS))
 
     def update_messages(self, u: EstimateUpdate) -> tuple[Any, Any, Any]:
-        """The ``(pose, theta, theta_covariance)`` messages of one update."""
+        """The ``(pose, theta, theta_covariance)`` messages of one update (its record must
+        carry Σθ: a mapper built with ``theta_cov_in_updates=True``)."""
         t = self.types
+        if u.theta_cov is None:
+            msg = ('the update carries no theta covariance: build the OnlineMapper with '
+                   'theta_cov_in_updates=True to publish ~/theta_covariance')
+            raise ValueError(msg)
         return (pose_with_covariance(t, u.stamp_ns, self.frame_id, u.position, u.position_cov,
                                      self.unobserved_variance),
                 multiarray(t, u.theta, THETA_LABELS),

@@ -270,7 +270,8 @@ class EstimatorNode(Node):
         try:
             self.settings: NodeSettings = read_parameters(self)
             self.inbox = Inbox(self.settings.reorder_timeout)
-            self.mapper = OnlineMapper(self.settings.mapper)
+            # ~/theta_covariance is published at every update
+            self.mapper = OnlineMapper(self.settings.mapper, theta_cov_in_updates=True)
             self.vehicle = VehicleInputs(self.mapper, self.settings.vehicle,
                                          self.settings.mapper.sync_queue_size)
             self._create_interfaces()

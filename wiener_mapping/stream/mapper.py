@@ -130,12 +130,18 @@ _DEP: Final = DEPTH
 
 @dataclass(frozen=True, eq=False)
 class EstimateUpdate:
-    """The estimate after one processed pair (copies; safe to keep).
+    """The estimate after one processed pair: copies that share no memory with the filter
+    state, so a consumer may keep every record (docs/architecture.md, *Update records*).
+
+    Σθ is the only large part (``K²`` floats: 1.1 MB for K = 378); a record carries it only
+    when the mapper was built with ``theta_cov_in_updates=True`` (the node and the offline
+    mapper, which publish ``~/theta_covariance`` at every update), else it is None and the
+    current Σθ is :attr:`OnlineMapper.state`'s.
 
     Attributes:
         stamp_ns: depth stamp of the pair (ns); outputs are stamped with it.
         theta: ``(K,)`` θ̂ in metres.
-        theta_cov: ``(K, K)`` Σθ in m².
+        theta_cov: ``(K, K)`` Σθ in m², or None (above).
         position: ``(2,)`` position estimate, metres (map frame).
         position_cov: ``(2, 2)`` its covariance, m².
         innovation: ``e = y - μφᵀθ̂`` in metres.
@@ -157,7 +163,7 @@ class EstimateUpdate:
 
     stamp_ns: int
     theta: np.ndarray
-    theta_cov: np.ndarray
+    theta_cov: np.ndarray | None
     position: np.ndarray
     position_cov: np.ndarray
     innovation: float
@@ -210,6 +216,9 @@ class OnlineMapper:
 
     Args:
         config: a validated :class:`MapperConfig`.
+        map_prior: ``(mean, covariance)`` of θ replacing the configured prior.
+        theta_cov_in_updates: whether every :class:`EstimateUpdate` carries a copy of Σθ (for
+            a consumer that publishes it; a consumer that keeps the records leaves it off).
 
     Example::
 
@@ -220,11 +229,13 @@ class OnlineMapper:
     """
 
     def __init__(self, config: MapperConfig, *,
-                 map_prior: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 map_prior: tuple[np.ndarray, np.ndarray] | None = None,
+                 theta_cov_in_updates: bool = False) -> None:
         if not isinstance(config, MapperConfig):
             msg = f'config: expected a MapperConfig, got {type(config).__name__}'
             raise ValidationError(msg)
         self.config = config
+        self.theta_cov_in_updates = bool(theta_cov_in_updates)
         self.basis = config.basis
         self.model = config.model
         k = config.model.size
@@ -876,10 +887,12 @@ class OnlineMapper:
                 and (self._health.gated_share >= self._recovery.trigger
                      or self._health.drifting)):
             self._relocalize()
-        return EstimateUpdate(rec.stamp_ns, after.theta, after.theta_cov, after.position,
-                              after.position_cov, e, s, nis, status == 'accepted', status,
-                              rec.displacement, rec.dt, gap, hypotheses=hyps,
-                              theta_index=index)
+        # copies: a view would keep the filter's whole (joint) covariance alive per record
+        return EstimateUpdate(rec.stamp_ns, np.array(after.theta),
+                              np.array(after.theta_cov) if self.theta_cov_in_updates else None,
+                              np.array(after.position), np.array(after.position_cov), e, s, nis,
+                              status == 'accepted', status, np.array(rec.displacement), rec.dt,
+                              gap, hypotheses=hyps, theta_index=index)
 
     def _filter_step(self, rec: PairRecord, shed: bool, beams: tuple | None
                      ) -> tuple[str, float, float, float, Gaussian, object]:

@@ -303,6 +303,9 @@ class BagSink(MessageSink):
             return
         stamps = np.fromiter((u.stamp_ns for u in updates), dtype=np.int64, count=len(updates))
         theta = np.stack([u.theta for u in updates])
+        if any(u.theta_cov is None for u in updates):
+            msg = 'the updates carry no theta covariance (theta_cov_in_updates=False)'
+            raise OfflineError(msg)
         theta_cov = np.stack([u.theta_cov for u in updates])
         position = np.stack([u.position for u in updates])
         position_cov = np.stack([u.position_cov for u in updates])
@@ -792,7 +795,7 @@ def _map_into(bag: Any, bag_path: Path, tmp: Path, topics: list[str], velocity_t
               refine: bool, progress: _Progress,
               params_file: str | PathLike[str] | None,
               skip_corrupt: bool = False, node: NodeSettings | None = None) -> dict[str, Any]:
-    mapper = OnlineMapper(config)
+    mapper = OnlineMapper(config, theta_cov_in_updates=True)   # /theta_covariance per update
     vehicle: VehicleInputs | None = None
     subs: list[Subscription] = []
     if node is not None:
