@@ -93,6 +93,10 @@ MEAN_DEPTH = {'mild': 40.0, 'medium': 60.0, 'thesis': 180.0}
 METHODS: dict[str, dict[str, Any]] = {
     'thesis': {'filter': 'thesis', 'recovery': False},
     'joint': {'filter': 'joint', 'innovation_saturation': 2.0},
+    # relocalization variants of docs/health.md §5.4
+    'joint_margin': {'filter': 'joint', 'innovation_saturation': 2.0,
+                     'recovery_cell_margin': 10.0},
+    'joint_rewind500': {'filter': 'joint', 'innovation_saturation': 2.0, 'recovery_rewind': 500},
     'joint_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0, 'recovery': False},
     'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0, 'recovery': False},
     'joint_gate': {'filter': 'joint', 'innovation_saturation': 0.0, 'recovery': False},
@@ -411,6 +415,12 @@ def cmd_run(a: argparse.Namespace) -> int:
              for s in a.surveys for rel in a.reliefs
              for m in a.methods for seed in range(a.first_seed, a.seeds)
              if (g, v, s, rel, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
+    if a.relocalized_in is not None:
+        # a change to the relocalization alone leaves every run without one bit-identical:
+        # rerun only the runs that relocalized in an earlier results file (any method)
+        moved = {(r['generator'], r['variant'], r['survey'], r['relief'], r['seed'])
+                 for r in load(a.relocalized_in) if r['relocalizations'] > 0}
+        tasks = [t for t in tasks if (t[4], t[5], t[0], t[1], t[2]) in moved]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
     a.results.parent.mkdir(parents=True, exist_ok=True)
     failures = 0
@@ -612,6 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
                         'worker processes')
     r.add_argument('--quiet', action='store_true', help='no progress bar')
     r.add_argument('--results', type=Path, default=RESULTS)
+    r.add_argument('--relocalized-in', type=Path, default=None, metavar='RESULTS',
+                   help='only the runs that relocalized in this results file')
     r.set_defaults(func=cmd_run)
     t = sub.add_parser('timing', help='cost per update of each method, runs in sequence',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

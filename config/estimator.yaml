@@ -262,6 +262,9 @@ estimator_node:
     recovery_outlier_probability: 0.02
     # Width of its uniform outlier density [m].
     recovery_outlier_width: 20.0
+    # Log-likelihood margin a hypothesis half a lattice period or more from the dead-reckoned
+    # position must win by (periodic maps; 0: none).
+    recovery_cell_margin: 10.0
 
     # ---- batch refinement (~/refine, docs/refinement.md, docs/model.md §4) -------------------
     # survey: the smoother over the whole window (O(T) per iteration; 10^5 pairs in about 20 s);

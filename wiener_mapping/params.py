@@ -423,6 +423,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                               'likelihood', 0.0, 0.999, group='recovery'),
     'recovery_outlier_width': ParamSpec(20.0, 'm', 'width of its uniform outlier density',
                                         1e-6, 1e9, group='recovery'),
+    'recovery_cell_margin': ParamSpec(10.0, '', 'log-likelihood margin a hypothesis half a '
+                                      'lattice period or more from the dead-reckoned position '
+                                      'must win by (periodic maps; 0: none)', 0.0, 1e6,
+                                      group='recovery'),
     'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
                                'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
                                'windows of at most 2000 pairs)', choices=REFINE_METHODS,

@@ -30,3 +30,25 @@ def test_the_jump_is_the_move_of_the_published_estimate_not_of_the_rewound_one()
     # both references follow the displacement since: (1.8, 0) and (1, 0)
     assert bank.jump() == pytest.approx(float(np.hypot(*(best - [1.8, 0.0]))))
     assert bank.rewound_jump() == pytest.approx(float(np.hypot(*(best - [1.0, 0.0]))))
+
+
+def test_a_hypothesis_in_another_lattice_cell_must_win_by_the_cell_margin() -> None:
+    """``cell_margin`` lowers the log-weight of exactly the hypotheses half a period or more
+    from the dead-reckoned reference (along a periodic axis) by the margin, nothing else."""
+    model = FourierBasis.preset('thesis')
+    filt = make_filter('joint', model, 0.01 * np.eye(2), 0.01)
+    k = model.size
+    base = filt.initial(FilterPrior(np.full(k, 0.5), 0.01 * np.eye(k), np.zeros(2),
+                                    0.04 * np.eye(2)))
+    half = 0.5 * np.asarray(model.periods, dtype=float)
+    width = half + 1.0              # beyond half a period: lattice-equivalent offsets seeded
+    plain = HypothesisBank.seed(filt, base, RecoverySettings(max_hypotheses=2000,
+                                                             cell_margin=0.0), width)
+    margin = HypothesisBank.seed(filt, base, RecoverySettings(max_hypotheses=2000,
+                                                              cell_margin=7.0), width)
+    pos = filt.summary(plain.state).position
+    far = np.any(np.abs(pos - plain.ref_mean) >= half, axis=1)
+    assert far.any() and not far.all()
+    # both are normalized to their best (a hypothesis near the reference): the difference is
+    # the margin on the far ones
+    np.testing.assert_allclose(plain._logw - margin._logw, 7.0 * far, atol=1e-12)  # noqa: SLF001

@@ -171,6 +171,7 @@ class MapperConfig:
     recovery_reference_variance: float = _default('recovery_reference_variance')
     recovery_outlier_probability: float = _default('recovery_outlier_probability')
     recovery_outlier_width: float = _default('recovery_outlier_width')
+    recovery_cell_margin: float = _default('recovery_cell_margin')
     refine_method: str = _default('refine_method')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
@@ -227,7 +228,7 @@ class MapperConfig:
         for name in ('sync_slop', 'velocity_min_period', 'depth_min_period',
                      'velocity_gap_variance', 'innovation_gate', 'innovation_saturation',
                      'recovery_half_width', 'recovery_prune', 'recovery_merge_distance',
-                     'recovery_reference_variance'):
+                     'recovery_reference_variance', 'recovery_cell_margin'):
             as_real(getattr(self, name), name, minimum=0.0)
         for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon',
                      'reset_position_variance', 'max_speed', 'max_acceleration',
@@ -299,7 +300,8 @@ class MapperConfig:
             collapse_weight=float(self.recovery_collapse_weight),
             reference_variance=float(self.recovery_reference_variance),
             outlier_probability=float(self.recovery_outlier_probability),
-            outlier_width=float(self.recovery_outlier_width)))
+            outlier_width=float(self.recovery_outlier_width),
+            cell_margin=float(self.recovery_cell_margin)))
 
     def _basis(self) -> FourierBasis:
         """The preset's basis, or the one of ``basis_frequencies`` when that is given."""

@@ -62,6 +62,9 @@ class RecoverySettings:
         reference_variance: allowance (m²) for the error of the rewound estimate in ``S_ref``.
         outlier_probability: ε of the robust predictive likelihood.
         outlier_width: W (m) of its uniform outlier density.
+        cell_margin: log-weight subtracted from a hypothesis whose position is half a lattice
+            period or more from the dead-reckoned reference along a periodic axis: a move to
+            another cell of a periodic map must be won by this margin (docs/health.md §3).
     """
 
     enabled: bool = True
@@ -77,6 +80,7 @@ class RecoverySettings:
     reference_variance: float = 1.0
     outlier_probability: float = 0.02
     outlier_width: float = 20.0
+    cell_margin: float = 10.0
 
 
 class PairRecord(NamedTuple):
@@ -242,6 +246,13 @@ class HypothesisBank:
         d = pos - self.ref_mean
         sol = np.linalg.solve(self.ref_cov, d.T).T
         lw = self.loglik - 0.5 * np.einsum('ni,ni->n', d, sol)
+        margin = self.settings.cell_margin
+        if margin > 0.0:
+            # lattice-equivalent hypotheses explain the depths equally well up to the noise of
+            # their likelihoods; another cell must be won by a margin, not by that noise
+            half = 0.5 * np.asarray(self.filter.model.periods, dtype=float)
+            far = np.any(np.abs(d) >= np.where(np.isfinite(half), half, np.inf), axis=1)
+            lw = lw - margin * far
         lw = np.where(np.isfinite(lw), lw, -np.inf)
         top = float(np.max(lw))
         return lw - top if math.isfinite(top) else np.zeros_like(lw)
