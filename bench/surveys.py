@@ -571,8 +571,37 @@ def _select(a: argparse.Namespace) -> list[dict[str, Any]]:
             and (not a.variants or r.get('variant', 'nominal') in a.variants)]
 
 
+def _with_baseline(records: list[dict[str, Any]], base: list[dict[str, Any]]
+                   ) -> list[dict[str, Any]]:
+    """The scenarios of ``base`` with their runs from ``records`` (``run --relocalized-in``):
+    one missing from ``records`` that did not relocalize in ``base`` is taken from there,
+    named after the method of ``records`` (one method only); one that relocalized there and is
+    missing here is an error."""
+    methods = {r['method'] for r in records}
+    if len(methods) != 1:
+        msg = f'--baseline needs the records of one method, got {sorted(methods)}'
+        raise SystemExit(msg)
+    (method,) = methods
+    scen = lambda r: (r.get('generator', 'A'), r.get('variant', 'nominal'), r['survey'],  # noqa: E731
+                      r['relief'], r['seed'])
+    mine = {scen(r): r for r in records}
+    out = []
+    for r in base:
+        if scen(r) in mine:
+            out.append(mine[scen(r)])
+        elif r['relocalizations'] > 0:
+            msg = f'{scen(r)} relocalized in the baseline but has no rerun in the results'
+            raise SystemExit(msg)
+        else:
+            out.append({**r, 'method': method})
+    return out
+
+
 def cmd_health(a: argparse.Namespace) -> int:
     records = _select(a)
+    if records and a.baseline is not None:
+        base = argparse.Namespace(**{**vars(a), 'results': a.baseline, 'methods': None})
+        records = _with_baseline(records, _select(base))
     if not records:
         print(f'no results in {a.results}', file=sys.stderr)
         return 1
@@ -652,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
         if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
                            'variants'):
             h._add_action(action)
+    h.add_argument('--baseline', type=Path, default=None, metavar='RESULTS',
+                   help='complete the results (of one method, rerun with run --relocalized-in) '
+                   "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
     return p
 
