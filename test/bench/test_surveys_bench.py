@@ -61,3 +61,20 @@ def test_health_table_counts_a_recovered_loss_as_detected_not_as_a_false_alarm(
                rec(4, 6.0, 6.5, True)]                                # lost: 1 of 1 flagged
     row = sv.health_table(records).splitlines()[2]
     assert '| 5 | 1 | 1 of 1 | 1 of 2 | 1 of 2 (50 %) | 4 (100 %) | 5 (5) |' in row
+
+
+def test_a_rerun_of_the_relocalized_runs_is_completed_from_its_baseline(sv: ModuleType) -> None:
+    """``health --baseline``: the reruns replace their scenarios, the baseline's runs without a
+    relocalization stand for themselves (under the rerun's method), a relocalized scenario
+    without a rerun is refused."""
+    def rec(seed: int, method: str, relocs: int, final: float) -> dict:
+        return {'generator': 'B', 'variant': 'nominal', 'survey': 'lawnmower', 'relief': 'mild',
+                'method': method, 'seed': seed, 'relocalizations': relocs,
+                'final_raw_error': final}
+
+    base = [rec(0, 'joint', 0, 0.1), rec(1, 'joint', 2, 5.0), rec(2, 'joint', 0, 0.2)]
+    out = sv._with_baseline([rec(1, 'joint_margin', 1, 0.1)], base)  # noqa: SLF001
+    assert [(r['seed'], r['method'], r['final_raw_error']) for r in out] == [
+        (0, 'joint_margin', 0.1), (1, 'joint_margin', 0.1), (2, 'joint_margin', 0.2)]
+    with pytest.raises(SystemExit, match='no rerun'):
+        sv._with_baseline([rec(0, 'joint_margin', 0, 0.1)], base)  # noqa: SLF001
