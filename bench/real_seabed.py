@@ -61,6 +61,7 @@ import numpy as np
 from wiener_mapping.io.params_file import read_blocks
 from wiener_mapping.params import MAPPER_PARAMETERS
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
+from wiener_mapping.stream.health import ERROR, WARN
 from wiener_mapping_sim.terrain import GriddedSeabed, make_terrain
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
@@ -94,6 +95,8 @@ DEFAULT_METHODS = ('local',)
 BOX = (0.0, 60.0, 0.0, 60.0)
 LINE_SPACING = 4.0
 DURATION_S = 900.0
+#: A run is lost when its final position error exceeds this (m), as in bench/surveys.py.
+LOST_M = 1.5
 VELOCITY_DT = 0.1
 SONAR_HZ = 5.0
 SONAR_VARIANCE = 0.01
@@ -159,12 +162,13 @@ def config(method: str, **extra: Any) -> MapperConfig:
                         depth_min_period=0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S), **settings)
 
 
-def feed(mapper: OnlineMapper, log: Any,
-         cpu: list[float] | None = None) -> tuple[list[Any], np.ndarray]:
+def feed(mapper: OnlineMapper, log: Any, cpu: list[float] | None = None,
+         levels: list[int] | None = None) -> tuple[list[Any], np.ndarray]:
     """Every message of the survey into the mapper in stamp order; the updates and the
     filter's wall time of each (s). With ``cpu``, the CPU time of this thread (s) of every
     message call that gave an update is appended to it: the whole pipeline of that update,
-    less sensitive than the wall time to other jobs on the machine."""
+    less sensitive than the wall time to other jobs on the machine. With ``levels``, the
+    health level after every update (docs/health.md §2) is appended to it."""
     ping_ns = START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = START_NS + np.round(log.times * NS_PER_S).astype(np.int64)
     updates: list[Any] = []
@@ -184,6 +188,8 @@ def feed(mapper: OnlineMapper, log: Any,
                 times.append(busy - last)
                 last = busy
                 updates += out
+                if levels is not None:
+                    levels.extend([mapper.health().level] * len(out))
         vx, vy = log.velocities[k]
         c0 = clock()
         out = mapper.add_velocity(stamp, float(vx), float(vy))
@@ -194,6 +200,8 @@ def feed(mapper: OnlineMapper, log: Any,
             times.append(busy - last)
             last = busy
             updates += out
+            if levels is not None:
+                levels.extend([mapper.health().level] * len(out))
     return updates, np.array(times)
 
 
@@ -228,8 +236,10 @@ def run_one(terrain_name: str, seed: int, method: str, references: bool = True) 
     cfg = config(method)
     mapper = OnlineMapper(cfg)
     t0 = time.perf_counter()
-    updates, times = feed(mapper, log)
+    levels: list[int] = []
+    updates, times = feed(mapper, log, levels=levels)
     wall = time.perf_counter() - t0
+    health = mapper.health()
     truth_at = dict(zip((START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)).tolist(),
                         log.sonar_positions))
     true = np.array([truth_at[u.stamp_ns] for u in updates])
@@ -256,6 +266,13 @@ def run_one(terrain_name: str, seed: int, method: str, references: bool = True) 
         'updates': len(updates),
         'us_median': 1e6 * float(np.median(times)), 'us_mean': 1e6 * float(np.mean(times)),
         'pipeline_us': 1e6 * wall / max(len(updates), 1),
+        # health (docs/health.md §2): lost as in bench/surveys.py (final error > 1.5 m, here
+        # the last update's: no lattice), and whether ERROR was reported before the end
+        'lost': bool(dist[-1] > LOST_M), 'max_error': float(dist.max()),
+        'flagged_error': bool(np.any(np.array(levels) >= ERROR)),
+        'flagged_warn': bool(np.any(np.array(levels) >= WARN)),
+        'final_level': int(levels[-1]), 'error_share': float(np.mean(np.array(levels) >= ERROR)),
+        'health_codes': list(health.codes), 'relocalizations': health.relocalizations,
     }
     if references:
         rec.update(references_of(seabed, log, updates, pts, h_true, method))
