@@ -505,9 +505,15 @@ SIM_PROCESS_NOISE = PROCESS_NOISE
 
 
 def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
-              **extra: Any) -> dict[str, Any]:
+              known_map: bool = False, **extra: Any) -> dict[str, Any]:
     """One survey of ``terrain_name`` mapped from the vehicle's altimeter (``beams = 0``) or
-    multibeam (module docstring); map RMSE over the box, position RMSE, cost per ping."""
+    multibeam (module docstring); map RMSE over the box, position RMSE, cost per ping.
+
+    With ``known_map`` the map starts as the ridge fit of the model to the true terrain with a
+    prior variance of 1e-6 m² (as :func:`known_map_run`): terrain-aided navigation against the
+    best map the model holds, the position reference of docs/multibeam.md §9. The record counts
+    the beams given a range error (``beams_corrupted``) and those the spike test dropped
+    (``beams_spiked``, docs/multibeam.md §10)."""
     from wiener_mapping.stream.samples import DepthSample
     from wiener_mapping.stream.vehicle import (SPIKE_SIGMAS, VehicleConfig, VehicleInputs,
                                                yaw_quaternion)
@@ -521,7 +527,13 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
                           seed=seed)
     vehicle = VehicleSimulator(sim, altitude=ALTITUDE, beams=beams, swath=SWATH,
                                heading_std=HEADING_STD, pressure_std=PRESSURE_STD)
-    mapper = OnlineMapper(config(method, **extra))
+    cfg = config(method, **extra)
+    prior = None
+    if known_map:
+        fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
+        prior = (ridge_fit(cfg.model, fit, seabed.depth(fit)), np.full(cfg.model.size, 1e-6))
+    mapper = OnlineMapper(cfg, map_prior=prior)
+    corrupted = 0
     inputs = VehicleInputs(mapper, VehicleConfig(
         sonar_input='multibeam' if beams else 'range', vehicle_depth_input='pressure',
         heading_variance=HEADING_STD ** 2))
@@ -546,6 +558,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             if beams:
                 pts = ping.returns.copy()
                 bad = rng.uniform(size=beams) < BEAM_OUTLIER
+                corrupted += int(bad.sum())
                 if bad.any():   # a ±5 m range error along the beam
                     rng_ = np.linalg.norm(pts[bad], axis=1, keepdims=True)
                     sign = rng.choice([-1.0, 1.0], size=(int(bad.sum()), 1))
@@ -568,6 +581,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     st = mapper.stats()
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
+            'known_map': known_map, 'beams_corrupted': corrupted,
+            'beams_spiked': int(inputs.rejected['beams']['spike']),
             'beam_outlier': BEAM_OUTLIER, 'sim_process_noise': SIM_PROCESS_NOISE,
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,
@@ -641,21 +656,23 @@ def beams_table(records: list[dict[str, Any]]) -> str:
     for r in records:
         # runs before these fields existed had 2 % beam outliers and no spike test
         # a spike test before its robust scale had a fixed threshold only (spike_sigmas 0)
-        groups[(r['terrain'], json.dumps(r['settings'], sort_keys=True),
+        name = r['terrain'] + (' (known map)' if r.get('known_map') else '')
+        groups[(name, json.dumps(r['settings'], sort_keys=True),
                 r.get('beam_outlier', 0.02), r['beams'],
                 _spike(r.get('spike_threshold', 0.0), r.get('spike_sigmas', 0.0)))].append(r)
     lines = ['| terrain | settings | beam outliers | spike test | beams | runs | '
              'map RMSE box, m | position RMSE, m | map ×better | position ×better | NEES | '
              'filter ms/ping |', '|' + '---|' * 12]
     # the single-beam run of the same survey (terrain and seed) is the reference of a row
-    single = {(r['terrain'], r['seed']): r for r in records if r['beams'] == 0}
+    single = {(r['terrain'], r['seed']): r for r in records
+              if r['beams'] == 0 and not r.get('known_map')}
     for key in sorted(groups):
         g = groups[key]
 
         def ratio(name: str) -> str:
             rs = [single[(r['terrain'], r['seed'])][name] / r[name] for r in g
                   if (r['terrain'], r['seed']) in single]
-            return f'{_med(rs):.1f}' if rs and key[3] else '—'
+            return f'{_med(rs):.1f}' if rs and (key[3] or 'known' in key[0]) else '—'
         lines.append(
             f'| {key[0]} | {key[1]} | {"—" if not key[3] else f"{100 * key[2]:g} %"} | '
             f'{key[4]} | '
@@ -667,9 +684,9 @@ def beams_table(records: list[dict[str, Any]]) -> str:
     return '\n'.join(lines)
 
 
-def _beams_task(task: tuple[str, int, int, str, dict[str, Any]]) -> dict[str, Any]:
-    t, seed, b, m, extra = task
-    return run_beams(t, seed, b, m, **extra)
+def _beams_task(task: tuple[str, int, int, str, bool, dict[str, Any]]) -> dict[str, Any]:
+    t, seed, b, m, known, extra = task
+    return run_beams(t, seed, b, m, known, **extra)
 
 
 def cmd_beams(a: argparse.Namespace) -> int:
@@ -700,11 +717,11 @@ def cmd_beams(a: argparse.Namespace) -> int:
     done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
              r.get('beam_outlier', 0.02) if r['beams'] else 0.0,
              _spike(r.get('spike_threshold', 0.0), r.get('spike_sigmas', 0.0)) if r['beams']
-             else '—') for r in load(a.results)}
-    tasks = [(t, seed, b, a.method, extra(b)) for seed in range(a.seeds) for t in a.terrains
-             for b in a.beams
+             else '—', bool(r.get('known_map'))) for r in load(a.results)}
+    tasks = [(t, seed, b, a.method, a.known_map, extra(b)) for seed in range(a.seeds)
+             for t in a.terrains for b in a.beams
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
-                 a.beam_outlier if b else 0.0, spike if b else '—') not in done]
+                 a.beam_outlier if b else 0.0, spike if b else '—', a.known_map) not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
     failures = _append_records(_beams_task, tasks, a, lambda rec: (
         f'beams {rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
@@ -760,6 +777,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     b.add_argument('--seeds', type=int, default=5)
     b.add_argument('--workers', type=int, default=2)
     b.add_argument('--nice', type=int, default=15)
+    b.add_argument('--known-map', action='store_true',
+                   help='start from the ridge fit of the model to the true terrain (prior '
+                   'variance 1e-6 m²): localization against a known map')
     b.add_argument('--timing', action='store_true', help='only time one ping update per B')
     b.add_argument('--summary', action='store_true', help='only print the table')
     b.add_argument('--results', type=Path, default=BEAMS_RESULTS)

@@ -74,6 +74,19 @@ def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType
               'position_rmse': 3 * rec['position_rmse']}
     lines = rs.beams_table([single, rec]).splitlines()
     assert len(lines) == 4 and '| 2.0 | 3.0 |' in lines[3]
+    assert 0 <= rec['beams_spiked'] and rec['beams_corrupted'] > 0 and not rec['known_map']
+
+
+@pytest.mark.slow  # the ridge fit of 1148 bumps on a 80 m grid: a few seconds alone
+def test_the_known_map_reference_starts_from_the_fitted_terrain(rs: ModuleType,
+                                                                 monkeypatch) -> None:
+    """``--known-map`` (docs/multibeam.md §9): the map starts as the ridge fit to the truth,
+    held with a prior variance of 1e-6 m², and the table marks the row."""
+    monkeypatch.setattr(rs, 'DURATION_S', 8.0)
+    rec = rs.run_beams('fractal', 0, 16, known_map=True)
+    assert rec['known_map'] and np.isfinite(rec['position_rmse'])
+    table = rs.beams_table([{**rec, 'beams': 0, 'known_map': False}, rec])
+    assert 'fractal (known map)' in table
 
 
 def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
