@@ -512,11 +512,12 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     With ``known_map`` the map starts as the ridge fit of the model to the true terrain with a
     prior variance of 1e-6 m² (as :func:`known_map_run`): terrain-aided navigation against the
     best map the model holds, the position reference of docs/multibeam.md §9. The record counts
-    the beams given a range error (``beams_corrupted``) and those the spike test dropped
-    (``beams_spiked``, docs/multibeam.md §10)."""
+    the beams given a range error (``beams_corrupted``), the beams the spike test dropped
+    (``beams_spiked``, docs/multibeam.md §10) and the corrupted beams among them
+    (``beams_corrupted_spiked``)."""
     from wiener_mapping.stream.samples import DepthSample
     from wiener_mapping.stream.vehicle import (SPIKE_SIGMAS, VehicleConfig, VehicleInputs,
-                                               yaw_quaternion)
+                                               spikes, yaw_quaternion)
     from wiener_mapping_sim.trajectories import VehicleSimulator
     seabed = terrain(terrain_name, seed)
     sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
@@ -533,11 +534,12 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
         fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
         prior = (ridge_fit(cfg.model, fit, seabed.depth(fit)), np.full(cfg.model.size, 1e-6))
     mapper = OnlineMapper(cfg, map_prior=prior)
-    corrupted = 0
+    corrupted = caught = 0
     inputs = VehicleInputs(mapper, VehicleConfig(
         sonar_input='multibeam' if beams else 'range', vehicle_depth_input='pressure',
         heading_variance=HEADING_STD ** 2))
     rng = np.random.default_rng([seed, 5])
+    spike_m = inputs.config.multibeam_spike_threshold
     truth_at: dict[int, np.ndarray] = {}
     kept: list[tuple[int, np.ndarray, np.ndarray]] = []      # stamp, position, covariance
 
@@ -563,6 +565,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
                     rng_ = np.linalg.norm(pts[bad], axis=1, keepdims=True)
                     sign = rng.choice([-1.0, 1.0], size=(int(bad.sum()), 1))
                     pts[bad] *= 1.0 + sign * OUTLIER_M / np.maximum(rng_, 1e-6)
+                    if spike_m > 0.0:   # the simulated sonar is level: depth = −z
+                        caught += int((spikes(-pts[:, 2], spike_m) & bad).sum())
                 keep(inputs.add_returns(ps, pts))
             else:
                 keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
@@ -583,6 +587,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'known_map': known_map, 'beams_corrupted': corrupted,
             'beams_spiked': int(inputs.rejected['beams']['spike']),
+            'beams_corrupted_spiked': caught,
             'beam_outlier': BEAM_OUTLIER, 'sim_process_noise': SIM_PROCESS_NOISE,
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,

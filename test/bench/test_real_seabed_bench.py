@@ -74,7 +74,8 @@ def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType
               'position_rmse': 3 * rec['position_rmse']}
     lines = rs.beams_table([single, rec]).splitlines()
     assert len(lines) == 4 and '| 2.0 | 3.0 |' in lines[3]
-    assert 0 <= rec['beams_spiked'] and rec['beams_corrupted'] > 0 and not rec['known_map']
+    assert 0 <= rec['beams_corrupted_spiked'] <= min(rec['beams_spiked'], rec['beams_corrupted'])
+    assert rec['beams_corrupted'] > 0 and not rec['known_map']
 
 
 @pytest.mark.slow  # the ridge fit of 1148 bumps on a 80 m grid: a few seconds alone
