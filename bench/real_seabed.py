@@ -32,6 +32,7 @@ Usage::
     python bench/real_seabed.py cost            # 60 m and 240 m boxes in one run
     python bench/real_seabed.py beams --seeds 5  # single beam against 32 and 128 beams
     python bench/real_seabed.py beams --summary  # the table of the beams records
+    python bench/real_seabed.py floor            # ridge-fit RMSE of the model to the terrains
 
 ``beams`` maps the same surveys from a vehicle's sensors (docs/multibeam.md §9): terrain
 following at ``ALTITUDE`` m, a pressure sensor, an AHRS, and either the altimeter (single
@@ -736,6 +737,28 @@ def cmd_beams(a: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
+def cmd_floor(a: argparse.Namespace) -> int:
+    """The local model's representational floor (docs/multibeam.md §9): the RMSE over the box
+    (``GRID_STEP`` grid) of the ridge fit (:func:`ridge_fit`, on the box grown by 10 m) of the
+    model to the true terrain, per terrain and ``seabed_length_scale`` (the lattices' spacing
+    is proportional to it). No filter of that model maps the box better."""
+    fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
+    box = grid_points()
+    print('| terrain | seed | seabed_length_scale, m | finest bump spacing, m | coefficients | '
+          'ridge-fit RMSE on the box, m |\n|---|---|---|---|---|---|')
+    for name in a.terrains:
+        for seed in range(a.seeds):
+            seabed = terrain(name, seed)
+            for ell in a.length_scales:
+                model = config('local', seabed_length_scale=ell).model
+                theta = ridge_fit(model, fit, seabed.depth(fit))
+                err = model.features(box) @ theta - seabed.depth(box)
+                spacing = model.spacing * float(model.scale_widths.min())
+                print(f'| {name} | {seed} | {ell:g} | {spacing:.2f} | {model.size} | '
+                      f'{math.sqrt(float(np.mean(err ** 2))):.3f} |', flush=True)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     sub = p.add_subparsers(dest='cmd', required=True)
@@ -789,6 +812,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     b.add_argument('--summary', action='store_true', help='only print the table')
     b.add_argument('--results', type=Path, default=BEAMS_RESULTS)
     b.set_defaults(func=cmd_beams)
+    f = sub.add_parser('floor', help='ridge-fit RMSE of the local model to the true terrains')
+    f.add_argument('--terrains', nargs='+', default=list(TERRAINS), choices=TERRAINS)
+    f.add_argument('--seeds', type=int, default=1)
+    f.add_argument('--length-scales', nargs='+', type=float, default=[8.0, 6.0, 5.0])
+    f.set_defaults(func=cmd_floor)
     a = p.parse_args(argv)
     return int(a.func(a))
 

@@ -108,3 +108,13 @@ def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
         set(model.tiles_near_points(m + cover, 0.5 + slack).tolist())
     few = offsets[:4]
     assert footprint_cover(few, 0.25)[0] is few
+
+
+@pytest.mark.slow  # two ridge fits of 1148 and 1852 bumps: several seconds
+def test_the_floor_is_the_ridge_fit_of_the_model_to_the_terrain(rs: ModuleType, capsys) -> None:
+    """``floor`` (docs/multibeam.md §9): a finer lattice (smaller ``seabed_length_scale``)
+    represents the same terrain at least as well."""
+    assert rs.main(['floor', '--terrains', 'fractal', '--length-scales', '8', '6']) == 0
+    rows = [line.split('|') for line in capsys.readouterr().out.splitlines()[2:]]
+    rmse = [float(r[6]) for r in rows]
+    assert len(rmse) == 2 and 0.0 < rmse[1] <= rmse[0] < 0.2
