@@ -29,9 +29,12 @@ estimator_node:
     # Correlation length of the relief [m]: the size of its hills and hollows.
     seabed_length_scale: 8.0
 
-    # With a multibeam (the vehicle input sonar_input: multibeam) add "residual_std: 2.0": the
-    # relief the bumps cannot follow then weighs the beams by their spacing instead of as
-    # independent soundings (docs/multibeam.md §8, measured in §9).
+    # With a multibeam (the vehicle input sonar_input: multibeam) add "residual_std: 1.0" and
+    # set seabed_length_scale to 0.75 x the relief's (6.0 here): the swath resolves finer relief
+    # than the single beam, so the bumps are made narrower, and the relief they still cannot
+    # follow weighs the beams by their spacing instead of as independent soundings
+    # (docs/multibeam.md §8; measured in §9.1, where "residual_std: 2.0" alone, the setting
+    # before the lagged Jacobian, maps and localizes worse).
 
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
