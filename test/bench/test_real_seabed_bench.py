@@ -74,6 +74,20 @@ def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType
               'position_rmse': 3 * rec['position_rmse']}
     lines = rs.beams_table([single, rec]).splitlines()
     assert len(lines) == 4 and '| 2.0 | 3.0 |' in lines[3]
+    assert 0 <= rec['beams_corrupted_spiked'] <= min(rec['beams_spiked'], rec['beams_corrupted'])
+    assert rec['beams_corrupted'] > 0 and not rec['known_map']
+
+
+@pytest.mark.slow  # the ridge fit of 1148 bumps on a 80 m grid: a few seconds alone
+def test_the_known_map_reference_starts_from_the_fitted_terrain(rs: ModuleType,
+                                                                 monkeypatch) -> None:
+    """``--known-map`` (docs/multibeam.md §9): the map starts as the ridge fit to the truth,
+    held with a prior variance of 1e-6 m², and the table marks the row."""
+    monkeypatch.setattr(rs, 'DURATION_S', 8.0)
+    rec = rs.run_beams('fractal', 0, 16, known_map=True)
+    assert rec['known_map'] and np.isfinite(rec['position_rmse'])
+    table = rs.beams_table([{**rec, 'beams': 0, 'known_map': False}, rec])
+    assert 'fractal (known map)' in table
 
 
 def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
@@ -94,3 +108,13 @@ def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
         set(model.tiles_near_points(m + cover, 0.5 + slack).tolist())
     few = offsets[:4]
     assert footprint_cover(few, 0.25)[0] is few
+
+
+@pytest.mark.slow  # two ridge fits of 1148 and 1852 bumps: several seconds
+def test_the_floor_is_the_ridge_fit_of_the_model_to_the_terrain(rs: ModuleType, capsys) -> None:
+    """``floor`` (docs/multibeam.md §9): a finer lattice (smaller ``seabed_length_scale``)
+    represents the same terrain at least as well."""
+    assert rs.main(['floor', '--terrains', 'fractal', '--length-scales', '8', '6']) == 0
+    rows = [line.split('|') for line in capsys.readouterr().out.splitlines()[2:]]
+    rmse = [float(r[6]) for r in rows]
+    assert len(rmse) == 2 and 0.0 < rmse[1] <= rmse[0] < 0.2
