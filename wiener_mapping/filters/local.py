@@ -119,12 +119,15 @@ def lag_variance(jac: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
     ``theta_cov = Σθ`` ``(k, k)``, and the position error ``~ N(0, P)`` independent of it:
     ``K_ij = tr(P C_jᵀ(Σθ + δδᵀ)C_i)`` (positive semi-definite).
     """
-    b, k = jac.shape[0], jac.shape[1]
-    cm = np.swapaxes(jac, 0, 1).reshape(k, 2 * b)                     # columns (i, d)
-    # Cᵀ(Σθ + δδᵀ)C as CᵀΣθC + (Cᵀδ)(Cᵀδ)ᵀ: no k × k sum to form
-    u = delta @ cm
-    W = (cm.T @ (theta_cov @ cm) + np.outer(u, u)).reshape(b, 2, b, 2)
-    K = np.einsum('idje,de->ij', W, P)
+    # K_ij = Σ_d C_i[:, d]ᵀ (Σθ + δδᵀ) (C_j P)[:, d]: one k × 2B product with Σθ, then two
+    # B × B products (half the work of forming the 2B × 2B matrix CᵀΣθC first); the δδᵀ part
+    # as the outer products of Cᵀδ, without a k × k sum
+    cp = jac @ P                                                      # (B, k, 2): C_j P
+    a = theta_cov @ np.swapaxes(cp, 0, 1).reshape(jac.shape[1], -1)   # (k, 2B), columns (j, d)
+    u, w = jac.transpose(2, 0, 1) @ delta, cp.transpose(2, 0, 1) @ delta   # (2, B) each
+    K = np.outer(u[0], w[0]) + np.outer(u[1], w[1])
+    for d in (0, 1):
+        K += jac[:, :, d] @ a[:, d::2]
     return 0.5 * (K + K.T)
 
 
@@ -368,15 +371,16 @@ class LocalJointFilter:
         # the map regressors [d0, bumps] and their block of the state
         idx = np.concatenate(([_D0], FIXED + sup))
         theta = z[idx]
+        Zmap = Z[np.ix_(idx, idx)]
         if self.jacobian_lag > 0.0:
             lagged = np.concatenate(([z[_D0]], self._lagged(st)[f]))   # d0 has no gradient
             g = mo.depth_gradients(lagged)                              # (B, 2)
-            lag_cov = lag_variance(mo.jacobian, theta - lagged, Z[np.ix_(idx, idx)], P)
+            lag_cov = lag_variance(mo.jacobian, theta - lagged, Zmap, P)
         else:
             g = mo.depth_gradients(theta)                               # (B, 2)
             lag_cov = None
         ey = mo.mean @ theta + np.einsum('bkd,dk->b', mo.jacobian, Z[np.ix_((0, 1), idx)])
-        D = mo.residual_covariance(theta, Z[np.ix_(idx, idx)])
+        D = mo.residual_covariance(theta, Zmap)
         if lag_cov is not None:
             D = D + lag_cov
         sel = np.concatenate(((0, 1), idx))
