@@ -167,3 +167,60 @@ def test_bad_input_is_a_clear_error_and_cancellation_stops() -> None:
     huge = Record.create(rec.displacements, rec.dts, np.full(len(rec), 1e155), rec.variances)
     with pytest.raises(EstimatorError, match='degenerate'):
         _refine(huge, true)
+
+
+def test_map_variance_terms_are_the_gradient_and_curvature_of_the_map_variance() -> None:
+    """``½ w_t φ_t(x)ᵀΣθφ_t(x)`` over the design's features: the value against the dense
+    product, the gradient against central differences of the value (the bumps are smooth, so
+    a 10⁻⁶ m step leaves an error of order 10⁻¹²), the Gauss–Newton Hessian ``w J_tᵀΣθJ_t``
+    against central differences of the features, on a random SPD Σθ."""
+    rng = np.random.default_rng(3)
+    rec, true, theta = _survey(1, n=40)
+    trees = lm._trees(MODEL)
+    design = lm._Design(MODEL, trees, true, theta)
+    a = rng.normal(size=(MODEL.size, MODEL.size))
+    sig = a @ a.T / MODEL.size + np.eye(MODEL.size)
+    w = rng.uniform(0.5, 2.0, size=len(rec))
+    v, grad, hess = lm._map_variance_terms(design, sig, w, step=True)
+
+    def dense(d: lm._Design) -> np.ndarray:
+        out = np.zeros((len(rec), MODEL.size))
+        out[:, d.features] = d.phi.toarray()
+        return out
+
+    phi = dense(design)
+    np.testing.assert_allclose(v, np.einsum('ti,ij,tj->t', phi, sig, phi), rtol=1e-12)
+    h = 1e-6
+    num = np.zeros_like(grad)
+    jac = np.zeros((len(rec), 2, MODEL.size))
+    for i in range(2):
+        step = np.zeros(2)
+        step[i] = h
+        vp = lm._map_variance_terms(lm._Design(MODEL, trees, true + step, theta), sig, w,
+                                    step=False)[0]
+        vm = lm._map_variance_terms(lm._Design(MODEL, trees, true - step, theta), sig, w,
+                                    step=False)[0]
+        num[:, i] = 0.5 * w * (vp - vm) / (2 * h)
+        jac[:, i] = (dense(lm._Design(MODEL, trees, true + step, theta))
+                     - dense(lm._Design(MODEL, trees, true - step, theta))) / (2 * h)
+    np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-8)
+    ref = np.einsum('tik,kl,tjl->tij', jac, sig, jac) * w[:, None, None]
+    np.testing.assert_allclose(hess, ref, rtol=1e-5, atol=1e-8)
+
+
+def test_the_marginalized_map_does_not_slide_from_the_truth_as_the_joint_mode_does() -> None:
+    """Started at the true path and map on a seabed drawn from the model (plain least squares,
+    no residual), the joint mode slides away: path and map drift together, trading the map's
+    prior term against the path (docs/refinement.md §10). Marginalizing the map removes that
+    trade; what is left is the path's own posterior spread. Measured 0.23 against 0.37 m on
+    this seed (0.32 against 0.53 m on seed 1, 0.26 against 0.61 m on seed 2); asserted: at
+    most 0.8 of the joint mode's error."""
+    for seed in (0,):
+        rec, true, theta = _survey(seed)
+        err = []
+        for marginal in (False, True):
+            est = _refine(rec, true, initial_states=true, initial_theta=theta, saturation=None,
+                          marginal_map=marginal)
+            assert np.all(np.isfinite(est.states)) and np.all(np.isfinite(est.theta_cov))
+            err.append(np.sqrt(np.mean(np.sum((est.states - true) ** 2, axis=1))))
+        assert err[1] < 0.8 * err[0], (seed, err)

@@ -131,7 +131,7 @@ class _Design:
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
                  x: np.ndarray, theta: np.ndarray) -> None:
         t1 = x.shape[0]
-        rows, cols, vals, gx, gy = [], [], [], [], []
+        rows, cols, vals, gx, gy, dx, dy = [], [], [], [], [], [], []
         pts = cKDTree(x)
         for tree, ids, w in trees:
             pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w, output_type='ndarray')
@@ -144,6 +144,8 @@ class _Design:
             tg = theta[c] * g / (w * w)
             gx.append(-tg * d[:, 0])
             gy.append(-tg * d[:, 1])
+            dx.append(-g * d[:, 0] / (w * w))
+            dy.append(-g * d[:, 1] / (w * w))
         r = np.concatenate(rows)
         c = np.concatenate(cols)
         v = np.concatenate(vals)
@@ -157,6 +159,80 @@ class _Design:
         self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
                               np.bincount(r, np.concatenate(gy), t1)], axis=1)
         self.depth = self.phi @ theta[self.features]
+        # each depth's features padded to one row: global index, φ and ∂φ/∂x (d0 first,
+        # whose derivative is 0; padding has value and derivative 0)
+        rr = np.concatenate((np.arange(t1), r))
+        order = np.argsort(rr, kind='stable')
+        counts = np.bincount(rr, minlength=t1)
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        slot = np.arange(rr.size) - np.repeat(starts, counts)
+        m = int(counts.max())
+        self.rows_idx = np.zeros((t1, m), np.int64)
+        self.rows_val = np.zeros((3, t1, m))
+        rs, ss = rr[order], slot
+        self.rows_idx[rs, ss] = np.concatenate((np.zeros(t1, np.int64), c))[order]
+        for i, a in enumerate((np.concatenate((np.ones(t1), v)),
+                               np.concatenate((np.zeros(t1), np.concatenate(dx))),
+                               np.concatenate((np.zeros(t1), np.concatenate(dy))))):
+            self.rows_val[i, rs, ss] = a[order]
+
+
+def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> np.ndarray:
+    """``Λθθ = diag(1/τ²) + Σ_t w_t φ_tφ_tᵀ`` over the design's features: the map's precision
+    given the path."""
+    wphi = sparse.diags(w) @ design.phi
+    return (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0_f)
+
+
+def _conditional_map_cov(design: _Design, w: np.ndarray, var0: np.ndarray) -> np.ndarray:
+    """``Σθ|u = Λθθ⁻¹`` over all K features (m²): the map's covariance given the current path
+    and residual (features no depth reaches keep their prior variance, uncorrelated)."""
+    f = design.features
+    try:
+        fac = cho_factor(_map_information(design, w, var0[f]), lower=True, check_finite=False)
+    except LinAlgError:
+        msg = 'the map precision of the local refinement is not positive definite'
+        raise EstimatorError(msg) from None
+    sig = np.diag(var0)
+    inner = cho_solve(fac, np.eye(f.size), check_finite=False)
+    sig[np.ix_(f, f)] = 0.5 * (inner + inner.T)
+    return sig
+
+
+#: Depths per block when the map's covariance is gathered around each depth.
+_ROW_CHUNK = 512
+
+
+def _map_variance_terms(design: _Design, sig: np.ndarray, w: np.ndarray, step: bool
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``v_t = φ_tᵀ Σθ φ_t`` (m²), the depth variance the map's uncertainty adds at ``x_t``;
+    with ``step`` also the gradient ``(T+1, 2)`` and Gauss–Newton Hessian ``(T+1, 2, 2)`` in
+    ``x_t`` of ``½ w_t v_t`` (docs/refinement.md §10, the marginalized map):
+    ``w_t J_tᵀΣθφ_t`` and ``w_t J_tᵀΣθJ_t`` with ``J_t = ∂φ_t/∂x_t``. Only the ``m × m`` block
+    of Σθ over each depth's own features is gathered (a few dozen), not a row of Σθ Φᵀ."""
+    t1 = design.rows_idx.shape[0]
+    v = np.empty(t1)
+    grad = np.empty((t1, 2)) if step else None
+    hess = np.empty((t1, 2, 2)) if step else None
+    for a in range(0, t1, _ROW_CHUNK):
+        b = min(a + _ROW_CHUNK, t1)
+        idx = design.rows_idx[a:b]
+        blk = sig[idx[:, :, None], idx[:, None, :]]                     # (n, m, m)
+        phi, jx, jy = design.rows_val[:, a:b]
+        sphi = np.einsum('tij,tj->ti', blk, phi)
+        v[a:b] = np.einsum('ti,ti->t', phi, sphi)
+        if step:
+            grad[a:b, 0] = np.einsum('ti,ti->t', jx, sphi)
+            grad[a:b, 1] = np.einsum('ti,ti->t', jy, sphi)
+            sjx = np.einsum('tij,tj->ti', blk, jx)
+            sjy = np.einsum('tij,tj->ti', blk, jy)
+            hess[a:b, 0, 0] = np.einsum('ti,ti->t', jx, sjx)
+            hess[a:b, 1, 1] = np.einsum('ti,ti->t', jy, sjy)
+            hess[a:b, 0, 1] = hess[a:b, 1, 0] = np.einsum('ti,ti->t', jx, sjy)
+    if step:
+        grad *= w[:, None]
+        hess *= w[:, None, None]
+    return v, grad, hess
 
 
 def _trees(model: LocalBasis) -> list[tuple[cKDTree, np.ndarray, float]]:
@@ -174,6 +250,7 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
                  initial_states: object | None = None, initial_theta: object | None = None,
                  saturation: float | None = 2.0, epsilon: float = 1e-4,
                  max_iterations: int = 100, coarse_to_fine: bool = False,
+                 marginal_map: bool = False,
                  should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
     """MAP refinement of path, residual and local map over a whole record (module docstring).
 
@@ -193,6 +270,9 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
         coarse_to_fine: solve for the coarsest scale first, then add the finer ones
             (:func:`_stages`); False (the default, docs/refinement.md §8): all scales from the
             start.
+        marginal_map: solve for the path under the map's Gaussian marginal instead of the
+            joint mode (docs/refinement.md §10, "The map marginalized"): each iteration adds
+            the depth variance ``φ_tᵀΣθφ_t`` of the map given the path to the cost.
         should_stop: polled once per iteration; True raises :class:`RefineCancelled`.
 
     Returns:
@@ -231,7 +311,7 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
     try:
         with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
             return _iterate(model, record, prior, x, theta, mu0, var0, kappa, eps, cap,
-                            coarse_to_fine, should_stop, t_start)
+                            coarse_to_fine, bool(marginal_map), should_stop, t_start)
     except FloatingPointError as exc:
         msg = f'local refinement: floating-point {exc} (the record is numerically degenerate)'
         raise EstimatorError(msg) from None
@@ -273,7 +353,7 @@ def _stages(model: LocalBasis, coarse_to_fine: bool) -> list[tuple[np.ndarray, f
 
 def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
              theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
-             eps: float, cap: int, coarse_to_fine: bool,
+             eps: float, cap: int, coarse_to_fine: bool, marginal: bool,
              should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
     """The stages of Gauss–Newton, then the covariances, on checked arguments."""
     t1, nb = x.shape[0], prior.nb
@@ -295,7 +375,7 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
         u, theta, design, e, its, conv = _gauss_newton(
             model, trees, record.depths, record.variances + extra, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
-            norms, should_stop)
+            norms, marginal, should_stop)
         it_total += its
         converged = conv
     # covariances at the solution
@@ -319,11 +399,16 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
 def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
                   y: np.ndarray, r: np.ndarray, prior: _Prior, u: np.ndarray,
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
-                  eps: float, cap: int, norms: list[float],
+                  eps: float, cap: int, norms: list[float], marginal: bool,
                   should_stop: Callable[[], bool] | None
                   ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
-    ``(u, θ, design, residuals, iterations, converged)``; appends the θ steps to ``norms``."""
+    ``(u, θ, design, residuals, iterations, converged)``; appends the θ steps to ``norms``.
+
+    ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
+    covariance given the current path ``Σθ`` and weights held fixed (the EM step of
+    docs/refinement.md §10): its Gauss–Newton quadratic enters the path blocks, and the line
+    search is on the cost with it."""
     nb = prior.nb
     design = _Design(model, trees, u[:, :2], theta)
     e = y - design.depth - (u[:, 2] if nb == 3 else 0.0)
@@ -336,7 +421,16 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             raise RefineCancelled(msg)
         f = design.features
         w = _weights(e, r, kappa) / r
-        solve = _Normal(prior, design, w, var0[f])
+        extra = None
+        sig = None
+        here = cost
+        if marginal:
+            sig = _conditional_map_cov(design, w, var0)
+            v, grad, hess = _map_variance_terms(design, sig, w, step=True)
+            # ½ δxᵀHδx + gᵀδx at x = x̄ + δx: H x − (H x̄ − g) in the normal equations
+            extra = (hess, np.einsum('tij,tj->ti', hess, u[:, :2]) - grad)
+            here = cost + 0.5 * float(np.sum(w * v))
+        solve = _Normal(prior, design, w, var0[f], extra)
         # linearized depths: y_t + g_tᵀx̄_t = g_tᵀx_t + φ_tᵀθ + b_t
         z = y + np.einsum('ti,ti->t', design.grad, u[:, :2])
         u_new, th_new = solve.solve(z, mu0[f])
@@ -349,7 +443,10 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             d_try = _Design(model, trees, u_try[:, :2], th_try)
             e_try = y - d_try.depth - (u_try[:, 2] if nb == 3 else 0.0)
             c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
-            if c_try <= cost:
+            total = c_try
+            if sig is not None:
+                total += 0.5 * float(np.sum(w * _map_variance_terms(d_try, sig, w, False)[0]))
+            if total <= here:
                 accepted = True
                 break
         step = float(np.max(np.abs(dth))) * (alpha if accepted else 0.0)
@@ -357,7 +454,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
         if not accepted:
             converged = True        # no descent along the Gauss–Newton step: a minimum
             break
-        gain = cost - c_try
+        gain = here - total
         u, theta, design, e, cost = u_try, th_try, d_try, e_try, c_try
         if step < eps or gain <= _COST_TOLERANCE * max(abs(c_try), 1.0):
             converged = True
@@ -370,7 +467,8 @@ class _Normal:
     onto the map: ``[Λuu Λuθ; Λθu Λθθ]``, ``Λuu`` block tridiagonal (banded Cholesky),
     ``Λuθ`` sparse, ``S = Λθθ − ΛθuΛuu⁻¹Λuθ`` dense over the touched features."""
 
-    def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray) -> None:
+    def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray,
+                 extra: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         nb = prior.nb
         t1 = w.shape[0]
         # regressors of u_t in depth t: [g_t; 1] (the residual enters with weight 1)
@@ -379,6 +477,11 @@ class _Normal:
         if nb == 3:
             ju[:, 2] = 1.0
         self.diag = prior.diag + (ju[:, :, None] * ju[:, None, :]) * w[:, None, None]
+        # a quadratic in the positions added to the cost: ½ xᵀH x − hᵀx per sample
+        self.extra_eta = None
+        if extra is not None:
+            self.diag[:, :2, :2] += extra[0]
+            self.extra_eta = extra[1]
         self.cb = block_tridiagonal_factor(self.diag, prior.sub,
                                            'the path precision of the local refinement')
         self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
@@ -388,8 +491,7 @@ class _Normal:
         cols = np.repeat(phi.col, nb)
         vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
         self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
-        wphi = sparse.diags(w) @ design.phi
-        self.info_theta = (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0)
+        self.info_theta = _map_information(design, w, var0)
         self.phi = design.phi
         self.prior_info = 1.0 / var0
         self._y: np.ndarray | None = None
@@ -441,7 +543,10 @@ class _Normal:
         """The minimizer ``(u, θ_f)`` of the linearized problem with pseudo-depths ``z``."""
         nb, t1 = self.nb, z.shape[0]
         wz = self.w * z
-        eta_u = (self.prior.eta + self.ju * wz[:, None]).reshape(nb * t1)
+        eta_u = self.prior.eta + self.ju * wz[:, None]
+        if self.extra_eta is not None:
+            eta_u[:, :2] += self.extra_eta
+        eta_u = eta_u.reshape(nb * t1)
         eta_t = self.prior_info * mu0 + self.phi.T @ wz
         sol = self._lu().solve(np.concatenate((eta_u, eta_t)))  # type: ignore[attr-defined]
         if not np.all(np.isfinite(sol)):
