@@ -332,9 +332,32 @@ def _window_task(mapper: OnlineMapper) -> RefineTask:
         mapper._finish_refine()                                          # noqa: SLF001
 
 
+def _refine_local(task: RefineTask, coarse_to_fine: bool = False, marginal_map: bool = False,
+                  **override: Any) -> tuple[Any, float]:
+    """The local refinement of a task with its options and overrides of its fields:
+    ``(estimate, seconds)``."""
+    from wiener_mapping.batch.local_map import refine_local  # noqa: PLC0415
+
+    task = dataclasses.replace(task, **override)
+    t0 = time.perf_counter()
+    est = refine_local(task.model, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
+                       task.theta_cov, task.process_noise, residual_std=task.residual_std,
+                       residual_length=task.residual_length,
+                       initial_states=task.initial_states, initial_theta=task.initial_theta,
+                       saturation=task.saturation, epsilon=task.epsilon,
+                       max_iterations=task.max_iterations, coarse_to_fine=coarse_to_fine,
+                       marginal_map=marginal_map)
+    return est, time.perf_counter() - t0
+
+
+#: Prior variance (m²) of every feature in the known-map bound: the map held at its fit.
+KNOWN_MAP_VARIANCE = 1e-8
+
+
 def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                duration_s: float | None = None, residual_std: float | None = None,
-               coarse_to_fine: bool = False) -> dict[str, Any]:
+               coarse_to_fine: bool = False, marginal_map: bool = False,
+               bounds: bool = False) -> dict[str, Any]:
     """One real-seabed survey of ``bench/real_seabed.py`` (15 min, 60 m box), mapped online and
     refined with the hsgp model as ``~/refine`` does: map RMSE over the box and within 2 m of
     the track (0.5 m grid), path RMSE at the window's samples, NEES, iterations, seconds.
@@ -347,8 +370,15 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
     the first linearization — with the hsgp model from that model's prior.
 
     ``residual_std`` (m) and ``coarse_to_fine`` override the local refinement's residual
-    (``refine_residual_std``) and stages (docs/refinement.md §10); the record's ``method``
-    then names them (:func:`seabed_label`).
+    (``refine_residual_std``) and stages (docs/refinement.md §10), ``marginal_map`` solves for
+    the path under the map's marginal (§10); the record's ``method`` then names them
+    (:func:`seabed_label`).
+
+    ``bounds`` (local only) adds two refinements of the same window for scale, with the
+    row's options: ``known_map_*``, the map known — every feature held at the ridge fit of
+    the true terrain (:func:`real_seabed.ridge_fit`, prior variance ``KNOWN_MAP_VARIANCE``),
+    only path and residual solved, from the online path; ``true_start_*``, the refinement
+    started from the true path and that fitted map (does it stay there?).
     """
     import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
 
@@ -371,19 +401,10 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         job = mapper.begin_refine()
         job.cancel()
         task = job.task
-    if method == 'local' and (residual_std is not None or coarse_to_fine):
-        from wiener_mapping.batch.local_map import refine_local  # noqa: PLC0415
-
+    if method == 'local' and (residual_std is not None or coarse_to_fine or marginal_map):
         task = dataclasses.replace(task, residual_std=task.residual_std
                                    if residual_std is None else residual_std)
-        t0 = time.perf_counter()
-        est = refine_local(task.model, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
-                           task.theta_cov, task.process_noise, residual_std=task.residual_std,
-                           residual_length=task.residual_length,
-                           initial_states=task.initial_states, initial_theta=task.initial_theta,
-                           saturation=task.saturation, epsilon=task.epsilon,
-                           max_iterations=task.max_iterations, coarse_to_fine=coarse_to_fine)
-        seconds = time.perf_counter() - t0
+        est, seconds = _refine_local(task, coarse_to_fine, marginal_map)
     else:
         est, seconds = run_task(task)
     h_true = seabed.depth(pts)
@@ -398,7 +419,8 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
 
     out: dict[str, Any] = {'terrain': terrain, 'seed': seed,
-                           'method': seabed_label(method, residual_std, coarse_to_fine),
+                           'method': seabed_label(method, residual_std, coarse_to_fine,
+                                                  marginal_map),
                            'online_jacobian_lag': mapper.config.jacobian_lag,
                            'K': task.model.size, 'pairs': task.samples,
                            'online_seconds': online_seconds}
@@ -412,18 +434,39 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                     f'{name}_path_rmse': rmse, f'{name}_nees_median': nees})
     out.update({'iterations': est.iterations, 'converged': bool(est.converged),
                 'seconds': seconds, 'load': os.getloadavg()[0]})
+    if bounds and method == 'local':
+        wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
+                               rs.BOX[3] + 10.0))
+        fit = rs.ridge_fit(task.model, wide, seabed.depth(wide))
+        # θ cannot move: converged on the cost's decrease only (epsilon far below any step)
+        known, _ = _refine_local(task, coarse_to_fine, False, initial_theta=fit,
+                                 theta_mean=fit, epsilon=1e-12,
+                                 theta_cov=np.full(task.model.size, KNOWN_MAP_VARIANCE))
+        start, _ = _refine_local(task, coarse_to_fine, marginal_map, initial_states=true,
+                                 initial_theta=fit)
+        out['fit_map_rmse'] = float(np.sqrt(np.mean((task.model.features(pts) @ fit
+                                                     - h_true) ** 2)))
+        for name, e in (('known_map', known), ('true_start', start)):
+            rmse, nees = path(e.states, e.states_cov)
+            e_map = task.model.features(pts) @ e.theta - h_true
+            out.update({f'{name}_path_rmse': rmse, f'{name}_nees_median': nees,
+                        f'{name}_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+                        f'{name}_iterations': e.iterations})
     return out
 
 
-def seabed_label(method: str, residual_std: float | None, coarse_to_fine: bool) -> str:
+def seabed_label(method: str, residual_std: float | None, coarse_to_fine: bool,
+                 marginal_map: bool = False) -> str:
     """The record's method: ``method``, plus the local refinement's overrides."""
     return (method + ('' if residual_std is None else f' sigma_b {residual_std:g}')
-            + (' coarse to fine' if coarse_to_fine else ''))
+            + (' coarse to fine' if coarse_to_fine else '')
+            + (' marginal map' if marginal_map else ''))
 
 
-def _seabed_task(task: tuple[str, int, str, float | None, bool]) -> dict[str, Any]:
-    terrain, seed, method, residual_std, c2f = task
-    return seabed_one(terrain, seed, method, residual_std=residual_std, coarse_to_fine=c2f)
+def _seabed_task(task: tuple[str, int, str, float | None, bool, bool, bool]) -> dict[str, Any]:
+    terrain, seed, method, residual_std, c2f, marginal, bounds = task
+    return seabed_one(terrain, seed, method, residual_std=residual_std, coarse_to_fine=c2f,
+                      marginal_map=marginal, bounds=bounds)
 
 
 def seabed_table(rows: list[dict[str, Any]]) -> str:
@@ -433,7 +476,8 @@ def seabed_table(rows: list[dict[str, Any]]) -> str:
         groups[(r['terrain'], r['method'])].append(r)
     lines = ['| terrain | model (K) | runs | pairs | map RMSE online → refined, m | near track, m '
              '| map better | path RMSE online → refined, m | NEES refined | iterations | '
-             'seconds | load |', '|' + '---|' * 12]
+             'seconds | load | path ratio | known map: path, m (ratio) | from truth: path, '
+             'm / map, m | NEES min–max |', '|' + '---|' * 16]
     for (terrain, method), g in sorted(groups.items()):
         def med(f: str, g: list[dict[str, Any]] = g) -> float:
             return _median([r[f] for r in g])
@@ -445,16 +489,32 @@ def seabed_table(rows: list[dict[str, Any]]) -> str:
             f'{better:.0f} % | {med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | '
             f'{med("refined_nees_median"):.2f} | {med("iterations"):.0f} | '
             f'{med("seconds"):.1f} (max {max(r["seconds"] for r in g):.1f}) | '
-            f'{min(r["load"] for r in g):.0f}–{max(r["load"] for r in g):.0f} |')
+            f'{min(r["load"] for r in g):.0f}–{max(r["load"] for r in g):.0f} | '
+            f'{_median([r["refined_path_rmse"] / r["online_path_rmse"] for r in g]):.2f} | '
+            + _bound_cells(g) + ' | '
+            f'{min(r["refined_nees_median"] for r in g):.1f}–'
+            f'{max(r["refined_nees_median"] for r in g):.1f} |')
     return '\n'.join(lines)
+
+
+def _bound_cells(g: list[dict[str, Any]]) -> str:
+    """The known-map and from-truth cells of a seabed row (medians over the runs that have
+    them; ``–`` when none does)."""
+    b = [r for r in g if 'known_map_path_rmse' in r]
+    if not b:
+        return '– | –'
+    ratio = _median([r['known_map_path_rmse'] / r['online_path_rmse'] for r in b])
+    return (f'{_median([r["known_map_path_rmse"] for r in b]):.3f} ({ratio:.2f}) | '
+            f'{_median([r["true_start_path_rmse"] for r in b]):.3f} / '
+            f'{_median([r["true_start_map_rmse"] for r in b]):.3f}')
 
 
 def cmd_seabed(a: argparse.Namespace) -> int:
     """Real-seabed rows: :func:`seabed_one` per terrain and seed, then the table."""
     done = {(r['terrain'], r['seed'], r['method']) for r in sv.load(a.results)}
-    label = seabed_label(a.method, a.residual_std, a.coarse_to_fine)
-    tasks = [(t, seed, a.method, a.residual_std, a.coarse_to_fine) for t in a.terrains
-             for seed in range(a.seeds) if (t, seed, label) not in done]
+    label = seabed_label(a.method, a.residual_std, a.coarse_to_fine, a.marginal_map)
+    tasks = [(t, seed, a.method, a.residual_std, a.coarse_to_fine, a.marginal_map, a.bounds)
+             for t in a.terrains for seed in range(a.seeds) if (t, seed, label) not in done]
     failures = _append(a.results, run_tasks(_seabed_task, tasks, workers=a.workers,
                                             scheduler=a.scheduler, nice=a.nice),
                        len(tasks), a.quiet)
@@ -702,6 +762,10 @@ def main(argv: list[str] | None = None) -> int:
                    help='local: the refinement residual sigma_b in m (default refine_residual_std)')
     q.add_argument('--coarse-to-fine', action='store_true',
                    help='local: the coarse-to-fine stages (default: all scales from the start)')
+    q.add_argument('--marginal-map', action='store_true',
+                   help='local: the path under the map\'s marginal (docs/refinement.md §10)')
+    q.add_argument('--bounds', action='store_true',
+                   help='local: also the known-map and from-truth refinements (seabed_one)')
     q.add_argument('--results', type=Path, default=SEABED,
                    help='records file (default results/refine_seabed.jsonl)')
     q.set_defaults(fn=cmd_seabed)

@@ -55,3 +55,8 @@ def test_the_seabed_table_has_one_row_per_terrain_and_model(rb: ModuleType) -> N
            'converged': True, 'seconds': 30.0, 'load': 3.0}
     table = rb.seabed_table([row, {**row, 'seed': 1, 'refined_map_rmse': 0.5}])
     assert '| fractal | hsgp (378) | 2 | 4300 | 0.400 → 0.400 | 0.300 → 0.200 | 50 % |' in table
+    assert table.rstrip().endswith('| 0.80 | – | – | 1.5–1.5 |')
+    bound = {**row, 'known_map_path_rmse': 0.2, 'true_start_path_rmse': 0.1,
+             'true_start_map_rmse': 0.25}
+    table = rb.seabed_table([bound, {**bound, 'seed': 1, 'known_map_path_rmse': 0.3}])
+    assert table.rstrip().endswith('| 0.80 | 0.250 (0.50) | 0.100 / 0.250 | 1.5–1.5 |')
