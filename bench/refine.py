@@ -433,7 +433,8 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                     f'{name}_map_rmse_track': float(np.sqrt(np.mean(e_map[near] ** 2))),
                     f'{name}_path_rmse': rmse, f'{name}_nees_median': nees})
     out.update({'iterations': est.iterations, 'converged': bool(est.converged),
-                'seconds': seconds, 'load': os.getloadavg()[0]})
+                'seconds': seconds, 'load': os.getloadavg()[0],
+                'refined_cost': est.cost, 'refined_log_det': est.log_det})
     if bounds and method == 'local':
         wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
                                rs.BOX[3] + 10.0))
@@ -451,7 +452,8 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
             e_map = task.model.features(pts) @ e.theta - h_true
             out.update({f'{name}_path_rmse': rmse, f'{name}_nees_median': nees,
                         f'{name}_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
-                        f'{name}_iterations': e.iterations})
+                        f'{name}_iterations': e.iterations, f'{name}_cost': e.cost,
+                        f'{name}_log_det': e.log_det})
     return out
 
 

@@ -184,15 +184,20 @@ def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> np.n
     return (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0_f)
 
 
+def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Lower Cholesky factor of the map's precision, or the error with the reason."""
+    try:
+        return cho_factor(a, lower=True, check_finite=False)
+    except LinAlgError:
+        msg = 'the map precision of the local refinement is not positive definite'
+        raise EstimatorError(msg) from None
+
+
 def _conditional_map_cov(design: _Design, w: np.ndarray, var0: np.ndarray) -> np.ndarray:
     """``Σθ|u = Λθθ⁻¹`` over all K features (m²): the map's covariance given the current path
     and residual (features no depth reaches keep their prior variance, uncorrelated)."""
     f = design.features
-    try:
-        fac = cho_factor(_map_information(design, w, var0[f]), lower=True, check_finite=False)
-    except LinAlgError:
-        msg = 'the map precision of the local refinement is not positive definite'
-        raise EstimatorError(msg) from None
+    fac = _cholesky(_map_information(design, w, var0[f]))
     sig = np.diag(var0)
     inner = cho_solve(fac, np.eye(f.size), check_finite=False)
     sig[np.ix_(f, f)] = 0.5 * (inner + inner.T)
@@ -372,7 +377,7 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
             fine[0] = False
             theta = theta.copy()
             theta[fine] = mu0[fine]
-        u, theta, design, e, its, conv = _gauss_newton(
+        u, theta, design, e, its, conv, cost = _gauss_newton(
             model, trees, record.depths, record.variances + extra, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
             norms, marginal, should_stop)
@@ -390,10 +395,15 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
     if not all(np.all(np.isfinite(a)) for a in out):
         msg = f'local refinement produced a non-finite estimate at iteration {it_total}'
         raise EstimatorError(msg)
+    # ½ log det Λθθ over all K: the touched block's Cholesky plus the untouched priors
+    untouched = np.ones(model.size, bool)
+    untouched[f] = False
+    log_det = float(np.sum(np.log(np.diagonal(solve.map_factor()[0])))
+                    - 0.5 * np.sum(np.log(var0[untouched])))
     return SurveyEstimate(theta=theta, theta_cov=theta_cov, states=u[:, :2].copy(),
                           states_cov=states_cov, weights=w * r, iterations=it_total,
                           converged=converged, step_norms=np.array(norms),
-                          seconds=time.perf_counter() - t_start)
+                          seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det)
 
 
 def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
@@ -401,9 +411,9 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
                   eps: float, cap: int, norms: list[float], marginal: bool,
                   should_stop: Callable[[], bool] | None
-                  ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool]:
+                  ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool, float]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
-    ``(u, θ, design, residuals, iterations, converged)``; appends the θ steps to ``norms``.
+    ``(u, θ, design, residuals, iterations, converged, J)``; appends the θ steps to ``norms``.
 
     ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
@@ -459,7 +469,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
         if step < eps or gain <= _COST_TOLERANCE * max(abs(c_try), 1.0):
             converged = True
             break
-    return u, theta, design, e, it, converged
+    return u, theta, design, e, it, converged, cost
 
 
 class _Normal:
@@ -509,6 +519,10 @@ class _Normal:
                 raise EstimatorError(msg) from None
             self._y = y
         return self._y, self._schur
+
+    def map_factor(self) -> tuple[np.ndarray, bool]:
+        """Cholesky factor (lower) of ``Λθθ``, the map's precision given the path."""
+        return _cholesky(self.info_theta)
 
     def _lu(self) -> object:
         """Sparse LU of the whole precision ``[Λuu Λuθ; Λθu Λθθ]`` with a minimum-degree

@@ -96,6 +96,11 @@ class SurveyEstimate:
         converged: ``‖θ_em − θ̂‖ < epsilon`` reached (θ_em: the parameter step from θ̂).
         step_norms: ``‖θ_em − θ̂‖`` per iteration (m).
         seconds: wall time (s).
+        cost: the local refinement's final MAP cost ``J`` (docs/refinement.md §10; None for
+            the global models).
+        log_det: ``½ log det Λθθ`` (the map's precision given the path, all K features) at
+            the local refinement's solution: ``J + log_det`` is the Laplace approximation of
+            the path's cost with the map integrated out (None for the global models).
     """
 
     theta: np.ndarray
@@ -107,6 +112,8 @@ class SurveyEstimate:
     converged: bool
     step_norms: np.ndarray = field(repr=False)
     seconds: float = 0.0
+    cost: float | None = None
+    log_det: float | None = None
 
     def state_marginals(self) -> np.ndarray:
         """``(T+1, 2, 2)`` per-pose covariances (the same as :attr:`states_cov`)."""
