@@ -233,6 +233,12 @@ def gridding_rmse(xy: np.ndarray, depth: np.ndarray, points: np.ndarray,
     return float(np.sqrt(np.mean((est[ok] - truth[ok]) ** 2)))
 
 
+def _first(levels: list[int], updates: list[Any], level: int) -> float | None:
+    """Survey time (s) of the first update at ``level`` or above (None if never)."""
+    idx = np.flatnonzero(np.array(levels) >= level)
+    return float((updates[idx[0]].stamp_ns - START_NS) / NS_PER_S) if idx.size else None
+
+
 def run_one(terrain_name: str, seed: int, method: str, references: bool = True) -> dict[str, Any]:
     """Simulate one survey, map it with ``method`` and measure it against the truth."""
     seabed = terrain(terrain_name, seed)
@@ -277,6 +283,12 @@ def run_one(terrain_name: str, seed: int, method: str, references: bool = True) 
         'flagged_warn': bool(np.any(np.array(levels) >= WARN)),
         'final_level': int(levels[-1]), 'error_share': float(np.mean(np.array(levels) >= ERROR)),
         'health_codes': list(health.codes), 'relocalizations': health.relocalizations,
+        # the filter's own position spread at the end (docs/health.md §2): sqrt(lambda_max),
+        # its 95 % radius, and the sqrt(trace) `cost` prints
+        'position_std_max_axis': float(np.sqrt(np.linalg.eigvalsh(cov[-1])[-1])),
+        'position_radius_95': float(health.position_radius),
+        'position_std_trace': float(np.sqrt(np.trace(cov[-1]))),
+        'first_error_s': _first(levels, updates, ERROR),
     }
     if references:
         rec.update(references_of(seabed, log, updates, pts, h_true, method))

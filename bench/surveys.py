@@ -74,7 +74,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wiener_mapping.metrics import CHI2_2_3SIGMA, theta_error, track_errors
-from wiener_mapping.stream.health import ERROR, WARN
+from wiener_mapping.stream.health import CHI2_2_95, ERROR, WARN
 from wiener_mapping.stream.mapper import NS_PER_S, EstimateUpdate, MapperConfig, OnlineMapper
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.trajectories import (LawnmowerVelocity, MultisineVelocity, Seabed,
@@ -378,6 +378,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
         'relocalizations': stats.relocalizations,
+        # the filter's 95 % position radius sqrt(chi2_2(0.95) lambda_max(P)) (docs/health.md §2)
+        'position_radius_95_max': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov)[:, -1].max())),
+        'position_radius_95_final': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov[-1])[-1])),
         'jumps': [j if math.isfinite(j) else None for j in jumps],
         'updates': stats.updates, 'accepted': stats.accepted, 'outliers': stats.outliers,
         'numerical': stats.numerical, 'true_outliers': data.outliers,

@@ -231,6 +231,10 @@ estimator_node:
     # Tail probability of the chi-square bound of that comparison: beyond it the estimate is
     # drifting (WARN) and a relocalization starts; 0 turns the test off.
     health_drift_alpha: 0.0001
+    # Position accuracy the user needs: ERROR when the 95 % radius of the position
+    # sqrt(chi2_2(0.95) lambda_max(P)) exceeds it, WARN when the 99 % radius does; 0 turns it
+    # off [m].
+    health_accuracy: 1.5
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------
     # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis

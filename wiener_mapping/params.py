@@ -396,6 +396,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'health_drift_alpha': ParamSpec(1e-4, '', 'tail probability of the chi-square bound of that '
                                     'comparison: beyond it WARN and a relocalization (0: off)',
                                     0.0, 0.5, group='health'),
+    'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the 95 % '
+                                 'radius sqrt(chi2_2(0.95) lambda_max(P)) of the position exceeds '
+                                 'it, WARN when the 99 % radius does (0: off)', 0.0, 1e9,
+                                 group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
     'recovery_trigger': ParamSpec(0.2, '', 'share of gated depths in the health window that '

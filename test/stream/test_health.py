@@ -1,4 +1,5 @@
-"""HealthMonitor: the drift test of the filter's move against dead reckoning."""
+"""HealthMonitor: the drift test of the filter's move against dead reckoning and the accuracy
+level of its position covariance."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from wiener_mapping.stream.health import WARN, HealthMonitor, HealthThresholds
+from wiener_mapping.stream.health import (CHI2_2_95, CHI2_2_99, ERROR, WARN, HealthMonitor,
+                                         HealthThresholds)
 
 Q_DT = 0.05 * 0.2 * np.eye(2)      # q = 0.05 m²/s over a 0.2 s step
 P = 0.09 * np.eye(2)               # position std 0.3 m
@@ -45,3 +47,43 @@ def test_without_positions_the_drift_test_stays_silent() -> None:
     for _ in range(100):
         h.observe(0.1, P, 0.1)
     assert not h.drifting and math.isnan(h.assess().drift)
+
+
+def _level_for(cov: np.ndarray, accuracy: float = 1.5) -> tuple[int, tuple[str, ...], float]:
+    h = HealthMonitor(HealthThresholds(accuracy=accuracy))
+    for _ in range(60):
+        h.observe(0.1, cov, 0.1)
+    got = h.assess()
+    return got.level, got.codes, got.position_radius
+
+
+def test_the_accuracy_level_uses_the_95_and_99_percent_radius_of_the_worst_axis() -> None:
+    # the real-seabed bench's lost runs: sqrt(tr P) = 2.4 m, so sqrt(lambda_max) = 1.7 m is
+    # under the 2 m position-std warning, but the 95 % radius 2.45 * 1.7 = 4.2 m is not 1.5 m
+    round_ = (2.4 ** 2 / 2) * np.eye(2)
+    level, codes, r95 = _level_for(round_)
+    assert level == ERROR and codes == ('accuracy',)
+    assert r95 == pytest.approx(math.sqrt(CHI2_2_95 * 2.4 ** 2 / 2))
+    # the worst axis decides: 0.5 m x 0.1 m gives r95 = 1.22 m < 1.5 m < r99 = 1.52 m
+    level, codes, _ = _level_for(np.diag([0.25, 0.01]))
+    assert level == WARN and codes == ('accuracy',)
+    # the joint filter on the survey bench (0.1-0.3 m): silent; 0 turns the level off
+    assert _level_for(0.09 * np.eye(2))[0] == 0
+    assert _level_for(round_, accuracy=0.0)[0] == 0
+    # the boundaries: r95 = accuracy at sigma = 1.5 / sqrt(chi2_2(0.95)), r99 likewise
+    for quantile, level in ((CHI2_2_95, ERROR), (CHI2_2_99, WARN)):
+        s = 1.5 / math.sqrt(quantile)
+        assert _level_for((s * 1.001) ** 2 * np.eye(2))[0] == level
+        assert _level_for((s * 0.999) ** 2 * np.eye(2))[0] == level - 1
+
+
+def test_the_95_percent_radius_holds_at_least_95_percent_of_consistent_errors() -> None:
+    # the disk of radius sqrt(chi2_2(0.95) lambda_max) contains the 95 % ellipse
+    rng = np.random.default_rng(12)
+    n = 200_000
+    for cov in (np.eye(2), np.array([[4.0, 1.5], [1.5, 1.0]]), np.diag([1.0, 1e-4])):
+        e = rng.multivariate_normal(np.zeros(2), cov, n)
+        r95 = math.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov)[-1])
+        inside = np.mean(np.hypot(e[:, 0], e[:, 1]) <= r95)
+        # round: exactly 0.95 (binomial std sqrt(0.95 * 0.05 / n) = 5e-4, 5 sigma); else more
+        assert inside >= 0.95 - 5 * math.sqrt(0.95 * 0.05 / n)

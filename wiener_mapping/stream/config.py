@@ -158,6 +158,7 @@ class MapperConfig:
     health_jump_error: float = _default('health_jump_error')
     health_drift_window: int = _default('health_drift_window')
     health_drift_alpha: float = _default('health_drift_alpha')
+    health_accuracy: float = _default('health_accuracy')
     recovery: bool = _default('recovery')
     recovery_trigger: float = _default('recovery_trigger')
     recovery_rewind: int = _default('recovery_rewind')
@@ -228,7 +229,7 @@ class MapperConfig:
         for name in ('sync_slop', 'velocity_min_period', 'depth_min_period',
                      'velocity_gap_variance', 'innovation_gate', 'innovation_saturation',
                      'recovery_half_width', 'recovery_prune', 'recovery_merge_distance',
-                     'recovery_reference_variance', 'recovery_cell_margin'):
+                     'recovery_reference_variance', 'recovery_cell_margin', 'health_accuracy'):
             as_real(getattr(self, name), name, minimum=0.0)
         for name in ('max_velocity_gap', 'time_jump_threshold', 'refine_epsilon',
                      'reset_position_variance', 'max_speed', 'max_acceleration',
@@ -290,7 +291,8 @@ class MapperConfig:
             rate_window=float(self.health_rate_window), rate_warn=float(self.health_rate_warn),
             jump_error=float(self.health_jump_error),
             drift_window=int(self.health_drift_window),
-            drift_alpha=float(self.health_drift_alpha)))
+            drift_alpha=float(self.health_drift_alpha),
+            accuracy=float(self.health_accuracy)))
         set_(self, 'recovery_settings', RecoverySettings(
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
             rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),

@@ -12,7 +12,13 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
   ``2·(1 − Φ(gate))`` (6·10⁻⁵ at 4σ); a lost filter sees large innovations everywhere.
 * **NIS**: the mean of ``ν²`` over the pairs inside the gate, against the two-sided χ² bounds
   of that many degrees of freedom at probability ``1 − nis_alpha`` (docs/health.md §1).
-* **position standard deviation**: ``√λmax(P)`` of the current position covariance (m).
+* **position standard deviation**: ``√λmax(P)`` of the current position covariance (m): the
+  standard deviation along the worst axis, ``1/√2`` of ``√tr P`` when ``P`` is round.
+* **position radius**: ``r₉₅ = √(χ²₂(0.95)·λmax(P))`` (m), the radius of the disk that holds the
+  filter's 95 % position ellipse, so ``P(|x − x̂| ≤ r₉₅) ≥ 0.95`` for a consistent filter; with
+  ``r₉₉`` likewise. Against the accuracy the user asks for (``health_accuracy``): ERROR when
+  ``r₉₅`` exceeds it (the filter cannot promise it at 95 %), WARN when ``r₉₉`` does
+  (docs/health.md §2).
 * **velocity gap**: the longest interval without a velocity sample spanned by a pair in the
   window, and the time the depth stream has run ahead of the last velocity sample (s).
 * **input rates**: per stream, the accepted messages over the last ``rate_window`` seconds of
@@ -26,7 +32,8 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
-``gated_error``, a position standard deviation beyond ``position_std_error``, a velocity gap
+``gated_error``, a position standard deviation beyond ``position_std_error``, a 95 % position
+radius beyond ``accuracy``, a velocity gap
 beyond ``gap_error``, or a relocalization that had to move the published estimate by more
 than ``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
 detection rates are in docs/health.md.
@@ -54,6 +61,10 @@ RATE_LEARN_SAMPLES: Final = 20
 
 _NS = 1_000_000_000
 
+#: χ²₂ quantiles of the position radii, in closed form: P(χ²₂ > c) = exp(−c/2).
+CHI2_2_95: Final = -2.0 * math.log(0.05)
+CHI2_2_99: Final = -2.0 * math.log(0.01)
+
 
 @dataclass(frozen=True)
 class HealthThresholds:
@@ -73,6 +84,8 @@ class HealthThresholds:
             until the window is clean.
         drift_window: pairs over which the filter's move is compared with dead reckoning.
         drift_alpha: tail probability of the χ²₂ bound of that comparison (0: not tested).
+        accuracy: position accuracy the user needs (m): ERROR when the 95 % radius
+            ``√(χ²₂(0.95)·λmax(P))`` exceeds it, WARN when the 99 % radius does (0: not tested).
     """
 
     window: int = 50
@@ -89,6 +102,7 @@ class HealthThresholds:
     jump_error: float = 1.5
     drift_window: int = 50
     drift_alpha: float = 1e-4
+    accuracy: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -104,6 +118,8 @@ class Health:
         nis_mean: mean ν² of the pairs inside the gate (NaN when none).
         nis_bounds: its χ² bounds ``(low, high)`` (NaN when none).
         position_std: ``√λmax(P)`` in m.
+        position_radius: ``r₉₅ = √(χ²₂(0.95)·λmax(P))`` in m, the radius that holds the
+            position with probability ≥ 0.95 by the filter's covariance.
         longest_gap: longest velocity gap in the window (s).
         velocity_silence: how far the newest depth stamp is ahead of the newest velocity (s).
         rates_hz: recent accepted rate per stream (Hz, NaN before the nominal rate is known).
@@ -118,7 +134,7 @@ class Health:
         relocalizations: relocalizations started so far.
         last_jump: distance (m) the last relocalization moved the estimate (NaN if none).
         codes: a short code per reason (``gated``, ``position_std``, ``gap``, ``jump``,
-            ``relocalizing``, ``drift``, ``nis``, ``rate``).
+            ``relocalizing``, ``drift``, ``nis``, ``rate``, ``accuracy``).
         errors: how many of the reasons are ERROR reasons (they come first).
     """
 
@@ -142,6 +158,7 @@ class Health:
     last_jump: float = math.nan
     codes: tuple[str, ...] = ()
     errors: int = 0
+    position_radius: float = math.nan
 
     @property
     def level_name(self) -> str:
@@ -385,6 +402,13 @@ class HealthMonitor:
         elif n >= min(th.window, 10) and share >= th.gated_warn:
             warns.append(('gated', f'inconsistent: {100 * share:.0f} % of the last {n} depths '
                           'gated'))
+        r95 = std * math.sqrt(CHI2_2_95)
+        if th.accuracy > 0.0 and r95 > th.accuracy:
+            errors.append(('accuracy', f'lost: 95 % position radius {r95:.3g} m exceeds the '
+                           f'accuracy {th.accuracy:g} m'))
+        elif th.accuracy > 0.0 and std * math.sqrt(CHI2_2_99) > th.accuracy:
+            warns.append(('accuracy', f'99 % position radius {std * math.sqrt(CHI2_2_99):.3g} m '
+                          f'exceeds the accuracy {th.accuracy:g} m'))
         if std > th.position_std_error:
             errors.append(('position_std', f'lost: position std {std:.3g} m '
                            f'(> {th.position_std_error:g} m)'))
@@ -416,8 +440,9 @@ class HealthMonitor:
         missing = {name: self._rates[i].missing for i, name in enumerate(STREAMS)}
         return Health(level, reasons[0] if reasons else 'tracking', reasons, n, share, nis,
                       (lo, hi), std, gap, silence, rates, nominal, missing, bool(errors),
-                      self._drift, self.drift_bound, self.relocalizations, self.last_jump, codes, len(errors))
+                      self._drift, self.drift_bound, self.relocalizations, self.last_jump, codes,
+                      len(errors), r95)
 
 
-__all__ = ['ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES', 'WARN', 'Health',
+__all__ = ['CHI2_2_95', 'CHI2_2_99', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES', 'WARN', 'Health',
            'HealthMonitor', 'HealthThresholds']
