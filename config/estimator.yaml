@@ -253,6 +253,9 @@ estimator_node:
     recovery_spacing: 0.5
     # Most hypotheses seeded or kept [hypotheses]; the grid is coarsened to fit.
     recovery_max_hypotheses: 200
+    # Most hypotheses x (state size)^2 the bank holds: a large map model gets fewer, coarser
+    # hypotheses (the 156-term hsgp 10, the thesis model all 200) [floats].
+    recovery_state_budget: 250000
     # A hypothesis whose log-weight falls this far below the best one's is dropped.
     recovery_prune: 12.0
     # Of two hypotheses closer than this, the lighter one is dropped [m].

@@ -414,6 +414,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                   group='recovery'),
     'recovery_max_hypotheses': ParamSpec(200, 'hypotheses', 'most hypotheses seeded or kept',
                                          1, 5000, group='recovery'),
+    'recovery_state_budget': ParamSpec(250_000, 'floats', 'most hypotheses x (state size)^2 '
+                                       'the bank holds: fewer, coarser hypotheses for large '
+                                       'map models (156-term hsgp: 10; thesis: 200)', 1,
+                                       10**9, group='recovery'),
     'recovery_prune': ParamSpec(12.0, '', 'log-weight ratio below the best at which a '
                                 'hypothesis is dropped', 0.0, 1e6, group='recovery'),
     'recovery_merge_distance': ParamSpec(0.25, 'm', 'of two closer hypotheses the lighter is '

@@ -52,3 +52,22 @@ def test_a_hypothesis_in_another_lattice_cell_must_win_by_the_cell_margin() -> N
     # both are normalized to their best (a hypothesis near the reference): the difference is
     # the margin on the far ones
     np.testing.assert_allclose(plain._logw - margin._logw, 7.0 * far, atol=1e-12)  # noqa: SLF001
+
+
+def test_the_state_budget_caps_the_hypotheses_of_large_models_only() -> None:
+    """Each hypothesis holds a (K + 2)² joint covariance: the thesis model (11 terms) keeps its
+    grid of 169 (13 × 13 over ±3 m), the 156-term hsgp model gets 250 000 / 158² → 10, seeded on
+    a coarser grid that still spans ±3 m."""
+    s = RecoverySettings()
+    assert s.cap(11) == 200 and s.cap(156) == 10 and RecoverySettings(state_budget=1).cap(5) == 1
+    assert _bank().size == 169
+    model = FourierBasis.preset('thesis')
+    filt = make_filter('joint', model, 0.01 * np.eye(2), 0.01)
+    k = model.size
+    base = filt.initial(FilterPrior(np.full(k, 0.5), 0.01 * np.eye(k), np.zeros(2),
+                                    0.04 * np.eye(2)))
+    small = HypothesisBank.seed(filt, base, RecoverySettings(state_budget=9 * (k + 2) ** 2))
+    pos = filt.summary(small.state).position
+    # a 3 x 3 grid: the spacing grew past 1.5 m so that one step each way fits in ±3 m
+    assert small.size == 9
+    assert np.all(1.5 < np.abs(pos).max(axis=0)) and np.all(np.abs(pos).max(axis=0) <= 3.0)

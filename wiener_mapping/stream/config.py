@@ -166,6 +166,7 @@ class MapperConfig:
     recovery_half_width: float = _default('recovery_half_width')
     recovery_spacing: float = _default('recovery_spacing')
     recovery_max_hypotheses: int = _default('recovery_max_hypotheses')
+    recovery_state_budget: int = _default('recovery_state_budget')
     recovery_prune: float = _default('recovery_prune')
     recovery_merge_distance: float = _default('recovery_merge_distance')
     recovery_collapse_weight: float = _default('recovery_collapse_weight')
@@ -251,7 +252,7 @@ class MapperConfig:
         for name, minimum in (('time_jump_confirm', 1), ('health_window', 1),
                               ('health_drift_window', 2),
                               ('recovery_rewind', 1), ('recovery_cooldown', 0),
-                              ('recovery_max_hypotheses', 1)):
+                              ('recovery_max_hypotheses', 1), ('recovery_state_budget', 1)):
             as_int(getattr(self, name), name, minimum)
         for name, minimum in (('sync_queue_size', 1), ('refine_max_samples', 2),
                               ('refine_min_samples', 2), ('refine_max_iterations', 1),
@@ -297,7 +298,8 @@ class MapperConfig:
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
             rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),
             half_width=float(self.recovery_half_width), spacing=float(self.recovery_spacing),
-            max_hypotheses=int(self.recovery_max_hypotheses), prune=float(self.recovery_prune),
+            max_hypotheses=int(self.recovery_max_hypotheses),
+            state_budget=int(self.recovery_state_budget), prune=float(self.recovery_prune),
             merge_distance=float(self.recovery_merge_distance),
             collapse_weight=float(self.recovery_collapse_weight),
             reference_variance=float(self.recovery_reference_variance),

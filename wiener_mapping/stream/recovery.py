@@ -23,8 +23,11 @@ map: lattice-equivalent hypotheses explain the depths equally well.
 
 After every pair the bank drops hypotheses whose weight is below ``e^-recovery_prune`` times
 the best one's, keeps the better of two closer than ``recovery_merge_distance``, and keeps at
-most ``recovery_max_hypotheses``. When the best hypothesis holds ``recovery_collapse_weight``
-of the weight, the bank collapses to it and the pipeline runs one filter again.
+most ``recovery_max_hypotheses``, and at most ``recovery_state_budget / (K + 2)²`` for a map
+of ``K`` coefficients (each hypothesis carries the joint covariance, ``(K + 2)²`` numbers, and
+costs that order per pair): a large model gets fewer, coarser hypotheses. When the best
+hypothesis holds ``recovery_collapse_weight`` of the weight, the bank collapses to it and the
+pipeline runs one filter again.
 
 Only deterministic (moment) filters are banked: a bank of particle filters would multiply
 their cost by the number of hypotheses, and their particles already hold competing positions.
@@ -56,6 +59,8 @@ class RecoverySettings:
         half_width: half-width of the offset grid (m).
         spacing: grid spacing (m).
         max_hypotheses: most hypotheses seeded or kept (the grid is coarsened to fit).
+        state_budget: most ``hypotheses × (K + 2)²`` (floats of the joint covariances) for a
+            map of ``K`` coefficients: caps the hypotheses of large models (:meth:`cap`).
         prune: log-weight ratio below the best at which a hypothesis is dropped.
         merge_distance: of two hypotheses closer than this (m), the lighter is dropped.
         collapse_weight: normalized weight of the best hypothesis that ends the bank.
@@ -74,6 +79,7 @@ class RecoverySettings:
     half_width: float = 3.0
     spacing: float = 0.5
     max_hypotheses: int = 200
+    state_budget: int = 250_000
     prune: float = 12.0
     merge_distance: float = 0.25
     collapse_weight: float = 0.99
@@ -81,6 +87,12 @@ class RecoverySettings:
     outlier_probability: float = 0.02
     outlier_width: float = 20.0
     cell_margin: float = 10.0
+
+    def cap(self, coefficients: int) -> int:
+        """Most hypotheses for a map of ``coefficients`` terms: ``max_hypotheses``, lowered to
+        ``state_budget / (K + 2)²`` (at least one)."""
+        per = (int(coefficients) + 2) ** 2
+        return max(1, min(int(self.max_hypotheses), int(self.state_budget) // per))
 
 
 class PairRecord(NamedTuple):
@@ -224,9 +236,9 @@ class HypothesisBank:
             periods = np.asarray(filt.model.periods, dtype=float)
             half_width = np.minimum(half_width, np.where(np.isfinite(periods),
                                                          0.5 * periods, np.inf))
-        offsets, step = offset_grid(half_width, settings.spacing, settings.max_hypotheses)
-        m = offsets.shape[0]
         k = g.theta.shape[-1]
+        offsets, step = offset_grid(half_width, settings.spacing, settings.cap(k))
+        m = offsets.shape[0]
         prior = FilterPrior(np.broadcast_to(g.theta, (m, k)),
                             np.broadcast_to(g.theta_cov, (m, k, k)),
                             g.position + offsets,
