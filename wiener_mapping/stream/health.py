@@ -444,5 +444,5 @@ class HealthMonitor:
                       len(errors), r95)
 
 
-__all__ = ['CHI2_2_95', 'CHI2_2_99', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES', 'WARN', 'Health',
-           'HealthMonitor', 'HealthThresholds']
+__all__ = ['CHI2_2_95', 'CHI2_2_99', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
+           'WARN', 'Health', 'HealthMonitor', 'HealthThresholds']
