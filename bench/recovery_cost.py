@@ -65,6 +65,7 @@ def run(variant: str) -> dict[str, Any]:
     ping_ns = NS_PER_S + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
     tick_ns = NS_PER_S + np.round(log.times * NS_PER_S).astype(np.int64)
     updates, j = [], 0
+    events: list[str] = []
     cpu0, wall0 = time.process_time(), time.perf_counter()
     for k, stamp in enumerate(tick_ns.tolist()):
         while j < len(ping_ns) and ping_ns[j] <= stamp:
@@ -73,6 +74,7 @@ def run(variant: str) -> dict[str, Any]:
             j += 1
         updates += mapper.add_velocity(stamp, float(log.velocities[k, 0]),
                                        float(log.velocities[k, 1]))
+        events += [e.message for e in mapper.pop_events() if e.kind.startswith('relocaliz')]
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
     final = np.asarray(updates[-1].position)
@@ -84,6 +86,7 @@ def run(variant: str) -> dict[str, Any]:
     return {
         'variant': variant, 'settings': VARIANTS[variant], 'cpu_s': cpu, 'wall_s': wall,
         'updates': len(updates), 'relocalizations': mapper.stats().relocalizations,
+        'relocalization_events': events, 'hypotheses_at_end': mapper.hypotheses(),
         'final': final.tolist(), 'truth': np.asarray(true_final).tolist(),
         'final_error': float(np.hypot(*(final - true_final))),
         'map_rmse': float(np.sqrt(np.mean((grid.depth - seabed.depth(pts)) ** 2))),
@@ -102,7 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{v}: {rec['cpu_s']:.1f} s CPU ({rec['wall_s']:.1f} s wall), "
               f"{rec['relocalizations']} relocalizations, final {np.round(rec['final'], 2)} "
               f"(truth {np.round(rec['truth'], 2)}, error {rec['final_error']:.2f} m), map RMSE "
-              f"{rec['map_rmse']:.3f} m", flush=True)
+              f"{rec['map_rmse']:.3f} m; {rec['hypotheses_at_end']} hypotheses at the end",
+              flush=True)
+        for e in rec['relocalization_events']:
+            print('   ', e, flush=True)
     return 0
 
 

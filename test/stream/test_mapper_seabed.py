@@ -167,8 +167,9 @@ def test_multibeam_on_a_seabed_model_maps_the_swath(survey, model: str) -> None:
     rng = np.random.default_rng(4)
     rmse = {}
     # the relocalization bank (docs/health.md §3) is not what this test measures: with the
-    # global model it runs the full 156-term joint filter for each of its position hypotheses,
-    # and the multibeam survey relocalizes once, which made this the suite's longest test
+    # global model it runs the 156-term joint filter for each of its position hypotheses (10
+    # within recovery_state_budget), and the multibeam survey relocalizes once, which still
+    # doubles this test's time (docs/health.md §5.6)
     settings = dict(SETTINGS, recovery=model != 'hsgp')
     for sonar in ('range', 'multibeam'):
         mapper = OnlineMapper(MapperConfig(map_model=model, **settings))
