@@ -402,13 +402,6 @@ class HealthMonitor:
         elif n >= min(th.window, 10) and share >= th.gated_warn:
             warns.append(('gated', f'inconsistent: {100 * share:.0f} % of the last {n} depths '
                           'gated'))
-        r95 = std * math.sqrt(CHI2_2_95)
-        if th.accuracy > 0.0 and r95 > th.accuracy:
-            errors.append(('accuracy', f'lost: 95 % position radius {r95:.3g} m exceeds the '
-                           f'accuracy {th.accuracy:g} m'))
-        elif th.accuracy > 0.0 and std * math.sqrt(CHI2_2_99) > th.accuracy:
-            warns.append(('accuracy', f'99 % position radius {std * math.sqrt(CHI2_2_99):.3g} m '
-                          f'exceeds the accuracy {th.accuracy:g} m'))
         if std > th.position_std_error:
             errors.append(('position_std', f'lost: position std {std:.3g} m '
                            f'(> {th.position_std_error:g} m)'))
@@ -424,6 +417,14 @@ class HealthMonitor:
         if self._jump_pending:
             errors.append(('jump', f'lost: relocalized by {self.last_jump:.3g} m '
                            f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
+        # the accuracy last among the reasons: a gap or a jump says why the radius grew
+        r95 = std * math.sqrt(CHI2_2_95)
+        if th.accuracy > 0.0 and r95 > th.accuracy:
+            errors.append(('accuracy', f'lost: 95 % position radius {r95:.3g} m exceeds the '
+                           f'accuracy {th.accuracy:g} m'))
+        elif th.accuracy > 0.0 and std * math.sqrt(CHI2_2_99) > th.accuracy:
+            warns.append(('accuracy', f'99 % position radius {std * math.sqrt(CHI2_2_99):.3g} m '
+                          f'exceeds the accuracy {th.accuracy:g} m'))
         if self._relocalizing:
             warns.insert(0, ('relocalizing', f'relocalizing: {self._relocalizing}'))
         elif self.drifting:
