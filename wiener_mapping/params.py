@@ -398,7 +398,7 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                     0.0, 0.5, group='health'),
     'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the 95 % '
                                  'radius sqrt(chi2_2(0.95) lambda_max(P)) of the position exceeds '
-                                 'it, WARN when the 99 % radius does (0: off)', 0.0, 1e9,
+                                 'it (0: off)', 0.0, 1e9,
                                  group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from wiener_mapping.stream.health import (CHI2_2_95, CHI2_2_99, ERROR, WARN, HealthMonitor,
+from wiener_mapping.stream.health import (CHI2_2_95, ERROR, WARN, HealthMonitor,
                                          HealthThresholds)
 
 Q_DT = 0.05 * 0.2 * np.eye(2)      # q = 0.05 m²/s over a 0.2 s step
@@ -57,24 +57,24 @@ def _level_for(cov: np.ndarray, accuracy: float = 1.5) -> tuple[int, tuple[str, 
     return got.level, got.codes, got.position_radius
 
 
-def test_the_accuracy_level_uses_the_95_and_99_percent_radius_of_the_worst_axis() -> None:
+def test_the_accuracy_level_uses_the_95_percent_radius_of_the_worst_axis() -> None:
     # the real-seabed bench's lost runs: sqrt(tr P) = 2.4 m, so sqrt(lambda_max) = 1.7 m is
     # under the 2 m position-std warning, but the 95 % radius 2.45 * 1.7 = 4.2 m is not 1.5 m
     round_ = (2.4 ** 2 / 2) * np.eye(2)
     level, codes, r95 = _level_for(round_)
     assert level == ERROR and codes == ('accuracy',)
     assert r95 == pytest.approx(math.sqrt(CHI2_2_95 * 2.4 ** 2 / 2))
-    # the worst axis decides: 0.5 m x 0.1 m gives r95 = 1.22 m < 1.5 m < r99 = 1.52 m
-    level, codes, _ = _level_for(np.diag([0.25, 0.01]))
-    assert level == WARN and codes == ('accuracy',)
+    # the worst axis decides: 0.7 m x 0.1 m gives r95 = 1.71 m > 1.5 m (sqrt(tr P) would
+    # give 1.73 m, the mean std 0.5 m 1.22 m); 0.5 m x 0.1 m gives r95 = 1.22 m: no flag
+    assert _level_for(np.diag([0.49, 0.01]))[:2] == (ERROR, ('accuracy',))
+    assert _level_for(np.diag([0.25, 0.01]))[0] == 0
     # the joint filter on the survey bench (0.1-0.3 m): silent; 0 turns the level off
     assert _level_for(0.09 * np.eye(2))[0] == 0
     assert _level_for(round_, accuracy=0.0)[0] == 0
-    # the boundaries: r95 = accuracy at sigma = 1.5 / sqrt(chi2_2(0.95)), r99 likewise
-    for quantile, level in ((CHI2_2_95, ERROR), (CHI2_2_99, WARN)):
-        s = 1.5 / math.sqrt(quantile)
-        assert _level_for((s * 1.001) ** 2 * np.eye(2))[0] == level
-        assert _level_for((s * 0.999) ** 2 * np.eye(2))[0] == level - 1
+    # the boundary: r95 = accuracy at sigma = 1.5 / sqrt(chi2_2(0.95))
+    s = 1.5 / math.sqrt(CHI2_2_95)
+    assert _level_for((s * 1.001) ** 2 * np.eye(2))[0] == ERROR
+    assert _level_for((s * 0.999) ** 2 * np.eye(2))[0] == 0
 
 
 def test_the_95_percent_radius_holds_at_least_95_percent_of_consistent_errors() -> None:

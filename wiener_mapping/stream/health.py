@@ -15,10 +15,9 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 * **position standard deviation**: ``√λmax(P)`` of the current position covariance (m): the
   standard deviation along the worst axis, ``1/√2`` of ``√tr P`` when ``P`` is round.
 * **position radius**: ``r₉₅ = √(χ²₂(0.95)·λmax(P))`` (m), the radius of the disk that holds the
-  filter's 95 % position ellipse, so ``P(|x − x̂| ≤ r₉₅) ≥ 0.95`` for a consistent filter; with
-  ``r₉₉`` likewise. Against the accuracy the user asks for (``health_accuracy``): ERROR when
-  ``r₉₅`` exceeds it (the filter cannot promise it at 95 %), WARN when ``r₉₉`` does
-  (docs/health.md §2).
+  filter's 95 % position ellipse, so ``P(|x − x̂| ≤ r₉₅) ≥ 0.95`` for a consistent filter.
+  Against the accuracy the user asks for (``health_accuracy``): ERROR when
+  ``r₉₅`` exceeds it (the filter cannot promise it at 95 %; docs/health.md §2).
 * **velocity gap**: the longest interval without a velocity sample spanned by a pair in the
   window, and the time the depth stream has run ahead of the last velocity sample (s).
 * **input rates**: per stream, the accepted messages over the last ``rate_window`` seconds of
@@ -61,9 +60,8 @@ RATE_LEARN_SAMPLES: Final = 20
 
 _NS = 1_000_000_000
 
-#: χ²₂ quantiles of the position radii, in closed form: P(χ²₂ > c) = exp(−c/2).
+#: χ²₂ quantile of the position radius, in closed form: P(χ²₂ > c) = exp(−c/2).
 CHI2_2_95: Final = -2.0 * math.log(0.05)
-CHI2_2_99: Final = -2.0 * math.log(0.01)
 
 
 @dataclass(frozen=True)
@@ -85,7 +83,7 @@ class HealthThresholds:
         drift_window: pairs over which the filter's move is compared with dead reckoning.
         drift_alpha: tail probability of the χ²₂ bound of that comparison (0: not tested).
         accuracy: position accuracy the user needs (m): ERROR when the 95 % radius
-            ``√(χ²₂(0.95)·λmax(P))`` exceeds it, WARN when the 99 % radius does (0: not tested).
+            ``√(χ²₂(0.95)·λmax(P))`` exceeds it (0: not tested).
     """
 
     window: int = 50
@@ -422,9 +420,6 @@ class HealthMonitor:
         if th.accuracy > 0.0 and r95 > th.accuracy:
             errors.append(('accuracy', f'lost: 95 % position radius {r95:.3g} m exceeds the '
                            f'accuracy {th.accuracy:g} m'))
-        elif th.accuracy > 0.0 and std * math.sqrt(CHI2_2_99) > th.accuracy:
-            warns.append(('accuracy', f'99 % position radius {std * math.sqrt(CHI2_2_99):.3g} m '
-                          f'exceeds the accuracy {th.accuracy:g} m'))
         if self._relocalizing:
             warns.insert(0, ('relocalizing', f'relocalizing: {self._relocalizing}'))
         elif self.drifting:
@@ -445,5 +440,5 @@ class HealthMonitor:
                       len(errors), r95)
 
 
-__all__ = ['CHI2_2_95', 'CHI2_2_99', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
+__all__ = ['CHI2_2_95', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
            'WARN', 'Health', 'HealthMonitor', 'HealthThresholds']
