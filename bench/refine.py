@@ -73,6 +73,7 @@ COST = ROOT / 'bench' / 'results' / 'refine_cost.jsonl'
 CONVERGENCE = ROOT / 'bench' / 'results' / 'refine_convergence.jsonl'
 THETA = ROOT / 'bench' / 'results' / 'refine_theta.jsonl'
 SEABED = ROOT / 'bench' / 'results' / 'refine_seabed.jsonl'
+SEABED_PRIOR = ROOT / 'bench' / 'results' / 'refine_seabed_prior.jsonl'
 
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = ('mild', 'medium')
@@ -382,13 +383,9 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
     """
     import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
 
-    seabed = rs.terrain(terrain, seed)
-    log = rs.simulate(seabed, seed, rs.DURATION_S if duration_s is None else duration_s)
     online_method = 'local' if method in ('local', 'local_to_hsgp') else method
-    mapper = OnlineMapper(rs.config(online_method))
-    t0 = time.perf_counter()
-    rs.feed(_WithoutThetaCov(mapper), log)
-    online_seconds = time.perf_counter() - t0
+    seabed, log, mapper, online_seconds = _seabed_online(terrain, seed, online_method,
+                                                         duration_s)
     pts = rs.grid_points()
     online_map = mapper.seabed_grid(rs.GRID_STEP, 0.0, 10**7, points=pts)
     assert online_map is not None
@@ -409,14 +406,10 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         est, seconds = run_task(task)
     h_true = seabed.depth(pts)
     near = rs.near_track(pts, log.positions, rs.NEAR_TRACK_M)
-    ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
-    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
-    true = np.array([truth[s] for s in task.stamps_ns.tolist()])
+    true = _true_path(log, task)
 
     def path(states: np.ndarray, covs: np.ndarray) -> tuple[float, float]:
-        e = states - true
-        nees = np.einsum('ti,ti->t', e, np.linalg.solve(covs, e[:, :, None])[..., 0])
-        return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
+        return _path_error(states, covs, true)
 
     out: dict[str, Any] = {'terrain': terrain, 'seed': seed,
                            'method': seabed_label(method, residual_std, coarse_to_fine,
@@ -455,6 +448,176 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                         f'{name}_iterations': e.iterations, f'{name}_cost': e.cost,
                         f'{name}_log_det': e.log_det})
     return out
+
+
+def _seabed_online(terrain: str, seed: int, method: str = 'local',
+                   duration_s: float | None = None) -> tuple[Any, Any, OnlineMapper, float]:
+    """A real-seabed survey of ``bench/real_seabed.py`` mapped online with ``method``:
+    ``(seabed, log, mapper, online seconds)``."""
+    import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
+
+    seabed = rs.terrain(terrain, seed)
+    log = rs.simulate(seabed, seed, rs.DURATION_S if duration_s is None else duration_s)
+    mapper = OnlineMapper(rs.config(method))
+    t0 = time.perf_counter()
+    rs.feed(_WithoutThetaCov(mapper), log)
+    return seabed, log, mapper, time.perf_counter() - t0
+
+
+def _true_path(log: Any, task: RefineTask) -> np.ndarray:
+    """The true sonar positions (m) at the window's depth stamps."""
+    import real_seabed as rs    # noqa: PLC0415
+
+    ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
+    truth = dict(zip(ping_ns.tolist(), log.sonar_positions))
+    return np.array([truth[s] for s in task.stamps_ns.tolist()])
+
+
+def _path_error(states: np.ndarray, covs: np.ndarray, true: np.ndarray) -> tuple[float, float]:
+    """Path RMSE (m) and median NEES of poses ``states`` with covariances ``covs``."""
+    e = states - true
+    nees = np.einsum('ti,ti->t', e, np.linalg.solve(covs, e[:, :, None])[..., 0])
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.median(nees))
+
+
+#: The refinement's model variants of ``bench/refine.py prior`` (docs/refinement.md §10):
+#: name -> (seabed prior fitted to the window's depths?, σ_b in m; None: the config's
+#: ``refine_residual_std``, 'fit': from the fitted noise).
+PRIOR_VARIANTS: dict[str, tuple[bool, float | str | None]] = {
+    'config': (False, None),
+    'sigma_b 0.5': (False, 0.5),
+    'sigma_b 0.35': (False, 0.35),
+    'fitted prior': (True, 'fit'),
+    'fitted prior, sigma_b 0.5': (True, 0.5),
+    'fitted prior, sigma_b 0.35': (True, 0.35),
+}
+
+
+def prior_one(terrain: str, seed: int, variants: Sequence[str] = tuple(PRIOR_VARIANTS),
+              duration_s: float | None = None) -> list[dict[str, Any]]:
+    """One real-seabed survey mapped online with the local model, its window refined under
+    each model variant of :data:`PRIOR_VARIANTS`, twice: from the online path and map (as
+    ``~/refine`` does) and from the true path with the ridge fit of the true terrain onto the
+    variant's basis. One record per variant: path RMSE, NEES, map RMSE of both solutions and
+    their ``J`` and ``½ log det Λθθ``, so that the path's Laplace posterior ``J + log_det``
+    says which of the two the variant's model prefers.
+
+    The fitted prior is :func:`~wiener_mapping.models.prior_fit.fit_prior` on the window's
+    depths at the online filter's path (what the refinement has): ℓ, σh and d0 rebuild the
+    local model and its prior (``seabed_length_scale``, ``seabed_relief_std``,
+    ``seabed_mean_depth``); its noise std σn gives ``σ_b = √(max(σn² − r̄, 0))`` with ``r̄``
+    the depths' mean variance (the fit's white noise is sonar noise plus what the basis and
+    the path's error leave, which σ_b is meant to carry). The online map is then projected
+    onto the new basis (ridge fit on the 0.5 m grid) as the first linearization."""
+    import real_seabed as rs    # noqa: PLC0415
+    from wiener_mapping.models.prior_fit import fit_prior  # noqa: PLC0415
+
+    seabed, log, mapper, online_seconds = _seabed_online(terrain, seed, 'local', duration_s)
+    pts = rs.grid_points()
+    online_map = mapper.seabed_grid(rs.GRID_STEP, 0.0, 10**7, points=pts)
+    assert online_map is not None
+    job = mapper.begin_refine()
+    job.cancel()
+    base = job.task
+    true = _true_path(log, base)
+    h_true = seabed.depth(pts)
+    wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
+                           rs.BOX[3] + 10.0))
+    cfg = mapper.config
+    t0 = time.perf_counter()
+    fit = fit_prior(base.initial_states, base.record.depths, bounds=cfg.map_bounds,
+                    kernel=cfg.seabed_kernel)
+    fit_seconds = time.perf_counter() - t0
+    fit_sigma_b = math.sqrt(max(fit.noise_std ** 2 - float(np.mean(base.record.variances)),
+                                0.0))
+    online_rmse, online_nees = _path_error(base.initial_states, base.initial_states_cov, true)
+    common = {'terrain': terrain, 'seed': seed, 'pairs': base.samples,
+              'online_seconds': online_seconds, 'online_path_rmse': online_rmse,
+              'online_nees_median': online_nees,
+              'online_map_rmse': float(np.sqrt(np.mean((online_map.depth - h_true) ** 2))),
+              'fit_length_scale': fit.length_scale, 'fit_relief_std': fit.relief_std,
+              'fit_noise_std': fit.noise_std, 'fit_mean_depth': fit.mean_depth,
+              'fit_sigma_b': fit_sigma_b, 'fit_seconds': fit_seconds}
+    fitted_task = None
+    out = []
+    for name in variants:
+        fitted, sigma_b = PRIOR_VARIANTS[name]
+        task = base
+        if fitted:
+            if fitted_task is None:
+                c2 = rs.config('local', seabed_length_scale=fit.length_scale,
+                               seabed_relief_std=fit.relief_std,
+                               seabed_mean_depth=fit.mean_depth)
+                mean, cov = c2.theta_prior
+                theta0 = rs.ridge_fit(c2.model, pts, online_map.depth)
+                fitted_task = dataclasses.replace(base, model=c2.model, theta_mean=mean,
+                                                  theta_cov=cov, initial_theta=theta0)
+            task = fitted_task
+        sb = (fit_sigma_b if sigma_b == 'fit' else
+              task.residual_std if sigma_b is None else float(sigma_b))
+        task = dataclasses.replace(task, residual_std=sb)
+        truth_theta = rs.ridge_fit(task.model, wide, seabed.depth(wide))
+        rec = {**common, 'variant': name, 'K': task.model.size, 'residual_std': sb,
+               'load': os.getloadavg()[0]}
+        for label, kw in (('refined', {}),
+                          ('true_start', {'initial_states': true,
+                                          'initial_theta': truth_theta})):
+            est, seconds = _refine_local(task, **kw)
+            rmse, nees = _path_error(est.states, est.states_cov, true)
+            e_map = task.model.features(pts) @ est.theta - h_true
+            rec.update({f'{label}_path_rmse': rmse, f'{label}_nees_median': nees,
+                        f'{label}_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+                        f'{label}_iterations': est.iterations, f'{label}_seconds': seconds,
+                        f'{label}_converged': bool(est.converged),
+                        f'{label}_cost': est.cost, f'{label}_log_det': est.log_det})
+        out.append(rec)
+    return out
+
+
+def _prior_task(task: tuple[str, int, tuple[str, ...]]) -> list[dict[str, Any]]:
+    return prior_one(task[0], task[1], task[2])
+
+
+def prior_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one row per (terrain, variant), medians over the seeds; the preference is
+    ``(J + log_det)`` from the truth minus from the online path (negative: the model prefers
+    the solution near the truth)."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r['terrain'], r['variant'])].append(r)
+    order = {v: i for i, v in enumerate(PRIOR_VARIANTS)}
+    lines = ['| terrain | variant | runs | K | σ_b, m | path RMSE online → refined, m | path ratio '
+             '| map RMSE online → refined, m | NEES refined | from truth: path, m / map, m | '
+             '`J + log_det` truth − online (min … max) | truth preferred | iterations |',
+             '|' + '---|' * 13]
+    for (terrain, variant), g in sorted(groups.items(), key=lambda kv: (kv[0][0],
+                                                                        order[kv[0][1]])):
+        def med(f: str, g: list[dict[str, Any]] = g) -> float:
+            return _median([r[f] for r in g])
+        pref = [r['true_start_cost'] + r['true_start_log_det'] - r['refined_cost']
+                - r['refined_log_det'] for r in g]
+        lines.append(
+            f'| {terrain} | {variant} | {len(g)} | {med("K"):.0f} | {med("residual_std"):.2f} | '
+            f'{med("online_path_rmse"):.2f} → {med("refined_path_rmse"):.2f} | '
+            f'{_median([r["refined_path_rmse"] / r["online_path_rmse"] for r in g]):.2f} | '
+            f'{med("online_map_rmse"):.3f} → {med("refined_map_rmse"):.3f} | '
+            f'{med("refined_nees_median"):.2f} | {med("true_start_path_rmse"):.2f} / '
+            f'{med("true_start_map_rmse"):.3f} | {min(pref):+.0f} … {max(pref):+.0f} | '
+            f'{sum(p < 0 for p in pref)} of {len(g)} | {med("refined_iterations"):.0f} |')
+    return '\n'.join(lines)
+
+
+def cmd_prior(a: argparse.Namespace) -> int:
+    """The model variants of :func:`prior_one` per terrain and seed, then the table."""
+    variants = tuple(a.variants)
+    done = {(r['terrain'], r['seed'], r['variant']) for r in sv.load(a.results)}
+    tasks = [(t, seed, variants) for seed in range(a.first_seed, a.seeds) for t in a.terrains
+             if any((t, seed, v) not in done for v in variants)]
+    failures = _append(a.results, run_tasks(_prior_task, tasks, workers=a.workers,
+                                            scheduler=a.scheduler, nice=a.nice),
+                       len(tasks), a.quiet)
+    print(prior_table(sv.load(a.results)))
+    return 1 if failures else 0
 
 
 def seabed_label(method: str, residual_std: float | None, coarse_to_fine: bool,
@@ -542,7 +705,8 @@ def _append(path: Path, records: Any, total: int, quiet: bool) -> int:
                 failures += 1
                 print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
                 continue
-            out.write(json.dumps(done.result) + '\n')
+            for result in done.result if isinstance(done.result, list) else [done.result]:
+                out.write(json.dumps(result) + '\n')
             out.flush()
     return failures
 
@@ -771,6 +935,17 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--results', type=Path, default=SEABED,
                    help='records file (default results/refine_seabed.jsonl)')
     q.set_defaults(fn=cmd_seabed)
+    q = sub.add_parser('prior', help='real-seabed surveys refined under fitted priors and '
+                                     'residuals, from the online path and from the truth '
+                                     '(results/refine_seabed_prior.jsonl)')
+    pool(q)
+    q.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'])
+    q.add_argument('--seeds', type=int, default=3, help='seeds first-seed .. seeds-1')
+    q.add_argument('--first-seed', type=int, default=0)
+    q.add_argument('--variants', nargs='+', default=list(PRIOR_VARIANTS), choices=PRIOR_VARIANTS)
+    q.add_argument('--results', type=Path, default=SEABED_PRIOR,
+                   help='records file (default results/refine_seabed_prior.jsonl)')
+    q.set_defaults(fn=cmd_prior)
     q = sub.add_parser('convergence', help='coupled step vs plain alternation')
     pool(q)
     q.add_argument('--seeds', type=int, default=5)

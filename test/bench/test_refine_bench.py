@@ -60,3 +60,40 @@ def test_the_seabed_table_has_one_row_per_terrain_and_model(rb: ModuleType) -> N
              'true_start_map_rmse': 0.25}
     table = rb.seabed_table([bound, {**bound, 'seed': 1, 'known_map_path_rmse': 0.3}])
     assert table.rstrip().endswith('| 0.80 | 0.250 (0.50) | 0.100 / 0.250 | 1.5–1.5 |')
+
+
+@pytest.mark.slow
+def test_the_prior_variants_refine_one_window_two_ways(rb: ModuleType) -> None:
+    # a one-minute survey (~300 pairs): every variant refines the same window from the online
+    # path and from the truth, and the fitted prior rebuilds the model from the fit
+    rows = rb.prior_one('jacksboro_a', 0, ('config', 'fitted prior'), duration_s=60.0)
+    config, fitted = rows
+    assert config['pairs'] == fitted['pairs'] > 250
+    assert config['residual_std'] == 0.75
+    assert fitted['residual_std'] == pytest.approx(
+        np.sqrt(max(fitted['fit_noise_std'] ** 2 - 0.01, 0.0)))
+    assert 2.0 <= fitted['fit_length_scale'] <= 40.0
+    for r in rows:
+        for start in ('refined', 'true_start'):
+            assert np.isfinite(r[f'{start}_cost']) and np.isfinite(r[f'{start}_log_det'])
+            assert r[f'{start}_path_rmse'] > 0.0
+    table = rb.prior_table(rows)
+    assert table.count('| jacksboro_a |') == 2
+    pref = (config['true_start_cost'] + config['true_start_log_det'] - config['refined_cost']
+            - config['refined_log_det'])
+    assert f'| {pref:+.0f} … {pref:+.0f} | {int(pref < 0)} of 1 |' in table
+
+
+def test_the_prior_table_counts_where_the_truth_is_preferred(rb: ModuleType) -> None:
+    row = {'terrain': 'fractal', 'seed': 0, 'variant': 'config', 'K': 1148, 'residual_std': 0.75,
+           'online_path_rmse': 2.0, 'refined_path_rmse': 1.6, 'online_map_rmse': 0.6,
+           'refined_map_rmse': 0.5, 'refined_nees_median': 2.0, 'true_start_path_rmse': 1.0,
+           'true_start_map_rmse': 0.4, 'true_start_cost': -10.0, 'true_start_log_det': 5.0,
+           'refined_cost': -20.0, 'refined_log_det': 4.0, 'refined_iterations': 10}
+    # J + log_det from the truth − from the online path: +11 and −9 (the truth preferred)
+    table = rb.prior_table([row, {**row, 'seed': 1, 'refined_cost': 0.0},
+                            {**row, 'variant': 'sigma_b 0.5', 'residual_std': 0.5}])
+    lines = table.splitlines()
+    assert len(lines) == 4 and '| config |' in lines[2] and '| sigma_b 0.5 |' in lines[3]
+    assert lines[2].endswith('| 0.80 | 0.600 → 0.500 | 2.00 | 1.00 / 0.400 | -9 … +11 | '
+                             '1 of 2 | 10 |')
