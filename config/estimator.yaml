@@ -109,6 +109,9 @@ estimator_node:
     # local: the position is linearized on the map as it was this long ago [s], so a first
     # pass over new ground gives no position information (0: the current map).
     jacobian_lag: 60.0
+    # hsgp (joint filter): add the relief above the basis's cut-off to each depth's variance
+    # and between a ping's beams.
+    unresolved_relief: false
 
     # ---- noise and initial state (docs/model.md §1, §3) -----------------------------------------------------
     # Sonar noise variance sigma_v^2 [m^2] when Range.variance is 0 or invalid.

@@ -99,14 +99,25 @@ class JointFilter:
             normalized innovation exceeds ``c`` is applied with its variance raised to ``(e/c)²``,
             i.e. as if the innovation were ``c`` standard deviations. With a gate, gated updates are
             then applied saturated instead of skipped (``accepted`` still reports the gate).
+        unresolved: add the model's relief above its basis's cut-off (the hsgp model:
+            :meth:`~wiener_mapping.models.hilbert.HilbertGP.unresolved_covariance`) to every
+            depth's variance, and between the beams of a ping its covariance
+            (docs/multibeam.md §11). Off: the basis is taken as the whole seabed.
     """
 
     name: ClassVar[str] = 'joint'
     stochastic: ClassVar[bool] = False
 
     def __init__(self, model: MapModel, process_noise: object, measurement_variance: float, *,
-                 gate: float | None = None, saturation: float | None = None) -> None:
+                 gate: float | None = None, saturation: float | None = None,
+                 unresolved: bool = False) -> None:
         self.model = check_model(model)
+        if unresolved and not hasattr(self.model, 'unresolved_covariance'):
+            msg = (f'unresolved: the {type(self.model).__name__} model has no relief beyond its '
+                   'basis to add (the hsgp model has; docs/multibeam.md §11)')
+            raise ValidationError(msg)
+        self.unresolved = bool(unresolved)
+        self._unresolved_var = float(self.model.unresolved_variance()) if unresolved else 0.0  # type: ignore[attr-defined]
         self.process_noise = as_covariance(process_noise, 'process_noise', 2, allow_singular=True)
         readonly(self.process_noise)
         self.measurement_variance = as_positive(measurement_variance, 'measurement_variance')
@@ -148,7 +159,7 @@ class JointFilter:
         """
         bs = state.batch_shape
         y = check_depth(depth, bs)
-        r = check_variance(variance, self.measurement_variance, bs)
+        r = check_variance(variance, self.measurement_variance, bs) + self._unresolved_var
         z, Z = state.mean, state.cov
         mo = self.model.point_moments(z[..., :2], Z[..., :2, :2], check=False)
         v, c, e, s, ok, ginv = joint_innovation(z, Z, mo.mean, mo.cov, mo.jacobian, y, r,
@@ -201,6 +212,8 @@ class JointFilter:
         ey = (mo.mean @ theta[..., :, None])[..., 0] + np.einsum(
             '...bkd,...dk->...b', mo.jacobian, pxt)
         S = V @ c + mo.residual_covariance(theta, sig)
+        if self.unresolved:     # the relief above the basis's cut-off, shared by close beams
+            S = S + self.model.unresolved_covariance(o)  # type: ignore[attr-defined]
         if errs is not None:
             diag, dense = error_covariance(errs, g)
             r = r + diag

@@ -33,10 +33,17 @@ from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.base import LinearInTheta, check_points, out_buffer
 from wiener_mapping.models.moments import PointDBS, PointSetDBS, TrajectoryDBS, relief_moments
 from wiener_mapping.models.pointset import CombinedPointSet, check_point_set
-from wiener_mapping.models.spectral import check_kernel, cutoff, spectral_density
+from wiener_mapping.models.spectral import check_kernel, correlation, cutoff, spectral_density
 from wiener_mapping.validation import as_float_array, as_positive, check_finite
 
 __all__ = ['HilbertGP']
+
+#: The unresolved relief's correlation is tabulated on [0, _U_REACH ℓ] at _U_POINTS distances
+#: (ℓ/500 apart: the linear interpolation's error is ~1e-6 of the variance), with _U_NODES
+#: Gauss-Legendre nodes on [0, ω_max] (ω_max · 6ℓ ≈ 40 rad: about 7 periods of J0).
+_U_REACH = 6.0
+_U_POINTS = 3001
+_U_NODES = 256
 
 
 def check_box(box: object, name: str = 'box') -> tuple[float, float, float, float]:
@@ -226,6 +233,50 @@ class HilbertGP(LinearInTheta):
         """Moments along a random walk (a dead-reckoning prior) from those of the cosines."""
         inner = TrajectoryDBS.random_walk(self._cos_f, means, same_time_cov, self._cos_b)
         return _Combined(inner, self._combine())
+
+    # ------------------------------------------------------------ the relief beyond the basis
+    @property
+    def max_frequency(self) -> float:
+        """The basis's highest frequency ``ω_max`` (rad/m): the fraction ``tail`` of the
+        relief's variance lies above it."""
+        return cutoff(self.kernel, self.length_scale, self.tail)
+
+    def _unresolved_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (m) and ``ρ_u(r)`` (docs/multibeam.md §11), tabulated once per model."""
+        table = self.__dict__.get('_u_table')
+        if table is None:
+            from scipy.special import j0   # only a model whose tail is asked for needs it
+            ell = float(self.length_scale)
+            r = np.linspace(0.0, _U_REACH * ell, _U_POINTS)
+            # ρ_b(r) = (1/2π) ∫_0^ω_max S₁(w) J0(w r) w dw by Gauss-Legendre; ρ_u = ρ − ρ_b
+            x, wq = np.polynomial.legendre.leggauss(_U_NODES)
+            w_max = self.max_frequency
+            w = 0.5 * w_max * (x + 1.0)
+            weights = 0.5 * w_max * wq * spectral_density(w, self.kernel, ell) * w / (2.0 * np.pi)
+            basis = j0(np.outer(r, w)) @ weights
+            rho = correlation(r, self.kernel, ell) - basis
+            rho[-1] = 0.0      # beyond the table the unresolved correlation is taken as zero
+            table = (r, rho)
+            object.__setattr__(self, '_u_table', table)
+        return table
+
+    def unresolved_variance(self) -> float:
+        """The variance (m²) of the relief above :attr:`max_frequency`: ``σh² ρ_u(0)`` (≈ ``tail · σh²``)."""
+        return float(self.relief_std ** 2 * self._unresolved_table()[1][0])
+
+    def unresolved_covariance(self, offsets: object) -> np.ndarray:
+        """The covariance (m²) of the relief above :attr:`max_frequency` between the footprints
+        ``x + o_i`` of one ping, ``σh² ρ_u(|o_i − o_j|)`` (docs/multibeam.md §11): offsets
+        ``(..., B, 2)`` m; returns ``(..., B, B)``, symmetric positive semi-definite to the
+        table's interpolation (well below the beams' variance floor)."""
+        o = as_float_array(offsets, 'offsets', ndim=None)
+        if o.ndim < 2 or o.shape[-1] != 2:
+            msg = f'offsets: expected shape (..., B, 2), got {o.shape}'
+            raise ValidationError(msg)
+        r, rho = self._unresolved_table()
+        d = o[..., :, None, :] - o[..., None, :, :]
+        dist = np.hypot(d[..., 0], d[..., 1])
+        return self.relief_std ** 2 * np.interp(dist, r, rho, right=0.0)
 
     def describe(self) -> str:
         """One line: box, kernel, ℓ, σh, number of terms."""

@@ -110,6 +110,8 @@ class MapperConfig:
         residual_std, residual_length: the fine-scale residual of the local filter (m, m).
         map_linearization: ``'point'`` or ``'gaussian'`` (local filter).
         jacobian_lag: age (s) of the map the local filter linearizes the position on.
+        unresolved_relief: the hsgp joint filter adds the relief above its basis's cut-off to
+            each depth's variance and between a ping's beams (docs/multibeam.md §11).
 
     Derived: ``model`` (the map model; ``basis`` is the same object), ``theta_prior`` (the
     prior mean of θ and its covariance: ``(K, K)`` for the fourier box, the ``(K,)`` variances
@@ -191,6 +193,7 @@ class MapperConfig:
     residual_length: float = _default('residual_length')
     map_linearization: str = _default('map_linearization')
     jacobian_lag: float = _default('jacobian_lag')
+    unresolved_relief: bool = _default('unresolved_relief')
 
     basis: MapModel = field(init=False, repr=False)
     model: MapModel = field(init=False, repr=False)
@@ -276,6 +279,9 @@ class MapperConfig:
         as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
                 unit='m')
         as_real(self.jacobian_lag, 'jacobian_lag', minimum=0.0, unit='s')
+        if not isinstance(self.unresolved_relief, (bool, np.bool_)):
+            msg = f'unresolved_relief: expected a boolean, got {self.unresolved_relief!r}'
+            raise ValidationError(msg)
         as_choice(self.velocity_integration, 'velocity_integration', INTEGRATION_RULES)
         as_string(self.velocity_frame, 'velocity_frame')
         as_string(self.depth_frame, 'depth_frame')

@@ -727,6 +727,8 @@ class OnlineMapper:
                                residual_length=cfg.residual_length,
                                linearization=cfg.map_linearization,
                                jacobian_lag=cfg.jacobian_lag)
+            elif cfg.map_model == 'hsgp' and cfg.unresolved_relief:
+                options['unresolved'] = True
         else:
             options = {'gate': gate}
         if cfg.map_model == 'local':     # the joint filter over the tiles near the vehicle
