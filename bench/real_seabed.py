@@ -33,6 +33,9 @@ Usage::
     python bench/real_seabed.py beams --seeds 5  # single beam against 32 and 128 beams
     python bench/real_seabed.py beams --summary  # the table of the beams records
     python bench/real_seabed.py floor            # ridge-fit RMSE of the model to the terrains
+    python bench/real_seabed.py beams --first-seed 2 --seeds 3 --terrains fractal --beams 32 0 \
+        --trace DIR --results OTHER.jsonl         # keep each run's track
+    python bench/real_seabed.py drift --trace DIR --terrain fractal --seed 2 --dr-seeds 3
 
 ``beams`` maps the same surveys from a vehicle's sensors (docs/multibeam.md §9): terrain
 following at ``ALTITUDE`` m, a pressure sensor, an AHRS, and either the altimeter (single
@@ -525,6 +528,29 @@ BEAM_OUTLIER = 0.02
 #: Velocity process-noise density of the simulated vehicle in ``beams`` runs (m²/s;
 #: ``--sim-process-noise``; the filter's is ``process_noise`` of the settings).
 SIM_PROCESS_NOISE = PROCESS_NOISE
+#: Simulated seconds of a ``beams`` survey (``--duration``: the first lines of the plan, at
+#: its speed; the record's ``map_rmse_near`` is then the map's measure; None: ``DURATION_S``).
+BEAMS_DURATION_S: float | None = None
+#: Folder for the per-update traces of ``beams`` runs (``--trace``; None: none written).
+TRACE_DIR: Path | None = None
+
+
+def trace_path(folder: Path, terrain_name: str, seed: int, beams: int) -> Path:
+    """The trace file of one ``beams`` run in ``folder``."""
+    return folder / f'{terrain_name}_seed{seed}_beams{beams}.npz'
+
+
+def vehicle_simulator(seabed: GriddedSeabed, seed: int, beams: int) -> Any:
+    """The simulated vehicle of a ``beams`` survey (module docstring) over ``seabed``."""
+    from wiener_mapping_sim.trajectories import VehicleSimulator
+    sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
+                          process_noise_density=SIM_PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
+                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
+                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
+                          outlier_magnitude=OUTLIER_M, initial_position=(BOX[0], BOX[2]),
+                          seed=seed)
+    return VehicleSimulator(sim, altitude=ALTITUDE, beams=beams, swath=SWATH,
+                            heading_std=HEADING_STD, pressure_std=PRESSURE_STD)
 
 
 def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
@@ -541,16 +567,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     from wiener_mapping.stream.samples import DepthSample
     from wiener_mapping.stream.vehicle import (SPIKE_SIGMAS, VehicleConfig, VehicleInputs,
                                                spikes, yaw_quaternion)
-    from wiener_mapping_sim.trajectories import VehicleSimulator
     seabed = terrain(terrain_name, seed)
-    sim = SurveySimulator(lawnmower(), seabed, dt=VELOCITY_DT,  # type: ignore[arg-type]
-                          process_noise_density=SIM_PROCESS_NOISE, sonar_rate_hz=SONAR_HZ,
-                          sonar_variance=SONAR_VARIANCE, sonar_jitter=JITTER_S,
-                          dropout_probability=DROPOUT, outlier_probability=OUTLIER,
-                          outlier_magnitude=OUTLIER_M, initial_position=(BOX[0], BOX[2]),
-                          seed=seed)
-    vehicle = VehicleSimulator(sim, altitude=ALTITUDE, beams=beams, swath=SWATH,
-                               heading_std=HEADING_STD, pressure_std=PRESSURE_STD)
+    vehicle = vehicle_simulator(seabed, seed, beams)
     cfg = config(method, **extra)
     prior = None
     if known_map:
@@ -568,7 +586,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
 
     def keep(out: list[Any]) -> None:      # the updates hold the active map: keep the pose
         kept.extend((u.stamp_ns, u.position, u.position_cov) for u in out)
-    n_ticks = round(DURATION_S / VELOCITY_DT) + 1
+    duration = DURATION_S if BEAMS_DURATION_S is None else BEAMS_DURATION_S
+    n_ticks = round(duration / VELOCITY_DT) + 1
     t0 = time.perf_counter()
     for _ in range(n_ticks):
         vt = vehicle.tick()
@@ -605,7 +624,13 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     grid = mapper.seabed_grid(GRID_STEP, 0.0, 10**7, points=pts_)
     assert grid is not None
     e_map = grid.depth - seabed.depth(pts_)
+    near = near_track(pts_, true, NEAR_TRACK_M)
     st = mapper.stats()
+    if TRACE_DIR is not None:   # the run's track, to see where its error grows (cmd_drift)
+        TRACE_DIR.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(trace_path(TRACE_DIR, terrain_name, seed, beams),
+                            stamp_ns=np.array([k[0] for k in kept]), estimate=est, truth=true,
+                            covariance=cov, nees=nees)
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'known_map': known_map, 'beams_corrupted': corrupted,
@@ -615,9 +640,10 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,
             'map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+            'map_rmse_near': float(np.sqrt(np.mean(e_map[near] ** 2))),
             'position_rmse': float(np.sqrt(np.mean(dist ** 2))),
             'final_error': float(dist[-1]), 'nees_median': float(np.median(nees)),
-            'updates': len(kept),
+            'updates': len(kept), 'duration': duration,
             'filter_ms_per_ping': 1e3 * st.filter_seconds / max(st.updates, 1),
             'pipeline_ms_per_ping': 1e3 * wall / max(len(kept), 1),
             'load_average': os.getloadavg()[0]}
@@ -737,16 +763,19 @@ def cmd_beams(a: argparse.Namespace) -> int:
         return 0
     def extra(b: int) -> dict[str, Any]:
         return {**base, **multi} if b else base
-    global BEAM_OUTLIER, SIM_PROCESS_NOISE
+    global BEAM_OUTLIER, SIM_PROCESS_NOISE, TRACE_DIR, BEAMS_DURATION_S
     BEAM_OUTLIER = a.beam_outlier             # before the worker processes fork
+    BEAMS_DURATION_S = a.duration
     SIM_PROCESS_NOISE = a.sim_process_noise
+    TRACE_DIR = a.trace
     from wiener_mapping.stream.vehicle import SPIKE_SIGMAS, VehicleConfig
     spike = _spike(VehicleConfig().multibeam_spike_threshold, SPIKE_SIGMAS)
     done = {(r['terrain'], int(r['seed']), int(r['beams']), json.dumps(r['settings'], sort_keys=True),
              r.get('beam_outlier', 0.02) if r['beams'] else 0.0,
              _spike(r.get('spike_threshold', 0.0), r.get('spike_sigmas', 0.0)) if r['beams']
              else '—', bool(r.get('known_map'))) for r in load(a.results)}
-    tasks = [(t, seed, b, a.method, a.known_map, extra(b)) for seed in range(a.seeds)
+    tasks = [(t, seed, b, a.method, a.known_map, extra(b))
+             for seed in range(a.first_seed, a.seeds)
              for t in a.terrains for b in a.beams
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
                  a.beam_outlier if b else 0.0, spike if b else '—', a.known_map) not in done]
@@ -757,6 +786,70 @@ def cmd_beams(a: argparse.Namespace) -> int:
         f'{rec["filter_ms_per_ping"]:.2f} ms/ping'))
     print(beams_table([r for r in load(a.results) if r['seed'] < a.seeds]))
     return 1 if failures else 0
+
+
+def drift_table(trace: dict[str, np.ndarray]) -> str:
+    """Where a run's position error grows: per survey line (leg i along y = 4i m; a ping
+    belongs to the nearest leg by its true y), the updates in the line's straight part and in
+    the turns (true x within ``LINE_SPACING / 2`` of the box's ends, where the semicircles
+    are), the error (m) at the line's first and last update, its largest, the RMS error, and
+    the median NEES."""
+    truth, err = trace['truth'], trace['estimate'] - trace['truth']
+    dist = np.hypot(err[:, 0], err[:, 1])
+    t = (trace['stamp_ns'] - trace['stamp_ns'][0]) / NS_PER_S
+    leg = np.rint((truth[:, 1] - BOX[2]) / LINE_SPACING).astype(int)
+    turn = (truth[:, 0] < BOX[0] + LINE_SPACING / 2) | (truth[:, 0] > BOX[1] - LINE_SPACING / 2)
+    rows = ['| line | y, m | time, s | updates (turn) | error first, m | error last, m | '
+            'error max, m | RMS error (line / turn), m | along / across at the end, m | NEES |',
+            '|---|---|---|---|---|---|---|---|---|---|']
+    # runs of consecutive updates on one leg: the survey flies each leg once
+    change = np.flatnonzero(np.diff(leg)) + 1
+    for idx in np.split(np.arange(leg.size), change):
+        if idx.size < 5:      # the crossing between two legs in a turn
+            continue
+        d, tr = dist[idx], turn[idx]
+        rms_line = math.sqrt(float(np.mean(d[~tr] ** 2))) if (~tr).any() else math.nan
+        rms_turn = math.sqrt(float(np.mean(d[tr] ** 2))) if tr.any() else math.nan
+        rows.append(f'| {leg[idx[0]]} | {BOX[2] + LINE_SPACING * leg[idx[0]]:.0f} | '
+                    f'{t[idx[0]]:.0f}–{t[idx[-1]]:.0f} | {idx.size} ({int(tr.sum())}) | '
+                    f'{d[0]:.2f} | {d[-1]:.2f} | {d.max():.2f} | {rms_line:.2f} / '
+                    f'{rms_turn:.2f} | {err[idx[-1], 0]:+.2f} / {err[idx[-1], 1]:+.2f} | '
+                    f'{float(np.median(trace["nees"][idx])):.2f} |')
+    return '\n'.join(rows)
+
+
+def dead_reckoning_error(terrain_name: str, seed: int, times: Sequence[float]) -> list[float]:
+    """The dead-reckoning position error (m) of a ``beams`` survey at ``times`` (s): the
+    simulated vehicle's measured velocity integrated (Euler, held over each tick, as the
+    simulator applies it) against its true position; no map, no filter. On the first line
+    the mapper has no map to correct it, so this is what any run carries at its end."""
+    vehicle = vehicle_simulator(terrain(terrain_name, seed), seed, 0)
+    out, dr, want = [], None, sorted(times)
+    for _ in range(round(max(want) / VELOCITY_DT) + 1):
+        tk = vehicle.tick().tick
+        if dr is None:
+            dr = np.asarray(tk.position, dtype=np.float64).copy()
+        while want and tk.time >= want[0] - 1e-9:
+            out.append(float(np.hypot(*(dr - tk.position))))
+            want.pop(0)
+        dr = dr + VELOCITY_DT * np.asarray(tk.velocity)
+    return out
+
+
+def cmd_drift(a: argparse.Namespace) -> int:
+    """Print :func:`drift_table` of the traces written by ``beams --trace`` and the dead
+    reckoning's error at the end of the first line for ``--dr-seeds``."""
+    for seed in range(a.dr_seeds):
+        e = dead_reckoning_error(a.terrain, seed, [a.first_line, DURATION_S])
+        print(f'{a.terrain} seed {seed}: dead reckoning error {e[0]:.2f} m at {a.first_line:g} s '
+              f'(the end of the first line), {e[1]:.2f} m at {DURATION_S:g} s')
+    for b in a.beams:
+        path = trace_path(a.trace, a.terrain, a.seed, b)
+        with np.load(path) as f:
+            trace = dict(f)
+        print(f'{a.terrain} seed {a.seed}, {b or "single"} beams ({path}):')
+        print(drift_table(trace))
+    return 0
 
 
 def cmd_floor(a: argparse.Namespace) -> int:
@@ -825,6 +918,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help='velocity process-noise density of the simulated vehicle (m^2/s); '
                    'give the filter the same with --set \'{"process_noise": [Q]}\'')
     b.add_argument('--seeds', type=int, default=5)
+    b.add_argument('--first-seed', type=int, default=0,
+                   help='run the seeds from this one to --seeds - 1')
     b.add_argument('--workers', type=int, default=2)
     b.add_argument('--nice', type=int, default=15)
     b.add_argument('--known-map', action='store_true',
@@ -833,7 +928,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     b.add_argument('--timing', action='store_true', help='only time one ping update per B')
     b.add_argument('--summary', action='store_true', help='only print the table')
     b.add_argument('--results', type=Path, default=BEAMS_RESULTS)
+    b.add_argument('--duration', type=float, default=None,
+                   help='simulated seconds (the first lines of the 900 s plan; use another '
+                   '--results: the records of a shorter survey are not comparable)')
+    b.add_argument('--trace', type=Path, default=None, metavar='DIR',
+                   help='write each run\'s per-update track to DIR (for drift)')
     b.set_defaults(func=cmd_beams)
+    d = sub.add_parser('drift', help='where the position error of a traced beams run grows')
+    d.add_argument('--terrain', default='fractal', choices=TERRAINS)
+    d.add_argument('--seed', type=int, default=2)
+    d.add_argument('--beams', nargs='*', type=int, default=[32, 0])
+    d.add_argument('--trace', type=Path, required=True, metavar='DIR')
+    d.add_argument('--dr-seeds', type=int, default=0,
+                   help='also print the dead reckoning error of seeds 0..N-1')
+    d.add_argument('--first-line', type=float, default=54.0,
+                   help='time (s) at the end of the first line')
+    d.set_defaults(func=cmd_drift)
     f = sub.add_parser('floor', help='ridge-fit RMSE of the local model to the true terrains')
     f.add_argument('--terrains', nargs='+', default=list(TERRAINS), choices=TERRAINS)
     f.add_argument('--seeds', type=int, default=1)

@@ -118,3 +118,21 @@ def test_the_floor_is_the_ridge_fit_of_the_model_to_the_terrain(rs: ModuleType, 
     rows = [line.split('|') for line in capsys.readouterr().out.splitlines()[2:]]
     rmse = [float(r[6]) for r in rows]
     assert len(rmse) == 2 and 0.0 < rmse[1] <= rmse[0] < 0.2
+
+
+def test_a_traced_run_says_where_its_error_grows(rs: ModuleType, monkeypatch,
+                                                 tmp_path: Path) -> None:
+    monkeypatch.setattr(rs, 'DURATION_S', 8.0)
+    monkeypatch.setattr(rs, 'TRACE_DIR', tmp_path)
+    rec = rs.run_beams('fractal', 0, 8)
+    with np.load(rs.trace_path(tmp_path, 'fractal', 0, 8)) as f:
+        trace = dict(f)
+    assert trace['estimate'].shape == trace['truth'].shape == (rec['updates'], 2)
+    dist = np.hypot(*(trace['estimate'] - trace['truth']).T)
+    assert np.sqrt(np.mean(dist ** 2)) == pytest.approx(rec['position_rmse'], rel=1e-12)
+    lines = rs.drift_table(trace).splitlines()
+    assert len(lines) == 3 and lines[2].startswith('| 0 | 0 |')   # 8 s: the first line only
+    # the first line has no map: the filter's error there is the dead reckoning's, to the
+    # few centimetres the pings' relief moves it in 8 s
+    dr = rs.dead_reckoning_error('fractal', 0, [8.0])[0]
+    assert dist[-1] == pytest.approx(dr, abs=0.1)
