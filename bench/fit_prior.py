@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Sampling error of ``fit-prior`` (docs/real_seabed.md §8): seabeds drawn from the prior.
+"""Sampling error of ``fit-prior`` (docs/real_seabed.md §9): seabeds drawn from the prior.
 
 Each seed draws a seabed from the Hilbert-space GP prior (matern32, ℓ and σh given, a finer
 basis than the fit's: tail 0.5 %, 20 m margin) over the 60 m box, samples it along the

@@ -1,4 +1,4 @@
-"""fit-prior: the seabed prior by maximum marginal likelihood (docs/real_seabed.md §8)."""
+"""fit-prior: the seabed prior by maximum marginal likelihood (docs/real_seabed.md §9)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The seabed prior's hyperparameters from a survey by maximum marginal likelihood
-(docs/real_seabed.md §8).
+(docs/real_seabed.md §9).
 
 The depths ``y_i`` at positions ``x_i`` are modelled as ``y_i = d0 + h(x_i) + ε_i`` with ``h``
 the stationary relief of docs/real_seabed.md §2 (kernel of length scale ℓ and standard

@@ -1,4 +1,4 @@
-"""``wiener-mapping fit-prior BAG``: the seabed prior of a survey from its bag (docs/real_seabed.md §8).
+"""``wiener-mapping fit-prior BAG``: the seabed prior of a survey from its bag (docs/real_seabed.md §9).
 
 The depths at their dead-reckoned positions (the initial position of the parameters plus the
 integrated velocity, linear between samples) go to
