@@ -432,7 +432,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
         wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
                                rs.BOX[3] + 10.0))
         fit = rs.ridge_fit(task.model, wide, seabed.depth(wide))
-        # θ cannot move: converged on the cost's decrease only (epsilon far below any step)
+        # θ cannot move: iterate to the cost tolerance (epsilon far below any step)
         known, _ = _refine_local(task, coarse_to_fine, False, initial_theta=fit,
                                  theta_mean=fit, epsilon=1e-12,
                                  theta_cov=np.full(task.model.size, KNOWN_MAP_VARIANCE))

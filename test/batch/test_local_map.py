@@ -224,3 +224,22 @@ def test_the_marginalized_map_does_not_slide_from_the_truth_as_the_joint_mode_do
             assert np.all(np.isfinite(est.states)) and np.all(np.isfinite(est.theta_cov))
             err.append(np.sqrt(np.mean(np.sum((est.states - true) ** 2, axis=1))))
         assert err[1] < 0.8 * err[0], (seed, err)
+
+
+def test_with_the_map_held_the_iteration_runs_until_the_path_has_converged() -> None:
+    """A known map (θ's prior at the truth with a tiny variance): θ cannot move, so only the
+    path's step can tell whether the Gauss–Newton iteration has converged. The default
+    ``epsilon`` must give the same path as iterating to the cost tolerance (epsilon far below
+    any step), not stop after the first iteration."""
+    rec, true, theta = _survey(3, n=200)
+    dr = true[0] + np.cumsum(rec.displacements, axis=0)
+    var = np.full(MODEL.size, 1e-10)
+
+    def refine(epsilon: float):
+        return refine_local(MODEL, rec, true[0], 1e-4 * np.eye(2), theta, var, Q * np.eye(2),
+                            initial_states=dr + 0.3, initial_theta=theta, epsilon=epsilon)
+
+    default, tight = refine(1e-4), refine(1e-12)
+    assert default.converged and default.iterations > 1
+    # the converged paths agree to well below the default epsilon's scale (1e-4 m per step)
+    assert np.max(np.abs(default.states - tight.states)) < 1e-3

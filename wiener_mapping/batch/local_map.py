@@ -48,7 +48,7 @@ _STEP_VARIANCE_FLOOR = 1e-10
 #: Step lengths tried by the line search (fractions of the Gauss–Newton step).
 _LINE_SEARCH = (1.0, 0.5, 0.25, 0.125, 0.0625)
 
-#: Relative decrease of the MAP cost below which the iteration has converged (with the θ step).
+#: Relative decrease of the MAP cost below which the iteration has converged (with the step).
 _COST_TOLERANCE = 1e-9
 
 
@@ -270,7 +270,8 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
         initial_states: ``(T+1, 2)`` first linearization of the path (default dead reckoning).
         initial_theta: ``(K,)`` first map (default the prior mean).
         saturation: robust threshold κ (σ; None: plain least squares).
-        epsilon: convergence threshold (m) on the largest change of θ in an iteration.
+        epsilon: convergence threshold (m) on the largest change of θ or of a position in
+            an iteration.
         max_iterations: Gauss–Newton cap (all stages).
         coarse_to_fine: solve for the coarsest scale first, then add the finer ones
             (:func:`_stages`); False (the default, docs/refinement.md §8): all scales from the
@@ -413,7 +414,8 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                   should_stop: Callable[[], bool] | None
                   ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool, float]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
-    ``(u, θ, design, residuals, iterations, converged, J)``; appends the θ steps to ``norms``.
+    ``(u, θ, design, residuals, iterations, converged, J)``; appends each iteration's step
+    (the largest change of θ or of a position, m) to ``norms``.
 
     ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
@@ -459,7 +461,10 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             if total <= here:
                 accepted = True
                 break
-        step = float(np.max(np.abs(dth))) * (alpha if accepted else 0.0)
+        # the path's step counts too: with the map held (a known map, or bumps no depth
+        # reaches) θ barely moves while the positions still do
+        step = max(float(np.max(np.abs(dth), initial=0.0)),
+                   float(np.max(np.abs(du[:, :2]), initial=0.0))) * (alpha if accepted else 0.0)
         norms.append(step)
         if not accepted:
             converged = True        # no descent along the Gauss–Newton step: a minimum
