@@ -865,24 +865,30 @@ def cmd_drift(a: argparse.Namespace) -> int:
 
 
 def cmd_floor(a: argparse.Namespace) -> int:
-    """The local model's representational floor (docs/multibeam.md §9): the RMSE over the box
-    (``GRID_STEP`` grid) of the ridge fit (:func:`ridge_fit`, on the box grown by 10 m) of the
-    model to the true terrain, per terrain and ``seabed_length_scale`` (the lattices' spacing
-    is proportional to it). No filter of that model maps the box better."""
+    """The local model's representational floor (docs/multibeam.md §9, §12): the RMSE over the
+    box (``GRID_STEP`` grid) of the ridge fit (:func:`ridge_fit`, on the box grown by 10 m) of
+    the model to the true terrain, per terrain, ``seabed_length_scale`` and
+    ``seabed_lattice_scale`` (the lattices' spacing is proportional to it; 0: the length
+    scale; the length scale sets the lattices' weights, so which lattices are kept). No filter
+    of that model maps the box better."""
     fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
     box = grid_points()
-    print('| terrain | seed | seabed_length_scale, m | finest bump spacing, m | coefficients | '
-          'ridge-fit RMSE on the box, m |\n|---|---|---|---|---|---|')
+    print('| terrain | seed | seabed_length_scale, m | seabed_lattice_scale, m | finest bump '
+          'spacing, m | coefficients | ridge-fit RMSE on the box, m |\n'
+          '|---|---|---|---|---|---|---|')
     for name in a.terrains:
         for seed in range(a.seeds):
             seabed = terrain(name, seed)
             for ell in a.length_scales:
-                model = config('local', seabed_length_scale=ell).model
-                theta = ridge_fit(model, fit, seabed.depth(fit))
-                err = model.features(box) @ theta - seabed.depth(box)
-                spacing = model.spacing * float(model.scale_widths.min())
-                print(f'| {name} | {seed} | {ell:g} | {spacing:.2f} | {model.size} | '
-                      f'{math.sqrt(float(np.mean(err ** 2))):.3f} |', flush=True)
+                for lattice in a.lattice_scales:
+                    model = config('local', seabed_length_scale=ell,
+                                   seabed_lattice_scale=lattice).model
+                    theta = ridge_fit(model, fit, seabed.depth(fit))
+                    err = model.features(box) @ theta - seabed.depth(box)
+                    spacing = model.spacing * float(model.scale_widths.min())
+                    print(f'| {name} | {seed} | {ell:g} | {lattice or ell:g} | {spacing:.2f} | '
+                          f'{model.size} | {math.sqrt(float(np.mean(err ** 2))):.3f} |',
+                          flush=True)
     return 0
 
 
@@ -960,6 +966,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     f.add_argument('--terrains', nargs='+', default=list(TERRAINS), choices=TERRAINS)
     f.add_argument('--seeds', type=int, default=1)
     f.add_argument('--length-scales', nargs='+', type=float, default=[8.0, 6.0, 5.0])
+    f.add_argument('--lattice-scales', nargs='+', type=float, default=[0.0],
+                   help='seabed_lattice_scale values (m; 0: the length scale)')
     f.set_defaults(func=cmd_floor)
     a = p.parse_args(argv)
     return int(a.func(a))

@@ -96,6 +96,9 @@ estimator_node:
     seabed_relief_std: 1.5
     # hsgp and local: correlation length of the relief [m].
     seabed_length_scale: 8.0
+    # local: the length the bump lattices are built for [m] (bump widths: the mixture's scales x
+    # it / sqrt 2); the weights still fit seabed_length_scale's correlation; 0 = that length.
+    seabed_lattice_scale: 0.0
     # hsgp and local: correlation of the relief: matern12, matern32, matern52 or se.
     seabed_kernel: matern32
     # local: std of the relief finer than the finest bumps [m], an Ornstein-Uhlenbeck process

@@ -281,6 +281,13 @@ SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'seabed_length_scale': ParamSpec(8.0, 'm', 'hsgp and local: correlation length of the '
                                      'relief (wiener-mapping fit-prior estimates it)', 0.1, 1e5,
                                      group='model'),
+    'seabed_lattice_scale': ParamSpec(0.0, 'm', 'local: the length the bump lattices are '
+                                      'built for (bump widths: the mixture\'s scales, 0.35, '
+                                      '0.8, 1.8 for matern32, x it / sqrt 2; spacing 1.25 '
+                                      'widths; smaller: finer relief, more coefficients); the '
+                                      'weights still fit seabed_length_scale\'s correlation '
+                                      '(docs/multibeam.md §12); 0 = seabed_length_scale', 0.0,
+                                      1e5, group='model'),
     'seabed_kernel': ParamSpec('matern32', '', 'hsgp and local: correlation of the relief '
                                '(matern12, matern32, matern52, se)', choices=tuple(KERNELS),
                                group='model'),

@@ -11,7 +11,7 @@ from scipy import integrate
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.models.hilbert import HilbertGP
-from wiener_mapping.models.local import LocalBasis, bump_moments, bump_values
+from wiener_mapping.models.local import DEFAULT_SCALES, LocalBasis, bump_moments, bump_values
 from wiener_mapping.models.spectral import (KERNELS, correlation, cutoff, se_mixture,
                                             spectral_density, tail_fraction)
 
@@ -137,6 +137,33 @@ def test_local_prior_variance_is_the_represented_relief() -> None:
     var = (model.features(pts)[:, 1:] ** 2) @ model.prior_variance[1:]
     # the process convolution's variance ripples by 2 exp(−π² w²/h²) < 1 % on the lattice
     np.testing.assert_allclose(var, 1.5 ** 2 * model.represented_fraction, rtol=0.02)
+
+
+def test_local_lattice_scale_narrows_the_bumps_under_the_same_correlation() -> None:
+    """``lattice_scale`` Λ builds the lattices for Λ (widths f_s Λ/√2) while the weights fit the
+    correlation of ℓ (docs/multibeam.md §12); Λ = ℓ is the default model bit for bit."""
+    box, ell = (0.0, 40.0, 0.0, 40.0), 6.0
+    base = LocalBasis(box, 'matern32', ell, 1.5)
+    same = LocalBasis(box, 'matern32', ell, 1.5, lattice_scale=ell)
+    for name in ('widths', 'centres', 'prior_variance', 'weights', 'scale_widths',
+                 'tile_slices', 'tile_rects'):
+        np.testing.assert_array_equal(getattr(same, name), getattr(base, name))
+    fine = LocalBasis(box, 'matern32', ell, 1.5, lattice_scale=4.0)
+    np.testing.assert_allclose(fine.scale_widths, base.scale_widths * 4.0 / ell, rtol=1e-12)
+    assert fine.size > 1.8 * base.size       # (6/4)² more bumps over the padded box
+    np.testing.assert_allclose(fine.weights, se_mixture('matern32', ell, np.array(
+        DEFAULT_SCALES['matern32']) * 4.0), rtol=1e-12)
+    # the prior covariance of two depths r apart is σh² Σ a_s exp(−r²/(2ℓ_s²)) ≈ σh² ρ_ℓ(r):
+    # the mixture's fit (0.009 at Λ = 4 m, ℓ = 6 m) plus the lattice's ripple (< 1 %)
+    rng = np.random.default_rng(1)
+    p = rng.uniform(15.0, 25.0, (200, 2))
+    r = rng.uniform(0.0, 12.0, 200)
+    ang = rng.uniform(0.0, 2.0 * np.pi, 200)
+    q = p + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    cov = np.einsum('nk,k,nk->n', fine.features(p), fine.prior_variance, fine.features(q))
+    np.testing.assert_allclose(cov / 1.5 ** 2, correlation(r, 'matern32', ell), atol=0.03)
+    with pytest.raises(ValidationError, match='lattice_scale'):
+        LocalBasis(box, 'matern32', ell, 1.5, lattice_scale=-1.0)
 
 
 def test_local_tiles_near_cover_every_bump_in_reach() -> None:

@@ -107,6 +107,28 @@ def test_a_short_survey_maps_the_track_and_flags_coverage(survey, model: str) ->
     assert math.sqrt(float(np.mean(err ** 2))) < 0.5        # relief std 1 m
 
 
+def test_a_lattice_scale_of_0_is_the_length_scale_bit_for_bit(survey) -> None:
+    """``seabed_lattice_scale`` 0 (the default) and the length scale itself give the same
+    estimates to the bit, so every figure measured before the parameter stands; a finer
+    lattice is a valid estimator with more coefficients (docs/multibeam.md §12)."""
+    _, log = survey
+    runs = {}
+    for lattice in (0.0, SETTINGS['seabed_length_scale'], 3.0):
+        mapper = OnlineMapper(MapperConfig(map_model='local', seabed_lattice_scale=lattice,
+                                           **SETTINGS))
+        runs[lattice] = (mapper.config.model.size, _feed(mapper, log))
+    (k0, plain), (k1, same), (k2, fine) = runs.values()
+    assert k0 == k1 and k2 > k0 and len(plain) == len(same) == len(fine) > 150
+    for a, b in zip(plain, same):
+        np.testing.assert_array_equal(a.position, b.position)
+        np.testing.assert_array_equal(a.position_cov, b.position_cov)
+        np.testing.assert_array_equal(a.theta, b.theta)
+    for u in fine:
+        assert np.all(np.isfinite(u.position)) and np.linalg.eigvalsh(u.position_cov).min() > 0
+    with pytest.raises(ValidationError, match='seabed_lattice_scale'):
+        MapperConfig(map_model='local', seabed_lattice_scale=-1.0, **SETTINGS)
+
+
 def test_local_model_needs_the_joint_filter_and_bounds() -> None:
     with pytest.raises(ValidationError, match='filter'):
         MapperConfig(map_model='local', filter='rbpf', **SETTINGS)

@@ -72,9 +72,13 @@ class LocalBasis(LinearInTheta):
         kernel: the seabed's kernel (:data:`~wiener_mapping.models.spectral.KERNELS`).
         length_scale: ℓ in metres.
         relief_std: σh in metres.
-        scales: the mixture's scales as multiples of ℓ (default: :data:`DEFAULT_SCALES`).
+        scales: the mixture's scales as multiples of the lattice scale Λ (default:
+            :data:`DEFAULT_SCALES`).
         spacing: lattice spacing in bump widths (``h_s = spacing · w_s``).
         tile_size: lattice cells per tile side.
+        lattice_scale: Λ in metres, the length the lattices are built for: bump widths
+            ``w_s = f_s Λ/√2``, spacings ``h_s = spacing · w_s``; the weights ``a_s`` still fit
+            the correlation of length ℓ (docs/multibeam.md §12). None: Λ = ℓ.
     """
 
     bounds: tuple[float, float, float, float]
@@ -84,6 +88,7 @@ class LocalBasis(LinearInTheta):
     scales: tuple[float, ...] | None = None
     spacing: float = 1.25
     tile_size: int = 2
+    lattice_scale: float | None = None
     widths: np.ndarray = field(init=False, repr=False)
     centres: np.ndarray = field(init=False, repr=False)
     prior_variance: np.ndarray = field(init=False, repr=False)
@@ -94,6 +99,9 @@ class LocalBasis(LinearInTheta):
         object.__setattr__(self, 'bounds', b)
         check_kernel(self.kernel)
         ell = as_positive(self.length_scale, 'length_scale')
+        # the lattices' own length: narrower bumps hold finer relief under the same prior
+        lam = ell if self.lattice_scale is None else as_positive(self.lattice_scale,
+                                                                 'lattice_scale')
         sig = as_positive(self.relief_std, 'relief_std')
         sp = as_positive(self.spacing, 'spacing')
         if sp > 2.0:
@@ -109,8 +117,8 @@ class LocalBasis(LinearInTheta):
             msg = f'scales: expected positive multiples of the length scale, got {self.scales!r}'
             raise ValidationError(msg)
         object.__setattr__(self, 'scales', tuple(float(f) for f in factors))
-        a = se_mixture(self.kernel, ell, factors * ell) if KERNELS[self.kernel] is not None \
-            else np.ones(1)
+        a = se_mixture(self.kernel, ell, factors * lam) \
+            if KERNELS[self.kernel] is not None or lam != ell else np.ones(1)
         keep = a > 1e-3
         factors, a = factors[keep], a[keep]
         widths, cents, var, slices, rects, tscale = [], [], [], [], [], []
@@ -118,7 +126,7 @@ class LocalBasis(LinearInTheta):
         start = 1
         tn = int(self.tile_size)
         for s, (f, wt) in enumerate(zip(factors, a)):
-            w = f * ell / math.sqrt(2.0)
+            w = f * lam / math.sqrt(2.0)
             h = sp * w
             pad = 2.0 * w
             x0, y0 = b[0] - pad, b[2] - pad
@@ -155,7 +163,7 @@ class LocalBasis(LinearInTheta):
         object.__setattr__(self, 'tile_scale', np.array(tscale, dtype=np.int64))
         object.__setattr__(self, '_lattices', tuple(lattices))
         object.__setattr__(self, 'scale_widths',
-                           np.array([f * ell / math.sqrt(2.0) for f in factors]))
+                           np.array([f * lam / math.sqrt(2.0) for f in factors]))
 
     # --------------------------------------------------------------------- structure
     @property
@@ -375,9 +383,11 @@ class LocalBasis(LinearInTheta):
         """One line: bounds, kernel, scales, number of bumps and tiles."""
         b = self.bounds
         sc = ', '.join(f'{math.sqrt(2.0) * w:.3g} m' for w in self.scale_widths)
+        lattice = '' if self.lattice_scale is None else \
+            f' (lattices for {self.lattice_scale:g} m)'
         return (f'local: {self.size - 1} bumps in {self.tiles} tiles over x in [{b[0]:g}, '
                 f'{b[1]:g}] m, y in [{b[2]:g}, {b[3]:g}] m; {self.kernel} l = '
-                f'{self.length_scale:g} m as squared exponentials of {sc} (weights '
+                f'{self.length_scale:g} m as squared exponentials of {sc}{lattice} (weights '
                 f'{np.round(self.weights, 3).tolist()}), relief std {self.relief_std:g} m')
 
 

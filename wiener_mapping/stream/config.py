@@ -107,6 +107,8 @@ class MapperConfig:
         seabed_mean_depth, seabed_mean_depth_std: prior of the mean depth d0 (m; hsgp, local).
         seabed_relief_std, seabed_length_scale, seabed_kernel: the relief's standard deviation
             (m), correlation length (m) and kernel (hsgp, local; docs/real_seabed.md §2).
+        seabed_lattice_scale: the length (m) the local model's lattices are built for (0: the
+            correlation length; docs/multibeam.md §12).
         residual_std, residual_length: the fine-scale residual of the local filter (m, m).
         map_linearization: ``'point'`` or ``'gaussian'`` (local filter).
         jacobian_lag: age (s) of the map the local filter linearizes the position on.
@@ -190,6 +192,7 @@ class MapperConfig:
     seabed_mean_depth_std: float = _default('seabed_mean_depth_std')
     seabed_relief_std: float = _default('seabed_relief_std')
     seabed_length_scale: float = _default('seabed_length_scale')
+    seabed_lattice_scale: float = _default('seabed_lattice_scale')
     seabed_kernel: str = _default('seabed_kernel')
     residual_std: float = _default('residual_std')
     residual_length: float = _default('residual_length')
@@ -350,7 +353,10 @@ class MapperConfig:
               'relief_std': float(self.seabed_relief_std)}
         if self.map_model == 'hsgp':
             return HilbertGP.around(bounds, **kw)  # type: ignore[arg-type]
-        return LocalBasis(bounds, **kw)  # type: ignore[arg-type]
+        lattice = as_real(self.seabed_lattice_scale, 'seabed_lattice_scale', minimum=0.0,
+                          unit='m')
+        return LocalBasis(bounds, **kw,  # type: ignore[arg-type]
+                          lattice_scale=float(lattice) if lattice > 0.0 else None)
 
     def _prior(self, k: int) -> UniformPrior:
         """The uniform box prior of the ``k`` coefficients (bounds: 1 value or ``k``)."""
