@@ -565,6 +565,63 @@ def vehicle_simulator(seabed: GriddedSeabed, seed: int, beams: int) -> Any:
                             heading_std=HEADING_STD, pressure_std=PRESSURE_STD)
 
 
+def corrupt_returns(returns: np.ndarray, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The returns ``(B, 3)`` of one ping (sonar frame, m) with ``BEAM_OUTLIER`` of the beams
+    given a ±``OUTLIER_M`` range error along the beam, and the mask of those beams. A −5 m
+    error on a slant range under 5 m (beams within 37° of nadir at 4 m altitude) puts the
+    return above the sonar."""
+    pts = returns.copy()
+    bad = rng.uniform(size=pts.shape[0]) < BEAM_OUTLIER
+    if bad.any():
+        rng_ = np.linalg.norm(pts[bad], axis=1, keepdims=True)
+        sign = rng.choice([-1.0, 1.0], size=(int(bad.sum()), 1))
+        pts[bad] *= 1.0 + sign * OUTLIER_M / np.maximum(rng_, 1e-6)
+    return pts, bad
+
+
+def corruption_rng(seed: int) -> np.random.Generator:
+    """The generator of the beams' range errors of survey ``seed`` (its own stream)."""
+    return np.random.default_rng([seed, 5])
+
+
+def beam_drops(terrain_name: str, seed: int, beams: int) -> dict[str, Any]:
+    """:func:`dropped_beams` summed over the pings of a ``beams`` survey, without the filter
+    (the checks act before the ping reaches it): the same pings and range errors as
+    :func:`run_beams`."""
+    from wiener_mapping.stream.vehicle import VehicleConfig
+    vehicle = vehicle_simulator(terrain(terrain_name, seed), seed, beams)
+    rng, threshold = corruption_rng(seed), VehicleConfig().multibeam_spike_threshold
+    out = {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'corrupted': 0, 'clean': 0}
+    duration = DURATION_S if BEAMS_DURATION_S is None else BEAMS_DURATION_S
+    for _ in range(round(duration / VELOCITY_DT) + 1):
+        for ping in vehicle.tick().pings:
+            pts, bad = corrupt_returns(ping.returns, rng)
+            out['corrupted'] += int(bad.sum())
+            out['clean'] += int((~bad).sum())
+            for k, v in dropped_beams(pts, bad, threshold).items():
+                out[k] = out.get(k, 0) + v
+    return out
+
+
+def dropped_beams(pts: np.ndarray, bad: np.ndarray, threshold: float) -> dict[str, int]:
+    """What the range checks of :class:`~wiener_mapping.stream.vehicle.VehicleInputs` do with
+    one ping of the level simulated sonar (depth below it = −z), split by the beams
+    :func:`corrupt_returns` corrupted: ``corrupted_above`` (dropped as above the sonar),
+    ``corrupted_spiked`` (dropped by the spike test, docs/multibeam.md §10, of the beams it
+    sees), ``corrupted_passed`` (neither) and ``clean_spiked`` (an uncorrupted beam the spike
+    test dropped)."""
+    from wiener_mapping.stream.vehicle import SPIKE_WINDOW, spikes
+    below = -pts[:, 2] > 0.0
+    spiked = np.zeros_like(bad)
+    if threshold > 0.0 and int(below.sum()) >= SPIKE_WINDOW:
+        spiked[below] = spikes(-pts[below, 2], threshold)
+    return {'corrupted_above': int((bad & ~below).sum()),
+            'corrupted_spiked': int((bad & spiked).sum()),
+            'corrupted_passed': int((bad & below & ~spiked).sum()),
+            'clean_spiked': int((~bad & spiked).sum())}
+
+
 def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
               known_map: bool = False, **extra: Any) -> dict[str, Any]:
     """One survey of ``terrain_name`` mapped from the vehicle's altimeter (``beams = 0``) or
@@ -574,11 +631,13 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     prior variance of 1e-6 m² (as :func:`known_map_run`): terrain-aided navigation against the
     best map the model holds, the position reference of docs/multibeam.md §9. The record counts
     the beams given a range error (``beams_corrupted``), the beams the spike test dropped
-    (``beams_spiked``, docs/multibeam.md §10) and the corrupted beams among them
-    (``beams_corrupted_spiked``)."""
+    (``beams_spiked``, docs/multibeam.md §10) and, of :func:`dropped_beams`, the corrupted beams
+    among them (``beams_corrupted_spiked``), the corrupted beams dropped as above the sonar
+    (``beams_corrupted_above``), those neither dropped (``beams_corrupted_passed``) and the
+    uncorrupted beams the spike test dropped (``beams_clean_spiked``)."""
     from wiener_mapping.stream.samples import DepthSample
     from wiener_mapping.stream.vehicle import (SPIKE_SIGMAS, VehicleConfig, VehicleInputs,
-                                               spikes, yaw_quaternion)
+                                               yaw_quaternion)
     seabed = terrain(terrain_name, seed)
     vehicle = vehicle_simulator(seabed, seed, beams)
     cfg = config(method, **extra)
@@ -587,11 +646,13 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
         fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
         prior = (ridge_fit(cfg.model, fit, seabed.depth(fit)), np.full(cfg.model.size, 1e-6))
     mapper = OnlineMapper(cfg, map_prior=prior)
-    corrupted = caught = 0
+    corrupted = 0
+    drops = dict.fromkeys(('corrupted_above', 'corrupted_spiked', 'corrupted_passed',
+                           'clean_spiked'), 0)
     inputs = VehicleInputs(mapper, VehicleConfig(
         sonar_input='multibeam' if beams else 'range', vehicle_depth_input='pressure',
         heading_variance=HEADING_STD ** 2))
-    rng = np.random.default_rng([seed, 5])
+    rng = corruption_rng(seed)
     spike_m = inputs.config.multibeam_spike_threshold
     truth_at: dict[int, np.ndarray] = {}
     kept: list[tuple[int, np.ndarray, np.ndarray]] = []      # stamp, position, covariance
@@ -612,15 +673,10 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             ps = START_NS + round(ping.sonar.time * NS_PER_S)
             truth_at[ps] = ping.sonar.position
             if beams:
-                pts = ping.returns.copy()
-                bad = rng.uniform(size=beams) < BEAM_OUTLIER
+                pts, bad = corrupt_returns(ping.returns, rng)
                 corrupted += int(bad.sum())
-                if bad.any():   # a ±5 m range error along the beam
-                    rng_ = np.linalg.norm(pts[bad], axis=1, keepdims=True)
-                    sign = rng.choice([-1.0, 1.0], size=(int(bad.sum()), 1))
-                    pts[bad] *= 1.0 + sign * OUTLIER_M / np.maximum(rng_, 1e-6)
-                    if spike_m > 0.0:   # the simulated sonar is level: depth = −z
-                        caught += int((spikes(-pts[:, 2], spike_m) & bad).sum())
+                for k, v in dropped_beams(pts, bad, spike_m).items():
+                    drops[k] += v
                 keep(inputs.add_returns(ps, pts))
             else:
                 keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
@@ -647,7 +703,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'known_map': known_map, 'beams_corrupted': corrupted,
             'beams_spiked': int(inputs.rejected['beams']['spike']),
-            'beams_corrupted_spiked': caught,
+            'beams_above_sonar': int(inputs.rejected['beams']['above_sonar']),
+            **{f'beams_{k}': v for k, v in drops.items()},
             'beam_outlier': BEAM_OUTLIER, 'sim_process_noise': SIM_PROCESS_NOISE,
             'spike_threshold': inputs.config.multibeam_spike_threshold if beams else 0.0,
             'spike_sigmas': SPIKE_SIGMAS if beams else 0.0,
@@ -658,7 +715,7 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
             'updates': len(kept), 'duration': duration,
             'filter_ms_per_ping': 1e3 * st.filter_seconds / max(st.updates, 1),
             'pipeline_ms_per_ping': 1e3 * wall / max(len(kept), 1),
-            'load_average': os.getloadavg()[0]}
+            'load_average': os.getloadavg()[0], 'niceness': os.nice(0)}
 
 
 def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
@@ -792,6 +849,10 @@ def cmd_beams(a: argparse.Namespace) -> int:
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
                  a.beam_outlier if b else 0.0, spike if b else '—', a.known_map) not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
+    if a.workers == 1 and a.nice and tasks:
+        # the runs are made in this process, which the executor does not renice (its pool's
+        # workers are): lower its priority here, for good (it cannot be raised back)
+        os.nice(a.nice)
     failures = _append_records(_beams_task, tasks, a, lambda rec: (
         f'beams {rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
         f'{rec["position_rmse"]:.2f} m, NEES {rec["nees_median"]:.2f}, '
@@ -861,6 +922,23 @@ def cmd_drift(a: argparse.Namespace) -> int:
             trace = dict(f)
         print(f'{a.terrain} seed {a.seed}, {b or "single"} beams ({path}):')
         print(drift_table(trace))
+    return 0
+
+
+def cmd_drops(a: argparse.Namespace) -> int:
+    """Print :func:`beam_drops` per terrain, seed and beam count."""
+    global BEAMS_DURATION_S
+    BEAMS_DURATION_S = a.duration
+    print('| terrain | seed | beams | corrupted | dropped above the sonar | spiked | passed | '
+          'uncorrupted spiked | spike test total |\n|---|---|---|---|---|---|---|---|---|')
+    for name in a.terrains:
+        for seed in range(a.first_seed, a.seeds):
+            for b in a.beams:
+                d = beam_drops(name, seed, b)
+                print(f'| {name} | {seed} | {b} | {d["corrupted"]} | {d["corrupted_above"]} | '
+                      f'{d["corrupted_spiked"]} | {d["corrupted_passed"]} | '
+                      f'{d["clean_spiked"]} ({100 * d["clean_spiked"] / d["clean"]:.2f} %) | '
+                      f'{d["corrupted_spiked"] + d["clean_spiked"]} |', flush=True)
     return 0
 
 
@@ -939,7 +1017,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     b.add_argument('--first-seed', type=int, default=0,
                    help='run the seeds from this one to --seeds - 1')
     b.add_argument('--workers', type=int, default=2)
-    b.add_argument('--nice', type=int, default=15)
+    b.add_argument('--nice', type=int, default=15,
+                   help='niceness increment of the runs (of this process with --workers 1)')
     b.add_argument('--known-map', action='store_true',
                    help='start from the ridge fit of the model to the true terrain (prior '
                    'variance 1e-6 m²): localization against a known map')
@@ -962,6 +1041,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument('--first-line', type=float, default=54.0,
                    help='time (s) at the end of the first line')
     d.set_defaults(func=cmd_drift)
+    k = sub.add_parser('drops', help='the beams the range checks of beams runs drop, '
+                       'without the filter')
+    k.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'], choices=TERRAINS)
+    k.add_argument('--beams', nargs='+', type=int, default=[32, 128])
+    k.add_argument('--seeds', type=int, default=2)
+    k.add_argument('--first-seed', type=int, default=0)
+    k.add_argument('--duration', type=float, default=None, help='simulated seconds (default: '
+                   'the survey)')
+    k.set_defaults(func=cmd_drops)
+
     f = sub.add_parser('floor', help='ridge-fit RMSE of the local model to the true terrains')
     f.add_argument('--terrains', nargs='+', default=list(TERRAINS), choices=TERRAINS)
     f.add_argument('--seeds', type=int, default=1)

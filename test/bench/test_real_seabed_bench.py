@@ -74,8 +74,18 @@ def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType
               'position_rmse': 3 * rec['position_rmse']}
     lines = rs.beams_table([single, rec]).splitlines()
     assert len(lines) == 4 and '| 2.0 | 3.0 |' in lines[3]
-    assert 0 <= rec['beams_corrupted_spiked'] <= min(rec['beams_spiked'], rec['beams_corrupted'])
     assert rec['beams_corrupted'] > 0 and not rec['known_map']
+    # the bench's split of the checks is the vehicle inputs' own count: every beam the spike
+    # test dropped was corrupted or not, every corrupted beam was dropped (above the sonar or
+    # as a spike) or passed, and the count without the filter is the same
+    assert rec['beams_spiked'] == rec['beams_corrupted_spiked'] + rec['beams_clean_spiked']
+    assert rec['beams_above_sonar'] == rec['beams_corrupted_above'] > 0
+    assert rec['beams_corrupted'] == rec['beams_corrupted_above'] + \
+        rec['beams_corrupted_spiked'] + rec['beams_corrupted_passed']
+    drops = rs.beam_drops('fractal', 0, 16)
+    assert drops['corrupted'] == rec['beams_corrupted']
+    assert all(drops[k] == rec[f'beams_{k}'] for k in ('corrupted_above', 'corrupted_spiked',
+                                                       'corrupted_passed', 'clean_spiked'))
 
 
 @pytest.mark.slow  # the ridge fit of 1148 bumps on a 80 m grid: a few seconds alone
@@ -112,11 +122,14 @@ def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
 
 @pytest.mark.slow  # two ridge fits of 1148 and 1852 bumps: several seconds
 def test_the_floor_is_the_ridge_fit_of_the_model_to_the_terrain(rs: ModuleType, capsys) -> None:
-    """``floor`` (docs/multibeam.md §9): a finer lattice (smaller ``seabed_length_scale``)
-    represents the same terrain at least as well."""
-    assert rs.main(['floor', '--terrains', 'fractal', '--length-scales', '8', '6']) == 0
+    """``floor`` (docs/multibeam.md §9, §12): a finer lattice (smaller
+    ``seabed_lattice_scale``, the length scale kept) represents the same terrain at least as
+    well."""
+    assert rs.main(['floor', '--terrains', 'fractal', '--length-scales', '8',
+                    '--lattice-scales', '0', '6']) == 0
     rows = [line.split('|') for line in capsys.readouterr().out.splitlines()[2:]]
-    rmse = [float(r[6]) for r in rows]
+    assert [float(r[4]) for r in rows] == [8.0, 6.0]
+    rmse = [float(r[7]) for r in rows]
     assert len(rmse) == 2 and 0.0 < rmse[1] <= rmse[0] < 0.2
 
 
@@ -136,3 +149,21 @@ def test_a_traced_run_says_where_its_error_grows(rs: ModuleType, monkeypatch,
     # few centimetres the pings' relief moves it in 8 s
     dr = rs.dead_reckoning_error('fractal', 0, [8.0])[0]
     assert dist[-1] == pytest.approx(dr, abs=0.1)
+
+
+def test_beams_nice_lowers_the_priority_of_runs_made_in_process(tmp_path: Path) -> None:
+    """``beams --workers 1 --nice N`` runs in the script's own process, at N above the
+    caller's niceness (a child process here: the test's own priority stays)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    out = tmp_path / 'b.jsonl'
+    base = os.nice(0)
+    script = Path(__file__).resolve().parents[2] / 'bench' / 'real_seabed.py'
+    subprocess.run([sys.executable, str(script), 'beams', '--terrains', 'fractal', '--seeds', '1',
+                    '--beams', '8', '--duration', '1', '--workers', '1', '--nice', '3',
+                    '--results', str(out)], check=True, capture_output=True, timeout=120)
+    (rec,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert rec['niceness'] == min(base + 3, 19)
+
