@@ -34,7 +34,10 @@ estimator_node:
     # than the single beam, so the bumps are made narrower, and the relief they still cannot
     # follow weighs the beams by their spacing instead of as independent soundings
     # (docs/multibeam.md §8; measured in §9.1, where "residual_std: 2.0" alone, the setting
-    # before the lagged Jacobian, maps and localizes worse).
+    # before the lagged Jacobian, maps and localizes worse). seabed_lattice_scale (the bumps'
+    # own length; 0 = seabed_length_scale) below that holds rougher relief, but on the rough
+    # held-out terrain it lost one survey of three and costs about 2x per ping: left at 0
+    # (docs/multibeam.md §12).
 
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
