@@ -162,6 +162,7 @@ def test_multibeam_returns_become_a_ping_in_the_map_frame() -> None:
     turn = np.einsum('bd,bd->b', g, np.stack([-ping.offsets[:, 1], ping.offsets[:, 0]], axis=1))
     np.testing.assert_allclose(dense, 4e-6 * np.outer(turn, turn), rtol=1e-12, atol=1e-15)
     assert v.rejected['beams']['non_finite'] == 1 and v.rejected['beams']['above_sonar'] == 1
+    assert v.received['beams'] == 5 and v.received['ping'] == 1
     # the mapper paired it like a reading (its first pair initializes the filter)
     assert rec.mapper.stats().received['depth'] == 1
 

@@ -507,6 +507,7 @@ class VehicleInputs:
         valid returns (docs/multibeam.md §1, §4), counting the dropped ones."""
         cfg = self.config
         R, yaw_var = att
+        self.received['beams'] += int(p.shape[0])
         finite = np.isfinite(p).all(axis=1)
         q = p[finite] @ R.T
         drop = -q[:, 2]
