@@ -460,6 +460,43 @@ def summary_table(records: list[dict[str, Any]]) -> str:
     return '\n'.join(lines)
 
 
+#: The acceptance of issue 11 (docs/real_seabed.md §6): the column, its target.
+ACCEPTANCE = (('map / grid_true', '≤ 1.3'), ('map < grid_dr', '≥ 95 %'),
+              ('position / known', '≤ 1.5'), ('position / DR', '≤ 0.25'),
+              ('final > 2 m', '≤ 5 %'), ('NEES', '[0.5, 5]'))
+
+
+def acceptance_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table of the acceptance columns per (terrain, method) and pooled per method.
+
+    The ratios are medians over runs of each run's ratio to its own survey's reference (map
+    RMSE over the box to ``grid_true``, position RMSE to ``known_rmse`` and to ``dr_rmse``);
+    the shares count runs; NEES is the median over runs of each run's median.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[(r['terrain'], r['method'])].append(r)
+        groups[('all', r['method'])].append(r)
+    head = ('| terrain | method | runs | '
+            + ' | '.join(f'{name} ({target})' for name, target in ACCEPTANCE) + ' |')
+    lines = [head, '|' + '---|' * (3 + len(ACCEPTANCE))]
+
+    def ratio(g: list[dict[str, Any]], num: str, den: str) -> str:
+        v = [r[num] / r[den] for r in g if den in r and r[den] > 0.0]
+        return f'{_med(v):.2f}' if v else '–'
+    for key in sorted(groups, key=lambda k: (k[0] == 'all', k)):
+        g = groups[key]
+        with_dr = [r for r in g if 'grid_dr' in r]
+        below = sum(r['map_rmse'] < r['grid_dr'] for r in with_dr)
+        bad = sum(r['final_error'] > FINAL_BAD_M for r in g)
+        lines.append(
+            f'| {key[0]} | {key[1]} | {len(g)} | {ratio(g, "map_rmse", "grid_true")} | '
+            f'{below}/{len(with_dr)} | {ratio(g, "position_rmse", "known_rmse")} | '
+            f'{ratio(g, "position_rmse", "dr_rmse")} | {bad}/{len(g)} | '
+            f'{_med([r["nees_median"] for r in g]):.2f} |')
+    return '\n'.join(lines)
+
+
 def cmd_summary(a: argparse.Namespace) -> int:
     records = [r for r in load(a.results) if (a.seeds is None or r['seed'] < a.seeds)
                and (not a.methods or r['method'] in a.methods)
@@ -468,6 +505,8 @@ def cmd_summary(a: argparse.Namespace) -> int:
         print(f'no results in {a.results}', file=sys.stderr)
         return 1
     print(summary_table(records))
+    print()
+    print(acceptance_table(records))
     return 0
 
 

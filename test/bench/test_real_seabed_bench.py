@@ -45,6 +45,19 @@ def test_summary_table_has_a_row_per_terrain_and_method(rs: ModuleType) -> None:
     assert len(lines) == 3 and '| t | local | 2 |' in lines[2] and '| 1/2 |' in lines[2]
 
 
+def test_acceptance_table_takes_each_runs_ratio_to_its_own_references(rs: ModuleType) -> None:
+    rec = {'terrain': 't', 'method': 'local', 'seed': 0, 'map_rmse': 0.3, 'grid_true': 0.2,
+           'grid_dr': 0.5, 'position_rmse': 1.0, 'known_rmse': 0.5, 'dr_rmse': 2.0,
+           'final_error': 3.0, 'nees_median': 2.0}
+    other = {**rec, 'terrain': 'u', 'seed': 1, 'map_rmse': 0.6, 'grid_true': 0.3,
+             'position_rmse': 3.0, 'known_rmse': 1.0, 'final_error': 1.0, 'nees_median': 4.0}
+    lines = rs.acceptance_table([rec, other]).splitlines()
+    assert len(lines) == 5 and '(≤ 1.3)' in lines[0]
+    assert lines[2] == '| t | local | 1 | 1.50 | 1/1 | 2.00 | 0.50 | 1/1 | 2.00 |'
+    # pooled last: medians of the per-run ratios (1.5 and 2.0; 2.0 and 3.0; 0.5 and 1.5)
+    assert lines[4] == '| all | local | 2 | 1.75 | 1/2 | 2.50 | 1.00 | 1/2 | 3.00 |'
+
+
 def test_the_diagnosis_runs_the_filter_as_the_mapper_does(rs: ModuleType, tmp_path: Path) -> None:
     """bench/real_seabed_diagnose.py drives the local filter ping by ping without the mapper;
     on a short survey it gives the mapper's positions (the same filter and integration)."""
