@@ -7,11 +7,13 @@ For one survey (terrain, seed) of ``bench/real_seabed.py``: map it online with t
 *true* path and the map fitted to the true terrain (ridge regression, as the bench's ``known``
 reference). Where it converges is the best estimate this geometry, sensor and model give from
 the depths; its path RMSE against the true positions at the record's samples is printed beside
-the online filter's and dead reckoning's.
+the online filter's and dead reckoning's. Each run is appended to
+``bench/results/real_seabed_bound.jsonl``.
 
 Usage::
 
-    python bench/real_seabed_bound.py --terrains jacksboro_a fractal --seeds 1
+    python bench/real_seabed_bound.py --terrains jacksboro_a fractal --seeds 3
+    python bench/real_seabed_bound.py --first-seed 1 --seeds 2   # seeds 1 and 2 only
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -34,6 +37,8 @@ from refine import _WithoutThetaCov  # noqa: E402
 
 from wiener_mapping.batch.local_map import refine_local  # noqa: E402
 from wiener_mapping.stream.mapper import OnlineMapper  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / 'results' / 'real_seabed_bound.jsonl'
 
 
 def bound_one(terrain: str, seed: int) -> dict[str, float]:
@@ -70,11 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'],
                    choices=rs.TERRAINS)
-    p.add_argument('--seeds', type=int, default=1)
+    p.add_argument('--seeds', type=int, default=1, help='number of seeds')
+    p.add_argument('--first-seed', type=int, default=0)
+    p.add_argument('--results', type=Path, default=RESULTS)
     a = p.parse_args(argv)
-    for terrain in a.terrains:
-        for seed in range(a.seeds):
+    a.results.parent.mkdir(parents=True, exist_ok=True)
+    # seed-major, so a run stopped early leaves the same seeds on every terrain
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
+        for terrain in a.terrains:
             r = bound_one(terrain, seed)
+            with open(a.results, 'a', encoding='utf-8') as out:
+                out.write(json.dumps({'terrain': terrain, 'seed': seed, **r}) + '\n')
             print(f'{terrain} seed {seed}: path RMSE online {r["online"]:.2f} m, dead reckoning '
                   f'{r["dr"]:.2f} m, MAP from the true path and map {r["map_from_truth"]:.2f} m '
                   f'({r["iterations"]} iterations, converged {r["converged"]}, '
