@@ -7,13 +7,17 @@ keeping every :class:`~wiener_mapping.stream.mapper.EstimateUpdate` as a consume
 them does, and reports per method: the updates, the memory they keep alive (tracemalloc, bytes
 still allocated after the run divided by the updates, once with the mapper and once after it
 is dropped: the records alone), the bytes the last record's arrays hold,
-and whether the last record shares memory with the filter state. ``--theta-cov`` builds the
-mapper as the node and the offline mapper do (Σθ in every record, for publishing).
+and whether the last record shares memory with the filter state; the process's peak resident
+set (``resource.getrusage``: the whole run, simulation and tracing included, so compare runs of
+the same command) and a digest of the estimates (every update's position and its covariance,
+the last θ), which a change of what the mapper keeps must leave as it is. ``--theta-cov`` builds
+the mapper as the node and the offline mapper do (Σθ in every record, for publishing).
 
 Usage::
 
     python bench/update_memory.py --methods hsgp local --duration 120
     python bench/update_memory.py --methods hsgp local --duration 120 --theta-cov
+    python bench/update_memory.py --methods local --duration 900   # the benchmark's survey
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
 import argparse
 import dataclasses
 import gc
+import hashlib
+import resource
 import sys
 import time
 import tracemalloc
@@ -49,6 +55,11 @@ def measure(method: str, duration: float, theta_cov: bool = False) -> dict[str, 
     seconds = time.perf_counter() - t0
     held, peak = tracemalloc.get_traced_memory()
     last = updates[-1]
+    digest = hashlib.sha256()
+    for u in updates:
+        digest.update(np.ascontiguousarray(u.position).tobytes())
+        digest.update(np.ascontiguousarray(u.position_cov).tobytes())
+    digest.update(np.ascontiguousarray(last.theta).tobytes())
     arrays = [a for a in (last.theta, last.theta_cov, last.position, last.position_cov,
                           last.displacement, last.theta_index) if a is not None]
     state = mapper._state  # noqa: SLF001  (the filter's own arrays, not only the summary)
@@ -68,7 +79,10 @@ def measure(method: str, duration: float, theta_cov: bool = False) -> dict[str, 
             'held_mb_per_update': held / len(updates) / 1e6, 'peak_mb': peak / 1e6,
             'records_kb_per_update': records / len(updates) / 1e3, 'mapper_mb': (held - records) / 1e6,
             'record_kb': sum(a.nbytes for a in arrays) / 1e3,
-            'shares_filter_memory': bool(shares)}
+            'shares_filter_memory': bool(shares),
+            # ru_maxrss is in kB on Linux
+            'max_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3,
+            'estimates_sha256': digest.hexdigest()[:16]}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -86,7 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"buffers {r['mapper_mb']:.0f} MB), peak {r['peak_mb']:.0f} MB; last record's "
               f"arrays {r['record_kb']:.1f} kB "
               f"(theta_cov_in_updates {r['theta_cov_in_updates']}); shares memory with the "
-              f"filter state: {r['shares_filter_memory']}", flush=True)
+              f"filter state: {r['shares_filter_memory']}; max RSS {r['max_rss_mb']:.0f} MB, "
+              f"estimates {r['estimates_sha256']}", flush=True)
     return 0
 
 

@@ -155,6 +155,23 @@ def test_set_pose_keeps_the_seabed_models_map(survey, model: str) -> None:
     assert mapper.stats().pose_resets == 1
 
 
+@pytest.mark.parametrize('model', ['local', 'hsgp'])
+def test_only_a_filter_that_relocalizes_keeps_the_rewind_states(survey, model: str) -> None:
+    """The local filter never relocalizes: its history keeps the pairs' displacements (a late
+    fix is moved by them) without their predicted states, each of which holds the map's
+    covariance; the hsgp's joint filter keeps them for the rewind."""
+    _, log = survey
+    mapper = OnlineMapper(MapperConfig(map_model=model, **SETTINGS))
+    updates = _feed(mapper, log)
+    pairs = mapper._history.pairs()  # noqa: SLF001  (what the mapper holds, not its output)
+    assert len(pairs) == min(len(updates), mapper.config.recovery_settings.rewind + 1)
+    kept = [p.predicted is not None for p in pairs]
+    assert not any(kept) if model == 'local' else all(kept)
+    mapper.set_pose(updates[-6].stamp_ns, [3.0, 4.0], [[0.25, 0.0], [0.0, 0.25]])
+    moved = np.sum([u.displacement for u in updates[-5:]], axis=0)
+    np.testing.assert_allclose(mapper.state.position, np.array([3.0, 4.0]) + moved, atol=1e-12)
+
+
 @pytest.mark.parametrize('model', ['hsgp', 'local'])
 def test_multibeam_on_a_seabed_model_maps_the_swath(survey, model: str) -> None:
     """Both real-seabed models take a ping as one vector update (docs/multibeam.md §7): 16

@@ -268,6 +268,10 @@ class OnlineMapper:
         # nor of the local filter, which runs one survey at a time (no batch axis)
         self._can_recover = (self._recovery.enabled and not self._filter.stochastic
                              and not isinstance(self._filter, LocalJointFilter))
+        # the last pairs: their displacements move a late set_pose fix; their predicted
+        # states (each with the active map's covariance: 110 MB over 250 pairs of the local
+        # filter on the 60 m box, bench/update_memory.py) are the rewind of a relocalization
+        # and are kept only when this filter can relocalize
         self._history = History(self._recovery.rewind + 1)
         self._bank: HypothesisBank | None = None
         self._since_seed = self._recovery.cooldown
@@ -866,7 +870,7 @@ class OnlineMapper:
         else:
             status, e, s, nis, after, predicted = self._filter_step(rec, shed, beams)
         self._filter_seconds += time.perf_counter() - t_filter
-        self._history.append(rec._replace(predicted=predicted))
+        self._history.append(rec._replace(predicted=predicted) if self._can_recover else rec)
         filt = self._filter
         self._window.add(rec.stamp_ns, rec.displacement, rec.dt, rec.extra_variance, rec.depth,
                          rec.variance, status in ('accepted', 'shed'),
