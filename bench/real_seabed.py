@@ -394,7 +394,7 @@ def _task(task: tuple[str, int, str, bool]) -> dict[str, Any]:
 def cmd_run(a: argparse.Namespace) -> int:
     done = {_key(r) for r in load(a.results)}
     tasks = [(t, seed, m, not a.no_references) for t in a.terrains for m in a.methods
-             for seed in range(a.seeds)
+             for seed in range(a.first_seed, a.first_seed + a.seeds)
              if (t, seed, m, json.dumps(METHODS[m], sort_keys=True)) not in done]
     print(f'{len(tasks)} runs to do ({len(done)} already in {a.results})', file=sys.stderr)
 
@@ -931,7 +931,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     r = sub.add_parser('run', help='run surveys and append the records')
     r.add_argument('--terrains', nargs='+', default=list(DEFAULT_TERRAINS), choices=TERRAINS)
     r.add_argument('--methods', nargs='+', default=list(DEFAULT_METHODS), choices=METHODS)
-    r.add_argument('--seeds', type=int, default=20)
+    r.add_argument('--seeds', type=int, default=20, help='number of seeds')
+    r.add_argument('--first-seed', type=int, default=0,
+                   help='the first seed (the runs are seeds first-seed .. first-seed + seeds - 1)')
     r.add_argument('--workers', type=int, default=2)
     r.add_argument('--nice', type=int, default=15)
     r.add_argument('--scheduler', default=None, metavar='ADDRESS',
