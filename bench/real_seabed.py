@@ -410,8 +410,13 @@ def _append_records(fn: Any, tasks: list[Any], a: argparse.Namespace,
                     line: Any, scheduler: str | None = None) -> int:
     """Run ``fn`` over ``tasks`` (``a.workers``, ``a.nice``), append each record to
     ``a.results`` as it arrives and print ``line(record)`` after its terrain and seed; a task
-    that fails is reported and stays to do. Returns the number of failures."""
+    that fails is reported and stays to do. With one worker the runs are made in this process,
+    which is reniced by ``a.nice`` first. Returns the number of failures."""
     a.results.parent.mkdir(parents=True, exist_ok=True)
+    if a.workers == 1 and a.nice and tasks:
+        # the runs are made in this process, which the executor does not renice (its pool's
+        # workers are): lower its priority here, for good (it cannot be raised back)
+        os.nice(a.nice)
     failures = 0
     with open(a.results, 'a', encoding='utf-8') as out:
         for i, done_ in enumerate(run_tasks(fn, tasks, workers=a.workers,
@@ -888,10 +893,6 @@ def cmd_beams(a: argparse.Namespace) -> int:
              if (t, seed, b, json.dumps({**METHODS[a.method], **extra(b)}, sort_keys=True),
                  a.beam_outlier if b else 0.0, spike if b else '—', a.known_map) not in done]
     print(f'{len(tasks)} runs to do', file=sys.stderr)
-    if a.workers == 1 and a.nice and tasks:
-        # the runs are made in this process, which the executor does not renice (its pool's
-        # workers are): lower its priority here, for good (it cannot be raised back)
-        os.nice(a.nice)
     failures = _append_records(_beams_task, tasks, a, lambda rec: (
         f'beams {rec["beams"]}: map {rec["map_rmse"]:.3f} m, position '
         f'{rec["position_rmse"]:.2f} m, NEES {rec["nees_median"]:.2f}, '
