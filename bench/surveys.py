@@ -28,7 +28,11 @@ Scenarios:
 * methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with
   the 4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation and relocalization: the
   node's default), ``joint_norecovery`` (the same without relocalization), ``joint_sat3`` (3σ),
-  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500).
+  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500);
+  references that are given the true map (docs/health.md §5.7): θ's prior mean is the true θ
+  with covariance :data:`KNOWN_MAP_VARIANCE` · I, i.e. terrain-aided navigation against the
+  true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
+  ``joint_norecovery``) and ``rbpf_known_map`` (of ``rbpf``).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -50,6 +54,8 @@ Usage::
     python bench/surveys.py run --variants 5x --surveys lawnmower --methods joint --seeds 100
     python bench/surveys.py summary            # Markdown table + docs/figures/robustness.png
     python bench/surveys.py health             # detection and false-alarm rates of the flags
+    python bench/surveys.py compare --methods known_map --other OTHER.jsonl \
+        --other-methods joint_margin            # two methods on the same surveys, by seed
     python bench/surveys.py timing --seeds 3   # µs per update, one process (idle machine)
 """
 
@@ -107,7 +113,18 @@ METHODS: dict[str, dict[str, Any]] = {
     'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0, 'recovery': False},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
+    # references given the true map (docs/health.md §5.7)
+    'known_map': {'filter': 'joint', 'innovation_saturation': 2.0,
+                  'recovery_cell_margin': 10.0, 'map_prior': 'truth'},
+    'known_map_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
+                             'recovery': False, 'map_prior': 'truth'},
+    'rbpf_known_map': {'filter': 'rbpf', 'rbpf_particles': 200, 'map_prior': 'truth'},
 }
+#: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
+BENCH_SETTINGS = ('map_prior',)
+#: Prior variance of each θ coefficient of the known-map references (m²): the true map, as
+#: good as known (its standard deviation 1e-4 m is far below the sonar's 0.1 m).
+KNOWN_MAP_VARIANCE = 1e-8
 DEFAULT_METHODS = ('thesis', 'joint_gate', 'joint', 'rbpf')
 
 #: Survey settings (the simulators' and the mapper's).
@@ -267,7 +284,7 @@ def mapper_config(seabed: Seabed, method: str, **extra: Any) -> MapperConfig:
         'velocity_min_period': 0.9 * VELOCITY_DT,
         'depth_min_period': 0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
         **METHODS[method], **extra}
-    return MapperConfig(**options)
+    return MapperConfig(**{k: v for k, v in options.items() if k not in BENCH_SETTINGS})
 
 
 def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np.ndarray, float]:
@@ -300,7 +317,11 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     cfg = mapper_config(seabed, method, process_noise=data.process_noise,
                         initial_position=tuple(data.initial_position),
                         initial_covariance=(data.initial_variance,), **(overrides or {}))
-    mapper = OnlineMapper(cfg)
+    map_prior = None
+    if settings.get('map_prior') == 'truth':     # the known-map references
+        theta = np.asarray(seabed.theta, dtype=float)
+        map_prior = (theta, np.full(theta.size, KNOWN_MAP_VARIANCE))
+    mapper = OnlineMapper(cfg, map_prior=map_prior)
     ping_ns, tick_ns = data.ping_ns, data.velocity_ns
     truth = dict(zip(ping_ns.tolist(), data.truth))
     updates = []
@@ -612,6 +633,54 @@ def cmd_health(a: argparse.Namespace) -> int:
     return 0
 
 
+def paired_table(records: list[dict[str, Any]], other: list[dict[str, Any]]) -> str:
+    """Markdown table pairing two methods' runs of the same surveys: per scenario the runs
+    both have, how many each lost (raw final error > :data:`DIVERGED_M`) and flagged ERROR,
+    and which seeds only one of them lost. ``records`` and ``other`` hold one method each."""
+    def one(recs: list[dict[str, Any]], name: str) -> tuple[str, dict[tuple[Any, ...], Any]]:
+        methods = {r['method'] for r in recs}
+        if len(methods) != 1:
+            msg = f'compare: {name} needs the records of one method, got {sorted(methods)}'
+            raise SystemExit(msg)
+        return methods.pop(), {(r.get('generator', 'A'), r.get('variant', 'nominal'),
+                                r['survey'], r['relief'], int(r['seed'])): r for r in recs}
+
+    name_a, a = one(records, 'the results')
+    name_b, b = one(other, 'the other results')
+    lines = [f'| generator | variant | survey | relief | paired runs | {name_a} lost | '
+             f'{name_a} lost flagged ERROR | {name_b} lost | {name_b} lost flagged ERROR | both '
+             f'lost | only {name_a} lost (seeds) | only {name_b} lost (seeds) |',
+             '|' + '---|' * 12]
+    rows: dict[tuple[Any, ...], list[tuple[int, Any, Any]]] = defaultdict(list)
+    for key in sorted(a.keys() & b.keys()):
+        rows[key[:4]].append((key[4], a[key], b[key]))
+    order = {name: i for i, name in enumerate((*GENERATORS, *VARIANTS, *SURVEYS, *RELIEFS))}
+    for row in sorted(rows, key=lambda k: tuple(order.get(x, 99) for x in k)):
+        runs = rows[row]
+        lost_a = [(s, x) for s, x, _ in runs if x['lost']]
+        lost_b = [(s, y) for s, _, y in runs if y['lost']]
+        flag = lambda lost: sum(r['first_error_s'] is not None for _, r in lost)  # noqa: E731
+        only_a = [s for s, x, y in runs if x['lost'] and not y['lost']]
+        only_b = [s for s, x, y in runs if y['lost'] and not x['lost']]
+        both = sum(x['lost'] and y['lost'] for _, x, y in runs)
+        lines.append(f'| {" | ".join(row)} | {len(runs)} | {len(lost_a)} | {flag(lost_a)} of '
+                     f'{len(lost_a)} | {len(lost_b)} | {flag(lost_b)} of {len(lost_b)} | {both} '
+                     f'| {len(only_a)} ({", ".join(map(str, only_a)) or "–"}) | {len(only_b)} '
+                     f'({", ".join(map(str, only_b)) or "–"}) |')
+    return '\n'.join(lines)
+
+
+def cmd_compare(a: argparse.Namespace) -> int:
+    records = _select(a)
+    other = _select(argparse.Namespace(**{**vars(a), 'results': a.other,
+                                          'methods': a.other_methods}))
+    if not records or not other:
+        print(f'no results in {a.results if not records else a.other}', file=sys.stderr)
+        return 1
+    print(paired_table(records, other))
+    return 0
+
+
 def cmd_timing(a: argparse.Namespace) -> int:
     """Cost per update, one process, runs in sequence (run it on an otherwise idle machine)."""
     rows = []
@@ -688,6 +757,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
+    c = sub.add_parser('compare', help='two methods on the same surveys, paired by seed',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for action in s._actions:      # the summary's filters
+        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
+                           'variants'):
+            c._add_action(action)
+    c.add_argument('--other', type=Path, required=True, metavar='RESULTS',
+                   help='the results of the method to pair with')
+    c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',
+                   help='its method (one)')
+    c.set_defaults(func=cmd_compare)
     return p
 
 

@@ -78,3 +78,32 @@ def test_a_rerun_of_the_relocalized_runs_is_completed_from_its_baseline(sv: Modu
         (0, 'joint_margin', 0.1), (1, 'joint_margin', 0.1), (2, 'joint_margin', 0.2)]
     with pytest.raises(SystemExit, match='no rerun'):
         sv._with_baseline([rec(0, 'joint_margin', 0, 0.1)], base)  # noqa: SLF001
+
+
+def test_the_known_map_reference_keeps_the_true_map(sv: ModuleType) -> None:
+    """``known_map``: θ's prior is the true θ with variance 1e-8 m² per coefficient, so its
+    estimate stays there (‖θ − θ̂‖² ≪ the learning filter's 1e-4..1e-3) and the vehicle is
+    localized against the true seabed."""
+    r = sv.run_one('lawnmower', 'mild', 0, 'known_map')
+    assert r['settings']['map_prior'] == 'truth'
+    # 11 coefficients of prior variance 1e-8: E‖θ − θ̂‖² = tr Σθ ≤ 1.1e-7 (depths only shrink
+    # Σθ); Markov's inequality puts 10 times that at probability ≤ 10 %, and it is far lower
+    # for a sum of 11 squared Gaussians
+    assert r['theta_error'] < 1.1e-6
+    assert not r['lost'] and r['numerical'] == 0
+
+
+def test_compare_pairs_two_methods_by_seed(sv: ModuleType) -> None:
+    def rec(seed: int, method: str, lost: bool, flagged: bool) -> dict:
+        return {'generator': 'A', 'variant': '5x', 'survey': 'lawnmower', 'relief': 'mild',
+                'method': method, 'seed': seed, 'lost': lost,
+                'first_error_s': 3.0 if flagged else None}
+
+    ref = [rec(0, 'known_map', True, False), rec(1, 'known_map', False, False),
+           rec(2, 'known_map', True, True), rec(3, 'known_map', False, False)]
+    learn = [rec(0, 'joint_margin', True, True), rec(1, 'joint_margin', True, True),
+             rec(2, 'joint_margin', False, False)]          # seed 3 not run: not paired
+    row = sv.paired_table(ref, learn).splitlines()[2]
+    assert row == '| A | 5x | lawnmower | mild | 3 | 2 | 1 of 2 | 2 | 2 of 2 | 1 | 1 (2) | 1 (1) |'
+    with pytest.raises(SystemExit, match='one method'):
+        sv.paired_table(ref + learn, learn)
