@@ -16,7 +16,9 @@ the chosen ``filter``. Two independent generators (docs/health.md §5):
   error (±2 ms velocity, ±10 ms sonar), 2 % dropouts, 1 % outliers of 2–5 m of random sign, and
   the start position is drawn from the prior the mapper is given (σ = 0.5 m per axis).
 
-Variants: ``nominal`` (the above) and ``5x`` (process noise ×5, 5 % outliers, 10 % dropouts).
+Variants: ``nominal`` (the above) and ``5x`` (process noise ×5, 5 % outliers, 10 % dropouts);
+its parts alone (docs/health.md §5.7): ``5x_noise`` (process noise ×5, the generator's own
+outliers and dropouts) and ``5x_faults`` (nominal process noise, 5 % outliers, 10 % dropouts).
 
 Scenarios:
 
@@ -32,7 +34,8 @@ Scenarios:
   references that are given the true map (docs/health.md §5.7): θ's prior mean is the true θ
   with covariance :data:`KNOWN_MAP_VARIANCE` · I, i.e. terrain-aided navigation against the
   true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
-  ``joint_norecovery``) and ``rbpf_known_map`` (of ``rbpf``).
+  ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
+  particles).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -56,6 +59,8 @@ Usage::
     python bench/surveys.py health             # detection and false-alarm rates of the flags
     python bench/surveys.py compare --methods known_map --other OTHER.jsonl \
         --other-methods joint_margin            # two methods on the same surveys, by seed
+    python bench/surveys.py trace --methods known_map joint_margin --seed 9   # where they depart
+    python bench/surveys.py departures --methods known_map   # where each lost run went off
     python bench/surveys.py timing --seeds 3   # µs per update, one process (idle machine)
 """
 
@@ -92,7 +97,7 @@ FIGURE = ROOT / 'docs' / 'figures' / 'robustness.png'
 TIMING = ROOT / 'bench' / 'results' / 'surveys_timing.jsonl'
 
 GENERATORS = ('A', 'B')
-VARIANTS = ('nominal', '5x')
+VARIANTS = ('nominal', '5x', '5x_noise', '5x_faults')
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = {'mild': (0.2, 0.8), 'medium': (0.5, 2.0), 'thesis': (2.0, 8.0)}
 MEAN_DEPTH = {'mild': 40.0, 'medium': 60.0, 'thesis': 180.0}
@@ -119,6 +124,7 @@ METHODS: dict[str, dict[str, Any]] = {
     'known_map_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
                              'recovery': False, 'map_prior': 'truth'},
     'rbpf_known_map': {'filter': 'rbpf', 'rbpf_particles': 200, 'map_prior': 'truth'},
+    'rbpf2000_known_map': {'filter': 'rbpf', 'rbpf_particles': 2000, 'map_prior': 'truth'},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)
@@ -200,6 +206,10 @@ def _noise(variant: str) -> tuple[float, float, float]:
         return 1.0, math.nan, math.nan
     if variant == '5x':
         return X5_NOISE, X5_OUTLIER, X5_DROPOUT
+    if variant == '5x_noise':          # the parts of 5x alone (docs/health.md §5.7)
+        return X5_NOISE, math.nan, math.nan
+    if variant == '5x_faults':
+        return 1.0, X5_OUTLIER, X5_DROPOUT
     msg = f'unknown variant {variant!r}'
     raise ValueError(msg)
 
@@ -309,8 +319,10 @@ GENERATE = {'A': generate_a, 'B': generate_b}
 
 
 def run_one(survey: str, relief: str, seed: int, method: str, generator: str = 'A',
-            variant: str = 'nominal', overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Generate one survey, run ``method`` through the pipeline and measure it."""
+            variant: str = 'nominal', overrides: dict[str, Any] | None = None,
+            trace: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Generate one survey, run ``method`` through the pipeline and measure it; ``trace``, if
+    given, receives the per-update series (:func:`_fill_trace`)."""
     data = GENERATE[generator](survey, relief, seed, variant)
     seabed = data.seabed
     settings = {**METHODS[method], **(overrides or {})}
@@ -372,6 +384,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     tail = max(1, len(dist) // 10)
     dead = np.cumsum([u.displacement for u in updates], axis=0) + data.initial_position - true
     th = updates[-1].theta
+    if trace is not None:
+        _fill_trace(trace, updates, t_rel=(stamps - START_NS) / NS_PER_S, raw=raw, dead=dead,
+                    seabed=seabed, truth=true, levels=levels)
     final = float(dist[-tail:].mean())
     final_raw = float(raw_dist[-tail:].mean())
     lv = np.array(levels)
@@ -409,6 +424,28 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
     }
+
+
+def _fill_trace(trace: dict[str, np.ndarray], updates: list[EstimateUpdate], *,
+                t_rel: np.ndarray, raw: np.ndarray, dead: np.ndarray, seabed: Seabed,
+                truth: np.ndarray, levels: list[int]) -> None:
+    """Per-update series of a run, one row per update: ``t`` (s since the first stamp),
+    ``error`` (raw position error, m, ``(n, 2)``), ``std`` (√λmax of the position covariance,
+    m), ``gated`` (the depth was not applied), ``nis`` (normalized innovation), ``hypotheses``
+    (of the bank, 1 outside a relocalization), ``theta_error`` (‖θ − θ̂‖², m²),
+    ``dead_reckoning`` (its raw error, m, ``(n, 2)``), ``slope`` (|∇h| of the true seabed at
+    the true position) and ``level`` (health after the update)."""
+    basis = seabed.basis
+    theta = np.asarray(seabed.theta, dtype=float)
+    trace.update(
+        t=t_rel, error=raw, dead_reckoning=dead,
+        std=np.sqrt(np.linalg.eigvalsh(np.array([u.position_cov for u in updates]))[:, -1]),
+        gated=np.array([not u.accepted for u in updates]),
+        nis=np.array([u.normalized_innovation for u in updates]),
+        hypotheses=np.array([u.hypotheses for u in updates]),
+        theta_error=np.array([theta_error(theta, u.theta) for u in updates]),
+        slope=np.hypot(*np.asarray(basis.gradient(theta, truth), dtype=float).reshape(-1, 2).T),
+        level=np.array(levels[:len(updates)]))
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
@@ -681,6 +718,91 @@ def cmd_compare(a: argparse.Namespace) -> int:
     return 0
 
 
+def departure(trace: dict[str, np.ndarray], *, threshold: float = DIVERGED_M,
+              window_s: float = 20.0) -> dict[str, float] | None:
+    """Where a run's raw error first exceeds ``threshold`` (m): the time (s), the error and
+    dead reckoning's (m), √λmax (m), ‖θ − θ̂‖², and over the ``window_s`` before it the gated
+    share, the longest stretch without an applied depth (s) and the median slope |∇h| (m/m);
+    None if it never does."""
+    dist = np.hypot(*trace['error'].T)
+    idx = np.flatnonzero(dist > threshold)
+    if not idx.size:
+        return None
+    i = int(idx[0])
+    t = trace['t']
+    start = max(t[i] - window_s, t[0])
+    win = (t >= start) & (t <= t[i])
+    applied = t[win & ~trace['gated']]
+    edges = np.concatenate(([start], applied, [t[i]]))
+    return {'t': float(t[i]), 'error': float(dist[i]),
+            'dead_reckoning': float(np.hypot(*trace['dead_reckoning'][i])),
+            'std': float(trace['std'][i]), 'theta_error': float(trace['theta_error'][i]),
+            'gated_share': float(trace['gated'][win].mean()),
+            'longest_blind_s': float(np.diff(edges).max()),
+            'slope_median': float(np.median(trace['slope'][win]))}
+
+
+def cmd_trace(a: argparse.Namespace) -> int:
+    """One survey through several methods: where each first departs from the truth and
+    where the first method's estimate first departs from each other's."""
+    traces = {}
+    for m in a.methods:
+        tr: dict[str, np.ndarray] = {}
+        r = run_one(a.survey, a.relief, a.seed, m, a.generator, a.variant, trace=tr)
+        traces[m] = tr
+        d = departure(tr, threshold=a.threshold)
+        print(f'{m}: final raw error {r["final_raw_error"]:.2f} m, lost {r["lost"]}, first '
+              f'ERROR {r["first_error_s"]}, relocalizations {r["relocalizations"]}')
+        if d is not None:
+            print('  first off > {:.1f} m at {t:.1f} s: error {error:.2f} m (dead reckoning '
+                  '{dead_reckoning:.2f} m), std {std:.2f} m, theta error {theta_error:.3g}; '
+                  'last {w:.0f} s: gated {gated_share:.0%}, longest without a depth '
+                  '{longest_blind_s:.1f} s, median slope {slope_median:.2f}'.format(
+                      a.threshold, w=20.0, **d))
+    first, *rest = a.methods
+    for m in rest:
+        ta, tb = traces[first], traces[m]
+        _, ia, ib = np.intersect1d(ta['t'], tb['t'], return_indices=True)
+        gap = np.hypot(*(ta['error'][ia] - tb['error'][ib]).T)
+        off = np.flatnonzero(gap > a.threshold)
+        if off.size:
+            k = off[0]
+            print(f'{first} vs {m}: estimates first {a.threshold:.1f} m apart at '
+                  f'{ta["t"][ia[k]]:.1f} s (errors {np.hypot(*ta["error"][ia[k]]):.2f} / '
+                  f'{np.hypot(*tb["error"][ib[k]]):.2f} m)')
+        else:
+            print(f'{first} vs {m}: never {a.threshold:.1f} m apart')
+    return 0
+
+
+def cmd_departures(a: argparse.Namespace) -> int:
+    """Rerun the lost runs of the selected records with a trace and table where each first
+    went more than ``--threshold`` off (:func:`departure`), with the run's median slope."""
+    lost = [r for r in _select(a) if r.get('lost')]
+    if not lost:
+        print(f'no lost runs in {a.results}', file=sys.stderr)
+        return 1
+    print('| generator | relief | method | seed | first off, s | error, m | dead reckoning '
+          'error, m | √λmax, m | ‖θ − θ̂‖² | gated (last 20 s) | longest without a depth, s '
+          '| median slope last 20 s / whole run |')
+    print('|' + '---|' * 12)
+    for r in sorted(lost, key=lambda r: (r['generator'], r['relief'], r['method'], r['seed'])):
+        tr: dict[str, np.ndarray] = {}
+        run_one(r['survey'], r['relief'], r['seed'], r['method'], r['generator'],
+                r['variant'], trace=tr)
+        d = departure(tr, threshold=a.threshold)
+        if d is None:       # the rerun must reproduce the record
+            print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | never '
+                  '| | | | | | | |')
+            continue
+        print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | '
+              f'{d["t"]:.1f} | {d["error"]:.2f} | {d["dead_reckoning"]:.2f} | {d["std"]:.2f} '
+              f'| {d["theta_error"]:.2g} | {100 * d["gated_share"]:.0f} % | '
+              f'{d["longest_blind_s"]:.1f} | {d["slope_median"]:.2f} / '
+              f'{float(np.median(tr["slope"])):.2f} |', flush=True)
+    return 0
+
+
 def cmd_timing(a: argparse.Namespace) -> int:
     """Cost per update, one process, runs in sequence (run it on an otherwise idle machine)."""
     rows = []
@@ -757,6 +879,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
+    tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
+    tr.add_argument('--survey', choices=SURVEYS, default='lawnmower')
+    tr.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    tr.add_argument('--generator', choices=GENERATORS, default='A')
+    tr.add_argument('--variant', choices=VARIANTS, default='5x')
+    tr.add_argument('--seed', type=int, default=0)
+    tr.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
+    tr.set_defaults(func=cmd_trace)
+    dp = sub.add_parser('departures', help='where each lost run first went off (reruns them)',
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for action in s._actions:      # the summary's filters
+        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
+                           'variants'):
+            dp._add_action(action)
+    dp.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
+    dp.set_defaults(func=cmd_departures)
     c = sub.add_parser('compare', help='two methods on the same surveys, paired by seed',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for action in s._actions:      # the summary's filters

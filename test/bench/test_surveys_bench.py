@@ -107,3 +107,37 @@ def test_compare_pairs_two_methods_by_seed(sv: ModuleType) -> None:
     assert row == '| A | 5x | lawnmower | mild | 3 | 2 | 1 of 2 | 2 | 2 of 2 | 1 | 1 (2) | 1 (1) |'
     with pytest.raises(SystemExit, match='one method'):
         sv.paired_table(ref + learn, learn)
+
+
+@pytest.mark.parametrize(('variant', 'noise', 'outlier', 'dropout'), [
+    ('5x_noise', 5.0, 0.01, 0.02), ('5x_faults', 1.0, 0.05, 0.10), ('5x', 5.0, 0.05, 0.10)])
+def test_the_parts_of_the_5x_variant(sv: ModuleType, variant: str, noise: float,
+                                     outlier: float, dropout: float) -> None:
+    """Generator B under each part of ``5x``: its process noise and the measured shares of
+    outliers and dropouts (3000 pings: binomial, within 4 standard deviations)."""
+    data = sv.generate_b('lawnmower', 'mild', 0, variant)
+    assert data.process_noise == pytest.approx(noise * sv.PROCESS_NOISE)
+    pings = int(sv.DURATION_S * sv.SONAR_HZ)
+    kept = data.depths.size
+    assert abs(1 - kept / pings - dropout) < 4 * (dropout * (1 - dropout) / pings) ** 0.5
+    assert abs(data.outliers / kept - outlier) < 4 * (outlier * (1 - outlier) / kept) ** 0.5
+
+
+def test_departure_is_the_first_update_off_with_the_window_before_it(sv: ModuleType) -> None:
+    import numpy as np  # noqa: PLC0415
+
+    t = np.arange(100) * 0.2                      # 20 s of updates at 5 Hz
+    error = np.zeros((100, 2))
+    error[60:, 1] = 2.0                           # off by 2 m from 12 s on
+    gated = np.zeros(100, dtype=bool)
+    gated[50:55] = True                           # 10 s..10.8 s gated: 1.2 s without a depth
+    trace = {'t': t, 'error': error, 'dead_reckoning': np.ones((100, 2)),
+             'std': np.full(100, 0.3), 'theta_error': np.zeros(100), 'gated': gated,
+             'slope': np.full(100, 0.5)}
+    d = sv.departure(trace, threshold=1.5, window_s=20.0)
+    assert d is not None
+    assert d['t'] == pytest.approx(12.0) and d['error'] == pytest.approx(2.0)
+    assert d['dead_reckoning'] == pytest.approx(2 ** 0.5)
+    assert d['gated_share'] == pytest.approx(5 / 61)       # updates 0..60, window from t[0]
+    assert d['longest_blind_s'] == pytest.approx(1.2)
+    assert sv.departure({**trace, 'error': np.zeros((100, 2))}) is None
