@@ -386,7 +386,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     th = updates[-1].theta
     if trace is not None:
         _fill_trace(trace, updates, t_rel=(stamps - START_NS) / NS_PER_S, raw=raw, dead=dead,
-                    seabed=seabed, truth=true, levels=levels)
+                    seabed=seabed, truth=true, levels=levels,
+                    process_noise=data.process_noise)
     final = float(dist[-tail:].mean())
     final_raw = float(raw_dist[-tail:].mean())
     lv = np.array(levels)
@@ -428,16 +429,33 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
 
 def _fill_trace(trace: dict[str, np.ndarray], updates: list[EstimateUpdate], *,
                 t_rel: np.ndarray, raw: np.ndarray, dead: np.ndarray, seabed: Seabed,
-                truth: np.ndarray, levels: list[int]) -> None:
+                truth: np.ndarray, levels: list[int], process_noise: float) -> None:
     """Per-update series of a run, one row per update: ``t`` (s since the first stamp),
     ``error`` (raw position error, m, ``(n, 2)``), ``std`` (√λmax of the position covariance,
     m), ``gated`` (the depth was not applied), ``nis`` (normalized innovation), ``hypotheses``
     (of the bank, 1 outside a relocalization), ``theta_error`` (‖θ − θ̂‖², m²),
     ``dead_reckoning`` (its raw error, m, ``(n, 2)``), ``slope`` (|∇h| of the true seabed at
-    the true position) and ``level`` (health after the update)."""
+    the true position), ``curvature_var`` (the variance the true seabed's curvature adds to
+    the depth predicted from the estimate, m², below) and ``level`` (health after the update).
+
+    ``curvature_var`` is ``½ tr((H P⁻)²)``, the variance of the second-order term ``½ δᵀHδ``
+    of the depth for a position error ``δ ~ N(0, P⁻)``: ``H = −2 Σₙ θₙ cos(fₙ·x̂) fₙfₙᵀ`` is the
+    Hessian of the true seabed at the estimate and ``P⁻`` the predicted position covariance
+    (the previous update's plus ``q Δt I``). A first-order (extended Kalman) update ignores
+    it; where it is not small against the sonar variance the linearization misleads the filter
+    (docs/health.md §5.7)."""
     basis = seabed.basis
     theta = np.asarray(seabed.theta, dtype=float)
+    cov = np.array([u.position_cov for u in updates])
+    est = np.array([u.position for u in updates])
+    f = np.asarray(basis.frequencies, dtype=float)[1:]                     # (N, 2)
+    weights = -2.0 * theta[1:] * np.cos(est @ f.T)                         # (n, N)
+    hess = np.einsum('kn,ni,nj->kij', weights, f, f)                       # (n, 2, 2)
+    q_dt = np.array([u.dt for u in updates]) * process_noise
+    pred = np.concatenate((cov[:1], cov[:-1])) + q_dt[:, None, None] * np.eye(2)
+    hp = hess @ pred
     trace.update(
+        curvature_var=0.5 * np.einsum('kij,kji->k', hp, hp),
         t=t_rel, error=raw, dead_reckoning=dead,
         std=np.sqrt(np.linalg.eigvalsh(np.array([u.position_cov for u in updates]))[:, -1]),
         gated=np.array([not u.accepted for u in updates]),
@@ -722,8 +740,9 @@ def departure(trace: dict[str, np.ndarray], *, threshold: float = DIVERGED_M,
               window_s: float = 20.0) -> dict[str, float] | None:
     """Where a run's raw error first exceeds ``threshold`` (m): the time (s), the error and
     dead reckoning's (m), √λmax (m), ‖θ − θ̂‖², and over the ``window_s`` before it the gated
-    share, the longest stretch without an applied depth (s) and the median slope |∇h| (m/m);
-    None if it never does."""
+    share, the longest stretch without an applied depth (s), the median slope |∇h| (m/m) and
+    the median ``curvature_var`` over the sonar variance (:func:`_fill_trace`); None if it
+    never does."""
     dist = np.hypot(*trace['error'].T)
     idx = np.flatnonzero(dist > threshold)
     if not idx.size:
@@ -739,7 +758,8 @@ def departure(trace: dict[str, np.ndarray], *, threshold: float = DIVERGED_M,
             'std': float(trace['std'][i]), 'theta_error': float(trace['theta_error'][i]),
             'gated_share': float(trace['gated'][win].mean()),
             'longest_blind_s': float(np.diff(edges).max()),
-            'slope_median': float(np.median(trace['slope'][win]))}
+            'slope_median': float(np.median(trace['slope'][win])),
+            'curvature_ratio': float(np.median(trace['curvature_var'][win])) / SONAR_VARIANCE}
 
 
 def cmd_trace(a: argparse.Namespace) -> int:
@@ -784,8 +804,9 @@ def cmd_departures(a: argparse.Namespace) -> int:
         return 1
     print('| generator | relief | method | seed | first off, s | error, m | dead reckoning '
           'error, m | √λmax, m | ‖θ − θ̂‖² | gated (last 20 s) | longest without a depth, s '
-          '| median slope last 20 s / whole run |')
-    print('|' + '---|' * 12)
+          '| median slope last 20 s / whole run | curvature variance / σv², last 20 s / whole '
+          'run |')
+    print('|' + '---|' * 13)
     for r in sorted(lost, key=lambda r: (r['generator'], r['relief'], r['method'], r['seed'])):
         tr: dict[str, np.ndarray] = {}
         run_one(r['survey'], r['relief'], r['seed'], r['method'], r['generator'],
@@ -793,13 +814,14 @@ def cmd_departures(a: argparse.Namespace) -> int:
         d = departure(tr, threshold=a.threshold)
         if d is None:       # the rerun must reproduce the record
             print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | never '
-                  '| | | | | | | |')
+                  '| | | | | | | | |')
             continue
         print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | '
               f'{d["t"]:.1f} | {d["error"]:.2f} | {d["dead_reckoning"]:.2f} | {d["std"]:.2f} '
               f'| {d["theta_error"]:.2g} | {100 * d["gated_share"]:.0f} % | '
               f'{d["longest_blind_s"]:.1f} | {d["slope_median"]:.2f} / '
-              f'{float(np.median(tr["slope"])):.2f} |', flush=True)
+              f'{float(np.median(tr["slope"])):.2f} | {d["curvature_ratio"]:.2f} / '
+              f'{float(np.median(tr["curvature_var"])) / SONAR_VARIANCE:.2f} |', flush=True)
     return 0
 
 

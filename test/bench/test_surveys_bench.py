@@ -133,11 +133,12 @@ def test_departure_is_the_first_update_off_with_the_window_before_it(sv: ModuleT
     gated[50:55] = True                           # 10 s..10.8 s gated: 1.2 s without a depth
     trace = {'t': t, 'error': error, 'dead_reckoning': np.ones((100, 2)),
              'std': np.full(100, 0.3), 'theta_error': np.zeros(100), 'gated': gated,
-             'slope': np.full(100, 0.5)}
+             'slope': np.full(100, 0.5), 'curvature_var': np.full(100, 0.005)}
     d = sv.departure(trace, threshold=1.5, window_s=20.0)
     assert d is not None
     assert d['t'] == pytest.approx(12.0) and d['error'] == pytest.approx(2.0)
     assert d['dead_reckoning'] == pytest.approx(2 ** 0.5)
     assert d['gated_share'] == pytest.approx(5 / 61)       # updates 0..60, window from t[0]
     assert d['longest_blind_s'] == pytest.approx(1.2)
+    assert d['curvature_ratio'] == pytest.approx(0.005 / sv.SONAR_VARIANCE)
     assert sv.departure({**trace, 'error': np.zeros((100, 2))}) is None
