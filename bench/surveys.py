@@ -35,7 +35,8 @@ Scenarios:
   with covariance :data:`KNOWN_MAP_VARIANCE` · I, i.e. terrain-aided navigation against the
   true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
   ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
-  particles).
+  particles); ``known_map_r4`` and ``joint_margin_r4`` tell the filter four times the sonar
+  variance (room for the linearization error of a curved seabed, docs/health.md §5.7).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -125,6 +126,12 @@ METHODS: dict[str, dict[str, Any]] = {
                              'recovery': False, 'map_prior': 'truth'},
     'rbpf_known_map': {'filter': 'rbpf', 'rbpf_particles': 200, 'map_prior': 'truth'},
     'rbpf2000_known_map': {'filter': 'rbpf', 'rbpf_particles': 2000, 'map_prior': 'truth'},
+    # the sonar variance told the filter ×4 (0.04 m²): room for the seabed's curvature (§5.7)
+    'known_map_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
+                     'recovery_cell_margin': 10.0, 'map_prior': 'truth',
+                     'measurement_variance': 0.04},
+    'joint_margin_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
+                        'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)
