@@ -803,9 +803,10 @@ def cmd_trace(a: argparse.Namespace) -> int:
 
 
 def cmd_departures(a: argparse.Namespace) -> int:
-    """Rerun the lost runs of the selected records with a trace and table where each first
-    went more than ``--threshold`` off (:func:`departure`), with the run's median slope."""
-    lost = [r for r in _select(a) if r.get('lost')]
+    """Rerun the lost runs of the selected records (``--all``: every run) with a trace and
+    table where each first went more than ``--threshold`` off (:func:`departure`), with the
+    run's median slope and curvature variance."""
+    lost = [r for r in _select(a) if r.get('lost') or a.all]
     if not lost:
         print(f'no lost runs in {a.results}', file=sys.stderr)
         return 1
@@ -819,11 +820,13 @@ def cmd_departures(a: argparse.Namespace) -> int:
         run_one(r['survey'], r['relief'], r['seed'], r['method'], r['generator'],
                 r['variant'], trace=tr)
         d = departure(tr, threshold=a.threshold)
-        if d is None:       # the rerun must reproduce the record
-            print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | never '
-                  '| | | | | | | | |')
+        seed = r['seed'] if r['lost'] else f'{r["seed"]} (good)'
+        if d is None:       # a good run (--all): the whole run's medians only
+            print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {seed} | never '
+                  f'| | | | | | | – / {float(np.median(tr["slope"])):.2f} | – / '
+                  f'{float(np.median(tr["curvature_var"])) / SONAR_VARIANCE:.2f} |', flush=True)
             continue
-        print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {r["seed"]} | '
+        print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {seed} | '
               f'{d["t"]:.1f} | {d["error"]:.2f} | {d["dead_reckoning"]:.2f} | {d["std"]:.2f} '
               f'| {d["theta_error"]:.2g} | {100 * d["gated_share"]:.0f} % | '
               f'{d["longest_blind_s"]:.1f} | {d["slope_median"]:.2f} / '
@@ -925,6 +928,7 @@ def build_parser() -> argparse.ArgumentParser:
                            'variants'):
             dp._add_action(action)
     dp.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
+    dp.add_argument('--all', action='store_true', help='the good runs too')
     dp.set_defaults(func=cmd_departures)
     c = sub.add_parser('compare', help='two methods on the same surveys, paired by seed',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
