@@ -30,7 +30,8 @@ Scenarios:
 * methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with
   the 4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation and relocalization: the
   node's default), ``joint_norecovery`` (the same without relocalization), ``joint_sat3`` (3σ),
-  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500);
+  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500,
+  ``rbpf2000`` with 2000);
   references that are given the true map (docs/health.md §5.7): θ's prior mean is the true θ
   with covariance :data:`KNOWN_MAP_VARIANCE` · I, i.e. terrain-aided navigation against the
   true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
@@ -119,6 +120,7 @@ METHODS: dict[str, dict[str, Any]] = {
     'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0, 'recovery': False},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
+    'rbpf2000': {'filter': 'rbpf', 'rbpf_particles': 2000},
     # references given the true map (docs/health.md §5.7)
     'known_map': {'filter': 'joint', 'innovation_saturation': 2.0,
                   'recovery_cell_margin': 10.0, 'map_prior': 'truth'},
