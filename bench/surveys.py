@@ -812,23 +812,25 @@ def cmd_departures(a: argparse.Namespace) -> int:
     if not lost:
         print(f'no lost runs in {a.results}', file=sys.stderr)
         return 1
-    print('| generator | relief | method | seed | first off, s | error, m | dead reckoning '
-          'error, m | √λmax, m | ‖θ − θ̂‖² | gated (last 20 s) | longest without a depth, s '
+    print('| generator | variant | relief | method | seed | first off, s | error, m | dead '
+          'reckoning error, m | √λmax, m | ‖θ − θ̂‖² | gated (last 20 s) | longest without a depth, s '
           '| median slope last 20 s / whole run | curvature variance / σv², last 20 s / whole '
           'run |')
-    print('|' + '---|' * 13)
-    for r in sorted(lost, key=lambda r: (r['generator'], r['relief'], r['method'], r['seed'])):
+    print('|' + '---|' * 14)
+    for r in sorted(lost, key=lambda r: (r['generator'], r['variant'], r['relief'], r['method'],
+                                         r['seed'])):
         tr: dict[str, np.ndarray] = {}
         run_one(r['survey'], r['relief'], r['seed'], r['method'], r['generator'],
                 r['variant'], trace=tr)
         d = departure(tr, threshold=a.threshold)
         seed = r['seed'] if r['lost'] else f'{r["seed"]} (good)'
         if d is None:       # a good run (--all): the whole run's medians only
-            print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {seed} | never '
+            print(f'| {r["generator"]} | {r["variant"]} | {r["relief"]} | {r["method"]} | {seed} '
+                  '| never '
                   f'| | | | | | | – / {float(np.median(tr["slope"])):.2f} | – / '
                   f'{float(np.median(tr["curvature_var"])) / SONAR_VARIANCE:.2f} |', flush=True)
             continue
-        print(f'| {r["generator"]} | {r["relief"]} | {r["method"]} | {seed} | '
+        print(f'| {r["generator"]} | {r["variant"]} | {r["relief"]} | {r["method"]} | {seed} | '
               f'{d["t"]:.1f} | {d["error"]:.2f} | {d["dead_reckoning"]:.2f} | {d["std"]:.2f} '
               f'| {d["theta_error"]:.2g} | {100 * d["gated_share"]:.0f} % | '
               f'{d["longest_blind_s"]:.1f} | {d["slope_median"]:.2f} / '
