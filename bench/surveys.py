@@ -861,6 +861,22 @@ def cmd_timing(a: argparse.Namespace) -> int:
     return 0
 
 
+def _copy_filters(source: argparse.ArgumentParser, target: argparse.ArgumentParser) -> None:
+    """Give ``target`` the record filters of ``source`` (the summary's: results file, seeds,
+    methods, surveys, reliefs, generators, variants)."""
+    for action in source._actions:
+        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
+                           'variants'):
+            target._add_action(action)
+
+
+def _survey_args(parser: argparse.ArgumentParser) -> None:
+    """The options naming one scenario: survey, relief and generator."""
+    parser.add_argument('--survey', choices=SURVEYS, default='lawnmower')
+    parser.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    parser.add_argument('--generator', choices=GENERATORS, default='A')
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -887,9 +903,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser('timing', help='cost per update of each method, runs in sequence',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument('--methods', nargs='+', choices=tuple(METHODS), default=list(DEFAULT_METHODS))
-    t.add_argument('--survey', choices=SURVEYS, default='lawnmower')
-    t.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
-    t.add_argument('--generator', choices=GENERATORS, default='A')
+    _survey_args(t)
     t.add_argument('--seeds', type=int, default=3)
     t.add_argument('--output', type=Path, default=TIMING, help='JSONL file the rows are appended to')
     t.set_defaults(func=cmd_timing)
@@ -907,10 +921,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_summary)
     h = sub.add_parser('health', help='detection and false-alarm rates of the health flags',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for action in s._actions:      # the summary's filters
-        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
-                           'variants'):
-            h._add_action(action)
+    _copy_filters(s, h)
     h.add_argument('--baseline', type=Path, default=None, metavar='RESULTS',
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
@@ -918,28 +929,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
-    tr.add_argument('--survey', choices=SURVEYS, default='lawnmower')
-    tr.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
-    tr.add_argument('--generator', choices=GENERATORS, default='A')
+    _survey_args(tr)
     tr.add_argument('--variant', choices=VARIANTS, default='5x')
     tr.add_argument('--seed', type=int, default=0)
     tr.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
     tr.set_defaults(func=cmd_trace)
     dp = sub.add_parser('departures', help='where each lost run first went off (reruns them)',
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for action in s._actions:      # the summary's filters
-        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
-                           'variants'):
-            dp._add_action(action)
+    _copy_filters(s, dp)
     dp.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
     dp.add_argument('--all', action='store_true', help='the good runs too')
     dp.set_defaults(func=cmd_departures)
     c = sub.add_parser('compare', help='two methods on the same surveys, paired by seed',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for action in s._actions:      # the summary's filters
-        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
-                           'variants'):
-            c._add_action(action)
+    _copy_filters(s, c)
     c.add_argument('--other', type=Path, required=True, metavar='RESULTS',
                    help='the results of the method to pair with')
     c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',

@@ -93,7 +93,8 @@ def test_the_known_map_reference_keeps_the_true_map(sv: ModuleType) -> None:
     assert not r['lost'] and r['numerical'] == 0
 
 
-def test_compare_pairs_two_methods_by_seed(sv: ModuleType) -> None:
+def test_compare_pairs_two_methods_by_seed(sv: ModuleType, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
     def rec(seed: int, method: str, lost: bool, flagged: bool) -> dict:
         return {'generator': 'A', 'variant': '5x', 'survey': 'lawnmower', 'relief': 'mild',
                 'method': method, 'seed': seed, 'lost': lost,
@@ -107,6 +108,14 @@ def test_compare_pairs_two_methods_by_seed(sv: ModuleType) -> None:
     assert row == '| A | 5x | lawnmower | mild | 3 | 2 | 1 of 2 | 2 | 2 of 2 | 1 | 1 (2) | 1 (1) |'
     with pytest.raises(SystemExit, match='one method'):
         sv.paired_table(ref + learn, learn)
+    # the command line: each file's method picked from files holding several
+    mine, other = tmp_path / 'mine.jsonl', tmp_path / 'other.jsonl'
+    mine.write_text(''.join(json.dumps(r) + '\n' for r in ref + learn))
+    other.write_text(''.join(json.dumps(r) + '\n' for r in learn + ref))
+    capsys.readouterr()
+    assert sv.main(['compare', '--results', str(mine), '--methods', 'known_map', '--other',
+                    str(other), '--other-methods', 'joint_margin']) == 0
+    assert capsys.readouterr().out.splitlines()[2] == row
 
 
 @pytest.mark.parametrize(('variant', 'noise', 'outlier', 'dropout'), [
