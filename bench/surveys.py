@@ -16,7 +16,9 @@ the chosen ``filter``. Two independent generators (docs/health.md §5):
   error (±2 ms velocity, ±10 ms sonar), 2 % dropouts, 1 % outliers of 2–5 m of random sign, and
   the start position is drawn from the prior the mapper is given (σ = 0.5 m per axis).
 
-Variants: ``nominal`` (the above) and ``5x`` (process noise ×5, 5 % outliers, 10 % dropouts).
+Variants: ``nominal`` (the above) and ``5x`` (process noise ×5, 5 % outliers, 10 % dropouts);
+its parts alone (docs/health.md §5.7): ``5x_noise`` (process noise ×5, the generator's own
+outliers and dropouts) and ``5x_faults`` (nominal process noise, 5 % outliers, 10 % dropouts).
 
 Scenarios:
 
@@ -28,7 +30,14 @@ Scenarios:
 * methods: ``thesis`` (Algorithm 6 with the node's 4σ gate), ``joint_gate`` (docs/model.md §8 with
   the 4σ gate), ``joint`` (docs/model.md §8 with 2σ innovation saturation and relocalization: the
   node's default), ``joint_norecovery`` (the same without relocalization), ``joint_sat3`` (3σ),
-  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500).
+  ``rbpf`` (Rao-Blackwellized particle filter, 200 particles; ``rbpf500`` with 500,
+  ``rbpf2000`` with 2000);
+  references that are given the true map (docs/health.md §5.7): θ's prior mean is the true θ
+  with covariance :data:`KNOWN_MAP_VARIANCE` · I, i.e. terrain-aided navigation against the
+  true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
+  ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
+  particles); ``known_map_r4`` and ``joint_margin_r4`` tell the filter four times the sonar
+  variance (room for the linearization error of a curved seabed, docs/health.md §5.7).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -50,6 +59,10 @@ Usage::
     python bench/surveys.py run --variants 5x --surveys lawnmower --methods joint --seeds 100
     python bench/surveys.py summary            # Markdown table + docs/figures/robustness.png
     python bench/surveys.py health             # detection and false-alarm rates of the flags
+    python bench/surveys.py compare --methods known_map --other OTHER.jsonl \
+        --other-methods joint_margin            # two methods on the same surveys, by seed
+    python bench/surveys.py trace --methods known_map joint_margin --seed 9   # where they depart
+    python bench/surveys.py departures --methods known_map   # where each lost run went off
     python bench/surveys.py timing --seeds 3   # µs per update, one process (idle machine)
 """
 
@@ -86,7 +99,7 @@ FIGURE = ROOT / 'docs' / 'figures' / 'robustness.png'
 TIMING = ROOT / 'bench' / 'results' / 'surveys_timing.jsonl'
 
 GENERATORS = ('A', 'B')
-VARIANTS = ('nominal', '5x')
+VARIANTS = ('nominal', '5x', '5x_noise', '5x_faults')
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = {'mild': (0.2, 0.8), 'medium': (0.5, 2.0), 'thesis': (2.0, 8.0)}
 MEAN_DEPTH = {'mild': 40.0, 'medium': 60.0, 'thesis': 180.0}
@@ -107,7 +120,26 @@ METHODS: dict[str, dict[str, Any]] = {
     'joint_sat4': {'filter': 'joint', 'innovation_saturation': 4.0, 'recovery': False},
     'rbpf': {'filter': 'rbpf', 'rbpf_particles': 200},
     'rbpf500': {'filter': 'rbpf', 'rbpf_particles': 500},
+    'rbpf2000': {'filter': 'rbpf', 'rbpf_particles': 2000},
+    # references given the true map (docs/health.md §5.7)
+    'known_map': {'filter': 'joint', 'innovation_saturation': 2.0,
+                  'recovery_cell_margin': 10.0, 'map_prior': 'truth'},
+    'known_map_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
+                             'recovery': False, 'map_prior': 'truth'},
+    'rbpf_known_map': {'filter': 'rbpf', 'rbpf_particles': 200, 'map_prior': 'truth'},
+    'rbpf2000_known_map': {'filter': 'rbpf', 'rbpf_particles': 2000, 'map_prior': 'truth'},
+    # the sonar variance told the filter ×4 (0.04 m²): room for the seabed's curvature (§5.7)
+    'known_map_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
+                     'recovery_cell_margin': 10.0, 'map_prior': 'truth',
+                     'measurement_variance': 0.04},
+    'joint_margin_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
+                        'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
 }
+#: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
+BENCH_SETTINGS = ('map_prior',)
+#: Prior variance of each θ coefficient of the known-map references (m²): the true map, as
+#: good as known (its standard deviation 1e-4 m is far below the sonar's 0.1 m).
+KNOWN_MAP_VARIANCE = 1e-8
 DEFAULT_METHODS = ('thesis', 'joint_gate', 'joint', 'rbpf')
 
 #: Survey settings (the simulators' and the mapper's).
@@ -183,6 +215,10 @@ def _noise(variant: str) -> tuple[float, float, float]:
         return 1.0, math.nan, math.nan
     if variant == '5x':
         return X5_NOISE, X5_OUTLIER, X5_DROPOUT
+    if variant == '5x_noise':          # the parts of 5x alone (docs/health.md §5.7)
+        return X5_NOISE, math.nan, math.nan
+    if variant == '5x_faults':
+        return 1.0, X5_OUTLIER, X5_DROPOUT
     msg = f'unknown variant {variant!r}'
     raise ValueError(msg)
 
@@ -267,7 +303,7 @@ def mapper_config(seabed: Seabed, method: str, **extra: Any) -> MapperConfig:
         'velocity_min_period': 0.9 * VELOCITY_DT,
         'depth_min_period': 0.9 * (1.0 / SONAR_HZ - 2.0 * JITTER_S),
         **METHODS[method], **extra}
-    return MapperConfig(**options)
+    return MapperConfig(**{k: v for k, v in options.items() if k not in BENCH_SETTINGS})
 
 
 def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np.ndarray, float]:
@@ -292,15 +328,21 @@ GENERATE = {'A': generate_a, 'B': generate_b}
 
 
 def run_one(survey: str, relief: str, seed: int, method: str, generator: str = 'A',
-            variant: str = 'nominal', overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Generate one survey, run ``method`` through the pipeline and measure it."""
+            variant: str = 'nominal', overrides: dict[str, Any] | None = None,
+            trace: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Generate one survey, run ``method`` through the pipeline and measure it; ``trace``, if
+    given, receives the per-update series (:func:`_fill_trace`)."""
     data = GENERATE[generator](survey, relief, seed, variant)
     seabed = data.seabed
     settings = {**METHODS[method], **(overrides or {})}
     cfg = mapper_config(seabed, method, process_noise=data.process_noise,
                         initial_position=tuple(data.initial_position),
                         initial_covariance=(data.initial_variance,), **(overrides or {}))
-    mapper = OnlineMapper(cfg)
+    map_prior = None
+    if settings.get('map_prior') == 'truth':     # the known-map references
+        theta = np.asarray(seabed.theta, dtype=float)
+        map_prior = (theta, np.full(theta.size, KNOWN_MAP_VARIANCE))
+    mapper = OnlineMapper(cfg, map_prior=map_prior)
     ping_ns, tick_ns = data.ping_ns, data.velocity_ns
     truth = dict(zip(ping_ns.tolist(), data.truth))
     updates = []
@@ -351,6 +393,10 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     tail = max(1, len(dist) // 10)
     dead = np.cumsum([u.displacement for u in updates], axis=0) + data.initial_position - true
     th = updates[-1].theta
+    if trace is not None:
+        _fill_trace(trace, updates, t_rel=(stamps - START_NS) / NS_PER_S, raw=raw, dead=dead,
+                    seabed=seabed, truth=true, levels=levels,
+                    process_noise=data.process_noise)
     final = float(dist[-tail:].mean())
     final_raw = float(raw_dist[-tail:].mean())
     lv = np.array(levels)
@@ -388,6 +434,45 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
     }
+
+
+def _fill_trace(trace: dict[str, np.ndarray], updates: list[EstimateUpdate], *,
+                t_rel: np.ndarray, raw: np.ndarray, dead: np.ndarray, seabed: Seabed,
+                truth: np.ndarray, levels: list[int], process_noise: float) -> None:
+    """Per-update series of a run, one row per update: ``t`` (s since the first stamp),
+    ``error`` (raw position error, m, ``(n, 2)``), ``std`` (√λmax of the position covariance,
+    m), ``gated`` (the depth was not applied), ``nis`` (normalized innovation), ``hypotheses``
+    (of the bank, 1 outside a relocalization), ``theta_error`` (‖θ − θ̂‖², m²),
+    ``dead_reckoning`` (its raw error, m, ``(n, 2)``), ``slope`` (|∇h| of the true seabed at
+    the true position), ``curvature_var`` (the variance the true seabed's curvature adds to
+    the depth predicted from the estimate, m², below) and ``level`` (health after the update).
+
+    ``curvature_var`` is ``½ tr((H P⁻)²)``, the variance of the second-order term ``½ δᵀHδ``
+    of the depth for a position error ``δ ~ N(0, P⁻)``: ``H = −2 Σₙ θₙ cos(fₙ·x̂) fₙfₙᵀ`` is the
+    Hessian of the true seabed at the estimate and ``P⁻`` the predicted position covariance
+    (the previous update's plus ``q Δt I``). A first-order (extended Kalman) update ignores
+    it; where it is not small against the sonar variance the linearization misleads the filter
+    (docs/health.md §5.7)."""
+    basis = seabed.basis
+    theta = np.asarray(seabed.theta, dtype=float)
+    cov = np.array([u.position_cov for u in updates])
+    est = np.array([u.position for u in updates])
+    f = np.asarray(basis.frequencies, dtype=float)[1:]                     # (N, 2)
+    weights = -2.0 * theta[1:] * np.cos(est @ f.T)                         # (n, N)
+    hess = np.einsum('kn,ni,nj->kij', weights, f, f)                       # (n, 2, 2)
+    q_dt = np.array([u.dt for u in updates]) * process_noise
+    pred = np.concatenate((cov[:1], cov[:-1])) + q_dt[:, None, None] * np.eye(2)
+    hp = hess @ pred
+    trace.update(
+        curvature_var=0.5 * np.einsum('kij,kji->k', hp, hp),
+        t=t_rel, error=raw, dead_reckoning=dead,
+        std=np.sqrt(np.linalg.eigvalsh(np.array([u.position_cov for u in updates]))[:, -1]),
+        gated=np.array([not u.accepted for u in updates]),
+        nis=np.array([u.normalized_innovation for u in updates]),
+        hypotheses=np.array([u.hypotheses for u in updates]),
+        theta_error=np.array([theta_error(theta, u.theta) for u in updates]),
+        slope=np.hypot(*np.asarray(basis.gradient(theta, truth), dtype=float).reshape(-1, 2).T),
+        level=np.array(levels[:len(updates)]))
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
@@ -612,6 +697,148 @@ def cmd_health(a: argparse.Namespace) -> int:
     return 0
 
 
+def paired_table(records: list[dict[str, Any]], other: list[dict[str, Any]]) -> str:
+    """Markdown table pairing two methods' runs of the same surveys: per scenario the runs
+    both have, how many each lost (raw final error > :data:`DIVERGED_M`) and flagged ERROR,
+    and which seeds only one of them lost. ``records`` and ``other`` hold one method each."""
+    def one(recs: list[dict[str, Any]], name: str) -> tuple[str, dict[tuple[Any, ...], Any]]:
+        methods = {r['method'] for r in recs}
+        if len(methods) != 1:
+            msg = f'compare: {name} needs the records of one method, got {sorted(methods)}'
+            raise SystemExit(msg)
+        return methods.pop(), {(r.get('generator', 'A'), r.get('variant', 'nominal'),
+                                r['survey'], r['relief'], int(r['seed'])): r for r in recs}
+
+    name_a, a = one(records, 'the results')
+    name_b, b = one(other, 'the other results')
+    lines = [f'| generator | variant | survey | relief | paired runs | {name_a} lost | '
+             f'{name_a} lost flagged ERROR | {name_b} lost | {name_b} lost flagged ERROR | both '
+             f'lost | only {name_a} lost (seeds) | only {name_b} lost (seeds) |',
+             '|' + '---|' * 12]
+    rows: dict[tuple[Any, ...], list[tuple[int, Any, Any]]] = defaultdict(list)
+    for key in sorted(a.keys() & b.keys()):
+        rows[key[:4]].append((key[4], a[key], b[key]))
+    order = {name: i for i, name in enumerate((*GENERATORS, *VARIANTS, *SURVEYS, *RELIEFS))}
+    for row in sorted(rows, key=lambda k: tuple(order.get(x, 99) for x in k)):
+        runs = rows[row]
+        lost_a = [(s, x) for s, x, _ in runs if x['lost']]
+        lost_b = [(s, y) for s, _, y in runs if y['lost']]
+        flag = lambda lost: sum(r['first_error_s'] is not None for _, r in lost)  # noqa: E731
+        only_a = [s for s, x, y in runs if x['lost'] and not y['lost']]
+        only_b = [s for s, x, y in runs if y['lost'] and not x['lost']]
+        both = sum(x['lost'] and y['lost'] for _, x, y in runs)
+        lines.append(f'| {" | ".join(row)} | {len(runs)} | {len(lost_a)} | {flag(lost_a)} of '
+                     f'{len(lost_a)} | {len(lost_b)} | {flag(lost_b)} of {len(lost_b)} | {both} '
+                     f'| {len(only_a)} ({", ".join(map(str, only_a)) or "–"}) | {len(only_b)} '
+                     f'({", ".join(map(str, only_b)) or "–"}) |')
+    return '\n'.join(lines)
+
+
+def cmd_compare(a: argparse.Namespace) -> int:
+    records = _select(a)
+    other = _select(argparse.Namespace(**{**vars(a), 'results': a.other,
+                                          'methods': a.other_methods}))
+    if not records or not other:
+        print(f'no results in {a.results if not records else a.other}', file=sys.stderr)
+        return 1
+    print(paired_table(records, other))
+    return 0
+
+
+def departure(trace: dict[str, np.ndarray], *, threshold: float = DIVERGED_M,
+              window_s: float = 20.0) -> dict[str, float] | None:
+    """Where a run's raw error first exceeds ``threshold`` (m): the time (s), the error and
+    dead reckoning's (m), √λmax (m), ‖θ − θ̂‖², and over the ``window_s`` before it the gated
+    share, the longest stretch without an applied depth (s), the median slope |∇h| (m/m) and
+    the median ``curvature_var`` over the sonar variance (:func:`_fill_trace`); None if it
+    never does."""
+    dist = np.hypot(*trace['error'].T)
+    idx = np.flatnonzero(dist > threshold)
+    if not idx.size:
+        return None
+    i = int(idx[0])
+    t = trace['t']
+    start = max(t[i] - window_s, t[0])
+    win = (t >= start) & (t <= t[i])
+    applied = t[win & ~trace['gated']]
+    edges = np.concatenate(([start], applied, [t[i]]))
+    return {'t': float(t[i]), 'error': float(dist[i]),
+            'dead_reckoning': float(np.hypot(*trace['dead_reckoning'][i])),
+            'std': float(trace['std'][i]), 'theta_error': float(trace['theta_error'][i]),
+            'gated_share': float(trace['gated'][win].mean()),
+            'longest_blind_s': float(np.diff(edges).max()),
+            'slope_median': float(np.median(trace['slope'][win])),
+            'curvature_ratio': float(np.median(trace['curvature_var'][win])) / SONAR_VARIANCE}
+
+
+def cmd_trace(a: argparse.Namespace) -> int:
+    """One survey through several methods: where each first departs from the truth and
+    where the first method's estimate first departs from each other's."""
+    traces = {}
+    for m in a.methods:
+        tr: dict[str, np.ndarray] = {}
+        r = run_one(a.survey, a.relief, a.seed, m, a.generator, a.variant, trace=tr)
+        traces[m] = tr
+        d = departure(tr, threshold=a.threshold)
+        print(f'{m}: final raw error {r["final_raw_error"]:.2f} m, lost {r["lost"]}, first '
+              f'ERROR {r["first_error_s"]}, relocalizations {r["relocalizations"]}')
+        if d is not None:
+            print('  first off > {:.1f} m at {t:.1f} s: error {error:.2f} m (dead reckoning '
+                  '{dead_reckoning:.2f} m), std {std:.2f} m, theta error {theta_error:.3g}; '
+                  'last {w:.0f} s: gated {gated_share:.0%}, longest without a depth '
+                  '{longest_blind_s:.1f} s, median slope {slope_median:.2f}'.format(
+                      a.threshold, w=20.0, **d))
+    first, *rest = a.methods
+    for m in rest:
+        ta, tb = traces[first], traces[m]
+        _, ia, ib = np.intersect1d(ta['t'], tb['t'], return_indices=True)
+        gap = np.hypot(*(ta['error'][ia] - tb['error'][ib]).T)
+        off = np.flatnonzero(gap > a.threshold)
+        if off.size:
+            k = off[0]
+            print(f'{first} vs {m}: estimates first {a.threshold:.1f} m apart at '
+                  f'{ta["t"][ia[k]]:.1f} s (errors {np.hypot(*ta["error"][ia[k]]):.2f} / '
+                  f'{np.hypot(*tb["error"][ib[k]]):.2f} m)')
+        else:
+            print(f'{first} vs {m}: never {a.threshold:.1f} m apart')
+    return 0
+
+
+def cmd_departures(a: argparse.Namespace) -> int:
+    """Rerun the lost runs of the selected records (``--all``: every run) with a trace and
+    table where each first went more than ``--threshold`` off (:func:`departure`), with the
+    run's median slope and curvature variance."""
+    lost = [r for r in _select(a) if r.get('lost') or a.all]
+    if not lost:
+        print(f'no lost runs in {a.results}', file=sys.stderr)
+        return 1
+    print('| generator | variant | relief | method | seed | first off, s | error, m | dead '
+          'reckoning error, m | √λmax, m | ‖θ − θ̂‖² | gated (last 20 s) | longest without a depth, s '
+          '| median slope last 20 s / whole run | curvature variance / σv², last 20 s / whole '
+          'run |')
+    print('|' + '---|' * 14)
+    for r in sorted(lost, key=lambda r: (r['generator'], r['variant'], r['relief'], r['method'],
+                                         r['seed'])):
+        tr: dict[str, np.ndarray] = {}
+        run_one(r['survey'], r['relief'], r['seed'], r['method'], r['generator'],
+                r['variant'], trace=tr)
+        d = departure(tr, threshold=a.threshold)
+        seed = r['seed'] if r['lost'] else f'{r["seed"]} (good)'
+        if d is None:       # a good run (--all): the whole run's medians only
+            print(f'| {r["generator"]} | {r["variant"]} | {r["relief"]} | {r["method"]} | {seed} '
+                  '| never '
+                  f'| | | | | | | – / {float(np.median(tr["slope"])):.2f} | – / '
+                  f'{float(np.median(tr["curvature_var"])) / SONAR_VARIANCE:.2f} |', flush=True)
+            continue
+        print(f'| {r["generator"]} | {r["variant"]} | {r["relief"]} | {r["method"]} | {seed} | '
+              f'{d["t"]:.1f} | {d["error"]:.2f} | {d["dead_reckoning"]:.2f} | {d["std"]:.2f} '
+              f'| {d["theta_error"]:.2g} | {100 * d["gated_share"]:.0f} % | '
+              f'{d["longest_blind_s"]:.1f} | {d["slope_median"]:.2f} / '
+              f'{float(np.median(tr["slope"])):.2f} | {d["curvature_ratio"]:.2f} / '
+              f'{float(np.median(tr["curvature_var"])) / SONAR_VARIANCE:.2f} |', flush=True)
+    return 0
+
+
 def cmd_timing(a: argparse.Namespace) -> int:
     """Cost per update, one process, runs in sequence (run it on an otherwise idle machine)."""
     rows = []
@@ -632,6 +859,22 @@ def cmd_timing(a: argparse.Namespace) -> int:
             for row in rows:
                 out.write(json.dumps(row) + '\n')
     return 0
+
+
+def _copy_filters(source: argparse.ArgumentParser, target: argparse.ArgumentParser) -> None:
+    """Give ``target`` the record filters of ``source`` (the summary's: results file, seeds,
+    methods, surveys, reliefs, generators, variants)."""
+    for action in source._actions:
+        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
+                           'variants'):
+            target._add_action(action)
+
+
+def _survey_args(parser: argparse.ArgumentParser) -> None:
+    """The options naming one scenario: survey, relief and generator."""
+    parser.add_argument('--survey', choices=SURVEYS, default='lawnmower')
+    parser.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    parser.add_argument('--generator', choices=GENERATORS, default='A')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -660,9 +903,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser('timing', help='cost per update of each method, runs in sequence',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument('--methods', nargs='+', choices=tuple(METHODS), default=list(DEFAULT_METHODS))
-    t.add_argument('--survey', choices=SURVEYS, default='lawnmower')
-    t.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
-    t.add_argument('--generator', choices=GENERATORS, default='A')
+    _survey_args(t)
     t.add_argument('--seeds', type=int, default=3)
     t.add_argument('--output', type=Path, default=TIMING, help='JSONL file the rows are appended to')
     t.set_defaults(func=cmd_timing)
@@ -680,14 +921,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_summary)
     h = sub.add_parser('health', help='detection and false-alarm rates of the health flags',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for action in s._actions:      # the summary's filters
-        if action.dest in ('results', 'seeds', 'methods', 'surveys', 'reliefs', 'generators',
-                           'variants'):
-            h._add_action(action)
+    _copy_filters(s, h)
     h.add_argument('--baseline', type=Path, default=None, metavar='RESULTS',
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
+    tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
+    _survey_args(tr)
+    tr.add_argument('--variant', choices=VARIANTS, default='5x')
+    tr.add_argument('--seed', type=int, default=0)
+    tr.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
+    tr.set_defaults(func=cmd_trace)
+    dp = sub.add_parser('departures', help='where each lost run first went off (reruns them)',
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _copy_filters(s, dp)
+    dp.add_argument('--threshold', type=float, default=DIVERGED_M, help='metres')
+    dp.add_argument('--all', action='store_true', help='the good runs too')
+    dp.set_defaults(func=cmd_departures)
+    c = sub.add_parser('compare', help='two methods on the same surveys, paired by seed',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _copy_filters(s, c)
+    c.add_argument('--other', type=Path, required=True, metavar='RESULTS',
+                   help='the results of the method to pair with')
+    c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',
+                   help='its method (one)')
+    c.set_defaults(func=cmd_compare)
     return p
 
 

@@ -78,3 +78,76 @@ def test_a_rerun_of_the_relocalized_runs_is_completed_from_its_baseline(sv: Modu
         (0, 'joint_margin', 0.1), (1, 'joint_margin', 0.1), (2, 'joint_margin', 0.2)]
     with pytest.raises(SystemExit, match='no rerun'):
         sv._with_baseline([rec(0, 'joint_margin', 0, 0.1)], base)  # noqa: SLF001
+
+
+def test_the_known_map_reference_keeps_the_true_map(sv: ModuleType) -> None:
+    """``known_map``: θ's prior is the true θ with variance 1e-8 m² per coefficient, so its
+    estimate stays there (‖θ − θ̂‖² ≪ the learning filter's 1e-4..1e-3) and the vehicle is
+    localized against the true seabed."""
+    r = sv.run_one('lawnmower', 'mild', 0, 'known_map')
+    assert r['settings']['map_prior'] == 'truth'
+    # 11 coefficients of prior variance 1e-8: E‖θ − θ̂‖² = tr Σθ ≤ 1.1e-7 (depths only shrink
+    # Σθ); Markov's inequality puts 10 times that at probability ≤ 10 %, and it is far lower
+    # for a sum of 11 squared Gaussians
+    assert r['theta_error'] < 1.1e-6
+    assert not r['lost'] and r['numerical'] == 0
+
+
+def test_compare_pairs_two_methods_by_seed(sv: ModuleType, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    def rec(seed: int, method: str, lost: bool, flagged: bool) -> dict:
+        return {'generator': 'A', 'variant': '5x', 'survey': 'lawnmower', 'relief': 'mild',
+                'method': method, 'seed': seed, 'lost': lost,
+                'first_error_s': 3.0 if flagged else None}
+
+    ref = [rec(0, 'known_map', True, False), rec(1, 'known_map', False, False),
+           rec(2, 'known_map', True, True), rec(3, 'known_map', False, False)]
+    learn = [rec(0, 'joint_margin', True, True), rec(1, 'joint_margin', True, True),
+             rec(2, 'joint_margin', False, False)]          # seed 3 not run: not paired
+    row = sv.paired_table(ref, learn).splitlines()[2]
+    assert row == '| A | 5x | lawnmower | mild | 3 | 2 | 1 of 2 | 2 | 2 of 2 | 1 | 1 (2) | 1 (1) |'
+    with pytest.raises(SystemExit, match='one method'):
+        sv.paired_table(ref + learn, learn)
+    # the command line: each file's method picked from files holding several
+    mine, other = tmp_path / 'mine.jsonl', tmp_path / 'other.jsonl'
+    mine.write_text(''.join(json.dumps(r) + '\n' for r in ref + learn))
+    other.write_text(''.join(json.dumps(r) + '\n' for r in learn + ref))
+    capsys.readouterr()
+    assert sv.main(['compare', '--results', str(mine), '--methods', 'known_map', '--other',
+                    str(other), '--other-methods', 'joint_margin']) == 0
+    assert capsys.readouterr().out.splitlines()[2] == row
+
+
+@pytest.mark.parametrize(('variant', 'noise', 'outlier', 'dropout'), [
+    ('5x_noise', 5.0, 0.01, 0.02), ('5x_faults', 1.0, 0.05, 0.10), ('5x', 5.0, 0.05, 0.10)])
+def test_the_parts_of_the_5x_variant(sv: ModuleType, variant: str, noise: float,
+                                     outlier: float, dropout: float) -> None:
+    """Generator B under each part of ``5x``: its process noise and the measured shares of
+    outliers and dropouts (3000 pings: binomial, within 4 standard deviations)."""
+    data = sv.generate_b('lawnmower', 'mild', 0, variant)
+    assert data.process_noise == pytest.approx(noise * sv.PROCESS_NOISE)
+    pings = int(sv.DURATION_S * sv.SONAR_HZ)
+    kept = data.depths.size
+    assert abs(1 - kept / pings - dropout) < 4 * (dropout * (1 - dropout) / pings) ** 0.5
+    assert abs(data.outliers / kept - outlier) < 4 * (outlier * (1 - outlier) / kept) ** 0.5
+
+
+def test_departure_is_the_first_update_off_with_the_window_before_it(sv: ModuleType) -> None:
+    import numpy as np  # noqa: PLC0415
+
+    t = np.arange(100) * 0.2                      # 20 s of updates at 5 Hz
+    error = np.zeros((100, 2))
+    error[60:, 1] = 2.0                           # off by 2 m from 12 s on
+    gated = np.zeros(100, dtype=bool)
+    gated[50:55] = True                           # 10 s..10.8 s gated: 1.2 s without a depth
+    trace = {'t': t, 'error': error, 'dead_reckoning': np.ones((100, 2)),
+             'std': np.full(100, 0.3), 'theta_error': np.zeros(100), 'gated': gated,
+             'slope': np.full(100, 0.5), 'curvature_var': np.full(100, 0.005)}
+    d = sv.departure(trace, threshold=1.5, window_s=20.0)
+    assert d is not None
+    assert d['t'] == pytest.approx(12.0) and d['error'] == pytest.approx(2.0)
+    assert d['dead_reckoning'] == pytest.approx(2 ** 0.5)
+    assert d['gated_share'] == pytest.approx(5 / 61)       # updates 0..60, window from t[0]
+    assert d['longest_blind_s'] == pytest.approx(1.2)
+    assert d['curvature_ratio'] == pytest.approx(0.005 / sv.SONAR_VARIANCE)
+    assert sv.departure({**trace, 'error': np.zeros((100, 2))}) is None
