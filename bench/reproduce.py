@@ -51,6 +51,8 @@ from wiener_mapping.errors import EstimatorError
 from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.smc import pgas, psem
+from wiener_mapping.stream.config import MapperConfig
+from wiener_mapping.stream.health import CHI2_2_95, ERROR, OK, WARN, HealthMonitor, HealthThresholds
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -116,9 +118,9 @@ def history_grid(n_steps: int, points: int) -> np.ndarray:
 
 
 # ================================================================================ results I/O
-def result_path(results_dir: Path, study: str, sigma_w2: float) -> Path:
-    """``<results_dir>/<study>_<σw²>.jsonl``."""
-    return Path(results_dir) / f'{study}_{sigma_w2:g}.jsonl'
+def result_path(results_dir: Path, study: str, sigma_w2: float, tag: str = '') -> Path:
+    """``<results_dir>/<study>_<σw²>.jsonl`` (``<study>_<σw²>_<tag>.jsonl`` with a tag)."""
+    return Path(results_dir) / f'{study}_{sigma_w2:g}{"_" + tag if tag else ""}.jsonl'
 
 
 def settings_json(settings: dict[str, Any]) -> str:
@@ -163,8 +165,9 @@ class ResultWriter:
         self.results_dir = Path(results_dir)
         self.results_dir.mkdir(parents=True, exist_ok=True)
 
-    def append(self, study: str, sigma_w2: float, lines: Iterable[dict[str, Any]]) -> None:
-        path = result_path(self.results_dir, study, sigma_w2)
+    def append(self, study: str, sigma_w2: float, lines: Iterable[dict[str, Any]],
+               tag: str = '') -> None:
+        path = result_path(self.results_dir, study, sigma_w2, tag)
         text = ''.join(json.dumps(ln, separators=(',', ':')) + '\n' for ln in lines)
         # A kill during an earlier write can leave a partial last line; start on a fresh one so
         # that only the damaged line is lost.
@@ -210,6 +213,8 @@ def method_settings(study: str, method: str, a: argparse.Namespace) -> dict[str,
         base.update(gate=a.joint_gate, history=a.history)
         if a.joint_saturation > 0:
             base.update(saturation=a.joint_saturation)
+        if getattr(a, 'health', False):
+            base.update(health=True)
     elif method == 'bpfkf':
         base.update(n_particles=a.bpfkf_particles, h_weights='predicted', history=a.history)
     else:
@@ -331,29 +336,334 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
     g = 0
     busy = 0.0
     y = np.empty((_Y_BLOCK, b))
+    health = (BatchHealth(study_mapper_config(d, s['gate'], s.get('saturation')), b)
+              if s.get('health') else None)
+    guard_step = np.full(b, -1)
     for a in range(0, n1, _Y_BLOCK):
         e = min(a + _Y_BLOCK, n1)
         for i in traj_ids:
             c = cols[i]
             y[:e - a, c] = d.basis.features(states[i][a:e]) @ thetas[c].T + noise[i][a:e, None]
         here = grid[(grid >= a) & (grid < e)]
-        out = run(f, state, disp[a:e], dts[a:e], y[:e - a], record_steps=here - a)
-        state = out.state
-        for row in out.theta:
+        if health is None:
+            out = run(f, state, disp[a:e], dts[a:e], y[:e - a], record_steps=here - a)
+            state = out.state
+            rows = list(out.theta)
+            busy += out.seconds
+        else:
+            state, rows, seconds = _health_block(f, state, disp[a:e], dts[a:e], y[:e - a],
+                                                 here - a, health, guard_step)
+            busy += seconds
+        for row in rows:
             hist[g] = theta_error(thetas, row)
             g += 1
-        busy += out.seconds
     final = theta_error(thetas, f.summary(state).theta)
     per_run = busy / b
+    extra: list[dict[str, Any]] = [{} for _ in pairs]
+    if health is not None:
+        for k, ex in enumerate(extra):
+            trig, guard = int(health.trigger_step[k]), int(guard_step[k])
+            ex.update(trigger_step=trig if trig >= 0 else None,
+                      guard_step=guard if guard >= 0 else None,
+                      acts=bool(trig >= 0 or guard >= 0),
+                      first_error_step=(int(health.first_error_step[k])
+                                        if health.first_error_step[k] >= 0 else None),
+                      ok_steps=int(health.steps[OK, k]), warn_steps=int(health.steps[WARN, k]),
+                      error_steps=int(health.steps[ERROR, k]),
+                      final_level=int(health.level[k]),
+                      code_steps={c: int(v[k]) for c, v in health.code_steps.items()},
+                      max_share=_sig(float(health.max_share[k]), 4),
+                      max_drift=_sig(float(health.max_drift[k]), 4))
     return [_line(task, i, j, float(final[k]), per_run, n1, None,
-                  history=hist[:, k] if grid.size else None, batch=b)
+                  history=hist[:, k] if grid.size else None, batch=b, **extra[k])
             for k, (i, j) in enumerate(pairs)]
+
+
+def _health_block(f: Any, state: Any, disp: np.ndarray, dts: np.ndarray, y: np.ndarray,
+                  record: np.ndarray, health: BatchHealth, guard_step: np.ndarray
+                  ) -> tuple[Any, list[np.ndarray], float]:
+    """The steps of one block as :func:`wiener_mapping.filters.run` takes them, with the
+    pipeline's health statistics and numerical guard after every update (``guard_step``: the
+    first failing step per run, updated in place). Returns the state, θ̂ at the ``record``
+    steps and the filter's seconds."""
+    rows: list[np.ndarray] = []
+    busy = 0.0
+    slot = 0
+    eye = np.eye(2)
+    for t in range(y.shape[0]):
+        t0 = time.perf_counter()
+        state = f.predict(state, disp[t], dts[t])
+        state, info = f.update(state, y[t])
+        busy += time.perf_counter() - t0
+        e, s = np.asarray(info.innovation), np.asarray(info.innovation_var)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            nu = np.where((s > 0.0) & np.isfinite(s), e / np.sqrt(s), math.nan)
+        g = f.summary(state)
+        step = health.count
+        health.observe(nu, g.position, g.position_cov, disp[t], f.process_noise * dts[t] + 0.0 * eye)
+        bad = guard_failures(state.mean, state.cov)
+        guard_step[(guard_step < 0) & bad] = step
+        if slot < record.size and record[slot] == t:
+            rows.append(np.array(g.theta))
+            slot += 1
+    return state, rows, busy
+
+
+# ================================================================================ health
+#: Offset (m) added to the design's depths when they are fed to the pipeline as sonar ranges:
+#: ``ȳ = Φ(x)ᵀθ + v`` is negative in places (θ ∈ [2, 8]¹¹, |φ_k| ≤ 2, so ``ȳ ≥ −160 m``), and
+#: the pipeline rejects negative ranges. The constant feature is φ₀ = 1, so a range ``ȳ + c``
+#: is the same seabed with θ₀ shifted by ``c``; the prior box of θ₀ is shifted with it, and the
+#: joint filter's moments are invariant to it (φ₀ has no spread and no gradient).
+RANGE_OFFSET = 200.0
+
+#: Health codes the batched statistics evaluate (docs/health.md §2); the others cannot occur on
+#: the design's data (regular stamps on both streams, no gaps, no relocalization before the
+#: first trigger, which hands the run to the pipeline).
+BATCH_CODES = ('gated', 'position_std', 'accuracy', 'drift', 'nis')
+
+
+def study_mapper_config(d: ThesisDesign, gate: float, saturation: float | None,
+                        **overrides: Any) -> MapperConfig:
+    """The pipeline's configuration equivalent to the batched joint filter on design ``d``.
+
+    Thesis basis, A = I, B = dt·I (the velocity ``u`` held over each step of ``dt`` s), process
+    noise density ``Σw/dt``, σv², the 4σ gate and the saturation, the prior box of θ (θ₀'s moved
+    by :data:`RANGE_OFFSET`) and of x₀ (mean ``x0_mean``, covariance Σw). The defaults of
+    ``max_speed`` (30 m/s) and ``max_acceleration`` (1000 m/s²) hold: the multisine input's
+    speed is at most 5·4.5 = 22.5 m/s and its sampled change at most
+    ``9 Σ_v |sin(v·dt/2)| / dt`` = 241 m/s² (docs/health.md §5.8). Everything else is the
+    node's default, the health monitor and the relocalization bank included.
+    """
+    k = d.basis.size
+    lo = [d.prior_low + RANGE_OFFSET] + [d.prior_low] * (k - 1)
+    hi = [d.prior_high + RANGE_OFFSET] + [d.prior_high] * (k - 1)
+    options: dict[str, Any] = dict(
+        basis_preset='thesis', prior_lower=lo, prior_upper=hi,
+        measurement_variance=d.sigma_v2, process_noise=[d.sigma_w2 / d.dt],
+        initial_position=list(d.x0_mean), initial_covariance=[d.sigma_w2], filter='joint',
+        innovation_gate=gate, innovation_saturation=saturation or 0.0)
+    options.update(overrides)
+    return MapperConfig(**options)
+
+
+def mapper_run(d: ThesisDesign, i: int, j: int, gate: float, saturation: float | None,
+               levels: bool = False, **overrides: Any) -> dict[str, Any]:
+    """Run ``(i, j)`` of design ``d`` message by message through ``OnlineMapper``.
+
+    Velocity ``u_k`` and depth ``ȳ_k + RANGE_OFFSET`` are both stamped ``t_k = 1 s + k·dt``;
+    under zero-order hold the pair at ``t_{k+1}`` integrates ``u_k·dt``, the design's
+    displacement. Returns the final θ (θ₀ moved back), position, the pipeline's counters and
+    the health per update (level and codes of every update when ``levels``) and the update at
+    which the first relocalization started.
+    """
+    from wiener_mapping.stream.mapper import OnlineMapper   # heavier import, only here
+
+    mapper = OnlineMapper(study_mapper_config(d, gate, saturation, **overrides))
+    rec = d.record(i, j)
+    disp, y = rec.displacements, rec.depths
+    dt_ns = round(d.dt * 1e9)
+    n1 = d.n_steps + 1
+    per_step: list[tuple[int, tuple[str, ...]]] = []
+    counts = np.zeros(3, dtype=int)
+    first_error = first_reloc = None
+    updates = 0
+    t0 = time.process_time()
+    for k in range(n1):
+        stamp = 1_000_000_000 + k * dt_ns
+        v = disp[min(k + 1, n1 - 1)] / d.dt
+        mapper.add_velocity(stamp, float(v[0]), float(v[1]))
+        got = mapper.add_depth(stamp, float(y[k]) + RANGE_OFFSET)
+        for _ in got:
+            if first_reloc is None and any(ev.kind == 'relocalizing'
+                                           for ev in mapper.pop_events()):
+                first_reloc = updates
+            h = mapper.health()
+            counts[h.level] += 1
+            if h.level == ERROR and first_error is None:
+                first_error = updates
+            if levels:
+                per_step.append((h.level, h.codes))
+            updates += 1
+    seconds = time.process_time() - t0
+    g = mapper.state
+    theta = np.array(g.theta)
+    theta[0] -= RANGE_OFFSET
+    st = mapper.stats()
+    rejected = sum(n for per in st.rejected.values() for n in per.values())
+    out = {'theta': theta, 'position': np.array(g.position), 'updates': updates,
+           'relocalizations': st.relocalizations, 'numerical': st.numerical,
+           'rejected': rejected, 'velocity_gaps': st.velocity_gaps, 'ok_steps': int(counts[OK]),
+           'warn_steps': int(counts[WARN]), 'error_steps': int(counts[ERROR]),
+           'first_error_step': first_error, 'first_relocalization_step': first_reloc,
+           'final_level': int(mapper.health().level),
+           'seconds': seconds}
+    if levels:
+        out['levels'] = per_step
+    return out
+
+
+class BatchHealth:
+    """The health level and the relocalization trigger of ``OnlineMapper`` over a batch of runs.
+
+    The statistics of :class:`~wiener_mapping.stream.health.HealthMonitor` (docs/health.md §1)
+    computed with the same operations in the same order, vectorized over the runs: the gated
+    share and NIS of the last ``window`` pairs (running sums, as the monitor keeps them), the
+    position std ``√λmax(P)``, the drift test over ``drift_window`` pairs. :meth:`observe`
+    returns the level of every run after the pair, and records per run the first pair at which
+    the pipeline would start a relocalization (window full and gated share ≥
+    ``recovery_trigger``, or the drift test failing). Only the codes of :data:`BATCH_CODES`
+    are evaluated; ``test/bench/test_reproduce.py`` checks the levels per pair against the
+    pipeline's own monitor.
+    """
+
+    def __init__(self, config: MapperConfig, batch: int, displacement_dim: int = 2) -> None:
+        th: HealthThresholds = config.health_thresholds
+        self.th = th
+        self.trigger_share = config.recovery_settings.trigger
+        self.recovery = config.recovery_settings.enabled
+        monitor = HealthMonitor(th)
+        self.drift_bound = monitor.drift_bound
+        self.nis_hi = np.array([math.nan] + [monitor.nis_bounds(k)[1]
+                                            for k in range(1, th.window + 1)])
+        b = batch
+        self.count = 0
+        self._gated = np.zeros((th.window, b), dtype=bool)
+        self._nu2 = np.zeros((th.window, b))
+        self._n_gated = np.zeros(b, dtype=int)
+        self._nis_sum = np.zeros(b)
+        n = th.drift_window + 1
+        self._x = np.zeros((n, b, 2))
+        self._p = np.zeros((n, b, 2, 2))
+        self._d = np.zeros((n, displacement_dim))
+        self._c = np.zeros((n, 2, 2))
+        self._disp_sum = np.zeros(displacement_dim)
+        self._cov_sum = np.zeros((2, 2))
+        self.trigger_step = np.full(b, -1)
+        self.first_error_step = np.full(b, -1)
+        self.steps = np.zeros((3, b), dtype=int)
+        self.code_steps = {c: np.zeros(b, dtype=int) for c in BATCH_CODES}
+        self.max_share = np.zeros(b)           # over full windows
+        self.max_drift = np.zeros(b)
+        self.level = np.zeros(b, dtype=int)
+
+    def observe(self, nu: np.ndarray, position: np.ndarray, position_cov: np.ndarray,
+                displacement: np.ndarray, step_cov: np.ndarray) -> np.ndarray:
+        """One pair of every run: normalized innovations ``nu`` ``(B,)``, the updated position
+        ``(B, 2)`` (m) and its covariance ``(B, 2, 2)`` (m²), the step's displacement ``(2,)``
+        (m, shared) and its covariance ``(2, 2)`` (m²). Returns the level of every run."""
+        th = self.th
+        t = self.count
+        # drift (HealthMonitor._observe_track)
+        self._disp_sum = self._disp_sum + displacement
+        self._cov_sum = self._cov_sum + step_cov
+        n = th.drift_window
+        slot = t % (n + 1)
+        self._x[slot], self._p[slot] = position, position_cov
+        self._d[slot], self._c[slot] = self._disp_sum, self._cov_sum
+        drift = np.full(nu.shape, math.nan)
+        if t >= n:
+            old = (t - n) % (n + 1)
+            d = (position - self._x[old]) - (self._disp_sum - self._d[old])
+            cov = position_cov + self._p[old] + (self._cov_sum - self._c[old])
+            drift = _mahalanobis(d, 0.5 * (cov + np.swapaxes(cov, -1, -2)))
+        # the window (HealthMonitor.observe)
+        with np.errstate(invalid='ignore'):
+            gated = ~np.isfinite(nu) | (np.abs(nu) > th.gate)
+        nu2 = np.where(gated, 0.0, nu * nu)
+        w = th.window
+        slot = t % w
+        self._n_gated = self._n_gated + gated
+        self._nis_sum = self._nis_sum + nu2
+        if t >= w:
+            self._n_gated = self._n_gated - self._gated[slot]
+            self._nis_sum = self._nis_sum - self._nu2[slot]
+        self._gated[slot], self._nu2[slot] = gated, nu2
+        self.count = t + 1
+        a, b, dd = position_cov[:, 0, 0], position_cov[:, 0, 1], position_cov[:, 1, 1]
+        half = 0.5 * (a + dd)
+        rad = np.sqrt(np.maximum(0.25 * (a - dd) ** 2 + b * b, 0.0))
+        std = np.sqrt(np.maximum(half + rad, 0.0))
+        # the assessment (HealthMonitor.assess), codes of BATCH_CODES only
+        nw = min(self.count, w)
+        share = self._n_gated / nw
+        k = nw - self._n_gated
+        with np.errstate(invalid='ignore', divide='ignore'):
+            nis = np.where(k > 0, np.maximum(self._nis_sum, 0.0) / np.maximum(k, 1), math.nan)
+        big = nw >= min(w, 10)
+        gated_error = big & (share >= th.gated_error)
+        gated_warn = big & ~gated_error & (share >= th.gated_warn)
+        std_error = std > th.position_std_error
+        std_warn = ~std_error & (std > th.position_std_warn)
+        accuracy = (std * math.sqrt(CHI2_2_95) > th.accuracy) if th.accuracy > 0.0 else \
+            np.zeros_like(std_error)
+        drifting = np.isfinite(drift) & (drift > self.drift_bound)
+        nis_warn = (k >= 10) & (nis > self.nis_hi[k])
+        error = gated_error | std_error | accuracy
+        warn = gated_warn | std_warn | drifting | nis_warn
+        level = np.where(error, ERROR, np.where(warn, WARN, OK))
+        for code, hit in (('gated', gated_error | gated_warn), ('position_std', std_error | std_warn),
+                          ('accuracy', accuracy), ('drift', drifting), ('nis', nis_warn)):
+            self.code_steps[code] += hit
+        self.steps[level, np.arange(level.size)] += 1
+        self.first_error_step = np.where((self.first_error_step < 0) & error, t,
+                                         self.first_error_step)
+        if self.count >= w:
+            self.max_share = np.maximum(self.max_share, share)
+            fire = (share >= self.trigger_share) | drifting
+            if self.recovery:
+                self.trigger_step = np.where((self.trigger_step < 0) & fire, t, self.trigger_step)
+        self.max_drift = np.fmax(self.max_drift, drift)
+        self.level = level
+        return level
+
+
+def _mahalanobis(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``dᵀ cov⁻¹ d`` per run by the Cholesky factor (NaN where it fails), as the monitor."""
+    try:
+        low = np.linalg.cholesky(cov)
+        z = np.linalg.solve(low, d[..., None])[..., 0]
+        return np.einsum('...i,...i->...', z, z)
+    except np.linalg.LinAlgError:
+        out = np.full(d.shape[:-1], math.nan)
+        for r in range(d.shape[0]):
+            try:
+                z = np.linalg.solve(np.linalg.cholesky(cov[r]), d[r])
+            except np.linalg.LinAlgError:
+                continue
+            out[r] = float(z @ z)
+        return out
+
+
+def guard_failures(z: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """Runs whose joint state fails the pipeline's numerical guard (``stream.guard.healthy``:
+    a non-finite estimate, an asymmetric Σθ or P beyond 1e-9 of their largest entry, Σθ not
+    positive definite, P not positive definite); ``z`` ``(B, 2 + K)``, ``Z`` ``(B, 2 + K, 2 + K)``."""
+    bad = ~np.isfinite(z).all(axis=-1) | ~np.isfinite(Z).all(axis=(-2, -1))
+    for block in (Z[:, 2:, 2:], Z[:, :2, :2]):
+        scale = np.abs(block).max(axis=(-2, -1))
+        asym = np.abs(block - np.swapaxes(block, -1, -2)).max(axis=(-2, -1))
+        bad |= asym > 1e-9 * scale
+    p = Z[:, :2, :2]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        bad |= ~((p[:, 0, 0] > 0.0) & (p[:, 1, 1] - p[:, 1, 0] ** 2 / p[:, 0, 0] > 0.0))
+    sig = np.where(bad[:, None, None], np.eye(Z.shape[-1] - 2), Z[:, 2:, 2:])
+    try:
+        np.linalg.cholesky(sig)
+    except np.linalg.LinAlgError:
+        for r in np.flatnonzero(~bad):
+            try:
+                np.linalg.cholesky(sig[r])
+            except np.linalg.LinAlgError:
+                bad[r] = True
+    return bad
 
 
 def build_tasks(study: str, a: argparse.Namespace, done: set[tuple[str, int, int, str]]
                 ) -> list[Task]:
     """Pending tasks of a study: per-run tasks, or chunks of ``--batch`` runs for the filters."""
-    pairs = run_pairs(a.trajectories, a.thetas, a.runs)
+    pairs = (run_pairs(a.trajectories, a.thetas, a.runs) if getattr(a, 'pairs', None) is None
+             else [tuple(p) for p in a.pairs])
     tasks: list[Task] = []
     for sigma in a.sigma_w2:
         for method in a.methods:
@@ -376,8 +686,10 @@ def run_study(study: str, a: argparse.Namespace) -> int:
         os.nice(a.nice)   # in-process run; pool workers get the niceness from run_tasks
     writer = ResultWriter(a.results_dir)
     done: set[tuple[str, int, int, str]] = set()
+    tag = 'health' if getattr(a, 'health', False) else ''
     for sigma in a.sigma_w2:
-        done.update(run_key(ln) for ln in load_results(result_path(a.results_dir, study, sigma)))
+        done.update(run_key(ln) for ln in load_results(result_path(a.results_dir, study, sigma,
+                                                                   tag)))
     tasks = build_tasks(study, a, done)
     total = sum(len(t.pairs) for t in tasks)
     n_pairs = len(run_pairs(a.trajectories, a.thetas, a.runs))
@@ -393,7 +705,7 @@ def run_study(study: str, a: argparse.Namespace) -> int:
         return tqdm(total=total, unit='run', desc=study, smoothing=0.05, disable=a.quiet)
 
     def finish(task: Task, lines: list[dict[str, Any]]) -> None:
-        writer.append(task.study, task.sigma_w2, lines)
+        writer.append(task.study, task.sigma_w2, lines, tag)
         if bar is not None:
             bar.update(len(lines))
 
@@ -453,6 +765,8 @@ def settings_label(study: str, method: str, s: dict[str, Any]) -> str:
         parts.append(f'gate={s["gate"]:g}σ')
         if s.get('saturation') is not None:
             parts.append(f'saturation={s["saturation"]:g}σ')
+        if s.get('health'):
+            parts.append('with the pipeline\'s health statistics')
     if s.get('seed', 0) != 0:
         parts.append(f'seed={s["seed"]}')
     return ', '.join(parts)
@@ -485,7 +799,8 @@ def load_groups(results_dir: Path) -> list[Group]:
     """Every (study, σw², method, settings) group in ``results_dir`` (duplicate keys counted once)."""
     groups: dict[tuple[str, float, str, str], Group] = {}
     for path in sorted(Path(results_dir).glob('*.jsonl')):
-        study, _, sigma_text = path.stem.partition('_')
+        study, _, rest = path.stem.partition('_')
+        sigma_text = rest.partition('_')[0]      # <study>_<σw²>[_<tag>]
         if study not in STUDIES:
             continue
         seen: set[tuple[str, int, int, str]] = set()
@@ -741,12 +1056,162 @@ def run_summary(a: argparse.Namespace) -> int:
     return 0
 
 
+# ================================================================================ pipeline
+def _health_lines(results_dir: Path, sigma_w2: float) -> list[dict[str, Any]]:
+    """The batched runs with health statistics (``online_<σw²>_health.jsonl``), one per (i, j)."""
+    seen: dict[tuple[int, int], dict[str, Any]] = {}
+    for ln in load_results(result_path(results_dir, 'online', sigma_w2, 'health')):
+        if ln.get('method') == 'joint' and ln['settings'].get('health'):
+            seen.setdefault((int(ln['i']), int(ln['j'])), ln)
+    return list(seen.values())
+
+
+def _design_order(lines: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Lines sorted by the position of their (i, j) in :func:`run_pairs`' order."""
+    order = {p: k for k, p in enumerate(run_pairs(100, 100))}
+    return sorted(lines, key=lambda ln: order.get((int(ln['i']), int(ln['j'])), 10 ** 9))
+
+
+def run_pipeline(a: argparse.Namespace) -> int:
+    """Every batched run the pipeline would act on (``acts``: a relocalization trigger or the
+    numerical guard), message by message through ``OnlineMapper`` (:func:`mapper_run`), in the
+    design's order; appended to ``pipeline_<σw²>.jsonl`` (resumable)."""
+    if a.nice:
+        os.nice(a.nice)
+    writer = ResultWriter(a.results_dir)
+    failures = 0
+    for sigma in a.sigma_w2:
+        lines = _design_order(_health_lines(a.results_dir, sigma))
+        want = [ln for ln in lines if ln.get('acts')]
+        if a.pairs:
+            chosen = {tuple(p) for p in a.pairs}
+            want = [ln for ln in lines if (int(ln['i']), int(ln['j'])) in chosen]
+        done = {(int(ln['i']), int(ln['j'])) for ln in load_results(
+            result_path(a.results_dir, 'pipeline', sigma))}
+        todo = [ln for ln in want if (int(ln['i']), int(ln['j'])) not in done]
+        if a.limit is not None:
+            todo = todo[:a.limit]
+        print(f'pipeline σw²={sigma:g}: {len(want)} runs selected, {len(todo)} pending',
+              flush=True)
+        for ln in todo:
+            s = ln['settings']
+            d = ThesisDesign(n_steps=int(s['steps']), sigma_w2=sigma, input_kind=s['input'],
+                             seed=int(s['seed']))
+            i, j = int(ln['i']), int(ln['j'])
+            try:
+                r = mapper_run(d, i, j, float(s['gate']), s.get('saturation'))
+            except Exception as exc:      # report and keep going; the run stays pending
+                failures += 1
+                print(f'error: pipeline run ({i}, {j}): {exc!r}', file=sys.stderr)
+                continue
+            err = float(theta_error(d.theta(j), r.pop('theta')))
+            r.pop('position')
+            out = {'method': 'pipeline', 'i': i, 'j': j, 'sigma_w2': sigma,
+                   'settings': {k: v for k, v in s.items() if k != 'history'},
+                   'error': _sig(err), 'batch_error': ln['error'],
+                   'seconds': _sig(r.pop('seconds'), 4), **r}
+            writer.append('pipeline', sigma, [out])
+            print(f'  ({i}, {j}): error {err:.4g} (batched {ln["error"]}), '
+                  f'{out["relocalizations"]} relocalizations, {out["error_steps"]} ERROR and '
+                  f'{out["warn_steps"]} WARN updates, {out["seconds"]} s', flush=True)
+    return failures
+
+
+def health_rows(health: Sequence[dict[str, Any]], pipeline: dict[tuple[int, int], dict[str, Any]],
+                runs: int | None = None) -> list[str]:
+    """The §5.8 table of docs/health.md: the study's runs with the product's path.
+
+    A run the pipeline does not act on is the batched run (its statistics never reach a
+    relocalization trigger or the guard), so its error and its health are the batched ones;
+    a run it acts on is taken from ``pipeline`` (message by message through ``OnlineMapper``).
+    ``runs`` keeps the first ``runs`` of the design's order.
+    """
+    lines = _design_order(health)
+    if runs is not None:
+        order = set(run_pairs(100, 100, runs))
+        lines = [ln for ln in lines if (int(ln['i']), int(ln['j'])) in order]
+    prod, batch = [], []
+    acted = pending = relocated = err_runs = warn_runs = final_err = 0
+    bad_flagged = bad = false_err = good = 0
+    for ln in lines:
+        batch.append(ln['error'])
+        key = (int(ln['i']), int(ln['j']))
+        rec = pipeline.get(key) if ln.get('acts') else ln
+        if ln.get('acts'):
+            acted += 1
+            if rec is None:
+                pending += 1
+                continue
+            relocated += rec['relocalizations'] > 0
+        e = rec['error']
+        prod.append(e)
+        flagged = rec['error_steps'] > 0
+        err_runs += flagged
+        warn_runs += rec['warn_steps'] > 0
+        final_err += rec['final_level'] == ERROR
+        if e is None or e > DIVERGED:
+            bad += 1
+            bad_flagged += flagged
+        else:
+            good += 1
+            false_err += flagged
+    sp, sb = summarize(prod), summarize(batch)
+    above = sum(1 for e in prod if e is None or e > DIVERGED)
+    above_b = sum(1 for e in batch if e is None or e > DIVERGED)
+    n = len(lines)
+    return ['| runs | with the product\'s path: > 1 | median | batched filter alone: > 1 | median | '
+            'acted on (trigger or guard) | not yet through the pipeline | relocalized | '
+            'flagged ERROR | flagged WARN | ERROR at the end | runs > 1 flagged ERROR | '
+            'runs ≤ 1 flagged ERROR (false) |',
+            '|---|---|---|---|---|---|---|---|---|---|---|---|---|',
+            f'| {n} | {above} ({100 * above / max(len(prod), 1):.2f} %) | {_fmt(sp.get("median"))} | '
+            f'{above_b} ({100 * above_b / max(n, 1):.2f} %) | {_fmt(sb.get("median"))} | {acted} | '
+            f'{pending} | {relocated} | {err_runs} | {warn_runs} | {final_err} | '
+            f'{bad_flagged} of {bad} | {false_err} of {good} |']
+
+
+def run_health_summary(a: argparse.Namespace) -> int:
+    """Print the §5.8 table for every σw² with health records."""
+    for sigma in a.sigma_w2:
+        health = _health_lines(a.results_dir, sigma)
+        if not health:
+            print(f'no health records for σw² = {sigma:g} in {a.results_dir}', file=sys.stderr)
+            continue
+        pipe = {(int(ln['i']), int(ln['j'])): ln
+                for ln in load_results(result_path(a.results_dir, 'pipeline', sigma))}
+        print(f'σw² = {sigma:g}')
+        print('\n'.join(health_rows(health, pipe, a.runs)))
+        acting = [ln for ln in _design_order(health) if ln.get('acts')]
+        for ln in acting:
+            p = pipe.get((int(ln['i']), int(ln['j'])))
+            why = 'guard' if ln.get('guard_step') is not None else f'trigger at pair {ln["trigger_step"]}'
+            tail = ('pending' if p is None else
+                    f'pipeline {p["error"]}, {p["relocalizations"]} relocalizations, '
+                    f'first ERROR at {p["first_error_step"]}, final level {p["final_level"]}')
+            print(f'  ({ln["i"]}, {ln["j"]}) {why}: batched {ln["error"]}; {tail}')
+        calm = [ln['max_drift'] for ln in health if not ln.get('acts') and ln.get('max_drift')]
+        share = [ln['max_share'] for ln in health if not ln.get('acts') and ln.get('max_share') is not None]
+        if calm:
+            print(f'  runs not acted on: largest drift statistic {max(calm):.3g} (bound '
+                  f'{-2 * math.log(MapperConfig().health_thresholds.drift_alpha):.3g}), largest gated share '
+                  f'of a full window {max(share):.3g}')
+    return 0
+
+
 # ================================================================================ CLI
 def _positive_int(text: str) -> int:
     v = int(text)
     if v < 1:
         raise argparse.ArgumentTypeError(f'expected a positive integer, got {text}')
     return v
+
+
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        i, j = (int(v) for v in text.split(','))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected I,J (two integers), got {text!r}') from None
+    return i, j
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -806,6 +1271,27 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument('--joint-saturation', type=float, default=2.0,
                            help='joint filter: innovation saturation in standard deviations '
                            '(0: none, gated updates are skipped)')
+            s.add_argument('--health', action='store_true',
+                           help='joint filter: also the pipeline\'s health statistics and '
+                           'relocalization trigger per run, into <study>_<σw²>_health.jsonl '
+                           '(docs/health.md §5.8)')
+        if study == 'online':
+            s.add_argument('--pairs', type=_pair, nargs='+', default=None, metavar='I,J',
+                           help='run these (i, j) instead of the first RUNS of the order')
+    s = sub.add_parser('pipeline', help='the runs the pipeline acts on (health records), '
+                       'message by message through OnlineMapper (docs/health.md §5.8)',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument('--sigma-w2', nargs='+', type=float, default=[0.01])
+    s.add_argument('--pairs', type=_pair, nargs='+', default=None, metavar='I,J',
+                   help='these recorded runs instead of the acted-on ones')
+    s.add_argument('--limit', type=int, default=None, help='at most this many runs now')
+    s.add_argument('--nice', type=int, default=0, help='niceness increment')
+    s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
+    s = sub.add_parser('health-summary', help='the docs/health.md §5.8 table from the health '
+                       'and pipeline records', formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument('--sigma-w2', nargs='+', type=float, default=[0.01])
+    s.add_argument('--runs', type=int, default=None, help='the first RUNS of the design order')
+    s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
     s = sub.add_parser('summary', help='tables and figures from the JSONL results',
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument('--results-dir', type=Path, default=RESULTS_DIR)
@@ -819,6 +1305,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.command == 'summary':
         return run_summary(a)
+    if a.command == 'pipeline':
+        return 1 if run_pipeline(a) else 0
+    if a.command == 'health-summary':
+        return run_health_summary(a)
     return 1 if run_study(a.command, a) else 0
 
 

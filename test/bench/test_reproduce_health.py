@@ -1,0 +1,103 @@
+"""The thesis's online study with the pipeline's health and recovery (docs/health.md §5.8):
+the batched joint filter with the batched health statistics of bench/reproduce.py against the
+same runs fed message by message through ``OnlineMapper``."""
+
+from __future__ import annotations
+
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from helpers import load_bench_script
+from wiener_mapping.filters import FilterPrior, make_filter
+from wiener_mapping.stream.health import WARN
+from wiener_mapping_sim.survey import ThesisDesign
+
+T = 300
+#: (0, 0) and (1, 1) never reach a trigger within T; (61, 83) (one of the study's three runs
+#: above 1) reaches it at pair 49, as soon as the window is full.
+PAIRS = [(0, 0), (1, 1), (61, 83)]
+
+
+@pytest.fixture(scope='module')
+def rp() -> ModuleType:
+    return load_bench_script('reproduce')
+
+
+def _batched(rp: ModuleType, d: ThesisDesign) -> tuple[list[np.ndarray], object, object,
+                                                      np.ndarray]:
+    """The batched filter over PAIRS step by step through the bench's health block; the levels
+    after every pair ``(T + 1, B)``, the BatchHealth, the final summary and the guard steps."""
+    f = make_filter('joint', d.basis, d.process_noise_density, d.sigma_v2, gate=4.0,
+                    saturation=2.0)
+    b = len(PAIRS)
+    state = f.initial(FilterPrior(d.prior.mean, d.prior.cov, d.x0_mean, d.step_cov), (b,))
+    rec = d.record(*PAIRS[0])
+    thetas = np.stack([d.theta(j) for _, j in PAIRS])
+    xs = {i: d.trajectory(i) for i, _ in PAIRS}
+    y = np.stack([d.basis.features(xs[i]) @ thetas[k] + d.noise(i)
+                  for k, (i, _) in enumerate(PAIRS)], axis=1)
+    health = rp.BatchHealth(rp.study_mapper_config(d, 4.0, 2.0), b)
+    guard = np.full(b, -1)
+    levels = []
+    for t in range(T + 1):
+        state, _, _ = rp._health_block(f, state, rec.displacements[t:t + 1], rec.dts[t:t + 1],
+                                       y[t:t + 1], np.zeros(0, dtype=int), health, guard)
+        levels.append(health.level.copy())
+    return levels, health, f.summary(state), guard
+
+
+def test_pipeline_equals_the_batched_filter_until_it_acts_and_levels_agree(rp: ModuleType
+                                                                          ) -> None:
+    d = ThesisDesign(n_steps=T, sigma_w2=0.01)
+    levels, health, final, guard = _batched(rp, d)
+    levels = np.array(levels)
+    assert np.all(guard < 0)
+    for k, (i, j) in enumerate(PAIRS):
+        r = rp.mapper_run(d, i, j, 4.0, 2.0, levels=True)
+        assert r['updates'] == T + 1 and r['rejected'] == 0 and r['velocity_gaps'] == 0
+        mine = np.array([lv for lv, _ in r['levels']])
+        trig = int(health.trigger_step[k])
+        if trig < 0:
+            # nothing fired: the same estimate (up to the rounding of u·dt) and the same level
+            # after every pair
+            assert r['relocalizations'] == 0 and r['first_relocalization_step'] is None
+            assert np.allclose(r['theta'], final.theta[k], rtol=0, atol=1e-9)
+            assert np.allclose(r['position'], final.position[k], rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(mine, levels[:, k])
+        else:
+            # the pipeline starts its relocalization at the pair the batched trigger names,
+            # and agrees on every level before it
+            assert r['first_relocalization_step'] == trig == 49
+            np.testing.assert_array_equal(mine[:trig], levels[:trig, k])
+        # the codes the batched statistics evaluate are the only ones the pipeline raised
+        # before it acted
+        upto = T + 1 if trig < 0 else trig
+        seen = {c for _, codes in r['levels'][:upto] for c in codes}
+        assert seen <= set(rp.BATCH_CODES)
+    # the trigger of (61, 83) is a gated share of at least 20 %: WARN at least, as the pipeline
+    assert levels[49, 2] >= WARN
+
+
+def test_health_option_writes_its_own_records_and_the_summary(rp: ModuleType, tmp_path) -> None:
+    args = ['online', '--methods', 'joint', '--sigma-w2', '0.01', '--steps', '120',
+            '--pairs', '0,0', '61,83', '--batch', '2', '--history', '4', '--health',
+            '--workers', '1', '--quiet', '--results-dir', str(tmp_path)]
+    assert rp.main(args) == 0
+    lines = rp.load_results(tmp_path / 'online_0.01_health.jsonl')
+    assert not (tmp_path / 'online_0.01.jsonl').exists()
+    assert {(ln['i'], ln['j']) for ln in lines} == {(0, 0), (61, 83)}
+    by = {(ln['i'], ln['j']): ln for ln in lines}
+    assert by[(61, 83)]['acts'] and by[(61, 83)]['trigger_step'] == 49
+    assert not by[(0, 0)]['acts'] and by[(0, 0)]['trigger_step'] is None
+    assert rp.main(['pipeline', '--results-dir', str(tmp_path)]) == 0
+    pipe = rp.load_results(tmp_path / 'pipeline_0.01.jsonl')
+    assert [(ln['i'], ln['j']) for ln in pipe] == [(61, 83)]
+    assert pipe[0]['relocalizations'] >= 1
+    rows = rp.health_rows(lines, {(61, 83): pipe[0]})
+    assert rows[2].startswith('| 2 |')
+    # the study's summary reads the tagged file as its own group
+    groups = rp.load_groups(tmp_path)
+    assert [g.label for g in groups] == ["T=120, gate=4σ, saturation=2σ, with the pipeline's "
+                                         'health statistics']
