@@ -692,7 +692,8 @@ def run_study(study: str, a: argparse.Namespace) -> int:
                                                                    tag)))
     tasks = build_tasks(study, a, done)
     total = sum(len(t.pairs) for t in tasks)
-    n_pairs = len(run_pairs(a.trajectories, a.thetas, a.runs))
+    n_pairs = (len(run_pairs(a.trajectories, a.thetas, a.runs))
+               if getattr(a, 'pairs', None) is None else len(a.pairs))
     print(f'{study}: {n_pairs} runs per method and σw² selected, {total} pending '
           f'({len(tasks)} tasks), T = {a.steps}, workers = {a.workers}', flush=True)
     if not tasks:
