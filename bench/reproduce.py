@@ -1190,11 +1190,16 @@ def run_health_summary(a: argparse.Namespace) -> int:
                     f'pipeline {p["error"]}, {p["relocalizations"]} relocalizations, '
                     f'first ERROR at {p["first_error_step"]}, final level {p["final_level"]}')
             print(f'  ({ln["i"]}, {ln["j"]}) {why}: batched {ln["error"]}; {tail}')
+        ran = [(ln, pipe[(int(ln['i']), int(ln['j']))]) for ln in acting
+               if (int(ln['i']), int(ln['j'])) in pipe and ln.get('guard_step') is None]
+        same = sum(p.get('first_relocalization_step') == ln['trigger_step'] for ln, p in ran)
+        print(f'  the pipeline\'s first relocalization started at the batched trigger pair in '
+              f'{same} of {len(ran)} runs')
         calm = [ln['max_drift'] for ln in health if not ln.get('acts') and ln.get('max_drift')]
         share = [ln['max_share'] for ln in health if not ln.get('acts') and ln.get('max_share') is not None]
         if calm:
-            print(f'  runs not acted on: largest drift statistic {max(calm):.3g} (bound '
-                  f'{-2 * math.log(MapperConfig().health_thresholds.drift_alpha):.3g}), largest gated share '
+            print(f'  runs not acted on: largest drift statistic {max(calm):.4g} (bound '
+                  f'{-2 * math.log(MapperConfig().health_thresholds.drift_alpha):.4g}), largest gated share '
                   f'of a full window {max(share):.3g}')
     return 0
 
