@@ -453,8 +453,8 @@ def mapper_run(d: ThesisDesign, i: int, j: int, gate: float, saturation: float |
 
     Velocity ``u_k`` and depth ``ȳ_k + RANGE_OFFSET`` are both stamped ``t_k = 1 s + k·dt``;
     under zero-order hold the pair at ``t_{k+1}`` integrates ``u_k·dt``, the design's
-    displacement. Returns the final θ (θ₀ moved back), position, the pipeline's counters and
-    the health per update (level and codes of every update when ``levels``) and the update at
+    displacement. Returns the final θ (θ₀ moved back), position, the pipeline's counters, the
+    updates that carried each health code (``code_updates``) and the health per update (level and codes of every update when ``levels``) and the update at
     which the first relocalization started.
     """
     from wiener_mapping.stream.mapper import OnlineMapper   # heavier import, only here
@@ -467,6 +467,7 @@ def mapper_run(d: ThesisDesign, i: int, j: int, gate: float, saturation: float |
     per_step: list[tuple[int, tuple[str, ...]]] = []
     counts = np.zeros(3, dtype=int)
     first_error = first_reloc = None
+    code_updates: dict[str, int] = {}
     updates = 0
     t0 = time.process_time()
     for k in range(n1):
@@ -480,6 +481,8 @@ def mapper_run(d: ThesisDesign, i: int, j: int, gate: float, saturation: float |
                 first_reloc = updates
             h = mapper.health()
             counts[h.level] += 1
+            for c in h.codes:
+                code_updates[c] = code_updates.get(c, 0) + 1
             if h.level == ERROR and first_error is None:
                 first_error = updates
             if levels:
@@ -496,6 +499,7 @@ def mapper_run(d: ThesisDesign, i: int, j: int, gate: float, saturation: float |
            'rejected': rejected, 'velocity_gaps': st.velocity_gaps, 'ok_steps': int(counts[OK]),
            'warn_steps': int(counts[WARN]), 'error_steps': int(counts[ERROR]),
            'first_error_step': first_error, 'first_relocalization_step': first_reloc,
+           'code_updates': code_updates,
            'final_level': int(mapper.health().level),
            'seconds': seconds}
     if levels:
