@@ -1199,6 +1199,12 @@ def run_health_summary(a: argparse.Namespace) -> int:
         same = sum(p.get('first_relocalization_step') == ln['trigger_step'] for ln, p in ran)
         print(f'  the pipeline\'s first relocalization started at the batched trigger pair in '
               f'{same} of {len(ran)} runs')
+        ratio = [p['error'] / ln['error'] for ln, p in ran
+                 if p.get('error') and ln.get('error') and ln['error'] <= DIVERGED]
+        if ratio:
+            q = np.percentile(ratio, [0, 50, 100])
+            print(f'  acted-on runs ≤ 1 in the batched filter: pipeline error / batched error '
+                  f'median {q[1]:.4g} (range {q[0]:.4g}–{q[2]:.4g}, {len(ratio)} runs)')
         calm = [ln['max_drift'] for ln in health if not ln.get('acts') and ln.get('max_drift')]
         share = [ln['max_share'] for ln in health if not ln.get('acts') and ln.get('max_share') is not None]
         if calm:
