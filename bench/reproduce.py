@@ -517,7 +517,7 @@ class BatchHealth:
     returns the level of every run after the pair, and records per run the first pair at which
     the pipeline would start a relocalization (window full and gated share ≥
     ``recovery_trigger``, or the drift test failing). Only the codes of :data:`BATCH_CODES`
-    are evaluated; ``test/bench/test_reproduce.py`` checks the levels per pair against the
+    are evaluated; ``test/bench/test_reproduce_health.py`` checks the levels per pair against the
     pipeline's own monitor.
     """
 
