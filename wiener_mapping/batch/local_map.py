@@ -193,11 +193,12 @@ def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
         raise EstimatorError(msg) from None
 
 
-def _conditional_map_cov(design: _Design, w: np.ndarray, var0: np.ndarray) -> np.ndarray:
-    """``Σθ|u = Λθθ⁻¹`` over all K features (m²): the map's covariance given the current path
-    and residual (features no depth reaches keep their prior variance, uncorrelated)."""
+def _conditional_map_cov(design: _Design, info: np.ndarray, var0: np.ndarray) -> np.ndarray:
+    """``Σθ|u = Λθθ⁻¹`` over all K features (m²) from the precision ``info`` over the design's
+    features (:func:`_map_information`): the map's covariance given the current path and
+    residual (features no depth reaches keep their prior variance, uncorrelated)."""
     f = design.features
-    fac = _cholesky(_map_information(design, w, var0[f]))
+    fac = _cholesky(info)
     sig = np.diag(var0)
     inner = cho_solve(fac, np.eye(f.size), check_finite=False)
     sig[np.ix_(f, f)] = 0.5 * (inner + inner.T)
@@ -435,14 +436,16 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
         w = _weights(e, r, kappa) / r
         extra = None
         sig = None
+        info = None
         here = cost
         if marginal:
-            sig = _conditional_map_cov(design, w, var0)
+            info = _map_information(design, w, var0[f])      # once: here and in the solve
+            sig = _conditional_map_cov(design, info, var0)
             v, grad, hess = _map_variance_terms(design, sig, w, step=True)
             # ½ δxᵀHδx + gᵀδx at x = x̄ + δx: H x − (H x̄ − g) in the normal equations
             extra = (hess, np.einsum('tij,tj->ti', hess, u[:, :2]) - grad)
             here = cost + 0.5 * float(np.sum(w * v))
-        solve = _Normal(prior, design, w, var0[f], extra)
+        solve = _Normal(prior, design, w, var0[f], extra, info)
         # linearized depths: y_t + g_tᵀx̄_t = g_tᵀx_t + φ_tᵀθ + b_t
         z = y + np.einsum('ti,ti->t', design.grad, u[:, :2])
         u_new, th_new = solve.solve(z, mu0[f])
@@ -483,7 +486,8 @@ class _Normal:
     ``Λuθ`` sparse, ``S = Λθθ − ΛθuΛuu⁻¹Λuθ`` dense over the touched features."""
 
     def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray,
-                 extra: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 extra: tuple[np.ndarray, np.ndarray] | None = None,
+                 info_theta: np.ndarray | None = None) -> None:
         nb = prior.nb
         t1 = w.shape[0]
         # regressors of u_t in depth t: [g_t; 1] (the residual enters with weight 1)
@@ -506,7 +510,8 @@ class _Normal:
         cols = np.repeat(phi.col, nb)
         vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
         self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
-        self.info_theta = _map_information(design, w, var0)
+        # Λθθ: given when the caller has formed it already (the marginalized map's step)
+        self.info_theta = _map_information(design, w, var0) if info_theta is None else info_theta
         self.phi = design.phi
         self.prior_info = 1.0 / var0
         self._y: np.ndarray | None = None
