@@ -183,6 +183,13 @@ def _interval_errors_ms(items: list[tuple[Any, int]], rate: float) -> list[float
     return sorted(out)
 
 
+def _schedule_lags_ms(items: list[tuple[Any, int]], rate: float) -> list[float]:
+    """Each arrival's lag (ms) behind the recorded schedule scaled by 1/rate, from the first
+    stamp; a constant lag is transport latency, a growing one is pacing that accumulates."""
+    s0 = _stamp_ns(items[0][0].header.stamp)
+    return [(r - (_stamp_ns(m.header.stamp) - s0) / rate) / 1e6 for m, r in items]
+
+
 def test_replay_at_rate_two_keeps_the_recorded_timing(replay_bag):
     rate = 2.0
     with ProbeNode('test_subscriber') as probe:
@@ -203,12 +210,16 @@ def test_replay_at_rate_two_keeps_the_recorded_timing(replay_bag):
     for inbox in (vel, alt):
         # Paced, not a burst (a burst or the wrong rate errs by the full 25 ms interval): the
         # median interval is right. A tail bound would measure the receiving process's
-        # scheduling on a shared machine, not the replay; the span below shows that a late
-        # message does not delay the ones after it (pacing against the clock, not sleeps).
+        # scheduling on a shared machine, not the replay; so would the span from the first to
+        # the last arrival, since either can be late. The medians below show instead that a
+        # late message does not delay the ones after it (pacing against the clock, not sleeps):
+        # each arrival's lag behind the recorded schedule is the same in both halves.
         errs = _interval_errors_ms(inbox.items, rate)
         assert statistics.median(errs) < 5.0, (errs, log)
-        span = inbox.items[-1][1] - inbox.items[0][1]
-        assert abs(span - (N_BAG - 1) * PERIOD_NS / rate) / 1e6 < 20.0, (span, log)
+        lags = _schedule_lags_ms(inbox.items, rate)
+        half = len(lags) // 2
+        drift = statistics.median(lags[half:]) - statistics.median(lags[:half])
+        assert abs(drift) < 5.0, (lags, log)
     # the two topics interleave as recorded: altimeter half a period (/rate) after velocity
     offsets = [(ra - rv) / 1e6 for (_, rv), (_, ra) in zip(vel.items, alt.items)]
     assert abs(statistics.median(offsets) - PERIOD_NS / 2 / rate / 1e6) < 5.0, offsets
