@@ -68,10 +68,16 @@ def _modes(ns: str) -> dict[str, tuple[dict[str, object], dict[str, str]]]:
 def test_every_input_mode_localizes_as_well_as_the_map_frame_inputs(request) -> None:
     ns = unique_namespace(request.node.name)
     modes = _modes(ns)
+    # which estimators read each sensor topic: the sim starts once all of them subscribe (its
+    # own wait covers only velocity and sonar depth, read by three modes each)
+    readers = {'auv/velocity': 3, 'auv/sonar/depth': 3, 'auv/dvl/twist': 1, 'auv/imu': 2,
+               'auv/odometry': 1, 'auv/altimeter': 1, 'auv/pressure': 2,
+               'auv/multibeam/points': 1}
     sim_params = {'speed_factor': 3.0, 'duration_sec': DURATION, 'seed': 3, 'qos_depth': 5000,
                   'vehicle_sensors': True, 'multibeam_beams': 32, 'sonar_rate_hz': 10.0,
                   'heading_std': 0.0,
-                  'process_noise_density': 0.002, 'wait_for_subscribers': len(modes),
+                  'process_noise_density': 0.002,
+                  'wait_for_subscribers': readers['auv/velocity'],
                   'wait_for_ground_truth_subscribers': 1,
                   'wait_for_subscribers_timeout_sec': 60.0}
     estimators = {name: start_node(ESTIMATOR, params,
@@ -90,6 +96,9 @@ def test_every_input_mode_localizes_as_well_as_the_map_frame_inputs(request) -> 
                 probe.wait_for(lambda n=name: probe.node.count_publishers(
                     f'{ns}/{n}/estimator_node/pose') > 0, 60.0, what=f'{name} estimator',
                     process=proc)
+            for topic, n in readers.items():
+                probe.wait_for(lambda t=f'{ns}/{topic}', n=n: probe.node.count_subscribers(t)
+                               >= n, 60.0, what=f'{n} subscribers on {topic}')
             with start_node(SIM, sim_params, remaps={'__ns': ns}) as sim:
                 probe.wait_for(lambda: sim.poll() is not None, 120.0 + DURATION,
                                what='the end of the survey', process=None)
