@@ -112,6 +112,9 @@ estimator_node:
     # local: the position is linearized on the map as it was this long ago [s], so a first
     # pass over new ground gives no position information (0: the current map).
     jacobian_lag: 60.0
+    # local, multibeam ping: the position's regressors are the map's gradients averaged over
+    # the position's Gaussian (a statistical linearization) instead of at its mean.
+    jacobian_blur: false
     # hsgp (joint filter): add the relief above the basis's cut-off to each depth's variance
     # and between a ping's beams.
     unresolved_relief: false

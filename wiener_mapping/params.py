@@ -303,6 +303,11 @@ SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
                               'was this long ago, so a first pass over new ground gives no '
                               'position information (0: the current map; docs/real_seabed.md '
                               '§6.2)', 0.0, 1e5, group='model'),
+    'jacobian_blur': ParamSpec(False, '', 'local, multibeam ping: the position\'s regressors '
+                               'are the map\'s gradients averaged over the position\'s '
+                               'Gaussian (a statistical linearization) instead of at its mean, '
+                               'so relief finer than the position\'s spread does not pull it '
+                               '(docs/multibeam.md §14)', group='model'),
     'unresolved_relief': ParamSpec(False, '', 'hsgp (joint filter): add the relief above the '
                                    'basis\'s cut-off to each depth\'s variance and between a '
                                    'ping\'s beams (docs/multibeam.md §11)', group='model'),

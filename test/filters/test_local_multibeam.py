@@ -125,3 +125,46 @@ def test_hsgp_joint_filter_updates_a_ping() -> None:
     np.testing.assert_allclose(c.cov, c.cov.T, atol=1e-12)
     assert np.linalg.eigvalsh(c.cov).min() > 0.0
     assert np.trace(c.cov[:2, :2]) < np.trace(a.cov[:2, :2])
+
+
+@pytest.mark.parametrize('residual', [0.0, 0.2])
+@pytest.mark.parametrize('lag', [0.0, 2.0])
+def test_the_blurred_jacobian_at_a_vanishing_spread_is_the_point_update(residual: float,
+                                                                        lag: float) -> None:
+    """``blur_jacobian`` averages the gradients over N(m, P): for P → 0 it is the point update
+    (the relative change is of order P / w², 1e-12 here)."""
+    theta = _truth(MODEL, 2)
+    offsets = _swath(16)
+    runs = []
+    for blur in (False, True):
+        filt = LocalJointFilter(MODEL, Q, R, residual_std=residual, saturation=2.0,
+                                jacobian_lag=lag, blur_jacobian=blur)
+        state = _state(filt, p=1e-12)
+        y = MODEL.features(state.position + [0.2, 0.1] + offsets) @ theta
+        runs.append(filt.update_points(state, y, offsets)[0])
+    np.testing.assert_allclose(runs[1].mean, runs[0].mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(runs[1].cov, runs[0].cov, rtol=0, atol=1e-9)
+
+
+def test_the_blurred_jacobian_is_the_point_gradient_averaged_over_the_position() -> None:
+    """The gradients the blurred ping update takes (docs/multibeam.md §14): those of
+    :class:`BumpPointSet` at N(m, P), the Monte Carlo mean of the point gradients at m + ξ,
+    ξ ~ N(0, P), within 5 standard errors of that mean."""
+    from wiener_mapping.models.pointset import BumpPointSet
+    rng = np.random.default_rng(5)
+    theta = _truth(MODEL, 3)
+    m, offsets = np.array([15.0, 12.0]), _swath(8, 4.0)
+    P = np.array([[0.8, 0.2], [0.2, 0.5]])
+    near = np.flatnonzero(np.hypot(*(MODEL.centres - m).T) < 12.0)
+    c, w2 = MODEL.centres[near], MODEL.widths[near] ** 2
+    th = np.concatenate(([theta[0]], theta[near + 1]))
+    want = BumpPointSet(c, w2, m, P, offsets, pairs=False).depth_gradients(th)      # (B, 2)
+    xi = rng.multivariate_normal(np.zeros(2), P, size=4000)
+    zero = np.zeros((2, 2))
+    g = np.array([BumpPointSet(c, w2, m + d, zero, offsets, pairs=False).depth_gradients(th)
+                  for d in xi])                                                      # (n, B, 2)
+    se = g.std(axis=0) / math.sqrt(len(xi))
+    assert np.all(np.abs(g.mean(axis=0) - want) <= 5.0 * se + 1e-12)
+    # and the blur matters at this spread: the average is not the gradient at m
+    at_m = BumpPointSet(c, w2, m, zero, offsets, pairs=False).depth_gradients(th)
+    assert np.abs(at_m - want).max() > 10.0 * se.max()

@@ -180,6 +180,9 @@ class LocalJointFilter:
         hysteresis: an active tile leaves when it is this many tile widths beyond reach.
         jacobian_lag: L in seconds: the position's Jacobian from the map as it was L s ago
             (module docstring, step 2; 0 takes the current estimate).
+        blur_jacobian: with the point linearization, the ping update (:meth:`update_points`)
+            takes the position's regressors averaged over ``N(m, P)`` (a statistical
+            linearization, docs/multibeam.md §14) instead of at ``m``.
     """
 
     name: ClassVar[str] = 'joint'
@@ -195,7 +198,7 @@ class LocalJointFilter:
                  gate: float | None = None, saturation: float | None = None,
                  residual_std: float = 0.0, residual_length: float = 2.0,
                  linearization: str = 'point', hysteresis: float = 0.5,
-                 jacobian_lag: float = 0.0) -> None:
+                 jacobian_lag: float = 0.0, blur_jacobian: bool = False) -> None:
         if not isinstance(model, LocalBasis):
             msg = f'model: the local filter needs a LocalBasis, got {type(model).__name__}'
             raise ValidationError(msg)
@@ -213,6 +216,7 @@ class LocalJointFilter:
         self.linearization = linearization
         self.hysteresis = as_positive(hysteresis, 'hysteresis', allow_zero=True)
         self.jacobian_lag = as_positive(jacobian_lag, 'jacobian_lag', allow_zero=True)
+        self.blur_jacobian = bool(blur_jacobian)
         self._tile_width = np.array([float(model.tile_rects[t, 1] - model.tile_rects[t, 0])
                                      for t in range(model.tiles)])
         self._hysteresis_m = self.hysteresis * float(self._tile_width.max())
@@ -351,7 +355,9 @@ class LocalJointFilter:
         its own part of covariance ``σ_b²(exp(−|o_i − o_j|/λ) − ρ_iρ_j)`` between beams
         (docs/multibeam.md §8). For one beam at zero offset this is :meth:`update` (to
         rounding). ``errors`` and the robustness per beam as for
-        :meth:`~wiener_mapping.filters.joint.JointFilter.update_points`.
+        :meth:`~wiener_mapping.filters.joint.JointFilter.update_points`. With ``blur_jacobian``
+        the gradients that regress the depths on the position (and the lag's variance) are
+        ``E[∇h(x + o_i)]`` over ``x ~ N(m, P)`` (docs/multibeam.md §14).
         """
         y, o, r = check_ping(depths, offsets, variances, self.measurement_variance, ())
         errs = check_errors(errors, y.shape[-1])
@@ -368,18 +374,21 @@ class LocalJointFilter:
         point = self.linearization == 'point'
         mo = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m,
                           np.zeros((2, 2)) if point else P, o, pairs=not point)
+        # the position's regressors: the bumps' gradients at m, or averaged over N(m, P)
+        mg = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m, P, o,
+                          pairs=False) if point and self.blur_jacobian else mo
         # the map regressors [d0, bumps] and their block of the state
         idx = np.concatenate(([_D0], FIXED + sup))
         theta = z[idx]
         Zmap = Z[np.ix_(idx, idx)]
         if self.jacobian_lag > 0.0:
             lagged = np.concatenate(([z[_D0]], self._lagged(st)[f]))   # d0 has no gradient
-            g = mo.depth_gradients(lagged)                              # (B, 2)
-            lag_cov = lag_variance(mo.jacobian, theta - lagged, Zmap, P)
+            g = mg.depth_gradients(lagged)                              # (B, 2)
+            lag_cov = lag_variance(mg.jacobian, theta - lagged, Zmap, P)
         else:
-            g = mo.depth_gradients(theta)                               # (B, 2)
+            g = mg.depth_gradients(theta)                               # (B, 2)
             lag_cov = None
-        ey = mo.mean @ theta + np.einsum('bkd,dk->b', mo.jacobian, Z[np.ix_((0, 1), idx)])
+        ey = mo.mean @ theta + np.einsum('bkd,dk->b', mg.jacobian, Z[np.ix_((0, 1), idx)])
         D = mo.residual_covariance(theta, Zmap)
         if lag_cov is not None:
             D = D + lag_cov

@@ -112,6 +112,8 @@ class MapperConfig:
         residual_std, residual_length: the fine-scale residual of the local filter (m, m).
         map_linearization: ``'point'`` or ``'gaussian'`` (local filter).
         jacobian_lag: age (s) of the map the local filter linearizes the position on.
+        jacobian_blur: the local filter's ping update takes the position's regressors averaged
+            over the position's Gaussian (docs/multibeam.md §14).
         unresolved_relief: the hsgp joint filter adds the relief above its basis's cut-off to
             each depth's variance and between a ping's beams (docs/multibeam.md §11).
 
@@ -198,6 +200,7 @@ class MapperConfig:
     residual_length: float = _default('residual_length')
     map_linearization: str = _default('map_linearization')
     jacobian_lag: float = _default('jacobian_lag')
+    jacobian_blur: bool = _default('jacobian_blur')
     unresolved_relief: bool = _default('unresolved_relief')
 
     basis: MapModel = field(init=False, repr=False)
@@ -284,6 +287,9 @@ class MapperConfig:
         as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
                 unit='m')
         as_real(self.jacobian_lag, 'jacobian_lag', minimum=0.0, unit='s')
+        if not isinstance(self.jacobian_blur, (bool, np.bool_)):
+            msg = f'jacobian_blur: expected a boolean, got {self.jacobian_blur!r}'
+            raise ValidationError(msg)
         if not isinstance(self.unresolved_relief, (bool, np.bool_)):
             msg = f'unresolved_relief: expected a boolean, got {self.unresolved_relief!r}'
             raise ValidationError(msg)

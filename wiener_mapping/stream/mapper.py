@@ -730,7 +730,8 @@ class OnlineMapper:
                 options.update(residual_std=cfg.residual_std,
                                residual_length=cfg.residual_length,
                                linearization=cfg.map_linearization,
-                               jacobian_lag=cfg.jacobian_lag)
+                               jacobian_lag=cfg.jacobian_lag,
+                               blur_jacobian=cfg.jacobian_blur)
             elif cfg.map_model == 'hsgp' and cfg.unresolved_relief:
                 options['unresolved'] = True
         else:
