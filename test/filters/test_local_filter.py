@@ -218,15 +218,22 @@ def test_covariances_are_exactly_symmetric_through_depths_pings_and_activation()
     assert state.stored, 'tiles left the active set'
 
 
-def test_lag_variance_is_the_trace_of_its_definition() -> None:
+@pytest.mark.parametrize('P', [[[0.5, 0.1], [0.1, 0.3]], [[0.4, 0.0], [0.0, 0.0]],
+                               [[0.0, 0.0], [0.0, 0.0]], [[0.2, 0.2], [0.2, 0.2]]])
+@pytest.mark.parametrize('rank', [7, 4])
+def test_lag_variance_is_the_trace_of_its_definition(P: list, rank: int) -> None:
+    """Against the trace of its definition, for a singular P and (rank 4) a singular Σθ, whose
+    Cholesky fails and which takes the direct product; exactly symmetric."""
     from wiener_mapping.filters.local import lag_variance
     rng = np.random.default_rng(18)
-    b, k = 3, 7
+    b, k = 5, 7
     jac = rng.standard_normal((b, k, 2))
     delta = rng.standard_normal(k)
-    a = rng.standard_normal((k, k))
+    a = rng.standard_normal((k, rank))
     sig = a @ a.T
-    P = np.array([[0.5, 0.1], [0.1, 0.3]])
+    P = np.array(P)
     M = sig + np.outer(delta, delta)
     want = np.array([[np.trace(P @ jac[j].T @ M @ jac[i]) for j in range(b)] for i in range(b)])
-    np.testing.assert_allclose(lag_variance(jac, delta, sig, P), want, rtol=1e-12, atol=1e-12)
+    got = lag_variance(jac, delta, sig, P)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(got, got.T)
