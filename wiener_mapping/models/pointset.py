@@ -16,6 +16,8 @@ Both implement :class:`~wiener_mapping.models.base.PointSetMoments`.
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
@@ -131,11 +133,21 @@ class BumpPointSet:
         mean = np.empty((b, n + 1))
         mean[:, 0] = 1.0
         mean[:, 1:] = eg
+        self.mean = mean
+        self._axy = (ax, ay)
+
+    @cached_property
+    def jacobian(self) -> np.ndarray:
+        """``(B, 1 + n, 2)`` ``E ∇φ(x + o_i)`` (1/m; zero for the constant), formed on first
+        use: the ping update with ``blur_jacobian`` takes its gradients from another point set
+        and never reads this one's."""
+        ax, ay = self._axy
+        eg = self.mean[:, 1:]
+        b, n = eg.shape
         jac = np.zeros((b, n + 1, 2))
         jac[:, 1:, 0] = -ax * eg
         jac[:, 1:, 1] = -ay * eg
-        self.mean = mean
-        self.jacobian = jac
+        return jac
 
     def _second(self, Q1: np.ndarray) -> np.ndarray:
         """``Σ_cd Q_cd E[g_c(x + o_i) g_d(x + o_j)]`` ``(B, B)`` for the bumps' block ``Q1``."""
