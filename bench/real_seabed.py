@@ -36,6 +36,7 @@ Usage::
     python bench/real_seabed.py beams --first-seed 2 --seeds 3 --terrains fractal --beams 32 0 \
         --trace DIR --results OTHER.jsonl         # keep each run's track
     python bench/real_seabed.py drift --trace DIR --terrain fractal --seed 2 --dr-seeds 3
+    python bench/real_seabed.py pings --trace DIR --terrain topobathy --seed 1   # per ping
 
 ``beams`` maps the same surveys from a vehicle's sensors (docs/multibeam.md §9): terrain
 following at ``ALTITUDE`` m, a pressure sensor, an AHRS, and either the altimeter (single
@@ -596,6 +597,68 @@ def trace_path(folder: Path, terrain_name: str, seed: int, beams: int) -> Path:
     return folder / f'{terrain_name}_seed{seed}_beams{beams}.npz'
 
 
+class PingProbe:
+    """Per ping of the local filter (a bench probe around its vector update, docs/multibeam.md
+    §14): the normalized innovation ``eᵀ(S + diag r)⁻¹e`` and the beam count B (the χ² of B
+    dof it is judged against), the position's correction, and its covariance before and after
+    the ping. Installed for a run with ``with PingProbe() as probe:``."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def __enter__(self) -> 'PingProbe':
+        import wiener_mapping.filters.local as local
+        self._module, self._inner = local, local.ping_update
+
+        def probe(z: np.ndarray, Z: np.ndarray, c: np.ndarray, S: np.ndarray, e: np.ndarray,
+                  r: np.ndarray, *rest: Any) -> Any:
+            z2, Z2, info = self._inner(z, Z, c, S, e, r, *rest)
+            chol = np.linalg.cholesky(0.5 * (S + S.T) + np.diag(r))
+            w = np.linalg.solve(chol, e)
+            after = Z2[:2, :2] if Z2 is not None else Z[:2, :2]
+            dx = z2[:2] - z[:2] if z2 is not None else np.zeros(2)
+            self.rows.append([float(w @ w), float(e.size), *dx, *Z[:2, :2].ravel(),
+                              *after.ravel()])
+            return z2, Z2, info
+        local.ping_update = probe
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._module.ping_update = self._inner
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """``ping_nis`` ``(n,)``, ``ping_beams``, ``ping_correction`` ``(n, 2)`` (m),
+        ``ping_cov_before`` / ``ping_cov_after`` ``(n, 2, 2)`` (m²)."""
+        a = np.array(self.rows).reshape(-1, 12)
+        return {'ping_nis': a[:, 0], 'ping_beams': a[:, 1], 'ping_correction': a[:, 2:4],
+                'ping_cov_before': a[:, 4:8].reshape(-1, 2, 2),
+                'ping_cov_after': a[:, 8:12].reshape(-1, 2, 2)}
+
+
+def ping_table(trace: dict[str, np.ndarray], window: float) -> str:
+    """Per ``window`` seconds of a traced multibeam run (``beams --trace``): the error at the
+    window's start (along x / y, m), the median of NIS / B (1 for a consistent filter), the
+    largest position correction of a ping (m) and the position's standard deviations (m) at
+    the start."""
+    t = (trace['stamp_ns'] - trace['stamp_ns'][0]) / NS_PER_S
+    err = trace['estimate'] - trace['truth']
+    n = min(t.size, trace['ping_nis'].size)      # one probe row per filtered ping
+    nis = trace['ping_nis'][:n] / trace['ping_beams'][:n]
+    dx = np.hypot(*trace['ping_correction'][:n].T)
+    cov = trace['ping_cov_before'][:n]
+    rows = ['| time, s | error x / y, m | NIS / B, median | largest correction, m | σx / σy, m |',
+            '|---|---|---|---|---|']
+    for lo in np.arange(0.0, t[n - 1], window):
+        idx = np.flatnonzero((t[:n] >= lo) & (t[:n] < lo + window))
+        if idx.size == 0:
+            continue
+        i = idx[0]
+        rows.append(f'| {t[i]:.0f} | {err[i, 0]:+.2f} / {err[i, 1]:+.2f} | '
+                    f'{float(np.median(nis[idx])):.3f} | {float(dx[idx].max()):.3f} | '
+                    f'{math.sqrt(cov[i, 0, 0]):.2f} / {math.sqrt(cov[i, 1, 1]):.2f} |')
+    return '\n'.join(rows)
+
+
 def vehicle_simulator(seabed: GriddedSeabed, seed: int, beams: int) -> Any:
     """The simulated vehicle of a ``beams`` survey (module docstring) over ``seabed``."""
     from wiener_mapping_sim.trajectories import VehicleSimulator
@@ -705,6 +768,9 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
         kept.extend((u.stamp_ns, u.position, u.position_cov) for u in out)
     duration = DURATION_S if BEAMS_DURATION_S is None else BEAMS_DURATION_S
     n_ticks = round(duration / VELOCITY_DT) + 1
+    probe = PingProbe() if TRACE_DIR is not None and beams else None
+    if probe is not None:
+        probe.__enter__()
     t0 = time.perf_counter()
     for _ in range(n_ticks):
         vt = vehicle.tick()
@@ -726,6 +792,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
                 keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
                                                      1000.0)))
     wall = time.perf_counter() - t0
+    if probe is not None:
+        probe.__exit__()
     est = np.array([k[1] for k in kept])
     true = np.array([truth_at[k[0]] for k in kept])
     cov = np.array([k[2] for k in kept])
@@ -742,7 +810,8 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
         TRACE_DIR.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(trace_path(TRACE_DIR, terrain_name, seed, beams),
                             stamp_ns=np.array([k[0] for k in kept]), estimate=est, truth=true,
-                            covariance=cov, nees=nees)
+                            covariance=cov, nees=nees,
+                            **(probe.arrays() if probe is not None else {}))
     return {'terrain': terrain_name, 'seed': seed, 'beams': beams, 'method': method,
             'settings': {**METHODS[method], **extra}, 'altitude': ALTITUDE,
             'known_map': known_map, 'beams_corrupted': corrupted,
@@ -965,6 +1034,16 @@ def cmd_drift(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pings(a: argparse.Namespace) -> int:
+    """Print :func:`ping_table` of a multibeam run traced by ``beams --trace``."""
+    path = trace_path(a.trace, a.terrain, a.seed, a.beams)
+    with np.load(path) as f:
+        trace = dict(f)
+    print(f'{a.terrain} seed {a.seed}, {a.beams} beams ({path}):')
+    print(ping_table(trace, a.window))
+    return 0
+
+
 def cmd_drops(a: argparse.Namespace) -> int:
     """Print :func:`beam_drops` per terrain, seed and beam count."""
     global BEAMS_DURATION_S
@@ -1083,6 +1162,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument('--first-line', type=float, default=54.0,
                    help='time (s) at the end of the first line')
     d.set_defaults(func=cmd_drift)
+    g = sub.add_parser('pings', help='per ping of a traced multibeam run: NIS, corrections, '
+                       'position spread')
+    g.add_argument('--terrain', default='topobathy', choices=TERRAINS)
+    g.add_argument('--seed', type=int, default=1)
+    g.add_argument('--beams', type=int, default=32)
+    g.add_argument('--trace', type=Path, required=True, metavar='DIR')
+    g.add_argument('--window', type=float, default=10.0, help='seconds per row')
+    g.set_defaults(func=cmd_pings)
     k = sub.add_parser('drops', help='the beams the range checks of beams runs drop, '
                        'without the filter')
     k.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'], choices=TERRAINS)

@@ -162,6 +162,17 @@ def test_a_traced_run_says_where_its_error_grows(rs: ModuleType, monkeypatch,
     # few centimetres the pings' relief moves it in 8 s
     dr = rs.dead_reckoning_error('fractal', 0, [8.0])[0]
     assert dist[-1] == pytest.approx(dr, abs=0.1)
+    # the per-ping probe: a row per filtered ping, a finite NIS, a covariance the ping does
+    # not grow, and the filter's own update back in place after the run
+    import wiener_mapping.filters.joint as joint
+    import wiener_mapping.filters.local as local
+    assert local.ping_update is joint.ping_update
+    n = trace['ping_nis'].size
+    assert n == rec['updates'] and np.all(np.isfinite(trace['ping_nis']))
+    assert np.all(trace['ping_nis'] > 0.0) and np.all(trace['ping_beams'] <= 8)
+    before, after = trace['ping_cov_before'], trace['ping_cov_after']
+    assert np.all(np.trace(after, axis1=1, axis2=2) <= np.trace(before, axis1=1, axis2=2) + 1e-12)
+    assert len(rs.ping_table(trace, 4.0).splitlines()) == 2 + 2          # 8 s in 4 s rows
 
 
 def test_beams_nice_lowers_the_priority_of_runs_made_in_process(tmp_path: Path) -> None:
