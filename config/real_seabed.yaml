@@ -40,7 +40,8 @@ estimator_node:
     # (docs/multibeam.md §12). For relief that rough, seabed_lattice_scale: 4.0 with
     # "jacobian_blur: true" (the position's regressors averaged over its spread) lost none of
     # the three and mapped and localized each better than these settings, at about 1.5x the
-    # cost per ping; on smoother relief the blur costs 0-4 % (docs/multibeam.md §14).
+    # cost per ping; on the smoother terrains at the 6 m lattice the blur costs 0-4 %
+    # (docs/multibeam.md §14).
 
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
