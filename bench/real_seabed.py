@@ -53,6 +53,7 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -646,8 +647,8 @@ def ping_table(trace: dict[str, np.ndarray], window: float) -> str:
     nis = trace['ping_nis'][:n] / trace['ping_beams'][:n]
     dx = np.hypot(*trace['ping_correction'][:n].T)
     cov = trace['ping_cov_before'][:n]
-    rows = ['| time, s | error x / y, m | NIS / B, median | largest correction, m | σx / σy, m |',
-            '|---|---|---|---|---|']
+    rows = ['| time, s | error x / y, m | NIS / B, median | largest correction, m | '
+            'σx / σy, m |', '|---|---|---|---|---|']
     for lo in np.arange(0.0, t[n - 1], window):
         idx = np.flatnonzero((t[:n] >= lo) & (t[:n] < lo + window))
         if idx.size == 0:
@@ -769,31 +770,29 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     duration = DURATION_S if BEAMS_DURATION_S is None else BEAMS_DURATION_S
     n_ticks = round(duration / VELOCITY_DT) + 1
     probe = PingProbe() if TRACE_DIR is not None and beams else None
-    if probe is not None:
-        probe.__enter__()
     t0 = time.perf_counter()
-    for _ in range(n_ticks):
-        vt = vehicle.tick()
-        tk = vt.tick
-        stamp = START_NS + round(tk.time * NS_PER_S)
-        keep(inputs.add_attitude(stamp, yaw_quaternion(vt.measured_heading), HEADING_STD ** 2))
-        keep(inputs.add_pressure(stamp, vt.pressure, PRESSURE_STD ** 2))
-        keep(mapper.add_velocity(stamp, float(tk.velocity[0]), float(tk.velocity[1])))
-        for ping in vt.pings:
-            ps = START_NS + round(ping.sonar.time * NS_PER_S)
-            truth_at[ps] = ping.sonar.position
-            if beams:
-                pts, bad = corrupt_returns(ping.returns, rng)
-                corrupted += int(bad.sum())
-                for k, v in dropped_beams(pts, bad, spike_m).items():
-                    drops[k] += v
-                keep(inputs.add_returns(ps, pts))
-            else:
-                keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
-                                                     1000.0)))
+    with probe if probe is not None else contextlib.nullcontext():
+        for _ in range(n_ticks):
+            vt = vehicle.tick()
+            tk = vt.tick
+            stamp = START_NS + round(tk.time * NS_PER_S)
+            keep(inputs.add_attitude(stamp, yaw_quaternion(vt.measured_heading),
+                                     HEADING_STD ** 2))
+            keep(inputs.add_pressure(stamp, vt.pressure, PRESSURE_STD ** 2))
+            keep(mapper.add_velocity(stamp, float(tk.velocity[0]), float(tk.velocity[1])))
+            for ping in vt.pings:
+                ps = START_NS + round(ping.sonar.time * NS_PER_S)
+                truth_at[ps] = ping.sonar.position
+                if beams:
+                    pts, bad = corrupt_returns(ping.returns, rng)
+                    corrupted += int(bad.sum())
+                    for k, v in dropped_beams(pts, bad, spike_m).items():
+                        drops[k] += v
+                    keep(inputs.add_returns(ps, pts))
+                else:
+                    keep(inputs.add_altitude(DepthSample(ps, ping.altitude, SONAR_VARIANCE, 0.1,
+                                                         1000.0)))
     wall = time.perf_counter() - t0
-    if probe is not None:
-        probe.__exit__()
     est = np.array([k[1] for k in kept])
     true = np.array([truth_at[k[0]] for k in kept])
     cov = np.array([k[2] for k in kept])
