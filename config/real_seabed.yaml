@@ -37,11 +37,12 @@ estimator_node:
     # before the lagged Jacobian, maps and localizes worse). seabed_lattice_scale (the bumps'
     # own length; 0 = seabed_length_scale) below that holds rougher relief, but on the rough
     # held-out terrain it lost one survey of three and costs about 2x per ping: left at 0
-    # (docs/multibeam.md §12). For relief that rough, seabed_lattice_scale: 4.0 with
-    # "jacobian_blur: true" (the position's regressors averaged over its spread) lost none of
-    # the three and mapped and localized each better than these settings, at about 1.5x the
-    # cost per ping; on the smoother terrains at the 6 m lattice the blur costs 0-4 %
-    # (docs/multibeam.md §14).
+    # (docs/multibeam.md §12). Adding "seabed_lattice_scale: 4.0" and "jacobian_blur: true"
+    # (the position's regressors averaged over its spread) let none of twelve surveys on four
+    # terrains diverge, mapped and localized every rough-relief survey better than the
+    # settings above, and moved the others by -0.2..+0.3x, at about 1.5x the cost per ping
+    # (above 5 ms for 128 beams); with a 5 ms budget over smooth relief keep the settings
+    # above (docs/multibeam.md §14).
 
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
