@@ -185,32 +185,30 @@ def feed(mapper: OnlineMapper, log: Any, cpu: list[float] | None = None,
     j, n_ping = 0, len(ping_ns)
     last = 0.0
     clock = time.thread_time
+
+    def record(out: list[Any], c0: float) -> None:
+        """The updates of one message call, its CPU time, the filter's time, the levels."""
+        nonlocal last
+        if not out:
+            return
+        if cpu is not None:
+            cpu.append(clock() - c0)
+        busy = mapper.stats().filter_seconds
+        times.append(busy - last)
+        last = busy
+        updates.extend(out if keep is None else [keep(u) for u in out])
+        if levels is not None:
+            levels.extend([mapper.health().level] * len(out))
+
     for k, stamp in enumerate(tick_ns.tolist()):
         while j < n_ping and ping_ns[j] <= stamp:
             c0 = clock()
-            out = mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1, 1000.0)
+            record(mapper.add_depth(int(ping_ns[j]), float(log.sonar_depths[j]), 0.0, 0.1,
+                                    1000.0), c0)
             j += 1
-            if out:
-                if cpu is not None:
-                    cpu.append(clock() - c0)
-                busy = mapper.stats().filter_seconds
-                times.append(busy - last)
-                last = busy
-                updates += out if keep is None else [keep(u) for u in out]
-                if levels is not None:
-                    levels.extend([mapper.health().level] * len(out))
         vx, vy = log.velocities[k]
         c0 = clock()
-        out = mapper.add_velocity(stamp, float(vx), float(vy))
-        if out:
-            if cpu is not None:
-                cpu.append(clock() - c0)
-            busy = mapper.stats().filter_seconds
-            times.append(busy - last)
-            last = busy
-            updates += out if keep is None else [keep(u) for u in out]
-            if levels is not None:
-                levels.extend([mapper.health().level] * len(out))
+        record(mapper.add_velocity(stamp, float(vx), float(vy)), c0)
     return updates, np.array(times)
 
 
