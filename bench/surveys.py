@@ -134,6 +134,10 @@ METHODS: dict[str, dict[str, Any]] = {
                      'measurement_variance': 0.04},
     'joint_margin_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
                         'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
+    # a permanent Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9)
+    'joint_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45},
+    'known_map_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
+                       'map_prior': 'truth'},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)
@@ -433,6 +437,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
+        # hypotheses of a relocalization, or components of the Gaussian-sum filter
+        'components_mean': float(np.mean([u.hypotheses for u in updates])),
+        'components_max': int(max(u.hypotheses for u in updates)),
     }
 
 

@@ -161,6 +161,18 @@ estimator_node:
     rbpf_seed: 0
     # dual_bpf_kf only: number of position particles [particles] (seed 0).
     dual_bpf_kf_particles: 1000
+    # joint only: most components of a Gaussian sum of joint filters (docs/bank.md): each
+    # component carries its own position and map; components whose seabed curves under their
+    # position uncertainty are split, light ones pruned, coinciding ones merged. 1 = the one
+    # Gaussian of the joint filter (no relocalization bank is used with more than 1) [components].
+    bank_components: 1
+    # split a component whose relief nonlinearity exceeds this many sonar variances
+    # [sigma_v^2].
+    bank_split_threshold: 1.0
+    # drop a component whose log-weight is this far below the best.
+    bank_prune: 12.0
+    # merge components closer than this Mahalanobis distance [sigma].
+    bank_merge_distance: 1.0
     # Startup warning when one filter update, measured on the configured filter, costs more
     # than this [s] (a large basis or particle count).
     update_cost_warn: 0.01

@@ -353,6 +353,17 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                            group='filter'),
     'dual_bpf_kf_particles': ParamSpec(1000, 'particles', 'particle count of filter '
                                        'dual_bpf_kf (seed 0)', 1, 100_000, group='filter'),
+    'bank_components': ParamSpec(1, 'components', 'joint filter: most components of its '
+                                 'Gaussian sum (docs/bank.md; 1: one Gaussian, the plain joint '
+                                 'filter)', 1, 1000, group='filter'),
+    'bank_split_threshold': ParamSpec(1.0, 'sigma_v^2', 'joint bank: split a component whose '
+                                      'relief nonlinearity exceeds this many sonar variances',
+                                      1e-6, 1e6, group='filter'),
+    'bank_prune': ParamSpec(12.0, '', 'joint bank: log-weight below the best at which a '
+                            'component is dropped', 1e-3, 1e6, group='filter'),
+    'bank_merge_distance': ParamSpec(1.0, 'sigma', 'joint bank: components closer than this '
+                                     '(Mahalanobis, heavier position covariance) are merged',
+                                     0.0, 1e6, group='filter'),
     'innovation_gate': ParamSpec(4.0, 'sigma', 'outlier gate on the normalized innovation '
                                  '(0 disables)', 0.0, 1e6, group='robustness'),
     'innovation_saturation': ParamSpec(2.0, 'sigma', 'joint filter: innovations beyond this are '

@@ -67,6 +67,14 @@ class MapperConfig:
             ``'rbpf'`` filter's contaminated likelihood.
         rbpf_seed: seed of the ``'rbpf'`` filter's random numbers (runs are reproducible).
         dual_bpf_kf_particles: particle count of the ``'dual_bpf_kf'`` filter (seed 0).
+        bank_components: ``'joint'`` filter only: most components of a Gaussian sum of joint
+            filters (:mod:`wiener_mapping.filters.bank`, docs/bank.md); 1 runs the one
+            Gaussian of the joint filter.
+        bank_split_threshold: a component whose relief nonlinearity exceeds this many σv² is
+            split into 3 × 3 narrower ones.
+        bank_prune: log-weight below the best at which a component is dropped.
+        bank_merge_distance: components within this Mahalanobis distance (in the heavier
+            one's position covariance) are merged by moment matching.
         innovation_gate: outlier gate in standard deviations of the innovation (0 disables);
             not used by ``'rbpf'``, whose likelihood models outliers.
         innovation_saturation: ``'joint'`` filter only: normalized innovation beyond which an
@@ -139,6 +147,10 @@ class MapperConfig:
     rbpf_outlier_probability: float = _default('rbpf_outlier_probability')
     rbpf_seed: int = _default('rbpf_seed')
     dual_bpf_kf_particles: int = _default('dual_bpf_kf_particles')
+    bank_components: int = _default('bank_components')
+    bank_split_threshold: float = _default('bank_split_threshold')
+    bank_prune: float = _default('bank_prune')
+    bank_merge_distance: float = _default('bank_merge_distance')
     innovation_gate: float = _default('innovation_gate')
     innovation_saturation: float = _default('innovation_saturation')
     velocity_integration: str = _default('velocity_integration')
@@ -264,7 +276,7 @@ class MapperConfig:
                               ('refine_min_samples', 2), ('refine_max_iterations', 1),
                               ('path_max_poses', 1), ('innovation_window', 1),
                               ('rbpf_particles', 1), ('rbpf_seed', 0),
-                              ('dual_bpf_kf_particles', 1)):
+                              ('dual_bpf_kf_particles', 1), ('bank_components', 1)):
             as_int(getattr(self, name), name, minimum)
         as_real(self.rbpf_outlier_probability, 'rbpf_outlier_probability', minimum=0.0,
                 maximum=1.0, open_maximum=True)
@@ -273,6 +285,15 @@ class MapperConfig:
                    f'({self.refine_max_samples})')
             raise ValidationError(msg)
         as_choice(self.filter, 'filter', FILTERS)
+        as_real(self.bank_split_threshold, 'bank_split_threshold', minimum=0.0,
+                open_minimum=True)
+        as_real(self.bank_prune, 'bank_prune', minimum=0.0, open_minimum=True)
+        as_real(self.bank_merge_distance, 'bank_merge_distance', minimum=0.0)
+        if self.bank_components > 1 and (self.filter != 'joint' or self.map_model == 'local'):
+            msg = (f'bank_components: a Gaussian sum of joint filters needs filter joint on a '
+                   f'global map model (fourier or hsgp), got filter {self.filter!r} on '
+                   f'{self.map_model!r}')
+            raise ValidationError(msg)
         as_choice(self.refine_method, 'refine_method', REFINE_METHODS)
         if self.map_model == 'local' and self.filter != 'joint':
             msg = (f"filter: map_model 'local' runs the joint filter over the tiles near the "

@@ -103,6 +103,7 @@ from scipy.spatial import cKDTree
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
+from wiener_mapping.filters.bank import JointBankFilter
 from wiener_mapping.filters.local import LocalJointFilter, LocalState
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP
@@ -267,7 +268,8 @@ class OnlineMapper:
         # hold competing positions (stream.recovery)
         # nor of the local filter, which runs one survey at a time (no batch axis)
         self._can_recover = (self._recovery.enabled and not self._filter.stochastic
-                             and not isinstance(self._filter, LocalJointFilter))
+                             and not isinstance(self._filter, LocalJointFilter)
+                             and not getattr(self._filter, 'multimodal', False))
         # the last pairs: their displacements move a late set_pose fix; their predicted
         # states (each with the active map's covariance: 110 MB over 250 pairs of the local
         # filter on the 60 m box, bench/update_memory.py) are the rewind of a relocalization
@@ -741,6 +743,13 @@ class OnlineMapper:
         else:
             filt = make_filter(cfg.filter, cfg.model, cfg.process_noise_matrix,
                                cfg.measurement_variance, **options)
+            if cfg.filter == 'joint' and cfg.bank_components > 1:
+                # a Gaussian sum of joint filters (docs/bank.md)
+                filt = JointBankFilter(filt, cfg.bank_components,  # type: ignore[arg-type]
+                                       cfg.bank_split_threshold, cfg.bank_prune,
+                                       cfg.bank_merge_distance,
+                                       cfg.recovery_outlier_probability,
+                                       cfg.recovery_outlier_width)
         mean, cov = self._map_prior
         if cov.ndim == 1 and not isinstance(filt, LocalJointFilter):
             cov = np.diag(cov)
@@ -883,7 +892,9 @@ class OnlineMapper:
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
-        hyps = self._bank.size if self._bank is not None else 1
+        # the relocalization's hypotheses, or the components of a Gaussian-sum filter
+        hyps = (self._bank.size if self._bank is not None
+                else int(getattr(self._state, 'size', 1)))
         index = None
         if isinstance(filt, LocalJointFilter):
             index = np.concatenate(([0], self._state.features))  # type: ignore[attr-defined]

@@ -43,8 +43,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, OnlineFilter, UpdateInfo
+from wiener_mapping.filters.bank import robust_loglik
 
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -149,18 +149,6 @@ class History:
                 break
             total += p.displacement
         return total
-
-
-def robust_loglik(innovation: np.ndarray, variance: np.ndarray, outlier_probability: float,
-                  outlier_width: float) -> np.ndarray:
-    """``log[(1 − ε) N(e; 0, s) + ε / W]`` per hypothesis (the bank's predictive likelihood)."""
-    e = np.asarray(innovation, dtype=float)
-    s = np.asarray(variance, dtype=float)
-    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-        inlier = math.log1p(-outlier_probability) - 0.5 * (_LOG_2PI + np.log(s) + e * e / s)
-    outlier = math.log(outlier_probability / outlier_width) if outlier_probability > 0 else -np.inf
-    out = np.logaddexp(inlier, outlier)
-    return np.where(np.isfinite(out), out, -np.inf)
 
 
 def take(state: Any, index: np.ndarray | int) -> Any:
