@@ -169,6 +169,9 @@ estimator_node:
     # split a component whose relief nonlinearity exceeds this many sonar variances
     # [sigma_v^2].
     bank_split_threshold: 1.0
+    # ... and only where the map's share of the depth variance is below this multiple of the
+    # nonlinearity: where the map is unknown any position explains the depths.
+    bank_map_ratio: 1.0
     # drop a component whose log-weight is this far below the best.
     bank_prune: 12.0
     # merge components closer than this Mahalanobis distance [sigma].

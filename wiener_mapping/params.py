@@ -359,6 +359,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'bank_split_threshold': ParamSpec(1.0, 'sigma_v^2', 'joint bank: split a component whose '
                                       'relief nonlinearity exceeds this many sonar variances',
                                       1e-6, 1e6, group='filter'),
+    'bank_map_ratio': ParamSpec(1.0, '', 'joint bank: split only where the map explains less '
+                                "of the depth's variance than this multiple of the "
+                                'nonlinearity (an unknown map lets any position explain the '
+                                'depths)', 1e-6, 1e12, group='filter'),
     'bank_prune': ParamSpec(12.0, '', 'joint bank: log-weight below the best at which a '
                             'component is dropped', 1e-3, 1e6, group='filter'),
     'bank_merge_distance': ParamSpec(1.0, 'sigma', 'joint bank: components closer than this '

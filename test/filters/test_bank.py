@@ -158,3 +158,24 @@ def test_a_bank_needs_the_joint_filter_on_a_global_map() -> None:
         OnlineMapper(replace(survey.config, filter='rbpf', bank_components=9))
     with pytest.raises(ValidationError, match='components'):
         JointBankFilter(JointFilter(BASIS, 0.01, 0.01), 0, 1.0, 12.0, 1.0)
+
+
+def test_no_split_where_the_map_is_unknown() -> None:
+    # docs/bank.md §2: a split needs the map's share of the depth variance below map_ratio·η;
+    # with Σθ = 5 I it is not, with 10⁻⁸ I it is
+    f = JointBankFilter(JointFilter(BASIS, 0.002, 0.01), 45, 1.0, 12.0, 1.0, map_ratio=1.0)
+
+    def with_map_variance(v: float) -> BankState:
+        wide = _wide_state(f)
+        z, Z = wide.components.mean.copy(), wide.components.cov.copy()
+        Z[0, 2:, 2:] = v * np.eye(BASIS.size)
+        Z[0, :2, 2:] = Z[0, 2:, :2] = 0.0
+        return BankState(JointState(z, Z), wide.log_weights)
+
+    unknown, known = with_map_variance(5.0), with_map_variance(1e-8)
+    eta, map_var = f.nonlinearity(unknown)
+    assert map_var[0] > eta[0] > 0.01
+    assert f.split(unknown, 0.01).size == 1
+    eta, map_var = f.nonlinearity(known)
+    assert map_var[0] < 1e-6 < 0.01 < eta[0]
+    assert f.split(known, 0.01).size == 9

@@ -31,7 +31,7 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, readonly
-from wiener_mapping.filters.inputs import check_variance, dot, matvec, vecmat
+from wiener_mapping.filters.inputs import check_variance, dot, frobenius, matvec, vecmat
 from wiener_mapping.filters.joint import JointFilter, JointState
 from wiener_mapping.validation import as_positive
 
@@ -95,6 +95,8 @@ class JointBankFilter:
             covariance) below which two components are merged (≥ 0).
         outlier_probability: ε of the robust likelihood of the weights (0 ≤ ε < 1).
         outlier_width: W (m) of its uniform outlier density.
+        map_ratio: split only where the map's share of the depth variance is below this
+            multiple of the nonlinearity (> 0; inf: wherever the nonlinearity calls for it).
     """
 
     name: ClassVar[str] = 'joint_bank'
@@ -104,7 +106,7 @@ class JointBankFilter:
 
     def __init__(self, inner: JointFilter, components: int, split_threshold: float, prune: float,
                  merge_distance: float, outlier_probability: float = 0.02,
-                 outlier_width: float = 20.0) -> None:
+                 outlier_width: float = 20.0, map_ratio: float = math.inf) -> None:
         if not isinstance(inner, JointFilter):
             msg = f'inner: expected a JointFilter, got {type(inner).__name__}'
             raise ValidationError(msg)
@@ -127,6 +129,10 @@ class JointBankFilter:
         self.merge_distance = float(merge_distance)
         self.outlier_probability = float(outlier_probability)
         self.outlier_width = as_positive(outlier_width, 'outlier_width')
+        if not float(map_ratio) > 0.0:
+            msg = f'map_ratio: expected a positive number (or inf), got {map_ratio}'
+            raise ValidationError(msg)
+        self.map_ratio = float(map_ratio)
         #: splits and merges so far (diagnostics)
         self.splits = 0
         self.merges = 0
@@ -223,15 +229,17 @@ class JointBankFilter:
         cov = np.einsum('n,nij->ij', w, Z) + np.einsum('n,ni,nj->ij', w, d, d)
         return mean, 0.5 * (cov + cov.T)
 
-    def nonlinearity(self, state: BankState) -> np.ndarray:
-        """``(M,)`` relief nonlinearity ``η = θ̂ᵀΣφθ̂ − gᵀPg`` (m², ``g = Cᵀθ̂``): the variance
-        of the mean seabed's depth over each component's ``N(m, P)`` beyond its linearization
+    def nonlinearity(self, state: BankState) -> tuple[np.ndarray, np.ndarray]:
+        """Per component ``(M,)``: the relief nonlinearity ``η = θ̂ᵀΣφθ̂ − gᵀPg`` (m²,
+        ``g = Cᵀθ̂``), the variance of the mean seabed's depth over ``N(m, P)`` beyond its
+        linearization, and the map's share of the depth variance ``μφᵀΣθμφ + tr(ΣφΣθ)`` (m²)
         (docs/bank.md §2)."""
         z, Z = state.components.mean, state.components.cov
-        theta, P = z[:, 2:], Z[:, :2, :2]
+        theta, P, sig = z[:, 2:], Z[:, :2, :2], Z[:, 2:, 2:]
         mo = self.model.point_moments(z[:, :2], P, check=False)
         g = vecmat(theta, mo.jacobian)
-        return dot(theta, matvec(mo.cov, theta)) - dot(g, matvec(P, g))
+        eta = dot(theta, matvec(mo.cov, theta)) - dot(g, matvec(P, g))
+        return eta, dot(mo.mean, matvec(sig, mo.mean)) + frobenius(mo.cov, sig)
 
     def split(self, state: BankState, r: float) -> BankState:
         """Split the components whose nonlinearity exceeds ``split_threshold · r``, heaviest
@@ -239,8 +247,11 @@ class JointBankFilter:
         room = (self.components - state.size) // 8
         if room <= 0:
             return state
-        eta = self.nonlinearity(state)
-        wide = np.flatnonzero(eta > self.split_threshold * r)
+        eta, map_var = self.nonlinearity(state)
+        # a position mode is told apart only where the map is known: elsewhere every child
+        # adapts the map to its own position and the weights follow noise (docs/bank.md §2)
+        wide = np.flatnonzero((eta > self.split_threshold * r)
+                              & (map_var < self.map_ratio * eta))
         if wide.size == 0:
             return state
         wide = wide[np.argsort(-state.log_weights[wide])][:room]

@@ -72,6 +72,9 @@ class MapperConfig:
             Gaussian of the joint filter.
         bank_split_threshold: a component whose relief nonlinearity exceeds this many σv² is
             split into 3 × 3 narrower ones.
+        bank_map_ratio: ... and only where the map's share of the depth variance is below
+            this multiple of the nonlinearity (where the map is known well enough for the
+            depths to tell positions apart).
         bank_prune: log-weight below the best at which a component is dropped.
         bank_merge_distance: components within this Mahalanobis distance (in the heavier
             one's position covariance) are merged by moment matching.
@@ -149,6 +152,7 @@ class MapperConfig:
     dual_bpf_kf_particles: int = _default('dual_bpf_kf_particles')
     bank_components: int = _default('bank_components')
     bank_split_threshold: float = _default('bank_split_threshold')
+    bank_map_ratio: float = _default('bank_map_ratio')
     bank_prune: float = _default('bank_prune')
     bank_merge_distance: float = _default('bank_merge_distance')
     innovation_gate: float = _default('innovation_gate')
@@ -288,6 +292,7 @@ class MapperConfig:
         as_real(self.bank_split_threshold, 'bank_split_threshold', minimum=0.0,
                 open_minimum=True)
         as_real(self.bank_prune, 'bank_prune', minimum=0.0, open_minimum=True)
+        as_real(self.bank_map_ratio, 'bank_map_ratio', minimum=0.0, open_minimum=True)
         as_real(self.bank_merge_distance, 'bank_merge_distance', minimum=0.0)
         if self.bank_components > 1 and (self.filter != 'joint' or self.map_model == 'local'):
             msg = (f'bank_components: a Gaussian sum of joint filters needs filter joint on a '
