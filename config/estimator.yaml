@@ -164,7 +164,7 @@ estimator_node:
     # joint only: most components of a Gaussian sum of joint filters (docs/bank.md): each
     # component carries its own position and map; components whose seabed curves under their
     # position uncertainty are split, light ones pruned, coinciding ones merged. 1 = the one
-    # Gaussian of the joint filter (no relocalization bank is used with more than 1) [components].
+    # Gaussian of the joint filter; the relocalization (recovery_*) runs with either [components].
     bank_components: 1
     # split a component whose relief nonlinearity exceeds this many sonar variances
     # [sigma_v^2].

@@ -179,3 +179,19 @@ def test_no_split_where_the_map_is_unknown() -> None:
     eta, map_var = f.nonlinearity(known)
     assert map_var[0] < 1e-6 < 0.01 < eta[0]
     assert f.split(known, 0.01).size == 9
+
+
+def test_the_pipeline_relocalizes_a_bank_through_its_joint_filter() -> None:
+    # docs/bank.md §5: a wrong, confident fix (1.6 m off, σ 0.1 m) makes the depths disagree;
+    # the relocalization seeds joint-filter hypotheses from the mixture's moments and hands
+    # the winner back as a bank of one component
+    survey = synthetic_survey(700, seed=0)
+    mapper = OnlineMapper(replace(survey.config, bank_components=45))
+    feed(mapper, survey, stop=300)
+    wrong = survey.positions[299] + np.array([1.2, -1.0])
+    mapper.set_pose(int(survey.depth_ns[299]), wrong, 0.01 * np.eye(2))
+    updates = feed(mapper, survey, start=300)
+    assert mapper.stats().relocalizations >= 1
+    assert isinstance(mapper._state, BankState) and healthy(mapper.state)
+    assert all(np.isfinite(u.position).all() for u in updates)
+    assert np.hypot(*(updates[-1].position - survey.positions[-1])) < 0.5

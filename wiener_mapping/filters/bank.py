@@ -19,6 +19,9 @@ by moment matching, and at most ``components`` are kept.
 
 The published Gaussian (:meth:`JointBankFilter.summary`) is the mixture's mean and covariance
 over ``[x; θ]``, and the innovation it reports the mixture's predictive one (docs/bank.md §4).
+The pipeline's relocalization runs with the bank: its hypotheses are joint filters seeded from
+the mixture's moments (:meth:`JointBankFilter.as_joint`), the winner comes back as a bank of one
+component (:meth:`JointBankFilter.from_joint`, docs/bank.md §5).
 """
 
 from __future__ import annotations
@@ -101,7 +104,8 @@ class JointBankFilter:
 
     name: ClassVar[str] = 'joint_bank'
     stochastic: ClassVar[bool] = False
-    #: carries its own competing positions: the pipeline's relocalization bank is not used.
+    #: carries competing positions itself (the pipeline relocalizes it through its joint
+    #: filter, docs/bank.md §5)
     multimodal: ClassVar[bool] = True
 
     def __init__(self, inner: JointFilter, components: int, split_threshold: float, prune: float,
@@ -216,6 +220,24 @@ class JointBankFilter:
             z, Z = self.mixture_moments(state)
             readonly(z, Z)
         return Gaussian(z[:2], Z[:2, :2], z[2:], Z[2:, 2:], Z[:2, 2:])
+
+    def as_joint(self, state: BankState) -> JointState:
+        """The mixture as one unbatched joint Gaussian (its moments, :meth:`mixture_moments`):
+        what the pipeline's relocalization seeds from (docs/bank.md §5)."""
+        if state.size == 1:
+            z, Z = np.array(state.components.mean[0]), np.array(state.components.cov[0])
+        else:
+            z, Z = self.mixture_moments(state)
+        readonly(z, Z)
+        return JointState(z, Z)
+
+    @staticmethod
+    def from_joint(state: JointState) -> BankState:
+        """One unbatched joint Gaussian as a bank of one component (weight 1)."""
+        z, Z = np.array(state.mean)[None], np.array(state.cov)[None]
+        lw = np.zeros(1)
+        readonly(z, Z, lw)
+        return BankState(JointState(z, Z), lw)
 
     @staticmethod
     def mixture_moments(state: BankState) -> tuple[np.ndarray, np.ndarray]:

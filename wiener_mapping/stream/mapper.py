@@ -267,9 +267,9 @@ class OnlineMapper:
         # a bank of particle filters would multiply their cost; their particles already
         # hold competing positions (stream.recovery)
         # nor of the local filter, which runs one survey at a time (no batch axis)
+        # (a Gaussian sum relocalizes through its components' joint filter, docs/bank.md §5)
         self._can_recover = (self._recovery.enabled and not self._filter.stochastic
-                             and not isinstance(self._filter, LocalJointFilter)
-                             and not getattr(self._filter, 'multimodal', False))
+                             and not isinstance(self._filter, LocalJointFilter))
         # the last pairs: their displacements move a late set_pose fix; their predicted
         # states (each with the active map's covariance: 110 MB over 250 pairs of the local
         # filter on the 60 m box, bench/update_memory.py) are the rewind of a relocalization
@@ -945,7 +945,7 @@ class OnlineMapper:
         assert bank is not None
         info = bank.step(rec, measure=not shed)
         best = bank.best
-        predicted = bank.best_predicted()
+        predicted = self._from_hypothesis(bank.best_predicted())
         if info is None:
             status, e, s = 'shed', math.nan, math.nan
         else:
@@ -957,7 +957,7 @@ class OnlineMapper:
             self._numerical += 1
             status = 'numerical'
             after = self._filter.summary(predicted)
-        self._state, self._summary = bank.best_state(), after
+        self._state, self._summary = self._from_hypothesis(bank.best_state()), after
         forced = bank.pairs >= 2 * max(self._recovery.rewind, 1)
         if bank.converged() or forced:
             self._collapse(forced)
@@ -992,7 +992,12 @@ class OnlineMapper:
 
     def _seed_bank(self, base: object, half_width: np.ndarray | None,
                    replay: list[PairRecord], reason: str) -> None:
-        bank = HypothesisBank.seed(self._filter, base, self._recovery, half_width)
+        filt = self._filter
+        if isinstance(filt, JointBankFilter):   # the hypotheses are joint filters
+            bank = HypothesisBank.seed(filt.inner, filt.as_joint(base),  # type: ignore[arg-type]
+                                       self._recovery, half_width)
+        else:
+            bank = HypothesisBank.seed(filt, base, self._recovery, half_width)
         for i, rec in enumerate(replay):
             bank.step(rec, predict=i > 0, prune=False)
         bank.prune()
@@ -1004,10 +1009,17 @@ class OnlineMapper:
         self._health.relocalizing(bank.describe())
         self._event('relocalizing', f'relocalizing ({reason}): {bank.describe()}')
         if replay:
-            self._state = bank.best_state()
+            self._state = self._from_hypothesis(bank.best_state())
             self._summary = bank.summary()
             if bank.converged():
                 self._collapse(False)
+
+    def _from_hypothesis(self, state: object) -> object:
+        """A relocalization hypothesis's state as the pipeline's filter state (a Gaussian sum
+        of one component for the bank filter, docs/bank.md §5)."""
+        if isinstance(self._filter, JointBankFilter):
+            return self._filter.from_joint(state)  # type: ignore[arg-type]
+        return state
 
     def _relocalize(self) -> None:
         """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
@@ -1022,7 +1034,7 @@ class OnlineMapper:
         bank = self._bank
         assert bank is not None
         jump = bank.jump()
-        self._state = bank.best_state()
+        self._state = self._from_hypothesis(bank.best_state())
         self._summary = self._filter.summary(self._state)
         self._bank = None
         self._health.relocalized(math.inf if forced else jump)
