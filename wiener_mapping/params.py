@@ -355,7 +355,8 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                        'dual_bpf_kf (seed 0)', 1, 100_000, group='filter'),
     'bank_components': ParamSpec(1, 'components', 'joint filter: most components of its '
                                  'Gaussian sum (docs/bank.md; 1: one Gaussian, the plain joint '
-                                 'filter)', 1, 1000, group='filter'),
+                                 'filter; capped by recovery_state_budget)', 1, 1000,
+                                 group='filter'),
     'bank_split_threshold': ParamSpec(1.0, 'sigma_v^2', 'joint bank: split a component whose '
                                       'relief nonlinearity exceeds this many sonar variances',
                                       1e-6, 1e6, group='filter'),

@@ -744,8 +744,11 @@ class OnlineMapper:
             filt = make_filter(cfg.filter, cfg.model, cfg.process_noise_matrix,
                                cfg.measurement_variance, **options)
             if cfg.filter == 'joint' and cfg.bank_components > 1:
-                # a Gaussian sum of joint filters (docs/bank.md)
-                filt = JointBankFilter(filt, cfg.bank_components,  # type: ignore[arg-type]
+                # a Gaussian sum of joint filters (docs/bank.md), at most as many components
+                # as the relocalization's state budget allows hypotheses (docs/health.md §3)
+                comps = min(int(cfg.bank_components),
+                            cfg.recovery_settings.cap(cfg.model.size))
+                filt = JointBankFilter(filt, comps,  # type: ignore[arg-type]
                                        cfg.bank_split_threshold, cfg.bank_prune,
                                        cfg.bank_merge_distance,
                                        cfg.recovery_outlier_probability,
