@@ -103,7 +103,7 @@ from scipy.spatial import cKDTree
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
-from wiener_mapping.filters.bank import JointBankFilter
+from wiener_mapping.filters.bank import BankState, JointBankFilter
 from wiener_mapping.filters.local import LocalJointFilter, LocalState
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP
@@ -155,8 +155,8 @@ class EstimateUpdate:
         displacement: ``(2,)`` integrated displacement of this step, metres.
         dt: step length in seconds.
         velocity_gap: longest interval without velocity samples in this step, seconds.
-        hypotheses: position hypotheses the estimate is the best of (1 outside a
-            relocalization).
+        hypotheses: position hypotheses the estimate is the best of during a relocalization,
+            else the components of a Gaussian-sum filter (docs/bank.md; 1 for one Gaussian).
         theta_index: None when ``theta`` is every coefficient; for the local map model the
             indices (into the model's θ) of the active coefficients that ``theta`` and
             ``theta_cov`` hold (docs/real_seabed.md §5).
@@ -575,9 +575,11 @@ class OnlineMapper:
             return self._path[-1][0] if self._path else None
 
     def hypotheses(self) -> int:
-        """Position hypotheses held (1 outside a relocalization)."""
+        """Position hypotheses held: a relocalization's, else the components of a
+        Gaussian-sum filter (1 for one Gaussian)."""
         with self._lock:
-            return self._bank.size if self._bank is not None else 1
+            return (self._bank.size if self._bank is not None
+                    else (self._state.size if isinstance(self._state, BankState) else 1))
 
     def update_cost(self, repeats: int = 3) -> float:
         """Wall time (s) of one time and measurement update of the configured filter, the
@@ -897,7 +899,7 @@ class OnlineMapper:
         self._since_seed += 1
         # the relocalization's hypotheses, or the components of a Gaussian-sum filter
         hyps = (self._bank.size if self._bank is not None
-                else int(getattr(self._state, 'size', 1)))
+                else (self._state.size if isinstance(self._state, BankState) else 1))
         index = None
         if isinstance(filt, LocalJointFilter):
             index = np.concatenate(([0], self._state.features))  # type: ignore[attr-defined]
