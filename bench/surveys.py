@@ -37,7 +37,11 @@ Scenarios:
   true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
   ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
   particles); ``known_map_r4`` and ``joint_margin_r4`` tell the filter four times the sonar
-  variance (room for the linearization error of a curved seabed, docs/health.md §5.7).
+  variance (room for the linearization error of a curved seabed, docs/health.md §5.7);
+  the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9): ``joint_bank``
+  (``joint_margin``'s settings with 45 components), ``joint_bank_norecovery`` (without
+  relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
+  known), ``known_map_bank`` (given the true map).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
