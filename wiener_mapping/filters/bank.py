@@ -124,6 +124,9 @@ class JointBankFilter:
             msg = f'merge_distance: expected a non-negative distance, got {merge_distance}'
             raise ValidationError(msg)
         self.inner = inner
+        # the joint filter adds the relief above the basis's cut-off to every depth's variance
+        self._unresolved_var = (float(inner.model.unresolved_variance())  # type: ignore[attr-defined]
+                                if inner.unresolved else 0.0)
         self.model = inner.model
         self.process_noise = inner.process_noise
         self.measurement_variance = inner.measurement_variance
@@ -166,7 +169,7 @@ class JointBankFilter:
         (floats).
         """
         r = check_variance(variance, self.measurement_variance, ())
-        state = self.split(state, float(r) + self.inner._unresolved_var)
+        state = self.split(state, float(r) + self._unresolved_var)
         comp, info = self.inner.update(state.components, np.full(state.size, depth),
                                        None if variance is None else np.full(state.size, r))
         lw = state.log_weights + robust_loglik(info.innovation, info.innovation_var,
