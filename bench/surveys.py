@@ -143,7 +143,7 @@ METHODS: dict[str, dict[str, Any]] = {
     'joint_bank_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
                               'bank_components': 45, 'recovery': False},
     'joint_bank_nomap': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
-                         'bank_map_ratio': 1e12},
+                         'bank_map_ratio': 1e12, 'recovery': False},
     'known_map_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
                        'map_prior': 'truth'},
 }
