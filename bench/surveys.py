@@ -140,6 +140,8 @@ METHODS: dict[str, dict[str, Any]] = {
                         'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
     # a permanent Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9)
     'joint_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45},
+    'joint_bank_mode': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
+                        'bank_publish': 'mode'},
     'joint_bank_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
                               'bank_components': 45, 'recovery': False},
     'joint_bank_nomap': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,

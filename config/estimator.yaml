@@ -172,6 +172,8 @@ estimator_node:
     # ... and only where the map's share of the depth variance is below this multiple of the
     # nonlinearity: where the map is unknown any position explains the depths.
     bank_map_ratio: 1.0
+    # publish the whole mixture's moments (mixture) or those of its heaviest mode (mode).
+    bank_publish: mixture
     # drop a component whose log-weight is this far below the best.
     bank_prune: 12.0
     # merge components closer than this Mahalanobis distance [sigma].

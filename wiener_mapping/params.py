@@ -364,6 +364,9 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                 "of the depth's variance than this multiple of the "
                                 'nonlinearity (an unknown map lets any position explain the '
                                 'depths)', 1e-6, 1e12, group='filter'),
+    'bank_publish': ParamSpec('mixture', '', "joint bank: publish the whole mixture's moments "
+                              "(mixture) or those of its heaviest mode (mode)",
+                              choices=('mixture', 'mode'), group='filter'),
     'bank_prune': ParamSpec(12.0, '', 'joint bank: log-weight below the best at which a '
                             'component is dropped', 1e-3, 1e6, group='filter'),
     'bank_merge_distance': ParamSpec(1.0, 'sigma', 'joint bank: components closer than this '

@@ -195,3 +195,27 @@ def test_the_pipeline_relocalizes_a_bank_through_its_joint_filter() -> None:
     assert isinstance(mapper._state, BankState) and healthy(mapper.state)
     assert all(np.isfinite(u.position).all() for u in updates)
     assert np.hypot(*(updates[-1].position - survey.positions[-1])) < 0.5
+
+
+def test_the_mode_publishes_the_heaviest_component_and_its_neighbours_only() -> None:
+    # two components 2 m apart (σ 0.1 m) and one 0.1 m from the heavier: the mixture's
+    # covariance holds the 2 m spread, the mode's only the close pair (docs/bank.md §4)
+    k = BASIS.size
+    Z = np.zeros((3, k + 2, k + 2))
+    Z[:, :2, :2] = 0.01 * np.eye(2)
+    Z[:, 2:, 2:] = 0.01 * np.eye(k)
+    z = np.zeros((3, k + 2))
+    z[:, 2] = 60.0
+    z[1, :2] = [2.0, 0.0]
+    z[2, :2] = [0.1, 0.0]
+    state = BankState(JointState(z, Z), np.log([0.5, 0.4, 0.1]))
+    inner = JointFilter(BASIS, 0.002, 0.01)
+    mixture = JointBankFilter(inner, 45, 1.0, 12.0, 1.0).summary(state)
+    mode = JointBankFilter(inner, 45, 1.0, 12.0, 1.0, publish='mode').summary(state)
+    assert mixture.position_cov[0, 0] > 0.9
+    np.testing.assert_allclose(mode.position, [0.1 * 0.1 / 0.6, 0.0], atol=1e-12)
+    # weights 5/6 and 1/6 renormalized: 0.01 m² + w₁w₂·(0.1 m)²
+    assert mode.position_cov[0, 0] == pytest.approx(0.01 + (5 / 6) * (1 / 6) * 0.1 ** 2,
+                                                    rel=1e-9)
+    with pytest.raises(ValidationError, match='publish'):
+        JointBankFilter(inner, 45, 1.0, 12.0, 1.0, publish='dominant')

@@ -40,6 +40,12 @@ from wiener_mapping.validation import as_positive
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
+#: What the filter publishes: the whole mixture's moments, or those of its heaviest mode.
+PUBLISH = ('mixture', 'mode')
+#: Mahalanobis distance (in the heaviest component's position covariance) within which a
+#: component belongs to the heaviest mode.
+MODE_DISTANCE = 3.0
+
 #: Children of a split along one axis: offsets in standard deviations of that axis and their
 #: weights. With the child variance fraction ``c`` the offsets ``±√(3(1 − c))`` and weights
 #: ``1/6, 2/3, 1/6`` (the three-point Gauss–Hermite rule) keep the mean and the variance
@@ -100,6 +106,8 @@ class JointBankFilter:
         outlier_width: W (m) of its uniform outlier density.
         map_ratio: split only where the map's share of the depth variance is below this
             multiple of the nonlinearity (> 0; inf: wherever the nonlinearity calls for it).
+        publish: ``'mixture'`` (the whole mixture's moments) or ``'mode'`` (the moments of the
+            components within :data:`MODE_DISTANCE` of the heaviest one, docs/bank.md §4).
     """
 
     name: ClassVar[str] = 'joint_bank'
@@ -110,7 +118,8 @@ class JointBankFilter:
 
     def __init__(self, inner: JointFilter, components: int, split_threshold: float, prune: float,
                  merge_distance: float, outlier_probability: float = 0.02,
-                 outlier_width: float = 20.0, map_ratio: float = math.inf) -> None:
+                 outlier_width: float = 20.0, map_ratio: float = math.inf,
+                 publish: str = 'mixture') -> None:
         if not isinstance(inner, JointFilter):
             msg = f'inner: expected a JointFilter, got {type(inner).__name__}'
             raise ValidationError(msg)
@@ -123,6 +132,10 @@ class JointBankFilter:
         if not float(merge_distance) >= 0.0:
             msg = f'merge_distance: expected a non-negative distance, got {merge_distance}'
             raise ValidationError(msg)
+        if publish not in PUBLISH:
+            msg = f'publish: expected one of {", ".join(PUBLISH)}, got {publish!r}'
+            raise ValidationError(msg)
+        self.publish = publish
         self.inner = inner
         # the joint filter adds the relief above the basis's cut-off to every depth's variance
         self._unresolved_var = (float(inner.model.unresolved_variance())  # type: ignore[attr-defined]
@@ -220,9 +233,25 @@ class JointBankFilter:
         if state.size == 1:
             z, Z = state.components.mean[0], state.components.cov[0]
         else:
+            if self.publish == 'mode':
+                state = self.mode(state)
             z, Z = self.mixture_moments(state)
             readonly(z, Z)
         return Gaussian(z[:2], Z[:2, :2], z[2:], Z[2:, 2:], Z[:2, 2:])
+
+    @staticmethod
+    def mode(state: BankState) -> BankState:
+        """The heaviest component with every component whose position lies within
+        :data:`MODE_DISTANCE` (Mahalanobis, in the heaviest one's P) of it, weights
+        renormalized (docs/bank.md §4)."""
+        z, Z = state.components.mean, state.components.cov
+        b = state.dominant
+        d = z[:, :2] - z[b, :2]
+        L = np.linalg.cholesky(Z[b, :2, :2])
+        u = np.linalg.solve(L, d.T)
+        near = np.flatnonzero(np.einsum('ij,ij->j', u, u) <= MODE_DISTANCE ** 2)
+        lw = state.log_weights[near]
+        return BankState(JointState(z[near], Z[near]), lw - np.logaddexp.reduce(lw))
 
     def as_joint(self, state: BankState) -> JointState:
         """The mixture as one unbatched joint Gaussian (its moments, :meth:`mixture_moments`):
@@ -376,4 +405,5 @@ class JointBankFilter:
         return np.array(zs)[order], np.array(Zs)[order], lw2[order]
 
 
-__all__ = ['BankState', 'JointBankFilter', 'SPLIT_CHILD_VARIANCE', 'robust_loglik']
+__all__ = ['BankState', 'JointBankFilter', 'MODE_DISTANCE', 'PUBLISH', 'SPLIT_CHILD_VARIANCE',
+           'robust_loglik']

@@ -75,6 +75,8 @@ class MapperConfig:
         bank_map_ratio: ... and only where the map's share of the depth variance is below
             this multiple of the nonlinearity (where the map is known well enough for the
             depths to tell positions apart).
+        bank_publish: ``'mixture'`` publishes the whole mixture's moments, ``'mode'`` those
+            of the components near the heaviest one (docs/bank.md §4).
         bank_prune: log-weight below the best at which a component is dropped.
         bank_merge_distance: components within this Mahalanobis distance (in the heavier
             one's position covariance) are merged by moment matching.
@@ -153,6 +155,7 @@ class MapperConfig:
     bank_components: int = _default('bank_components')
     bank_split_threshold: float = _default('bank_split_threshold')
     bank_map_ratio: float = _default('bank_map_ratio')
+    bank_publish: str = _default('bank_publish')
     bank_prune: float = _default('bank_prune')
     bank_merge_distance: float = _default('bank_merge_distance')
     innovation_gate: float = _default('innovation_gate')
@@ -292,6 +295,7 @@ class MapperConfig:
         as_real(self.bank_split_threshold, 'bank_split_threshold', minimum=0.0,
                 open_minimum=True)
         as_real(self.bank_prune, 'bank_prune', minimum=0.0, open_minimum=True)
+        as_choice(self.bank_publish, 'bank_publish', ('mixture', 'mode'))
         as_real(self.bank_map_ratio, 'bank_map_ratio', minimum=0.0, open_minimum=True)
         as_real(self.bank_merge_distance, 'bank_merge_distance', minimum=0.0)
         if self.bank_components > 1 and (self.filter != 'joint' or self.map_model == 'local'):

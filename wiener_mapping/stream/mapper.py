@@ -754,7 +754,8 @@ class OnlineMapper:
                                        cfg.bank_split_threshold, cfg.bank_prune,
                                        cfg.bank_merge_distance,
                                        cfg.recovery_outlier_probability,
-                                       cfg.recovery_outlier_width, cfg.bank_map_ratio)
+                                       cfg.recovery_outlier_width, cfg.bank_map_ratio,
+                                       cfg.bank_publish)
         mean, cov = self._map_prior
         if cov.ndim == 1 and not isinstance(filt, LocalJointFilter):
             cov = np.diag(cov)
