@@ -37,7 +37,11 @@ Scenarios:
   true seabed: ``known_map`` (the settings of ``joint_margin``), ``known_map_norecovery`` (of
   ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
   particles); ``known_map_r4`` and ``joint_margin_r4`` tell the filter four times the sonar
-  variance (room for the linearization error of a curved seabed, docs/health.md §5.7).
+  variance (room for the linearization error of a curved seabed, docs/health.md §5.7);
+  the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9): ``joint_bank``
+  (``joint_margin``'s settings with 45 components), ``joint_bank_norecovery`` (without
+  relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
+  known), ``known_map_bank`` (given the true map).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -134,6 +138,16 @@ METHODS: dict[str, dict[str, Any]] = {
                      'measurement_variance': 0.04},
     'joint_margin_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
                         'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
+    # a permanent Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9)
+    'joint_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45},
+    'joint_bank_mode': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
+                        'bank_publish': 'mode'},
+    'joint_bank_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0,
+                              'bank_components': 45, 'recovery': False},
+    'joint_bank_nomap': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
+                         'bank_map_ratio': 1e12, 'recovery': False},
+    'known_map_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
+                       'map_prior': 'truth'},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)
@@ -433,6 +447,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
+        # hypotheses of a relocalization, or components of the Gaussian-sum filter
+        'components_mean': float(np.mean([u.hypotheses for u in updates])),
+        'components_max': int(max(u.hypotheses for u in updates)),
     }
 
 

@@ -103,6 +103,7 @@ from scipy.spatial import cKDTree
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
+from wiener_mapping.filters.bank import BankState, JointBankFilter
 from wiener_mapping.filters.local import LocalJointFilter, LocalState
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP
@@ -154,8 +155,8 @@ class EstimateUpdate:
         displacement: ``(2,)`` integrated displacement of this step, metres.
         dt: step length in seconds.
         velocity_gap: longest interval without velocity samples in this step, seconds.
-        hypotheses: position hypotheses the estimate is the best of (1 outside a
-            relocalization).
+        hypotheses: position hypotheses the estimate is the best of during a relocalization,
+            else the components of a Gaussian-sum filter (docs/bank.md; 1 for one Gaussian).
         theta_index: None when ``theta`` is every coefficient; for the local map model the
             indices (into the model's θ) of the active coefficients that ``theta`` and
             ``theta_cov`` hold (docs/real_seabed.md §5).
@@ -266,6 +267,7 @@ class OnlineMapper:
         # a bank of particle filters would multiply their cost; their particles already
         # hold competing positions (stream.recovery)
         # nor of the local filter, which runs one survey at a time (no batch axis)
+        # (a Gaussian sum relocalizes through its components' joint filter, docs/bank.md §5)
         self._can_recover = (self._recovery.enabled and not self._filter.stochastic
                              and not isinstance(self._filter, LocalJointFilter))
         # the last pairs: their displacements move a late set_pose fix; their predicted
@@ -573,9 +575,11 @@ class OnlineMapper:
             return self._path[-1][0] if self._path else None
 
     def hypotheses(self) -> int:
-        """Position hypotheses held (1 outside a relocalization)."""
+        """Position hypotheses held: a relocalization's, else the components of a
+        Gaussian-sum filter (1 for one Gaussian)."""
         with self._lock:
-            return self._bank.size if self._bank is not None else 1
+            return (self._bank.size if self._bank is not None
+                    else (self._state.size if isinstance(self._state, BankState) else 1))
 
     def update_cost(self, repeats: int = 3) -> float:
         """Wall time (s) of one time and measurement update of the configured filter, the
@@ -742,6 +746,17 @@ class OnlineMapper:
         else:
             filt = make_filter(cfg.filter, cfg.model, cfg.process_noise_matrix,
                                cfg.measurement_variance, **options)
+            if cfg.filter == 'joint' and cfg.bank_components > 1:
+                # a Gaussian sum of joint filters (docs/bank.md), at most as many components
+                # as the relocalization's state budget allows hypotheses (docs/health.md §3)
+                comps = min(int(cfg.bank_components),
+                            cfg.recovery_settings.cap(cfg.model.size))
+                filt = JointBankFilter(filt, comps,  # type: ignore[arg-type]
+                                       cfg.bank_split_threshold, cfg.bank_prune,
+                                       cfg.bank_merge_distance,
+                                       cfg.recovery_outlier_probability,
+                                       cfg.recovery_outlier_width, cfg.bank_map_ratio,
+                                       cfg.bank_publish)
         mean, cov = self._map_prior
         if cov.ndim == 1 and not isinstance(filt, LocalJointFilter):
             cov = np.diag(cov)
@@ -884,7 +899,9 @@ class OnlineMapper:
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
-        hyps = self._bank.size if self._bank is not None else 1
+        # the relocalization's hypotheses, or the components of a Gaussian-sum filter
+        hyps = (self._bank.size if self._bank is not None
+                else (self._state.size if isinstance(self._state, BankState) else 1))
         index = None
         if isinstance(filt, LocalJointFilter):
             index = np.concatenate(([0], self._state.features))  # type: ignore[attr-defined]
@@ -935,7 +952,7 @@ class OnlineMapper:
         assert bank is not None
         info = bank.step(rec, measure=not shed)
         best = bank.best
-        predicted = bank.best_predicted()
+        predicted = self._from_hypothesis(bank.best_predicted())
         if info is None:
             status, e, s = 'shed', math.nan, math.nan
         else:
@@ -947,7 +964,7 @@ class OnlineMapper:
             self._numerical += 1
             status = 'numerical'
             after = self._filter.summary(predicted)
-        self._state, self._summary = bank.best_state(), after
+        self._state, self._summary = self._from_hypothesis(bank.best_state()), after
         forced = bank.pairs >= 2 * max(self._recovery.rewind, 1)
         if bank.converged() or forced:
             self._collapse(forced)
@@ -982,7 +999,12 @@ class OnlineMapper:
 
     def _seed_bank(self, base: object, half_width: np.ndarray | None,
                    replay: list[PairRecord], reason: str) -> None:
-        bank = HypothesisBank.seed(self._filter, base, self._recovery, half_width)
+        filt = self._filter
+        if isinstance(filt, JointBankFilter):   # the hypotheses are joint filters
+            bank = HypothesisBank.seed(filt.inner, filt.as_joint(base),  # type: ignore[arg-type]
+                                       self._recovery, half_width)
+        else:
+            bank = HypothesisBank.seed(filt, base, self._recovery, half_width)
         for i, rec in enumerate(replay):
             bank.step(rec, predict=i > 0, prune=False)
         bank.prune()
@@ -994,10 +1016,17 @@ class OnlineMapper:
         self._health.relocalizing(bank.describe())
         self._event('relocalizing', f'relocalizing ({reason}): {bank.describe()}')
         if replay:
-            self._state = bank.best_state()
+            self._state = self._from_hypothesis(bank.best_state())
             self._summary = bank.summary()
             if bank.converged():
                 self._collapse(False)
+
+    def _from_hypothesis(self, state: object) -> object:
+        """A relocalization hypothesis's state as the pipeline's filter state (a Gaussian sum
+        of one component for the bank filter, docs/bank.md §5)."""
+        if isinstance(self._filter, JointBankFilter):
+            return self._filter.from_joint(state)  # type: ignore[arg-type]
+        return state
 
     def _relocalize(self) -> None:
         """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
@@ -1012,7 +1041,7 @@ class OnlineMapper:
         bank = self._bank
         assert bank is not None
         jump = bank.jump()
-        self._state = bank.best_state()
+        self._state = self._from_hypothesis(bank.best_state())
         self._summary = self._filter.summary(self._state)
         self._bank = None
         self._health.relocalized(math.inf if forced else jump)
