@@ -578,8 +578,13 @@ class OnlineMapper:
         """Position hypotheses held: a relocalization's, else the components of a
         Gaussian-sum filter (1 for one Gaussian)."""
         with self._lock:
-            return (self._bank.size if self._bank is not None
-                    else (self._state.size if isinstance(self._state, BankState) else 1))
+            return self._hypothesis_count()
+
+    def _hypothesis_count(self) -> int:
+        """The relocalization's hypotheses, else the Gaussian sum's components, else 1."""
+        if self._bank is not None:
+            return self._bank.size
+        return self._state.size if isinstance(self._state, BankState) else 1
 
     def update_cost(self, repeats: int = 3) -> float:
         """Wall time (s) of one time and measurement update of the configured filter, the
@@ -899,9 +904,7 @@ class OnlineMapper:
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
-        # the relocalization's hypotheses, or the components of a Gaussian-sum filter
-        hyps = (self._bank.size if self._bank is not None
-                else (self._state.size if isinstance(self._state, BankState) else 1))
+        hyps = self._hypothesis_count()
         index = None
         if isinstance(filt, LocalJointFilter):
             index = np.concatenate(([0], self._state.features))  # type: ignore[attr-defined]
