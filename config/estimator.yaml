@@ -234,9 +234,13 @@ estimator_node:
     health_jump_error: 1.5
     # Window over which the estimate's move is compared with dead reckoning [pairs].
     health_drift_window: 50
-    # Tail probability of the chi-square bound of that comparison: beyond it the estimate is
-    # drifting (WARN) and a relocalization starts; 0 turns the test off.
-    health_drift_alpha: 0.0001
+    # False-alarm probability of that comparison over health_drift_horizon pairs: beyond its
+    # chi-square bound the estimate is drifting (WARN) and a relocalization starts; 0 turns the
+    # test off.
+    health_drift_alpha: 0.01
+    # Pairs over which health_drift_alpha holds: each pair is tested at alpha / horizon
+    # (docs/health.md §1) [pairs].
+    health_drift_horizon: 100000
     # Position accuracy the user needs: ERROR when the 95 % radius of the position
     # sqrt(chi2_2(0.95) lambda_max(P)) exceeds it, WARN when the 99 % radius does; 0 turns it
     # off [m].

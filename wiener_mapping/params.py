@@ -403,9 +403,12 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                    group='health'),
     'health_drift_window': ParamSpec(50, 'pairs', 'window over which the estimate\'s move is '
                                      'compared with dead reckoning', 2, 100000, group='health'),
-    'health_drift_alpha': ParamSpec(1e-4, '', 'tail probability of the chi-square bound of that '
-                                    'comparison: beyond it WARN and a relocalization (0: off)',
-                                    0.0, 0.5, group='health'),
+    'health_drift_alpha': ParamSpec(0.01, '', 'false-alarm probability of that comparison over '
+                                    'health_drift_horizon pairs: beyond its chi-square bound WARN '
+                                    'and a relocalization (0: off)', 0.0, 0.5, group='health'),
+    'health_drift_horizon': ParamSpec(100000, 'pairs', 'pairs over which health_drift_alpha '
+                                      'holds (each pair is tested at alpha / horizon)', 1,
+                                      1000000000, group='health'),
     'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the 95 % '
                                  'radius sqrt(chi2_2(0.95) lambda_max(P)) of the position exceeds '
                                  'it (0: off)', 0.0, 1e9,

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from wiener_mapping.stream.config import MapperConfig
 from wiener_mapping.stream.health import (CHI2_2_95, ERROR, WARN, HealthMonitor,
-                                         HealthThresholds)
+                                         HealthThresholds, drift_bound)
 
 Q_DT = 0.05 * 0.2 * np.eye(2)      # q = 0.05 m²/s over a 0.2 s step
 P = 0.09 * np.eye(2)               # position std 0.3 m
@@ -27,7 +28,7 @@ def _feed(h: HealthMonitor, n: int, slide: np.ndarray, rng: np.random.Generator)
 
 def test_a_consistent_estimate_is_not_drifting_and_a_slide_of_a_cell_is() -> None:
     rng = np.random.default_rng(3)
-    th = HealthThresholds(drift_window=50, drift_alpha=1e-4)
+    th = HealthThresholds(drift_window=50, drift_alpha=1e-4, drift_horizon=1)   # per pair
     h = HealthMonitor(th)
     assert h.drift_bound == pytest.approx(2.0 * math.log(1e4))     # χ²₂ quantile: −2 log α
     # a consistent estimate: d = e_t − e_0 + DR noise, S = P_t + P_0 + Σ QΔt ≥ Cov(d)
@@ -40,6 +41,41 @@ def test_a_consistent_estimate_is_not_drifting_and_a_slide_of_a_cell_is() -> Non
     assert got.drift > got.drift_bound
     h.relocalized(0.5)                                     # the estimate moved on purpose
     assert not h.drifting and math.isnan(h.assess().drift)
+
+
+def test_the_drift_bound_holds_its_false_alarm_probability_over_the_horizon() -> None:
+    # the default: α = 0.01 over 10⁵ pairs, each pair tested at 10⁻⁷ (docs/health.md §1)
+    th = MapperConfig().health_thresholds
+    assert (th.drift_alpha, th.drift_horizon) == (0.01, 100_000)
+    assert drift_bound(th) == pytest.approx(-2.0 * math.log(1e-7))          # 32.2
+    assert drift_bound(HealthThresholds(drift_alpha=0.0)) == math.inf
+    assert HealthMonitor(th).drift_bound == drift_bound(th)
+    # a consistent filter whose drift statistic is exactly χ²₂: the truth moves by the
+    # displacement plus process noise Q·Δt, the estimate is the truth plus independent errors
+    # of covariance P, so d = e_t − e_0 + Σw has covariance S = 2P + ΣQΔt exactly. Each pair
+    # exceeds the bound with probability α/H = 0.02; overlapping windows make the exceedances
+    # come in clusters (a few pairs each), so the standard error of the share over 10 000 pairs
+    # is about √(3·0.02·0.98/10 000) = 0.0024: 0.02 ± 0.01 is four of them.
+    rng = np.random.default_rng(11)
+    p_small = 0.01 * np.eye(2)
+    h = HealthMonitor(HealthThresholds(drift_alpha=0.5, drift_horizon=25))
+    assert h.drift_bound == pytest.approx(-2.0 * math.log(0.02))
+    u = np.array([0.2, 0.0])
+    n = 10_000
+    truth = np.cumsum(u + rng.normal(0.0, math.sqrt(Q_DT[0, 0]), (n + 50, 2)), axis=0)
+    est = truth + rng.normal(0.0, 0.1, truth.shape)
+    hits = 0
+    for t in range(n + 50):
+        h.observe(0.1, p_small, 0.1, est[t], u, Q_DT)
+        hits += t >= 50 and h.drifting      # the window is full from pair 50 on
+    assert hits / n == pytest.approx(0.02, abs=0.01)
+    # a slide of one period of the thesis map in y (6 m) over a drift window still fails the
+    # default bound, by far (d²/S ≈ 36 / 0.68 ≈ 53)
+    h = HealthMonitor(th)
+    _feed(h, 2000, np.zeros(2), rng)
+    assert not h.drifting
+    _feed(h, 50, np.array([0.0, -6.0]), rng)
+    assert h.drifting and h.assess().drift > 40.0
 
 
 def test_without_positions_the_drift_test_stays_silent() -> None:

@@ -162,6 +162,7 @@ class MapperConfig:
     health_jump_error: float = _default('health_jump_error')
     health_drift_window: int = _default('health_drift_window')
     health_drift_alpha: float = _default('health_drift_alpha')
+    health_drift_horizon: int = _default('health_drift_horizon')
     health_accuracy: float = _default('health_accuracy')
     recovery: bool = _default('recovery')
     recovery_trigger: float = _default('recovery_trigger')
@@ -256,7 +257,7 @@ class MapperConfig:
             msg = f'recovery: expected a boolean, got {self.recovery!r}'
             raise ValidationError(msg)
         for name, minimum in (('time_jump_confirm', 1), ('health_window', 1),
-                              ('health_drift_window', 2),
+                              ('health_drift_window', 2), ('health_drift_horizon', 1),
                               ('recovery_rewind', 1), ('recovery_cooldown', 0),
                               ('recovery_max_hypotheses', 1), ('recovery_state_budget', 1)):
             as_int(getattr(self, name), name, minimum)
@@ -302,6 +303,7 @@ class MapperConfig:
             jump_error=float(self.health_jump_error),
             drift_window=int(self.health_drift_window),
             drift_alpha=float(self.health_drift_alpha),
+            drift_horizon=int(self.health_drift_horizon),
             accuracy=float(self.health_accuracy)))
         set_(self, 'recovery_settings', RecoverySettings(
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),

@@ -26,8 +26,9 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 * **drift**: over the last ``drift_window`` pairs, the estimate's move minus the integrated
   displacements (the filter's own corrections), ``d = (x_t − x_0) − Σu``, against
   ``S = P_t + P_0 + Σ(Q·Δt + gap inflation)`` as ``dᵀS⁻¹d``, χ²₂ for a consistent filter; beyond
-  ``χ²₂(1 − drift_alpha)`` the estimate slid away from dead reckoning faster than the process
-  noise allows (docs/health.md §1).
+  ``χ²₂(1 − drift_alpha/drift_horizon)`` (a false alarm with probability at most
+  ``drift_alpha`` in any ``drift_horizon`` pairs) the estimate slid away from dead reckoning
+  faster than the process noise allows (docs/health.md §1).
 
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
@@ -81,7 +82,11 @@ class HealthThresholds:
         jump_error: a relocalization that moved the estimate by more than this (m) gives ERROR
             until the window is clean.
         drift_window: pairs over which the filter's move is compared with dead reckoning.
-        drift_alpha: tail probability of the χ²₂ bound of that comparison (0: not tested).
+        drift_alpha: false-alarm probability of that comparison over ``drift_horizon`` pairs
+            (0: not tested).
+        drift_horizon: pairs over which ``drift_alpha`` holds: every pair is tested at the
+            tail probability ``drift_alpha / drift_horizon`` (the union bound,
+            docs/health.md §1).
         accuracy: position accuracy the user needs (m): ERROR when the 95 % radius
             ``√(χ²₂(0.95)·λmax(P))`` exceeds it (0: not tested).
     """
@@ -99,8 +104,21 @@ class HealthThresholds:
     rate_warn: float = 0.5
     jump_error: float = 1.5
     drift_window: int = 50
-    drift_alpha: float = 1e-4
+    drift_alpha: float = 0.01
+    drift_horizon: int = 100_000
     accuracy: float = 1.5
+
+
+def drift_bound(thresholds: HealthThresholds) -> float:
+    """The drift test's bound ``χ²₂(1 − α/H)`` for ``α = drift_alpha`` over ``H =
+    drift_horizon`` pairs (docs/health.md §1): each pair's statistic exceeds it with probability
+    at most ``α/H``, so any ``H`` pairs raise a false alarm with probability at most ``α``
+    whatever the correlation of overlapping windows. ``inf`` when the test is off."""
+    a = thresholds.drift_alpha
+    if a <= 0.0:
+        return math.inf
+    # χ²₂ quantile in closed form: P(χ²₂ > c) = exp(−c/2)
+    return -2.0 * math.log(a / max(int(thresholds.drift_horizon), 1))
 
 
 @dataclass(frozen=True)
@@ -222,9 +240,7 @@ class HealthMonitor:
         self._disp_sum = np.zeros(2)
         self._step_cov_sum = np.zeros((2, 2))
         self._drift = math.nan
-        a = self.thresholds.drift_alpha
-        # χ²₂ quantile in closed form: P(χ²₂ > c) = exp(−c/2)
-        self.drift_bound = -2.0 * math.log(a) if a > 0.0 else math.inf
+        self.drift_bound = drift_bound(self.thresholds)
 
     # ------------------------------------------------------------------------------ inputs
 
@@ -441,4 +457,4 @@ class HealthMonitor:
 
 
 __all__ = ['CHI2_2_95', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
-           'WARN', 'Health', 'HealthMonitor', 'HealthThresholds']
+           'WARN', 'Health', 'HealthMonitor', 'HealthThresholds', 'drift_bound']
