@@ -52,7 +52,8 @@ from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.smc import pgas, psem
 from wiener_mapping.stream.config import MapperConfig
-from wiener_mapping.stream.health import CHI2_2_95, ERROR, OK, WARN, HealthMonitor, HealthThresholds
+from wiener_mapping.stream.health import (CHI2_2_95, ERROR, OK, WARN, HealthMonitor, HealthThresholds,
+                                         drift_bound)
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -351,13 +352,17 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
             rows = list(out.theta)
             busy += out.seconds
         else:
+            truth = np.empty((e - a, b, 2))
+            for i in traj_ids:
+                truth[:, cols[i]] = states[i][a:e, None]
             state, rows, seconds = _health_block(f, state, disp[a:e], dts[a:e], y[:e - a],
-                                                 here - a, health, guard_step)
+                                                 here - a, health, guard_step, truth)
             busy += seconds
         for row in rows:
             hist[g] = theta_error(thetas, row)
             g += 1
     final = theta_error(thetas, f.summary(state).theta)
+    final_position = np.asarray(f.summary(state).position)
     per_run = busy / b
     extra: list[dict[str, Any]] = [{} for _ in pairs]
     if health is not None:
@@ -373,19 +378,25 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
                       final_level=int(health.level[k]),
                       code_steps={c: int(v[k]) for c, v in health.code_steps.items()},
                       max_share=_sig(float(health.max_share[k]), 4),
-                      max_drift=_sig(float(health.max_drift[k]), 4))
+                      max_drift=_sig(float(health.max_drift[k]), 4),
+                      position_error=_sig(float(np.linalg.norm(
+                          final_position[k] - states[pairs[k][0]][-1])), 4),
+                      max_position_error=_sig(float(health.max_position_error[k]), 4),
+                      first_off_step=(int(health.first_off_step[k])
+                                      if health.first_off_step[k] >= 0 else None))
     return [_line(task, i, j, float(final[k]), per_run, n1, None,
                   history=hist[:, k] if grid.size else None, batch=b, **extra[k])
             for k, (i, j) in enumerate(pairs)]
 
 
 def _health_block(f: Any, state: Any, disp: np.ndarray, dts: np.ndarray, y: np.ndarray,
-                  record: np.ndarray, health: BatchHealth, guard_step: np.ndarray
-                  ) -> tuple[Any, list[np.ndarray], float]:
+                  record: np.ndarray, health: BatchHealth, guard_step: np.ndarray,
+                  truth: np.ndarray | None = None) -> tuple[Any, list[np.ndarray], float]:
     """The steps of one block as :func:`wiener_mapping.filters.run` takes them, with the
     pipeline's health statistics and numerical guard after every update (``guard_step``: the
-    first failing step per run, updated in place). Returns the state, θ̂ at the ``record``
-    steps and the filter's seconds."""
+    first failing step per run, updated in place) and, given the true positions ``truth``
+    ``(steps, B, 2)`` (m), the raw position error (:meth:`BatchHealth.observe_truth`). Returns
+    the state, θ̂ at the ``record`` steps and the filter's seconds."""
     rows: list[np.ndarray] = []
     busy = 0.0
     slot = 0
@@ -401,6 +412,8 @@ def _health_block(f: Any, state: Any, disp: np.ndarray, dts: np.ndarray, y: np.n
         g = f.summary(state)
         step = health.count
         health.observe(nu, g.position, g.position_cov, disp[t], f.process_noise * dts[t] + 0.0 * eye)
+        if truth is not None:
+            health.observe_truth(np.asarray(g.position), truth[t], step)
         bad = guard_failures(state.mean, state.cov)
         guard_step[(guard_step < 0) & bad] = step
         if slot < record.size and record[slot] == t:
@@ -550,6 +563,8 @@ class BatchHealth:
         self.max_share = np.zeros(b)           # over full windows
         self.max_drift = np.zeros(b)
         self.level = np.zeros(b, dtype=int)
+        self.max_position_error = np.zeros(b)
+        self.first_off_step = np.full(b, -1)
 
     def observe(self, nu: np.ndarray, position: np.ndarray, position_cov: np.ndarray,
                 displacement: np.ndarray, step_cov: np.ndarray) -> np.ndarray:
@@ -620,6 +635,22 @@ class BatchHealth:
         self.max_drift = np.fmax(self.max_drift, drift)
         self.level = level
         return level
+
+
+    def observe_truth(self, position: np.ndarray, truth: np.ndarray, step: int) -> None:
+        """The raw position error ``|x̂ − x|`` (m, not folded modulo the map's lattice) of
+        every run after pair ``step``: its maximum, and the first pair at which it exceeds
+        :data:`OFF_M` (the survey bench's "lost", docs/health.md §5). Not a health statistic:
+        the truth is known to the study only."""
+        err = np.linalg.norm(position - truth, axis=-1)
+        self.max_position_error = np.fmax(self.max_position_error, err)
+        self.first_off_step = np.where((self.first_off_step < 0) & (err > OFF_M), step,
+                                       self.first_off_step)
+
+
+#: Raw position error (m) beyond which a run of the study counts as off (lost while it lasts),
+#: the survey bench's criterion (docs/health.md §5).
+OFF_M = 1.5
 
 
 def _mahalanobis(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -1110,10 +1141,13 @@ def run_pipeline(a: argparse.Namespace) -> int:
                 print(f'error: pipeline run ({i}, {j}): {exc!r}', file=sys.stderr)
                 continue
             err = float(theta_error(d.theta(j), r.pop('theta')))
-            r.pop('position')
+            # raw, not folded modulo the map's lattice (the pipeline's frame is the design's)
+            off = float(np.linalg.norm(r.pop('position') - d.trajectory(i)[-1]))
             out = {'method': 'pipeline', 'i': i, 'j': j, 'sigma_w2': sigma,
                    'settings': {k: v for k, v in s.items() if k != 'history'},
                    'error': _sig(err), 'batch_error': ln['error'],
+                   'position_error': _sig(off, 4),
+                   'batch_position_error': ln.get('position_error'),
                    'seconds': _sig(r.pop('seconds'), 4), **r}
             writer.append('pipeline', sigma, [out])
             print(f'  ({i}, {j}): error {err:.4g} (batched {ln["error"]}), '
@@ -1175,6 +1209,37 @@ def health_rows(health: Sequence[dict[str, Any]], pipeline: dict[tuple[int, int]
             f'{bad_flagged} of {bad} | {false_err} of {good} |']
 
 
+def position_lines(health: Sequence[dict[str, Any]],
+                   pipeline: dict[tuple[int, int], dict[str, Any]],
+                   runs: int | None = None) -> list[str]:
+    """The runs by their raw position error (not folded modulo the map's lattice; records
+    with ``max_position_error`` only): off by more than :data:`OFF_M` at some pair or at the
+    end in the batched filter, the end with the product's path, and the runs never off that
+    the product acts on or flags ERROR (false alarms by the survey bench's criterion)."""
+    lines = [ln for ln in _design_order(health) if ln.get('max_position_error') is not None]
+    if runs is not None:
+        order = set(run_pairs(100, 100, runs))
+        lines = [ln for ln in lines if (int(ln['i']), int(ln['j'])) in order]
+    if not lines:
+        return []
+    ever = [ln for ln in lines if ln['max_position_error'] > OFF_M]
+    never = [ln for ln in lines if ln['max_position_error'] <= OFF_M]
+    end_b = sum(ln['position_error'] > OFF_M for ln in lines)
+    prod = [pipeline.get((int(ln['i']), int(ln['j']))) if ln.get('acts') else ln for ln in lines]
+    have = [r for r in prod if r is not None and r.get('position_error') is not None]
+    end_p = sum(r['position_error'] > OFF_M for r in have)
+    acts_never = sum(bool(ln.get('acts')) for ln in never)
+    flag_never = [pipeline.get((int(ln['i']), int(ln['j']))) if ln.get('acts') else ln
+                  for ln in never]
+    false_err = sum(r['error_steps'] > 0 for r in flag_never if r is not None)
+    pend = sum(r is None for r in flag_never)
+    return [f'  raw position error > {OFF_M:g} m (batched filter): at some pair in {len(ever)} '
+            f'of {len(lines)} runs, at the end in {end_b}; with the product\'s path at the end '
+            f'in {end_p} of {len(have)} runs through it',
+            f'  runs never off: {len(never)}; acted on {acts_never}; flagged ERROR {false_err}'
+            f'{f" ({pend} not yet through the pipeline)" if pend else ""}']
+
+
 def run_health_summary(a: argparse.Namespace) -> int:
     """Print the §5.8 table for every σw² with health records."""
     for sigma in a.sigma_w2:
@@ -1186,6 +1251,8 @@ def run_health_summary(a: argparse.Namespace) -> int:
                 for ln in load_results(result_path(a.results_dir, 'pipeline', sigma))}
         print(f'σw² = {sigma:g}')
         print('\n'.join(health_rows(health, pipe, a.runs)))
+        for row in position_lines(health, pipe, a.runs):
+            print(row)
         acting = [ln for ln in _design_order(health) if ln.get('acts')]
         for ln in acting:
             p = pipe.get((int(ln['i']), int(ln['j'])))
@@ -1209,7 +1276,7 @@ def run_health_summary(a: argparse.Namespace) -> int:
         share = [ln['max_share'] for ln in health if not ln.get('acts') and ln.get('max_share') is not None]
         if calm:
             print(f'  runs not acted on: largest drift statistic {max(calm):.4g} (bound '
-                  f'{-2 * math.log(MapperConfig().health_thresholds.drift_alpha):.4g}), largest gated share '
+                  f'{drift_bound(MapperConfig().health_thresholds):.4g}), largest gated share '
                   f'of a full window {max(share):.3g}')
     return 0
 
