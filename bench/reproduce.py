@@ -383,7 +383,9 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
                           final_position[k] - states[pairs[k][0]][-1])), 4),
                       max_position_error=_sig(float(health.max_position_error[k]), 4),
                       first_off_step=(int(health.first_off_step[k])
-                                      if health.first_off_step[k] >= 0 else None))
+                                      if health.first_off_step[k] >= 0 else None),
+                      share_pairs=int(health.share_pairs[k]),
+                      share_pairs_off=int(health.share_pairs_off[k]))
     return [_line(task, i, j, float(final[k]), per_run, n1, None,
                   history=hist[:, k] if grid.size else None, batch=b, **extra[k])
             for k, (i, j) in enumerate(pairs)]
@@ -565,6 +567,9 @@ class BatchHealth:
         self.level = np.zeros(b, dtype=int)
         self.max_position_error = np.zeros(b)
         self.first_off_step = np.full(b, -1)
+        self._share_fires = np.zeros(b, dtype=bool)
+        self.share_pairs = np.zeros(b, dtype=int)       # full windows, share ≥ trigger
+        self.share_pairs_off = np.zeros(b, dtype=int)   # … and the position off (observe_truth)
 
     def observe(self, nu: np.ndarray, position: np.ndarray, position_cov: np.ndarray,
                 displacement: np.ndarray, step_cov: np.ndarray) -> np.ndarray:
@@ -629,7 +634,9 @@ class BatchHealth:
                                          self.first_error_step)
         if self.count >= w:
             self.max_share = np.maximum(self.max_share, share)
-            fire = (share >= self.trigger_share) | drifting
+            self._share_fires = share >= self.trigger_share
+            self.share_pairs += self._share_fires
+            fire = self._share_fires | drifting
             if self.recovery:
                 self.trigger_step = np.where((self.trigger_step < 0) & fire, t, self.trigger_step)
         self.max_drift = np.fmax(self.max_drift, drift)
@@ -639,10 +646,12 @@ class BatchHealth:
 
     def observe_truth(self, position: np.ndarray, truth: np.ndarray, step: int) -> None:
         """The raw position error ``|x̂ − x|`` (m, not folded modulo the map's lattice) of
-        every run after pair ``step``: its maximum, and the first pair at which it exceeds
-        :data:`OFF_M` (the survey bench's "lost", docs/health.md §5). Not a health statistic:
-        the truth is known to the study only."""
+        every run after pair ``step``: its maximum, the first pair at which it exceeds
+        :data:`OFF_M` (the survey bench's "lost", docs/health.md §5), and how many of the pairs
+        whose window reached the gated-share trigger had it beyond :data:`OFF_M`. Not a health
+        statistic: the truth is known to the study only. Call after :meth:`observe`."""
         err = np.linalg.norm(position - truth, axis=-1)
+        self.share_pairs_off += self._share_fires & (err > OFF_M)
         self.max_position_error = np.fmax(self.max_position_error, err)
         self.first_off_step = np.where((self.first_off_step < 0) & (err > OFF_M), step,
                                        self.first_off_step)
@@ -1233,7 +1242,13 @@ def position_lines(health: Sequence[dict[str, Any]],
                   for ln in never]
     false_err = sum(r['error_steps'] > 0 for r in flag_never if r is not None)
     pend = sum(r is None for r in flag_never)
-    return [f'  raw position error > {OFF_M:g} m (batched filter): at some pair in {len(ever)} '
+    sp = sum(ln.get('share_pairs', 0) for ln in lines)
+    so = sum(ln.get('share_pairs_off', 0) for ln in lines)
+    shares = ([f'  pairs whose window reached the gated-share trigger (batched filter): {sp}, '
+               f'of them with the position off by more than {OFF_M:g} m: {so} '
+               f'({100 * so / sp:.1f} %)'] if sp else [])
+    return shares + [
+            f'  raw position error > {OFF_M:g} m (batched filter): at some pair in {len(ever)} '
             f'of {len(lines)} runs, at the end in {end_b}; with the product\'s path at the end '
             f'in {end_p} of {len(have)} runs through it',
             f'  runs never off: {len(never)}; acted on {acts_never}; flagged ERROR {false_err}'
