@@ -384,6 +384,8 @@ def _filter_chunk(task: Task) -> list[dict[str, Any]]:
                       max_position_error=_sig(float(health.max_position_error[k]), 4),
                       first_off_step=(int(health.first_off_step[k])
                                       if health.first_off_step[k] >= 0 else None),
+                      drift_pairs=int(health.drift_pairs[k]),
+                      drift_tail=[int(v) for v in health.drift_tail[:, k]],
                       share_pairs=int(health.share_pairs[k]),
                       share_pairs_off=int(health.share_pairs_off[k]))
     return [_line(task, i, j, float(final[k]), per_run, n1, None,
@@ -567,6 +569,9 @@ class BatchHealth:
         self.level = np.zeros(b, dtype=int)
         self.max_position_error = np.zeros(b)
         self.first_off_step = np.full(b, -1)
+        # pairs with a full drift window, and of them those beyond each of DRIFT_TAIL
+        self.drift_pairs = np.zeros(b, dtype=int)
+        self.drift_tail = np.zeros((len(DRIFT_TAIL), b), dtype=int)
         self._share_fires = np.zeros(b, dtype=bool)
         self.share_pairs = np.zeros(b, dtype=int)       # full windows, share ≥ trigger
         self.share_pairs_off = np.zeros(b, dtype=int)   # … and the position off (observe_truth)
@@ -640,6 +645,10 @@ class BatchHealth:
             if self.recovery:
                 self.trigger_step = np.where((self.trigger_step < 0) & fire, t, self.trigger_step)
         self.max_drift = np.fmax(self.max_drift, drift)
+        if t >= n:
+            self.drift_pairs += np.isfinite(drift)
+            with np.errstate(invalid='ignore'):
+                self.drift_tail += drift[None, :] > np.array(DRIFT_TAIL)[:, None]
         self.level = level
         return level
 
@@ -656,6 +665,11 @@ class BatchHealth:
         self.first_off_step = np.where((self.first_off_step < 0) & (err > OFF_M), step,
                                        self.first_off_step)
 
+
+#: Levels of the drift statistic whose exceedances the batched health counts: against
+#: P(χ²₂ > c) = exp(−c/2), the statistic's tail (docs/health.md §1, §5.9); 18.42 and 32.24 are
+#: the bounds at 10⁻⁴ and 10⁻⁷ per pair.
+DRIFT_TAIL = (6.0, 10.0, 14.0, 18.42, 24.0, 32.24)
 
 #: Raw position error (m) beyond which a run of the study counts as off (lost while it lasts),
 #: the survey bench's criterion (docs/health.md §5).
@@ -1242,12 +1256,20 @@ def position_lines(health: Sequence[dict[str, Any]],
                   for ln in never]
     false_err = sum(r['error_steps'] > 0 for r in flag_never if r is not None)
     pend = sum(r is None for r in flag_never)
+    tails = [ln for ln in lines if ln.get('drift_tail') is not None]
+    drift = []
+    if tails:
+        n = sum(ln['drift_pairs'] for ln in tails)
+        cnt = np.sum([ln['drift_tail'] for ln in tails], axis=0)
+        drift = [f'  drift statistic over {n} pairs of {len(tails)} runs: share beyond c '
+                 + ', '.join(f'{c:g}: {k / n:.2e} (χ²₂ {math.exp(-c / 2):.2e})'
+                             for c, k in zip(DRIFT_TAIL, cnt))]
     sp = sum(ln.get('share_pairs', 0) for ln in lines)
     so = sum(ln.get('share_pairs_off', 0) for ln in lines)
     shares = ([f'  pairs whose window reached the gated-share trigger (batched filter): {sp}, '
                f'of them with the position off by more than {OFF_M:g} m: {so} '
                f'({100 * so / sp:.1f} %)'] if sp else [])
-    return shares + [
+    return drift + shares + [
             f'  raw position error > {OFF_M:g} m (batched filter): at some pair in {len(ever)} '
             f'of {len(lines)} runs, at the end in {end_b}; with the product\'s path at the end '
             f'in {end_p} of {len(have)} runs through it',
