@@ -52,8 +52,8 @@ from wiener_mapping.filters import FilterPrior, make_filter, run
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.smc import pgas, psem
 from wiener_mapping.stream.config import MapperConfig
-from wiener_mapping.stream.health import (CHI2_2_95, ERROR, OK, WARN, HealthMonitor, HealthThresholds,
-                                         drift_bound)
+from wiener_mapping.stream.health import (CHI2_2_95, ERROR, OK, WARN, HealthMonitor,
+                                         HealthThresholds, drift_bound)
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -1274,7 +1274,39 @@ def position_lines(health: Sequence[dict[str, Any]],
             f'of {len(lines)} runs, at the end in {end_b}; with the product\'s path at the end '
             f'in {end_p} of {len(have)} runs through it',
             f'  runs never off: {len(never)}; acted on {acts_never}; flagged ERROR {false_err}'
-            f'{f" ({pend} not yet through the pipeline)" if pend else ""}']
+            f'{f" ({pend} not yet through the pipeline)" if pend else ""}',
+            '  batched final position errors beyond the limit (m): '
+            + ', '.join(f'{ln["position_error"]:.3g}' for ln in sorted(
+                (ln for ln in lines if ln['position_error'] > OFF_M),
+                key=lambda ln: ln['position_error'])),
+            '  never off and acted on (largest position error, m): '
+            + ', '.join(f'({ln["i"]}, {ln["j"]}) {ln["max_position_error"]:.3g}'
+                        for ln in never if ln.get('acts'))]
+
+
+def paired_line(health: Sequence[dict[str, Any]],
+                pipeline: dict[tuple[int, int], dict[str, Any]], runs: int | None = None) -> str:
+    """The product's and the bare filter's median map error on the same runs: those whose
+    product error is known (not acted on, or through the pipeline), while some are pending."""
+    lines = _design_order(health)
+    if runs is not None:
+        order = set(run_pairs(100, 100, runs))
+        lines = [ln for ln in lines if (int(ln['i']), int(ln['j'])) in order]
+    pairs = []
+    for ln in lines:
+        rec = pipeline.get((int(ln['i']), int(ln['j']))) if ln.get('acts') else ln
+        if rec is not None:
+            pairs.append((rec['error'], ln['error']))
+    if not pairs:
+        return '  no run with a known product error'
+    prod = [p for p, _ in pairs]
+    bare = [b for _, b in pairs]
+    above = sum(1 for p in prod if p is None or p > DIVERGED)
+    above_b = sum(1 for b in bare if b is None or b > DIVERGED)
+    return (f'  on the {len(pairs)} runs whose product error is known: median '
+            f'{_fmt(summarize(prod).get("median"))} with the product\'s path, '
+            f'{_fmt(summarize(bare).get("median"))} for the bare filter; > 1: {above} and '
+            f'{above_b}')
 
 
 def run_health_summary(a: argparse.Namespace) -> int:
@@ -1290,6 +1322,7 @@ def run_health_summary(a: argparse.Namespace) -> int:
         print('\n'.join(health_rows(health, pipe, a.runs)))
         for row in position_lines(health, pipe, a.runs):
             print(row)
+        print(paired_line(health, pipe, a.runs))
         acting = [ln for ln in _design_order(health) if ln.get('acts')]
         for ln in acting:
             p = pipe.get((int(ln['i']), int(ln['j'])))
