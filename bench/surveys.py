@@ -38,7 +38,7 @@ Scenarios:
   ``joint_norecovery``), ``rbpf_known_map`` (of ``rbpf``) and ``rbpf2000_known_map`` (2000
   particles); ``known_map_r4`` and ``joint_margin_r4`` tell the filter four times the sonar
   variance (room for the linearization error of a curved seabed, docs/health.md §5.7);
-  the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9): ``joint_bank``
+  the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.10): ``joint_bank``
   (``joint_margin``'s settings with 45 components), ``joint_bank_norecovery`` (without
   relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
   known), ``known_map_bank`` (given the true map).
@@ -113,6 +113,10 @@ METHODS: dict[str, dict[str, Any]] = {
     # relocalization variants of docs/health.md §5.4
     'joint_margin': {'filter': 'joint', 'innovation_saturation': 2.0,
                      'recovery_cell_margin': 10.0},
+    # the drift test at 1 % over 10⁵ pairs instead of 10⁻⁴ per pair (docs/health.md §5.9)
+    'joint_margin_horizon': {'filter': 'joint', 'innovation_saturation': 2.0,
+                             'recovery_cell_margin': 10.0, 'health_drift_alpha': 0.01,
+                             'health_drift_horizon': 100000},
     'joint_rewind500': {'filter': 'joint', 'innovation_saturation': 2.0, 'recovery_rewind': 500},
     'joint_norecovery': {'filter': 'joint', 'innovation_saturation': 2.0, 'recovery': False},
     'joint_sat3': {'filter': 'joint', 'innovation_saturation': 3.0, 'recovery': False},
@@ -138,7 +142,7 @@ METHODS: dict[str, dict[str, Any]] = {
                      'measurement_variance': 0.04},
     'joint_margin_r4': {'filter': 'joint', 'innovation_saturation': 2.0,
                         'recovery_cell_margin': 10.0, 'measurement_variance': 0.04},
-    # a permanent Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.9)
+    # a permanent Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.10)
     'joint_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45},
     'joint_bank_mode': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
                         'bank_publish': 'mode'},
