@@ -205,26 +205,24 @@ class JointBankFilter:
         s = np.asarray(info.innovation_var, dtype=float)
         ll = robust_loglik(e, s, self.outlier_probability, self.outlier_width).sum(axis=-1)
         lw = state.log_weights + ll
-        w = np.exp(state.log_weights - state.log_weights.max())
-        w = w / w.sum()
-        em = w @ e                                          # per beam, as in update
-        sm = w @ (s + (e - em) ** 2)
-        ok = np.ones(em.shape, dtype=bool) if self.inner.gate is None else (
-            np.abs(em) <= self.inner.gate * np.sqrt(sm))
-        return self.reduce(comp, lw), UpdateInfo(em, sm, ok)
+        return self.reduce(comp, lw), self._predictive(state.log_weights, info)   # per beam
 
     def _predictive(self, log_weights: np.ndarray, info: UpdateInfo) -> UpdateInfo:
         """The mixture's predictive innovation of a depth from the components' ``e_i``, ``s_i``
         and prior weights: ``e = Σ w_i e_i``, ``s = Σ w_i (s_i + (e_i − e)²)``; the gate flag
-        of the joint filter's gate on ``e/√s`` (docs/bank.md §4)."""
+        of the joint filter's gate on ``e/√s`` (docs/bank.md §4). Floats for one depth
+        (``e_i`` of shape ``(M,)``), arrays per beam for a ping (``(M, B)``)."""
         w = np.exp(log_weights - log_weights.max())
         w = w / w.sum()
         e_i = np.asarray(info.innovation, dtype=float)
         s_i = np.asarray(info.innovation_var, dtype=float)
-        e = float(w @ e_i)
-        s = float(w @ (s_i + (e_i - e) ** 2))
+        e = w @ e_i
+        s = w @ (s_i + (e_i - e) ** 2)
         gate = self.inner.gate
-        return UpdateInfo(e, s, True if gate is None else bool(abs(e) <= gate * math.sqrt(s)))
+        ok = np.ones(np.shape(e), dtype=bool) if gate is None else np.abs(e) <= gate * np.sqrt(s)
+        if e_i.ndim == 1:
+            return UpdateInfo(float(e), float(s), bool(ok))
+        return UpdateInfo(e, s, ok)
 
     def summary(self, state: BankState) -> Gaussian:
         """The mixture's moments over ``[x; θ]`` (:meth:`mixture_moments`, docs/bank.md §4): a
