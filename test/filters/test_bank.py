@@ -219,3 +219,23 @@ def test_the_mode_publishes_the_heaviest_component_and_its_neighbours_only() -> 
                                                     rel=1e-9)
     with pytest.raises(ValidationError, match='publish'):
         JointBankFilter(inner, 45, 1.0, 12.0, 1.0, publish='dominant')
+
+
+def test_one_component_pings_as_the_joint_filter() -> None:
+    # a ping of five beams: a bank of one component is the joint filter's ping update, and its
+    # predictive innovation per beam is the joint filter's
+    design = ThesisDesign(n_steps=20, sigma_w2=0.01, seed=5)
+    prior = FilterPrior(design.prior.mean, design.prior.cov, design.x0_mean, design.step_cov)
+    joint = JointFilter(BASIS, design.process_noise_density, design.sigma_v2, saturation=2.0)
+    bank = JointBankFilter(joint, 1, 1.0, 12.0, 1.0)
+    offsets = np.array([[-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    truth = design.x0_mean + np.array([0.3, -0.2])
+    depths = BASIS.features(truth + offsets) @ design.theta(0)
+    a, ia = joint.update_points(joint.initial(prior), depths, offsets)
+    b, ib = bank.update_points(bank.initial(prior), depths, offsets)
+    assert b.size == 1 and np.shape(ib.innovation) == (5,)
+    np.testing.assert_allclose(ib.innovation, ia.innovation, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ib.innovation_var, ia.innovation_var, rtol=1e-9)
+    np.testing.assert_array_equal(ib.accepted, ia.accepted)
+    np.testing.assert_allclose(bank.summary(b).position, joint.summary(a).position,
+                               rtol=0, atol=1e-10)
