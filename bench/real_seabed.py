@@ -830,9 +830,9 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
 
 def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
               **extra: Any) -> dict[str, float]:
-    """Best-of-``repeats`` and median wall time (ms) of one ``update_points`` with ``beams``
-    beams over the 120° swath at ``ALTITUDE``, on the local filter's state after a minute of a
-    jacksboro survey (the active tiles of a survey in progress)."""
+    """Best-of-``repeats`` and median wall and CPU time (ms) of one ``update_points`` with
+    ``beams`` beams over the 120° swath at ``ALTITUDE``, on the local filter's state after a
+    minute of a jacksboro survey (the active tiles of a survey in progress)."""
     from wiener_mapping.filters.points import PingErrors
     rec_mapper = OnlineMapper(config(method, **extra))
     seabed = terrain('jacksboro_a', 0)
@@ -867,7 +867,7 @@ def time_ping(beams: int = 128, repeats: int = 200, method: str = 'local',
         cpu.append(time.process_time() - c0)
     return {'beams': beams, 'best_ms': 1e3 * min(times),
             'median_ms': 1e3 * float(np.median(times)),
-            'cpu_median_ms': 1e3 * float(np.median(cpu)),
+            'cpu_median_ms': 1e3 * float(np.median(cpu)), 'cpu_best_ms': 1e3 * min(cpu),
             'activating_best_ms': 1e3 * min(activating),
             'activating_median_ms': 1e3 * float(np.median(activating)),
             'active': int(getattr(new, 'features', np.zeros(0)).size),
@@ -934,8 +934,8 @@ def cmd_beams(a: argparse.Namespace) -> int:
             if b:
                 t = time_ping(b, method=a.method, **{**base, **multi})
                 print(f'update_points, {b} beams, {t["active"]} active coefficients: best '
-                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 200 (CPU time '
-                      f'median {t["cpu_median_ms"]:.2f} ms); a ping '
+                      f'{t["best_ms"]:.2f} ms, median {t["median_ms"]:.2f} ms of 200 (CPU time best '
+                      f'{t["cpu_best_ms"]:.2f} ms, median {t["cpu_median_ms"]:.2f} ms); a ping '
                       f'that activates its tiles: best {t["activating_best_ms"]:.2f} ms, '
                       f'median {t["activating_median_ms"]:.2f} ms (load '
                       f'{t["load_average"]:.2f}, {os.cpu_count()} CPUs)', flush=True)
