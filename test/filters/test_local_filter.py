@@ -234,6 +234,20 @@ def test_lag_variance_is_the_trace_of_its_definition(P: list, rank: int) -> None
     P = np.array(P)
     M = sig + np.outer(delta, delta)
     want = np.array([[np.trace(P @ jac[j].T @ M @ jac[i]) for j in range(b)] for i in range(b)])
-    got = lag_variance(jac, delta, sig, P)
+    got = lag_variance(np.moveaxis(jac, -1, 0), delta, sig, P)        # (2, B, k) planes
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
     assert np.array_equal(got, got.T)
+
+
+@pytest.mark.parametrize('n', [1, 63, 64, 150])
+def test_the_mirror_of_an_upper_triangle_is_exactly_symmetric(n: int) -> None:
+    """``symmetric_from_upper`` (the ping's downdate and the lag's variance): the upper
+    triangle of a Fortran-ordered matrix kept to the bit, mirrored over block edges and a
+    ragged last block, whatever the lower triangle held."""
+    from wiener_mapping.filters.joint import symmetric_from_upper
+    rng = np.random.default_rng(n)
+    U = np.asfortranarray(rng.standard_normal((n, n)))
+    want = np.triu(U) + np.triu(U, 1).T
+    got = symmetric_from_upper(U.copy(order='F'))
+    assert got.flags.c_contiguous
+    assert np.array_equal(got, want)

@@ -44,6 +44,7 @@ from typing import ClassVar
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dsyrk
 
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, check_prior, readonly
 from wiener_mapping.filters.inputs import (accept_all, check_depth, check_displacement,
@@ -323,6 +324,33 @@ def ping_update(z: np.ndarray, Z: np.ndarray, c: np.ndarray, S: np.ndarray, e: n
         X = np.linalg.solve(L, rhs)
     Y, w = X[..., :-1], X[..., -1]                                      # L⁻¹cᵀ, L⁻¹e
     z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]
-    Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
-    Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
+    if not bs:
+        # Z − YᵀY as a symmetric rank-B downdate into one triangle (half the flops of the
+        # product), mirrored (docs/multibeam.md §15.1); Z is symmetric, so its transpose is
+        # Z in the BLAS's column order (no transposing copy; the BLAS reads one triangle)
+        Z2 = symmetric_from_upper(dsyrk(-1.0, Y, beta=1.0, c=Z.T, trans=1))
+    else:
+        Z2 = Z - np.swapaxes(Y, -1, -2) @ Y
+        Z2 = 0.5 * (Z2 + np.swapaxes(Z2, -1, -2))
     return z2, Z2, UpdateInfo(e_info, s_diag, ok)
+
+
+#: Rows per block of :func:`symmetric_from_upper`'s mirror: a block row and the column band it
+#: is read from stay in the cache.
+MIRROR_BLOCK = 64
+
+
+def symmetric_from_upper(U: np.ndarray) -> np.ndarray:
+    """The exactly symmetric matrix whose upper triangle is that of ``U`` ``(n, n)``, in
+    Fortran order (the triangle a BLAS symmetric product writes; the other holds anything), as
+    a C-ordered view of ``U``, which is overwritten: ``Uᵀ``'s lower triangle is copied to its
+    upper one block row by block row (a whole transposed copy of a large matrix misses the
+    cache at every element)."""
+    L = U.T                                     # C-ordered; its lower triangle is U's upper
+    n = L.shape[0]
+    for i0 in range(0, n, MIRROR_BLOCK):
+        i1 = min(i0 + MIRROR_BLOCK, n)
+        L[i0:i1, i1:] = L[i1:, i0:i1].T
+        blk = L[i0:i1, i0:i1]
+        blk[...] = np.tril(blk) + np.tril(blk, -1).T
+    return L

@@ -49,12 +49,15 @@ from types import MappingProxyType
 from typing import ClassVar, Mapping
 
 import numpy as np
+from scipy.linalg.blas import dsyrk, dtrmm
+from scipy.linalg.lapack import dpotrf
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, readonly
 from wiener_mapping.filters.inputs import (check_depth, check_displacement, check_extra_variance,
                                            check_step, check_variance)
-from wiener_mapping.filters.joint import apply_gain, joint_innovation, ping_update
+from wiener_mapping.filters.joint import (apply_gain, joint_innovation, ping_update,
+                                          symmetric_from_upper)
 from wiener_mapping.filters.points import PingErrors, check_errors, error_covariance
 from wiener_mapping.filters.points import check_points as check_ping
 from wiener_mapping.filters.thesis import position_noise
@@ -109,26 +112,61 @@ def footprint_cover(offsets: np.ndarray, tol: float) -> tuple[np.ndarray, float]
     return offsets[keep], tol
 
 
-def lag_variance(jac: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
+def lag_variance(grads: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
                  P: np.ndarray) -> np.ndarray:
     """``(B, B)`` covariance (m²) of the depths' position error through the part of the map's
     gradient the lagged Jacobian leaves out (docs/real_seabed.md §6.2).
 
-    Beam i's gradient is ``C_iᵀθ`` with ``C_i = jac[i]`` ``(k, 2)``; the update uses
-    ``C_iᵀθ_lag``. With ``θ − θ_lag ~ (δ, Σθ)``, ``delta = θ̂ − θ_lag`` ``(k,)`` and
-    ``theta_cov = Σθ`` ``(k, k)``, and the position error ``~ N(0, P)`` independent of it:
-    ``K_ij = tr(P C_jᵀ(Σθ + δδᵀ)C_i)`` (positive semi-definite).
+    Beam i's gradient is ``C_iᵀθ`` with ``C_i[:, d] = grads[d, i]`` (``grads`` ``(2, B, k)``:
+    one plane per coordinate); the update uses ``C_iᵀθ_lag``. With ``θ − θ_lag ~ (δ, Σθ)``,
+    ``delta = θ̂ − θ_lag`` ``(k,)`` and ``theta_cov = Σθ`` ``(k, k)``, and the position error
+    ``~ N(0, P)`` independent of it: ``K_ij = tr(P C_jᵀ(Σθ + δδᵀ)C_i)``, positive
+    semi-definite and exactly symmetric.
+
+    With ``P = L Lᵀ`` (2 × 2) and ``H_a = Σ_d L_da C[:, d]ᵀ`` ``(B, k)``,
+    ``K = Σ_a H_a Σθ H_aᵀ + Σ_a (H_a δ)(H_a δ)ᵀ`` (docs/multibeam.md §15.1). When the k × k
+    Cholesky factor ``Σθ = R Rᵀ`` costs less than it saves (``k < 6B``: its k³/3 flops
+    against the 2Bk² + 2B²k saved) and exists, ``H_a Σθ H_aᵀ = W_a W_aᵀ`` with
+    ``W_a = H_a R``: a triangular product and a symmetric rank-k product into one triangle,
+    0.6 of the flops of the direct form ``(H_a Σθ) H_aᵀ``, taken otherwise (a single depth,
+    a singular Σθ).
     """
-    # K_ij = Σ_d C_i[:, d]ᵀ (Σθ + δδᵀ) (C_j P)[:, d]: one k × 2B product with Σθ, then two
-    # B × B products (half the work of forming the 2B × 2B matrix CᵀΣθC first); the δδᵀ part
-    # as the outer products of Cᵀδ, without a k × k sum
-    cp = jac @ P                                                      # (B, k, 2): C_j P
-    a = theta_cov @ np.swapaxes(cp, 0, 1).reshape(jac.shape[1], -1)   # (k, 2B), columns (j, d)
-    u, w = jac.transpose(2, 0, 1) @ delta, cp.transpose(2, 0, 1) @ delta   # (2, B) each
-    K = np.outer(u[0], w[0]) + np.outer(u[1], w[1])
-    for d in (0, 1):
-        K += jac[:, :, d] @ a[:, d::2]
-    return 0.5 * (K + K.T)
+    b, k = grads.shape[1], grads.shape[2]
+    p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+    # a Cholesky factor of the 2 × 2 P that stays real for a singular P
+    l00 = math.sqrt(max(p00, 0.0))
+    l10 = p01 / l00 if l00 > 0.0 else 0.0
+    l11 = math.sqrt(max(p11 - l10 * l10, 0.0))
+    H = np.empty((2, b, k))
+    np.multiply(grads[0], l00, out=H[0])
+    H[0] += l10 * grads[1]
+    np.multiply(grads[1], l11, out=H[1])
+    u = H @ delta                                                       # (2, B): H_a δ
+    R = None
+    if k < 6 * b:
+        # Σθ is symmetric: its transpose is the same matrix in the LAPACK's column order
+        sig = theta_cov.T if theta_cov.flags.c_contiguous else theta_cov
+        R, info = dpotrf(sig, lower=1, clean=1, overwrite_a=0)
+        if info != 0:
+            R = None
+    if R is None:
+        A = H.reshape(2 * b, k) @ theta_cov                             # (2B, k): H_a Σθ
+        K = A[:b] @ H[0].T
+        K += A[b:] @ H[1].T
+        K = 0.5 * (K + K.T)
+    else:
+        # H_a in C order is H_aᵀ (k × B) in the BLAS's column order: W_aᵀ = Rᵀ H_aᵀ in place,
+        # then K = Σ_a W_a W_aᵀ as two symmetric rank-k products into one triangle
+        K = None
+        for a in (0, 1):
+            wt = dtrmm(1.0, R, H[a].T, side=0, lower=1, trans_a=1, overwrite_b=1)
+            K = dsyrk(1.0, wt, trans=1) if K is None else \
+                dsyrk(1.0, wt, beta=1.0, c=K, trans=1, overwrite_c=1)
+        K = symmetric_from_upper(K)
+    # the δδᵀ part: outer products are exactly symmetric
+    K += np.outer(u[0], u[0])
+    K += np.outer(u[1], u[1])
+    return K
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -329,7 +367,8 @@ class LocalJointFilter:
             grad_x = lag_f @ grad
             # Σθ of the bumps in reach: the trailing block of the regressors' covariance
             sig_f = np.ascontiguousarray(Zs[2 + lead:, 2 + lead:])
-            r = r + float(lag_variance(grad[None], z[FIXED + sup] - lag_f, sig_f, P)[0, 0])
+            r = r + float(lag_variance(grad.T[:, None, :], z[FIXED + sup] - lag_f, sig_f,
+                                           P)[0, 0])
         v, _c, e, s, ok, ginv = joint_innovation(z[sel], Zs, mu, sig_phi, jac,
                                                  y, r, self.gate, self.saturation, (),
                                                  gradient=grad_x)
@@ -368,48 +407,59 @@ class LocalJointFilter:
         z, Z = st.mean, st.cov
         m, P = z[:2], Z[:2, :2]
         spread = REACH_SIGMAS * math.sqrt(max(float(P[0, 0]), float(P[1, 1]), 0.0))
-        sup = self.model.support_points(m + cover, spread + slack, st.features) \
-            if st.features.size else np.zeros(0, dtype=np.int64)
+        # the bumps within reach of the cover (LocalBasis.support_points, on the active bumps'
+        # cached geometry)
+        cen, reach, w2a = self._geometry(st.features)
+        pts = m + cover
+        dx = cen[:, 0:1] - pts[:, 0]
+        dy = cen[:, 1:2] - pts[:, 1]
+        lim = reach + (spread + slack)
+        sup = np.flatnonzero((dx * dx + dy * dy).min(axis=1, initial=np.inf) <= lim * lim)
         f = st.features[sup]
         point = self.linearization == 'point'
-        mo = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m,
-                          np.zeros((2, 2)) if point else P, o, pairs=not point)
+        cs, w2 = cen[sup], w2a[sup]
+        mo = BumpPointSet(cs, w2, m, np.zeros((2, 2)) if point else P, o, pairs=not point)
         # the position's regressors: the bumps' gradients at m, or averaged over N(m, P)
-        mg = BumpPointSet(self.model.centres[f - 1], self.model.widths[f - 1] ** 2, m, P, o,
-                          pairs=False) if point and self.blur_jacobian else mo
-        # the map regressors [d0, bumps] and their block of the state
+        mg = BumpPointSet(cs, w2, m, P, o, pairs=False) if point and self.blur_jacobian else mo
+        gp = mg.gradient_planes                                         # (2, B, n)
+        # the regressors: x, the map [d0, bumps] and, with a residual, b; the regressors'
+        # rows of Z (contiguous: cheaper than a column or an ix_ gather; Z is symmetric)
         idx = np.concatenate(([_D0], FIXED + sup))
+        res = self.residual_std > 0.0
+        sel = np.concatenate(((0, 1), idx, [_B])) if res else np.concatenate(((0, 1), idx))
+        rows = Z[sel]                                                   # (2 + k (+1), N)
         theta = z[idx]
-        Zmap = Z[np.ix_(idx, idx)]
+        Zmap = rows[2:2 + idx.size][:, idx]
         if self.jacobian_lag > 0.0:
-            lagged = np.concatenate(([z[_D0]], self._lagged(st)[f]))   # d0 has no gradient
-            g = mg.depth_gradients(lagged)                              # (B, 2)
-            lag_cov = lag_variance(mg.jacobian, theta - lagged, Zmap, P)
+            lag_b = self._lagged(st)[f]
+            g = (gp @ lag_b).T                                          # (B, 2); d0 has none
+            # d0 has no gradient: the lag's variance over the bumps' block only
+            lag_cov = lag_variance(gp, theta[1:] - lag_b, Zmap[1:, 1:], P)
         else:
-            g = mg.depth_gradients(theta)                               # (B, 2)
+            g = (gp @ theta[1:]).T                                      # (B, 2)
             lag_cov = None
-        ey = mo.mean @ theta + np.einsum('bkd,dk->b', mg.jacobian, Z[np.ix_((0, 1), idx)])
+        ey = mo.mean @ theta + gp[0] @ rows[0, idx[1:]] + gp[1] @ rows[1, idx[1:]]
         D = mo.residual_covariance(theta, Zmap)
         if lag_cov is not None:
             D = D + lag_cov
-        sel = np.concatenate(((0, 1), idx))
-        V = np.concatenate((g, mo.mean), axis=1)                        # (B, 2 + 1 + n)
-        if self.residual_std > 0.0:
+        V = np.empty((o.shape[0], sel.size))                            # (B, 2 + k (+1))
+        V[:, :2] = g
+        V[:, 2:2 + idx.size] = mo.mean
+        if res:
             lam, sb2 = self.residual_length, self.residual_std ** 2
             rho = np.exp(-np.hypot(o[:, 0], o[:, 1]) / lam)
-            sel = np.concatenate((sel, [_B]))
-            V = np.concatenate((V, rho[:, None]), axis=1)
+            V[:, -1] = rho
             ey = ey + rho * z[_B]
             gap = np.hypot(o[:, None, 0] - o[None, :, 0], o[:, None, 1] - o[None, :, 1])
             D = D + sb2 * (np.exp(-gap / lam) - np.outer(rho, rho))
-        c = Z[:, sel] @ V.T                                             # Cov(z, y), (N, B)
-        S = V @ c[sel] + D
+        cT = V @ rows                                                   # Cov(y, z), (B, N)
+        S = cT[:, sel] @ V.T + D
         if errs is not None:
             diag, dense = error_covariance(errs, g)
             r = r + diag
             if dense is not None:
                 S = S + dense
-        z2, Z2, info = ping_update(z, Z, c, S, y - ey, r, self.gate, self.saturation, ())
+        z2, Z2, info = ping_update(z, Z, cT.T, S, y - ey, r, self.gate, self.saturation, ())
         if z2 is None or Z2 is None:
             return st, info
         readonly(z2, Z2)

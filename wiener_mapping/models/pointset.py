@@ -124,29 +124,52 @@ class BumpPointSet:
         pts = self._m + self._o                                        # (B, 2)
         ux = pts[:, 0:1] - centres[:, 0]                               # (B, n)
         uy = pts[:, 1:2] - centres[:, 1]
+        # A⁻¹ = [[i00, i01], [i01, i11]] per bump (n,); the (B, n) work is the quadratic form
+        # and the exponential, written into the mean's columns without a temporary copy
         a, d = p00 + w2, p11 + w2
         det = a * d - p01 * p01
-        ax = (d * ux - p01 * uy) / det
-        ay = (a * uy - p01 * ux) / det
-        eg = w2 / np.sqrt(det) * np.exp(-0.5 * (ux * ax + uy * ay))   # (B, n)
-        b, n = eg.shape
+        i00, i11 = d / det, a / det
+        q = ux * ux * i00
+        q += uy * uy * i11
+        if p01 != 0.0:
+            i01 = -p01 / det
+            q += 2.0 * i01 * ux * uy
+        else:
+            i01 = None
+        b, n = ux.shape
         mean = np.empty((b, n + 1))
         mean[:, 0] = 1.0
-        mean[:, 1:] = eg
+        eg = mean[:, 1:]
+        np.multiply(q, -0.5, out=q)
+        np.exp(q, out=eg)
+        eg *= w2 / np.sqrt(det)
         self.mean = mean
-        self._axy = (ax, ay)
+        self._u = (ux, uy, i00, i01, i11)
+
+    @cached_property
+    def gradient_planes(self) -> np.ndarray:
+        """``(2, B, n)`` ``E ∂g_c(x + o_i)/∂x_d`` (1/m) of the bumps, axis 0 the coordinate d:
+        ``−(A⁻¹μ_ic)_d E g_c(x + o_i)``. Each plane is contiguous, the layout of the products
+        the ping update forms from them; formed on first use."""
+        ux, uy, i00, i01, i11 = self._u
+        eg = self.mean[:, 1:]
+        out = np.empty((2, *eg.shape))
+        np.multiply(ux, i00, out=out[0])
+        np.multiply(uy, i11, out=out[1])
+        if i01 is not None:
+            out[0] += uy * i01
+            out[1] += ux * i01
+        out *= eg
+        np.negative(out, out=out)
+        return out
 
     @cached_property
     def jacobian(self) -> np.ndarray:
         """``(B, 1 + n, 2)`` ``E ∇φ(x + o_i)`` (1/m; zero for the constant), formed on first
-        use: the ping update with ``blur_jacobian`` takes its gradients from another point set
-        and never reads this one's."""
-        ax, ay = self._axy
-        eg = self.mean[:, 1:]
-        b, n = eg.shape
-        jac = np.zeros((b, n + 1, 2))
-        jac[:, 1:, 0] = -ax * eg
-        jac[:, 1:, 1] = -ay * eg
+        use from :attr:`gradient_planes`."""
+        gp = self.gradient_planes
+        jac = np.zeros((gp.shape[1], gp.shape[2] + 1, 2))
+        jac[:, 1:, :] = np.moveaxis(gp, 0, -1)
         return jac
 
     def _second(self, Q1: np.ndarray) -> np.ndarray:
@@ -186,8 +209,9 @@ class BumpPointSet:
         return 0.5 * (out + out.T)
 
     def depth_gradients(self, theta: np.ndarray) -> np.ndarray:
-        """``(B, 2)`` ``g_i = C_iᵀθ``."""
-        return np.einsum('bkd,k->bd', self.jacobian, np.asarray(theta, dtype=np.float64))
+        """``(B, 2)`` ``g_i = C_iᵀθ`` (the constant has no gradient)."""
+        th = np.asarray(theta, dtype=np.float64)
+        return (self.gradient_planes @ th[1:]).T
 
     def residual_covariance(self, theta: np.ndarray, theta_cov: np.ndarray) -> np.ndarray:
         """``(B, B)`` ``tr(Σφ^{ij}(Σθ + θθᵀ)) − g_iᵀPg_j`` (zero without pairs).
