@@ -447,11 +447,22 @@ class LocalJointFilter:
         V[:, 2:2 + idx.size] = mo.mean
         if res:
             lam, sb2 = self.residual_length, self.residual_std ** 2
-            rho = np.exp(-np.hypot(o[:, 0], o[:, 1]) / lam)
+            ox, oy = o[:, 0], o[:, 1]
+            rho = np.exp(np.sqrt(ox * ox + oy * oy) * (-1.0 / lam))
             V[:, -1] = rho
             ey = ey + rho * z[_B]
-            gap = np.hypot(o[:, None, 0] - o[None, :, 0], o[:, None, 1] - o[None, :, 1])
-            D = D + sb2 * (np.exp(-gap / lam) - np.outer(rho, rho))
+            # exp(−|o_i − o_j|/λ) in place (B × B; np.hypot costs several times more)
+            gap = ox[:, None] - ox
+            gap *= gap
+            dy = oy[:, None] - oy
+            dy *= dy
+            gap += dy
+            np.sqrt(gap, out=gap)
+            gap *= -1.0 / lam
+            np.exp(gap, out=gap)
+            gap -= np.outer(rho, rho)
+            gap *= sb2
+            D = D + gap
         cT = V @ rows                                                   # Cov(y, z), (B, N)
         S = cT[:, sel] @ V.T + D
         if errs is not None:

@@ -125,24 +125,32 @@ class BumpPointSet:
         ux = pts[:, 0:1] - centres[:, 0]                               # (B, n)
         uy = pts[:, 1:2] - centres[:, 1]
         # A⁻¹ = [[i00, i01], [i01, i11]] per bump (n,); the (B, n) work is the quadratic form
-        # and the exponential, written into the mean's columns without a temporary copy
+        # and the exponential, in place and written into the mean's columns
         a, d = p00 + w2, p11 + w2
         det = a * d - p01 * p01
         i00, i11 = d / det, a / det
-        q = ux * ux * i00
-        q += uy * uy * i11
-        if p01 != 0.0:
-            i01 = -p01 / det
-            q += 2.0 * i01 * ux * uy
-        else:
-            i01 = None
+        i01 = -p01 / det if p01 != 0.0 else None
         b, n = ux.shape
         mean = np.empty((b, n + 1))
         mean[:, 0] = 1.0
         eg = mean[:, 1:]
-        np.multiply(q, -0.5, out=q)
+        # in place, one temporary: a (B, n) array is large enough that each temporary costs
+        q = ux * ux
+        t = uy * uy
+        if p00 == p11 and i01 is None:      # isotropic A (P = 0, the point linearization)
+            q += t
+            q *= -0.5 * i00
+        else:
+            q *= -0.5 * i00
+            t *= -0.5 * i11
+            q += t
+            if i01 is not None:
+                np.multiply(ux, -i01, out=t)
+                t *= uy
+                q += t
         np.exp(q, out=eg)
-        eg *= w2 / np.sqrt(det)
+        if p00 != 0.0 or p11 != 0.0 or p01 != 0.0:     # w²/√|A| is 1 for P = 0
+            eg *= w2 / np.sqrt(det)
         self.mean = mean
         self._u = (ux, uy, i00, i01, i11)
 
