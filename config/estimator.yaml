@@ -112,6 +112,12 @@ estimator_node:
     # local: the position is linearized on the map as it was this long ago [s], so a first
     # pass over new ground gives no position information (0: the current map).
     jacobian_lag: 60.0
+    # local, multibeam ping: correlation of the residual between the beams across the swath:
+    # exponential (as along the track) or matern32 (smooth below residual_length).
+    residual_kernel: exponential
+    # local, multibeam ping: std of a residual of each beam's own [m], independent between the
+    # beams (0 = none).
+    residual_beam_std: 0.0
     # local, multibeam ping: the position's regressors are the map's gradients averaged over
     # the position's Gaussian (a statistical linearization) instead of at its mean.
     jacobian_blur: false

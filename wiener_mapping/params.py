@@ -303,6 +303,17 @@ SEABED_PARAMETERS: Final[dict[str, ParamSpec]] = {
                               'was this long ago, so a first pass over new ground gives no '
                               'position information (0: the current map; docs/real_seabed.md '
                               '§6.2)', 0.0, 1e5, group='model'),
+    'residual_kernel': ParamSpec('exponential', '', 'local, multibeam ping: correlation of the '
+                                 'residual between beams across the swath: exponential (as along '
+                                 'the track) or matern32 (smooth at lags below residual_length, so '
+                                 'neighbouring beams share it and a denser swath adds little; '
+                                 'docs/multibeam.md §15.2)', choices=('exponential', 'matern32'),
+                                 group='model'),
+    'residual_beam_std': ParamSpec(0.0, 'm', 'local, multibeam ping: std of a residual of '
+                                   'each beam\'s own, independent between the beams (model error '
+                                   'below the beam spacing, which no beam-to-beam difference can tell '
+                                   'apart; 0 = none; docs/multibeam.md §15.3)', 0.0, 1e3,
+                                   group='model'),
     'jacobian_blur': ParamSpec(False, '', 'local, multibeam ping: the position\'s regressors '
                                'are the map\'s gradients averaged over the position\'s '
                                'Gaussian (a statistical linearization) instead of at its mean, '

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, JointFilter
 from wiener_mapping.filters.local import LocalJointFilter
 from wiener_mapping.models.hilbert import HilbertGP
@@ -168,3 +169,57 @@ def test_the_blurred_jacobian_is_the_point_gradient_averaged_over_the_position()
     # and the blur matters at this spread: the average is not the gradient at m
     at_m = BumpPointSet(c, w2, m, zero, offsets, pairs=False).depth_gradients(th)
     assert np.abs(at_m - want).max() > 10.0 * se.max()
+
+
+def test_a_matern_residual_lets_a_denser_swath_add_less() -> None:
+    """``residual_kernel='matern32'`` (docs/multibeam.md §15.2): at one beam at nadir it is the
+    single-point update (k(0) = 1, no residual of the beam's own); over a swath its smooth
+    correlation makes 4× the beams on the same swath shrink the position's variance by less
+    than the exponential's does, and the ping's covariance stays exactly symmetric."""
+    theta = _truth(MODEL, 4)
+    shrink = {}
+    for kernel in ('exponential', 'matern32'):
+        filt = LocalJointFilter(MODEL, Q, R, residual_std=0.5, residual_kernel=kernel,
+                                saturation=2.0)
+        # the map known (a flat prior mean has no gradient to tell the position)
+        state = filt.initial(FilterPrior(theta, np.full(MODEL.size, 1e-4), np.array([15.0, 12.0]),
+                                         0.5 * np.eye(2)))
+        y = float(MODEL.features(state.position + [0.2, 0.1]) @ theta)
+        a, _ = filt.update(state, y)
+        b, _ = filt.update_points(state, [y], np.zeros((1, 2)))
+        np.testing.assert_allclose(b.cov, a.cov, rtol=0, atol=1e-10)
+        det = []
+        for beams in (16, 64):
+            offsets = _swath(beams, 6.0)
+            ys = MODEL.features(state.position + [0.2, 0.1] + offsets) @ theta
+            new, _ = filt.update_points(state, ys, offsets)
+            assert np.array_equal(new.cov, new.cov.T)
+            det.append(np.linalg.det(new.cov[:2, :2]))
+        shrink[kernel] = det[0] / det[1]        # > 1: the denser swath told more
+    assert shrink['matern32'] < shrink['exponential']
+
+
+def test_an_unknown_residual_kernel_is_refused() -> None:
+    with pytest.raises(ValidationError, match='residual_kernel'):
+        LocalJointFilter(MODEL, Q, R, residual_kernel='gaussian')
+
+
+def test_a_residual_of_each_beams_own_adds_its_variance_to_every_beam() -> None:
+    """``residual_beam_std`` σ_n (docs/multibeam.md §15.3): every beam's predicted variance
+    grows by σ_n² and nothing else in the moments moves; the single-point update ignores it."""
+    theta = _truth(MODEL, 6)
+    offsets = _swath(12, 6.0)
+    out = []
+    for sn in (0.0, 0.3):
+        filt = LocalJointFilter(MODEL, Q, R, residual_std=0.5, saturation=2.0,
+                                residual_beam_std=sn)
+        state = _state(filt)
+        ys = MODEL.features(state.position + [0.2, 0.1] + offsets) @ theta
+        out.append((filt.update_points(state, ys, offsets)[1],
+                    filt.update(state, float(ys[6]))[0]))
+    (i0, one0), (i1, one1) = out
+    np.testing.assert_allclose(i1.innovation_var - i0.innovation_var, 0.09, rtol=1e-9)
+    np.testing.assert_allclose(i1.innovation, i0.innovation, rtol=0, atol=1e-12)
+    assert np.array_equal(one1.cov, one0.cov)
+    with pytest.raises(ValidationError, match='residual_beam_std'):
+        LocalJointFilter(MODEL, Q, R, residual_beam_std=-1.0)

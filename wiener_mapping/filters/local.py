@@ -68,6 +68,9 @@ from wiener_mapping.validation import as_covariance, as_float_array, as_positive
 #: Linearizations of the bumps (module docstring, step 2).
 LINEARIZATIONS = ('point', 'gaussian')
 
+#: Correlations of the residual between a ping's beams (docs/multibeam.md §8, §15.2).
+RESIDUAL_KERNELS = ('exponential', 'matern32')
+
 #: Number of fixed entries of the state before the active bumps: x (2), b, d0; the map part
 #: ``[d0; θ_active]`` is the contiguous tail ``z[3:]``, so a summary holds views.
 FIXED = 4
@@ -132,6 +135,8 @@ def lag_variance(grads: np.ndarray, delta: np.ndarray, theta_cov: np.ndarray,
     a singular Σθ).
     """
     b, k = grads.shape[1], grads.shape[2]
+    if k == 0:                                  # no bump within reach: no gradient left out
+        return np.zeros((b, b))
     p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
     # a Cholesky factor of the 2 × 2 P that stays real for a singular P
     l00 = math.sqrt(max(p00, 0.0))
@@ -221,6 +226,11 @@ class LocalJointFilter:
         blur_jacobian: with the point linearization, the ping update (:meth:`update_points`)
             takes the position's regressors averaged over ``N(m, P)`` (a statistical
             linearization, docs/multibeam.md §14) instead of at ``m``.
+        residual_kernel: the residual's correlation ``k(r)`` between the footprints of a ping
+            (:meth:`update_points`): ``'exponential'`` ``exp(−r/λ)``, as along the track, or
+            ``'matern32'`` ``(1 + √3 r/λ) exp(−√3 r/λ)`` (docs/multibeam.md §15.2).
+        residual_beam_std: σ_n in metres: each beam of a ping gets a residual of its own of
+            variance σ_n², independent between the beams (docs/multibeam.md §15.3; 0: none).
     """
 
     name: ClassVar[str] = 'joint'
@@ -236,7 +246,8 @@ class LocalJointFilter:
                  gate: float | None = None, saturation: float | None = None,
                  residual_std: float = 0.0, residual_length: float = 2.0,
                  linearization: str = 'point', hysteresis: float = 0.5,
-                 jacobian_lag: float = 0.0, blur_jacobian: bool = False) -> None:
+                 jacobian_lag: float = 0.0, blur_jacobian: bool = False,
+                 residual_kernel: str = 'exponential', residual_beam_std: float = 0.0) -> None:
         if not isinstance(model, LocalBasis):
             msg = f'model: the local filter needs a LocalBasis, got {type(model).__name__}'
             raise ValidationError(msg)
@@ -255,6 +266,13 @@ class LocalJointFilter:
         self.hysteresis = as_positive(hysteresis, 'hysteresis', allow_zero=True)
         self.jacobian_lag = as_positive(jacobian_lag, 'jacobian_lag', allow_zero=True)
         self.blur_jacobian = bool(blur_jacobian)
+        if residual_kernel not in RESIDUAL_KERNELS:
+            msg = (f'residual_kernel: expected one of {", ".join(RESIDUAL_KERNELS)}, got '
+                   f'{residual_kernel!r}')
+            raise ValidationError(msg)
+        self.residual_kernel = residual_kernel
+        self.residual_beam_std = as_positive(residual_beam_std, 'residual_beam_std',
+                                             allow_zero=True)
         self._tile_width = np.array([float(model.tile_rects[t, 1] - model.tile_rects[t, 0])
                                      for t in range(model.tiles)])
         self._hysteresis_m = self.hysteresis * float(self._tile_width.max())
@@ -389,9 +407,10 @@ class LocalJointFilter:
         ``variances[i]`` (m²). The tiles near every footprint are activated (not only those
         near the vehicle), and the regressors of beam i are ``d0``, the bumps within reach of
         any footprint at the shifted centres ``c − o_i`` (docs/multibeam.md §7.2) and, with a
-        residual, ``b`` with weight ``ρ_i = exp(−|o_i|/λ)``: ``b`` is the unresolved relief
+        residual, ``b`` with weight ``ρ_i = k(|o_i|)`` (``k(r) = exp(−r/λ)``, or the Matérn-3/2
+        correlation with ``residual_kernel='matern32'``): ``b`` is the unresolved relief
         under the vehicle, and a footprint ``|o_i|`` away sees it correlated by ``ρ_i``, plus
-        its own part of covariance ``σ_b²(exp(−|o_i − o_j|/λ) − ρ_iρ_j)`` between beams
+        its own part of covariance ``σ_b²(k(|o_i − o_j|) − ρ_iρ_j)`` between beams
         (docs/multibeam.md §8). For one beam at zero offset this is :meth:`update` (to
         rounding). ``errors`` and the robustness per beam as for
         :meth:`~wiener_mapping.filters.joint.JointFilter.update_points`. With ``blur_jacobian``
@@ -446,23 +465,24 @@ class LocalJointFilter:
         V[:, :2] = g
         V[:, 2:2 + idx.size] = mo.mean
         if res:
-            lam, sb2 = self.residual_length, self.residual_std ** 2
+            sb2 = self.residual_std ** 2
             ox, oy = o[:, 0], o[:, 1]
-            rho = np.exp(np.sqrt(ox * ox + oy * oy) * (-1.0 / lam))
+            rho = self._residual_correlation(np.sqrt(ox * ox + oy * oy))
             V[:, -1] = rho
             ey = ey + rho * z[_B]
-            # exp(−|o_i − o_j|/λ) in place (B × B; np.hypot costs several times more)
+            # k(|o_i − o_j|) in place (B × B; np.hypot costs several times more)
             gap = ox[:, None] - ox
             gap *= gap
             dy = oy[:, None] - oy
             dy *= dy
             gap += dy
             np.sqrt(gap, out=gap)
-            gap *= -1.0 / lam
-            np.exp(gap, out=gap)
+            gap = self._residual_correlation(gap)
             gap -= np.outer(rho, rho)
             gap *= sb2
             D = D + gap
+        if self.residual_beam_std > 0.0:     # a residual of each beam's own (§15.3)
+            D = D + np.diag(np.full(o.shape[0], self.residual_beam_std ** 2))
         cT = V @ rows                                                   # Cov(y, z), (B, N)
         S = cT[:, sel] @ V.T + D
         if errs is not None:
@@ -475,6 +495,18 @@ class LocalJointFilter:
             return st, info
         readonly(z2, Z2)
         return replace(st, mean=z2, cov=Z2), info
+
+    def _residual_correlation(self, r: np.ndarray) -> np.ndarray:
+        """``k(r)`` of the residual between footprints ``r`` (m) apart (``residual_kernel``),
+        overwriting ``r``: ``exp(−r/λ)`` or ``(1 + √3 r/λ) exp(−√3 r/λ)``."""
+        if self.residual_kernel == 'exponential':
+            r *= -1.0 / self.residual_length
+            return np.exp(r, out=r)
+        r *= math.sqrt(3.0) / self.residual_length
+        e = np.exp(-r)
+        r += 1.0
+        r *= e
+        return r
 
     def summary(self, state: LocalState) -> Gaussian:
         """Position and the *active* part of the map: θ = ``[d0, θ_active]`` with its covariance

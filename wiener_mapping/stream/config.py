@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.local import LINEARIZATIONS
+from wiener_mapping.filters.local import LINEARIZATIONS, RESIDUAL_KERNELS
 from wiener_mapping.models import PRESETS, FourierBasis, UniformPrior, check_frequencies
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP, check_box
@@ -127,6 +127,10 @@ class MapperConfig:
         jacobian_lag: age (s) of the map the local filter linearizes the position on.
         jacobian_blur: the local filter's ping update takes the position's regressors averaged
             over the position's Gaussian (docs/multibeam.md §14).
+        residual_kernel: the correlation of the local filter's residual between a ping's beams
+            (``'exponential'`` or ``'matern32'``; docs/multibeam.md §15.2).
+        residual_beam_std: the local filter's residual of each beam of a ping, independent
+            between beams (m; docs/multibeam.md §15.3).
         unresolved_relief: the hsgp joint filter adds the relief above its basis's cut-off to
             each depth's variance and between a ping's beams (docs/multibeam.md §11).
 
@@ -221,6 +225,8 @@ class MapperConfig:
     map_linearization: str = _default('map_linearization')
     jacobian_lag: float = _default('jacobian_lag')
     jacobian_blur: bool = _default('jacobian_blur')
+    residual_kernel: str = _default('residual_kernel')
+    residual_beam_std: float = _default('residual_beam_std')
     unresolved_relief: bool = _default('unresolved_relief')
 
     basis: MapModel = field(init=False, repr=False)
@@ -318,6 +324,8 @@ class MapperConfig:
         as_real(self.residual_length, 'residual_length', minimum=0.0, open_minimum=True,
                 unit='m')
         as_real(self.jacobian_lag, 'jacobian_lag', minimum=0.0, unit='s')
+        as_choice(self.residual_kernel, 'residual_kernel', RESIDUAL_KERNELS)
+        as_real(self.residual_beam_std, 'residual_beam_std', minimum=0.0, unit='m')
         if not isinstance(self.jacobian_blur, (bool, np.bool_)):
             msg = f'jacobian_blur: expected a boolean, got {self.jacobian_blur!r}'
             raise ValidationError(msg)

@@ -740,7 +740,9 @@ class OnlineMapper:
                                residual_length=cfg.residual_length,
                                linearization=cfg.map_linearization,
                                jacobian_lag=cfg.jacobian_lag,
-                               blur_jacobian=cfg.jacobian_blur)
+                               blur_jacobian=cfg.jacobian_blur,
+                               residual_kernel=cfg.residual_kernel,
+                               residual_beam_std=cfg.residual_beam_std)
             elif cfg.map_model == 'hsgp' and cfg.unresolved_relief:
                 options['unresolved'] = True
         else:
