@@ -224,9 +224,9 @@ class MapperConfig:
     residual_length: float = _default('residual_length')
     map_linearization: str = _default('map_linearization')
     jacobian_lag: float = _default('jacobian_lag')
-    jacobian_blur: bool = _default('jacobian_blur')
     residual_kernel: str = _default('residual_kernel')
     residual_beam_std: float = _default('residual_beam_std')
+    jacobian_blur: bool = _default('jacobian_blur')
     unresolved_relief: bool = _default('unresolved_relief')
 
     basis: MapModel = field(init=False, repr=False)
