@@ -36,16 +36,16 @@ estimator_node:
     # (docs/multibeam.md §8; measured in §9.1, where "residual_std: 2.0" alone, the setting
     # before the lagged Jacobian, maps and localizes worse). seabed_lattice_scale (the bumps'
     # own length; 0 = seabed_length_scale) below that holds rougher relief, but on the rough
-    # held-out terrain it lost one survey of three and costs about 2x per ping: left at 0
+    # held-out terrain it lost one survey of three and costs 1.1-1.3x per ping: left at 0
     # (docs/multibeam.md §12). Adding "seabed_lattice_scale: 4.0" and "jacobian_blur: true"
     # (the position's regressors averaged over its spread) let none of twelve surveys on four
     # terrains diverge, mapped and localized every rough-relief survey better than the
     # settings above, and moved the others by -0.2..+0.3x (docs/multibeam.md §14); its
     # 128-beam ping now costs 4.6 ms (best) / 5.5 ms (median) of CPU time at load 5, about
     # 3.9 ms idle (docs/multibeam.md §15.1). Measured and not adopted (docs/multibeam.md §15.2,
-    # §15.3): 128 beams instead of 32 at that lattice (worse on the rough terrain),
-    # "residual_kernel: matern32" (lost a survey) and "residual_beam_std: 0.5" (4-8 % better on
-    # the rough terrain, 3-7 % worse on the three others).
+    # §15.3): 128 beams instead of 32 at that lattice (within 10 %, but one rough-terrain
+    # survey of three lost), "residual_kernel: matern32" (lost a survey) and
+    # "residual_beam_std: 0.5" (4-8 % better on the rough terrain, 3-7 % worse on the others).
 
     # ---- fixed for real seabeds ------------------------------------------------------------
     # Map model (docs/real_seabed.md §7 says why local).
