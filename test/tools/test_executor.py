@@ -47,7 +47,7 @@ def test_bad_settings_and_an_unreachable_scheduler_are_one_line_errors() -> None
     with pytest.raises(ValidationError, match='workers: expected an integer'):
         list(run_tasks(_seeded_run, [1], workers=0.5))
     with pytest.raises(ValidationError, match='scheduler: cannot reach'):
-        list(run_tasks(_seeded_run, [1], scheduler='tcp://127.0.0.1:9'))
+        list(run_tasks(_seeded_run, [1], scheduler='tcp://127.0.0.1:9', connect_timeout=1.0))
 
 
 def test_map_folder_maps_every_sample_bag_like_map_does(tmp_path) -> None:

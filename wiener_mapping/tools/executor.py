@@ -60,7 +60,8 @@ def _limit_threads_and_nice(nice: int) -> None:
 
 
 def run_tasks(fn: Callable[[T], R], tasks: Iterable[T], *, workers: int | None = None,
-              scheduler: str | None = None, nice: int = 0) -> Iterator[Done[T, R]]:
+              scheduler: str | None = None, nice: int = 0,
+              connect_timeout: float = 10.0) -> Iterator[Done[T, R]]:
     """Apply ``fn`` to every task, locally or on a dask cluster; yield each :class:`Done`.
 
     Args:
@@ -73,6 +74,8 @@ def run_tasks(fn: Callable[[T], R], tasks: Iterable[T], *, workers: int | None =
             the local pool.
         nice: niceness increment of the local workers (≥ 0), so a long study leaves a shared
             machine usable.
+        connect_timeout: seconds to wait for the scheduler before giving up (``scheduler``
+            only).
 
     Raises:
         ValidationError: invalid ``workers`` or ``nice``; a scheduler that cannot be reached
@@ -81,7 +84,7 @@ def run_tasks(fn: Callable[[T], R], tasks: Iterable[T], *, workers: int | None =
     n = as_int((os.cpu_count() or 1) if workers is None else workers, "workers", 1)
     nice = as_int(nice, 'nice', 0)
     if scheduler is not None:
-        yield from _run_dask(fn, tasks, scheduler)
+        yield from _run_dask(fn, tasks, scheduler, connect_timeout)
     elif n == 1:
         for task in tasks:
             try:
@@ -119,7 +122,8 @@ def _run_pool(fn: Callable[[T], R], tasks: Iterable[T], workers: int,
 _END: Any = object()
 
 
-def _run_dask(fn: Callable[[T], R], tasks: Iterable[T], scheduler: str) -> Iterator[Done[T, R]]:
+def _run_dask(fn: Callable[[T], R], tasks: Iterable[T], scheduler: str,
+              connect_timeout: float) -> Iterator[Done[T, R]]:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -127,7 +131,7 @@ def _run_dask(fn: Callable[[T], R], tasks: Iterable[T], scheduler: str) -> Itera
                'installs the pinned version)')
         raise ValidationError(msg) from None
     try:
-        client = Client(scheduler, timeout='10s')
+        client = Client(scheduler, timeout=f'{connect_timeout:g}s')
     except (OSError, TimeoutError) as exc:
         msg = f'scheduler: cannot reach the dask scheduler at {scheduler!r} ({exc})'
         raise ValidationError(msg) from None
