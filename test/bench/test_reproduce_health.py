@@ -101,3 +101,31 @@ def test_health_option_writes_its_own_records_and_the_summary(rp: ModuleType, tm
     groups = rp.load_groups(tmp_path)
     assert [g.label for g in groups] == ["T=120, gate=4σ, saturation=2σ, with the pipeline's "
                                          'health statistics']
+
+
+def test_observe_truth_counts_the_raw_error_and_the_trigger_pairs_off(rp: ModuleType) -> None:
+    """Two constructed runs over 60 pairs: run 0 never gated, its raw error 0.05·t m (first
+    beyond OFF_M = 1.5 m at pair 31, max 2.95 m); run 1 gated at every pair, 2 m off all along,
+    so every pair from the first full 50-pair window on (pair 49, 11 pairs) is a gated-share
+    trigger pair with the position off. Nothing is folded modulo the lattice: a 10 m offset
+    counts as 10 m."""
+    d = ThesisDesign(n_steps=10, sigma_w2=0.01)
+    health = rp.BatchHealth(rp.study_mapper_config(d, 4.0, 2.0), 2)
+    window = health.th.window
+    steps = window + 10
+    truth = np.zeros(2)
+    cov = np.broadcast_to(0.01 * np.eye(2), (2, 2, 2))
+    for t in range(steps):
+        position = np.array([[0.05 * t, 0.0], [0.0, 2.0]])
+        health.observe(np.array([0.5, 10.0]), position, cov, np.zeros(2), 1e-4 * np.eye(2))
+        health.observe_truth(position, truth, t)
+    assert rp.OFF_M == 1.5
+    np.testing.assert_allclose(health.max_position_error, [0.05 * (steps - 1), 2.0])
+    assert health.first_off_step.tolist() == [31, 0]
+    assert health.share_pairs.tolist() == [0, steps - window + 1]
+    assert health.share_pairs_off.tolist() == [0, steps - window + 1]
+    # a run a whole lattice period away is off by the period
+    far = rp.BatchHealth(rp.study_mapper_config(d, 4.0, 2.0), 1)
+    far.observe(np.array([0.5]), np.array([[10.0, 0.0]]), cov[:1], np.zeros(2), 1e-4 * np.eye(2))
+    far.observe_truth(np.array([[10.0, 0.0]]), truth, 0)
+    assert far.max_position_error.tolist() == [10.0] and far.first_off_step.tolist() == [0]
