@@ -365,6 +365,11 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     truth = dict(zip(ping_ns.tolist(), data.truth))
     updates = []
     levels = []
+    # ERROR by the round-disk bound rule of the accuracy (r95 > accuracy) instead of the exact
+    # exceedance, the other reasons unchanged: the same run judged by both (docs/health.md §2)
+    bound_error: list[bool] = []
+    exceedance: list[float] = []
+    accuracy = cfg.health_accuracy
     error_codes: set[str] = set()
     warn_codes: set[str] = set()
 
@@ -373,6 +378,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     def assess(count: int) -> None:
         h = mapper.health()
         levels.extend([h.level] * count)
+        other = any(c != 'accuracy' for c in h.codes[:h.errors])
+        bound_error.extend([other or (accuracy > 0 and h.position_radius > accuracy)] * count)
+        exceedance.extend([h.position_exceedance] * count)
         if h.relocalizations and not math.isnan(h.last_jump) and (
                 not jumps or h.last_jump != jumps[-1]):
             jumps.append(h.last_jump)     # the published move of each relocalization (m)
@@ -424,6 +432,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         idx = np.flatnonzero(lv >= level)
         return float(t_rel[idx[0]]) if idx.size else None
 
+    bound = np.flatnonzero(bound_error)
+
     return {
         'generator': generator, 'variant': variant,
         'survey': survey, 'relief': relief, 'seed': seed, 'method': method,
@@ -438,6 +448,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'within_3sigma': float(np.mean(nees <= CHI2_2_3SIGMA)),
         'dead_reckoning_rmse': float(np.sqrt(np.mean(np.sum(dead ** 2, axis=1)))),
         'first_warn_s': first(WARN), 'first_error_s': first(ERROR),
+        'first_error_bound_s': float(t_rel[bound[0]]) if bound.size else None,
+        'position_exceedance_max': float(np.nanmax(exceedance)) if exceedance else math.nan,
         'warn_share': float(np.mean(lv == WARN)), 'error_share': float(np.mean(lv == ERROR)),
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
@@ -706,8 +718,18 @@ def _with_baseline(records: list[dict[str, Any]], base: list[dict[str, Any]]
     return out
 
 
+def _by_rule(records: list[dict[str, Any]], rule: str) -> list[dict[str, Any]]:
+    """The records with ERROR judged by the accuracy ``rule``: ``exact`` as recorded (the
+    exceedance, docs/health.md §2), ``bound`` by the round-disk bound ``r₉₅ > accuracy`` of the
+    same run (``first_error_bound_s``; records from before it was recorded are left out)."""
+    if rule == 'exact':
+        return records
+    return [{**r, 'first_error_s': r['first_error_bound_s']} for r in records
+            if 'first_error_bound_s' in r]
+
+
 def cmd_health(a: argparse.Namespace) -> int:
-    records = _select(a)
+    records = _by_rule(_select(a), a.accuracy_rule)
     if records and a.baseline is not None:
         base = argparse.Namespace(**{**vars(a), 'results': a.baseline, 'methods': None})
         records = _with_baseline(records, _select(base))
@@ -756,9 +778,10 @@ def paired_table(records: list[dict[str, Any]], other: list[dict[str, Any]]) -> 
 
 
 def cmd_compare(a: argparse.Namespace) -> int:
-    records = _select(a)
-    other = _select(argparse.Namespace(**{**vars(a), 'results': a.other,
-                                          'methods': a.other_methods}))
+    records = _by_rule(_select(a), a.accuracy_rule)
+    other = _by_rule(_select(argparse.Namespace(**{**vars(a), 'results': a.other,
+                                                   'methods': a.other_methods})),
+                     a.accuracy_rule)
     if not records or not other:
         print(f'no results in {a.results if not records else a.other}', file=sys.stderr)
         return 1
@@ -947,6 +970,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
+    rule_help = ('judge ERROR by the exact exceedance of the accuracy (as run) or by the round '
+                 'bound r95 > accuracy of the same run (docs/health.md §2)')
+    h.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
     tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
@@ -968,6 +994,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help='the results of the method to pair with')
     c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',
                    help='its method (one)')
+    c.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
     c.set_defaults(func=cmd_compare)
     return p
 

@@ -3,6 +3,7 @@ and a merge keep the mixture's moments, and the bank keeps the mode a single Gau
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -14,6 +15,8 @@ from wiener_mapping.filters.bank import BankState, JointBankFilter
 from wiener_mapping.filters.joint import JointState
 from wiener_mapping.models import FourierBasis
 from wiener_mapping.stream.guard import healthy
+from wiener_mapping.stream.health import (CHI2_2_95, ERROR, Health, HealthMonitor,
+                                          HealthThresholds)
 from wiener_mapping.stream.mapper import OnlineMapper
 from wiener_mapping_sim.survey import ThesisDesign
 
@@ -239,3 +242,84 @@ def test_one_component_pings_as_the_joint_filter() -> None:
     np.testing.assert_array_equal(ib.accepted, ia.accepted)
     np.testing.assert_allclose(bank.summary(b).position, joint.summary(a).position,
                                rtol=0, atol=1e-10)
+
+
+def _two_children(separation: float, sigma: float) -> BankState:
+    """Two equally weighted components ``separation`` m apart along x, position std ``sigma``
+    m each, the map known (θ of the thesis basis, Σθ = 10⁻⁶ I)."""
+    k = BASIS.size
+    z = np.zeros((2, 2 + k))
+    z[:, 2] = 60.0
+    z[0, 0], z[1, 0] = -0.5 * separation, 0.5 * separation
+    Z = np.zeros((2, 2 + k, 2 + k))
+    Z[:, :2, :2] = sigma ** 2 * np.eye(2)
+    Z[:, 2:, 2:] = 1e-6 * np.eye(k)
+    lw = np.log(np.full(2, 0.5))
+    return BankState(JointState(z, Z), lw)
+
+
+def _assessed(f: JointBankFilter, state: BankState) -> Health:
+    h = HealthMonitor(HealthThresholds(accuracy=1.5))
+    g = f.summary(state)
+    h.observe(0.1, g.position_cov, 0.1, exceedance=f.position_exceedance(state, 1.5))
+    return h.assess()
+
+
+def test_two_close_equal_children_are_not_lost_but_two_far_modes_are() -> None:
+    f = _bank()
+    # children 1.5 m apart, std 0.2 m: the mixture's covariance is 0.04 + 0.75² = 0.60 m² along
+    # x, its 95 % radius 1.90 m > 1.5 m (the moment-matched rule's ERROR), but each child is
+    # 0.75 m from the published mean: P(farther than 1.5 m) ≈ Φ(−0.75/0.2) = 9·10⁻⁵
+    close = _two_children(1.5, 0.2)
+    got = _assessed(f, close)
+    assert got.position_radius > 1.5
+    assert got.position_exceedance < 1e-3
+    assert 'accuracy' not in got.codes and got.level != ERROR
+    # modes 8 m apart (a lattice cell off): the published mean lies 4 m from either, the
+    # truth is farther than 1.5 m from it with probability ≈ 1
+    far = _assessed(f, _two_children(8.0, 0.2))
+    assert far.position_exceedance > 0.999
+    assert far.level == ERROR and far.codes[:far.errors] == ('accuracy',)
+    # the weights matter: a 99:1 split of the far modes publishes a mean 0.08 m from the
+    # heavier one, and only the light mode (and the heavier one's tail) lies beyond 1.5 m
+    state = _two_children(8.0, 0.2)
+    state = BankState(state.components, np.log(np.array([0.99, 0.01])))
+    p = f.position_exceedance(state, 1.5)
+    assert p == pytest.approx(0.01, abs=1e-4)
+
+
+def test_a_bank_that_never_splits_reports_the_joint_filters_level() -> None:
+    # the same seeded survey through the pipeline: the joint filter (health from its
+    # covariance) and a bank held at one component (health from the bank's exceedance,
+    # handed over by the pipeline): the same exceedance and level at every pair
+    survey = synthetic_survey(150, seed=6)
+    runs = []
+    for extra in ({}, {'bank_components': 45, 'bank_split_threshold': 1e12}):
+        cfg = replace(survey.config, initial_covariance=(0.6,), **extra)
+        mapper = OnlineMapper(cfg)
+        seen = []
+        every = np.searchsorted(survey.velocity_ns, survey.depth_ns)
+        k = 0
+        for j in range(len(survey.depth_ns)):
+            for k in range(k, every[j] + 1):
+                mapper.add_velocity(int(survey.velocity_ns[k]), *survey.velocity[k], 'map')
+            k = every[j] + 1
+            if mapper.add_depth(int(survey.depth_ns[j]), survey.depth[j], 0.0, 0.5, 200.0,
+                                'sonar'):
+                h = mapper.health()
+                seen.append((h.level, h.codes, h.position_exceedance, h.position_radius))
+        runs.append(seen)
+    joint, bank = runs
+    assert len(joint) == len(bank) > 100
+    assert [s[:2] for s in joint] == [s[:2] for s in bank]
+    np.testing.assert_allclose([s[2] for s in bank], [s[2] for s in joint], rtol=1e-9,
+                               atol=1e-12)
+    # the start (σ0² = 0.6 m², round: r95 = 1.9 m) is ERROR by both rules, then it clears
+    assert joint[0][0] == ERROR and 'accuracy' in joint[0][1]
+    assert 'accuracy' not in joint[-1][1]
+    # where the exact level and the round bound (r95 > 1.5 m) part, the covariance is
+    # elongated: the exact probability is below 5 % while the worst axis's bound is above
+    for level, codes, p, r95 in joint:
+        assert ('accuracy' in codes) == (p > 0.05)
+        if r95 > 1.5 and 'accuracy' not in codes:
+            assert p < 0.05 < math.exp(-1.5 ** 2 * CHI2_2_95 / (2.0 * r95 ** 2))

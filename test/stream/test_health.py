@@ -96,21 +96,31 @@ def _level_for(cov: np.ndarray, accuracy: float = 1.5) -> tuple[int, tuple[str, 
     return got.level, got.codes, got.position_radius
 
 
-def test_the_accuracy_level_uses_the_95_percent_radius_of_the_worst_axis() -> None:
+def test_the_accuracy_level_is_the_probability_of_being_farther_than_the_accuracy() -> None:
     # the real-seabed bench's lost runs: sqrt(tr P) = 2.4 m, so sqrt(lambda_max) = 1.7 m is
     # under the 2 m position-std warning, but the 95 % radius 2.45 * 1.7 = 4.2 m is not 1.5 m
     round_ = (2.4 ** 2 / 2) * np.eye(2)
     level, codes, r95 = _level_for(round_)
     assert level == ERROR and codes == ('accuracy',)
     assert r95 == pytest.approx(math.sqrt(CHI2_2_95 * 2.4 ** 2 / 2))
-    # the worst axis decides: 0.7 m x 0.1 m gives r95 = 1.71 m > 1.5 m (sqrt(tr P) would
-    # give 1.73 m, the mean std 0.5 m 1.22 m); 0.5 m x 0.1 m gives r95 = 1.22 m: no flag
-    assert _level_for(np.diag([0.49, 0.01]))[:2] == (ERROR, ('accuracy',))
+    # an elongated P: where the round bound and the exact probability part. 0.7 m x 0.1 m
+    # gives r95 = 1.71 m > 1.5 m, but P(|e| > 1.5 m) = 0.0325 (2 Phi(-1.5/0.7) = 0.0321 along
+    # the major axis, plus the minor axis's share near x = +-1.5 m): the accuracy holds at
+    # 96.7 %, no flag (the bound rule flagged it); 0.9 m x 0.1 m: above 2 Phi(-1.5/0.9) =
+    # 0.096 > 0.05, ERROR
+    from scipy.stats import norm
+    h = HealthMonitor(HealthThresholds(accuracy=1.5))
+    h.observe(0.1, np.diag([0.49, 0.01]), 0.1)
+    got = h.assess()
+    assert got.level == 0 and got.position_radius > 1.5
+    assert 2 * norm.sf(1.5 / 0.7) < got.position_exceedance < 0.034
+    assert _level_for(np.diag([0.81, 0.01]))[:2] == (ERROR, ('accuracy',))
     assert _level_for(np.diag([0.25, 0.01]))[0] == 0
     # the joint filter on the survey bench (0.1-0.3 m): silent; 0 turns the level off
     assert _level_for(0.09 * np.eye(2))[0] == 0
     assert _level_for(round_, accuracy=0.0)[0] == 0
-    # the boundary: r95 = accuracy at sigma = 1.5 / sqrt(chi2_2(0.95))
+    # the boundary of a round P, the same as the bound rule's: r95 = accuracy at
+    # sigma = 1.5 / sqrt(chi2_2(0.95)), where exp(-r^2 / (2 sigma^2)) = 0.05
     s = 1.5 / math.sqrt(CHI2_2_95)
     assert _level_for((s * 1.001) ** 2 * np.eye(2))[0] == ERROR
     assert _level_for((s * 0.999) ** 2 * np.eye(2))[0] == 0

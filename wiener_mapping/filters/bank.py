@@ -34,6 +34,7 @@ import numpy as np
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters.base import FilterPrior, Gaussian, UpdateInfo, readonly
+from wiener_mapping.filters.exceedance import mixture_exceedance
 from wiener_mapping.filters.inputs import check_variance, dot, frobenius, matvec, vecmat
 from wiener_mapping.filters.joint import JointFilter, JointState
 from wiener_mapping.validation import as_positive
@@ -236,6 +237,18 @@ class JointBankFilter:
             z, Z = self.mixture_moments(state)
             readonly(z, Z)
         return Gaussian(z[:2], Z[:2, :2], z[2:], Z[2:, 2:], Z[:2, 2:])
+
+    def position_exceedance(self, state: BankState, radius: float) -> float:
+        """The probability that the position lies farther than ``radius`` (m) from the
+        published one (:meth:`summary`), by the whole mixture: ``Σ_i w_i P(‖x_i − x̂‖ > r)``
+        with ``x_i ~ N(m_i, P_i)``, each term exact
+        (:func:`~wiener_mapping.filters.exceedance.mixture_exceedance`, docs/bank.md §4). What
+        the health monitor's accuracy test reads (docs/health.md §2): two close children that
+        part keep it small while the moment-matched covariance grows with their spread; modes
+        far apart put the published position between them and it near 1."""
+        comp = state.components
+        return mixture_exceedance(np.exp(state.log_weights), comp.mean[:, :2],
+                                  comp.cov[:, :2, :2], self.summary(state).position, radius)
 
     @staticmethod
     def mode(state: BankState) -> BankState:

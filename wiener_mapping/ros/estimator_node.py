@@ -559,6 +559,7 @@ class EstimatorNode(Node):
             'gated_share': h.gated_share, 'nis_mean': h.nis_mean,
             'nis_bound_low': h.nis_bounds[0], 'nis_bound_high': h.nis_bounds[1],
             'position_std_m': h.position_std, 'position_radius_95_m': h.position_radius,
+            'position_exceedance': h.position_exceedance,
             'longest_velocity_gap_s': h.longest_gap,
             'velocity_silence_s': h.velocity_silence,
             'last_relocalization_jump_m': h.last_jump,

@@ -16,8 +16,14 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
   standard deviation along the worst axis, ``1/√2`` of ``√tr P`` when ``P`` is round.
 * **position radius**: ``r₉₅ = √(χ²₂(0.95)·λmax(P))`` (m), the radius of the disk that holds the
   filter's 95 % position ellipse, so ``P(|x − x̂| ≤ r₉₅) ≥ 0.95`` for a consistent filter.
-  Against the accuracy the user asks for (``health_accuracy``): ERROR when
-  ``r₉₅`` exceeds it (the filter cannot promise it at 95 %; docs/health.md §2).
+* **position exceedance**: the probability, by the filter's own posterior, that the position
+  lies more than the accuracy the user asks for (``health_accuracy``, m) from the published
+  one: exact for a Gaussian (``P(‖e‖ > r)``, ``e ~ N(0, P)``) and for a Gaussian sum about its
+  published position, which the pipeline hands over (``Σ_i w_i P(‖x_i − x̂‖ > r)``,
+  :mod:`wiener_mapping.filters.exceedance`). ERROR when it exceeds
+  ``1 −`` :data:`ACCURACY_LEVEL` (the filter cannot promise the accuracy at 95 %). For one
+  Gaussian it is at most ``exp(−r²/(2λmax))``, equal for a round ``P``: the ERROR then falls
+  exactly where ``r₉₅`` exceeds the accuracy (docs/health.md §2).
 * **velocity gap**: the longest interval without a velocity sample spanned by a pair in the
   window, and the time the depth stream has run ahead of the last velocity sample (s).
 * **input rates**: per stream, the accepted messages over the last ``rate_window`` seconds of
@@ -33,7 +39,7 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
 ``gated_error``, a position standard deviation beyond ``position_std_error``, a 95 % position
-radius beyond ``accuracy``, a velocity gap
+position exceedance of ``accuracy`` beyond 5 %, a velocity gap
 beyond ``gap_error``, or a relocalization that had to move the published estimate by more
 than ``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
 detection rates are in docs/health.md.
@@ -49,6 +55,7 @@ from typing import Final
 import numpy as np
 from scipy.stats import chi2
 
+from wiener_mapping.filters.exceedance import disk_exceedance
 from wiener_mapping.stream.inputs import STREAMS
 
 OK: Final = 0
@@ -61,8 +68,10 @@ RATE_LEARN_SAMPLES: Final = 20
 
 _NS = 1_000_000_000
 
+#: Probability with which the position must lie within the accuracy (docs/health.md §2).
+ACCURACY_LEVEL: Final = 0.95
 #: χ²₂ quantile of the position radius, in closed form: P(χ²₂ > c) = exp(−c/2).
-CHI2_2_95: Final = -2.0 * math.log(0.05)
+CHI2_2_95: Final = -2.0 * math.log(1.0 - ACCURACY_LEVEL)
 
 
 @dataclass(frozen=True)
@@ -87,8 +96,9 @@ class HealthThresholds:
         drift_horizon: pairs over which ``drift_alpha`` holds: every pair is tested at the
             tail probability ``drift_alpha / drift_horizon`` (the union bound,
             docs/health.md §1).
-        accuracy: position accuracy the user needs (m): ERROR when the 95 % radius
-            ``√(χ²₂(0.95)·λmax(P))`` exceeds it (0: not tested).
+        accuracy: position accuracy the user needs (m): ERROR when the probability that the
+            position lies farther than this from the published one exceeds
+            ``1 − ACCURACY_LEVEL`` (0: not tested; docs/health.md §2).
     """
 
     window: int = 50
@@ -136,6 +146,8 @@ class Health:
         position_std: ``√λmax(P)`` in m.
         position_radius: ``r₉₅ = √(χ²₂(0.95)·λmax(P))`` in m, the radius that holds the
             position with probability ≥ 0.95 by the filter's covariance.
+        position_exceedance: the probability that the position lies farther than the
+            accuracy from the published one (NaN when the accuracy is not tested).
         longest_gap: longest velocity gap in the window (s).
         velocity_silence: how far the newest depth stamp is ahead of the newest velocity (s).
         rates_hz: recent accepted rate per stream (Hz, NaN before the nominal rate is known).
@@ -175,6 +187,7 @@ class Health:
     codes: tuple[str, ...] = ()
     errors: int = 0
     position_radius: float = math.nan
+    position_exceedance: float = math.nan
 
     @property
     def level_name(self) -> str:
@@ -228,6 +241,9 @@ class HealthMonitor:
         self._n_inside = 0
         self._nis_sum = 0.0
         self._position_std = 0.0
+        # the newest position covariance, and the exceedance the pipeline handed over
+        self._position_cov = np.zeros((2, 2))
+        self._exceedance: float | None = None
         self._rates = [_Rate(), _Rate()]
         self._newest = [0, 0]
         self._relocalizing = ''
@@ -264,11 +280,15 @@ class HealthMonitor:
     def observe(self, normalized_innovation: float, position_cov: np.ndarray,
                 velocity_gap: float, position: np.ndarray | None = None,
                 displacement: np.ndarray | None = None,
-                step_cov: np.ndarray | None = None) -> None:
+                step_cov: np.ndarray | None = None,
+                exceedance: float | None = None) -> None:
         """One processed pair: its ``ν = e/√s``, the new position covariance (m²), the
         longest velocity gap of its step (s); with ``position`` (m), the step's integrated
         ``displacement`` (m) and the covariance it adds (``step_cov``, m²: process noise and
-        gap inflation), the drift test (docs/health.md §1)."""
+        gap inflation), the drift test (docs/health.md §1). ``exceedance``: the probability
+        that the position lies farther than the accuracy from the published one, from a
+        filter whose posterior is not one Gaussian (a Gaussian sum); None: that of
+        ``N(0, position_cov)``, evaluated when assessed."""
         if position is not None and displacement is not None and step_cov is not None:
             self._observe_track(position, position_cov, displacement, step_cov)
         nu = normalized_innovation
@@ -288,6 +308,8 @@ class HealthMonitor:
         half = 0.5 * (a + d)
         rad = math.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0))
         self._position_std = math.sqrt(max(half + rad, 0.0))
+        self._position_cov = np.array(((a, b), (b, d)))
+        self._exceedance = None if exceedance is None else float(exceedance)
         if self._jump_pending and not self._relocalizing and self._clean():
             self._jump_pending = False
 
@@ -433,9 +455,11 @@ class HealthMonitor:
                            f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
         # the accuracy last among the reasons: a gap or a jump says why the radius grew
         r95 = std * math.sqrt(CHI2_2_95)
-        if th.accuracy > 0.0 and r95 > th.accuracy:
-            errors.append(('accuracy', f'lost: 95 % position radius {r95:.3g} m exceeds the '
-                           f'accuracy {th.accuracy:g} m'))
+        exceed = self.position_exceedance()
+        if exceed > 1.0 - ACCURACY_LEVEL:
+            errors.append(('accuracy', f'lost: the position is farther than the accuracy '
+                           f'{th.accuracy:g} m with probability {exceed:.3g} (> '
+                           f'{1.0 - ACCURACY_LEVEL:.2g}; 95 % radius {r95:.3g} m)'))
         if self._relocalizing:
             warns.insert(0, ('relocalizing', f'relocalizing: {self._relocalizing}'))
         elif self.drifting:
@@ -453,8 +477,20 @@ class HealthMonitor:
         return Health(level, reasons[0] if reasons else 'tracking', reasons, n, share, nis,
                       (lo, hi), std, gap, silence, rates, nominal, missing, bool(errors),
                       self._drift, self.drift_bound, self.relocalizations, self.last_jump, codes,
-                      len(errors), r95)
+                      len(errors), r95, exceed)
+
+    def position_exceedance(self) -> float:
+        """The probability that the position lies farther than the accuracy from the
+        published one: the pipeline's for a Gaussian sum, else that of the newest position
+        covariance (:func:`~wiener_mapping.filters.exceedance.disk_exceedance`; NaN when the
+        accuracy is not tested)."""
+        acc = self.thresholds.accuracy
+        if not acc > 0.0:
+            return math.nan
+        if self._exceedance is None:
+            self._exceedance = float(disk_exceedance(np.zeros(2), self._position_cov, acc))
+        return self._exceedance
 
 
-__all__ = ['CHI2_2_95', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
+__all__ = ['ACCURACY_LEVEL', 'CHI2_2_95', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
            'WARN', 'Health', 'HealthMonitor', 'HealthThresholds', 'drift_bound']

@@ -900,7 +900,8 @@ class OnlineMapper:
         self._stats.count_update(status, nis)
         if status != 'shed':
             self._health.observe(nis, after.position_cov, gap, after.position, rec.displacement,
-                                 filt.process_noise * rec.dt + rec.extra_variance * np.eye(2))
+                                 filt.process_noise * rec.dt + rec.extra_variance * np.eye(2),
+                                 self._position_exceedance())
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
@@ -920,6 +921,18 @@ class OnlineMapper:
                               np.array(after.position), np.array(after.position_cov), e, s, nis,
                               status == 'accepted', status, np.array(rec.displacement), rec.dt,
                               gap, hypotheses=hyps, theta_index=index)
+
+    def _position_exceedance(self) -> float | None:
+        """The probability that the position lies farther than ``health_accuracy`` from the
+        published one, from a filter whose posterior is a Gaussian sum (its
+        ``position_exceedance``); None for one Gaussian (the health monitor evaluates it from
+        the published covariance) and during a relocalization (the published covariance is
+        then the hypotheses' spread about the best, docs/health.md §3)."""
+        acc = self._health.thresholds.accuracy
+        exceedance = getattr(self._filter, 'position_exceedance', None)
+        if self._bank is not None or exceedance is None or not acc > 0.0:
+            return None
+        return float(exceedance(self._state, acc))
 
     def _filter_step(self, rec: PairRecord, shed: bool, beams: tuple | None
                      ) -> tuple[str, float, float, float, Gaussian, object]:
