@@ -433,6 +433,12 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         return float(t_rel[idx[0]]) if idx.size else None
 
     bound = np.flatnonzero(bound_error)
+    # the final stretch off the track (raw error > DIVERGED_M up to the last update): is it
+    # flagged ERROR while it lasts, not only at some earlier time of the run?
+    on = np.flatnonzero(~(raw_dist > DIVERGED_M))
+    off_from = (on[-1] + 1) if on.size else 0
+    ends_off = off_from < len(raw_dist)
+    bound_lv = np.array(bound_error, dtype=bool)
 
     return {
         'generator': generator, 'variant': variant,
@@ -450,6 +456,11 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'first_warn_s': first(WARN), 'first_error_s': first(ERROR),
         'first_error_bound_s': float(t_rel[bound[0]]) if bound.size else None,
         'position_exceedance_max': float(np.nanmax(exceedance)) if exceedance else math.nan,
+        'first_off_s': float(t_rel[np.argmax(raw_dist > DIVERGED_M)])
+        if np.any(raw_dist > DIVERGED_M) else None,
+        'final_off_s': float(t_rel[off_from]) if ends_off else None,
+        'error_while_final_off': bool(ends_off and np.any(lv[off_from:] == ERROR)),
+        'error_while_final_off_bound': bool(ends_off and np.any(bound_lv[off_from:])),
         'warn_share': float(np.mean(lv == WARN)), 'error_share': float(np.mean(lv == ERROR)),
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
@@ -612,23 +623,29 @@ def health_table(records: list[dict[str, Any]]) -> str:
     A good run (raw final error ≤ :data:`DIVERGED_M`) may still have been lost for a while and
     recovered (its raw error exceeded :data:`DIVERGED_M` at some update, ``max_raw_error``):
     ERROR is then a correct detection (column "recovered"). A *false* ERROR is one on a run
-    whose raw error never exceeded :data:`DIVERGED_M`."""
+    whose raw error never exceeded :data:`DIVERGED_M`. A lost run's ERROR may come before it
+    went off (e.g. at the start); "while off" counts the lost runs flagged ERROR during their
+    final stretch beyond :data:`DIVERGED_M` (records with ``error_while_final_off``)."""
     lines = ['| generator | variant | survey | relief | method | runs | lost | lost flagged '
-             'ERROR | recovered (off > 1.5 m for a while) flagged ERROR | never off: flagged '
-             'ERROR (false) | good flagged WARN | relocalizations (runs with one) |',
-             '|' + '---|' * 12]
+             'ERROR | lost flagged ERROR while off | recovered (off > 1.5 m for a while) flagged '
+             'ERROR | never off: flagged ERROR (false) | good flagged WARN | relocalizations '
+             '(runs with one) |',
+             '|' + '---|' * 13]
     for key, g in _groups([r for r in records if 'lost' in r]):
         lost = [r for r in g if r['lost']]
         good = [r for r in g if not r['lost']]
         recovered = [r for r in good if r['max_raw_error'] > DIVERGED_M]
         never = [r for r in good if r['max_raw_error'] <= DIVERGED_M]
         flagged = sum(r['first_error_s'] is not None for r in lost)
+        known = [r for r in lost if 'error_while_final_off' in r]
+        while_off = (f'{sum(r["error_while_final_off"] for r in known)} of {len(known)}'
+                     if known or not lost else '–')
         rec_err = sum(r['first_error_s'] is not None for r in recovered)
         false_err = sum(r['first_error_s'] is not None for r in never)
         false_warn = sum(r['first_warn_s'] is not None for r in good)
         reloc = sum(r['relocalizations'] > 0 for r in g)
         lines.append(f'| {" | ".join(key)} | {len(g)} | {len(lost)} | '
-                     f'{flagged} of {len(lost)} | {rec_err} of {len(recovered)} | '
+                     f'{flagged} of {len(lost)} | {while_off} | {rec_err} of {len(recovered)} | '
                      f'{false_err} of {len(never)} ({_pct(false_err, len(never))}) | '
                      f'{_share(false_warn, len(good))} | '
                      f'{sum(r["relocalizations"] for r in g)} ({reloc}) |')
@@ -724,8 +741,9 @@ def _by_rule(records: list[dict[str, Any]], rule: str) -> list[dict[str, Any]]:
     same run (``first_error_bound_s``; records from before it was recorded are left out)."""
     if rule == 'exact':
         return records
-    return [{**r, 'first_error_s': r['first_error_bound_s']} for r in records
-            if 'first_error_bound_s' in r]
+    return [{**r, 'first_error_s': r['first_error_bound_s'],
+             'error_while_final_off': r['error_while_final_off_bound']} for r in records
+            if 'first_error_bound_s' in r and 'error_while_final_off_bound' in r]
 
 
 def cmd_health(a: argparse.Namespace) -> int:

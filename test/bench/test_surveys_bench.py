@@ -54,13 +54,18 @@ def test_health_table_counts_a_recovered_loss_as_detected_not_as_a_false_alarm(
         return {'generator': 'B', 'variant': 'nominal', 'survey': 'lawnmower', 'relief': 'mild',
                 'method': 'joint', 'seed': seed, 'lost': final > sv.DIVERGED_M,
                 'max_raw_error': worst, 'first_error_s': 10.0 if error else None,
-                'first_warn_s': 5.0, 'relocalizations': 1}
+                'first_warn_s': 5.0, 'relocalizations': 1,
+                'error_while_final_off': error and final > sv.DIVERGED_M}
 
     records = [rec(0, 0.1, 0.3, False), rec(1, 0.1, 0.4, True),      # never off: 1 false of 2
                rec(2, 0.2, 4.0, True), rec(3, 0.2, 3.0, False),      # recovered: 1 of 2 flagged
                rec(4, 6.0, 6.5, True)]                                # lost: 1 of 1 flagged
     row = sv.health_table(records).splitlines()[2]
-    assert '| 5 | 1 | 1 of 1 | 1 of 2 | 1 of 2 (50 %) | 4 (100 %) | 5 (5) |' in row
+    assert '| 5 | 1 | 1 of 1 | 1 of 1 | 1 of 2 | 1 of 2 (50 %) | 4 (100 %) | 5 (5) |' in row
+    # flagged at the start only, not while it was off: detected by the first count only
+    records[-1]['error_while_final_off'] = False
+    row = sv.health_table(records).splitlines()[2]
+    assert '| 5 | 1 | 1 of 1 | 0 of 1 | 1 of 2 |' in row
 
 
 def test_a_rerun_of_the_relocalized_runs_is_completed_from_its_baseline(sv: ModuleType) -> None:
