@@ -262,9 +262,9 @@ estimator_node:
     # (docs/health.md §1) [pairs]. 1 = per pair, the setting measured on survey-length runs;
     # alpha 0.01 over 100000 holds 1 % per 10^5-pair run (bound 32.2, docs/health.md §5.9).
     health_drift_horizon: 1
-    # Position accuracy the user needs: ERROR when the 95 % radius of the position
-    # sqrt(chi2_2(0.95) lambda_max(P)) exceeds it, WARN when the 99 % radius does; 0 turns it
-    # off [m].
+    # Position accuracy the user needs: ERROR when, by the filter's posterior, the position
+    # lies farther than this from the published one with probability above 5 % (exact for a
+    # Gaussian and for the bank's Gaussian sum, docs/health.md §2); 0 turns it off [m].
     health_accuracy: 1.5
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------

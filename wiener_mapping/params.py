@@ -434,9 +434,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                       'holds (each pair is tested at alpha / horizon; 1: per '
                                       'pair)', 1,
                                       1000000000, group='health'),
-    'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the 95 % '
-                                 'radius sqrt(chi2_2(0.95) lambda_max(P)) of the position exceeds '
-                                 'it (0: off)', 0.0, 1e9,
+    'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the '
+                                 'position lies farther than this from the published one with '
+                                 'probability above 5 % (exact, for a Gaussian and a Gaussian '
+                                 'sum; 0: off)', 0.0, 1e9,
                                  group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
