@@ -433,11 +433,14 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         return float(t_rel[idx[0]]) if idx.size else None
 
     bound = np.flatnonzero(bound_error)
-    # the final stretch off the track (raw error > DIVERGED_M up to the last update): is it
-    # flagged ERROR while it lasts, not only at some earlier time of the run?
+    # the final stretch off the track (raw error > DIVERGED_M up to the last update; for a
+    # run back within it at the last update, the tail the lost criterion averages over): is
+    # it flagged ERROR there, not only at some earlier time of the run?
     on = np.flatnonzero(~(raw_dist > DIVERGED_M))
     off_from = (on[-1] + 1) if on.size else 0
     ends_off = off_from < len(raw_dist)
+    if not ends_off and final_raw > DIVERGED_M:
+        off_from, ends_off = len(raw_dist) - tail, True
     bound_lv = np.array(bound_error, dtype=bool)
 
     return {
@@ -625,7 +628,9 @@ def health_table(records: list[dict[str, Any]]) -> str:
     ERROR is then a correct detection (column "recovered"). A *false* ERROR is one on a run
     whose raw error never exceeded :data:`DIVERGED_M`. A lost run's ERROR may come before it
     went off (e.g. at the start); "while off" counts the lost runs flagged ERROR during their
-    final stretch beyond :data:`DIVERGED_M` (records with ``error_while_final_off``)."""
+    final stretch beyond :data:`DIVERGED_M`, or for a run back within it at its last update
+    the last tenth of the run that the lost criterion averages over (records with
+    ``error_while_final_off``)."""
     lines = ['| generator | variant | survey | relief | method | runs | lost | lost flagged '
              'ERROR | lost flagged ERROR while off | recovered (off > 1.5 m for a while) flagged '
              'ERROR | never off: flagged ERROR (false) | good flagged WARN | relocalizations '
