@@ -58,6 +58,9 @@ def test_the_exact_tail_is_below_the_round_bound() -> None:
     lmax = np.linalg.eigvalsh(P)[:, -1]
     exact = disk_exceedance(np.zeros((200, 2)), P, R)
     assert np.all(exact <= np.exp(-R * R / (2.0 * lmax)) + 1e-12)
+    # and above the round disk of the best axis: ‖e‖² ≥ λmin χ²₂
+    lmin = np.linalg.eigvalsh(P)[:, 0]
+    assert np.all(exact >= np.exp(-R * R / (2.0 * lmin)) - 1e-12)
     # and equal to it where P is round
     assert float(disk_exceedance([0.0, 0.0], 0.3 * np.eye(2), R)) == pytest.approx(
         math.exp(-R * R / 0.6), abs=1e-12)
