@@ -5,7 +5,8 @@ the published position's error (m), the accuracy test's probability ``p`` that t
 lies farther than ``health_accuracy`` from the published one, the 95 % radius of the published
 covariance (m), the health level and its reason codes, and the heaviest components: weight,
 distance from the published position ``d`` and from the truth ``e`` (m), and the standard
-deviation along the worst axis ``s`` (m)::
+deviation along the worst axis ``s`` (m), and over all components the smallest distance from
+the truth ``nearest`` (m: whether any component is where the vehicle is)::
 
     python bench/bank_trace.py --generator A --relief mild --seed 7 --variant 5x \\
         --start 318 --stop 345 --every 6
@@ -66,7 +67,8 @@ def trace(generator: str, relief: str, seed: int, variant: str, method: str, sta
                          f'e={np.hypot(*(pos[i] - tr)):.2f} '
                          f's={math.sqrt(np.linalg.eigvalsh(cov[i])[-1]):.2f}]'
                          for i in np.argsort(-w)[:top]]
-                line += f'M {state.size} ' + ' '.join(parts)
+                near = float(np.hypot(*(pos - tr).T).min())
+                line += f'M {state.size} nearest {near:5.2f} ' + ' '.join(parts)
             lines.append(line)
 
     j = 0
