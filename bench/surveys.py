@@ -41,7 +41,9 @@ Scenarios:
   the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.10): ``joint_bank``
   (``joint_margin``'s settings with 45 components), ``joint_bank_norecovery`` (without
   relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
-  known), ``known_map_bank`` (given the true map).
+  known), ``known_map_bank`` (given the true map); ``joint_bank_frozen`` and
+  ``joint_margin_frozen`` weigh the relocalization's hypotheses by the rewound map
+  (``recovery_frozen_map``, docs/health.md §5.11).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -152,6 +154,11 @@ METHODS: dict[str, dict[str, Any]] = {
                          'bank_map_ratio': 1e12, 'recovery': False},
     'known_map_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
                        'map_prior': 'truth'},
+    # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
+    'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
+                          'bank_components': 45, 'recovery_frozen_map': True},
+    'joint_margin_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
+                            'recovery_cell_margin': 10.0, 'recovery_frozen_map': True},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)

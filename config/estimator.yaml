@@ -303,6 +303,9 @@ estimator_node:
     # Log-likelihood margin a hypothesis half a lattice period or more from the dead-reckoned
     # position must win by (periodic maps; 0: none).
     recovery_cell_margin: 10.0
+    # Weigh the hypotheses by the depths the map of the rewound state predicts at their
+    # positions, not by their own adapting maps (docs/health.md §5.11; measured, not the default).
+    recovery_frozen_map: false
 
     # ---- batch refinement (~/refine, docs/refinement.md, docs/model.md §4) -------------------
     # survey: the smoother over the whole window (O(T) per iteration; 10^5 pairs in about 20 s);

@@ -474,6 +474,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                       'lattice period or more from the dead-reckoned position '
                                       'must win by (periodic maps; 0: none)', 0.0, 1e6,
                                       group='recovery'),
+    'recovery_frozen_map': ParamSpec(False, '', 'weigh the hypotheses by the depths the map of '
+                                     'the rewound state predicts at their positions, not by '
+                                     'their own adapting maps (docs/health.md §5.11)',
+                                     group='recovery'),
     'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
                                'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
                                'windows of at most 2000 pairs)', choices=REFINE_METHODS,

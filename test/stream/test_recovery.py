@@ -71,3 +71,30 @@ def test_the_state_budget_caps_the_hypotheses_of_large_models_only() -> None:
     # a 3 x 3 grid: the spacing grew past 1.5 m so that one step each way fits in ±3 m
     assert small.size == 9
     assert np.all(1.5 < np.abs(pos).max(axis=0)) and np.all(np.abs(pos).max(axis=0) <= 3.0)
+
+
+def test_frozen_map_weights_use_the_rewound_map_not_the_adapted_ones() -> None:
+    model = FourierBasis.preset('thesis')
+    filt = make_filter('joint', model, 0.01 * np.eye(2), 0.01)
+    k = model.size
+    rng = np.random.default_rng(3)
+    theta = np.concatenate(([60.0], rng.uniform(0.5, 2.0, k - 1)))
+    base = filt.initial(FilterPrior(theta, 0.05 * np.eye(k), np.zeros(2), 0.04 * np.eye(2)))
+    banks = [HypothesisBank.seed(filt, base, RecoverySettings(frozen_map=f, prune=1e9))
+             for f in (False, True)]
+    y = model.features(np.array([[0.3, 0.1]]))[0] @ theta
+    records = [PairRecord(0, np.zeros(2), 0.0, 0.0, float(y + 0.4), 0.01, None),
+               PairRecord(0, np.array([0.2, 0.0]), 0.2, 0.0, float(y - 0.3), 0.01, None)]
+    logliks = []
+    for b in banks:
+        got = []
+        for i, rec in enumerate(records):
+            b.step(rec, predict=i > 0, prune=False)
+            got.append(b.loglik.copy())
+        logliks.append(got)
+    # the first depth: every hypothesis's map is still the rewound one, uncorrelated with its
+    # position, so both weigh alike; the second: the adapted maps explain it differently
+    np.testing.assert_allclose(logliks[1][0], logliks[0][0], rtol=0, atol=1e-9)
+    assert np.max(np.abs(logliks[1][1] - logliks[0][1])) > 1e-3
+    # the states themselves are the same filter's either way
+    np.testing.assert_allclose(banks[1].state.mean, banks[0].state.mean, rtol=0, atol=1e-12)

@@ -200,6 +200,7 @@ class MapperConfig:
     recovery_outlier_probability: float = _default('recovery_outlier_probability')
     recovery_outlier_width: float = _default('recovery_outlier_width')
     recovery_cell_margin: float = _default('recovery_cell_margin')
+    recovery_frozen_map: bool = _default('recovery_frozen_map')
     refine_method: str = _default('refine_method')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
@@ -352,7 +353,8 @@ class MapperConfig:
             reference_variance=float(self.recovery_reference_variance),
             outlier_probability=float(self.recovery_outlier_probability),
             outlier_width=float(self.recovery_outlier_width),
-            cell_margin=float(self.recovery_cell_margin)))
+            cell_margin=float(self.recovery_cell_margin),
+            frozen_map=bool(self.recovery_frozen_map)))
 
     def _basis(self) -> FourierBasis:
         """The preset's basis, or the one of ``basis_frequencies`` when that is given."""

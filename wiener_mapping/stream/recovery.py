@@ -70,6 +70,10 @@ class RecoverySettings:
         cell_margin: log-weight subtracted from a hypothesis whose position is half a lattice
             period or more from the dead-reckoned reference along a periodic axis: a move to
             another cell of a periodic map must be won by this margin (docs/health.md §3).
+        frozen_map: weigh the hypotheses by the robust likelihood of the depths predicted by
+            the map of the rewound state (θ, Σθ, independent of the position) at each
+            hypothesis's predicted position, instead of by its own map, which adapts to its
+            position as the pairs come in (docs/health.md §5.11).
     """
 
     enabled: bool = True
@@ -87,6 +91,7 @@ class RecoverySettings:
     outlier_probability: float = 0.02
     outlier_width: float = 20.0
     cell_margin: float = 10.0
+    frozen_map: bool = False
 
     def cap(self, coefficients: int) -> int:
         """Most hypotheses for a map of ``coefficients`` terms: ``max_hypotheses``, lowered to
@@ -204,6 +209,8 @@ class HypothesisBank:
         self.pairs = 0
         #: the hypotheses' states after the last time update (before its measurement update)
         self.predicted = state
+        #: the map (θ, Σθ) the weights are computed with when ``settings.frozen_map``
+        self.frozen: tuple[np.ndarray, np.ndarray] | None = None
         self._logw = self._log_weights()
 
     @classmethod
@@ -233,8 +240,11 @@ class HypothesisBank:
                             np.broadcast_to((0.5 * step) ** 2 * np.eye(2), (m, 2, 2)))
         state = filt.initial(prior, (m,))
         ref_cov = np.array(g.position_cov) + settings.reference_variance * np.eye(2)
-        return cls(filt, state, np.zeros(m), np.array(g.position), ref_cov, settings,
+        bank = cls(filt, state, np.zeros(m), np.array(g.position), ref_cov, settings,
                    np.array(g.position))
+        if settings.frozen_map:
+            bank.frozen = (np.array(g.theta), np.array(g.theta_cov))
+        return bank
 
     @property
     def size(self) -> int:
@@ -281,8 +291,9 @@ class HypothesisBank:
         info = None
         if measure:
             self.state, info = filt.update(self.state, record.depth, record.variance)
+            weigh = info if self.frozen is None else self._frozen_predictive(record)
             s = self.settings
-            self.loglik = self.loglik + robust_loglik(info.innovation, info.innovation_var,
+            self.loglik = self.loglik + robust_loglik(weigh.innovation, weigh.innovation_var,
                                                       s.outlier_probability, s.outlier_width)
             self.loglik = self.loglik - float(np.max(self.loglik))
         self.pairs += 1
@@ -292,6 +303,20 @@ class HypothesisBank:
         if info is not None and idx is not None:
             info = UpdateInfo(*(np.broadcast_to(np.asarray(v), (n,))[idx] for v in info))
         return info
+
+    def _frozen_predictive(self, record: PairRecord) -> UpdateInfo:
+        """The predictive innovation and variance of the pair's depth under the frozen map at
+        every hypothesis's predicted position: the filter's own update of a state with that
+        position Gaussian and the frozen (θ, Σθ), uncorrelated (only its diagnostics are
+        used)."""
+        assert self.frozen is not None
+        g = self.filter.summary(self.predicted)
+        m = self.size
+        theta, cov = self.frozen
+        probe = self.filter.initial(FilterPrior(
+            np.broadcast_to(theta, (m, *theta.shape)), np.broadcast_to(cov, (m, *cov.shape)),
+            g.position, g.position_cov), (m,))
+        return self.filter.update(probe, record.depth, record.variance)[1]
 
     def prune(self) -> np.ndarray | None:
         """Drop unlikely hypotheses, merge close ones, cap the count (module docstring).
