@@ -38,11 +38,11 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
-``gated_error``, a position standard deviation beyond ``position_std_error``, a 95 % position
-position exceedance of ``accuracy`` beyond 5 %, a velocity gap
-beyond ``gap_error``, or a relocalization that had to move the published estimate by more
-than ``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and
-detection rates are in docs/health.md.
+``gated_error``, a position standard deviation beyond ``position_std_error``, a position
+exceedance of ``accuracy`` beyond 5 %, a velocity gap beyond ``gap_error``, or a
+relocalization that had to move the published estimate by more than ``jump_error``, until the
+window is clean again). Thresholds and their measured false-alarm and detection rates are in
+docs/health.md.
 """
 
 from __future__ import annotations
