@@ -41,7 +41,9 @@ Scenarios:
   the Gaussian sum of joint filters (docs/bank.md, docs/health.md §5.10): ``joint_bank``
   (``joint_margin``'s settings with 45 components), ``joint_bank_norecovery`` (without
   relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
-  known), ``known_map_bank`` (given the true map).
+  known), ``known_map_bank`` (given the true map); ``joint_bank_frozen`` and
+  ``joint_margin_frozen`` weigh the relocalization's hypotheses by the rewound map
+  (``recovery_frozen_map``, docs/health.md §5.11).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
@@ -152,6 +154,11 @@ METHODS: dict[str, dict[str, Any]] = {
                          'bank_map_ratio': 1e12, 'recovery': False},
     'known_map_bank': {'filter': 'joint', 'innovation_saturation': 2.0, 'bank_components': 45,
                        'map_prior': 'truth'},
+    # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
+    'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
+                          'bank_components': 45, 'recovery_frozen_map': True},
+    'joint_margin_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
+                            'recovery_cell_margin': 10.0, 'recovery_frozen_map': True},
 }
 #: Settings of :data:`METHODS` that the bench reads itself (not :class:`MapperConfig` fields).
 BENCH_SETTINGS = ('map_prior',)
@@ -365,6 +372,11 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     truth = dict(zip(ping_ns.tolist(), data.truth))
     updates = []
     levels = []
+    # ERROR by the round-disk bound rule of the accuracy (r95 > accuracy) instead of the exact
+    # exceedance, the other reasons unchanged: the same run judged by both (docs/health.md §2)
+    bound_error: list[bool] = []
+    exceedance: list[float] = []
+    accuracy = cfg.health_accuracy
     error_codes: set[str] = set()
     warn_codes: set[str] = set()
 
@@ -373,6 +385,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     def assess(count: int) -> None:
         h = mapper.health()
         levels.extend([h.level] * count)
+        other = any(c != 'accuracy' for c in h.codes[:h.errors])
+        bound_error.extend([other or (accuracy > 0 and h.position_radius > accuracy)] * count)
+        exceedance.extend([h.position_exceedance] * count)
         if h.relocalizations and not math.isnan(h.last_jump) and (
                 not jumps or h.last_jump != jumps[-1]):
             jumps.append(h.last_jump)     # the published move of each relocalization (m)
@@ -424,6 +439,17 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         idx = np.flatnonzero(lv >= level)
         return float(t_rel[idx[0]]) if idx.size else None
 
+    bound = np.flatnonzero(bound_error)
+    # the final stretch off the track (raw error > DIVERGED_M up to the last update; for a
+    # run back within it at the last update, the tail the lost criterion averages over): is
+    # it flagged ERROR there, not only at some earlier time of the run?
+    on = np.flatnonzero(~(raw_dist > DIVERGED_M))
+    off_from = (on[-1] + 1) if on.size else 0
+    ends_off = off_from < len(raw_dist)
+    if not ends_off and final_raw > DIVERGED_M:
+        off_from, ends_off = len(raw_dist) - tail, True
+    bound_lv = np.array(bound_error, dtype=bool)
+
     return {
         'generator': generator, 'variant': variant,
         'survey': survey, 'relief': relief, 'seed': seed, 'method': method,
@@ -438,6 +464,13 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'within_3sigma': float(np.mean(nees <= CHI2_2_3SIGMA)),
         'dead_reckoning_rmse': float(np.sqrt(np.mean(np.sum(dead ** 2, axis=1)))),
         'first_warn_s': first(WARN), 'first_error_s': first(ERROR),
+        'first_error_bound_s': float(t_rel[bound[0]]) if bound.size else None,
+        'position_exceedance_max': float(np.nanmax(exceedance)) if exceedance else math.nan,
+        'first_off_s': float(t_rel[np.argmax(raw_dist > DIVERGED_M)])
+        if np.any(raw_dist > DIVERGED_M) else None,
+        'final_off_s': float(t_rel[off_from]) if ends_off else None,
+        'error_while_final_off': bool(ends_off and np.any(lv[off_from:] == ERROR)),
+        'error_while_final_off_bound': bool(ends_off and np.any(bound_lv[off_from:])),
         'warn_share': float(np.mean(lv == WARN)), 'error_share': float(np.mean(lv == ERROR)),
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
@@ -600,23 +633,31 @@ def health_table(records: list[dict[str, Any]]) -> str:
     A good run (raw final error ≤ :data:`DIVERGED_M`) may still have been lost for a while and
     recovered (its raw error exceeded :data:`DIVERGED_M` at some update, ``max_raw_error``):
     ERROR is then a correct detection (column "recovered"). A *false* ERROR is one on a run
-    whose raw error never exceeded :data:`DIVERGED_M`."""
+    whose raw error never exceeded :data:`DIVERGED_M`. A lost run's ERROR may come before it
+    went off (e.g. at the start); "while off" counts the lost runs flagged ERROR during their
+    final stretch beyond :data:`DIVERGED_M`, or for a run back within it at its last update
+    the last tenth of the run that the lost criterion averages over (records with
+    ``error_while_final_off``)."""
     lines = ['| generator | variant | survey | relief | method | runs | lost | lost flagged '
-             'ERROR | recovered (off > 1.5 m for a while) flagged ERROR | never off: flagged '
-             'ERROR (false) | good flagged WARN | relocalizations (runs with one) |',
-             '|' + '---|' * 12]
+             'ERROR | lost flagged ERROR while off | recovered (off > 1.5 m for a while) flagged '
+             'ERROR | never off: flagged ERROR (false) | good flagged WARN | relocalizations '
+             '(runs with one) |',
+             '|' + '---|' * 13]
     for key, g in _groups([r for r in records if 'lost' in r]):
         lost = [r for r in g if r['lost']]
         good = [r for r in g if not r['lost']]
         recovered = [r for r in good if r['max_raw_error'] > DIVERGED_M]
         never = [r for r in good if r['max_raw_error'] <= DIVERGED_M]
         flagged = sum(r['first_error_s'] is not None for r in lost)
+        known = [r for r in lost if 'error_while_final_off' in r]
+        while_off = (f'{sum(r["error_while_final_off"] for r in known)} of {len(known)}'
+                     if known or not lost else '–')
         rec_err = sum(r['first_error_s'] is not None for r in recovered)
         false_err = sum(r['first_error_s'] is not None for r in never)
         false_warn = sum(r['first_warn_s'] is not None for r in good)
         reloc = sum(r['relocalizations'] > 0 for r in g)
         lines.append(f'| {" | ".join(key)} | {len(g)} | {len(lost)} | '
-                     f'{flagged} of {len(lost)} | {rec_err} of {len(recovered)} | '
+                     f'{flagged} of {len(lost)} | {while_off} | {rec_err} of {len(recovered)} | '
                      f'{false_err} of {len(never)} ({_pct(false_err, len(never))}) | '
                      f'{_share(false_warn, len(good))} | '
                      f'{sum(r["relocalizations"] for r in g)} ({reloc}) |')
@@ -706,8 +747,19 @@ def _with_baseline(records: list[dict[str, Any]], base: list[dict[str, Any]]
     return out
 
 
+def _by_rule(records: list[dict[str, Any]], rule: str) -> list[dict[str, Any]]:
+    """The records with ERROR judged by the accuracy ``rule``: ``exact`` as recorded (the
+    exceedance, docs/health.md §2), ``bound`` by the round-disk bound ``r₉₅ > accuracy`` of the
+    same run (``first_error_bound_s``; records from before it was recorded are left out)."""
+    if rule == 'exact':
+        return records
+    return [{**r, 'first_error_s': r['first_error_bound_s'],
+             'error_while_final_off': r['error_while_final_off_bound']} for r in records
+            if 'first_error_bound_s' in r and 'error_while_final_off_bound' in r]
+
+
 def cmd_health(a: argparse.Namespace) -> int:
-    records = _select(a)
+    records = _by_rule(_select(a), a.accuracy_rule)
     if records and a.baseline is not None:
         base = argparse.Namespace(**{**vars(a), 'results': a.baseline, 'methods': None})
         records = _with_baseline(records, _select(base))
@@ -756,9 +808,10 @@ def paired_table(records: list[dict[str, Any]], other: list[dict[str, Any]]) -> 
 
 
 def cmd_compare(a: argparse.Namespace) -> int:
-    records = _select(a)
-    other = _select(argparse.Namespace(**{**vars(a), 'results': a.other,
-                                          'methods': a.other_methods}))
+    records = _by_rule(_select(a), a.accuracy_rule)
+    other = _by_rule(_select(argparse.Namespace(**{**vars(a), 'results': a.other,
+                                                   'methods': a.other_methods})),
+                     a.accuracy_rule)
     if not records or not other:
         print(f'no results in {a.results if not records else a.other}', file=sys.stderr)
         return 1
@@ -947,6 +1000,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
+    rule_help = ('judge ERROR by the exact exceedance of the accuracy (as run) or by the round '
+                 'bound r95 > accuracy of the same run (docs/health.md §2)')
+    h.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
     tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
@@ -968,6 +1024,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help='the results of the method to pair with')
     c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',
                    help='its method (one)')
+    c.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
     c.set_defaults(func=cmd_compare)
     return p
 

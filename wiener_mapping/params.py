@@ -445,9 +445,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                       'holds (each pair is tested at alpha / horizon; 1: per '
                                       'pair)', 1,
                                       1000000000, group='health'),
-    'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the 95 % '
-                                 'radius sqrt(chi2_2(0.95) lambda_max(P)) of the position exceeds '
-                                 'it (0: off)', 0.0, 1e9,
+    'health_accuracy': ParamSpec(1.5, 'm', 'position accuracy needed: ERROR when the '
+                                 'position lies farther than this from the published one with '
+                                 'probability above 5 % (exact, for a Gaussian and a Gaussian '
+                                 'sum; 0: off)', 0.0, 1e9,
                                  group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
@@ -484,6 +485,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                       'lattice period or more from the dead-reckoned position '
                                       'must win by (periodic maps; 0: none)', 0.0, 1e6,
                                       group='recovery'),
+    'recovery_frozen_map': ParamSpec(False, '', 'weigh the hypotheses by the depths the map of '
+                                     'the rewound state predicts at their positions, not by '
+                                     'their own adapting maps (docs/health.md §5.11)',
+                                     group='recovery'),
     'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
                                'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
                                'windows of at most 2000 pairs)', choices=REFINE_METHODS,
