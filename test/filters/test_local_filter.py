@@ -239,7 +239,7 @@ def test_lag_variance_is_the_trace_of_its_definition(P: list, rank: int) -> None
     assert np.array_equal(got, got.T)
 
 
-@pytest.mark.parametrize('n', [1, 63, 64, 150])
+@pytest.mark.parametrize('n', [0, 1, 2, 63, 64, 65, 128, 150])
 def test_the_mirror_of_an_upper_triangle_is_exactly_symmetric(n: int) -> None:
     """``symmetric_from_upper`` (the ping's downdate and the lag's variance): the upper
     triangle of a Fortran-ordered matrix kept to the bit, mirrored over block edges and a
@@ -251,3 +251,28 @@ def test_the_mirror_of_an_upper_triangle_is_exactly_symmetric(n: int) -> None:
     got = symmetric_from_upper(U.copy(order='F'))
     assert got.flags.c_contiguous
     assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize(('b', 'k'), [(5, 7), (1, 3), (1, 7), (4, 0)])
+@pytest.mark.parametrize('zero_bump', [False, True])
+def test_lag_variance_at_every_shape_and_a_bump_known_exactly(b: int, k: int,
+                                                             zero_bump: bool) -> None:
+    """``lag_variance`` by the Cholesky factor (k < 6B), by the direct product (k ≥ 6B) and
+    with no bump (k = 0), also when a bump's variance is zero (a semi-definite Σθ whose
+    Cholesky factor does not exist): the trace of its definition, finite and exactly
+    symmetric."""
+    from wiener_mapping.filters.local import lag_variance
+    rng = np.random.default_rng(19)
+    jac = rng.standard_normal((b, k, 2))
+    delta = rng.standard_normal(k)
+    a = rng.standard_normal((k, k))
+    sig = a @ a.T + 0.1 * np.eye(k)
+    if zero_bump and k:
+        sig[0, :] = sig[:, 0] = 0.0
+    P = np.array([[0.5, 0.1], [0.1, 0.3]])
+    M = sig + np.outer(delta, delta)
+    want = np.array([[np.trace(P @ jac[j].T @ M @ jac[i]) for j in range(b)] for i in range(b)])
+    got = lag_variance(np.moveaxis(jac, -1, 0), delta, sig, P)
+    assert got.shape == (b, b) and np.isfinite(got).all()
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(got, got.T)

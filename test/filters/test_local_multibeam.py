@@ -4,13 +4,14 @@ the joint filter's on the Hilbert-space GP."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, JointFilter
-from wiener_mapping.filters.local import LocalJointFilter
+from wiener_mapping.filters.local import FIXED, LocalJointFilter
 from wiener_mapping.models.hilbert import HilbertGP
 from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
 
@@ -223,3 +224,74 @@ def test_a_residual_of_each_beams_own_adds_its_variance_to_every_beam() -> None:
     assert np.array_equal(one1.cov, one0.cov)
     with pytest.raises(ValidationError, match='residual_beam_std'):
         LocalJointFilter(MODEL, Q, R, residual_beam_std=-1.0)
+
+
+@pytest.mark.parametrize('order', ['C', 'F'])
+def test_a_ping_leaves_the_state_it_was_given_unchanged(order: str) -> None:
+    """The ping update (a symmetric rank-B downdate written by the BLAS into a matrix it is
+    handed) returns a new covariance: the mean and covariance passed in, writable and in
+    either memory order, keep every bit, for the local filter (lag, residual, blur) and the
+    joint filter; the result is that of the filter's own read-only state."""
+    theta = _truth(MODEL, 7)
+    filt = LocalJointFilter(MODEL, Q, R, residual_std=0.3, saturation=2.0, jacobian_lag=2.0,
+                            blur_jacobian=True)
+    state = _state(filt)
+    for k in range(3):
+        state = filt.predict(state, [0.5, 0.0], 1.0)
+        state, _ = filt.update(state, float(MODEL.features(state.position) @ theta))
+    offsets = _swath(24, 6.0)
+    ys = MODEL.features(state.position + [0.2, 0.1] + offsets) @ theta
+    # a ping over tiles already active, so that the state's arrays reach the update as given
+    state, _ = filt.update_points(state, ys, offsets)
+    given = replace(state, mean=state.mean.copy(), cov=np.array(state.cov, order=order))
+    mean0, cov0 = given.mean.copy(), given.cov.copy()
+    new, _ = filt.update_points(given, ys, offsets)
+    assert new.features.size == given.features.size
+    assert np.array_equal(given.mean, mean0) and np.array_equal(given.cov, cov0)
+    assert not np.shares_memory(new.cov, given.cov)
+    assert np.array_equal(new.cov, new.cov.T)
+    # and the memory order of the covariance given changes no bit of the result
+    ref, _ = filt.update_points(state, ys, offsets)
+    assert np.array_equal(new.mean, ref.mean) and np.array_equal(new.cov, ref.cov)
+
+    model = HilbertGP((0.0, 30.0, 0.0, 30.0), 'matern32', 6.0, 1.5)
+    th = _truth(model, 8)
+    jf = JointFilter(model, Q, R, saturation=2.0)
+    js = jf.initial(FilterPrior(th, 1e-2 * np.eye(model.size), np.array([12.0, 14.0]),
+                                0.2 * np.eye(2)))
+    js = replace(js, mean=js.mean.copy(), cov=np.array(js.cov, order=order))
+    mean0, cov0 = js.mean.copy(), js.cov.copy()
+    off = _swath(16, 6.0)
+    new, _ = jf.update_points(js, model.features(np.array([12.3, 13.8]) + off) @ th, off)
+    assert np.array_equal(js.mean, mean0) and np.array_equal(js.cov, cov0)
+    assert np.array_equal(new.cov, new.cov.T)
+
+
+def test_a_ping_with_no_bump_in_reach_tells_nothing_of_the_position() -> None:
+    """A swath off the map (no bump within reach, the lag's variance over an empty block):
+    finite, exactly symmetric, and the position's mean and covariance as predicted."""
+    filt = LocalJointFilter(MODEL, Q, R, residual_std=0.3, saturation=2.0, jacobian_lag=2.0,
+                            blur_jacobian=True)
+    state = filt.predict(_state(filt, x0=(-30.0, -30.0)), [0.5, 0.1], 1.0)
+    offsets = _swath(12, 3.0)
+    new, info = filt.update_points(state, np.full(12, 41.0), offsets)
+    assert np.isfinite(new.cov).all() and np.isfinite(info.innovation_var).all()
+    assert np.array_equal(new.cov, new.cov.T)
+    np.testing.assert_allclose(new.mean[:2], state.mean[:2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(new.cov[:2, :2], state.cov[:2, :2], rtol=0, atol=1e-12)
+    d0 = FIXED - 1                  # [x; b; d0; θ]: the depths still tell d0
+    assert new.cov[d0, d0] < state.cov[d0, d0]
+
+
+def test_a_ping_whose_every_beam_is_gated_leaves_the_state() -> None:
+    """A gate without saturation that removes every beam of a ping: the state as activated
+    (the swath's tiles already active: the state given), each beam reported as not accepted."""
+    theta = _truth(MODEL, 9)
+    filt = LocalJointFilter(MODEL, Q, R, residual_std=0.3, gate=3.0, jacobian_lag=2.0)
+    state = filt.predict(_state(filt), [0.5, 0.0], 1.0)
+    offsets = _swath(6, 4.0)
+    ys = MODEL.features(state.position + offsets) @ theta
+    state, _ = filt.update_points(state, ys, offsets)
+    new, info = filt.update_points(state, ys + 50.0, offsets)
+    assert not np.asarray(info.accepted).any()
+    assert np.array_equal(new.mean, state.mean) and np.array_equal(new.cov, state.cov)
