@@ -411,8 +411,9 @@ class LocalJointFilter:
         correlation with ``residual_kernel='matern32'``): ``b`` is the unresolved relief
         under the vehicle, and a footprint ``|o_i|`` away sees it correlated by ``ρ_i``, plus
         its own part of covariance ``σ_b²(k(|o_i − o_j|) − ρ_iρ_j)`` between beams
-        (docs/multibeam.md §8). For one beam at zero offset this is :meth:`update` (to
-        rounding). ``errors`` and the robustness per beam as for
+        (docs/multibeam.md §8). With ``residual_beam_std`` σ_n each beam's variance grows by
+        σ_n², independently between the beams (docs/multibeam.md §15.3). For one beam at zero
+        offset and σ_n = 0 this is :meth:`update` (to rounding), which has no σ_n. ``errors`` and the robustness per beam as for
         :meth:`~wiener_mapping.filters.joint.JointFilter.update_points`. With ``blur_jacobian``
         the gradients that regress the depths on the position (and the lag's variance) are
         ``E[∇h(x + o_i)]`` over ``x ~ N(m, P)`` (docs/multibeam.md §14).
