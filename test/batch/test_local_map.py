@@ -15,7 +15,7 @@ from wiener_mapping.batch.smoother import RefineCancelled
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.models import FourierBasis
 from wiener_mapping.models.local import LocalBasis
-from wiener_mapping.record import Record
+from wiener_mapping.record import Record, Soundings
 
 MODEL = LocalBasis((0.0, 12.0, 0.0, 8.0), kernel='matern32', length_scale=4.0, relief_std=1.0)
 Q = 0.01          # m²/s
@@ -243,3 +243,123 @@ def test_with_the_map_held_the_iteration_runs_until_the_path_has_converged() -> 
     assert default.converged and default.iterations > 1
     # the converged paths agree to well below the default epsilon's scale (1e-4 m per step)
     assert np.max(np.abs(default.states - tight.states)) < 1e-3
+
+
+#: Across-track beam offsets of the multibeam tests (m): a swath of ±1.5 m.
+SWATH = np.linspace(-1.5, 1.5, 5)
+
+
+def _pings(rec: Record, true: np.ndarray, theta: np.ndarray, seed: int) -> Soundings:
+    """Every sample of ``rec`` as a ping of ``SWATH`` beams across the track (x offsets 0, y
+    the swath), depths of the true seabed at the footprints with noise ``R``."""
+    rng = np.random.default_rng(seed)
+    n, b = len(rec), SWATH.size
+    off = np.zeros((n * b, 2))
+    off[:, 1] = np.tile(SWATH, n)
+    samples = np.repeat(np.arange(n), b)
+    depth = MODEL.features(true[samples] + off) @ theta \
+        + math.sqrt(R) * rng.standard_normal(n * b)
+    return Soundings.create(samples, depth, np.full(n * b, R), off, n)
+
+
+def test_a_single_beam_record_is_the_one_beam_case_of_the_pings() -> None:
+    """The record's own depths as soundings (one beam per sample, offset 0) give the same
+    estimate bit for bit; each depth split into two beams of twice its variance (the same
+    information) gives the same estimate through the per-beam sums (plain least squares: the
+    robust weight's threshold depends on the variance), to rounding."""
+    rec, true, _ = _survey(2, n=150)
+    base = _refine(rec, true, residual_std=0.3)
+    same = _refine(rec, true, residual_std=0.3, soundings=Soundings.of_record(rec))
+    for f in ('theta', 'theta_cov', 'states', 'states_cov', 'weights'):
+        np.testing.assert_array_equal(getattr(same, f), getattr(base, f))
+    assert same.iterations == base.iterations
+    n = len(rec)
+    split = Soundings.create(np.repeat(np.arange(n), 2), np.repeat(rec.depths, 2),
+                             np.repeat(2.0 * rec.variances, 2), np.zeros((2 * n, 2)), n)
+    plain = _refine(rec, true, residual_std=0.3, saturation=None, max_iterations=5)
+    two = _refine(rec, true, residual_std=0.3, saturation=None, max_iterations=5,
+                  soundings=split)
+    assert two.iterations == plain.iterations
+    np.testing.assert_allclose(two.states, plain.states, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(two.theta, plain.theta, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(two.states_cov, plain.states_cov, rtol=0, atol=1e-12)
+
+
+def test_ping_normal_equations_equal_the_dense_reference() -> None:
+    """With several beams per sample the sparse solve and the covariances equal the dense
+    inverse of ``Λ0 + Jᵀ W J`` built row by row from each beam's regressors ``[g_i; 1]`` on
+    its sample's ``u_t`` and ``φ_i`` on θ."""
+    rec, true, theta = _survey(1, n=60)
+    snd = _pings(rec, true, theta, 1)
+    mean, var = _prior()
+    prior = lm._Prior(rec, true[0], 1e-4 * np.eye(2), Q * np.eye(2), 0.25, 2.0)
+    design = lm._Design(MODEL, lm._trees(MODEL), true, theta, snd)
+    nbeam = len(snd)
+    w = np.random.default_rng(4).uniform(0.5, 1.0, nbeam) / R
+    ne = lm._Normal(prior, design, w, var[design.features])
+    nb, t1 = prior.nb, len(rec)
+    jac = np.zeros((nbeam, nb * t1))
+    for i, t in enumerate(snd.samples):
+        jac[i, nb * t:nb * t + 2] = design.grad[i]
+        jac[i, nb * t + 2] = 1.0
+    jj = np.hstack([jac, design.phi.toarray()])
+    full = jj.T @ (w[:, None] * jj)
+    full[:nb * t1, :nb * t1] += _dense(prior.diag, prior.sub)
+    nf = design.features.size
+    full[nb * t1:, nb * t1:] += np.diag(1.0 / var[design.features])
+    z = snd.depths + np.einsum('ti,ti->t', design.grad, true[snd.samples])
+    eta = jj.T @ (w * z)
+    eta[:nb * t1] += prior.eta.ravel()
+    eta[nb * t1:] += mean[design.features] / var[design.features]
+    ref = np.linalg.solve(full, eta)
+    u, th = ne.solve(z, mean[design.features])
+    np.testing.assert_allclose(np.concatenate([u.ravel(), th]), ref, rtol=0, atol=1e-8)
+    inv = np.linalg.inv(full)
+    sig, pos = ne.covariances()
+    assert sig.shape == (nf, nf)
+    np.testing.assert_allclose(sig, inv[nb * t1:, nb * t1:], rtol=0, atol=1e-10)
+    ref_pos = np.array([inv[nb * t:nb * t + 2, nb * t:nb * t + 2] for t in range(t1)])
+    np.testing.assert_allclose(pos, ref_pos, rtol=0, atol=1e-10)
+
+
+def test_pings_refine_path_and_map_better_than_their_nadir_beams() -> None:
+    """The same surveys sounded by a 5-beam swath: refined from all beams the path and the map
+    along the swath are closer to the truth than refined from the nadir beam alone (five times
+    the depths, over a swath wider than the finest bumps), and the smoothed poses consistent
+    (median NEES of χ²₂ 1.39, within a factor of 3 as in the single-beam test). The depths are
+    the model's, without an along-track residual, and so is the refinement (with a residual
+    the data do not have, σ_b 0.3 m, the ping's shared residual soaks up relief and the joint
+    mode's slide leaves the poses overconfident: median NEES 8 on seed 0)."""
+    for seed in (0, 1):
+        rec, true, theta = _survey(seed, n=300)
+        snd = _pings(rec, true, theta, 10 + seed)
+        centre = snd.offsets[:, 1] == 0.0
+        nadir = Record.create(rec.displacements, rec.dts, snd.depths[centre], rec.variances)
+        one = _refine(nadir, true)
+        many = _refine(rec, true, soundings=snd)
+        assert many.converged and many.weights.shape == (len(snd),)
+        pts = true[snd.samples] + snd.offsets
+
+        def errors(est) -> tuple[float, float]:
+            path = np.sqrt(np.mean(np.sum((est.states - true) ** 2, axis=1)))
+            return path, np.sqrt(np.mean((MODEL.features(pts) @ (est.theta - theta)) ** 2))
+        (p1, m1), (pm, mm) = errors(one), errors(many)
+        assert pm < p1 and mm < m1, (seed, p1, pm, m1, mm)
+        e = many.states - true
+        nees = np.einsum('ti,ti->t', e, np.linalg.solve(many.states_cov, e[..., None])[..., 0])
+        assert 1.39 / 3 < np.median(nees) < 1.39 * 3, (seed, np.median(nees))
+
+
+def test_soundings_are_validated() -> None:
+    rec, true, _ = _survey(5, n=20)
+    n = len(rec)
+    with pytest.raises(ValidationError, match='every'):
+        Soundings.create(np.arange(n - 1), np.zeros(n - 1), np.ones(n - 1),
+                         np.zeros((n - 1, 2)), n)
+    with pytest.raises(ValidationError, match='non-decreasing'):
+        Soundings.create(np.arange(n)[::-1], np.zeros(n), np.ones(n), np.zeros((n, 2)), n)
+    with pytest.raises(ValidationError, match='positive'):
+        Soundings.create(np.arange(n), np.zeros(n), np.zeros(n), np.zeros((n, 2)), n)
+    with pytest.raises(ValidationError, match='every'):
+        _refine(rec, true, soundings=Soundings(np.arange(n + 1), np.zeros(n + 1),
+                                               np.ones(n + 1), np.zeros((n + 1, 2))))

@@ -10,7 +10,9 @@ set. Here the whole survey is one least-squares problem (docs/refinement.md §10
 * the random-walk prior of the path and the Ornstein–Uhlenbeck prior of the residual (block
   tridiagonal in ``u``), the independent bump prior ``N(μθ0, diag τ²)``;
 * the depths ``y_t = d0 + Σ_c θ_c g_c(x_t) + b_t + v_t``, each touching only the bumps within
-  ``SUPPORT_WIDTHS`` widths of its position (as online).
+  ``SUPPORT_WIDTHS`` widths of its position (as online); a multibeam ping is several depths of
+  one sample, ``y_ti = d0 + Σ_c θ_c g_c(x_t + o_ti) + b_t + v_ti``, sharing its ``x_t`` and
+  ``b_t`` (docs/refinement.md §11; a single beam is the case of one depth at offset 0).
 
 Each Gauss–Newton iteration relinearizes every depth at the current estimate — what the
 online filter cannot do — and solves the normal equations by a Schur complement onto the map:
@@ -36,7 +38,7 @@ from wiener_mapping.batch.smoother import (RefineCancelled, SurveyEstimate,
                                            block_tridiagonal_factor, check_start)
 from wiener_mapping.errors import EstimatorError, ValidationError
 from wiener_mapping.models.local import SUPPORT_WIDTHS, LocalBasis
-from wiener_mapping.record import Record
+from wiener_mapping.record import Record, Soundings
 from wiener_mapping.validation import (as_covariance, as_float_array, as_int, as_positive)
 
 __all__ = ['refine_local']
@@ -124,19 +126,40 @@ def _block_marginals(cb: np.ndarray, nb: int) -> np.ndarray:
     return 0.5 * (out + np.swapaxes(out, -1, -2))
 
 
+def _to_samples(a: np.ndarray, samples: np.ndarray | None, t1: int) -> np.ndarray:
+    """Per-beam terms ``a`` (leading axis the beams) summed over each sample's beams;
+    ``samples`` None: one beam per sample, ``a`` itself."""
+    if samples is None:
+        return a
+    out = np.zeros((t1,) + a.shape[1:])
+    np.add.at(out, samples, a)
+    return out
+
+
 class _Design:
-    """The depths' model at a linearization point: ``h_t = θ_0 + Σ_c θ_c g_c(x_t)``, its
-    gradient in ``x_t`` and the sparse feature rows over the touched bumps."""
+    """The depths' model at a linearization point: ``h_i = θ_0 + Σ_c θ_c g_c(x_t + o_i)`` for
+    each beam ``i`` of sample ``t``, its gradient in ``x_t`` and the sparse feature rows over the
+    touched bumps (one row per beam; one beam per sample without ``soundings``)."""
 
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
-                 x: np.ndarray, theta: np.ndarray) -> None:
-        t1 = x.shape[0]
+                 x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None) -> None:
+        # ``samples`` None marks one beam per sample at offset 0: every per-beam array is
+        # then a per-sample one (the single-beam arithmetic, unchanged)
+        self.samples = None if soundings is None or soundings.single else soundings.samples
+        self.t1 = x.shape[0]
+        if soundings is None:
+            p = x
+        elif self.samples is None:
+            p = x + soundings.offsets
+        else:
+            p = x[self.samples] + soundings.offsets
+        t1 = p.shape[0]                       # rows: the beams
         rows, cols, vals, gx, gy, dx, dy = [], [], [], [], [], [], []
-        pts = cKDTree(x)
+        pts = cKDTree(p)
         for tree, ids, w in trees:
             pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w, output_type='ndarray')
             r, c = pairs['i'].astype(np.int64), ids[pairs['j']]
-            d = x[r] - model.centres[c - 1]
+            d = p[r] - model.centres[c - 1]
             g = np.exp(-0.5 * np.einsum('ij,ij->i', d, d) / (w * w))
             rows.append(r)
             cols.append(c)
@@ -256,7 +279,7 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
                  initial_states: object | None = None, initial_theta: object | None = None,
                  saturation: float | None = 2.0, epsilon: float = 1e-4,
                  max_iterations: int = 100, coarse_to_fine: bool = False,
-                 marginal_map: bool = False,
+                 marginal_map: bool = False, soundings: Soundings | None = None,
                  should_stop: Callable[[], bool] | None = None) -> SurveyEstimate:
     """MAP refinement of path, residual and local map over a whole record (module docstring).
 
@@ -280,11 +303,14 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
         marginal_map: solve for the path under the map's Gaussian marginal instead of the
             joint mode (docs/refinement.md §10, "The map marginalized"): each iteration adds
             the depth variance ``φ_tᵀΣθφ_t`` of the map given the path to the cost.
+        soundings: the depths by beam (multibeam pings, docs/refinement.md §11): when given
+            they replace ``record.depths``/``record.variances`` (the record then supplies the
+            path's steps only); None: one beam per sample, the record's depths.
         should_stop: polled once per iteration; True raises :class:`RefineCancelled`.
 
     Returns:
         a :class:`~wiener_mapping.batch.smoother.SurveyEstimate` over all K features (bumps
-        no depth reaches keep their prior).
+        no depth reaches keep their prior); its ``weights`` are per beam.
 
     Raises:
         ValidationError: invalid arguments.
@@ -310,6 +336,12 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
     eps = as_positive(epsilon, 'epsilon')
     cap = as_int(max_iterations, 'max_iterations', 1)
     kappa = None if saturation is None else as_positive(saturation, 'saturation')
+    if soundings is not None and not isinstance(soundings, Soundings):
+        msg = f'soundings: expected Soundings, got {type(soundings).__name__}'
+        raise ValidationError(msg)
+    snd = (None if soundings is None else
+           Soundings.create(soundings.samples, soundings.depths, soundings.variances,
+                            soundings.offsets, t1))
     prior = _Prior(record, mx0, px0, q, sb, lam)
     x = (prior.dead_reckoning.copy() if initial_states is None
          else as_float_array(initial_states, 'initial_states', shape=(t1, 2)).copy())
@@ -317,7 +349,7 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
              else as_float_array(initial_theta, 'initial_theta', shape=(k,)).copy())
     try:
         with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
-            return _iterate(model, record, prior, x, theta, mu0, var0, kappa, eps, cap,
+            return _iterate(model, record, snd, prior, x, theta, mu0, var0, kappa, eps, cap,
                             coarse_to_fine, bool(marginal_map), should_stop, t_start)
     except FloatingPointError as exc:
         msg = f'local refinement: floating-point {exc} (the record is numerically degenerate)'
@@ -358,12 +390,15 @@ def _stages(model: LocalBasis, coarse_to_fine: bool) -> list[tuple[np.ndarray, f
             for n in range(1, widths.size + 1)]
 
 
-def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
+def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _Prior,
+             x: np.ndarray,
              theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
              eps: float, cap: int, coarse_to_fine: bool, marginal: bool,
              should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
-    """The stages of Gauss–Newton, then the covariances, on checked arguments."""
+    """The stages of Gauss–Newton, then the covariances, on checked arguments (``snd``:
+    the depths by beam; None: the record's, one per sample)."""
     t1, nb = x.shape[0], prior.nb
+    y, r = (record.depths, record.variances) if snd is None else (snd.depths, snd.variances)
     u = np.zeros((t1, nb))
     u[:, :2] = x
     norms: list[float] = []
@@ -380,13 +415,12 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
             theta = theta.copy()
             theta[fine] = mu0[fine]
         u, theta, design, e, its, conv, cost = _gauss_newton(
-            model, trees, record.depths, record.variances + extra, prior, u, theta, mu0, var0,
+            model, trees, snd, y, r + extra, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
             norms, marginal, should_stop)
         it_total += its
         converged = conv
     # covariances at the solution
-    r = record.variances
     f = design.features
     w = _weights(e, r, kappa) / r
     solve = _Normal(prior, design, w, var0[f])
@@ -408,8 +442,17 @@ def _iterate(model: LocalBasis, record: Record, prior: _Prior, x: np.ndarray,
                           seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det)
 
 
+def _residuals(design: _Design, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``e_i = y_i − h_i − b_t`` (m) of every beam at the design's linearization point."""
+    if u.shape[1] < 3:
+        return y - design.depth
+    b = u[:, 2] if design.samples is None else u[design.samples, 2]
+    return y - design.depth - b
+
+
 def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
-                  y: np.ndarray, r: np.ndarray, prior: _Prior, u: np.ndarray,
+                  snd: Soundings | None, y: np.ndarray, r: np.ndarray, prior: _Prior,
+                  u: np.ndarray,
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
                   eps: float, cap: int, norms: list[float], marginal: bool,
                   should_stop: Callable[[], bool] | None
@@ -422,9 +465,8 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
     docs/refinement.md §10): its Gauss–Newton quadratic enters the path blocks, and the line
     search is on the cost with it."""
-    nb = prior.nb
-    design = _Design(model, trees, u[:, :2], theta)
-    e = y - design.depth - (u[:, 2] if nb == 3 else 0.0)
+    design = _Design(model, trees, u[:, :2], theta, snd)
+    e = _residuals(design, y, u)
     cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
     converged = False
     it = 0
@@ -442,12 +484,16 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             info = _map_information(design, w, var0[f])      # once: here and in the solve
             sig = _conditional_map_cov(design, info, var0)
             v, grad, hess = _map_variance_terms(design, sig, w, step=True)
+            # per sample: the sums over its beams
+            grad = _to_samples(grad, design.samples, design.t1)
+            hess = _to_samples(hess, design.samples, design.t1)
             # ½ δxᵀHδx + gᵀδx at x = x̄ + δx: H x − (H x̄ − g) in the normal equations
             extra = (hess, np.einsum('tij,tj->ti', hess, u[:, :2]) - grad)
             here = cost + 0.5 * float(np.sum(w * v))
         solve = _Normal(prior, design, w, var0[f], extra, info)
-        # linearized depths: y_t + g_tᵀx̄_t = g_tᵀx_t + φ_tᵀθ + b_t
-        z = y + np.einsum('ti,ti->t', design.grad, u[:, :2])
+        # linearized depths: y_i + g_iᵀx̄_t = g_iᵀx_t + φ_iᵀθ + b_t (beam i of sample t)
+        xb = u[:, :2] if design.samples is None else u[design.samples, :2]
+        z = y + np.einsum('ti,ti->t', design.grad, xb)
         u_new, th_new = solve.solve(z, mu0[f])
         du, dth = u_new - u, th_new - theta[f]
         accepted = False
@@ -455,8 +501,8 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             u_try = u + alpha * du
             th_try = theta.copy()
             th_try[f] += alpha * dth
-            d_try = _Design(model, trees, u_try[:, :2], th_try)
-            e_try = y - d_try.depth - (u_try[:, 2] if nb == 3 else 0.0)
+            d_try = _Design(model, trees, u_try[:, :2], th_try, snd)
+            e_try = _residuals(d_try, y, u_try)
             c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
             total = c_try
             if sig is not None:
@@ -489,13 +535,16 @@ class _Normal:
                  extra: tuple[np.ndarray, np.ndarray] | None = None,
                  info_theta: np.ndarray | None = None) -> None:
         nb = prior.nb
-        t1 = w.shape[0]
-        # regressors of u_t in depth t: [g_t; 1] (the residual enters with weight 1)
-        ju = np.zeros((t1, nb))
+        t1 = prior.diag.shape[0]
+        # regressors of u_t in beam i of sample t: [g_i; 1] (the residual enters with weight
+        # 1); the path block sums j_i ω_i j_iᵀ over the sample's beams
+        ju = np.zeros((w.shape[0], nb))
         ju[:, :2] = design.grad
         if nb == 3:
             ju[:, 2] = 1.0
-        self.diag = prior.diag + (ju[:, :, None] * ju[:, None, :]) * w[:, None, None]
+        self.samples = design.samples
+        self.diag = prior.diag + _to_samples((ju[:, :, None] * ju[:, None, :])
+                                             * w[:, None, None], self.samples, t1)
         # a quadratic in the positions added to the cost: ½ xᵀH x − hᵀx per sample
         self.extra_eta = None
         if extra is not None:
@@ -505,8 +554,10 @@ class _Normal:
                                            'the path precision of the local refinement')
         self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
         phi = design.phi.tocoo()
-        # Λuθ: row nb·t + i, column c, value w_t ju_ti φ_tc
-        rows = (nb * phi.row[:, None] + np.arange(nb)[None, :]).ravel()
+        # Λuθ: row nb·t + k, column c, value Σ_i w_i ju_ik φ_ic over the beams i of sample t
+        # (the sparse constructor sums the duplicates)
+        at = phi.row if self.samples is None else self.samples[phi.row]
+        rows = (nb * at[:, None] + np.arange(nb)[None, :]).ravel()
         cols = np.repeat(phi.col, nb)
         vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
         self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
@@ -565,9 +616,9 @@ class _Normal:
 
     def solve(self, z: np.ndarray, mu0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The minimizer ``(u, θ_f)`` of the linearized problem with pseudo-depths ``z``."""
-        nb, t1 = self.nb, z.shape[0]
+        nb, t1 = self.nb, self.diag.shape[0]
         wz = self.w * z
-        eta_u = self.prior.eta + self.ju * wz[:, None]
+        eta_u = self.prior.eta + _to_samples(self.ju * wz[:, None], self.samples, t1)
         if self.extra_eta is not None:
             eta_u[:, :2] += self.extra_eta
         eta_u = eta_u.reshape(nb * t1)
