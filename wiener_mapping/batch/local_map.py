@@ -142,7 +142,10 @@ class _Design:
     touched bumps (one row per beam; one beam per sample without ``soundings``)."""
 
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
-                 x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None) -> None:
+                 x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None,
+                 rho: np.ndarray | None = None) -> None:
+        # the residual's weight in each beam (None: 1, every beam at the vehicle)
+        self.rho = rho
         # ``samples`` None marks one beam per sample at offset 0: every per-beam array is
         # then a per-sample one (the single-beam arithmetic, unchanged)
         self.samples = None if soundings is None or soundings.single else soundings.samples
@@ -154,7 +157,7 @@ class _Design:
         else:
             p = x[self.samples] + soundings.offsets
         t1 = p.shape[0]                       # rows: the beams
-        rows, cols, vals, gx, gy, dx, dy = [], [], [], [], [], [], []
+        rows, cols, vals, gx, gy, dx, dy, wd = [], [], [], [], [], [], [], []
         pts = cKDTree(p)
         for tree, ids, w in trees:
             pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w, output_type='ndarray')
@@ -167,8 +170,9 @@ class _Design:
             tg = theta[c] * g / (w * w)
             gx.append(-tg * d[:, 0])
             gy.append(-tg * d[:, 1])
-            dx.append(-g * d[:, 0] / (w * w))
-            dy.append(-g * d[:, 1] / (w * w))
+            dx.append(d[:, 0])
+            dy.append(d[:, 1])
+            wd.append(np.full(r.size, w))
         r = np.concatenate(rows)
         c = np.concatenate(cols)
         v = np.concatenate(vals)
@@ -182,22 +186,46 @@ class _Design:
         self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
                               np.bincount(r, np.concatenate(gy), t1)], axis=1)
         self.depth = self.phi @ theta[self.features]
-        # each depth's features padded to one row: global index, φ and ∂φ/∂x (d0 first,
-        # whose derivative is 0; padding has value and derivative 0)
+        self._pairs = (r, c, v, dx, dy, wd)
+        self._rows: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def rows_idx(self) -> np.ndarray:
+        """``(n, m)`` each depth's features (global index; d0 first, padding 0)."""
+        return self._padded()[0]
+
+    @property
+    def rows_val(self) -> np.ndarray:
+        """``(3, n, m)`` each depth's φ, ∂φ/∂x and ∂φ/∂y over :attr:`rows_idx` (d0's
+        derivative 0; padding has value and derivative 0)."""
+        return self._padded()[1]
+
+    def _padded(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each depth's features padded to one row (only the marginalized map's terms
+        gather them: formed on first use)."""
+        if self._rows is not None:
+            return self._rows
+        r, c, v, dxs, dys, wds = self._pairs
+        t1 = self.phi.shape[0]
+        w2 = np.concatenate(wds) ** 2
+        dx = -v * np.concatenate(dxs) / w2
+        dy = -v * np.concatenate(dys) / w2
         rr = np.concatenate((np.arange(t1), r))
         order = np.argsort(rr, kind='stable')
         counts = np.bincount(rr, minlength=t1)
         starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
         slot = np.arange(rr.size) - np.repeat(starts, counts)
         m = int(counts.max())
-        self.rows_idx = np.zeros((t1, m), np.int64)
-        self.rows_val = np.zeros((3, t1, m))
+        idx = np.zeros((t1, m), np.int64)
+        val = np.zeros((3, t1, m))
         rs, ss = rr[order], slot
-        self.rows_idx[rs, ss] = np.concatenate((np.zeros(t1, np.int64), c))[order]
+        idx[rs, ss] = np.concatenate((np.zeros(t1, np.int64), c))[order]
         for i, a in enumerate((np.concatenate((np.ones(t1), v)),
-                               np.concatenate((np.zeros(t1), np.concatenate(dx))),
-                               np.concatenate((np.zeros(t1), np.concatenate(dy))))):
-            self.rows_val[i, rs, ss] = a[order]
+                               np.concatenate((np.zeros(t1), dx)),
+                               np.concatenate((np.zeros(t1), dy)))):
+            val[i, rs, ss] = a[order]
+        self._rows = (idx, val)
+        return self._rows
 
 
 def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> np.ndarray:
@@ -350,7 +378,8 @@ def refine_local(model: LocalBasis, record: Record, x0_mean: object, x0_cov: obj
     try:
         with np.errstate(over='raise', invalid='raise', divide='raise', under='ignore'):
             return _iterate(model, record, snd, prior, x, theta, mu0, var0, kappa, eps, cap,
-                            coarse_to_fine, bool(marginal_map), should_stop, t_start)
+                            coarse_to_fine, bool(marginal_map), should_stop, t_start,
+                            sb * sb, lam)
     except FloatingPointError as exc:
         msg = f'local refinement: floating-point {exc} (the record is numerically degenerate)'
         raise EstimatorError(msg) from None
@@ -394,11 +423,19 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
              x: np.ndarray,
              theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
              eps: float, cap: int, coarse_to_fine: bool, marginal: bool,
-             should_stop: Callable[[], bool] | None, t_start: float) -> SurveyEstimate:
+             should_stop: Callable[[], bool] | None, t_start: float, sb2: float = 0.0,
+             lam: float = 2.0) -> SurveyEstimate:
     """The stages of Gauss–Newton, then the covariances, on checked arguments (``snd``:
-    the depths by beam; None: the record's, one per sample)."""
+    the depths by beam; None: the record's, one per sample; ``sb2``, ``lam``: σ_b² in m² and
+    λ in m of the residual)."""
     t1, nb = x.shape[0], prior.nb
     y, r = (record.depths, record.variances) if snd is None else (snd.depths, snd.variances)
+    rho = None
+    if snd is not None and nb == 3 and np.any(snd.offsets != 0.0):
+        # b is the unresolved relief under the vehicle: a footprint |o| away sees it with
+        # weight ρ = exp(−|o|/λ) and adds its own part σ_b²(1 − ρ²) (docs/refinement.md §11)
+        rho = np.exp(-np.hypot(snd.offsets[:, 0], snd.offsets[:, 1]) / lam)
+        r = r + sb2 * (1.0 - rho * rho)
     u = np.zeros((t1, nb))
     u[:, :2] = x
     norms: list[float] = []
@@ -415,7 +452,7 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
             theta = theta.copy()
             theta[fine] = mu0[fine]
         u, theta, design, e, its, conv, cost = _gauss_newton(
-            model, trees, snd, y, r + extra, prior, u, theta, mu0, var0,
+            model, trees, snd, rho, y, r + extra, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
             norms, marginal, should_stop)
         it_total += its
@@ -443,15 +480,16 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
 
 
 def _residuals(design: _Design, y: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``e_i = y_i − h_i − b_t`` (m) of every beam at the design's linearization point."""
+    """``e_i = y_i − h_i − ρ_i b_t`` (m) of every beam at the design's linearization point."""
     if u.shape[1] < 3:
         return y - design.depth
     b = u[:, 2] if design.samples is None else u[design.samples, 2]
-    return y - design.depth - b
+    return y - design.depth - (b if design.rho is None else design.rho * b)
 
 
 def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
-                  snd: Soundings | None, y: np.ndarray, r: np.ndarray, prior: _Prior,
+                  snd: Soundings | None, rho: np.ndarray | None, y: np.ndarray,
+                  r: np.ndarray, prior: _Prior,
                   u: np.ndarray,
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
                   eps: float, cap: int, norms: list[float], marginal: bool,
@@ -465,7 +503,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
     docs/refinement.md §10): its Gauss–Newton quadratic enters the path blocks, and the line
     search is on the cost with it."""
-    design = _Design(model, trees, u[:, :2], theta, snd)
+    design = _Design(model, trees, u[:, :2], theta, snd, rho)
     e = _residuals(design, y, u)
     cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
     converged = False
@@ -501,7 +539,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             u_try = u + alpha * du
             th_try = theta.copy()
             th_try[f] += alpha * dth
-            d_try = _Design(model, trees, u_try[:, :2], th_try, snd)
+            d_try = _Design(model, trees, u_try[:, :2], th_try, snd, rho)
             e_try = _residuals(d_try, y, u_try)
             c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
             total = c_try
@@ -541,7 +579,7 @@ class _Normal:
         ju = np.zeros((w.shape[0], nb))
         ju[:, :2] = design.grad
         if nb == 3:
-            ju[:, 2] = 1.0
+            ju[:, 2] = 1.0 if design.rho is None else design.rho
         self.samples = design.samples
         self.diag = prior.diag + _to_samples((ju[:, :, None] * ju[:, None, :])
                                              * w[:, None, None], self.samples, t1)
