@@ -313,6 +313,9 @@ estimator_node:
     refine_max_samples: 1000000
     # Fewest pairs a refinement accepts (fewer: success=false with the reason) [pairs].
     refine_min_samples: 20
+    # Refine window: beams kept of each multibeam ping, evenly spread over its accepted beams
+    # (0: all); about 32 bytes per beam [beams].
+    refine_ping_beams: 32
     # Convergence threshold on ||theta_k - theta_(k-1)|| [m] (thesis 1e-4).
     refine_epsilon: 0.0001
     # Iteration cap of the refinement [iterations].

@@ -482,6 +482,10 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                     '1/16 are dropped)', 2, 10_000_000, group='refine'),
     'refine_min_samples': ParamSpec(20, 'pairs', 'fewest pairs a refinement accepts', 2,
                                     10_000_000, group='refine'),
+    'refine_ping_beams': ParamSpec(32, 'beams', 'refine window: beams kept of each '
+                                   'multibeam ping (evenly spread over its accepted beams; 0: '
+                                   'all); about 32 bytes per beam (docs/refinement.md §11)',
+                                   0, 100_000, group='refine'),
     'refine_epsilon': ParamSpec(1e-4, 'm', 'refinement convergence threshold on the theta '
                                 'step', 1e-15, 1e3, group='refine'),
     'refine_max_iterations': ParamSpec(100, 'iterations', 'refinement iteration cap',

@@ -10,7 +10,7 @@ import pytest
 
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.stream.mapper import NS_PER_S, MapperConfig, OnlineMapper
-from wiener_mapping.stream.refine_window import RefineUnavailable
+from wiener_mapping.stream.refine_window import RefineUnavailable, run_task
 from wiener_mapping_sim.terrain import make_terrain
 from wiener_mapping_sim.trajectories import LawnmowerVelocity, SurveySimulator
 
@@ -281,3 +281,60 @@ def test_the_joint_filters_ping_update_refuses_a_model_without_point_set_moments
     state = filt.initial(FilterPrior(mean, np.diag(var), [6.0, 4.0], 0.01))
     with pytest.raises(ValidationError, match='no closed-form moments at shifted points'):
         filt.update_points(state, [40.0], [[0.0, 0.0]])
+
+
+def test_a_multibeam_refine_window_keeps_the_accepted_beams_and_refines_with_them(survey) -> None:
+    """``~/refine`` after a multibeam survey (docs/refinement.md §11): each record sample keeps
+    its ping's accepted beams, at most ``refine_ping_beams`` spread over the swath, with their
+    offsets and variances; a beam with a 5 m spike (one ping in five) is gated out online and so
+    is not in the window; the refinement from those beams maps the swath better than the same
+    window refined from its nadir beams alone and better than the online filter."""
+    import dataclasses
+
+    from wiener_mapping.stream.samples import PingSample
+    seabed, log = survey
+    offsets = np.stack([np.zeros(16), np.linspace(-4.0, 4.0, 16)], axis=1)
+    rng = np.random.default_rng(7)
+    mapper = OnlineMapper(MapperConfig(map_model='local', refine_ping_beams=8, **SETTINGS))
+    ping_ns = NS_PER_S + np.round(log.sonar_times * NS_PER_S).astype(np.int64)
+    tick_ns = NS_PER_S + np.round(log.times * NS_PER_S).astype(np.int64)
+    truth, j = {}, 0
+    for k, stamp in enumerate(tick_ns.tolist()):
+        while j < len(ping_ns) and ping_ns[j] <= stamp:
+            y = seabed.depth(log.sonar_positions[j] + offsets) + 0.1 * rng.standard_normal(16)
+            if j % 5 == 0:
+                y[j % 16] += 5.0
+            truth[int(ping_ns[j])] = log.sonar_positions[j]
+            mapper.add_ping(PingSample(int(ping_ns[j]), y, offsets, np.full(16, 0.01)))
+            j += 1
+        mapper.add_velocity(stamp, float(log.velocities[k, 0]), float(log.velocities[k, 1]))
+    job = mapper.begin_refine()
+    snd = job.task.soundings
+    n = job.task.samples
+    counts = np.bincount(snd.samples, minlength=n)
+    assert counts.min() >= 1 and counts.max() == 8 and np.median(counts) == 8
+    assert set(np.round(snd.offsets[:, 1], 9)) <= set(np.round(offsets[:, 1], 9))
+    np.testing.assert_array_equal(snd.offsets[:, 0], 0.0)
+    np.testing.assert_array_equal(snd.variances, 0.01)
+    at = np.array([truth[s] for s in job.task.stamps_ns.tolist()])[snd.samples] + snd.offsets
+    # no spike kept once the map has converged (at the start the prior's depth variance,
+    # d0's 4 m² and the relief's 1 m², lets a 5 m error through the 4σ gate)
+    late = snd.samples >= 25
+    assert np.max(np.abs(snd.depths - seabed.depth(at))[late]) < 1.0
+    assert np.sum(np.abs(snd.depths - seabed.depth(at)) > 4.0) <= 5
+    online = mapper.seabed_grid(0.5, 0.0, 10**7, points=np.zeros((1, 2)))
+    assert online is not None
+    result = job.run()
+    one, _ = run_task(dataclasses.replace(job.task, soundings=None))
+    assert result.estimate.weights.shape == (len(snd),)
+    assert np.all(np.isfinite(result.theta)) and np.linalg.eigvalsh(result.states_cov).min() > 0
+    gx, gy = np.meshgrid(np.arange(2.0, 22.0, 0.5), np.arange(0.0, 8.0, 0.5))
+    pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    h = seabed.depth(pts)
+    phi = mapper.model.features(pts)
+    grid = mapper.seabed_grid(0.5, 0.0, 10**7, points=pts)
+
+    def rmse(d: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((d - h) ** 2)))
+    refined, from_nadir, filt = rmse(phi @ result.theta), rmse(phi @ one.theta), rmse(grid.depth)
+    assert refined < from_nadir and refined < filt, (refined, from_nadir, filt)

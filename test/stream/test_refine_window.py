@@ -143,3 +143,39 @@ def test_memory_per_sample_does_not_depend_on_the_prior_size() -> None:
 def test_bad_settings_name_the_parameter(args: tuple, match: str) -> None:
     with pytest.raises(ValidationError, match=match):
         RefineWindow(*args)
+
+
+def test_pings_keep_their_beams_spread_over_the_swath_through_drops_and_resets() -> None:
+    """A ping keeps at most ``ping_beams`` of its beams, evenly spread (both edges and the
+    middle of 9 for 5), with depth, variance and offset; a reading is one beam at offset 0;
+    the beams follow their samples through a block drop; a reset empties them."""
+    w = RefineWindow(32, 2, 0.01, ping_beams=5)
+    o = np.stack([np.zeros(9), np.linspace(-4.0, 4.0, 9)], axis=1)
+    for k in range(40):
+        if k % 2:
+            _add(w, k)
+        else:
+            w.add(1000 + k, np.array([1.0, 0.0]), 0.5, 0.0, 40.0 + k, 0.01, True,
+                  prior=lambda: ('prior', 0), position=np.zeros(2), position_cov=np.eye(2),
+                  beams=(40.0 + k + np.arange(9.0), np.full(9, 1e-4), o))
+    copy = w.begin()
+    snd = copy.soundings()
+    assert snd is not None and 30 <= len(copy) <= 32
+    counts = np.bincount(snd.samples, minlength=len(copy))
+    first = int(copy.stamps_ns[0]) - 1000
+    for i, k in enumerate(range(first, 40)):
+        rows = snd.samples == i
+        if k % 2:
+            assert counts[i] == 1
+            np.testing.assert_array_equal(snd.depths[rows], [40.0 + k])
+            np.testing.assert_array_equal(snd.offsets[rows], [[0.0, 0.0]])
+        else:
+            assert counts[i] == 5
+            np.testing.assert_array_equal(snd.depths[rows], 40.0 + k + np.array([0, 2, 4, 6, 8]))
+            np.testing.assert_array_equal(snd.offsets[rows, 1], [-4.0, -2.0, 0.0, 2.0, 4.0])
+            np.testing.assert_array_equal(snd.variances[rows], 1e-4)
+    w.finish()
+    w.clear()
+    _add(w, 0)
+    _add(w, 1)
+    assert len(w.begin().soundings()) == 2

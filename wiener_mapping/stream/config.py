@@ -109,6 +109,8 @@ class MapperConfig:
         refine_max_samples: cap of the refine window, which holds the accepted pairs since the
             last reset (:mod:`wiener_mapping.stream.refine_window`).
         refine_min_samples: fewest buffered pairs a refinement accepts.
+        refine_ping_beams: beams kept of each multibeam ping in the refine window (evenly
+            spread over the accepted ones; 0: all; docs/refinement.md §11).
         refine_epsilon: refinement convergence threshold on ‖Δθ̂‖ (m; thesis 1e-4).
         refine_max_iterations: refinement iteration cap.
         refine_residual_std: the local model's along-track residual σ_b in the refinement (m;
@@ -203,6 +205,7 @@ class MapperConfig:
     refine_method: str = _default('refine_method')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
+    refine_ping_beams: int = _default('refine_ping_beams')
     refine_epsilon: float = _default('refine_epsilon')
     refine_max_iterations: int = _default('refine_max_iterations')
     refine_residual_std: float = _default('refine_residual_std')
@@ -285,6 +288,7 @@ class MapperConfig:
             as_int(getattr(self, name), name, minimum)
         for name, minimum in (('sync_queue_size', 1), ('refine_max_samples', 2),
                               ('refine_min_samples', 2), ('refine_max_iterations', 1),
+                              ('refine_ping_beams', 0),
                               ('path_max_poses', 1), ('innovation_window', 1),
                               ('rbpf_particles', 1), ('rbpf_seed', 0),
                               ('dual_bpf_kf_particles', 1), ('bank_components', 1)):

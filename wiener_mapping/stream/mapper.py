@@ -70,8 +70,10 @@ In this module:
   update the filter with all their beams again. The local map model (one survey at a time,
   no batch of hypotheses) is not relocalized.
 * **Multibeam pings.** A ping is paired like a reading and updates the filter with all its
-  beams at once (``update_points``); the refine window keeps its nadir beam, and the counted
-  normalized innovation is the RMS over its beams.
+  beams at once (``update_points``); the refine window keeps the beams the gate accepted (at
+  most ``refine_ping_beams``, docs/refinement.md §11) besides its nadir beam (the global
+  models' refinements and the kept pairs use that one), and the counted normalized
+  innovation is the RMS over its beams.
 * **Velocity noise.** A velocity sample's own noise density (``add_velocity(variance=)``,
   e.g. a DVL's covariance) adds ``Σ q_k h_k`` to the position covariance of the step
   (:meth:`~wiener_mapping.stream.integration.VelocityIntegrator.noise_variance`).
@@ -258,7 +260,10 @@ class OnlineMapper:
                                               bridge_gap=config.max_velocity_gap)
         self._matcher = _make_matcher(config)
         self._window = RefineWindow(config.refine_max_samples, config.refine_min_samples,
-                                    float(np.trace(config.process_noise_matrix)) / 2.0)
+                                    float(np.trace(config.process_noise_matrix)) / 2.0,
+                                    config.refine_ping_beams)
+        # the beams of the last ping update the gate accepted (the refine window keeps them)
+        self._ping_accepted: np.ndarray | None = None
         self._filter, self._state = self._new_filter()
         self._summary: Gaussian = self._filter.summary(self._state)
         self._path: deque[tuple[int, float, float]] = deque(maxlen=config.path_max_poses)
@@ -884,6 +889,7 @@ class OnlineMapper:
         if self._seed_next is not None and self._bank is None:
             self._seed_bank(self._state, self._seed_next, [], reason='new epoch')
             self._seed_next = None
+        self._ping_accepted = None
         t_filter = time.perf_counter()
         if self._bank is not None:
             # the hypotheses are weighted with the nadir beam of a ping (module docstring)
@@ -896,7 +902,8 @@ class OnlineMapper:
         self._window.add(rec.stamp_ns, rec.displacement, rec.dt, rec.extra_variance, rec.depth,
                          rec.variance, status in ('accepted', 'shed'),
                          prior=lambda: filt.summary(predicted), position=after.position,
-                         position_cov=after.position_cov)
+                         position_cov=after.position_cov,
+                         beams=self._window_beams(beams, status))
         self._stats.count_update(status, nis)
         if status != 'shed':
             self._health.observe(nis, after.position_cov, gap, after.position, rec.displacement,
@@ -920,6 +927,26 @@ class OnlineMapper:
                               np.array(after.position), np.array(after.position_cov), e, s, nis,
                               status == 'accepted', status, np.array(rec.displacement), rec.dt,
                               gap, hypotheses=hyps, theta_index=index)
+
+    def _window_beams(self, beams: tuple | None, status: str
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The beams of a ping the refine window keeps ``(depths, variances, offsets)``: those
+        the gate accepted (all of a shed ping, which the filter did not see); None for a
+        reading, or when a relocalization weighed the nadir beam only. A beam's variance is
+        its own plus the depth parts of the ping's error sources (docs/refinement.md §11)."""
+        if beams is None:
+            return None
+        y, r, o, errors = beams
+        if errors is not None:
+            # the error sources' depth parts (their slope parts need the seabed's gradient)
+            r = r + np.sum(np.square(errors.beam_depth), axis=-1) \
+                + np.sum(np.square(errors.shared_depth), axis=-1)
+        if status == 'shed':
+            return y, r, o
+        keep = self._ping_accepted
+        if keep is None:            # no ping update in this step: the bank's nadir beam
+            return None
+        return y[keep], r[keep], o[keep]
 
     def _filter_step(self, rec: PairRecord, shed: bool, beams: tuple | None
                      ) -> tuple[str, float, float, float, Gaussian, object]:
@@ -988,6 +1015,8 @@ class OnlineMapper:
         """
         y, r, o, errors = beams
         new, info = self._filter.update_points(predicted, y, o, r, errors)
+        self._ping_accepted = np.broadcast_to(np.asarray(info.accepted, dtype=bool),
+                                              y.shape).copy()
         e = np.asarray(info.innovation, dtype=float)
         s = np.asarray(info.innovation_var, dtype=float)
         with np.errstate(invalid='ignore', divide='ignore'):

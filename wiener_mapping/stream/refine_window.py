@@ -11,6 +11,13 @@ Policies
   linearization point). The filter's predicted state (its Gaussian summary, ``K × K``) is kept
   only at *checkpoints*: the first sample, and every sample where a block drop can start a new
   window, so at most 17 summaries exist at any time.
+* **Beams.** Each sample also keeps its depths by beam (depth, variance and the offset from the
+  vehicle to the footprint in the map frame, 32 bytes a beam): a reading is one beam at offset
+  0; a multibeam ping keeps the beams the filter accepted, at most ``ping_beams`` of them
+  spread evenly over the ping (docs/refinement.md §11). A 15-minute survey at 5 pings/s keeps
+  4.6 MB with 32 beams a ping, 18 MB with all 128 of a 128-beam ping. The local map model's
+  refinement uses them (:class:`~wiener_mapping.record.Soundings`); the global models'
+  refinements use the per-sample depth (a ping's beam nearest to nadir).
 * **Carry.** A pair that is not accepted (an outlier, or an update undone by the numerical
   guard) is not a record sample, but the vehicle still moved: its displacement and step length
   are carried into the next accepted sample. Outliers are therefore excluded as online.
@@ -47,7 +54,7 @@ from wiener_mapping.errors import ValidationError, WienerMappingError
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.local import LocalBasis
 from wiener_mapping.params import REFINE_METHODS
-from wiener_mapping.record import Record
+from wiener_mapping.record import Record, Soundings
 from wiener_mapping.validation import as_int, as_real
 
 if TYPE_CHECKING:
@@ -98,6 +105,9 @@ class WindowCopy:
         positions, position_covs: ``(n, 2)``, ``(n, 2, 2)`` the filtered position after each
             update (m, m²).
         prior: the filter's predicted state at the first sample, as the mapper stored it.
+        beam_counts: ``(n,)`` beams of each sample (≥ 1).
+        beams: ``(Σ beam_counts, 4)`` per beam, in sample order: depth (m), variance (m²),
+            offset x, y from the vehicle (m, map frame).
     """
 
     stamps_ns: np.ndarray
@@ -108,9 +118,20 @@ class WindowCopy:
     positions: np.ndarray
     position_covs: np.ndarray
     prior: object
+    beam_counts: np.ndarray | None = None
+    beams: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.stamps_ns.shape[0])
+
+    def soundings(self) -> Soundings | None:
+        """The depths by beam (None when the copy holds none)."""
+        if self.beams is None or self.beam_counts is None:
+            return None
+        n = len(self)
+        samples = np.repeat(np.arange(n), self.beam_counts)
+        return Soundings.create(samples, self.beams[:, 0], self.beams[:, 1], self.beams[:, 2:],
+                                n)
 
 
 #: Columns of the float block of :class:`RefineWindow` (one row per sample).
@@ -126,14 +147,20 @@ class RefineWindow:
         min_samples: fewest pairs a refinement accepts (≥ 2, ≤ ``max_samples``).
         noise_rate: ``tr(Q)/2`` in m²/s, the isotropic process-noise density that turns a
             variance inflation into step length (0: inflations are not carried).
+        ping_beams: beams kept of a multibeam ping (0: all).
 
     Not thread-safe: the mapper calls it under its lock.
     """
 
-    def __init__(self, max_samples: int, min_samples: int, noise_rate: float) -> None:
+    def __init__(self, max_samples: int, min_samples: int, noise_rate: float,
+                 ping_beams: int = 0) -> None:
         self.max_samples = as_int(max_samples, 'refine_max_samples', 2)
         self.min_samples = as_int(min_samples, 'refine_min_samples', 2, self.max_samples)
         self._rate = as_real(noise_rate, 'noise_rate', minimum=0.0, unit='m^2/s')
+        self.ping_beams = as_int(ping_beams, 'refine_ping_beams', 0)
+        self._counts = np.zeros(0, dtype=np.int64)      # beams of each sample
+        self._beams = np.zeros((0, 4))                   # depth, variance, offset x, y
+        self._nbeams = 0
         self._block = max(1, self.max_samples // DROP_FRACTION)
         self._stamps = np.zeros(0, dtype=np.int64)
         self._data = np.zeros((0, _COLUMNS))
@@ -155,7 +182,8 @@ class RefineWindow:
 
     def add(self, stamp_ns: int, displacement: np.ndarray, dt: float, extra_variance: float,
             depth: float, variance: float, accepted: bool, *, prior: Callable[[], object],
-            position: np.ndarray, position_cov: np.ndarray) -> None:
+            position: np.ndarray, position_cov: np.ndarray,
+            beams: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         """Account for one processed pair.
 
         Args:
@@ -168,6 +196,9 @@ class RefineWindow:
             prior: returns the filter's predicted state at the pair (called only when the
                 sample is a checkpoint; stored as returned).
             position, position_cov: the filtered position after the update (m, m²).
+            beams: a multibeam ping's accepted beams ``(depths (B,) m, variances (B,) m²,
+                offsets (B, 2) m)``; at most ``ping_beams`` are kept, evenly spread. None:
+                the one beam ``(depth, variance)`` at offset 0.
         """
         rate = self._rate
         self._carry_dt += dt + (extra_variance / rate if rate > 0.0 else 0.0)
@@ -189,16 +220,42 @@ class RefineWindow:
         px, py = position.tolist()
         self._data[i] = (self._carry_x + dx, self._carry_y + dy, self._carry_dt, depth,
                          variance, px, py, p00, p01, p10, p11)
+        self._add_beams(i, depth, variance, beams)
         self._n += 1
         self._carry_x = self._carry_y = self._carry_dt = 0.0
+
+    def _add_beams(self, i: int, depth: float, variance: float,
+                   beams: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
+        """Store sample ``i``'s beams (at least one: a ping with none accepted is not a
+        sample)."""
+        if beams is None or len(beams[0]) == 0:
+            rows = np.array([[depth, variance, 0.0, 0.0]])
+        else:
+            y, r, o = beams
+            b = len(y)
+            keep = (np.arange(b) if self.ping_beams == 0 or b <= self.ping_beams
+                    else np.unique(np.round(np.linspace(0, b - 1, self.ping_beams)).astype(int)))
+            rows = np.column_stack((np.asarray(y, float)[keep], np.asarray(r, float)[keep],
+                                    np.asarray(o, float).reshape(-1, 2)[keep]))
+        m = rows.shape[0]
+        if self._nbeams + m > self._beams.shape[0]:
+            size = max(4096, 2 * (self._nbeams + m))
+            grown = np.zeros((size, 4))
+            grown[:self._nbeams] = self._beams[:self._nbeams]
+            self._beams = grown
+        self._beams[self._nbeams:self._nbeams + m] = rows
+        self._nbeams += m
+        self._counts[i] = m
 
     def _grow(self) -> None:
         size = min(self.max_samples, max(1024, 2 * self._stamps.shape[0]))
         stamps = np.zeros(size, dtype=np.int64)
         data = np.zeros((size, _COLUMNS))
+        counts = np.zeros(size, dtype=np.int64)
         stamps[:self._n] = self._stamps[:self._n]
         data[:self._n] = self._data[:self._n]
-        self._stamps, self._data = stamps, data
+        counts[:self._n] = self._counts[:self._n]
+        self._stamps, self._data, self._counts = stamps, data, counts
 
     def _drop(self, count: int) -> None:
         """Drop the oldest samples up to the next checkpoint at least ``count`` ahead."""
@@ -206,8 +263,12 @@ class RefineWindow:
         first = -(-first // self._block) * self._block       # a checkpoint
         count = min(first - self._first, self._n - 1)
         n = self._n - count
+        gone = int(self._counts[:count].sum())
+        self._beams[:self._nbeams - gone] = self._beams[gone:self._nbeams]
+        self._nbeams -= gone
         self._stamps[:n] = self._stamps[count:self._n]
         self._data[:n] = self._data[count:self._n]
+        self._counts[:n] = self._counts[count:self._n]
         self._first += count
         self._n = n
         self._priors = {i: p for i, p in self._priors.items() if i >= self._first}
@@ -218,6 +279,7 @@ class RefineWindow:
     def clear(self) -> None:
         """Drop every sample and the carry (a reset); a running refinement keeps the flag."""
         self._n = 0
+        self._nbeams = 0
         self._first = 0
         self._priors = {}
         self._carry_x = self._carry_y = self._carry_dt = 0.0
@@ -246,7 +308,8 @@ class RefineWindow:
         return WindowCopy(self._stamps[:n].copy(), d[:, [_DX, _DY]], d[:, _DT], d[:, _DEPTH],
                           d[:, _VAR], d[:, [_PX, _PY]],
                           d[:, [_P00, _P01, _P10, _P11]].reshape(n, 2, 2),
-                          self._priors[self._first])
+                          self._priors[self._first], self._counts[:n].copy(),
+                          self._beams[:self._nbeams].copy())
 
     def finish(self) -> None:
         """Release the busy flag."""
@@ -286,6 +349,8 @@ class RefineTask:
         max_iterations: iteration cap.
         residual_std, residual_length: the local model's along-track residual σ_b (m; 0:
             none) and its correlation length λ (m); unused by the global models.
+        soundings: the window's depths by beam for the local map model (None: the record's,
+            one per sample; the global models always use the record's).
 
     For the local map model ``theta_mean``/``initial_theta`` hold every feature (``(K,)``)
     and ``theta_cov``/``initial_theta_cov`` the ``(K,)`` prior variances.
@@ -309,6 +374,7 @@ class RefineTask:
     max_iterations: int
     residual_std: float = 0.0
     residual_length: float = 2.0
+    soundings: Soundings | None = None
 
     @property
     def samples(self) -> int:
@@ -342,7 +408,8 @@ def run_task(task: RefineTask, should_stop: Callable[[], bool] | None = None
                            residual_std=task.residual_std, residual_length=task.residual_length,
                            initial_states=task.initial_states, initial_theta=task.initial_theta,
                            saturation=task.saturation, epsilon=task.epsilon,
-                           max_iterations=task.max_iterations, should_stop=should_stop)
+                           max_iterations=task.max_iterations, soundings=task.soundings,
+                           should_stop=should_stop)
     elif task.method == 'survey':
         est = refine_survey(task.model, task.record, task.x0_mean, task.x0_cov,
                             task.theta_mean, task.theta_cov, task.process_noise,
@@ -500,7 +567,7 @@ def make_task(window: WindowCopy, prior: GaussianPrior, current: GaussianPrior,
             saturation=sat, epsilon=config.refine_epsilon,
             max_iterations=config.refine_max_iterations,
             residual_std=config.refine_residual_std or config.residual_std,
-            residual_length=config.residual_length)
+            residual_length=config.residual_length, soundings=window.soundings())
     return RefineTask(
         method=config.refine_method, model=config.basis, record=window_record(window),
         stamps_ns=window.stamps_ns, x0_mean=np.array(prior.position),
