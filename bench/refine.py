@@ -33,6 +33,7 @@ Subcommands::
     python bench/refine.py convergence --seeds 5                 # coupled vs plain alternation
     python bench/refine.py theta --seeds 8 --workers 2 --nice 15  # the θ diagnosis
     python bench/refine.py seabed --method local --seeds 5 --workers 1 --nice 15  # real seabeds
+    python bench/refine.py beams --seeds 3 --workers 1 --nice 15  # multibeam real seabeds
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ CONVERGENCE = ROOT / 'bench' / 'results' / 'refine_convergence.jsonl'
 THETA = ROOT / 'bench' / 'results' / 'refine_theta.jsonl'
 SEABED = ROOT / 'bench' / 'results' / 'refine_seabed.jsonl'
 SEABED_PRIOR = ROOT / 'bench' / 'results' / 'refine_seabed_prior.jsonl'
+BEAMS = ROOT / 'bench' / 'results' / 'refine_beams.jsonl'
 
 SURVEYS = ('lawnmower', 'multisine')
 RELIEFS = ('mild', 'medium')
@@ -687,6 +689,146 @@ def cmd_seabed(a: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
+
+#: The multibeam settings of docs/multibeam.md §14.3 (``bench/real_seabed.py beams``), on top
+#: of config/real_seabed.yaml; the single-beam runs (``beams = 0``) keep the file's settings.
+BEAM_SETTINGS: dict[str, Any] = {'residual_std': 1.0, 'seabed_length_scale': 6.0,
+                                 'seabed_lattice_scale': 4.0, 'jacobian_blur': True}
+
+
+def _survey_with_mapper(terrain: str, seed: int, beams: int, duration_s: float | None,
+                        settings: dict[str, Any]) -> tuple[dict[str, Any], OnlineMapper,
+                                                           dict[int, np.ndarray]]:
+    """``bench/real_seabed.py``'s ``run_beams`` survey, unchanged, with its mapper and the
+    true sonar position at every ping stamp kept: ``(its record, the mapper, truth)``.
+
+    ``run_beams`` returns figures only; its mapper and the vehicle are taken from the module's
+    own constructors, wrapped for the length of the call."""
+    import real_seabed as rs    # noqa: PLC0415 (the real-seabed bench's generator)
+
+    made: list[OnlineMapper] = []
+    truth: dict[int, np.ndarray] = {}
+    make_vehicle, make_mapper, duration = rs.vehicle_simulator, rs.OnlineMapper, \
+        rs.BEAMS_DURATION_S
+
+    class Vehicle:
+        def __init__(self, inner: Any) -> None:
+            self._inner = inner
+
+        def tick(self) -> Any:
+            vt = self._inner.tick()
+            for ping in vt.pings:
+                stamp = rs.START_NS + round(ping.sonar.time * rs.NS_PER_S)
+                truth[stamp] = np.array(ping.sonar.position, dtype=float)
+            return vt
+
+    def mapper(*args: Any, **kw: Any) -> OnlineMapper:
+        made.append(make_mapper(*args, **kw))
+        return made[-1]
+
+    rs.vehicle_simulator = lambda *args: Vehicle(make_vehicle(*args))
+    rs.OnlineMapper = mapper
+    rs.BEAMS_DURATION_S = duration_s
+    try:
+        record = rs.run_beams(terrain, seed, beams, 'local', **settings)
+    finally:
+        rs.vehicle_simulator, rs.OnlineMapper, rs.BEAMS_DURATION_S = \
+            make_vehicle, make_mapper, duration
+    return record, made[0], truth
+
+
+def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None = None,
+              settings: dict[str, Any] | None = None, nadir: bool = False) -> dict[str, Any]:
+    """One survey of ``bench/real_seabed.py beams`` (15 min, 60 m box, ``beams`` beams over
+    120°, 0: the altimeter) mapped online with the local model, its refine window refined as
+    ``~/refine`` does: map RMSE over the box (0.5 m grid), path RMSE and median NEES at the
+    window's samples, iterations, CPU and wall seconds of the refinement.
+
+    ``settings``: the mapper's (default :data:`BEAM_SETTINGS` for a multibeam, the file's for
+    ``beams = 0``). ``nadir``: refine from the beam nearest to nadir of each ping only."""
+    import real_seabed as rs    # noqa: PLC0415
+
+    if settings is None:
+        settings = BEAM_SETTINGS if beams else {}
+    online, mapper, truth = _survey_with_mapper(terrain, seed, beams, duration_s, settings)
+    job = mapper.begin_refine()
+    job.cancel()
+    task = job.task
+    if nadir and getattr(task, 'beams', None) is not None:
+        task = dataclasses.replace(task, beams=None)
+    true = np.array([truth[s] for s in task.stamps_ns.tolist()])
+    c0 = time.process_time()
+    est, seconds = run_task(task)
+    cpu = time.process_time() - c0
+    pts = rs.grid_points()
+    h_true = rs.terrain(terrain, seed).depth(pts)
+    n_beams = len(task.record) if getattr(task, 'beams', None) is None else len(task.beams)
+    out: dict[str, Any] = {
+        'terrain': terrain, 'seed': seed, 'beams': beams, 'nadir': bool(nadir and beams),
+        'settings': settings, 'duration': online['duration'], 'K': task.model.size,
+        'pairs': task.samples, 'refined_beams': n_beams,
+        'online_run_map_rmse': online['map_rmse'],
+        'online_run_position_rmse': online['position_rmse'],
+        'online_run_nees_median': online['nees_median'],
+        'online_map_rmse': online['map_rmse']}
+    rmse, nees = _path_error(task.initial_states, task.initial_states_cov, true)
+    out.update({'online_path_rmse': rmse, 'online_nees_median': nees})
+    e_map = task.model.features(pts) @ est.theta - h_true
+    rmse, nees = _path_error(est.states, est.states_cov, true)
+    out.update({'refined_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
+                'refined_path_rmse': rmse, 'refined_nees_median': nees,
+                'iterations': est.iterations, 'converged': bool(est.converged),
+                'seconds': seconds, 'cpu_seconds': cpu, 'load': os.getloadavg()[0]})
+    return out
+
+
+def _beams_task(task: tuple[str, int, int, float | None, bool]) -> dict[str, Any]:
+    terrain, seed, beams, duration, nadir = task
+    return beams_one(terrain, seed, beams, duration, nadir=nadir)
+
+
+def beams_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one row per (terrain, beams, nadir), medians over the seeds."""
+    groups: dict[tuple[str, int, bool], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r['terrain'], int(r['beams']), bool(r['nadir']))].append(r)
+    lines = ['| terrain | beams (refined from) | runs | pairs | refined beams | map RMSE online '
+             '→ refined, m | map better | path RMSE online → refined, m | path ratio | NEES '
+             'online → refined | iterations | CPU s | load |', '|' + '---|' * 13]
+    for (terrain, beams, nadir), g in sorted(groups.items()):
+        def med(f: str, g: list[dict[str, Any]] = g) -> float:
+            return _median([r[f] for r in g])
+        better = 100 * np.mean([r['refined_map_rmse'] <= r['online_map_rmse'] for r in g])
+        source = 'altimeter' if not beams else ('nadir beam' if nadir else 'all beams')
+        lines.append(
+            f'| {terrain} | {beams} ({source}) | {len(g)} | {med("pairs"):.0f} | '
+            f'{med("refined_beams"):.0f} | '
+            f'{med("online_map_rmse"):.3f} → {med("refined_map_rmse"):.3f} | {better:.0f} % | '
+            f'{med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | '
+            f'{_median([r["refined_path_rmse"] / r["online_path_rmse"] for r in g]):.2f} | '
+            f'{med("online_nees_median"):.2f} → {med("refined_nees_median"):.2f} | '
+            f'{med("iterations"):.0f} | {med("cpu_seconds"):.1f} (max '
+            f'{max(r["cpu_seconds"] for r in g):.1f}) | '
+            f'{min(r["load"] for r in g):.0f}–{max(r["load"] for r in g):.0f} |')
+    return '\n'.join(lines)
+
+
+def cmd_beams(a: argparse.Namespace) -> int:
+    """Multibeam rows: :func:`beams_one` per terrain, seed and beam count, then the table."""
+    done = {(r['terrain'], r['seed'], r['beams'], r['nadir'], r['duration'])
+            for r in sv.load(a.results)}
+    import real_seabed as rs    # noqa: PLC0415
+    duration = rs.DURATION_S if a.duration is None else a.duration
+    tasks = [(t, seed, b, a.duration, a.nadir) for t in a.terrains
+             for seed in range(a.first_seed, a.seeds) for b in a.beams
+             if (t, seed, b, a.nadir and b > 0, duration) not in done]
+    failures = _append(a.results, run_tasks(_beams_task, tasks, workers=a.workers,
+                                            scheduler=a.scheduler, nice=a.nice),
+                       len(tasks), a.quiet)
+    print(beams_table(sv.load(a.results)))
+    return 1 if failures else 0
+
+
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
     return (r['survey'], r['relief'], r['generator'], int(r['seed']))
 
@@ -935,6 +1077,21 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--results', type=Path, default=SEABED,
                    help='records file (default results/refine_seabed.jsonl)')
     q.set_defaults(fn=cmd_seabed)
+    q = sub.add_parser('beams', help='multibeam surveys (bench/real_seabed.py beams), online '
+                                     'vs refined (results/refine_beams.jsonl)')
+    pool(q)
+    q.add_argument('--terrains', nargs='+', default=['jacksboro_a', 'fractal'])
+    q.add_argument('--beams', nargs='+', type=int, default=[32, 0],
+                   help='beams per ping (0: the altimeter, a single beam)')
+    q.add_argument('--seeds', type=int, default=3, help='seeds first-seed .. seeds-1')
+    q.add_argument('--first-seed', type=int, default=0)
+    q.add_argument('--duration', type=float, default=None,
+                   help='simulated seconds (default the 15-minute survey)')
+    q.add_argument('--nadir', action='store_true',
+                   help='refine from the beam nearest to nadir of each ping only')
+    q.add_argument('--results', type=Path, default=BEAMS,
+                   help='records file (default results/refine_beams.jsonl)')
+    q.set_defaults(fn=cmd_beams)
     q = sub.add_parser('prior', help='real-seabed surveys refined under fitted priors and '
                                      'residuals, from the online path and from the truth '
                                      '(results/refine_seabed_prior.jsonl)')
