@@ -754,15 +754,15 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     job = mapper.begin_refine()
     job.cancel()
     task = job.task
-    if nadir and getattr(task, 'beams', None) is not None:
-        task = dataclasses.replace(task, beams=None)
+    if nadir:
+        task = dataclasses.replace(task, soundings=None)
     true = np.array([truth[s] for s in task.stamps_ns.tolist()])
     c0 = time.process_time()
     est, seconds = run_task(task)
     cpu = time.process_time() - c0
     pts = rs.grid_points()
     h_true = rs.terrain(terrain, seed).depth(pts)
-    n_beams = len(task.record) if getattr(task, 'beams', None) is None else len(task.beams)
+    n_beams = len(task.record) if task.soundings is None else len(task.soundings)
     out: dict[str, Any] = {
         'terrain': terrain, 'seed': seed, 'beams': beams, 'nadir': bool(nadir and beams),
         'settings': settings, 'duration': online['duration'], 'K': task.model.size,
@@ -792,9 +792,9 @@ def beams_table(rows: list[dict[str, Any]]) -> str:
     groups: dict[tuple[str, int, bool], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         groups[(r['terrain'], int(r['beams']), bool(r['nadir']))].append(r)
-    lines = ['| terrain | beams (refined from) | runs | pairs | refined beams | map RMSE online '
+    lines = ['| terrain | beams (refined from) | runs | pairs | map RMSE online '
              '→ refined, m | map better | path RMSE online → refined, m | path ratio | NEES '
-             'online → refined | iterations | CPU s | load |', '|' + '---|' * 13]
+             'online → refined | iterations | CPU s | load |', '|' + '---|' * 12]
     for (terrain, beams, nadir), g in sorted(groups.items()):
         def med(f: str, g: list[dict[str, Any]] = g) -> float:
             return _median([r[f] for r in g])
@@ -802,7 +802,6 @@ def beams_table(rows: list[dict[str, Any]]) -> str:
         source = 'altimeter' if not beams else ('nadir beam' if nadir else 'all beams')
         lines.append(
             f'| {terrain} | {beams} ({source}) | {len(g)} | {med("pairs"):.0f} | '
-            f'{med("refined_beams"):.0f} | '
             f'{med("online_map_rmse"):.3f} → {med("refined_map_rmse"):.3f} | {better:.0f} % | '
             f'{med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | '
             f'{_median([r["refined_path_rmse"] / r["online_path_rmse"] for r in g]):.2f} | '
