@@ -49,10 +49,11 @@ from tqdm import tqdm
 from wiener_mapping.batch.dual_estimator import dual_estimate
 from wiener_mapping.errors import EstimatorError
 from wiener_mapping.filters import FilterPrior, make_filter, run
+from wiener_mapping.filters.exceedance import centred_exceeds
 from wiener_mapping.metrics import theta_error
 from wiener_mapping.smc import pgas, psem
 from wiener_mapping.stream.config import MapperConfig
-from wiener_mapping.stream.health import (CHI2_2_95, ERROR, OK, WARN, HealthMonitor,
+from wiener_mapping.stream.health import (ACCURACY_LEVEL, ERROR, OK, WARN, HealthMonitor,
                                          HealthThresholds, drift_bound)
 from wiener_mapping.tools.executor import run_tasks
 from wiener_mapping_sim.survey import ThesisDesign
@@ -637,8 +638,9 @@ class BatchHealth:
         gated_warn = big & ~gated_error & (share >= th.gated_warn)
         std_error = std > th.position_std_error
         std_warn = ~std_error & (std > th.position_std_warn)
-        accuracy = (std * math.sqrt(CHI2_2_95) > th.accuracy) if th.accuracy > 0.0 else \
-            np.zeros_like(std_error)
+        # the monitor's exact test (docs/health.md §2), decided by its bounds where they can
+        accuracy = centred_exceeds(position_cov, th.accuracy, 1.0 - ACCURACY_LEVEL) \
+            if th.accuracy > 0.0 else np.zeros_like(std_error)
         drifting = np.isfinite(drift) & (drift > self.drift_bound)
         nis_warn = (k >= 10) & (nis > self.nis_hi[k])
         error = gated_error | std_error | accuracy

@@ -11,7 +11,7 @@ import pytest
 
 from helpers import load_bench_script
 from wiener_mapping.filters import FilterPrior, make_filter
-from wiener_mapping.stream.health import WARN
+from wiener_mapping.stream.health import WARN, HealthMonitor
 from wiener_mapping_sim.survey import ThesisDesign
 
 T = 300
@@ -129,3 +129,20 @@ def test_observe_truth_counts_the_raw_error_and_the_trigger_pairs_off(rp: Module
     far.observe(np.array([0.5]), np.array([[10.0, 0.0]]), cov[:1], np.zeros(2), 1e-4 * np.eye(2))
     far.observe_truth(np.array([[10.0, 0.0]]), truth, 0)
     assert far.max_position_error.tolist() == [10.0] and far.first_off_step.tolist() == [0]
+
+
+@pytest.mark.parametrize('axes', [(0.7, 0.1), (0.7, 0.7), (0.4, 0.3), (1.2, 0.05)])
+def test_the_accuracy_level_is_the_monitor_s_exact_test(rp: ModuleType, axes) -> None:
+    """One pair with the position covariance diag(a², b²): the batched level equals the
+    monitor's, also for an elongated covariance whose 95 % radius of the major axis (1.71 m
+    for 0.7 m × 0.1 m) exceeds the 1.5 m accuracy while the exact probability (0.033) does
+    not exceed 5 %."""
+    d = ThesisDesign(n_steps=10, sigma_w2=0.01)
+    cfg = rp.study_mapper_config(d, 4.0, 2.0)
+    cov = np.diag(np.square(axes))
+    batch = rp.BatchHealth(cfg, 1)
+    level = batch.observe(np.array([0.5]), np.zeros((1, 2)), cov[None], np.zeros(2),
+                          1e-4 * np.eye(2))
+    monitor = HealthMonitor(cfg.health_thresholds)
+    monitor.observe(0.5, cov, 0.0)
+    assert int(level[0]) == int(monitor.assess().level), axes

@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import ncx2
 
 from wiener_mapping.errors import ValidationError
-from wiener_mapping.filters.exceedance import disk_exceedance, mixture_exceedance
+from wiener_mapping.filters.exceedance import centred_exceeds, disk_exceedance, mixture_exceedance
 
 R = 1.5
 
@@ -72,3 +72,27 @@ def test_a_mixture_is_the_weighted_sum_of_its_terms() -> None:
     w = np.array([2.0, 2.0, 1.0])
     one = disk_exceedance(m - 0.5, P, R)
     assert mixture_exceedance(w, m, P, [0.5, 0.5], R) == pytest.approx(float(w @ one) / 5.0)
+
+
+def test_the_decision_by_the_bounds_is_the_quadrature_s() -> None:
+    """``centred_exceeds`` equals ``disk_exceedance(0, P, r) > p`` on seeded random
+    covariances from round to elongated (axes 0.05–2 m), most of them inside the band the
+    bounds leave open, singular ones included."""
+    rng = np.random.default_rng(7)
+    n = 400
+    s = np.exp(rng.uniform(np.log(0.05), np.log(2.0), size=(n, 2)))
+    ang = rng.uniform(0.0, np.pi, n)
+    U = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1),
+                  np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
+    P = U @ (s[:, :, None] ** 2 * np.eye(2)) @ np.swapaxes(U, -1, -2)
+    P[:5] = np.array([[0.7 ** 2, 0.0], [0.0, 0.0]])          # singular: the minor axis is 0
+    P[5] = 0.0
+    exact = disk_exceedance(np.zeros(2), P, 1.5) > 0.05
+    got = centred_exceeds(P, 1.5, 0.05)
+    assert got.dtype == bool and got.shape == (n,)
+    np.testing.assert_array_equal(got, exact)
+    assert 0 < exact.sum() < n
+    # the band the bounds leave open is exercised: the round-disk rule of the major axis says
+    # ERROR for some that the exact test clears
+    lam_max = np.linalg.eigvalsh(P)[:, -1]
+    assert np.any((np.exp(-1.125 / np.maximum(lam_max, 1e-300)) > 0.05) & ~exact)

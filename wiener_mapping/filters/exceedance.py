@@ -88,4 +88,26 @@ def mixture_exceedance(weights: object, means: object, covariances: object, cent
     return float(w @ disk_exceedance(b, covariances, radius))
 
 
-__all__ = ['QUADRATURE_NODES', 'disk_exceedance', 'mixture_exceedance']
+def centred_exceeds(covariances: object, radius: float, probability: float) -> np.ndarray:
+    """Whether ``P(‖e‖ > r) > probability`` for ``e ~ N(0, P)``, ``covariances`` ``P``
+    ``(..., 2, 2)`` (m²): the decision of :func:`disk_exceedance` at offset 0, taken from its
+    closed-form bounds ``exp(−r²/(2λ₂)) ≤ P(‖e‖ > r) ≤ exp(−r²/(2λ₁))`` (the disks of the minor
+    and the major axis, docs/health.md §2) wherever they settle it, by the quadrature only
+    where ``probability`` lies between them. For a batch of runs most covariances are far from
+    the threshold, so this costs a few element-wise operations per run."""
+    P = np.asarray(covariances, dtype=float)
+    a, d = P[..., 0, 0], P[..., 1, 1]
+    mid = 0.5 * (a + d)
+    rho = np.hypot(0.5 * (a - d), 0.5 * (P[..., 0, 1] + P[..., 1, 0]))
+    half_r2 = 0.5 * float(radius) ** 2
+    with np.errstate(divide='ignore', invalid='ignore'):
+        upper = np.exp(-half_r2 / np.maximum(mid + rho, 0.0))
+        lower = np.exp(-half_r2 / np.maximum(mid - rho, 0.0))
+    out = lower > probability
+    open_ = ~out & (upper > probability)
+    if np.any(open_):
+        out[open_] = disk_exceedance(np.zeros(2), P[open_], radius) > probability
+    return out
+
+
+__all__ = ['QUADRATURE_NODES', 'centred_exceeds', 'disk_exceedance', 'mixture_exceedance']
