@@ -40,6 +40,7 @@ large; saturation keeps pulling it back while a gross outlier still barely moves
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import ClassVar
 
 import numpy as np
@@ -348,9 +349,26 @@ def symmetric_from_upper(U: np.ndarray) -> np.ndarray:
     cache at every element)."""
     L = U.T                                     # C-ordered; its lower triangle is U's upper
     n = L.shape[0]
+    flat = L.view()
+    flat.shape = (n * n,)                       # raises rather than copy a strided U
     for i0 in range(0, n, MIRROR_BLOCK):
         i1 = min(i0 + MIRROR_BLOCK, n)
         L[i0:i1, i1:] = L[i1:, i0:i1].T
-        blk = L[i0:i1, i0:i1]
-        blk[...] = np.tril(blk) + np.tril(blk, -1).T
+        # the diagonal block's strict lower triangle to its upper one, through the flat
+        # offsets of both from the block's corner (np.tril's masks cost several times more)
+        upper, lower = _mirror_offsets(i1 - i0, n)
+        blk = flat[i0 * (n + 1):]
+        blk[upper] = blk[lower]
     return L
+
+
+@lru_cache(maxsize=64)
+def _mirror_offsets(b: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat offsets, from a ``(b, b)`` diagonal block's corner in a C-ordered ``(n, n)``
+    matrix, of the block's strict upper triangle ``(i, j > i)`` and of the entries ``(j, i)``
+    mirroring them, row by row."""
+    i, j = np.triu_indices(b, 1)
+    upper, lower = i * n + j, j * n + i
+    upper.flags.writeable = False
+    lower.flags.writeable = False
+    return upper, lower
