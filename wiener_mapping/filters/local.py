@@ -438,10 +438,10 @@ class LocalJointFilter:
         f = st.features[sup]
         point = self.linearization == 'point'
         cs, w2 = cen[sup], w2a[sup]
-        mo = BumpPointSet(cs, w2, m, np.zeros((2, 2)) if point else P, o, pairs=not point)
         # the position's regressors: the bumps' gradients at m, or averaged over N(m, P)
-        mg = BumpPointSet(cs, w2, m, P, o, pairs=False) if point and self.blur_jacobian else mo
-        gp = mg.gradient_planes                                         # (2, B, n)
+        mo = BumpPointSet(cs, w2, m, np.zeros((2, 2)) if point else P, o, pairs=not point,
+                          gradient_cov=P if point and self.blur_jacobian else None)
+        gp = mo.gradient_planes                                         # (2, B, n)
         # the regressors: x, the map [d0, bumps] and, with a residual, b; the regressors'
         # rows of Z (contiguous: cheaper than a column or an ix_ gather; Z is symmetric)
         idx = np.concatenate(([_D0], FIXED + sup))

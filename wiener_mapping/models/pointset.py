@@ -96,6 +96,39 @@ class CombinedPointSet:
                                                                      dtype=np.float64)))
 
 
+def _expected_bumps(ux: np.ndarray, uy: np.ndarray, sq: tuple[np.ndarray, np.ndarray],
+                    w2: np.ndarray, P: np.ndarray, out: np.ndarray, *, keep: bool
+                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """``E g_c(x + o_i) = w_c² / √|A| · exp(−½ μ_icᵀA⁻¹μ_ic)`` into ``out`` ``(B, n)`` for
+    ``x ~ N(m, P)``, ``A = P + w_c²I``, from ``μ_ic = (ux, uy)`` and their squares ``sq``
+    ``(ux², uy²)``, which are overwritten unless ``keep``; returns ``A⁻¹`` as
+    ``(i00, i01, i11)`` per bump ``(n,)`` (``i01`` None for a diagonal P)."""
+    p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+    a, d = p00 + w2, p11 + w2
+    det = a * d - p01 * p01
+    i00, i11 = d / det, a / det
+    i01 = -p01 / det if p01 != 0.0 else None
+    # in place, one temporary at most
+    q, t = sq
+    if p00 == p11 and i01 is None:          # isotropic A (P = 0, the point linearization)
+        np.add(q, t, out=out)
+        out *= -0.5 * i00
+    else:
+        if keep:
+            q, t = q.copy(), t.copy()
+        q *= -0.5 * i00
+        t *= -0.5 * i11
+        np.add(q, t, out=out)
+        if i01 is not None:
+            np.multiply(ux, -i01, out=t)
+            t *= uy
+            out += t
+    np.exp(out, out=out)
+    if p00 != 0.0 or p11 != 0.0 or p01 != 0.0:     # w²/√|A| is 1 for P = 0
+        out *= w2 / np.sqrt(det)
+    return i00, i01, i11
+
+
 class BumpPointSet:
     """Point-set moments of Gaussian bumps (docs/multibeam.md §7.2), one position ``m`` ``(2,)``.
 
@@ -109,58 +142,46 @@ class BumpPointSet:
     docs/real_seabed.md §4 with the centres ``c − o_i`` and ``d − o_j``. ``pairs=False`` (the
     point linearization, ``P = 0`` in the features) leaves the feature covariances out: then
     :meth:`contract` and :meth:`residual_covariance` are zero, as the single-point filter's
-    floored ``D`` is.
+    floored ``D`` is. With ``gradient_cov`` ``P_g`` the gradients (:attr:`gradient_planes`)
+    are averaged over ``N(m, P_g)`` instead of ``N(m, P)`` (the point linearization's blurred
+    position regressors, docs/multibeam.md §14), from the same offsets ``μ_ic``.
 
     The pair moments cost ``B² n²`` evaluations (formed row by row of beams).
     """
 
     def __init__(self, centres: np.ndarray, w2: np.ndarray, m: np.ndarray, P: np.ndarray,
-                 offsets: np.ndarray, *, pairs: bool = True) -> None:
+                 offsets: np.ndarray, *, pairs: bool = True,
+                 gradient_cov: np.ndarray | None = None) -> None:
         self._c, self._w2 = centres, w2
         self._m, self._P = np.asarray(m, dtype=np.float64), np.asarray(P, dtype=np.float64)
         self._o = np.asarray(offsets, dtype=np.float64)
         self._pairs = pairs
-        p00, p01, p11 = float(self._P[0, 0]), float(self._P[0, 1]), float(self._P[1, 1])
         pts = self._m + self._o                                        # (B, 2)
         ux = pts[:, 0:1] - centres[:, 0]                               # (B, n)
         uy = pts[:, 1:2] - centres[:, 1]
-        # A⁻¹ = [[i00, i01], [i01, i11]] per bump (n,); the (B, n) work is the quadratic form
-        # and the exponential, in place and written into the mean's columns
-        a, d = p00 + w2, p11 + w2
-        det = a * d - p01 * p01
-        i00, i11 = d / det, a / det
-        i01 = -p01 / det if p01 != 0.0 else None
         b, n = ux.shape
         mean = np.empty((b, n + 1))
         mean[:, 0] = 1.0
-        eg = mean[:, 1:]
-        # in place, one temporary: a (B, n) array is large enough that each temporary costs
-        q = ux * ux
-        t = uy * uy
-        if p00 == p11 and i01 is None:      # isotropic A (P = 0, the point linearization)
-            q += t
-            q *= -0.5 * i00
+        # the squared offsets are shared by the mean and, over another covariance, the
+        # gradients: a (B, n) array is large enough that each pass over one costs
+        sq = (ux * ux, uy * uy)
+        inv = _expected_bumps(ux, uy, sq, w2, self._P, mean[:, 1:], keep=gradient_cov is not None)
+        if gradient_cov is None:
+            grad = (mean[:, 1:], inv)
         else:
-            q *= -0.5 * i00
-            t *= -0.5 * i11
-            q += t
-            if i01 is not None:
-                np.multiply(ux, -i01, out=t)
-                t *= uy
-                q += t
-        np.exp(q, out=eg)
-        if p00 != 0.0 or p11 != 0.0 or p01 != 0.0:     # w²/√|A| is 1 for P = 0
-            eg *= w2 / np.sqrt(det)
+            Pg = np.asarray(gradient_cov, dtype=np.float64)
+            eg = np.empty((b, n))
+            grad = (eg, _expected_bumps(ux, uy, sq, w2, Pg, eg, keep=False))
         self.mean = mean
-        self._u = (ux, uy, i00, i01, i11)
+        self._u = (ux, uy, grad)
 
     @cached_property
     def gradient_planes(self) -> np.ndarray:
         """``(2, B, n)`` ``E ∂g_c(x + o_i)/∂x_d`` (1/m) of the bumps, axis 0 the coordinate d:
-        ``−(A⁻¹μ_ic)_d E g_c(x + o_i)``. Each plane is contiguous, the layout of the products
+        ``−(A⁻¹μ_ic)_d E g_c(x + o_i)``, with ``A = P_g + w_c²I`` for the ``gradient_cov``
+        ``P_g`` (``P`` when not given). Each plane is contiguous, the layout of the products
         the ping update forms from them; formed on first use."""
-        ux, uy, i00, i01, i11 = self._u
-        eg = self.mean[:, 1:]
+        ux, uy, (eg, (i00, i01, i11)) = self._u
         out = np.empty((2, *eg.shape))
         np.multiply(ux, i00, out=out[0])
         np.multiply(uy, i11, out=out[1])
