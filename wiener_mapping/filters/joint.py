@@ -318,10 +318,16 @@ def ping_update(z: np.ndarray, Z: np.ndarray, c: np.ndarray, S: np.ndarray, e: n
     idx = np.arange(e.shape[-1])
     S[..., idx, idx] += noise
     L = np.linalg.cholesky(S)
-    rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, N+1)
     if not bs:
-        X = solve_triangular(L, rhs, lower=True, check_finite=False)
+        # [cᵀ e] (B, N+1) in the LAPACK's column order, solved in place: no copy of a C-ordered
+        # right-hand side into that order (cᵀ's copy is contiguous when c is C-ordered)
+        n = c.shape[-2]
+        rhs = np.empty((e.shape[-1], n + 1), order='F')
+        rhs[:, :n] = c.T
+        rhs[:, n] = e
+        X = solve_triangular(L, rhs, lower=True, check_finite=False, overwrite_b=True)
     else:
+        rhs = np.concatenate((np.swapaxes(c, -1, -2), e[..., :, None]), axis=-1)  # (..., B, N+1)
         X = np.linalg.solve(L, rhs)
     Y, w = X[..., :-1], X[..., -1]                                      # L⁻¹cᵀ, L⁻¹e
     z2 = z + (np.swapaxes(Y, -1, -2) @ w[..., :, None])[..., 0]

@@ -484,14 +484,16 @@ class LocalJointFilter:
             D = D + gap
         if self.residual_beam_std > 0.0:     # a residual of each beam's own (§15.3)
             D = D + np.diag(np.full(o.shape[0], self.residual_beam_std ** 2))
-        cT = V @ rows                                                   # Cov(y, z), (B, N)
-        S = cT[:, sel] @ V.T + D
+        # Cov(z, y) (N, B) C-ordered: the regressors' rows of it are a contiguous gather, and
+        # ping_update copies it into the triangular solve's column order without transposing
+        c = rows.T @ V.T
+        S = c[sel].T @ V.T + D
         if errs is not None:
             diag, dense = error_covariance(errs, g)
             r = r + diag
             if dense is not None:
                 S = S + dense
-        z2, Z2, info = ping_update(z, Z, cT.T, S, y - ey, r, self.gate, self.saturation, ())
+        z2, Z2, info = ping_update(z, Z, c, S, y - ey, r, self.gate, self.saturation, ())
         if z2 is None or Z2 is None:
             return st, info
         readonly(z2, Z2)
