@@ -41,7 +41,7 @@ estimator_node:
     # (the position's regressors averaged over its spread) let none of twelve surveys on four
     # terrains diverge, mapped and localized every rough-relief survey better than the
     # settings above, and moved the others by -0.2..+0.3x (docs/multibeam.md §14); its
-    # 128-beam ping now costs 4.8 ms (best) / 5.3 ms (median) of CPU time on an idle machine
+    # 128-beam ping now costs 4.2 ms (best) / 4.4 ms (median) of CPU time on an idle machine
     # (docs/multibeam.md §15.1). Measured and not adopted (docs/multibeam.md §15.2,
     # §15.3): 128 beams instead of 32 at that lattice (within 10 %, but one rough-terrain
     # survey of three lost), "residual_kernel: matern32" (lost a survey) and
