@@ -136,3 +136,25 @@ def test_the_95_percent_radius_holds_at_least_95_percent_of_consistent_errors() 
         inside = np.mean(np.hypot(e[:, 0], e[:, 1]) <= r95)
         # round: exactly 0.95 (binomial std sqrt(0.95 * 0.05 / n) = 5e-4, 5 sigma); else more
         assert inside >= 0.95 - 5 * math.sqrt(0.95 * 0.05 / n)
+
+
+def test_a_handed_over_exceedance_is_computed_only_when_assessed() -> None:
+    """The pipeline hands a Gaussian sum's exceedance over as a function: observing many pairs
+    calls none of them; an assessment calls the newest pair's once and reads it for the
+    accuracy level, as it reads a probability handed over as a number."""
+    calls: list[int] = []
+
+    def of(k: int, p: float):
+        return lambda: calls.append(k) or p
+
+    mon = HealthMonitor(HealthThresholds(accuracy=1.5))
+    cov = 0.01 * np.eye(2)
+    for k in range(20):
+        mon.observe(0.5, cov, 0.0, exceedance=of(k, 0.01))
+    assert calls == []
+    mon.observe(0.5, cov, 0.0, exceedance=of(20, 0.2))
+    h = mon.assess()
+    assert calls == [20] and h.position_exceedance == 0.2 and 'accuracy' in h.codes
+    assert mon.assess().position_exceedance == 0.2 and calls == [20]
+    mon.observe(0.5, cov, 0.0, exceedance=0.2)
+    assert mon.assess().position_exceedance == 0.2 and calls == [20]

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -244,6 +245,7 @@ class HealthMonitor:
         # the newest position covariance, and the exceedance the pipeline handed over
         self._position_cov = np.zeros((2, 2))
         self._exceedance: float | None = None
+        self._exceedance_of: Callable[[], float] | None = None
         self._rates = [_Rate(), _Rate()]
         self._newest = [0, 0]
         self._relocalizing = ''
@@ -281,13 +283,14 @@ class HealthMonitor:
                 velocity_gap: float, position: np.ndarray | None = None,
                 displacement: np.ndarray | None = None,
                 step_cov: np.ndarray | None = None,
-                exceedance: float | None = None) -> None:
+                exceedance: float | Callable[[], float] | None = None) -> None:
         """One processed pair: its ``ν = e/√s``, the new position covariance (m²), the
         longest velocity gap of its step (s); with ``position`` (m), the step's integrated
         ``displacement`` (m) and the covariance it adds (``step_cov``, m²: process noise and
         gap inflation), the drift test (docs/health.md §1). ``exceedance``: the probability
         that the position lies farther than the accuracy from the published one, from a
-        filter whose posterior is not one Gaussian (a Gaussian sum); None: that of
+        filter whose posterior is not one Gaussian (a Gaussian sum), or a function that
+        computes it, called only when the pair is assessed; None: that of
         ``N(0, position_cov)``, evaluated when assessed."""
         if position is not None and displacement is not None and step_cov is not None:
             self._observe_track(position, position_cov, displacement, step_cov)
@@ -309,7 +312,10 @@ class HealthMonitor:
         rad = math.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0))
         self._position_std = math.sqrt(max(half + rad, 0.0))
         self._position_cov = np.array(((a, b), (b, d)))
-        self._exceedance = None if exceedance is None else float(exceedance)
+        # evaluated when assessed: the pipeline assesses far less often than it observes
+        self._exceedance_of = exceedance if callable(exceedance) else None
+        self._exceedance = None if exceedance is None or callable(exceedance) \
+            else float(exceedance)
         if self._jump_pending and not self._relocalizing and self._clean():
             self._jump_pending = False
 
@@ -488,7 +494,8 @@ class HealthMonitor:
         if not acc > 0.0:
             return math.nan
         if self._exceedance is None:
-            self._exceedance = float(disk_exceedance(np.zeros(2), self._position_cov, acc))
+            self._exceedance = float(self._exceedance_of()) if self._exceedance_of is not None \
+                else float(disk_exceedance(np.zeros(2), self._position_cov, acc))
         return self._exceedance
 
 

@@ -97,6 +97,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Final, cast
 
@@ -931,17 +932,19 @@ class OnlineMapper:
                               status == 'accepted', status, np.array(rec.displacement), rec.dt,
                               gap, hypotheses=hyps, theta_index=index)
 
-    def _position_exceedance(self) -> float | None:
+    def _position_exceedance(self) -> Callable[[], float] | None:
         """The probability that the position lies farther than ``health_accuracy`` from the
         published one, from a filter whose posterior is a Gaussian sum (its
-        ``position_exceedance``); None for one Gaussian (the health monitor evaluates it from
-        the published covariance) and during a relocalization (the published covariance is
-        then the hypotheses' spread about the best, docs/health.md §3)."""
+        ``position_exceedance``), as a function of this pair's state that the health monitor
+        calls only when it assesses (states are immutable); None for one Gaussian (the monitor
+        evaluates it from the published covariance) and during a relocalization (the published
+        covariance is then the hypotheses' spread about the best, docs/health.md §3)."""
         acc = self._health.thresholds.accuracy
         exceedance = getattr(self._filter, 'position_exceedance', None)
         if self._bank is not None or exceedance is None or not acc > 0.0:
             return None
-        return float(exceedance(self._state, acc))
+        state = self._state
+        return lambda: float(exceedance(state, acc))
 
     def _window_beams(self, beams: tuple | None, status: str
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
