@@ -86,11 +86,7 @@ def trace(generator: str, relief: str, seed: int, variant: str, method: str, sta
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument('--generator', choices=surveys.GENERATORS, default='A')
-    p.add_argument('--relief', choices=tuple(surveys.RELIEFS), default='mild')
-    p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--variant', choices=surveys.VARIANTS, default='5x')
-    p.add_argument('--method', choices=tuple(surveys.METHODS), default='joint_bank')
+    surveys.add_run_arguments(p, 'joint_bank')
     p.add_argument('--start', type=float, default=0.0, help='s into the survey')
     p.add_argument('--stop', type=float, default=60.0, help='s into the survey')
     p.add_argument('--every', type=int, default=1, help='print every n-th update')

@@ -352,6 +352,17 @@ def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np
 GENERATE = {'A': generate_a, 'B': generate_b}
 
 
+def add_run_arguments(parser: argparse.ArgumentParser, method: str) -> None:
+    """The options that name one run (generator, relief, seed, variant, method; the
+    lawnmower survey), for the scripts that trace one (bench/bank_trace.py,
+    bench/health_trace.py)."""
+    parser.add_argument('--generator', choices=GENERATORS, default='A')
+    parser.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--variant', choices=VARIANTS, default='5x')
+    parser.add_argument('--method', choices=tuple(METHODS), default=method)
+
+
 def run_one(survey: str, relief: str, seed: int, method: str, generator: str = 'A',
             variant: str = 'nominal', overrides: dict[str, Any] | None = None,
             trace: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
