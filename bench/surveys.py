@@ -386,6 +386,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     # ERROR by the round-disk bound rule of the accuracy (r95 > accuracy) instead of the exact
     # exceedance, the other reasons unchanged: the same run judged by both (docs/health.md §2)
     bound_error: list[bool] = []
+    # ERROR without the consistency CUSUM (docs/health.md §1), the other reasons unchanged:
+    # the level changes no state, so the same run judged with and without it (§5.12)
+    plain_error: list[bool] = []
     exceedance: list[float] = []
     accuracy = cfg.health_accuracy
     error_codes: set[str] = set()
@@ -398,6 +401,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         levels.extend([h.level] * count)
         other = any(c != 'accuracy' for c in h.codes[:h.errors])
         bound_error.extend([other or (accuracy > 0 and h.position_radius > accuracy)] * count)
+        plain_error.extend([any(c != 'consistency' for c in h.codes[:h.errors])] * count)
         exceedance.extend([h.position_exceedance] * count)
         if h.relocalizations and not math.isnan(h.last_jump) and (
                 not jumps or h.last_jump != jumps[-1]):
@@ -460,6 +464,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
     if not ends_off and final_raw > DIVERGED_M:
         off_from, ends_off = len(raw_dist) - tail, True
     bound_lv = np.array(bound_error, dtype=bool)
+    plain = np.flatnonzero(plain_error)
+    plain_lv = np.array(plain_error, dtype=bool)
 
     return {
         'generator': generator, 'variant': variant,
@@ -482,6 +488,9 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'final_off_s': float(t_rel[off_from]) if ends_off else None,
         'error_while_final_off': bool(ends_off and np.any(lv[off_from:] == ERROR)),
         'error_while_final_off_bound': bool(ends_off and np.any(bound_lv[off_from:])),
+        'first_error_plain_s': float(t_rel[plain[0]]) if plain.size else None,
+        'error_while_final_off_plain': bool(ends_off and np.any(plain_lv[off_from:])),
+        'final_error_plain': bool(plain_lv[-1]),
         'warn_share': float(np.mean(lv == WARN)), 'error_share': float(np.mean(lv == ERROR)),
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
@@ -761,9 +770,15 @@ def _with_baseline(records: list[dict[str, Any]], base: list[dict[str, Any]]
 def _by_rule(records: list[dict[str, Any]], rule: str) -> list[dict[str, Any]]:
     """The records with ERROR judged by the accuracy ``rule``: ``exact`` as recorded (the
     exceedance, docs/health.md §2), ``bound`` by the round-disk bound ``r₉₅ > accuracy`` of the
-    same run (``first_error_bound_s``; records from before it was recorded are left out)."""
+    same run (``first_error_bound_s``; records from before it was recorded are left out);
+    ``plain``: the exact rule without the consistency CUSUM's ERROR (``first_error_plain_s``,
+    docs/health.md §5.12)."""
     if rule == 'exact':
         return records
+    if rule == 'plain':
+        return [{**r, 'first_error_s': r['first_error_plain_s'],
+                 'error_while_final_off': r['error_while_final_off_plain']} for r in records
+                if 'first_error_plain_s' in r]
     return [{**r, 'first_error_s': r['first_error_bound_s'],
              'error_while_final_off': r['error_while_final_off_bound']} for r in records
             if 'first_error_bound_s' in r and 'error_while_final_off_bound' in r]
@@ -1011,9 +1026,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help='complete the results (of one method, rerun with run --relocalized-in) '
                    "with this file's runs that did not relocalize, restricted to its scenarios")
     h.set_defaults(func=cmd_health)
-    rule_help = ('judge ERROR by the exact exceedance of the accuracy (as run) or by the round '
-                 'bound r95 > accuracy of the same run (docs/health.md §2)')
-    h.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
+    rule_help = ('judge ERROR by the exact exceedance of the accuracy (as run), by the round '
+                 'bound r95 > accuracy of the same run (docs/health.md §2), or as run without '
+                 'the consistency CUSUM (plain, §5.12)')
+    h.add_argument('--accuracy-rule', choices=('exact', 'bound', 'plain'), default='exact',
+                   help=rule_help)
     tr = sub.add_parser('trace', help='one survey through several methods: where each departs',
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     tr.add_argument('--methods', nargs='+', choices=tuple(METHODS), required=True)
@@ -1035,7 +1052,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='the results of the method to pair with')
     c.add_argument('--other-methods', nargs='+', required=True, metavar='METHOD',
                    help='its method (one)')
-    c.add_argument('--accuracy-rule', choices=('exact', 'bound'), default='exact', help=rule_help)
+    c.add_argument('--accuracy-rule', choices=('exact', 'bound', 'plain'), default='exact',
+                   help=rule_help)
     c.set_defaults(func=cmd_compare)
     return p
 

@@ -272,6 +272,19 @@ estimator_node:
     # lies farther than this from the published one with probability above 5 % (exact for a
     # Gaussian and for the bank's Gaussian sum, docs/health.md §2); 0 turns it off [m].
     health_accuracy: 1.5
+    # False-alarm probability of the consistency CUSUM of the depth innovations over
+    # health_consistency_horizon pairs (docs/health.md §1): at its bound log(horizon / alpha)
+    # the estimate is lost (ERROR) until the CUSUM is back at 0; 0 turns it off.
+    health_consistency_alpha: 0.01
+    # Pairs over which health_consistency_alpha holds [pairs].
+    health_consistency_horizon: 10000
+    # Largest share of depths a consistent filter gates (the sonar's outlier rate): the
+    # CUSUM's null hypothesis.
+    health_consistency_outliers: 0.05
+    # Share of depths a lost filter gates: the CUSUM's alternative.
+    health_consistency_gated: 0.25
+    # Innovation variance of a lost filter in units of the predicted one: the alternative.
+    health_consistency_kappa: 3.0
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------
     # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis

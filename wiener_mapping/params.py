@@ -450,6 +450,24 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                  'probability above 5 % (exact, for a Gaussian and a Gaussian '
                                  'sum; 0: off)', 0.0, 1e9,
                                  group='health'),
+    'health_consistency_alpha': ParamSpec(0.01, '', 'false-alarm probability of the consistency '
+                                          'CUSUM of the depth innovations over '
+                                          'health_consistency_horizon pairs: at its bound '
+                                          'log(horizon / alpha) ERROR (lost) until the CUSUM '
+                                          'is back at 0 (0: off)', 0.0, 0.5, group='health'),
+    'health_consistency_horizon': ParamSpec(10000, 'pairs', 'pairs over which '
+                                            'health_consistency_alpha holds', 1, 1000000000,
+                                            group='health'),
+    'health_consistency_outliers': ParamSpec(0.05, '', 'largest share of depths a consistent '
+                                             'filter gates (the sonar\'s outlier rate): the '
+                                             'CUSUM\'s null hypothesis', 1e-6, 0.5,
+                                             group='health'),
+    'health_consistency_gated': ParamSpec(0.25, '', 'share of depths gated by a lost filter: '
+                                          'the CUSUM\'s alternative', 1e-6, 0.99,
+                                          group='health'),
+    'health_consistency_kappa': ParamSpec(3.0, '', 'innovation variance of a lost filter, in '
+                                          'units of the predicted one: the CUSUM\'s '
+                                          'alternative', 1.001, 1e6, group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
     'recovery_trigger': ParamSpec(0.2, '', 'share of gated depths in the health window that '

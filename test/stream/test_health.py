@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from wiener_mapping.stream.config import MapperConfig
-from wiener_mapping.stream.health import (CHI2_2_95, ERROR, WARN, HealthMonitor,
+from wiener_mapping.stream.health import (CHI2_2_95, ERROR, WARN, ConsistencyCusum, HealthMonitor,
                                          HealthThresholds, drift_bound)
 
 Q_DT = 0.05 * 0.2 * np.eye(2)      # q = 0.05 m²/s over a 0.2 s step
@@ -158,3 +158,92 @@ def test_a_handed_over_exceedance_is_computed_only_when_assessed() -> None:
     assert mon.assess().position_exceedance == 0.2 and calls == [20]
     mon.observe(0.5, cov, 0.0, exceedance=0.2)
     assert mon.assess().position_exceedance == 0.2 and calls == [20]
+
+
+# ------------------------------------------------------------------ the consistency CUSUM
+
+
+def _stream(rng: np.random.Generator, n: int, gated_share: float, variance: float
+            ) -> np.ndarray:
+    """``n`` normalized innovations: a share ``gated_share`` of them outliers far beyond the
+    gate (8σ), the others ``N(0, variance)`` inside the 4σ gate (redrawn beyond it), the
+    hypotheses of :class:`ConsistencyCusum` exactly."""
+    nu = rng.normal(0.0, math.sqrt(variance), n)
+    while (far := np.abs(nu) > 4.0).any():
+        nu[far] = rng.normal(0.0, math.sqrt(variance), far.sum())
+    out = rng.random(n) < gated_share
+    nu[out] = 8.0 * np.sign(rng.normal(size=out.sum()))
+    return nu
+
+
+def test_a_consistent_stream_holds_the_cusum_false_alarm_probability() -> None:
+    # α = 0.2 over H = 500 pairs (bound log(H/α) = 7.82) so that 400 streams of H pairs
+    # measure the rate; the null hypothesis exactly (5 % outliers, N(0, 1) inside), where the
+    # likelihood ratio is a martingale and only Ville's overshoot keeps the rate below α
+    alpha, horizon, runs = 0.2, 500, 400
+    rng = np.random.default_rng(12)
+    alarms = 0
+    for _ in range(runs):
+        c = ConsistencyCusum(4.0, 0.05, 0.25, 3.0, alpha, horizon)
+        assert c.bound == pytest.approx(math.log(horizon / alpha))
+        for nu in _stream(rng, horizon, 0.05, 1.0).tolist():
+            c.add(nu)
+        alarms += c.alarms > 0
+    # P(some alarm in H pairs) ≤ α; binomial 3σ tolerance on the count
+    assert alarms <= runs * alpha + 3.0 * math.sqrt(runs * alpha * (1.0 - alpha))
+    # fewer outliers than p0 only makes it rarer
+    c = ConsistencyCusum(4.0, 0.05, 0.25, 3.0, alpha, horizon)
+    assert c.expected_llr(0.01, 1.0) < c.expected_llr(0.05, 1.0) < 0.0
+
+
+def test_an_inconsistent_stream_raises_the_cusum_within_its_delay() -> None:
+    # the default setting (bound log(10⁴/0.01) = 13.8); a lost filter as the alternative
+    # describes it: 25 % gated, innovations inside the gate with 3× the predicted variance.
+    # Wald: about bound / E₁[ℓ] = 13.8 / 0.48 ≈ 29 pairs (6 s at 5 Hz) to the alarm
+    th = HealthThresholds()
+    c = ConsistencyCusum(th.gate, th.consistency_outliers, th.consistency_gated,
+                         th.consistency_kappa, th.consistency_alpha, th.consistency_horizon)
+    assert c.bound == pytest.approx(math.log(1e6))
+    kl = c.expected_llr(0.25, 3.0)
+    wald = c.bound / kl
+    assert 25.0 < wald < 33.0
+    rng = np.random.default_rng(4)
+    delays = []
+    for _ in range(200):
+        c.reset()
+        for k, nu in enumerate(_stream(rng, 1000, 0.25, 3.0).tolist(), start=1):
+            if c.add(nu):
+                delays.append(k)
+                break
+    assert len(delays) == 200                      # every stream alarms
+    # Wald's approximation ignores the overshoot of the bound (longer) and the chance that
+    # the walk starts high (shorter); the mean of 200 delays is within 15 % of it. The delay
+    # of a random walk with drift μ = E₁[ℓ] and variance σ² = Var₁(ℓ) ≈ 1.29 is about inverse
+    # Gaussian with standard deviation √(hσ²/μ³) ≈ 12.7 pairs, so P(delay > 3·29) ≈ 0.5 %:
+    # at least 97 % of the streams alarm within 3× Wald's delay (18 s at 5 Hz)
+    assert 0.85 * wald <= np.mean(delays) <= 1.15 * wald
+    assert np.mean(np.array(delays) <= 3.0 * wald) >= 0.97
+
+
+def test_the_monitor_is_lost_while_the_cusum_holds_and_recovers_after() -> None:
+    rng = np.random.default_rng(5)
+    h = HealthMonitor(HealthThresholds())
+    for nu in _stream(rng, 2000, 0.05, 1.0).tolist():        # consistent: no alarm
+        h.observe(nu, P, 0.1)
+    assert 'consistency' not in h.assess().codes
+    for nu in _stream(rng, 100, 0.3, 4.0).tolist():          # a filter sliding off
+        h.observe(nu, P, 0.1)
+    got = h.assess()
+    assert got.level == ERROR and 'consistency' in got.codes[:got.errors]
+    assert got.consistency >= got.consistency_bound
+    # consistent again: ERROR until the evidence is spent (back at 0), then not
+    for nu in _stream(rng, 1000, 0.02, 1.0).tolist():
+        h.observe(nu, P, 0.1)
+    assert 'consistency' not in h.assess().codes
+    # off: never
+    off = HealthMonitor(HealthThresholds(consistency_alpha=0.0))
+    for nu in _stream(rng, 500, 0.5, 10.0).tolist():
+        off.observe(nu, P, 0.1)
+    assert 'consistency' not in off.assess().codes and off.assess().consistency_bound == math.inf
+    with pytest.raises(ValueError, match='kappa'):
+        ConsistencyCusum(4.0, 0.05, 0.25, 1.0, 0.01, 100)

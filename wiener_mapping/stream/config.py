@@ -191,6 +191,11 @@ class MapperConfig:
     health_drift_alpha: float = _default('health_drift_alpha')
     health_drift_horizon: int = _default('health_drift_horizon')
     health_accuracy: float = _default('health_accuracy')
+    health_consistency_alpha: float = _default('health_consistency_alpha')
+    health_consistency_horizon: int = _default('health_consistency_horizon')
+    health_consistency_outliers: float = _default('health_consistency_outliers')
+    health_consistency_gated: float = _default('health_consistency_gated')
+    health_consistency_kappa: float = _default('health_consistency_kappa')
     recovery: bool = _default('recovery')
     recovery_trigger: float = _default('recovery_trigger')
     recovery_rewind: int = _default('recovery_rewind')
@@ -283,6 +288,13 @@ class MapperConfig:
         as_real(self.health_nis_alpha, 'health_nis_alpha', minimum=0.0, maximum=0.5,
                 open_minimum=True)
         as_real(self.health_drift_alpha, 'health_drift_alpha', minimum=0.0, maximum=0.5)
+        as_real(self.health_consistency_alpha, 'health_consistency_alpha', minimum=0.0,
+                maximum=0.5)
+        for name in ('health_consistency_outliers', 'health_consistency_gated'):
+            as_real(getattr(self, name), name, minimum=0.0, maximum=1.0, open_minimum=True,
+                    open_maximum=True)
+        as_real(self.health_consistency_kappa, 'health_consistency_kappa', minimum=1.0,
+                open_minimum=True)
         as_real(self.recovery_outlier_probability, 'recovery_outlier_probability', minimum=0.0,
                 maximum=1.0, open_maximum=True)
         if not isinstance(self.recovery, (bool, np.bool_)):
@@ -290,6 +302,7 @@ class MapperConfig:
             raise ValidationError(msg)
         for name, minimum in (('time_jump_confirm', 1), ('health_window', 1),
                               ('health_drift_window', 2), ('health_drift_horizon', 1),
+                              ('health_consistency_horizon', 1),
                               ('recovery_rewind', 1), ('recovery_cooldown', 0),
                               ('recovery_max_hypotheses', 1), ('recovery_state_budget', 1)):
             as_int(getattr(self, name), name, minimum)
@@ -353,7 +366,12 @@ class MapperConfig:
             drift_window=int(self.health_drift_window),
             drift_alpha=float(self.health_drift_alpha),
             drift_horizon=int(self.health_drift_horizon),
-            accuracy=float(self.health_accuracy)))
+            accuracy=float(self.health_accuracy),
+            consistency_alpha=float(self.health_consistency_alpha),
+            consistency_horizon=int(self.health_consistency_horizon),
+            consistency_outliers=float(self.health_consistency_outliers),
+            consistency_gated=float(self.health_consistency_gated),
+            consistency_kappa=float(self.health_consistency_kappa)))
         set_(self, 'recovery_settings', RecoverySettings(
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
             rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),

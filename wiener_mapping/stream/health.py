@@ -36,10 +36,16 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
   ``drift_alpha`` in any ``drift_horizon`` pairs) the estimate slid away from dead reckoning
   faster than the process noise allows (docs/health.md §1).
 
+* **consistency CUSUM**: Page's CUSUM of the log-likelihood ratio of every depth's normalized
+  innovation (and whether it was gated) under "lost" (more gated, variance ``κ``) against
+  "consistent"; ERROR from the pair it reaches ``log(horizon/alpha)`` (a false alarm in any
+  ``horizon`` pairs with probability at most ``alpha``) until it is back at 0
+  (:class:`ConsistencyCusum`, docs/health.md §1).
+
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
 ``gated_error``, a position standard deviation beyond ``position_std_error``, a position
-exceedance of ``accuracy`` beyond 5 %, a velocity gap beyond ``gap_error``, or a
+exceedance of ``accuracy`` beyond 5 %, a consistency CUSUM alarm, a velocity gap beyond ``gap_error``, or a
 relocalization that had to move the published estimate by more than ``jump_error``, until the
 window is clean again). Thresholds and their measured false-alarm and detection rates are in
 docs/health.md.
@@ -100,6 +106,10 @@ class HealthThresholds:
         accuracy: position accuracy the user needs (m): ERROR when the probability that the
             position lies farther than this from the published one exceeds
             ``1 − ACCURACY_LEVEL`` (0: not tested; docs/health.md §2).
+        consistency_alpha, consistency_horizon: false-alarm probability of the consistency
+            CUSUM over that many pairs (:class:`ConsistencyCusum`; alpha 0: not tested).
+        consistency_outliers: its null hypothesis' share of gated depths (``p0``).
+        consistency_gated, consistency_kappa: its alternative (``p1``, ``κ``).
     """
 
     window: int = 50
@@ -118,6 +128,11 @@ class HealthThresholds:
     drift_alpha: float = 1e-4
     drift_horizon: int = 1
     accuracy: float = 1.5
+    consistency_alpha: float = 0.01
+    consistency_horizon: int = 10_000
+    consistency_outliers: float = 0.05
+    consistency_gated: float = 0.25
+    consistency_kappa: float = 3.0
 
 
 def drift_bound(thresholds: HealthThresholds) -> float:
@@ -130,6 +145,88 @@ def drift_bound(thresholds: HealthThresholds) -> float:
         return math.inf
     # χ²₂ quantile in closed form: P(χ²₂ > c) = exp(−c/2)
     return -2.0 * math.log(a / max(int(thresholds.drift_horizon), 1))
+
+
+class ConsistencyCusum:
+    """Page's CUSUM of the depth innovations against an inflated alternative (docs/health.md
+    §1, *Consistency CUSUM*); O(1) per pair.
+
+    Per pair the log-likelihood ratio ``ℓ`` of "inconsistent" (H1: a depth is gated with
+    probability ``p1``, an innovation inside the gate is ``N(0, κ)``) against "consistent" (H0:
+    gated with probability ``p0``, inside ``N(0, 1)``), both inside-gate densities conditioned
+    on ``|ν| ≤ gate``::
+
+        gated:   ℓ = log(p1 / p0)
+        inside:  ℓ = log((1 − p1)/(1 − p0)) − ½ log κ + ½ ν² (1 − 1/κ) − log(c_κ / c_1),
+                 c_k = 2Φ(gate/√k) − 1.
+
+    ``S_t = max(0, S_{t−1} + ℓ_t)``; an alarm when ``S_t ≥ h`` with ``h = log(H/α)``: under H0
+    the product of the ratios from any start is a (super)martingale of mean 1, so by Ville's
+    inequality it reaches ``e^h`` with probability at most ``e^{−h}``, and by the union bound
+    over the ``H`` starts in any ``H`` pairs a false alarm there has probability at most
+    ``H·e^{−h} = α``. After an alarm :attr:`alarmed` holds until ``S`` returns to 0 (the
+    evidence since has cancelled it).
+
+    Args:
+        gate: the gate of the normalized innovation (standard deviations).
+        p0: the largest share of depths gated for a consistent filter (the sonar's outlier
+            rate plus the Gaussian tail beyond the gate).
+        p1, kappa: the alternative (share gated, innovation variance in units of ``s``).
+        alpha, horizon: the false-alarm probability ``α`` over ``H`` pairs (``alpha`` 0: off).
+    """
+
+    def __init__(self, gate: float, p0: float, p1: float, kappa: float, alpha: float,
+                 horizon: int) -> None:
+        if not (0.0 < p0 < 1.0 and 0.0 < p1 < 1.0 and kappa > 1.0 and gate > 0.0):
+            raise ValueError(f'consistency CUSUM needs 0 < p0, p1 < 1, kappa > 1, gate > 0 '
+                             f'(got p0={p0}, p1={p1}, kappa={kappa}, gate={gate})')
+        self.gate = float(gate)
+        self.bound = -math.log(alpha / max(int(horizon), 1)) if alpha > 0.0 else math.inf
+        c1 = math.erf(gate / math.sqrt(2.0))            # 2Φ(g) − 1
+        ck = math.erf(gate / math.sqrt(2.0 * kappa))
+        self._gated = math.log(p1 / p0)
+        self._inside = (math.log((1.0 - p1) / (1.0 - p0)) - 0.5 * math.log(kappa)
+                        - math.log(ck / c1))
+        self._slope = 0.5 * (1.0 - 1.0 / kappa)
+        self.value = 0.0
+        self.alarmed = False
+        self.alarms = 0
+
+    def llr(self, normalized_innovation: float) -> float:
+        """``ℓ`` of one pair (a non-finite ``ν`` counts as gated)."""
+        nu = normalized_innovation
+        if not math.isfinite(nu) or abs(nu) > self.gate:
+            return self._gated
+        return self._inside + self._slope * nu * nu
+
+    def expected_llr(self, gated_share: float, variance: float) -> float:
+        """``E[ℓ]`` per pair for a stream that gates ``gated_share`` of its depths and whose
+        innovations inside the gate are ``N(0, variance)``: negative under H0, the
+        Kullback–Leibler divergence under H1; ``bound / E[ℓ]`` is Wald's approximation of the
+        pairs to an alarm when it is positive. Inside the gate ``E[ν²] = v(1 − 2aφ(a)/(2Φ(a)
+        − 1))``, ``a = gate/√v``."""
+        a = self.gate / math.sqrt(variance)
+        inside = math.erf(a / math.sqrt(2.0))
+        phi = math.exp(-0.5 * a * a) / math.sqrt(2.0 * math.pi)
+        nu2 = variance * (1.0 - 2.0 * a * phi / inside)
+        return gated_share * self._gated + (1.0 - gated_share) * (self._inside
+                                                                  + self._slope * nu2)
+
+    def add(self, normalized_innovation: float) -> bool:
+        """One pair; returns :attr:`alarmed`."""
+        self.value = max(0.0, self.value + self.llr(normalized_innovation))
+        if self.value >= self.bound:
+            if not self.alarmed:
+                self.alarms += 1
+            self.alarmed = True
+        elif self.value == 0.0:
+            self.alarmed = False
+        return self.alarmed
+
+    def reset(self) -> None:
+        """Forget the evidence (a new epoch, or a position fix)."""
+        self.value = 0.0
+        self.alarmed = False
 
 
 @dataclass(frozen=True)
@@ -163,8 +260,10 @@ class Health:
         relocalizations: relocalizations started so far.
         last_jump: distance (m) the last relocalization moved the estimate (NaN if none).
         codes: a short code per reason (``gated``, ``position_std``, ``gap``, ``jump``,
-            ``relocalizing``, ``drift``, ``nis``, ``rate``, ``accuracy``).
+            ``consistency``, ``relocalizing``, ``drift``, ``nis``, ``rate``, ``accuracy``).
         errors: how many of the reasons are ERROR reasons (they come first).
+        consistency: the consistency CUSUM of the depth innovations (:class:`ConsistencyCusum`).
+        consistency_bound: its bound ``log(horizon / alpha)`` (``inf`` when off).
     """
 
     level: int
@@ -189,6 +288,8 @@ class Health:
     errors: int = 0
     position_radius: float = math.nan
     position_exceedance: float = math.nan
+    consistency: float = 0.0
+    consistency_bound: float = math.inf
 
     @property
     def level_name(self) -> str:
@@ -259,6 +360,10 @@ class HealthMonitor:
         self._step_cov_sum = np.zeros((2, 2))
         self._drift = math.nan
         self.drift_bound = drift_bound(self.thresholds)
+        th = self.thresholds
+        self._cusum = ConsistencyCusum(th.gate, th.consistency_outliers, th.consistency_gated,
+                                       th.consistency_kappa, th.consistency_alpha,
+                                       th.consistency_horizon)
 
     # ------------------------------------------------------------------------------ inputs
 
@@ -269,6 +374,7 @@ class HealthMonitor:
         self._newest = [0, 0]
         self._jump_pending = False
         self._relocalizing = ''
+        self._cusum.reset()
         for r in self._rates:
             r.recent.clear()
             r.last = r.first = None
@@ -298,6 +404,7 @@ class HealthMonitor:
         gated = not math.isfinite(nu) or abs(nu) > self.thresholds.gate
         nu2 = 0.0 if gated else nu * nu
         self._win.append((gated, nu2, float(velocity_gap)))
+        self._cusum.add(nu)
         self._n_gated += gated
         self._n_inside += not gated
         self._nis_sum += nu2
@@ -456,6 +563,10 @@ class HealthMonitor:
                            f'(> {th.gap_error:g} s)'))
         elif worst_gap > th.gap_warn:
             warns.append(('gap', f'velocity gap {worst_gap:.3g} s (> {th.gap_warn:g} s)'))
+        cusum = self._cusum
+        if cusum.alarmed:
+            errors.append(('consistency', f'lost: the depths disagree with the map (consistency '
+                           f'CUSUM {cusum.value:.3g}, alarm at {cusum.bound:.3g})'))
         if self._jump_pending:
             errors.append(('jump', f'lost: relocalized by {self.last_jump:.3g} m '
                            f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
@@ -483,7 +594,7 @@ class HealthMonitor:
         return Health(level, reasons[0] if reasons else 'tracking', reasons, n, share, nis,
                       (lo, hi), std, gap, silence, rates, nominal, missing, bool(errors),
                       self._drift, self.drift_bound, self.relocalizations, self.last_jump, codes,
-                      len(errors), r95, exceed)
+                      len(errors), r95, exceed, cusum.value, cusum.bound)
 
     def position_exceedance(self) -> float:
         """The probability that the position lies farther than the accuracy from the
@@ -499,5 +610,5 @@ class HealthMonitor:
         return self._exceedance
 
 
-__all__ = ['ACCURACY_LEVEL', 'CHI2_2_95', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
+__all__ = ['ACCURACY_LEVEL', 'CHI2_2_95', 'ConsistencyCusum', 'ERROR', 'LEVEL_NAMES', 'OK', 'RATE_LEARN_SAMPLES',
            'WARN', 'Health', 'HealthMonitor', 'HealthThresholds', 'drift_bound']
