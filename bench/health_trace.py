@@ -143,13 +143,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('--generators', nargs='+', choices=surveys.GENERATORS, default=['A', 'B'])
     p.add_argument('--reliefs', nargs='+', choices=tuple(surveys.RELIEFS),
                    default=['mild', 'medium'])
-    p.add_argument('--seeds', type=int, default=15)
+    p.add_argument('--seeds', type=int, default=15, help='--batch: seeds first..n-1')
+    p.add_argument('--first-seed', type=int, default=0)
     a = p.parse_args(argv)
     if a.batch is not None:
         a.batch.mkdir(parents=True, exist_ok=True)
         for g in a.generators:
             for rel in a.reliefs:
-                for seed in range(a.seeds):
+                for seed in range(a.first_seed, a.seeds):
                     out = a.batch / f'{a.method}_{a.variant}_{g}_{rel}_{seed}.npz'
                     if not out.exists():
                         # the levels without the consistency CUSUM, which

@@ -274,8 +274,10 @@ estimator_node:
     health_accuracy: 1.5
     # False-alarm probability of the consistency CUSUM of the depth innovations over
     # health_consistency_horizon pairs (docs/health.md §1): at its bound log(horizon / alpha)
-    # the estimate is lost (ERROR) until the CUSUM is back at 0; 0 turns it off.
-    health_consistency_alpha: 0.01
+    # the estimate is lost (ERROR) until the CUSUM is back at 0; 0 turns it off (the default:
+    # on the survey bench it flags every lost 5x run but also 3 of 38 good nominal runs at
+    # 1e-5, docs/health.md §5.12).
+    health_consistency_alpha: 0.0
     # Pairs over which health_consistency_alpha holds [pairs].
     health_consistency_horizon: 10000
     # Largest share of depths a consistent filter gates (the sonar's outlier rate): the
@@ -285,6 +287,9 @@ estimator_node:
     health_consistency_gated: 0.25
     # Innovation variance of a lost filter in units of the predicted one: the alternative.
     health_consistency_kappa: 3.0
+    # Pairs after the start or a new epoch that the CUSUM does not test: while the map is being
+    # learned the filter's innovations are not those of a consistent filter [pairs].
+    health_consistency_warmup: 500
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------
     # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis

@@ -197,12 +197,12 @@ def test_a_consistent_stream_holds_the_cusum_false_alarm_probability() -> None:
 
 
 def test_an_inconsistent_stream_raises_the_cusum_within_its_delay() -> None:
-    # the default setting (bound log(10⁴/0.01) = 13.8); a lost filter as the alternative
-    # describes it: 25 % gated, innovations inside the gate with 3× the predicted variance.
-    # Wald: about bound / E₁[ℓ] = 13.8 / 0.48 ≈ 29 pairs (6 s at 5 Hz) to the alarm
+    # the default alternative at α = 0.01 over 10⁴ pairs (bound log(10⁴/0.01) = 13.8); a lost
+    # filter as the alternative describes it: 25 % gated, innovations inside the gate with 3×
+    # the predicted variance. Wald: about bound / E₁[ℓ] = 13.8 / 0.48 ≈ 29 pairs to the alarm
     th = HealthThresholds()
     c = ConsistencyCusum(th.gate, th.consistency_outliers, th.consistency_gated,
-                         th.consistency_kappa, th.consistency_alpha, th.consistency_horizon)
+                         th.consistency_kappa, 0.01, th.consistency_horizon)
     assert c.bound == pytest.approx(math.log(1e6))
     kl = c.expected_llr(0.25, 3.0)
     wald = c.bound / kl
@@ -227,7 +227,11 @@ def test_an_inconsistent_stream_raises_the_cusum_within_its_delay() -> None:
 
 def test_the_monitor_is_lost_while_the_cusum_holds_and_recovers_after() -> None:
     rng = np.random.default_rng(5)
-    h = HealthMonitor(HealthThresholds())
+    default = MapperConfig().health_thresholds
+    assert default.consistency_alpha == 0.0          # off unless asked (docs/health.md §5.12)
+    assert HealthMonitor(default).assess().consistency_bound == math.inf
+    h = HealthMonitor(HealthThresholds(consistency_alpha=1e-5, consistency_warmup=0))
+    assert h.assess().consistency_bound == pytest.approx(math.log(1e4 / 1e-5))   # 20.7
     for nu in _stream(rng, 2000, 0.05, 1.0).tolist():        # consistent: no alarm
         h.observe(nu, P, 0.1)
     assert 'consistency' not in h.assess().codes
@@ -247,3 +251,15 @@ def test_the_monitor_is_lost_while_the_cusum_holds_and_recovers_after() -> None:
     assert 'consistency' not in off.assess().codes and off.assess().consistency_bound == math.inf
     with pytest.raises(ValueError, match='kappa'):
         ConsistencyCusum(4.0, 0.05, 0.25, 1.0, 0.01, 100)
+
+
+def test_the_cusum_does_not_test_its_warm_up_pairs() -> None:
+    # a stream lost from the start alarms only after the warm-up, and again after a reset
+    rng = np.random.default_rng(6)
+    nu = _stream(rng, 400, 0.3, 4.0).tolist()
+    c = ConsistencyCusum(4.0, 0.05, 0.25, 3.0, 1e-5, 10_000, warmup=200)
+    first = next(k for k, x in enumerate(nu, start=1) if c.add(x))
+    assert first > 200 and c.value >= c.bound
+    c.reset()
+    assert c.value == 0.0 and not c.alarmed
+    assert not any(c.add(x) for x in nu[:200])

@@ -365,9 +365,7 @@ def test_three_pairs_stamped_ten_seconds_back_do_not_reset_the_estimate() -> Non
 
 
 def test_a_long_data_gap_is_bridged_counted_and_reported_as_lost() -> None:
-    # a flat 40 m seabed against the default prior's relief: the first depths' innovations
-    # are 4-6 sigma, which the consistency CUSUM rightly calls lost; this test is the gap's
-    cfg = MapperConfig(innovation_gate=0.0, health_consistency_alpha=0.0)
+    cfg = MapperConfig(innovation_gate=0.0)
     m = OnlineMapper(cfg)
     for k in range(51):                      # 5 s at 10 Hz, a depth every 0.5 s
         m.add_velocity(T0_NS + k * 10**8, 1.0, 0.0)

@@ -110,6 +110,7 @@ class HealthThresholds:
             CUSUM over that many pairs (:class:`ConsistencyCusum`; alpha 0: not tested).
         consistency_outliers: its null hypothesis' share of gated depths (``p0``).
         consistency_gated, consistency_kappa: its alternative (``p1``, ``κ``).
+        consistency_warmup: pairs after a start or a new epoch that it does not test.
     """
 
     window: int = 50
@@ -128,11 +129,12 @@ class HealthThresholds:
     drift_alpha: float = 1e-4
     drift_horizon: int = 1
     accuracy: float = 1.5
-    consistency_alpha: float = 0.01
+    consistency_alpha: float = 0.0
     consistency_horizon: int = 10_000
     consistency_outliers: float = 0.05
     consistency_gated: float = 0.25
     consistency_kappa: float = 3.0
+    consistency_warmup: int = 500
 
 
 def drift_bound(thresholds: HealthThresholds) -> float:
@@ -173,10 +175,13 @@ class ConsistencyCusum:
             rate plus the Gaussian tail beyond the gate).
         p1, kappa: the alternative (share gated, innovation variance in units of ``s``).
         alpha, horizon: the false-alarm probability ``α`` over ``H`` pairs (``alpha`` 0: off).
+        warmup: pairs after the start (or a :meth:`reset`) that are not tested: while the map
+            is being learned the filter's own innovations are not ``N(0, 1)`` (docs/health.md
+            §5.12), so H0 does not describe them.
     """
 
     def __init__(self, gate: float, p0: float, p1: float, kappa: float, alpha: float,
-                 horizon: int) -> None:
+                 horizon: int, warmup: int = 0) -> None:
         if not (0.0 < p0 < 1.0 and 0.0 < p1 < 1.0 and kappa > 1.0 and gate > 0.0):
             raise ValueError(f'consistency CUSUM needs 0 < p0, p1 < 1, kappa > 1, gate > 0 '
                              f'(got p0={p0}, p1={p1}, kappa={kappa}, gate={gate})')
@@ -188,9 +193,11 @@ class ConsistencyCusum:
         self._inside = (math.log((1.0 - p1) / (1.0 - p0)) - 0.5 * math.log(kappa)
                         - math.log(ck / c1))
         self._slope = 0.5 * (1.0 - 1.0 / kappa)
+        self.warmup = int(warmup)
         self.value = 0.0
         self.alarmed = False
         self.alarms = 0
+        self._seen = 0
 
     def llr(self, normalized_innovation: float) -> float:
         """``ℓ`` of one pair (a non-finite ``ν`` counts as gated)."""
@@ -214,6 +221,9 @@ class ConsistencyCusum:
 
     def add(self, normalized_innovation: float) -> bool:
         """One pair; returns :attr:`alarmed`."""
+        self._seen += 1
+        if self._seen <= self.warmup:
+            return False
         self.value = max(0.0, self.value + self.llr(normalized_innovation))
         if self.value >= self.bound:
             if not self.alarmed:
@@ -224,9 +234,10 @@ class ConsistencyCusum:
         return self.alarmed
 
     def reset(self) -> None:
-        """Forget the evidence (a new epoch, or a position fix)."""
+        """Forget the evidence and warm up again (a new epoch)."""
         self.value = 0.0
         self.alarmed = False
+        self._seen = 0
 
 
 @dataclass(frozen=True)
@@ -363,7 +374,7 @@ class HealthMonitor:
         th = self.thresholds
         self._cusum = ConsistencyCusum(th.gate, th.consistency_outliers, th.consistency_gated,
                                        th.consistency_kappa, th.consistency_alpha,
-                                       th.consistency_horizon)
+                                       th.consistency_horizon, th.consistency_warmup)
 
     # ------------------------------------------------------------------------------ inputs
 
