@@ -176,6 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('--warmups', nargs='+', type=int, default=[0], metavar='PAIRS')
     p.add_argument('--results', type=Path, default=None, help='JSONL the per-run rows go to')
     p.add_argument('--detail', action='store_true', help='also a row per lost run')
+    p.add_argument('--seed-range', nargs=2, type=int, default=(0, 10**9), metavar=('FIRST', 'END'),
+                   help='only seeds FIRST..END-1')
     a = p.parse_args(argv)
     rows = []
     for alt, warmup, alpha in ((g, w, x) for g in a.grid for w in a.warmups for x in a.alpha):
@@ -184,6 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for v in a.variants:
                 for f in sorted(a.series.glob(f'{m}_{v}_*.npz')):
                     _, _, g, rel, seed = f.stem.rsplit('_', 4)
+                    if not a.seed_range[0] <= int(seed) < a.seed_range[1]:
+                        continue
                     with np.load(f) as s:
                         r = replay(s, p0, p1, kappa, alpha, a.horizon, warmup)
                     rows.append({'generator': g, 'variant': v, 'survey': 'lawnmower',
