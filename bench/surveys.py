@@ -43,7 +43,8 @@ Scenarios:
   relocalization), ``joint_bank_nomap`` (without it and splitting also where the map is not
   known), ``known_map_bank`` (given the true map); ``joint_bank_frozen`` and
   ``joint_margin_frozen`` weigh the relocalization's hypotheses by the rewound map
-  (``recovery_frozen_map``, docs/health.md §5.11).
+  (``recovery_frozen_map``, docs/health.md §5.11); ``joint_margin_consistency`` and
+  ``joint_bank_consistency`` turn on the consistency CUSUM's ERROR (docs/health.md §5.12).
 
 Measured per run (docs/model.md §7): final ``‖θ − θ̂‖²`` (the thesis's measure); the **raw**
 final position error (mean over the last 10 % of updates, not folded: a lattice slip is a
