@@ -13,8 +13,11 @@ counts, with the ERROR level the monitor gave plus the CUSUM's alarm:
 * runs not lost that end at ERROR (their last update).
 
 The level is a function of the innovations the pipeline already produced and changes no state,
-so the replay gives the levels the pipeline would give with the CUSUM in the monitor
-(``test/stream/test_health.py`` checks the monitor against the statistic)::
+so the replay gives the levels the pipeline would give with the CUSUM in the monitor. With
+``--drift-pairs`` it is not exact: the series record the drift statistic after each update,
+and a drift failure that starts a relocalization is cleared before it is recorded, so the
+replay sees fewer drift failures than the monitor and its ERROR is a subset of the
+pipeline's (docs/health.md §5.12 measures that setting through ``bench/surveys.py``)::
 
     python bench/health_trace.py --batch /tmp/series --method joint_margin --variant 5x --seeds 15
     python bench/health_trace.py --batch /tmp/series --method joint_margin --variant nominal --seeds 10
@@ -39,14 +42,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import surveys  # noqa: E402  (DIVERGED_M)
 
-from wiener_mapping.stream.health import ERROR, ConsistencyCusum  # noqa: E402
+from wiener_mapping.stream.health import (ERROR, ConsistencyCusum,  # noqa: E402
+                                         HealthThresholds, drift_bound)
 
 
 def replay(s: Any, p0: float, p1: float, kappa: float, alpha: float, horizon: int,
-           warmup: int = 0, gate: float = 4.0) -> dict[str, Any]:
-    """One run's counts (module docstring) with and without the CUSUM's ERROR."""
-    cusum = ConsistencyCusum(gate, p0, p1, kappa, alpha, horizon, warmup)
-    alarm = np.array([cusum.add(float(nu)) for nu in s['nu']])
+           warmup: int = 0, drift_pairs: int = 0, gate: float = 4.0) -> dict[str, Any]:
+    """One run's counts (module docstring) with and without the CUSUM's ERROR; with
+    ``drift_pairs`` the ERROR also asks for the recorded drift statistic above the monitor's
+    default bound (:func:`~wiener_mapping.stream.health.drift_bound`)."""
+    cusum = ConsistencyCusum(gate, p0, p1, kappa, alpha, horizon, warmup, drift_pairs)
+    bound = drift_bound(HealthThresholds())
+    drifting = np.nan_to_num(s['drift'], nan=-1.0) > bound
+    alarm = np.array([cusum.add(float(nu), bool(d)) for nu, d in zip(s['nu'], drifting)])
     err = s['error']
     t = s['t']
     before = s['level'].astype(int) == ERROR
@@ -132,22 +140,24 @@ def detail(rows: list[dict[str, Any]]) -> list[str]:
 
 def table(rows: list[dict[str, Any]]) -> list[str]:
     """Markdown rows per (method, variant) of the counts, before → with the CUSUM."""
-    out = ['| method | variant | alternative p0, p1, κ | warm-up, pairs | bound h | runs | lost | lost flagged ERROR while '
+    out = ['| method | variant | alternative p0, p1, κ | warm-up, pairs | bound h | with a drift '
+           'failure within, pairs | runs | lost | lost flagged ERROR while '
            'off | never off | never off flagged ERROR | not lost, ERROR at the end | '
            'CUSUM delay after going off, s (median, max) | CUSUM alarms (of them on the track) | '
            'share of the lost runs\' final stretch at ERROR |',
-           '|' + '---|' * 14]
-    fields = ('method', 'variant', 'p0', 'p1', 'kappa', 'warmup', 'bound')
-    keys = sorted({tuple(r[f] for f in fields) for r in rows})
-    for m, v, p0, p1, k, w, h in keys:
-        rs = [r for r in rows if tuple(r[f] for f in fields) == (m, v, p0, p1, k, w, h)]
+           '|' + '---|' * 15]
+    fields = ('method', 'variant', 'p0', 'p1', 'kappa', 'warmup', 'bound', 'drift_pairs')
+    keys = sorted({tuple(r.get(f, 0) for f in fields) for r in rows})
+    for m, v, p0, p1, k, w, h, dp in keys:
+        rs = [r for r in rows if tuple(r.get(f, 0) for f in fields)
+              == (m, v, p0, p1, k, w, h, dp)]
         lost = [r for r in rs if r['lost']]
         never = [r for r in rs if r['max_raw_error'] <= surveys.DIVERGED_M]
         good = [r for r in rs if not r['lost']]
         delays = [r['cusum_delay_s'] for r in lost if r['cusum_delay_s'] is not None]
         d = (f'{np.median(delays):.1f}, {max(delays):.1f}' if delays else '–')
         out.append(
-            f'| {m} | {v} | {p0:g}, {p1:g}, {k:g} | {w} | {h:.1f} | {len(rs)} | {len(lost)} | '
+            f'| {m} | {v} | {p0:g}, {p1:g}, {k:g} | {w} | {h:.1f} | {dp} | {len(rs)} | {len(lost)} | '
             f'{sum(r["error_while_final_off_before"] for r in lost)} → '
             f'**{sum(r["error_while_final_off"] for r in lost)}** of {len(lost)} | {len(never)} | '
             f'{sum(r["error_before"] for r in never)} → **{sum(r["error"] for r in never)}** | '
@@ -174,13 +184,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('--horizon', type=int, default=10_000)
     p.add_argument('--grid', nargs='+', default=['0.05,0.25,3'], metavar='P0,P1,KAPPA')
     p.add_argument('--warmups', nargs='+', type=int, default=[0], metavar='PAIRS')
+    p.add_argument('--drift-pairs', nargs='+', type=int, default=[0], metavar='PAIRS',
+                   help='ERROR also asks for a drift failure within PAIRS (0: not asked)')
     p.add_argument('--results', type=Path, default=None, help='JSONL the per-run rows go to')
     p.add_argument('--detail', action='store_true', help='also a row per lost run')
     p.add_argument('--seed-range', nargs=2, type=int, default=(0, 10**9), metavar=('FIRST', 'END'),
                    help='only seeds FIRST..END-1')
     a = p.parse_args(argv)
     rows = []
-    for alt, warmup, alpha in ((g, w, x) for g in a.grid for w in a.warmups for x in a.alpha):
+    for alt, warmup, alpha, dp in ((g, w, x, d) for g in a.grid for w in a.warmups
+                                   for x in a.alpha for d in a.drift_pairs):
         p0, p1, kappa = (float(x) for x in alt.split(','))
         for m in a.methods:
             for v in a.variants:
@@ -189,10 +202,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     if not a.seed_range[0] <= int(seed) < a.seed_range[1]:
                         continue
                     with np.load(f) as s:
-                        r = replay(s, p0, p1, kappa, alpha, a.horizon, warmup)
+                        r = replay(s, p0, p1, kappa, alpha, a.horizon, warmup, dp)
                     rows.append({'generator': g, 'variant': v, 'survey': 'lawnmower',
                                  'relief': rel, 'seed': int(seed), 'method': m, 'p0': p0,
-                                 'p1': p1, 'kappa': kappa, 'warmup': warmup, 'alpha': alpha,
+                                 'p1': p1, 'kappa': kappa, 'warmup': warmup,
+                                 'drift_pairs': dp, 'alpha': alpha,
                                  'horizon': a.horizon, 'bound': -math.log(alpha / a.horizon),
                                  **r})
     for line in table(rows):

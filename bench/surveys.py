@@ -116,11 +116,12 @@ METHODS: dict[str, dict[str, Any]] = {
     # relocalization variants of docs/health.md §5.4
     'joint_margin': {'filter': 'joint', 'innovation_saturation': 2.0,
                      'recovery_cell_margin': 10.0},
-    # with the consistency CUSUM at 10⁻⁵ over 10⁴ pairs after a 500-pair warm-up
-    # (docs/health.md §5.12)
+    # the consistency CUSUM's settings spelt out (docs/health.md §5.12)
     'joint_margin_consistency': {'filter': 'joint', 'innovation_saturation': 2.0,
                                  'recovery_cell_margin': 10.0,
-                                 'health_consistency_alpha': 1e-5},
+                                 'health_consistency_alpha': 0.01,
+                                 'health_consistency_warmup': 0,
+                                 'health_consistency_drift_pairs': 250},
     # the drift test at 1 % over 10⁵ pairs instead of 10⁻⁴ per pair (docs/health.md §5.9)
     'joint_margin_horizon': {'filter': 'joint', 'innovation_saturation': 2.0,
                              'recovery_cell_margin': 10.0, 'health_drift_alpha': 0.01,
@@ -162,7 +163,9 @@ METHODS: dict[str, dict[str, Any]] = {
                        'map_prior': 'truth'},
     # joint_bank with the consistency CUSUM of joint_margin_consistency (docs/health.md §5.12)
     'joint_bank_consistency': {'filter': 'joint', 'innovation_saturation': 2.0,
-                               'bank_components': 45, 'health_consistency_alpha': 1e-5},
+                               'bank_components': 45, 'health_consistency_alpha': 0.01,
+                               'health_consistency_warmup': 0,
+                               'health_consistency_drift_pairs': 250},
     # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
     'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
                           'bank_components': 45, 'recovery_frozen_map': True},

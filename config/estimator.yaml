@@ -273,11 +273,10 @@ estimator_node:
     # Gaussian and for the bank's Gaussian sum, docs/health.md §2); 0 turns it off [m].
     health_accuracy: 1.5
     # False-alarm probability of the consistency CUSUM of the depth innovations over
-    # health_consistency_horizon pairs (docs/health.md §1): at its bound log(horizon / alpha)
-    # the estimate is lost (ERROR) until the CUSUM is back at 0; 0 turns it off (the default:
-    # on the survey bench it flags every lost 5x run but also 3 of 38 good nominal runs at
-    # 1e-5, docs/health.md §5.12).
-    health_consistency_alpha: 0.0
+    # health_consistency_horizon pairs (docs/health.md §1): at its bound log(horizon / alpha),
+    # with a drift failure near it, the estimate is lost (ERROR) until the CUSUM is back at 0;
+    # 0 turns it off.
+    health_consistency_alpha: 0.01
     # Pairs over which health_consistency_alpha holds [pairs].
     health_consistency_horizon: 10000
     # Largest share of depths a consistent filter gates (the sonar's outlier rate): the
@@ -289,7 +288,11 @@ estimator_node:
     health_consistency_kappa: 3.0
     # Pairs after the start or a new epoch that the CUSUM does not test: while the map is being
     # learned the filter's innovations are not those of a consistent filter [pairs].
-    health_consistency_warmup: 500
+    health_consistency_warmup: 0
+    # The CUSUM's ERROR also asks for a drift failure (the estimate slid against dead
+    # reckoning) within this many pairs before its alarm or since (docs/health.md §5.12: alone,
+    # the CUSUM flags 29 of 69 good nominal survey runs); 0: not asked [pairs].
+    health_consistency_drift_pairs: 250
 
     # ---- recovery (docs/health.md §3) --------------------------------------------------------
     # Relocalize with a bank of position hypotheses when the estimate is lost (joint and thesis

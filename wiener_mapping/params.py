@@ -450,13 +450,12 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                  'probability above 5 % (exact, for a Gaussian and a Gaussian '
                                  'sum; 0: off)', 0.0, 1e9,
                                  group='health'),
-    'health_consistency_alpha': ParamSpec(0.0, '', 'false-alarm probability of the consistency '
-                                          'CUSUM of the depth innovations over '
+    'health_consistency_alpha': ParamSpec(0.01, '', 'false-alarm probability of the '
+                                          'consistency CUSUM of the depth innovations over '
                                           'health_consistency_horizon pairs: at its bound '
-                                          'log(horizon / alpha) ERROR (lost) until the CUSUM '
-                                          'is back at 0 (0: off, the default; 1e-5 is the '
-                                          'setting measured in docs/health.md 5.12)', 0.0, 0.5,
-                                          group='health'),
+                                          'log(horizon / alpha), with a drift failure near it, '
+                                          'ERROR (lost) until the CUSUM is back at 0 (0: off)',
+                                          0.0, 0.5, group='health'),
     'health_consistency_horizon': ParamSpec(10000, 'pairs', 'pairs over which '
                                             'health_consistency_alpha holds', 1, 1000000000,
                                             group='health'),
@@ -470,10 +469,14 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
     'health_consistency_kappa': ParamSpec(3.0, '', 'innovation variance of a lost filter, in '
                                           'units of the predicted one: the CUSUM\'s '
                                           'alternative', 1.001, 1e6, group='health'),
-    'health_consistency_warmup': ParamSpec(500, 'pairs', 'pairs after the start or a new epoch '
+    'health_consistency_warmup': ParamSpec(0, 'pairs', 'pairs after the start or a new epoch '
                                            'that the consistency CUSUM does not test (while '
                                            'the map is being learned)', 0, 1000000000,
                                            group='health'),
+    'health_consistency_drift_pairs': ParamSpec(250, 'pairs', 'the consistency CUSUM\'s ERROR '
+                                                'also asks for a drift failure within this '
+                                                'many pairs before its alarm or since (0: not '
+                                                'asked)', 0, 1000000000, group='health'),
     'recovery': ParamSpec(True, '', 'relocalize with a bank of position hypotheses when the '
                           'estimate is lost (moment filters: joint, thesis)', group='recovery'),
     'recovery_trigger': ParamSpec(0.2, '', 'share of gated depths in the health window that '

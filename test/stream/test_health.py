@@ -227,10 +227,8 @@ def test_an_inconsistent_stream_raises_the_cusum_within_its_delay() -> None:
 
 def test_the_monitor_is_lost_while_the_cusum_holds_and_recovers_after() -> None:
     rng = np.random.default_rng(5)
-    default = MapperConfig().health_thresholds
-    assert default.consistency_alpha == 0.0          # off unless asked (docs/health.md §5.12)
-    assert HealthMonitor(default).assess().consistency_bound == math.inf
-    h = HealthMonitor(HealthThresholds(consistency_alpha=1e-5, consistency_warmup=0))
+    h = HealthMonitor(HealthThresholds(consistency_alpha=1e-5, consistency_warmup=0,
+                                       consistency_drift_pairs=0))
     assert h.assess().consistency_bound == pytest.approx(math.log(1e4 / 1e-5))   # 20.7
     for nu in _stream(rng, 2000, 0.05, 1.0).tolist():        # consistent: no alarm
         h.observe(nu, P, 0.1)
@@ -263,3 +261,30 @@ def test_the_cusum_does_not_test_its_warm_up_pairs() -> None:
     c.reset()
     assert c.value == 0.0 and not c.alarmed
     assert not any(c.add(x) for x in nu[:200])
+
+
+def test_by_default_the_cusum_is_lost_only_with_a_slide_against_dead_reckoning() -> None:
+    # the default: α = 0.01 over 10⁴ pairs (13.8), ERROR only with a drift failure within
+    # 250 pairs of the alarm (docs/health.md §5.12)
+    th = MapperConfig().health_thresholds
+    assert (th.consistency_alpha, th.consistency_drift_pairs, th.consistency_warmup) == \
+        (0.01, 250, 0)
+    rng = np.random.default_rng(7)
+    h = HealthMonitor(th)
+    x = np.zeros(2)
+    u = np.array([0.2, 0.0])
+
+    def pairs(n: int, gated: float, variance: float, slide: np.ndarray) -> None:
+        nonlocal x
+        for nu in _stream(rng, n, gated, variance).tolist():
+            x = x + u + slide / n
+            h.observe(nu, P, 0.1, x + rng.normal(0.0, 0.3, 2), u, Q_DT)
+
+    pairs(300, 0.05, 1.0, np.zeros(2))                  # consistent, on dead reckoning
+    pairs(100, 0.3, 4.0, np.zeros(2))                   # inconsistent, on dead reckoning
+    got = h.assess()
+    assert h._cusum.alarmed and 'consistency' not in got.codes      # noqa: SLF001
+    assert not h.drifting
+    pairs(50, 0.3, 4.0, np.array([0.0, -6.0]))          # and now a 6 m slide in 10 s
+    got = h.assess()
+    assert h.drifting and got.level == ERROR and 'consistency' in got.codes[:got.errors]

@@ -197,6 +197,7 @@ class MapperConfig:
     health_consistency_gated: float = _default('health_consistency_gated')
     health_consistency_kappa: float = _default('health_consistency_kappa')
     health_consistency_warmup: int = _default('health_consistency_warmup')
+    health_consistency_drift_pairs: int = _default('health_consistency_drift_pairs')
     recovery: bool = _default('recovery')
     recovery_trigger: float = _default('recovery_trigger')
     recovery_rewind: int = _default('recovery_rewind')
@@ -305,6 +306,7 @@ class MapperConfig:
                               ('health_drift_window', 2), ('health_drift_horizon', 1),
                               ('health_consistency_horizon', 1),
                               ('health_consistency_warmup', 0),
+                              ('health_consistency_drift_pairs', 0),
                               ('recovery_rewind', 1), ('recovery_cooldown', 0),
                               ('recovery_max_hypotheses', 1), ('recovery_state_budget', 1)):
             as_int(getattr(self, name), name, minimum)
@@ -374,7 +376,8 @@ class MapperConfig:
             consistency_outliers=float(self.health_consistency_outliers),
             consistency_gated=float(self.health_consistency_gated),
             consistency_kappa=float(self.health_consistency_kappa),
-            consistency_warmup=int(self.health_consistency_warmup)))
+            consistency_warmup=int(self.health_consistency_warmup),
+            consistency_drift_pairs=int(self.health_consistency_drift_pairs)))
         set_(self, 'recovery_settings', RecoverySettings(
             enabled=bool(self.recovery), trigger=float(self.recovery_trigger),
             rewind=int(self.recovery_rewind), cooldown=int(self.recovery_cooldown),

@@ -111,6 +111,8 @@ class HealthThresholds:
         consistency_outliers: its null hypothesis' share of gated depths (``p0``).
         consistency_gated, consistency_kappa: its alternative (``p1``, ``κ``).
         consistency_warmup: pairs after a start or a new epoch that it does not test.
+        consistency_drift_pairs: its ERROR also asks for a drift failure within that many
+            pairs before the alarm or since (0: not asked).
     """
 
     window: int = 50
@@ -129,12 +131,13 @@ class HealthThresholds:
     drift_alpha: float = 1e-4
     drift_horizon: int = 1
     accuracy: float = 1.5
-    consistency_alpha: float = 0.0
+    consistency_alpha: float = 0.01
     consistency_horizon: int = 10_000
     consistency_outliers: float = 0.05
     consistency_gated: float = 0.25
     consistency_kappa: float = 3.0
-    consistency_warmup: int = 500
+    consistency_warmup: int = 0
+    consistency_drift_pairs: int = 250
 
 
 def drift_bound(thresholds: HealthThresholds) -> float:
@@ -178,10 +181,14 @@ class ConsistencyCusum:
         warmup: pairs after the start (or a :meth:`reset`) that are not tested: while the map
             is being learned the filter's own innovations are not ``N(0, 1)`` (docs/health.md
             §5.12), so H0 does not describe them.
+        drift_pairs: when positive, :attr:`lost` also asks that the drift test (dead
+            reckoning, docs/health.md §1) failed at some pair from ``drift_pairs`` pairs before
+            the alarm began until now: a lost filter slides against dead reckoning, a good
+            one whose innovations are only inconsistent does not (docs/health.md §5.12).
     """
 
     def __init__(self, gate: float, p0: float, p1: float, kappa: float, alpha: float,
-                 horizon: int, warmup: int = 0) -> None:
+                 horizon: int, warmup: int = 0, drift_pairs: int = 0) -> None:
         if not (0.0 < p0 < 1.0 and 0.0 < p1 < 1.0 and kappa > 1.0 and gate > 0.0):
             raise ValueError(f'consistency CUSUM needs 0 < p0, p1 < 1, kappa > 1, gate > 0 '
                              f'(got p0={p0}, p1={p1}, kappa={kappa}, gate={gate})')
@@ -194,10 +201,13 @@ class ConsistencyCusum:
                         - math.log(ck / c1))
         self._slope = 0.5 * (1.0 - 1.0 / kappa)
         self.warmup = int(warmup)
+        self.drift_pairs = int(drift_pairs)
         self.value = 0.0
         self.alarmed = False
         self.alarms = 0
         self._seen = 0
+        self._last_drift = -math.inf
+        self._alarm_start = 0
 
     def llr(self, normalized_innovation: float) -> float:
         """``ℓ`` of one pair (a non-finite ``ν`` counts as gated)."""
@@ -219,25 +229,36 @@ class ConsistencyCusum:
         return gated_share * self._gated + (1.0 - gated_share) * (self._inside
                                                                   + self._slope * nu2)
 
-    def add(self, normalized_innovation: float) -> bool:
-        """One pair; returns :attr:`alarmed`."""
+    def add(self, normalized_innovation: float, drifting: bool = False) -> bool:
+        """One pair, and whether the drift test failed at it; returns :attr:`lost`."""
         self._seen += 1
+        if drifting:
+            self._last_drift = self._seen
         if self._seen <= self.warmup:
             return False
         self.value = max(0.0, self.value + self.llr(normalized_innovation))
         if self.value >= self.bound:
             if not self.alarmed:
                 self.alarms += 1
+                self._alarm_start = self._seen
             self.alarmed = True
         elif self.value == 0.0:
             self.alarmed = False
-        return self.alarmed
+        return self.lost
+
+    @property
+    def lost(self) -> bool:
+        """The alarm, and with ``drift_pairs`` a drift failure since ``drift_pairs`` pairs
+        before it began."""
+        return self.alarmed and (self.drift_pairs <= 0
+                                 or self._last_drift >= self._alarm_start - self.drift_pairs)
 
     def reset(self) -> None:
         """Forget the evidence and warm up again (a new epoch)."""
         self.value = 0.0
         self.alarmed = False
         self._seen = 0
+        self._last_drift = -math.inf
 
 
 @dataclass(frozen=True)
@@ -374,7 +395,8 @@ class HealthMonitor:
         th = self.thresholds
         self._cusum = ConsistencyCusum(th.gate, th.consistency_outliers, th.consistency_gated,
                                        th.consistency_kappa, th.consistency_alpha,
-                                       th.consistency_horizon, th.consistency_warmup)
+                                       th.consistency_horizon, th.consistency_warmup,
+                                       th.consistency_drift_pairs)
 
     # ------------------------------------------------------------------------------ inputs
 
@@ -415,7 +437,7 @@ class HealthMonitor:
         gated = not math.isfinite(nu) or abs(nu) > self.thresholds.gate
         nu2 = 0.0 if gated else nu * nu
         self._win.append((gated, nu2, float(velocity_gap)))
-        self._cusum.add(nu)
+        self._cusum.add(nu, self.drifting)
         self._n_gated += gated
         self._n_inside += not gated
         self._nis_sum += nu2
@@ -575,9 +597,11 @@ class HealthMonitor:
         elif worst_gap > th.gap_warn:
             warns.append(('gap', f'velocity gap {worst_gap:.3g} s (> {th.gap_warn:g} s)'))
         cusum = self._cusum
-        if cusum.alarmed:
+        if cusum.lost:
             errors.append(('consistency', f'lost: the depths disagree with the map (consistency '
-                           f'CUSUM {cusum.value:.3g}, alarm at {cusum.bound:.3g})'))
+                           f'CUSUM {cusum.value:.3g}, alarm at {cusum.bound:.3g})'
+                           + (' and the estimate slid against dead reckoning'
+                              if cusum.drift_pairs > 0 else '')))
         if self._jump_pending:
             errors.append(('jump', f'lost: relocalized by {self.last_jump:.3g} m '
                            f'(> {th.jump_error:g} m); waiting for {th.window} clean depths'))
