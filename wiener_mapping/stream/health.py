@@ -39,15 +39,16 @@ Statistics (all over the last ``window`` processed pairs unless said otherwise):
 * **consistency CUSUM**: Page's CUSUM of the log-likelihood ratio of every depth's normalized
   innovation (and whether it was gated) under "lost" (more gated, variance ``κ``) against
   "consistent"; ERROR from the pair it reaches ``log(horizon/alpha)`` (a false alarm in any
-  ``horizon`` pairs with probability at most ``alpha``) until it is back at 0
-  (:class:`ConsistencyCusum`, docs/health.md §1).
+  ``horizon`` pairs with probability at most ``alpha``) if the drift test failed within
+  ``consistency_drift_pairs`` pairs of the alarm, until it is back at 0
+  (:class:`ConsistencyCusum`, docs/health.md §1, §5.12).
 
 Levels: ``OK``; ``WARN`` when the estimate is inconsistent (a statistic beyond its warning
 threshold, or a relocalization running); ``ERROR`` when it is lost (gated share beyond
 ``gated_error``, a position standard deviation beyond ``position_std_error``, a position
-exceedance of ``accuracy`` beyond 5 %, a consistency CUSUM alarm, a velocity gap beyond ``gap_error``, or a
-relocalization that had to move the published estimate by more than ``jump_error``, until the
-window is clean again). Thresholds and their measured false-alarm and detection rates are in
+exceedance of ``accuracy`` beyond 5 %, a consistency CUSUM alarm with a drift failure, a
+velocity gap beyond ``gap_error``, or a relocalization that had to move the published estimate
+by more than ``jump_error``, until the window is clean again). Thresholds and their measured false-alarm and detection rates are in
 docs/health.md.
 """
 
