@@ -54,7 +54,8 @@ from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
-from scipy.stats import chi2
+# not scipy.stats: importing it costs a node about 1.5 s of CPU at start-up (docs/benchmarks.md)
+from scipy.special import gammaincinv
 
 from wiener_mapping.filters.exceedance import disk_exceedance
 from wiener_mapping.stream.inputs import STREAMS
@@ -401,7 +402,9 @@ class HealthMonitor:
         got = self._bounds_cache.get(n)
         if got is None:
             a = self.thresholds.nis_alpha
-            got = (float(chi2.ppf(0.5 * a, n)) / n, float(chi2.ppf(1.0 - 0.5 * a, n)) / n)
+            # the χ²ₙ quantile q as scipy.stats.chi2.ppf computes it: 2·P⁻¹(n/2, q)
+            got = (float(2.0 * gammaincinv(0.5 * n, 0.5 * a)) / n,
+                   float(2.0 * gammaincinv(0.5 * n, 1.0 - 0.5 * a)) / n)
             self._bounds_cache[n] = got
         return got
 
