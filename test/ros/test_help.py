@@ -1,4 +1,9 @@
-"""``estimator_node --help`` and ``sim_node --help`` print usage and exit 0 without ROS."""
+"""``estimator_node --help`` and ``sim_node -h`` print usage and exit 0 without ROS.
+
+One process per node (a node's start-up is most of the cost of these tests): each runs the
+module as ``python -m`` does and is given one of the two flags; that both flags are recognised,
+before and only before ``--ros-args``, is :func:`wants_help`'s test below.
+"""
 
 from __future__ import annotations
 
@@ -9,41 +14,45 @@ import pytest
 
 from wiener_mapping.params import PARAMETERS
 from wiener_mapping.ros.runner import wants_help
+from wiener_mapping_sim.sim_node import PARAMETERS as SIM_PARAMETERS
 
-#: Runs a node's main with --help, then reports whether ROS was ever initialised: rclpy's
-#: default context is valid only after rclpy.init.
+#: Runs a module as ``python -m MODULE ARGS`` does, then reports whether ROS was ever
+#: initialised (rclpy's default context is valid only after rclpy.init) and whether the node
+#: imported scipy.stats (about 1.5 s of CPU at every start; stream/health.py avoids it).
 _PROBE = """
-import sys, importlib
-mod = importlib.import_module(sys.argv[1])
-rc = mod.main([sys.argv[1], *sys.argv[2:]])
+import runpy, sys
+sys.argv = sys.argv[1:]
+try:
+    runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)
+    rc = 0
+except SystemExit as stop:
+    rc = stop.code
 import rclpy
 print('ROS-INITIALISED' if rclpy.ok() else 'ROS-NOT-INITIALISED', file=sys.stderr)
+print('SCIPY-STATS' if 'scipy.stats' in sys.modules else 'NO-SCIPY-STATS', file=sys.stderr)
 sys.exit(rc)
 """
 
 
-@pytest.mark.parametrize(('module', 'name', 'param'), [
-    ('wiener_mapping.ros.estimator_node', 'estimator_node', 'motion_input'),
-    ('wiener_mapping_sim.sim_node', 'sim_node', 'vehicle_sensors')])
-@pytest.mark.parametrize('flag', ['--help', '-h'])
-def test_help_prints_usage_and_exits_without_starting_a_node(module: str, name: str,
-                                                            param: str, flag: str) -> None:
+@pytest.mark.parametrize(('module', 'name', 'flag', 'parameters'), [
+    ('wiener_mapping.ros.estimator_node', 'estimator_node', '--help', PARAMETERS),
+    ('wiener_mapping_sim.sim_node', 'sim_node', '-h', SIM_PARAMETERS)],
+    ids=['estimator_node', 'sim_node'])
+def test_help_lists_every_parameter_and_exits_without_starting_a_node(
+        module: str, name: str, flag: str, parameters: dict[str, object]) -> None:
     out = subprocess.run([sys.executable, '-c', _PROBE, module, flag], capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith(f'usage: {name}'), out.stdout[:200]
-    assert f'  {param} (default' in out.stdout
-    assert 'ROS-NOT-INITIALISED' in out.stderr, out.stderr
-
-
-def test_estimator_help_lists_every_parameter() -> None:
-    out = subprocess.run([sys.executable, '-m', 'wiener_mapping.ros.estimator_node', '--help'],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    for key in PARAMETERS:
+    for key in parameters:
         assert f'  {key} (default' in out.stdout, key
+    assert 'ROS-NOT-INITIALISED' in out.stderr, out.stderr
+    assert 'NO-SCIPY-STATS' in out.stderr, out.stderr
 
 
 def test_help_after_ros_args_is_not_ours() -> None:
-    assert wants_help(['--help']) and wants_help(['-h', '--ros-args', '-p', 'a:=1'])
-    assert not wants_help(['--ros-args', '--help']) and not wants_help([])
+    assert wants_help(['--help']) and wants_help(['-h'])
+    assert wants_help(['-h', '--ros-args', '-p', 'a:=1'])
+    assert wants_help(['--help', '--ros-args', '-p', 'a:=1'])
+    assert not wants_help(['--ros-args', '--help']) and not wants_help(['--ros-args', '-h'])
+    assert not wants_help([])
