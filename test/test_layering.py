@@ -36,11 +36,17 @@ ROS = ['rclpy', 'rosidl_runtime_py', 'std_msgs', 'geometry_msgs', 'sensor_msgs',
 _CLI = 'from wiener_mapping.tools.cli import build_parser\nbuild_parser()\n'
 
 
+#: The bag player and recorder: no estimation stack (scipy and the filters are most of a
+#: node's start-up CPU, bench/node_startup.py).
+BAG_NODES = ['wiener_mapping.ros.bag_record', 'wiener_mapping.ros.bag_replay']
+
+
 @pytest.mark.parametrize(('modules', 'forbidden', 'extra'),
-                         [(CORE, [*ROS, 'rosbags', 'mcap'], ''), (BAGS, ROS, _CLI)],
-                         ids=['core', 'bags'])
-def test_modules_import_no_ros_package(modules: list[str], forbidden: list[str],
-                                       extra: str) -> None:
+                         [(CORE, [*ROS, 'rosbags', 'mcap'], ''), (BAGS, ROS, _CLI),
+                          (BAG_NODES, ['scipy'], '')],
+                         ids=['core', 'bags', 'bag-nodes'])
+def test_modules_import_no_forbidden_package(modules: list[str], forbidden: list[str],
+                                            extra: str) -> None:
     code = ('import sys\n'
             f'for m in {modules!r}: __import__(m)\n'
             + extra
@@ -48,7 +54,7 @@ def test_modules_import_no_ros_package(modules: list[str], forbidden: list[str],
             'print(",".join(bad))\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True,
                          timeout=60)
-    assert out.stdout.strip() == '', f'imports ROS modules: {out.stdout.strip()}'
+    assert out.stdout.strip() == '', f'imports forbidden modules: {out.stdout.strip()}'
 
 
 #: Packages of the estimation core in layer order: each imports only the ones before it

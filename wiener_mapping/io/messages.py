@@ -31,12 +31,16 @@ Readers turn input messages of either library into the typed samples of
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Final, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, Protocol
 
 import numpy as np
 
-from wiener_mapping.stream.mapper import EstimateUpdate, RefineResult, SeabedGrid
 from wiener_mapping.stream.samples import DepthSample, VelocitySample
+
+if TYPE_CHECKING:
+    # annotations only: the bag tools use this module without the estimation stack, whose
+    # import is most of a bag_record or bag_replay process's start-up CPU
+    from wiener_mapping.stream.mapper import EstimateUpdate, RefineResult, SeabedGrid
 
 NS_PER_S: Final = 1_000_000_000
 
