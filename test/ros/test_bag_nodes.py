@@ -271,14 +271,14 @@ def test_replay_loop_repeats_until_sigint(replay_bag):
     assert stamps[: N_BAG] == stamps[N_BAG: 2 * N_BAG]
 
 
-@pytest.mark.parametrize(('case', 'pattern'), [
-    ('missing', 'bag not found'),
-    ('truncated', 'truncated or corrupted .mcap file'),
-    ('truncated', '`wiener-mapping bag-recover BAG OUT` rewrites its complete messages'),
-    ('topic', 'missing topic /nav/odom'),
-    ('offset', 'beyond the end of bag'),
-])
-def test_replay_bad_bag_exits_nonzero_with_one_line(replay_bag, tmp_path, case, pattern):
+@pytest.mark.parametrize(('case', 'patterns'), [
+    ('missing', ['bag not found']),
+    ('truncated', ['truncated or corrupted .mcap file',
+                   '`wiener-mapping bag-recover BAG OUT` rewrites its complete messages']),
+    ('topic', ['missing topic /nav/odom']),
+    ('offset', ['beyond the end of bag']),
+], ids=['missing', 'truncated', 'topic', 'offset'])
+def test_replay_bad_bag_exits_nonzero_with_one_line(replay_bag, tmp_path, case, patterns):
     target: Path = replay_bag
     extra: list[object] = []
     if case == 'missing':
@@ -296,7 +296,8 @@ def test_replay_bad_bag_exits_nonzero_with_one_line(replay_bag, tmp_path, case, 
     assert res.returncode == 1, res
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith('bag_replay: error: '), res.stderr
-    assert pattern in lines[0]
+    for pattern in patterns:
+        assert pattern in lines[0], (pattern, lines[0])
     assert 'Traceback' not in res.stderr
 
 
