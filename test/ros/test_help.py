@@ -17,8 +17,9 @@ from wiener_mapping.ros.runner import wants_help
 from wiener_mapping_sim.sim_node import PARAMETERS as SIM_PARAMETERS
 
 #: Runs a module as ``python -m MODULE ARGS`` does, then reports whether ROS was ever
-#: initialised (rclpy's default context is valid only after rclpy.init) and whether the node
-#: imported scipy.stats (about 1.5 s of CPU at every start; stream/health.py avoids it).
+#: initialised (rclpy's default context is valid only after rclpy.init) and which of the
+#: packages a node does not need at start-up it imported (scipy.stats and scipy.optimize cost
+#: about 1.5 s and 0.5 s of CPU at every start, bench/node_startup.py).
 _PROBE = """
 import runpy, sys
 sys.argv = sys.argv[1:]
@@ -29,7 +30,8 @@ except SystemExit as stop:
     rc = stop.code
 import rclpy
 print('ROS-INITIALISED' if rclpy.ok() else 'ROS-NOT-INITIALISED', file=sys.stderr)
-print('SCIPY-STATS' if 'scipy.stats' in sys.modules else 'NO-SCIPY-STATS', file=sys.stderr)
+heavy = sorted({'scipy.stats', 'scipy.optimize'} & set(sys.modules))
+print('HEAVY-IMPORTS:' + ','.join(heavy), file=sys.stderr)
 sys.exit(rc)
 """
 
@@ -47,7 +49,7 @@ def test_help_lists_every_parameter_and_exits_without_starting_a_node(
     for key in parameters:
         assert f'  {key} (default' in out.stdout, key
     assert 'ROS-NOT-INITIALISED' in out.stderr, out.stderr
-    assert 'NO-SCIPY-STATS' in out.stderr, out.stderr
+    assert 'HEAVY-IMPORTS:\n' in out.stderr, out.stderr
 
 
 def test_help_after_ros_args_is_not_ours() -> None:

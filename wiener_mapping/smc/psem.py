@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.optimize import lsq_linear
 
 from wiener_mapping.models.base import MapModel, check_model
 from wiener_mapping.models.prior import box_bounds, check_inside_box
@@ -70,6 +69,9 @@ def psem_m_step(features: object, depths: object, variances: object, lower: obje
         c = (vec[:, keep].T @ gvec) / np.sqrt(lam[keep])
         if r.shape[0] == 0:
             return np.clip(0.5 * (lo + hi), lo, hi)
+    # imported here: scipy.optimize would add about 0.5 s of CPU to every node start-up
+    from scipy.optimize import lsq_linear
+
     res = lsq_linear(r, c, bounds=(lo, hi), method='bvls', tol=1e-12)
     return np.clip(res.x, lo, hi)
 
