@@ -41,6 +41,9 @@ CONFIG = FsPath(__file__).resolve().parents[2] / 'config' / 'estimator.yaml'
 
 N_SURVEY = 150        # pairs before the first refinement
 N_DURING = 60         # pairs published while it runs
+#: Start-up wait (s): a node's imports and discovery take tens of seconds on a loaded 2-core
+#: machine (15 s was exceeded there), so waits for a node to come up use this, not 15 s.
+STARTUP_S = 120.0
 # Refinement beat the filter in 18 of 20 seeds of this survey (median error ratio 0.15 at 150
 # pairs, 0.12 for this seed); the test is deterministic for the seed it uses.
 SEED = 5
@@ -169,7 +172,7 @@ class Session:
 
 @contextmanager
 def open_session(survey: Survey, params: dict[str, object], probe_name: str,
-                 startup: float = 15.0) -> Iterator[Session]:
+                 startup: float = STARTUP_S) -> Iterator[Session]:
     """Start the node with ``params``, a probe publishing its inputs and recording its outputs,
     and wait until they matched (at most ``startup`` s)."""
     with start_node(MODULE, params) as proc, ProbeNode(probe_name) as probe:
@@ -468,7 +471,7 @@ def test_sensor_data_qos_superseding_cancelling_and_sigint_during_a_refine() -> 
         probe.wait_for(lambda: (s.vel_pub.get_subscription_count() > 0
                                 and s.dep_pub.get_subscription_count() > 0
                                 and probe.node.count_publishers(f'{NODE}/pose') > 0),
-                       what='matching with estimator_node', process=proc)
+                       STARTUP_S, what='matching with estimator_node', process=proc)
         # Best effort may lose the first messages while discovery completes on the node's side:
         # pace by rate, not by a count of answers that might never come, and keep going (up to
         # the whole survey) until enough have arrived.
@@ -517,8 +520,8 @@ def test_yaml_config_loads_refuses_early_refine_and_stops_on_sigterm() -> None:
     with start_node(MODULE, params_file=CONFIG) as proc, ProbeNode('yaml_probe') as probe:
         params = probe.node.create_client(GetParameters, f'{NODE}/get_parameters')
         refine = probe.node.create_client(Trigger, f'{NODE}/refine')
-        probe.wait_for(lambda: params.service_is_ready() and refine.service_is_ready(), 15.0,
-                       what='estimator_node services', process=proc)
+        probe.wait_for(lambda: params.service_is_ready() and refine.service_is_ready(),
+                       STARTUP_S, what='estimator_node services', process=proc)
         names = ['velocity_frame', 'depth_frame', 'qos_depth', 'prior_upper',
                  'velocity_integration']
         future = params.call_async(GetParameters.Request(names=names))
@@ -551,7 +554,7 @@ def test_yaml_config_loads_refuses_early_refine_and_stops_on_sigterm() -> None:
 def test_invalid_parameters_exit_with_one_clear_line(params: dict[str, object],
                                                      message: str) -> None:
     with start_node(MODULE, params) as proc:
-        rc = proc.wait(30.0)
+        rc = proc.wait(STARTUP_S)
         err = proc.stderr_text()
     assert rc == 2, err
     assert 'Traceback' not in err

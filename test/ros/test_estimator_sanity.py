@@ -22,8 +22,6 @@ from wiener_mapping.stream.mapper import NS_PER_S
 # a stamp outlier must not move the estimate by more than this (m); the node and the offline
 # pipeline process the same good messages, so they agree to rounding
 MAX_MOVE_M = 0.1
-#: Startup wait (s): imports and discovery take tens of seconds on a loaded 2-core machine.
-STARTUP_S = 120.0
 
 
 @pytest.fixture(scope='module')
@@ -32,7 +30,7 @@ def session() -> Iterator[Session]:
                               time_jump_threshold=5.0)
     params = node_params(survey.config, diagnostics_rate_hz=20.0, path_rate_hz=1.0,
                          map_rate_hz=0.2)
-    with open_session(survey, params, 'sanity_test', STARTUP_S) as s:
+    with open_session(survey, params, 'sanity_test') as s:
         s.publish_pairs(40)
         s.wait_updates()
         yield s
