@@ -125,9 +125,10 @@ def summary(path: Path, by: str, labels: list[str]) -> None:
         if r['kind'] == 'test' and r['label'] in labels:
             table[r[key]][r['label']] += r['cpu_s']
     first = labels[0]
-    print(f'{by:<70}' + ''.join(f'{lab:>12}' for lab in labels))
+    width = max(12, *(len(lab) + 2 for lab in labels))
+    print(f'{by:<70}' + ''.join(f'{lab:>{width}}' for lab in labels))
     for name in sorted(table, key=lambda n: -table[n].get(first, 0.0)):
-        print(f'{name[-70:]:<70}' + ''.join(f'{table[name].get(lab, 0.0):12.1f}'
+        print(f'{name[-70:]:<70}' + ''.join(f'{table[name].get(lab, 0.0):{width}.1f}'
                                           for lab in labels))
     for lab in labels:
         tests = sum(v.get(lab, 0.0) for v in table.values())
