@@ -96,3 +96,15 @@ def test_the_decision_by_the_bounds_is_the_quadrature_s() -> None:
     # ERROR for some that the exact test clears
     lam_max = np.linalg.eigvalsh(P)[:, -1]
     assert np.any((np.exp(-1.125 / np.maximum(lam_max, 1e-300)) > 0.05) & ~exact)
+
+
+def test_non_finite_inputs_give_one_or_nan_without_warnings() -> None:
+    # an overflowed covariance or offset: the truth is anywhere (1); a NaN tells nothing (NaN);
+    # the finite entries of the same batch keep their values
+    good = np.array([[0.3, 0.05], [0.05, 0.2]])
+    P = np.stack([good, [[np.inf, 0.0], [0.0, 0.1]], [[np.nan, 0.0], [0.0, 0.1]], good])
+    b = np.array([[0.2, -0.1], [0.0, 0.0], [0.0, 0.0], [np.inf, 0.0]])
+    got = disk_exceedance(b, P, 1.5)        # warnings are errors in this suite
+    assert got[0] == pytest.approx(float(disk_exceedance(b[0], good, 1.5)), abs=0.0)
+    assert got[1] == 1.0 and np.isnan(got[2]) and got[3] == 1.0
+    assert 0.0 < got[0] < 1.0

@@ -96,6 +96,19 @@ def _level_for(cov: np.ndarray, accuracy: float = 1.5) -> tuple[int, tuple[str, 
     return got.level, got.codes, got.position_radius
 
 
+@pytest.mark.parametrize('bad', [math.nan, math.inf])
+def test_a_non_finite_position_covariance_is_an_error(bad: float) -> None:
+    # NaN compares False with every threshold, so without its own test it would read as OK
+    level, codes, _ = _level_for(np.array([[bad, 0.0], [0.0, 0.1]]))
+    assert level == ERROR and codes[0] == 'position_std'
+    h = HealthMonitor()
+    for _ in range(60):
+        h.observe(0.1, np.array([[bad, 0.0], [0.0, 0.1]]), 0.1)
+    assert 'not finite' in h.assess().reasons[0]
+    level, _, _ = _level_for(0.01 * np.eye(2))      # the same stream, finite: no error
+    assert level < ERROR
+
+
 def test_the_accuracy_level_is_the_probability_of_being_farther_than_the_accuracy() -> None:
     # the real-seabed bench's lost runs: sqrt(tr P) = 2.4 m, so sqrt(lambda_max) = 1.7 m is
     # under the 2 m position-std warning, but the 95 % radius 2.45 * 1.7 = 4.2 m is not 1.5 m

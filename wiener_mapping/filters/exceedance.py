@@ -41,13 +41,27 @@ _NODES, _WEIGHTS = np.polynomial.legendre.leggauss(QUADRATURE_NODES)
 def disk_exceedance(offsets: object, covariances: object, radius: float) -> np.ndarray:
     """``P(‖b + e‖ > r)`` for ``e ~ N(0, P)`` (module docstring): ``offsets`` ``b`` ``(..., 2)``
     (m), ``covariances`` ``P`` ``(..., 2, 2)`` (m², symmetric positive semi-definite),
-    ``radius`` ``r`` (m, > 0); returns ``(...)`` probabilities in [0, 1]."""
+    ``radius`` ``r`` (m, > 0); returns ``(...)`` probabilities in [0, 1]: 1 where an offset
+    or a variance is infinite (and none is NaN), NaN where one is NaN, without warnings."""
     r = float(radius)
     if not r > 0.0:
         msg = f'radius: expected a positive radius in m, got {radius}'
         raise ValidationError(msg)
     b = np.asarray(offsets, dtype=float)
     P = np.asarray(covariances, dtype=float)
+    nan = np.isnan(P).any(axis=(-2, -1)) | np.isnan(b).any(axis=-1)
+    unbounded = ~np.isfinite(P).all(axis=(-2, -1)) | ~np.isfinite(b).all(axis=-1)
+    if np.any(unbounded):
+        # a lost filter's covariance can overflow: the truth is then anywhere, so outside the
+        # disk with probability 1; a NaN tells nothing. The quadrature runs on finite stand-ins.
+        inside = np.asarray(_finite_exceedance(np.where(np.isfinite(b), b, 0.0),
+                                               np.where(np.isfinite(P), P, 0.0), r))
+        return np.where(nan, np.nan, np.where(unbounded, 1.0, inside))
+    return _finite_exceedance(b, P, r)
+
+
+def _finite_exceedance(b: np.ndarray, P: np.ndarray, r: float) -> np.ndarray:
+    """:func:`disk_exceedance` of finite offsets and covariances."""
     a, d = P[..., 0, 0], P[..., 1, 1]
     off = 0.5 * (P[..., 0, 1] + P[..., 1, 0])
     # the eigen-decomposition of a symmetric 2×2 in closed form: λ = (a + d)/2 ± ρ, the major

@@ -588,7 +588,10 @@ class HealthMonitor:
         elif n >= min(th.window, 10) and share >= th.gated_warn:
             warns.append(('gated', f'inconsistent: {100 * share:.0f} % of the last {n} depths '
                           'gated'))
-        if std > th.position_std_error:
+        if not math.isfinite(std):
+            # a NaN covariance compares False with every threshold: it must not read as OK
+            errors.append(('position_std', 'lost: the position covariance is not finite'))
+        elif std > th.position_std_error:
             errors.append(('position_std', f'lost: position std {std:.3g} m '
                            f'(> {th.position_std_error:g} m)'))
         elif std > th.position_std_warn:
