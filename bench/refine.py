@@ -45,8 +45,10 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
+import pickle
 import platform
 import sys
 import time
@@ -737,26 +739,83 @@ def _survey_with_mapper(terrain: str, seed: int, beams: int, duration_s: float |
     return record, made[0], truth
 
 
+#: Online runs of :func:`beams_one`, pickled (gitignored): the refinement variants of one
+#: survey are compared on the identical online run without mapping it again.
+BEAMS_CACHE = ROOT / 'bench' / 'results' / 'cache'
+#: The refinement's model of a ping's beams, recorded with each run: ``correlated``, their
+#: residuals correlated within the ping (docs/refinement.md §11.2); the records made before
+#: the field treated them as ``independent``.
+BEAM_MODEL = 'correlated'
+
+
+def _online_beams(terrain: str, seed: int, beams: int, duration_s: float | None,
+                  settings: dict[str, Any]) -> tuple[dict[str, Any], RefineTask, np.ndarray]:
+    """The online run of one multibeam survey and its refine window: ``(the run's figures,
+    the window's task, the true sonar position at each window sample)``, from
+    :data:`BEAMS_CACHE` when this survey (terrain, seed, beams, duration, settings) was mapped
+    before."""
+    key = json.dumps([terrain, seed, beams, duration_s, settings], sort_keys=True)
+    name = f'beams_{terrain}_{seed}_{beams}_{hashlib.sha1(key.encode()).hexdigest()[:12]}.pkl'
+    path = BEAMS_CACHE / name
+    if path.exists():
+        with path.open('rb') as fh:
+            cached = pickle.load(fh)
+        if cached['key'] == key:
+            return cached['online'], cached['task'], cached['true']
+    online, mapper, truth = _survey_with_mapper(terrain, seed, beams, duration_s, settings)
+    job = mapper.begin_refine()
+    job.cancel()
+    task = job.task
+    true = np.array([truth[s] for s in task.stamps_ns.tolist()])
+    BEAMS_CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp')
+    with tmp.open('wb') as fh:
+        pickle.dump({'key': key, 'online': online, 'task': task, 'true': true}, fh)
+    tmp.replace(path)
+    return online, task, true
+
+
+def thin_soundings(snd: Any, ping_beams: int) -> Any:
+    """The soundings with at most ``ping_beams`` beams per sample, chosen as the refine window
+    chooses them (evenly spread over the sample's beams, ``stream/refine_window.py``): the
+    window of a mapper with ``refine_ping_beams = ping_beams`` from one that kept more."""
+    from wiener_mapping.record import Soundings  # noqa: PLC0415
+
+    counts = np.bincount(snd.samples)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    keep = np.concatenate([
+        s + (np.arange(b) if ping_beams == 0 or b <= ping_beams else
+             np.unique(np.round(np.linspace(0, b - 1, ping_beams)).astype(int)))
+        for s, b in zip(starts.tolist(), counts.tolist())])
+    return Soundings(snd.samples[keep], snd.depths[keep], snd.variances[keep],
+                     snd.offsets[keep])
+
+
 def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None = None,
-              settings: dict[str, Any] | None = None, nadir: bool = False) -> dict[str, Any]:
+              settings: dict[str, Any] | None = None, nadir: bool = False,
+              ping_beams: int | None = None, online_only: bool = False) -> dict[str, Any]:
     """One survey of ``bench/real_seabed.py beams`` (15 min, 60 m box, ``beams`` beams over
     120°, 0: the altimeter) mapped online with the local model, its refine window refined as
     ``~/refine`` does: map RMSE over the box (0.5 m grid), path RMSE and median NEES at the
     window's samples, iterations, CPU and wall seconds of the refinement.
 
     ``settings``: the mapper's (default :data:`BEAM_SETTINGS` for a multibeam, the file's for
-    ``beams = 0``). ``nadir``: refine from the beam nearest to nadir of each ping only."""
+    ``beams = 0``). ``nadir``: refine from the beam nearest to nadir of each ping only.
+    ``ping_beams``: refine from at most this many beams of each ping (the window's
+    ``refine_ping_beams``; None: the mapper's, 32). ``online_only``: map (and cache) the
+    online run, no refinement: the online figures only."""
     import real_seabed as rs    # noqa: PLC0415
 
     if settings is None:
         settings = BEAM_SETTINGS if beams else {}
-    online, mapper, truth = _survey_with_mapper(terrain, seed, beams, duration_s, settings)
-    job = mapper.begin_refine()
-    job.cancel()
-    task = job.task
+    online, task, true = _online_beams(terrain, seed, beams, duration_s, settings)
+    if online_only:
+        return {'terrain': terrain, 'seed': seed, 'beams': beams, 'online_only': True,
+                'online_map_rmse': online['map_rmse']}
     if nadir:
         task = dataclasses.replace(task, soundings=None)
-    true = np.array([truth[s] for s in task.stamps_ns.tolist()])
+    elif ping_beams is not None and task.soundings is not None:
+        task = dataclasses.replace(task, soundings=thin_soundings(task.soundings, ping_beams))
     c0 = time.process_time()
     est, seconds = run_task(task)
     cpu = time.process_time() - c0
@@ -767,7 +826,8 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
         'terrain': terrain, 'seed': seed, 'beams': beams, 'nadir': bool(nadir and beams),
         'settings': settings, 'duration': online['duration'], 'K': task.model.size,
         'pairs': task.samples, 'refined_beams': n_beams,
-        'online_run_map_rmse': online['map_rmse'],
+        'ping_beams': None if nadir or not beams else (32 if ping_beams is None else ping_beams),
+        'beam_model': BEAM_MODEL, 'online_run_map_rmse': online['map_rmse'],
         'online_run_position_rmse': online['position_rmse'],
         'online_run_nees_median': online['nees_median'],
         'online_map_rmse': online['map_rmse']}
@@ -782,26 +842,40 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     return out
 
 
-def _beams_task(task: tuple[str, int, int, float | None, bool]) -> dict[str, Any]:
-    terrain, seed, beams, duration, nadir = task
-    return beams_one(terrain, seed, beams, duration, nadir=nadir)
+def _beams_task(task: tuple[str, int, int, float | None, bool, int | None, bool]
+                ) -> dict[str, Any]:
+    terrain, seed, beams, duration, nadir, ping_beams, online_only = task
+    return beams_one(terrain, seed, beams, duration, nadir=nadir, ping_beams=ping_beams,
+                     online_only=online_only)
+
+
+def _beam_group(r: dict[str, Any]) -> tuple[str, int, bool, int, str]:
+    """A record's row of the table: terrain, beams, nadir, beams refined per ping (the
+    window's 32 on records made before the field) and the refinement's beam model (records
+    made before the field: ``independent``)."""
+    ping = r.get('ping_beams', 32)
+    return (r['terrain'], int(r['beams']), bool(r['nadir']),
+            0 if ping is None or r['nadir'] or not r['beams'] else int(ping),
+            r.get('beam_model', 'independent'))
 
 
 def beams_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: one row per (terrain, beams, nadir), medians over the seeds."""
-    groups: dict[tuple[str, int, bool], list[dict[str, Any]]] = defaultdict(list)
+    groups: dict[tuple[str, int, bool, int, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        groups[(r['terrain'], int(r['beams']), bool(r['nadir']))].append(r)
-    lines = ['| terrain | beams (refined from) | runs | pairs | map RMSE online '
+        if not r.get('online_only'):
+            groups[_beam_group(r)].append(r)
+    lines = ['| terrain | beams (refined from) | beam model | runs | pairs | map RMSE online '
              '→ refined, m | map better | path RMSE online → refined, m | path ratio | NEES '
-             'online → refined | iterations | CPU s | load |', '|' + '---|' * 12]
-    for (terrain, beams, nadir), g in sorted(groups.items()):
+             'online → refined | iterations | CPU s | load |', '|' + '---|' * 13]
+    for (terrain, beams, nadir, ping, model), g in sorted(groups.items()):
         def med(f: str, g: list[dict[str, Any]] = g) -> float:
             return _median([r[f] for r in g])
         better = 100 * np.mean([r['refined_map_rmse'] <= r['online_map_rmse'] for r in g])
-        source = 'altimeter' if not beams else ('nadir beam' if nadir else 'all beams')
+        source = 'altimeter' if not beams else ('nadir beam' if nadir else f'{ping} a ping')
         lines.append(
-            f'| {terrain} | {beams} ({source}) | {len(g)} | {med("pairs"):.0f} | '
+            f'| {terrain} | {beams} ({source}) | {model if beams and not nadir else ""} | '
+            f'{len(g)} | {med("pairs"):.0f} | '
             f'{med("online_map_rmse"):.3f} → {med("refined_map_rmse"):.3f} | {better:.0f} % | '
             f'{med("online_path_rmse"):.3f} → {med("refined_path_rmse"):.3f} | '
             f'{_median([r["refined_path_rmse"] / r["online_path_rmse"] for r in g]):.2f} | '
@@ -814,15 +888,31 @@ def beams_table(rows: list[dict[str, Any]]) -> str:
 
 def cmd_beams(a: argparse.Namespace) -> int:
     """Multibeam rows: :func:`beams_one` per terrain, seed and beam count, then the table."""
-    done = {(r['terrain'], r['seed'], r['beams'], r['nadir'], r['duration'])
-            for r in sv.load(a.results)}
     import real_seabed as rs    # noqa: PLC0415
     duration = rs.DURATION_S if a.duration is None else a.duration
-    tasks = [(t, seed, b, a.duration, a.nadir) for t in a.terrains
+    if a.online_only:
+        tasks = [(t, seed, b, a.duration, False, None, True) for t in a.terrains
+                 for seed in range(a.first_seed, a.seeds) for b in a.beams]
+        results = run_tasks(_beams_task, tasks, workers=a.workers, scheduler=a.scheduler,
+                            nice=a.nice)
+        failures = 0
+        for done in results:
+            if done.error is not None:
+                failures += 1
+                print(f'error: {done.task}: {done.error!r}', file=sys.stderr)
+            else:
+                print(json.dumps(done.result), flush=True)
+        return 1 if failures else 0
+    done = {(r['terrain'], r['seed'], r['duration']) + _beam_group(r)[1:]
+            for r in sv.load(a.results) if not r.get('online_only')}
+    tasks = [(t, seed, b, a.duration, a.nadir, a.ping_beams) for t in a.terrains
              for seed in range(a.first_seed, a.seeds) for b in a.beams
-             if (t, seed, b, a.nadir and b > 0, duration) not in done]
-    failures = _append(a.results, run_tasks(_beams_task, tasks, workers=a.workers,
-                                            scheduler=a.scheduler, nice=a.nice),
+             if (t, seed, duration, b, a.nadir and b > 0,
+                 0 if a.nadir or not b else (32 if a.ping_beams is None else a.ping_beams),
+                 BEAM_MODEL) not in done]
+    failures = _append(a.results, run_tasks(_beams_task, [t + (False,) for t in tasks],
+                                            workers=a.workers, scheduler=a.scheduler,
+                                            nice=a.nice),
                        len(tasks), a.quiet)
     print(beams_table(sv.load(a.results)))
     return 1 if failures else 0
@@ -1086,6 +1176,10 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--first-seed', type=int, default=0)
     q.add_argument('--duration', type=float, default=None,
                    help='simulated seconds (default the 15-minute survey)')
+    q.add_argument('--ping-beams', type=int, default=None,
+                   help='refine from at most this many beams a ping (default the window\'s 32)')
+    q.add_argument('--online-only', action='store_true',
+                   help='map and cache the online runs only (results/cache/), no refinement')
     q.add_argument('--nadir', action='store_true',
                    help='refine from the beam nearest to nadir of each ping only')
     q.add_argument('--results', type=Path, default=BEAMS,

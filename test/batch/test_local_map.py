@@ -363,3 +363,105 @@ def test_soundings_are_validated() -> None:
     with pytest.raises(ValidationError, match='every'):
         _refine(rec, true, soundings=Soundings(np.arange(n + 1), np.zeros(n + 1),
                                                np.ones(n + 1), np.zeros((n + 1, 2))))
+
+
+def _ping_covariance(snd: Soundings, r: np.ndarray, rho: np.ndarray, sb2: float, lam: float
+                     ) -> np.ndarray:
+    """``blockdiag_t C_t`` built entry by entry: ``r_i`` on the diagonal, ``σ_b²(exp(−|o_i −
+    o_j|/λ) − ρ_iρ_j)`` between two beams of one sample, 0 between samples."""
+    n = len(snd)
+    c = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                c[i, j] = r[i]
+            elif snd.samples[i] == snd.samples[j]:
+                d = math.hypot(*(snd.offsets[i] - snd.offsets[j]))
+                c[i, j] = sb2 * (math.exp(-d / lam) - rho[i] * rho[j])
+    return c
+
+
+def test_whitened_ping_normal_equations_equal_the_dense_gls() -> None:
+    """Each ping's rows whitened by the Cholesky factor of its ``C_t`` give the normal
+    equations, the solution and the covariances of the dense generalized least squares
+    ``Λ0 + JᵀC⁻¹J`` with ``C`` built entry by entry, and the whitened residuals' squared norm is
+    ``eᵀC⁻¹e``, to rounding (docs/refinement.md §11.2)."""
+    rec, true, theta = _survey(1, n=40)
+    snd = _pings(rec, true, theta, 1)
+    mean, var = _prior()
+    sb, lam = 0.3, 2.0
+    rho = np.exp(-np.hypot(snd.offsets[:, 0], snd.offsets[:, 1]) / lam)
+    r = snd.variances + sb * sb * (1.0 - rho * rho)
+    cov = _ping_covariance(snd, r, rho, sb * sb, lam)
+    wh = lm._whitening(snd, r, rho, sb * sb, lam)
+    np.testing.assert_allclose(wh.toarray() @ cov @ wh.toarray().T, np.eye(len(snd)),
+                               rtol=0, atol=1e-11)
+    prior = lm._Prior(rec, true[0], 1e-4 * np.eye(2), Q * np.eye(2), sb, lam)
+    trees = lm._trees(MODEL)
+    raw = lm._Design(MODEL, trees, true, theta, snd, rho)
+    design = lm._Design(MODEL, trees, true, theta, snd, wh @ rho, wh)
+    np.testing.assert_array_equal(design.features, raw.features)
+    nbeam, nb, t1 = len(snd), prior.nb, len(rec)
+    ne = lm._Normal(prior, design, np.ones(nbeam), var[design.features])
+    jac = np.zeros((nbeam, nb * t1))
+    for i, t in enumerate(snd.samples):
+        jac[i, nb * t:nb * t + 2] = raw.grad[i]
+        jac[i, nb * t + 2] = rho[i]
+    jj = np.hstack([jac, raw.phi.toarray()])
+    cinv = np.linalg.inv(cov)
+    full = jj.T @ cinv @ jj
+    full[:nb * t1, :nb * t1] += _dense(prior.diag, prior.sub)
+    full[nb * t1:, nb * t1:] += np.diag(1.0 / var[design.features])
+    got = np.block([[_dense(ne.diag, prior.sub), ne.border.toarray()],
+                    [ne.border.toarray().T, ne.info_theta]])
+    np.testing.assert_allclose(got, full, rtol=1e-10, atol=1e-8)
+    z = snd.depths + np.einsum('ti,ti->t', raw.grad, true[snd.samples])
+    eta = jj.T @ cinv @ z
+    eta[:nb * t1] += prior.eta.ravel()
+    eta[nb * t1:] += mean[design.features] / var[design.features]
+    ref = np.linalg.solve(full, eta)
+    u, th = ne.solve(wh @ z, mean[design.features])
+    np.testing.assert_allclose(np.concatenate([u.ravel(), th]), ref, rtol=0, atol=1e-8)
+    inv = np.linalg.inv(full)
+    sig, pos = ne.covariances()
+    np.testing.assert_allclose(sig, inv[nb * t1:, nb * t1:], rtol=0, atol=1e-10)
+    ref_pos = np.array([inv[nb * t:nb * t + 2, nb * t:nb * t + 2] for t in range(t1)])
+    np.testing.assert_allclose(pos, ref_pos, rtol=0, atol=1e-10)
+    ub = np.zeros((t1, nb))
+    ub[:, :2] = true
+    ub[:, 2] = np.random.default_rng(3).normal(0.0, sb, t1)
+    e = lm._residuals(raw, snd.depths, ub)
+    ew = lm._residuals(design, wh @ snd.depths, ub)
+    assert float(ew @ ew) == pytest.approx(float(e @ cinv @ e), rel=1e-10)
+
+
+def test_beams_at_one_footprint_count_as_one_depth() -> None:
+    """A ping of B beams all at the same footprint carries one depth's information: with the
+    beams' residual correlated within the ping, ``C_t = r I + σ_b²(1 − ρ²) 11ᵀ``, the refinement
+    equals that of one beam there with the mean depth and its own variance ``r/B`` (to which
+    the refinement adds ``σ_b²(1 − ρ²)``), to rounding. Treated as independent (the model
+    before docs/refinement.md §11.2) the same ping carried ``B/(r + σ_b²(1 − ρ²))``, here 7
+    times ``1/(r/B + σ_b²(1 − ρ²))``, and the poses' covariances were far smaller."""
+    rec, true, theta = _survey(3, n=150)
+    n, b, sb, lam = len(rec), 8, 0.3, 2.0
+    off = np.array([0.0, 1.0])
+    rng = np.random.default_rng(30)
+    samples = np.repeat(np.arange(n), b)
+    depth = MODEL.features(true[samples] + off) @ theta + math.sqrt(R) * rng.standard_normal(n * b)
+    ping = Soundings.create(samples, depth, np.full(n * b, R), np.tile(off, (n * b, 1)), n)
+    one = Soundings.create(np.arange(n), depth.reshape(n, b).mean(axis=1), np.full(n, R / b),
+                           np.tile(off, (n, 1)), n)
+    kw = {'residual_std': sb, 'residual_length': lam, 'saturation': None, 'max_iterations': 5}
+    many = _refine(rec, true, soundings=ping, **kw)
+    single = _refine(rec, true, soundings=one, **kw)
+    assert many.iterations == single.iterations
+    np.testing.assert_allclose(many.states, single.states, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(many.theta, single.theta, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(many.states_cov, single.states_cov, rtol=1e-8, atol=1e-12)
+
+
+def test_the_marginalized_map_refuses_correlated_beams() -> None:
+    rec, true, theta = _survey(1, n=20)
+    snd = _pings(rec, true, theta, 1)
+    with pytest.raises(ValidationError, match='marginal_map'):
+        _refine(rec, true, soundings=snd, residual_std=0.3, marginal_map=True)

@@ -136,6 +136,40 @@ def _to_samples(a: np.ndarray, samples: np.ndarray | None, t1: int) -> np.ndarra
     return out
 
 
+def _whitening(snd: Soundings, r: np.ndarray, rho: np.ndarray, sb2: float, lam: float
+               ) -> sparse.csr_matrix:
+    """``L⁻¹`` (block diagonal over the samples, lower triangular blocks) with ``L_t L_tᵀ = C_t``,
+    ``C_t = diag(r_ti) + σ_b²(E_t − ρ_tρ_tᵀ)`` off its diagonal, ``E_ij = exp(−|o_ti − o_tj|/λ)``:
+    the covariance of a ping's beam residuals beyond ``ρ_ti b_t`` (docs/refinement.md §11.2).
+    ``r`` is each beam's whole variance (the diagonal of ``C_t``, its own residual part
+    ``σ_b²(1 − ρ²)`` included). The factors are formed batched over the samples with the same
+    number of beams."""
+    n = len(snd)
+    counts = np.bincount(snd.samples)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    rows, cols, vals = [], [], []
+    for b in np.unique(counts).tolist():
+        idx = starts[counts == b][:, None] + np.arange(b)                  # (g, b) beams
+        o = snd.offsets[idx]
+        dist = np.hypot(o[:, :, None, 0] - o[:, None, :, 0], o[:, :, None, 1] - o[:, None, :, 1])
+        p = rho[idx]
+        c = sb2 * (np.exp(-dist / lam) - p[:, :, None] * p[:, None, :])
+        ii = np.arange(b)
+        c[:, ii, ii] = r[idx]
+        try:
+            low = np.linalg.cholesky(c)
+        except np.linalg.LinAlgError:
+            msg = 'a ping\'s beam covariance in the local refinement is not positive definite'
+            raise EstimatorError(msg) from None
+        inv = np.linalg.solve(low, np.broadcast_to(np.eye(b), c.shape))
+        li, lj = np.tril_indices(b)
+        rows.append(idx[:, li].ravel())
+        cols.append(idx[:, lj].ravel())
+        vals.append(inv[:, li, lj].ravel())
+    return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(n, n))
+
+
 class _Design:
     """The depths' model at a linearization point: ``h_i = θ_0 + Σ_c θ_c g_c(x_t + o_i)`` for
     each beam ``i`` of sample ``t``, its gradient in ``x_t`` and the sparse feature rows over the
@@ -143,8 +177,10 @@ class _Design:
 
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
                  x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None,
-                 rho: np.ndarray | None = None) -> None:
-        # the residual's weight in each beam (None: 1, every beam at the vehicle)
+                 rho: np.ndarray | None = None, whiten: sparse.csr_matrix | None = None
+                 ) -> None:
+        # the residual's weight in each beam (None: 1, every beam at the vehicle; whitened
+        # with the rows when ``whiten`` is given)
         self.rho = rho
         # ``samples`` None marks one beam per sample at offset 0: every per-beam array is
         # then a per-sample one (the single-beam arithmetic, unchanged)
@@ -185,6 +221,11 @@ class _Design:
             shape=(t1, self.features.size))
         self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
                               np.bincount(r, np.concatenate(gy), t1)], axis=1)
+        if whiten is not None:
+            # rows L_t⁻¹[φ̄; ḡ] of each ping (docs/refinement.md §11.2); the depth below is
+            # then the whitened h̃ = L_t⁻¹h
+            self.phi = (whiten @ self.phi).tocsr()
+            self.grad = whiten @ self.grad
         self.depth = self.phi @ theta[self.features]
         self._pairs = (r, c, v, dx, dy, wd)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None
@@ -436,6 +477,12 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
         # weight ρ = exp(−|o|/λ) and adds its own part σ_b²(1 − ρ²) (docs/refinement.md §11)
         rho = np.exp(-np.hypot(snd.offsets[:, 0], snd.offsets[:, 1]) / lam)
         r = r + sb2 * (1.0 - rho * rho)
+    # the beams of one ping see one residual field: correlated beyond ρ b (§11.2)
+    correlated = rho is not None and not snd.single
+    if correlated and marginal:
+        msg = ('marginal_map: not available with the correlated beams of multibeam pings '
+               '(docs/refinement.md §11.2)')
+        raise ValidationError(msg)
     u = np.zeros((t1, nb))
     u[:, :2] = x
     norms: list[float] = []
@@ -451,15 +498,20 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
             fine[0] = False
             theta = theta.copy()
             theta[fine] = mu0[fine]
+        ys, rs, rhos, whiten = y, r + extra, rho, None
+        if correlated:
+            # whitened rows: unit variances, the Huber loss on the whitened residuals
+            whiten = _whitening(snd, rs, rho, sb2, lam)
+            ys, rs, rhos = whiten @ y, np.ones_like(y), whiten @ rho
         u, theta, design, e, its, conv, cost = _gauss_newton(
-            model, trees, snd, rho, y, r + extra, prior, u, theta, mu0, var0,
+            model, trees, snd, rhos, ys, rs, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
-            norms, marginal, should_stop)
+            norms, marginal, should_stop, whiten)
         it_total += its
         converged = conv
     # covariances at the solution
     f = design.features
-    w = _weights(e, r, kappa) / r
+    w = _weights(e, rs, kappa) / rs
     solve = _Normal(prior, design, w, var0[f])
     theta_cov_f, states_cov = solve.covariances()
     theta_cov = np.diag(var0)
@@ -474,7 +526,7 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
     log_det = float(np.sum(np.log(np.diagonal(solve.map_factor()[0])))
                     - 0.5 * np.sum(np.log(var0[untouched])))
     return SurveyEstimate(theta=theta, theta_cov=theta_cov, states=u[:, :2].copy(),
-                          states_cov=states_cov, weights=w * r, iterations=it_total,
+                          states_cov=states_cov, weights=w * rs, iterations=it_total,
                           converged=converged, step_norms=np.array(norms),
                           seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det)
 
@@ -493,7 +545,8 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                   u: np.ndarray,
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
                   eps: float, cap: int, norms: list[float], marginal: bool,
-                  should_stop: Callable[[], bool] | None
+                  should_stop: Callable[[], bool] | None,
+                  whiten: sparse.csr_matrix | None = None
                   ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool, float]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
     ``(u, θ, design, residuals, iterations, converged, J)``; appends each iteration's step
@@ -502,8 +555,11 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
     docs/refinement.md §10): its Gauss–Newton quadratic enters the path blocks, and the line
-    search is on the cost with it."""
-    design = _Design(model, trees, u[:, :2], theta, snd, rho)
+    search is on the cost with it.
+
+    ``whiten``: the pings' ``L⁻¹`` (:func:`_whitening`); ``y``, ``r`` and ``rho`` are then the
+    whitened depths, ones and the whitened ρ, and every design's rows are whitened alike."""
+    design = _Design(model, trees, u[:, :2], theta, snd, rho, whiten)
     e = _residuals(design, y, u)
     cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
     converged = False
@@ -539,7 +595,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             u_try = u + alpha * du
             th_try = theta.copy()
             th_try[f] += alpha * dth
-            d_try = _Design(model, trees, u_try[:, :2], th_try, snd, rho)
+            d_try = _Design(model, trees, u_try[:, :2], th_try, snd, rho, whiten)
             e_try = _residuals(d_try, y, u_try)
             c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
             total = c_try
