@@ -100,7 +100,7 @@ def test_normal_equations_solve_and_covariances_equal_the_dense_reference() -> N
     nb, t1 = prior.nb, len(rec)
     uu = _dense(ne.diag, prior.sub)
     border = ne.border.toarray()
-    full = np.block([[uu, border], [border.T, ne.info_theta]])
+    full = np.block([[uu, border], [border.T, ne.info_theta.toarray()]])
     z = rec.depths + np.einsum('ti,ti->t', design.grad, true)
     eta = np.concatenate([(prior.eta + ne.ju * (w * z)[:, None]).ravel(),
                           mean[design.features] / var[design.features] + design.phi.T @ (w * z)])
@@ -413,7 +413,7 @@ def test_whitened_ping_normal_equations_equal_the_dense_gls() -> None:
     full[:nb * t1, :nb * t1] += _dense(prior.diag, prior.sub)
     full[nb * t1:, nb * t1:] += np.diag(1.0 / var[design.features])
     got = np.block([[_dense(ne.diag, prior.sub), ne.border.toarray()],
-                    [ne.border.toarray().T, ne.info_theta]])
+                    [ne.border.toarray().T, ne.info_theta.toarray()]])
     np.testing.assert_allclose(got, full, rtol=1e-10, atol=1e-8)
     z = snd.depths + np.einsum('ti,ti->t', raw.grad, true[snd.samples])
     eta = jj.T @ cinv @ z

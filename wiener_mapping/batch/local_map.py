@@ -269,11 +269,12 @@ class _Design:
         return self._rows
 
 
-def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> np.ndarray:
+def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> sparse.csc_matrix:
     """``Λθθ = diag(1/τ²) + Σ_t w_t φ_tφ_tᵀ`` over the design's features: the map's precision
-    given the path."""
+    given the path (sparse: it couples only bumps that share a ping, and the sparse LU takes
+    it as it is; the dense form is made only where a dense factor is needed)."""
     wphi = sparse.diags(w) @ design.phi
-    return (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0_f)
+    return (design.phi.T @ wphi + sparse.diags(1.0 / var0_f)).tocsc()
 
 
 def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -285,12 +286,13 @@ def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
         raise EstimatorError(msg) from None
 
 
-def _conditional_map_cov(design: _Design, info: np.ndarray, var0: np.ndarray) -> np.ndarray:
+def _conditional_map_cov(design: _Design, info: sparse.csc_matrix, var0: np.ndarray
+                         ) -> np.ndarray:
     """``Σθ|u = Λθθ⁻¹`` over all K features (m²) from the precision ``info`` over the design's
     features (:func:`_map_information`): the map's covariance given the current path and
     residual (features no depth reaches keep their prior variance, uncorrelated)."""
     f = design.features
-    fac = _cholesky(info)
+    fac = _cholesky(info.toarray())
     sig = np.diag(var0)
     inner = cho_solve(fac, np.eye(f.size), check_finite=False)
     sig[np.ix_(f, f)] = 0.5 * (inner + inner.T)
@@ -620,6 +622,28 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     return u, theta, design, e, it, converged, cost
 
 
+def _border(phi: sparse.csr_matrix, wju: np.ndarray, samples: np.ndarray | None, t1: int
+            ) -> sparse.csr_matrix:
+    """``Λuθ`` (``nb·(T+1) × F``): row ``nb·t + k`` is ``Σ_i wju_ik φ_i`` over the beams ``i`` of
+    sample ``t`` (``wju`` the beams' weighted regressors on ``u_t``; ``samples`` None: beam
+    ``i`` is sample ``i``)."""
+    nb = wju.shape[1]
+    if samples is None:
+        # one beam per sample: no sums, the entries placed directly
+        coo = phi.tocoo()
+        rows = (nb * coo.row[:, None] + np.arange(nb)[None, :]).ravel()
+        vals = (coo.data[:, None] * wju[coo.row]).ravel()
+        return sparse.csr_matrix((vals, (rows, np.repeat(coo.col, nb))),
+                                 shape=(nb * t1, phi.shape[1]))
+    # the sums over a sample's beams as a product with its indicator rows: 8 times faster
+    # than summing the duplicates of the entry list for 32-beam pings (docs/refinement.md §11.1)
+    n = samples.shape[0]
+    agg = sparse.csr_matrix((np.ones(n), (samples, np.arange(n))), shape=(t1, n))
+    stacked = sparse.vstack([agg @ (sparse.diags(wju[:, k]) @ phi) for k in range(nb)],
+                            format='csr')
+    return stacked[(np.arange(nb)[None, :] * t1 + np.arange(t1)[:, None]).ravel()]
+
+
 class _Normal:
     """The Gauss–Newton normal equations of one linearization, solved by a Schur complement
     onto the map: ``[Λuu Λuθ; Λθu Λθθ]``, ``Λuu`` block tridiagonal (banded Cholesky),
@@ -627,7 +651,7 @@ class _Normal:
 
     def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray,
                  extra: tuple[np.ndarray, np.ndarray] | None = None,
-                 info_theta: np.ndarray | None = None) -> None:
+                 info_theta: sparse.csc_matrix | None = None) -> None:
         nb = prior.nb
         t1 = prior.diag.shape[0]
         # regressors of u_t in beam i of sample t: [g_i; 1] (the residual enters with weight
@@ -647,14 +671,8 @@ class _Normal:
         self.cb = block_tridiagonal_factor(self.diag, prior.sub,
                                            'the path precision of the local refinement')
         self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
-        phi = design.phi.tocoo()
         # Λuθ: row nb·t + k, column c, value Σ_i w_i ju_ik φ_ic over the beams i of sample t
-        # (the sparse constructor sums the duplicates)
-        at = phi.row if self.samples is None else self.samples[phi.row]
-        rows = (nb * at[:, None] + np.arange(nb)[None, :]).ravel()
-        cols = np.repeat(phi.col, nb)
-        vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
-        self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
+        self.border = _border(design.phi, w[:, None] * ju, self.samples, t1)
         # Λθθ: given when the caller has formed it already (the marginalized map's step)
         self.info_theta = _map_information(design, w, var0) if info_theta is None else info_theta
         self.phi = design.phi
@@ -666,7 +684,7 @@ class _Normal:
         """``Y = Λuu⁻¹Λuθ`` (dense) and the Cholesky factor of the Schur complement."""
         if self._y is None or self._schur is None:
             y = cho_solve_banded((self.cb, True), self.border.toarray(), check_finite=False)
-            s = self.info_theta - (self.border.T @ y)
+            s = self.info_theta.toarray() - (self.border.T @ y)
             try:
                 self._schur = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
             except LinAlgError:
@@ -677,7 +695,7 @@ class _Normal:
 
     def map_factor(self) -> tuple[np.ndarray, bool]:
         """Cholesky factor (lower) of ``Λθθ``, the map's precision given the path."""
-        return _cholesky(self.info_theta)
+        return _cholesky(self.info_theta.toarray())
 
     def _lu(self) -> object:
         """Sparse LU of the whole precision ``[Λuu Λuθ; Λθu Λθθ]`` with a minimum-degree
@@ -699,7 +717,7 @@ class _Normal:
         uu = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows),
                                                       np.concatenate(cols))), shape=(n, n))
         full = sparse.bmat([[uu, self.border], [self.border.T,
-                                                 sparse.csc_matrix(self.info_theta)]],
+                                                 self.info_theta]],
                            format='csc')
         try:
             return splu(full, permc_spec='MMD_AT_PLUS_A', diag_pivot_thresh=0.0,
