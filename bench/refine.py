@@ -44,6 +44,7 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -793,7 +794,8 @@ def thin_soundings(snd: Any, ping_beams: int) -> Any:
 
 def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None = None,
               settings: dict[str, Any] | None = None, nadir: bool = False,
-              ping_beams: int | None = None, online_only: bool = False) -> dict[str, Any]:
+              ping_beams: int | None = None, online_only: bool = False,
+              variant: dict[str, Any] | None = None) -> dict[str, Any]:
     """One survey of ``bench/real_seabed.py beams`` (15 min, 60 m box, ``beams`` beams over
     120°, 0: the altimeter) mapped online with the local model, its refine window refined as
     ``~/refine`` does: map RMSE over the box (0.5 m grid), path RMSE and median NEES at the
@@ -803,7 +805,10 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     ``beams = 0``). ``nadir``: refine from the beam nearest to nadir of each ping only.
     ``ping_beams``: refine from at most this many beams of each ping (the window's
     ``refine_ping_beams``; None: the mapper's, 32). ``online_only``: map (and cache) the
-    online run, no refinement: the online figures only."""
+    online run, no refinement: the online figures only. ``variant``: the refinement's
+    ``residual_std`` and ``saturation`` replaced, or ``independent`` (the beams' residuals
+    uncorrelated, the model before docs/refinement.md §11.2: each ping whitened by its
+    diagonal only)."""
     import real_seabed as rs    # noqa: PLC0415
 
     if settings is None:
@@ -816,8 +821,12 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
         task = dataclasses.replace(task, soundings=None)
     elif ping_beams is not None and task.soundings is not None:
         task = dataclasses.replace(task, soundings=thin_soundings(task.soundings, ping_beams))
+    variant = dict(variant or {})
+    task = dataclasses.replace(task, **{k: v for k, v in variant.items()
+                                        if k in ('residual_std', 'saturation')})
     c0 = time.process_time()
-    est, seconds = run_task(task)
+    with _independent_beams(bool(variant.get('independent'))):
+        est, seconds = run_task(task)
     cpu = time.process_time() - c0
     pts = rs.grid_points()
     h_true = rs.terrain(terrain, seed).depth(pts)
@@ -827,7 +836,8 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
         'settings': settings, 'duration': online['duration'], 'K': task.model.size,
         'pairs': task.samples, 'refined_beams': n_beams,
         'ping_beams': None if nadir or not beams else (32 if ping_beams is None else ping_beams),
-        'beam_model': BEAM_MODEL, 'online_run_map_rmse': online['map_rmse'],
+        'beam_model': 'independent' if variant.get('independent') else BEAM_MODEL,
+        'variant': variant or None, 'online_run_map_rmse': online['map_rmse'],
         'online_run_position_rmse': online['position_rmse'],
         'online_run_nees_median': online['nees_median'],
         'online_map_rmse': online['map_rmse']}
@@ -842,21 +852,39 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     return out
 
 
-def _beams_task(task: tuple[str, int, int, float | None, bool, int | None, bool]
-                ) -> dict[str, Any]:
-    terrain, seed, beams, duration, nadir, ping_beams, online_only = task
+@contextlib.contextmanager
+def _independent_beams(on: bool) -> Any:
+    """With ``on``, the local refinement's ping whitening keeps only the diagonal of each
+    ``C_t`` (σ_b² 0 between beams): the independent beams of docs/refinement.md §11.1."""
+    import wiener_mapping.batch.local_map as lm  # noqa: PLC0415
+
+    whitening = lm._whitening                                             # noqa: SLF001
+    if on:
+        lm._whitening = lambda snd, r, rho, sb2, lam: whitening(snd, r, rho, 0.0, lam)
+    try:
+        yield
+    finally:
+        lm._whitening = whitening
+
+
+def _beams_task(task: tuple[str, int, int, float | None, bool, int | None, bool,
+                            dict[str, Any] | None]) -> dict[str, Any]:
+    terrain, seed, beams, duration, nadir, ping_beams, online_only, variant = task
     return beams_one(terrain, seed, beams, duration, nadir=nadir, ping_beams=ping_beams,
-                     online_only=online_only)
+                     online_only=online_only, variant=variant)
 
 
 def _beam_group(r: dict[str, Any]) -> tuple[str, int, bool, int, str]:
     """A record's row of the table: terrain, beams, nadir, beams refined per ping (the
     window's 32 on records made before the field) and the refinement's beam model (records
-    made before the field: ``independent``)."""
+    made before the field: ``independent``), with the variant's changed settings."""
     ping = r.get('ping_beams', 32)
+    model = r.get('beam_model', 'independent')
+    changed = {k: v for k, v in (r.get('variant') or {}).items() if k != 'independent'}
+    if changed:
+        model += ' ' + json.dumps(changed, sort_keys=True)
     return (r['terrain'], int(r['beams']), bool(r['nadir']),
-            0 if ping is None or r['nadir'] or not r['beams'] else int(ping),
-            r.get('beam_model', 'independent'))
+            0 if ping is None or r['nadir'] or not r['beams'] else int(ping), model)
 
 
 def beams_table(rows: list[dict[str, Any]]) -> str:
@@ -891,7 +919,7 @@ def cmd_beams(a: argparse.Namespace) -> int:
     import real_seabed as rs    # noqa: PLC0415
     duration = rs.DURATION_S if a.duration is None else a.duration
     if a.online_only:
-        tasks = [(t, seed, b, a.duration, False, None, True) for t in a.terrains
+        tasks = [(t, seed, b, a.duration, False, None, True, None) for t in a.terrains
                  for seed in range(a.first_seed, a.seeds) for b in a.beams]
         results = run_tasks(_beams_task, tasks, workers=a.workers, scheduler=a.scheduler,
                             nice=a.nice)
@@ -910,7 +938,12 @@ def cmd_beams(a: argparse.Namespace) -> int:
              if (t, seed, duration, b, a.nadir and b > 0,
                  0 if a.nadir or not b else (32 if a.ping_beams is None else a.ping_beams),
                  BEAM_MODEL) not in done]
-    failures = _append(a.results, run_tasks(_beams_task, [t + (False,) for t in tasks],
+    variant = json.loads(a.variant) if a.variant else None
+    if variant:
+        # a variant is run whatever the records hold (they key the default model only)
+        tasks = [(t, seed, b, a.duration, a.nadir, a.ping_beams) for t in a.terrains
+                 for seed in range(a.first_seed, a.seeds) for b in a.beams]
+    failures = _append(a.results, run_tasks(_beams_task, [t + (False, variant) for t in tasks],
                                             workers=a.workers, scheduler=a.scheduler,
                                             nice=a.nice),
                        len(tasks), a.quiet)
@@ -1180,6 +1213,9 @@ def main(argv: list[str] | None = None) -> int:
                    help='refine from at most this many beams a ping (default the window\'s 32)')
     q.add_argument('--online-only', action='store_true',
                    help='map and cache the online runs only (results/cache/), no refinement')
+    q.add_argument('--variant', default=None,
+                   help='JSON: the refinement\'s residual_std and/or saturation replaced, or '
+                        '{"independent": true} (the beams uncorrelated)')
     q.add_argument('--nadir', action='store_true',
                    help='refine from the beam nearest to nadir of each ping only')
     q.add_argument('--results', type=Path, default=BEAMS,

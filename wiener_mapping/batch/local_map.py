@@ -11,8 +11,10 @@ set. Here the whole survey is one least-squares problem (docs/refinement.md §10
   tridiagonal in ``u``), the independent bump prior ``N(μθ0, diag τ²)``;
 * the depths ``y_t = d0 + Σ_c θ_c g_c(x_t) + b_t + v_t``, each touching only the bumps within
   ``SUPPORT_WIDTHS`` widths of its position (as online); a multibeam ping is several depths of
-  one sample, ``y_ti = d0 + Σ_c θ_c g_c(x_t + o_ti) + b_t + v_ti``, sharing its ``x_t`` and
-  ``b_t`` (docs/refinement.md §11; a single beam is the case of one depth at offset 0).
+  one sample, ``y_ti = d0 + Σ_c θ_c g_c(x_t + o_ti) + ρ_ti b_t + v_ti``, sharing its ``x_t``
+  and ``b_t``, the beams' residuals beyond ``ρ_ti b_t`` correlated within the ping (each
+  ping's rows whitened by the Cholesky factor of their covariance, docs/refinement.md
+  §11–§11.2; a single beam is the case of one depth at offset 0).
 
 Each Gauss–Newton iteration relinearizes every depth at the current estimate — what the
 online filter cannot do — and solves the normal equations by a Schur complement onto the map:
