@@ -848,6 +848,7 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     out.update({'refined_map_rmse': float(np.sqrt(np.mean(e_map ** 2))),
                 'refined_path_rmse': rmse, 'refined_nees_median': nees,
                 'iterations': est.iterations, 'converged': bool(est.converged),
+                'step_norms': np.asarray(est.step_norms).tolist(),
                 'seconds': seconds, 'cpu_seconds': cpu, 'load': os.getloadavg()[0]})
     return out
 
