@@ -11,8 +11,10 @@ set. Here the whole survey is one least-squares problem (docs/refinement.md §10
   tridiagonal in ``u``), the independent bump prior ``N(μθ0, diag τ²)``;
 * the depths ``y_t = d0 + Σ_c θ_c g_c(x_t) + b_t + v_t``, each touching only the bumps within
   ``SUPPORT_WIDTHS`` widths of its position (as online); a multibeam ping is several depths of
-  one sample, ``y_ti = d0 + Σ_c θ_c g_c(x_t + o_ti) + b_t + v_ti``, sharing its ``x_t`` and
-  ``b_t`` (docs/refinement.md §11; a single beam is the case of one depth at offset 0).
+  one sample, ``y_ti = d0 + Σ_c θ_c g_c(x_t + o_ti) + ρ_ti b_t + v_ti``, sharing its ``x_t``
+  and ``b_t``, the beams' residuals beyond ``ρ_ti b_t`` correlated within the ping (each
+  ping's rows whitened by the Cholesky factor of their covariance, docs/refinement.md
+  §11–§11.2; a single beam is the case of one depth at offset 0).
 
 Each Gauss–Newton iteration relinearizes every depth at the current estimate — what the
 online filter cannot do — and solves the normal equations by a Schur complement onto the map:
@@ -136,6 +138,40 @@ def _to_samples(a: np.ndarray, samples: np.ndarray | None, t1: int) -> np.ndarra
     return out
 
 
+def _whitening(snd: Soundings, r: np.ndarray, rho: np.ndarray, sb2: float, lam: float
+               ) -> sparse.csr_matrix:
+    """``L⁻¹`` (block diagonal over the samples, lower triangular blocks) with ``L_t L_tᵀ = C_t``,
+    ``C_t = diag(r_ti) + σ_b²(E_t − ρ_tρ_tᵀ)`` off its diagonal, ``E_ij = exp(−|o_ti − o_tj|/λ)``:
+    the covariance of a ping's beam residuals beyond ``ρ_ti b_t`` (docs/refinement.md §11.2).
+    ``r`` is each beam's whole variance (the diagonal of ``C_t``, its own residual part
+    ``σ_b²(1 − ρ²)`` included). The factors are formed batched over the samples with the same
+    number of beams."""
+    n = len(snd)
+    counts = np.bincount(snd.samples)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    rows, cols, vals = [], [], []
+    for b in np.unique(counts).tolist():
+        idx = starts[counts == b][:, None] + np.arange(b)                  # (g, b) beams
+        o = snd.offsets[idx]
+        dist = np.hypot(o[:, :, None, 0] - o[:, None, :, 0], o[:, :, None, 1] - o[:, None, :, 1])
+        p = rho[idx]
+        c = sb2 * (np.exp(-dist / lam) - p[:, :, None] * p[:, None, :])
+        ii = np.arange(b)
+        c[:, ii, ii] = r[idx]
+        try:
+            low = np.linalg.cholesky(c)
+        except np.linalg.LinAlgError:
+            msg = 'a ping\'s beam covariance in the local refinement is not positive definite'
+            raise EstimatorError(msg) from None
+        inv = np.linalg.solve(low, np.broadcast_to(np.eye(b), c.shape))
+        li, lj = np.tril_indices(b)
+        rows.append(idx[:, li].ravel())
+        cols.append(idx[:, lj].ravel())
+        vals.append(inv[:, li, lj].ravel())
+    return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(n, n))
+
+
 class _Design:
     """The depths' model at a linearization point: ``h_i = θ_0 + Σ_c θ_c g_c(x_t + o_i)`` for
     each beam ``i`` of sample ``t``, its gradient in ``x_t`` and the sparse feature rows over the
@@ -143,8 +179,10 @@ class _Design:
 
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
                  x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None,
-                 rho: np.ndarray | None = None) -> None:
-        # the residual's weight in each beam (None: 1, every beam at the vehicle)
+                 rho: np.ndarray | None = None, whiten: sparse.csr_matrix | None = None
+                 ) -> None:
+        # the residual's weight in each beam (None: 1, every beam at the vehicle; whitened
+        # with the rows when ``whiten`` is given)
         self.rho = rho
         # ``samples`` None marks one beam per sample at offset 0: every per-beam array is
         # then a per-sample one (the single-beam arithmetic, unchanged)
@@ -185,6 +223,11 @@ class _Design:
             shape=(t1, self.features.size))
         self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
                               np.bincount(r, np.concatenate(gy), t1)], axis=1)
+        if whiten is not None:
+            # rows L_t⁻¹[φ̄; ḡ] of each ping (docs/refinement.md §11.2); the depth below is
+            # then the whitened h̃ = L_t⁻¹h
+            self.phi = (whiten @ self.phi).tocsr()
+            self.grad = whiten @ self.grad
         self.depth = self.phi @ theta[self.features]
         self._pairs = (r, c, v, dx, dy, wd)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None
@@ -228,11 +271,12 @@ class _Design:
         return self._rows
 
 
-def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> np.ndarray:
+def _map_information(design: _Design, w: np.ndarray, var0_f: np.ndarray) -> sparse.csc_matrix:
     """``Λθθ = diag(1/τ²) + Σ_t w_t φ_tφ_tᵀ`` over the design's features: the map's precision
-    given the path."""
+    given the path (sparse: it couples only bumps that share a ping, and the sparse LU takes
+    it as it is; the dense form is made only where a dense factor is needed)."""
     wphi = sparse.diags(w) @ design.phi
-    return (design.phi.T @ wphi).toarray() + np.diag(1.0 / var0_f)
+    return (design.phi.T @ wphi + sparse.diags(1.0 / var0_f)).tocsc()
 
 
 def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -244,12 +288,13 @@ def _cholesky(a: np.ndarray) -> tuple[np.ndarray, bool]:
         raise EstimatorError(msg) from None
 
 
-def _conditional_map_cov(design: _Design, info: np.ndarray, var0: np.ndarray) -> np.ndarray:
+def _conditional_map_cov(design: _Design, info: sparse.csc_matrix, var0: np.ndarray
+                         ) -> np.ndarray:
     """``Σθ|u = Λθθ⁻¹`` over all K features (m²) from the precision ``info`` over the design's
     features (:func:`_map_information`): the map's covariance given the current path and
     residual (features no depth reaches keep their prior variance, uncorrelated)."""
     f = design.features
-    fac = _cholesky(info)
+    fac = _cholesky(info.toarray())
     sig = np.diag(var0)
     inner = cho_solve(fac, np.eye(f.size), check_finite=False)
     sig[np.ix_(f, f)] = 0.5 * (inner + inner.T)
@@ -436,6 +481,12 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
         # weight ρ = exp(−|o|/λ) and adds its own part σ_b²(1 − ρ²) (docs/refinement.md §11)
         rho = np.exp(-np.hypot(snd.offsets[:, 0], snd.offsets[:, 1]) / lam)
         r = r + sb2 * (1.0 - rho * rho)
+    # the beams of one ping see one residual field: correlated beyond ρ b (§11.2)
+    correlated = rho is not None and not snd.single
+    if correlated and marginal:
+        msg = ('marginal_map: not available with the correlated beams of multibeam pings '
+               '(docs/refinement.md §11.2)')
+        raise ValidationError(msg)
     u = np.zeros((t1, nb))
     u[:, :2] = x
     norms: list[float] = []
@@ -451,15 +502,20 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
             fine[0] = False
             theta = theta.copy()
             theta[fine] = mu0[fine]
+        ys, rs, rhos, whiten = y, r + extra, rho, None
+        if correlated:
+            # whitened rows: unit variances, the Huber loss on the whitened residuals
+            whiten = _whitening(snd, rs, rho, sb2, lam)
+            ys, rs, rhos = whiten @ y, np.ones_like(y), whiten @ rho
         u, theta, design, e, its, conv, cost = _gauss_newton(
-            model, trees, snd, rho, y, r + extra, prior, u, theta, mu0, var0,
+            model, trees, snd, rhos, ys, rs, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
-            norms, marginal, should_stop)
+            norms, marginal, should_stop, whiten)
         it_total += its
         converged = conv
     # covariances at the solution
     f = design.features
-    w = _weights(e, r, kappa) / r
+    w = _weights(e, rs, kappa) / rs
     solve = _Normal(prior, design, w, var0[f])
     theta_cov_f, states_cov = solve.covariances()
     theta_cov = np.diag(var0)
@@ -474,7 +530,7 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
     log_det = float(np.sum(np.log(np.diagonal(solve.map_factor()[0])))
                     - 0.5 * np.sum(np.log(var0[untouched])))
     return SurveyEstimate(theta=theta, theta_cov=theta_cov, states=u[:, :2].copy(),
-                          states_cov=states_cov, weights=w * r, iterations=it_total,
+                          states_cov=states_cov, weights=w * rs, iterations=it_total,
                           converged=converged, step_norms=np.array(norms),
                           seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det)
 
@@ -493,7 +549,8 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                   u: np.ndarray,
                   theta: np.ndarray, mu0: np.ndarray, var0: np.ndarray, kappa: float | None,
                   eps: float, cap: int, norms: list[float], marginal: bool,
-                  should_stop: Callable[[], bool] | None
+                  should_stop: Callable[[], bool] | None,
+                  whiten: sparse.csr_matrix | None = None
                   ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool, float]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
     ``(u, θ, design, residuals, iterations, converged, J)``; appends each iteration's step
@@ -502,8 +559,11 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
     docs/refinement.md §10): its Gauss–Newton quadratic enters the path blocks, and the line
-    search is on the cost with it."""
-    design = _Design(model, trees, u[:, :2], theta, snd, rho)
+    search is on the cost with it.
+
+    ``whiten``: the pings' ``L⁻¹`` (:func:`_whitening`); ``y``, ``r`` and ``rho`` are then the
+    whitened depths, ones and the whitened ρ, and every design's rows are whitened alike."""
+    design = _Design(model, trees, u[:, :2], theta, snd, rho, whiten)
     e = _residuals(design, y, u)
     cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
     converged = False
@@ -539,7 +599,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
             u_try = u + alpha * du
             th_try = theta.copy()
             th_try[f] += alpha * dth
-            d_try = _Design(model, trees, u_try[:, :2], th_try, snd, rho)
+            d_try = _Design(model, trees, u_try[:, :2], th_try, snd, rho, whiten)
             e_try = _residuals(d_try, y, u_try)
             c_try = _cost(prior, u_try, th_try, mu0, var0, e_try, r, kappa)
             total = c_try
@@ -564,6 +624,28 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     return u, theta, design, e, it, converged, cost
 
 
+def _border(phi: sparse.csr_matrix, wju: np.ndarray, samples: np.ndarray | None, t1: int
+            ) -> sparse.csr_matrix:
+    """``Λuθ`` (``nb·(T+1) × F``): row ``nb·t + k`` is ``Σ_i wju_ik φ_i`` over the beams ``i`` of
+    sample ``t`` (``wju`` the beams' weighted regressors on ``u_t``; ``samples`` None: beam
+    ``i`` is sample ``i``)."""
+    nb = wju.shape[1]
+    if samples is None:
+        # one beam per sample: no sums, the entries placed directly
+        coo = phi.tocoo()
+        rows = (nb * coo.row[:, None] + np.arange(nb)[None, :]).ravel()
+        vals = (coo.data[:, None] * wju[coo.row]).ravel()
+        return sparse.csr_matrix((vals, (rows, np.repeat(coo.col, nb))),
+                                 shape=(nb * t1, phi.shape[1]))
+    # the sums over a sample's beams as a product with its indicator rows: 8 times faster
+    # than summing the duplicates of the entry list for 32-beam pings (docs/refinement.md §11.1)
+    n = samples.shape[0]
+    agg = sparse.csr_matrix((np.ones(n), (samples, np.arange(n))), shape=(t1, n))
+    stacked = sparse.vstack([agg @ (sparse.diags(wju[:, k]) @ phi) for k in range(nb)],
+                            format='csr')
+    return stacked[(np.arange(nb)[None, :] * t1 + np.arange(t1)[:, None]).ravel()]
+
+
 class _Normal:
     """The Gauss–Newton normal equations of one linearization, solved by a Schur complement
     onto the map: ``[Λuu Λuθ; Λθu Λθθ]``, ``Λuu`` block tridiagonal (banded Cholesky),
@@ -571,7 +653,7 @@ class _Normal:
 
     def __init__(self, prior: _Prior, design: _Design, w: np.ndarray, var0: np.ndarray,
                  extra: tuple[np.ndarray, np.ndarray] | None = None,
-                 info_theta: np.ndarray | None = None) -> None:
+                 info_theta: sparse.csc_matrix | None = None) -> None:
         nb = prior.nb
         t1 = prior.diag.shape[0]
         # regressors of u_t in beam i of sample t: [g_i; 1] (the residual enters with weight
@@ -591,14 +673,8 @@ class _Normal:
         self.cb = block_tridiagonal_factor(self.diag, prior.sub,
                                            'the path precision of the local refinement')
         self.prior, self.ju, self.w, self.nb = prior, ju, w, nb
-        phi = design.phi.tocoo()
         # Λuθ: row nb·t + k, column c, value Σ_i w_i ju_ik φ_ic over the beams i of sample t
-        # (the sparse constructor sums the duplicates)
-        at = phi.row if self.samples is None else self.samples[phi.row]
-        rows = (nb * at[:, None] + np.arange(nb)[None, :]).ravel()
-        cols = np.repeat(phi.col, nb)
-        vals = (phi.data[:, None] * (w[phi.row, None] * ju[phi.row])).ravel()
-        self.border = sparse.csr_matrix((vals, (rows, cols)), shape=(nb * t1, phi.shape[1]))
+        self.border = _border(design.phi, w[:, None] * ju, self.samples, t1)
         # Λθθ: given when the caller has formed it already (the marginalized map's step)
         self.info_theta = _map_information(design, w, var0) if info_theta is None else info_theta
         self.phi = design.phi
@@ -610,7 +686,7 @@ class _Normal:
         """``Y = Λuu⁻¹Λuθ`` (dense) and the Cholesky factor of the Schur complement."""
         if self._y is None or self._schur is None:
             y = cho_solve_banded((self.cb, True), self.border.toarray(), check_finite=False)
-            s = self.info_theta - (self.border.T @ y)
+            s = self.info_theta.toarray() - (self.border.T @ y)
             try:
                 self._schur = cho_factor(0.5 * (s + s.T), lower=True, check_finite=False)
             except LinAlgError:
@@ -621,7 +697,7 @@ class _Normal:
 
     def map_factor(self) -> tuple[np.ndarray, bool]:
         """Cholesky factor (lower) of ``Λθθ``, the map's precision given the path."""
-        return _cholesky(self.info_theta)
+        return _cholesky(self.info_theta.toarray())
 
     def _lu(self) -> object:
         """Sparse LU of the whole precision ``[Λuu Λuθ; Λθu Λθθ]`` with a minimum-degree
@@ -643,7 +719,7 @@ class _Normal:
         uu = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows),
                                                       np.concatenate(cols))), shape=(n, n))
         full = sparse.bmat([[uu, self.border], [self.border.T,
-                                                 sparse.csc_matrix(self.info_theta)]],
+                                                 self.info_theta]],
                            format='csc')
         try:
             return splu(full, permc_spec='MMD_AT_PLUS_A', diag_pivot_thresh=0.0,
