@@ -235,6 +235,9 @@ def test_survey_updates_match_the_offline_pipeline_exactly(session: Session) -> 
     d = session.wait_diag({'updates': N_SURVEY}, 'diagnostics after the survey')
     assert d['rejected.velocity.wrong_frame'] == '0' and d['resets'] == '0'
     assert float(d['normalized_innovation_rms']) < 3.0
+    # the consistency CUSUM and its bound log(H/alpha) at the defaults (docs/health.md §1)
+    assert float(d['consistency_cusum']) >= 0.0
+    assert float(d['consistency_bound']) == pytest.approx(math.log(1e4 / 0.01), rel=1e-5)
 
 
 def test_latched_basis_and_periodic_path_and_map(session: Session) -> None:

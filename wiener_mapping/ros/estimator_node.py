@@ -564,6 +564,7 @@ class EstimatorNode(Node):
             'velocity_silence_s': h.velocity_silence,
             'last_relocalization_jump_m': h.last_jump,
             'drift_chi2': h.drift, 'drift_bound': h.drift_bound,
+            'consistency_cusum': h.consistency, 'consistency_bound': h.consistency_bound,
             'normalized_innovation_rms': st.innovation_rms,
             'theta_cov_trace': st.theta_cov_trace, 'position_cov_trace': st.position_cov_trace,
             'filter_update_mean_us': 1e6 * st.filter_seconds / st.updates if st.updates else 0.0,
