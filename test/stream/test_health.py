@@ -1,5 +1,6 @@
 """HealthMonitor: the drift test of the filter's move against dead reckoning and the accuracy
-level of its position covariance."""
+level of its position covariance, the consistency CUSUM, and the NIS bounds (scipy.stats'
+χ² quantiles computed without importing scipy.stats)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from wiener_mapping.stream.config import MapperConfig
 from wiener_mapping.stream.health import (CHI2_2_95, ERROR, WARN, ConsistencyCusum, HealthMonitor,
@@ -301,3 +303,14 @@ def test_by_default_the_cusum_is_lost_only_with_a_slide_against_dead_reckoning()
     pairs(50, 0.3, 4.0, np.array([0.0, -6.0]))          # and now a 6 m slide in 10 s
     got = h.assess()
     assert h.drifting and got.level == ERROR and 'consistency' in got.codes[:got.errors]
+
+
+@pytest.mark.parametrize('alpha', [1e-6, 0.001, 0.01, 0.05, 0.5])
+def test_nis_bounds_are_the_chi2_quantiles(alpha: float) -> None:
+    monitor = HealthMonitor(HealthThresholds(nis_alpha=alpha))
+    n = np.array([1, 2, 3, 5, 10, 30, 100, 1000, 10_000, 100_000])
+    got = np.array([monitor.nis_bounds(int(k)) for k in n])
+    want = np.column_stack([chi2.ppf(0.5 * alpha, n) / n, chi2.ppf(1.0 - 0.5 * alpha, n) / n])
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+    assert np.all(got[:, 0] < 1.0) and np.all(got[:, 1] > 1.0)
+    assert np.isnan(monitor.nis_bounds(0)).all()
