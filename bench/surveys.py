@@ -166,6 +166,11 @@ METHODS: dict[str, dict[str, Any]] = {
                                'bank_components': 45, 'health_consistency_alpha': 0.01,
                                'health_consistency_warmup': 0,
                                'health_consistency_drift_pairs': 250},
+    # joint_margin with the companion position cloud (docs/health.md §5.14)
+    'joint_margin_cloud': {'filter': 'joint', 'innovation_saturation': 2.0,
+                           'recovery_cell_margin': 10.0, 'companion_particles': 1000},
+    'joint_margin_cloud2000': {'filter': 'joint', 'innovation_saturation': 2.0,
+                               'recovery_cell_margin': 10.0, 'companion_particles': 2000},
     # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
     'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
                           'bank_components': 45, 'recovery_frozen_map': True},
@@ -423,6 +428,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
 
     j, n_ping = 0, len(ping_ns)
     wall = 0.0
+    cpu = time.process_time()
     for k, stamp in enumerate(tick_ns.tolist()):
         # a ping at or before this tick arrives before the tick's velocity sample
         while j < n_ping and ping_ns[j] <= stamp:
@@ -440,6 +446,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         updates += new
         if new:
             assess(len(new))
+    cpu = time.process_time() - cpu
     stats = mapper.stats()
     true = np.array([truth[u.stamp_ns] for u in updates])
     est = np.array([u.position for u in updates])
@@ -507,6 +514,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
         'relocalizations': stats.relocalizations,
+        'recentres': stats.recentres,
         # the filter's 95 % position radius sqrt(chi2_2(0.95) lambda_max(P)) (docs/health.md §2)
         'position_radius_95_max': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov)[:, -1].max())),
         'position_radius_95_final': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov[-1])[-1])),
@@ -516,6 +524,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
+        # CPU seconds of the whole feed (pipeline and health assessments; one process)
+        'cpu_s': cpu,
         # hypotheses of a relocalization, or components of the Gaussian-sum filter
         'components_mean': float(np.mean([u.hypotheses for u in updates])),
         'components_max': int(max(u.hypotheses for u in updates)),

@@ -333,6 +333,14 @@ estimator_node:
     # Weigh the hypotheses by the depths the map of the rewound state predicts at their
     # positions, not by their own adapting maps (docs/health.md §5.11; measured, not the default).
     recovery_frozen_map: false
+    # A companion cloud of position particles weighed against the joint filter's map; when the
+    # filter leaves the cloud's main mode it is re-centred there (docs/health.md §5.14; 0: off)
+    # [particles].
+    companion_particles: 0
+    # Per-pair probability of re-centring a consistent filter (bound chi2_2(1 - alpha)).
+    companion_alpha: 1.0e-4
+    # Radius of the cloud's main mode, under half the map's lattice period [m].
+    companion_mode_radius: 2.0
 
     # ---- batch refinement (~/refine, docs/refinement.md, docs/model.md §4) -------------------
     # survey: the smoother over the whole window (O(T) per iteration; 10^5 pairs in about 20 s);

@@ -516,6 +516,17 @@ MAPPER_PARAMETERS: Final[dict[str, ParamSpec]] = {
                                      'the rewound state predicts at their positions, not by '
                                      'their own adapting maps (docs/health.md §5.11)',
                                      group='recovery'),
+    'companion_particles': ParamSpec(0, 'particles', 'joint filter: position particles of a '
+                                     'companion cloud weighed by the depths against the '
+                                     "filter's map, which re-centres the filter on the cloud's "
+                                     'main mode when it leaves it (docs/health.md §5.14; 0: off)',
+                                     0, 100_000, group='recovery'),
+    'companion_alpha': ParamSpec(1e-4, '', 'per-pair probability of re-centring a consistent '
+                                 'filter: the bound of the Mahalanobis distance to the mode is '
+                                 'chi2_2(1 - alpha)', 1e-300, 0.5, group='recovery'),
+    'companion_mode_radius': ParamSpec(2.0, 'm', "radius of the cloud's main mode (under half "
+                                       "the map's lattice period)", 1e-3, 1e6,
+                                       group='recovery'),
     'refine_method': ParamSpec('survey', '', 'survey (the smoother over the whole window, '
                                'docs/refinement.md) or dual (thesis Algorithm 1 as published, '
                                'windows of at most 2000 pairs)', choices=REFINE_METHODS,

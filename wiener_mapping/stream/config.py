@@ -104,6 +104,8 @@ class MapperConfig:
             covariance growing with the time since).
         health_*: thresholds of :class:`~wiener_mapping.stream.health.HealthThresholds`.
         recovery, recovery_*: :class:`~wiener_mapping.stream.recovery.RecoverySettings`.
+        companion_*: the companion position cloud (:mod:`wiener_mapping.filters.cloud`,
+            docs/health.md §5.14).
         refine_method: ``'survey'`` (the smoother over the whole window, docs/refinement.md) or
             ``'dual'`` (thesis Algorithm 1 as published, docs/model.md §4; short windows).
         refine_max_samples: cap of the refine window, which holds the accepted pairs since the
@@ -214,6 +216,9 @@ class MapperConfig:
     recovery_outlier_width: float = _default('recovery_outlier_width')
     recovery_cell_margin: float = _default('recovery_cell_margin')
     recovery_frozen_map: bool = _default('recovery_frozen_map')
+    companion_particles: int = _default('companion_particles')
+    companion_alpha: float = _default('companion_alpha')
+    companion_mode_radius: float = _default('companion_mode_radius')
     refine_method: str = _default('refine_method')
     refine_max_samples: int = _default('refine_max_samples')
     refine_min_samples: int = _default('refine_min_samples')
@@ -317,6 +322,16 @@ class MapperConfig:
                               ('rbpf_particles', 1), ('rbpf_seed', 0),
                               ('dual_bpf_kf_particles', 1), ('bank_components', 1)):
             as_int(getattr(self, name), name, minimum)
+        as_int(self.companion_particles, 'companion_particles', 0)
+        as_real(self.companion_alpha, 'companion_alpha', minimum=0.0, maximum=0.5,
+                open_minimum=True)
+        as_real(self.companion_mode_radius, 'companion_mode_radius', minimum=0.0,
+                open_minimum=True)
+        if self.companion_particles and (self.filter != 'joint' or self.map_model == 'local'):
+            msg = (f'companion_particles: the companion cloud follows the map of the joint '
+                   f"filter on a whole-area model (filter 'joint', map_model not 'local'), got "
+                   f'filter {self.filter!r}, map_model {self.map_model!r}')
+            raise ValidationError(msg)
         as_real(self.rbpf_outlier_probability, 'rbpf_outlier_probability', minimum=0.0,
                 maximum=1.0, open_maximum=True)
         if self.refine_min_samples > self.refine_max_samples:

@@ -69,6 +69,14 @@ In this module:
   relocalization runs the other beams of a ping are not used; once the bank collapses, pings
   update the filter with all their beams again. The local map model (one survey at a time,
   no batch of hypotheses) is not relocalized.
+* **Companion cloud** (``companion_particles`` > 0, joint filter; docs/health.md §5.14). A
+  cloud of position particles moves with every pair's displacement and process noise and is
+  weighed by its depth (a ping's nadir beam) against the filter's current map
+  (:mod:`~wiener_mapping.filters.cloud`). Every ``CLOUD_TEST_EVERY`` pairs, outside a
+  relocalization, the filter's position is tested against the cloud's main mode; when it has
+  left it the filter is re-centred there, θ and Σθ kept, the kept pairs dropped, counted
+  (``recentres``, also under ``relocalizations``) and reported as a relocalization's jump
+  (ERROR above ``health_jump_error``).
 * **Multibeam pings.** A ping is paired like a reading and updates the filter with all its
   beams at once (``update_points``); the refine window keeps the beams the gate accepted (at
   most ``refine_ping_beams``, docs/refinement.md §11) besides its nadir beam (the global
@@ -107,6 +115,7 @@ from scipy.spatial import cKDTree
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
 from wiener_mapping.filters.bank import BankState, JointBankFilter
+from wiener_mapping.filters.cloud import PositionCloud
 from wiener_mapping.filters.local import LocalJointFilter, LocalState
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP
@@ -213,6 +222,11 @@ class SeabedGrid:
 #: A grid point counts as observed when its depth std is below this fraction of the prior's
 #: (the data explain at least 1 − 0.8² = 36 % of the prior variance there).
 OBSERVED_STD_FRACTION: Final = 0.8
+#: The companion cloud's mode is tested every this many pairs (a slide of a lattice period
+#: takes tens of seconds, docs/health.md §5.7; the mode search costs more than the update).
+CLOUD_TEST_EVERY: Final = 5
+#: Added to the mode's covariance when the filter is re-centred on it (m², per axis).
+CLOUD_COV_FLOOR: Final = 1e-6
 
 
 class OnlineMapper:
@@ -287,6 +301,8 @@ class OnlineMapper:
         self._bank_forced = False
         #: Largest horizontal distance of a sounding from the vehicle so far (m).
         self._swath = 0.0
+        self._cloud = self._new_cloud()
+        self._start_cloud(self._summary.position, self._summary.position_cov)
 
     # Counters the filter step of _process_pair updates; they are kept in self._stats.
     @property
@@ -537,6 +553,7 @@ class OnlineMapper:
             self._seed_next = None
             self._state = self._reseat(self._summary, pos, cov)
             self._summary = self._filter.summary(self._state)
+            self._start_cloud(pos, cov)
             self._history.clear()
             self._health.reset()
             self._since_seed = self._recovery.cooldown
@@ -797,6 +814,7 @@ class OnlineMapper:
     def _reset(self, reason: str) -> None:
         self._filter, self._state = self._new_filter()
         self._summary = self._filter.summary(self._state)
+        self._start_cloud(self._summary.position, self._summary.position_cov)
         self._gate.reset()
         self._clear_streams()
         self._stats.count_reset(reason)
@@ -809,6 +827,7 @@ class OnlineMapper:
         var = self.config.reset_position_variance
         self._state = self._reseat(g, self.config.initial_position_vector, var * np.eye(2))
         self._summary = self._filter.summary(self._state)
+        self._start_cloud(self._summary.position, self._summary.position_cov)
         self._clear_streams()
         if self._can_recover:
             self._seed_next = np.full(2, 3.0 * math.sqrt(var))
@@ -894,13 +913,19 @@ class OnlineMapper:
             self._seed_next = None
         self._ping_accepted = None
         t_filter = time.perf_counter()
+        self._cloud_step(rec, shed)
         if self._bank is not None:
             # the hypotheses are weighted with the nadir beam of a ping (module docstring)
             status, e, s, nis, after, predicted = self._bank_step(rec, shed)
         else:
             status, e, s, nis, after, predicted = self._filter_step(rec, shed, beams)
-        self._filter_seconds += time.perf_counter() - t_filter
         self._history.append(rec._replace(predicted=predicted) if self._can_recover else rec)
+        jump = None
+        if (self._cloud is not None and self._bank is None and status != 'shed'
+                and self._stats.updates % CLOUD_TEST_EVERY == 0):
+            jump = self._recentre(after)
+            after = self._summary
+        self._filter_seconds += time.perf_counter() - t_filter
         filt = self._filter
         self._window.add(rec.stamp_ns, rec.displacement, rec.dt, rec.extra_variance, rec.depth,
                          rec.variance, status in ('accepted', 'shed'),
@@ -912,6 +937,9 @@ class OnlineMapper:
             self._health.observe(nis, after.position_cov, gap, after.position, rec.displacement,
                                  filt.process_noise * rec.dt + rec.extra_variance * np.eye(2),
                                  self._position_exceedance())
+        if jump is not None:
+            self._health.relocalizing('re-centred on the position cloud')
+            self._health.relocalized(jump)
         x, y_pos = after.position.tolist()
         self._path.append((rec.stamp_ns, x, y_pos))
         self._since_seed += 1
@@ -931,6 +959,60 @@ class OnlineMapper:
                               np.array(after.position), np.array(after.position_cov), e, s, nis,
                               status == 'accepted', status, np.array(rec.displacement), rec.dt,
                               gap, hypotheses=hyps, theta_index=index)
+
+    def _new_cloud(self) -> PositionCloud | None:
+        """The companion position cloud (``companion_particles`` > 0; docs/health.md §5.14)."""
+        cfg = self.config
+        if not cfg.companion_particles:
+            return None
+        rec = self._recovery
+        return PositionCloud(cfg.model, cfg.process_noise_matrix, cfg.companion_particles,
+                             outlier_probability=rec.outlier_probability,
+                             outlier_width=rec.outlier_width)
+
+    def _start_cloud(self, position: np.ndarray, cov: np.ndarray) -> None:
+        if self._cloud is not None:
+            self._cloud.start(position, cov)
+
+    def _cloud_step(self, rec: PairRecord, shed: bool) -> None:
+        """Move the cloud as the filter moves, and weigh it by the pair's depth against the
+        filter's map before this depth (the predictive likelihood of the depth)."""
+        cloud = self._cloud
+        if cloud is None:
+            return
+        cloud.predict(rec.displacement, rec.dt, rec.extra_variance)
+        if not shed:
+            g = self._summary
+            cloud.update(rec.depth, rec.variance, np.asarray(g.theta), np.asarray(g.theta_cov))
+
+    def _recentre(self, after: Gaussian) -> float | None:
+        """Re-centre the filter on the cloud's main mode when its position leaves it: the
+        mode holds more than half the weight and ``(x − m)ᵀ(P + Pₘ)⁻¹(x − m)`` exceeds
+        ``χ²₂(1 − companion_alpha) = −2 log companion_alpha``. The map (θ, Σθ) is kept and the
+        position becomes ``N(m, Pₘ)`` (the cross-covariance dropped, as for a fix); returns the
+        move of the published estimate (m), or None."""
+        cloud = self._cloud
+        assert cloud is not None
+        cfg = self.config
+        mode = cloud.main_mode(cfg.companion_mode_radius)
+        if mode.weight <= 0.5:
+            return None
+        d2 = cloud.distance(mode, np.asarray(after.position), np.asarray(after.position_cov))
+        if not d2 > -2.0 * math.log(cfg.companion_alpha):
+            return None
+        # a floor keeps the reseated covariance positive definite if the mode is one particle
+        cov = mode.cov + CLOUD_COV_FLOOR * np.eye(2)
+        self._state = self._reseat(after, mode.mean, cov)
+        self._summary = self._filter.summary(self._state)
+        # the kept pairs predate the move: a relocalization must not rewind past it
+        self._history.clear()
+        self._stats.recentres += 1
+        self._stats.relocalizations += 1
+        jump = float(np.hypot(*(mode.mean - np.asarray(after.position))))
+        self._event('relocalized', f're-centred on the position cloud: the published estimate '
+                    f'moved {jump:.3f} m (Mahalanobis distance² {d2:.1f}, mode weight '
+                    f'{mode.weight:.2f})')
+        return jump
 
     def _position_exceedance(self) -> Callable[[], float] | None:
         """The probability that the position lies farther than ``health_accuracy`` from the

@@ -73,6 +73,7 @@ class MapperStats:
         shed: pairs processed with the time update only (an overloaded node).
         relocalizations: relocalizations started (stream.recovery).
         pose_resets: positions set from outside (``set_pose``).
+        recentres: re-centrings on the companion cloud's main mode (docs/health.md §5.14).
         health: the health assessment (stream.health), None if not computed.
     """
 
@@ -98,6 +99,7 @@ class MapperStats:
     shed: int = 0
     relocalizations: int = 0
     pose_resets: int = 0
+    recentres: int = 0
     health: Health | None = None
 
 
@@ -126,6 +128,7 @@ class Counters:
         self.shed = 0
         self.relocalizations = 0
         self.pose_resets = 0
+        self.recentres = 0
         self._nis: deque[float] = deque(maxlen=innovation_window)
         self._events: deque[MapperEvent] = deque(maxlen=EVENTS_MAX)
         self._reported: set[tuple[str, str]] = set()
@@ -196,7 +199,8 @@ class Counters:
             record_samples=record_samples, refine_running=refine_running,
             epoch=self.epoch, last_stamp_ns=dict(zip(STREAMS, last_stamp)),
             filter_seconds=self.filter_seconds, shed=self.shed,
-            relocalizations=self.relocalizations, pose_resets=self.pose_resets, health=health)
+            relocalizations=self.relocalizations, pose_resets=self.pose_resets,
+            recentres=self.recentres, health=health)
 
 
 __all__ = ['EVENTS_MAX', 'Counters', 'MapperEvent', 'MapperStats']
