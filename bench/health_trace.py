@@ -61,14 +61,7 @@ def series(generator: str, relief: str, seed: int, variant: str, method: str,
                          u.normalized_innovation, not u.accepted, u.innovation,
                          u.innovation_var, h.level, ','.join(h.codes), h.drift))
 
-    j = 0
-    for k, stamp in enumerate(data.velocity_ns.tolist()):
-        while j < len(data.ping_ns) and data.ping_ns[j] <= stamp:
-            take(mapper.add_depth(int(data.ping_ns[j]), float(data.depths[j]), 0.0, 0.1,
-                                  1000.0))
-            j += 1
-        vx, vy = data.velocities[k]
-        take(mapper.add_velocity(stamp, float(vx), float(vy)))
+    surveys.offer(mapper, data, take)
     cols = list(zip(*rows))
     names = ('t', 'error', 'std', 'nu', 'gated', 'innovation', 'innovation_var', 'level',
              'codes', 'drift')

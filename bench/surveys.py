@@ -369,10 +369,23 @@ def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np
 GENERATE = {'A': generate_a, 'B': generate_b}
 
 
+def offer(mapper: OnlineMapper, data: Survey, take: Any) -> None:
+    """Offer a survey's messages to the pipeline in the order :func:`run_one` does (a ping at
+    or before a velocity tick first), passing each call's updates to ``take``."""
+    j = 0
+    for k, stamp in enumerate(data.velocity_ns.tolist()):
+        while j < len(data.ping_ns) and data.ping_ns[j] <= stamp:
+            take(mapper.add_depth(int(data.ping_ns[j]), float(data.depths[j]), 0.0, 0.1,
+                                  1000.0))
+            j += 1
+        vx, vy = data.velocities[k]
+        take(mapper.add_velocity(stamp, float(vx), float(vy)))
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, method: str) -> None:
     """The options that name one run (generator, relief, seed, variant, method; the
     lawnmower survey), for the scripts that trace one (bench/bank_trace.py,
-    bench/health_trace.py)."""
+    bench/health_trace.py, bench/cloud_trace.py)."""
     parser.add_argument('--generator', choices=GENERATORS, default='A')
     parser.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
     parser.add_argument('--seed', type=int, default=0)

@@ -115,7 +115,7 @@ from scipy.spatial import cKDTree
 from wiener_mapping.errors import ValidationError
 from wiener_mapping.filters import FilterPrior, Gaussian, OnlineFilter, UpdateInfo, make_filter
 from wiener_mapping.filters.bank import BankState, JointBankFilter
-from wiener_mapping.filters.cloud import PositionCloud
+from wiener_mapping.filters.cloud import CloudMode, PositionCloud
 from wiener_mapping.filters.local import LocalJointFilter, LocalState
 from wiener_mapping.models.base import MapModel
 from wiener_mapping.models.hilbert import HilbertGP
@@ -561,6 +561,14 @@ class OnlineMapper:
             self._event('set_pose', f'position set to ({pos[0]:.3f}, {pos[1]:.3f}) m '
                         f'(std {math.sqrt(float(np.max(np.linalg.eigvalsh(cov)))):.3g} m) '
                         f'from a fix stamped {int(stamp_ns)} ns')
+
+    def companion_mode(self) -> CloudMode | None:
+        """The companion cloud's main mode now (:meth:`PositionCloud.main_mode` at
+        ``companion_mode_radius``), None without a cloud (docs/health.md §5.14)."""
+        with self._lock:
+            if self._cloud is None:
+                return None
+            return self._cloud.main_mode(self.config.companion_mode_radius)
 
     @property
     def epoch(self) -> int:
