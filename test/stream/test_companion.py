@@ -66,3 +66,17 @@ def test_the_cloud_is_off_by_default_and_refused_where_it_has_no_map_to_follow()
         MapperConfig(filter='rbpf', companion_particles=100)
     with pytest.raises(ValidationError, match='companion_alpha'):
         MapperConfig(companion_alpha=0.0)
+
+
+def test_a_relocalization_trigger_with_no_kept_pairs_waits_for_the_next_pair() -> None:
+    # a re-centring drops the kept pairs at the pair whose health may also trigger the bank
+    # (nominal A mild seed 2 of bench/surveys.py raised IndexError there)
+    survey = synthetic_survey(20, seed=0, velocity_frame='map', depth_frame='sonar',
+                              companion_particles=100)
+    mapper = OnlineMapper(survey.config)
+    feed(mapper, survey, stop=10)
+    mapper._history.clear()  # noqa: SLF001
+    mapper._relocalize()  # noqa: SLF001
+    assert mapper.hypotheses() == 1 and mapper.stats().relocalizations == 0
+    feed(mapper, survey, start=10)
+    assert len(mapper._history) == 10  # noqa: SLF001

@@ -1169,8 +1169,12 @@ class OnlineMapper:
         return state
 
     def _relocalize(self) -> None:
-        """Rewind to the oldest kept pair and seed a bank there (stream.recovery)."""
+        """Rewind to the oldest kept pair and seed a bank there (stream.recovery); nothing
+        when no pair is kept (a re-centring on the companion cloud dropped them at this pair:
+        the trigger is tested again at the next one)."""
         pairs = self._history.pairs()
+        if not pairs:
+            return
         share = self._health.gated_share
         why = ('the estimate drifted against dead reckoning' if self._health.drifting
                and share < self._recovery.trigger else
