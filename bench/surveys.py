@@ -171,6 +171,10 @@ METHODS: dict[str, dict[str, Any]] = {
                            'recovery_cell_margin': 10.0, 'companion_particles': 1000},
     'joint_margin_cloud2000': {'filter': 'joint', 'innovation_saturation': 2.0,
                                'recovery_cell_margin': 10.0, 'companion_particles': 2000},
+    # the same cloud against the true map (θ prior at the truth, as known_map)
+    'known_map_cloud': {'filter': 'joint', 'innovation_saturation': 2.0,
+                        'recovery_cell_margin': 10.0, 'companion_particles': 1000,
+                        'map_prior': 'truth'},
     # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
     'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
                           'bank_components': 45, 'recovery_frozen_map': True},
