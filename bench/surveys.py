@@ -166,6 +166,15 @@ METHODS: dict[str, dict[str, Any]] = {
                                'bank_components': 45, 'health_consistency_alpha': 0.01,
                                'health_consistency_warmup': 0,
                                'health_consistency_drift_pairs': 250},
+    # joint_margin with the companion position cloud (docs/health.md §5.14)
+    'joint_margin_cloud': {'filter': 'joint', 'innovation_saturation': 2.0,
+                           'recovery_cell_margin': 10.0, 'companion_particles': 1000},
+    'joint_margin_cloud2000': {'filter': 'joint', 'innovation_saturation': 2.0,
+                               'recovery_cell_margin': 10.0, 'companion_particles': 2000},
+    # the same cloud against the true map (θ prior at the truth, as known_map)
+    'known_map_cloud': {'filter': 'joint', 'innovation_saturation': 2.0,
+                        'recovery_cell_margin': 10.0, 'companion_particles': 1000,
+                        'map_prior': 'truth'},
     # the relocalization's hypotheses weighed by the rewound map (docs/health.md §5.11)
     'joint_bank_frozen': {'filter': 'joint', 'innovation_saturation': 2.0,
                           'bank_components': 45, 'recovery_frozen_map': True},
@@ -364,10 +373,23 @@ def feed(mapper: OnlineMapper, log: SurveyLog) -> tuple[list[EstimateUpdate], np
 GENERATE = {'A': generate_a, 'B': generate_b}
 
 
+def offer(mapper: OnlineMapper, data: Survey, take: Any) -> None:
+    """Offer a survey's messages to the pipeline in the order :func:`run_one` does (a ping at
+    or before a velocity tick first), passing each call's updates to ``take``."""
+    j = 0
+    for k, stamp in enumerate(data.velocity_ns.tolist()):
+        while j < len(data.ping_ns) and data.ping_ns[j] <= stamp:
+            take(mapper.add_depth(int(data.ping_ns[j]), float(data.depths[j]), 0.0, 0.1,
+                                  1000.0))
+            j += 1
+        vx, vy = data.velocities[k]
+        take(mapper.add_velocity(stamp, float(vx), float(vy)))
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, method: str) -> None:
     """The options that name one run (generator, relief, seed, variant, method; the
     lawnmower survey), for the scripts that trace one (bench/bank_trace.py,
-    bench/health_trace.py)."""
+    bench/health_trace.py, bench/cloud_trace.py)."""
     parser.add_argument('--generator', choices=GENERATORS, default='A')
     parser.add_argument('--relief', choices=tuple(RELIEFS), default='mild')
     parser.add_argument('--seed', type=int, default=0)
@@ -423,6 +445,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
 
     j, n_ping = 0, len(ping_ns)
     wall = 0.0
+    cpu = time.process_time()
     for k, stamp in enumerate(tick_ns.tolist()):
         # a ping at or before this tick arrives before the tick's velocity sample
         while j < n_ping and ping_ns[j] <= stamp:
@@ -440,6 +463,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         updates += new
         if new:
             assess(len(new))
+    cpu = time.process_time() - cpu
     stats = mapper.stats()
     true = np.array([truth[u.stamp_ns] for u in updates])
     est = np.array([u.position for u in updates])
@@ -507,6 +531,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'final_level': int(lv[-1]),
         'error_codes': sorted(error_codes), 'warn_codes': sorted(warn_codes),
         'relocalizations': stats.relocalizations,
+        'recentres': stats.recentres,
         # the filter's 95 % position radius sqrt(chi2_2(0.95) lambda_max(P)) (docs/health.md §2)
         'position_radius_95_max': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov)[:, -1].max())),
         'position_radius_95_final': float(np.sqrt(CHI2_2_95 * np.linalg.eigvalsh(cov[-1])[-1])),
@@ -516,6 +541,8 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         'sync_drops_depth': int(sum(stats.sync_drops['depth'].values())),
         'filter_us': 1e6 * stats.filter_seconds / max(stats.updates, 1),
         'pipeline_us': 1e6 * wall / max(stats.updates, 1),
+        # CPU seconds of the whole feed (pipeline and health assessments; one process)
+        'cpu_s': cpu,
         # hypotheses of a relocalization, or components of the Gaussian-sum filter
         'components_mean': float(np.mean([u.hypotheses for u in updates])),
         'components_max': int(max(u.hypotheses for u in updates)),
