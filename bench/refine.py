@@ -45,12 +45,14 @@ for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
 
 import argparse
 import contextlib
+import cProfile
 import dataclasses
 import hashlib
 import json
 import math
 import pickle
 import platform
+import pstats
 import sys
 import time
 from collections import defaultdict
@@ -795,7 +797,8 @@ def thin_soundings(snd: Any, ping_beams: int) -> Any:
 def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None = None,
               settings: dict[str, Any] | None = None, nadir: bool = False,
               ping_beams: int | None = None, online_only: bool = False,
-              variant: dict[str, Any] | None = None) -> dict[str, Any]:
+              variant: dict[str, Any] | None = None, profile: int = 0,
+              label: str = '') -> dict[str, Any]:
     """One survey of ``bench/real_seabed.py beams`` (15 min, 60 m box, ``beams`` beams over
     120°, 0: the altimeter) mapped online with the local model, its refine window refined as
     ``~/refine`` does: map RMSE over the box (0.5 m grid), path RMSE and median NEES at the
@@ -808,7 +811,9 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     online run, no refinement: the online figures only. ``variant``: the refinement's
     ``residual_std`` and ``saturation`` replaced, or ``independent`` (the beams' residuals
     uncorrelated, the model before docs/refinement.md §11.2: each ping whitened by its
-    diagonal only)."""
+    diagonal only). ``profile``: the refinement run under ``cProfile`` (CPU time), the
+    ``profile`` most expensive functions by cumulative CPU seconds recorded. ``label``: kept
+    in the record (e.g. which code ran)."""
     import real_seabed as rs    # noqa: PLC0415
 
     if settings is None:
@@ -824,9 +829,14 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
     variant = dict(variant or {})
     task = dataclasses.replace(task, **{k: v for k, v in variant.items()
                                         if k in ('residual_std', 'saturation')})
+    prof = cProfile.Profile(time.process_time) if profile else None
     c0 = time.process_time()
     with _independent_beams(bool(variant.get('independent'))):
+        if prof is not None:
+            prof.enable()
         est, seconds = run_task(task)
+        if prof is not None:
+            prof.disable()
     cpu = time.process_time() - c0
     pts = rs.grid_points()
     h_true = rs.terrain(terrain, seed).depth(pts)
@@ -850,7 +860,21 @@ def beams_one(terrain: str, seed: int, beams: int = 32, duration_s: float | None
                 'iterations': est.iterations, 'converged': bool(est.converged),
                 'step_norms': np.asarray(est.step_norms).tolist(),
                 'seconds': seconds, 'cpu_seconds': cpu, 'load': os.getloadavg()[0]})
+    if prof is not None:
+        out['profile'] = _profile_top(prof, profile)
+    if label:
+        out['label'] = label
     return out
+
+
+def _profile_top(prof: cProfile.Profile, n: int) -> list[dict[str, Any]]:
+    """The ``n`` functions with the most cumulative CPU seconds: name, calls, cumulative and
+    own seconds."""
+    stats = pstats.Stats(prof).stats    # type: ignore[attr-defined]
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][3])[:n]
+    return [{'function': f'{Path(f).name}:{line}({name})', 'calls': int(nc),
+             'cumulative_s': float(ct), 'own_s': float(tt)}
+            for (f, line, name), (_cc, nc, tt, ct, _callers) in rows]
 
 
 @contextlib.contextmanager
@@ -869,10 +893,10 @@ def _independent_beams(on: bool) -> Any:
 
 
 def _beams_task(task: tuple[str, int, int, float | None, bool, int | None, bool,
-                            dict[str, Any] | None]) -> dict[str, Any]:
-    terrain, seed, beams, duration, nadir, ping_beams, online_only, variant = task
+                            dict[str, Any] | None, int, str]) -> dict[str, Any]:
+    terrain, seed, beams, duration, nadir, ping_beams, online_only, variant, profile, label = task
     return beams_one(terrain, seed, beams, duration, nadir=nadir, ping_beams=ping_beams,
-                     online_only=online_only, variant=variant)
+                     online_only=online_only, variant=variant, profile=profile, label=label)
 
 
 def _beam_group(r: dict[str, Any]) -> tuple[str, int, bool, int, str]:
@@ -920,7 +944,7 @@ def cmd_beams(a: argparse.Namespace) -> int:
     import real_seabed as rs    # noqa: PLC0415
     duration = rs.DURATION_S if a.duration is None else a.duration
     if a.online_only:
-        tasks = [(t, seed, b, a.duration, False, None, True, None) for t in a.terrains
+        tasks = [(t, seed, b, a.duration, False, None, True, None, 0, '') for t in a.terrains
                  for seed in range(a.first_seed, a.seeds) for b in a.beams]
         results = run_tasks(_beams_task, tasks, workers=a.workers, scheduler=a.scheduler,
                             nice=a.nice)
@@ -940,11 +964,14 @@ def cmd_beams(a: argparse.Namespace) -> int:
                  0 if a.nadir or not b else (32 if a.ping_beams is None else a.ping_beams),
                  BEAM_MODEL) not in done]
     variant = json.loads(a.variant) if a.variant else None
-    if variant:
-        # a variant is run whatever the records hold (they key the default model only)
+    if variant or a.profile or a.label:
+        # a variant, a profile or a labelled run is run whatever the records hold (they key
+        # the default model only)
         tasks = [(t, seed, b, a.duration, a.nadir, a.ping_beams) for t in a.terrains
                  for seed in range(a.first_seed, a.seeds) for b in a.beams]
-    failures = _append(a.results, run_tasks(_beams_task, [t + (False, variant) for t in tasks],
+    failures = _append(a.results, run_tasks(_beams_task,
+                                            [t + (False, variant, a.profile, a.label)
+                                             for t in tasks],
                                             workers=a.workers, scheduler=a.scheduler,
                                             nice=a.nice),
                        len(tasks), a.quiet)
@@ -1219,6 +1246,11 @@ def main(argv: list[str] | None = None) -> int:
                         '{"independent": true} (the beams uncorrelated)')
     q.add_argument('--nadir', action='store_true',
                    help='refine from the beam nearest to nadir of each ping only')
+    q.add_argument('--profile', type=int, default=0, metavar='N',
+                   help='run each refinement under cProfile (CPU time) and record its N most '
+                        'expensive functions')
+    q.add_argument('--label', default='',
+                   help='kept in each record (e.g. the commit whose code ran)')
     q.add_argument('--results', type=Path, default=BEAMS,
                    help='records file (default results/refine_beams.jsonl)')
     q.set_defaults(fn=cmd_beams)

@@ -124,7 +124,9 @@ def test_refinement_beats_dead_reckoning_and_is_consistent_on_a_model_seabed() -
     for seed in (0, 1, 2):
         rec, true, theta = _survey(seed)
         est = _refine(rec, true, residual_std=0.5)
-        assert est.converged
+        # ended by its criteria, not the cap (most local refinements end on the line search:
+        # the support cut's jumps, docs/refinement.md §11.3)
+        assert est.stop in ('converged', 'line_search')
         dr = true[0] + np.cumsum(rec.displacements, axis=0)
         rmse = np.sqrt(np.mean(np.sum((est.states - true) ** 2, axis=1)))
         rmse_dr = np.sqrt(np.mean(np.sum((dr - true) ** 2, axis=1)))
@@ -240,7 +242,7 @@ def test_with_the_map_held_the_iteration_runs_until_the_path_has_converged() -> 
                             initial_states=dr + 0.3, initial_theta=theta, epsilon=epsilon)
 
     default, tight = refine(1e-4), refine(1e-12)
-    assert default.converged and default.iterations > 1
+    assert default.stop in ('converged', 'line_search') and default.iterations > 1
     # the converged paths agree to well below the default epsilon's scale (1e-4 m per step)
     assert np.max(np.abs(default.states - tight.states)) < 1e-3
 
@@ -337,7 +339,7 @@ def test_pings_refine_path_and_map_better_than_their_nadir_beams() -> None:
         nadir = Record.create(rec.displacements, rec.dts, snd.depths[centre], rec.variances)
         one = _refine(nadir, true)
         many = _refine(rec, true, soundings=snd)
-        assert many.converged and many.weights.shape == (len(snd),)
+        assert many.stop != 'max_iterations' and many.weights.shape == (len(snd),)
         pts = true[snd.samples] + snd.offsets
 
         def errors(est) -> tuple[float, float]:
@@ -465,3 +467,54 @@ def test_the_marginalized_map_refuses_correlated_beams() -> None:
     snd = _pings(rec, true, theta, 1)
     with pytest.raises(ValidationError, match='marginal_map'):
         _refine(rec, true, soundings=snd, residual_std=0.3, marginal_map=True)
+
+
+def test_the_estimate_says_why_the_iteration_stopped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``stop`` tells a converged iteration from one the cap ended and from one whose line
+    search found no fraction of the step that decreased the cost (docs/refinement.md §10):
+    only the first is ``converged``. The failed search keeps the last accepted iterate (here
+    the start, the search offered no fraction at all) and still gives finite, positive
+    definite covariances."""
+    rec, true, _ = _survey(2, n=150)
+    done = _refine(rec, true, epsilon=0.2)
+    assert done.stop == 'converged' and done.converged and done.step_norms[-1] < 0.2
+    capped = _refine(rec, true, max_iterations=1)
+    assert capped.stop == 'max_iterations' and not capped.converged
+    assert capped.iterations == 1
+    monkeypatch.setattr(lm, '_LINE_SEARCH', ())
+    failed = _refine(rec, true, initial_states=true)
+    assert failed.stop == 'line_search' and not failed.converged
+    assert failed.iterations == 1 and failed.step_norms.tolist() == [0.0]
+    np.testing.assert_array_equal(failed.states, true)
+    assert np.linalg.eigvalsh(failed.states_cov).min() > 0.0
+
+
+def test_the_whitening_cut_changes_the_refinement_by_rounding_only(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Entries of a ping's ``L_t⁻¹`` below ``_WHITEN_DROP`` of their row's diagonal are left
+    out (docs/refinement.md §11.3): with 24 beams over a 16 m swath (λ 2 m) that drops about half
+    each factor's entries, and the refinement equals the one with the whole factor to far below
+    the estimate's own scale."""
+    rec, true, theta = _survey(4, n=80)
+    n, b = len(rec), 24
+    rng = np.random.default_rng(41)
+    off = np.stack([np.zeros(b), np.linspace(-8.0, 8.0, b)], axis=1)
+    samples = np.repeat(np.arange(n), b)
+    offsets = np.tile(off, (n, 1))
+    depth = MODEL.features(true[samples] + offsets) @ theta \
+        + math.sqrt(R) * rng.standard_normal(n * b)
+    snd = Soundings.create(samples, depth, np.full(n * b, R), offsets, n)
+    sb, lam = 0.3, 2.0
+    rho = np.exp(-np.hypot(offsets[:, 0], offsets[:, 1]) / lam)
+    r = snd.variances + sb * sb * (1.0 - rho * rho)
+    cut = lm._whitening(snd, r, rho, sb * sb, lam)
+    kw = {'residual_std': sb, 'residual_length': lam, 'soundings': snd, 'max_iterations': 6}
+    got = _refine(rec, true, **kw)
+    monkeypatch.setattr(lm, '_WHITEN_DROP', 0.0)
+    whole = lm._whitening(snd, r, rho, sb * sb, lam)
+    assert cut.nnz < 0.6 * whole.nnz
+    ref = _refine(rec, true, **kw)
+    assert got.iterations == ref.iterations
+    np.testing.assert_allclose(got.states, ref.states, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.states_cov, ref.states_cov, rtol=1e-8, atol=0)

@@ -154,7 +154,9 @@ def test_local_model_refines_its_whole_map_and_refuses_the_dual_estimator(survey
     assert result.states.shape == (result.samples, 2)
     assert np.all(np.isfinite(result.theta)) and np.all(np.isfinite(result.states))
     assert np.linalg.eigvalsh(result.states_cov).min() > 0.0
-    assert result.estimate.converged
+    # ended by its criteria, not the cap; the message says which (docs/refinement.md §11.3)
+    assert result.estimate.stop in ('converged', 'line_search')
+    assert f'stop={result.estimate.stop}, ' in result.summary()
     # along the true track the refined map explains most of the relief
     track = log.sonar_positions
     err = mapper.model.features(track) @ result.theta - seabed.depth(track)

@@ -635,7 +635,8 @@ def test_real_seabed_bag_maps_with_config_real_seabed_into_a_masked_grid(tmp_pat
     # --refine refines the local model itself (docs/refinement.md §10): every feature, the
     # whole window, and its map_refined.nc with the model's description
     refined = summary['refined']
-    assert refined['method'] == 'survey' and refined['converged'] is True
+    assert refined['method'] == 'survey' and refined['stop'] in ('converged', 'line_search')
+    assert refined['converged'] is (refined['stop'] == 'converged')
     assert refined['samples'] == summary['accepted']
     with xr.open_dataset(out / 'map_refined.nc') as ds:
         assert ds.attrs['map_model'].startswith('local:')

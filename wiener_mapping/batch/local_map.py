@@ -32,7 +32,8 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy import sparse
-from scipy.linalg import LinAlgError, cho_factor, cho_solve, cho_solve_banded
+from scipy.linalg import (LinAlgError, cho_factor, cho_solve, cho_solve_banded, lapack,
+                          solve_triangular)
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
@@ -54,6 +55,10 @@ _LINE_SEARCH = (1.0, 0.5, 0.25, 0.125, 0.0625)
 
 #: Relative decrease of the MAP cost below which the iteration has converged (with the step).
 _COST_TOLERANCE = 1e-9
+
+#: Entries of a ping's whitening ``L_t⁻¹`` smaller than this fraction of their row's diagonal
+#: are left out (below the Cholesky factor's accuracy; :func:`_whitening`).
+_WHITEN_DROP = 1e-12
 
 
 class _Prior:
@@ -165,9 +170,14 @@ def _whitening(snd: Soundings, r: np.ndarray, rho: np.ndarray, sb2: float, lam: 
             raise EstimatorError(msg) from None
         inv = np.linalg.solve(low, np.broadcast_to(np.eye(b), c.shape))
         li, lj = np.tril_indices(b)
-        rows.append(idx[:, li].ravel())
-        cols.append(idx[:, lj].ravel())
-        vals.append(inv[:, li, lj].ravel())
+        val = inv[:, li, lj]
+        # entries below the factor's own accuracy (about cond(C_t)·ε of the diagonal) are
+        # dropped: the exponential kernel makes L_t⁻¹ nearly bidiagonal, and the whitened
+        # rows then span fewer bumps (docs/refinement.md §11.3)
+        keep = np.abs(val) >= _WHITEN_DROP * np.abs(inv[:, li, li])
+        rows.append(idx[:, li][keep])
+        cols.append(idx[:, lj][keep])
+        vals.append(val[keep])
     return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(n, n))
 
@@ -175,12 +185,18 @@ def _whitening(snd: Soundings, r: np.ndarray, rho: np.ndarray, sb2: float, lam: 
 class _Design:
     """The depths' model at a linearization point: ``h_i = θ_0 + Σ_c θ_c g_c(x_t + o_i)`` for
     each beam ``i`` of sample ``t``, its gradient in ``x_t`` and the sparse feature rows over the
-    touched bumps (one row per beam; one beam per sample without ``soundings``)."""
+    touched bumps (one row per beam; one beam per sample without ``soundings``).
+
+    ``held``: a design whose (beam, bump) pairs are kept instead of those within
+    ``SUPPORT_WIDTHS`` widths of the new positions: the cost of that linearization's support,
+    smooth along a step, where the cost the line search evaluates jumps wherever a footprint
+    crosses a bump's cut (``bench/refine_line_search.py`` compares the two;
+    docs/refinement.md §11.3)."""
 
     def __init__(self, model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, float]],
                  x: np.ndarray, theta: np.ndarray, soundings: Soundings | None = None,
-                 rho: np.ndarray | None = None, whiten: sparse.csr_matrix | None = None
-                 ) -> None:
+                 rho: np.ndarray | None = None, whiten: sparse.csr_matrix | None = None,
+                 held: _Design | None = None) -> None:
         # the residual's weight in each beam (None: 1, every beam at the vehicle; whitened
         # with the rows when ``whiten`` is given)
         self.rho = rho
@@ -195,42 +211,63 @@ class _Design:
         else:
             p = x[self.samples] + soundings.offsets
         t1 = p.shape[0]                       # rows: the beams
-        rows, cols, vals, gx, gy, dx, dy, wd = [], [], [], [], [], [], [], []
-        pts = cKDTree(p)
-        for tree, ids, w in trees:
-            pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w, output_type='ndarray')
-            r, c = pairs['i'].astype(np.int64), ids[pairs['j']]
-            d = p[r] - model.centres[c - 1]
-            g = np.exp(-0.5 * np.einsum('ij,ij->i', d, d) / (w * w))
-            rows.append(r)
-            cols.append(c)
-            vals.append(g)
-            tg = theta[c] * g / (w * w)
-            gx.append(-tg * d[:, 0])
-            gy.append(-tg * d[:, 1])
-            dx.append(d[:, 0])
-            dy.append(d[:, 1])
-            wd.append(np.full(r.size, w))
-        r = np.concatenate(rows)
-        c = np.concatenate(cols)
-        v = np.concatenate(vals)
+        if held is not None:
+            r, c, wp = held._pairs[0], held._pairs[1], held._pairs[5]
+        else:
+            rows, cols, wds = [], [], []
+            pts = cKDTree(p)
+            for tree, ids, w in trees:
+                pairs = pts.sparse_distance_matrix(tree, SUPPORT_WIDTHS * w,
+                                                   output_type='ndarray')
+                rows.append(pairs['i'].astype(np.int64))
+                cols.append(ids[pairs['j']])
+                wds.append(np.full(pairs.size, w))
+            r, c, wp = np.concatenate(rows), np.concatenate(cols), np.concatenate(wds)
+        d = p[r] - model.centres[c - 1]
+        w2 = wp * wp
+        v = np.exp(-0.5 * np.einsum('ij,ij->i', d, d) / w2)
+        tg = theta[c] * v / w2
         # the touched features (d0 always), compressed to columns 0 … n−1
-        self.features = np.unique(np.concatenate(([0], c)))
-        col = np.searchsorted(self.features, c)
-        self.phi = sparse.csr_matrix(
-            (np.concatenate((np.ones(t1), v)), (np.concatenate((np.arange(t1), r)),
-                                                np.concatenate((np.zeros(t1, np.int64), col)))),
-            shape=(t1, self.features.size))
-        self.grad = np.stack([np.bincount(r, np.concatenate(gx), t1),
-                              np.bincount(r, np.concatenate(gy), t1)], axis=1)
-        if whiten is not None:
-            # rows L_t⁻¹[φ̄; ḡ] of each ping (docs/refinement.md §11.2); the depth below is
-            # then the whitened h̃ = L_t⁻¹h
-            self.phi = (whiten @ self.phi).tocsr()
-            self.grad = whiten @ self.grad
-        self.depth = self.phi @ theta[self.features]
-        self._pairs = (r, c, v, dx, dy, wd)
+        self.features = held.features if held is not None else \
+            np.unique(np.concatenate(([0], c)))
+        self._whiten = whiten
+        self._t1 = t1
+        self._col = held._col if held is not None else np.searchsorted(self.features, c)
+        self._g = (r, -tg * d[:, 0], -tg * d[:, 1])
+        # h_i = θ_0 + Σ_c θ_c g_c(p_i), whitened as the rows are (L_t⁻¹h): a line-search trial
+        # needs the depths only, so the rows and the gradient are formed on first use
+        depth = theta[0] + np.bincount(r, theta[c] * v, t1)
+        self.depth = depth if whiten is None else whiten @ depth
+        self._phi: sparse.csr_matrix | None = None
+        self._grad: np.ndarray | None = None
+        self._pairs = (r, c, v, d[:, 0], d[:, 1], wp)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def phi(self) -> sparse.csr_matrix:
+        """``(beams, F)`` the feature rows over :attr:`features` (whitened with ``whiten``)."""
+        if self._phi is None:
+            r, c, v = self._pairs[:3]
+            t1 = self._t1
+            phi = sparse.csr_matrix(
+                (np.concatenate((np.ones(t1), v)),
+                 (np.concatenate((np.arange(t1), r)),
+                  np.concatenate((np.zeros(t1, np.int64), self._col)))),
+                shape=(t1, self.features.size))
+            # rows L_t⁻¹φ̄ of each ping (docs/refinement.md §11.2)
+            self._phi = phi if self._whiten is None else (self._whiten @ phi).tocsr()
+        return self._phi
+
+    @property
+    def grad(self) -> np.ndarray:
+        """``(beams, 2)`` each depth's gradient ``Σ_c θ_c ∇g_c`` in the sample's position
+        (whitened with ``whiten``)."""
+        if self._grad is None:
+            r, gx, gy = self._g
+            grad = np.stack([np.bincount(r, gx, self._t1), np.bincount(r, gy, self._t1)],
+                            axis=1)
+            self._grad = grad if self._whiten is None else self._whiten @ grad
+        return self._grad
 
     @property
     def rows_idx(self) -> np.ndarray:
@@ -249,10 +286,10 @@ class _Design:
         if self._rows is not None:
             return self._rows
         r, c, v, dxs, dys, wds = self._pairs
-        t1 = self.phi.shape[0]
-        w2 = np.concatenate(wds) ** 2
-        dx = -v * np.concatenate(dxs) / w2
-        dy = -v * np.concatenate(dys) / w2
+        t1 = self._t1
+        w2 = wds ** 2
+        dx = -v * dxs / w2
+        dy = -v * dys / w2
         rr = np.concatenate((np.arange(t1), r))
         order = np.argsort(rr, kind='stable')
         counts = np.bincount(rr, minlength=t1)
@@ -491,7 +528,7 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
     u[:, :2] = x
     norms: list[float] = []
     it_total = 0
-    converged = False
+    stop = 'max_iterations'
     stages = _stages(model, coarse_to_fine)
     for n, (widths, extra) in enumerate(stages):
         trees = [tr for tr in _trees(model) if np.any(np.isclose(tr[2], widths))]
@@ -507,12 +544,11 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
             # whitened rows: unit variances, the Huber loss on the whitened residuals
             whiten = _whitening(snd, rs, rho, sb2, lam)
             ys, rs, rhos = whiten @ y, np.ones_like(y), whiten @ rho
-        u, theta, design, e, its, conv, cost = _gauss_newton(
+        u, theta, design, e, its, stop, cost = _gauss_newton(
             model, trees, snd, rhos, ys, rs, prior, u, theta, mu0, var0,
             kappa, eps, cap - it_total if last else max(1, cap // (2 * len(stages))),
             norms, marginal, should_stop, whiten)
         it_total += its
-        converged = conv
     # covariances at the solution
     f = design.features
     w = _weights(e, rs, kappa) / rs
@@ -531,8 +567,9 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
                     - 0.5 * np.sum(np.log(var0[untouched])))
     return SurveyEstimate(theta=theta, theta_cov=theta_cov, states=u[:, :2].copy(),
                           states_cov=states_cov, weights=w * rs, iterations=it_total,
-                          converged=converged, step_norms=np.array(norms),
-                          seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det)
+                          converged=stop == 'converged', step_norms=np.array(norms),
+                          seconds=time.perf_counter() - t_start, cost=cost, log_det=log_det,
+                          stop=stop)
 
 
 def _residuals(design: _Design, y: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -551,10 +588,14 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                   eps: float, cap: int, norms: list[float], marginal: bool,
                   should_stop: Callable[[], bool] | None,
                   whiten: sparse.csr_matrix | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, bool, float]:
+                  ) -> tuple[np.ndarray, np.ndarray, _Design, np.ndarray, int, str, float]:
     """Gauss–Newton with a backtracking line search over the scales of ``trees``:
-    ``(u, θ, design, residuals, iterations, converged, J)``; appends each iteration's step
-    (the largest change of θ or of a position, m) to ``norms``.
+    ``(u, θ, design, residuals, iterations, stop, J)``; appends each iteration's step
+    (the largest change of θ or of a position, m) to ``norms``. ``stop`` says why it ended:
+    ``'converged'`` (the step below ``eps`` or the relative decrease below
+    :data:`_COST_TOLERANCE`), ``'line_search'`` (no fraction of the step in
+    :data:`_LINE_SEARCH` decreased the cost: not a minimum, the iteration could not go on) or
+    ``'max_iterations'``.
 
     ``marginal``: each iteration adds ``½ Σ_t w_t φ_t(x_t)ᵀΣθφ_t(x_t)`` with the map's
     covariance given the current path ``Σθ`` and weights held fixed (the EM step of
@@ -566,7 +607,7 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
     design = _Design(model, trees, u[:, :2], theta, snd, rho, whiten)
     e = _residuals(design, y, u)
     cost = _cost(prior, u, theta, mu0, var0, e, r, kappa)
-    converged = False
+    stop = 'max_iterations'
     it = 0
     for it in range(1, cap + 1):
         if should_stop is not None and should_stop():
@@ -614,14 +655,16 @@ def _gauss_newton(model: LocalBasis, trees: list[tuple[cKDTree, np.ndarray, floa
                    float(np.max(np.abs(du[:, :2]), initial=0.0))) * (alpha if accepted else 0.0)
         norms.append(step)
         if not accepted:
-            converged = True        # no descent along the Gauss–Newton step: a minimum
+            # no descent along the Gauss–Newton step, though it was not small: the iterate is
+            # kept, and the caller is told it is not a converged one
+            stop = 'line_search'
             break
         gain = here - total
         u, theta, design, e, cost = u_try, th_try, d_try, e_try, c_try
         if step < eps or gain <= _COST_TOLERANCE * max(abs(c_try), 1.0):
-            converged = True
+            stop = 'converged'
             break
-    return u, theta, design, e, it, converged, cost
+    return u, theta, design, e, it, stop, cost
 
 
 def _border(phi: sparse.csr_matrix, wju: np.ndarray, samples: np.ndarray | None, t1: int
@@ -745,15 +788,23 @@ class _Normal:
 
     def covariances(self) -> tuple[np.ndarray, np.ndarray]:
         """``(Σθ over the touched features, P_t (T+1, 2, 2))`` of the linearized posterior:
-        ``Σθ = S⁻¹``, ``P_t = [Λuu⁻¹]_tt + Y_t Σθ Y_tᵀ`` (position part)."""
+        ``Σθ = S⁻¹``, ``P_t = [Λuu⁻¹]_tt + Y_t Σθ Y_tᵀ`` (position part).
+
+        With ``S = L_S L_Sᵀ``: ``Σθ`` from the factor (LAPACK ``potri``, a third of the work
+        of solving for the identity) and ``Y_t Σθ Y_tᵀ = Z_tᵀZ_t``, ``Z = L_S⁻¹ Yᵀ`` (one
+        triangular solve, half the work of the product ``Y Σθ``; docs/refinement.md §11.3)."""
         nb = self.nb
         y, schur = self._cross()
-        n = schur[0].shape[0]
-        sig = cho_solve(schur, np.eye(n), check_finite=False)
-        sig = 0.5 * (sig + sig.T)
+        low = np.tril(schur[0])
+        n = low.shape[0]
+        inv, info = lapack.dpotri(low, lower=1)
+        if info != 0:
+            msg = 'the map precision of the local refinement is not positive definite'
+            raise EstimatorError(msg)
+        sig = np.tril(inv) + np.tril(inv, -1).T
         t1 = y.shape[0] // nb
-        yx = y.reshape(t1, nb, n)[:, :2, :]                                 # position rows
-        ys = (yx.reshape(2 * t1, n) @ sig).reshape(t1, 2, n)
-        coupling = np.einsum('tik,tjk->tij', ys, yx)
+        yx = y.reshape(t1, nb, n)[:, :2, :].reshape(2 * t1, n)             # position rows
+        z = solve_triangular(low, yx.T, lower=True, check_finite=False).reshape(n, t1, 2)
+        coupling = np.einsum('kti,ktj->tij', z, z)
         pos = _block_marginals(self.cb, nb)[:, :2, :2] + coupling
         return sig, 0.5 * (pos + np.swapaxes(pos, -1, -2))

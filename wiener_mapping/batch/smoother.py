@@ -101,6 +101,10 @@ class SurveyEstimate:
         log_det: ``½ log det Λθθ`` (the map's precision given the path, all K features) at
             the local refinement's solution: ``J + log_det`` is the Laplace approximation of
             the path's cost with the map integrated out (None for the global models).
+        stop: why the local refinement's Gauss–Newton iteration ended: ``'converged'``,
+            ``'line_search'`` (no fraction of the last step decreased the cost: the result is
+            the last accepted iterate, not a converged one) or ``'max_iterations'``
+            (docs/refinement.md §10); ``''`` for the global models (see ``converged``).
     """
 
     theta: np.ndarray
@@ -114,6 +118,7 @@ class SurveyEstimate:
     seconds: float = 0.0
     cost: float | None = None
     log_det: float | None = None
+    stop: str = ''
 
     def state_marginals(self) -> np.ndarray:
         """``(T+1, 2, 2)`` per-pose covariances (the same as :attr:`states_cov`)."""

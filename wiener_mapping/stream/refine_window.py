@@ -473,10 +473,14 @@ class RefineResult:
         return self.estimate.state_marginals()
 
     def summary(self) -> str:
-        """``"method=…, pairs=…, iterations=…, converged=…, seconds=…"`` (plus a stale note)."""
+        """``"method=…, pairs=…, iterations=…, converged=…, seconds=…"`` (plus a stale note),
+        with ``stop=…`` before the seconds when the estimate says why its iteration ended
+        (the local refinement: ``converged``, ``line_search``, ``max_iterations``)."""
         est = self.estimate
+        stop = getattr(est, 'stop', '')
         text = (f'method={self.method}, pairs={self.samples}, iterations={est.iterations}, '
-                f'converged={est.converged}, seconds={self.seconds:.3f}')
+                f'converged={est.converged}, ' + (f'stop={stop}, ' if stop else '')
+                + f'seconds={self.seconds:.3f}')
         if self.stale:
             text += ' (stale: the estimator was reset while refining)'
         return text

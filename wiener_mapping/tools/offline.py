@@ -1039,7 +1039,8 @@ def _summary(bag: Any, bag_path: Path, mapper: OnlineMapper, fed: _Fed, result: 
                 'method': refined.method,
                 'theta': refined.theta.tolist(), 'theta_covariance': refined.theta_cov.tolist(),
                 'samples': refined.samples, 'iterations': est.iterations,
-                'converged': est.converged, 'seconds': refined.seconds,
+                'converged': est.converged, 'stop': getattr(est, 'stop', ''),
+                'seconds': refined.seconds,
                 'final_pose': refined.states[-1].tolist(),
                 'final_pose_covariance': refined.states_cov[-1].tolist()}
     if fed.true_theta is not None or result['ground_truth']:
