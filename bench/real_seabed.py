@@ -115,6 +115,9 @@ RELIEF_STD = 1.5
 MEAN_DEPTH = 40.0
 START_NS = NS_PER_S
 GRID_STEP = 0.5
+# the ridge fits of the model to the truth: the box grown by 10 m, so that the bumps near its edges
+# are fitted too
+FIT_BOX = (BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0)
 NEAR_TRACK_M = 2.0
 FINAL_BAD_M = 2.0
 
@@ -321,8 +324,8 @@ def known_map_run(seabed: GriddedSeabed, log: Any, method: str) -> dict[str, flo
     """The method with the map known: θ fitted to the truth, prior variance 1e-6 m²."""
     cfg = config(method)
     model = cfg.model
-    pts = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
-    theta = ridge_fit(model, pts, seabed.depth(pts))
+    pts = grid_points(FIT_BOX)
+    theta = grid_ridge_fit(model, FIT_BOX, seabed.depth(pts))
     mapper = OnlineMapper(cfg, map_prior=(theta, np.full(model.size, 1e-6)))
     updates, _ = feed(mapper, log)
     truth_at = dict(zip((START_NS + np.round(log.sonar_times * NS_PER_S).astype(np.int64)).tolist(),
@@ -340,6 +343,32 @@ def ridge_fit(model: Any, pts: np.ndarray, depth: np.ndarray, ridge: float = 1e-
     phi = model.features(pts)
     a = phi.T @ phi + ridge * np.eye(model.size)
     return np.linalg.solve(a, phi.T @ depth)
+
+
+def grid_ridge_fit(model: Any, box: tuple[float, float, float, float], depth: np.ndarray,
+                   ridge: float = 1e-4) -> np.ndarray:
+    """:func:`ridge_fit` on ``grid_points(box)`` (``depth`` in its order), from 1-D factors.
+
+    A Gaussian bump is separable, ``g_c(x, y) = u_c(x) v_c(y)``, and the grid is the product of
+    its ``n_x`` columns and ``n_y`` rows, so ``ΦᵀΦ = (UᵀU) ∘ (VᵀV)`` (element-wise) and
+    ``Φᵀh = diag(Vᵀ H U)`` with ``H`` the depths as an ``n_y × n_x`` array: ``(n_x + n_y) K²``
+    operations instead of ``n_x n_y K²`` (the 80 m box at 0.5 m: 80 times fewer). The same θ
+    to rounding (test/bench/test_real_seabed_bench.py); a model that is not a
+    :class:`~wiener_mapping.models.local.LocalBasis` takes :func:`ridge_fit`."""
+    from wiener_mapping.models.local import LocalBasis
+    if not isinstance(model, LocalBasis):
+        return ridge_fit(model, grid_points(box), depth, ridge)
+    gx = np.arange(box[0], box[1] + 1e-9, GRID_STEP)
+    gy = np.arange(box[2], box[3] + 1e-9, GRID_STEP)
+    w2 = model.widths ** 2
+    # column 0 is the constant feature: a factor of ones on both axes
+    u = np.ones((gx.size, model.size))
+    v = np.ones((gy.size, model.size))
+    u[:, 1:] = np.exp(-0.5 * (gx[:, None] - model.centres[:, 0]) ** 2 / w2)
+    v[:, 1:] = np.exp(-0.5 * (gy[:, None] - model.centres[:, 1]) ** 2 / w2)
+    a = (u.T @ u) * (v.T @ v) + ridge * np.eye(model.size)
+    b = np.einsum('yk,yk->k', v, np.reshape(depth, (gy.size, gx.size)) @ u)
+    return np.linalg.solve(a, b)
 
 
 def information_bound(seabed: GriddedSeabed, log: Any, method: str) -> float:
@@ -749,8 +778,9 @@ def run_beams(terrain_name: str, seed: int, beams: int, method: str = 'local',
     cfg = config(method, **extra)
     prior = None
     if known_map:
-        fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
-        prior = (ridge_fit(cfg.model, fit, seabed.depth(fit)), np.full(cfg.model.size, 1e-6))
+        fit = grid_points(FIT_BOX)
+        prior = (grid_ridge_fit(cfg.model, FIT_BOX, seabed.depth(fit)),
+                 np.full(cfg.model.size, 1e-6))
     mapper = OnlineMapper(cfg, map_prior=prior)
     corrupted = 0
     drops = dict.fromkeys(('corrupted_above', 'corrupted_spiked', 'corrupted_passed',
@@ -1060,12 +1090,12 @@ def cmd_drops(a: argparse.Namespace) -> int:
 
 def cmd_floor(a: argparse.Namespace) -> int:
     """The local model's representational floor (docs/multibeam.md §9, §12): the RMSE over the
-    box (``GRID_STEP`` grid) of the ridge fit (:func:`ridge_fit`, on the box grown by 10 m) of
+    box (``GRID_STEP`` grid) of the ridge fit (:func:`grid_ridge_fit`, on ``FIT_BOX``) of
     the model to the true terrain, per terrain, ``seabed_length_scale`` and
     ``seabed_lattice_scale`` (the lattices' spacing is proportional to it; 0: the length
     scale; the length scale sets the lattices' weights, so which lattices are kept). No filter
     of that model maps the box better."""
-    fit = grid_points((BOX[0] - 10.0, BOX[1] + 10.0, BOX[2] - 10.0, BOX[3] + 10.0))
+    fit = grid_points(FIT_BOX)
     box = grid_points()
     print('| terrain | seed | seabed_length_scale, m | seabed_lattice_scale, m | finest bump '
           'spacing, m | coefficients | ridge-fit RMSE on the box, m |\n'
@@ -1077,7 +1107,7 @@ def cmd_floor(a: argparse.Namespace) -> int:
                 for lattice in a.lattice_scales:
                     model = config('local', seabed_length_scale=ell,
                                    seabed_lattice_scale=lattice).model
-                    theta = ridge_fit(model, fit, seabed.depth(fit))
+                    theta = grid_ridge_fit(model, FIT_BOX, seabed.depth(fit))
                     err = model.features(box) @ theta - seabed.depth(box)
                     spacing = model.spacing * float(model.scale_widths.min())
                     print(f'| {name} | {seed} | {ell:g} | {lattice or ell:g} | {spacing:.2f} | '

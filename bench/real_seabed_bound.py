@@ -53,8 +53,8 @@ def bound_one(terrain: str, seed: int) -> dict[str, float]:
     ping_ns = rs.START_NS + np.round(log.sonar_times * rs.NS_PER_S).astype(np.int64)
     at = dict(zip(ping_ns.tolist(), log.sonar_positions))
     true = np.array([at[s] for s in task.stamps_ns.tolist()])
-    pts = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0, rs.BOX[3] + 10.0))
-    theta = rs.ridge_fit(task.model, pts, seabed.depth(pts))
+    pts = rs.grid_points(rs.FIT_BOX)
+    theta = rs.grid_ridge_fit(task.model, rs.FIT_BOX, seabed.depth(pts))
     t0 = time.process_time()
     est = refine_local(task.model, task.record, task.x0_mean, task.x0_cov, task.theta_mean,
                        task.theta_cov, task.process_noise, residual_std=task.residual_std,

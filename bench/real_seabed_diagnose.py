@@ -74,9 +74,9 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     model = cfg.model
     theta, var = cfg.theta_prior
     if a.known:
-        pts = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
-                              rs.BOX[3] + 10.0))
-        theta, var = rs.ridge_fit(model, pts, seabed.depth(pts)), np.full(model.size, 1e-6)
+        pts = rs.grid_points(rs.FIT_BOX)
+        theta = rs.grid_ridge_fit(model, rs.FIT_BOX, seabed.depth(pts))
+        var = np.full(model.size, 1e-6)
     residual = cfg.residual_std if a.residual_std is None else a.residual_std
     r = cfg.measurement_variance if a.measurement_variance is None else a.measurement_variance
     lag = cfg.jacobian_lag if a.jacobian_lag is None else a.jacobian_lag

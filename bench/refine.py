@@ -382,7 +382,7 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
 
     ``bounds`` (local only) adds two refinements of the same window for scale, with the
     row's options: ``known_map_*``, the map known — every feature held at the ridge fit of
-    the true terrain (:func:`real_seabed.ridge_fit`, prior variance ``KNOWN_MAP_VARIANCE``),
+    the true terrain (:func:`real_seabed.grid_ridge_fit`, prior variance ``KNOWN_MAP_VARIANCE``),
     only path and residual solved, from the online path; ``true_start_*``, the refinement
     started from the true path and that fitted map (does it stay there?).
     """
@@ -434,9 +434,8 @@ def seabed_one(terrain: str, seed: int, method: str = 'hsgp',
                 'seconds': seconds, 'load': os.getloadavg()[0],
                 'refined_cost': est.cost, 'refined_log_det': est.log_det})
     if bounds and method == 'local':
-        wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
-                               rs.BOX[3] + 10.0))
-        fit = rs.ridge_fit(task.model, wide, seabed.depth(wide))
+        wide = rs.grid_points(rs.FIT_BOX)
+        fit = rs.grid_ridge_fit(task.model, rs.FIT_BOX, seabed.depth(wide))
         # θ cannot move: iterate to the cost tolerance (epsilon far below any step)
         known, _ = _refine_local(task, coarse_to_fine, False, initial_theta=fit,
                                  theta_mean=fit, epsilon=1e-12,
@@ -526,8 +525,7 @@ def prior_one(terrain: str, seed: int, variants: Sequence[str] = tuple(PRIOR_VAR
     base = job.task
     true = _true_path(log, base)
     h_true = seabed.depth(pts)
-    wide = rs.grid_points((rs.BOX[0] - 10.0, rs.BOX[1] + 10.0, rs.BOX[2] - 10.0,
-                           rs.BOX[3] + 10.0))
+    wide = rs.grid_points(rs.FIT_BOX)
     cfg = mapper.config
     t0 = time.perf_counter()
     fit = fit_prior(base.initial_states, base.record.depths, bounds=cfg.map_bounds,
@@ -554,14 +552,14 @@ def prior_one(terrain: str, seed: int, variants: Sequence[str] = tuple(PRIOR_VAR
                                seabed_relief_std=fit.relief_std,
                                seabed_mean_depth=fit.mean_depth)
                 mean, cov = c2.theta_prior
-                theta0 = rs.ridge_fit(c2.model, pts, online_map.depth)
+                theta0 = rs.grid_ridge_fit(c2.model, rs.BOX, online_map.depth)
                 fitted_task = dataclasses.replace(base, model=c2.model, theta_mean=mean,
                                                   theta_cov=cov, initial_theta=theta0)
             task = fitted_task
         sb = (fit_sigma_b if sigma_b == 'fit' else
               task.residual_std if sigma_b is None else float(sigma_b))
         task = dataclasses.replace(task, residual_std=sb)
-        truth_theta = rs.ridge_fit(task.model, wide, seabed.depth(wide))
+        truth_theta = rs.grid_ridge_fit(task.model, rs.FIT_BOX, seabed.depth(wide))
         rec = {**common, 'variant': name, 'K': task.model.size, 'residual_std': sb,
                'load': os.getloadavg()[0]}
         for label, kw in (('refined', {}),

@@ -101,7 +101,7 @@ def test_a_short_multibeam_survey_runs_through_the_vehicle_inputs(rs: ModuleType
                                                        'corrupted_passed', 'clean_spiked'))
 
 
-@pytest.mark.slow  # the ridge fit of 1148 bumps on a 80 m grid: a few seconds alone
+@pytest.mark.slow  # an 8 s multibeam survey with 1148 bumps
 def test_the_known_map_reference_starts_from_the_fitted_terrain(rs: ModuleType,
                                                                  monkeypatch) -> None:
     """``--known-map`` (docs/multibeam.md §9): the map starts as the ridge fit to the truth,
@@ -133,7 +133,25 @@ def test_the_footprint_cover_keeps_every_bump_within_reach() -> None:
     assert footprint_cover(few, 0.25)[0] is few
 
 
-@pytest.mark.slow  # two ridge fits of 1148 and 1852 bumps: several seconds
+def test_the_grid_ridge_fit_is_the_dense_one(rs: ModuleType) -> None:
+    """grid_ridge_fit (1-D factors) solves the normal equations of ridge_fit (every feature at
+    every grid point): the same fitted surface. The two normal matrices differ by rounding alone
+    (relative ~1e-16 per entry, K ~ 300 terms), and the fitted depths by that times the ridge
+    system's condition: measured 2e-10 m on the 80 m box with 1852 bumps; 1e-8 m here."""
+    from wiener_mapping.models.local import LocalBasis
+    model = LocalBasis((0.0, 20.0, 0.0, 20.0), 'matern32', 4.0, 1.5, lattice_scale=3.0)
+    box = (-5.0, 25.0, -4.0, 24.5)   # not square: rows and columns are not swapped
+    pts = rs.grid_points(box)
+    depth = rs.terrain('fractal', 0).depth(pts + 20.0)
+    dense = rs.ridge_fit(model, pts, depth)
+    grid = rs.grid_ridge_fit(model, box, depth)
+    phi = model.features(pts)
+    assert model.size > 200
+    np.testing.assert_allclose(phi @ grid, phi @ dense, rtol=0, atol=1e-8)
+    assert float(np.sqrt(np.mean((phi @ grid - depth) ** 2))) < 0.2   # a fit, not a constant
+
+
+@pytest.mark.slow  # two ridge fits of 1148 and 1852 bumps and their 14641-point maps
 def test_the_floor_is_the_ridge_fit_of_the_model_to_the_terrain(rs: ModuleType, capsys) -> None:
     """``floor`` (docs/multibeam.md §9, §12): a finer lattice (smaller
     ``seabed_lattice_scale``, the length scale kept) represents the same terrain at least as
