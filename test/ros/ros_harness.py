@@ -40,8 +40,10 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-#: Default time (s) to wait for data from another process: above the worst discovery seen (3.6 s).
-DISCOVERY_TIMEOUT = 15.0
+#: Default time (s) to wait for data from another process: far above the worst discovery seen
+#: (3.6 s) plus a node's start (1.5 CPU s), which on two busy workers and a loaded machine took
+#: over 15 s of wall time; a wait ends as soon as its condition holds.
+DISCOVERY_TIMEOUT = 60.0
 
 #: Wait (s) after each signal of the SIGINT → SIGTERM → SIGKILL escalation.
 STOP_TIMEOUT = 5.0

@@ -79,7 +79,7 @@ def run():
         son = probe.subscribe(Range, '/auv/sonar/depth')
         pose = probe.subscribe(PoseStamped, '/auv/ground_truth/pose')
         probe.wait_for(lambda: len(vel) >= 400 and len(pose) >= 400 and len(son) >= 60,
-                       timeout=30.0, what='400 velocity/pose and 60 sonar messages',
+                       timeout=120.0, what='400 velocity/pose and 60 sonar messages',
                        process=proc)
         yield Capture(proc, probe, launched, vel.snapshot(), son.snapshot(), pose.snapshot(),
                       list(vel.arrivals))
@@ -253,10 +253,11 @@ def test_duration_stops_publishing_and_exits_zero_with_clock_and_jitter(request)
         vel = probe.subscribe(TwistStamped, ns['__ns'] + '/auv/velocity')
         son = probe.subscribe(Range, ns['__ns'] + '/auv/sonar/depth')
         clk = probe.subscribe(Clock, '/clock')  # absolute: not moved by the namespace
-        probe.wait_for(lambda: proc.poll() is not None, timeout=20.0, what='exit at duration')
+        # 6 s of wall time at 10x; the node's start and a loaded machine add to it (it took > 20 s)
+        probe.wait_for(lambda: proc.poll() is not None, timeout=120.0, what='exit at duration')
         last_ns = int((start + duration) * NS)
         probe.wait_for(lambda: bool(vel.messages) and
-                       stamp_ns(vel.messages[-1].header.stamp) == last_ns, timeout=5.0,
+                       stamp_ns(vel.messages[-1].header.stamp) == last_ns, timeout=30.0,
                        what='the final velocity message')
         assert_clean_exit(proc)
         assert 'duration of 60 s reached' in proc.stderr_text()
@@ -307,7 +308,7 @@ def test_real_seabed_pings_are_the_rescaled_elevation_model(request):
         grid = probe.subscribe(PointCloud2, ns['__ns'] + '/auv/ground_truth/seabed',
                                latched_qos())
         probe.wait_for(lambda: len(son) >= 30 and len(pose) >= 160 and len(grid) == 1,
-                       timeout=30.0,
+                       timeout=120.0,
                        what='30 pings over the real seabed', process=proc)
         assert 'seabed \'real\'' in proc.stderr_text() and 'jacksboro' in proc.stderr_text()
         assert proc.stop() == 0
