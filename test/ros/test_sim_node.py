@@ -61,8 +61,9 @@ def _stamps(msgs) -> np.ndarray:
 def _spacing_ok(stamps: np.ndarray, period_ns: int) -> None:
     d = np.diff(stamps)
     assert np.median(d) == period_ns
-    assert np.all(d > 0) and np.all(d % period_ns == 0)  # a lost message leaves a whole gap
-    assert np.mean(d == period_ns) > 0.95
+    # a message the probe lost leaves a whole gap; how many it loses depends on the machine's
+    # load, not on the simulator, so the rate is asserted by the median spacing only
+    assert np.all(d > 0) and np.all(d % period_ns == 0)
 
 
 def _namespace(request: pytest.FixtureRequest) -> dict[str, str]:

@@ -97,7 +97,10 @@ class _Process:
     def running(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self, timeout: float = 5.0) -> int:
+    def stop(self, timeout: float = 30.0) -> int:
+        """Stop the node (SIGINT, then SIGTERM, then SIGKILL, ``timeout`` seconds apart) and
+        return its exit code. A node finishing its queued messages on a loaded machine can take
+        more than a few seconds after SIGINT; a SIGTERM then loses its clean shutdown."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if self.proc.poll() is not None:
                 break
