@@ -518,3 +518,41 @@ def test_the_whitening_cut_changes_the_refinement_by_rounding_only(
     np.testing.assert_allclose(got.states, ref.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.states_cov, ref.states_cov, rtol=1e-8, atol=0)
+
+
+class _NoPrior:
+    """A prior of zero cost: the robust loss's part of ``_cost`` alone."""
+
+    @staticmethod
+    def cost(u: np.ndarray) -> float:
+        return 0.0
+
+
+@pytest.mark.parametrize('kappa', [1.0, 2.0, 3.5])
+def test_the_line_search_cost_has_the_gradient_of_the_weighted_normal_equations(kappa):
+    """The weighted Gauss–Newton step minimizes ``½ Σ w_t e_t²/r_t`` locally, whose gradient
+    in ``e_t`` is ``w_t e_t / r_t``; the cost the line search evaluates must have the same
+    gradient, or the step is not aimed at it (docs/refinement.md §10). Central differences of
+    ``_cost`` in each residual against ``_weights(e) e / r``, inside and beyond κ (a Huber
+    loss, linear beyond κ, fails beyond it: its derivative there is ``κ/√r``, not
+    ``κ² √r / e``); the loss is continuous at κ."""
+    rng = np.random.default_rng(7)
+    r = rng.uniform(0.01, 0.5, 40)
+    e = rng.normal(0.0, 1.0, 40) * np.sqrt(r) * rng.choice([0.5, 3.0, 20.0], 40)
+    empty = np.zeros(0)
+    h = 1e-6 * np.sqrt(r)
+    grad = np.empty_like(e)
+    for i in range(e.size):
+        ep, em = e.copy(), e.copy()
+        ep[i] += h[i]
+        em[i] -= h[i]
+        grad[i] = (lm._cost(_NoPrior, empty, empty, empty, empty, ep, r, kappa)
+                   - lm._cost(_NoPrior, empty, empty, empty, empty, em, r, kappa)) / (2 * h[i])
+    want = lm._weights(e, r, kappa) * e / r
+    assert np.sum(np.abs(e) / np.sqrt(r) > kappa) >= 10      # the tail is exercised
+    np.testing.assert_allclose(grad, want, rtol=1e-5, atol=1e-8 * np.max(np.abs(want)))
+    at = np.sqrt(r[:1]) * kappa * np.array([1 - 1e-12])
+    above = np.sqrt(r[:1]) * kappa * np.array([1 + 1e-12])
+    assert math.isclose(lm._cost(_NoPrior, empty, empty, empty, empty, at, r[:1], kappa),
+                        lm._cost(_NoPrior, empty, empty, empty, empty, above, r[:1], kappa),
+                        rel_tol=1e-9)

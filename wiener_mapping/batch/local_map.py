@@ -476,12 +476,17 @@ def _weights(e: np.ndarray, r: np.ndarray, kappa: float | None) -> np.ndarray:
 
 def _cost(prior: _Prior, u: np.ndarray, theta_f: np.ndarray, mu0_f: np.ndarray,
           var0_f: np.ndarray, e: np.ndarray, r: np.ndarray, kappa: float | None) -> float:
-    """MAP cost (up to a constant): the priors plus the robust (Huber) loss of the depths."""
+    """MAP cost (up to a constant): the priors plus the robust loss of the depths whose
+    weight is :func:`_weights` (docs/refinement.md §10: ``½a²`` up to κ, ``κ²(ln(a/κ) + ½)``
+    beyond), so that the weighted Gauss–Newton step is a descent direction of this cost."""
     a = np.abs(e) / np.sqrt(r)
     if kappa is None:
         loss = 0.5 * a * a
     else:
-        loss = np.where(a <= kappa, 0.5 * a * a, kappa * a - 0.5 * kappa * kappa)
+        # ℓ'(a)/a = min(1, κ²/a²) is the weight of the normal equations; the log tail is its
+        # integral (continuous with its derivative at κ). np.maximum keeps the log's argument ≥ 1.
+        loss = np.where(a <= kappa, 0.5 * a * a,
+                        kappa * kappa * (np.log(np.maximum(a, kappa) / kappa) + 0.5))
     dth = theta_f - mu0_f
     return prior.cost(u) + 0.5 * float(np.sum(dth * dth / var0_f)) + float(np.sum(loss))
 
@@ -541,7 +546,7 @@ def _iterate(model: LocalBasis, record: Record, snd: Soundings | None, prior: _P
             theta[fine] = mu0[fine]
         ys, rs, rhos, whiten = y, r + extra, rho, None
         if correlated:
-            # whitened rows: unit variances, the Huber loss on the whitened residuals
+            # whitened rows: unit variances, the robust loss on the whitened residuals
             whiten = _whitening(snd, rs, rho, sb2, lam)
             ys, rs, rhos = whiten @ y, np.ones_like(y), whiten @ rho
         u, theta, design, e, its, stop, cost = _gauss_newton(
