@@ -374,8 +374,9 @@ GENERATE = {'A': generate_a, 'B': generate_b}
 
 
 def offer(mapper: OnlineMapper, data: Survey, take: Any) -> None:
-    """Offer a survey's messages to the pipeline in the order :func:`run_one` does (a ping at
-    or before a velocity tick first), passing each call's updates to ``take``."""
+    """Offer a survey's messages to the pipeline in the bench's order (a ping at or before a
+    velocity tick first), passing each call's updates to ``take``: the one feed of
+    :func:`run_one` and of the trace scripts."""
     j = 0
     for k, stamp in enumerate(data.velocity_ns.tolist()):
         while j < len(data.ping_ns) and data.ping_ns[j] <= stamp:
@@ -413,8 +414,7 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         theta = np.asarray(seabed.theta, dtype=float)
         map_prior = (theta, np.full(theta.size, KNOWN_MAP_VARIANCE))
     mapper = OnlineMapper(cfg, map_prior=map_prior)
-    ping_ns, tick_ns = data.ping_ns, data.velocity_ns
-    truth = dict(zip(ping_ns.tolist(), data.truth))
+    truth = dict(zip(data.ping_ns.tolist(), data.truth))
     updates = []
     levels = []
     # ERROR by the round-disk bound rule of the accuracy (r95 > accuracy) instead of the exact
@@ -443,26 +443,21 @@ def run_one(survey: str, relief: str, seed: int, method: str, generator: str = '
         error_codes.update(h.codes[:h.errors])
         warn_codes.update(h.codes[h.errors:])
 
-    j, n_ping = 0, len(ping_ns)
-    wall = 0.0
-    cpu = time.process_time()
-    for k, stamp in enumerate(tick_ns.tolist()):
-        # a ping at or before this tick arrives before the tick's velocity sample
-        while j < n_ping and ping_ns[j] <= stamp:
-            t0 = time.perf_counter()
-            new = mapper.add_depth(int(ping_ns[j]), float(data.depths[j]), 0.0, 0.1, 1000.0)
-            wall += time.perf_counter() - t0
-            updates += new
-            if new:
-                assess(len(new))
-            j += 1
-        vx, vy = data.velocities[k]
+    in_take = 0.0
+
+    def take(new: list) -> None:
+        nonlocal in_take
         t0 = time.perf_counter()
-        new = mapper.add_velocity(stamp, float(vx), float(vy))
-        wall += time.perf_counter() - t0
-        updates += new
+        updates.extend(new)
         if new:
             assess(len(new))
+        in_take += time.perf_counter() - t0
+
+    cpu = time.process_time()
+    t0 = time.perf_counter()
+    offer(mapper, data, take)
+    # the pipeline's time: the feed less the bookkeeping of each call's updates
+    wall = time.perf_counter() - t0 - in_take
     cpu = time.process_time() - cpu
     stats = mapper.stats()
     true = np.array([truth[u.stamp_ns] for u in updates])
